@@ -1,0 +1,372 @@
+"""The one way vlnav opens zenoh sessions, declares publishers and subscribers, and shuts down.
+
+Settings come, in rising priority, from defaults, ``VLNAV_*`` environment variables, an optional JSON5 zenoh
+config file, and CLI options (:func:`bus_options` in services/cli.py builds them). Multicast scouting is off
+unless asked for (it costs ~0.5 s per open and fails in containers); shared memory stays on.
+
+Sessions are context managers that always close, after undeclaring callbacks first: an unclosed session with
+Python callbacks hangs the interpreter at exit (notes/zenoh.md, gotcha 1).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import logging
+import os
+import queue
+import signal
+import socket
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Iterator
+
+import zenoh
+
+from common import __version__
+
+log = logging.getLogger(__name__)
+
+MODES = ("peer", "client", "router")
+
+
+@dataclass(frozen=True)
+class BusConfig:
+    """How a service joins the bus."""
+
+    mode: str = "peer"
+    """peer | client | router. Clients need a reachable router (they fail at open otherwise)."""
+    listen: tuple[str, ...] = ()
+    """Endpoints to listen on, e.g. tcp/0.0.0.0:7447 or unixsock-stream//tmp/vlnav.sock."""
+    connect: tuple[str, ...] = ()
+    """Endpoints to connect to (a router, or a peer that listens)."""
+    multicast: bool = False
+    """Multicast scouting: off by default (slow to open, broken in containers and CI)."""
+    gossip: bool = True
+    """Peers tell each other about the peers they know, so a mesh forms from one shared endpoint."""
+    shared_memory: bool = True
+    """Zero-copy delivery of large payloads between processes on one host."""
+    config_file: str | None = None
+    """A JSON5 zenoh config file, applied first; the fields above override it."""
+    extra: tuple[tuple[str, Any], ...] = field(default=())
+    """Extra zenoh config insertions (path, value), e.g. TLS settings (see docs/deployment.md)."""
+
+    def __post_init__(self) -> None:
+        if self.mode not in MODES:
+            raise ValueError(f"bus mode must be one of {MODES}, got {self.mode!r}")
+        for ep in (*self.listen, *self.connect):
+            if "/" not in ep:
+                raise ValueError(f"endpoint must look like tcp/HOST:PORT or unixsock-stream//PATH, got {ep!r}")
+        if self.mode == "client" and not self.connect:
+            raise ValueError("client mode needs at least one --connect endpoint (a router)")
+        if self.config_file is not None and not Path(self.config_file).is_file():
+            raise ValueError(f"zenoh config file not found: {self.config_file!r}")
+
+    @classmethod
+    def from_env(cls, environ: dict[str, str] | None = None, **overrides: Any) -> "BusConfig":
+        """Defaults, then VLNAV_MODE / VLNAV_LISTEN / VLNAV_CONNECT (comma separated) / VLNAV_MULTICAST /
+        VLNAV_ZENOH_CONFIG, then ``overrides`` whose value is not None."""
+        env = os.environ if environ is None else environ
+        values: dict[str, Any] = {}
+        if env.get("VLNAV_MODE"):
+            values["mode"] = env["VLNAV_MODE"]
+        for name in ("listen", "connect"):
+            raw = env.get(f"VLNAV_{name.upper()}")
+            if raw:
+                values[name] = tuple(e.strip() for e in raw.split(",") if e.strip())
+        if env.get("VLNAV_MULTICAST"):
+            values["multicast"] = env["VLNAV_MULTICAST"].lower() in ("1", "true", "yes", "on")
+        if env.get("VLNAV_ZENOH_CONFIG"):
+            values["config_file"] = env["VLNAV_ZENOH_CONFIG"]
+        for k, v in overrides.items():
+            if v is not None and v != ():
+                values[k] = tuple(v) if isinstance(v, list) else v
+        return cls(**values)
+
+    def to_zenoh(self) -> zenoh.Config:
+        conf = zenoh.Config.from_file(self.config_file) if self.config_file else zenoh.Config()
+        settings: dict[str, Any] = {
+            "mode": self.mode,
+            "scouting/multicast/enabled": self.multicast,
+            "scouting/gossip/enabled": self.gossip,
+            "transport/shared_memory/enabled": self.shared_memory,
+        }
+        if self.listen:
+            settings["listen/endpoints"] = list(self.listen)
+        if self.connect:
+            settings["connect/endpoints"] = list(self.connect)
+        for path, value in (*settings.items(), *self.extra):
+            conf.insert_json5(path, json.dumps(value))
+        return conf
+
+
+@contextlib.contextmanager
+def open_session(cfg: BusConfig) -> Iterator[zenoh.Session]:
+    """Open a zenoh session and always close it; errors at open name the endpoints tried."""
+    try:
+        session = zenoh.open(cfg.to_zenoh())
+    except zenoh.ZError as exc:
+        raise ConnectionError(
+            f"cannot open a zenoh {cfg.mode} session (listen={list(cfg.listen)}, connect={list(cfg.connect)}): {exc}"
+        ) from None
+    try:
+        yield session
+    finally:
+        session.close()
+
+
+# --- shutdown ------------------------------------------------------------------------------------
+
+_stop = threading.Event()
+
+
+def stop_event() -> threading.Event:
+    """The process-wide shutdown event that SIGTERM and SIGINT set."""
+    return _stop
+
+
+def install_signal_handlers() -> threading.Event:
+    """First SIGTERM/SIGINT sets the stop event (services finish their step and close); a second one exits.
+
+    Only callable from the main thread; elsewhere it just returns the event.
+    """
+    if threading.current_thread() is not threading.main_thread():
+        return _stop
+
+    def handler(signum: int, _frame: Any) -> None:
+        if _stop.is_set():
+            log.warning("second %s: exiting now", signal.Signals(signum).name)
+            os._exit(128 + signum)
+        log.info("%s received: stopping", signal.Signals(signum).name)
+        _stop.set()
+
+    signal.signal(signal.SIGTERM, handler)
+    signal.signal(signal.SIGINT, handler)
+    # Zenoh callbacks run on their own threads; a busy main thread would otherwise hold the GIL for 5 ms.
+    sys.setswitchinterval(0.0005)
+    return _stop
+
+
+# --- publishing and subscribing ------------------------------------------------------------------
+
+MSGPACK = zenoh.Encoding("application/msgpack")
+
+
+def declare_publisher(session: zenoh.Session, key: str, must_arrive: bool = True) -> zenoh.Publisher:
+    """Publishers of data that must arrive block under congestion (zenoh's default is to drop)."""
+    cc = zenoh.CongestionControl.BLOCK if must_arrive else zenoh.CongestionControl.DROP
+    return session.declare_publisher(key, encoding=MSGPACK, congestion_control=cc, express=True)
+
+
+def put(session: zenoh.Session, key: str, payload: bytes) -> None:
+    """One-off must-arrive put (for rare messages like episode events on changing keys)."""
+    session.put(key, payload, encoding=MSGPACK, congestion_control=zenoh.CongestionControl.BLOCK, express=True)
+
+
+@dataclass
+class Received:
+    key: str
+    payload: bytes
+    t_ns: int
+
+
+class Inbox:
+    """A callback subscriber that hands samples to the consuming thread through a queue.
+
+    ``maxsize=0`` is unbounded (small control messages). With a bound, ``overflow="block"`` makes a full queue
+    hold zenoh's delivery thread, so BLOCK publishers slow down (backpressure, nothing lost);
+    ``overflow="drop_oldest"`` keeps the newest samples for streams where old data does harm. Either way the
+    session is never wedged at close: a blocked callback gives up once the inbox is closed.
+    """
+
+    def __init__(self, session: zenoh.Session, key: str, maxsize: int = 0, overflow: str = "block") -> None:
+        if overflow not in ("block", "drop_oldest"):
+            raise ValueError(f"overflow must be block|drop_oldest, got {overflow!r}")
+        self.key = key
+        self._q: queue.Queue[Received] = queue.Queue(maxsize)
+        self._overflow = overflow
+        self._closed = threading.Event()
+        self.received = 0
+        self.dropped = 0
+        self._sub = session.declare_subscriber(key, self._on_sample)
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        item = Received(str(sample.key_expr), sample.payload.to_bytes(), time.time_ns())
+        self.received += 1
+        while not self._closed.is_set():
+            try:
+                self._q.put(item, timeout=0.1)
+                return
+            except queue.Full:
+                if self._overflow == "drop_oldest":
+                    with contextlib.suppress(queue.Empty):
+                        self._q.get_nowait()
+                        self.dropped += 1
+
+    def get(self, timeout: float | None = None) -> Received | None:
+        """Next sample, or None after ``timeout`` seconds."""
+        try:
+            return self._q.get(timeout=timeout)
+        except queue.Empty:
+            return None
+
+    def get_nowait(self) -> Received | None:
+        try:
+            return self._q.get_nowait()
+        except queue.Empty:
+            return None
+
+    def qsize(self) -> int:
+        return self._q.qsize()
+
+    def close(self) -> None:
+        self._closed.set()
+        with contextlib.suppress(zenoh.ZError):
+            self._sub.undeclare()
+
+    def __enter__(self) -> "Inbox":
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+
+# --- liveliness and identity ---------------------------------------------------------------------
+
+
+def service_identity(service: str, ident: str, run: str) -> dict[str, Any]:
+    return {
+        "service": service, "id": ident, "run": run, "host": socket.gethostname(), "pid": os.getpid(),
+        "started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "version": __version__,
+    }
+
+
+class Presence:
+    """A service's liveliness token plus a queryable that answers who it is and its live counters.
+
+    The token (``vlnav/<run>/alive/<service>/<id>``) disappears when the process dies, which is what
+    ``vlnav status`` and failover watch; the info queryable carries what a token cannot (kind, host, pid,
+    start time, version, stats).
+    """
+
+    def __init__(self, session: zenoh.Session, run: str, service: str, ident: str,
+                 stats: Callable[[], dict[str, Any]] | None = None) -> None:
+        from common import keys  # keys imports nothing heavy; kept local to avoid a cycle in docs tools
+
+        self.identity = service_identity(service, ident, run)
+        self._stats = stats
+        self._token = session.liveliness().declare_token(keys.alive(run, service, ident))
+        self._queryable = session.declare_queryable(keys.info(run, service, ident), self._on_query)
+
+    def _on_query(self, query: zenoh.Query) -> None:
+        body = dict(self.identity)
+        if self._stats is not None:
+            body["stats"] = self._stats()
+        query.reply(query.key_expr, json.dumps(body, default=_json_default))
+
+    def close(self) -> None:
+        with contextlib.suppress(zenoh.ZError):
+            self._queryable.undeclare()
+        with contextlib.suppress(zenoh.ZError):
+            self._token.undeclare()
+
+    def __enter__(self) -> "Presence":
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+
+def _json_default(o: Any) -> Any:
+    if hasattr(o, "tolist"):
+        return o.tolist()
+    return str(o)
+
+
+def alive(session: zenoh.Session, run: str = "*", service: str = "*", timeout_s: float = 1.0) -> list[tuple[str, str, str]]:
+    """(run, service, id) of every live token matching; the liveliness set, not a cached view."""
+    from common import keys
+
+    found = []
+    for reply in session.liveliness().get(keys.alive_all(run, service), timeout=timeout_s):
+        if reply.ok is not None:
+            r, _, rest = keys.parse(str(reply.ok.key_expr))
+            if len(rest) == 2:
+                found.append((r, rest[0], rest[1]))
+    return sorted(set(found))
+
+
+def query_info(session: zenoh.Session, run: str = "*", timeout_s: float = 1.0) -> list[dict[str, Any]]:
+    from common import keys
+
+    out = []
+    for reply in session.get(keys.info_all(run), timeout=timeout_s):
+        if reply.ok is not None:
+            try:
+                out.append(json.loads(reply.ok.payload.to_string()))
+            except ValueError:
+                log.warning("unreadable info reply from %s", reply.ok.key_expr)
+    return out
+
+
+class LivenessWatch:
+    """Keeps the live ids of one service kind current from liveliness PUT/DELETE events."""
+
+    def __init__(self, session: zenoh.Session, run: str, service: str) -> None:
+        from common import keys
+
+        self._lock = threading.Lock()
+        self._ids: set[str] = set()
+        self.changed = threading.Event()
+        self._sub = session.liveliness().declare_subscriber(keys.alive_all(run, service), self._on, history=True)
+
+    def _on(self, sample: zenoh.Sample) -> None:
+        ident = str(sample.key_expr).rsplit("/", 1)[-1]
+        with self._lock:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self._ids.add(ident)
+            else:
+                self._ids.discard(ident)
+        self.changed.set()
+
+    def ids(self) -> list[str]:
+        with self._lock:
+            return sorted(self._ids)
+
+    def wait_for(self, predicate: Callable[[list[str]], bool], timeout_s: float, stop: threading.Event | None = None) -> bool:
+        deadline = time.monotonic() + timeout_s
+        while not predicate(self.ids()):
+            left = deadline - time.monotonic()
+            if left <= 0 or (stop is not None and stop.is_set()):
+                return False
+            self.changed.wait(min(left, 0.1))
+            self.changed.clear()
+        return True
+
+    def close(self) -> None:
+        with contextlib.suppress(zenoh.ZError):
+            self._sub.undeclare()
+
+    def __enter__(self) -> "LivenessWatch":
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+
+def free_tcp_endpoint(host: str = "127.0.0.1") -> str:
+    """A loopback endpoint on a port that was free a moment ago (tests and the embedded pipeline)."""
+    with socket.socket() as s:
+        s.bind((host, 0))
+        return f"tcp/{host}:{s.getsockname()[1]}"
+
+
+def embedded_config(hub: str, listen_hub: bool = False) -> BusConfig:
+    """Peer settings for the embedded pipeline: one process listens on ``hub``, the others connect to it
+    and gossip, so every pair of services meets directly with no router."""
+    if listen_hub:
+        return BusConfig(mode="peer", listen=(hub,), gossip=True)
+    return BusConfig(mode="peer", connect=(hub,), listen=("tcp/127.0.0.1:0",), gossip=True)

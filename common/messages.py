@@ -1,0 +1,419 @@
+"""Wire messages of the vlnav bus: typed dataclasses, msgpack on the wire, strict validation.
+
+Every payload is a msgpack map ``{"v": SCHEMA_VERSION, "kind": <kind>, ...fields}``. numpy arrays travel as
+maps ``{"dtype": "<name>", "shape": [..], "data": <bin>}`` in C order, little-endian. ``encode`` packs arrays
+straight from their buffers; ``decode`` views the received bytes with ``np.frombuffer`` (read-only arrays).
+
+Every decoder validates types, dtypes, shapes and sizes and raises :class:`MessageError` (and nothing else)
+with a message that says what was wrong. Unknown extra fields are ignored so that newer peers can add some.
+docs/protocol.md is the language-neutral description of the same rules.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Any, ClassVar
+
+import msgpack
+import numpy as np
+
+SCHEMA_VERSION = 1
+MAX_ROWS = 4096
+"""Most rows (envs) one batch may carry; bounds what a malformed header can make a decoder allocate."""
+
+ALLOWED_DTYPES = {"uint8", "int8", "int32", "int64", "float16", "float32", "float64", "bool"}
+
+
+class MessageError(ValueError):
+    """A payload that is not a valid vlnav message; the text says which field and why."""
+
+
+def now_ns() -> int:
+    return time.time_ns()
+
+
+# --- array codec ---------------------------------------------------------------------------------
+
+
+def pack_array(a: np.ndarray) -> dict[str, Any]:
+    a = np.asarray(a)
+    if a.dtype.name not in ALLOWED_DTYPES:
+        raise MessageError(f"dtype {a.dtype.name!r} cannot travel; allowed: {sorted(ALLOWED_DTYPES)}")
+    if a.dtype.byteorder == ">":
+        a = a.astype(a.dtype.newbyteorder("<"))
+    a = np.ascontiguousarray(a)
+    return {"dtype": a.dtype.name, "shape": list(a.shape), "data": memoryview(a).cast("B")}
+
+
+def unpack_array(obj: Any, name: str) -> np.ndarray:
+    if not isinstance(obj, dict):
+        raise MessageError(f"{name}: expected an array map {{dtype, shape, data}}, got {type(obj).__name__}")
+    dtype, shape, data = obj.get("dtype"), obj.get("shape"), obj.get("data")
+    if not isinstance(dtype, str) or dtype not in ALLOWED_DTYPES:
+        raise MessageError(f"{name}: dtype must be one of {sorted(ALLOWED_DTYPES)}, got {dtype!r}")
+    if not isinstance(shape, list) or not all(_is_int(s) and 0 <= s <= 1 << 31 for s in shape) or len(shape) > 8:
+        raise MessageError(f"{name}: shape must be a list of at most 8 non-negative ints, got {shape!r}")
+    if not isinstance(data, bytes):
+        raise MessageError(f"{name}: data must be binary, got {type(data).__name__}")
+    dt = np.dtype(dtype).newbyteorder("<") if np.dtype(dtype).itemsize > 1 else np.dtype(dtype)
+    expected = math.prod(shape) * dt.itemsize
+    if len(data) != expected:
+        raise MessageError(f"{name}: {len(data)} data bytes for shape {shape} of {dtype} (expected {expected})")
+    arr = np.frombuffer(data, dtype=dt).reshape(shape)
+    if dtype == "bool" and arr.size and not np.isin(arr.view(np.uint8), (0, 1)).all():
+        raise MessageError(f"{name}: bool array holds bytes other than 0 and 1")
+    return arr
+
+
+def _is_int(v: Any) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+# --- field specs ---------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class _Arr:
+    dtypes: tuple[str, ...]
+    ndim: int
+    optional: bool = False
+
+
+_SCALARS = {
+    "str": (str,),
+    "int": (int,),
+    "float": (float, int),
+    "bool": (bool,),
+    "bytes": (bytes,),
+    "dict": (dict,),
+    "str_list": (list,),
+    "float_list": (list,),
+}
+
+
+def _check_field(cls_kind: str, name: str, spec: Any, value: Any) -> Any:
+    where = f"{cls_kind}.{name}"
+    if isinstance(spec, _Arr):
+        if value is None and spec.optional:
+            return None
+        arr = unpack_array(value, where)
+        if arr.dtype.name not in spec.dtypes:
+            raise MessageError(f"{where}: dtype must be one of {list(spec.dtypes)}, got {arr.dtype.name}")
+        if arr.ndim != spec.ndim:
+            raise MessageError(f"{where}: expected {spec.ndim} dimensions, got shape {list(arr.shape)}")
+        return arr
+    optional = spec.endswith("?")
+    base = spec.rstrip("?")
+    if value is None:
+        if optional:
+            return None
+        raise MessageError(f"{where}: missing")
+    if base == "int" and not _is_int(value):
+        raise MessageError(f"{where}: expected an integer, got {value!r}"[:200])
+    if base == "float":
+        if isinstance(value, bool) or not isinstance(value, (float, int)):
+            raise MessageError(f"{where}: expected a number, got {value!r}"[:200])
+        return float(value)
+    if not isinstance(value, _SCALARS[base]):
+        raise MessageError(f"{where}: expected {base}, got {type(value).__name__}")
+    if base == "str_list" and not all(isinstance(s, str) for s in value):
+        raise MessageError(f"{where}: expected a list of strings")
+    if base == "float_list":
+        if not all(isinstance(s, (int, float)) and not isinstance(s, bool) for s in value):
+            raise MessageError(f"{where}: expected a list of numbers")
+        return [float(s) for s in value]
+    return value
+
+
+class Message:
+    """Base of every wire message: encode to msgpack bytes, decode with validation."""
+
+    KIND: ClassVar[str]
+    SPEC: ClassVar[dict[str, Any]]
+
+    def encode(self) -> bytes:
+        body: dict[str, Any] = {"v": SCHEMA_VERSION, "kind": self.KIND}
+        for name, spec in self.SPEC.items():
+            value = getattr(self, name)
+            body[name] = pack_array(value) if isinstance(spec, _Arr) and value is not None else value
+        return msgpack.packb(body, use_bin_type=True)
+
+    @classmethod
+    def from_body(cls, body: dict[str, Any]) -> "Message":
+        values = {name: _check_field(cls.KIND, name, spec, body.get(name)) for name, spec in cls.SPEC.items()}
+        msg = cls(**values)
+        msg.validate()
+        return msg
+
+    def validate(self) -> None:
+        """Cross-field checks; raise MessageError. Also called by the constructors of senders' tests."""
+
+    def __eq__(self, other: object) -> bool:
+        if type(other) is not type(self):
+            return NotImplemented
+        for name, spec in self.SPEC.items():
+            a, b = getattr(self, name), getattr(other, name)
+            if isinstance(spec, _Arr):
+                if (a is None) != (b is None):
+                    return False
+                if a is not None and (a.dtype != b.dtype or a.shape != b.shape or not np.array_equal(a, b, equal_nan=True)):
+                    return False
+            elif a != b:
+                return False
+        return True
+
+    __hash__ = None  # type: ignore[assignment]
+
+
+def _rows(kind: str, n: int, **arrays: np.ndarray | list | None) -> None:
+    if not 0 < n <= MAX_ROWS:
+        raise MessageError(f"{kind}: batch must have 1..{MAX_ROWS} rows, got {n}")
+    for name, a in arrays.items():
+        if a is not None and len(a) != n:
+            raise MessageError(f"{kind}.{name}: {len(a)} rows, expected {n} (one per env_id)")
+
+
+def _unique_ids(kind: str, env_ids: np.ndarray) -> None:
+    if len(np.unique(env_ids)) != len(env_ids):
+        raise MessageError(f"{kind}.env_ids: duplicate env ids {env_ids.tolist()[:16]}")
+    if (env_ids < 0).any():
+        raise MessageError(f"{kind}.env_ids: negative env id")
+
+
+def _finite(kind: str, name: str, a: np.ndarray) -> None:
+    if a.dtype.kind == "f" and not np.isfinite(a).all():
+        raise MessageError(f"{kind}.{name}: contains NaN or infinity")
+
+
+# --- the messages --------------------------------------------------------------------------------
+
+INT_IDS = ("int32", "int64")
+FLOATS = ("float16", "float32", "float64")
+
+
+@dataclass(eq=False)
+class ObsBatch(Message):
+    """One step of N envs of one sim worker: what the robot sees, plus privileged state for the expert."""
+
+    run: str
+    worker: str
+    seq: int
+    """Per-worker batch counter; an action batch answers exactly one (worker, seq)."""
+    driver: str
+    """Actor that must answer (expert, student, ...)."""
+    profile: str
+    env_ids: np.ndarray
+    episodes: np.ndarray
+    """Global episode index of each row: with the run's seed it fixes start pose and target."""
+    episode_steps: np.ndarray
+    targets: np.ndarray
+    state: np.ndarray
+    instructions: list[str]
+    images: np.ndarray | None = None
+    t_ns: int = field(default_factory=now_ns)
+
+    KIND: ClassVar[str] = "obs"
+    SPEC: ClassVar[dict[str, Any]] = {
+        "run": "str", "worker": "str", "seq": "int", "driver": "str", "profile": "str",
+        "env_ids": _Arr(INT_IDS, 1), "episodes": _Arr(INT_IDS, 1), "episode_steps": _Arr(INT_IDS, 1),
+        "targets": _Arr(("int8", "int32", "int64"), 1), "state": _Arr(("float32", "float64"), 2),
+        "instructions": "str_list", "images": _Arr(("uint8",), 4, optional=True), "t_ns": "int",
+    }
+
+    def validate(self) -> None:
+        n = len(self.env_ids)
+        _rows(self.KIND, n, episodes=self.episodes, episode_steps=self.episode_steps, targets=self.targets,
+              state=self.state, instructions=self.instructions, images=self.images)
+        _unique_ids(self.KIND, self.env_ids)
+        _finite(self.KIND, "state", self.state)
+        if self.seq < 0:
+            raise MessageError(f"obs.seq: must be >= 0, got {self.seq}")
+        if self.images is not None and self.images.shape[3] != 3:
+            raise MessageError(f"obs.images: expected [N,H,W,3] RGB, got shape {list(self.images.shape)}")
+        if self.images is not None and not (8 <= self.images.shape[1] <= 2048 and 8 <= self.images.shape[2] <= 2048):
+            raise MessageError(f"obs.images: image size {self.images.shape[1:3]} outside 8..2048")
+        if any(len(s) > 1024 for s in self.instructions):
+            raise MessageError("obs.instructions: an instruction is longer than 1024 characters")
+
+
+@dataclass(eq=False)
+class EmbBatch(Message):
+    """Joint embeddings of one observation batch, same ids, from one encoder replica."""
+
+    run: str
+    worker: str
+    seq: int
+    encoder: str
+    """Id of the replica that encoded it (exactly one per batch)."""
+    model: str
+    kind: str
+    """joint | image | text: what the embedding is made of."""
+    env_ids: np.ndarray
+    episodes: np.ndarray
+    episode_steps: np.ndarray
+    emb: np.ndarray
+    t_obs_ns: int
+    """When the observation batch was published; latency accounting."""
+    queue_ms: float = 0.0
+    t_ns: int = field(default_factory=now_ns)
+
+    KIND: ClassVar[str] = "emb"
+    SPEC: ClassVar[dict[str, Any]] = {
+        "run": "str", "worker": "str", "seq": "int", "encoder": "str", "model": "str", "kind": "str",
+        "env_ids": _Arr(INT_IDS, 1), "episodes": _Arr(INT_IDS, 1), "episode_steps": _Arr(INT_IDS, 1),
+        "emb": _Arr(FLOATS, 2), "t_obs_ns": "int", "queue_ms": "float", "t_ns": "int",
+    }
+
+    def validate(self) -> None:
+        n = len(self.env_ids)
+        _rows(self.KIND, n, episodes=self.episodes, episode_steps=self.episode_steps, emb=self.emb)
+        _unique_ids(self.KIND, self.env_ids)
+        _finite(self.KIND, "emb", self.emb)
+        if self.kind not in ("joint", "image", "text"):
+            raise MessageError(f"emb.kind: expected joint|image|text, got {self.kind!r}")
+        if not 0 < self.emb.shape[1] <= 65536:
+            raise MessageError(f"emb.emb: embedding size {self.emb.shape[1]} outside 1..65536")
+
+
+@dataclass(eq=False)
+class ActBatch(Message):
+    """An actor's answer to one observation (or embedding) batch: one wheel command pair per env."""
+
+    run: str
+    worker: str
+    seq: int
+    actor: str
+    env_ids: np.ndarray
+    actions: np.ndarray
+    """float32 [N, 2], left and right wheel in [-1, 1]."""
+    policy_version: int = 0
+    t_ns: int = field(default_factory=now_ns)
+
+    KIND: ClassVar[str] = "act"
+    SPEC: ClassVar[dict[str, Any]] = {
+        "run": "str", "worker": "str", "seq": "int", "actor": "str", "env_ids": _Arr(INT_IDS, 1),
+        "actions": _Arr(("float32", "float64"), 2), "policy_version": "int", "t_ns": "int",
+    }
+
+    def validate(self) -> None:
+        _rows(self.KIND, len(self.env_ids), actions=self.actions)
+        _unique_ids(self.KIND, self.env_ids)
+        if self.actions.shape[1] != 2:
+            raise MessageError(f"act.actions: expected [N, 2] wheel commands, got shape {list(self.actions.shape)}")
+        _finite(self.KIND, "actions", self.actions)
+
+
+OUTCOMES = ("success", "timeout", "out_of_bounds", "wrong_sphere")
+
+
+@dataclass(eq=False)
+class EpisodeEvent(Message):
+    """Start or end of one episode in one env; an end carries the outcome and the episode's statistics."""
+
+    run: str
+    worker: str
+    event: str
+    """start | end"""
+    episode: int
+    seed: int
+    env_id: int
+    target: int
+    target_name: str
+    start_pose: list[float]
+    driver: str
+    profile: str
+    outcome: str | None = None
+    steps: int = 0
+    """Policy steps, one per step (the authors' code counted three)."""
+    ret: float = 0.0
+    path_length: float = 0.0
+    straight_line: float = 0.0
+    final_distance: float = 0.0
+    t_ns: int = field(default_factory=now_ns)
+
+    KIND: ClassVar[str] = "episode"
+    SPEC: ClassVar[dict[str, Any]] = {
+        "run": "str", "worker": "str", "event": "str", "episode": "int", "seed": "int", "env_id": "int",
+        "target": "int", "target_name": "str", "start_pose": "float_list", "driver": "str", "profile": "str",
+        "outcome": "str?", "steps": "int", "ret": "float", "path_length": "float", "straight_line": "float",
+        "final_distance": "float", "t_ns": "int",
+    }
+
+    def validate(self) -> None:
+        if self.event not in ("start", "end"):
+            raise MessageError(f"episode.event: expected start|end, got {self.event!r}")
+        if self.event == "end" and self.outcome not in OUTCOMES:
+            raise MessageError(f"episode.outcome: an end event needs one of {OUTCOMES}, got {self.outcome!r}")
+        if len(self.start_pose) != 3:
+            raise MessageError(f"episode.start_pose: expected [x, y, yaw], got {self.start_pose!r}")
+        if self.steps < 0 or self.episode < 0:
+            raise MessageError("episode: steps and episode must be >= 0")
+        for name in ("ret", "path_length", "straight_line", "final_distance"):
+            if not math.isfinite(getattr(self, name)):
+                raise MessageError(f"episode.{name}: not finite")
+
+    def to_record(self) -> dict[str, Any]:
+        """The evaluator's episode record (services/evaluator/metrics.py)."""
+        return {
+            "episode": self.episode, "seed": self.seed, "env_id": self.env_id, "worker": self.worker,
+            "target": self.target, "target_name": self.target_name, "start_pose": list(self.start_pose),
+            "outcome": self.outcome, "steps": self.steps, "return": self.ret, "path_length": self.path_length,
+            "straight_line": self.straight_line, "final_distance": self.final_distance, "driver": self.driver,
+        }
+
+
+@dataclass(eq=False)
+class PolicyUpdate(Message):
+    """A new student policy: safetensors weights and the checkpoint's JSON config."""
+
+    run: str
+    version: int
+    meta: dict
+    weights: bytes
+    t_ns: int = field(default_factory=now_ns)
+
+    KIND: ClassVar[str] = "policy"
+    SPEC: ClassVar[dict[str, Any]] = {"run": "str", "version": "int", "meta": "dict", "weights": "bytes", "t_ns": "int"}
+
+    def validate(self) -> None:
+        if self.version < 0:
+            raise MessageError(f"policy.version: must be >= 0, got {self.version}")
+        if not self.weights:
+            raise MessageError("policy.weights: empty")
+
+
+KINDS: dict[str, type[Message]] = {cls.KIND: cls for cls in (ObsBatch, EmbBatch, ActBatch, EpisodeEvent, PolicyUpdate)}
+
+_UNPACK_ERRORS = (ValueError, TypeError, OverflowError, msgpack.exceptions.UnpackException)
+
+
+def decode(payload: bytes | bytearray | memoryview, expect: type[Message] | None = None) -> Message:
+    """Decode and validate one payload; ``expect`` restricts the kind. Raises only MessageError."""
+    try:
+        body = msgpack.unpackb(bytes(payload), raw=False, strict_map_key=True, use_list=True)
+    except _UNPACK_ERRORS as exc:
+        raise MessageError(f"not msgpack: {exc}") from None
+    if not isinstance(body, dict):
+        raise MessageError(f"top level must be a map, got {type(body).__name__}")
+    version = body.get("v")
+    if version != SCHEMA_VERSION:
+        raise MessageError(f"schema version {version!r} not supported (this build speaks {SCHEMA_VERSION})")
+    kind = body.get("kind")
+    cls = KINDS.get(kind) if isinstance(kind, str) else None
+    if cls is None:
+        raise MessageError(f"unknown kind {kind!r}; known: {sorted(KINDS)}")
+    if expect is not None and cls is not expect:
+        raise MessageError(f"expected a {expect.KIND!r} message, got {kind!r}")
+    try:
+        return cls.from_body(body)
+    except MessageError:
+        raise
+    except (TypeError, ValueError) as exc:  # numpy reshape/frombuffer corner cases become protocol errors
+        raise MessageError(f"{kind}: {exc}") from None
+
+
+def fields_of(cls: type[Message]) -> list[str]:
+    return [f.name for f in dataclasses.fields(cls)]

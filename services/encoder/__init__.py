@@ -1,0 +1,1 @@
+"""vlnav encoder service."""

@@ -1,0 +1,1 @@
+"""vlnav evaluator service."""

@@ -1,0 +1,280 @@
+"""The paper's published figures as data, each with where it comes from, for reports to set beside ours.
+
+The paper is the LaTeX source in ``shared/seed/000_e0742c32143fa7a3.txt`` ("Can Pretrained
+Vision-Language Embeddings Alone Guide Robot Navigation?"). Section names below are the paper's own.
+Facts from the authors' code (not printed in the paper) come from ``shared/notes/reference-code.md``
+and are marked so.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Any
+
+#: The authors' BC evaluation loop incremented its step counter three times per policy step
+#: (reference-code.md, "Results and the step-count artifact"); expert counts were not affected.
+TRIPLE_COUNT_FACTOR = 3
+
+PAPER_CITATION = (
+    "Can Pretrained Vision-Language Embeddings Alone Guide Robot Navigation? "
+    "(code: github.com/oadamharoon/text2nav)"
+)
+
+
+@dataclass(frozen=True)
+class PaperPolicyResult:
+    """One policy's evaluation as the paper reports it."""
+
+    key: str
+    """Stable identifier: "expert", "bc_siglip", "bc_clip", "bc_vilt"."""
+    label: str
+    """Human-readable name for tables."""
+    family: str | None
+    """Encoder family the BC policy used ("siglip", "clip", "vilt"); None for the expert."""
+    n_episodes: int
+    """Evaluation episodes the paper states."""
+    success_pct: float
+    """Success rate in percent, as printed."""
+    ci95_pct: tuple[float, float] | None
+    """95 % interval in percent as printed (a normal-approximation interval), None where not given."""
+    steps_mean: float | None
+    """Mean steps of successful episodes as printed (triple-counted for BC, see steps_triple_counted)."""
+    steps_min: float | None
+    """Fewest steps of a successful episode as printed."""
+    steps_max: float | None
+    """Most steps of a successful episode as printed."""
+    steps_triple_counted: bool
+    """True where the printed steps carry the authors' counting bug and are 3x the real policy steps."""
+    source: str
+    """Where in the paper (section / table / figure) these numbers are printed."""
+
+    @property
+    def successes(self) -> int:
+        """Successful episodes implied by success_pct and n_episodes."""
+        return round(self.success_pct * self.n_episodes / 100.0)
+
+    def real_steps(self, value: float | None) -> float | None:
+        """A printed step count converted to real policy steps (divided by 3 where triple-counted)."""
+        if value is None:
+            return None
+        return value / TRIPLE_COUNT_FACTOR if self.steps_triple_counted else value
+
+    def to_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        d["ci95_pct"] = list(self.ci95_pct) if self.ci95_pct else None
+        d["successes"] = self.successes
+        d["steps_real"] = {
+            "mean": self.real_steps(self.steps_mean),
+            "min": self.real_steps(self.steps_min),
+            "max": self.real_steps(self.steps_max),
+        }
+        return d
+
+
+_RESULTS_TABLE = "Sec. Results, Table 'Performance comparison between policies' (tab:results)"
+_MODEL_CMP = "Sec. Baseline Evaluation: Multi-Model Comparison (Fig. model_comparison and text)"
+_CI_PARA = "Sec. Baseline Evaluation, paragraph 'Statistical Significance'"
+
+POLICY_RESULTS: dict[str, PaperPolicyResult] = {
+    "expert": PaperPolicyResult(
+        key="expert",
+        label="expert (PPO, privileged state)",
+        family=None,
+        n_episodes=100,  # Sec. Experimental Setup, 'Evaluation Protocol': "100 test episodes"
+        success_pct=100.0,  # tab:results, "Success Rate (%)", pi_beta column
+        ci95_pct=None,  # not printed
+        steps_mean=113.97,  # tab:results, "Avg Timesteps", pi_beta
+        steps_min=73.0,  # tab:results, "Min Timesteps", pi_beta
+        steps_max=154.0,  # tab:results, "Max Timesteps", pi_beta
+        steps_triple_counted=False,  # reference-code.md: expert counts match the code (215/215, 113.97)
+        source=_RESULTS_TABLE,
+    ),
+    "bc_siglip": PaperPolicyResult(
+        key="bc_siglip",
+        label="BC on SigLIP joint embedding (spatial prompt)",
+        family="siglip",
+        n_episodes=100,  # Sec. Experimental Setup, 'Evaluation Protocol'; Sec. Baseline Evaluation "100 episodes"
+        success_pct=74.0,  # tab:results, "Success Rate (%)", pi column; also abstract and Fig. model_comparison
+        ci95_pct=(65.4, 82.6),  # _CI_PARA: "SigLIP (74.0% [65.4% - 82.6%])"
+        steps_mean=369.4,  # tab:results, "Avg Timesteps", pi
+        steps_min=216.0,  # tab:results, "Min Timesteps", pi
+        steps_max=828.0,  # tab:results, "Max Timesteps", pi
+        steps_triple_counted=True,  # reference-code.md: every BC count divisible by 3; real ~123 (72-276)
+        source=_RESULTS_TABLE + "; CI: " + _CI_PARA,
+    ),
+    "bc_clip": PaperPolicyResult(
+        key="bc_clip",
+        label="BC on CLIP ViT-B/32 joint embedding",
+        family="clip",
+        n_episodes=100,  # Sec. Baseline Evaluation: "evaluating each on 100 episodes"
+        success_pct=62.0,  # _MODEL_CMP: "CLIP (62.0%)"
+        ci95_pct=(52.5, 71.5),  # _CI_PARA: "CLIP (62.0% [52.5% - 71.5%])"
+        steps_mean=417.6,  # _MODEL_CMP: "compared to CLIP's 417.6 ... timesteps"
+        steps_min=None,  # not printed
+        steps_max=None,  # not printed
+        steps_triple_counted=True,  # reference-code.md: "CLIP ... 417.6 counted the same way"
+        source=_MODEL_CMP + "; CI: " + _CI_PARA,
+    ),
+    "bc_vilt": PaperPolicyResult(
+        key="bc_vilt",
+        label="BC on ViLT (VQA) embedding",
+        family="vilt",
+        n_episodes=100,  # Sec. Baseline Evaluation: "evaluating each on 100 episodes"
+        success_pct=40.0,  # _MODEL_CMP: "ViLT (40.0%)"
+        ci95_pct=(30.4, 49.6),  # _CI_PARA: "ViLT (40.0% [30.4% - 49.6%])"
+        steps_mean=472.0,  # _MODEL_CMP: "and ViLT's 472.0 timesteps"
+        steps_min=None,  # not printed
+        steps_max=None,  # not printed
+        steps_triple_counted=True,  # reference-code.md: ViLT "472.0" counted the same way
+        source=_MODEL_CMP + "; CI: " + _CI_PARA,
+    ),
+}
+
+#: What the authors' evaluation logs hold, where it differs from or adds to the paper (reference-code.md).
+CODE_FACTS: dict[str, str] = {
+    "expert": "215/215 successes, mean 113.97 steps (min 73, max 154): matches the paper",
+    "bc_siglip": (
+        "74 successes in 99 real episodes (100 rows, one a placeholder); successful episodes 369.4 counted "
+        "steps = about 123 real policy steps (72-276); all 25 failures left the arena (71-243 steps), none "
+        "timed out"
+    ),
+    "bc_clip": "62/100 successes, mean 417.6 counted steps (about 139 real)",
+    "bc_vilt": "40/100 successes, mean 472.0 counted steps (about 157 real)",
+}
+
+
+@dataclass(frozen=True)
+class PaperSpatialProbe:
+    """One model's row of the paper's spatial-sensitivity table (cosine distances of joint embeddings)."""
+
+    model: str
+    """Model name as printed."""
+    family: str
+    """Encoder family: "siglip", "clip", "vilt"."""
+    same_mean: float
+    """Mean cosine distance, reference vs image with the object in the same 3x3 grid cell."""
+    same_std: float
+    """Std of that distance."""
+    diff_mean: float
+    """Mean cosine distance, reference vs image with the object in a different cell."""
+    diff_std: float
+    """Std of that distance."""
+    relative_difference_pct: float
+    """(diff_mean - same_mean) / same_mean in percent, as printed in the text."""
+    source: str
+    """Where these numbers are printed."""
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+_SPATIAL_TABLE = "Sec. Vision-Language Model Selection, Table 1 'VLM spatial sensitivity analysis' (tab:spatial_vlm_eval)"
+_SPATIAL_TEXT = "Sec. Vision-Language Model Selection, text after Table 1"
+
+SPATIAL_PROBE: dict[str, PaperSpatialProbe] = {
+    "vilt": PaperSpatialProbe(
+        model="ViLT (VQA)",
+        family="vilt",
+        same_mean=0.0380,  # Table 1, ViLT, Same Cell, mu
+        same_std=0.0374,  # Table 1, ViLT, Same Cell, sigma
+        diff_mean=0.0442,  # Table 1, ViLT, Different Cell, mu
+        diff_std=0.0447,  # Table 1, ViLT, Different Cell, sigma
+        relative_difference_pct=16.3,  # _SPATIAL_TEXT: "ViLT (16.3% difference)"
+        source=_SPATIAL_TABLE + "; relative difference: " + _SPATIAL_TEXT,
+    ),
+    "clip": PaperSpatialProbe(
+        model="CLIP (ViT-B/32)",
+        family="clip",
+        same_mean=0.0276,  # Table 1, CLIP, Same Cell, mu
+        same_std=0.0130,  # Table 1, CLIP, Same Cell, sigma
+        diff_mean=0.0312,  # Table 1, CLIP, Different Cell, mu
+        diff_std=0.0144,  # Table 1, CLIP, Different Cell, sigma
+        relative_difference_pct=13.0,  # _SPATIAL_TEXT: "CLIP (13.0% difference)"
+        source=_SPATIAL_TABLE + "; relative difference: " + _SPATIAL_TEXT,
+    ),
+    "siglip": PaperSpatialProbe(
+        model="SigLIP (So400M-Patch14-384)",
+        family="siglip",
+        same_mean=0.0245,  # Table 1, SigLIP, Same Cell, mu
+        same_std=0.0118,  # Table 1, SigLIP, Same Cell, sigma
+        diff_mean=0.0310,  # Table 1, SigLIP, Different Cell, mu
+        diff_std=0.0145,  # Table 1, SigLIP, Different Cell, sigma
+        relative_difference_pct=26.5,  # _SPATIAL_TEXT: "SigLIP ... (26.5% difference)"
+        source=_SPATIAL_TABLE + "; relative difference: " + _SPATIAL_TEXT,
+    ),
+}
+
+#: BC training loss: the paper's text, and the authors' logged values by epoch (reference-code.md, "BC policy").
+BC_LOSS_PAPER_FINAL = 0.06  # Sec. Results, paragraph 'Learning Dynamics': "eventually stabilizing around 0.06"
+BC_LOSS_CODE_BY_EPOCH: dict[int, float] = {1: 0.187, 20: 0.092, 50: 0.063, 100: 0.058}  # reference-code.md
+BC_LOSS_NOTE = (
+    "the authors' epochs are 10,000 gradient steps of batch 100 each (reference-code.md), "
+    "so their epoch axis is not ours"
+)
+
+#: The learned policy's episode returns (Sec. Results, paragraph 'Reward and Consistency'):
+#: "rewards ranging from approximately -8 to -13". The reward scale of that run is not stated.
+BC_RETURN_RANGE_PAPER = (-13.0, -8.0)
+
+#: Task as the paper's text defines it (Sec. Experimental Setup, 'Task Definition') and as the code ran it.
+TASK_PAPER_TEXT = "success within 0.1 m of the target, at most 1000 timesteps"
+TASK_CODE = "success within 0.3 m (3-D, root to sphere centre), 600 policy steps at 30 Hz (reference-code.md)"
+
+#: Colour-only prompts: the paper gives no number, only "significantly lower performance"
+#: (Sec. Discussion, prompt design paragraph).
+COLOR_ONLY_PAPER = "no number printed: 'yielded significantly lower performance' (Sec. Discussion)"
+
+
+def encoder_family(model_id: str | None) -> str | None:
+    """Encoder family named by a model id or label ("siglip", "clip", "vilt"), or None if none is named."""
+    if not model_id:
+        return None
+    s = model_id.lower()
+    for fam in ("siglip", "vilt", "clip"):
+        if fam in s:
+            return fam
+    return None
+
+
+_CONTROL_MARKERS = ("text-only", "text only", "image-only", "image only", "color-only", "colour-only",
+                    "color only", "colour only")
+
+
+def match_policy(label: str, encoder_model: str | None = None) -> str | None:
+    """Key of the paper's row that corresponds to one of our policy labels, or None.
+
+    "expert..." matches the expert. A student/BC label matches the BC row of its encoder family (named in
+    the label, else taken from encoder_model), unless it is a control (text-only, image-only,
+    colour-only): the paper printed no number for those.
+    """
+    s = label.lower().strip()
+    if s.startswith("expert"):
+        return "expert"
+    if any(m in s for m in _CONTROL_MARKERS):
+        return None
+    if "student" in s or "bc" in s.split() or s.startswith("bc"):
+        fam = encoder_family(label) or encoder_family(encoder_model)
+        if fam is not None:
+            return f"bc_{fam}"
+    return None
+
+
+def paper_figures() -> dict[str, Any]:
+    """All the paper's figures in JSON-ready form."""
+    return {
+        "citation": PAPER_CITATION,
+        "policies": {k: v.to_dict() for k, v in POLICY_RESULTS.items()},
+        "code_facts": dict(CODE_FACTS),
+        "spatial_probe": {k: v.to_dict() for k, v in SPATIAL_PROBE.items()},
+        "bc_loss": {
+            "paper_final": BC_LOSS_PAPER_FINAL,
+            "code_by_epoch": {str(k): v for k, v in BC_LOSS_CODE_BY_EPOCH.items()},
+            "note": BC_LOSS_NOTE,
+        },
+        "bc_return_range": list(BC_RETURN_RANGE_PAPER),
+        "task_paper_text": TASK_PAPER_TEXT,
+        "task_code": TASK_CODE,
+        "color_only": COLOR_ONLY_PAPER,
+        "triple_count_factor": TRIPLE_COUNT_FACTOR,
+    }

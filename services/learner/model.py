@@ -1,0 +1,146 @@
+"""Behaviour-cloning policy: an MLP from a VLM embedding to two wheel commands in [-1, 1].
+
+The network standardises its input with a per-dimension mean and standard deviation fitted on the
+training set. Both are registered buffers, so they are saved with the weights and a loaded policy sees
+its inputs exactly as it did in training. Standardisation matters here: an embedding from a random or
+weak encoder can carry the useful signal (which sphere, left or right) in differences that are tiny next
+to the variance of other dimensions, and an unscaled MLP trained with Adam at lr 1e-3 barely sees them.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Sequence
+
+import numpy as np
+import torch
+from torch import nn
+
+logger = logging.getLogger(__name__)
+
+DEFAULT_HIDDEN_SIZES: tuple[int, ...] = (256, 256)
+ACTION_DIM = 2
+
+# Dimensions whose training std is below this are left unscaled (std treated as 1) rather than divided
+# by a tiny number: a constant dimension in training (a dead unit of the encoder) would otherwise turn
+# float noise at inference time into huge inputs. Same rule as scikit-learn's StandardScaler.
+STD_FLOOR = 1e-6
+
+# Rows per chunk when fitting the standardiser, so that 150k x 1152 float32 embeddings never need a
+# float64 copy of the whole array.
+_FIT_CHUNK_ROWS = 8192
+
+
+class BCPolicy(nn.Module):
+    """MLP policy ``embedding [N, D] -> action [N, 2]`` with tanh output and input standardisation.
+
+    Args:
+        in_dim: embedding size D.
+        hidden_sizes: width of each hidden ReLU layer, input to output (may be empty: a linear policy).
+        out_dim: action size (2 wheel commands).
+        standardize: subtract ``input_mean`` and divide by ``input_std`` before the first layer.
+            The buffers exist either way, so the checkpoint format does not depend on this flag.
+    """
+
+    def __init__(
+        self,
+        in_dim: int,
+        hidden_sizes: Sequence[int] = DEFAULT_HIDDEN_SIZES,
+        out_dim: int = ACTION_DIM,
+        standardize: bool = True,
+    ) -> None:
+        super().__init__()
+        if isinstance(in_dim, bool) or not isinstance(in_dim, int) or in_dim < 1:
+            raise ValueError(f"in_dim must be a positive int, got {in_dim!r}")
+        if isinstance(out_dim, bool) or not isinstance(out_dim, int) or out_dim < 1:
+            raise ValueError(f"out_dim must be a positive int, got {out_dim!r}")
+        hidden = tuple(hidden_sizes)
+        for h in hidden:
+            if isinstance(h, bool) or not isinstance(h, int) or h < 1:
+                raise ValueError(f"hidden_sizes must be positive ints, got {hidden_sizes!r}")
+        self.in_dim = in_dim
+        self.hidden_sizes = hidden
+        self.out_dim = out_dim
+        self.standardize = bool(standardize)
+
+        layers: list[nn.Module] = []
+        width = in_dim
+        for h in hidden:
+            layers += [nn.Linear(width, h), nn.ReLU()]
+            width = h
+        layers += [nn.Linear(width, out_dim), nn.Tanh()]
+        self.net = nn.Sequential(*layers)
+        self.register_buffer("input_mean", torch.zeros(in_dim))
+        self.register_buffer("input_std", torch.ones(in_dim))
+
+    @property
+    def device(self) -> torch.device:
+        return self.input_mean.device
+
+    def fit_standardizer(self, x: np.ndarray, rows: np.ndarray | None = None) -> None:
+        """Set ``input_mean`` / ``input_std`` from the rows ``x[rows]`` (all rows when ``rows`` is None).
+
+        Accumulates in float64 over chunks, so the result is accurate and memory stays bounded.
+        """
+        if x.ndim != 2 or x.shape[1] != self.in_dim:
+            raise ValueError(f"expected embeddings of shape [N, {self.in_dim}], got {x.shape}")
+        idx = np.arange(x.shape[0]) if rows is None else np.asarray(rows)
+        if idx.size == 0:
+            raise ValueError("cannot fit the standardiser on zero rows")
+        total = np.zeros(self.in_dim, dtype=np.float64)
+        for start in range(0, idx.size, _FIT_CHUNK_ROWS):
+            total += x[idx[start : start + _FIT_CHUNK_ROWS]].sum(axis=0, dtype=np.float64)
+        mean = total / idx.size
+        # Second pass on deviations: the one-pass sum-of-squares formula loses the tiny variances that
+        # this standardiser exists to rescue.
+        sq = np.zeros(self.in_dim, dtype=np.float64)
+        for start in range(0, idx.size, _FIT_CHUNK_ROWS):
+            dev = x[idx[start : start + _FIT_CHUNK_ROWS]].astype(np.float64) - mean
+            sq += np.einsum("ij,ij->j", dev, dev)
+        std = np.sqrt(sq / idx.size)
+        n_flat = int(np.count_nonzero(std < STD_FLOOR))
+        if n_flat:
+            logger.info("%d of %d embedding dimensions are constant in training; left unscaled", n_flat, self.in_dim)
+        std = np.where(std < STD_FLOOR, 1.0, std)
+        with torch.no_grad():
+            self.input_mean.copy_(torch.from_numpy(mean.astype(np.float32)))
+            self.input_std.copy_(torch.from_numpy(std.astype(np.float32)))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if self.standardize:
+            x = (x - self.input_mean) / self.input_std
+        return self.net(x)
+
+    def act(self, emb: np.ndarray) -> np.ndarray:
+        """Actions for a batch of embeddings: ``emb`` [N, D] float -> [N, 2] float32 in [-1, 1].
+
+        Raises:
+            ValueError: ``emb`` is not a 2-D floating numpy array with D columns, or has NaN/inf.
+        """
+        if not isinstance(emb, np.ndarray):
+            raise ValueError(f"emb must be a numpy array, got {type(emb).__name__}")
+        if emb.ndim != 2 or emb.shape[1] != self.in_dim:
+            hint = " (a single embedding needs emb[None])" if emb.ndim == 1 else ""
+            raise ValueError(f"emb must have shape [N, {self.in_dim}], got {emb.shape}{hint}")
+        if not np.issubdtype(emb.dtype, np.floating):
+            raise ValueError(f"emb must be a floating array (float32), got dtype {emb.dtype}")
+        if not np.isfinite(emb).all():
+            raise ValueError(f"emb contains {int(np.count_nonzero(~np.isfinite(emb)))} NaN/inf values")
+        x = torch.from_numpy(np.ascontiguousarray(emb, dtype=np.float32)).to(self.device)
+        was_training = self.training
+        self.eval()
+        try:
+            with torch.inference_mode():
+                out = self(x)
+        finally:
+            self.train(was_training)
+        return out.to("cpu").numpy().astype(np.float32, copy=False)
+
+    def architecture(self) -> dict:
+        """The constructor arguments, JSON-ready (what a checkpoint's config records)."""
+        return {
+            "embedding_dim": self.in_dim,
+            "hidden_sizes": list(self.hidden_sizes),
+            "output_dim": self.out_dim,
+            "standardize": self.standardize,
+        }

@@ -1,0 +1,433 @@
+"""Offline behaviour-cloning training: fit a BCPolicy to (embedding, expert action) pairs with MSE.
+
+Validation is split by episode, never by frame: neighbouring frames of one episode are near-duplicates,
+so a frame-level split would measure memorisation instead of generalisation to unseen episodes. The
+weights with the lowest validation loss are the ones returned.
+"""
+
+from __future__ import annotations
+
+import copy
+import csv
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from services.learner.model import ACTION_DIM, DEFAULT_HIDDEN_SIZES, BCPolicy
+
+logger = logging.getLogger(__name__)
+
+LR_SCHEDULES = ("cosine", "exponential", "constant")
+LOSS_CSV = "bc_loss.csv"
+LOSS_PNG = "bc_loss.png"
+
+# Rows per forward pass when evaluating the validation loss (bounded memory, no autograd).
+_EVAL_CHUNK_ROWS = 8192
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Hyper-parameters of one behaviour-cloning run."""
+
+    hidden_sizes: tuple[int, ...] = DEFAULT_HIDDEN_SIZES
+    """Width of each hidden ReLU layer of the MLP, input to output (paper: 256, 256)."""
+    lr: float = 1e-3
+    """Initial Adam learning rate."""
+    lr_schedule: str = "cosine"
+    """How the learning rate decays per step: "cosine", "exponential" or "constant"."""
+    lr_final_fraction: float = 0.1
+    """Learning rate at the last step as a fraction of ``lr`` (ignored for "constant")."""
+    batch_size: int = 256
+    """Samples per optimiser step."""
+    epochs: int = 30
+    """Passes over the training split."""
+    val_fraction: float = 0.1
+    """Fraction of episodes (not frames) held out for validation; 0 disables validation."""
+    seed: int = 0
+    """Seed of the episode split, weight initialisation and batch order."""
+    standardize: bool = True
+    """Standardise inputs with the training split's per-dimension mean and std."""
+    weight_decay: float = 0.0
+    """Adam L2 weight decay."""
+    device: str = "cpu"
+    """Torch device to train on ("cpu", "cuda", "cuda:1", ...)."""
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "hidden_sizes", tuple(self.hidden_sizes))
+        if any(isinstance(h, bool) or not isinstance(h, int) or h < 1 for h in self.hidden_sizes):
+            raise ValueError(f"hidden_sizes must be positive ints, got {self.hidden_sizes!r}")
+        if not (isinstance(self.lr, (int, float)) and math.isfinite(self.lr) and self.lr > 0):
+            raise ValueError(f"lr must be a positive finite number, got {self.lr!r}")
+        if self.lr_schedule not in LR_SCHEDULES:
+            raise ValueError(f"lr_schedule must be one of {LR_SCHEDULES}, got {self.lr_schedule!r}")
+        if not (isinstance(self.lr_final_fraction, (int, float)) and 0 < self.lr_final_fraction <= 1):
+            raise ValueError(f"lr_final_fraction must be in (0, 1], got {self.lr_final_fraction!r}")
+        for name in ("batch_size", "epochs"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"{name} must be a positive int, got {value!r}")
+        if not (isinstance(self.val_fraction, (int, float)) and 0 <= self.val_fraction < 1):
+            raise ValueError(f"val_fraction must be in [0, 1), got {self.val_fraction!r}")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
+            raise ValueError(f"seed must be a non-negative int, got {self.seed!r}")
+        if not (isinstance(self.weight_decay, (int, float)) and self.weight_decay >= 0):
+            raise ValueError(f"weight_decay must be >= 0, got {self.weight_decay!r}")
+        try:
+            torch.device(self.device)
+        except (RuntimeError, TypeError) as exc:
+            raise ValueError(f"device is not a torch device: {self.device!r} ({exc})") from None
+
+
+@dataclass(frozen=True)
+class TrainResult:
+    """What ``train_bc`` returns: the best-validation model and how training went."""
+
+    model: BCPolicy
+    """The policy with the weights of ``best_epoch``, in eval mode."""
+    history: list[dict]
+    """One dict per epoch: epoch (1-based), train_loss, val_loss (None without validation), lr (at epoch start)."""
+    best_epoch: int
+    """Epoch whose weights were kept (lowest val_loss; the last epoch without validation)."""
+    n_train: int
+    """Training samples."""
+    n_val: int
+    """Validation samples."""
+    train_episodes: tuple[int, ...]
+    """Episode ids in the training split, sorted."""
+    val_episodes: tuple[int, ...]
+    """Episode ids in the validation split, sorted (disjoint from ``train_episodes``)."""
+    samples_per_s: float
+    """Training throughput: samples through forward, backward and optimiser step per second of wall time."""
+    train_time_s: float = 0.0
+    """Wall time of the whole run, validation included."""
+    config: TrainConfig = field(default_factory=TrainConfig)
+    """The configuration used."""
+
+    @property
+    def best_val_loss(self) -> float | None:
+        return self.history[self.best_epoch - 1]["val_loss"]
+
+    def data_summary(self) -> dict:
+        """JSON-ready summary of data and outcome, meant for a checkpoint's ``training_data``."""
+        best = self.history[self.best_epoch - 1]
+        return {
+            "n_train": self.n_train,
+            "n_val": self.n_val,
+            "n_train_episodes": len(self.train_episodes),
+            "n_val_episodes": len(self.val_episodes),
+            "epochs": len(self.history),
+            "best_epoch": self.best_epoch,
+            "train_loss": best["train_loss"],
+            "val_loss": best["val_loss"],
+            "samples_per_s": self.samples_per_s,
+            "config": {
+                "hidden_sizes": list(self.config.hidden_sizes),
+                "lr": self.config.lr,
+                "lr_schedule": self.config.lr_schedule,
+                "lr_final_fraction": self.config.lr_final_fraction,
+                "batch_size": self.config.batch_size,
+                "val_fraction": self.config.val_fraction,
+                "seed": self.config.seed,
+                "standardize": self.config.standardize,
+                "weight_decay": self.config.weight_decay,
+            },
+        }
+
+
+def train_bc(
+    X: np.ndarray,
+    Y: np.ndarray,
+    episode_ids: np.ndarray,
+    cfg: TrainConfig,
+    out_dir: Path | None = None,
+    progress: bool = True,
+) -> TrainResult:
+    """Train a BCPolicy on embeddings ``X`` [M, D] and expert actions ``Y`` [M, 2].
+
+    ``episode_ids`` [M] (integers, unique per episode across the whole data set, e.g. across workers)
+    decides the validation split. With ``out_dir`` the loss curves are written there as ``bc_loss.csv``
+    and ``bc_loss.png``.
+
+    Raises:
+        ValueError: empty input, wrong dimensions or dtypes, mismatched lengths, NaN/inf in X or Y.
+    """
+    X, Y, episode_ids = _validate_inputs(X, Y, episode_ids)
+    t_start = time.perf_counter()
+    train_rows, val_rows, train_eps, val_eps = split_by_episode(episode_ids, cfg.val_fraction, cfg.seed)
+    logger.info(
+        "BC: %d train samples (%d episodes), %d validation samples (%d episodes), dim %d",
+        train_rows.size, len(train_eps), val_rows.size, len(val_eps), X.shape[1],
+    )
+
+    device = torch.device(cfg.device)
+    # A private RNG stream: the caller's global torch RNG state is left as it was.
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(cfg.seed)
+        model = BCPolicy(X.shape[1], cfg.hidden_sizes, Y.shape[1], standardize=cfg.standardize)
+    if cfg.standardize:
+        model.fit_standardizer(X, train_rows)
+    model.to(device)
+
+    X_t = torch.from_numpy(X)
+    Y_t = torch.from_numpy(Y)
+    steps_per_epoch = math.ceil(train_rows.size / cfg.batch_size)
+    total_steps = steps_per_epoch * cfg.epochs
+    optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, _lr_factor(cfg, total_steps))
+    loss_fn = nn.MSELoss()
+    batch_gen = torch.Generator().manual_seed(cfg.seed)
+    train_idx = torch.from_numpy(train_rows)
+
+    history: list[dict] = []
+    best_state: dict[str, torch.Tensor] | None = None
+    best_val = math.inf
+    best_epoch = cfg.epochs
+    step_time_s = 0.0
+
+    with _progress_bar(progress, total_steps) as bar:
+        for epoch in range(1, cfg.epochs + 1):
+            lr_now = optimizer.param_groups[0]["lr"]
+            model.train()
+            perm = train_idx[torch.randperm(train_idx.numel(), generator=batch_gen)]
+            loss_sum = 0.0
+            t_epoch = time.perf_counter()
+            for start in range(0, perm.numel(), cfg.batch_size):
+                rows = perm[start : start + cfg.batch_size]
+                xb = X_t[rows].to(device, non_blocking=True)
+                yb = Y_t[rows].to(device, non_blocking=True)
+                loss = loss_fn(model(xb), yb)
+                optimizer.zero_grad(set_to_none=True)
+                loss.backward()
+                optimizer.step()
+                scheduler.step()
+                # .item() synchronises with the device, so the timing below is honest on a GPU too.
+                loss_value = loss.item()
+                loss_sum += loss_value * rows.numel()
+                bar.advance(epoch, loss_value)
+            step_time_s += time.perf_counter() - t_epoch
+            train_loss = loss_sum / train_rows.size
+
+            val_loss = _mean_loss(model, X_t, Y_t, val_rows, device) if val_rows.size else None
+            history.append({"epoch": epoch, "train_loss": train_loss, "val_loss": val_loss, "lr": lr_now})
+            logger.debug("epoch %d: train %.5f val %s lr %.2e", epoch, train_loss, val_loss, lr_now)
+            if val_loss is not None and val_loss < best_val:
+                best_val = val_loss
+                best_epoch = epoch
+                best_state = copy.deepcopy(model.state_dict())
+
+    if best_state is not None:
+        model.load_state_dict(best_state)
+    model.eval()
+    samples_per_s = train_rows.size * cfg.epochs / step_time_s if step_time_s > 0 else float("inf")
+    result = TrainResult(
+        model=model,
+        history=history,
+        best_epoch=best_epoch,
+        n_train=int(train_rows.size),
+        n_val=int(val_rows.size),
+        train_episodes=train_eps,
+        val_episodes=val_eps,
+        samples_per_s=samples_per_s,
+        train_time_s=time.perf_counter() - t_start,
+        config=cfg,
+    )
+    logger.info(
+        "BC done: best epoch %d (val %s, train %.5f), %.0f samples/s",
+        best_epoch, result.best_val_loss, history[best_epoch - 1]["train_loss"], samples_per_s,
+    )
+    if out_dir is not None:
+        write_loss_curves(history, Path(out_dir))
+    return result
+
+
+def split_by_episode(
+    episode_ids: np.ndarray, val_fraction: float, seed: int
+) -> tuple[np.ndarray, np.ndarray, tuple[int, ...], tuple[int, ...]]:
+    """Rows and episode ids of the train and validation splits: whole episodes go to one side.
+
+    The validation side gets ``round(val_fraction * n_episodes)`` episodes, at least one when
+    ``val_fraction > 0`` and at least one episode is left for training. Deterministic given ``seed``.
+    """
+    episodes = np.unique(episode_ids)
+    n_val = 0
+    if val_fraction > 0:
+        if episodes.size < 2:
+            logger.warning(
+                "only %d episode in the data: no validation split is possible (val_loss will be None, "
+                "the last epoch's weights are kept)", episodes.size,
+            )
+        else:
+            n_val = min(max(1, round(val_fraction * episodes.size)), episodes.size - 1)
+    shuffled = np.random.default_rng(seed).permutation(episodes)
+    val_eps = np.sort(shuffled[:n_val])
+    is_val = np.isin(episode_ids, val_eps)
+    val_rows = np.flatnonzero(is_val)
+    train_rows = np.flatnonzero(~is_val)
+    train_eps = np.sort(shuffled[n_val:])
+    return train_rows, val_rows, tuple(int(e) for e in train_eps), tuple(int(e) for e in val_eps)
+
+
+def write_loss_curves(history: list[dict], out_dir: Path) -> tuple[Path, Path]:
+    """Write ``bc_loss.csv`` and ``bc_loss.png`` (train and validation MSE per epoch, log y)."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    csv_path = out_dir / LOSS_CSV
+    with csv_path.open("w", newline="") as f:
+        writer = csv.writer(f)
+        writer.writerow(["epoch", "train_loss", "val_loss", "lr"])
+        for row in history:
+            val = "" if row["val_loss"] is None else f"{row['val_loss']:.8g}"
+            writer.writerow([row["epoch"], f"{row['train_loss']:.8g}", val, f"{row['lr']:.8g}"])
+
+    # The object API with an Agg canvas: no pyplot global state, no display needed.
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(6, 4), dpi=100)
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot()
+    epochs = [row["epoch"] for row in history]
+    ax.plot(epochs, [row["train_loss"] for row in history], marker=".", label="train")
+    val_points = [(row["epoch"], row["val_loss"]) for row in history if row["val_loss"] is not None]
+    if val_points:
+        ax.plot(*zip(*val_points), marker=".", label="validation")
+    ax.set_yscale("log")
+    ax.set_xlabel("epoch")
+    ax.set_ylabel("MSE")
+    ax.set_title("behaviour cloning loss")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    png_path = out_dir / LOSS_PNG
+    fig.savefig(png_path)
+    return csv_path, png_path
+
+
+# --- helpers -------------------------------------------------------------------------------------
+
+
+def _validate_inputs(X, Y, episode_ids) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    for name, arr in (("X", X), ("Y", Y), ("episode_ids", episode_ids)):
+        if not isinstance(arr, np.ndarray):
+            raise ValueError(f"{name} must be a numpy array, got {type(arr).__name__}")
+    if X.ndim != 2:
+        raise ValueError(f"X must be 2-D [M, D], got shape {X.shape}")
+    if Y.ndim != 2 or Y.shape[1] != ACTION_DIM:
+        raise ValueError(f"Y must have shape [M, {ACTION_DIM}], got {Y.shape}")
+    if episode_ids.ndim != 1:
+        raise ValueError(f"episode_ids must be 1-D [M], got shape {episode_ids.shape}")
+    if not (X.shape[0] == Y.shape[0] == episode_ids.shape[0]):
+        raise ValueError(
+            f"lengths differ: X has {X.shape[0]} rows, Y {Y.shape[0]}, episode_ids {episode_ids.shape[0]}"
+        )
+    if X.shape[0] == 0:
+        raise ValueError("no samples: X, Y and episode_ids are empty")
+    if X.shape[1] == 0:
+        raise ValueError(f"X has zero columns (shape {X.shape})")
+    for name, arr in (("X", X), ("Y", Y)):
+        if not np.issubdtype(arr.dtype, np.floating):
+            raise ValueError(f"{name} must be a floating array (float32), got dtype {arr.dtype}")
+    if not np.issubdtype(episode_ids.dtype, np.integer):
+        raise ValueError(f"episode_ids must be integers, got dtype {episode_ids.dtype}")
+    X = np.ascontiguousarray(X, dtype=np.float32)
+    Y = np.ascontiguousarray(Y, dtype=np.float32)
+    for name, arr in (("X", X), ("Y", Y)):
+        bad_row = _first_non_finite_row(arr)
+        if bad_row is not None:
+            raise ValueError(f"{name} contains NaN or inf (first in row {bad_row})")
+    n_outside = int(np.count_nonzero(np.abs(Y) > 1.0))
+    if n_outside:
+        logger.warning(
+            "%d action values lie outside [-1, 1], which the tanh output cannot reach; clip them upstream",
+            n_outside,
+        )
+    return X, Y, episode_ids.astype(np.int64, copy=False)
+
+
+def _first_non_finite_row(arr: np.ndarray) -> int | None:
+    # Chunked so that checking 150k x 1152 floats does not allocate a full boolean copy.
+    for start in range(0, arr.shape[0], _EVAL_CHUNK_ROWS):
+        ok = np.isfinite(arr[start : start + _EVAL_CHUNK_ROWS]).all(axis=1)
+        if not ok.all():
+            return start + int(np.argmin(ok))
+    return None
+
+
+def _lr_factor(cfg: TrainConfig, total_steps: int):
+    final = cfg.lr_final_fraction
+    span = max(total_steps - 1, 1)
+
+    def factor(step: int) -> float:
+        # LambdaLR calls this with the number of steps taken; the last optimiser step sees span.
+        t = min(step / span, 1.0)
+        if cfg.lr_schedule == "cosine":
+            return final + (1.0 - final) * 0.5 * (1.0 + math.cos(math.pi * t))
+        if cfg.lr_schedule == "exponential":
+            return final**t
+        return 1.0
+
+    return factor
+
+
+def _mean_loss(model: BCPolicy, X_t, Y_t, rows: np.ndarray, device) -> float:
+    model.eval()
+    total = 0.0
+    with torch.inference_mode():
+        for start in range(0, rows.size, _EVAL_CHUNK_ROWS):
+            idx = torch.from_numpy(rows[start : start + _EVAL_CHUNK_ROWS])
+            pred = model(X_t[idx].to(device))
+            total += torch.sum((pred - Y_t[idx].to(device)) ** 2).item()
+    return total / (rows.size * Y_t.shape[1])
+
+
+class _progress_bar:
+    """A rich progress bar over optimiser steps, or nothing when disabled.
+
+    Updates are batched to a few per second: one rich update per step halved training throughput.
+    """
+
+    _UPDATE_PERIOD_S = 0.2
+
+    def __init__(self, enabled: bool, total_steps: int) -> None:
+        self.enabled = enabled
+        self.total_steps = total_steps
+        self._progress = None
+        self._task = None
+        self._pending_steps = 0
+        self._last_update = 0.0
+
+    def __enter__(self) -> _progress_bar:
+        if self.enabled:
+            from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+            self._progress = Progress(
+                TextColumn("BC epoch {task.fields[epoch]}"),
+                BarColumn(),
+                MofNCompleteColumn(),
+                TextColumn("loss {task.fields[loss]:.4f}"),
+                TimeRemainingColumn(),
+            )
+            self._progress.__enter__()
+            self._task = self._progress.add_task("bc", total=self.total_steps, epoch=1, loss=float("nan"))
+        return self
+
+    def advance(self, epoch: int, loss: float) -> None:
+        if self._progress is None:
+            return
+        self._pending_steps += 1
+        now = time.monotonic()
+        if now - self._last_update >= self._UPDATE_PERIOD_S:
+            self._progress.update(self._task, advance=self._pending_steps, epoch=epoch, loss=loss)
+            self._pending_steps = 0
+            self._last_update = now
+
+    def __exit__(self, *exc) -> None:
+        if self._progress is not None:
+            if self._pending_steps:
+                self._progress.update(self._task, advance=self._pending_steps)
+            self._progress.__exit__(*exc)
