@@ -1,0 +1,218 @@
+"""Start vlnav services as OS processes on an embedded peer mesh, wait for their liveliness, stop them.
+
+The orchestrator (``vlnav evaluate``, ``vlnav pipeline``, ``vlnav compare``) opens the hub session: a
+peer listening on a free loopback endpoint. Every child gets ``--mode peer --connect <hub> --listen
+tcp/127.0.0.1:0`` and finds the others by gossip (common/bus.py ``embedded_config``), so no router runs.
+Children are separate interpreters started with subprocess (never fork: zenoh hangs after fork); their
+stdout and stderr go to one log file each in the run directory, which is where to look when one dies.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import IO, Callable, Iterator
+
+from common import bus
+
+log = logging.getLogger(__name__)
+
+CLI_ENTRY = ("-c", "from services.cli import main; main()")
+"""How a child runs `vlnav`: the same interpreter as ours, so the venv and editable install always match."""
+
+
+class LaunchError(RuntimeError):
+    """A child service died or did not come up in time; the message names it and the tail of its log."""
+
+
+@dataclass
+class Child:
+    """One started service process."""
+
+    name: str
+    """Unique label in this launcher, also the log file's stem."""
+    argv: list[str]
+    proc: subprocess.Popen
+    log_path: Path
+    log_file: IO[bytes]
+    service: str | None = None
+    """Service kind whose liveliness token says it is up (sim, encoder, expert, ...), if it declares one."""
+    started_s: float = field(default_factory=time.monotonic)
+
+    def alive(self) -> bool:
+        return self.proc.poll() is None
+
+    def log_tail(self, lines: int = 15) -> str:
+        with contextlib.suppress(OSError):
+            text = self.log_path.read_text(errors="replace").splitlines()
+            return "\n".join(text[-lines:])
+        return "(no log)"
+
+
+def vlnav_argv(*args: str) -> list[str]:
+    """argv of a `vlnav <args>` child run by this interpreter."""
+    return [sys.executable, *CLI_ENTRY, *args]
+
+
+def peer_args(hub: str) -> list[str]:
+    """Bus options of a child on the embedded mesh."""
+    return ["--mode", "peer", "--connect", hub, "--listen", "tcp/127.0.0.1:0"]
+
+
+class Launcher:
+    """Owns the child processes of one orchestrated run; a context manager that always stops them.
+
+    ``start`` launches, ``wait_alive`` waits on liveliness tokens (from the orchestrator's own session, which
+    must be on the same mesh), ``stop`` / ``stop_all`` send SIGTERM and escalate to SIGKILL after
+    ``term_timeout_s``.
+    """
+
+    def __init__(self, log_dir: Path, hub: str, term_timeout_s: float = 10.0,
+                 env: dict[str, str] | None = None) -> None:
+        self.log_dir = Path(log_dir)
+        self.log_dir.mkdir(parents=True, exist_ok=True)
+        self.hub = hub
+        self.term_timeout_s = term_timeout_s
+        self.env = {**os.environ, **(env or {})}
+        # Children render offscreen and must not grab a display; keep EGL unless the user chose otherwise.
+        self.env.setdefault("MUJOCO_GL", "egl")
+        self.children: dict[str, Child] = {}
+        self._lock = threading.Lock()
+
+    # --- starting -----------------------------------------------------------------------------------
+
+    def start(self, name: str, argv: list[str], service: str | None = None, bus_args: bool = True) -> Child:
+        """Start ``argv`` (a full command line; see :func:`vlnav_argv`), with the peer bus options appended
+        when ``bus_args``. Its output goes to ``<log_dir>/<name>.log``."""
+        if name in self.children and self.children[name].alive():
+            raise LaunchError(f"a child named {name!r} is already running (pid {self.children[name].proc.pid})")
+        full = [*argv, *(peer_args(self.hub) if bus_args else [])]
+        log_path = self.log_dir / f"{name}.log"
+        log_file = open(log_path, "ab")  # noqa: SIM115 - closed in _reap
+        log_file.write(f"$ {' '.join(full)}\n".encode())
+        log_file.flush()
+        proc = subprocess.Popen(full, stdout=log_file, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                                env=self.env, start_new_session=True)
+        child = Child(name, full, proc, log_path, log_file, service)
+        with self._lock:
+            self.children[name] = child
+        log.info("started %s (pid %d), log %s", name, proc.pid, log_path)
+        return child
+
+    def start_vlnav(self, name: str, *args: str, service: str | None = None) -> Child:
+        """Start `vlnav <args>` on the mesh."""
+        return self.start(name, vlnav_argv(*args), service=service)
+
+    # --- waiting ------------------------------------------------------------------------------------
+
+    def check(self, names: list[str] | None = None) -> None:
+        """Raise LaunchError if one of the named children (default: all) has exited with an error."""
+        for child in self._select(names):
+            rc = child.proc.poll()
+            if rc is not None and rc != 0:
+                raise LaunchError(f"{child.name} exited with status {rc}; last lines of {child.log_path}:\n"
+                                  f"{child.log_tail()}")
+
+    def wait_alive(self, session, run: str, service: str, count: int, timeout_s: float = 120.0,
+                   stop: threading.Event | None = None, names: list[str] | None = None) -> list[str]:
+        """Wait until ``count`` tokens of ``service`` are live in ``run``; return their ids.
+
+        Fails early (LaunchError) when a child of ``names`` (default: those started for ``service``) exits.
+        """
+        watched = names if names is not None else [c.name for c in self.children.values() if c.service == service]
+        deadline = time.monotonic() + timeout_s
+        with bus.LivenessWatch(session, run, service) as watch:
+            while True:
+                ids = watch.ids()
+                if len(ids) >= count:
+                    return ids
+                self.check(watched)
+                for child in self._select(watched):
+                    if not child.alive():
+                        raise LaunchError(f"{child.name} exited (status {child.proc.returncode}) before its "
+                                          f"{service} token appeared:\n{child.log_tail()}")
+                if stop is not None and stop.is_set():
+                    raise LaunchError(f"stopped while waiting for {service}")
+                if time.monotonic() > deadline:
+                    tails = "\n".join(f"--- {c.name}:\n{c.log_tail(8)}" for c in self._select(watched))
+                    raise LaunchError(f"only {len(ids)} of {count} {service} service(s) came up in run {run!r} "
+                                      f"within {timeout_s:.0f} s\n{tails}")
+                watch.changed.wait(0.2)
+                watch.changed.clear()
+
+    def wait_exit(self, names: list[str], timeout_s: float, stop: threading.Event | None = None,
+                  poll: Callable[[], None] | None = None) -> bool:
+        """Wait until the named children exit by themselves; True if all did in time. ``poll`` is called
+        about every 0.2 s (progress display). A child that exits with an error raises LaunchError."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            self.check(names)
+            if all(not c.alive() for c in self._select(names)):
+                return True
+            if time.monotonic() > deadline or (stop is not None and stop.is_set()):
+                return False
+            if poll is not None:
+                poll()
+            time.sleep(0.2)
+
+    # --- stopping -----------------------------------------------------------------------------------
+
+    def stop(self, names: list[str] | None = None, timeout_s: float | None = None) -> dict[str, int]:
+        """SIGTERM the named children (default: all, newest first), SIGKILL those still running after
+        ``timeout_s``; return their exit codes."""
+        timeout = self.term_timeout_s if timeout_s is None else timeout_s
+        chosen = list(reversed(self._select(names)))
+        for child in chosen:
+            if child.alive():
+                with contextlib.suppress(ProcessLookupError):
+                    child.proc.send_signal(signal.SIGTERM)
+        deadline = time.monotonic() + timeout
+        codes: dict[str, int] = {}
+        for child in chosen:
+            try:
+                codes[child.name] = child.proc.wait(timeout=max(0.0, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                log.warning("%s (pid %d) ignored SIGTERM for %.0f s: killing it", child.name, child.proc.pid, timeout)
+                with contextlib.suppress(ProcessLookupError):
+                    child.proc.kill()
+                codes[child.name] = child.proc.wait()
+            self._reap(child)
+        return codes
+
+    def stop_all(self) -> dict[str, int]:
+        return self.stop(None)
+
+    def _reap(self, child: Child) -> None:
+        with contextlib.suppress(OSError):
+            child.log_file.close()
+        with self._lock:
+            if self.children.get(child.name) is child:
+                del self.children[child.name]
+
+    def _select(self, names: list[str] | None) -> list[Child]:
+        with self._lock:
+            if names is None:
+                return list(self.children.values())
+            return [self.children[n] for n in names if n in self.children]
+
+    def __enter__(self) -> "Launcher":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop_all()
+
+
+@contextlib.contextmanager
+def hub_session() -> Iterator[tuple[object, str]]:
+    """Open the orchestrator's hub session on a free loopback endpoint; yields (session, hub endpoint)."""
+    hub = bus.free_tcp_endpoint()
+    with bus.open_session(bus.embedded_config(hub, listen_hub=True)) as session:
+        yield session, hub

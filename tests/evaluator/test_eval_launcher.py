@@ -1,0 +1,57 @@
+"""Launcher: real child processes on a peer mesh, liveliness, SIGTERM then SIGKILL, logs."""
+
+from __future__ import annotations
+
+import sys
+import time
+
+import pytest
+
+from services.evaluator.launcher import LaunchError, Launcher, hub_session
+
+# A trivial service: joins the mesh from the bus options it is given, declares a presence token, stops on SIGTERM
+# (or ignores it when told to, to exercise the SIGKILL escalation).
+CHILD = r"""
+import signal, sys, threading
+from common import bus
+args = sys.argv[1:]
+ignore = args[0] == "ignore"
+hub = args[args.index("--connect") + 1]
+stop = threading.Event()
+signal.signal(signal.SIGTERM, (lambda *a: None) if ignore else (lambda *a: stop.set()))
+with bus.open_session(bus.embedded_config(hub)) as s, bus.Presence(s, "lt", "toy", args[1]):
+    print("toy up", flush=True)
+    stop.wait(60)
+print("toy down", flush=True)
+"""
+
+
+def test_children_come_up_and_stop(tmp_path):
+    with hub_session() as (session, hub), Launcher(tmp_path, hub, term_timeout_s=5) as launcher:
+        launcher.start("toy-0", [sys.executable, "-c", CHILD, "obey", "a"], service="toy")
+        launcher.start("toy-1", [sys.executable, "-c", CHILD, "obey", "b"], service="toy")
+        ids = launcher.wait_alive(session, "lt", "toy", 2, timeout_s=60)
+        assert ids == ["a", "b"]
+        codes = launcher.stop()
+        assert codes == {"toy-0": 0, "toy-1": 0}
+        assert launcher.children == {}
+    log = (tmp_path / "toy-0.log").read_text()
+    assert "toy up" in log and "toy down" in log and "--connect" in log
+
+
+def test_sigterm_ignored_escalates_to_sigkill(tmp_path):
+    with hub_session() as (session, hub), Launcher(tmp_path, hub, term_timeout_s=1.0) as launcher:
+        launcher.start("stubborn", [sys.executable, "-c", CHILD, "ignore", "x"], service="toy")
+        launcher.wait_alive(session, "lt", "toy", 1, timeout_s=60)
+        t0 = time.monotonic()
+        codes = launcher.stop()
+        assert codes["stubborn"] == -9
+        assert time.monotonic() - t0 < 10
+
+
+def test_child_that_dies_is_reported_with_its_log(tmp_path):
+    with hub_session() as (session, hub), Launcher(tmp_path, hub) as launcher:
+        launcher.start("broken", [sys.executable, "-c", "import sys; print('boom here'); sys.exit(3)"],
+                       service="toy")
+        with pytest.raises(LaunchError, match="boom here"):
+            launcher.wait_alive(session, "lt", "toy", 1, timeout_s=30)
