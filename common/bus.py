@@ -53,6 +53,8 @@ class BusConfig:
     """A JSON5 zenoh config file, applied first; the fields above override it."""
     extra: tuple[tuple[str, Any], ...] = field(default=())
     """Extra zenoh config insertions (path, value), e.g. TLS settings (see docs/deployment.md)."""
+    connect_timeout_s: float = 30.0
+    """How long a client keeps retrying to reach a router at open (services may start before it)."""
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -81,6 +83,8 @@ class BusConfig:
             values["multicast"] = env["VLNAV_MULTICAST"].lower() in ("1", "true", "yes", "on")
         if env.get("VLNAV_ZENOH_CONFIG"):
             values["config_file"] = env["VLNAV_ZENOH_CONFIG"]
+        if env.get("VLNAV_CONNECT_TIMEOUT_S"):
+            values["connect_timeout_s"] = float(env["VLNAV_CONNECT_TIMEOUT_S"])
         for k, v in overrides.items():
             if v is not None and v != ():
                 values[k] = tuple(v) if isinstance(v, list) else v
@@ -105,13 +109,28 @@ class BusConfig:
 
 @contextlib.contextmanager
 def open_session(cfg: BusConfig) -> Iterator[zenoh.Session]:
-    """Open a zenoh session and always close it; errors at open name the endpoints tried."""
-    try:
-        session = zenoh.open(cfg.to_zenoh())
-    except zenoh.ZError as exc:
-        raise ConnectionError(
-            f"cannot open a zenoh {cfg.mode} session (listen={list(cfg.listen)}, connect={list(cfg.connect)}): {exc}"
-        ) from None
+    """Open a zenoh session and always close it; errors at open name the endpoints tried.
+
+    A client retries for ``cfg.connect_timeout_s`` (zenoh fails a client's open at once when no router answers,
+    and in a cluster services may start before their router).
+    """
+    deadline = time.monotonic() + (cfg.connect_timeout_s if cfg.mode == "client" else 0.0)
+    said = False
+    while True:
+        try:
+            session = zenoh.open(cfg.to_zenoh())
+            break
+        except zenoh.ZError as exc:
+            if time.monotonic() >= deadline or _stop.is_set():
+                raise ConnectionError(
+                    f"cannot open a zenoh {cfg.mode} session (listen={list(cfg.listen)}, "
+                    f"connect={list(cfg.connect)}): {exc}"
+                ) from None
+            if not said:
+                log.info("no router at %s yet; retrying for up to %.0f s", ", ".join(cfg.connect),
+                         cfg.connect_timeout_s)
+                said = True
+            time.sleep(0.25)
     try:
         yield session
     finally:

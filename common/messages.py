@@ -1,6 +1,7 @@
 """Wire messages of the vlnav bus: typed dataclasses, msgpack on the wire, strict validation.
 
-Every payload is a msgpack map ``{"v": SCHEMA_VERSION, "kind": <kind>, ...fields}``. numpy arrays travel as
+Every payload is a msgpack map ``{"v": SCHEMA_VERSION, "msg": <kind>, ...fields}``
+(the envelope's kind is spelled ``msg`` because an embedding batch has a field named ``kind``). numpy arrays travel as
 maps ``{"dtype": "<name>", "shape": [..], "data": <bin>}`` in C order, little-endian. ``encode`` packs arrays
 straight from their buffers; ``decode`` views the received bytes with ``np.frombuffer`` (read-only arrays).
 
@@ -135,7 +136,7 @@ class Message:
     SPEC: ClassVar[dict[str, Any]]
 
     def encode(self) -> bytes:
-        body: dict[str, Any] = {"v": SCHEMA_VERSION, "kind": self.KIND}
+        body: dict[str, Any] = {"v": SCHEMA_VERSION, "msg": self.KIND}
         for name, spec in self.SPEC.items():
             value = getattr(self, name)
             body[name] = pack_array(value) if isinstance(spec, _Arr) and value is not None else value
@@ -401,7 +402,7 @@ def decode(payload: bytes | bytearray | memoryview, expect: type[Message] | None
     version = body.get("v")
     if version != SCHEMA_VERSION:
         raise MessageError(f"schema version {version!r} not supported (this build speaks {SCHEMA_VERSION})")
-    kind = body.get("kind")
+    kind = body.get("msg")
     cls = KINDS.get(kind) if isinstance(kind, str) else None
     if cls is None:
         raise MessageError(f"unknown kind {kind!r}; known: {sorted(KINDS)}")

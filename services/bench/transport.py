@@ -1,0 +1,150 @@
+"""`vlnav bench transport`: zenoh round trip between two processes against a multiprocessing Pipe.
+
+Both paths carry the same bytes: a 64-byte message and one encoded ObsBatch of 8 frames of 256x256x3. The echo
+side of each is a separate OS process that sends back what it received; the measuring side times
+send -> reply. The ratio column is zenoh's p50 over the Pipe's p50 (1.0 = as fast as a local pipe).
+"""
+
+from __future__ import annotations
+
+import logging
+import multiprocessing as mp
+import time
+from typing import Any
+
+import numpy as np
+
+from common import bus
+from common.messages import ObsBatch
+from services.bench import suite
+
+log = logging.getLogger(__name__)
+
+PING = "vlnav/bench/transport/ping"
+PONG = "vlnav/bench/transport/pong"
+
+
+def payloads() -> dict[str, bytes]:
+    rng = np.random.default_rng(0)
+    n = 8
+    obs = ObsBatch(
+        run="bench", worker="w0", seq=0, driver="expert", profile="paper", env_ids=np.arange(n),
+        episodes=np.arange(n), episode_steps=np.zeros(n, np.int64), targets=np.zeros(n, np.int64),
+        state=np.zeros((n, 10), np.float32), instructions=["The target is the red ball which is straight ahead."] * n,
+        images=rng.integers(0, 255, (n, 256, 256, 3), dtype=np.uint8),
+    )
+    return {"64 B": bytes(64), "obs batch 8x256x256x3": obs.encode()}
+
+
+# --- echo processes (module level: spawned, not forked) ------------------------------------------------------
+
+
+def _zenoh_echo(cfg: bus.BusConfig, ready: Any, stop: Any) -> None:
+    with bus.open_session(cfg) as session:
+        pub = bus.declare_publisher(session, PONG)
+        sub = session.declare_subscriber(PING, lambda sample: pub.put(sample.payload))
+        ready.set()
+        stop.wait()
+        sub.undeclare()
+        pub.undeclare()
+
+
+def _pipe_echo(conn: Any) -> None:
+    while True:
+        data = conn.recv_bytes()
+        if not data:
+            return
+        conn.send_bytes(data)
+
+
+# --- measuring side ------------------------------------------------------------------------------------------
+
+
+def _time_zenoh(session: Any, payload: bytes, n: int, warmup: int) -> list[float]:
+    import queue
+
+    replies: queue.SimpleQueue = queue.SimpleQueue()
+    sub = session.declare_subscriber(PONG, lambda sample: replies.put(time.perf_counter()))
+    pub = bus.declare_publisher(session, PING)
+    samples = []
+    try:
+        for i in range(warmup + n):
+            t0 = time.perf_counter()
+            pub.put(payload)
+            t1 = replies.get(timeout=10.0)
+            if i >= warmup:
+                samples.append(t1 - t0)
+    finally:
+        pub.undeclare()
+        sub.undeclare()
+    return samples
+
+
+def _time_pipe(conn: Any, payload: bytes, n: int, warmup: int) -> list[float]:
+    samples = []
+    for i in range(warmup + n):
+        t0 = time.perf_counter()
+        conn.send_bytes(payload)
+        conn.recv_bytes()
+        if i >= warmup:
+            samples.append(time.perf_counter() - t0)
+    return samples
+
+
+def run(n: int = 500, warmup: int = 50, shared_memory: bool = True) -> dict[str, Any]:
+    """Measure both transports for every payload; returns the suite's result dict."""
+    ctx = mp.get_context("spawn")
+    hub = bus.free_tcp_endpoint()
+    echo_cfg = bus.BusConfig(mode="peer", listen=(hub,), shared_memory=shared_memory)
+    me_cfg = bus.BusConfig(mode="peer", connect=(hub,), shared_memory=shared_memory)
+    ready, stop = ctx.Event(), ctx.Event()
+    echo = ctx.Process(target=_zenoh_echo, args=(echo_cfg, ready, stop), daemon=True)
+    echo.start()
+    parent, child = ctx.Pipe()
+    pipe_echo = ctx.Process(target=_pipe_echo, args=(child,), daemon=True)
+    pipe_echo.start()
+    rows = []
+    try:
+        if not ready.wait(30):
+            raise RuntimeError("zenoh echo process did not start within 30 s")
+        with bus.open_session(me_cfg) as session:
+            _wait_for_subscriber(session)
+            for name, payload in payloads().items():
+                z = suite.percentiles(_time_zenoh(session, payload, n, warmup))
+                p = suite.percentiles(_time_pipe(parent, payload, n, warmup))
+                rows.append({
+                    "payload": name, "bytes": len(payload),
+                    "zenoh_p50_us": z["p50_us"], "zenoh_p99_us": z["p99_us"],
+                    "pipe_p50_us": p["p50_us"], "pipe_p99_us": p["p99_us"],
+                    "ratio_p50": z["p50_us"] / p["p50_us"],
+                })
+    finally:
+        stop.set()
+        parent.send_bytes(b"")
+        echo.join(10)
+        pipe_echo.join(10)
+        for proc in (echo, pipe_echo):
+            if proc.is_alive():
+                proc.kill()
+    return {
+        "name": "transport", "rows": rows, "n": n, "shared_memory": shared_memory,
+        "ratio": {"value": rows[-1]["ratio_p50"], "of": "zenoh round-trip p50 (obs batch)",
+                  "against": "multiprocessing Pipe round-trip p50, same bytes, same run"},
+    }
+
+
+def _wait_for_subscriber(session: Any, timeout_s: float = 10.0) -> None:
+    """Block until the echo's subscriber is matched, so the first timed put is not lost to discovery."""
+    pub = session.declare_publisher(PING)
+    deadline = time.monotonic() + timeout_s
+    try:
+        while not pub.matching_status.matching:
+            if time.monotonic() > deadline:
+                raise RuntimeError("zenoh echo subscriber not matched within 10 s")
+            time.sleep(0.01)
+    finally:
+        pub.undeclare()
+
+
+def quick() -> dict[str, Any]:
+    return run(n=200, warmup=20)
