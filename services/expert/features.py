@@ -1,0 +1,82 @@
+"""Policy inputs computed from the privileged state vector (``common.task.STATE_FIELDS``).
+
+The raw state holds world coordinates and a quaternion; a policy learns far faster from the goal
+expressed in the robot's frame (a bearing and a distance) than from world poses. The robot's world
+position and heading are kept too (scaled to about [-1, 1]) because leaving the termination box and
+brushing a wrong sphere depend on where the robot is, not only on where the goal is.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from common import task as task_mod
+
+_I = task_mod.STATE_INDEX
+
+FEATURE_NAMES: tuple[str, ...] = (
+    "bearing_cos",  # cos of the goal bearing from the heading
+    "bearing_sin",  # sin of it (+ = goal to the left)
+    "distance_scaled",  # planar goal distance / 3 m, capped at 1
+    "speed_scaled",  # forward speed / 0.6 m/s
+    "yaw_rate_scaled",  # yaw rate / 12 rad/s
+    "robot_x_scaled",  # robot x / 1.5 m
+    "robot_y_scaled",  # robot y / 1.5 m
+    "yaw_cos",
+    "yaw_sin",
+    "goal_y_scaled",  # goal y / 1.5 m: which sphere, as the policy sees it
+)
+feature_dim = len(FEATURE_NAMES)
+
+FEATURE_VERSION = 1
+"""Bumped whenever the feature definition changes; stored with every checkpoint and checked at load."""
+
+# Scales that bring each feature to about [-1, 1] (the robot tops out near 0.6 m/s, 12 rad/s).
+_DISTANCE_SCALE_M = 3.0
+_SPEED_SCALE_MPS = 0.6
+_YAW_RATE_SCALE_RADPS = 12.0
+_POSITION_SCALE_M = 1.5
+
+
+def check_state(state: np.ndarray) -> np.ndarray:
+    """``state`` as float64 [n, state_dim]; ValueError naming the shape otherwise (or non-finite values)."""
+    arr = np.asarray(state)
+    if arr.ndim != 2 or arr.shape[1] != task_mod.state_dim:
+        raise ValueError(f"state must have shape [n, {task_mod.state_dim}] (common.task.STATE_FIELDS), "
+                         f"got {list(arr.shape)}")
+    if not np.issubdtype(arr.dtype, np.floating):
+        raise ValueError(f"state must be floating point, got dtype {arr.dtype}")
+    arr = arr.astype(np.float64, copy=False)
+    if not np.all(np.isfinite(arr)):
+        raise ValueError("state must be finite")
+    return arr
+
+
+def bearing(state: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(bearing cos, bearing sin, distance m) of the goal seen from the robot, from a checked state."""
+    fwd = state[:, _I["goal_forward_m"]]
+    left = state[:, _I["goal_left_m"]]
+    dist = np.hypot(fwd, left)
+    safe = np.where(dist > 1e-9, dist, 1.0)
+    cos_b = np.where(dist > 1e-9, fwd / safe, 1.0)
+    sin_b = np.where(dist > 1e-9, left / safe, 0.0)
+    return cos_b, sin_b, dist
+
+
+def features(state: np.ndarray) -> np.ndarray:
+    """float32 [n, feature_dim] policy inputs from privileged states [n, state_dim]."""
+    s = check_state(state)
+    cos_b, sin_b, dist = bearing(s)
+    out = np.stack([
+        cos_b,
+        sin_b,
+        np.minimum(dist / _DISTANCE_SCALE_M, 1.0),
+        s[:, _I["speed_forward_mps"]] / _SPEED_SCALE_MPS,
+        s[:, _I["yaw_rate_radps"]] / _YAW_RATE_SCALE_RADPS,
+        s[:, _I["robot_x_m"]] / _POSITION_SCALE_M,
+        s[:, _I["robot_y_m"]] / _POSITION_SCALE_M,
+        s[:, _I["yaw_cos"]],
+        s[:, _I["yaw_sin"]],
+        s[:, _I["goal_y_m"]] / _POSITION_SCALE_M,
+    ], axis=1)
+    return np.clip(out, -5.0, 5.0).astype(np.float32)
