@@ -1,0 +1,20 @@
+# The two commands of the README's quickstart, and a few more.
+VENV ?= .venv
+export MUJOCO_GL ?= egl
+
+.PHONY: setup pipeline test bench clean
+
+setup:
+	./scripts/setup.sh
+
+pipeline: setup  ## the whole experiment on this machine (tiny encoder, no router), report in runs/pipeline
+	$(VENV)/bin/vlnav pipeline $(ARGS)
+
+test: setup  ## every test, real processes and real zenoh
+	$(VENV)/bin/python -m pytest -q $(ARGS)
+
+bench: setup  ## every benchmark; JSON and Markdown in runs/bench
+	$(VENV)/bin/vlnav bench $(ARGS)
+
+clean:
+	rm -rf runs .pytest_cache .hypothesis
