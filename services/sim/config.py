@@ -1,0 +1,152 @@
+"""Settings of one sim worker (`vlnav sim`): which envs it steps, which episodes it runs, who drives it."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+from common import keys
+from common.task import PROFILES
+
+OBS_MODES = ("pixels", "state")
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """One sim worker: N envs of one task profile, driven over the bus by one actor."""
+
+    run: str = "default"
+    """Run name: every key starts with vlnav/<run>/."""
+
+    worker_index: int = 0
+    """This worker's index i among ``num_workers``: it runs global episodes i, i+W, i+2W, ..."""
+
+    num_workers: int = 1
+    """W, the number of sim workers of the run that share the episode indices."""
+
+    worker_id: str = ""
+    """Id on the bus (key chunk); empty means ``sim<worker_index>``."""
+
+    num_envs: int = 8
+    """Envs stepped together; each step publishes one batch with one row per active env."""
+
+    driver: str = "expert"
+    """Actor whose action batches are applied (keys.act(run, driver, worker))."""
+
+    driver_service: str = ""
+    """Liveliness service kind that shows the driver is up; empty means the same as ``driver``."""
+
+    profile: str = "paper"
+    """Task profile name (common.task.PROFILES)."""
+
+    task_overrides: tuple[tuple[str, Any], ...] = ()
+    """(field, value) pairs replacing fields of the profile, e.g. (("prompt_style", "color-only"),)."""
+
+    evaluation: bool = False
+    """Use the profile's evaluation spawn ranges instead of the training ones."""
+
+    episodes: int = 0
+    """K, the run's total number of episodes (all workers together); 0 runs until stopped."""
+
+    seed: int = 0
+    """Run seed; with an episode index it fixes that episode's start pose and target."""
+
+    obs_mode: str = "pixels"
+    """'pixels' renders ego images and routes each batch to a live encoder; 'state' sends state only."""
+
+    wait_emb: bool = True
+    """In pixels mode, a step also waits for the batch's embeddings (flow control for the encoder)."""
+
+    splits: int = 1
+    """Env groups stepped alternately (double buffering with 2): one group steps while the other's
+    actions are being computed. Each group publishes its own batches (its own seqs)."""
+
+    resend_after_s: float = 5.0
+    """A batch whose action (or embedding) has not arrived after this long is published again (same seq)."""
+
+    max_steps: int = 0
+    """Stop after this many batches (benchmarks); 0 means no limit."""
+
+    stats_every_s: float = 10.0
+    """How often the worker logs its rate and counters."""
+
+    def __post_init__(self) -> None:
+        keys.chunk(self.run, "run")
+        if self.worker_id:
+            keys.chunk(self.worker_id, "worker_id")
+        keys.chunk(self.driver, "driver")
+        if self.driver_service:
+            keys.chunk(self.driver_service, "driver_service")
+        for name in ("num_workers", "num_envs", "splits"):
+            value = getattr(self, name)
+            if not _is_int(value) or value < 1:
+                raise ValueError(f"{name} must be a positive int, got {value!r}")
+        if not _is_int(self.worker_index) or not 0 <= self.worker_index < self.num_workers:
+            raise ValueError(f"worker_index must be an int in [0, num_workers={self.num_workers}), "
+                             f"got {self.worker_index!r}")
+        for name in ("episodes", "seed", "max_steps"):
+            value = getattr(self, name)
+            if not _is_int(value) or value < 0:
+                raise ValueError(f"{name} must be a non-negative int, got {value!r}")
+        if self.splits > self.num_envs:
+            raise ValueError(f"splits must be <= num_envs={self.num_envs}, got {self.splits!r}")
+        if self.profile not in PROFILES:
+            raise ValueError(f"profile must be one of {sorted(PROFILES)}, got {self.profile!r}")
+        if self.obs_mode not in OBS_MODES:
+            raise ValueError(f"obs_mode must be one of {OBS_MODES}, got {self.obs_mode!r}")
+        for name in ("resend_after_s", "stats_every_s"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+                raise ValueError(f"{name} must be a positive number of seconds, got {value!r}")
+        self.task()  # validates the overrides now, not at the first step
+
+    @property
+    def ident(self) -> str:
+        """The worker's id on the bus."""
+        return self.worker_id or f"sim{self.worker_index}"
+
+    @property
+    def driver_kind(self) -> str:
+        """Liveliness service kind watched for the driver."""
+        return self.driver_service or self.driver
+
+    @property
+    def waits_for_emb(self) -> bool:
+        """Whether a step is complete only once its embeddings were seen."""
+        return self.obs_mode == "pixels" and self.wait_emb
+
+    def task(self):
+        """The common.task.Task this worker simulates (profile + overrides, evaluation spawn if asked)."""
+        from common.task import get_profile
+
+        task = get_profile(self.profile, **dict(self.task_overrides))
+        return task.for_evaluation() if self.evaluation else task
+
+    def my_episodes(self) -> range | None:
+        """Global episode indices of this worker (None = unbounded: i, i+W, ... forever)."""
+        if self.episodes == 0:
+            return None
+        return range(self.worker_index, self.episodes, self.num_workers)
+
+
+def _is_int(value: Any) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
+def parse_overrides(items: list[str] | tuple[str, ...]) -> tuple[tuple[str, Any], ...]:
+    """``["field=value", ...]`` -> (field, value) pairs, values parsed as JSON when they parse, else text."""
+    import json
+
+    out = []
+    for item in items:
+        name, sep, raw = item.partition("=")
+        if not sep or not name:
+            raise ValueError(f"task override must look like field=value, got {item!r}")
+        try:
+            value = json.loads(raw)
+        except ValueError:
+            value = raw
+        out.append((name.strip(), value))
+    return tuple(out)
+

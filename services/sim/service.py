@@ -1,0 +1,280 @@
+"""Sim worker service: publishes ObsBatch on keys.obs(run, worker, route), applies the driver's ActBatch from
+keys.act(run, driver, worker), watches EmbBatch on keys.emb(run, worker), publishes EpisodeEvent on
+keys.episode(run, worker).
+
+A batch (one seq) is complete when its action batch has arrived and, in pixels mode with ``wait_emb``, its
+embedding batch has been seen: that is the flow control that keeps a worker from outrunning its encoder.
+In pixels mode each batch is routed to one live encoder (sorted live ids, index crc32(worker) % count); if
+that encoder disappears, or nothing answers within ``resend_after_s``, the same batch (same seq) goes out
+again, to the next live encoder. Late, duplicate and malformed replies are counted and never applied.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+import zlib
+from typing import Any
+
+import zenoh
+
+from common import bus, keys
+from common.messages import ActBatch, EmbBatch, MessageError, decode
+from services.sim.config import SimConfig
+from services.sim.worker import Pending, Rejected, SimWorker
+
+logger = logging.getLogger(__name__)
+
+POLL_WHILE_WAITING_S = 0.1
+"""Wake-up period while waiting for an encoder or driver to appear (a sleep, not a spin)."""
+
+
+def run(cfg: SimConfig, bus_cfg: bus.BusConfig, stop: threading.Event, worker: SimWorker | None = None) -> dict[str, Any]:
+    """Run one sim worker until its episodes are done, ``cfg.max_steps`` batches were applied, or ``stop``."""
+    worker = worker or SimWorker(cfg)  # builds the MuJoCo model first: bad settings fail before the bus
+    try:
+        with bus.open_session(bus_cfg) as session:
+            presence = bus.Presence(session, cfg.run, "sim", cfg.ident, stats=worker.stats)
+            encoders = bus.LivenessWatch(session, cfg.run, "encoder")
+            drivers = bus.LivenessWatch(session, cfg.run, cfg.driver_kind)
+            mail = Mailbox(session, keys.act(cfg.run, cfg.driver, cfg.ident), keys.emb(cfg.run, cfg.ident))
+            events = bus.declare_publisher(session, keys.episode(cfg.run, cfg.ident))
+            try:
+                logger.info("sim worker %s: %d envs, %s mode, driver %s, profile %s, episodes %s, splits %d",
+                            cfg.ident, cfg.num_envs, cfg.obs_mode, cfg.driver, cfg.profile,
+                            _describe(cfg), cfg.splits)
+                loop = BatchLoop(cfg, worker, session, mail, encoders, drivers, events, stop)
+                loop.run()
+            finally:
+                for closable in (mail, encoders, drivers, presence):
+                    closable.close()
+                events.undeclare()
+    finally:
+        worker.close()
+    stats = worker.stats()
+    logger.info("sim worker %s done: %s", cfg.ident, stats)
+    return stats
+
+
+class Mailbox:
+    """Action and embedding batches for this worker, merged into one queue so one thread waits on both."""
+
+    def __init__(self, session: zenoh.Session, act_key: str, emb_key: str) -> None:
+        self._q: queue.Queue[tuple[str, bytes]] = queue.Queue()
+        self._subs = [
+            session.declare_subscriber(act_key, lambda s: self._q.put(("act", s.payload.to_bytes()))),
+            session.declare_subscriber(emb_key, lambda s: self._q.put(("emb", s.payload.to_bytes()))),
+        ]
+
+    def get(self, timeout_s: float) -> tuple[str, bytes] | None:
+        try:
+            return self._q.get(timeout=max(timeout_s, 0.0))
+        except queue.Empty:
+            return None
+
+    def get_nowait(self) -> tuple[str, bytes] | None:
+        try:
+            return self._q.get_nowait()
+        except queue.Empty:
+            return None
+
+    def close(self) -> None:
+        for sub in self._subs:
+            try:
+                sub.undeclare()
+            except zenoh.ZError:
+                logger.debug("subscriber already gone at close")
+
+
+def pick_encoder(worker: str, live: list[str], tried: list[str]) -> str | None:
+    """The encoder a batch goes to: the stable choice first, then the next live ids not yet tried, then
+    the stable choice again (every one was tried)."""
+    if not live:
+        return None
+    live = sorted(live)
+    start = zlib.crc32(worker.encode()) % len(live)
+    ring = live[start:] + live[:start]
+    for ident in ring:
+        if ident not in tried:
+            return ident
+    return ring[(len(tried)) % len(ring)]
+
+
+class BatchLoop:
+    """Publishes each group's batch, collects replies, applies complete batches, re-publishes late ones."""
+
+    def __init__(self, cfg: SimConfig, worker: SimWorker, session: zenoh.Session, mail: Mailbox,
+                 encoders: bus.LivenessWatch, drivers: bus.LivenessWatch, events: zenoh.Publisher,
+                 stop: threading.Event) -> None:
+        self.cfg, self.worker, self.session, self.mail = cfg, worker, session, mail
+        self.encoders, self.drivers, self.events, self.stop = encoders, drivers, events, stop
+        self.pending: dict[int, Pending] = {}
+        self.publishers: dict[str, zenoh.Publisher] = {}
+        self.counters = worker.counters
+        self.applied = 0
+        self._said: set[str] = set()
+        self._driver_seen = False
+        self._drivers_known: set[str] = set()
+
+    # ------------------------------------------------------------------ main loop
+    def run(self) -> None:
+        for event in self.worker.start():
+            self.events.put(event.encode())
+        for group in range(len(self.worker.groups)):
+            self._open(group)
+        next_stats = time.monotonic() + self.cfg.stats_every_s
+        try:
+            while self.pending and not self.stop.is_set():
+                self._send_unsent()
+                item = self.mail.get(self._wait_s())
+                while item is not None:
+                    self._handle(*item)
+                    item = self.mail.get_nowait()
+                self._resend_late()
+                if time.monotonic() >= next_stats:
+                    next_stats = time.monotonic() + self.cfg.stats_every_s
+                    logger.info("sim worker %s: %s", self.cfg.ident, self.worker.stats())
+        finally:
+            for pub in self.publishers.values():
+                pub.undeclare()
+
+    def _open(self, group: int) -> None:
+        """Publish the next batch of ``group``, unless the worker is done or at its batch limit."""
+        if self.cfg.max_steps and self.worker.next_seq >= self.cfg.max_steps:
+            return
+        pending = self.worker.next_batch(group)
+        if pending is not None:
+            self.pending[pending.seq] = pending
+            self._send(pending)
+
+    # ------------------------------------------------------------------ replies
+    def _handle(self, topic: str, payload: bytes) -> None:
+        expect = ActBatch if topic == "act" else EmbBatch
+        try:
+            msg = decode(payload, expect=expect)
+        except MessageError as exc:
+            self._count(f"bad_{topic}", "malformed %s batch ignored: %s", topic, exc)
+            return
+        pending = self.pending.get(msg.seq)
+        if pending is None:
+            kind = "stale" if msg.seq < self.worker.next_seq else "bad"
+            self._count(f"{kind}_{topic}", "%s batch for seq %d ignored (%s)", topic, msg.seq,
+                        "already applied" if kind == "stale" else "never published")
+            return
+        try:
+            if topic == "act":
+                actions = self.worker.check_actions(pending, msg)
+            else:
+                self.worker.check_emb(pending, msg)
+        except Rejected as exc:
+            self._count(f"bad_{topic}", "%s batch for seq %d ignored: %s", topic, msg.seq, exc)
+            return
+        if topic == "act":
+            if pending.actions is not None:
+                self._count("stale_act", "duplicate act batch for seq %d ignored", msg.seq)
+                return
+            pending.actions = actions
+            self._driver_seen = True
+        else:
+            if pending.emb_seen:
+                self._count("stale_emb", "duplicate emb batch for seq %d ignored", msg.seq)
+                return
+            pending.emb_seen = True
+        if pending.complete(self.cfg.waits_for_emb):
+            del self.pending[pending.seq]
+            for event in self.worker.apply(pending):
+                self.events.put(event.encode())
+            self._open(pending.group)
+
+    # ------------------------------------------------------------------ sending and routing
+    def _route(self, pending: Pending) -> str | None:
+        if self.cfg.obs_mode == "state":
+            return keys.NO_ROUTE
+        route = pick_encoder(self.cfg.ident, self.encoders.ids(), pending.tried)
+        if route is None and not self.cfg.waits_for_emb:
+            return keys.NO_ROUTE  # images still go out (recorder, live view); nobody has to encode them
+        return route
+
+    def _send(self, pending: Pending) -> None:
+        route = self._route(pending)
+        if route is None:
+            self._say_once("no_encoder", "waiting for an encoder (no live vlnav/%s/alive/encoder/*)", self.cfg.run)
+            pending.route = None
+            return
+        self._said.discard("no_encoder")
+        pub = self.publishers.get(route)
+        if pub is None:
+            pub = self.publishers[route] = bus.declare_publisher(self.session, keys.obs(self.cfg.run, self.cfg.ident, route))
+        pub.put(pending.payload)
+        pending.route, pending.sent_at = route, time.monotonic()
+        pending.sends += 1
+        if route != keys.NO_ROUTE:
+            pending.tried.append(route)
+
+    def _send_unsent(self) -> None:
+        for pending in list(self.pending.values()):
+            if pending.route is None:
+                self._send(pending)
+
+    def _resend_late(self) -> None:
+        now = time.monotonic()
+        if not self._driver_seen:
+            drivers = set(self.drivers.ids())
+            if not drivers:
+                self._say_once("no_driver", "waiting for driver %s (no live vlnav/%s/alive/%s/*)",
+                               self.cfg.driver, self.cfg.run, self.cfg.driver_kind)
+            elif drivers - self._drivers_known:
+                # A driver that joined after our first put never saw it: zenoh keeps no history for it.
+                if "no_driver" in self._said:
+                    logger.info("driver %s is alive", self.cfg.driver)
+                    self._said.discard("no_driver")
+                for pending in list(self.pending.values()):
+                    if pending.actions is None and pending.route is not None:
+                        self._resend(pending, "a driver appeared")
+            self._drivers_known = drivers
+        live = set(self.encoders.ids())
+        for pending in list(self.pending.values()):
+            if pending.route is None:
+                continue
+            lost = (self.cfg.waits_for_emb and not pending.emb_seen and pending.route != keys.NO_ROUTE
+                    and pending.route not in live)
+            if lost:
+                self._resend(pending, f"encoder {pending.route} is gone")
+            elif now - pending.sent_at >= self.cfg.resend_after_s:
+                what = "action" if pending.actions is None else "embedding"
+                self._resend(pending, f"no {what} after {self.cfg.resend_after_s:g} s")
+
+    def _resend(self, pending: Pending, why: str) -> None:
+        self._count("resends", "re-publishing seq %d (%s)", pending.seq, why)
+        self._send(pending)
+
+    def _wait_s(self) -> float:
+        """How long the loop may sleep on the mailbox: until the earliest resend, bounded while waiting."""
+        if any(p.route is None for p in self.pending.values()):
+            return POLL_WHILE_WAITING_S
+        soonest = min(p.sent_at for p in self.pending.values()) + self.cfg.resend_after_s
+        bound = POLL_WHILE_WAITING_S if self.cfg.waits_for_emb or not self._driver_seen else 1.0
+        return min(max(soonest - time.monotonic(), 0.0), bound)
+
+    # ------------------------------------------------------------------ logging
+    def _count(self, counter: str, fmt: str, *args: Any) -> None:
+        """Count an event; log the first few and then every power of two (hot-loop messages)."""
+        self.counters[counter] += 1
+        n = self.counters[counter]
+        if n <= 3 or (n & (n - 1)) == 0:
+            logger.warning(fmt + " [%s #%d]", *args, counter, n)
+
+    def _say_once(self, what: str, fmt: str, *args: Any) -> None:
+        if what not in self._said:
+            self._said.add(what)
+            logger.info(fmt, *args)
+
+
+def _describe(cfg: SimConfig) -> str:
+    mine = cfg.my_episodes()
+    if mine is None:
+        return f"{cfg.worker_index}, {cfg.worker_index + cfg.num_workers}, ... (until stopped)"
+    return f"{len(mine)} of {cfg.episodes} (worker {cfg.worker_index} of {cfg.num_workers})"
+

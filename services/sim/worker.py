@@ -1,0 +1,193 @@
+"""The bus-free half of a sim worker: which env runs which episode, batches out, actions in, episode events.
+
+``SimWorker`` owns a VecEnv and the bookkeeping; ``services/sim/service.py`` moves its batches over zenoh.
+Keeping the two apart lets tests and benchmarks drive the exact same stepping code in one process.
+
+Episodes are numbered globally: worker i of W runs episode indices i, i+W, i+2W, ... (below the run's total
+K when K > 0), and (seed, episode index) alone fixes each episode's start pose and target, so a run gives the
+same episodes whatever the number of workers or envs.
+"""
+
+from __future__ import annotations
+
+import itertools
+import logging
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+from typing import Any, Iterator
+
+import numpy as np
+
+from common.messages import ActBatch, EmbBatch, EpisodeEvent, ObsBatch
+from services.sim.config import SimConfig
+
+logger = logging.getLogger(__name__)
+
+
+class Rejected(ValueError):
+    """An action or embedding batch that cannot be applied to the batch it names; the text says why."""
+
+
+@dataclass
+class Pending:
+    """One published observation batch waiting for its action (and, in pixels mode, its embedding)."""
+
+    seq: int
+    group: int
+    batch: ObsBatch
+    payload: bytes
+    route: str | None = None
+    """Encoder (or keys.NO_ROUTE) it was last sent to; None while it waits for an encoder to appear."""
+    sent_at: float = 0.0
+    """time.monotonic() of the last send."""
+    sends: int = 0
+    actions: np.ndarray | None = None
+    """float64 [n, 2] in batch row order, once the driver answered."""
+    emb_seen: bool = False
+    tried: list[str] = field(default_factory=list)
+    """Encoders this batch was routed to, in order (re-publishing picks another one)."""
+
+    def complete(self, need_emb: bool) -> bool:
+        return self.actions is not None and (self.emb_seen or not need_emb)
+
+
+class SimWorker:
+    """A VecEnv plus the episode schedule and message building of one sim worker."""
+
+    def __init__(self, cfg: SimConfig, env: Any = None) -> None:
+        from services.sim.env import VecEnv
+
+        self.cfg = cfg
+        self.task = cfg.task()
+        self.env = env if env is not None else VecEnv(self.task, cfg.num_envs, obs_mode=cfg.obs_mode)
+        if self.env.num_envs != cfg.num_envs:
+            raise ValueError(f"env has {self.env.num_envs} envs, config says num_envs={cfg.num_envs}")
+        n = cfg.num_envs
+        self.groups: list[np.ndarray] = [g.astype(np.int64) for g in np.array_split(np.arange(n), cfg.splits)]
+        self._episodes_left: Iterator[int] = _episode_source(cfg)
+        self._active = np.zeros(n, dtype=bool)
+        self._episode = np.full(n, -1, dtype=np.int64)
+        self.counters: Counter[str] = Counter()
+        self.outcomes: Counter[str] = Counter()
+        self.next_seq = 0
+        self.started_at = time.monotonic()
+
+    # ------------------------------------------------------------------ episodes
+    def start(self) -> list[EpisodeEvent]:
+        """Give every env its first episode; the start events to publish."""
+        events = []
+        for env_id in range(self.cfg.num_envs):
+            event = self._next_episode(env_id)
+            if event is not None:
+                events.append(event)
+        return events
+
+    @property
+    def finished(self) -> bool:
+        """No env has an episode in progress and none is left to start."""
+        return not self._active.any()
+
+    def active_ids(self, group: int) -> np.ndarray:
+        ids = self.groups[group]
+        return ids[self._active[ids]]
+
+    # ------------------------------------------------------------------ batches
+    def next_batch(self, group: int) -> Pending | None:
+        """Observe the active envs of ``group`` and wrap them as the next batch (None if none is active)."""
+        ids = self.active_ids(group)
+        if not len(ids):
+            return None
+        obs = self.env.observe(ids)
+        batch = ObsBatch(
+            run=self.cfg.run, worker=self.cfg.ident, seq=self.next_seq, driver=self.cfg.driver,
+            profile=self.task.name, env_ids=ids, episodes=self._episode[ids].copy(),
+            episode_steps=obs.episode_steps.astype(np.int32), targets=obs.targets, state=obs.state,
+            instructions=list(obs.instructions), images=obs.images,
+        )
+        self.next_seq += 1
+        self.counters["batches"] += 1
+        return Pending(seq=batch.seq, group=group, batch=batch, payload=batch.encode())
+
+    def check_actions(self, pending: Pending, msg: ActBatch) -> np.ndarray:
+        """The actions of ``msg`` in ``pending``'s row order; Rejected if they do not answer it."""
+        if msg.run != self.cfg.run or msg.worker != self.cfg.ident:
+            raise Rejected(f"act for run/worker {msg.run}/{msg.worker}, this is {self.cfg.run}/{self.cfg.ident}")
+        return _reorder(pending.batch.env_ids, msg.env_ids, np.asarray(msg.actions, dtype=np.float64), "act")
+
+    def check_emb(self, pending: Pending, msg: EmbBatch) -> None:
+        """Rejected unless ``msg`` holds one embedding per row of ``pending``."""
+        if msg.run != self.cfg.run or msg.worker != self.cfg.ident:
+            raise Rejected(f"emb for run/worker {msg.run}/{msg.worker}, this is {self.cfg.run}/{self.cfg.ident}")
+        _reorder(pending.batch.env_ids, msg.env_ids, np.zeros((len(msg.env_ids), 1)), "emb")
+
+    def apply(self, pending: Pending) -> list[EpisodeEvent]:
+        """Step ``pending``'s envs with its actions; end events of finished episodes and start events of
+        the episodes that replace them."""
+        if pending.actions is None:
+            raise ValueError(f"batch seq {pending.seq} has no actions yet")
+        ids = pending.batch.env_ids
+        result = self.env.step(pending.actions, ids)
+        self.counters["env_steps"] += len(ids)
+        events = []
+        for row in np.flatnonzero(result.done):
+            env_id = int(ids[row])
+            summary = self.env.episode_summary(env_id)
+            self.outcomes[summary["outcome"]] += 1
+            self.counters["episodes"] += 1
+            events.append(self._event("end", summary))
+            self._active[env_id] = False
+            event = self._next_episode(env_id)
+            if event is not None:
+                events.append(event)
+        return events
+
+    def stats(self) -> dict[str, Any]:
+        """Counters for the info queryable and the log."""
+        elapsed = max(time.monotonic() - self.started_at, 1e-9)
+        return {**self.counters, "outcomes": dict(self.outcomes), "active_envs": int(self._active.sum()),
+                "env_steps_per_s": self.counters["env_steps"] / elapsed, "next_seq": self.next_seq}
+
+    def close(self) -> None:
+        self.env.close()
+
+    # ------------------------------------------------------------------ internals
+    def _next_episode(self, env_id: int) -> EpisodeEvent | None:
+        episode = next(self._episodes_left, None)
+        if episode is None:
+            return None
+        self.env.reset(env_id, self.cfg.seed, episode)
+        self._active[env_id] = True
+        self._episode[env_id] = episode
+        return self._event("start", self.env.episode_summary(env_id))
+
+    def _event(self, kind: str, summary: dict[str, Any]) -> EpisodeEvent:
+        end = kind == "end"
+        return EpisodeEvent(
+            run=self.cfg.run, worker=self.cfg.ident, event=kind, episode=summary["episode"], seed=summary["seed"],
+            env_id=summary["env_id"], target=summary["target"], target_name=summary["target_name"],
+            start_pose=summary["start_pose"], driver=self.cfg.driver, profile=self.task.name,
+            outcome=summary["outcome"] if end else None, steps=summary["steps"] if end else 0,
+            ret=summary["return"] if end else 0.0, path_length=summary["path_length"] if end else 0.0,
+            straight_line=summary["straight_line"],
+            final_distance=summary["final_distance"] if end else summary["straight_line"],
+        )
+
+
+def _episode_source(cfg: SimConfig) -> Iterator[int]:
+    mine = cfg.my_episodes()
+    if mine is None:
+        return itertools.count(cfg.worker_index, cfg.num_workers)
+    return iter(mine)
+
+
+def _reorder(want_ids: np.ndarray, got_ids: np.ndarray, values: np.ndarray, what: str) -> np.ndarray:
+    """``values`` (rows for ``got_ids``) rearranged into ``want_ids`` order; Rejected if the id sets differ."""
+    got = np.asarray(got_ids, dtype=np.int64)
+    if len(got) != len(want_ids) or set(got.tolist()) != set(want_ids.tolist()):
+        raise Rejected(f"{what} env_ids {got.tolist()[:16]} do not match the batch's {want_ids.tolist()[:16]}")
+    if np.array_equal(got, want_ids):
+        return values
+    order = {int(e): r for r, e in enumerate(got)}
+    return values[[order[int(e)] for e in want_ids]]
+
