@@ -1,0 +1,422 @@
+"""Vision-language encoders (SigLIP, CLIP, ViLT) behind one call: images + instructions -> embeddings.
+
+``load_encoder(model)`` accepts a built-in tiny name (``tiny-siglip``, ``tiny-clip``, ``tiny-vilt``), the
+random-weight full-size ``so400m-random`` (speed measurements only), a local checkpoint directory, or a
+Hugging Face hub id that is already in the local cache. Nothing here waits on the network: a hub id that is
+not cached fails at once with :class:`ModelUnavailableError`, whose message says how to provide the weights.
+
+Embeddings follow the paper: SigLIP and CLIP give L2(L2(image features) + L2(text features)); ViLT gives its
+L2-normalised pooled output. Text is tokenized with ``padding="max_length"`` so that an instruction's
+embedding never depends on what else is in the batch (the authors' ``padding=True`` made it so).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import threading
+from collections import OrderedDict
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Sequence
+
+import numpy as np
+
+from services.encoder import tiny
+
+if TYPE_CHECKING:
+    import torch
+
+log = logging.getLogger(__name__)
+
+FAMILIES = ("siglip", "clip", "vilt")
+KINDS = ("joint", "image", "text")
+PREPROCESS = ("auto", "torch", "processor")
+"""Image preprocessing: the checkpoint's own (PIL) processor, or the same steps as tensor ops on the device
+(resize bicubic with antialias, centre crop, rescale, normalise). ``auto``: torch for SigLIP and CLIP on a GPU
+(PIL on the CPU would starve it), the processor otherwise (on a CPU it is as fast, and it is the reference);
+ViLT always uses its processor (its size rules and pixel mask stay there)."""
+SO400M_RANDOM = "so400m-random"
+"""Full-size SigLIP So400M/14-384 architecture with seeded random weights: the real speed, no download."""
+SO400M_HUB_ID = "google/siglip-so400m-patch14-384"
+ALLOW_DOWNLOAD_ENV = "VLNAV_ALLOW_DOWNLOAD"
+"""Set to 1 to let a hub id that is not cached be downloaded (off by default: nothing waits on the network)."""
+TEXT_CACHE_SIZE = 4096
+"""Instructions kept in the text-embedding cache (the task produces a few dozen distinct ones)."""
+
+
+class ModelUnavailableError(RuntimeError):
+    """The weights of a model cannot be found locally; the message says how to provide them."""
+
+
+@dataclass(frozen=True)
+class ModelSource:
+    """Where a model's weights come from, decided before anything is loaded."""
+
+    model_id: str
+    """What the user asked for (tiny name, so400m-random, directory or hub id)."""
+    path: str | None
+    """Local directory or cached hub id handed to from_pretrained; None for so400m-random."""
+    family: str
+    is_tiny: bool
+
+
+# --- resolving a model name --------------------------------------------------------------------------------
+
+
+def resolve(model: str) -> ModelSource:
+    """Decide where ``model`` comes from and which family it is, without touching the network.
+
+    Raises ModelUnavailableError (unknown tiny name, missing directory, hub id not cached) and ValueError
+    (a checkpoint of a family this project does not support).
+    """
+    if tiny.is_tiny_name(model):
+        if model not in tiny.TINY_SPECS:
+            raise ModelUnavailableError(
+                f"unknown tiny model {model!r}; built-in tiny models: {', '.join(tiny.TINY_NAMES)}")
+        path = tiny.ensure_tiny(model)
+        return ModelSource(model, str(path), tiny.TINY_SPECS[model].family, True)
+    if model == SO400M_RANDOM:
+        return ModelSource(model, None, "siglip", False)
+    local = Path(model).expanduser()
+    if local.is_dir():
+        return ModelSource(model, str(local), _family_of(local / "config.json", model), False)
+    if model.startswith((".", "/", "~")) or os.sep in model.strip("/").replace("/", "", 1):
+        raise ModelUnavailableError(f"model directory {model!r} does not exist")
+    config = _cached_hub_file(model, "config.json")
+    if config is None:
+        if os.environ.get(ALLOW_DOWNLOAD_ENV) == "1":
+            return _download(model)
+        raise ModelUnavailableError(_how_to_provide(model))
+    return ModelSource(model, model, _family_of(Path(config), model), False)
+
+
+def _cached_hub_file(repo_id: str, filename: str) -> str | None:
+    """Path of ``filename`` of hub repo ``repo_id`` in the local Hugging Face cache, or None."""
+    from huggingface_hub import try_to_load_from_cache
+
+    try:
+        found = try_to_load_from_cache(repo_id, filename)
+    except ValueError:  # not a valid repo id
+        raise ModelUnavailableError(
+            f"{repo_id!r} is neither a tiny model ({', '.join(tiny.TINY_NAMES)}), {SO400M_RANDOM!r}, "
+            "an existing directory, nor a hub id like google/siglip-so400m-patch14-384") from None
+    return found if isinstance(found, str) else None
+
+
+def _download(model: str) -> ModelSource:
+    from huggingface_hub import snapshot_download
+    from huggingface_hub.errors import HfHubHTTPError
+
+    log.info("%s=1: downloading %s", ALLOW_DOWNLOAD_ENV, model)
+    try:
+        path = snapshot_download(model)
+    except (HfHubHTTPError, OSError) as exc:
+        raise ModelUnavailableError(f"download of {model!r} failed: {exc}\n{_how_to_provide(model)}") from None
+    return ModelSource(model, path, _family_of(Path(path) / "config.json", model), False)
+
+
+def _how_to_provide(model: str) -> str:
+    return (
+        f"model {model!r} is not available locally and vlnav does not wait on the network. Provide it by one of:\n"
+        f"  - on a machine with internet: `huggingface-cli download {model}` (fills ~/.cache/huggingface, or "
+        "$HF_HOME; copy that cache here),\n"
+        f"  - a checkpoint directory (save_pretrained of model + processor): --model /path/to/dir,\n"
+        f"  - allow the download from this machine: {ALLOW_DOWNLOAD_ENV}=1,\n"
+        f"  - or use an offline model: {', '.join(tiny.TINY_NAMES)} (tiny, random weights) or "
+        f"{SO400M_RANDOM} (full-size SigLIP, random weights, for speed only)."
+    )
+
+
+def _family_of(config_json: Path, model: str) -> str:
+    try:
+        model_type = json.loads(config_json.read_text()).get("model_type")
+    except (OSError, ValueError) as exc:
+        raise ModelUnavailableError(f"model {model!r}: cannot read {config_json}: {exc}") from None
+    if model_type not in FAMILIES:
+        raise ValueError(f"model {model!r} is a {model_type!r} checkpoint; supported families: {FAMILIES}")
+    return model_type
+
+
+# --- the full-size random SigLIP ---------------------------------------------------------------------------
+
+
+def so400m_config(num_layers: int = 27) -> Any:
+    """SiglipConfig of google/siglip-so400m-patch14-384 (``num_layers`` lower only for quick checks)."""
+    from transformers import SiglipConfig
+
+    tower = {"hidden_size": 1152, "num_hidden_layers": num_layers, "num_attention_heads": 16,
+             "intermediate_size": 4304}
+    # pad = eos = 1 as in the real SigLIP sentencepiece vocabulary (and in tiny.build_tokenizer's).
+    text = {**tower, "vocab_size": 32000, "max_position_embeddings": 64, "pad_token_id": 1, "eos_token_id": 1,
+            "bos_token_id": None, "projection_size": 1152}
+    vision = {**tower, "image_size": 384, "patch_size": 14}
+    return SiglipConfig(text_config=text, vision_config=vision)
+
+
+def build_random_siglip(config: Any, device: str, dtype: "torch.dtype") -> tuple[Any, Any]:
+    """SiglipModel with seeded random weights built directly on ``device`` in ``dtype``, and a processor."""
+    import torch
+    from transformers import SiglipModel
+
+    image_px = config.vision_config.image_size
+    processor = tiny.build_processor("siglip", image_px, config.text_config.max_position_embeddings)
+    previous = torch.get_default_dtype()
+    with torch.random.fork_rng(devices=[]), torch.device(device):
+        torch.manual_seed(tiny.TINY_SEED)
+        torch.set_default_dtype(dtype)
+        try:
+            model = SiglipModel(config)
+        finally:
+            torch.set_default_dtype(previous)
+    return model.eval(), processor
+
+
+# --- the encoder -------------------------------------------------------------------------------------------
+
+
+class Encoder:
+    """A loaded model that turns uint8 RGB images and instructions into float32 embeddings.
+
+    Thread-safe for one caller at a time per method (the service calls it from one thread); the text cache
+    is guarded so that a benchmark thread may share it.
+    """
+
+    def __init__(self, source: ModelSource, model: Any, processor: Any, kind: str, device: str,
+                 dtype: "torch.dtype", preprocess: str = "auto") -> None:
+        if preprocess not in PREPROCESS:
+            raise ValueError(f"preprocess must be one of {PREPROCESS}, got {preprocess!r}")
+        if preprocess == "auto":
+            preprocess = "torch" if source.family != "vilt" and device != "cpu" else "processor"
+        if preprocess == "torch" and source.family == "vilt":
+            raise ValueError("preprocess='torch' is not implemented for ViLT; use processor")
+        self.preprocess = preprocess
+        self.model_id = source.model_id
+        self.family = source.family
+        self.is_tiny = source.is_tiny
+        self.kind = kind
+        self.device = device
+        self.dtype = dtype
+        self._model = model
+        self._processor = processor
+        self._max_tokens = int(processor.tokenizer.model_max_length)
+        self._text_cache: OrderedDict[str, Any] = OrderedDict()
+        self._lock = threading.Lock()
+        self.text_cache_hits = 0
+        self.text_cache_misses = 0
+        self.dim = int(self.encode(np.zeros((1, 32, 32, 3), np.uint8), [""]).shape[1])
+        self.clear_text_cache()
+
+    def __repr__(self) -> str:
+        return (f"Encoder(model_id={self.model_id!r}, family={self.family}, kind={self.kind}, dim={self.dim}, "
+                f"device={self.device}, dtype={str(self.dtype).removeprefix('torch.')}, preprocess={self.preprocess}, "
+                f"tiny={self.is_tiny})")
+
+    # public -------------------------------------------------------------------------------------------
+
+    def encode(self, images: np.ndarray | None, texts: Sequence[str] | None) -> np.ndarray:
+        """Embeddings [N, dim] float32 of N images [N, H, W, 3] uint8 and N instructions.
+
+        ``kind="image"`` needs only images, ``kind="text"`` only texts; joint needs both, one text per image.
+        """
+        import torch
+
+        n = self._check_inputs(images, texts)
+        with torch.inference_mode():
+            if self.family == "vilt":
+                out = self._vilt(images, list(texts))
+            elif self.kind == "image":
+                out = _l2(self._image_features(images))
+            elif self.kind == "text":
+                out = self._text_features(list(texts))
+            else:
+                out = _l2(_l2(self._image_features(images)) + self._text_features(list(texts)))
+            result = out.float().cpu().numpy()
+        assert result.shape[0] == n
+        return result
+
+    def clear_text_cache(self) -> None:
+        with self._lock:
+            self._text_cache.clear()
+            self.text_cache_hits = self.text_cache_misses = 0
+
+    # helpers ------------------------------------------------------------------------------------------
+
+    def _check_inputs(self, images: np.ndarray | None, texts: Sequence[str] | None) -> int:
+        needs_images = self.kind != "text" or self.family == "vilt"
+        needs_texts = self.kind != "image" or self.family == "vilt"
+        n = None
+        if needs_images:
+            if not isinstance(images, np.ndarray) or images.dtype != np.uint8 or images.ndim != 4 \
+                    or images.shape[3] != 3 or images.shape[0] == 0:
+                got = (images.dtype, images.shape) if isinstance(images, np.ndarray) else type(images).__name__
+                raise ValueError(f"images must be a non-empty uint8 array [N, H, W, 3], got {got}")
+            n = images.shape[0]
+        if needs_texts:
+            if texts is None or isinstance(texts, str) or not all(isinstance(t, str) for t in texts):
+                raise ValueError(f"texts must be a list of strings, got {type(texts).__name__}")
+            if n is not None and len(texts) != n:
+                raise ValueError(f"{len(texts)} texts for {n} images: need one instruction per image")
+            n = len(texts)
+        if not n:
+            raise ValueError("nothing to encode")
+        return n
+
+    def _pixels(self, images: np.ndarray) -> dict[str, Any]:
+        if self.preprocess == "torch":
+            return {"pixel_values": torch_preprocess(images, self._processor.image_processor, self.device,
+                                                     self.dtype)}
+        batch = self._processor.image_processor(images=list(images), return_tensors="pt")
+        return {k: v.to(self.device, dtype=self.dtype if v.is_floating_point() else v.dtype, non_blocking=True)
+                for k, v in batch.items()}
+
+    def _tokens(self, texts: list[str]) -> dict[str, Any]:
+        # max_length, not True: a text's tokens (and so its embedding) must not depend on the batch.
+        batch = self._processor.tokenizer(texts, padding="max_length", truncation=True,
+                                          max_length=self._max_tokens, return_tensors="pt")
+        return {k: v.to(self.device) for k, v in batch.items()}
+
+    def _image_features(self, images: np.ndarray) -> "torch.Tensor":
+        return _features(self._model.get_image_features(**self._pixels(images)))
+
+    def _text_features(self, texts: list[str]) -> "torch.Tensor":
+        """L2-normalised float32 text features, each distinct string computed once and then cached."""
+        import torch
+
+        with self._lock:
+            missing = list(dict.fromkeys(t for t in texts if t not in self._text_cache))
+            self.text_cache_hits += len(texts) - len(missing)
+            self.text_cache_misses += len(missing)
+        if missing:
+            tokens = self._tokens(missing)
+            if self.family == "siglip":
+                # SigLIP's text tower was trained without an attention mask (pad tokens attended).
+                tokens.pop("attention_mask", None)
+            fresh = _l2(_features(self._model.get_text_features(**tokens)).float())
+            with self._lock:
+                for text, row in zip(missing, fresh):
+                    self._text_cache[text] = row
+                while len(self._text_cache) > TEXT_CACHE_SIZE:
+                    self._text_cache.popitem(last=False)
+        with self._lock:
+            rows = [self._text_cache.get(t) for t in texts]
+        if any(r is None for r in rows):  # evicted between the two steps by a huge batch: compute directly
+            return _l2(_features(self._model.get_text_features(**self._tokens(texts))).float())
+        return torch.stack(rows)
+
+    def _vilt(self, images: np.ndarray, texts: list[str]) -> "torch.Tensor":
+        out = self._model(**self._tokens(texts), **self._pixels(images))
+        return _l2(out.pooler_output.float())
+
+
+def torch_preprocess(images: np.ndarray, image_processor: Any, device: str, dtype: "torch.dtype") -> "torch.Tensor":
+    """What a SigLIP/CLIP image processor does, as tensor ops on ``device``: [N,H,W,3] uint8 -> [N,3,h,w].
+
+    Differs from the PIL path by PIL's rounding to uint8 after the resize (at most about 1/255 per pixel).
+    """
+    import torch
+    import torch.nn.functional as F
+
+    x = torch.from_numpy(np.ascontiguousarray(images)).to(device, non_blocking=True)
+    x = x.permute(0, 3, 1, 2).float()
+    size, h, w = image_processor.size, x.shape[2], x.shape[3]
+    if getattr(size, "height", None) and getattr(size, "width", None):
+        out_hw = (int(size.height), int(size.width))
+    else:
+        edge = int(size.shortest_edge)
+        scale = edge / min(h, w)
+        out_hw = (edge, max(edge, int(w * scale))) if h <= w else (max(edge, int(h * scale)), edge)
+    if image_processor.do_resize and out_hw != (h, w):
+        # PIL's BICUBIC filter (resample=3) downsamples with antialiasing; so does this.
+        x = F.interpolate(x, size=out_hw, mode="bicubic", antialias=True, align_corners=False).clamp_(0, 255)
+    crop = getattr(image_processor, "crop_size", None)
+    if getattr(image_processor, "do_center_crop", False) and crop is not None:
+        ch, cw = int(crop.height), int(crop.width)
+        top, left = max(0, (x.shape[2] - ch) // 2), max(0, (x.shape[3] - cw) // 2)
+        x = x[:, :, top:top + ch, left:left + cw]
+    x = x * float(image_processor.rescale_factor)
+    mean = torch.tensor(image_processor.image_mean, device=x.device).view(1, 3, 1, 1)
+    std = torch.tensor(image_processor.image_std, device=x.device).view(1, 3, 1, 1)
+    return ((x - mean) / std).to(dtype)
+
+
+def _features(out: Any) -> "torch.Tensor":
+    # transformers 5 returns a model output (pooled features in pooler_output); 4.x returned the tensor.
+    pooled = getattr(out, "pooler_output", None)
+    return (pooled if pooled is not None else out).float()
+
+
+def _l2(x: "torch.Tensor") -> "torch.Tensor":
+    import torch
+
+    return torch.nn.functional.normalize(x.float(), p=2.0, dim=-1)
+
+
+# --- loading -----------------------------------------------------------------------------------------------
+
+
+def resolve_device(device: str) -> str:
+    """``auto`` -> cuda when a GPU is visible, else cpu; ``cpu``/``cuda``/``cuda:N`` are checked."""
+    import torch
+
+    if device == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        raise ModelUnavailableError(f"device {device!r} asked for but torch sees no CUDA GPU "
+                                    f"(torch {torch.__version__}); use --device cpu or auto")
+    if device != "cpu" and not device.startswith("cuda"):
+        raise ValueError(f"device must be auto, cpu, cuda or cuda:N, got {device!r}")
+    return device
+
+
+def resolve_dtype(dtype: str | None, device: str) -> "torch.dtype":
+    """None -> float32 on CPU, float16 on GPU; else float32 | float16 | bfloat16 (fp32/fp16/bf16)."""
+    import torch
+
+    names = {"float32": torch.float32, "fp32": torch.float32, "float16": torch.float16, "fp16": torch.float16,
+             "half": torch.float16, "bfloat16": torch.bfloat16, "bf16": torch.bfloat16}
+    if dtype is None:
+        return torch.float32 if device == "cpu" else torch.float16
+    if isinstance(dtype, torch.dtype):
+        return dtype
+    if dtype not in names:
+        raise ValueError(f"dtype must be one of {sorted(names)}, got {dtype!r}")
+    return names[dtype]
+
+
+def load_encoder(model: str, device: str = "cpu", dtype: str | None = None, kind: str = "joint",
+                 preprocess: str = "auto") -> Encoder:
+    """Load ``model`` (tiny name, so400m-random, directory or cached hub id) as an :class:`Encoder`.
+
+    Raises ModelUnavailableError when the weights are not available locally (fast, no network) and
+    ValueError for a bad kind, device or dtype. ViLT only has a joint embedding.
+    """
+    if kind not in KINDS:
+        raise ValueError(f"kind must be one of {KINDS}, got {kind!r}")
+    source = resolve(model)
+    if source.family == "vilt" and kind != "joint":
+        raise ValueError(f"ViLT fuses image and text in one stream: only kind='joint' exists, got {kind!r}")
+    device = resolve_device(device)
+    torch_dtype = resolve_dtype(dtype, device)
+    if source.path is None:
+        net, processor = build_random_siglip(so400m_config(), device, torch_dtype)
+    else:
+        net, processor = _from_pretrained(source, device, torch_dtype)
+    encoder = Encoder(source, net, processor, kind, device, torch_dtype, preprocess)
+    log.info("loaded %r", encoder)
+    return encoder
+
+
+def _from_pretrained(source: ModelSource, device: str, dtype: "torch.dtype") -> tuple[Any, Any]:
+    # Explicit imports: a star import from transformers would shadow names of this module.
+    from transformers import AutoProcessor, CLIPModel, SiglipModel, ViltModel
+
+    model_class = {"siglip": SiglipModel, "clip": CLIPModel, "vilt": ViltModel}[source.family]
+    try:
+        net = model_class.from_pretrained(source.path, local_files_only=True, dtype=dtype)
+        processor = AutoProcessor.from_pretrained(source.path, local_files_only=True)
+    except OSError as exc:
+        raise ModelUnavailableError(f"cannot load {source.model_id!r} from {source.path}: {exc}\n"
+                                    f"{_how_to_provide(source.model_id)}") from None
+    return net.to(device).eval(), processor
