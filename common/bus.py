@@ -214,16 +214,19 @@ class Inbox:
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         item = Received(str(sample.key_expr), sample.payload.to_bytes(), time.time_ns())
-        self.received += 1
         while not self._closed.is_set():
             try:
-                self._q.put(item, timeout=0.1)
-                return
+                if self._overflow == "drop_oldest":
+                    self._q.put_nowait(item)
+                else:
+                    self._q.put(item, timeout=0.1)  # wake now and then to notice close()
+                break
             except queue.Full:
                 if self._overflow == "drop_oldest":
                     with contextlib.suppress(queue.Empty):
                         self._q.get_nowait()
                         self.dropped += 1
+        self.received += 1
 
     def get(self, timeout: float | None = None) -> Received | None:
         """Next sample, or None after ``timeout`` seconds."""
