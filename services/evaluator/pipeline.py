@@ -1,0 +1,269 @@
+"""`vlnav pipeline`: the whole experiment on one machine, every service its own process on a peer mesh.
+
+Stages: start encoder + expert + recorder; sim workers driven by the expert record demonstrations to MCAP;
+BC trains offline from the recording; student and expert are evaluated on the same (unseen) seeds; the
+controls (text-only and image-only embeddings re-encoded from the same demonstrations, colour-only prompts
+from their own demonstrations) are trained and evaluated the same way; the report is written; everything
+stops. The orchestrator's session is the mesh's hub (no router).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import re
+import threading
+import time
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any, Callable, Iterator
+
+from common import bus
+from services.evaluator import stack
+from services.evaluator.config import EvalConfig, PipelineConfig
+from services.evaluator.launcher import LaunchError, Launcher, hub_session
+from services.evaluator.service import EpisodeCollector, EvaluationError, evaluate
+
+log = logging.getLogger(__name__)
+
+STAGE_STEPS = "steps"
+
+
+class PipelineError(RuntimeError):
+    """A stage failed; the message names the stage and points at the log of the service that failed."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Variant:
+    """One student trained and evaluated: the paper's setting or a control."""
+
+    label: str
+    """Policy label in the report."""
+    kind: str
+    """Embedding kind: joint | image | text."""
+    prompt_style: str
+    """Instruction style of its demonstrations and of its evaluation."""
+
+
+PAPER_VARIANT = Variant("student (joint, spatial prompt)", "joint", "spatial")
+CONTROLS = (
+    Variant("student control: text-only embedding", "text", "spatial"),
+    Variant("student control: image-only embedding", "image", "spatial"),
+    Variant("student control: joint, colour-only prompt", "joint", "color-only"),
+)
+
+
+class StageUI:
+    """Progress of each stage: a rich progress bar on a terminal, log lines otherwise."""
+
+    def __init__(self, progress=None) -> None:
+        self.progress = progress
+        self.times: dict[str, float] = {}
+
+    @contextmanager
+    def stage(self, name: str, total: int | None = None) -> Iterator[Callable[[int, int], None]]:
+        t0 = time.monotonic()
+        task = self.progress.add_task(name, total=total) if self.progress is not None else None
+        log.info("stage %s: started", name)
+
+        def update(done: int, successes: int = -1) -> None:
+            if task is not None:
+                extra = f" ({successes}/{done} succeeded)" if successes >= 0 else ""
+                self.progress.update(task, completed=done, description=name + extra)
+
+        try:
+            yield update
+        finally:
+            self.times[name] = round(time.monotonic() - t0, 1)
+            if task is not None:
+                self.progress.update(task, completed=total if total is not None else 1, total=total or 1)
+            log.info("stage %s: %.1f s", name, self.times[name])
+
+
+def run_name(out: Path) -> str:
+    """A bus run name from the run directory's name (key chunks allow [A-Za-z0-9_.-])."""
+    return re.sub(r"[^A-Za-z0-9_.\-]", "_", out.resolve().name) or "pipeline"
+
+
+class Pipeline:
+    """One execution of the experiment; ``run()`` returns the report's paths."""
+
+    def __init__(self, cfg: PipelineConfig, stop: threading.Event, ui: StageUI | None = None) -> None:
+        self.cfg = cfg
+        self.stop = stop
+        self.ui = ui or StageUI()
+        self.out = Path(cfg.out)
+        self.run = run_name(self.out)
+        self.results: dict[str, list[dict[str, Any]]] = {}
+        self.trained: dict[str, dict[str, Any]] = {}
+        self.notes: list[str] = []
+
+    # --- the stages -------------------------------------------------------------------------------
+
+    def execute(self) -> dict[str, Path]:
+        self.out.mkdir(parents=True, exist_ok=True)
+        t0 = time.monotonic()
+        variants = [PAPER_VARIANT, *(CONTROLS if self.cfg.controls else ())]
+        with hub_session() as (session, hub), Launcher(self.out / "logs", hub) as launcher:
+            self.session, self.launcher = session, launcher
+            demos = {"spatial": self.collect("spatial")}
+            if any(v.prompt_style == "color-only" for v in variants):
+                demos["color-only"] = self.collect("color-only")
+            self.launcher.stop()  # encoder(s), expert: each evaluation below starts what it needs
+            for v in variants:
+                self.train(v, demos[v.prompt_style])
+            self.results["expert"] = self.evaluate_expert()
+            for v in variants:
+                self.results[v.label] = self.evaluate_student(v)
+        wall = time.monotonic() - t0
+        return self.report(wall)
+
+    def collect(self, prompt_style: str) -> Path:
+        """Expert-driven sim workers; the recorder writes everything the run carries to MCAP."""
+        cfg = self.cfg
+        run = f"{self.run}-demos" + ("" if prompt_style == "spatial" else "-color")
+        mcap = self.out / f"demos{'' if prompt_style == 'spatial' else '-color-only'}.mcap"
+        if mcap.exists():
+            mcap.unlink()  # the recorder refuses to overwrite; a rerun of the pipeline replaces its outputs
+        names = [f"{run}-encoder", f"{run}-expert", f"{run}-recorder"]
+        with self.ui.stage(f"demonstrations ({prompt_style} prompts): start services"):
+            self.launcher.start_vlnav(names[0], *stack.encoder_args(run, cfg.model), service="encoder")
+            self.launcher.start_vlnav(names[1], *stack.expert_args(run, cfg.expert_policy, cfg.expert_checkpoint,
+                                                                    cfg.profile), service="expert")
+            self.launcher.start_vlnav(names[2], *stack.record_args(run, str(mcap)), service="recorder")
+            for service in ("encoder", "expert", "recorder"):
+                self.launcher.wait_alive(self.session, run, service, 1, 300, self.stop, names=names)
+        spec = stack.SimSpec(run=run, driver="expert", episodes=cfg.train_episodes, seed=cfg.train_seed,
+                             profile=cfg.profile, workers=cfg.workers, envs=cfg.envs, obs_mode="pixels",
+                             evaluation=False, prompt_style=prompt_style)
+        collector = EpisodeCollector(self.session, run, "expert", cfg.train_seed, cfg.train_episodes)
+        try:
+            with self.ui.stage(f"demonstrations ({prompt_style} prompts): {cfg.train_episodes} episodes",
+                               cfg.train_episodes) as update:
+                sims = [f"{run}-sim{i}" for i in range(cfg.workers)]
+                for i, name in enumerate(sims):
+                    self.launcher.start_vlnav(name, *stack.sim_args(spec, i), service="sim")
+                deadline = time.monotonic() + cfg.timeout_s
+                while not (collector.done and all(not self.launcher.children[n].alive() for n in sims)):
+                    if self.stop.is_set():
+                        raise PipelineError("stopped while collecting demonstrations")
+                    if time.monotonic() > deadline:
+                        raise PipelineError(f"demonstrations: {len(collector.records)}/{cfg.train_episodes} "
+                                            f"episodes after {cfg.timeout_s:.0f} s; see {self.out / 'logs'}")
+                    if collector.drain(0.5):
+                        update(len(collector.records), collector.successes)
+                    self.launcher.check([*names, *sims])
+        finally:
+            collector.close()
+        self.results[f"expert demonstrations ({prompt_style})"] = collector.sorted_records()
+        # SIGTERM makes the recorder flush and close the MCAP file.
+        with self.ui.stage(f"demonstrations ({prompt_style} prompts): close recording"):
+            self.launcher.stop([f"{run}-sim{i}" for i in range(cfg.workers)] + names, timeout_s=60)
+        if not mcap.is_file():
+            raise PipelineError(f"the recorder wrote no {mcap}; see {self.out / 'logs' / (names[2] + '.log')}")
+        return mcap
+
+    def train(self, v: Variant, demos: Path) -> None:
+        """BC from the recording (re-encoded first for image/text-only controls)."""
+        slug = _slug(v)
+        data = demos
+        if v.kind != "joint":
+            data = self.out / f"demos-{v.kind}.mcap"
+            if data.exists():
+                data.unlink()
+            with self.ui.stage(f"re-encode demonstrations: {v.kind} embeddings"):
+                self._blocking(f"reencode-{v.kind}", ["reencode", "--in", str(demos), "--out", str(data),
+                                                      "--model", self.cfg.model, "--kind", v.kind])
+        ckpt_dir = self.out / f"bc-{slug}"
+        with self.ui.stage(f"train BC: {v.label}"):
+            self._blocking(f"train-{slug}", ["learner", "train", "--data", str(data), "--out", str(ckpt_dir),
+                                             "--epochs", str(self.cfg.epochs)])
+        self.trained[v.label] = {"checkpoint": str(ckpt_dir), "data": str(data), "kind": v.kind,
+                                 "prompt_style": v.prompt_style}
+
+    def evaluate_expert(self) -> list[dict[str, Any]]:
+        cfg = self.cfg
+        ecfg = EvalConfig(run=f"{self.run}-eval-expert", driver="expert", episodes=cfg.eval_episodes,
+                          seed=cfg.eval_seed, profile=cfg.profile, expert_policy=cfg.expert_policy,
+                          expert_checkpoint=cfg.expert_checkpoint, workers=cfg.workers, envs=cfg.envs,
+                          timeout_s=cfg.timeout_s, embedded="always")
+        with self.ui.stage(f"evaluate expert: {cfg.eval_episodes} episodes", cfg.eval_episodes) as update:
+            return self._evaluate(ecfg, update)
+
+    def evaluate_student(self, v: Variant) -> list[dict[str, Any]]:
+        cfg = self.cfg
+        ecfg = EvalConfig(run=f"{self.run}-eval-{_slug(v)}", driver="student", episodes=cfg.eval_episodes,
+                          seed=cfg.eval_seed, profile=cfg.profile, prompt_style=v.prompt_style,
+                          checkpoint=self.trained[v.label]["checkpoint"], model=cfg.model, emb_kind=v.kind,
+                          workers=cfg.workers, envs=cfg.envs, timeout_s=cfg.timeout_s, embedded="always")
+        with self.ui.stage(f"evaluate {v.label}: {cfg.eval_episodes} episodes", cfg.eval_episodes) as update:
+            return self._evaluate(ecfg, update)
+
+    def report(self, wall_s: float) -> dict[str, Path]:
+        from services.evaluator import report as report_mod
+
+        meta = pipeline_meta(self.cfg)
+        results = {k: v for k, v in self.results.items() if not k.startswith("expert demonstrations")}
+        history = Path(self.trained[PAPER_VARIANT.label]["checkpoint"]) / "bc_loss.csv"
+        demos = {k: _demo_summary(v) for k, v in self.results.items() if k.startswith("expert demonstrations")}
+        extras = {"wall_time_s": round(wall_s, 1), "stage_times_s": dict(self.ui.times), "bus_run": self.run,
+                  "demonstrations": demos, "students": self.trained, "pipeline_config": dataclasses.asdict(self.cfg)}
+        if self.notes:
+            extras["notes"] = list(self.notes)
+        paths = report_mod.write_report(self.out / "report", results, meta,
+                                        bc_history_csv=history if history.is_file() else None, extras=extras)
+        (self.out / "pipeline.json").write_text(json.dumps({"report": {k: str(p) for k, p in paths.items()},
+                                                            **extras}, indent=2, default=str))
+        return paths
+
+    # --- helpers ----------------------------------------------------------------------------------
+
+    def _evaluate(self, ecfg: EvalConfig, update: Callable[..., None]) -> list[dict[str, Any]]:
+        try:
+            return evaluate(self.session, ecfg, self.stop, self.launcher,
+                            progress=lambda done, total, ok: update(done, ok))
+        except EvaluationError as exc:
+            raise PipelineError(f"evaluation {ecfg.run}: {exc}") from None
+
+    def _blocking(self, name: str, args: list[str], timeout_s: float | None = None) -> None:
+        """Run one `vlnav` command to completion (not a bus service: no bus options)."""
+        from services.evaluator.launcher import vlnav_argv
+
+        child = self.launcher.start(name, vlnav_argv(*args), bus_args=False)
+        try:
+            if not self.launcher.wait_exit([name], timeout_s or self.cfg.timeout_s, self.stop):
+                raise PipelineError(f"{name} did not finish; see {child.log_path}")
+        except LaunchError as exc:
+            raise PipelineError(str(exc)) from None
+        finally:
+            self.launcher.stop([name])
+
+
+def _slug(v: Variant) -> str:
+    return f"{v.kind}-{v.prompt_style}"
+
+
+def _demo_summary(records: list[dict[str, Any]]) -> dict[str, Any]:
+    from services.evaluator.metrics import summarize
+
+    s = summarize(records)
+    return {"episodes": s["n"], "successes": s["successes"], "success_rate": s["success_rate"],
+            "steps_mean": s["steps_success"]["mean"],
+            "steps_total": int(sum(r["steps"] for r in records))}
+
+
+def pipeline_meta(cfg: PipelineConfig) -> dict[str, Any]:
+    from common import __version__
+    from services.bench import suite
+
+    m = suite.machine()
+    return {
+        "encoder_model": cfg.model, "is_tiny": cfg.model.startswith("tiny-"), "profile": cfg.profile,
+        "prompt_style": "spatial (paper); controls: colour-only, text-only, image-only" if cfg.controls
+        else "spatial", "seed": cfg.eval_seed, "train_episodes": cfg.train_episodes,
+        "eval_episodes": cfg.eval_episodes, "vlnav_version": __version__, "date": m["date"],
+        "machine": f"{m['host']} ({m['cpus']} CPUs{', ' + m['gpu'] if 'gpu' in m else ''})",
+        "train_seed": cfg.train_seed, "expert": cfg.expert_policy, "sim workers x envs": f"{cfg.workers} x {cfg.envs}",
+        "bc epochs": cfg.epochs,
+    }
