@@ -34,6 +34,7 @@ class StateVecEnv(Sb3VecEnv):
         """Outcome of every finished episode, in order (learning-curve bookkeeping)."""
         obs_space = gym.spaces.Box(-5.0, 5.0, shape=(feat.feature_dim,), dtype=np.float32)
         act_space = gym.spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float32)
+        self.render_mode = None  # nothing is rendered in training; SB3 asks for it
         super().__init__(num_envs, obs_space, act_space)
 
     def _start(self, env_id: int) -> None:

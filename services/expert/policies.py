@@ -1,0 +1,37 @@
+"""Choosing an expert by name: ``make(policy, profile, ...)`` -> an object with ``act(state) -> actions``."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Protocol
+
+import numpy as np
+
+from common import task as task_mod
+from services.expert.config import POLICIES, default_checkpoint
+
+
+class Expert(Protocol):
+    name: str
+
+    def act(self, state: np.ndarray) -> np.ndarray:
+        """float32 [n, 2] wheel commands in [-1, 1] for privileged states [n, state_dim]."""
+        ...
+
+
+def make(policy: str, profile: str, checkpoint: Path | None = None, sample: bool = False,
+         sample_seed: int = 0) -> Expert:
+    """The expert ``policy`` for task ``profile`` (PPO: ``checkpoint`` or the repository's one for the profile).
+
+    Raises ValueError for an unknown policy or profile, FileNotFoundError for a missing checkpoint.
+    """
+    task = task_mod.get_profile(profile)
+    if policy == "pursuit":
+        from services.expert.pursuit import PursuitExpert
+
+        return PursuitExpert(task)
+    if policy == "ppo":
+        from services.expert.ppo import PPOExpert
+
+        return PPOExpert(checkpoint or default_checkpoint(profile), sample=sample, sample_seed=sample_seed)
+    raise ValueError(f"policy must be one of {POLICIES}, got {policy!r}")
