@@ -1,0 +1,252 @@
+"""`vlnav bench record`: what recording costs a run, and how fast the writer is.
+
+Two figures, each against its baseline in the same run:
+
+* writer throughput: bus payloads of rendered observation batches pushed through :class:`Recording` in this
+  process (MB/s of payload, frames/s), against the same payloads only decoded (what any consumer pays);
+* env steps/s of a driven run (the real VecEnv rendering N envs, publishing ObsBatch, EmbBatch, ActBatch and
+  EpisodeEvents over zenoh as a sim worker does) with a `vlnav record` process subscribed (on) against none
+  (off), phases alternated to spread drift.
+
+:func:`drive` is also the test-side publisher of tests/recorder (until then it stands in for the sim worker,
+encoder and expert: same messages, same keys).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from common import bus, keys
+from common.messages import ActBatch, EmbBatch, EpisodeEvent, ObsBatch
+
+log = logging.getLogger(__name__)
+
+EMB_DIM = 64
+
+
+def drive(session: Any, run: str, worker: str = "w0", envs: int = 4, steps: int = 50, image_px: int = 64,
+          episode_len: int = 20, profile: str = "paper", stop: threading.Event | None = None,
+          wait_matching_s: float = 0.0) -> dict[str, Any]:
+    """Step a real pixels-mode VecEnv and publish what a sim worker, an encoder and the expert would.
+
+    Episodes last ``episode_len`` steps (ending "success" on even episodes, "timeout" on odd ones) so that
+    outcome filters have something to select. With ``wait_matching_s``, first waits until every key has a
+    subscriber (tests: the recorder's subscription has reached this peer). Returns counts per key, the sha256 of every ObsBatch payload
+    in order, and the achieved steps/s.
+    """
+    from common import task as task_mod
+    from services.sim.env import VecEnv
+
+    task = task_mod.get_profile(profile, image_size_px=image_px)
+    pubs = {name: bus.declare_publisher(session, key) for name, key in (
+        ("obs", keys.obs(run, worker, "enc0")), ("emb", keys.emb(run, worker)),
+        ("act", keys.act(run, "expert", worker)), ("episode", keys.episode(run, worker)))}
+    counts = {name: 0 for name in pubs}
+    deadline = time.monotonic() + wait_matching_s
+    while wait_matching_s and not all(p.matching_status.matching for p in pubs.values()):
+        if time.monotonic() > deadline:
+            raise TimeoutError(f"no subscriber matched every key of run {run} within {wait_matching_s} s")
+        time.sleep(0.02)
+    digests: list[str] = []
+    rng = np.random.default_rng(0)
+    next_episode = 0
+    episode_of = np.zeros(envs, dtype=np.int64)
+    published_bytes = 0
+
+    def put(name: str, payload: bytes) -> None:
+        nonlocal published_bytes
+        pubs[name].put(payload)
+        counts[name] += 1
+        published_bytes += len(payload)
+
+    def start(env: VecEnv, i: int) -> None:
+        nonlocal next_episode
+        episode_of[i] = next_episode
+        env.reset(i, 0, next_episode)
+        spec = task_mod.episode_spec(task, 0, next_episode)
+        put("episode", EpisodeEvent(run=run, worker=worker, event="start", episode=next_episode, seed=0, env_id=i,
+                                    target=spec.target, target_name=task.sphere_names[spec.target],
+                                    start_pose=[spec.x, spec.y, spec.yaw], driver="expert", profile=profile).encode())
+        next_episode += 1
+
+    t0 = time.perf_counter()
+    with VecEnv(task, envs, "pixels") as env:
+        for i in range(envs):
+            start(env, i)
+        for seq in range(steps):
+            if stop is not None and stop.is_set():
+                break
+            o = env.observe()
+            ids = o.env_ids
+            obs = ObsBatch(run=run, worker=worker, seq=seq, driver="expert", profile=profile, env_ids=ids,
+                           episodes=episode_of.copy(), episode_steps=o.episode_steps.astype(np.int32),
+                           targets=o.targets, state=o.state, instructions=o.instructions, images=o.images)
+            payload = obs.encode()
+            digests.append(hashlib.sha256(payload).hexdigest())
+            put("obs", payload)
+            emb = rng.standard_normal((envs, EMB_DIM)).astype(np.float32)
+            put("emb", EmbBatch(run=run, worker=worker, seq=seq, encoder="enc0", model="synthetic", kind="joint",
+                                env_ids=ids, episodes=obs.episodes, episode_steps=obs.episode_steps, emb=emb,
+                                t_obs_ns=obs.t_ns).encode())
+            actions = rng.uniform(-1, 1, (envs, 2)).astype(np.float32)
+            put("act", ActBatch(run=run, worker=worker, seq=seq, actor="expert", env_ids=ids,
+                                actions=actions).encode())
+            env.step(actions)
+            for i in range(envs):
+                s = env.episode_summary(i)
+                if s["steps"] >= episode_len or env.done[i]:
+                    outcome = "success" if episode_of[i] % 2 == 0 else "timeout"
+                    put("episode", EpisodeEvent(
+                        run=run, worker=worker, event="end", episode=int(episode_of[i]), seed=0, env_id=i,
+                        target=s["target"], target_name=s["target_name"], start_pose=s["start_pose"],
+                        driver="expert", profile=profile, outcome=outcome, steps=s["steps"], ret=s["return"],
+                        path_length=s["path_length"], straight_line=s["straight_line"],
+                        final_distance=s["final_distance"]).encode())
+                    start(env, i)
+    elapsed = time.perf_counter() - t0
+    for p in pubs.values():
+        p.undeclare()
+    return {"counts": counts, "obs_sha256": digests, "steps": len(digests), "elapsed_s": elapsed,
+            "steps_per_s": len(digests) / elapsed, "published_bytes": published_bytes}
+
+
+def start_recorder(hub: str, run: str, out_dir: str | Path, *extra: str, log_file: Any = None) -> subprocess.Popen:
+    """A `vlnav record` child process on the embedded peer mesh of ``hub``."""
+    cmd = [sys.executable, "-c", "from services.cli import main; main()", "record", "--run", run, "--out", str(out_dir),
+           "--mode", "peer", "--connect", hub, "--listen", "tcp/127.0.0.1:0", "--log-level", "warning", *extra]
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=log_file or subprocess.DEVNULL, env=env)
+
+
+def wait_alive(session: Any, run: str, service: str, timeout_s: float = 30.0) -> bool:
+    with bus.LivenessWatch(session, run, service) as watch:
+        return watch.wait_for(lambda ids: len(ids) > 0, timeout_s)
+
+
+def stop_child(proc: subprocess.Popen, timeout_s: float = 30.0) -> str:
+    """SIGTERM, wait; SIGKILL if it hangs. Returns its stdout."""
+    proc.send_signal(signal.SIGTERM)
+    try:
+        out, _ = proc.communicate(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        out, _ = proc.communicate()
+    return out.decode(errors="replace") if out else ""
+
+
+# --- the benchmark -------------------------------------------------------------------------------------------
+
+
+def writer_throughput(envs: int = 8, batches: int = 60, images: str = "raw") -> dict[str, Any]:
+    """Payloads of real rendered batches pushed through a Recording, against only decoding them."""
+    from common import messages
+    from services.recorder.config import RecorderConfig, ViewConfig
+    from services.recorder.writer import Recording
+
+    payloads = _rendered_payloads(envs, min(batches, 20))
+    payloads = (payloads * (batches // len(payloads) + 1))[:batches]
+    t = time.perf_counter()
+    for p in payloads:
+        messages.decode(p)
+    decode_s = time.perf_counter() - t
+    with tempfile.TemporaryDirectory(prefix="vlnav-bench-") as tmp:
+        cfg = RecorderConfig(run="bench", out_dir=tmp, view=ViewConfig(images=images))
+        t = time.perf_counter()
+        with Recording(cfg) as rec:
+            for i, p in enumerate(payloads):
+                rec.write(keys.obs("bench", "w0", "enc0"), p, time.time_ns())
+        write_s = time.perf_counter() - t
+        file_bytes = sum(f.stat().st_size for f in rec.files)
+    mb = sum(map(len, payloads)) / 1e6
+    frames = envs * len(payloads)
+    return {"payload_MB": mb, "file_MB": file_bytes / 1e6, "write_s": write_s, "decode_only_s": decode_s,
+            "MB_per_s": mb / write_s, "frames_per_s": frames / write_s, "decode_frames_per_s": frames / decode_s}
+
+
+def _rendered_payloads(envs: int, n: int) -> list[bytes]:
+    from common import task as task_mod
+    from services.sim.env import VecEnv
+
+    task = task_mod.get_profile("paper")
+    out = []
+    with VecEnv(task, envs, "pixels") as env:
+        for i in range(envs):
+            env.reset(i, 0, i)
+        rng = np.random.default_rng(0)
+        for seq in range(n):
+            o = env.observe()
+            out.append(ObsBatch(run="bench", worker="w0", seq=seq, driver="expert", profile="paper",
+                                env_ids=o.env_ids, episodes=np.arange(envs), episode_steps=o.episode_steps,
+                                targets=o.targets, state=o.state, instructions=o.instructions,
+                                images=o.images).encode())
+            env.step(rng.uniform(-1, 1, (envs, 2)))
+    return out
+
+
+def run(envs: int = 8, steps: int = 150, rounds: int = 2, images: str = "raw") -> dict[str, Any]:
+    """Both figures; ``ratio`` is env steps/s recording on / off."""
+    from services.bench import suite
+
+    throughput = writer_throughput(envs=envs, batches=max(20, steps // 2), images=images)
+    hub = bus.free_tcp_endpoint()
+    run_name = f"bench{os.getpid()}"
+    phases: list[dict[str, Any]] = []
+    with tempfile.TemporaryDirectory(prefix="vlnav-bench-") as tmp, \
+            bus.open_session(bus.embedded_config(hub, listen_hub=True)) as session:
+        drive(session, run_name, envs=envs, steps=10, image_px=256)  # warm-up: GL context, caches
+        for r in range(rounds):
+            for recording in (False, True):
+                proc = None
+                if recording:
+                    proc = start_recorder(hub, run_name, Path(tmp) / f"round{r}", "--images", images)
+                    if not wait_alive(session, run_name, "recorder"):
+                        stop_child(proc)
+                        raise RuntimeError("the recorder did not come up within 30 s")
+                    time.sleep(0.5)  # let the subscription reach this peer
+                res = drive(session, run_name, envs=envs, steps=steps, image_px=256)
+                written = ""
+                if proc is not None:
+                    t = time.perf_counter()
+                    written = stop_child(proc)
+                    drain_s = time.perf_counter() - t
+                phase = {"phase": f"{'on' if recording else 'off'} #{r}", "steps_per_s": res["steps_per_s"],
+                         "frames_per_s": res["steps_per_s"] * envs,
+                         "MB_per_s_published": res["published_bytes"] / 1e6 / res["elapsed_s"]}
+                if recording:
+                    files = sorted((Path(tmp) / f"round{r}").glob("*.mcap"))
+                    phase["file_MB"] = sum(f.stat().st_size for f in files) / 1e6
+                    phase["stop_s"] = drain_s
+                    phase["obs_recorded"] = _obs_count(written)
+                phases.append(phase)
+    off = [p["steps_per_s"] for p in phases if p["phase"].startswith("off")]
+    on = [p["steps_per_s"] for p in phases if p["phase"].startswith("on")]
+    ratio = float(np.median(on) / np.median(off))
+    rows = phases + [{"phase": "writer (in process)", "MB_per_s": throughput["MB_per_s"],
+                      "frames_per_s": throughput["frames_per_s"], "file_MB": throughput["file_MB"],
+                      "payload_MB": throughput["payload_MB"]},
+                     {"phase": "decode only (baseline)", "frames_per_s": throughput["decode_frames_per_s"]}]
+    return {"name": "record", "rows": rows, "envs": envs, "steps_per_phase": steps, "images": images,
+            "writer": throughput, "machine": suite.machine(),
+            "ratio": {"value": ratio, "of": "env steps/s with recording", "against": "env steps/s without"},
+            "cost_percent": round((1 - ratio) * 100, 2)}
+
+
+def _obs_count(stdout: str) -> int | None:
+    import json
+
+    try:
+        return int(sum(v for k, v in json.loads(stdout)["received"].items() if k.startswith("/bus/obs/")))
+    except (ValueError, KeyError, TypeError):
+        return None

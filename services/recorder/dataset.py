@@ -1,0 +1,309 @@
+"""Reads recordings back: the exact bus payloads of the /bus/... channels, joined into training arrays.
+
+* :func:`iter_bus`: every recorded bus sample (key, payload bytes, receive time), file after file, streamed.
+* :func:`iter_demonstrations` / :func:`load`: embeddings joined with an actor's actions by (run, worker, seq,
+  env_id), with ids, optionally only episodes with given outcomes; streamed in blocks of rows.
+* :func:`iter_observations`: observation batches (images, instructions, ids) for re-encoding.
+
+Files without a summary (a recorder killed with SIGKILL) are read linearly up to the last complete record.
+A file that is not MCAP, or is damaged, raises :class:`RecordingError` naming the file.
+"""
+
+from __future__ import annotations
+
+import logging
+import struct
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterable, Iterator
+
+import numpy as np
+
+from common import messages
+from common.messages import ActBatch, EmbBatch, EpisodeEvent, MessageError, ObsBatch
+from services.recorder import schema
+
+log = logging.getLogger(__name__)
+
+
+class RecordingError(Exception):
+    """A recording cannot be read; the message names the file and what is wrong."""
+
+
+@dataclass(frozen=True)
+class BusRecord:
+    key: str
+    payload: bytes
+    recv_ns: int
+    file: str
+
+
+def expand(paths: Iterable[str | Path]) -> list[Path]:
+    """Files named, plus the ``*.mcap`` files of directories named (sorted); RecordingError if none."""
+    files: list[Path] = []
+    for p in map(Path, paths):
+        if p.is_dir():
+            found = sorted(p.glob("*.mcap"))
+            if not found:
+                raise RecordingError(f"{p}: directory holds no .mcap files")
+            files += found
+        elif p.is_file():
+            files.append(p)
+        else:
+            raise RecordingError(f"{p}: no such file")
+    if not files:
+        raise RecordingError("no recording files given")
+    return files
+
+
+def iter_bus(paths: Iterable[str | Path], kinds: Iterable[str] | None = None) -> Iterator[BusRecord]:
+    """Recorded bus samples of ``kinds`` (obs, emb, act, episode, policy; all if None), in file order."""
+    from google.protobuf.message import DecodeError
+
+    wanted = tuple(kinds) if kinds is not None else None
+    for path in expand(paths):
+        for topic, data in _iter_file(path, wanted):
+            try:
+                key, payload, recv_ns = schema.decode(data)
+            except DecodeError as exc:
+                raise RecordingError(f"{path}: undecodable {schema.SCHEMA_NAME} on {topic}: {exc}") from None
+            yield BusRecord(key, payload, recv_ns, str(path))
+
+
+def _iter_file(path: Path, kinds: tuple[str, ...] | None) -> Iterator[tuple[str, bytes]]:
+    """(topic, message data) of the /bus channels of one file; falls back to a linear read without summary."""
+    from mcap.exceptions import McapError
+    from mcap.reader import NonSeekingReader, SeekingReader
+
+    def keep(topic: str) -> bool:
+        if not topic.startswith(schema.BUS_PREFIX):
+            return False
+        return kinds is None or topic.split("/")[2] in kinds
+
+    errors = (McapError, struct.error, ValueError, EOFError, OSError, _zstd_error())
+    try:
+        f = open(path, "rb")
+    except OSError as exc:
+        raise RecordingError(f"{path}: cannot open: {exc}") from None
+    with f:
+        try:
+            reader = SeekingReader(f, validate_crcs=True)
+            summary = reader.get_summary()
+        except errors:
+            summary = None
+        if summary is not None and summary.chunk_indexes:
+            topics = [c.topic for c in summary.channels.values() if keep(c.topic)]
+            try:
+                for _schema, channel, message in reader.iter_messages(topics=topics, log_time_order=False):
+                    yield channel.topic, message.data
+            except errors as exc:
+                raise RecordingError(f"{path}: damaged recording: {exc}") from None
+            return
+        f.seek(0)
+        n = 0
+        try:
+            for _schema, channel, message in NonSeekingReader(f, validate_crcs=True).iter_messages(
+                    log_time_order=False):
+                n += 1
+                if keep(channel.topic):
+                    yield channel.topic, message.data
+        except errors as exc:
+            if n == 0:
+                raise RecordingError(f"{path}: not a readable MCAP recording: {exc}") from None
+            log.warning("%s: no summary (the recorder was killed?); read %d messages up to the damaged end (%s)",
+                        path, n, exc)
+            return
+        log.warning("%s: no summary (the recorder was killed?); read %d messages linearly", path, n)
+
+
+def _zstd_error() -> type[Exception]:
+    try:
+        import zstandard
+
+        return zstandard.ZstdError
+    except ImportError:
+        return RuntimeError
+
+
+def _decoded(records: Iterable[BusRecord]) -> Iterator[tuple[BusRecord, messages.Message]]:
+    bad = 0
+    for rec in records:
+        try:
+            yield rec, messages.decode(rec.payload)
+        except MessageError as exc:
+            bad += 1
+            if bad == 1:
+                log.warning("%s: skipping undecodable payload on %s: %s", rec.file, rec.key, exc)
+
+
+# --- episodes --------------------------------------------------------------------------------------
+
+
+def episode_outcomes(paths: Iterable[str | Path]) -> dict[tuple[str, int], str]:
+    """(run, episode) -> outcome of every episode whose end event was recorded."""
+    out: dict[tuple[str, int], str] = {}
+    for _rec, m in _decoded(iter_bus(paths, ("episode",))):
+        if isinstance(m, EpisodeEvent) and m.event == "end" and m.outcome is not None:
+            out[(m.run, m.episode)] = m.outcome
+    return out
+
+
+def _episode_filter(paths: list[Path], outcomes: Iterable[str] | None) -> Any:
+    if outcomes is None:
+        return None
+    allowed = set(outcomes)
+    bad = allowed - set(messages.OUTCOMES)
+    if bad:
+        raise ValueError(f"unknown outcomes {sorted(bad)}; known: {list(messages.OUTCOMES)}")
+    ends = episode_outcomes(paths)
+    return {k for k, v in ends.items() if v in allowed}
+
+
+# --- demonstrations -------------------------------------------------------------------------------
+
+
+@dataclass
+class Demonstrations:
+    """Rows of (embedding, action) with their ids; what behaviour cloning trains on."""
+
+    emb: np.ndarray
+    """float [M, D] joint (or image/text) embeddings."""
+    actions: np.ndarray
+    """float32 [M, 2] the actor's wheel commands for the same observation."""
+    episodes: np.ndarray
+    """int64 [M] global episode index."""
+    episode_steps: np.ndarray
+    env_ids: np.ndarray
+    seqs: np.ndarray
+    workers: np.ndarray
+    """str [M] sim worker id."""
+    model: str | None = None
+    kind: str | None = None
+    files: list[str] = field(default_factory=list)
+    stats: dict[str, int] = field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return len(self.actions)
+
+
+def iter_demonstrations(paths: Iterable[str | Path], actor: str = "expert", outcomes: Iterable[str] | None = None,
+                        block_rows: int = 8192) -> Iterator[Demonstrations]:
+    """Blocks of at most ``block_rows`` joined rows, streamed (memory holds the not yet joined batches only).
+
+    An embedding batch and an action batch join on (run, worker, seq); rows join on env_id. Batches published
+    twice (failover resends) join once. ``outcomes`` keeps only rows of episodes that ended that way.
+    """
+    files = expand(paths)
+    keep = _episode_filter(files, outcomes)
+    embs: dict[tuple[str, str, int], EmbBatch] = {}
+    acts: dict[tuple[str, str, int], ActBatch] = {}
+    joined: set[tuple[str, str, int]] = set()
+    buf: list[dict[str, np.ndarray]] = []
+    rows = 0
+    stats = {"emb_batches": 0, "act_batches": 0, "joined_batches": 0, "duplicates": 0, "rows_filtered": 0}
+    model = kind = None
+    for _rec, m in _decoded(iter_bus(files, ("emb", "act"))):
+        if isinstance(m, EmbBatch):
+            ident, table, stat = (m.run, m.worker, m.seq), embs, "emb_batches"
+            model, kind = m.model, m.kind
+        elif isinstance(m, ActBatch) and m.actor == actor:
+            ident, table, stat = (m.run, m.worker, m.seq), acts, "act_batches"
+        else:
+            continue
+        stats[stat] += 1
+        if ident in joined or ident in table:
+            stats["duplicates"] += 1
+            continue
+        table[ident] = m
+        if ident in embs and ident in acts:
+            block = _join(embs.pop(ident), acts.pop(ident), keep, stats)
+            joined.add(ident)
+            stats["joined_batches"] += 1
+            if block is not None:
+                buf.append(block)
+                rows += len(block["actions"])
+            if rows >= block_rows:
+                yield _demos(buf, model, kind, files, stats)
+                buf, rows = [], 0
+    stats["unjoined_emb_batches"], stats["unjoined_act_batches"] = len(embs), len(acts)
+    if buf or stats["joined_batches"] == 0:
+        yield _demos(buf, model, kind, files, stats)
+
+
+def _join(e: EmbBatch, a: ActBatch, keep: set | None, stats: dict[str, int]) -> dict[str, np.ndarray] | None:
+    pos = {int(env): i for i, env in enumerate(a.env_ids)}
+    erows = [i for i, env in enumerate(e.env_ids) if int(env) in pos]
+    if keep is not None:
+        before = len(erows)
+        erows = [i for i in erows if (e.run, int(e.episodes[i])) in keep]
+        stats["rows_filtered"] += before - len(erows)
+    if not erows:
+        return None
+    idx = np.asarray(erows)
+    arows = np.asarray([pos[int(e.env_ids[i])] for i in erows])
+    return {"emb": e.emb[idx], "actions": a.actions[arows].astype(np.float32), "episodes": e.episodes[idx],
+            "episode_steps": e.episode_steps[idx], "env_ids": e.env_ids[idx],
+            "seqs": np.full(len(idx), e.seq, dtype=np.int64), "workers": np.full(len(idx), e.worker, dtype=object)}
+
+
+def _demos(buf: list[dict[str, np.ndarray]], model: str | None, kind: str | None, files: list[Path],
+           stats: dict[str, int]) -> Demonstrations:
+    names = ("emb", "actions", "episodes", "episode_steps", "env_ids", "seqs", "workers")
+    if not buf:
+        empty = {"emb": np.zeros((0, 0), np.float32), "actions": np.zeros((0, 2), np.float32),
+                 "workers": np.zeros(0, dtype=object)}
+        arrays = {n: empty.get(n, np.zeros(0, np.int64)) for n in names}
+    else:
+        arrays = {n: np.concatenate([b[n] for b in buf]) for n in names}
+    arrays["episodes"] = arrays["episodes"].astype(np.int64)
+    return Demonstrations(**arrays, model=model, kind=kind, files=[str(f) for f in files], stats=dict(stats))
+
+
+def load(paths: str | Path | Iterable[str | Path], actor: str = "expert",
+         outcomes: Iterable[str] | None = None) -> Demonstrations:
+    """Every joined row of the recordings in memory (see :func:`iter_demonstrations`)."""
+    if isinstance(paths, (str, Path)):
+        paths = [paths]
+    blocks = list(iter_demonstrations(paths, actor=actor, outcomes=outcomes))
+    last = blocks[-1]
+    if len(blocks) == 1:
+        return last
+    names = ("emb", "actions", "episodes", "episode_steps", "env_ids", "seqs", "workers")
+    arrays = {n: np.concatenate([getattr(b, n) for b in blocks if len(b)]) for n in names}
+    return Demonstrations(**arrays, model=last.model, kind=last.kind, files=last.files, stats=last.stats)
+
+
+# --- observations ----------------------------------------------------------------------------------
+
+
+def iter_observations(paths: Iterable[str | Path], outcomes: Iterable[str] | None = None,
+                      with_records: bool = False) -> Iterator[Any]:
+    """Observation batches (images, instructions, state, ids), each (run, worker, seq) once, in file order.
+
+    With ``outcomes``, rows of other episodes are removed (batches left empty are skipped). With
+    ``with_records``, yields (BusRecord, ObsBatch) pairs so callers can keep the exact payload.
+    """
+    files = expand(paths)
+    keep = _episode_filter(files, outcomes)
+    seen: set[tuple[str, str, int]] = set()
+    for rec, m in _decoded(iter_bus(files, ("obs",))):
+        if not isinstance(m, ObsBatch):
+            continue
+        ident = (m.run, m.worker, m.seq)
+        if ident in seen:
+            continue
+        seen.add(ident)
+        if keep is not None:
+            rows = [i for i, ep in enumerate(m.episodes) if (m.run, int(ep)) in keep]
+            if not rows:
+                continue
+            if len(rows) < len(m.env_ids):
+                m = _select_rows(m, np.asarray(rows))
+        yield (rec, m) if with_records else m
+
+
+def _select_rows(m: ObsBatch, idx: np.ndarray) -> ObsBatch:
+    return ObsBatch(run=m.run, worker=m.worker, seq=m.seq, driver=m.driver, profile=m.profile,
+                    env_ids=m.env_ids[idx], episodes=m.episodes[idx], episode_steps=m.episode_steps[idx],
+                    targets=m.targets[idx], state=m.state[idx], instructions=[m.instructions[i] for i in idx],
+                    images=None if m.images is None else m.images[idx], t_ns=m.t_ns)

@@ -1,0 +1,54 @@
+"""`vlnav foxglove`: subscribes vlnav/<run>/** and serves the view channels live over foxglove-sdk's WebSocket.
+
+The same :class:`services.recorder.writer.View` as recordings, so a live run and its recording look alike in
+the Foxglove app (and one layout, foxglove/layout.json, serves both). A viewer must never slow the run: the
+inbox keeps the newest samples and drops the oldest when the view falls behind (counted).
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+
+from common import bus, keys
+from services.recorder.config import LiveConfig
+from services.recorder.writer import View
+
+log = logging.getLogger(__name__)
+
+
+def run(cfg: LiveConfig, bus_cfg: bus.BusConfig, stop: threading.Event,
+        ready: threading.Event | None = None) -> dict:
+    """Serve until ``stop``; returns the view's counts and the inbox's drops."""
+    import foxglove
+
+    ctx = foxglove.Context()
+    server = foxglove.start_server(name=f"vlnav {cfg.run}", host=cfg.host, port=cfg.port, context=ctx)
+    log.info("Foxglove WebSocket server for run %s on ws://%s:%d", cfg.run, cfg.host, server.port)
+    view = View(ctx, cfg.run, cfg.view)
+    try:
+        with bus.open_session(bus_cfg) as session:
+            inbox = bus.Inbox(session, keys.everything(cfg.run), maxsize=cfg.inbox_size, overflow="drop_oldest")
+            presence = bus.Presence(session, cfg.run, "foxglove", f"ws{server.port}",
+                                    stats=lambda: {**view.counts(), "dropped": inbox.dropped, "port": server.port})
+            if ready is not None:
+                ready.set()
+            last = time.monotonic()
+            try:
+                while not stop.is_set():
+                    item = inbox.get(timeout=0.2)
+                    if item is not None:
+                        view.handle(item.key, item.payload, item.t_ns)
+                    if time.monotonic() - last > 10.0:
+                        log.info("live view: %d samples shown, %d dropped",
+                                 sum(view.received.values()), inbox.dropped)
+                        last = time.monotonic()
+            finally:
+                presence.close()
+                inbox.close()
+    finally:
+        server.stop()
+    result = {**view.counts(), "dropped": inbox.dropped}
+    log.info("live view stopped: %s", result)
+    return result

@@ -1,0 +1,143 @@
+"""`vlnav reencode`: the same recorded demonstrations with the embeddings of another model.
+
+Reads a recording's bus samples in order, copies all of them except the embedding batches, and after each
+observation batch writes a new EmbBatch made by ``services.encoder.backends.load_encoder(model)`` from the
+batch's images and instructions (same ids: run, worker, seq, env_ids, episodes, episode_steps). This is how
+the paper's encoder comparison stays fair: one set of demonstrations, several encoders.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from common import keys, messages
+from common.messages import EmbBatch, MessageError, ObsBatch
+from services.recorder import dataset
+from services.recorder.config import IMAGE_MODES, RecorderConfig, ViewConfig
+from services.recorder.writer import Recording
+
+log = logging.getLogger(__name__)
+
+ENCODER_ID = "reencode"
+"""The ``encoder`` field of the EmbBatches written here (no live replica made them)."""
+
+
+@dataclass(frozen=True)
+class ReencodeConfig:
+    files: tuple[str, ...]
+    """Recorded MCAP files (or directories), read in order; they must hold observation batches with images."""
+    model: str
+    """Encoder model for the new embeddings (tiny-siglip, tiny-clip, tiny-vilt, a directory or cached hub id)."""
+    out: str
+    """Output MCAP file; refused if it exists."""
+    kind: str = "joint"
+    """joint | image | text."""
+    device: str = "auto"
+    dtype: str = "auto"
+    batch_rows: int = 64
+    """Images per model call (several observation batches are encoded together)."""
+    images: str = "none"
+    """Camera channels in the output (the images stay in the raw observation batches either way)."""
+
+    def __post_init__(self) -> None:
+        if not self.files:
+            raise ValueError("reencode needs at least one input file")
+        if not self.model:
+            raise ValueError(f"model must be named, got {self.model!r}")
+        if self.kind not in ("joint", "image", "text"):
+            raise ValueError(f"kind must be joint|image|text, got {self.kind!r}")
+        if not isinstance(self.batch_rows, int) or self.batch_rows < 1:
+            raise ValueError(f"batch_rows must be an int >= 1, got {self.batch_rows!r}")
+        if self.images not in IMAGE_MODES:
+            raise ValueError(f"images must be one of {IMAGE_MODES}, got {self.images!r}")
+        if Path(self.out).exists():
+            raise ValueError(f"{self.out} exists; reencode never overwrites")
+
+
+def run(cfg: ReencodeConfig, encoder: Any = None) -> dict[str, Any]:
+    """Write ``cfg.out``; returns counts. ``encoder`` (anything with ``encode(images, texts)``, ``model_id``,
+    ``kind``) replaces loading ``cfg.model``."""
+    if encoder is None:
+        from services.encoder.backends import load_encoder
+
+        encoder = load_encoder(cfg.model, device=cfg.device, dtype=None if cfg.dtype == "auto" else cfg.dtype,
+                               kind=cfg.kind)
+    records = dataset.iter_bus(cfg.files)
+    first = next(records, None)
+    if first is None:
+        raise dataset.RecordingError(f"{cfg.files[0]}: no bus messages recorded")
+    run_name = keys.parse(first.key)[0]
+    out = Path(cfg.out)
+    rec_cfg = RecorderConfig(run=run_name, out_dir=str(out.parent or "."), max_file_bytes=0,
+                             view=ViewConfig(images=cfg.images))
+    stats = {"obs_batches": 0, "emb_written": 0, "emb_dropped": 0, "copied": 0, "rows": 0, "no_images": 0}
+    t0 = time.perf_counter()
+    pending: list[tuple[Any, ObsBatch | None]] = []
+    rows = 0
+    encoded: set[tuple[str, str, int]] = set()
+    with Recording(rec_cfg, first_path=out) as rec:
+        for r in _chain(first, records):
+            kind = keys.parse(r.key)[1]
+            if kind == "emb":
+                stats["emb_dropped"] += 1
+                continue
+            obs = None
+            if kind == "obs":
+                try:
+                    obs = messages.decode(r.payload, expect=ObsBatch)
+                except MessageError as exc:
+                    log.warning("%s: undecodable observation batch on %s copied as is: %s", r.file, r.key, exc)
+                if obs is not None and ((obs.run, obs.worker, obs.seq) in encoded or obs.images is None):
+                    stats["no_images"] += obs.images is None
+                    obs = None
+                if obs is not None:
+                    encoded.add((obs.run, obs.worker, obs.seq))
+                    rows += len(obs.env_ids)
+            pending.append((r, obs))
+            if rows >= cfg.batch_rows:
+                _flush(pending, encoder, rec, stats)
+                pending, rows = [], 0
+        _flush(pending, encoder, rec, stats)
+    elapsed = time.perf_counter() - t0
+    result = {"out": str(out), "model": getattr(encoder, "model_id", cfg.model), "kind": encoder.kind, **stats,
+              "elapsed_s": round(elapsed, 2), "rows_per_s": round(stats["rows"] / elapsed, 1) if elapsed else None}
+    if stats["emb_written"] == 0:
+        log.warning("no observation batch with images in %s: nothing was encoded", list(cfg.files))
+    log.info("reencode done: %s", result)
+    return result
+
+
+def _flush(pending: list[tuple[Any, ObsBatch | None]], encoder: Any, rec: Recording, stats: dict[str, int]) -> None:
+    import numpy as np
+
+    batches = [o for _r, o in pending if o is not None]
+    emb_rows = None
+    if batches:
+        images = np.concatenate([o.images for o in batches])
+        texts = [t for o in batches for t in o.instructions]
+        emb_rows = encoder.encode(images, texts)
+    row = 0
+    for r, obs in pending:
+        rec.write(r.key, r.payload, r.recv_ns)
+        stats["copied"] += 1
+        if obs is None:
+            continue
+        n = len(obs.env_ids)
+        msg = EmbBatch(run=obs.run, worker=obs.worker, seq=obs.seq, encoder=ENCODER_ID, model=encoder.model_id,
+                       kind=encoder.kind, env_ids=obs.env_ids, episodes=obs.episodes, episode_steps=obs.episode_steps,
+                       emb=np.ascontiguousarray(emb_rows[row:row + n]), t_obs_ns=obs.t_ns)
+        row += n
+        # One nanosecond after its observation batch, so time-ordered readers see it right after.
+        rec.write(keys.emb(obs.run, obs.worker), msg.encode(), r.recv_ns + 1)
+        stats["emb_written"] += 1
+        stats["obs_batches"] += 1
+        stats["rows"] += n
+
+
+def _chain(first: Any, rest: Any) -> Any:
+    yield first
+    yield from rest

@@ -1,0 +1,68 @@
+"""`vlnav record`: subscribes vlnav/<run>/** and writes every sample into MCAP files (services/recorder/writer.py).
+
+Nothing is dropped: the inbox between zenoh's delivery thread and the writer is bounded with
+``overflow="block"``, so when the writer falls behind, delivery waits and must-arrive publishers slow down.
+On stop (SIGTERM/SIGINT) samples are written until the bus is quiet (``drain_idle_s``), the
+subscription is closed, what is queued is written, then the file is
+finished (summary and indexes). A SIGKILL leaves every chunk closed so far readable (chunks close at least
+every ``flush_interval_s``).
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from typing import Any
+
+from common import bus, keys
+from services.recorder.config import RecorderConfig
+from services.recorder.writer import Recording
+
+log = logging.getLogger(__name__)
+
+
+def run(cfg: RecorderConfig, bus_cfg: bus.BusConfig, stop: threading.Event,
+        ready: threading.Event | None = None) -> dict[str, Any]:
+    """Record until ``stop`` is set; returns the final counts (received/written per topic, files)."""
+    with Recording(cfg) as rec, bus.open_session(bus_cfg) as session:
+        inbox = bus.Inbox(session, keys.everything(cfg.run), maxsize=cfg.inbox_size, overflow="block")
+        presence = bus.Presence(session, cfg.run, "recorder", cfg.ident, stats=lambda: _stats(rec, inbox))
+        if ready is not None:
+            ready.set()
+        last_stats = time.monotonic()
+        try:
+            while not stop.is_set():
+                item = inbox.get(timeout=0.2)
+                if item is not None:
+                    rec.write(item.key, item.payload, item.t_ns)
+                if cfg.stats_interval_s and time.monotonic() - last_stats >= cfg.stats_interval_s:
+                    log.info("recorded %s", _stats(rec, inbox))
+                    last_stats = time.monotonic()
+            _drain(inbox, rec, cfg)
+        finally:
+            presence.close()
+            inbox.close()
+            while (item := inbox.get_nowait()) is not None:  # what arrived before the close
+                rec.write(item.key, item.payload, item.t_ns)
+        result = _stats(rec, inbox)
+    log.info("recording finished: %s", result)
+    return result
+
+
+def _drain(inbox: bus.Inbox, rec: Recording, cfg: RecorderConfig) -> None:
+    """After stop: write what is still arriving until the bus has been quiet for drain_idle_s."""
+    deadline = time.monotonic() + cfg.drain_max_s
+    while time.monotonic() < deadline:
+        item = inbox.get(timeout=cfg.drain_idle_s)
+        if item is None:
+            return
+        rec.write(item.key, item.payload, item.t_ns)
+    log.warning("stopped draining after %.1f s: the run is still publishing", cfg.drain_max_s)
+
+
+def _stats(rec: Recording, inbox: bus.Inbox) -> dict[str, Any]:
+    counts = rec.view.counts()
+    return {"files": [str(p) for p in rec.files], "bytes_in": rec.bytes_in, "subscribed": inbox.received,
+            "queued": inbox.qsize(), "received": counts["received"], "written": counts["written"],
+            "undecodable": counts["undecodable"], "episode_ends": counts["episode_ends"]}
