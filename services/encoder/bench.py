@@ -1,0 +1,234 @@
+"""`vlnav bench encoder`: raw in-process images/s against the encoder service fed by K producers, one run.
+
+1. Raw: the model in this process, ``Encoder.encode`` on batches of 1, 2, 4, ... B images (preprocessing,
+   model, cached text; exactly what the service calls), timed for ``raw_s`` seconds per size.
+2. Service: real ``vlnav encoder`` processes (replicas) and K stand-in sim workers (services/encoder/loadgen)
+   on a loopback peer mesh, after a warm-up round; images/s = images answered / time from the common start
+   to the last answer. The batch-size histogram and queue waits come from the replicas' own stats.
+3. Raw at B again, so that load changes on a shared machine show; the ratio is against the mean of both.
+"""
+
+from __future__ import annotations
+
+import logging
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from common import bus
+from services.encoder import loadgen
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class BenchParams:
+    model: str = "tiny-siglip"
+    max_batch: int = 32
+    max_wait_ms: float = 5.0
+    device: str = "cpu"
+    dtype: str | None = None
+    preprocess: str = "auto"
+    threads: int = -1
+    """torch CPU threads for raw and service; -1: 1 on CPU (stable on a shared 2-core box), torch's default on GPU."""
+    producers: int = 2
+    envs: int = 16
+    batches: int = 60
+    window: int = 2
+    image_px: int = 256
+    raw_s: float = 1.5
+    replicas: int = 1
+    run: str = "bench-encoder"
+
+    def __post_init__(self) -> None:
+        for name in ("max_batch", "producers", "envs", "batches", "window", "replicas"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.raw_s <= 0:
+            raise ValueError(f"raw_s must be > 0, got {self.raw_s}")
+
+
+def run_bench(p: BenchParams) -> dict[str, Any]:
+    import torch
+
+    from services.encoder.backends import load_encoder, resolve_device
+
+    device = resolve_device(p.device)
+    threads = p.threads if p.threads >= 0 else (1 if device == "cpu" else 0)
+    if threads:
+        torch.set_num_threads(threads)
+    encoder = load_encoder(p.model, device=device, dtype=p.dtype, kind="joint", preprocess=p.preprocess)
+    rng = np.random.default_rng(0)
+    images = rng.integers(0, 256, (p.max_batch, p.image_px, p.image_px, 3), dtype=np.uint8)
+    texts = [loadgen.INSTRUCTIONS[i % len(loadgen.INSTRUCTIONS)] for i in range(p.max_batch)]
+    sizes = sorted({*(1 << k for k in range(p.max_batch.bit_length()) if 1 << k <= p.max_batch), p.max_batch})
+    rows = [{"what": "raw in-process", "batch": bs, **time_raw(encoder, images[:bs], texts[:bs], p.raw_s)}
+            for bs in sizes]
+    raw_before = rows[-1]["images_per_s"]
+    service = service_round(p, device, threads)
+    raw_after = time_raw(encoder, images, texts, p.raw_s)["images_per_s"]
+    raw_ref = (raw_before + raw_after) / 2
+    rows.append({"what": "raw in-process (after)", "batch": p.max_batch, "images_per_s": raw_after})
+    rows.append({"what": f"service, {p.producers} producers x {p.envs} envs, {p.replicas} replica(s)",
+                 "batch": f"<= {p.max_batch}", "images_per_s": service["images_per_s"],
+                 "latency_p50_ms": service["latency_ms"]["p50"], "latency_p99_ms": service["latency_ms"]["p99"]})
+    return {
+        "name": "encoder",
+        "model": encoder.model_id, "tiny": encoder.is_tiny, "family": encoder.family, "dim": encoder.dim,
+        "device": device, "gpu": torch.cuda.get_device_name(0) if device.startswith("cuda") else None,
+        "dtype": str(encoder.dtype).removeprefix("torch."), "preprocess": encoder.preprocess, "threads": threads,
+        "params": asdict(p),
+        "rows": rows,
+        "ratio": {"value": service["images_per_s"] / raw_ref if raw_ref else 0.0, "of": "service images/s",
+                  "against": f"raw in-process images/s at batch {p.max_batch} (mean of before and after)"},
+        "service": service,
+    }
+
+
+def time_raw(encoder: Any, images: np.ndarray, texts: list[str], seconds: float) -> dict[str, float]:
+    encoder.encode(images, texts)  # warm-up (and text cache, which the service also has warm)
+    calls, t0 = 0, time.perf_counter()
+    while True:
+        encoder.encode(images, texts)
+        calls += 1
+        elapsed = time.perf_counter() - t0
+        if elapsed >= seconds and calls >= 3:
+            break
+    return {"images_per_s": calls * len(images) / elapsed, "ms_per_batch": elapsed / calls * 1e3}
+
+
+def service_round(p: BenchParams, device: str, threads: int) -> dict[str, Any]:
+    import multiprocessing
+
+    hub = bus.free_tcp_endpoint()
+    peer = bus.embedded_config(hub)
+    with bus.open_session(bus.embedded_config(hub, listen_hub=True)) as session, \
+            tempfile.TemporaryDirectory(prefix="vlnav-bench-enc-") as logdir:
+        watch = bus.LivenessWatch(session, p.run, "encoder")
+        procs = [spawn_encoder(p.run, f"bench-enc{r}", hub, Path(logdir) / f"enc{r}.log", model=p.model,
+                               max_batch=p.max_batch, max_wait_ms=p.max_wait_ms, device=device, dtype=p.dtype,
+                               preprocess=p.preprocess, threads=threads) for r in range(p.replicas)]
+        try:
+            if not watch.wait_for(lambda ids: len(ids) >= p.replicas, 300):
+                raise RuntimeError("encoder replicas did not come up:\n" + _tails(procs))
+            go = multiprocessing.get_context("spawn").Event()
+
+            def round_(prefix: str, batches: int) -> tuple[list[dict[str, Any]], float]:
+                go.clear()
+                started = [loadgen.produce_process(
+                    loadgen.ProducerSpec(run=p.run, worker=f"{prefix}{i}", batches=batches, envs=p.envs,
+                                         image_px=p.image_px, window=p.window, seed=i), peer, go)
+                    for i in range(p.producers)]
+                loadgen.wait_ready(started, 120)
+                t_go = time.time()
+                go.set()
+                return loadgen.collect(started, 600), t_go
+
+            round_("warm", 3)
+            before = _stats(session, p.run)
+            reports, t_go = round_("w", p.batches)
+            after = _stats(session, p.run)
+        finally:
+            watch.close()
+            for proc in procs:
+                stop_process(proc)
+    images = sum(r["images"] for r in reports)
+    span = max(r["t_last_answer"] for r in reports) - t_go
+    latency = [ms for r in reports for ms in r["latency_ms"]]
+    return {
+        "images_per_s": images / span if span > 0 else 0.0,
+        "images": images, "span_s": span,
+        "lost": sum(len(r["lost"]) for r in reports), "duplicates": sum(r["duplicates"] for r in reports),
+        "latency_ms": {"p50": float(np.percentile(latency, 50)), "p99": float(np.percentile(latency, 99))},
+        "batch_size_hist": _hist_diff(before, after, "batch_size_hist"),
+        "obs_per_call_hist": _hist_diff(before, after, "obs_per_call_hist"),
+        "queue_ms": {ident: s.get("queue_ms") for ident, s in after.items()},
+        "encoded_batches": {ident: s["encoded_batches"] - before.get(ident, {}).get("encoded_batches", 0)
+                            for ident, s in after.items()},
+        "by_encoder": _sum_dicts(r["by_encoder"] for r in reports),
+    }
+
+
+def spawn_encoder(run: str, ident: str, hub: str, log_path: Path, **options: Any) -> subprocess.Popen:
+    """Start a real `vlnav encoder` process joining the peer mesh at ``hub``; stderr goes to ``log_path``."""
+    argv = [sys.executable, "-c", "from services.cli import main; main()", "encoder", "--run", run, "--id", ident,
+            "--mode", "peer", "--connect", hub, "--listen", "tcp/127.0.0.1:0", "--log-level", "info"]
+    for name, value in options.items():
+        if value is not None:
+            argv += [f"--{name.replace('_', '-')}", str(value)]
+    log_file = open(log_path, "wb")  # noqa: SIM115 - the child owns it; closed in stop_process
+    proc = subprocess.Popen(argv, stdout=log_file, stderr=subprocess.STDOUT)
+    proc.log_path = log_path  # type: ignore[attr-defined]
+    proc.log_file = log_file  # type: ignore[attr-defined]
+    return proc
+
+
+def stop_process(proc: subprocess.Popen, timeout_s: float = 20) -> int | None:
+    """SIGTERM, wait, then SIGKILL; returns the exit code."""
+    if proc.poll() is None:
+        proc.terminate()
+        try:
+            proc.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(5)
+    log_file = getattr(proc, "log_file", None)
+    if log_file is not None:
+        log_file.close()
+    return proc.returncode
+
+
+def _tails(procs: list[subprocess.Popen]) -> str:
+    out = []
+    for proc in procs:
+        path = getattr(proc, "log_path", None)
+        text = Path(path).read_text(errors="replace")[-2000:] if path and Path(path).exists() else ""
+        out.append(f"--- {path} (exit {proc.poll()}):\n{text}")
+    return "\n".join(out)
+
+
+def _stats(session: Any, run: str) -> dict[str, dict[str, Any]]:
+    return {i["id"]: i.get("stats", {}) for i in bus.query_info(session, run, 2.0) if i.get("service") == "encoder"}
+
+
+def _hist_diff(before: dict, after: dict, key: str) -> dict[str, int]:
+    total: dict[str, int] = {}
+    for ident, s in after.items():
+        old = before.get(ident, {}).get(key, {})
+        for size, count in s.get(key, {}).items():
+            diff = count - old.get(size, 0)
+            if diff:
+                total[size] = total.get(size, 0) + diff
+    return dict(sorted(total.items(), key=lambda kv: int(kv[0])))
+
+
+def _sum_dicts(dicts: Any) -> dict[str, int]:
+    out: dict[str, int] = {}
+    for d in dicts:
+        for k, v in d.items():
+            out[k] = out.get(k, 0) + v
+    return out
+
+
+def render(result: dict[str, Any]) -> str:
+    from services.bench import suite
+
+    label = "TINY model, random weights" if result["tiny"] else (
+        "random weights (speed only)" if "random" in result["model"] else "real checkpoint")
+    where = result["gpu"] or "CPU"
+    svc = result["service"]
+    lines = [f"encoder benchmark: {result['model']} ({label}), {result['family']}, dim {result['dim']}, "
+             f"{where}, {result['dtype']}, preprocess {result['preprocess']}, threads {result['threads']}",
+             suite.table(result["rows"]),
+             f"service batch sizes (images per model call): {svc['batch_size_hist']}",
+             f"obs batches per model call: {svc['obs_per_call_hist']}",
+             f"queue waits (ms): {svc['queue_ms']}",
+             f"lost {svc['lost']}, duplicates {svc['duplicates']}, encoded per replica {svc['encoded_batches']}",
+             f"ratio: {result['ratio']['value']:.3f} = {result['ratio']['of']} / {result['ratio']['against']}"]
+    return "\n".join(lines)

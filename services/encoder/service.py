@@ -1,0 +1,148 @@
+"""Encoder replica: subscribes keys.obs_for_encoder(run, id), publishes EmbBatch on keys.emb(run, worker).
+
+Observation batches routed to this replica are decoded, gathered by a DynamicBatcher, encoded in one model
+call per batch and answered one EmbBatch per obs batch, with the obs batch's ids. Malformed batches are
+logged, counted and skipped. The liveliness token is declared only once the subscription is up, and dropped
+first at shutdown, so workers re-route instead of waiting on a replica that is going away.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from typing import Any
+
+import numpy as np
+import zenoh
+
+from common import bus, keys
+from common.messages import EmbBatch, MessageError, ObsBatch, decode
+from services.encoder.backends import Encoder, load_encoder
+from services.encoder.batcher import DynamicBatcher, Request
+from services.encoder.config import EncoderConfig
+from services.encoder.stats import EncoderStats
+
+log = logging.getLogger(__name__)
+
+MALFORMED_LOG_FIRST = 10
+MALFORMED_LOG_EVERY = 100
+
+
+def run(cfg: EncoderConfig, bus_cfg: bus.BusConfig, stop: threading.Event, encoder: Encoder | None = None) -> dict[str, Any]:
+    """Serve until ``stop`` is set; returns the final stats. Loads the model before joining the bus."""
+    encoder = encoder or open_encoder(cfg)
+    stats = EncoderStats(_describe(cfg, encoder), live=lambda: {
+        "text_cache_hits": encoder.text_cache_hits, "text_cache_misses": encoder.text_cache_misses,
+        "inbox_queued": inbox.qsize()})
+    with bus.open_session(bus_cfg) as session:
+        inbox = bus.Inbox(session, keys.obs_for_encoder(cfg.run, cfg.ident), maxsize=cfg.inbox_batches)
+        answers = Answers(session, cfg, encoder)
+        presence = bus.Presence(session, cfg.run, "encoder", cfg.ident, stats=stats.snapshot)
+        log.info("encoder %s serving %s on %s (max batch %d, max wait %.1f ms)", cfg.ident, encoder.model_id,
+                 keys.obs_for_encoder(cfg.run, cfg.ident), cfg.max_batch, cfg.max_wait_ms)
+        batcher = DynamicBatcher(cfg.max_batch, cfg.max_wait_ms / 1e3)
+        try:
+            while not stop.is_set():
+                batch = batcher.next_batch(lambda timeout_s: pull(inbox, timeout_s, encoder, stats), stop)
+                if batch:
+                    encode_and_answer(batch, encoder, answers, stats)
+        finally:
+            presence.close()
+            inbox.close()
+            answers.close()
+    final = stats.snapshot()
+    log.info("encoder %s stopped: %d obs batches, %d images, %d malformed", cfg.ident, final["encoded_batches"],
+             final["encoded_images"], final["malformed"])
+    return final
+
+
+def open_encoder(cfg: EncoderConfig) -> Encoder:
+    if cfg.threads:
+        import torch
+
+        torch.set_num_threads(cfg.threads)
+    return load_encoder(cfg.model, device=cfg.device, dtype=cfg.dtype, kind=cfg.kind, preprocess=cfg.preprocess)
+
+
+# --- the loop's steps --------------------------------------------------------------------------------------
+
+
+def pull(inbox: bus.Inbox, timeout_s: float, encoder: Encoder, stats: EncoderStats) -> Request | None:
+    """Next valid obs batch as a Request, waiting at most ``timeout_s``; malformed ones are counted and skipped."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        left = deadline - time.monotonic()
+        received = inbox.get(timeout=left) if left > 0 else inbox.get_nowait()
+        if received is None:
+            return None
+        try:
+            obs = decode(received.payload, expect=ObsBatch)
+            check_encodable(obs, encoder)
+        except MessageError as exc:
+            count = stats.record_malformed(f"{received.key}: {exc}")
+            if count <= MALFORMED_LOG_FIRST or count % MALFORMED_LOG_EVERY == 0:
+                log.warning("skipping malformed obs batch on %s (%d so far): %s", received.key, count, exc)
+            continue
+        return Request(obs, len(obs.env_ids), received.t_ns)
+
+
+def check_encodable(obs: ObsBatch, encoder: Encoder) -> None:
+    """What a well-formed ObsBatch must still carry for this encoder (images unless kind=text)."""
+    needs_images = encoder.kind != "text" or encoder.family == "vilt"
+    if needs_images and obs.images is None:
+        raise MessageError(f"obs.images: missing, and encoder kind {encoder.kind!r} needs images")
+
+
+def encode_and_answer(batch: list[Request], encoder: Encoder, answers: "Answers", stats: EncoderStats) -> None:
+    """One model call per image size in the batch (they normally all match), then one EmbBatch per request."""
+    t_start_ns = time.time_ns()
+    by_shape: dict[tuple[int, ...], list[Request]] = {}
+    for req in batch:
+        shape = tuple(req.item.images.shape[1:]) if req.item.images is not None else ()
+        by_shape.setdefault(shape, []).append(req)
+    for group in by_shape.values():
+        t0 = time.perf_counter()
+        obs_list: list[ObsBatch] = [r.item for r in group]
+        images = None if obs_list[0].images is None else np.concatenate([o.images for o in obs_list])
+        texts = [t for o in obs_list for t in o.instructions]
+        emb = encoder.encode(images, texts)
+        encode_ms = (time.perf_counter() - t0) * 1e3
+        queue_ms = [(t_start_ns - r.t_arrival_ns) / 1e6 for r in group]
+        row = 0
+        for obs, wait_ms in zip(obs_list, queue_ms):
+            n = len(obs.env_ids)
+            answers.send(obs, emb[row:row + n], wait_ms)
+            row += n
+        stats.record_call(len(texts), len(group), queue_ms, encode_ms)
+
+
+class Answers:
+    """One publisher per worker's emb key, declared on first use."""
+
+    def __init__(self, session: zenoh.Session, cfg: EncoderConfig, encoder: Encoder) -> None:
+        self._session, self._cfg, self._encoder = session, cfg, encoder
+        self._publishers: dict[str, zenoh.Publisher] = {}
+
+    def send(self, obs: ObsBatch, emb: np.ndarray, queue_ms: float) -> None:
+        pub = self._publishers.get(obs.worker)
+        if pub is None:
+            pub = self._publishers[obs.worker] = bus.declare_publisher(self._session, keys.emb(self._cfg.run, obs.worker))
+        msg = EmbBatch(run=self._cfg.run, worker=obs.worker, seq=obs.seq, encoder=self._cfg.ident,
+                       model=self._encoder.model_id, kind=self._encoder.kind, env_ids=obs.env_ids,
+                       episodes=obs.episodes, episode_steps=obs.episode_steps, emb=emb, t_obs_ns=obs.t_ns,
+                       queue_ms=queue_ms)
+        pub.put(msg.encode())
+
+    def close(self) -> None:
+        for pub in self._publishers.values():
+            try:
+                pub.undeclare()
+            except zenoh.ZError:
+                log.debug("publisher already gone at close")
+
+
+def _describe(cfg: EncoderConfig, encoder: Encoder) -> dict[str, Any]:
+    return {"model": encoder.model_id, "family": encoder.family, "kind": encoder.kind, "dim": encoder.dim,
+            "tiny": encoder.is_tiny, "device": encoder.device, "dtype": str(encoder.dtype).removeprefix("torch."),
+            "max_batch": cfg.max_batch, "max_wait_ms": cfg.max_wait_ms}
