@@ -19,16 +19,12 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, Callable, Iterator
 
-from common import bus
 from services.evaluator import stack
 from services.evaluator.config import EvalConfig, PipelineConfig
 from services.evaluator.launcher import LaunchError, Launcher, hub_session
 from services.evaluator.service import EpisodeCollector, EvaluationError, evaluate
 
 log = logging.getLogger(__name__)
-
-STAGE_STEPS = "steps"
-
 
 class PipelineError(RuntimeError):
     """A stage failed; the message names the stage and points at the log of the service that failed."""
@@ -123,15 +119,17 @@ class Pipeline:
         """Expert-driven sim workers; the recorder writes everything the run carries to MCAP."""
         cfg = self.cfg
         run = f"{self.run}-demos" + ("" if prompt_style == "spatial" else "-color")
-        mcap = self.out / f"demos{'' if prompt_style == 'spatial' else '-color-only'}.mcap"
-        if mcap.exists():
-            mcap.unlink()  # the recorder refuses to overwrite; a rerun of the pipeline replaces its outputs
+        mcap_dir = self.out / ("demos" if prompt_style == "spatial" else "demos-color-only")
+        if mcap_dir.exists():
+            # A rerun of the pipeline replaces its outputs (the recorder never overwrites a file).
+            for old in mcap_dir.glob("*.mcap"):
+                old.unlink()
         names = [f"{run}-encoder", f"{run}-expert", f"{run}-recorder"]
         with self.ui.stage(f"demonstrations ({prompt_style} prompts): start services"):
             self.launcher.start_vlnav(names[0], *stack.encoder_args(run, cfg.model), service="encoder")
             self.launcher.start_vlnav(names[1], *stack.expert_args(run, cfg.expert_policy, cfg.expert_checkpoint,
                                                                     cfg.profile), service="expert")
-            self.launcher.start_vlnav(names[2], *stack.record_args(run, str(mcap)), service="recorder")
+            self.launcher.start_vlnav(names[2], *stack.record_args(run, str(mcap_dir)), service="recorder")
             for service in ("encoder", "expert", "recorder"):
                 self.launcher.wait_alive(self.session, run, service, 1, 300, self.stop, names=names)
         spec = stack.SimSpec(run=run, driver="expert", episodes=cfg.train_episodes, seed=cfg.train_seed,
@@ -160,9 +158,10 @@ class Pipeline:
         # SIGTERM makes the recorder flush and close the MCAP file.
         with self.ui.stage(f"demonstrations ({prompt_style} prompts): close recording"):
             self.launcher.stop([f"{run}-sim{i}" for i in range(cfg.workers)] + names, timeout_s=60)
-        if not mcap.is_file():
-            raise PipelineError(f"the recorder wrote no {mcap}; see {self.out / 'logs' / (names[2] + '.log')}")
-        return mcap
+        if not list(mcap_dir.glob("*.mcap")):
+            raise PipelineError(f"the recorder wrote nothing in {mcap_dir}; see "
+                                f"{self.out / 'logs' / (names[2] + '.log')}")
+        return mcap_dir
 
     def train(self, v: Variant, demos: Path) -> None:
         """BC from the recording (re-encoded first for image/text-only controls)."""
@@ -173,12 +172,12 @@ class Pipeline:
             if data.exists():
                 data.unlink()
             with self.ui.stage(f"re-encode demonstrations: {v.kind} embeddings"):
-                self._blocking(f"reencode-{v.kind}", ["reencode", "--in", str(demos), "--out", str(data),
-                                                      "--model", self.cfg.model, "--kind", v.kind])
+                files = [str(p) for p in sorted(demos.glob("*.mcap"))]
+                self._blocking(f"reencode-{v.kind}", stack.reencode_args(files, str(data), self.cfg.model, v.kind))
         ckpt_dir = self.out / f"bc-{slug}"
         with self.ui.stage(f"train BC: {v.label}"):
-            self._blocking(f"train-{slug}", ["learner", "train", "--data", str(data), "--out", str(ckpt_dir),
-                                             "--epochs", str(self.cfg.epochs)])
+            self._blocking(f"train-{slug}", stack.train_args([str(data)], str(ckpt_dir), self.cfg.epochs,
+                                                             self.cfg.model, self.cfg.profile, v.prompt_style))
         self.trained[v.label] = {"checkpoint": str(ckpt_dir), "data": str(data), "kind": v.kind,
                                  "prompt_style": v.prompt_style}
 
