@@ -11,9 +11,12 @@ being heard.
 
 from __future__ import annotations
 
+import heapq
+import itertools
 import logging
 import math
 import threading
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -46,6 +49,9 @@ class ActorConfig:
     student; the pursuit policy needs state, so it then falls back to constant)."""
     ident: str = "scripted"
     """Id of the liveliness token."""
+    latency_ms: float = 0.0
+    """Each batch is answered this long after it arrived, without holding up the next one: stands in for
+    a remote policy's or encoder's latency (benchmarks of double buffering)."""
 
     def __post_init__(self) -> None:
         keys.chunk(self.run, "run")
@@ -57,6 +63,8 @@ class ActorConfig:
             raise ValueError(f"source must be obs or emb, got {self.source!r}")
         if len(self.constant_action) != 2 or not all(-1.0 <= float(a) <= 1.0 for a in self.constant_action):
             raise ValueError(f"constant_action must be two numbers in [-1, 1], got {self.constant_action!r}")
+        if not (isinstance(self.latency_ms, (int, float)) and 0.0 <= self.latency_ms < 60_000):
+            raise ValueError(f"latency_ms must be in [0, 60000), got {self.latency_ms!r}")
 
 
 def pursuit(state: np.ndarray) -> np.ndarray:
@@ -88,9 +96,22 @@ def run_actor(cfg: ActorConfig, bus_cfg: bus.BusConfig, stop: threading.Event) -
         inbox = bus.Inbox(session, key)
         presence = bus.Presence(session, cfg.run, cfg.actor, cfg.ident, stats=lambda: dict(counts))
         publishers: dict[str, object] = {}
+        due: list[tuple[float, int, ActBatch]] = []  # answers held back by latency_ms, soonest first
+        tick = itertools.count()  # tie-break: ActBatch does not order
+
+        def send(answer: ActBatch) -> None:
+            pub = publishers.get(answer.worker)
+            if pub is None:
+                pub = publishers[answer.worker] = bus.declare_publisher(session, keys.act(cfg.run, cfg.actor, answer.worker))
+            pub.put(answer.encode())
+            counts["answered"] += 1
+
         try:
             while not stop.is_set():
-                item = inbox.get(timeout=0.2)
+                while due and due[0][0] <= time.monotonic():
+                    send(heapq.heappop(due)[2])
+                wait_s = min(max(due[0][0] - time.monotonic(), 0.0), 0.2) if due else 0.2
+                item = inbox.get(timeout=wait_s)
                 if item is None:
                     continue
                 try:
@@ -99,11 +120,11 @@ def run_actor(cfg: ActorConfig, bus_cfg: bus.BusConfig, stop: threading.Event) -
                     counts["malformed"] += 1
                     logger.warning("malformed %s on %s: %s", cfg.source, item.key, exc)
                     continue
-                pub = publishers.get(msg.worker)
-                if pub is None:
-                    pub = publishers[msg.worker] = bus.declare_publisher(session, keys.act(cfg.run, cfg.actor, msg.worker))
-                pub.put(act_for(cfg, msg).encode())
-                counts["answered"] += 1
+                answer = act_for(cfg, msg)
+                if cfg.latency_ms:
+                    heapq.heappush(due, (time.monotonic() + cfg.latency_ms / 1000.0, next(tick), answer))
+                else:
+                    send(answer)
         finally:
             inbox.close()
             presence.close()

@@ -131,7 +131,8 @@ class BatchLoop:
                 item = self.mail.get(self._wait_s())
                 while item is not None:
                     self._handle(*item)
-                    item = self.mail.get_nowait()
+                    # With several groups in flight replies never stop coming: look at stop in between.
+                    item = None if self.stop.is_set() else self.mail.get_nowait()
                 self._resend_late()
                 if time.monotonic() >= next_stats:
                     next_stats = time.monotonic() + self.cfg.stats_every_s
@@ -232,7 +233,9 @@ class BatchLoop:
                     self._said.discard("no_driver")
                 for pending in list(self.pending.values()):
                     if pending.actions is None and pending.route is not None:
-                        self._resend(pending, "a driver appeared")
+                        self.counters["resends"] += 1
+                        logger.info("re-publishing seq %d: a driver appeared", pending.seq)
+                        self._send(pending)
             self._drivers_known = drivers
         live = set(self.encoders.ids())
         for pending in list(self.pending.values()):

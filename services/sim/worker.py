@@ -72,6 +72,9 @@ class SimWorker:
         self.outcomes: Counter[str] = Counter()
         self.next_seq = 0
         self.started_at = time.monotonic()
+        self._first_step_at: float | None = None
+        self._last_step_at = 0.0
+        self._first_step_envs = 0
 
     # ------------------------------------------------------------------ episodes
     def start(self) -> list[EpisodeEvent]:
@@ -129,6 +132,10 @@ class SimWorker:
         ids = pending.batch.env_ids
         result = self.env.step(pending.actions, ids)
         self.counters["env_steps"] += len(ids)
+        now = time.monotonic()
+        if self._first_step_at is None:
+            self._first_step_at, self._first_step_envs = now, len(ids)
+        self._last_step_at = now
         events = []
         for row in np.flatnonzero(result.done):
             env_id = int(ids[row])
@@ -145,8 +152,13 @@ class SimWorker:
     def stats(self) -> dict[str, Any]:
         """Counters for the info queryable and the log."""
         elapsed = max(time.monotonic() - self.started_at, 1e-9)
+        steady = 0.0
+        if self._first_step_at is not None and self._last_step_at > self._first_step_at:
+            # From the first applied batch on: leaves out start-up and waiting for the driver to appear.
+            steady = (self.counters["env_steps"] - self._first_step_envs) / (self._last_step_at - self._first_step_at)
         return {**self.counters, "outcomes": dict(self.outcomes), "active_envs": int(self._active.sum()),
-                "env_steps_per_s": self.counters["env_steps"] / elapsed, "next_seq": self.next_seq}
+                "env_steps_per_s": self.counters["env_steps"] / elapsed, "steady_env_steps_per_s": steady,
+                "next_seq": self.next_seq}
 
     def close(self) -> None:
         self.env.close()
