@@ -1,0 +1,151 @@
+"""Backends: tiny checkpoints load through from_pretrained, embeddings follow the paper, offline fails fast."""
+
+from __future__ import annotations
+
+import hashlib
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from services.encoder import backends, tiny
+from services.encoder.backends import ModelUnavailableError, load_encoder
+
+RNG = np.random.default_rng(1)
+IMAGES = RNG.integers(0, 256, (4, 96, 96, 3), dtype=np.uint8)
+TEXTS = ["the target is the red ball which is to your left.", "go to the blue ball",
+         "the target is the red ball which is to your left.", "the target is the green ball which is straight ahead."]
+
+
+@pytest.fixture(scope="module")
+def encoders() -> dict[str, backends.Encoder]:
+    return {name: load_encoder(name) for name in tiny.TINY_NAMES}
+
+
+def test_tiny_build_is_deterministic(tmp_path: Path) -> None:
+    a = tiny.ensure_tiny("tiny-clip", tmp_path / "a")
+    b = tiny.ensure_tiny("tiny-clip", tmp_path / "b")
+    digest = [hashlib.sha256((d / "model.safetensors").read_bytes()).hexdigest() for d in (a, b)]
+    assert digest[0] == digest[1]
+    assert tiny.ensure_tiny("tiny-clip", tmp_path / "a") == a  # cached: no rebuild
+
+
+def test_tiny_models_load_through_from_pretrained(encoders: dict) -> None:
+    dims = {name: enc.dim for name, enc in encoders.items()}
+    assert dims == {"tiny-siglip": 64, "tiny-clip": 32, "tiny-vilt": 48}
+    for name, enc in encoders.items():
+        assert enc.is_tiny and enc.model_id == name and enc.family == tiny.TINY_SPECS[name].family
+        out = enc.encode(IMAGES, TEXTS)
+        assert out.shape == (4, enc.dim) and out.dtype == np.float32
+        np.testing.assert_allclose(np.linalg.norm(out, axis=1), 1.0, atol=1e-5)
+        assert not np.allclose(out[0], out[1])  # different image and text give different embeddings
+
+
+@pytest.mark.parametrize("name", ["tiny-siglip", "tiny-clip"])
+def test_joint_is_l2_of_sum_of_l2_image_and_text(encoders: dict, name: str) -> None:
+    enc = encoders[name]
+    model, proc = enc._model, enc._processor
+    pixels = proc.image_processor(images=list(IMAGES), return_tensors="pt")
+    tokens = proc.tokenizer(TEXTS, padding="max_length", truncation=True, return_tensors="pt")
+    if name == "tiny-siglip":
+        tokens.pop("attention_mask")
+    with torch.inference_mode():
+        img = model.get_image_features(**pixels).pooler_output
+        txt = model.get_text_features(**tokens).pooler_output
+    l2 = torch.nn.functional.normalize
+    expected = l2(l2(img, dim=-1) + l2(txt, dim=-1), dim=-1).numpy()
+    np.testing.assert_allclose(enc.encode(IMAGES, TEXTS), expected, atol=1e-5)
+    np.testing.assert_allclose(load_encoder(name, kind="image").encode(IMAGES, None), l2(img, dim=-1).numpy(), atol=1e-5)
+    np.testing.assert_allclose(load_encoder(name, kind="text").encode(None, TEXTS), l2(txt, dim=-1).numpy(), atol=1e-5)
+
+
+def test_vilt_is_normalised_pooled_output(encoders: dict) -> None:
+    enc = encoders["tiny-vilt"]
+    inputs = enc._processor(images=list(IMAGES), text=TEXTS, padding="max_length", truncation=True, return_tensors="pt")
+    with torch.inference_mode():
+        pooled = enc._model(**inputs).pooler_output
+    np.testing.assert_allclose(enc.encode(IMAGES, TEXTS), torch.nn.functional.normalize(pooled, dim=-1).numpy(), atol=1e-5)
+    with pytest.raises(ValueError, match="only kind='joint'"):
+        load_encoder("tiny-vilt", kind="image")
+
+
+@pytest.mark.parametrize("name", tiny.TINY_NAMES)
+def test_embedding_does_not_depend_on_batch_composition(encoders: dict, name: str) -> None:
+    enc = encoders[name]
+    alone = enc.encode(IMAGES[:1], TEXTS[:1])
+    enc.clear_text_cache()  # recompute the text with a long neighbour in the same tokenizer call
+    mixed = enc.encode(IMAGES[:2], [TEXTS[0], "go " * 30])
+    np.testing.assert_allclose(alone[0], mixed[0], atol=1e-5)
+
+
+def test_text_cache_computes_each_string_once(encoders: dict) -> None:
+    enc = encoders["tiny-siglip"]
+    enc.clear_text_cache()
+    first = enc.encode(IMAGES, TEXTS)
+    assert (enc.text_cache_misses, enc.text_cache_hits) == (3, 1)  # TEXTS holds 3 distinct strings
+    again = enc.encode(IMAGES, TEXTS)
+    assert (enc.text_cache_misses, enc.text_cache_hits) == (3, 5)
+    np.testing.assert_array_equal(first, again)
+
+
+def test_bad_inputs_are_rejected(encoders: dict) -> None:
+    enc = encoders["tiny-siglip"]
+    with pytest.raises(ValueError, match="uint8"):
+        enc.encode(IMAGES.astype(np.float32), TEXTS)
+    with pytest.raises(ValueError, match="one instruction per image"):
+        enc.encode(IMAGES, TEXTS[:2])
+
+
+@pytest.mark.parametrize("model, match", [
+    ("google/siglip-so400m-patch14-384", "huggingface-cli download"),
+    ("some-org/not-a-model", "not available locally"),
+    ("tiny-bert", "built-in tiny models"),
+    ("/nonexistent/checkpoint/dir", "does not exist"),
+])
+def test_unavailable_models_fail_fast_with_instructions(model: str, match: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.delenv(backends.ALLOW_DOWNLOAD_ENV, raising=False)
+    t0 = time.monotonic()
+    with pytest.raises(ModelUnavailableError, match=match):
+        load_encoder(model)
+    assert time.monotonic() - t0 < 2.0
+
+
+def test_local_checkpoint_directory_loads(tmp_path: Path) -> None:
+    path = tiny.ensure_tiny("tiny-siglip", tmp_path)
+    enc = load_encoder(str(path))
+    assert enc.family == "siglip" and not enc.is_tiny and enc.dim == 64
+    np.testing.assert_allclose(enc.encode(IMAGES, TEXTS), load_encoder("tiny-siglip").encode(IMAGES, TEXTS), atol=1e-6)
+
+
+def test_torch_preprocessing_matches_processor(encoders: dict) -> None:
+    for name in ("tiny-siglip", "tiny-clip"):
+        ref = encoders[name]
+        fast = load_encoder(name, preprocess="torch")
+        a = fast._pixels(IMAGES)["pixel_values"]
+        b = ref._pixels(IMAGES)["pixel_values"]
+        assert a.shape == b.shape
+        assert (a - b).abs().mean().item() < 0.02  # pixel values span [-2, 2]; PIL rounds to uint8 after resize
+        cos = (fast.encode(IMAGES, TEXTS) * ref.encode(IMAGES, TEXTS)).sum(axis=1)
+        assert cos.min() > 0.999
+
+
+def test_so400m_architecture_config() -> None:
+    cfg = backends.so400m_config()
+    v, t = cfg.vision_config, cfg.text_config
+    assert (v.hidden_size, v.num_hidden_layers, v.num_attention_heads, v.intermediate_size) == (1152, 27, 16, 4304)
+    assert (v.patch_size, v.image_size) == (14, 384)
+    assert (t.hidden_size, t.num_hidden_layers, t.num_attention_heads, t.intermediate_size) == (1152, 27, 16, 4304)
+    assert (t.vocab_size, t.max_position_embeddings) == (32000, 64)
+
+
+def test_random_siglip_builder_runs_a_shallow_so400m() -> None:
+    # One layer per tower keeps this quick on a CPU; the full 27 layers run in `vlnav bench encoder
+    # --model so400m-random --device cuda`.
+    model, processor = backends.build_random_siglip(backends.so400m_config(num_layers=1), "cpu", torch.float32)
+    source = backends.ModelSource(backends.SO400M_RANDOM, None, "siglip", False)
+    enc = backends.Encoder(source, model, processor, "joint", "cpu", torch.float32)
+    out = enc.encode(IMAGES[:2], TEXTS[:2])
+    assert enc.dim == 1152 and out.shape == (2, 1152)
+    assert processor.image_processor.size.height == 384
