@@ -81,13 +81,14 @@ class CheckpointMismatchError(CheckpointError):
 # --- public API ----------------------------------------------------------------------------------
 
 
-def save_checkpoint(path: Path, model: BCPolicy, meta: dict) -> Path:
+def save_checkpoint(path: Path, model: BCPolicy, meta: dict, extra_files: dict[str, bytes] | None = None) -> Path:
     """Write ``model`` and ``meta`` as a checkpoint directory at ``path``, atomically; returns ``path``.
 
     ``meta`` must hold the fields of ``META_FIELDS`` (and may hold those of ``OPTIONAL_META_FIELDS``,
     or the architecture fields if they agree with the model, as in a dict from ``load_checkpoint``).
     An existing checkpoint at ``path`` is replaced; any other existing file or non-empty directory there
-    is refused.
+    is refused. ``extra_files`` (plain names -> contents, e.g. the loss curves) are written into the
+    checkpoint directory in the same atomic step; readers ignore them.
 
     Raises:
         CheckpointError: invalid ``meta``, or ``path`` holds something that is not a checkpoint.
@@ -105,6 +106,10 @@ def save_checkpoint(path: Path, model: BCPolicy, meta: dict) -> Path:
     try:
         _write_file(tmp / WEIGHTS_FILE, weights)
         _write_file(tmp / CONFIG_FILE, config_bytes)
+        for name, data in (extra_files or {}).items():
+            if Path(name).name != name or name in (WEIGHTS_FILE, CONFIG_FILE) or name.startswith("."):
+                raise CheckpointError(f"extra file name must be a plain new file name, got {name!r}")
+            _write_file(tmp / name, data)
         _fsync_dir(tmp)
         _move_into_place(tmp, path)
     except BaseException:
@@ -390,3 +395,30 @@ def _interrupted_save_hint(path: Path) -> str:
     if leftovers:
         return f" (an interrupted save left the previous checkpoint at {leftovers[-1]})"
     return ""
+
+
+# --- policy updates on the bus ---------------------------------------------------------------------
+
+
+def to_policy_update(run: str, model: BCPolicy, meta: dict):
+    """A ``PolicyUpdate`` message carrying ``model`` (one safetensors blob) and its full config as ``meta``."""
+    from common.messages import PolicyUpdate
+
+    config = _build_config(model, meta)
+    weights = _encode_weights(model, metadata={BYTES_METADATA_KEY: _dump_json(config)})
+    return PolicyUpdate(run=run, version=config["policy_version"], meta=config, weights=weights)
+
+
+def from_policy_update(msg) -> tuple[BCPolicy, dict]:
+    """The policy and config of a ``PolicyUpdate``; the blob's own config is authoritative.
+
+    Raises:
+        CheckpointError: the weights are not a vlnav policy blob, or the message's version disagrees
+            with the blob's.
+    """
+    model, config = policy_from_bytes(msg.weights)
+    if config["policy_version"] != msg.version:
+        raise CheckpointError(
+            f"policy update says version {msg.version} but its weights carry version {config['policy_version']}"
+        )
+    return model, config

@@ -106,6 +106,27 @@ class BCPolicy(nn.Module):
             self.input_mean.copy_(torch.from_numpy(mean.astype(np.float32)))
             self.input_std.copy_(torch.from_numpy(std.astype(np.float32)))
 
+    def refit_standardizer(self, x: np.ndarray, rows: np.ndarray | None = None) -> None:
+        """Refit the standardiser on new data without changing what the network computes.
+
+        The online learner's data drifts while it trains. Swapping in a new mean and std under trained
+        weights would shift every input; instead the first linear layer absorbs the change exactly:
+        with z = (x - m) / s, W z + b equals W' z' + b' for W' = W * s'/s (per column) and
+        b' = b + W ((m' - m) / s). Only the optimiser's moment estimates see a change of basis.
+        """
+        first = self.net[0]
+        old_mean = self.input_mean.detach().clone().double()
+        old_std = self.input_std.detach().clone().double()
+        self.fit_standardizer(x, rows)
+        if not self.standardize:
+            return
+        new_mean = self.input_mean.detach().double()
+        new_std = self.input_std.detach().double()
+        with torch.no_grad():
+            w = first.weight.detach().double()
+            first.bias.copy_((first.bias.double() + w @ ((new_mean - old_mean) / old_std)).float())
+            first.weight.copy_((w * (new_std / old_std)[None, :]).float())
+
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if self.standardize:
             x = (x - self.input_mean) / self.input_std

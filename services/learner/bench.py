@@ -1,0 +1,127 @@
+"""`vlnav bench learner`: offline BC training throughput, and the online learner's lag behind a stream.
+
+The online part starts a stand-in for the pipeline in a separate (spawned) process: it publishes, for
+``workers`` simulated sim workers at ``rate_hz`` steps per second, one EmbBatch of ``envs`` rows and the
+matching expert ActBatch per step, the expert half first on odd steps so the joiner sees both orders.
+The learner runs in this process on a real zenoh peer session. Reported lags:
+
+* join lag: from the later publication of a sample's two halves to the sample sitting in the buffer;
+* policy lag: from the newest buffered sample's publication to the policy update that includes it.
+
+The ratio is offline training throughput over the simulated stream's sample rate: how many times over
+the learner could pass every streamed sample through an optimiser step.
+"""
+
+from __future__ import annotations
+
+import logging
+import multiprocessing as mp
+import threading
+import time
+
+import numpy as np
+
+logger = logging.getLogger(__name__)
+
+RUN = "bench-learner"
+MODEL_ID = "bench-encoder"
+
+
+def run(samples: int = 20000, dim: int = 768, epochs: int = 3, online_s: float = 10.0, workers: int = 4,
+        envs: int = 8, rate_hz: float = 10.0) -> dict:
+    rows = [_offline(samples, dim, epochs)]
+    stream_rate = workers * envs * rate_hz
+    if online_s > 0:
+        rows.append(_online(dim, online_s, workers, envs, rate_hz))
+    return {
+        "name": "learner",
+        "rows": rows,
+        "ratio": {"value": rows[0]["samples_per_s"] / stream_rate, "of": "offline training samples/s",
+                  "against": f"stream samples/s ({workers} workers x {envs} envs x {rate_hz:g} Hz = {stream_rate:g})"},
+    }
+
+
+def _offline(samples: int, dim: int, epochs: int) -> dict:
+    import torch
+
+    from services.learner.train import TrainConfig, train_bc
+
+    X, Y, episodes = synthetic(samples, dim, seed=0)
+    torch_threads = torch.get_num_threads()
+    result = train_bc(X, Y, episodes, TrainConfig(epochs=epochs), progress=False)
+    return {"case": f"offline train_bc ({samples} x {dim}, 256-256, batch 256)", "samples_per_s": result.samples_per_s,
+            "val_loss": result.best_val_loss, "torch_threads": torch_threads}
+
+
+def _online(dim: int, online_s: float, workers: int, envs: int, rate_hz: float) -> dict:
+    from common import bus
+    from services.learner import service
+    from services.learner.config import LearnerConfig
+
+    hub = bus.free_tcp_endpoint()
+    cfg = LearnerConfig(run=RUN, publish_every_steps=100, idle_exit_s=1.5, min_samples=256, steps_per_sample=4.0)
+    ctx = mp.get_context("spawn")
+    proc = ctx.Process(target=publish_stream, args=(hub, RUN, dim, workers, envs, rate_hz, online_s), daemon=True)
+    proc.start()
+    try:
+        result = service.run(cfg, bus.embedded_config(hub, listen_hub=True), threading.Event())
+    finally:
+        proc.join(timeout=30)
+        if proc.is_alive():
+            proc.terminate()
+    s = result.stats
+    join, policy = s["join_lag_ms"] or {}, s["policy_lag_ms"] or {}
+    return {
+        "case": f"online learner, {workers}x{envs} envs at {rate_hz:g} Hz, dim {dim}, {online_s:g} s",
+        "samples_per_s": s["train_samples_per_s"], "rows_received": s["rows_received"],
+        "expected_rows": int(workers * envs * rate_hz * online_s), "steps": s["steps"],
+        "policy_versions": len(result.published_versions),
+        "join_lag_p50_ms": join.get("p50"), "join_lag_p99_ms": join.get("p99"),
+        "policy_lag_p50_ms": policy.get("p50"), "policy_lag_p99_ms": policy.get("p99"),
+        "val_loss": s["val_loss"], "missing": result.join["missing_emb"] + result.join["missing_act"],
+    }
+
+
+def synthetic(n: int, dim: int, seed: int = 0, steps_per_episode: int = 100) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Embeddings with a known smooth mapping to actions in (-1, 1), in whole episodes."""
+    rng = np.random.default_rng(seed)
+    X = rng.normal(size=(n, dim)).astype(np.float32)
+    W = rng.normal(size=(dim, 2)) / np.sqrt(dim)
+    Y = np.tanh(X @ W).astype(np.float32)
+    return X, Y, np.arange(n) // steps_per_episode
+
+
+def publish_stream(hub: str, run: str, dim: int, workers: int, envs: int, rate_hz: float, duration_s: float,
+                   wait_for: str = "learner") -> None:
+    """A stand-in pipeline (run in a spawned process): EmbBatch + expert ActBatch per worker step."""
+    from common import bus, keys
+    from common.messages import ActBatch, EmbBatch
+
+    rng = np.random.default_rng(1)
+    W = rng.normal(size=(dim, 2)) / np.sqrt(dim)
+    with bus.open_session(bus.embedded_config(hub)) as session:
+        with bus.LivenessWatch(session, run, wait_for) as watch:
+            if not watch.wait_for(bool, timeout_s=30):
+                raise TimeoutError(f"no {wait_for} came up on {hub}")
+        names = [f"w{i}" for i in range(workers)]
+        emb_pubs = {w: bus.declare_publisher(session, keys.emb(run, w)) for w in names}
+        act_pubs = {w: bus.declare_publisher(session, keys.act(run, "expert", w)) for w in names}
+        env_ids = np.arange(envs)
+        t0 = time.monotonic()
+        seq = 0
+        while time.monotonic() - t0 < duration_s:
+            for i, w in enumerate(names):
+                x = rng.normal(size=(envs, dim)).astype(np.float32)
+                episodes = (seq // 50) * workers * envs + i * envs + env_ids
+                emb = EmbBatch(run=run, worker=w, seq=seq, encoder="enc-0", model=MODEL_ID, kind="joint",
+                               env_ids=env_ids, episodes=episodes, episode_steps=np.full(envs, seq % 50),
+                               emb=x, t_obs_ns=time.time_ns())
+                act = ActBatch(run=run, worker=w, seq=seq, actor="expert", env_ids=env_ids,
+                               actions=np.tanh(x @ W).astype(np.float32))
+                halves = [(emb_pubs[w], emb), (act_pubs[w], act)]
+                for pub, msg in (halves if seq % 2 == 0 else halves[::-1]):
+                    pub.put(msg.encode())
+            seq += 1
+            time.sleep(max(0.0, t0 + seq / rate_hz - time.monotonic()))
+        for pub in (*emb_pubs.values(), *act_pubs.values()):
+            pub.undeclare()

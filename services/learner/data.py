@@ -1,0 +1,104 @@
+"""Offline training data for `vlnav learner train`: arrays from ``.npz`` files or MCAP recordings.
+
+An ``.npz`` holds ``emb`` [M, D] float, ``actions`` [M, 2] float and ``episodes`` [M] int, and may hold
+``model`` and ``kind`` (0-d strings) naming the encoder. MCAP recordings are read with the recorder's
+dataset reader (services/recorder/dataset.py), which joins embeddings with expert actions by ids.
+A directory stands for every ``*.npz`` and ``*.mcap`` file in it.
+"""
+
+from __future__ import annotations
+
+import logging
+import zipfile
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+logger = logging.getLogger(__name__)
+
+SUFFIXES = (".npz", ".mcap")
+
+
+@dataclass
+class TrainingData:
+    """Training arrays and what they were made with."""
+
+    X: np.ndarray
+    Y: np.ndarray
+    episodes: np.ndarray
+    model: str | None = None
+    """Encoder model id, when the data says."""
+    kind: str = "joint"
+    files: list[str] = field(default_factory=list)
+    extra: dict = field(default_factory=dict)
+    """Anything else the reader reported (outcomes, task profile, prompt style)."""
+
+
+def expand(paths: list[Path]) -> list[Path]:
+    """Files named, plus the ``*.npz`` / ``*.mcap`` files of directories named, sorted; ValueError if none."""
+    files: list[Path] = []
+    for p in map(Path, paths):
+        if p.is_dir():
+            found = sorted(f for f in p.iterdir() if f.suffix in SUFFIXES and f.is_file())
+            if not found:
+                raise ValueError(f"directory {p} holds no .npz or .mcap files")
+            files += found
+        elif p.is_file():
+            if p.suffix not in SUFFIXES:
+                raise ValueError(f"{p}: unknown data file type {p.suffix!r} (expected .npz or .mcap)")
+            files.append(p)
+        else:
+            raise ValueError(f"{p} does not exist")
+    return files
+
+
+def load(paths: list[Path]) -> TrainingData:
+    """Read and concatenate every file; episode ids stay as recorded (global per run).
+
+    Raises:
+        ValueError: a file is unreadable, lacks an array, or the files disagree on encoder or size.
+    """
+    files = expand(paths)
+    parts = [_load_npz(f) if f.suffix == ".npz" else _load_mcap(f) for f in files]
+    models = {p.model for p in parts if p.model}
+    if len(models) > 1:
+        raise ValueError(f"the data files come from different encoders: {sorted(models)}")
+    dims = {p.X.shape[1] for p in parts}
+    if len(dims) > 1:
+        raise ValueError(f"the data files have different embedding sizes: {sorted(dims)}")
+    extra: dict = {}
+    for p in parts:
+        extra.update(p.extra)
+    return TrainingData(
+        X=np.concatenate([p.X for p in parts]), Y=np.concatenate([p.Y for p in parts]),
+        episodes=np.concatenate([p.episodes for p in parts]), model=models.pop() if models else None,
+        kind=parts[0].kind, files=[str(f) for f in files], extra=extra,
+    )
+
+
+def _load_npz(path: Path) -> TrainingData:
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            missing = [k for k in ("emb", "actions", "episodes") if k not in z.files]
+            if missing:
+                raise ValueError(f"{path}: missing arrays {missing} (has {z.files})")
+            model = str(z["model"]) if "model" in z.files else None
+            kind = str(z["kind"]) if "kind" in z.files else "joint"
+            return TrainingData(X=z["emb"], Y=z["actions"], episodes=z["episodes"], model=model, kind=kind)
+    except (OSError, EOFError, zipfile.BadZipFile) as exc:
+        raise ValueError(f"{path}: not a readable .npz: {exc}") from None
+
+
+def _load_mcap(path: Path) -> TrainingData:
+    try:
+        from services.recorder import dataset
+    except ModuleNotFoundError as exc:
+        raise ValueError(f"{path}: reading MCAP needs services/recorder/dataset.py, which is missing ({exc})") from None
+    return _from_recorder(dataset, path)
+
+
+def _from_recorder(dataset, path: Path) -> TrainingData:
+    ds = dataset.load(path)
+    return TrainingData(X=ds.emb, Y=ds.actions, episodes=ds.episodes, model=getattr(ds, "model", None),
+                        kind=getattr(ds, "kind", "joint") or "joint")

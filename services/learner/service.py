@@ -1,0 +1,155 @@
+"""`vlnav learner serve`: subscribes keys.emb_all(run) and keys.act_all(run, expert), trains online, and
+publishes PolicyUpdate on keys.policy(run) every ``publish_every_steps`` steps and at the end.
+
+Late joiners: the same key has a queryable that answers with the latest PolicyUpdate, so a student that
+starts after a publication asks for it instead of waiting for the next one.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from dataclasses import dataclass
+
+import zenoh
+
+from common import bus, keys
+from common.messages import ActBatch, EmbBatch, MessageError, decode
+from services.learner.checkpoint import save_checkpoint, to_policy_update
+from services.learner.config import LearnerConfig
+from services.learner.joiner import StreamJoiner
+from services.learner.online import OnlineTrainer
+
+logger = logging.getLogger(__name__)
+
+_POLL_S = 0.01
+_DRAIN_MAX = 64  # messages taken per loop turn, so training steps interleave with a busy stream
+
+
+@dataclass
+class LearnerResult:
+    """What one ``run`` did."""
+
+    stats: dict
+    join: dict
+    published_versions: list[int]
+
+
+def run(cfg: LearnerConfig, bus_cfg: bus.BusConfig, stop: threading.Event) -> LearnerResult:
+    """Learn until ``stop`` is set, ``max_steps`` are done or the stream has been idle ``idle_exit_s``."""
+    trainer = OnlineTrainer(cfg)
+    joiner = StreamJoiner(cfg.join)
+    latest = _Latest()
+    published: list[int] = []
+    bad = {"decode_errors": 0}
+
+    def stats() -> dict:
+        return {**trainer.stats(), "join": dict(joiner.counters), "pending": joiner.pending(), **bad}
+
+    with bus.open_session(bus_cfg) as session:
+        policy_pub = bus.declare_publisher(session, keys.policy(cfg.run))
+        queryable = session.declare_queryable(keys.policy(cfg.run), latest.answer)
+        emb_in = bus.Inbox(session, keys.emb_all(cfg.run), maxsize=cfg.inbox_size)
+        act_in = bus.Inbox(session, keys.act_all(cfg.run, cfg.expert_actor), maxsize=cfg.inbox_size)
+        presence = bus.Presence(session, cfg.run, "learner", cfg.ident, stats=stats)
+        try:
+            logger.info("learning on run %s from actor %s", cfg.run, cfg.expert_actor)
+            while not stop.is_set():
+                got = _drain(emb_in, act_in, joiner, trainer, bad, wait_s=0 if trainer.can_step() else _POLL_S)
+                joiner.expire()
+                if trainer.can_step():
+                    trainer.step()
+                    if trainer.should_publish():
+                        _publish(cfg, trainer, policy_pub, latest, published)
+                if cfg.max_steps and trainer.steps >= cfg.max_steps:
+                    logger.info("reached max_steps %d", cfg.max_steps)
+                    break
+                if (not got and cfg.idle_exit_s and trainer.steps
+                        and time.monotonic() - trainer.t_last_sample > cfg.idle_exit_s and not trainer.can_step()):
+                    logger.info("no new samples for %.1f s: stopping", cfg.idle_exit_s)
+                    break
+            if trainer.steps and latest.step != trainer.steps:
+                _publish(cfg, trainer, policy_pub, latest, published, final=True)
+            if cfg.out is not None and latest.policy is not None:
+                save_checkpoint(cfg.out, *latest.policy)
+        finally:
+            presence.close()
+            emb_in.close()
+            act_in.close()
+            queryable.undeclare()
+            policy_pub.undeclare()
+    logger.info("learner done: %s", {k: v for k, v in stats().items() if k != "join"})
+    logger.info("join counters: %s", joiner.counters)
+    return LearnerResult(stats=stats(), join=dict(joiner.counters), published_versions=published)
+
+
+# --- helpers -------------------------------------------------------------------------------------
+
+
+class _Latest:
+    """The newest PolicyUpdate payload, answered to queries on keys.policy(run)."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._payload: bytes | None = None
+        self.step = -1
+        """Optimiser step of the newest publication."""
+        self.policy: tuple | None = None
+        """(BCPolicy, meta) of the newest publication."""
+
+    def set(self, payload: bytes, step: int, policy: tuple) -> None:
+        with self._lock:
+            self._payload = payload
+        self.step = step
+        self.policy = policy
+
+    def answer(self, query: zenoh.Query) -> None:
+        with self._lock:
+            payload = self._payload
+        if payload is not None:
+            query.reply(query.key_expr, payload)
+
+
+def _drain(emb_in: bus.Inbox, act_in: bus.Inbox, joiner: StreamJoiner, trainer: OnlineTrainer,
+           bad: dict, wait_s: float) -> int:
+    got = 0
+    first = emb_in.get(timeout=wait_s) if wait_s else emb_in.get_nowait()
+    items = [(first, EmbBatch)] if first is not None else []
+    while got < _DRAIN_MAX:
+        if not items:
+            r = act_in.get_nowait()
+            if r is not None:
+                items.append((r, ActBatch))
+            r = emb_in.get_nowait()
+            if r is not None:
+                items.append((r, EmbBatch))
+            if not items:
+                break
+        received, cls = items.pop(0)
+        got += 1
+        try:
+            msg = decode(received.payload, expect=cls)
+        except MessageError as exc:
+            bad["decode_errors"] += 1
+            if bad["decode_errors"] <= 5:
+                logger.warning("dropping undecodable message on %s: %s", received.key, exc)
+            continue
+        joined = joiner.add_emb(msg) if cls is EmbBatch else joiner.add_act(msg)
+        if joined is not None:
+            trainer.add(joined)
+    return got
+
+
+def _publish(cfg: LearnerConfig, trainer: OnlineTrainer, pub, latest: _Latest, published: list[int],
+             final: bool = False) -> None:
+    policy, meta = trainer.snapshot()
+    payload = to_policy_update(cfg.run, policy, meta).encode()
+    pub.put(payload)
+    latest.set(payload, trainer.steps, (policy, meta))
+    published.append(trainer.version)
+    logger.info(
+        "published policy v%d%s: step %d, train loss %.5f, val loss %s, %d samples",
+        trainer.version, " (final)" if final else "", trainer.steps, trainer.last_loss,
+        "n/a" if trainer.last_val_loss is None else f"{trainer.last_val_loss:.5f}", trainer.rows_received,
+    )
