@@ -1,0 +1,235 @@
+"""Sim worker: episode schedule (bus-free), then real zenoh sessions: a scripted actor in another process,
+malformed and mismatched actions, rerouting when an encoder disappears, running with only an actor."""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from common import bus, keys
+from common.messages import ActBatch, EpisodeEvent, ObsBatch, decode
+from common.task import episode_spec
+from services.sim import scripted_actor, service
+from services.sim.config import SimConfig
+from services.sim.env import VecEnv
+from services.sim.worker import Rejected, SimWorker
+
+SMALL = (("image_size_px", 32),)
+
+
+# ---------------------------------------------------------------------- bus-free
+def _episodes_of(worker_index, num_workers, episodes, envs):
+    cfg = SimConfig(worker_index=worker_index, num_workers=num_workers, episodes=episodes, num_envs=envs,
+                    obs_mode="state", task_overrides=(("max_steps", 1),))
+    worker = SimWorker(cfg)
+    events = worker.start()
+    while not worker.finished:
+        for group in range(len(worker.groups)):
+            pending = worker.next_batch(group)
+            if pending is not None:
+                pending.actions = np.zeros((len(pending.batch.env_ids), 2))
+                events += worker.apply(pending)
+    worker.close()
+    return events
+
+
+def test_worker_runs_its_share_of_global_episodes():
+    events = _episodes_of(1, 3, 10, 2)
+    starts = [e for e in events if e.event == "start"]
+    ends = [e for e in events if e.event == "end"]
+    assert sorted(e.episode for e in starts) == [1, 4, 7]
+    assert sorted(e.episode for e in ends) == [1, 4, 7] and {e.outcome for e in ends} == {"timeout"}
+    task = SimConfig().task()
+    for e in starts:
+        spec = episode_spec(task, 0, e.episode)
+        assert e.target == spec.target and e.start_pose == pytest.approx([spec.x, spec.y, spec.yaw])
+
+
+def test_episodes_are_the_same_whatever_the_number_of_workers_and_envs():
+    def key(events):
+        return sorted((e.episode, e.target, tuple(e.start_pose)) for e in events if e.event == "start")
+
+    one = key(_episodes_of(0, 1, 6, 4))
+    two = key(_episodes_of(0, 2, 6, 1) + _episodes_of(1, 2, 6, 3))
+    assert one == two and [k[0] for k in one] == list(range(6))
+
+
+def test_actions_are_matched_by_env_id():
+    worker = SimWorker(SimConfig(num_envs=3, obs_mode="state", episodes=3))
+    worker.start()
+    pending = worker.next_batch(0)
+    msg = ActBatch(run="default", worker="sim0", seq=0, actor="expert", env_ids=np.array([2, 0, 1]),
+                   actions=np.array([[0.2, 0.2], [0.0, 0.0], [0.1, 0.1]], dtype=np.float32))
+    np.testing.assert_allclose(worker.check_actions(pending, msg)[:, 0], [0.0, 0.1, 0.2], atol=1e-6)
+    msg.env_ids = np.array([0, 1, 5])
+    with pytest.raises(Rejected, match="do not match"):
+        worker.check_actions(pending, msg)
+    worker.close()
+
+
+def test_config_errors_quote_the_value():
+    with pytest.raises(ValueError, match="got 3"):
+        SimConfig(worker_index=3, num_workers=2)
+    with pytest.raises(ValueError, match="'video'"):
+        SimConfig(obs_mode="video")
+    with pytest.raises(ValueError, match="unknown Task fields"):
+        SimConfig(task_overrides=(("colour", 1),))
+
+
+# ---------------------------------------------------------------------- over zenoh
+def _actor_main(hub: str, run: str) -> None:
+    stop = bus.install_signal_handlers()
+    scripted_actor.run_actor(scripted_actor.ActorConfig(run=run, policy="pursuit"), bus.embedded_config(hub), stop)
+
+
+class Background:
+    """A function run on a thread with its own stop event (a service with its own zenoh session)."""
+
+    def __init__(self, fn, *args):
+        self.stop = threading.Event()
+        self.result = None
+        self.thread = threading.Thread(target=self._main, args=(fn, args), daemon=True)
+        self.thread.start()
+
+    def _main(self, fn, args):
+        self.result = fn(*args, self.stop)
+
+    def join(self, timeout=30.0):
+        self.thread.join(timeout)
+        assert not self.thread.is_alive(), "background service did not finish"
+        return self.result
+
+    def close(self):
+        self.stop.set()
+        self.thread.join(10)
+
+
+def _guard(stop: threading.Event, seconds: float) -> threading.Timer:
+    timer = threading.Timer(seconds, stop.set)
+    timer.daemon = True
+    timer.start()
+    return timer
+
+
+def test_worker_driven_by_scripted_actor_in_another_process():
+    hub, run = bus.free_tcp_endpoint(), "simproc"
+    actor = mp.get_context("spawn").Process(target=_actor_main, args=(hub, run), daemon=True)
+    actor.start()
+    cfg = SimConfig(run=run, num_envs=2, episodes=4, obs_mode="state", resend_after_s=1.0)
+    stop = threading.Event()
+    timer = _guard(stop, 90.0)
+    try:
+        with bus.open_session(bus.embedded_config(hub, listen_hub=True)) as session:
+            with bus.Inbox(session, keys.episode_all(run)) as inbox:
+                stats = service.run(cfg, bus.embedded_config(hub), stop)
+                time.sleep(0.3)
+                events = [decode(item.payload, expect=EpisodeEvent) for item in iter(inbox.get_nowait, None)]
+    finally:
+        timer.cancel()
+        actor.terminate()
+        actor.join(10)
+    assert not stop.is_set(), "the guard timer fired: the worker did not finish"
+    assert stats["episodes"] == 4 and stats["outcomes"] == {"success": 4}
+    ends = sorted((e for e in events if e.event == "end"), key=lambda e: e.episode)
+    starts = sorted((e for e in events if e.event == "start"), key=lambda e: e.episode)
+    assert [e.episode for e in starts] == [e.episode for e in ends] == [0, 1, 2, 3]
+    assert all(e.outcome == "success" and e.steps > 0 and e.path_length > 0 and e.driver == "expert" for e in ends)
+    assert sum(e.steps for e in ends) == stats["env_steps"]
+
+
+def test_bad_action_messages_are_counted_never_applied():
+    hub, run = bus.free_tcp_endpoint(), "simbad"
+    cfg = SimConfig(run=run, num_envs=2, episodes=2, obs_mode="state", max_steps=2, resend_after_s=30.0)
+    worker = SimWorker(cfg)
+    with bus.open_session(bus.embedded_config(hub, listen_hub=True)) as session:
+        obs_inbox = bus.Inbox(session, keys.obs_all(run))
+        presence = bus.Presence(session, run, "expert", "test")
+        pub = bus.declare_publisher(session, keys.act(run, "expert", "sim0"))
+        bg = Background(lambda c, b, stop: service.run(c, b, stop, worker=worker), cfg, bus.embedded_config(hub))
+        try:
+            def answer(seq, ids, actions, worker_id="sim0"):
+                return ActBatch(run=run, worker=worker_id, seq=seq, actor="expert", env_ids=np.asarray(ids),
+                                actions=np.asarray(actions, dtype=np.float32)).encode()
+
+            first = decode(obs_inbox.get(timeout=30).payload, expect=ObsBatch)
+            ids = first.env_ids
+            good = np.ones((2, 2))
+            for payload in (b"\x93not msgpack", answer(0, ids, [[np.nan, 0], [0, 0]]), answer(0, ids, np.ones((2, 3))),
+                            answer(0, [0, 7], good), answer(0, ids, good, worker_id="sim9"), answer(99, ids, good)):
+                pub.put(payload)
+            pub.put(answer(0, ids, good))
+            second = first
+            while second.seq == 0:  # seq 0 may come again: the worker re-publishes when a driver appears
+                second = decode(obs_inbox.get(timeout=30).payload, expect=ObsBatch)
+            assert second.seq == 1
+            pub.put(answer(0, ids, good))  # a duplicate of an applied batch
+            pub.put(answer(1, ids, good))
+            stats = bg.join(60)
+        finally:
+            bg.close()
+            obs_inbox.close()
+            presence.close()
+            pub.undeclare()
+    assert stats["bad_act"] == 6 and stats["stale_act"] == 1
+    assert stats["env_steps"] == 4 and stats["batches"] == 2
+    with VecEnv(cfg.task(), 2, obs_mode="state") as ref:  # the same episodes with (1, 1) twice
+        for i in range(2):
+            ref.reset(i, 0, i)
+        ref.step(good)
+        ref.step(good)
+        np.testing.assert_array_equal(worker.env.poses(), ref.poses())
+
+
+def test_pixels_batch_goes_to_another_encoder_when_its_encoder_disappears():
+    hub, run = bus.free_tcp_endpoint(), "simroute"
+    cfg = SimConfig(run=run, num_envs=1, episodes=1, obs_mode="pixels", max_steps=3, resend_after_s=30.0,
+                    task_overrides=SMALL)
+    with bus.open_session(bus.embedded_config(hub, listen_hub=True)) as session:
+        mute_inbox = bus.Inbox(session, keys.obs_for_encoder(run, "mute"))
+        mute = bus.Presence(session, run, "encoder", "mute")
+        actor = Background(scripted_actor.run_actor, scripted_actor.ActorConfig(run=run, policy="constant"),
+                           bus.embedded_config(hub))
+        sim = Background(service.run, cfg, bus.embedded_config(hub))
+        echo = None
+        try:
+            got = decode(mute_inbox.get(timeout=30).payload, expect=ObsBatch)
+            assert got.seq == 0 and got.images.shape == (1, 32, 32, 3)
+            echo = Background(scripted_actor.run_echo_encoder, run, "echo", bus.embedded_config(hub))
+            time.sleep(0.5)  # let the echo encoder's token arrive first; seq 0 must still wait for "mute"
+            assert sim.thread.is_alive()
+            mute.close()  # the chosen encoder dies without answering
+            stats = sim.join(60)
+        finally:
+            for bg in (sim, actor, echo):
+                if bg is not None:
+                    bg.close()
+            mute_inbox.close()
+            mute.close()
+    assert stats["env_steps"] == 3 and stats["resends"] >= 1
+    assert echo.result["encoded"] >= 3
+    assert mute_inbox.qsize() == 0  # nothing after seq 0 went to the dead encoder
+
+
+def test_pixels_without_waiting_for_embeddings_runs_with_only_an_actor():
+    hub, run = bus.free_tcp_endpoint(), "simnoemb"
+    cfg = SimConfig(run=run, num_envs=2, episodes=0, obs_mode="pixels", wait_emb=False, max_steps=4,
+                    resend_after_s=1.0, task_overrides=SMALL, splits=2)
+    with bus.open_session(bus.embedded_config(hub, listen_hub=True)) as session:
+        with bus.Inbox(session, keys.obs(run, "sim0", keys.NO_ROUTE)) as unrouted:
+            actor = Background(scripted_actor.run_actor, scripted_actor.ActorConfig(run=run, policy="constant"),
+                               bus.embedded_config(hub))
+            try:
+                stop = threading.Event()
+                timer = _guard(stop, 60.0)
+                stats = service.run(cfg, bus.embedded_config(hub), stop)
+                timer.cancel()
+            finally:
+                actor.close()
+            batches = [decode(i.payload, expect=ObsBatch) for i in iter(unrouted.get_nowait, None)]
+    assert stats["env_steps"] == 4 and stats["batches"] == 4
+    assert {b.seq for b in batches} == {0, 1, 2, 3}
+    assert all(len(b.env_ids) == 1 and b.images is not None for b in batches)  # two groups of one env
