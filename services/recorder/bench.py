@@ -124,7 +124,7 @@ def drive(session: Any, run: str, worker: str = "w0", envs: int = 4, steps: int 
 
 def start_recorder(hub: str, run: str, out_dir: str | Path, *extra: str, log_file: Any = None) -> subprocess.Popen:
     """A `vlnav record` child process on the embedded peer mesh of ``hub``."""
-    cmd = [sys.executable, "-c", "from services.cli import main; main()", "record", "--run", run, "--out", str(out_dir),
+    cmd = [sys.executable, "-m", "services", "record", "--run", run, "--out", str(out_dir),
            "--mode", "peer", "--connect", hub, "--listen", "tcp/127.0.0.1:0", "--log-level", "warning", *extra]
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=log_file or subprocess.DEVNULL, env=env)

@@ -108,10 +108,11 @@ def _iter_file(path: Path, kinds: tuple[str, ...] | None) -> Iterator[tuple[str,
                 if keep(channel.topic):
                     yield channel.topic, message.data
         except errors as exc:
+            reason = str(exc) or type(exc).__name__
             if n == 0:
-                raise RecordingError(f"{path}: not a readable MCAP recording: {exc}") from None
+                raise RecordingError(f"{path}: not a readable MCAP recording: {reason}") from None
             log.warning("%s: no summary (the recorder was killed?); read %d messages up to the damaged end (%s)",
-                        path, n, exc)
+                        path, n, reason)
             return
         log.warning("%s: no summary (the recorder was killed?); read %d messages linearly", path, n)
 

@@ -36,6 +36,8 @@ def run(cfg: RecorderConfig, bus_cfg: bus.BusConfig, stop: threading.Event,
                 item = inbox.get(timeout=0.2)
                 if item is not None:
                     rec.write(item.key, item.payload, item.t_ns)
+                else:
+                    rec.tick()
                 if cfg.stats_interval_s and time.monotonic() - last_stats >= cfg.stats_interval_s:
                     log.info("recorded %s", _stats(rec, inbox))
                     last_stats = time.monotonic()

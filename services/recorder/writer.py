@@ -381,6 +381,7 @@ class Recording:
         self._writer: Any = None
         self._episodes_at_open = 0
         self._last_flush = time.monotonic()
+        self._unflushed = False
         self._since_size_check = 0
         self.view = View(None, cfg.run, cfg.view)
         self._open(0)
@@ -407,14 +408,21 @@ class Recording:
     def write(self, key: str, payload: bytes, recv_ns: int) -> None:
         self.view.handle(key, payload, recv_ns)
         self.bytes_in += len(payload)
-        now = time.monotonic()
-        if self.cfg.flush_interval_s and now - self._last_flush >= self.cfg.flush_interval_s:
-            self._writer.flush()
-            self._last_flush = now
+        self._unflushed = True
+        self.tick()
         self._since_size_check += 1
         if self._rotation_due():
             self._finish()
             self._open(len(self.files))
+
+    def tick(self) -> None:
+        """Close the open chunk if it is older than flush_interval_s; call it when idle too, so that what
+        arrived last is on disk (readable after a SIGKILL) even if nothing more comes."""
+        now = time.monotonic()
+        if self._unflushed and self.cfg.flush_interval_s and now - self._last_flush >= self.cfg.flush_interval_s:
+            self._writer.flush()
+            self._unflushed = False
+            self._last_flush = now
 
     def _rotation_due(self) -> bool:
         cfg = self.cfg

@@ -1,0 +1,61 @@
+"""A recorded run shared by the recorder tests: a real `vlnav record` process on a peer mesh, fed by a
+test-side publisher that steps the real VecEnv (pixels mode) and publishes what sim, encoder and expert do."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Iterator
+
+import pytest
+
+VLNAV = [sys.executable, "-m", "services"]
+RUN = "rectest"
+ENVS = 4
+STEPS = 40
+IMAGE_PX = 64
+
+
+@dataclass
+class Recorded:
+    files: list[Path]
+    published: dict[str, Any]
+    recorder_summary: dict[str, Any]
+    log: str
+
+
+def start_recorder(hub: str, run: str, out: Path, log_path: Path, *extra: str) -> subprocess.Popen:
+    cmd = [*VLNAV, "record", "--run", run, "--out", str(out), "--mode", "peer", "--connect", hub,
+           "--listen", "tcp/127.0.0.1:0", "--log-level", "info", *extra]
+    return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=open(log_path, "wb"), env=dict(os.environ))
+
+
+def terminate(proc: subprocess.Popen, timeout_s: float = 30.0) -> str:
+    proc.send_signal(signal.SIGTERM)
+    out, _ = proc.communicate(timeout=timeout_s)
+    return out.decode()
+
+
+@pytest.fixture(scope="session")
+def recorded(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Recorded]:
+    from common import bus
+    from services.recorder import bench
+
+    tmp = tmp_path_factory.mktemp("recorded")
+    hub = bus.free_tcp_endpoint()
+    with bus.open_session(bus.embedded_config(hub, listen_hub=True)) as session:
+        proc = start_recorder(hub, RUN, tmp / "out", tmp / "recorder.log")
+        try:
+            assert bench.wait_alive(session, RUN, "recorder", timeout_s=60), (tmp / "recorder.log").read_text()
+            published = bench.drive(session, RUN, envs=ENVS, steps=STEPS, image_px=IMAGE_PX, wait_matching_s=20)
+        finally:
+            out = terminate(proc)
+    assert proc.returncode == 0, (tmp / "recorder.log").read_text()
+    summary = json.loads(out)
+    yield Recorded(files=[Path(f) for f in summary["files"]], published=published, recorder_summary=summary,
+                   log=(tmp / "recorder.log").read_text())

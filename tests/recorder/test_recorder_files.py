@@ -1,0 +1,147 @@
+"""A recorded run read back by an independent reader (mcap + mcap-protobuf-support), the dataset reader,
+and counted against what the test-side publisher sent."""
+
+from __future__ import annotations
+
+import collections
+import json
+
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+from mcap_protobuf.decoder import DecoderFactory
+
+from common import messages
+from common.messages import ObsBatch
+from common.task import get_profile
+
+# The recorded run's shape (tests/recorder/conftest.py).
+ENVS, STEPS, IMAGE_PX, RUN = 4, 40, 64, "rectest"
+
+
+def _decoded(path, topics=None):
+    with open(path, "rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()], validate_crcs=True)
+        for schema, channel, message, decoded in reader.iter_decoded_messages(topics=topics, log_time_order=True):
+            yield channel.topic, message, decoded
+
+
+def test_per_topic_counts_match_what_was_published(recorded):
+    pub = recorded.published["counts"]
+    got = recorded.recorder_summary["received"]
+    assert got == {f"/bus/obs/w0": pub["obs"], "/bus/emb/w0": pub["emb"], "/bus/act/expert/w0": pub["act"],
+                   "/bus/episode/w0": pub["episode"]}
+    assert pub["obs"] == STEPS
+    # And the file holds exactly that many bus messages per channel.
+    with open(recorded.files[0], "rb") as f:
+        summary = make_reader(f).get_summary()
+    by_topic = {summary.channels[cid].topic: n for cid, n in summary.statistics.channel_message_counts.items()}
+    for topic, n in got.items():
+        assert by_topic[topic] == n
+
+
+def test_every_channel_is_decodable_by_foxglove(recorded):
+    with open(recorded.files[0], "rb") as f:
+        summary = make_reader(f).get_summary()
+    for channel in summary.channels.values():
+        sch = summary.schemas[channel.schema_id]
+        assert (channel.message_encoding, sch.encoding) in {("protobuf", "protobuf"), ("json", "jsonschema")}, \
+            (channel.topic, channel.message_encoding, sch.encoding)
+        assert sch.data, channel.topic
+
+
+def test_independent_reader_decodes_images_transforms_and_scene(recorded):
+    path = recorded.files[0]
+    obs = {}
+    for topic, _m, d in _decoded(path, ["/bus/obs/w0"]):
+        o = messages.decode(d.payload, expect=ObsBatch)
+        obs[o.t_ns] = o
+    assert len(obs) == STEPS
+    images = collections.Counter()
+    for topic, _m, img in _decoded(path, [f"/env/w0/{i}/camera" for i in range(ENVS)]):
+        env = int(topic.split("/")[3])
+        o = obs[img.timestamp.ToNanoseconds()]
+        assert (img.width, img.height, img.encoding, img.frame_id) == (IMAGE_PX, IMAGE_PX, "rgb8", f"w0/{env}/camera")
+        assert img.data == o.images[env].tobytes()
+        images[env] += 1
+    assert images == {i: STEPS for i in range(ENVS)}
+    n_tf = 0
+    for _t, _m, tfs in _decoded(path, ["/tf"]):
+        o = obs[tfs.transforms[0].timestamp.ToNanoseconds()]
+        assert len(tfs.transforms) == 2 * ENVS
+        for env in range(ENVS):
+            base, cam = tfs.transforms[2 * env], tfs.transforms[2 * env + 1]
+            assert (base.parent_frame_id, base.child_frame_id) == ("world", f"w0/{env}/base_link")
+            assert (cam.parent_frame_id, cam.child_frame_id) == (f"w0/{env}/base_link", f"w0/{env}/camera")
+            s = o.state[env]
+            np.testing.assert_allclose([base.translation.x, base.translation.y, base.translation.z], s[:3], atol=1e-6)
+            np.testing.assert_allclose([base.rotation.w, base.rotation.x, base.rotation.y, base.rotation.z], s[3:7],
+                                       atol=1e-6)
+        n_tf += 1
+    assert n_tf == STEPS
+    entities = {}
+    for _t, _m, upd in _decoded(path, ["/scene"]):
+        for e in upd.entities:
+            entities[e.id] = e
+    task = get_profile("paper")
+    arena = entities["arena/paper"]
+    assert len(arena.cubes) == 5 and len(arena.spheres) == task.num_spheres  # floor + 4 walls
+    np.testing.assert_allclose([(s.pose.position.x, s.pose.position.y) for s in arena.spheres], task.sphere_xy_m)
+    last_obs = obs[max(obs)]
+    for env in range(ENVS):
+        target = entities[f"w0/{env}/target"]
+        tx, ty = task.sphere_xy_m[int(last_obs.targets[env])]
+        assert (target.cylinders[0].pose.position.x, target.cylinders[0].pose.position.y) == pytest.approx((tx, ty))
+        assert entities[f"w0/{env}/robot"].frame_id == f"w0/{env}/base_link"
+        assert len(entities[f"w0/{env}/path"].lines[0].points) > 0
+
+
+def test_actions_instructions_and_episodes_are_json(recorded):
+    path = recorded.files[0]
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        counts = collections.Counter()
+        for _s, channel, message in reader.iter_messages():
+            if channel.message_encoding == "json":
+                body = json.loads(message.data)
+                if "/action/" in channel.topic:
+                    assert -1.0 <= body["left"] <= 1.0 and -1.0 <= body["right"] <= 1.0
+                counts[channel.topic.split("/")[-1] if "/action/" not in channel.topic else "action"] += 1
+                if channel.topic == "/episodes":
+                    assert body["event"] in ("start", "end")
+    assert counts["action"] == STEPS * ENVS
+    assert counts["episodes"] == recorded.published["counts"]["episode"]
+    assert counts["instruction"] >= ENVS
+
+
+def test_dataset_joins_embeddings_with_expert_actions_and_filters_by_outcome(recorded):
+    from services.recorder import dataset
+
+    d = dataset.load(recorded.files)
+    assert len(d) == STEPS * ENVS and d.emb.shape == (STEPS * ENVS, 64) and d.model == "synthetic"
+    assert d.stats["joined_batches"] == STEPS and d.stats["duplicates"] == 0
+    # Rows come back with the ids they were published with: (seq, env_id) is unique.
+    assert len(set(zip(d.seqs.tolist(), d.env_ids.tolist()))) == len(d)
+    outcomes = dataset.episode_outcomes(recorded.files)
+    ok = dataset.load(recorded.files, outcomes=["success"])
+    assert 0 < len(ok) < len(d)
+    assert {outcomes[(RUN, int(e))] for e in ok.episodes} == {"success"}
+    obs = list(dataset.iter_observations(recorded.files, outcomes=["timeout"]))
+    assert obs and all(outcomes[(RUN, int(e))] == "timeout" for o in obs for e in o.episodes)
+    assert all(o.images.shape[1:] == (IMAGE_PX, IMAGE_PX, 3) for o in obs)
+
+
+def test_recorded_payloads_are_the_published_bytes(recorded):
+    import hashlib
+
+    from services.recorder import dataset
+
+    digests = [hashlib.sha256(r.payload).hexdigest() for r in dataset.iter_bus(recorded.files, ["obs"])]
+    assert digests == recorded.published["obs_sha256"]
+
+
+def test_learner_reads_recordings_through_the_dataset_reader(recorded):
+    from services.learner import data
+
+    td = data.load(recorded.files)
+    assert td.X.shape == (STEPS * ENVS, 64) and td.Y.shape == (STEPS * ENVS, 2)
