@@ -1,0 +1,85 @@
+"""The stream joiner: reordered, duplicated and missing halves, bounded memory."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from common.messages import ActBatch, EmbBatch
+from services.learner.config import JoinConfig
+from services.learner.joiner import StreamJoiner
+
+
+def emb(worker, seq, env_ids=(0, 1, 2), dim=4):
+    ids = np.asarray(env_ids, np.int64)
+    x = np.stack([np.full(dim, seq * 10 + e, np.float32) for e in ids])
+    return EmbBatch(run="r", worker=worker, seq=seq, encoder="e0", model="m", kind="joint", env_ids=ids,
+                    episodes=ids + 100, episode_steps=np.full(len(ids), seq), emb=x, t_obs_ns=0)
+
+
+def act(worker, seq, env_ids=(0, 1, 2)):
+    ids = np.asarray(env_ids, np.int64)
+    a = np.stack([[seq / 100, e / 100] for e in ids]).astype(np.float32)
+    return ActBatch(run="r", worker=worker, seq=seq, actor="expert", env_ids=ids, actions=a)
+
+
+def test_either_order_joins_row_by_row():
+    j = StreamJoiner()
+    assert j.add_emb(emb("w0", 1)) is None
+    out = j.add_act(act("w0", 1))
+    assert out is not None and out.seq == 1 and out.worker == "w0"
+    assert j.add_act(act("w1", 1)) is None  # same seq, another worker: a different step
+    out2 = j.add_emb(emb("w1", 1))
+    assert out2.worker == "w1"
+    assert np.array_equal(out.emb[:, 0], [10, 11, 12]) and np.allclose(out.actions[:, 1], [0, 0.01, 0.02])
+    assert j.counters["joined_batches"] == 2 and j.pending() == 0
+
+
+def test_shuffled_stream_with_duplicates_joins_each_step_once():
+    rng = np.random.default_rng(0)
+    msgs = [emb("w0", s) for s in range(50)] + [act("w0", s) for s in range(50)]
+    msgs += [emb("w0", s) for s in range(0, 50, 7)] + [act("w0", s) for s in range(0, 50, 5)]  # re-sent copies
+    order = rng.permutation(len(msgs))
+    j = StreamJoiner()
+    joined = []
+    for i in order:
+        m = msgs[i]
+        out = j.add_emb(m) if isinstance(m, EmbBatch) else j.add_act(m)
+        if out is not None:
+            joined.append(out)
+    assert sorted(b.seq for b in joined) == list(range(50))
+    for b in joined:  # every row's action belongs to its own embedding
+        assert np.allclose(b.actions[:, 0], b.seq / 100) and np.array_equal(b.emb[:, 0], b.seq * 10 + b.env_ids)
+    assert j.counters["duplicate_emb"] + j.counters["duplicate_act"] == len(range(0, 50, 7)) + len(range(0, 50, 5))
+    assert j.pending() == 0
+
+
+def test_missing_halves_time_out_and_late_partners_are_counted():
+    now = [0.0]
+    j = StreamJoiner(JoinConfig(pending_timeout_s=5.0), clock=lambda: now[0])
+    j.add_emb(emb("w0", 0))
+    j.add_act(act("w0", 1))
+    now[0] = 10.0
+    assert j.expire() == 2
+    assert j.counters["missing_act"] == 1 and j.counters["missing_emb"] == 1
+    assert j.add_act(act("w0", 0)) is None and j.counters["late_act"] == 1
+    assert j.pending() == 0
+
+
+def test_memory_is_bounded():
+    j = StreamJoiner(JoinConfig(max_pending=10, remember_joined=20))
+    for s in range(100):
+        j.add_emb(emb("w0", s))
+    assert j.pending() == 10 and j.counters["missing_act"] == 90
+    for s in range(100, 200):
+        j.add_emb(emb("w0", s))
+        j.add_act(act("w0", s))
+    assert len(j._done) == 20
+
+
+def test_rows_are_matched_by_env_id_not_position():
+    j = StreamJoiner()
+    j.add_emb(emb("w0", 3, env_ids=(4, 1, 7)))
+    out = j.add_act(act("w0", 3, env_ids=(7, 4, 9)))
+    assert out.env_ids.tolist() == [4, 7]
+    assert np.allclose(out.actions[:, 1], [0.04, 0.07])
+    assert j.counters["unmatched_rows"] == 2
