@@ -20,8 +20,13 @@ from common import task as task_mod
 from common.task import Task
 
 
+STATE_BOUND = 50.0
+"""Bound of every state value in the observation space: positions stay within the arena (metres),
+speeds within a few m/s and rad/s; a finite box keeps normalising wrappers and checkers happy."""
+
+
 def _spaces() -> tuple[gym.spaces.Box, gym.spaces.Box]:
-    obs = gym.spaces.Box(-np.inf, np.inf, shape=(task_mod.state_dim,), dtype=np.float32)
+    obs = gym.spaces.Box(-STATE_BOUND, STATE_BOUND, shape=(task_mod.state_dim,), dtype=np.float32)
     act = gym.spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float32)
     return obs, act
 
