@@ -1,11 +1,14 @@
 #!/bin/sh
-# Container entry point: `vlnav "$@"`, after two substitutions in the arguments.
+# Container entry point: `vlnav "$@"`, with argument substitutions and two hand-over markers.
 #
-#   {replica}   this container's 0-based replica index within its compose service (docker/replica.py),
-#               so `--worker-index {replica}` gives each `--scale`d sim worker its own share of episodes.
-#   {hostname}  the container's host name (unique per container), for ids on the bus.
-#
-# VLNAV_REPLICA, when set, is taken as the index instead of asking Docker's DNS.
+# Substitutions in the arguments:
+#   {replica}   this container's 0-based replica index within its compose service (docker/replica.py), so
+#               `--worker-index {replica}` gives each `--scale`d sim worker its own share of the episodes.
+#               VLNAV_REPLICA, when set, is used instead of asking Docker's DNS.
+#   {hostname}  the container's host name (unique per container).
+# Markers (files on a shared volume; how the stages of compose.yaml follow each other):
+#   VLNAV_STOP_FILE  when this file appears, the service gets SIGTERM (finishes cleanly, exit 0).
+#   VLNAV_DONE_FILE  touched after the command exits with status 0.
 set -eu
 
 case "$*" in
@@ -31,4 +34,31 @@ while [ "$n" -gt 0 ]; do
     esac
     set -- "$@" "$arg"
 done
-exec vlnav "$@"
+
+stop_file="${VLNAV_STOP_FILE:-}"
+done_file="${VLNAV_DONE_FILE:-}"
+if [ -z "$stop_file" ] && [ -z "$done_file" ]; then
+    exec vlnav "$@"
+fi
+
+vlnav "$@" &
+child=$!
+trap 'kill -TERM "$child" 2>/dev/null || true' TERM INT
+while kill -0 "$child" 2>/dev/null; do
+    if [ -n "$stop_file" ] && [ -e "$stop_file" ]; then
+        echo "entrypoint: $stop_file appeared: stopping vlnav $1" >&2
+        kill -TERM "$child" 2>/dev/null || true
+        break
+    fi
+    sleep 1
+done
+# `wait` returns early when a trapped signal arrives; loop until the child is really gone.
+rc=0
+while :; do
+    wait "$child" && rc=0 || rc=$?
+    kill -0 "$child" 2>/dev/null || break
+done
+if [ "$rc" -eq 0 ] && [ -n "$done_file" ]; then
+    touch "$done_file"
+fi
+exit "$rc"
