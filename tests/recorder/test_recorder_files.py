@@ -145,3 +145,27 @@ def test_learner_reads_recordings_through_the_dataset_reader(recorded):
 
     td = data.load(recorded.files)
     assert td.X.shape == (STEPS * ENVS, 64) and td.Y.shape == (STEPS * ENVS, 2)
+
+
+def test_layout_panels_point_at_recorded_topics(recorded):
+    """foxglove/layout.json names the topics of worker sim0 (the sim's default id); the test run used w0."""
+    from pathlib import Path
+
+    layout = json.loads((Path(__file__).parents[2] / "foxglove" / "layout.json").read_text())
+    with open(recorded.files[0], "rb") as f:
+        topics = {c.topic for c in make_reader(f).get_summary().channels.values()}
+    named = set()
+    for panel, cfg in layout["configById"].items():
+        for path in [cfg.get("topicPath"), cfg.get("topicToRender"), cfg.get("imageMode", {}).get("imageTopic"),
+                     *[p["value"] for p in cfg.get("paths", [])], *cfg.get("topics", {})]:
+            if path:
+                named.add(path.split(".")[0].replace("/sim0/", "/w0/"))
+    assert named, "the layout names no topics"
+    missing = {t for t in named - topics if "/action/student" not in t}  # no student in the test run
+    assert not missing, missing
+    panels = set(layout["configById"])
+
+    def leaves(node):
+        return [node] if isinstance(node, str) else leaves(node["first"]) + leaves(node["second"])
+
+    assert set(leaves(layout["layout"])) == panels
