@@ -281,13 +281,16 @@ class Presence:
         self.identity = service_identity(service, ident, run)
         self._stats = stats
         self._token = session.liveliness().declare_token(keys.alive(run, service, ident))
-        self._queryable = session.declare_queryable(keys.info(run, service, ident), self._on_query)
+        self._info_key = keys.info(run, service, ident)
+        self._queryable = session.declare_queryable(self._info_key, self._on_query)
 
     def _on_query(self, query: zenoh.Query) -> None:
         body = dict(self.identity)
         if self._stats is not None:
             body["stats"] = self._stats()
-        query.reply(query.key_expr, json.dumps(body, default=_json_default))
+        # Reply on this service's own key, not the query's (wildcard) key: get() consolidates replies per key,
+        # so replies of several services on one wildcard key would collapse into one.
+        query.reply(self._info_key, json.dumps(body, default=_json_default))
 
     def close(self) -> None:
         with contextlib.suppress(zenoh.ZError):
