@@ -1,0 +1,149 @@
+"""Zenoh TLS and user/password authentication between real processes on loopback (common/security.py).
+
+A CA and a router certificate are made by the test with the openssl command; a `vlnav router` listens on
+tls/127.0.0.1:PORT with a credentials dictionary, and `vlnav status` processes connect with or without the
+right CA, credentials and client certificates.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import zenoh
+
+from common import bus, security
+
+pytestmark = pytest.mark.skipif(shutil.which("openssl") is None, reason="needs the openssl command (apt-get install openssl)")
+
+VLNAV = [str(Path(sys.executable).with_name("vlnav"))]
+ROOT = Path(__file__).resolve().parents[2]
+ENV = {**os.environ, "VLNAV_CONNECT_TIMEOUT_S": "2"}  # refused clients give up fast
+for k in ("VLNAV_MODE", "VLNAV_CONNECT", "VLNAV_LISTEN", "VLNAV_ZENOH_CONFIG"):
+    ENV.pop(k, None)
+
+
+def status(config: Path | None, endpoint: str, run: str) -> subprocess.CompletedProcess:
+    args = [*VLNAV, "status", "--json", "--mode", "client", "--connect", endpoint, "--run", run, "--timeout-s", "1"]
+    if config is not None:
+        args += ["--zenoh-config", str(config)]
+    return subprocess.run(args, capture_output=True, text=True, timeout=60, env=ENV, cwd=ROOT)
+
+
+def services_seen(done: subprocess.CompletedProcess) -> list[str]:
+    assert done.returncode == 0, done.stderr
+    return sorted(f"{r['service']}/{r['id']}" for r in json.loads(done.stdout))
+
+
+class Router:
+    def __init__(self, config: Path, endpoint: str, run: str, log: Path) -> None:
+        self.log = log.open("w")
+        self.proc = subprocess.Popen([*VLNAV, "router", "--zenoh-config", str(config), "--listen", endpoint,
+                                      "--run", run], stdout=self.log, stderr=subprocess.STDOUT, env=ENV, cwd=ROOT)
+
+    def wait_up(self, log: Path, timeout_s: float = 30.0) -> None:
+        deadline = time.monotonic() + timeout_s
+        while "router up" not in log.read_text():
+            assert self.proc.poll() is None, log.read_text()
+            assert time.monotonic() < deadline, "router did not start: " + log.read_text()
+            time.sleep(0.1)
+
+    def stop(self) -> int:
+        self.proc.terminate()
+        try:
+            return self.proc.wait(timeout=20)
+        finally:
+            self.log.close()
+
+
+@pytest.fixture(scope="module")
+def pki(tmp_path_factory):
+    d = tmp_path_factory.mktemp("pki")
+    server = security.make_pki(d, names=("localhost",), ips=("127.0.0.1",), stem="router")
+    client = security.make_pki(d, names=("student-host",), ips=(), stem="client")  # same CA
+    other = security.make_pki(d / "other", names=("localhost",), ips=("127.0.0.1",), stem="router")
+    creds = security.write_credentials(d / "credentials.txt", {"alice": "correct horse", "bob": "battery"})
+    return d, server, client, other, creds
+
+
+def test_configs_load_in_zenoh_and_keep_secrets_private(pki):
+    d, server, client, _other, creds = pki
+    sec = security.Security(str(server.ca_certificate), str(server.certificate), str(server.private_key),
+                            mutual_tls=True, user="alice", password="correct horse", credentials_file=str(creds))
+    path = security.write_config(d / "r.json5", sec, "router", listen=("tls/127.0.0.1:7447",))
+    zenoh.Config.from_file(str(path))  # unknown or mistyped keys would raise here
+    assert oct(path.stat().st_mode & 0o777) == "0o600" and oct(creds.stat().st_mode & 0o777) == "0o600"
+    conf = json.loads(path.read_text())
+    assert conf["transport"]["link"]["tls"]["enable_mtls"] is True
+    assert conf["transport"]["auth"]["usrpwd"]["dictionary_file"] == str(creds.resolve())
+    assert conf["scouting"]["multicast"]["enabled"] is False
+    bus.BusConfig(mode="router", listen=("tls/127.0.0.1:7447",), config_file=str(path)).to_zenoh()
+
+
+def test_bad_settings_are_refused_with_the_value():
+    with pytest.raises(ValueError, match="nope.pem"):
+        security.Security(ca_certificate="/nope.pem")
+    with pytest.raises(ValueError, match="user and password"):
+        security.Security(user="alice")
+    with pytest.raises(ValueError, match="tcp/127.0.0.1:1"):
+        security.zenoh_config(security.Security(ca_certificate=__file__), "client", connect=("tcp/127.0.0.1:1",))
+    with pytest.raises(ValueError, match="a:b"):
+        security.write_credentials("/tmp/never-written", {"a:b": "x"})
+
+
+def test_tls_with_password_between_real_processes(pki, tmp_path):
+    d, server, _client, other, creds = pki
+    endpoint = bus.free_tcp_endpoint().replace("tcp/", "tls/")
+    port = endpoint.rsplit(":", 1)[1]
+    rsec = security.Security(str(server.ca_certificate), str(server.certificate), str(server.private_key),
+                             credentials_file=str(creds))
+    rconf = security.write_config(tmp_path / "router.json5", rsec, "router")
+    good = security.write_config(tmp_path / "good.json5", security.Security(
+        str(server.ca_certificate), user="alice", password="correct horse"), "client")
+    wrong_pw = security.write_config(tmp_path / "wrong.json5", security.Security(
+        str(server.ca_certificate), user="alice", password="guess"), "client")
+    no_pw = security.write_config(tmp_path / "nopw.json5", security.Security(str(server.ca_certificate)), "client")
+    wrong_ca = security.write_config(tmp_path / "wrongca.json5", security.Security(
+        str(other.ca_certificate), user="alice", password="correct horse"), "client")
+
+    router = Router(rconf, endpoint, "sec", tmp_path / "router.log")
+    try:
+        router.wait_up(tmp_path / "router.log")
+        assert services_seen(status(good, f"tls/localhost:{port}", "sec")) == ["router/0"]
+        refused = {
+            "wrong password": status(wrong_pw, f"tls/localhost:{port}", "sec"),
+            "no credentials": status(no_pw, f"tls/localhost:{port}", "sec"),
+            "untrusted CA": status(wrong_ca, f"tls/localhost:{port}", "sec"),
+            "plain tcp": status(None, f"tcp/127.0.0.1:{port}", "sec"),
+        }
+        for why, done in refused.items():
+            assert done.returncode != 0, f"{why}: a session opened: {done.stdout}"
+            assert "cannot open a zenoh client session" in done.stderr, (why, done.stderr)
+        # The name check: the certificate covers localhost and 127.0.0.1, not other names of the host.
+        assert services_seen(status(good, f"tls/127.0.0.1:{port}", "sec")) == ["router/0"]
+    finally:
+        assert router.stop() == 0
+
+
+def test_mutual_tls_needs_a_client_certificate(pki, tmp_path):
+    d, server, client, _other, _creds = pki
+    endpoint = bus.free_tcp_endpoint().replace("tcp/", "tls/")
+    port = endpoint.rsplit(":", 1)[1]
+    rconf = security.write_config(tmp_path / "router.json5", security.Security(
+        str(server.ca_certificate), str(server.certificate), str(server.private_key), mutual_tls=True), "router")
+    with_cert = security.write_config(tmp_path / "mtls.json5", security.Security(
+        str(client.ca_certificate), str(client.certificate), str(client.private_key), mutual_tls=True), "client")
+    no_cert = security.write_config(tmp_path / "nocert.json5", security.Security(str(server.ca_certificate)), "client")
+    router = Router(rconf, endpoint, "mtls", tmp_path / "router.log")
+    try:
+        router.wait_up(tmp_path / "router.log")
+        assert services_seen(status(with_cert, f"tls/localhost:{port}", "mtls")) == ["router/0"]
+        assert status(no_cert, f"tls/localhost:{port}", "mtls").returncode != 0
+    finally:
+        assert router.stop() == 0
