@@ -200,6 +200,8 @@ def run(envs: int = 8, steps: int = 150, rounds: int = 2, images: str = "raw") -
     from services.bench import suite
 
     throughput = writer_throughput(envs=envs, batches=max(20, steps // 2), images=images)
+    bus_only = writer_throughput(envs=envs, batches=max(20, steps // 2), images="none")
+    load_before = os.getloadavg()[0]
     hub = bus.free_tcp_endpoint()
     run_name = f"bench{os.getpid()}"
     phases: list[dict[str, Any]] = []
@@ -236,9 +238,13 @@ def run(envs: int = 8, steps: int = 150, rounds: int = 2, images: str = "raw") -
     rows = phases + [{"phase": "writer (in process)", "MB_per_s": throughput["MB_per_s"],
                       "frames_per_s": throughput["frames_per_s"], "file_MB": throughput["file_MB"],
                       "payload_MB": throughput["payload_MB"]},
+                     {"phase": "writer, bus channels only (--images none)", "MB_per_s": bus_only["MB_per_s"],
+                      "frames_per_s": bus_only["frames_per_s"], "file_MB": bus_only["file_MB"],
+                      "payload_MB": bus_only["payload_MB"]},
                      {"phase": "decode only (baseline)", "frames_per_s": throughput["decode_frames_per_s"]}]
     return {"name": "record", "rows": rows, "envs": envs, "steps_per_phase": steps, "images": images,
-            "writer": throughput, "machine": suite.machine(),
+            "writer": throughput, "writer_bus_only": bus_only, "machine": suite.machine(),
+            "load_average_1min": [load_before, os.getloadavg()[0]],
             "ratio": {"value": ratio, "of": "env steps/s with recording", "against": "env steps/s without"},
             "cost_percent": round((1 - ratio) * 100, 2)}
 

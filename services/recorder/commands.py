@@ -24,6 +24,10 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         raw_bus: Annotated[bool, typer.Option("--raw-bus/--no-raw-bus", help="Keep every bus payload byte for byte "
                                               "(needed by the dataset reader, replay, reencode).")] = True,
         compression: Annotated[str, typer.Option("--compression", help="zstd | lz4 | none.")] = "zstd",
+        compression_level: Annotated[int, typer.Option("--compression-level", help="0 = library default; 1 is "
+                                                       "fastest zstd.")] = 1,
+        compression_threads: Annotated[int, typer.Option("--compression-threads", help="Extra compression "
+                                                         "threads (0: on the writer thread).")] = 0,
         chunk_size_bytes: Annotated[int, typer.Option("--chunk-size-bytes", help="Target chunk size.")] = 4 * 1024 ** 2,
         flush_interval_s: Annotated[float, typer.Option("--flush-interval-s", help="Close a chunk at least this "
                                                         "often (bounds what a SIGKILL loses).")] = 2.0,
@@ -46,6 +50,7 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         setup_logging("recorder", log_level)
         try:
             cfg = RecorderConfig(run=run, out_dir=str(out), compression=compression, chunk_size_bytes=chunk_size_bytes,
+                                 compression_level=compression_level, compression_threads=compression_threads,
                                  flush_interval_s=flush_interval_s, max_file_bytes=max_file_bytes,
                                  max_file_episodes=max_file_episodes, inbox_size=inbox_size, ident=ident,
                                  view=ViewConfig(images=images, raw_bus=raw_bus, path_every_steps=path_every_steps))
@@ -154,7 +159,7 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
     def bench_record(
         envs: Annotated[int, typer.Option("--envs", min=1, help="Envs per step (rendered 256x256 frames).")] = 8,
         steps: Annotated[int, typer.Option("--steps", min=10, help="Steps per phase.")] = 150,
-        rounds: Annotated[int, typer.Option("--rounds", min=1, help="off/on phase pairs, alternated.")] = 2,
+        rounds: Annotated[int, typer.Option("--rounds", min=1, help="off/on phase pairs, alternated.")] = 3,
         images: Images = "raw",
         json_out: JsonOut = None,
     ) -> None:
@@ -166,7 +171,8 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         result = bench_mod.run(envs=envs, steps=steps, rounds=rounds, images=images)
         typer.echo(suite.table(result["rows"]))
         r = result["ratio"]
-        typer.echo(f"ratio ({r['of']} / {r['against']}): {r['value']:.3f}")
+        typer.echo(f"ratio ({r['of']} / {r['against']}, medians): {r['value']:.3f}; "
+                   f"1-min load average {result['load_average_1min']} on {suite.machine()['cpus']} CPUs")
         suite.write_json(result, json_out)
 
     from services.bench import suite

@@ -46,6 +46,12 @@ class RecorderConfig:
     """What the Foxglove channels show."""
     compression: str = "zstd"
     """Chunk compression: zstd (about 19x smaller on MuJoCo frames at ~800 MB/s), lz4 or none."""
+    compression_level: int = 1
+    """zstd/lz4 level; 0 = the library default (zstd 3). Level 1 writes ~40 % faster than 3 for ~30 % larger
+    files (measured on MuJoCo frames, docs/recording.md)."""
+    compression_threads: int | None = 0
+    """Extra zstd threads; 0 compresses on the writer thread (best on a small shared host), None = one per
+    physical core."""
     chunk_size_bytes: int = 4 * 1024 * 1024
     """Target uncompressed chunk size. Larger chunks compress better; a SIGKILL loses the open chunk."""
     flush_interval_s: float = 2.0
@@ -75,6 +81,11 @@ class RecorderConfig:
             raise ValueError(f"out_dir must be a directory path, got {self.out_dir!r}")
         if self.compression not in COMPRESSIONS:
             raise ValueError(f"compression must be one of {COMPRESSIONS}, got {self.compression!r}")
+        if not isinstance(self.compression_level, int) or not 0 <= self.compression_level <= 19:
+            raise ValueError(f"compression_level must be an int in [0, 19], got {self.compression_level!r}")
+        if self.compression_threads is not None and (not isinstance(self.compression_threads, int)
+                                                     or self.compression_threads < 0):
+            raise ValueError(f"compression_threads must be None or an int >= 0, got {self.compression_threads!r}")
         if not isinstance(self.chunk_size_bytes, int) or not 4096 <= self.chunk_size_bytes <= 1024 ** 3:
             raise ValueError(f"chunk_size_bytes must be an int in [4096, 1 GiB], got {self.chunk_size_bytes!r}")
         if not self.flush_interval_s >= 0:

@@ -396,8 +396,9 @@ class Recording:
         if path.exists():
             raise FileExistsError(f"{path} exists; recordings are never overwritten (choose another --out or --run)")
         compression = {"zstd": MCAPCompression.Zstd, "lz4": MCAPCompression.Lz4, "none": None}[self.cfg.compression]
-        options = MCAPWriteOptions(compression=compression, chunk_size=self.cfg.chunk_size_bytes,
-                                   profile="vlnav")
+        options = MCAPWriteOptions(compression=compression, chunk_size=self.cfg.chunk_size_bytes, profile="vlnav",
+                                   compression_level=self.cfg.compression_level,
+                                   compression_threads=self.cfg.compression_threads)
         ctx = foxglove.Context()
         self._writer = foxglove.open_mcap(str(path), context=ctx, writer_options=options)
         self.view.use_context(ctx)
