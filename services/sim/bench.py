@@ -39,22 +39,28 @@ def run(envs: int = 8, seconds: float = 5.0, image_px: int = 256, rounds: int = 
     rows: list[dict[str, Any]] = []
     for mode in ("state", "pixels"):
         rows.append(env_loop(task, envs, mode, seconds))
-    for mode in ("state", "pixels"):
-        runs: dict[str, list[dict[str, Any]]] = {}
-        for _ in range(rounds):
-            runs.setdefault("base", []).append(worker_in_process(envs, mode, image_px, seconds))
+    with ActorProcess() as actor:
+        for mode in ("state", "pixels"):
+            runs: dict[str, list[dict[str, Any]]] = {}
+            for _ in range(rounds):
+                runs.setdefault("base", []).append(worker_in_process(envs, mode, image_px, seconds))
+                for splits in (1, 2):
+                    runs.setdefault(f"s{splits}", []).append(
+                        worker_over_zenoh(envs, mode, image_px, seconds, splits, actor))
+            base = _median(runs["base"])
+            rows.append(base)
             for splits in (1, 2):
-                runs.setdefault(f"s{splits}", []).append(worker_over_zenoh(envs, mode, image_px, seconds, splits))
-        base = _median(runs["base"])
-        rows.append(base)
-        for splits in (1, 2):
-            row = _median(runs[f"s{splits}"])
-            row["vs_in_process"] = row["env_steps_per_s"] / base["env_steps_per_s"]
-            rows.append(row)
-    for splits in (1, 2):
-        row = _median([worker_over_zenoh(envs, "pixels", image_px, seconds, splits, latency_ms)
-                       for _ in range(rounds)])
-        rows.append(row)
+                row = _median(runs[f"s{splits}"])
+                row["vs_in_process"] = row["env_steps_per_s"] / base["env_steps_per_s"]
+                row["cpu_vs_in_process"] = base["cpu_us_per_env_step"] / row["cpu_us_per_env_step"]
+                rows.append(row)
+    with ActorProcess(latency_ms) as slow_actor:
+        runs = {}
+        for _ in range(rounds):
+            for splits in (1, 2):
+                runs.setdefault(f"s{splits}", []).append(
+                    worker_over_zenoh(envs, "pixels", image_px, seconds, splits, slow_actor))
+        rows += [_median(runs["s1"]), _median(runs["s2"])]
     by = {(r["what"], r["obs_mode"], r.get("splits", 1), r.get("actor_latency_ms", 0.0)): r for r in rows}
     zenoh_rows = {k: r for k, r in by.items() if k[0] == "worker over zenoh"}
     pixels_ratio = zenoh_rows[("worker over zenoh", "pixels", 1, 0.0)]["vs_in_process"]
@@ -65,6 +71,9 @@ def run(envs: int = 8, seconds: float = 5.0, image_px: int = 256, rounds: int = 
         f"splits 2 {zenoh_rows[('worker over zenoh', 'state', 2, 0.0)]['vs_in_process']:.3f}",
         f"pixels over zenoh / in-process: splits 1 {pixels_ratio:.3f}, "
         f"splits 2 {zenoh_rows[('worker over zenoh', 'pixels', 2, 0.0)]['vs_in_process']:.3f}",
+        "CPU per env step, in-process / over zenoh (1.0 = no overhead): " + ", ".join(
+            f"{m} splits {sp} {zenoh_rows[('worker over zenoh', m, sp, 0.0)]['cpu_vs_in_process']:.3f}"
+            for m in ("state", "pixels") for sp in (1, 2)),
         f"double buffering with a {latency_ms:g} ms actor: splits 2 / splits 1 = {lat2 / lat1:.3f} "
         f"({lat2:.1f} vs {lat1:.1f} env steps/s)",
     ]
@@ -109,11 +118,11 @@ def env_loop(task: Any, envs: int, mode: str, seconds: float) -> dict[str, Any]:
 
 
 # ---------------------------------------------------------------------- worker in one process
-def _cfg(envs: int, mode: str, image_px: int, splits: int = 1, run: str = "bench"):
+def _cfg(envs: int, mode: str, image_px: int, splits: int = 1, run: str = "bench", worker_id: str = ""):
     from services.sim.config import SimConfig
 
-    return SimConfig(run=run, num_envs=envs, obs_mode=mode, wait_emb=False, splits=splits, episodes=0,
-                     task_overrides=(("image_size_px", image_px),), stats_every_s=3600.0)
+    return SimConfig(run=run, worker_id=worker_id, num_envs=envs, obs_mode=mode, wait_emb=False, splits=splits,
+                     episodes=0, task_overrides=(("image_size_px", image_px),), stats_every_s=3600.0)
 
 
 def worker_in_process(envs: int, mode: str, image_px: int, seconds: float) -> dict[str, Any]:
@@ -124,17 +133,17 @@ def worker_in_process(envs: int, mode: str, image_px: int, seconds: float) -> di
     worker = SimWorker(_cfg(envs, mode, image_px))
     try:
         worker.start()
-        steps, wall0 = 0, time.perf_counter()
+        steps, wall0, cpu0 = 0, time.perf_counter(), time.process_time()
         while time.perf_counter() - wall0 < seconds:
             pending = worker.next_batch(0)
             pending.actions = worker.check_actions(pending, act_for(actor, pending.batch))
             worker.apply(pending)
             steps += len(pending.batch.env_ids)
-        wall = time.perf_counter() - wall0
+        wall, cpu = time.perf_counter() - wall0, time.process_time() - cpu0
     finally:
         worker.close()
     return {"what": "worker in-process", "obs_mode": mode, "envs": envs, "splits": 1, "env_steps_per_s": steps / wall,
-            "steps": steps}
+            "cpu_us_per_env_step": 1e6 * cpu / max(steps, 1), "steps": steps}
 
 
 # ---------------------------------------------------------------------- worker over zenoh
@@ -144,29 +153,55 @@ def _actor_process(hub: str, run: str, latency_ms: float) -> None:
 
     stop = bus.install_signal_handlers()  # as `vlnav scripted-actor` does (also the GIL switch interval)
     run_actor(ActorConfig(run=run, policy="constant", constant_action=(0.8, 1.0), ident="bench",
-                          latency_ms=latency_ms), bus.embedded_config(hub), stop)
+                          latency_ms=latency_ms), bus.embedded_config(hub, listen_hub=True), stop)
+
+
+class ActorProcess:
+    """The scripted constant actor in a spawned process that listens on a loopback hub; worker runs of
+    several rounds connect to it (one start-up for all of them)."""
+
+    def __init__(self, latency_ms: float = 0.0) -> None:
+        from common import bus
+
+        self.latency_ms = latency_ms
+        self.hub = bus.free_tcp_endpoint()
+        self.run = f"bench{os.getpid()}l{int(latency_ms)}"
+        self.rounds = 0
+        self._proc = mp.get_context("spawn").Process(target=_actor_process, args=(self.hub, self.run, latency_ms),
+                                                     daemon=True)
+        self._proc.start()
+
+    def close(self) -> None:
+        self._proc.terminate()
+        self._proc.join(10)
+
+    def __enter__(self) -> "ActorProcess":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
 
 
 def worker_over_zenoh(envs: int, mode: str, image_px: int, seconds: float, splits: int,
-                      latency_ms: float = 0.0) -> dict[str, Any]:
-    """``service.run`` with the scripted actor in a spawned process; steady-state env steps/s."""
+                      actor: ActorProcess) -> dict[str, Any]:
+    """``service.run`` driven by ``actor`` in another process; steady-state env steps/s and CPU per step."""
     from common import bus
     from services.sim import service
     from services.sim.worker import SimWorker
 
-    run_name = f"bench{os.getpid()}{mode}{splits}"
-    cfg = _cfg(envs, mode, image_px, splits, run=run_name)
-    hub = bus.free_tcp_endpoint()
-    actor = mp.get_context("spawn").Process(target=_actor_process, args=(hub, run_name, latency_ms), daemon=True)
-    actor.start()
+    actor.rounds += 1
+    cfg = _cfg(envs, mode, image_px, splits, run=actor.run, worker_id=f"w{actor.rounds}")
     worker = SimWorker(cfg)
     stop = threading.Event()
+    cpu: dict[str, float] = {}
 
     def stop_after_steady_seconds() -> None:
-        # Time from the first applied batch: leaves out the actor's start-up (imports, session).
-        while not worker.counters["env_steps"] and not stop.wait(0.05):
+        # Time from the first applied batch: leaves out connecting and the driver's first answer.
+        while not worker.counters["env_steps"] and not stop.wait(0.01):
             pass
+        cpu["t0"], cpu["steps0"] = time.process_time(), worker.counters["env_steps"]
         stop.wait(seconds)
+        cpu["t1"], cpu["steps1"] = time.process_time(), worker.counters["env_steps"]
         stop.set()
 
     timer = threading.Thread(target=stop_after_steady_seconds, daemon=True)
@@ -176,13 +211,13 @@ def worker_over_zenoh(envs: int, mode: str, image_px: int, seconds: float, split
     switch = sys.getswitchinterval()
     sys.setswitchinterval(0.0005)
     try:
-        stats = service.run(cfg, bus.embedded_config(hub, listen_hub=True), stop, worker=worker)
+        stats = service.run(cfg, bus.embedded_config(actor.hub), stop, worker=worker)
     finally:
         sys.setswitchinterval(switch)
         stop.set()
-        actor.terminate()
-        actor.join(10)
-    timer.join(1)
+    timer.join(5)
+    steps = cpu.get("steps1", 0) - cpu.get("steps0", 0)
+    cpu_us = 1e6 * (cpu["t1"] - cpu["t0"]) / steps if steps > 0 else float("nan")
     return {"what": "worker over zenoh", "obs_mode": mode, "envs": envs, "splits": splits,
-            "env_steps_per_s": stats["steady_env_steps_per_s"], "steps": stats.get("env_steps", 0),
-            "resends": stats.get("resends", 0), "actor_latency_ms": latency_ms}
+            "env_steps_per_s": stats["steady_env_steps_per_s"], "cpu_us_per_env_step": cpu_us,
+            "steps": stats.get("env_steps", 0), "resends": stats.get("resends", 0), "actor_latency_ms": actor.latency_ms}
