@@ -2,8 +2,10 @@
 
 import json
 import os
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 from typer.testing import CliRunner
@@ -46,3 +48,33 @@ def test_sim_and_scripted_actor_processes_finish_the_run(tmp_path):
     assert sim.returncode == 0, sim.stderr[-2000:]
     assert "'episodes': 3" in sim.stderr and "'success': 3" in sim.stderr
     assert actor.returncode == 0  # SIGTERM is a clean stop
+
+
+def _cpu_s(pid: int) -> float:
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")  # utime + stime
+
+
+def test_sim_without_a_driver_waits_quietly_and_stops_on_sigterm(tmp_path):
+    log = tmp_path / "sim.log"
+    env = {**os.environ, "MUJOCO_GL": "egl"}
+    with log.open("w") as err:
+        sim = subprocess.Popen([VLNAV, "sim", "--run", "nodriver", "--mode", "peer", "--listen", bus.free_tcp_endpoint(),
+                                "--obs-mode", "state", "--envs", "2", "--resend-after-s", "0.5"],
+                               env=env, stderr=err)
+        try:
+            deadline = time.monotonic() + 60
+            while "waiting for driver" not in log.read_text() and time.monotonic() < deadline:
+                time.sleep(0.1)
+            cpu0 = _cpu_s(sim.pid)
+            time.sleep(2.0)
+            cpu_waiting = _cpu_s(sim.pid) - cpu0
+            sim.send_signal(signal.SIGTERM)
+            rc = sim.wait(30)
+        finally:
+            if sim.poll() is None:
+                sim.kill()
+    text = log.read_text()
+    assert rc == 0, text[-2000:]
+    assert text.count("waiting for driver expert") == 1
+    assert cpu_waiting < 0.5  # sleeping on the mailbox, not spinning (re-publishing every 0.5 s is cheap)

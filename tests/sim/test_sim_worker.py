@@ -233,3 +233,24 @@ def test_pixels_without_waiting_for_embeddings_runs_with_only_an_actor():
     assert stats["env_steps"] == 4 and stats["batches"] == 4
     assert {b.seq for b in batches} == {0, 1, 2, 3}
     assert all(len(b.env_ids) == 1 and b.images is not None for b in batches)  # two groups of one env
+
+
+def test_two_workers_share_the_run_s_episodes_over_one_actor():
+    hub, run = bus.free_tcp_endpoint(), "simtwo"
+    with bus.open_session(bus.embedded_config(hub, listen_hub=True)) as session:
+        with bus.Inbox(session, keys.episode_all(run)) as inbox:
+            actor = Background(scripted_actor.run_actor, scripted_actor.ActorConfig(run=run, policy="pursuit"),
+                               bus.embedded_config(hub))
+            sims = [Background(service.run, SimConfig(run=run, worker_index=i, num_workers=2, episodes=5,
+                                                      num_envs=2, obs_mode="state", resend_after_s=1.0),
+                               bus.embedded_config(hub)) for i in range(2)]
+            try:
+                stats = [s.join(90) for s in sims]
+            finally:
+                for bg in (*sims, actor):
+                    bg.close()
+            time.sleep(0.3)
+            ends = [e for e in (decode(i.payload, expect=EpisodeEvent) for i in iter(inbox.get_nowait, None))
+                    if e.event == "end"]
+    assert [s["episodes"] for s in stats] == [3, 2]
+    assert sorted((e.worker, e.episode) for e in ends) == [("sim0", 0), ("sim0", 2), ("sim0", 4), ("sim1", 1), ("sim1", 3)]
