@@ -51,10 +51,15 @@ def train(
     prompt_style: Annotated[str, typer.Option(help="Prompt style recorded in the checkpoint.")] = "paper",
     device: Device = "cpu",
     progress: Annotated[bool, typer.Option("--progress/--no-progress", help="Show a progress bar.")] = True,
+    threads: Annotated[int, typer.Option(help="Torch CPU threads (0: torch's default, all cores).")] = 0,
     log_level: LogLevel = "info",
 ) -> None:
-    """Train a BC policy offline; writes the checkpoint plus bc_loss.csv / bc_loss.png beside it."""
+    """Train a BC policy offline; writes the checkpoint (with bc_loss.csv / bc_loss.png inside it)."""
     setup_logging("learner", log_level)
+    import torch
+
+    if threads:
+        torch.set_num_threads(threads)
     from common import __version__
     from services.learner import data as data_mod
     from services.learner.checkpoint import CheckpointError, save_checkpoint

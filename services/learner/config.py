@@ -85,6 +85,9 @@ class LearnerConfig:
     """Seed of initialisation and minibatch sampling."""
     device: str = "cpu"
     """Torch device for training."""
+    torch_threads: int = 1
+    """Torch CPU threads (0: torch's default). One by default: the learner shares the machine with the
+    pipeline, and contended intra-op threads made this small MLP an order of magnitude slower."""
     out: Path | None = None
     """Write the final policy as a checkpoint directory here (None: only publish it)."""
     task_profile: str = "paper"
@@ -110,7 +113,7 @@ class LearnerConfig:
         for name in ("lr_half_life_steps", "batch_size", "buffer_rows", "val_rows", "min_samples",
                      "publish_every_steps", "inbox_size"):
             _positive_int(name, getattr(self, name))
-        for name in ("val_every_n_episodes", "max_steps", "seed"):
+        for name in ("val_every_n_episodes", "max_steps", "seed", "torch_threads"):
             _positive_int(name, getattr(self, name), allow_zero=True)
         if self.val_every_n_episodes == 1:
             raise ValueError("val_every_n_episodes = 1 would send every episode to validation; use 0 or >= 2")
@@ -144,6 +147,8 @@ class StudentConfig:
     """Bounded embedding queue: while it is full the encoders' must-arrive publishers wait."""
     device: str = "cpu"
     """Torch device for inference."""
+    torch_threads: int = 1
+    """Torch CPU threads (0: torch's default); one answers a small batch fastest on a shared machine."""
 
     def __post_init__(self) -> None:
         keys.chunk(self.run, "run name")
@@ -158,3 +163,4 @@ class StudentConfig:
         _non_negative_number("first_policy_timeout_s", self.first_policy_timeout_s)
         _non_negative_number("latest_query_timeout_s", self.latest_query_timeout_s)
         _positive_int("inbox_size", self.inbox_size)
+        _positive_int("torch_threads", self.torch_threads, allow_zero=True)

@@ -12,6 +12,7 @@ import threading
 import time
 from dataclasses import dataclass
 
+import torch
 import zenoh
 
 from common import bus, keys
@@ -38,6 +39,8 @@ class LearnerResult:
 
 def run(cfg: LearnerConfig, bus_cfg: bus.BusConfig, stop: threading.Event) -> LearnerResult:
     """Learn until ``stop`` is set, ``max_steps`` are done or the stream has been idle ``idle_exit_s``."""
+    if cfg.torch_threads:
+        torch.set_num_threads(cfg.torch_threads)
     trainer = OnlineTrainer(cfg)
     joiner = StreamJoiner(cfg.join)
     latest = _Latest()

@@ -15,6 +15,8 @@ import threading
 import time
 from dataclasses import dataclass, field
 
+import torch
+
 from common import bus, keys
 from common.messages import ActBatch, EmbBatch, MessageError, PolicyUpdate, decode
 from services.learner.checkpoint import (CheckpointError, CheckpointMismatchError, check_compatible,
@@ -62,6 +64,8 @@ def run(cfg: StudentConfig, bus_cfg: bus.BusConfig, stop: threading.Event) -> St
         CheckpointMismatchError: the stream's encoder or embedding size differs from the policy's.
         TimeoutError: following, with no checkpoint, and no policy came within ``first_policy_timeout_s``.
     """
+    if cfg.torch_threads:
+        torch.set_num_threads(cfg.torch_threads)
     acting = None
     if cfg.checkpoint is not None:
         model, meta = load_checkpoint(cfg.checkpoint)

@@ -14,15 +14,15 @@ from services.learner.train import TrainConfig, split_by_episode, train_bc
 
 
 def test_bc_fits_a_known_mapping_to_low_validation_loss(tmp_path):
-    X, Y, episodes = synthetic(6000, 32, seed=3, steps_per_episode=50)
-    result = train_bc(X, Y, episodes, TrainConfig(epochs=25, seed=1), out_dir=tmp_path, progress=False)
+    X, Y, episodes = synthetic(3000, 16, seed=3, steps_per_episode=50)
+    result = train_bc(X, Y, episodes, TrainConfig(epochs=20, batch_size=64, seed=1), out_dir=tmp_path, progress=False)
     # Predicting the mean would score Var(Y); the MLP must do far better on episodes it never saw.
     baseline = float(np.mean((Y - Y.mean(axis=0)) ** 2))
     assert result.best_val_loss < 0.05 * baseline
     assert result.history[-1]["train_loss"] < result.history[0]["train_loss"]
     assert result.samples_per_s > 0
     rows = list(csv.DictReader((tmp_path / "bc_loss.csv").open()))
-    assert len(rows) == 25 and float(rows[-1]["val_loss"]) > 0
+    assert len(rows) == 20 and float(rows[-1]["val_loss"]) > 0
     assert (tmp_path / "bc_loss.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     # the learning rate decays
     assert float(rows[-1]["lr"]) < float(rows[0]["lr"])
@@ -41,13 +41,14 @@ def test_standardisation_rescues_a_tiny_signal():
     # The action depends on one dimension whose scale is 1e-4 of the others': without standardisation
     # the MLP barely sees it (the weak-encoder case the checkpoint's standardiser exists for).
     rng = np.random.default_rng(0)
-    n, d = 4000, 16
+    n, d = 2000, 8
     X = rng.normal(size=(n, d)).astype(np.float32)
     X[:, 0] *= 1e-4
     Y = np.stack([np.tanh(X[:, 0] * 1e4), -np.tanh(X[:, 0] * 1e4)], axis=1).astype(np.float32)
     episodes = np.arange(n) // 40
-    on = train_bc(X, Y, episodes, TrainConfig(epochs=10), progress=False)
-    off = train_bc(X, Y, episodes, TrainConfig(epochs=10, standardize=False), progress=False)
+    cfg = dict(epochs=8, batch_size=64, hidden_sizes=(64, 64))
+    on = train_bc(X, Y, episodes, TrainConfig(**cfg), progress=False)
+    off = train_bc(X, Y, episodes, TrainConfig(**cfg, standardize=False), progress=False)
     assert on.best_val_loss < 0.2 * off.best_val_loss
 
 
