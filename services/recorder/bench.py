@@ -17,6 +17,7 @@ from __future__ import annotations
 import hashlib
 import logging
 import os
+import resource
 import signal
 import subprocess
 import sys
@@ -208,6 +209,7 @@ def run(envs: int = 8, steps: int = 150, rounds: int = 2, images: str = "raw") -
     with tempfile.TemporaryDirectory(prefix="vlnav-bench-") as tmp, \
             bus.open_session(bus.embedded_config(hub, listen_hub=True)) as session:
         drive(session, run_name, envs=envs, steps=10, image_px=256)  # warm-up: GL context, caches
+        startup_cpu_s = _idle_recorder_cpu_s(session, hub, run_name, Path(tmp) / "idle")
         for r in range(rounds):
             for recording in (False, True):
                 proc = None
@@ -217,24 +219,35 @@ def run(envs: int = 8, steps: int = 150, rounds: int = 2, images: str = "raw") -
                         stop_child(proc)
                         raise RuntimeError("the recorder did not come up within 30 s")
                     time.sleep(0.5)  # let the subscription reach this peer
+                cpu0 = time.process_time()
                 res = drive(session, run_name, envs=envs, steps=steps, image_px=256)
+                cpu_driver = time.process_time() - cpu0
                 written = ""
                 if proc is not None:
                     t = time.perf_counter()
+                    children0 = resource.getrusage(resource.RUSAGE_CHILDREN)
                     written = stop_child(proc)
                     drain_s = time.perf_counter() - t
+                    children1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+                    cpu_recorder = (children1.ru_utime + children1.ru_stime
+                                    - children0.ru_utime - children0.ru_stime)
                 phase = {"phase": f"{'on' if recording else 'off'} #{r}", "steps_per_s": res["steps_per_s"],
                          "frames_per_s": res["steps_per_s"] * envs,
-                         "MB_per_s_published": res["published_bytes"] / 1e6 / res["elapsed_s"]}
+                         "MB_per_s_published": res["published_bytes"] / 1e6 / res["elapsed_s"],
+                         "driver_cpu_ms_per_step": cpu_driver / res["steps"] * 1e3}
                 if recording:
                     files = sorted((Path(tmp) / f"round{r}").glob("*.mcap"))
                     phase["file_MB"] = sum(f.stat().st_size for f in files) / 1e6
                     phase["stop_s"] = drain_s
+                    # Recorder process CPU less what an idle recorder spends starting and stopping.
+                    phase["recorder_cpu_ms_per_step"] = max(cpu_recorder - startup_cpu_s, 0.0) / res["steps"] * 1e3
                     phase["obs_recorded"] = _obs_count(written)
                 phases.append(phase)
     off = [p["steps_per_s"] for p in phases if p["phase"].startswith("off")]
     on = [p["steps_per_s"] for p in phases if p["phase"].startswith("on")]
     ratio = float(np.median(on) / np.median(off))
+    cpu_off = np.median([p["driver_cpu_ms_per_step"] for p in phases if p["phase"].startswith("off")])
+    cpu_on = np.median([p["driver_cpu_ms_per_step"] for p in phases if p["phase"].startswith("on")])
     rows = phases + [{"phase": "writer (in process)", "MB_per_s": throughput["MB_per_s"],
                       "frames_per_s": throughput["frames_per_s"], "file_MB": throughput["file_MB"],
                       "payload_MB": throughput["payload_MB"]},
@@ -244,9 +257,22 @@ def run(envs: int = 8, steps: int = 150, rounds: int = 2, images: str = "raw") -
                      {"phase": "decode only (baseline)", "frames_per_s": throughput["decode_frames_per_s"]}]
     return {"name": "record", "rows": rows, "envs": envs, "steps_per_phase": steps, "images": images,
             "writer": throughput, "writer_bus_only": bus_only, "machine": suite.machine(),
-            "load_average_1min": [load_before, os.getloadavg()[0]],
+            "load_average_1min": [load_before, os.getloadavg()[0]], "idle_recorder_cpu_s": startup_cpu_s,
             "ratio": {"value": ratio, "of": "env steps/s with recording", "against": "env steps/s without"},
-            "cost_percent": round((1 - ratio) * 100, 2)}
+            "cost_percent": round((1 - ratio) * 100, 2),
+            # Contention-free view: CPU the driving process spends per step with a subscriber vs without.
+            "driver_cpu_ratio_on_off": float(cpu_on / cpu_off)}
+
+
+def _idle_recorder_cpu_s(session: Any, hub: str, run_name: str, out: Path) -> float:
+    """CPU seconds of a recorder that starts, sees nothing and stops (imports, session, file): the baseline
+    subtracted from the recording phases' recorder CPU."""
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    proc = start_recorder(hub, run_name + "idle", out)
+    wait_alive(session, run_name + "idle", "recorder")
+    stop_child(proc)
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return after.ru_utime + after.ru_stime - before.ru_utime - before.ru_stime
 
 
 def _obs_count(stdout: str) -> int | None:

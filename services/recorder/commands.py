@@ -172,7 +172,8 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         typer.echo(suite.table(result["rows"]))
         r = result["ratio"]
         typer.echo(f"ratio ({r['of']} / {r['against']}, medians): {r['value']:.3f}; "
-                   f"1-min load average {result['load_average_1min']} on {suite.machine()['cpus']} CPUs")
+                   f"1-min load average {result['load_average_1min']} on {suite.machine()['cpus']} CPUs; "
+                   f"driver CPU per step on/off: {result['driver_cpu_ratio_on_off']:.3f}")
         suite.write_json(result, json_out)
 
     from services.bench import suite
