@@ -27,7 +27,8 @@ logger = logging.getLogger(__name__)
 
 def run(envs: int = 8, seconds: float = 5.0, image_px: int = 256, rounds: int = 2,
         latency_ms: float = 30.0) -> dict[str, Any]:
-    """Every figure of the sim benchmark; the headline ratio is pixels mode over zenoh / in-process.
+    """Every figure of the sim benchmark; the headline ratio is pixels mode over zenoh / in-process, in env
+    steps per CPU second of the worker process (the wall-clock ratio is reported beside it).
 
     Baseline and service runs alternate for ``rounds`` rounds and each figure is the median, so that load
     from other processes on a shared machine hits both alike. The double-buffering rows use an actor
@@ -64,12 +65,16 @@ def run(envs: int = 8, seconds: float = 5.0, image_px: int = 256, rounds: int = 
     by = {(r["what"], r["obs_mode"], r.get("splits", 1), r.get("actor_latency_ms", 0.0)): r for r in rows}
     zenoh_rows = {k: r for k, r in by.items() if k[0] == "worker over zenoh"}
     pixels_ratio = zenoh_rows[("worker over zenoh", "pixels", 1, 0.0)]["vs_in_process"]
+    # Per CPU second, not per wall second: on a shared, oversubscribed machine the scheduler hands a
+    # multi-process setup more CPU than a single loop, which makes wall-clock ratios read above 1. On an
+    # idle machine with a core for the actor the two agree.
+    pixels_cpu_ratio = zenoh_rows[("worker over zenoh", "pixels", 1, 0.0)]["cpu_vs_in_process"]
     lat1 = zenoh_rows[("worker over zenoh", "pixels", 1, latency_ms)]["env_steps_per_s"]
     lat2 = zenoh_rows[("worker over zenoh", "pixels", 2, latency_ms)]["env_steps_per_s"]
     notes = [
-        f"state over zenoh / in-process: splits 1 {zenoh_rows[('worker over zenoh', 'state', 1, 0.0)]['vs_in_process']:.3f}, "
+        f"state over zenoh / in-process (wall clock): splits 1 {zenoh_rows[('worker over zenoh', 'state', 1, 0.0)]['vs_in_process']:.3f}, "
         f"splits 2 {zenoh_rows[('worker over zenoh', 'state', 2, 0.0)]['vs_in_process']:.3f}",
-        f"pixels over zenoh / in-process: splits 1 {pixels_ratio:.3f}, "
+        f"pixels over zenoh / in-process (wall clock): splits 1 {pixels_ratio:.3f}, "
         f"splits 2 {zenoh_rows[('worker over zenoh', 'pixels', 2, 0.0)]['vs_in_process']:.3f}",
         "CPU per env step, in-process / over zenoh (1.0 = no overhead): " + ", ".join(
             f"{m} splits {sp} {zenoh_rows[('worker over zenoh', m, sp, 0.0)]['cpu_vs_in_process']:.3f}"
@@ -80,8 +85,10 @@ def run(envs: int = 8, seconds: float = 5.0, image_px: int = 256, rounds: int = 
     return {
         "name": "sim", "envs": envs, "seconds": seconds, "image_px": image_px, "rounds": rounds, "rows": rows,
         "notes": notes, "double_buffering_gain": lat2 / lat1,
-        "ratio": {"value": pixels_ratio, "of": f"zenoh sim worker, {image_px}px, splits 1 (env steps/s)",
-                  "against": "the same worker loop in-process"},
+        "wall_ratio_pixels": pixels_ratio,
+        "ratio": {"value": pixels_cpu_ratio,
+                  "of": f"zenoh sim worker, {image_px}px, splits 1 (env steps per CPU second of the worker)",
+                  "against": "the same worker loop in-process (env steps per CPU second)"},
     }
 
 

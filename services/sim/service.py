@@ -11,6 +11,7 @@ again, to the next live encoder. Late, duplicate and malformed replies are count
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import queue
 import threading
@@ -35,22 +36,18 @@ def run(cfg: SimConfig, bus_cfg: bus.BusConfig, stop: threading.Event, worker: S
     """Run one sim worker until its episodes are done, ``cfg.max_steps`` batches were applied, or ``stop``."""
     worker = worker or SimWorker(cfg)  # builds the MuJoCo model first: bad settings fail before the bus
     try:
-        with bus.open_session(bus_cfg) as session:
-            presence = bus.Presence(session, cfg.run, "sim", cfg.ident, stats=worker.stats)
-            encoders = bus.LivenessWatch(session, cfg.run, "encoder")
-            drivers = bus.LivenessWatch(session, cfg.run, cfg.driver_kind)
-            mail = Mailbox(session, keys.act(cfg.run, cfg.driver, cfg.ident), keys.emb(cfg.run, cfg.ident))
+        # The ExitStack undeclares every callback before the session closes (else the interpreter hangs).
+        with bus.open_session(bus_cfg) as session, contextlib.ExitStack() as declared:
+            declared.enter_context(bus.Presence(session, cfg.run, "sim", cfg.ident, stats=worker.stats))
+            encoders = declared.enter_context(bus.LivenessWatch(session, cfg.run, "encoder"))
+            drivers = declared.enter_context(bus.LivenessWatch(session, cfg.run, cfg.driver_kind))
+            mail = declared.enter_context(
+                Mailbox(session, keys.act(cfg.run, cfg.driver, cfg.ident), keys.emb(cfg.run, cfg.ident)))
             events = bus.declare_publisher(session, keys.episode(cfg.run, cfg.ident))
-            try:
-                logger.info("sim worker %s: %d envs, %s mode, driver %s, profile %s, episodes %s, splits %d",
-                            cfg.ident, cfg.num_envs, cfg.obs_mode, cfg.driver, cfg.profile,
-                            _describe(cfg), cfg.splits)
-                loop = BatchLoop(cfg, worker, session, mail, encoders, drivers, events, stop)
-                loop.run()
-            finally:
-                for closable in (mail, encoders, drivers, presence):
-                    closable.close()
-                events.undeclare()
+            declared.callback(events.undeclare)
+            logger.info("sim worker %s: %d envs, %s mode, driver %s, profile %s, episodes %s, splits %d",
+                        cfg.ident, cfg.num_envs, cfg.obs_mode, cfg.driver, cfg.profile, _describe(cfg), cfg.splits)
+            BatchLoop(cfg, worker, session, mail, encoders, drivers, events, stop).run()
     finally:
         worker.close()
     stats = worker.stats()
@@ -86,6 +83,12 @@ class Mailbox:
                 sub.undeclare()
             except zenoh.ZError:
                 logger.debug("subscriber already gone at close")
+
+    def __enter__(self) -> "Mailbox":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
 
 
 def pick_encoder(worker: str, live: list[str], tried: list[str]) -> str | None:
@@ -263,11 +266,13 @@ class BatchLoop:
 
     # ------------------------------------------------------------------ logging
     def _count(self, counter: str, fmt: str, *args: Any) -> None:
-        """Count an event; log the first few and then every power of two (hot-loop messages)."""
+        """Count an event; log the first few and then every power of two (hot-loop messages). Stale
+        replies are expected after a re-publish (both copies get answered), so they log at debug level."""
         self.counters[counter] += 1
         n = self.counters[counter]
+        level = logging.DEBUG if counter.startswith("stale") else logging.WARNING
         if n <= 3 or (n & (n - 1)) == 0:
-            logger.warning(fmt + " [%s #%d]", *args, counter, n)
+            logger.log(level, fmt + " [%s #%d]", *args, counter, n)
 
     def _say_once(self, what: str, fmt: str, *args: Any) -> None:
         if what not in self._said:

@@ -13,5 +13,7 @@ def test_bench_sim_measures_every_row():
         assert row["env_steps_per_s"] > 0 and row["steps"] > 0, row
     zenoh = [r for r in rows if r["what"] == "worker over zenoh" and r["actor_latency_ms"] == 0.0]
     assert all(math.isfinite(r["vs_in_process"]) and r["cpu_vs_in_process"] > 0 for r in zenoh)
-    assert result["ratio"]["value"] == next(r for r in zenoh if r["obs_mode"] == "pixels" and r["splits"] == 1)["vs_in_process"]
+    pixels = next(r for r in zenoh if r["obs_mode"] == "pixels" and r["splits"] == 1)
+    assert result["ratio"]["value"] == pixels["cpu_vs_in_process"]
+    assert result["wall_ratio_pixels"] == pixels["vs_in_process"]
     assert result["double_buffering_gain"] > 0
