@@ -63,7 +63,43 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         typer.echo(f"ratio (zenoh p50 / pipe p50, obs batch): {result['ratio']['value']:.2f}")
         suite.write_json(result, json_out)
 
+    @bench.command("pipeline")
+    def pipeline(
+        workers: Annotated[str, typer.Option("--workers", help="Sim worker counts to run, comma separated.")] = "1,2,4",
+        envs: Annotated[int, typer.Option("--envs", min=1, help="Envs per sim worker.")] = 8,
+        model: Annotated[str, typer.Option("--model", help="Encoder model (tiny-siglip offline).")] = "tiny-siglip",
+        profile: Annotated[str, typer.Option("--profile", help="Task profile.")] = "paper",
+        seconds: Annotated[float, typer.Option("--seconds", min=1.0, help="Timed seconds per measurement.")] = 10.0,
+        warmup_s: Annotated[float, typer.Option("--warmup-s", min=0.0, help="Untimed seconds first.")] = 4.0,
+        max_wait_ms: Annotated[float, typer.Option("--max-wait-ms", help="Encoder batching deadline.")] = 5.0,
+        log_dir: Annotated[Optional[Path], typer.Option("--log-dir", help="Service logs (default: a temp dir).")]
+        = None,
+        json_out: JsonOut = None,
+    ) -> None:
+        """End-to-end env steps/s (sim -> encoder -> student -> sim) against the parts alone; stage latency."""
+        from common.cli import setup_logging
+        from services.bench import pipeline as pipeline_mod
+
+        setup_logging("bench", "warning")
+        try:
+            counts = tuple(sorted({int(w) for w in workers.split(",")}))
+        except ValueError:
+            raise typer.BadParameter(f"--workers must be comma-separated integers, got {workers!r}") from None
+        if not counts or counts[0] < 1:
+            raise typer.BadParameter(f"--workers must be positive, got {workers!r}")
+        result = pipeline_mod.run(model=model, workers=counts, envs=envs, seconds=seconds, warmup_s=warmup_s,
+                                  profile=profile, max_wait_ms=max_wait_ms, log_dir=log_dir)
+        typer.echo(pipeline_mod.render(result))
+        suite.write_json(result, json_out)
+
     suite.register("transport", _quick_transport)
+    suite.register("pipeline", _quick_pipeline)
+
+
+def _quick_pipeline() -> dict:
+    from services.bench import pipeline as pipeline_mod
+
+    return pipeline_mod.quick()
 
 
 def _quick_transport() -> dict:

@@ -1,0 +1,255 @@
+"""`vlnav bench pipeline`: end-to-end env steps/s with the student driving, against its parts measured alone.
+
+In one run it measures
+- the sim alone: W processes each stepping N rendering envs in a bare loop (no bus, no actor);
+- the encoder alone: the model in-process on batches of real rendered frames at the largest batch the
+  pipeline can form (W x N images), on the same cores;
+- the pipeline: W `vlnav sim` workers (driver student) -> `vlnav encoder` -> `vlnav student` -> workers, as
+  separate processes on an embedded peer mesh, counted from the student's action batches on the bus;
+and, from the bus timestamps of the same run, the latency of each stage of one step (p50, p99).
+
+The parts compete for the same cores in the pipeline, so the limit they allow is the rate at which the cores
+do one step's sim work plus its encoder work: ``1 / (1/sim + 1/encoder)`` (the "shared-core limit"). On a
+machine where the encoder runs on its own device, the limit is ``min(sim, encoder)``; both are reported.
+Efficiency = pipeline steps/s / shared-core limit.
+"""
+
+from __future__ import annotations
+
+import logging
+import multiprocessing as mp
+import tempfile
+import time
+from collections import defaultdict
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from common import bus, keys
+from common.messages import ActBatch, EmbBatch, MessageError, decode
+from services.bench import suite
+
+log = logging.getLogger(__name__)
+
+RUN = "benchpipe"
+
+
+# --- parts alone -------------------------------------------------------------------------------------------------
+
+
+def _sim_loop(profile: str, envs: int, seconds: float, out: Any) -> None:
+    from common.task import get_profile
+    from services.sim.bench import env_loop
+
+    out.put(env_loop(get_profile(profile), envs, "pixels", seconds)["env_steps_per_s"])
+
+
+def sim_alone(workers: int, envs: int, seconds: float, profile: str) -> float:
+    """Env steps/s of W bare rendering env loops in W processes, together."""
+    ctx = mp.get_context("spawn")
+    out = ctx.Queue()
+    procs = [ctx.Process(target=_sim_loop, args=(profile, envs, seconds, out)) for _ in range(workers)]
+    for p in procs:
+        p.start()
+    rates = [out.get(timeout=seconds + 120) for _ in procs]
+    for p in procs:
+        p.join(30)
+    return float(sum(rates))
+
+
+def sample_frames(profile: str, n: int) -> tuple[np.ndarray, list[str]]:
+    """n real ego frames and their instructions, from n episodes of the profile."""
+    from common.task import get_profile
+    from services.sim.env import VecEnv
+
+    with VecEnv(get_profile(profile), n, obs_mode="pixels") as env:
+        for i in range(n):
+            env.reset(i, 0, i)
+        obs = env.observe()
+    return np.ascontiguousarray(obs.images), list(obs.instructions)
+
+
+def encoder_alone(model: str, batch: int, seconds: float, profile: str) -> float:
+    """Images/s of the model in this process on batches of ``batch`` real frames (text cache warm, as served)."""
+    from services.encoder.backends import load_encoder
+
+    images, texts = sample_frames(profile, batch)
+    encoder = load_encoder(model, device="cpu")
+    encoder.encode(images, texts)  # warm-up: allocations, text cache
+    done, t0 = 0, time.perf_counter()
+    while time.perf_counter() - t0 < seconds:
+        encoder.encode(images, texts)
+        done += batch
+    return done / (time.perf_counter() - t0)
+
+
+# --- the pipeline ------------------------------------------------------------------------------------------------
+
+
+def make_student_checkpoint(model: str, out_dir: Path, profile: str) -> Path:
+    """A BC policy with random weights for the encoder's embedding size: the student's cost does not depend on
+    what it learned, and the benchmark must not depend on a training run."""
+    import torch
+
+    from common import __version__
+    from services.encoder.backends import load_encoder
+    from services.learner.checkpoint import save_checkpoint
+    from services.learner.model import BCPolicy
+
+    torch.manual_seed(0)
+    dim = load_encoder(model, device="cpu").dim
+    meta = {"encoder_model_id": model, "embedding_kind": "joint", "task_profile": profile, "prompt_style": "spatial",
+            "vlnav_version": __version__, "training_data": {"what": "none: random weights for benchmarking"},
+            "policy_version": 0}
+    return save_checkpoint(out_dir / "bench-student", BCPolicy(dim), meta)
+
+
+class StepLog:
+    """Action and embedding batches seen on the bus, for counting steps and timing stages."""
+
+    def __init__(self) -> None:
+        self.acts: dict[tuple[str, int], tuple[int, int]] = {}
+        """(worker, seq) -> (t_ns published by the student, rows)"""
+        self.embs: dict[tuple[str, int], tuple[int, int, float]] = {}
+        """(worker, seq) -> (t_obs_ns, t_ns published by the encoder, queue_ms)"""
+
+    def take(self, item: bus.Received) -> None:
+        try:
+            msg = decode(item.payload)
+        except MessageError:
+            return
+        if isinstance(msg, ActBatch):
+            self.acts.setdefault((msg.worker, msg.seq), (msg.t_ns, len(msg.env_ids)))
+        elif isinstance(msg, EmbBatch):
+            self.embs.setdefault((msg.worker, msg.seq), (msg.t_obs_ns, msg.t_ns, msg.queue_ms))
+
+    def rows_between(self, t0_ns: int, t1_ns: int) -> int:
+        return sum(rows for t, rows in self.acts.values() if t0_ns <= t < t1_ns)
+
+    def stage_latencies(self, t0_ns: int, t1_ns: int, splits: int) -> dict[str, list[float]]:
+        """Seconds per stage of each step in the window: obs -> emb published (incl. queue), queue alone,
+        emb -> act published (student), act -> the worker's next obs of the same env group (sim step)."""
+        out: dict[str, list[float]] = defaultdict(list)
+        for (worker, seq), (t_obs, t_emb, queue_ms) in self.embs.items():
+            act = self.acts.get((worker, seq))
+            nxt = self.embs.get((worker, seq + splits))  # groups alternate: the group's next batch
+            if act is None or not t0_ns <= t_obs < t1_ns:
+                continue
+            out["encoder (obs published -> emb published)"].append((t_emb - t_obs) / 1e9)
+            out["encoder queue"].append(queue_ms / 1e3)
+            out["student (emb -> act)"].append((act[0] - t_emb) / 1e9)
+            if nxt is not None:
+                out["sim (act -> next obs)"].append((nxt[0] - act[0]) / 1e9)
+                out["one step, whole loop"].append((nxt[0] - t_obs) / 1e9)
+        return out
+
+
+def pipeline_rate(model: str, workers: int, envs: int, splits: int, seconds: float, warmup_s: float,
+                  checkpoint: Path, log_dir: Path, profile: str, max_wait_ms: float) -> dict[str, Any]:
+    """Steps/s of the whole loop with W sim workers, one encoder and one student, each its own process."""
+    from services.evaluator.launcher import Launcher, hub_session
+
+    run = f"{RUN}{workers}x{envs}s{splits}"
+    with hub_session() as (session, hub), Launcher(log_dir / run, hub) as launcher:
+        steps = StepLog()
+        inboxes = [bus.Inbox(session, keys.act_all(run, "student")), bus.Inbox(session, keys.emb_all(run))]
+        launcher.start_vlnav("encoder", "encoder", "--run", run, "--model", model, "--device", "cpu",
+                             "--max-batch", str(workers * envs), "--max-wait-ms", str(max_wait_ms),
+                             "--log-level", "warning", service="encoder")
+        launcher.start_vlnav("student", "student", "--run", run, "--checkpoint", str(checkpoint),
+                             "--log-level", "warning", service="student")
+        launcher.wait_alive(session, run, "encoder", 1, timeout_s=180)
+        launcher.wait_alive(session, run, "student", 1, timeout_s=180)
+        for i in range(workers):
+            launcher.start_vlnav(f"sim{i}", "sim", "--run", run, "--profile", profile, "--envs", str(envs),
+                                 "--driver", "student", "--worker-index", str(i), "--num-workers", str(workers),
+                                 "--splits", str(splits), "--episodes", "0", "--log-level", "warning", service="sim")
+        launcher.wait_alive(session, run, "sim", workers, timeout_s=180)
+        enc_before = _encoder_stats(session, run)
+
+        def drain(until: float) -> None:
+            while time.monotonic() < until:
+                for inbox in inboxes:
+                    while (item := inbox.get_nowait()) is not None:
+                        steps.take(item)
+                time.sleep(0.005)
+                launcher.check()
+
+        drain(time.monotonic() + warmup_s)
+        t0 = time.time_ns()
+        drain(time.monotonic() + seconds)
+        t1 = time.time_ns()
+        enc_after = _encoder_stats(session, run)
+        drain(time.monotonic() + 0.5)  # answers to batches published inside the window
+        for inbox in inboxes:
+            inbox.close()
+    rate = steps.rows_between(t0, t1) / ((t1 - t0) / 1e9)
+    calls = enc_after.get("model_calls", 0) - enc_before.get("model_calls", 0)
+    images = enc_after.get("encoded_images", 0) - enc_before.get("encoded_images", 0)
+    stages = {name: suite.percentiles(v) for name, v in steps.stage_latencies(t0, t1, splits).items() if v}
+    return {"workers": workers, "envs": envs, "splits": splits, "env_steps_per_s": rate,
+            "encoder_mean_batch": images / calls if calls else 0.0, "stages": stages}
+
+
+def _encoder_stats(session: Any, run: str) -> dict[str, Any]:
+    for info in bus.query_info(session, run, 2.0):
+        if info.get("service") == "encoder":
+            return info.get("stats", {})
+    return {}
+
+
+def run(model: str = "tiny-siglip", workers: tuple[int, ...] = (1, 2, 4), envs: int = 8, seconds: float = 10.0,
+        warmup_s: float = 4.0, profile: str = "paper", max_wait_ms: float = 5.0,
+        log_dir: Path | None = None) -> dict[str, Any]:
+    """The whole benchmark; the headline is the largest worker count, with double buffering (splits 2)."""
+    log_dir = Path(log_dir or tempfile.mkdtemp(prefix="vlnav-bench-pipeline-"))
+    top = max(workers)
+    checkpoint = make_student_checkpoint(model, log_dir, profile)
+    sim_rate = sim_alone(top, envs, seconds, profile)
+    enc_rate = encoder_alone(model, top * envs, seconds, profile)
+    shared_limit = 1.0 / (1.0 / sim_rate + 1.0 / enc_rate)
+    rows, runs = [], {}
+    for w in workers:
+        for splits in ((1, 2) if w == top else (2,)):
+            r = pipeline_rate(model, w, envs, splits, seconds, warmup_s, checkpoint, log_dir, profile, max_wait_ms)
+            runs[(w, splits)] = r
+            rows.append({"sim workers": w, "envs/worker": envs, "splits": splits,
+                         "pipeline env steps/s": r["env_steps_per_s"], "encoder mean batch": r["encoder_mean_batch"],
+                         "efficiency (shared-core limit)": r["env_steps_per_s"] / shared_limit})
+    head = runs[(top, 2)]
+    stage_rows = [{"stage": name, "p50_ms": s["p50_us"] / 1e3, "p99_ms": s["p99_us"] / 1e3, "n": s["n"]}
+                  for name, s in head["stages"].items()]
+    return {
+        "name": "pipeline", "model": model, "profile": profile, "rows": rows, "stages": stage_rows,
+        "parts_alone": {"sim env steps/s": sim_rate, "sim workers": top, "encoder images/s": enc_rate,
+                        "encoder batch": top * envs, "shared-core limit steps/s": shared_limit,
+                        "min(parts) steps/s": min(sim_rate, enc_rate)},
+        "double_buffering_gain": head["env_steps_per_s"] / runs[(top, 1)]["env_steps_per_s"],
+        "efficiency_vs_min_parts": head["env_steps_per_s"] / min(sim_rate, enc_rate),
+        "ratio": {"value": head["env_steps_per_s"] / shared_limit,
+                  "of": f"pipeline env steps/s ({top} sim workers x {envs} envs, splits 2, student driving)",
+                  "against": "shared-core limit of the sim and encoder measured alone in the same run"},
+        "log_dir": str(log_dir),
+    }
+
+
+def quick() -> dict[str, Any]:
+    return run(workers=(1, 2), envs=8, seconds=5.0, warmup_s=3.0)
+
+
+def render(result: dict[str, Any]) -> str:
+    parts = result["parts_alone"]
+    lines = [
+        f"model {result['model']}, profile {result['profile']}",
+        "parts alone: " + ", ".join(f"{k} {v:.4g}" if isinstance(v, float) else f"{k} {v}" for k, v in parts.items()),
+        suite.table(result["rows"]),
+        "",
+        "per-stage latency of one step (largest worker count, splits 2):",
+        suite.table(result["stages"]),
+        "",
+        f"double buffering gain (splits 2 / splits 1): {result['double_buffering_gain']:.3f}",
+        f"pipeline efficiency: {result['ratio']['value']:.3f} of the shared-core limit "
+        f"({result['efficiency_vs_min_parts']:.3f} of min(sim, encoder))",
+    ]
+    return "\n".join(lines)
