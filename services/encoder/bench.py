@@ -2,10 +2,11 @@
 
 1. Raw: the model in this process, ``Encoder.encode`` on batches of 1, 2, 4, ... B images (preprocessing,
    model, cached text; exactly what the service calls), timed for ``raw_s`` seconds per size.
-2. Service: real ``vlnav encoder`` processes (replicas) and K stand-in sim workers (services/encoder/loadgen)
+2. Service rounds: real ``vlnav encoder`` processes (replicas) and K stand-in sim workers (services/encoder/loadgen)
    on a loopback peer mesh, after a warm-up round; images/s = images answered / time from the common start
    to the last answer. The batch-size histogram and queue waits come from the replicas' own stats.
-3. Raw at B again, so that load changes on a shared machine show; the ratio is against the mean of both.
+3. Raw at B again after each service round; a round's ratio is against the mean of the raw figures just
+   before and after it (load on a shared machine drifts), and the reported ratio is the median over rounds.
 """
 
 from __future__ import annotations
@@ -44,10 +45,12 @@ class BenchParams:
     image_px: int = 256
     raw_s: float = 1.5
     replicas: int = 1
+    rounds: int = 3
+    """Service rounds, each between two raw measurements at batch B; the ratio is the median over rounds."""
     run: str = "bench-encoder"
 
     def __post_init__(self) -> None:
-        for name in ("max_batch", "producers", "envs", "batches", "window", "replicas"):
+        for name in ("max_batch", "producers", "envs", "batches", "window", "replicas", "rounds"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.raw_s <= 0:
@@ -70,14 +73,23 @@ def run_bench(p: BenchParams) -> dict[str, Any]:
     sizes = sorted({*(1 << k for k in range(p.max_batch.bit_length()) if 1 << k <= p.max_batch), p.max_batch})
     rows = [{"what": "raw in-process", "batch": bs, **time_raw(encoder, images[:bs], texts[:bs], p.raw_s)}
             for bs in sizes]
-    raw_before = rows[-1]["images_per_s"]
-    service = service_round(p, device, threads)
-    raw_after = time_raw(encoder, images, texts, p.raw_s)["images_per_s"]
-    raw_ref = (raw_before + raw_after) / 2
-    rows.append({"what": "raw in-process (after)", "batch": p.max_batch, "images_per_s": raw_after})
-    rows.append({"what": f"service, {p.producers} producers x {p.envs} envs, {p.replicas} replica(s)",
-                 "batch": f"<= {p.max_batch}", "images_per_s": service["images_per_s"],
-                 "latency_p50_ms": service["latency_ms"]["p50"], "latency_p99_ms": service["latency_ms"]["p99"]})
+    raw_b = [rows[-1]["images_per_s"]]
+    rounds: list[dict[str, Any]] = []
+    with ServiceMesh(p, device, threads) as mesh:
+        mesh.round("warm", 3)
+        for r in range(p.rounds):
+            service = mesh.round(f"r{r}w", p.batches)
+            raw_b.append(time_raw(encoder, images, texts, p.raw_s)["images_per_s"])
+            # Against the raw figures measured just before and just after: load on a shared box drifts.
+            service["raw_images_per_s"] = (raw_b[-2] + raw_b[-1]) / 2
+            service["ratio"] = service["images_per_s"] / service["raw_images_per_s"]
+            rounds.append(service)
+    for r, service in enumerate(rounds):
+        rows.append({"what": f"service round {r}: {p.producers} producers x {p.envs} envs, {p.replicas} replica(s)",
+                     "batch": f"<= {p.max_batch}", "images_per_s": service["images_per_s"],
+                     "raw_b_around": service["raw_images_per_s"], "ratio": service["ratio"],
+                     "latency_p50_ms": service["latency_ms"]["p50"], "latency_p99_ms": service["latency_ms"]["p99"]})
+    ratios = [s["ratio"] for s in rounds]
     return {
         "name": "encoder",
         "model": encoder.model_id, "tiny": encoder.is_tiny, "family": encoder.family, "dim": encoder.dim,
@@ -85,9 +97,11 @@ def run_bench(p: BenchParams) -> dict[str, Any]:
         "dtype": str(encoder.dtype).removeprefix("torch."), "preprocess": encoder.preprocess, "threads": threads,
         "params": asdict(p),
         "rows": rows,
-        "ratio": {"value": service["images_per_s"] / raw_ref if raw_ref else 0.0, "of": "service images/s",
-                  "against": f"raw in-process images/s at batch {p.max_batch} (mean of before and after)"},
-        "service": service,
+        "raw_at_b": raw_b,
+        "ratio": {"value": float(np.median(ratios)), "rounds": ratios, "of": "service images/s",
+                  "against": f"raw in-process images/s at batch {p.max_batch} measured around each round "
+                             f"(median of {len(ratios)} rounds)"},
+        "service": _merge_rounds(rounds),
     }
 
 
@@ -103,56 +117,89 @@ def time_raw(encoder: Any, images: np.ndarray, texts: list[str], seconds: float)
     return {"images_per_s": calls * len(images) / elapsed, "ms_per_batch": elapsed / calls * 1e3}
 
 
-def service_round(p: BenchParams, device: str, threads: int) -> dict[str, Any]:
-    import multiprocessing
+class ServiceMesh:
+    """A loopback peer mesh with this process as hub, ``replicas`` real `vlnav encoder` processes, and rounds
+    of K stand-in workers started together."""
 
-    hub = bus.free_tcp_endpoint()
-    peer = bus.embedded_config(hub)
-    with bus.open_session(bus.embedded_config(hub, listen_hub=True)) as session, \
-            tempfile.TemporaryDirectory(prefix="vlnav-bench-enc-") as logdir:
-        watch = bus.LivenessWatch(session, p.run, "encoder")
-        procs = [spawn_encoder(p.run, f"bench-enc{r}", hub, Path(logdir) / f"enc{r}.log", model=p.model,
-                               max_batch=p.max_batch, max_wait_ms=p.max_wait_ms, device=device, dtype=p.dtype,
-                               preprocess=p.preprocess, threads=threads) for r in range(p.replicas)]
+    def __init__(self, p: BenchParams, device: str, threads: int) -> None:
+        self.p, self.device, self.threads = p, device, threads
+
+    def __enter__(self) -> "ServiceMesh":
+        import contextlib
+        import multiprocessing
+
+        p = self.p
+        self._stack = contextlib.ExitStack()
+        hub = bus.free_tcp_endpoint()
+        self.peer = bus.embedded_config(hub)
+        self.session = self._stack.enter_context(bus.open_session(bus.embedded_config(hub, listen_hub=True)))
+        logdir = Path(self._stack.enter_context(tempfile.TemporaryDirectory(prefix="vlnav-bench-enc-")))
+        self.watch = bus.LivenessWatch(self.session, p.run, "encoder")
+        self._stack.callback(self.watch.close)
+        self.procs = [spawn_encoder(p.run, f"bench-enc{r}", hub, logdir / f"enc{r}.log", model=p.model,
+                                    max_batch=p.max_batch, max_wait_ms=p.max_wait_ms, device=self.device,
+                                    dtype=p.dtype, preprocess=p.preprocess, threads=self.threads)
+                      for r in range(p.replicas)]
+        for proc in self.procs:
+            self._stack.callback(stop_process, proc)
         try:
-            if not watch.wait_for(lambda ids: len(ids) >= p.replicas, 300):
-                raise RuntimeError("encoder replicas did not come up:\n" + _tails(procs))
-            go = multiprocessing.get_context("spawn").Event()
+            if not self.watch.wait_for(lambda ids: len(ids) >= p.replicas, 300):
+                raise RuntimeError("encoder replicas did not come up:\n" + _tails(self.procs))
+        except BaseException:
+            self._stack.close()
+            raise
+        self.go = multiprocessing.get_context("spawn").Event()
+        return self
 
-            def round_(prefix: str, batches: int) -> tuple[list[dict[str, Any]], float]:
-                go.clear()
-                started = [loadgen.produce_process(
-                    loadgen.ProducerSpec(run=p.run, worker=f"{prefix}{i}", batches=batches, envs=p.envs,
-                                         image_px=p.image_px, window=p.window, seed=i), peer, go)
-                    for i in range(p.producers)]
-                loadgen.wait_ready(started, 120)
-                t_go = time.time()
-                go.set()
-                return loadgen.collect(started, 600), t_go
+    def __exit__(self, *exc: Any) -> None:
+        self._stack.close()
 
-            round_("warm", 3)
-            before = _stats(session, p.run)
-            reports, t_go = round_("w", p.batches)
-            after = _stats(session, p.run)
-        finally:
-            watch.close()
-            for proc in procs:
-                stop_process(proc)
-    images = sum(r["images"] for r in reports)
-    span = max(r["t_last_answer"] for r in reports) - t_go
-    latency = [ms for r in reports for ms in r["latency_ms"]]
-    return {
-        "images_per_s": images / span if span > 0 else 0.0,
-        "images": images, "span_s": span,
-        "lost": sum(len(r["lost"]) for r in reports), "duplicates": sum(r["duplicates"] for r in reports),
-        "latency_ms": {"p50": float(np.percentile(latency, 50)), "p99": float(np.percentile(latency, 99))},
-        "batch_size_hist": _hist_diff(before, after, "batch_size_hist"),
-        "obs_per_call_hist": _hist_diff(before, after, "obs_per_call_hist"),
-        "queue_ms": {ident: s.get("queue_ms") for ident, s in after.items()},
-        "encoded_batches": {ident: s["encoded_batches"] - before.get(ident, {}).get("encoded_batches", 0)
-                            for ident, s in after.items()},
-        "by_encoder": _sum_dicts(r["by_encoder"] for r in reports),
-    }
+    def round(self, prefix: str, batches: int) -> dict[str, Any]:
+        """K producers send ``batches`` obs batches each, all starting at one go signal; figures of the round."""
+        p = self.p
+        self.go.clear()
+        before = _stats(self.session, p.run, p.replicas)
+        started = [loadgen.produce_process(
+            loadgen.ProducerSpec(run=p.run, worker=f"{prefix}{i}", batches=batches, envs=p.envs,
+                                 image_px=p.image_px, window=p.window, seed=i), self.peer, self.go)
+            for i in range(p.producers)]
+        loadgen.wait_ready(started, 120)
+        t_go = time.time()
+        self.go.set()
+        reports = loadgen.collect(started, 600)
+        after = _stats(self.session, p.run, p.replicas)
+        images = sum(r["images"] for r in reports)
+        span = max(r["t_last_answer"] for r in reports) - t_go
+        latency = [ms for r in reports for ms in r["latency_ms"]]
+        return {
+            "images_per_s": images / span if span > 0 else 0.0,
+            "images": images, "span_s": span,
+            "lost": sum(len(r["lost"]) for r in reports), "duplicates": sum(r["duplicates"] for r in reports),
+            "latency_ms": {"p50": float(np.percentile(latency, 50)), "p99": float(np.percentile(latency, 99))},
+            "batch_size_hist": _hist_diff(before, after, "batch_size_hist"),
+            "obs_per_call_hist": _hist_diff(before, after, "obs_per_call_hist"),
+            "queue_ms": {ident: s.get("queue_ms") for ident, s in after.items()},
+            "encode_ms": {ident: s.get("encode_ms") for ident, s in after.items()},
+            "encoded_batches": {ident: s["encoded_batches"] - before.get(ident, {}).get("encoded_batches", 0)
+                                for ident, s in after.items()},
+            "by_encoder": _sum_dicts(r["by_encoder"] for r in reports),
+        }
+
+
+def _merge_rounds(rounds: list[dict[str, Any]]) -> dict[str, Any]:
+    """Totals over the measured rounds (percentiles of the last round's replica stats, which span all)."""
+    hist: dict[str, int] = {}
+    obs_hist: dict[str, int] = {}
+    for r in rounds:
+        for k, v in r["batch_size_hist"].items():
+            hist[k] = hist.get(k, 0) + v
+        for k, v in r["obs_per_call_hist"].items():
+            obs_hist[k] = obs_hist.get(k, 0) + v
+    return {"rounds": rounds, "batch_size_hist": dict(sorted(hist.items(), key=lambda kv: int(kv[0]))),
+            "obs_per_call_hist": dict(sorted(obs_hist.items(), key=lambda kv: int(kv[0]))),
+            "lost": sum(r["lost"] for r in rounds), "duplicates": sum(r["duplicates"] for r in rounds),
+            "queue_ms": rounds[-1]["queue_ms"], "encode_ms": rounds[-1]["encode_ms"],
+            "encoded_batches": _sum_dicts(r["encoded_batches"] for r in rounds)}
 
 
 def spawn_encoder(run: str, ident: str, hub: str, log_path: Path, **options: Any) -> subprocess.Popen:
@@ -193,8 +240,15 @@ def _tails(procs: list[subprocess.Popen]) -> str:
     return "\n".join(out)
 
 
-def _stats(session: Any, run: str) -> dict[str, dict[str, Any]]:
-    return {i["id"]: i.get("stats", {}) for i in bus.query_info(session, run, 2.0) if i.get("service") == "encoder"}
+def _stats(session: Any, run: str, replicas: int) -> dict[str, dict[str, Any]]:
+    """Stats of the live replicas; asks again when a reply is missing (a loaded machine can be late)."""
+    found: dict[str, dict[str, Any]] = {}
+    for _ in range(5):
+        found = {i["id"]: i.get("stats", {}) for i in bus.query_info(session, run, 2.0)
+                 if i.get("service") == "encoder" and "stats" in i}
+        if len(found) >= replicas:
+            break
+    return found
 
 
 def _hist_diff(before: dict, after: dict, key: str) -> dict[str, int]:
@@ -223,12 +277,15 @@ def render(result: dict[str, Any]) -> str:
         "random weights (speed only)" if "random" in result["model"] else "real checkpoint")
     where = result["gpu"] or "CPU"
     svc = result["service"]
+    ratio = result["ratio"]
     lines = [f"encoder benchmark: {result['model']} ({label}), {result['family']}, dim {result['dim']}, "
              f"{where}, {result['dtype']}, preprocess {result['preprocess']}, threads {result['threads']}",
              suite.table(result["rows"]),
              f"service batch sizes (images per model call): {svc['batch_size_hist']}",
              f"obs batches per model call: {svc['obs_per_call_hist']}",
              f"queue waits (ms): {svc['queue_ms']}",
+             f"model call times in the service (ms): {svc['encode_ms']}",
              f"lost {svc['lost']}, duplicates {svc['duplicates']}, encoded per replica {svc['encoded_batches']}",
-             f"ratio: {result['ratio']['value']:.3f} = {result['ratio']['of']} / {result['ratio']['against']}"]
+             f"ratio: {ratio['value']:.3f} = {ratio['of']} / {ratio['against']}; per round "
+             + ", ".join(f"{r:.3f}" for r in ratio["rounds"])]
     return "\n".join(lines)

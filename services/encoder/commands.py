@@ -87,7 +87,8 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         window: Annotated[int, typer.Option("--window", help="Unanswered obs batches per producer.")] = 2,
         image_px: Annotated[int, typer.Option("--image-px", help="Side of the square camera images.")] = 256,
         raw_s: Annotated[float, typer.Option("--raw-s", help="Seconds of raw timing per batch size.")] = 1.5,
-        replicas: Annotated[int, typer.Option("--replicas", help="Encoder replicas in the service round.")] = 1,
+        replicas: Annotated[int, typer.Option("--replicas", help="Encoder replicas serving the producers.")] = 1,
+        rounds: Annotated[int, typer.Option("--rounds", help="Service rounds, each between raw measurements; the ratio is their median.")] = 3,
         as_json: JsonOut = None,
         log_level: LogLevel = "warning",
     ) -> None:
@@ -101,7 +102,7 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
             params = bench_mod.BenchParams(model=model, max_batch=max_batch, max_wait_ms=max_wait_ms, device=device,
                                            dtype=dtype, preprocess=preprocess, threads=threads, producers=producers,
                                            envs=envs, batches=batches, window=window, image_px=image_px,
-                                           raw_s=raw_s, replicas=replicas)
+                                           raw_s=raw_s, replicas=replicas, rounds=rounds)
             result = bench_mod.run_bench(params)
         except (ModelUnavailableError, ValueError, RuntimeError) as exc:
             raise fail(str(exc)) from None
@@ -113,6 +114,6 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
     def _quick() -> dict:
         from services.encoder import bench as bench_mod
 
-        return bench_mod.run_bench(bench_mod.BenchParams(batches=30, raw_s=0.8))
+        return bench_mod.run_bench(bench_mod.BenchParams(batches=30, raw_s=0.8, rounds=2))
 
     suite.register("encoder", _quick)
