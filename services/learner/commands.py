@@ -46,6 +46,8 @@ def train(
     val_fraction: Annotated[float, typer.Option(help="Fraction of episodes held out for validation.")] = 0.1,
     seed: Annotated[int, typer.Option(help="Seed of split, initialisation and batch order.")] = 0,
     standardize: Annotated[bool, typer.Option("--standardize/--no-standardize", help="Standardise inputs (fitted on the training split).")] = True,
+    actor: Annotated[str, typer.Option(help="Actor whose recorded actions are the targets (MCAP).")] = "expert",
+    outcomes: Annotated[Optional[list[str]], typer.Option("--outcome", help="Keep only episodes that ended so (repeatable, MCAP), e.g. success.")] = None,
     encoder_model: Annotated[Optional[str], typer.Option(help="Encoder model id, when the data does not name it.")] = None,
     task_profile: Annotated[str, typer.Option(help="Task profile recorded in the checkpoint.")] = "paper",
     prompt_style: Annotated[str, typer.Option(help="Prompt style recorded in the checkpoint.")] = "paper",
@@ -68,7 +70,7 @@ def train(
     try:
         cfg = TrainConfig(hidden_sizes=_hidden(hidden), lr=lr, lr_schedule=lr_schedule, batch_size=batch_size,
                           epochs=epochs, val_fraction=val_fraction, seed=seed, standardize=standardize, device=device)
-        ds = data_mod.load(data)
+        ds = data_mod.load(data, actor=actor, outcomes=outcomes)
     except ValueError as exc:
         raise fail(str(exc)) from None
     model_id = encoder_model or ds.model
@@ -84,10 +86,10 @@ def train(
         extra_files = {f.name: f.read_bytes() for f in Path(curves).iterdir()}
     meta = {
         "encoder_model_id": model_id, "embedding_kind": ds.kind,
-        "task_profile": ds.extra.get("task_profile", task_profile),
-        "prompt_style": ds.extra.get("prompt_style", prompt_style),
+        "task_profile": task_profile, "prompt_style": prompt_style,
         "vlnav_version": __version__, "policy_version": 0,
-        "training_data": {**result.data_summary(), "files": ds.files},
+        "training_data": {**result.data_summary(), "files": ds.files, "actor": actor, "outcomes": outcomes,
+                          **({"recording_stats": ds.extra["recording_stats"]} if "recording_stats" in ds.extra else {})},
     }
     try:
         save_checkpoint(out, result.model, meta, extra_files=extra_files)

@@ -2,7 +2,7 @@
 
 An ``.npz`` holds ``emb`` [M, D] float, ``actions`` [M, 2] float and ``episodes`` [M] int, and may hold
 ``model`` and ``kind`` (0-d strings) naming the encoder. MCAP recordings are read with the recorder's
-dataset reader (services/recorder/dataset.py), which joins embeddings with expert actions by ids.
+dataset reader (services/recorder/dataset.py), which joins embeddings with an actor's actions by ids.
 A directory stands for every ``*.npz`` and ``*.mcap`` file in it.
 """
 
@@ -53,14 +53,24 @@ def expand(paths: list[Path]) -> list[Path]:
     return files
 
 
-def load(paths: list[Path]) -> TrainingData:
+def load(paths: list[Path], actor: str = "expert", outcomes: list[str] | None = None) -> TrainingData:
     """Read and concatenate every file; episode ids stay as recorded (global per run).
 
+    All MCAP files are read together, so a run split over several files joins across them. ``actor``
+    and ``outcomes`` (keep only episodes that ended so) apply to MCAP recordings.
+
     Raises:
-        ValueError: a file is unreadable, lacks an array, or the files disagree on encoder or size.
+        ValueError: a file is unreadable, lacks an array, holds no samples, or the files disagree on
+            encoder or embedding size.
     """
     files = expand(paths)
-    parts = [_load_npz(f) if f.suffix == ".npz" else _load_mcap(f) for f in files]
+    parts = [_load_npz(f) for f in files if f.suffix == ".npz"]
+    mcaps = [f for f in files if f.suffix == ".mcap"]
+    if mcaps:
+        parts.append(_load_mcap(mcaps, actor, outcomes))
+    for p in parts:
+        if len(p.X) == 0:
+            raise ValueError(f"no training samples in {p.files or [str(f) for f in files]}")
     models = {p.model for p in parts if p.model}
     if len(models) > 1:
         raise ValueError(f"the data files come from different encoders: {sorted(models)}")
@@ -85,20 +95,20 @@ def _load_npz(path: Path) -> TrainingData:
                 raise ValueError(f"{path}: missing arrays {missing} (has {z.files})")
             model = str(z["model"]) if "model" in z.files else None
             kind = str(z["kind"]) if "kind" in z.files else "joint"
-            return TrainingData(X=z["emb"], Y=z["actions"], episodes=z["episodes"], model=model, kind=kind)
+            return TrainingData(X=z["emb"], Y=z["actions"], episodes=z["episodes"], model=model, kind=kind,
+                                files=[str(path)])
     except (OSError, EOFError, zipfile.BadZipFile) as exc:
         raise ValueError(f"{path}: not a readable .npz: {exc}") from None
 
 
-def _load_mcap(path: Path) -> TrainingData:
+def _load_mcap(paths: list[Path], actor: str, outcomes: list[str] | None) -> TrainingData:
+    from services.recorder import dataset
+
     try:
-        from services.recorder import dataset
-    except ModuleNotFoundError as exc:
-        raise ValueError(f"{path}: reading MCAP needs services/recorder/dataset.py, which is missing ({exc})") from None
-    return _from_recorder(dataset, path)
-
-
-def _from_recorder(dataset, path: Path) -> TrainingData:
-    ds = dataset.load(path)
-    return TrainingData(X=ds.emb, Y=ds.actions, episodes=ds.episodes, model=getattr(ds, "model", None),
-                        kind=getattr(ds, "kind", "joint") or "joint")
+        demos = dataset.load(paths, actor=actor, outcomes=outcomes)
+    except dataset.RecordingError as exc:
+        raise ValueError(str(exc)) from None
+    logger.info("read %d joined rows from %d recordings: %s", len(demos), len(paths), demos.stats)
+    return TrainingData(X=demos.emb, Y=demos.actions, episodes=demos.episodes, model=demos.model,
+                        kind=demos.kind or "joint", files=[str(p) for p in paths],
+                        extra={"recording_stats": demos.stats})
