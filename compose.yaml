@@ -30,7 +30,7 @@ x-vlnav: &vlnav
     - ./docker/secrets:/run/vlnav:ro   # zenoh TLS certificates and config, if any (docker/make-secrets.sh)
   environment: &env
     VLNAV_MODE: client
-    VLNAV_CONNECT: tcp/router:7447
+    VLNAV_CONNECT: ${VLNAV_PROTO:-tcp}/router:7447
     VLNAV_RUN: ${VLNAV_RUN:-cluster}
     VLNAV_ZENOH_CONFIG: ${VLNAV_ZENOH_CONFIG:-}
     VLNAV_LOG_LEVEL: ${VLNAV_LOG_LEVEL:-info}
@@ -38,7 +38,7 @@ x-vlnav: &vlnav
     HF_HUB_OFFLINE: ${HF_HUB_OFFLINE:-0}
   healthcheck: &health
     test: ["CMD", "python3", "/usr/local/bin/healthcheck.py"]
-    interval: 10s
+    interval: 15s
     timeout: 25s
     retries: 30
     start_period: 20s
@@ -68,11 +68,11 @@ services:
 
   router:
     <<: *vlnav
-    command: ["router", "--listen", "tcp/0.0.0.0:7447", "--run", "${VLNAV_RUN:-cluster}"]
+    command: ["router", "--listen", "${VLNAV_PROTO:-tcp}/0.0.0.0:7447", "--run", "${VLNAV_RUN:-cluster}"]
     environment:
       <<: *env
       VLNAV_SERVICE: router
-      VLNAV_CONNECT: tcp/127.0.0.1:7447   # its own health check asks itself
+      VLNAV_CONNECT: ${VLNAV_PROTO:-tcp}/localhost:7447   # its own health check asks itself
     ports:
       - "${VLNAV_ROUTER_PORT:-7447}:7447"  # other hosts' routers and clients join here (docs/deployment.md)
     depends_on:
@@ -118,6 +118,25 @@ services:
       VLNAV_SERVICE: expert
     restart: on-failure
 
+  # Restarts sim/encoder/... containers killed or stopped from outside (Docker's restart policies never do):
+  # `docker compose --profile self-heal up`. Needs the Docker socket; stop it first when tearing down
+  # (`docker compose stop watchdog`), or it restarts what `down` stops.
+  watchdog:
+    image: ${VLNAV_IMAGE:-vlnav:latest}
+    profiles: ["self-heal"]
+    entrypoint: ["python3", "/usr/local/bin/watchdog.py"]
+    user: root                      # the Docker socket belongs to root
+    volumes:
+      - runs:/data/runs
+      - ${VLNAV_DOCKER_SOCKET:-/var/run/docker.sock}:/var/run/docker.sock
+    environment:
+      VLNAV_STOP_FILE: /data/runs/${VLNAV_RUN:-cluster}/.done
+      VLNAV_WATCH_SERVICES: sim,encoder,expert,recorder,student,eval-sim,expert-sim
+    restart: "no"
+    depends_on:
+      router:
+        condition: service_healthy
+
   # --- stage 1: demonstrations ---------------------------------------------------------------------
   recorder:
     <<: *vlnav
@@ -134,7 +153,8 @@ services:
     command: ["sim", "--run", "${VLNAV_RUN:-cluster}", "--driver", "expert", "--profile", "${VLNAV_PROFILE:-paper}",
               "--episodes", "${VLNAV_TRAIN_EPISODES:-24}", "--seed", "${VLNAV_TRAIN_SEED:-0}",
               "--envs", "${VLNAV_ENVS:-4}", "--worker-index", "{replica}", "--num-workers", "${VLNAV_SIMS:-2}",
-              "--id", "sim{replica}"]
+              "--task", "${VLNAV_SIM_TASK:-prompt_style=spatial}",
+              "--id", "sim{replica}-{boot}"]
     environment:
       <<: *env
       VLNAV_SERVICE: sim
@@ -192,7 +212,8 @@ services:
     command: ["sim", "--run", "${VLNAV_RUN:-cluster}", "--driver", "student", "--eval",
               "--profile", "${VLNAV_PROFILE:-paper}", "--episodes", "${VLNAV_EVAL_EPISODES:-20}",
               "--seed", "${VLNAV_EVAL_SEED:-1000}", "--envs", "${VLNAV_ENVS:-4}", "--worker-index", "{replica}",
-              "--num-workers", "${VLNAV_EVAL_SIMS:-1}", "--id", "eval{replica}"]
+              "--num-workers", "${VLNAV_EVAL_SIMS:-1}", "--id", "eval{replica}-{boot}",
+              "--task", "${VLNAV_SIM_TASK:-prompt_style=spatial}"]
     environment:
       <<: *env
       VLNAV_SERVICE: sim
@@ -210,7 +231,8 @@ services:
     <<: *vlnav
     command: ["sim", "--run", "${VLNAV_RUN:-cluster}", "--driver", "expert", "--eval", "--obs-mode", "state",
               "--profile", "${VLNAV_PROFILE:-paper}", "--episodes", "${VLNAV_EVAL_EPISODES:-20}",
-              "--seed", "${VLNAV_EVAL_SEED:-1000}", "--envs", "${VLNAV_ENVS:-4}", "--id", "xeval0"]
+              "--seed", "${VLNAV_EVAL_SEED:-1000}", "--envs", "${VLNAV_ENVS:-4}", "--id", "xeval0-{boot}",
+              "--task", "${VLNAV_SIM_TASK:-prompt_style=spatial}"]
     environment:
       <<: *env
       VLNAV_SERVICE: sim

@@ -6,9 +6,13 @@
 #               `--worker-index {replica}` gives each `--scale`d sim worker its own share of the episodes.
 #               VLNAV_REPLICA, when set, is used instead of asking Docker's DNS.
 #   {hostname}  the container's host name (unique per container).
+#   {boot}      a token new at every start of the container, so a restarted sim worker publishes under a
+#               new worker id (its batch numbers start again at 0 and must not collide with the old ones).
 # Markers (files on a shared volume; how the stages of compose.yaml follow each other):
 #   VLNAV_STOP_FILE  when this file appears, the service gets SIGTERM (finishes cleanly, exit 0).
 #   VLNAV_DONE_FILE  touched after the command exits with status 0.
+# A SIGTERM/SIGINT from outside (docker stop) still stops the service cleanly, but the container then exits
+# with 143: its work was cut short, and docker/watchdog.py restarts it.
 set -eu
 
 case "$*" in
@@ -23,6 +27,7 @@ case "$*" in
 esac
 
 host="$(hostname)"
+boot="$(head -c 4 /proc/sys/kernel/random/uuid)"
 n=$#
 while [ "$n" -gt 0 ]; do
     arg="$1"; shift; n=$((n - 1))
@@ -31,6 +36,9 @@ while [ "$n" -gt 0 ]; do
     esac
     case "$arg" in
         *"{hostname}"*) arg="$(printf '%s' "$arg" | sed "s/{hostname}/${host}/g")" ;;
+    esac
+    case "$arg" in
+        *"{boot}"*) arg="$(printf '%s' "$arg" | sed "s/{boot}/${boot}/g")" ;;
     esac
     set -- "$@" "$arg"
 done
@@ -43,8 +51,12 @@ fi
 
 vlnav "$@" &
 child=$!
-trap 'kill -TERM "$child" 2>/dev/null || true' TERM INT
+signalled=0
+trap 'signalled=1; kill -TERM "$child" 2>/dev/null || true' TERM INT
 while kill -0 "$child" 2>/dev/null; do
+    if [ "$signalled" = 1 ]; then
+        break
+    fi
     if [ -n "$stop_file" ] && [ -e "$stop_file" ]; then
         echo "entrypoint: $stop_file appeared: stopping vlnav $1" >&2
         kill -TERM "$child" 2>/dev/null || true
@@ -58,6 +70,9 @@ while :; do
     wait "$child" && rc=0 || rc=$?
     kill -0 "$child" 2>/dev/null || break
 done
+if [ "$rc" -eq 0 ] && [ "$signalled" = 1 ]; then
+    rc=143
+fi
 if [ "$rc" -eq 0 ] && [ -n "$done_file" ]; then
     touch "$done_file"
 fi

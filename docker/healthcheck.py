@@ -1,5 +1,9 @@
 """Container health check: healthy when `vlnav status` lists a live service running in this container.
 
+It runs the code of `vlnav status` (services/status.py collect) in this one process rather than starting
+the CLI as a second interpreter: health checks run in every container every few seconds, on machines whose
+cores the services need.
+
 Every vlnav service declares a liveliness token and answers an info query with its host name
 (common/bus.py Presence), so "a row whose host is this container's host name" means the process is up,
 reached the router and is visible to the rest of the cluster, which is what "healthy" should mean here.
@@ -11,26 +15,24 @@ Bus settings come from the environment (VLNAV_MODE, VLNAV_CONNECT, VLNAV_ZENOH_C
 
 from __future__ import annotations
 
-import json
 import os
 import socket
-import subprocess
 import sys
 
 
 def main() -> int:
     service = sys.argv[1] if len(sys.argv) > 1 else os.environ.get("VLNAV_SERVICE", "")
     run = os.environ.get("VLNAV_RUN", "*")
-    cmd = ["vlnav", "status", "--json", "--run", "*" if service == "router" else run, "--timeout-s", "2"]
+    from common import bus
+    from services import status
+
     try:
-        done = subprocess.run(cmd, capture_output=True, text=True, timeout=20)
-    except subprocess.TimeoutExpired:
-        print("vlnav status did not answer within 20 s")
+        cfg = bus.BusConfig.from_env(connect_timeout_s=5.0)
+        with bus.open_session(cfg) as session:
+            rows = status.collect(session, "*" if service == "router" else run, timeout_s=2.0)
+    except (ConnectionError, ValueError) as exc:
+        print(f"bus not reachable: {exc}")
         return 1
-    if done.returncode != 0:
-        print(f"vlnav status failed ({done.returncode}): {done.stderr.strip()[-300:]}")
-        return 1
-    rows = json.loads(done.stdout or "[]")
     host = socket.gethostname()
     mine = [r for r in rows if r.get("host") == host and (not service or r.get("service") == service)]
     if not mine:
