@@ -94,7 +94,9 @@ def _iter_file(path: Path, kinds: tuple[str, ...] | None) -> Iterator[tuple[str,
         if summary is not None and summary.chunk_indexes:
             topics = [c.topic for c in summary.channels.values() if keep(c.topic)]
             try:
-                for _schema, channel, message in reader.iter_messages(topics=topics, log_time_order=False):
+                # Log-time order keeps memory to the chunks that overlap in time (one or two here); insert
+                # order would decompress every chunk of the file before yielding the first message.
+                for _schema, channel, message in reader.iter_messages(topics=topics, log_time_order=True):
                     yield channel.topic, message.data
             except errors as exc:
                 raise RecordingError(f"{path}: damaged recording: {exc}") from None

@@ -24,7 +24,10 @@ def run(cfg: LiveConfig, bus_cfg: bus.BusConfig, stop: threading.Event,
     import foxglove
 
     ctx = foxglove.Context()
-    server = foxglove.start_server(name=f"vlnav {cfg.run}", host=cfg.host, port=cfg.port, context=ctx)
+    try:
+        server = foxglove.start_server(name=f"vlnav {cfg.run}", host=cfg.host, port=cfg.port, context=ctx)
+    except RuntimeError as exc:  # foxglove raises FoxgloveError (a RuntimeError), e.g. port in use
+        raise OSError(f"cannot serve Foxglove WebSocket on {cfg.host}:{cfg.port}: {exc}") from None
     log.info("Foxglove WebSocket server for run %s on ws://%s:%d", cfg.run, cfg.host, server.port)
     view = View(ctx, cfg.run, cfg.view)
     try:

@@ -84,3 +84,13 @@ def test_live_view_serves_transforms_over_websocket(tmp_path):
     assert tfs.transforms[0].parent_frame_id == "world"
     assert tfs.transforms[0].child_frame_id == "w0/0/base_link"
     assert proc.returncode == 0, (tmp_path / "live.log").read_text()
+
+
+def test_port_in_use_is_a_clear_error():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        port = s.getsockname()[1]
+        proc = subprocess.run([*VLNAV, "foxglove", "--run", "busy", "--port", str(port), "--mode", "peer",
+                               "--listen", "tcp/127.0.0.1:0"], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2 and str(port) in proc.stderr and "Traceback" not in proc.stderr, proc.stderr
