@@ -40,13 +40,17 @@ class Variant:
     """Embedding kind: joint | image | text."""
     prompt_style: str
     """Instruction style of its demonstrations and of its evaluation."""
+    short: str
+    """Name in progress lines."""
+    model: str = ""
+    """Encoder model of this student; empty: the pipeline's model."""
 
 
-PAPER_VARIANT = Variant("student (joint, spatial prompt)", "joint", "spatial")
+PAPER_VARIANT = Variant("student (joint, spatial prompt)", "joint", "spatial", "joint")
 CONTROLS = (
-    Variant("student control: text-only embedding", "text", "spatial"),
-    Variant("student control: image-only embedding", "image", "spatial"),
-    Variant("student control: joint, colour-only prompt", "joint", "color-only"),
+    Variant("student control: text-only embedding", "text", "spatial", "text-only"),
+    Variant("student control: image-only embedding", "image", "spatial", "image-only"),
+    Variant("student control: joint, colour-only prompt", "joint", "color-only", "colour-only"),
 )
 
 
@@ -125,7 +129,7 @@ class Pipeline:
             for old in mcap_dir.glob("*.mcap"):
                 old.unlink()
         names = [f"{run}-encoder", f"{run}-expert", f"{run}-recorder"]
-        with self.ui.stage(f"demonstrations ({prompt_style} prompts): start services"):
+        with self.ui.stage(f"demos {prompt_style}: start services"):
             self.launcher.start_vlnav(names[0], *stack.encoder_args(run, cfg.model), service="encoder")
             self.launcher.start_vlnav(names[1], *stack.expert_args(run, cfg.expert_policy, cfg.expert_checkpoint,
                                                                     cfg.profile), service="expert")
@@ -137,7 +141,7 @@ class Pipeline:
                              evaluation=False, prompt_style=prompt_style)
         collector = EpisodeCollector(self.session, run, "expert", cfg.train_seed, cfg.train_episodes)
         try:
-            with self.ui.stage(f"demonstrations ({prompt_style} prompts): {cfg.train_episodes} episodes",
+            with self.ui.stage(f"demos {prompt_style}: expert episodes",
                                cfg.train_episodes) as update:
                 sims = [f"{run}-sim{i}" for i in range(cfg.workers)]
                 for i, name in enumerate(sims):
@@ -156,7 +160,7 @@ class Pipeline:
             collector.close()
         self.results[f"expert demonstrations ({prompt_style})"] = collector.sorted_records()
         # SIGTERM makes the recorder flush and close the MCAP file.
-        with self.ui.stage(f"demonstrations ({prompt_style} prompts): close recording"):
+        with self.ui.stage(f"demos {prompt_style}: close recording"):
             self.launcher.stop([f"{run}-sim{i}" for i in range(cfg.workers)] + names, timeout_s=60)
         if not list(mcap_dir.glob("*.mcap")):
             raise PipelineError(f"the recorder wrote nothing in {mcap_dir}; see "
@@ -166,20 +170,21 @@ class Pipeline:
     def train(self, v: Variant, demos: Path) -> None:
         """BC from the recording (re-encoded first for image/text-only controls)."""
         slug = _slug(v)
+        model = v.model or self.cfg.model
         data = demos
-        if v.kind != "joint":
-            data = self.out / f"demos-{v.kind}.mcap"
+        if v.kind != "joint" or model != self.cfg.model:
+            data = self.out / f"demos-{slug}.mcap"
             if data.exists():
                 data.unlink()
-            with self.ui.stage(f"re-encode demonstrations: {v.kind} embeddings"):
+            with self.ui.stage(f"re-encode demos: {v.short}"):
                 files = [str(p) for p in sorted(demos.glob("*.mcap"))]
-                self._blocking(f"reencode-{v.kind}", stack.reencode_args(files, str(data), self.cfg.model, v.kind))
+                self._blocking(f"reencode-{slug}", stack.reencode_args(files, str(data), model, v.kind))
         ckpt_dir = self.out / f"bc-{slug}"
-        with self.ui.stage(f"train BC: {v.label}"):
+        with self.ui.stage(f"train BC {v.short}"):
             self._blocking(f"train-{slug}", stack.train_args([str(data)], str(ckpt_dir), self.cfg.epochs,
-                                                             self.cfg.model, self.cfg.profile, v.prompt_style))
+                                                             model, self.cfg.profile, v.prompt_style))
         self.trained[v.label] = {"checkpoint": str(ckpt_dir), "data": str(data), "kind": v.kind,
-                                 "prompt_style": v.prompt_style}
+                                 "prompt_style": v.prompt_style, "model": model}
 
     def evaluate_expert(self) -> list[dict[str, Any]]:
         cfg = self.cfg
@@ -187,16 +192,16 @@ class Pipeline:
                           seed=cfg.eval_seed, profile=cfg.profile, expert_policy=cfg.expert_policy,
                           expert_checkpoint=cfg.expert_checkpoint, workers=cfg.workers, envs=cfg.envs,
                           timeout_s=cfg.timeout_s, embedded="always")
-        with self.ui.stage(f"evaluate expert: {cfg.eval_episodes} episodes", cfg.eval_episodes) as update:
+        with self.ui.stage("evaluate expert", cfg.eval_episodes) as update:
             return self._evaluate(ecfg, update)
 
     def evaluate_student(self, v: Variant) -> list[dict[str, Any]]:
         cfg = self.cfg
         ecfg = EvalConfig(run=f"{self.run}-eval-{_slug(v)}", driver="student", episodes=cfg.eval_episodes,
                           seed=cfg.eval_seed, profile=cfg.profile, prompt_style=v.prompt_style,
-                          checkpoint=self.trained[v.label]["checkpoint"], model=cfg.model, emb_kind=v.kind,
+                          checkpoint=self.trained[v.label]["checkpoint"], model=v.model or cfg.model, emb_kind=v.kind,
                           workers=cfg.workers, envs=cfg.envs, timeout_s=cfg.timeout_s, embedded="always")
-        with self.ui.stage(f"evaluate {v.label}: {cfg.eval_episodes} episodes", cfg.eval_episodes) as update:
+        with self.ui.stage(f"evaluate student {v.short}", cfg.eval_episodes) as update:
             return self._evaluate(ecfg, update)
 
     def report(self, wall_s: float) -> dict[str, Path]:
@@ -240,7 +245,8 @@ class Pipeline:
 
 
 def _slug(v: Variant) -> str:
-    return f"{v.kind}-{v.prompt_style}"
+    model = re.sub(r"[^A-Za-z0-9_.\-]", "_", v.model) + "-" if v.model else ""
+    return f"{model}{v.kind}-{v.prompt_style}"
 
 
 def _demo_summary(records: list[dict[str, Any]]) -> dict[str, Any]:

@@ -48,7 +48,8 @@ def expert_args(run: str, policy: str = "pursuit", checkpoint: str = "", profile
     if policy == "scripted":
         # The sim engineer's scripted pursuit actor: no torch import, starts in a second (tests).
         return ["scripted-actor", "--run", run, "--actor", "expert", "--policy", "pursuit", "--id", "scripted-expert"]
-    args = ["expert", "serve", "--run", run, "--policy", policy, "--profile", profile]
+    # `expert serve` has no profile option: a PPO checkpoint records the profile it was trained on.
+    args = ["expert", "serve", "--run", run, "--policy", policy]
     if checkpoint:
         args += ["--checkpoint", checkpoint]
     return args

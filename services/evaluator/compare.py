@@ -1,0 +1,61 @@
+"""`vlnav compare`: the paper's model comparison. One set of expert demonstrations, re-encoded per model
+(`vlnav reencode`), one BC student per model, every student evaluated on the same seeds; a table and a bar
+chart with the paper's SigLIP / CLIP / ViLT rows beside ours."""
+
+from __future__ import annotations
+
+import json
+import logging
+import threading
+import time
+from pathlib import Path
+
+from services.evaluator.config import PipelineConfig
+from services.evaluator.launcher import Launcher, hub_session
+from services.evaluator.pipeline import Pipeline, PipelineError, StageUI, Variant
+
+log = logging.getLogger(__name__)
+
+
+def compare(cfg: PipelineConfig, models: list[str], stop: threading.Event, ui: StageUI | None = None,
+            demos: Path | None = None) -> dict[str, Path]:
+    """Collect (or reuse) demonstrations encoded with ``models[0]``, re-encode them for the others, train and
+    evaluate one student per model, write comparison.{md,json} and model_comparison.png under cfg.out."""
+    from services.encoder.tiny import is_tiny_name
+    from services.evaluator import report
+    from services.evaluator.metrics import summarize
+
+    if len(set(models)) != len(models):
+        raise PipelineError(f"--models lists a model twice: {models}")
+    if demos is not None and not (demos.is_dir() and list(demos.glob("*.mcap"))) and not demos.is_file():
+        raise PipelineError(f"--demos must be an MCAP file or a folder of them, got {demos}")
+    t0 = time.monotonic()
+    pipe = Pipeline(cfg, stop, ui)
+    pipe.out.mkdir(parents=True, exist_ok=True)
+    # With reused demos, every model is re-encoded (we do not know which model encoded them).
+    variants = [Variant(f"student ({m})", "joint", "spatial", m, model="" if (i == 0 and demos is None) else m)
+                for i, m in enumerate(models)]
+    with hub_session() as (session, hub), Launcher(pipe.out / "logs", hub) as launcher:
+        pipe.session, pipe.launcher = session, launcher
+        if demos is None:
+            demos = pipe.collect("spatial")
+        elif demos.is_file():
+            folder = pipe.out / "demos-given"
+            folder.mkdir(exist_ok=True)
+            link = folder / demos.name
+            if not link.exists():
+                link.symlink_to(demos.resolve())
+            demos = folder
+        for v in variants:
+            pipe.train(v, demos)
+        rows = []
+        for v, m in zip(variants, models):
+            records = pipe.evaluate_student(v)
+            pipe.results[v.label] = records
+            rows.append({"model": m, "is_tiny": is_tiny_name(m), "summary": summarize(records)})
+    paths = report.write_comparison(pipe.out, rows)
+    extras = {"wall_time_s": round(time.monotonic() - t0, 1), "stage_times_s": dict(pipe.ui.times),
+              "students": pipe.trained, "eval_seed": cfg.eval_seed, "eval_episodes": cfg.eval_episodes,
+              "train_episodes": cfg.train_episodes, "records": pipe.results}
+    (pipe.out / "compare_run.json").write_text(json.dumps(extras, indent=2, default=str))
+    return paths
