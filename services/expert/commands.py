@@ -27,7 +27,7 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
     @expert.command("train")
     def train(
         profile: Profile = "paper",
-        timesteps: Annotated[int, typer.Option("--timesteps", help="Environment steps in total.")] = 200_000,
+        timesteps: Annotated[int, typer.Option("--timesteps", help="Environment steps in total.")] = 300_000,
         out: Annotated[Optional[Path], typer.Option(
             "--out", help="Checkpoint to write (.zip); default services/expert/checkpoints/ppo_<profile>.zip.")] = None,
         envs: Annotated[int, typer.Option("--envs", help="Robots stepped together (state mode).")] = 8,
@@ -134,3 +134,23 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         if json_out is not None:
             json_out.parent.mkdir(parents=True, exist_ok=True)
             json_out.write_text(json.dumps({"summary": summary, "episodes": results}, indent=2) + "\n")
+
+    @bench.command("expert")
+    def bench_expert(
+        rows: Annotated[int, typer.Option("--rows", help="Envs per observation batch.")] = 8,
+        batches: Annotated[int, typer.Option("--batches", help="Timed batches per expert.")] = 2000,
+        json_out: JsonOut = None,
+    ) -> None:
+        """Time of one expert answer per batch: PPO (features + MLP) against the pursuit expert (baseline)."""
+        from services.bench import suite
+        from services.expert import bench as bench_mod
+
+        result = bench_mod.measure(rows, batches)
+        typer.echo(suite.table(result["rows"]))
+        typer.echo(f"ratio {result['ratio']['value']:.2f} = {result['ratio']['of']} / {result['ratio']['against']}")
+        suite.write_json(result, json_out)
+
+    from services.bench import suite as _suite
+    from services.expert import bench as _bench
+
+    _suite.register("expert", lambda: _bench.measure(8, 300))

@@ -31,14 +31,15 @@ def _check_positive_int(name: str, value: object) -> None:
 
 @dataclass(frozen=True)
 class TrainConfig:
-    """PPO on the state-only vectorised env (stable-baselines3). Defaults converge in about a minute on
-    two CPU cores: every target reached with sampled actions after about 100k steps."""
+    """PPO on the state-only vectorised env (stable-baselines3). The defaults take about 1.5 minutes on two
+    idle CPU cores (7 on a loaded one): the paper profile reaches every target with sampled actions after
+    about 100k steps, the reference profile (wrong spheres close by) needs the full 300k."""
 
     profile: str = "paper"
     """Task profile trained on (training spawn ranges)."""
     out: Path = field(default_factory=lambda: default_checkpoint("paper"))
     """Checkpoint file written (SB3 zip); a JSON sidecar, a learning curve CSV and PNG go next to it."""
-    timesteps: int = 200_000
+    timesteps: int = 300_000
     """Environment steps in total (all envs together)."""
     num_envs: int = 8
     """Robots stepped together (one process, state mode: no rendering)."""

@@ -2,7 +2,7 @@
 
 The simulator already steps N envs in one process, so this adapter maps it onto SB3's vectorised
 interface directly instead of wrapping N single gymnasium envs: no subprocesses, no copies per env.
-Observations are ``features.features(state)``; finished envs are reset at once with the next episode
+Observations are ``features.features(state, task)``; finished envs are reset at once with the next episode
 index of the training seed (SB3's auto-reset convention, the last observation in ``terminal_observation``),
 and timeouts are flagged ``TimeLimit.truncated`` so PPO bootstraps their value.
 """
@@ -44,7 +44,7 @@ class StateVecEnv(Sb3VecEnv):
     def reset(self) -> np.ndarray:
         for i in range(self.num_envs):
             self._start(i)
-        return feat.features(self.sim.observe().state)
+        return feat.features(self.sim.observe().state, self.task)
 
     def step_async(self, actions: np.ndarray) -> None:
         self._actions = np.asarray(actions, dtype=np.float64).reshape(self.num_envs, 2)
@@ -52,7 +52,7 @@ class StateVecEnv(Sb3VecEnv):
     def step_wait(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[dict[str, Any]]]:
         assert self._actions is not None, "step_async must come before step_wait"
         result = self.sim.step(self._actions)
-        obs = feat.features(self.sim.observe().state)
+        obs = feat.features(self.sim.observe().state, self.task)
         infos: list[dict[str, Any]] = [{} for _ in range(self.num_envs)]
         dones = result.done.copy()
         for i in np.flatnonzero(dones):
@@ -66,7 +66,7 @@ class StateVecEnv(Sb3VecEnv):
             self.episode_outcomes.append(str(summary["outcome"]))
             self._start(int(i))
         if dones.any():
-            obs[dones] = feat.features(self.sim.observe(np.flatnonzero(dones)).state)
+            obs[dones] = feat.features(self.sim.observe(np.flatnonzero(dones)).state, self.task)
         return obs, result.reward.astype(np.float32), dones, infos
 
     def close(self) -> None:

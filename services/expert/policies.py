@@ -33,5 +33,5 @@ def make(policy: str, profile: str, checkpoint: Path | None = None, sample: bool
     if policy == "ppo":
         from services.expert.ppo import PPOExpert
 
-        return PPOExpert(checkpoint or default_checkpoint(profile), sample=sample, sample_seed=sample_seed)
+        return PPOExpert(checkpoint or default_checkpoint(profile), task, sample=sample, sample_seed=sample_seed)
     raise ValueError(f"policy must be one of {POLICIES}, got {policy!r}")

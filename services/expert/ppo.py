@@ -18,6 +18,7 @@ from typing import Any, Callable
 
 import numpy as np
 
+from common.task import Task
 from services.expert import features as feat
 from services.expert.config import TrainConfig
 
@@ -100,7 +101,7 @@ def train(cfg: TrainConfig, progress: ProgressFn | None = None) -> dict[str, Any
     model.save(out)
     meta = {
         "format": "vlnav-expert-ppo", "feature_version": feat.FEATURE_VERSION, "features": list(feat.FEATURE_NAMES),
-        "profile": cfg.profile, "train": {k: (str(v) if isinstance(v, Path) else v)
+        "profile": cfg.profile, "train": {k: (Path(v).name if isinstance(v, Path) else v)
                                           for k, v in dataclasses.asdict(cfg).items()},
         "wall_s": round(time.monotonic() - t0, 1), "final": curve[-1] if curve else None,
     }
@@ -141,13 +142,15 @@ def write_curve(curve: list[dict[str, Any]], csv_path: Path, png_path: Path | No
 class PPOExpert:
     """A trained PPO policy: ``act(state)`` -> float32 [n, 2] wheel commands in [-1, 1].
 
-    Deterministic (the Gaussian's mean) unless ``sample``; sampled actions come from a torch generator
+    ``task`` is the profile of the observations (the features use its sphere layout and success radius).
+    Deterministic unless ``sample``: the mean of the action the robot executes, E[clip(a, -1, 1)] under the
+    policy's Gaussian (see :func:`clipped_mean`); sampled actions come from a torch generator
     seeded with ``sample_seed``, so a run is repeatable.
     """
 
     name = "ppo"
 
-    def __init__(self, checkpoint: Path, sample: bool = False, sample_seed: int = 0) -> None:
+    def __init__(self, checkpoint: Path, task: Task, sample: bool = False, sample_seed: int = 0) -> None:
         import torch
         from stable_baselines3 import PPO
 
@@ -156,6 +159,7 @@ class PPOExpert:
             raise FileNotFoundError(f"PPO checkpoint not found: {str(checkpoint)!r}")
         self.meta = load_sidecar(checkpoint)
         self.checkpoint = checkpoint
+        self.task = task
         self.sample = sample
         self._torch = torch
         self.model = PPO.load(checkpoint, device="cpu")
@@ -166,13 +170,32 @@ class PPOExpert:
         self._gen = torch.Generator().manual_seed(int(sample_seed))
 
     def act(self, state: np.ndarray) -> np.ndarray:
-        x = self._torch.as_tensor(feat.features(state))
+        x = self._torch.as_tensor(feat.features(state, self.task))
         with self._torch.no_grad():
             dist = self.model.policy.get_distribution(x).distribution  # torch Normal over the 2 wheels
-            a = dist.mean
             if self.sample:
-                a = a + dist.stddev * self._torch.randn(a.shape, generator=self._gen)
+                a = dist.mean + dist.stddev * self._torch.randn(dist.mean.shape, generator=self._gen)
+            else:
+                a = clipped_mean(dist.mean.double(), dist.stddev.double())
         return np.clip(a.numpy(), -1.0, 1.0).astype(np.float32)
+
+
+def clipped_mean(mu: Any, sigma: Any) -> Any:
+    """E[clip(X, -1, 1)] for X ~ N(mu, sigma) (torch tensors), elementwise.
+
+    PPO learns with sampled actions that the env clips to [-1, 1]; its Gaussian stays wide (std about 0.55
+    after training) and its mean often lies beyond the bounds, so clip(mean) is not what the policy was
+    optimised for: on the ``reference`` profile clip(mean) reached 90 % of targets where sampled actions
+    reached 100 %. The mean of the clipped distribution is the deterministic action that matches what was
+    learned (100 % on the same episodes).
+    """
+    import torch
+
+    normal = torch.distributions.Normal(torch.zeros_like(mu), torch.ones_like(mu))
+    a, b = (-1.0 - mu) / sigma, (1.0 - mu) / sigma
+    cdf_a, cdf_b = normal.cdf(a), normal.cdf(b)
+    pdf_a, pdf_b = normal.log_prob(a).exp(), normal.log_prob(b).exp()
+    return -cdf_a + (1.0 - cdf_b) + mu * (cdf_b - cdf_a) + sigma * (pdf_a - pdf_b)
 
 
 def load_sidecar(checkpoint: Path) -> dict[str, Any]:

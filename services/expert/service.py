@@ -92,11 +92,14 @@ class Actor:
             return self._reject(key, f"state has {obs.state.shape[1]} fields, the expert needs "
                                      f"{task_mod.state_dim} (common.task.STATE_FIELDS); was the worker "
                                      f"started without privileged state?")
+        if len(obs.env_ids) == 0:
+            # An empty ActBatch cannot travel (zero-size arrays do not pack), and there is nothing to answer.
+            return self._reject(key, "empty observation batch (no env rows)")
         try:
             expert = self.expert_for(obs.profile)
         except (ValueError, FileNotFoundError) as exc:
             return self._reject(key, f"no {self.cfg.policy} expert for profile {obs.profile!r}: {exc}")
-        actions = expert.act(obs.state) if len(obs.env_ids) else np.zeros((0, 2), np.float32)
+        actions = expert.act(obs.state)
         self.counters["rows"] += len(obs.env_ids)
         return ActBatch(run=obs.run, worker=obs.worker, seq=obs.seq, actor=ACTOR, env_ids=obs.env_ids.copy(),
                         actions=np.asarray(actions, dtype=np.float32))

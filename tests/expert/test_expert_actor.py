@@ -1,0 +1,108 @@
+"""The expert actor over zenoh: a real `vlnav expert serve` process answers observation batches built from the
+real env with the right ids and shapes, and rejects bad input without replying or dying."""
+
+from __future__ import annotations
+
+import json
+import time
+
+import numpy as np
+import pytest
+
+from common import bus, keys, task as task_mod
+from common.messages import ActBatch, ObsBatch, decode
+from services.expert.config import ServeConfig
+from services.expert.pursuit import PursuitExpert
+from services.expert.service import Actor
+from services.sim.env import VecEnv
+
+
+def _obs_batch(run: str, worker: str, seq: int, profile: str = "paper", n: int = 3,
+               env_ids: list[int] | None = None) -> ObsBatch:
+    task = task_mod.get_profile(profile)
+    with VecEnv(task, n, obs_mode="state") as env:
+        for i in range(n):
+            env.reset(i, 7, i)
+        o = env.observe()
+    ids = np.asarray(env_ids if env_ids is not None else list(range(n)), dtype=np.int64)
+    return ObsBatch(run=run, worker=worker, seq=seq, driver="expert", profile=profile, env_ids=ids,
+                    episodes=np.arange(n, dtype=np.int64), episode_steps=o.episode_steps.astype(np.int32),
+                    targets=o.targets, state=o.state, instructions=o.instructions)
+
+
+def test_actor_core_answers_and_rejects() -> None:
+    actor = Actor(ServeConfig(run="r", policy="pursuit"))
+    obs = _obs_batch("r", "w1", 5, env_ids=[4, 0, 2])
+    reply = actor.answer("k", obs.encode())
+    assert reply is not None and reply.seq == 5 and reply.worker == "w1" and reply.actor == "expert"
+    assert reply.env_ids.tolist() == [4, 0, 2] and reply.actions.shape == (3, 2)
+    np.testing.assert_allclose(reply.actions, PursuitExpert(task_mod.get_profile("paper")).act(obs.state))
+    stateless = _obs_batch("r", "w1", 6)
+    stateless.state = stateless.state[:, :10]  # only the authors' 10 values, not our privileged fields
+    assert actor.answer("k", stateless.encode()) is None
+    assert actor.answer("k", b"\x00not msgpack") is None
+    unknown = _obs_batch("r", "w1", 7)
+    unknown.profile = "no-such-profile"
+    assert actor.answer("k", unknown.encode()) is None
+    assert actor.counters == {"received": 4, "answered": 0, "rejected": 3, "rows": 3}
+
+
+def test_serve_over_zenoh(endpoint: str, start_service) -> None:
+    run = "exptest"
+    svc = start_service("expert", "serve", "--run", run, "--policy", "ppo", "--id", "t1", "--log-level", "info",
+                        "--mode", "peer", "--listen", endpoint)
+    with bus.open_session(bus.BusConfig(mode="peer", connect=(endpoint,))) as session:
+        with bus.LivenessWatch(session, run, "expert") as watch:
+            assert watch.wait_for(lambda ids: "t1" in ids, timeout_s=60), svc.log()
+        with bus.Inbox(session, keys.act_all(run, "expert")) as inbox:
+            # Bad input first: garbage bytes, then a batch without privileged state. Neither gets an answer.
+            session.put(keys.obs(run, "wA", keys.NO_ROUTE), b"garbage")
+            stateless = _obs_batch(run, "wA", 0)
+            stateless.state = stateless.state[:, :10]
+            session.put(keys.obs(run, "wA", keys.NO_ROUTE), stateless.encode())
+            sent = {("wA", 1): _obs_batch(run, "wA", 1, env_ids=[2, 5, 9]),
+                    ("wB", 0): _obs_batch(run, "wB", 0, profile="reference", n=4)}
+            for (worker, _), obs in sent.items():
+                session.put(keys.obs(run, worker, keys.NO_ROUTE), obs.encode())
+            replies = {}
+            deadline = time.monotonic() + 30
+            while len(replies) < 2 and time.monotonic() < deadline:
+                item = inbox.get(timeout=0.5)
+                if item is not None:
+                    act = decode(item.payload, expect=ActBatch)
+                    assert item.key == keys.act(run, "expert", act.worker)
+                    replies[(act.worker, act.seq)] = act
+            assert set(replies) == set(sent), svc.log()
+            for ident, obs in sent.items():
+                act = replies[ident]
+                assert act.env_ids.tolist() == obs.env_ids.tolist()
+                assert act.actions.shape == (len(obs.env_ids), 2) and act.actions.dtype == np.float32
+                assert np.all(np.abs(act.actions) <= 1.0)
+            assert inbox.get(timeout=0.5) is None  # nothing for the rejected batches
+            info = [i for i in bus.query_info(session, run, timeout_s=2.0) if i.get("service") == "expert"]
+            assert info and info[0]["stats"]["rejected"] == 2 and info[0]["stats"]["answered"] == 2
+    assert svc.proc.poll() is None, "the actor must keep running after bad input"
+    svc.stop()
+    log = svc.log()
+    assert "undecodable observation batch" in log and "without privileged state" in log
+
+
+def test_serve_refuses_missing_checkpoint(tmp_path) -> None:
+    from tests.conftest import vlnav
+
+    proc = vlnav("expert", "serve", "--checkpoint", str(tmp_path / "none.zip"), check=False, timeout=60)
+    assert proc.returncode != 0 and "checkpoint file not found" in proc.stderr
+
+
+def test_evaluation_over_bus_matches_in_process(tmp_path) -> None:
+    """A real `vlnav sim` worker driven by a real `vlnav expert serve` runs the same episodes as the
+    in-process evaluation (episodes are fixed by seed and index; pursuit is deterministic)."""
+    from services.expert import evaluate
+    from services.expert.config import EvalConfig
+
+    cfg = EvalConfig(profile="reference", policy="pursuit", episodes=6, num_envs=3, seed=11)
+    over_bus = evaluate.run_over_bus(cfg, tmp_path / "logs", run="expbus", timeout_s=120)
+    local = evaluate.run_in_process(cfg)
+    assert [r["episode"] for r in over_bus] == list(range(6))
+    assert [(r["target"], r["outcome"], r["steps"]) for r in over_bus] == \
+        [(r["target"], r["outcome"], r["steps"]) for r in local]
