@@ -139,6 +139,6 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
     def _quick() -> dict:
         from services.sim import bench as bench_mod
 
-        return bench_mod.run(envs=8, seconds=2.0, image_px=256, rounds=1)
+        return bench_mod.run(envs=8, seconds=1.5, image_px=256, rounds=2)
 
     _suite.register("sim", _quick)

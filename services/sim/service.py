@@ -33,7 +33,10 @@ POLL_WHILE_WAITING_S = 0.1
 
 
 def run(cfg: SimConfig, bus_cfg: bus.BusConfig, stop: threading.Event, worker: SimWorker | None = None) -> dict[str, Any]:
-    """Run one sim worker until its episodes are done, ``cfg.max_steps`` batches were applied, or ``stop``."""
+    """Run one sim worker until its episodes are done, ``cfg.max_steps`` batches were applied, or ``stop``.
+
+    A ``worker`` passed in must have been made in this thread (pixels mode: its EGL context is current
+    only in the thread that created it)."""
     worker = worker or SimWorker(cfg)  # builds the MuJoCo model first: bad settings fail before the bus
     try:
         # The ExitStack undeclares every callback before the session closes (else the interpreter hangs).

@@ -193,14 +193,21 @@ def test_pixels_batch_goes_to_another_encoder_when_its_encoder_disappears():
         mute = bus.Presence(session, run, "encoder", "mute")
         actor = Background(scripted_actor.run_actor, scripted_actor.ActorConfig(run=run, policy="constant"),
                            bus.embedded_config(hub))
-        sim = Background(service.run, cfg, bus.embedded_config(hub))
+        made: list[SimWorker] = []
+
+        def run_sim(c, b, stop):
+            made.append(SimWorker(c))  # in the thread that renders: an EGL context belongs to its thread
+            return service.run(c, b, stop, worker=made[0])
+
+        sim = Background(run_sim, cfg, bus.embedded_config(hub))
         echo = None
         try:
             got = decode(mute_inbox.get(timeout=30).payload, expect=ObsBatch)
             assert got.seq == 0 and got.images.shape == (1, 32, 32, 3)
             echo = Background(scripted_actor.run_echo_encoder, run, "echo", bus.embedded_config(hub))
             time.sleep(0.5)  # let the echo encoder's token arrive first; seq 0 must still wait for "mute"
-            assert sim.thread.is_alive()
+            # The actor answered seq 0 long ago, but without its embedding the step is not complete.
+            assert sim.thread.is_alive() and made[0].counters["env_steps"] == 0
             mute.close()  # the chosen encoder dies without answering
             stats = sim.join(60)
         finally:
