@@ -78,3 +78,17 @@ def test_sim_without_a_driver_waits_quietly_and_stops_on_sigterm(tmp_path):
     assert rc == 0, text[-2000:]
     assert text.count("waiting for driver expert") == 1
     assert cpu_waiting < 0.5  # sleeping on the mailbox, not spinning (re-publishing every 0.5 s is cheap)
+
+
+def test_every_sim_config_field_has_an_option():
+    import dataclasses
+
+    import typer.main
+
+    from services.sim.config import SimConfig
+
+    renamed = {"num_envs": "--envs", "worker_id": "--id", "task_overrides": "--task", "evaluation": "--eval"}
+    command = typer.main.get_command(app).commands["sim"]
+    options = {opt for param in command.params for opt in param.opts}
+    for field in dataclasses.fields(SimConfig):
+        assert renamed.get(field.name, "--" + field.name.replace("_", "-")) in options, field.name
