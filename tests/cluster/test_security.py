@@ -147,3 +147,38 @@ def test_mutual_tls_needs_a_client_certificate(pki, tmp_path):
         assert status(no_cert, f"tls/localhost:{port}", "mtls").returncode != 0
     finally:
         assert router.stop() == 0
+
+
+def test_two_routers_joined_over_tls_carry_a_client_to_the_other_host(pki, tmp_path):
+    """The multi-host layout on loopback: router B connects to router A over TLS with a password; a client
+    of router B sees router A's presence (liveliness and its info queryable) through the two routers."""
+    d, server, _client, _other, creds = pki
+    ep_a = bus.free_tcp_endpoint().replace("tcp/", "tls/")
+    ep_b = bus.free_tcp_endpoint().replace("tcp/", "tls/")
+    port_a, port_b = ep_a.rsplit(":", 1)[1], ep_b.rsplit(":", 1)[1]
+    conf_a = security.write_config(tmp_path / "router-a.json5", security.Security(
+        str(server.ca_certificate), str(server.certificate), str(server.private_key),
+        credentials_file=str(creds)), "router")
+    conf_b = security.write_config(tmp_path / "router-b.json5", security.Security(
+        str(server.ca_certificate), str(server.certificate), str(server.private_key), user="bob",
+        password="battery", credentials_file=str(creds)), "router", connect=(f"tls/localhost:{port_a}",))
+    client = security.write_config(tmp_path / "client.json5", security.Security(
+        str(server.ca_certificate), user="alice", password="correct horse"), "client")
+    a = Router(conf_a, ep_a, "hostA", tmp_path / "a.log")
+    b = Router(conf_b, ep_b, "hostB", tmp_path / "b.log")
+    try:
+        a.wait_up(tmp_path / "a.log")
+        b.wait_up(tmp_path / "b.log")
+        deadline = time.monotonic() + 20
+        while True:
+            seen = services_seen(status(client, f"tls/localhost:{port_b}", "*"))
+            if len(seen) == 2:
+                break
+            assert time.monotonic() < deadline, f"the client of router B sees only {seen}"
+            time.sleep(0.5)
+        done = status(client, f"tls/localhost:{port_b}", "hostA")
+        rows = json.loads(done.stdout)
+        assert [(r["run"], r["service"]) for r in rows] == [("hostA", "router")] and rows[0]["pid"] == a.proc.pid
+    finally:
+        assert b.stop() == 0
+        assert a.stop() == 0
