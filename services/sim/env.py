@@ -110,7 +110,7 @@ class VecEnv:
         self._top_renderers: dict[int, Any] = {}
         if obs_mode == "pixels":
             # One renderer for every env: creating GL contexts is costly, rendering MjData in turn is not.
-            self._renderer = mujoco.Renderer(self.model, size, size)
+            self._renderer = self._make_renderer(size)
         logger.debug("VecEnv task=%s num_envs=%d obs_mode=%s", task.name, n, obs_mode)
 
     # ------------------------------------------------------------------ lifecycle
@@ -260,7 +260,7 @@ class VecEnv:
             raise ValueError(f"size must be an int in [16, {arena.MAX_TOP_VIEW_PX}], got {size!r}")
         renderer = self._top_renderers.get(int(size))
         if renderer is None:
-            renderer = mujoco.Renderer(self.model, int(size), int(size))
+            renderer = self._make_renderer(int(size))
             self._top_renderers[int(size)] = renderer
         renderer.update_scene(self._datas[i], camera=self._top_cam)
         if self._started[i]:
@@ -320,6 +320,14 @@ class VecEnv:
         return self._done.copy()
 
     # ------------------------------------------------------------------ internals
+    def _make_renderer(self, size: int) -> Any:
+        """A renderer whose offscreen buffer is exactly ``size`` square: the buffer size is read from the
+        model when the GL context is made, and a 1024-pixel buffer (room for top views) costs the 256-pixel
+        ego renders about 10 % more CPU."""
+        vis = self.model.vis.global_
+        vis.offwidth = vis.offheight = size
+        return self._mujoco.Renderer(self.model, size, size)
+
     def _check_id(self, env_id: Any) -> int:
         if not isinstance(env_id, (int, np.integer)) or isinstance(env_id, bool) or not 0 <= env_id < self.num_envs:
             raise ValueError(f"env_id must be an int in [0, {self.num_envs}), got {env_id!r}")
