@@ -1,0 +1,44 @@
+"""`vlnav encoder` options mirror EncoderConfig; bad settings fail before any model is loaded."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import pytest
+from typer.main import get_command
+from typer.testing import CliRunner
+
+from services.cli import app
+from services.encoder.config import EncoderConfig
+
+def test_encoder_options_match_config_fields() -> None:
+    command = get_command(app).commands["encoder"]  # type: ignore[attr-defined]
+    options = {p.name for p in command.params}  # python parameter names (--id is `ident`)
+    for f in dataclasses.fields(EncoderConfig):
+        assert f.name in options, f"no option for EncoderConfig.{f.name}"
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--max-batch", "0"], "max_batch must be >= 1, got 0"),
+    (["--kind", "both"], "kind must be one of"),
+    (["--device", "tpu"], "device must be"),
+    (["--id", "a/b"], "encoder id must match"),
+    (["--max-wait-ms", "-1"], "max_wait_ms must be in 0..60000, got -1"),
+])
+def test_bad_settings_fail_with_the_bad_value(args: list[str], message: str) -> None:
+    result = CliRunner().invoke(app, ["encoder", *args])
+    assert result.exit_code == 2
+    assert message in result.output
+
+
+@pytest.mark.parametrize("kwargs", [{"threads": -1}, {"inbox_batches": 0}, {"model": ""}, {"run": "a b"}])
+def test_config_rejects(kwargs: dict) -> None:
+    with pytest.raises(ValueError):
+        EncoderConfig(**kwargs)
+
+
+def test_bench_is_registered_in_the_suite() -> None:
+    from services.bench import suite
+
+    assert "encoder" in suite.SUITE
+    assert "encoder" in get_command(app).commands["bench"].commands  # type: ignore[attr-defined]
