@@ -123,5 +123,7 @@ def publish_stream(hub: str, run: str, dim: int, workers: int, envs: int, rate_h
                     pub.put(msg.encode())
             seq += 1
             time.sleep(max(0.0, t0 + seq / rate_hz - time.monotonic()))
+        # Closing right after the last put can lose what is still in flight; let it leave first.
+        time.sleep(0.5)
         for pub in (*emb_pubs.values(), *act_pubs.values()):
             pub.undeclare()

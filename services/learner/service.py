@@ -69,7 +69,7 @@ def run(cfg: LearnerConfig, bus_cfg: bus.BusConfig, stop: threading.Event) -> Le
                     logger.info("reached max_steps %d", cfg.max_steps)
                     break
                 if (not got and cfg.idle_exit_s and trainer.steps
-                        and time.monotonic() - trainer.t_last_sample > cfg.idle_exit_s and not trainer.can_step()):
+                        and time.monotonic() - trainer.t_last_sample > cfg.idle_exit_s):
                     logger.info("no new samples for %.1f s: stopping", cfg.idle_exit_s)
                     break
             if trainer.steps and latest.step != trainer.steps:
