@@ -129,7 +129,8 @@ def pipeline_cmd(
     expert_policy: Annotated[str, typer.Option("--expert-policy", help="pursuit | ppo.")] = "pursuit",
     expert_checkpoint: Annotated[str, typer.Option("--expert-checkpoint", help="PPO weights.")] = "",
     workers: Annotated[int, typer.Option("--workers", help="Sim workers.")] = 2,
-    envs: Annotated[int, typer.Option("--envs", help="Envs per sim worker.")] = 4,
+    envs: Annotated[int, typer.Option("--envs", help="Envs per sim worker (0: every episode of a stage at once, "
+                                                     "at most 16).")] = 0,
     epochs: Annotated[int, typer.Option("--epochs", help="BC epochs.")] = 30,
     train_seed: Annotated[int, typer.Option("--train-seed")] = 0,
     eval_seed: Annotated[int, typer.Option("--eval-seed")] = 1000,
@@ -173,7 +174,7 @@ def compare_cmd(
     demos: Annotated[Optional[Path], typer.Option("--demos", help="Reuse this recording of expert "
                                                                   "demonstrations instead of collecting one.")] = None,
     workers: Annotated[int, typer.Option("--workers")] = 2,
-    envs: Annotated[int, typer.Option("--envs")] = 4,
+    envs: Annotated[int, typer.Option("--envs", help="Envs per sim worker (0: automatic).")] = 0,
     epochs: Annotated[int, typer.Option("--epochs")] = 30,
     log_level: LogLevel = "warning",
 ) -> None:

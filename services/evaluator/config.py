@@ -99,6 +99,10 @@ class EvalConfig:
         _positive_s("start_timeout_s", self.start_timeout_s)
 
 
+MAX_AUTO_ENVS = 16
+"""Most envs per worker chosen automatically (one batch of 16 256x256 images is 3 MB)."""
+
+
 @dataclass(frozen=True)
 class PipelineConfig:
     """The whole experiment on one machine: demonstrations, BC training, evaluation, report."""
@@ -133,8 +137,9 @@ class PipelineConfig:
     workers: int = 2
     """Sim workers."""
 
-    envs: int = 4
-    """Envs per sim worker."""
+    envs: int = 0
+    """Envs per sim worker; 0: enough for every episode of a stage to run at once (at most MAX_AUTO_ENVS),
+    which keeps batches full: a step's cost is mostly latency when few envs are active."""
 
     epochs: int = 30
     """BC training epochs."""
@@ -146,7 +151,9 @@ class PipelineConfig:
     """Per-stage limit for collecting or evaluating."""
 
     def __post_init__(self) -> None:
-        for name in ("train_episodes", "eval_episodes", "workers", "envs", "epochs"):
+        if not _is_int(self.envs) or self.envs < 0:
+            raise ValueError(f"envs must be an int >= 0 (0: automatic), got {self.envs!r}")
+        for name in ("train_episodes", "eval_episodes", "workers", "epochs"):
             if not _is_int(getattr(self, name)) or getattr(self, name) < 1:
                 raise ValueError(f"{name} must be a positive int, got {getattr(self, name)!r}")
         for name in ("train_seed", "eval_seed"):
@@ -161,3 +168,9 @@ class PipelineConfig:
         if not self.out:
             raise ValueError("out must name a run directory, got ''")
         _positive_s("timeout_s", self.timeout_s)
+
+    def envs_for(self, episodes: int) -> int:
+        """Envs per worker for a stage of ``episodes`` episodes."""
+        if self.envs:
+            return self.envs
+        return max(1, min(MAX_AUTO_ENVS, -(-episodes // self.workers)))

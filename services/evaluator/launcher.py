@@ -84,6 +84,11 @@ class Launcher:
         self.env = {**os.environ, **(env or {})}
         # Children render offscreen and must not grab a display; keep EGL unless the user chose otherwise.
         self.env.setdefault("MUJOCO_GL", "egl")
+        # Several torch processes share a few cores here: with torch's default (one thread per core) each one
+        # spin-waits on the others; measured on 2 loaded cores, tiny-SigLIP encoding cost 20 ms CPU per image
+        # with 2 threads and 1.4 ms with 1. Users can still set their own.
+        self.env.setdefault("OMP_NUM_THREADS", "1")
+        self.env.setdefault("MKL_NUM_THREADS", "1")
         self.children: dict[str, Child] = {}
         self._lock = threading.Lock()
 

@@ -113,7 +113,7 @@ class Pipeline:
             self.launcher.stop()  # encoder(s), expert: each evaluation below starts what it needs
             for v in variants:
                 self.train(v, demos[v.prompt_style])
-            self.results["expert"] = self.evaluate_expert()
+            self.results[f"expert ({self.cfg.expert_policy})"] = self.evaluate_expert()
             for v in variants:
                 self.results[v.label] = self.evaluate_student(v)
         wall = time.monotonic() - t0
@@ -137,7 +137,7 @@ class Pipeline:
             for service in ("encoder", "expert", "recorder"):
                 self.launcher.wait_alive(self.session, run, service, 1, 300, self.stop, names=names)
         spec = stack.SimSpec(run=run, driver="expert", episodes=cfg.train_episodes, seed=cfg.train_seed,
-                             profile=cfg.profile, workers=cfg.workers, envs=cfg.envs, obs_mode="pixels",
+                             profile=cfg.profile, workers=cfg.workers, envs=cfg.envs_for(cfg.train_episodes), obs_mode="pixels",
                              evaluation=False, prompt_style=prompt_style)
         collector = EpisodeCollector(self.session, run, "expert", cfg.train_seed, cfg.train_episodes)
         try:
@@ -190,7 +190,7 @@ class Pipeline:
         cfg = self.cfg
         ecfg = EvalConfig(run=f"{self.run}-eval-expert", driver="expert", episodes=cfg.eval_episodes,
                           seed=cfg.eval_seed, profile=cfg.profile, expert_policy=cfg.expert_policy,
-                          expert_checkpoint=cfg.expert_checkpoint, workers=cfg.workers, envs=cfg.envs,
+                          expert_checkpoint=cfg.expert_checkpoint, workers=cfg.workers, envs=cfg.envs_for(cfg.eval_episodes),
                           timeout_s=cfg.timeout_s, embedded="always")
         with self.ui.stage("evaluate expert", cfg.eval_episodes) as update:
             return self._evaluate(ecfg, update)
@@ -200,7 +200,7 @@ class Pipeline:
         ecfg = EvalConfig(run=f"{self.run}-eval-{_slug(v)}", driver="student", episodes=cfg.eval_episodes,
                           seed=cfg.eval_seed, profile=cfg.profile, prompt_style=v.prompt_style,
                           checkpoint=self.trained[v.label]["checkpoint"], model=v.model or cfg.model, emb_kind=v.kind,
-                          workers=cfg.workers, envs=cfg.envs, timeout_s=cfg.timeout_s, embedded="always")
+                          workers=cfg.workers, envs=cfg.envs_for(cfg.eval_episodes), timeout_s=cfg.timeout_s, embedded="always")
         with self.ui.stage(f"evaluate student {v.short}", cfg.eval_episodes) as update:
             return self._evaluate(ecfg, update)
 
@@ -269,6 +269,6 @@ def pipeline_meta(cfg: PipelineConfig) -> dict[str, Any]:
         else "spatial", "seed": cfg.eval_seed, "train_episodes": cfg.train_episodes,
         "eval_episodes": cfg.eval_episodes, "vlnav_version": __version__, "date": m["date"],
         "machine": f"{m['host']} ({m['cpus']} CPUs{', ' + m['gpu'] if 'gpu' in m else ''})",
-        "train_seed": cfg.train_seed, "expert": cfg.expert_policy, "sim workers x envs": f"{cfg.workers} x {cfg.envs}",
+        "train_seed": cfg.train_seed, "expert": cfg.expert_policy, "sim workers x envs": f"{cfg.workers} x {cfg.envs or 'auto'}",
         "bc epochs": cfg.epochs,
     }
