@@ -210,7 +210,9 @@ class BatchLoop:
             self._say_once("no_encoder", "waiting for an encoder (no live vlnav/%s/alive/encoder/*)", self.cfg.run)
             pending.route = None
             return
-        self._said.discard("no_encoder")
+        if "no_encoder" in self._said:
+            self._said.discard("no_encoder")
+            logger.info("encoder %s is alive: routing batches to it", route)
         pub = self.publishers.get(route)
         if pub is None:
             pub = self.publishers[route] = bus.declare_publisher(self.session, keys.obs(self.cfg.run, self.cfg.ident, route))

@@ -157,7 +157,8 @@ class SimWorker:
             # From the first applied batch on: leaves out start-up and waiting for the driver to appear.
             steady = (self.counters["env_steps"] - self._first_step_envs) / (self._last_step_at - self._first_step_at)
         return {**self.counters, "outcomes": dict(self.outcomes), "active_envs": int(self._active.sum()),
-                "env_steps_per_s": self.counters["env_steps"] / elapsed, "steady_env_steps_per_s": steady,
+                "env_steps_per_s": round(self.counters["env_steps"] / elapsed, 2),
+                "steady_env_steps_per_s": round(steady, 2),
                 "next_seq": self.next_seq}
 
     def close(self) -> None:
