@@ -60,7 +60,7 @@ class SimConfig:
 
     splits: int = 1
     """Env groups stepped alternately (double buffering with 2): one group steps while the other's
-    actions are being computed. Each group publishes its own batches (its own seqs)."""
+    actions are being computed. Group g's k-th batch has seq k * splits + g."""
 
     resend_after_s: float = 5.0
     """A batch whose action (or embedding) has not arrived after this long is published again (same seq)."""

@@ -149,7 +149,7 @@ class BatchLoop:
 
     def _open(self, group: int) -> None:
         """Publish the next batch of ``group``, unless the worker is done or at its batch limit."""
-        if self.cfg.max_steps and self.worker.next_seq >= self.cfg.max_steps:
+        if self.cfg.max_steps and self.worker.counters["batches"] >= self.cfg.max_steps:
             return
         pending = self.worker.next_batch(group)
         if pending is not None:
@@ -166,7 +166,7 @@ class BatchLoop:
             return
         pending = self.pending.get(msg.seq)
         if pending is None:
-            kind = "stale" if msg.seq < self.worker.next_seq else "bad"
+            kind = "stale" if self.worker.published(msg.seq) else "bad"
             self._count(f"{kind}_{topic}", "%s batch for seq %d ignored (%s)", topic, msg.seq,
                         "already applied" if kind == "stale" else "never published")
             return

@@ -71,6 +71,8 @@ class SimWorker:
         self.counters: Counter[str] = Counter()
         self.outcomes: Counter[str] = Counter()
         self.next_seq = 0
+        """One more than the highest seq published so far."""
+        self._group_batches = [0] * len(self.groups)
         self.started_at = time.monotonic()
         self._first_step_at: float | None = None
         self._last_step_at = 0.0
@@ -102,15 +104,24 @@ class SimWorker:
         if not len(ids):
             return None
         obs = self.env.observe(ids)
+        # Group g's k-th batch is seq k * splits + g: with one group seqs simply count up; with several,
+        # a seq names its group and a group's next batch is seq + splits.
+        seq = self._group_batches[group] * len(self.groups) + group
+        self._group_batches[group] += 1
         batch = ObsBatch(
-            run=self.cfg.run, worker=self.cfg.ident, seq=self.next_seq, driver=self.cfg.driver,
+            run=self.cfg.run, worker=self.cfg.ident, seq=seq, driver=self.cfg.driver,
             profile=self.task.name, env_ids=ids, episodes=self._episode[ids].copy(),
             episode_steps=obs.episode_steps.astype(np.int32), targets=obs.targets, state=obs.state,
             instructions=list(obs.instructions), images=obs.images,
         )
-        self.next_seq += 1
+        self.next_seq = max(self.next_seq, seq + 1)
         self.counters["batches"] += 1
         return Pending(seq=batch.seq, group=group, batch=batch, payload=batch.encode())
+
+    def published(self, seq: int) -> bool:
+        """Whether a batch with this seq was ever published (answers to others are not stale but bad)."""
+        splits = len(self.groups)
+        return seq >= 0 and seq // splits < self._group_batches[seq % splits]
 
     def check_actions(self, pending: Pending, msg: ActBatch) -> np.ndarray:
         """The actions of ``msg`` in ``pending``'s row order; Rejected if they do not answer it."""

@@ -240,6 +240,7 @@ def test_pixels_without_waiting_for_embeddings_runs_with_only_an_actor():
     assert stats["env_steps"] == 4 and stats["batches"] == 4
     assert {b.seq for b in batches} == {0, 1, 2, 3}
     assert all(len(b.env_ids) == 1 and b.images is not None for b in batches)  # two groups of one env
+    assert all(b.env_ids[0] == b.seq % 2 for b in batches)  # group g's k-th batch is seq 2k + g
 
 
 def test_two_workers_share_the_run_s_episodes_over_one_actor():
