@@ -1,0 +1,48 @@
+"""EpisodeCollector over a real zenoh session pair: filters by driver and seed, drops duplicates and junk."""
+
+from __future__ import annotations
+
+import time
+
+import pytest
+
+from common import bus, keys
+from common.messages import EpisodeEvent
+from services.evaluator.config import EvalConfig, PipelineConfig
+from services.evaluator.service import EpisodeCollector
+
+
+def ev(episode, driver="student", seed=3, event="end", outcome="success", worker="sim0"):
+    return EpisodeEvent(run="c", worker=worker, event=event, episode=episode, seed=seed, env_id=0, target=1,
+                        target_name="green", start_pose=[0.0, 0.0, 0.0], driver=driver, profile="paper",
+                        outcome=outcome if event == "end" else None, steps=10).encode()
+
+
+def test_collector_keeps_first_end_of_wanted_episodes(endpoint):
+    with bus.open_session(bus.embedded_config(endpoint, listen_hub=True)) as hub, \
+            bus.open_session(bus.embedded_config(endpoint)) as peer:
+        col = EpisodeCollector(hub, "c", "student", 3, 3)
+        time.sleep(0.5)  # let the subscription reach the peer (no token to wait on for a plain subscriber)
+        payloads = [ev(0, event="start"), ev(0), ev(0, outcome="timeout", worker="sim1"), ev(1, driver="expert"),
+                    ev(1, seed=4), ev(7), b"junk", ev(1, outcome="wrong_sphere"), ev(2)]
+        for p in payloads:
+            bus.put(peer, keys.episode("c", "sim0"), p)
+        deadline = time.monotonic() + 10
+        while not col.done and time.monotonic() < deadline:
+            col.drain(0.2)
+        col.close()
+    assert col.done and col.missing() == []
+    recs = col.sorted_records()
+    assert [r["outcome"] for r in recs] == ["success", "wrong_sphere", "success"]
+    assert col.successes == 2
+    assert col.counts["duplicate"] == 1 and col.counts["bad"] == 1 and col.counts["other"] == 3
+
+
+def test_configs_reject_bad_values():
+    with pytest.raises(ValueError, match="'pilot'"):
+        EvalConfig(driver="pilot")
+    with pytest.raises(ValueError, match="eval_seed"):
+        PipelineConfig(train_seed=5, eval_seed=5)
+    assert PipelineConfig(workers=2, envs=0).envs_for(30) == 15
+    assert PipelineConfig(workers=2, envs=0).envs_for(100) == 16
+    assert PipelineConfig(workers=2, envs=3).envs_for(100) == 3
