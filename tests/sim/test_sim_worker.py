@@ -262,3 +262,25 @@ def test_two_workers_share_the_run_s_episodes_over_one_actor():
                     if e.event == "end"]
     assert [s["episodes"] for s in stats] == [3, 2]
     assert sorted((e.worker, e.episode) for e in ends) == [("sim0", 0), ("sim0", 2), ("sim0", 4), ("sim1", 1), ("sim1", 3)]
+
+
+def test_student_flow_obs_to_encoder_to_actor_on_embeddings():
+    hub, run = bus.free_tcp_endpoint(), "simstudent"
+    cfg = SimConfig(run=run, num_envs=2, episodes=0, obs_mode="pixels", driver="student", max_steps=5,
+                    resend_after_s=2.0, task_overrides=SMALL)
+    with bus.open_session(bus.embedded_config(hub, listen_hub=True)):
+        encoder = Background(scripted_actor.run_echo_encoder, run, "enc0", bus.embedded_config(hub))
+        student = Background(scripted_actor.run_actor,
+                             scripted_actor.ActorConfig(run=run, actor="student", policy="constant", source="emb"),
+                             bus.embedded_config(hub))
+        try:
+            stop = threading.Event()
+            timer = _guard(stop, 60.0)
+            stats = service.run(cfg, bus.embedded_config(hub), stop)
+            timer.cancel()
+        finally:
+            student.close()
+            encoder.close()
+    assert not stop.is_set() and stats["env_steps"] == 10 and stats["batches"] == 5
+    assert stats.get("bad_act", 0) == 0 and stats.get("bad_emb", 0) == 0
+    assert encoder.result["encoded"] >= 5 and student.result["answered"] >= 5
