@@ -26,7 +26,7 @@ logger = logging.getLogger(__name__)
 
 
 def run(envs: int = 8, seconds: float = 5.0, image_px: int = 256, rounds: int = 2,
-        latency_ms: float = 30.0) -> dict[str, Any]:
+        latency_ms: float = 30.0, state_envs: int = 64) -> dict[str, Any]:
     """Every figure of the sim benchmark; the headline ratio is pixels mode over zenoh / in-process, in env
     steps per CPU second of the worker process (the wall-clock ratio is reported beside it).
 
@@ -55,6 +55,17 @@ def run(envs: int = 8, seconds: float = 5.0, image_px: int = 256, rounds: int = 
                 row["vs_in_process"] = row["env_steps_per_s"] / base["env_steps_per_s"]
                 row["cpu_vs_in_process"] = base["cpu_us_per_env_step"] / row["cpu_us_per_env_step"]
                 rows.append(row)
+        # State-only batches are cheap, so the fixed cost of a round trip weighs on them: a bigger batch
+        # shows how far it amortises.
+        if state_envs != envs:
+            runs = {"base": [], "s1": []}
+            for _ in range(rounds):
+                runs["base"].append(worker_in_process(state_envs, "state", image_px, seconds))
+                runs["s1"].append(worker_over_zenoh(state_envs, "state", image_px, seconds, 1, actor))
+            base, row = _median(runs["base"]), _median(runs["s1"])
+            row["vs_in_process"] = row["env_steps_per_s"] / base["env_steps_per_s"]
+            row["cpu_vs_in_process"] = base["cpu_us_per_env_step"] / row["cpu_us_per_env_step"]
+            rows += [base, row]
     with ActorProcess(latency_ms) as slow_actor:
         runs = {}
         for _ in range(rounds):
@@ -62,7 +73,8 @@ def run(envs: int = 8, seconds: float = 5.0, image_px: int = 256, rounds: int = 
                 runs.setdefault(f"s{splits}", []).append(
                     worker_over_zenoh(envs, "pixels", image_px, seconds, splits, slow_actor))
         rows += [_median(runs["s1"]), _median(runs["s2"])]
-    by = {(r["what"], r["obs_mode"], r.get("splits", 1), r.get("actor_latency_ms", 0.0)): r for r in rows}
+    by = {(r["what"], r["obs_mode"], r.get("splits", 1), r.get("actor_latency_ms", 0.0)): r
+          for r in rows if r["envs"] == envs}
     zenoh_rows = {k: r for k, r in by.items() if k[0] == "worker over zenoh"}
     pixels_ratio = zenoh_rows[("worker over zenoh", "pixels", 1, 0.0)]["vs_in_process"]
     # Per CPU second, not per wall second: on a shared, oversubscribed machine the scheduler hands a
@@ -79,6 +91,8 @@ def run(envs: int = 8, seconds: float = 5.0, image_px: int = 256, rounds: int = 
         "CPU per env step, in-process / over zenoh (1.0 = no overhead): " + ", ".join(
             f"{m} splits {sp} {zenoh_rows[('worker over zenoh', m, sp, 0.0)]['cpu_vs_in_process']:.3f}"
             for m in ("state", "pixels") for sp in (1, 2)),
+        *[f"state with {r['envs']} envs over zenoh / in-process: {r['vs_in_process']:.3f} (wall), "
+          f"{r['cpu_vs_in_process']:.3f} (CPU)" for r in rows if r["envs"] != envs and r["what"] == "worker over zenoh"],
         f"double buffering with a {latency_ms:g} ms actor: splits 2 / splits 1 = {lat2 / lat1:.3f} "
         f"({lat2:.1f} vs {lat1:.1f} env steps/s)",
     ]

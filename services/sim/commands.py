@@ -120,6 +120,7 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         image_px: Annotated[int, typer.Option("--image-px", help="Ego image side for the rendering figures.")] = 256,
         rounds: Annotated[int, typer.Option("--rounds", min=1, help="Alternating baseline/service rounds (median).")] = 2,
         latency_ms: Annotated[float, typer.Option("--latency-ms", help="Actor latency of the double-buffering rows.")] = 30.0,
+        state_envs: Annotated[int, typer.Option("--state-envs", help="Envs of the extra state-only pair (amortised round trip).")] = 64,
         json_out: JsonOut = None,
     ) -> None:
         """Env steps/s (rendering and state-only, one core) and a zenoh sim worker vs the same loop in-process."""
@@ -127,7 +128,8 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         from services.sim import bench as bench_mod
 
         setup_logging("bench", "warning")
-        result = bench_mod.run(envs=envs, seconds=seconds, image_px=image_px, rounds=rounds, latency_ms=latency_ms)
+        result = bench_mod.run(envs=envs, seconds=seconds, image_px=image_px, rounds=rounds, latency_ms=latency_ms,
+                                 state_envs=state_envs)
         typer.echo(suite.table(result["rows"]))
         ratio = result["ratio"]
         typer.echo(f"ratio: {ratio['value']:.3f} = {ratio['of']} / {ratio['against']}")
