@@ -2,15 +2,18 @@
 
 Observation batches routed to this replica are decoded, gathered by a DynamicBatcher, encoded in one model
 call per batch and answered one EmbBatch per obs batch, with the obs batch's ids. Malformed batches are
-logged, counted and skipped. The liveliness token is declared only once the subscription is up, and dropped
+logged, counted and skipped. Two stages: a prefetch thread decodes and forms the next batch (and copies its
+images together) while the loop runs the model on the current one, so host work stays off the model's path. The liveliness token is declared only once the subscription is up, and dropped
 first at shutdown, so workers re-route instead of waiting on a replica that is going away.
 """
 
 from __future__ import annotations
 
 import logging
+import queue
 import threading
 import time
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -42,13 +45,15 @@ def run(cfg: EncoderConfig, bus_cfg: bus.BusConfig, stop: threading.Event, encod
         log.info("encoder %s serving %s on %s (max batch %d, max wait %.1f ms)", cfg.ident, encoder.model_id,
                  keys.obs_for_encoder(cfg.run, cfg.ident), cfg.max_batch, cfg.max_wait_ms)
         batcher = DynamicBatcher(cfg.max_batch, cfg.max_wait_ms / 1e3)
+        prefetch = Prefetch(batcher, lambda timeout_s: pull(inbox, timeout_s, encoder, stats))
         try:
             while not stop.is_set():
-                batch = batcher.next_batch(lambda timeout_s: pull(inbox, timeout_s, encoder, stats), stop)
-                if batch:
-                    encode_and_answer(batch, encoder, answers, stats)
+                groups = prefetch.next(timeout_s=0.1)
+                if groups:
+                    encode_and_answer(groups, encoder, answers, stats)
         finally:
             presence.close()
+            prefetch.close()
             inbox.close()
             answers.close()
     final = stats.snapshot()
@@ -94,27 +99,83 @@ def check_encodable(obs: ObsBatch, encoder: Encoder) -> None:
         raise MessageError(f"obs.images: missing, and encoder kind {encoder.kind!r} needs images")
 
 
-def encode_and_answer(batch: list[Request], encoder: Encoder, answers: "Answers", stats: EncoderStats) -> None:
-    """One model call per image size in the batch (they normally all match), then one EmbBatch per request."""
-    t_start_ns = time.time_ns()
+@dataclass
+class Group:
+    """Requests of one batch that share an image size, with their images and texts put together."""
+
+    requests: list[Request]
+    images: np.ndarray | None
+    texts: list[str]
+
+
+def prepare(batch: list[Request]) -> list[Group]:
+    """One group per image size in the batch (they normally all match): one model call each."""
     by_shape: dict[tuple[int, ...], list[Request]] = {}
     for req in batch:
         shape = tuple(req.item.images.shape[1:]) if req.item.images is not None else ()
         by_shape.setdefault(shape, []).append(req)
-    for group in by_shape.values():
-        t0 = time.perf_counter()
-        obs_list: list[ObsBatch] = [r.item for r in group]
+    groups = []
+    for requests in by_shape.values():
+        obs_list: list[ObsBatch] = [r.item for r in requests]
         images = None if obs_list[0].images is None else np.concatenate([o.images for o in obs_list])
-        texts = [t for o in obs_list for t in o.instructions]
-        emb = encoder.encode(images, texts)
+        groups.append(Group(requests, images, [t for o in obs_list for t in o.instructions]))
+    return groups
+
+
+def encode_and_answer(groups: list[Group], encoder: Encoder, answers: "Answers", stats: EncoderStats) -> None:
+    """Run the model on each group, then publish one EmbBatch per request."""
+    for group in groups:
+        t_start_ns = time.time_ns()
+        t0 = time.perf_counter()
+        emb = encoder.encode(group.images, group.texts)
         encode_ms = (time.perf_counter() - t0) * 1e3
-        queue_ms = [(t_start_ns - r.t_arrival_ns) / 1e6 for r in group]
+        queue_ms = [(t_start_ns - r.t_arrival_ns) / 1e6 for r in group.requests]
         row = 0
-        for obs, wait_ms in zip(obs_list, queue_ms):
-            n = len(obs.env_ids)
-            answers.send(obs, emb[row:row + n], wait_ms)
+        for req, wait_ms in zip(group.requests, queue_ms):
+            n = req.size
+            answers.send(req.item, emb[row:row + n], wait_ms)
             row += n
-        stats.record_call(len(texts), len(group), queue_ms, encode_ms)
+        stats.record_call(len(group.texts), len(group.requests), queue_ms, encode_ms)
+
+
+class Prefetch:
+    """Forms and prepares the next batch on its own thread; at most one prepared batch waits."""
+
+    def __init__(self, batcher: DynamicBatcher, pull: Any) -> None:
+        self._batcher, self._pull = batcher, pull
+        self._ready: queue.Queue[list[Group]] = queue.Queue(maxsize=1)
+        self._halt = threading.Event()
+        self._error: BaseException | None = None
+        self._thread = threading.Thread(target=self._run, name="encoder-prefetch", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        try:
+            while not self._halt.is_set():
+                batch = self._batcher.next_batch(self._pull, self._halt)
+                if not batch:
+                    continue
+                groups = prepare(batch)
+                while not self._halt.is_set():
+                    try:
+                        self._ready.put(groups, timeout=0.1)
+                        break
+                    except queue.Full:
+                        continue
+        except BaseException as exc:  # handed to the loop, which re-raises it: nothing dies silently
+            self._error = exc
+
+    def next(self, timeout_s: float) -> list[Group] | None:
+        try:
+            return self._ready.get(timeout=timeout_s)
+        except queue.Empty:
+            if self._error is not None:
+                raise RuntimeError("encoder prefetch thread failed") from self._error
+            return None
+
+    def close(self) -> None:
+        self._halt.set()
+        self._thread.join(timeout=5)
 
 
 class Answers:
