@@ -1,0 +1,179 @@
+"""The cluster for real: Docker engine, image built without Docker Hub, compose up, faults, MCAP read back.
+
+The test installs docker.io and docker-compose from apt when they are missing, starts dockerd itself
+(docker/start-dockerd.sh), builds a bookworm base image with debootstrap (docker/build-base-image.sh), the
+project image from local wheels, then brings up the collection stage of compose.yaml with two sim workers
+and two encoders (and the self-heal watchdog). Once some episodes are recorded it kills one sim and one
+encoder container; the run must still end every episode, the recorder must close its file cleanly, and the
+MCAP must read back with an end event for every episode. Everything is torn down at the end.
+
+It takes minutes (the first image build most of them) and needs root; it skips, saying why, where a Docker
+engine cannot be started at all (not root, no apt, no debootstrap).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[2]
+ENGINE_ROOT = os.environ.get("VLNAV_DOCKER_ROOT", "/var/lib/vlnav-docker")
+IMAGE = "vlnav:test"
+EPISODES = 12
+KILL_AFTER = 3  # recorded episode ends before the faults
+
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(2400)]
+
+
+def sh(*args: str, timeout: float = 900, check: bool = True, env: dict | None = None, **kw) -> subprocess.CompletedProcess:
+    done = subprocess.run(list(args), capture_output=True, text=True, timeout=timeout, cwd=ROOT,
+                          env={**os.environ, **(env or {})}, **kw)
+    if check and done.returncode != 0:
+        raise AssertionError(f"{' '.join(args)} -> {done.returncode}\n{done.stdout[-3000:]}\n{done.stderr[-3000:]}")
+    return done
+
+
+def apt_install(*packages: str) -> None:
+    env = {"DEBIAN_FRONTEND": "noninteractive"}
+    if sh("apt-get", "install", "-y", "-qq", *packages, check=False, env=env).returncode != 0:
+        sh("apt-get", "update", "-qq", env=env)
+        sh("apt-get", "install", "-y", "-qq", *packages, env=env)
+
+
+@pytest.fixture(scope="module")
+def engine():
+    if os.geteuid() != 0:
+        pytest.skip("starting a Docker engine (and apt-get install docker.io) needs root")
+    if shutil.which("apt-get") is None and shutil.which("dockerd") is None:
+        pytest.skip("no dockerd and no apt-get to install docker.io")
+    needed = [p for p, exe in (("docker.io", "dockerd"), ("docker-compose", "docker-compose"),
+                               ("debootstrap", "debootstrap")) if shutil.which(exe) is None]
+    if needed:
+        apt_install(*needed)
+    out = sh("docker/start-dockerd.sh", env={"VLNAV_DOCKER_ROOT": ENGINE_ROOT}, timeout=300)
+    host = out.stdout.strip().splitlines()[-1].split("=", 1)[1]
+    os.environ["DOCKER_HOST"] = host
+    return host
+
+
+@pytest.fixture(scope="module")
+def image(engine):
+    t0 = time.monotonic()
+    sh("docker/build-base-image.sh", "vlnav-base:bookworm", timeout=900)
+    sh("docker/fetch-wheels.sh", env={"PYTHON": sys.executable}, timeout=900)
+    sh("docker", "build", "-q", "--build-arg", "BASE_IMAGE=vlnav-base:bookworm", "-t", IMAGE, ".", timeout=1500)
+    print(f"image built in {time.monotonic() - t0:.0f} s")
+    return IMAGE
+
+
+class Cluster:
+    def __init__(self, project: str, env: dict[str, str]) -> None:
+        self.project, self.env = project, env
+
+    def compose(self, *args: str, timeout: float = 600, check: bool = True) -> subprocess.CompletedProcess:
+        return sh("docker-compose", "-p", self.project, "-f", "compose.yaml", "--profile", "self-heal", *args,
+                  timeout=timeout, check=check, env=self.env)
+
+    def container(self, service: str, index: int = 1) -> str:
+        out = self.compose("ps", "-q", service).stdout.split()
+        names = [sh("docker", "inspect", "-f", "{{.Name}}", c).stdout.strip().lstrip("/") for c in out]
+        wanted = [n for n in names if n.endswith(f"_{index}") or n.endswith(f"-{index}")]
+        assert wanted, f"no container {index} of {service}: {names}"
+        return wanted[0]
+
+    def status(self) -> list[dict]:
+        """`vlnav status` run inside the router's container (the bus is reachable from there)."""
+        done = sh("docker", "exec", self.container("router"), "vlnav", "status", "--json", "--run", "*",
+                  "--timeout-s", "2", check=False, timeout=60)
+        return json.loads(done.stdout) if done.returncode == 0 and done.stdout.strip() else []
+
+    def recorded_episode_ends(self) -> int:
+        for row in self.status():
+            if row.get("service") == "recorder":
+                return int((row.get("stats") or {}).get("episode_ends", 0))
+        return 0
+
+    def logs(self) -> str:
+        return self.compose("logs", "--no-color", "--tail", "60", check=False, timeout=120).stdout[-20000:]
+
+
+def test_cluster_survives_killed_sim_and_encoder_and_the_recording_reads_back(image, tmp_path):
+    from mcap.reader import make_reader
+
+    run = "ci"
+    project = f"vlnavci{os.getpid()}"
+    env = {"VLNAV_IMAGE": image, "VLNAV_RUN": run, "VLNAV_TRAIN_EPISODES": str(EPISODES), "VLNAV_SIMS": "2",
+           "VLNAV_ENVS": "2", "VLNAV_SIM_TASK": "max_steps=90", "VLNAV_ROUTER_PORT": "0",
+           "VLNAV_DOCKER_SOCKET": engine_socket(), "VLNAV_STAGE_TIMEOUT_S": "1500"}
+    cluster = Cluster(project, env)
+    t0 = time.monotonic()
+    try:
+        cluster.compose("up", "-d", "--scale", "sim=2", "--scale", "encoder=2", "sim", "collect", "watchdog",
+                        timeout=900)
+        deadline = time.monotonic() + 300
+        while True:
+            kinds = sorted(r["service"] for r in cluster.status() if r.get("run") == run)
+            if kinds.count("encoder") == 2 and kinds.count("sim") == 2:
+                break
+            assert time.monotonic() < deadline, f"services on the bus: {kinds}\n" + cluster.logs()
+            time.sleep(3)
+        t_up = time.monotonic() - t0
+
+        deadline = time.monotonic() + 900
+        while cluster.recorded_episode_ends() < KILL_AFTER:
+            assert time.monotonic() < deadline, "no episodes recorded in time\n" + cluster.logs()
+            time.sleep(5)
+        victims = [cluster.container("sim", 2), cluster.container("encoder", 1)]
+        for name in victims:
+            sh("docker", "kill", name)
+        t_kill = time.monotonic() - t0
+
+        collect = cluster.container("collect")
+        done = sh("docker", "wait", collect, timeout=1800)
+        assert done.stdout.strip() == "0", "collect failed\n" + cluster.logs()
+        recorder = cluster.container("recorder")
+        assert sh("docker", "wait", recorder, timeout=300).stdout.strip() == "0", cluster.logs()
+        t_done = time.monotonic() - t0
+
+        # The killed sim was restarted by the watchdog and reran its share under a new worker id.
+        wd = sh("docker", "logs", cluster.container("watchdog"), check=False).stderr
+        assert f"{victims[0]} exited with status 137" in wd, wd
+
+        out = tmp_path / "run"
+        sh("docker", "cp", f"{recorder}:/data/runs/{run}", str(out))
+        summary = json.loads((out / "collect.json").read_text())
+        assert sorted(r["episode"] for r in summary["records"]) == list(range(EPISODES))
+
+        # Every message of every file decodes at the MCAP level (no corrupt chunk), then the project's reader.
+        per_topic: dict[str, int] = {}
+        files = sorted((out / "demos").glob("*.mcap"))
+        assert files, list(out.rglob("*"))
+        for path in files:
+            with path.open("rb") as f:
+                for _schema, channel, _message in make_reader(f).iter_messages():
+                    per_topic[channel.topic] = per_topic.get(channel.topic, 0) + 1
+        from services.recorder import dataset
+
+        ends = {episode for (r, episode) in dataset.episode_outcomes(files) if r == run}
+        assert ends == set(range(EPISODES)), (sorted(ends), sorted(per_topic)[:20])
+        demos = dataset.load(files)
+        assert len(demos) > 0 and set(demos.episodes.tolist()) <= set(range(EPISODES))
+        report = {"up_s": round(t_up), "killed_at_s": round(t_kill), "done_s": round(t_done),
+                  "episodes": EPISODES, "mcap_files": len(files), "messages": sum(per_topic.values()),
+                  "demo_rows": len(demos), "join_stats": demos.stats}
+        print(json.dumps(report))
+    finally:
+        cluster.compose("stop", "-t", "5", "watchdog", check=False)
+        cluster.compose("down", "-v", "-t", "20", check=False, timeout=300)
+    assert not cluster.compose("ps", "-q", check=False).stdout.strip()
+
+
+def engine_socket() -> str:
+    return os.environ.get("DOCKER_HOST", "unix:///var/run/docker.sock").removeprefix("unix://")
