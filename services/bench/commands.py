@@ -72,6 +72,8 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         seconds: Annotated[float, typer.Option("--seconds", min=1.0, help="Timed seconds per measurement.")] = 10.0,
         warmup_s: Annotated[float, typer.Option("--warmup-s", min=0.0, help="Untimed seconds first.")] = 4.0,
         max_wait_ms: Annotated[float, typer.Option("--max-wait-ms", help="Encoder batching deadline.")] = 5.0,
+        threads: Annotated[int, typer.Option("--threads", min=1, help="Encoder torch threads (alone and served).")]
+        = 1,
         log_dir: Annotated[Optional[Path], typer.Option("--log-dir", help="Service logs (default: a temp dir).")]
         = None,
         json_out: JsonOut = None,
@@ -88,7 +90,8 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         if not counts or counts[0] < 1:
             raise typer.BadParameter(f"--workers must be positive, got {workers!r}")
         result = pipeline_mod.run(model=model, workers=counts, envs=envs, seconds=seconds, warmup_s=warmup_s,
-                                  profile=profile, max_wait_ms=max_wait_ms, log_dir=log_dir)
+                                  profile=profile, max_wait_ms=max_wait_ms, threads=threads,
+                                  log_dir=log_dir)
         typer.echo(pipeline_mod.render(result))
         suite.write_json(result, json_out)
 

@@ -70,10 +70,14 @@ def sample_frames(profile: str, n: int) -> tuple[np.ndarray, list[str]]:
     return np.ascontiguousarray(obs.images), list(obs.instructions)
 
 
-def encoder_alone(model: str, batch: int, seconds: float, profile: str) -> float:
-    """Images/s of the model in this process on batches of ``batch`` real frames (text cache warm, as served)."""
+def encoder_alone(model: str, batch: int, seconds: float, profile: str, threads: int) -> float:
+    """Images/s of the model in this process on batches of ``batch`` real frames (text cache warm, as served),
+    with the torch thread count the encoder service gets in the pipeline."""
+    import torch
+
     from services.encoder.backends import load_encoder
 
+    torch.set_num_threads(threads)
     images, texts = sample_frames(profile, batch)
     encoder = load_encoder(model, device="cpu")
     encoder.encode(images, texts)  # warm-up: allocations, text cache
@@ -146,7 +150,7 @@ class StepLog:
 
 
 def pipeline_rate(model: str, workers: int, envs: int, splits: int, seconds: float, warmup_s: float,
-                  checkpoint: Path, log_dir: Path, profile: str, max_wait_ms: float) -> dict[str, Any]:
+                  checkpoint: Path, log_dir: Path, profile: str, max_wait_ms: float, threads: int) -> dict[str, Any]:
     """Steps/s of the whole loop with W sim workers, one encoder and one student, each its own process."""
     from services.evaluator.launcher import Launcher, hub_session
 
@@ -156,7 +160,7 @@ def pipeline_rate(model: str, workers: int, envs: int, splits: int, seconds: flo
         inboxes = [bus.Inbox(session, keys.act_all(run, "student")), bus.Inbox(session, keys.emb_all(run))]
         launcher.start_vlnav("encoder", "encoder", "--run", run, "--model", model, "--device", "cpu",
                              "--max-batch", str(workers * envs), "--max-wait-ms", str(max_wait_ms),
-                             "--log-level", "warning", service="encoder")
+                             "--threads", str(threads), "--log-level", "warning", service="encoder")
         launcher.start_vlnav("student", "student", "--run", run, "--checkpoint", str(checkpoint),
                              "--log-level", "warning", service="student")
         launcher.wait_alive(session, run, "encoder", 1, timeout_s=180)
@@ -200,19 +204,20 @@ def _encoder_stats(session: Any, run: str) -> dict[str, Any]:
 
 
 def run(model: str = "tiny-siglip", workers: tuple[int, ...] = (1, 2, 4), envs: int = 8, seconds: float = 10.0,
-        warmup_s: float = 4.0, profile: str = "paper", max_wait_ms: float = 5.0,
+        warmup_s: float = 4.0, profile: str = "paper", max_wait_ms: float = 5.0, threads: int = 1,
         log_dir: Path | None = None) -> dict[str, Any]:
     """The whole benchmark; the headline is the largest worker count, with double buffering (splits 2)."""
     log_dir = Path(log_dir or tempfile.mkdtemp(prefix="vlnav-bench-pipeline-"))
     top = max(workers)
     checkpoint = make_student_checkpoint(model, log_dir, profile)
     sim_rate = sim_alone(top, envs, seconds, profile)
-    enc_rate = encoder_alone(model, top * envs, seconds, profile)
+    enc_rate = encoder_alone(model, top * envs, seconds, profile, threads)
     shared_limit = 1.0 / (1.0 / sim_rate + 1.0 / enc_rate)
     rows, runs = [], {}
     for w in workers:
         for splits in ((1, 2) if w == top else (2,)):
-            r = pipeline_rate(model, w, envs, splits, seconds, warmup_s, checkpoint, log_dir, profile, max_wait_ms)
+            r = pipeline_rate(model, w, envs, splits, seconds, warmup_s, checkpoint, log_dir, profile, max_wait_ms,
+                              threads)
             runs[(w, splits)] = r
             rows.append({"sim workers": w, "envs/worker": envs, "splits": splits,
                          "pipeline env steps/s": r["env_steps_per_s"], "encoder mean batch": r["encoder_mean_batch"],
@@ -223,7 +228,7 @@ def run(model: str = "tiny-siglip", workers: tuple[int, ...] = (1, 2, 4), envs: 
     return {
         "name": "pipeline", "model": model, "profile": profile, "rows": rows, "stages": stage_rows,
         "parts_alone": {"sim env steps/s": sim_rate, "sim workers": top, "encoder images/s": enc_rate,
-                        "encoder batch": top * envs, "shared-core limit steps/s": shared_limit,
+                        "encoder batch": top * envs, "encoder torch threads": threads, "shared-core limit steps/s": shared_limit,
                         "min(parts) steps/s": min(sim_rate, enc_rate)},
         "double_buffering_gain": head["env_steps_per_s"] / runs[(top, 1)]["env_steps_per_s"],
         "efficiency_vs_min_parts": head["env_steps_per_s"] / min(sim_rate, enc_rate),
