@@ -1,0 +1,58 @@
+"""The service loop's steps without a bus: grouping by image size, row splitting, what counts as malformed."""
+
+from __future__ import annotations
+
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from common.messages import MessageError, ObsBatch
+from services.encoder.backends import load_encoder
+from services.encoder.batcher import Request
+from services.encoder.service import check_encodable, encode_and_answer, prepare
+from services.encoder.stats import EncoderStats
+
+
+def obs(seq: int, n: int, px: int, images: bool = True) -> ObsBatch:
+    ids = np.arange(n, dtype=np.int64) + seq * 100
+    rng = np.random.default_rng(seq)
+    return ObsBatch(run="r", worker=f"w{seq % 2}", seq=seq, driver="expert", profile="paper", env_ids=ids,
+                    episodes=ids, episode_steps=ids, targets=ids % 5, state=np.zeros((n, 4), np.float32),
+                    instructions=[f"go to the {c} ball" for c in ("red", "blue", "green")[:1] * n],
+                    images=rng.integers(0, 256, (n, px, px, 3), dtype=np.uint8) if images else None)
+
+
+class Recorder:
+    def __init__(self) -> None:
+        self.sent: list[tuple[ObsBatch, np.ndarray, float]] = []
+
+    def send(self, o: ObsBatch, emb: np.ndarray, queue_ms: float) -> None:
+        self.sent.append((o, emb, queue_ms))
+
+
+def test_mixed_image_sizes_become_separate_model_calls_and_rows_go_back_to_their_batch() -> None:
+    batch = [Request(o, len(o.env_ids), 0) for o in (obs(0, 3, 64), obs(1, 2, 96), obs(2, 4, 64))]
+    groups = prepare(batch)
+    assert [len(g.requests) for g in groups] == [2, 1]
+    assert groups[0].images.shape == (7, 64, 64, 3) and len(groups[0].texts) == 7
+    encoder, answers, stats = load_encoder("tiny-siglip"), Recorder(), EncoderStats({})
+    encode_and_answer(groups, encoder, answers, stats)
+    assert [o.seq for o, _, _ in answers.sent] == [0, 2, 1]
+    for o, emb, wait_ms in answers.sent:
+        np.testing.assert_allclose(emb, encoder.encode(o.images, o.instructions), atol=1e-5)
+        assert wait_ms > 0
+    snap = stats.snapshot()
+    assert snap["batch_size_hist"] == {"2": 1, "7": 1} and snap["encoded_batches"] == 3 and snap["encoded_images"] == 9
+
+
+@pytest.mark.parametrize("kind, family, ok", [("joint", "siglip", False), ("image", "clip", False),
+                                              ("text", "siglip", True), ("text", "vilt", False)])
+def test_obs_without_images_is_malformed_unless_text_only(kind: str, family: str, ok: bool) -> None:
+    encoder = SimpleNamespace(kind=kind, family=family)
+    o = obs(0, 2, 64, images=False)
+    if ok:
+        check_encodable(o, encoder)  # type: ignore[arg-type]
+    else:
+        with pytest.raises(MessageError, match="images"):
+            check_encodable(o, encoder)  # type: ignore[arg-type]
