@@ -119,7 +119,6 @@ class BatchLoop:
         self.pending: dict[int, Pending] = {}
         self.publishers: dict[str, zenoh.Publisher] = {}
         self.counters = worker.counters
-        self.applied = 0
         self._said: set[str] = set()
         self._driver_seen = False
         self._drivers_known: set[str] = set()
