@@ -142,3 +142,21 @@ def test_render_top_shows_the_arena():
         env.reset(0, 0, 0)
         img = env.render_top(0, size=128)
     assert img.shape == (128, 128, 3) and img.std() > 5
+
+
+def _columns(image, rgb, tol=60):
+    """Mean column of the pixels close to colour ``rgb`` (None if there are none)."""
+    close = np.all(np.abs(image.astype(int) - np.array(rgb)) < tol, axis=-1)
+    cols = np.nonzero(close)[1]
+    return float(cols.mean()) if len(cols) else None
+
+
+def test_ego_camera_looks_forward_with_left_on_the_left():
+    with VecEnv(PAPER, 2, obs_mode="pixels") as env:
+        env.reset(0, 0, 0, spec=EpisodeSpec(target=0, x=0.5, y=0.0, yaw=0.0))  # facing the spheres
+        env.reset(1, 0, 1, spec=EpisodeSpec(target=0, x=0.5, y=0.0, yaw=math.pi))  # back to them
+        facing, away = env.observe().images
+    red, yellow, pink = _columns(facing, (255, 0, 0)), _columns(facing, (255, 230, 0)), _columns(facing, (255, 100, 180))
+    assert red is not None and abs(red - 128) < 20  # straight ahead: the middle of the image
+    assert yellow is not None and pink is not None and yellow < red < pink  # yellow is at +y, the robot's left
+    assert _columns(away, (255, 0, 0)) is None
