@@ -3,11 +3,10 @@ real env with the right ids and shapes, and rejects bad input without replying o
 
 from __future__ import annotations
 
-import json
 import time
 
 import numpy as np
-import pytest
+from conftest import vlnav
 
 from common import bus, keys, task as task_mod
 from common.messages import ActBatch, ObsBatch, decode
@@ -88,8 +87,6 @@ def test_serve_over_zenoh(endpoint: str, start_service) -> None:
 
 
 def test_serve_refuses_missing_checkpoint(tmp_path) -> None:
-    from tests.conftest import vlnav
-
     proc = vlnav("expert", "serve", "--checkpoint", str(tmp_path / "none.zip"), check=False, timeout=60)
     assert proc.returncode != 0 and "checkpoint file not found" in proc.stderr
 
