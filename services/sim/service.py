@@ -228,22 +228,25 @@ class BatchLoop:
 
     def _resend_late(self) -> None:
         now = time.monotonic()
-        if not self._driver_seen:
-            drivers = set(self.drivers.ids())
-            if not drivers:
+        drivers = set(self.drivers.ids())
+        if not drivers:
+            if self._drivers_known:
+                self._say_once("no_driver", "driver %s is gone (no live vlnav/%s/alive/%s/*): waiting",
+                               self.cfg.driver, self.cfg.run, self.cfg.driver_kind)
+            elif not self._driver_seen:  # an actor without a token that answers is fine: say nothing
                 self._say_once("no_driver", "waiting for driver %s (no live vlnav/%s/alive/%s/*)",
                                self.cfg.driver, self.cfg.run, self.cfg.driver_kind)
-            elif drivers - self._drivers_known:
-                # A driver that joined after our first put never saw it: zenoh keeps no history for it.
-                if "no_driver" in self._said:
-                    logger.info("driver %s is alive", self.cfg.driver)
-                    self._said.discard("no_driver")
-                for pending in list(self.pending.values()):
-                    if pending.actions is None and pending.route is not None:
-                        self.counters["resends"] += 1
-                        logger.info("re-publishing seq %d: a driver appeared", pending.seq)
-                        self._send(pending)
-            self._drivers_known = drivers
+        elif drivers - self._drivers_known:
+            # A driver that joined (or came back) after our put never saw it: zenoh keeps no history.
+            if "no_driver" in self._said:
+                logger.info("driver %s is alive", self.cfg.driver)
+                self._said.discard("no_driver")
+            for pending in list(self.pending.values()):
+                if pending.actions is None and pending.route is not None:
+                    self.counters["resends"] += 1
+                    logger.info("re-publishing seq %d: a driver appeared", pending.seq)
+                    self._send(pending)
+        self._drivers_known = drivers
         live = set(self.encoders.ids())
         for pending in list(self.pending.values()):
             if pending.route is None:

@@ -284,3 +284,38 @@ def test_student_flow_obs_to_encoder_to_actor_on_embeddings():
     assert not stop.is_set() and stats["env_steps"] == 10 and stats["batches"] == 5
     assert stats.get("bad_act", 0) == 0 and stats.get("bad_emb", 0) == 0
     assert encoder.result["encoded"] >= 5 and student.result["answered"] >= 5
+
+
+def test_a_restarted_driver_gets_the_waiting_batch_again_at_once():
+    hub, run = bus.free_tcp_endpoint(), "simrestart"
+    cfg = SimConfig(run=run, num_envs=2, episodes=0, obs_mode="state", max_steps=30, resend_after_s=30.0)
+    made: list[SimWorker] = []
+
+    def run_sim(c, b, stop):
+        made.append(SimWorker(c))
+        return service.run(c, b, stop, worker=made[0])
+
+    actor_cfg = scripted_actor.ActorConfig(run=run, policy="constant")
+    with bus.open_session(bus.embedded_config(hub, listen_hub=True)):
+        first = Background(scripted_actor.run_actor, actor_cfg, bus.embedded_config(hub))
+        sim = Background(run_sim, cfg, bus.embedded_config(hub))
+        second = None
+        try:
+            deadline = time.monotonic() + 30
+            while (not made or made[0].counters["batches"] < 5) and time.monotonic() < deadline:
+                time.sleep(0.05)
+            first.close()  # the driver goes away (its token with it)
+            time.sleep(1.0)
+            stalled = made[0].counters["batches"]
+            time.sleep(0.5)
+            assert made[0].counters["batches"] == stalled < 30  # nobody answers: the worker waits
+            started = time.monotonic()
+            second = Background(scripted_actor.run_actor, actor_cfg, bus.embedded_config(hub))
+            stats = sim.join(20)
+            took = time.monotonic() - started
+        finally:
+            for bg in (sim, first, second):
+                if bg is not None:
+                    bg.close()
+    assert stats["batches"] == 30 and stats["env_steps"] == 60
+    assert took < 15.0  # well before the 30 s deadline: the new driver's token triggered the re-publish
