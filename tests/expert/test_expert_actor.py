@@ -82,7 +82,7 @@ def test_serve_over_zenoh(endpoint: str, start_service) -> None:
             assert info and info[0]["stats"]["rejected"] == 2 and info[0]["stats"]["answered"] == 2
     assert svc.proc.poll() is None, "the actor must keep running after bad input"
     svc.stop()
-    log = svc.log()
+    log = svc.log_path.read_text()
     assert "undecodable observation batch" in log and "without privileged state" in log
 
 
