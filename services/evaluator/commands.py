@@ -120,8 +120,8 @@ def pipeline_cmd(
     model: Annotated[str, typer.Option("--model", help="Encoder: tiny-siglip (offline) or a hub id / local dir, "
                                                        "e.g. google/siglip-so400m-patch14-384.")] = "tiny-siglip",
     profile: Annotated[str, typer.Option("--profile", help="Task profile: paper | reference.")] = "paper",
-    train_episodes: Annotated[int, typer.Option("--train-episodes", help="Expert demonstrations.")] = 60,
-    eval_episodes: Annotated[int, typer.Option("--eval-episodes", help="Evaluation episodes per policy.")] = 50,
+    train_episodes: Annotated[int, typer.Option("--train-episodes", help="Expert demonstrations.")] = 40,
+    eval_episodes: Annotated[int, typer.Option("--eval-episodes", help="Evaluation episodes per policy.")] = 30,
     out: Annotated[Path, typer.Option("--out", help="Run directory.")] = Path("runs/pipeline"),
     controls: Annotated[bool, typer.Option("--controls/--no-controls",
                                            help="Also train and evaluate text-only, image-only and colour-only "

@@ -116,10 +116,10 @@ class PipelineConfig:
     profile: str = "paper"
     """Task profile."""
 
-    train_episodes: int = 60
+    train_episodes: int = 40
     """Expert demonstrations recorded for BC."""
 
-    eval_episodes: int = 50
+    eval_episodes: int = 30
     """Evaluation episodes per policy (the same seeds for student and expert)."""
 
     train_seed: int = 0

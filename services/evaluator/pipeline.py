@@ -215,7 +215,7 @@ class Pipeline:
                   "demonstrations": demos, "students": self.trained, "pipeline_config": dataclasses.asdict(self.cfg)}
         if self.notes:
             extras["notes"] = list(self.notes)
-        paths = report_mod.write_report(self.out / "report", results, meta,
+        paths = report_mod.write_report(self.out, results, meta,
                                         bc_history_csv=history if history.is_file() else None, extras=extras)
         (self.out / "pipeline.json").write_text(json.dumps({"report": {k: str(p) for k, p in paths.items()},
                                                             **extras}, indent=2, default=str))

@@ -20,7 +20,7 @@ def test_pipeline_end_to_end(tmp_path):
                           capture_output=True, text=True, timeout=280, env={**os.environ, "MUJOCO_GL": "egl"})
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     assert "report:" in proc.stdout
-    doc = json.loads((out / "report" / "report.json").read_text())
+    doc = json.loads((out / "report.json").read_text())
     policies = doc["policies"]
     assert set(policies) == {"expert (pursuit)", "student (joint, spatial prompt)"}
     expert = policies["expert (pursuit)"]["summary"]
@@ -32,10 +32,10 @@ def test_pipeline_end_to_end(tmp_path):
     assert doc["meta"]["is_tiny"] and doc["meta"]["encoder_model"] == "tiny-siglip"
     assert doc["extras"]["demonstrations"]["expert demonstrations (spatial)"]["episodes"] == 4
     for name in ("report.md", "success.png", "cumulative_reward.png", "steps_hist.png", "bc_loss.png"):
-        assert (out / "report" / name).stat().st_size > 0
+        assert (out / name).stat().st_size > 0
     assert list((out / "demos").glob("*.mcap"))
     assert (out / "bc-joint-spatial" / "model.safetensors").is_file()
     # Every service was stopped: its log ends with its own shutdown, not a kill.
     logs = sorted((out / "logs").glob("*.log"))
     assert len(logs) >= 9
-    assert "tiny RANDOM-WEIGHT" in (out / "report" / "report.md").read_text()
+    assert "tiny RANDOM-WEIGHT" in (out / "report.md").read_text()
