@@ -295,7 +295,8 @@ def test_a_restarted_driver_gets_the_waiting_batch_again_at_once():
         made.append(SimWorker(c))
         return service.run(c, b, stop, worker=made[0])
 
-    actor_cfg = scripted_actor.ActorConfig(run=run, policy="constant")
+    # 50 ms per answer: slow enough that the run is still going when the first driver leaves.
+    actor_cfg = scripted_actor.ActorConfig(run=run, policy="constant", latency_ms=50.0)
     with bus.open_session(bus.embedded_config(hub, listen_hub=True)):
         first = Background(scripted_actor.run_actor, actor_cfg, bus.embedded_config(hub))
         sim = Background(run_sim, cfg, bus.embedded_config(hub))
