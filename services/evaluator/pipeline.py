@@ -48,9 +48,9 @@ class Variant:
 
 PAPER_VARIANT = Variant("student (joint, spatial prompt)", "joint", "spatial", "joint")
 CONTROLS = (
-    Variant("student control: text-only embedding", "text", "spatial", "text-only"),
-    Variant("student control: image-only embedding", "image", "spatial", "image-only"),
-    Variant("student control: joint, colour-only prompt", "joint", "color-only", "colour-only"),
+    Variant("control (text-only embedding)", "text", "spatial", "text-only"),
+    Variant("control (image-only embedding)", "image", "spatial", "image-only"),
+    Variant("control (joint, colour-only prompt)", "joint", "color-only", "colour-only"),
 )
 
 

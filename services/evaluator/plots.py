@@ -100,8 +100,10 @@ def plot_success(
     ax.errorbar(x, rates, yerr=[rates - lo, hi - rates], fmt="none", ecolor="0.2", capsize=5, lw=1.3)
     for xi, lab, r in zip(x, labels, rates):
         k, n = summaries[lab]["successes"], summaries[lab]["n"]
-        ax.text(xi, 1.5, f"{r:.0f} %\n{k}/{n}", ha="center", va="bottom", fontsize=8, color="white",
-                fontweight="bold")
+        # White on the bar; black above an empty or very short bar, where white would be invisible.
+        short = r < 12
+        ax.text(xi, r + 1.5 if short else 1.5, f"{r:.0f} %\n{k}/{n}", ha="center", va="bottom", fontsize=8,
+                color="black" if short else "white", fontweight="bold")
     shown_paper = False
     for xi, lab in zip(x, labels):
         if lab not in paper_points:
