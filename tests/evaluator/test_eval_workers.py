@@ -34,3 +34,26 @@ def test_one_and_two_workers_agree(tmp_path):
     assert strip[0] == strip[1]
     assert json.dumps(summarize(one)) == json.dumps(summarize(two))
     assert summarize(one)["success_rate"] > 0.5  # the scripted pursuit expert reaches most targets
+
+
+def test_auto_uses_running_services(tmp_path):
+    """With sims of the run already alive, evaluate starts nothing and collects what they produce."""
+    from services.evaluator import stack
+    from services.evaluator.launcher import vlnav_argv
+
+    cfg = EvalConfig(run="live", driver="expert", expert_policy="scripted", episodes=4, seed=2, workers=1, envs=4,
+                     embedded="auto", timeout_s=240)
+    spec = stack.SimSpec(run="live", driver="expert", episodes=4, seed=2, workers=1, envs=4, obs_mode="state",
+                         evaluation=True)
+    with hub_session() as (session, hub), Launcher(tmp_path, hub) as cluster:
+        cluster.start("sim0", vlnav_argv(*stack.sim_args(spec, 0)), service="sim")
+        cluster.wait_alive(session, "live", "sim", 1, timeout_s=120)
+        # The sims wait for their driver; it appears only once the evaluator listens (started from a thread).
+        result = {}
+        t = threading.Thread(target=lambda: result.setdefault("r", evaluate(session, cfg, threading.Event(), None)))
+        t.start()
+        cluster.start("expert", vlnav_argv(*stack.expert_args("live", "scripted")), service="expert")
+        t.join(240)
+        assert not t.is_alive()
+        assert set(cluster.children) == {"sim0", "expert"}  # nothing else was started
+    assert [r["episode"] for r in result["r"]] == [0, 1, 2, 3]
