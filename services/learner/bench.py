@@ -27,30 +27,48 @@ RUN = "bench-learner"
 MODEL_ID = "bench-encoder"
 
 
-def run(samples: int = 20000, dim: int = 768, epochs: int = 3, online_s: float = 10.0, workers: int = 4,
+def run(samples: int = 10000, dim: int = 768, epochs: int = 2, online_s: float = 10.0, workers: int = 4,
         envs: int = 8, rate_hz: float = 10.0) -> dict:
-    rows = [_offline(samples, dim, epochs)]
+    import torch
+
+    default_threads = torch.get_num_threads()
+    rows = [_offline(samples, dim, epochs, 1)]
+    if default_threads > 1:
+        rows.append(_offline(samples, dim, epochs, default_threads))
     stream_rate = workers * envs * rate_hz
     if online_s > 0:
         rows.append(_online(dim, online_s, workers, envs, rate_hz))
+    best = max(r["samples_per_s"] for r in rows[:2])
     return {
         "name": "learner",
         "rows": rows,
-        "ratio": {"value": rows[0]["samples_per_s"] / stream_rate, "of": "offline training samples/s",
+        "load_average": _load_average(),
+        "ratio": {"value": best / stream_rate, "of": "offline training samples/s (best thread count)",
                   "against": f"stream samples/s ({workers} workers x {envs} envs x {rate_hz:g} Hz = {stream_rate:g})"},
     }
 
 
-def _offline(samples: int, dim: int, epochs: int) -> dict:
+def _offline(samples: int, dim: int, epochs: int, threads: int) -> dict:
     import torch
 
     from services.learner.train import TrainConfig, train_bc
 
     X, Y, episodes = synthetic(samples, dim, seed=0)
-    torch_threads = torch.get_num_threads()
-    result = train_bc(X, Y, episodes, TrainConfig(epochs=epochs), progress=False)
-    return {"case": f"offline train_bc ({samples} x {dim}, 256-256, batch 256)", "samples_per_s": result.samples_per_s,
-            "val_loss": result.best_val_loss, "torch_threads": torch_threads}
+    before = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        result = train_bc(X, Y, episodes, TrainConfig(epochs=epochs), progress=False)
+    finally:
+        torch.set_num_threads(before)
+    return {"case": f"offline train_bc ({samples} x {dim}, 256-256, batch 256)", "torch_threads": threads,
+            "samples_per_s": result.samples_per_s, "val_loss": result.best_val_loss}
+
+
+def _load_average() -> list[float] | None:
+    try:
+        return [float(v) for v in open("/proc/loadavg").read().split()[:3]]
+    except OSError:
+        return None
 
 
 def _online(dim: int, online_s: float, workers: int, envs: int, rate_hz: float) -> dict:
@@ -59,7 +77,7 @@ def _online(dim: int, online_s: float, workers: int, envs: int, rate_hz: float) 
     from services.learner.config import LearnerConfig
 
     hub = bus.free_tcp_endpoint()
-    cfg = LearnerConfig(run=RUN, publish_every_steps=100, idle_exit_s=1.5, min_samples=256, steps_per_sample=4.0)
+    cfg = LearnerConfig(run=RUN, publish_every_steps=10, idle_exit_s=1.5, min_samples=64, steps_per_sample=4.0)
     ctx = mp.get_context("spawn")
     proc = ctx.Process(target=publish_stream, args=(hub, RUN, dim, workers, envs, rate_hz, online_s), daemon=True)
     proc.start()
@@ -73,6 +91,7 @@ def _online(dim: int, online_s: float, workers: int, envs: int, rate_hz: float) 
     join, policy = s["join_lag_ms"] or {}, s["policy_lag_ms"] or {}
     return {
         "case": f"online learner, {workers}x{envs} envs at {rate_hz:g} Hz, dim {dim}, {online_s:g} s",
+        "torch_threads": cfg.torch_threads, "stream_samples_per_s": workers * envs * rate_hz,
         "samples_per_s": s["train_samples_per_s"], "rows_received": s["rows_received"],
         "expected_rows": int(workers * envs * rate_hz * online_s), "steps": s["steps"],
         "policy_versions": len(result.published_versions),

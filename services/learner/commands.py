@@ -53,7 +53,8 @@ def train(
     prompt_style: Annotated[str, typer.Option(help="Prompt style recorded in the checkpoint.")] = "paper",
     device: Device = "cpu",
     progress: Annotated[bool, typer.Option("--progress/--no-progress", help="Show a progress bar.")] = True,
-    threads: Annotated[int, typer.Option(help="Torch CPU threads (0: torch's default, all cores).")] = 0,
+    threads: Annotated[int, typer.Option(help="Torch CPU threads (0: torch's default, all cores). One by default: on a "
+                                              "busy host two contended threads were 16x slower than one.")] = 1,
     log_level: LogLevel = "info",
 ) -> None:
     """Train a BC policy offline; writes the checkpoint (with bc_loss.csv / bc_loss.png inside it)."""
@@ -174,9 +175,9 @@ def student(
 
 
 def bench_learner(
-    samples: Annotated[int, typer.Option(help="Offline training samples.")] = 20000,
+    samples: Annotated[int, typer.Option(help="Offline training samples.")] = 10000,
     dim: Annotated[int, typer.Option(help="Embedding size (768: SigLIP base; 1152: So400M).")] = 768,
-    epochs: Annotated[int, typer.Option(help="Offline epochs.")] = 3,
+    epochs: Annotated[int, typer.Option(help="Offline epochs.")] = 2,
     online_s: Annotated[float, typer.Option(help="Seconds of simulated stream for the online lag (0: skip).")] = 10.0,
     workers: Annotated[int, typer.Option(help="Simulated sim workers.")] = 4,
     envs: Annotated[int, typer.Option(help="Envs per simulated worker.")] = 8,
@@ -193,7 +194,7 @@ def bench_learner(
                        rate_hz=rate_hz)
     typer.echo(suite.table(result["rows"]))
     r = result["ratio"]
-    typer.echo(f"ratio: {r['value']:.3g} ({r['of']} / {r['against']})")
+    typer.echo(f"ratio: {r['value']:.3g} ({r['of']} / {r['against']}); load average {result['load_average']}")
     suite.write_json(result, json_path)
 
 
@@ -207,6 +208,6 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
     def quick() -> dict:
         from services.learner import bench as bench_mod
 
-        return bench_mod.run(samples=5000, dim=768, epochs=2, online_s=4.0, workers=2, envs=8, rate_hz=10.0)
+        return bench_mod.run(samples=4000, dim=768, epochs=1, online_s=4.0, workers=2, envs=8, rate_hz=10.0)
 
     suite.register("learner", quick)

@@ -78,7 +78,7 @@ class LearnerConfig:
     max_steps: int = 0
     """Stop after this many optimiser steps (0: until stopped)."""
     idle_exit_s: float = 0.0
-    """Stop when no new sample has arrived for this long after training started (0: never)."""
+    """Stop when no new sample has arrived for this long, counted from the first sample (0: never)."""
     standardize: bool = True
     """Standardise inputs; refitted on the buffer at each publication with the first layer compensated."""
     seed: int = 0

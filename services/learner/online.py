@@ -201,8 +201,11 @@ class OnlineTrainer:
 
     # --- snapshots -------------------------------------------------------------------------------
 
-    def snapshot(self) -> tuple[BCPolicy, dict]:
+    def snapshot(self, final: bool = False) -> tuple[BCPolicy, dict]:
         """The next policy version: a CPU copy of the model and its checkpoint meta.
+
+        ``final`` leaves it out of the policy-lag figures: the last update comes after the stream went
+        quiet, so its age says how long the learner waited, not how far it lagged.
 
         The standardiser is refitted on the current training buffer first, with the first layer
         compensated (BCPolicy.refit_standardizer), so later data changes no input scale unnoticed.
@@ -216,7 +219,7 @@ class OnlineTrainer:
         policy = BCPolicy(self.dim, self.cfg.hidden_sizes, ACTION_DIM, standardize=self.cfg.standardize)
         policy.load_state_dict({k: v.detach().to("cpu") for k, v in self.model.state_dict().items()})
         policy.eval()
-        if self.train_buf.size:
+        if self.train_buf.size and not final:
             _keep(self._policy_lag_ms, (time.time_ns() - self.train_buf.newest_ready_ns()) / 1e6)
         meta = {
             "encoder_model_id": self.model_id,

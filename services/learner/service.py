@@ -68,11 +68,14 @@ def run(cfg: LearnerConfig, bus_cfg: bus.BusConfig, stop: threading.Event) -> Le
                 if cfg.max_steps and trainer.steps >= cfg.max_steps:
                     logger.info("reached max_steps %d", cfg.max_steps)
                     break
-                if (not got and cfg.idle_exit_s and trainer.steps
+                if (not got and cfg.idle_exit_s and trainer.rows_received
                         and time.monotonic() - trainer.t_last_sample > cfg.idle_exit_s):
                     logger.info("no new samples for %.1f s: stopping", cfg.idle_exit_s)
                     break
-            if trainer.steps and latest.step != trainer.steps:
+            if not trainer.steps:
+                logger.warning("stopping before any training step (%d samples, %d needed): nothing to publish",
+                               trainer.rows_received, cfg.min_samples)
+            elif latest.step != trainer.steps:
                 _publish(cfg, trainer, policy_pub, latest, published, final=True)
             if cfg.out is not None and latest.policy is not None:
                 save_checkpoint(cfg.out, *latest.policy)
@@ -146,7 +149,7 @@ def _drain(emb_in: bus.Inbox, act_in: bus.Inbox, joiner: StreamJoiner, trainer: 
 
 def _publish(cfg: LearnerConfig, trainer: OnlineTrainer, pub, latest: _Latest, published: list[int],
              final: bool = False) -> None:
-    policy, meta = trainer.snapshot()
+    policy, meta = trainer.snapshot(final=final)
     payload = to_policy_update(cfg.run, policy, meta).encode()
     pub.put(payload)
     latest.set(payload, trainer.steps, (policy, meta))
