@@ -177,3 +177,33 @@ def test_cluster_survives_killed_sim_and_encoder_and_the_recording_reads_back(im
 
 def engine_socket() -> str:
     return os.environ.get("DOCKER_HOST", "unix:///var/run/docker.sock").removeprefix("unix://")
+
+
+def test_compose_up_runs_a_whole_experiment_and_exits_cleanly(image, tmp_path):
+    """`docker compose up` alone: collect, train, evaluate, report, then every container exits with 0."""
+    run = "exp"
+    project = f"vlnavexp{os.getpid()}"
+    env = {"VLNAV_IMAGE": image, "VLNAV_RUN": run, "VLNAV_TRAIN_EPISODES": "8", "VLNAV_EVAL_EPISODES": "4",
+           "VLNAV_ENVS": "2", "VLNAV_SIM_TASK": "max_steps=90", "VLNAV_EPOCHS": "5", "VLNAV_ROUTER_PORT": "0"}
+    compose = ["docker-compose", "-p", project, "-f", "compose.yaml"]
+    t0 = time.monotonic()
+    try:
+        up = sh(*compose, "up", "--no-color", timeout=1800, check=False, env=env)
+        wall_s = time.monotonic() - t0
+        assert up.returncode == 0, up.stdout[-5000:] + up.stderr[-3000:]
+        ids = sh(*compose, "ps", "-q", env=env).stdout.split()
+        states = {sh("docker", "inspect", "-f", "{{.Name}}", c).stdout.strip():
+                  sh("docker", "inspect", "-f", "{{.State.Status}} {{.State.ExitCode}}", c).stdout.strip() for c in ids}
+        assert len(states) >= 14 and all(s == "exited 0" for s in states.values()), states
+        out = tmp_path / "run"
+        sh("docker", "cp", f"{project}_report_1:/data/runs/{run}", str(out))
+        report = json.loads((out / "report" / "report.json").read_text())
+        text = json.dumps(report)
+        assert "student (joint, spatial prompt)" in text and "expert (pursuit)" in text
+        for name in ("report.md", "success.png", "bc_loss.png"):
+            assert (out / "report" / name).stat().st_size > 0, name
+        student = json.loads((out / "eval_student.json").read_text())
+        assert sorted(r["episode"] for r in student["records"]) == [0, 1, 2, 3]
+        print(json.dumps({"experiment_wall_s": round(wall_s), "containers": len(states)}))
+    finally:
+        sh(*compose, "down", "-v", "-t", "10", check=False, timeout=300, env=env)
