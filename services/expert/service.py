@@ -18,7 +18,7 @@ import zenoh
 
 from common import bus, keys, task as task_mod
 from common.messages import ActBatch, MessageError, ObsBatch, decode
-from services.expert.config import ServeConfig
+from services.expert.config import ServeConfig, default_checkpoint
 from services.expert.policies import Expert, make
 
 log = logging.getLogger(__name__)
@@ -31,8 +31,7 @@ _POLL_S = 0.2  # how often the loop looks at the stop event while no batch arriv
 def run(cfg: ServeConfig, bus_cfg: bus.BusConfig, stop: threading.Event) -> dict[str, int]:
     """Answer observation batches until ``stop``; returns the counters."""
     actor = Actor(cfg)
-    if cfg.checkpoint is not None:
-        actor.expert_for("paper")  # an explicit checkpoint must load before the bus opens (fail loudly)
+    actor.preload()  # a broken checkpoint fails here, before the bus opens
     with bus.open_session(bus_cfg) as session:
         presence = bus.Presence(session, cfg.run, SERVICE, cfg.ident, stats=actor.stats)
         inbox = bus.Inbox(session, keys.obs_all(cfg.run), maxsize=cfg.inbox_size, overflow="block")
@@ -72,6 +71,16 @@ class Actor:
 
     def stats(self) -> dict[str, Any]:
         return {**self.counters, "policy": self.cfg.policy, "sample": self.cfg.sample}
+
+    def preload(self) -> None:
+        """Make the expert of every known profile now; raises for an explicit checkpoint that does not load.
+        Profiles without a repository checkpoint are only logged: their batches will be rejected."""
+        for profile in sorted(task_mod.PROFILES):
+            if self.cfg.policy == "ppo" and self.cfg.checkpoint is None and not default_checkpoint(profile).is_file():
+                log.warning("no PPO checkpoint for profile %r (%s): its batches will be rejected",
+                            profile, default_checkpoint(profile))
+                continue
+            self.expert_for(profile)
 
     def expert_for(self, profile: str) -> Expert:
         """The expert of a profile, made once (PPO: the explicit checkpoint, else that profile's own)."""

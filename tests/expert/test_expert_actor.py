@@ -103,3 +103,17 @@ def test_evaluation_over_bus_matches_in_process(tmp_path) -> None:
     assert [r["episode"] for r in over_bus] == list(range(6))
     assert [(r["target"], r["outcome"], r["steps"]) for r in over_bus] == \
         [(r["target"], r["outcome"], r["steps"]) for r in local]
+
+
+def test_serve_options_match_config_fields() -> None:
+    """The typer command is a thin adapter: every ServeConfig setting a user may choose has an option."""
+    import dataclasses
+
+    from typer.main import get_command
+
+    from services.cli import app
+
+    serve = get_command(app).commands["expert"].commands["serve"]
+    options = {p.name for p in serve.params}
+    fields = {f.name for f in dataclasses.fields(ServeConfig)} - {"inbox_size"}
+    assert fields <= options, fields - options
