@@ -113,7 +113,13 @@ def run(cfg: StudentConfig, bus_cfg: bus.BusConfig, stop: threading.Event) -> St
                                  env_ids=msg.env_ids, actions=actions, policy_version=acting.version)
                 pub = publishers.get(msg.worker)
                 if pub is None:
-                    pub = publishers[msg.worker] = bus.declare_publisher(session, keys.act(cfg.run, cfg.actor, msg.worker))
+                    try:
+                        key = keys.act(cfg.run, cfg.actor, msg.worker)
+                    except ValueError as exc:  # a worker id that cannot be a key chunk: nobody could read the answer
+                        stats.decode_errors += 1
+                        logger.warning("dropping embedding batch of worker %r: %s", msg.worker, exc)
+                        continue
+                    pub = publishers[msg.worker] = bus.declare_publisher(session, key)
                 pub.put(reply.encode())
                 stats.answered_batches += 1
                 stats.answered_rows += len(msg.env_ids)
