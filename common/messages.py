@@ -46,7 +46,8 @@ def pack_array(a: np.ndarray) -> dict[str, Any]:
     if a.dtype.byteorder == ">":
         a = a.astype(a.dtype.newbyteorder("<"))
     a = np.ascontiguousarray(a)
-    return {"dtype": a.dtype.name, "shape": list(a.shape), "data": memoryview(a).cast("B")}
+    # A flat byte view, no copy (memoryview.cast refuses shapes with a zero in them).
+    return {"dtype": a.dtype.name, "shape": list(a.shape), "data": memoryview(a.reshape(-1).view(np.uint8))}
 
 
 def unpack_array(obj: Any, name: str) -> np.ndarray:

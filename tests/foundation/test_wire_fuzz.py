@@ -84,3 +84,15 @@ def test_errors_say_what_was_wrong(case: str, fix, match: str) -> None:
     fix(body)
     with pytest.raises(MessageError, match=match):
         decode(msgpack.packb(body, use_bin_type=True))
+
+
+def test_zero_size_arrays_encode_and_an_empty_batch_is_refused_clearly() -> None:
+    from common.messages import pack_array, unpack_array
+
+    for a in (np.zeros((0, 2), np.float32), np.zeros((3, 0), np.float64), np.zeros((0,), np.int64)):
+        back = unpack_array(msgpack.unpackb(msgpack.packb(pack_array(a), use_bin_type=True)), "a")
+        assert back.shape == a.shape and back.dtype == a.dtype
+    act = next(m for m in all_messages() if m.KIND == "act")
+    act.env_ids, act.actions = np.zeros(0, np.int64), np.zeros((0, 2), np.float32)
+    with pytest.raises(MessageError, match="1..4096 rows"):
+        decode(act.encode())
