@@ -103,27 +103,7 @@ def run(cfg: StudentConfig, bus_cfg: bus.BusConfig, stop: threading.Event) -> St
                     stats.decode_errors += 1
                     logger.warning("dropping undecodable embedding batch on %s: %s", r.key, exc)
                     continue
-                stream = (msg.model, int(msg.emb.shape[1]))
-                if stream not in acting.checked:
-                    check_compatible(acting.meta, *stream)
-                    acting.checked.add(stream)
-                    seen_stream.add(stream)
-                actions = acting.model.act(msg.emb)
-                reply = ActBatch(run=cfg.run, worker=msg.worker, seq=msg.seq, actor=cfg.actor,
-                                 env_ids=msg.env_ids, actions=actions, policy_version=acting.version)
-                pub = publishers.get(msg.worker)
-                if pub is None:
-                    try:
-                        key = keys.act(cfg.run, cfg.actor, msg.worker)
-                    except ValueError as exc:  # a worker id that cannot be a key chunk: nobody could read the answer
-                        stats.decode_errors += 1
-                        logger.warning("dropping embedding batch of worker %r: %s", msg.worker, exc)
-                        continue
-                    pub = publishers[msg.worker] = bus.declare_publisher(session, key)
-                pub.put(reply.encode())
-                stats.answered_batches += 1
-                stats.answered_rows += len(msg.env_ids)
-                stats.versions[acting.version] = stats.versions.get(acting.version, 0) + 1
+                _answer(session, cfg, acting, msg, publishers, seen_stream, stats)
         finally:
             for pub in publishers.values():
                 pub.undeclare()
@@ -136,6 +116,31 @@ def run(cfg: StudentConfig, bus_cfg: bus.BusConfig, stop: threading.Event) -> St
 
 
 # --- helpers -------------------------------------------------------------------------------------
+
+
+def _answer(session, cfg: StudentConfig, acting: Acting, msg: EmbBatch, publishers: dict, seen_stream: set,
+            stats: StudentStats) -> None:
+    """Check the stream against the policy (once per encoder and size), act, publish the ActBatch."""
+    stream = (msg.model, int(msg.emb.shape[1]))
+    if stream not in acting.checked:
+        check_compatible(acting.meta, *stream)  # raises CheckpointMismatchError: the student stops
+        acting.checked.add(stream)
+        seen_stream.add(stream)
+    pub = publishers.get(msg.worker)
+    if pub is None:
+        try:
+            key = keys.act(cfg.run, cfg.actor, msg.worker)
+        except ValueError as exc:  # a worker id that cannot be a key chunk: nobody could read the answer
+            stats.decode_errors += 1
+            logger.warning("dropping embedding batch of worker %r: %s", msg.worker, exc)
+            return
+        pub = publishers[msg.worker] = bus.declare_publisher(session, key)
+    reply = ActBatch(run=cfg.run, worker=msg.worker, seq=msg.seq, actor=cfg.actor, env_ids=msg.env_ids,
+                     actions=acting.model.act(msg.emb), policy_version=acting.version)
+    pub.put(reply.encode())
+    stats.answered_batches += 1
+    stats.answered_rows += len(msg.env_ids)
+    stats.versions[acting.version] = stats.versions.get(acting.version, 0) + 1
 
 
 def _acting(model: BCPolicy, meta: dict, source: str, device: str) -> Acting:
