@@ -28,6 +28,10 @@ from services.encoder import loadgen
 log = logging.getLogger(__name__)
 
 
+RAW_POOL_BYTES = 64 << 20
+"""Distinct input images the raw loop cycles through (bigger than any CPU cache)."""
+
+
 @dataclass(frozen=True)
 class BenchParams:
     model: str = "tiny-siglip"
@@ -68,28 +72,38 @@ def run_bench(p: BenchParams) -> dict[str, Any]:
         torch.set_num_threads(threads)
     encoder = load_encoder(p.model, device=device, dtype=p.dtype, kind="joint", preprocess=p.preprocess)
     rng = np.random.default_rng(0)
-    images = rng.integers(0, 256, (p.max_batch, p.image_px, p.image_px, 3), dtype=np.uint8)
+    # A pool of distinct images larger than a CPU cache, cycled through: the service sees fresh images every
+    # batch, and the raw loop must not get the advantage of cache-hot inputs.
+    pool = max(2, -(-RAW_POOL_BYTES // (p.max_batch * p.image_px * p.image_px * 3)))
+    images = rng.integers(0, 256, (pool, p.max_batch, p.image_px, p.image_px, 3), dtype=np.uint8)
     texts = [loadgen.INSTRUCTIONS[i % len(loadgen.INSTRUCTIONS)] for i in range(p.max_batch)]
     sizes = sorted({*(1 << k for k in range(p.max_batch.bit_length()) if 1 << k <= p.max_batch), p.max_batch})
-    rows = [{"what": "raw in-process", "batch": bs, **time_raw(encoder, images[:bs], texts[:bs], p.raw_s)}
+    rows = [{"what": "raw in-process", "batch": bs, **time_raw(encoder, images[:, :bs], texts[:bs], p.raw_s)}
             for bs in sizes]
     raw_b = [rows[-1]["images_per_s"]]
+    raw_cpu = [rows[-1]["images_per_cpu_s"]]
     rounds: list[dict[str, Any]] = []
     with ServiceMesh(p, device, threads) as mesh:
         mesh.round("warm", 3)
         for r in range(p.rounds):
             service = mesh.round(f"r{r}w", p.batches)
-            raw_b.append(time_raw(encoder, images, texts, p.raw_s)["images_per_s"])
+            after = time_raw(encoder, images, texts, p.raw_s)
+            raw_b.append(after["images_per_s"])
+            raw_cpu.append(after["images_per_cpu_s"])
             # Against the raw figures measured just before and just after: load on a shared box drifts.
             service["raw_images_per_s"] = (raw_b[-2] + raw_b[-1]) / 2
             service["ratio"] = service["images_per_s"] / service["raw_images_per_s"]
+            if service.get("images_per_cpu_s"):
+                service["cpu_ratio"] = service["images_per_cpu_s"] / ((raw_cpu[-2] + raw_cpu[-1]) / 2)
             rounds.append(service)
     for r, service in enumerate(rounds):
         rows.append({"what": f"service round {r}: {p.producers} producers x {p.envs} envs, {p.replicas} replica(s)",
                      "batch": f"<= {p.max_batch}", "images_per_s": service["images_per_s"],
                      "raw_b_around": service["raw_images_per_s"], "ratio": service["ratio"],
+                     "images_per_cpu_s": service.get("images_per_cpu_s", ""), "cpu_ratio": service.get("cpu_ratio", ""),
                      "latency_p50_ms": service["latency_ms"]["p50"], "latency_p99_ms": service["latency_ms"]["p99"]})
     ratios = [s["ratio"] for s in rounds]
+    cpu_ratios = [s["cpu_ratio"] for s in rounds if "cpu_ratio" in s]
     return {
         "name": "encoder",
         "model": encoder.model_id, "tiny": encoder.is_tiny, "family": encoder.family, "dim": encoder.dim,
@@ -100,21 +114,26 @@ def run_bench(p: BenchParams) -> dict[str, Any]:
         "raw_at_b": raw_b,
         "ratio": {"value": float(np.median(ratios)), "rounds": ratios, "of": "service images/s",
                   "against": f"raw in-process images/s at batch {p.max_batch} measured around each round "
-                             f"(median of {len(ratios)} rounds)"},
+                             f"(median of {len(ratios)} rounds)",
+                  "cpu_ratio": float(np.median(cpu_ratios)) if cpu_ratios else None},
         "service": _merge_rounds(rounds),
     }
 
 
 def time_raw(encoder: Any, images: np.ndarray, texts: list[str], seconds: float) -> dict[str, float]:
-    encoder.encode(images, texts)  # warm-up (and text cache, which the service also has warm)
-    calls, t0 = 0, time.perf_counter()
+    """Images/s of ``encoder.encode`` on batches ``images[k]`` ([pool, B, H, W, 3]) in turn."""
+    encoder.encode(images[0], texts)  # warm-up (and text cache, which the service also has warm)
+    calls, t0, cpu0 = 0, time.perf_counter(), time.process_time()
     while True:
-        encoder.encode(images, texts)
+        encoder.encode(images[calls % len(images)], texts)
         calls += 1
         elapsed = time.perf_counter() - t0
         if elapsed >= seconds and calls >= 3:
             break
-    return {"images_per_s": calls * len(images) / elapsed, "ms_per_batch": elapsed / calls * 1e3}
+    cpu_s = time.process_time() - cpu0
+    n = images.shape[1]
+    return {"images_per_s": calls * n / elapsed, "ms_per_batch": elapsed / calls * 1e3,
+            "images_per_cpu_s": calls * n / cpu_s if cpu_s > 0 else 0.0}
 
 
 class ServiceMesh:
@@ -159,6 +178,7 @@ class ServiceMesh:
         p = self.p
         self.go.clear()
         before = _stats(self.session, p.run, p.replicas)
+        cpu_before = sum(_cpu_s(proc.pid) for proc in self.procs)
         started = [loadgen.produce_process(
             loadgen.ProducerSpec(run=p.run, worker=f"{prefix}{i}", batches=batches, envs=p.envs,
                                  image_px=p.image_px, window=p.window, seed=i), self.peer, self.go)
@@ -168,12 +188,14 @@ class ServiceMesh:
         self.go.set()
         reports = loadgen.collect(started, 600)
         after = _stats(self.session, p.run, p.replicas)
+        service_cpu_s = sum(_cpu_s(proc.pid) for proc in self.procs) - cpu_before
         images = sum(r["images"] for r in reports)
         span = max(r["t_last_answer"] for r in reports) - t_go
         latency = [ms for r in reports for ms in r["latency_ms"]]
         return {
             "images_per_s": images / span if span > 0 else 0.0,
             "images": images, "span_s": span,
+            "images_per_cpu_s": images / service_cpu_s if service_cpu_s > 0 else 0.0,
             "lost": sum(len(r["lost"]) for r in reports), "duplicates": sum(r["duplicates"] for r in reports),
             "latency_ms": {"p50": float(np.percentile(latency, 50)), "p99": float(np.percentile(latency, 99))},
             "batch_size_hist": _hist_diff(before, after, "batch_size_hist"),
@@ -229,6 +251,17 @@ def stop_process(proc: subprocess.Popen, timeout_s: float = 20) -> int | None:
     if log_file is not None:
         log_file.close()
     return proc.returncode
+
+
+def _cpu_s(pid: int) -> float:
+    """CPU seconds (user + system) a process has used so far, from /proc (0 where that is not readable)."""
+    import os
+
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return 0.0
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def _tails(procs: list[subprocess.Popen]) -> str:
@@ -287,5 +320,7 @@ def render(result: dict[str, Any]) -> str:
              f"model call times in the service (ms): {svc['encode_ms']}",
              f"lost {svc['lost']}, duplicates {svc['duplicates']}, encoded per replica {svc['encoded_batches']}",
              f"ratio: {ratio['value']:.3f} = {ratio['of']} / {ratio['against']}; per round "
-             + ", ".join(f"{r:.3f}" for r in ratio["rounds"])]
+             + ", ".join(f"{r:.3f}" for r in ratio["rounds"]),
+             f"cpu ratio (images per CPU second of the service process / of the raw loop; insensitive to other "
+             f"load on the machine): {ratio['cpu_ratio']:.3f}" if ratio.get("cpu_ratio") else ""]
     return "\n".join(lines)

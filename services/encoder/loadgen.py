@@ -187,15 +187,21 @@ def produce_process(spec: ProducerSpec, bus_cfg: bus.BusConfig, go: Any = None) 
 
 
 def wait_ready(procs: list[tuple[multiprocessing.Process, Any]], timeout_s: float) -> None:
-    """Block until every producer started with ``go`` has announced that it is ready."""
+    """Block until every producer started with ``go`` has announced that it is ready (fails at once if one
+    died)."""
     import queue as queue_mod
 
     deadline = time.monotonic() + timeout_s
     for proc, out in procs:
-        try:
-            status, body = out.get(timeout=max(0.1, deadline - time.monotonic()))
-        except queue_mod.Empty:
-            raise RuntimeError(f"producer {proc.name} not ready within {timeout_s} s") from None
+        while True:
+            try:
+                status, body = out.get(timeout=0.5)
+                break
+            except queue_mod.Empty:
+                if not proc.is_alive():
+                    raise RuntimeError(f"producer {proc.name} exited (code {proc.exitcode}) before starting") from None
+                if time.monotonic() > deadline:
+                    raise RuntimeError(f"producer {proc.name} not ready within {timeout_s} s") from None
         if status != "ready":
             raise RuntimeError(f"producer {proc.name} failed before starting: {body}")
 

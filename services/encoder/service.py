@@ -2,8 +2,9 @@
 
 Observation batches routed to this replica are decoded, gathered by a DynamicBatcher, encoded in one model
 call per batch and answered one EmbBatch per obs batch, with the obs batch's ids. Malformed batches are
-logged, counted and skipped. Two stages: a prefetch thread decodes and forms the next batch (and copies its
-images together) while the loop runs the model on the current one, so host work stays off the model's path. The liveliness token is declared only once the subscription is up, and dropped
+logged, counted and skipped. A decoder thread decodes and checks obs batches while the loop runs the model,
+so that work stays off the model's path; batches are formed in the loop, when the model is free, so that
+everything that arrived during the previous model call can join the next batch. The liveliness token is declared only once the subscription is up, and dropped
 first at shutdown, so workers re-route instead of waiting on a replica that is going away.
 """
 
@@ -45,15 +46,15 @@ def run(cfg: EncoderConfig, bus_cfg: bus.BusConfig, stop: threading.Event, encod
         log.info("encoder %s serving %s on %s (max batch %d, max wait %.1f ms)", cfg.ident, encoder.model_id,
                  keys.obs_for_encoder(cfg.run, cfg.ident), cfg.max_batch, cfg.max_wait_ms)
         batcher = DynamicBatcher(cfg.max_batch, cfg.max_wait_ms / 1e3)
-        prefetch = Prefetch(batcher, lambda timeout_s: pull(inbox, timeout_s, encoder, stats))
+        decoder = Decoder(lambda timeout_s: pull(inbox, timeout_s, encoder, stats), cfg.inbox_batches)
         try:
             while not stop.is_set():
-                groups = prefetch.next(timeout_s=0.1)
-                if groups:
-                    encode_and_answer(groups, encoder, answers, stats)
+                batch = batcher.next_batch(decoder.pull, stop)
+                if batch:
+                    encode_and_answer(prepare(batch), encoder, answers, stats)
         finally:
             presence.close()
-            prefetch.close()
+            decoder.close()
             inbox.close()
             answers.close()
     final = stats.snapshot()
@@ -138,39 +139,37 @@ def encode_and_answer(groups: list[Group], encoder: Encoder, answers: "Answers",
         stats.record_call(len(group.texts), len(group.requests), queue_ms, encode_ms)
 
 
-class Prefetch:
-    """Forms and prepares the next batch on its own thread; at most one prepared batch waits."""
+class Decoder:
+    """Decodes and checks obs batches on its own thread; the loop pulls ready Requests from it."""
 
-    def __init__(self, batcher: DynamicBatcher, pull: Any) -> None:
-        self._batcher, self._pull = batcher, pull
-        self._ready: queue.Queue[list[Group]] = queue.Queue(maxsize=1)
+    def __init__(self, pull_raw: Any, maxsize: int) -> None:
+        self._pull_raw = pull_raw
+        self._ready: queue.Queue[Request] = queue.Queue(maxsize=maxsize)  # bounded: backpressure stays
         self._halt = threading.Event()
         self._error: BaseException | None = None
-        self._thread = threading.Thread(target=self._run, name="encoder-prefetch", daemon=True)
+        self._thread = threading.Thread(target=self._run, name="encoder-decoder", daemon=True)
         self._thread.start()
 
     def _run(self) -> None:
         try:
             while not self._halt.is_set():
-                batch = self._batcher.next_batch(self._pull, self._halt)
-                if not batch:
-                    continue
-                groups = prepare(batch)
-                while not self._halt.is_set():
+                req = self._pull_raw(0.1)
+                while req is not None and not self._halt.is_set():
                     try:
-                        self._ready.put(groups, timeout=0.1)
-                        break
+                        self._ready.put(req, timeout=0.1)
+                        req = None
                     except queue.Full:
                         continue
         except BaseException as exc:  # handed to the loop, which re-raises it: nothing dies silently
             self._error = exc
 
-    def next(self, timeout_s: float) -> list[Group] | None:
+    def pull(self, timeout_s: float) -> Request | None:
+        """Next decoded request, waiting at most ``timeout_s`` (0: only one already decoded)."""
         try:
-            return self._ready.get(timeout=timeout_s)
+            return self._ready.get(timeout=timeout_s) if timeout_s > 0 else self._ready.get_nowait()
         except queue.Empty:
             if self._error is not None:
-                raise RuntimeError("encoder prefetch thread failed") from self._error
+                raise RuntimeError("encoder decoder thread failed") from self._error
             return None
 
     def close(self) -> None:
