@@ -28,7 +28,7 @@ MODEL_ID = "bench-encoder"
 
 
 def run(samples: int = 10000, dim: int = 768, epochs: int = 2, online_s: float = 10.0, workers: int = 4,
-        envs: int = 8, rate_hz: float = 10.0) -> dict:
+        envs: int = 8, rate_hz: float = 10.0, student_steps: int = 200) -> dict:
     import torch
 
     default_threads = torch.get_num_threads()
@@ -38,6 +38,8 @@ def run(samples: int = 10000, dim: int = 768, epochs: int = 2, online_s: float =
     stream_rate = workers * envs * rate_hz
     if online_s > 0:
         rows.append(_online(dim, online_s, workers, envs, rate_hz))
+    if student_steps > 0:
+        rows.append(_student(dim, envs, student_steps))
     best = max(r["samples_per_s"] for r in rows[:2])
     return {
         "name": "learner",
@@ -99,6 +101,85 @@ def _online(dim: int, online_s: float, workers: int, envs: int, rate_hz: float) 
         "policy_lag_p50_ms": policy.get("p50"), "policy_lag_p99_ms": policy.get("p99"),
         "val_loss": s["val_loss"], "missing": result.join["missing_emb"] + result.join["missing_act"],
     }
+
+
+def _student(dim: int, envs: int, steps: int) -> dict:
+    """Lock-step round trips EmbBatch -> `student` process -> ActBatch, against policy.act in-process."""
+    import tempfile
+    from pathlib import Path
+
+    from common import bus, keys
+    from common.messages import ActBatch, EmbBatch, decode
+    from services.bench import suite
+    from services.learner.checkpoint import save_checkpoint
+    from services.learner.model import BCPolicy
+
+    run = "bench-student"
+    policy = BCPolicy(dim)
+    meta = {"encoder_model_id": MODEL_ID, "embedding_kind": "joint", "task_profile": "paper", "prompt_style": "paper",
+            "vlnav_version": "bench", "training_data": {}, "policy_version": 0}
+    x = np.random.default_rng(0).normal(size=(envs, dim)).astype(np.float32)
+    import torch
+
+    in_process = []
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # as the student process runs
+    try:
+        for _ in range(steps):
+            t0 = time.perf_counter()
+            policy.act(x)
+            in_process.append(time.perf_counter() - t0)
+    finally:
+        torch.set_num_threads(threads)
+    hub = bus.free_tcp_endpoint()
+    with tempfile.TemporaryDirectory() as tmp, bus.open_session(bus.embedded_config(hub, listen_hub=True)) as session:
+        ckpt = save_checkpoint(Path(tmp) / "ckpt", policy, meta)
+        proc = mp.get_context("spawn").Process(target=_student_process, args=(hub, run, str(ckpt)), daemon=True)
+        proc.start()
+        answers = bus.Inbox(session, keys.act_all(run, "student"))
+        try:
+            with bus.LivenessWatch(session, run, "student") as watch:
+                if not watch.wait_for(bool, timeout_s=60):
+                    raise TimeoutError("the bench student never came up")
+            pub = bus.declare_publisher(session, keys.emb(run, "w0"))
+            ids = np.arange(envs)
+            trips = []
+            for seq in range(steps + 10):  # the first 10 warm up
+                msg = EmbBatch(run=run, worker="w0", seq=seq, encoder="e0", model=MODEL_ID, kind="joint", env_ids=ids,
+                               episodes=ids, episode_steps=np.zeros(envs, np.int64), emb=x, t_obs_ns=time.time_ns())
+                t0 = time.perf_counter()
+                pub.put(msg.encode())
+                while True:
+                    r = answers.get(timeout=10)
+                    if r is None:
+                        raise TimeoutError(f"no student answer for seq {seq}")
+                    if decode(r.payload, expect=ActBatch).seq == seq:
+                        break
+                if seq >= 10:
+                    trips.append(time.perf_counter() - t0)
+            pub.undeclare()
+        finally:
+            answers.close()
+            proc.terminate()
+            proc.join(timeout=30)
+    over_bus, local = suite.percentiles(trips), suite.percentiles(in_process)
+    return {"case": f"student round trip, {envs} envs, dim {dim}, {steps} lock-step batches",
+            "round_trip_p50_ms": over_bus["p50_us"] / 1e3, "round_trip_p99_ms": over_bus["p99_us"] / 1e3,
+            "policy_act_p50_ms": local["p50_us"] / 1e3, "torch_threads": 1,
+            "bus_overhead_p50_ms": (over_bus["p50_us"] - local["p50_us"]) / 1e3}
+
+
+def _student_process(hub: str, run: str, checkpoint: str) -> None:
+    import signal
+    import threading
+
+    from common import bus
+    from services.learner import student
+    from services.learner.config import StudentConfig
+
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    student.run(StudentConfig(run=run, checkpoint=checkpoint), bus.embedded_config(hub), stop)
 
 
 def synthetic(n: int, dim: int, seed: int = 0, steps_per_episode: int = 100) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

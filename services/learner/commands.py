@@ -182,17 +182,20 @@ def bench_learner(
     workers: Annotated[int, typer.Option(help="Simulated sim workers.")] = 4,
     envs: Annotated[int, typer.Option(help="Envs per simulated worker.")] = 8,
     rate_hz: Annotated[float, typer.Option(help="Steps per second of each simulated worker.")] = 10.0,
+    student_steps: Annotated[int, typer.Option(help="Lock-step batches through a student process (0: skip).")] = 200,
     json_path: Annotated[Optional[Path], typer.Option("--json", help="Write the result as JSON here.")] = None,
     log_level: LogLevel = "warning",
 ) -> None:
-    """Training throughput offline (samples/s) and the online learner's lag at a simulated pipeline rate."""
+    """Training throughput offline (samples/s), the online learner's lag at a simulated pipeline rate, and the
+    student's round trip against the policy's in-process time."""
     setup_logging("bench", log_level)
     from services.bench import suite
     from services.learner import bench
 
     result = bench.run(samples=samples, dim=dim, epochs=epochs, online_s=online_s, workers=workers, envs=envs,
-                       rate_hz=rate_hz)
-    typer.echo(suite.table(result["rows"]))
+                       rate_hz=rate_hz, student_steps=student_steps)
+    for row in result["rows"]:  # one table per kind of row: their columns differ
+        typer.echo(suite.table([row]))
     r = result["ratio"]
     typer.echo(f"ratio: {r['value']:.3g} ({r['of']} / {r['against']}); load average {result['load_average']}")
     suite.write_json(result, json_path)
@@ -208,6 +211,7 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
     def quick() -> dict:
         from services.learner import bench as bench_mod
 
-        return bench_mod.run(samples=4000, dim=768, epochs=1, online_s=4.0, workers=2, envs=8, rate_hz=10.0)
+        return bench_mod.run(samples=4000, dim=768, epochs=1, online_s=4.0, workers=2, envs=8, rate_hz=10.0,
+                             student_steps=50)
 
     suite.register("learner", quick)

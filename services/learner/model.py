@@ -147,7 +147,10 @@ class BCPolicy(nn.Module):
             raise ValueError(f"emb must be a floating array (float32), got dtype {emb.dtype}")
         if not np.isfinite(emb).all():
             raise ValueError(f"emb contains {int(np.count_nonzero(~np.isfinite(emb)))} NaN/inf values")
-        x = torch.from_numpy(np.ascontiguousarray(emb, dtype=np.float32)).to(self.device)
+        x = np.ascontiguousarray(emb, dtype=np.float32)
+        if not x.flags.writeable:  # decoded messages are read-only views; torch wants to own writable memory
+            x = x.copy()
+        x = torch.from_numpy(x).to(self.device)
         was_training = self.training
         self.eval()
         try:

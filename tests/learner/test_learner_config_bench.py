@@ -34,12 +34,15 @@ def test_join_and_student_config_errors():
 def test_bench_learner_reports_throughput_lag_and_ratio(tmp_path):
     out = tmp_path / "bench.json"
     proc = subprocess.run([sys.executable, "-m", "services", "bench", "learner", "--samples", "600", "--dim", "16",
-                           "--epochs", "1", "--online-s", "2", "--workers", "1", "--envs", "4", "--json", str(out)],
+                           "--epochs", "1", "--online-s", "2", "--workers", "1", "--envs", "4", "--student-steps", "20", "--json", str(out)],
                           capture_output=True, text=True, timeout=200)
     assert proc.returncode == 0, proc.stderr
     result = json.loads(out.read_text())
     assert result["name"] == "learner" and result["ratio"]["value"] > 0
-    offline, online = result["rows"][0], result["rows"][-1]
+    offline = result["rows"][0]
+    online = next(r for r in result["rows"] if r["case"].startswith("online"))
+    student = result["rows"][-1]
     assert offline["samples_per_s"] > 0 and offline["torch_threads"] == 1
     assert online["rows_received"] > 0 and online["missing"] == 0 and online["join_lag_p50_ms"] >= 0
+    assert student["round_trip_p50_ms"] > student["policy_act_p50_ms"] > 0
     assert "ratio:" in proc.stdout
