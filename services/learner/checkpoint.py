@@ -120,6 +120,15 @@ def save_checkpoint(path: Path, model: BCPolicy, meta: dict, extra_files: dict[s
     return path
 
 
+def check_destination(path: Path) -> None:
+    """Refuse, before any training, a destination that ``save_checkpoint`` would refuse at the end.
+
+    Raises:
+        CheckpointError: ``path`` is a file or a non-empty directory that is not a checkpoint.
+    """
+    _refuse_non_checkpoint(Path(path))
+
+
 def load_checkpoint(path: Path) -> tuple[BCPolicy, dict]:
     """Load a checkpoint directory: the policy (CPU, eval mode) and its full config dict.
 

@@ -65,14 +65,15 @@ def train(
         torch.set_num_threads(threads)
     from common import __version__
     from services.learner import data as data_mod
-    from services.learner.checkpoint import CheckpointError, save_checkpoint
+    from services.learner.checkpoint import CheckpointError, check_destination, save_checkpoint
     from services.learner.train import TrainConfig, train_bc
 
     try:
+        check_destination(out)
         cfg = TrainConfig(hidden_sizes=_hidden(hidden), lr=lr, lr_schedule=lr_schedule, batch_size=batch_size,
                           epochs=epochs, val_fraction=val_fraction, seed=seed, standardize=standardize, device=device)
         ds = data_mod.load(data, actor=actor, outcomes=outcomes)
-    except ValueError as exc:
+    except ValueError as exc:  # CheckpointError is a ValueError too
         raise fail(str(exc)) from None
     model_id = encoder_model or ds.model
     if not model_id:
@@ -124,9 +125,12 @@ def serve(
     setup_logging("learner", log_level)
     from common import bus
     from services.learner import service
+    from services.learner.checkpoint import check_destination
     from services.learner.config import LearnerConfig
 
     try:
+        if out is not None:
+            check_destination(out)
         cfg = LearnerConfig(run=run, expert_actor=expert, ident=ident, hidden_sizes=_hidden(hidden), lr=lr,
                             batch_size=batch_size, buffer_rows=buffer_rows, min_samples=min(min_samples, buffer_rows),
                             steps_per_sample=steps_per_sample, publish_every_steps=publish_every,

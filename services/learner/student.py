@@ -77,7 +77,8 @@ def run(cfg: StudentConfig, bus_cfg: bus.BusConfig, stop: threading.Event) -> St
         emb_in = bus.Inbox(session, keys.emb_all(cfg.run), maxsize=cfg.inbox_size)
         pol_in = bus.Inbox(session, keys.policy(cfg.follow), maxsize=4, overflow="drop_oldest") if cfg.follow else None
         presence = bus.Presence(session, cfg.run, "student", cfg.ident, stats=lambda: {
-            **stats.__dict__, "policy_version": None if acting is None else acting.version})
+            **stats.__dict__, "versions": dict(stats.versions),  # a copy: this runs on a zenoh thread
+            "policy_version": None if acting is None else acting.version})
         publishers: dict[str, object] = {}
         try:
             if cfg.follow:

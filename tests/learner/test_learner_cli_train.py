@@ -46,6 +46,9 @@ def test_train_refuses_data_without_an_encoder_name(tmp_path):
     assert proc.returncode == 2 and "--encoder-model" in proc.stderr
     proc = _train("--data", str(tmp_path / "missing.npz"), "--out", str(tmp_path / "ckpt"))
     assert proc.returncode == 2 and "does not exist" in proc.stderr
+    # a destination that could not be replaced is refused before training, not after
+    proc = _train("--data", str(tmp_path / "d.npz"), "--out", str(tmp_path), "--encoder-model", "m")
+    assert proc.returncode == 2 and "refusing to replace" in proc.stderr
 
 
 def test_train_from_an_mcap_recording(tmp_path):
