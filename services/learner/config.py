@@ -31,6 +31,9 @@ class JoinConfig:
 
     max_pending: int = 4096
     """Batches waiting for their other half; beyond it the oldest is dropped and counted as missing."""
+    max_pending_bytes: int = 256 * 1024 * 1024
+    """Array bytes the waiting halves may hold (64 envs x 1152 floats is 295 kB a batch); beyond it the
+    oldest is dropped and counted as missing."""
     pending_timeout_s: float = 30.0
     """A half that waited this long for its partner is dropped and counted as missing (0: never)."""
     remember_joined: int = 65536
@@ -38,6 +41,7 @@ class JoinConfig:
 
     def __post_init__(self) -> None:
         _positive_int("max_pending", self.max_pending)
+        _positive_int("max_pending_bytes", self.max_pending_bytes)
         _non_negative_number("pending_timeout_s", self.pending_timeout_s)
         _positive_int("remember_joined", self.remember_joined)
 

@@ -4,7 +4,7 @@ The two halves of a training sample travel on different keys from different proc
 expert), so they arrive in any order, sometimes twice (a sim worker re-publishes a batch when its encoder
 disappears; the expert answers every copy) and sometimes never (a process died). The joiner keeps each
 half until its partner comes, joins row by row on env_id, and counts everything it could not use. Memory
-is bounded: at most ``max_pending`` halves wait, and ``remember_joined`` finished (worker, seq) pairs are
+is bounded: at most ``max_pending`` halves (and ``max_pending_bytes`` of arrays) wait, and ``remember_joined`` finished (worker, seq) pairs are
 remembered to recognise late duplicates.
 """
 
@@ -79,6 +79,7 @@ class StreamJoiner:
         # (worker, seq) -> True when joined, False when given up on; bounded, oldest forgotten first.
         self._done: OrderedDict[tuple[str, int], bool] = OrderedDict()
         self.counters = dict.fromkeys(COUNTERS, 0)
+        self.pending_bytes = 0
 
     def pending(self) -> int:
         """Halves waiting for their partner."""
@@ -118,7 +119,9 @@ class StreamJoiner:
         entry = self._pending.get(key)
         if entry is None:
             self._pending[key] = (self._clock(), emb, act)
-            while len(self._pending) > self.cfg.max_pending:
+            self.pending_bytes += _nbytes(emb, act)
+            while len(self._pending) > self.cfg.max_pending or (
+                    self.pending_bytes > self.cfg.max_pending_bytes and len(self._pending) > 1):
                 self._give_up(next(iter(self._pending)))
             return None
         t, have_emb, have_act = entry
@@ -126,11 +129,13 @@ class StreamJoiner:
             self.counters["duplicate_" + half] += 1
             return None
         del self._pending[key]
+        self.pending_bytes -= _nbytes(have_emb, have_act)
         self._remember(key, True)
         return self._join(emb or have_emb, act or have_act)
 
     def _give_up(self, key: tuple[str, int]) -> None:
         _, emb, act = self._pending.pop(key)
+        self.pending_bytes -= _nbytes(emb, act)
         self.counters["missing_act" if emb is not None else "missing_emb"] += 1
         self._remember(key, False)
 
@@ -165,3 +170,7 @@ class StreamJoiner:
             actions=np.asarray(act.actions[rows_act], dtype=np.float32),
             t_emb_ns=emb.t_ns, t_act_ns=act.t_ns,
         )
+
+
+def _nbytes(emb: EmbBatch | None, act: ActBatch | None) -> int:
+    return emb.emb.nbytes if emb is not None else act.actions.nbytes

@@ -74,6 +74,12 @@ def test_memory_is_bounded():
         j.add_emb(emb("w0", s))
         j.add_act(act("w0", s))
     assert len(j._done) == 20
+    # a byte bound too: each waiting embedding half here holds 3 x 4 float32 = 48 bytes
+    j = StreamJoiner(JoinConfig(max_pending_bytes=48 * 5))
+    for s in range(8):
+        j.add_emb(emb("w0", s))
+    assert j.pending() == 5 and j.pending_bytes == 48 * 5 and j.counters["missing_act"] == 3
+    assert j.add_act(act("w0", 7)) is not None and j.pending_bytes == 48 * 4
 
 
 def test_rows_are_matched_by_env_id_not_position():
