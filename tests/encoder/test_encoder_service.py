@@ -3,6 +3,7 @@ malformed batches counted and skipped, two replicas encode each batch exactly on
 
 from __future__ import annotations
 
+import logging
 import signal
 import subprocess
 import sys
@@ -157,6 +158,8 @@ def test_killing_a_replica_mid_run_loses_nothing(mesh: dict) -> None:
     resent = sum(r["resent"] for r in reports)
     assert resent >= 1  # enc-a's workers had batches in flight when it died
     first_failover_answer = min(t for r in reports for t in r["resend_answer_t"])
+    logging.getLogger(__name__).info("failover: first re-published batch answered %.3f s after the kill (%d re-published)",
+                                     first_failover_answer - t_kill, resent)
     assert first_failover_answer - t_kill < 2.0, "a dead replica's workers must be served again within 2 s"
     # After the kill everything went to the survivor.
     assert mesh["watch"].ids() == ["enc-b"]
