@@ -27,7 +27,7 @@ x-vlnav: &vlnav
   volumes:
     - runs:/data/runs
     - models:/data/models
-    - ./docker/secrets:/run/vlnav:ro   # zenoh TLS certificates and config, if any (docker/make-secrets.sh)
+    - ${VLNAV_SECRETS_DIR:-./docker/secrets}:/run/vlnav:ro   # zenoh TLS files, if any (docker/make-secrets.sh)
   environment: &env
     VLNAV_MODE: client
     VLNAV_CONNECT: ${VLNAV_PROTO:-tcp}/router:7447

@@ -207,3 +207,36 @@ def test_compose_up_runs_a_whole_experiment_and_exits_cleanly(image, tmp_path):
         print(json.dumps({"experiment_wall_s": round(wall_s), "containers": len(states)}))
     finally:
         sh(*compose, "down", "-v", "-t", "10", check=False, timeout=300, env=env)
+
+
+def test_tls_and_password_cluster_in_containers(image, tmp_path):
+    """docker/make-secrets.sh, then router and expert over tls/ with a password; a container without the
+    config, or on plain tcp, cannot join."""
+    secrets = tmp_path / "secrets"
+    project = f"vlnavtls{os.getpid()}"
+    env = {"VLNAV_IMAGE": image, "VLNAV_RUN": "tls", "VLNAV_SECRETS_DIR": str(secrets), "VLNAV_PROTO": "tls",
+           "VLNAV_ZENOH_CONFIG": "/run/vlnav/cluster.json5", "VLNAV_ROUTER_PORT": "0"}
+    sh("docker/make-secrets.sh", env=env, timeout=300)
+    compose = ["docker-compose", "-p", project, "-f", "compose.yaml"]
+    try:
+        sh(*compose, "up", "-d", "expert", env=env, timeout=600)  # waits for the router's health check (over TLS)
+        router = f"{project}_router_1"
+        deadline = time.monotonic() + 180
+        while True:
+            done = sh("docker", "exec", router, "vlnav", "status", "--json", "--run", "tls", check=False)
+            services = sorted(r["service"] for r in json.loads(done.stdout or "[]")) if done.returncode == 0 else []
+            if services == ["expert", "router"]:
+                break
+            assert time.monotonic() < deadline, (services, done.stderr[-500:])
+            time.sleep(3)
+        network = f"{project}_default"
+        outsider = ["docker", "run", "--rm", "--network", network, "-e", "VLNAV_CONNECT_TIMEOUT_S=2", image,
+                    "status", "--mode", "client", "--run", "tls"]
+        assert sh(*outsider, "--connect", "tcp/router:7447", check=False, timeout=120).returncode != 0
+        assert sh(*outsider, "--connect", "tls/router:7447", check=False, timeout=120).returncode != 0
+        inside = sh("docker", "run", "--rm", "--network", network, "-v", f"{secrets}:/run/vlnav:ro", image,
+                    "status", "--mode", "client", "--connect", "tls/router:7447", "--zenoh-config",
+                    "/run/vlnav/cluster.json5", "--run", "tls", "--json", timeout=120)
+        assert sorted(r["service"] for r in json.loads(inside.stdout)) == ["expert", "router"]
+    finally:
+        sh(*compose, "down", "-v", "-t", "10", check=False, timeout=300, env=env)
