@@ -40,7 +40,7 @@ def test_compose_file_is_valid_and_every_service_joins_the_router_as_client():
     services = cfg["services"]
     assert set(LONG_RUNNING) <= set(services)
     for name, svc in services.items():
-        if name == "init":
+        if name in ("init", "watchdog"):  # not bus services
             continue
         env = svc["environment"]
         assert env["VLNAV_MODE"] == "client", name
