@@ -158,7 +158,7 @@ services:
     environment:
       <<: *env
       VLNAV_SERVICE: sim
-    restart: on-failure             # a crashed worker comes back and reruns its share (same episodes, same seeds)
+    restart: "on-failure:5"         # a crashed worker comes back and reruns its share (same episodes, same seeds)
     deploy:
       replicas: ${VLNAV_SIMS:-2}
     depends_on:

@@ -43,6 +43,21 @@ while [ "$n" -gt 0 ]; do
     set -- "$@" "$arg"
 done
 
+# A scaled sim worker whose index is not below --num-workers would fail anyway; say what to fix and exit 64
+# (a configuration error: docker/watchdog.py does not restart it).
+index=""; workers=""; prev=""
+for arg in "$@"; do
+    case "$prev" in
+        --worker-index) index="$arg" ;;
+        --num-workers) workers="$arg" ;;
+    esac
+    prev="$arg"
+done
+if [ -n "$index" ] && [ -n "$workers" ] && [ "$index" -ge "$workers" ] 2>/dev/null; then
+    echo "entrypoint: this is replica $((index + 1)) but --num-workers is $workers: set VLNAV_SIMS (or VLNAV_EVAL_SIMS) to the --scale count" >&2
+    exit 64
+fi
+
 stop_file="${VLNAV_STOP_FILE:-}"
 done_file="${VLNAV_DONE_FILE:-}"
 if [ -z "$stop_file" ] && [ -z "$done_file" ]; then

@@ -96,7 +96,8 @@ def main() -> int:
             for c in api.containers(project):
                 service = c.get("Labels", {}).get("com.docker.compose.service")
                 code = exit_code(c)
-                if service in watched and code not in (None, 0):
+                # 64: a configuration error (docker/entrypoint.sh); restarting would fail the same way.
+                if service in watched and code not in (None, 0, 64):
                     name = c["Names"][0].lstrip("/")
                     log.warning("%s exited with status %d before its work was done: restarting it", name, code)
                     api.start(c["Id"])

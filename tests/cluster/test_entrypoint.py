@@ -87,3 +87,10 @@ def test_replica_number_from_compose_names():
     assert replica.replica_number(["vlnav_sim_12.vlnav_default."]) == 12  # compose v1
     assert replica.replica_number(["3f2a9c1b7d8e"]) is None  # a bare container id says nothing
     assert replica.replica_number([]) is None
+
+
+def test_a_replica_beyond_num_workers_is_a_configuration_error(fake):
+    _tmp, env = fake
+    p = start(env, "sim", "--worker-index", "{replica}", "--num-workers", "2", FAKE_MODE="exit0")
+    assert p.wait(timeout=20) == 64  # VLNAV_REPLICA=3 >= 2
+    assert "set VLNAV_SIMS" in p.stderr.read()
