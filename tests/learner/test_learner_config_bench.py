@@ -46,3 +46,17 @@ def test_bench_learner_reports_throughput_lag_and_ratio(tmp_path):
     assert online["rows_received"] > 0 and online["missing"] == 0 and online["join_lag_p50_ms"] >= 0
     assert student["round_trip_p50_ms"] > student["policy_act_p50_ms"] > 0
     assert "ratio:" in proc.stdout
+
+
+def test_learner_registers_its_quick_benchmark_and_commands():
+    from typer.testing import CliRunner
+
+    from services.bench import suite
+    from services.cli import app
+
+    assert "learner" in suite.SUITE
+    runner = CliRunner()
+    for args in (["learner", "train", "--help"], ["learner", "serve", "--help"], ["student", "--help"],
+                 ["bench", "learner", "--help"]):
+        result = runner.invoke(app, args)
+        assert result.exit_code == 0, (args, result.output)

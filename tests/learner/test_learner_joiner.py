@@ -89,3 +89,30 @@ def test_rows_are_matched_by_env_id_not_position():
     assert out.env_ids.tolist() == [4, 7]
     assert np.allclose(out.actions[:, 1], [0.04, 0.07])
     assert j.counters["unmatched_rows"] == 2
+
+
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.data())
+def test_any_interleaving_joins_each_complete_step_exactly_once(data):
+    steps = data.draw(st.integers(1, 30))
+    has_emb = data.draw(st.lists(st.booleans(), min_size=steps, max_size=steps))
+    has_act = data.draw(st.lists(st.booleans(), min_size=steps, max_size=steps))
+    msgs = [("emb", s) for s in range(steps) if has_emb[s]] + [("act", s) for s in range(steps) if has_act[s]]
+    copies = data.draw(st.lists(st.sampled_from(msgs), max_size=10)) if msgs else []
+    order = data.draw(st.permutations(msgs + copies))
+    j = StreamJoiner()
+    joined = []
+    for half, s in order:
+        out = j.add_emb(emb("w0", s)) if half == "emb" else j.add_act(act("w0", s))
+        if out is not None:
+            joined.append(out.seq)
+    complete = [s for s in range(steps) if has_emb[s] and has_act[s]]
+    assert sorted(joined) == complete
+    assert j.pending() == sum(has_emb[s] != has_act[s] for s in range(steps))
+    c = j.counters
+    assert c["emb_received"] + c["act_received"] == len(order)
+    assert c["duplicate_emb"] + c["duplicate_act"] == len(copies)
