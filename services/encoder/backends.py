@@ -156,21 +156,18 @@ def so400m_config(num_layers: int = 27) -> Any:
 
 
 def build_random_siglip(config: Any, device: str, dtype: "torch.dtype") -> tuple[Any, Any]:
-    """SiglipModel with seeded random weights built directly on ``device`` in ``dtype``, and a processor."""
+    """SiglipModel with seeded random weights built directly on ``device`` (no host copy), cast to ``dtype``,
+    and a processor (the project's tokenizer, SigLIP's image processor at the config's image size)."""
     import torch
     from transformers import SiglipModel
 
     image_px = config.vision_config.image_size
     processor = tiny.build_processor("siglip", image_px, config.text_config.max_position_embeddings)
-    previous = torch.get_default_dtype()
+    # Initialise in float32 (the init functions are written for it), then cast: 3.5 GB at most on the GPU.
     with torch.random.fork_rng(devices=[]), torch.device(device):
         torch.manual_seed(tiny.TINY_SEED)
-        torch.set_default_dtype(dtype)
-        try:
-            model = SiglipModel(config)
-        finally:
-            torch.set_default_dtype(previous)
-    return model.eval(), processor
+        model = SiglipModel(config)
+    return model.to(dtype).eval(), processor
 
 
 # --- the encoder -------------------------------------------------------------------------------------------
@@ -215,13 +212,17 @@ class Encoder:
 
     # public -------------------------------------------------------------------------------------------
 
-    def encode(self, images: np.ndarray | None, texts: Sequence[str] | None) -> np.ndarray:
+    def encode(self, images: np.ndarray | Sequence[np.ndarray] | None, texts: Sequence[str] | None) -> np.ndarray:
         """Embeddings [N, dim] float32 of N images [N, H, W, 3] uint8 and N instructions.
 
-        ``kind="image"`` needs only images, ``kind="text"`` only texts; joint needs both, one text per image.
+        ``images`` may also be a list of such arrays of one image size (the rows of several obs batches, taken
+        as they are: no copy to put them together). ``kind="image"`` needs only images, ``kind="text"`` only
+        texts; joint needs both, one text per image.
         """
         import torch
 
+        if isinstance(images, np.ndarray):
+            images = [images]
         n = self._check_inputs(images, texts)
         with torch.inference_mode():
             if self.family == "vilt":
@@ -243,16 +244,19 @@ class Encoder:
 
     # helpers ------------------------------------------------------------------------------------------
 
-    def _check_inputs(self, images: np.ndarray | None, texts: Sequence[str] | None) -> int:
+    def _check_inputs(self, images: list[np.ndarray] | None, texts: Sequence[str] | None) -> int:
         needs_images = self.kind != "text" or self.family == "vilt"
         needs_texts = self.kind != "image" or self.family == "vilt"
         n = None
         if needs_images:
-            if not isinstance(images, np.ndarray) or images.dtype != np.uint8 or images.ndim != 4 \
-                    or images.shape[3] != 3 or images.shape[0] == 0:
-                got = (images.dtype, images.shape) if isinstance(images, np.ndarray) else type(images).__name__
-                raise ValueError(f"images must be a non-empty uint8 array [N, H, W, 3], got {got}")
-            n = images.shape[0]
+            if not images:
+                raise ValueError("images must be a non-empty uint8 array [N, H, W, 3], got none")
+            for chunk in images:
+                if not isinstance(chunk, np.ndarray) or chunk.dtype != np.uint8 or chunk.ndim != 4 \
+                        or chunk.shape[3] != 3 or chunk.shape[0] == 0 or chunk.shape[1:] != images[0].shape[1:]:
+                    got = (chunk.dtype, chunk.shape) if isinstance(chunk, np.ndarray) else type(chunk).__name__
+                    raise ValueError(f"images must be non-empty uint8 arrays [N, H, W, 3] of one size, got {got}")
+            n = sum(chunk.shape[0] for chunk in images)
         if needs_texts:
             if texts is None or isinstance(texts, str) or not all(isinstance(t, str) for t in texts):
                 raise ValueError(f"texts must be a list of strings, got {type(texts).__name__}")
@@ -263,11 +267,12 @@ class Encoder:
             raise ValueError("nothing to encode")
         return n
 
-    def _pixels(self, images: np.ndarray) -> dict[str, Any]:
+    def _pixels(self, images: list[np.ndarray]) -> dict[str, Any]:
         if self.preprocess == "torch":
             return {"pixel_values": torch_preprocess(images, self._processor.image_processor, self.device,
                                                      self.dtype)}
-        batch = self._processor.image_processor(images=list(images), return_tensors="pt")
+        batch = self._processor.image_processor(images=[img for chunk in images for img in chunk],
+                                                return_tensors="pt")
         return {k: v.to(self.device, dtype=self.dtype if v.is_floating_point() else v.dtype, non_blocking=True)
                 for k, v in batch.items()}
 
@@ -277,7 +282,7 @@ class Encoder:
                                           max_length=self._max_tokens, return_tensors="pt")
         return {k: v.to(self.device) for k, v in batch.items()}
 
-    def _image_features(self, images: np.ndarray) -> "torch.Tensor":
+    def _image_features(self, images: list[np.ndarray]) -> "torch.Tensor":
         return _features(self._model.get_image_features(**self._pixels(images)))
 
     def _text_features(self, texts: list[str]) -> "torch.Tensor":
@@ -305,21 +310,24 @@ class Encoder:
             return _l2(_features(self._model.get_text_features(**self._tokens(texts))).float())
         return torch.stack(rows)
 
-    def _vilt(self, images: np.ndarray, texts: list[str]) -> "torch.Tensor":
+    def _vilt(self, images: list[np.ndarray], texts: list[str]) -> "torch.Tensor":
         out = self._model(**self._tokens(texts), **self._pixels(images))
         return _l2(out.pooler_output.float())
 
 
-def torch_preprocess(images: np.ndarray, image_processor: Any, device: str, dtype: "torch.dtype") -> "torch.Tensor":
-    """What a SigLIP/CLIP image processor does, as tensor ops on ``device``: [N,H,W,3] uint8 -> [N,3,h,w].
+def torch_preprocess(images: np.ndarray | Sequence[np.ndarray], image_processor: Any, device: str,
+                     dtype: "torch.dtype") -> "torch.Tensor":
+    """What a SigLIP/CLIP image processor does, as tensor ops on ``device``: [N,H,W,3] uint8 (or a list of
+    such arrays, copied to the device one by one and joined there) -> [N,3,h,w].
 
     Differs from the PIL path by PIL's rounding to uint8 after the resize (at most about 1/255 per pixel).
     """
     import torch
     import torch.nn.functional as F
 
-    x = torch.from_numpy(np.ascontiguousarray(images)).to(device, non_blocking=True)
-    x = x.permute(0, 3, 1, 2).float()
+    chunks = [images] if isinstance(images, np.ndarray) else list(images)
+    parts = [torch.from_numpy(np.ascontiguousarray(c)).to(device, non_blocking=True) for c in chunks]
+    x = (parts[0] if len(parts) == 1 else torch.cat(parts)).permute(0, 3, 1, 2).float()
     size, h, w = image_processor.size, x.shape[2], x.shape[3]
     if getattr(size, "height", None) and getattr(size, "width", None):
         out_hw = (int(size.height), int(size.width))

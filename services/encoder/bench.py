@@ -101,6 +101,7 @@ def run_bench(p: BenchParams) -> dict[str, Any]:
                      "batch": f"<= {p.max_batch}", "images_per_s": service["images_per_s"],
                      "raw_b_around": service["raw_images_per_s"], "ratio": service["ratio"],
                      "images_per_cpu_s": service.get("images_per_cpu_s", ""), "cpu_ratio": service.get("cpu_ratio", ""),
+                     "model_busy": service["model_busy"], "model_images_per_s": service["model_images_per_s"],
                      "latency_p50_ms": service["latency_ms"]["p50"], "latency_p99_ms": service["latency_ms"]["p99"]})
     ratios = [s["ratio"] for s in rounds]
     cpu_ratios = [s["cpu_ratio"] for s in rounds if "cpu_ratio" in s]
@@ -191,11 +192,15 @@ class ServiceMesh:
         service_cpu_s = sum(_cpu_s(proc.pid) for proc in self.procs) - cpu_before
         images = sum(r["images"] for r in reports)
         span = max(r["t_last_answer"] for r in reports) - t_go
+        model_s = sum(st.get("encode_s_total", 0.0) - before.get(ident, {}).get("encode_s_total", 0.0)
+                      for ident, st in after.items())
         latency = [ms for r in reports for ms in r["latency_ms"]]
         return {
             "images_per_s": images / span if span > 0 else 0.0,
             "images": images, "span_s": span,
             "images_per_cpu_s": images / service_cpu_s if service_cpu_s > 0 else 0.0,
+            "model_busy": model_s / span / p.replicas if span > 0 else 0.0,
+            "model_images_per_s": images / model_s if model_s > 0 else 0.0,
             "lost": sum(len(r["lost"]) for r in reports), "duplicates": sum(r["duplicates"] for r in reports),
             "latency_ms": {"p50": float(np.percentile(latency, 50)), "p99": float(np.percentile(latency, 99))},
             "batch_size_hist": _hist_diff(before, after, "batch_size_hist"),

@@ -105,7 +105,8 @@ class Group:
     """Requests of one batch that share an image size, with their images and texts put together."""
 
     requests: list[Request]
-    images: np.ndarray | None
+    images: list[np.ndarray] | None
+    """The obs batches' image arrays as they arrived (the encoder takes them without joining them)."""
     texts: list[str]
 
 
@@ -118,7 +119,7 @@ def prepare(batch: list[Request]) -> list[Group]:
     groups = []
     for requests in by_shape.values():
         obs_list: list[ObsBatch] = [r.item for r in requests]
-        images = None if obs_list[0].images is None else np.concatenate([o.images for o in obs_list])
+        images = None if obs_list[0].images is None else [o.images for o in obs_list]
         groups.append(Group(requests, images, [t for o in obs_list for t in o.instructions]))
     return groups
 

@@ -28,6 +28,8 @@ class EncoderStats:
         """Obs batches answered with an EmbBatch."""
         self.malformed = 0
         self.last_malformed = ""
+        self.encode_s_total = 0.0
+        """Seconds spent in model calls (with encoded_images: the model's own images/s inside the service)."""
         self._queue_ms: deque[float] = deque(maxlen=RECENT)
         self._encode_ms: deque[float] = deque(maxlen=RECENT)
         self._t_start = time.monotonic()
@@ -44,6 +46,7 @@ class EncoderStats:
             self.encoded_batches += obs_batches
             self._queue_ms.extend(queue_ms)
             self._encode_ms.append(encode_ms)
+            self.encode_s_total += encode_ms / 1e3
 
     def record_malformed(self, reason: str) -> int:
         with self._lock:
@@ -59,6 +62,7 @@ class EncoderStats:
                 "encoded_images": self.encoded_images,
                 "encoded_batches": self.encoded_batches,
                 "model_calls": sum(self.batch_sizes.values()),
+                "encode_s_total": self.encode_s_total,
                 "malformed": self.malformed,
                 "last_malformed": self.last_malformed,
                 "batch_size_hist": {str(k): v for k, v in sorted(self.batch_sizes.items())},

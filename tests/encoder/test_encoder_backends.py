@@ -90,6 +90,14 @@ def test_text_cache_computes_each_string_once(encoders: dict) -> None:
     np.testing.assert_array_equal(first, again)
 
 
+@pytest.mark.parametrize("preprocess", ["processor", "torch"])
+def test_images_as_a_list_of_arrays_equal_one_array(preprocess: str) -> None:
+    enc = load_encoder("tiny-siglip", preprocess=preprocess)
+    np.testing.assert_allclose(enc.encode([IMAGES[:1], IMAGES[1:]], TEXTS), enc.encode(IMAGES, TEXTS), atol=1e-6)
+    with pytest.raises(ValueError, match="of one size"):
+        enc.encode([IMAGES[:1], IMAGES[1:, :64]], TEXTS)
+
+
 def test_bad_inputs_are_rejected(encoders: dict) -> None:
     enc = encoders["tiny-siglip"]
     with pytest.raises(ValueError, match="uint8"):
@@ -123,8 +131,8 @@ def test_torch_preprocessing_matches_processor(encoders: dict) -> None:
     for name in ("tiny-siglip", "tiny-clip"):
         ref = encoders[name]
         fast = load_encoder(name, preprocess="torch")
-        a = fast._pixels(IMAGES)["pixel_values"]
-        b = ref._pixels(IMAGES)["pixel_values"]
+        a = fast._pixels([IMAGES])["pixel_values"]
+        b = ref._pixels([IMAGES])["pixel_values"]
         assert a.shape == b.shape
         assert (a - b).abs().mean().item() < 0.02  # pixel values span [-2, 2]; PIL rounds to uint8 after resize
         cos = (fast.encode(IMAGES, TEXTS) * ref.encode(IMAGES, TEXTS)).sum(axis=1)

@@ -35,7 +35,7 @@ def test_mixed_image_sizes_become_separate_model_calls_and_rows_go_back_to_their
     batch = [Request(o, len(o.env_ids), 0) for o in (obs(0, 3, 64), obs(1, 2, 96), obs(2, 4, 64))]
     groups = prepare(batch)
     assert [len(g.requests) for g in groups] == [2, 1]
-    assert groups[0].images.shape == (7, 64, 64, 3) and len(groups[0].texts) == 7
+    assert [a.shape for a in groups[0].images] == [(3, 64, 64, 3), (4, 64, 64, 3)] and len(groups[0].texts) == 7
     encoder, answers, stats = load_encoder("tiny-siglip"), Recorder(), EncoderStats({})
     encode_and_answer(groups, encoder, answers, stats)
     assert [o.seq for o, _, _ in answers.sent] == [0, 2, 1]
