@@ -116,7 +116,7 @@ def _student(dim: int, envs: int, steps: int) -> dict:
 
     run = "bench-student"
     policy = BCPolicy(dim)
-    meta = {"encoder_model_id": MODEL_ID, "embedding_kind": "joint", "task_profile": "paper", "prompt_style": "paper",
+    meta = {"encoder_model_id": MODEL_ID, "embedding_kind": "joint", "task_profile": "paper", "prompt_style": "spatial",
             "vlnav_version": "bench", "training_data": {}, "policy_version": 0}
     x = np.random.default_rng(0).normal(size=(envs, dim)).astype(np.float32)
     import torch

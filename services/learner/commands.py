@@ -49,8 +49,8 @@ def train(
     actor: Annotated[str, typer.Option(help="Actor whose recorded actions are the targets (MCAP).")] = "expert",
     outcomes: Annotated[Optional[list[str]], typer.Option("--outcome", help="Keep only episodes that ended so (repeatable, MCAP), e.g. success.")] = None,
     encoder_model: Annotated[Optional[str], typer.Option(help="Encoder model id, when the data does not name it.")] = None,
-    task_profile: Annotated[str, typer.Option(help="Task profile recorded in the checkpoint.")] = "paper",
-    prompt_style: Annotated[str, typer.Option(help="Prompt style recorded in the checkpoint.")] = "paper",
+    task_profile: Annotated[str, typer.Option(help="Task profile of the demonstrations: paper | reference.")] = "paper",
+    prompt_style: Annotated[str, typer.Option(help="Prompt style of the demonstrations: spatial | color-only.")] = "spatial",
     device: Device = "cpu",
     progress: Annotated[bool, typer.Option("--progress/--no-progress", help="Show a progress bar.")] = True,
     threads: Annotated[int, typer.Option(help="Torch CPU threads (0: torch's default, all cores). One by default: on a "
@@ -66,9 +66,11 @@ def train(
     from common import __version__
     from services.learner import data as data_mod
     from services.learner.checkpoint import CheckpointError, check_destination, save_checkpoint
+    from services.learner.config import check_task_names
     from services.learner.train import TrainConfig, train_bc
 
     try:
+        check_task_names(task_profile, prompt_style)
         check_destination(out)
         cfg = TrainConfig(hidden_sizes=_hidden(hidden), lr=lr, lr_schedule=lr_schedule, batch_size=batch_size,
                           epochs=epochs, val_fraction=val_fraction, seed=seed, standardize=standardize, device=device)
@@ -115,6 +117,8 @@ def serve(
     lr: Annotated[float, typer.Option(help="Initial Adam learning rate.")] = 1e-3,
     hidden: Hidden = "256,256",
     expert: Annotated[str, typer.Option(help="Actor whose actions are the targets.")] = "expert",
+    task_profile: Annotated[str, typer.Option(help="Task profile of the run: paper | reference.")] = "paper",
+    prompt_style: Annotated[str, typer.Option(help="Prompt style of the run: spatial | color-only.")] = "spatial",
     out: Annotated[Optional[Path], typer.Option(help="Also save the final policy as a checkpoint here.")] = None,
     ident: Annotated[str, typer.Option("--id", help="Service id.")] = "learner-0",
     device: Device = "cpu",
@@ -134,7 +138,8 @@ def serve(
         cfg = LearnerConfig(run=run, expert_actor=expert, ident=ident, hidden_sizes=_hidden(hidden), lr=lr,
                             batch_size=batch_size, buffer_rows=buffer_rows, min_samples=min(min_samples, buffer_rows),
                             steps_per_sample=steps_per_sample, publish_every_steps=publish_every,
-                            max_steps=max_steps, idle_exit_s=idle_exit_s, device=device, out=out)
+                            max_steps=max_steps, idle_exit_s=idle_exit_s, device=device, out=out,
+                            task_profile=task_profile, prompt_style=prompt_style)
     except ValueError as exc:
         raise fail(str(exc)) from None
     bus_cfg = bus_config(mode, listen, connect, zenoh_config, multicast)

@@ -25,6 +25,16 @@ def _non_negative_number(name: str, value: object) -> None:
         raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
 
 
+def check_task_names(task_profile: str, prompt_style: str) -> None:
+    """ValueError unless both name a known task profile and prompt style (they end up in checkpoints)."""
+    from common.task import PROFILES, PROMPT_STYLES
+
+    if task_profile not in PROFILES:
+        raise ValueError(f"task_profile must be one of {sorted(PROFILES)}, got {task_profile!r}")
+    if prompt_style not in PROMPT_STYLES:
+        raise ValueError(f"prompt_style must be one of {list(PROMPT_STYLES)}, got {prompt_style!r}")
+
+
 @dataclass(frozen=True)
 class JoinConfig:
     """How the stream joiner pairs embedding batches with expert action batches."""
@@ -95,9 +105,9 @@ class LearnerConfig:
     out: Path | None = None
     """Write the final policy as a checkpoint directory here (None: only publish it)."""
     task_profile: str = "paper"
-    """Task profile recorded in the policy's config."""
-    prompt_style: str = "paper"
-    """Prompt style recorded in the policy's config."""
+    """Task profile of the run (common.task.PROFILES), recorded in the policy's config."""
+    prompt_style: str = "spatial"
+    """Prompt style of the run's instructions (common.task.PROMPT_STYLES), recorded in the policy's config."""
     inbox_size: int = 1024
     """Bounded subscriber queues: a full queue slows the must-arrive publishers instead of losing data."""
     join: JoinConfig = field(default_factory=JoinConfig)
@@ -127,6 +137,7 @@ class LearnerConfig:
             raise ValueError(f"min_samples ({self.min_samples}) exceeds buffer_rows ({self.buffer_rows})")
         if self.out is not None:
             object.__setattr__(self, "out", Path(self.out))
+        check_task_names(self.task_profile, self.prompt_style)
 
 
 @dataclass(frozen=True)

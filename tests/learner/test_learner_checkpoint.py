@@ -13,7 +13,7 @@ from services.learner.checkpoint import (CheckpointError, CheckpointMismatchErro
 from services.learner.model import BCPolicy
 
 META = {"encoder_model_id": "tiny-siglip", "embedding_kind": "joint", "task_profile": "paper",
-        "prompt_style": "paper", "vlnav_version": "0.1.0", "training_data": {"n_train": 10}, "policy_version": 3}
+        "prompt_style": "spatial", "vlnav_version": "0.1.0", "training_data": {"n_train": 10}, "policy_version": 3}
 
 
 def _model(dim=12, seed=0):

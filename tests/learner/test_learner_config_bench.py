@@ -18,6 +18,8 @@ from services.learner.config import JoinConfig, LearnerConfig, StudentConfig
     (dict(val_every_n_episodes=1), "every episode to validation"),
     (dict(run="bad/run"), "run name"),
     (dict(steps_per_sample=float("nan")), "steps_per_sample must be a finite number"),
+    (dict(prompt_style="paper"), "prompt_style must be one of"),
+    (dict(task_profile="nope"), "task_profile must be one of"),
 ])
 def test_learner_config_errors_quote_the_value(kwargs, match):
     with pytest.raises(ValueError, match=match):

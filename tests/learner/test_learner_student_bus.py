@@ -28,7 +28,7 @@ def _policy(seed: int) -> BCPolicy:
 
 def _meta(version: int, model_id: str = MODEL_ID, instance: str = "L1") -> dict:
     return {"encoder_model_id": model_id, "embedding_kind": "joint", "task_profile": "paper",
-            "prompt_style": "paper", "vlnav_version": "0.1.0", "training_data": {}, "policy_version": version,
+            "prompt_style": "spatial", "vlnav_version": "0.1.0", "training_data": {}, "policy_version": version,
             "extra": {"learner_instance": instance}}
 
 
