@@ -159,7 +159,7 @@ class StudentConfig:
     latest_query_timeout_s: float = 2.0
     """How long to ask the learner for its latest policy at start (a late joiner's catch-up)."""
     inbox_size: int = 256
-    """Bounded embedding queue: while it is full the encoders' must-arrive publishers wait."""
+    """Bounded embedding queue; when full the oldest batch is dropped (and counted), never the stream slowed."""
     device: str = "cpu"
     """Torch device for inference."""
     torch_threads: int = 1

@@ -52,6 +52,8 @@ class StudentStats:
     refused_updates: int = 0
     stale_updates: int = 0
     decode_errors: int = 0
+    dropped_batches: int = 0
+    """Embedding batches dropped unanswered because the inbox was full (no policy yet, or too slow)."""
     versions: dict = field(default_factory=dict)
     """policy version -> batches answered with it."""
 
@@ -74,10 +76,14 @@ def run(cfg: StudentConfig, bus_cfg: bus.BusConfig, stop: threading.Event) -> St
     seen_stream: set[tuple[str, int]] = set()
 
     with bus.open_session(bus_cfg) as session:
-        emb_in = bus.Inbox(session, keys.emb_all(cfg.run), maxsize=cfg.inbox_size)
+        # drop_oldest, not block: a driving sim worker has few batches outstanding and re-publishes one left
+        # unanswered, while a blocked student would stall the encoders' must-arrive publishers, and with them
+        # the learner it is waiting for (a student following a learner on an expert-driven run).
+        emb_in = bus.Inbox(session, keys.emb_all(cfg.run), maxsize=cfg.inbox_size, overflow="drop_oldest")
         pol_in = bus.Inbox(session, keys.policy(cfg.follow), maxsize=4, overflow="drop_oldest") if cfg.follow else None
         presence = bus.Presence(session, cfg.run, "student", cfg.ident, stats=lambda: {
             **stats.__dict__, "versions": dict(stats.versions),  # a copy: this runs on a zenoh thread
+            "dropped_batches": emb_in.dropped,
             "policy_version": None if acting is None else acting.version})
         publishers: dict[str, object] = {}
         try:
@@ -94,7 +100,7 @@ def run(cfg: StudentConfig, bus_cfg: bus.BusConfig, stop: threading.Event) -> St
                     r = pol_in.get(timeout=_POLL_S)
                     if r is not None:
                         acting = _swap(acting, _decode_update(r.payload, stats), seen_stream, stats, cfg)
-                    continue  # embeddings wait in their bounded inbox (the publishers slow down, nothing lost)
+                    continue  # embeddings wait in their bounded inbox; beyond it the oldest are dropped
                 r = emb_in.get(timeout=_POLL_S)
                 if r is None:
                     continue
@@ -112,7 +118,9 @@ def run(cfg: StudentConfig, bus_cfg: bus.BusConfig, stop: threading.Event) -> St
             emb_in.close()
             if pol_in is not None:
                 pol_in.close()
-    logger.info("student done: %d batches answered, versions %s", stats.answered_batches, stats.versions)
+    stats.dropped_batches = emb_in.dropped
+    logger.info("student done: %d batches answered, %d dropped, versions %s", stats.answered_batches,
+                stats.dropped_batches, stats.versions)
     return stats
 
 

@@ -173,3 +173,43 @@ def test_student_needs_a_policy_source():
 
     with pytest.raises(ValueError, match="checkpoint, a run to follow"):
         StudentConfig(run="r")
+
+
+def test_waiting_student_drops_old_batches_instead_of_stalling_the_stream(endpoint):
+    import threading
+
+    from services.learner import student
+    from services.learner.config import StudentConfig
+
+    run = "stu-wait"
+    stop = threading.Event()
+    out = {}
+    cfg = StudentConfig(run=run, follow=run, inbox_size=8, latest_query_timeout_s=0.5)
+    with bus.open_session(bus.embedded_config(endpoint, listen_hub=True)) as session:
+        answers = bus.Inbox(session, keys.act_all(run, "student"))
+        thread = threading.Thread(target=lambda: out.update(s=student.run(cfg, bus.embedded_config(endpoint), stop)))
+        thread.start()
+        try:
+            with bus.LivenessWatch(session, run, "student") as watch:
+                assert watch.wait_for(bool, timeout_s=30)
+            pub = bus.declare_publisher(session, keys.emb(run, "w0"))
+            t0 = time.monotonic()
+            for seq in range(60):  # no policy yet: the student cannot answer any of these
+                pub.put(_emb(run, "w0", seq, [0, 1]).encode())
+            assert time.monotonic() - t0 < 10  # the must-arrive publisher was never held up for long
+            time.sleep(1.0)
+            bus.put(session, keys.policy(run), to_policy_update(run, _policy(1), _meta(1)).encode())
+            seqs = set()
+            deadline = time.monotonic() + 20
+            while time.monotonic() < deadline and 59 not in seqs:
+                r = answers.get(timeout=0.5)
+                if r is not None:
+                    seqs.add(decode(r.payload, expect=ActBatch).seq)
+            pub.undeclare()
+        finally:
+            stop.set()
+            thread.join(timeout=30)
+            answers.close()
+    stats = out["s"]
+    assert 59 in seqs and len(seqs) <= 9  # the newest batches (inbox + the one in hand) were answered
+    assert stats.dropped_batches >= 60 - 9 and stats.answered_batches == len(seqs)
