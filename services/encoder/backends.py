@@ -202,7 +202,13 @@ class Encoder:
         self._lock = threading.Lock()
         self.text_cache_hits = 0
         self.text_cache_misses = 0
-        self.dim = int(self.encode(np.zeros((1, 32, 32, 3), np.uint8), [""]).shape[1])
+        probe = self.encode(np.random.default_rng(0).integers(0, 256, (2, 32, 32, 3), dtype=np.uint8),
+                            ["", "the target is the red ball which is to your left."])
+        if not np.isfinite(probe).all():
+            # fp16 can overflow in deep towers; every consumer rejects non-finite embeddings, so fail here.
+            raise ValueError(f"{source.model_id} gives non-finite embeddings in {dtype} on {device}; "
+                             "try --dtype bfloat16 or float32")
+        self.dim = int(probe.shape[1])
         self.clear_text_cache()
 
     def __repr__(self) -> str:

@@ -47,7 +47,7 @@ def evaluate_cmd(
     prompt_style: Annotated[str, typer.Option("--prompt-style", help="spatial | color-only.")] = "spatial",
     model: Annotated[str, typer.Option("--model", help="Encoder of an embedded student.")] = "tiny-siglip",
     kind: Annotated[str, typer.Option("--kind", help="Embedding of an embedded encoder: joint | image | text.")] = "joint",
-    expert_policy: Annotated[str, typer.Option("--expert-policy", help="Embedded expert: pursuit | ppo.")] = "pursuit",
+    expert_policy: Annotated[str, typer.Option("--expert-policy", help="Embedded expert: ppo (the paper's, checkpoint in the repo) | pursuit.")] = "ppo",
     workers: Annotated[int, typer.Option("--workers", help="Embedded sim workers.")] = 2,
     envs: Annotated[int, typer.Option("--envs", help="Envs per embedded sim worker.")] = 4,
     embedded: Annotated[str, typer.Option("--embedded", help="auto: start services only if no sim worker of the "
@@ -126,7 +126,7 @@ def pipeline_cmd(
     controls: Annotated[bool, typer.Option("--controls/--no-controls",
                                            help="Also train and evaluate text-only, image-only and colour-only "
                                                 "students.")] = True,
-    expert_policy: Annotated[str, typer.Option("--expert-policy", help="pursuit | ppo.")] = "pursuit",
+    expert_policy: Annotated[str, typer.Option("--expert-policy", help="ppo (the paper's, checkpoint in the repo) | pursuit.")] = "ppo",
     expert_checkpoint: Annotated[str, typer.Option("--expert-checkpoint", help="PPO weights.")] = "",
     workers: Annotated[int, typer.Option("--workers", help="Sim workers.")] = 2,
     envs: Annotated[int, typer.Option("--envs", help="Envs per sim worker (0: every episode of a stage at once, "

@@ -55,7 +55,7 @@ class EvalConfig:
     emb_kind: str = "joint"
     """Embedding an embedded encoder computes: joint | image | text."""
 
-    expert_policy: str = "pursuit"
+    expert_policy: str = "ppo"
     """Embedded expert: pursuit (analytic) | ppo."""
 
     expert_checkpoint: str = ""
@@ -128,7 +128,7 @@ class PipelineConfig:
     eval_seed: int = 1000
     """Seed of the evaluation episodes (distinct from the training seed: unseen start poses)."""
 
-    expert_policy: str = "pursuit"
+    expert_policy: str = "ppo"
     """Expert giving the demonstrations: pursuit (analytic) | ppo."""
 
     expert_checkpoint: str = ""
