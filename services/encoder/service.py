@@ -129,7 +129,13 @@ def encode_and_answer(groups: list[Group], encoder: Encoder, answers: "Answers",
     for group in groups:
         t_start_ns = time.time_ns()
         t0 = time.perf_counter()
-        emb = encoder.encode(group.images, group.texts)
+        try:
+            emb = encoder.encode(group.images, group.texts)
+        except ValueError as exc:  # inputs the model cannot take (a processor's size rules): skip, carry on
+            for req in group.requests:
+                stats.record_malformed(f"{req.item.worker}/{req.item.seq}: {exc}")
+            log.warning("skipping %d obs batches the model rejected: %s", len(group.requests), exc)
+            continue
         encode_ms = (time.perf_counter() - t0) * 1e3
         queue_ms = [(t_start_ns - r.t_arrival_ns) / 1e6 for r in group.requests]
         row = 0

@@ -56,3 +56,14 @@ def test_obs_without_images_is_malformed_unless_text_only(kind: str, family: str
     else:
         with pytest.raises(MessageError, match="images"):
             check_encodable(o, encoder)  # type: ignore[arg-type]
+
+
+def test_batches_the_model_rejects_are_counted_and_skipped() -> None:
+    class Picky:
+        def encode(self, images, texts):  # noqa: ANN001, ANN201 - a stand-in for Encoder
+            raise ValueError("image too small for this processor")
+
+    answers, stats = Recorder(), EncoderStats({})
+    encode_and_answer(prepare([Request(obs(0, 2, 64), 2, 0)]), Picky(), answers, stats)  # type: ignore[arg-type]
+    assert answers.sent == [] and stats.snapshot()["malformed"] == 1
+    assert "too small" in stats.snapshot()["last_malformed"]
