@@ -17,13 +17,18 @@
 #
 # Settings (environment or an .env file beside this file): VLNAV_RUN, VLNAV_MODEL, VLNAV_SIMS, VLNAV_EVAL_SIMS,
 # VLNAV_ENVS, VLNAV_TRAIN_EPISODES, VLNAV_EVAL_EPISODES, VLNAV_EPOCHS, VLNAV_PROFILE, VLNAV_EXPERT_POLICY,
-# VLNAV_ZENOH_CONFIG (TLS/auth, see docs/deployment.md), VLNAV_IMAGE, VLNAV_BASE_IMAGE.
+# VLNAV_SIM_TASK (one --task override for every sim), VLNAV_PROTO + VLNAV_ZENOH_CONFIG (TLS/auth, see
+# docs/deployment.md), VLNAV_IMAGE, VLNAV_BASE_IMAGE, VLNAV_ROUTER_PORT, VLNAV_SECRETS_DIR, VLNAV_DOCKER_SOCKET.
 version: "3.9"
 
 x-vlnav: &vlnav
   image: ${VLNAV_IMAGE:-vlnav:latest}
   init: true                      # reap children, forward SIGTERM to the entry point
-  shm_size: "1gb"                 # zenoh shared memory for frames between containers of one host (default 64 MB)
+  # Room for zenoh's shared-memory pools (Docker's default /dev/shm is 64 MB). Each container has its own IPC
+  # namespace, so frames cross containers over the router's TCP links; sharing memory between containers
+  # would need a shared IPC namespace (ipc: host, or ipc: "service:<name>"), left off so that a restarted
+  # container never depends on another one's namespace.
+  shm_size: "1gb"
   volumes:
     - runs:/data/runs
     - models:/data/models
