@@ -29,7 +29,6 @@ import ctypes
 import errno
 import json
 import logging
-import math
 import os
 import shutil
 import struct

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from common.messages import ActBatch, EmbBatch
 from services.learner.config import JoinConfig
@@ -89,10 +91,6 @@ def test_rows_are_matched_by_env_id_not_position():
     assert out.env_ids.tolist() == [4, 7]
     assert np.allclose(out.actions[:, 1], [0.04, 0.07])
     assert j.counters["unmatched_rows"] == 2
-
-
-from hypothesis import given, settings
-from hypothesis import strategies as st
 
 
 @settings(max_examples=60, deadline=None)
