@@ -1,0 +1,25 @@
+"""`vlnav bench pipeline` drives real services (sim -> encoder -> student) and reports consistent figures."""
+
+from __future__ import annotations
+
+import json
+
+from conftest import vlnav
+
+
+def test_bench_pipeline_smoke(tmp_path) -> None:
+    out = tmp_path / "pipeline.json"
+    vlnav("bench", "pipeline", "--workers", "1", "--envs", "4", "--seconds", "3", "--warmup-s", "2",
+          "--log-dir", str(tmp_path / "logs"), "--json", str(out), timeout=600)
+    result = json.loads(out.read_text())
+    parts = result["parts_alone"]
+    assert parts["sim env steps/s"] > 0 and parts["encoder images/s"] > 0
+    limit = 1 / (1 / parts["sim env steps/s"] + 1 / parts["encoder images/s"])
+    assert abs(parts["shared-core limit steps/s"] - limit) < 1e-6 * limit
+    rows = {r["splits"]: r for r in result["rows"]}
+    assert set(rows) == {1, 2}  # double buffering measured before and after, same run
+    for row in rows.values():
+        assert row["pipeline env steps/s"] > 0 and row["encoder mean batch"] >= 1
+    assert abs(result["ratio"]["value"] - rows[2]["pipeline env steps/s"] / limit) < 1e-9
+    stages = {s["stage"] for s in result["stages"]}
+    assert {"encoder (obs published -> emb published)", "student (emb -> act)", "sim (act -> next obs)"} <= stages
