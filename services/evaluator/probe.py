@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 
 from common.task import Task, get_profile, instruction
+from services.sim import arena
 
 log = logging.getLogger(__name__)
 
@@ -54,18 +55,13 @@ def scene_mjcf(task: Task) -> str:
   <visual>
     <global offwidth="{size}" offheight="{size}"/>
     <quality offsamples="{task.render_msaa_samples}"/>
-    <headlight ambient="0.35 0.35 0.35" diffuse="0.35 0.35 0.35" specular="0 0 0"/>
+{arena.HEADLIGHT_XML}
   </visual>
   <asset>
-    <texture name="sky" type="skybox" builtin="gradient" rgb1="0.62 0.72 0.85" rgb2="0.95 0.95 0.97"
-             width="64" height="64"/>
-    <texture name="grid" type="2d" builtin="checker" width="256" height="256"
-             rgb1="0.55 0.55 0.55" rgb2="0.45 0.45 0.45" mark="edge" markrgb="0.3 0.3 0.3"/>
-    <material name="floor" texture="grid" texrepeat="4 4" texuniform="true" reflectance="0"/>
+{arena.LOOK_ASSETS_XML}
   </asset>
   <worldbody>
-    <light name="sun" directional="true" pos="0 0 3" dir="0.4 0.3 -1" diffuse="0.6 0.6 0.6"
-           specular="0.1 0.1 0.1" castshadow="false"/>
+{arena.sun_xml(False)}
     <geom name="floor" type="plane" size="5 5 0.05" material="floor"/>
     <camera name="probe" pos="0 0 {CAMERA_HEIGHT_M}" xyaxes="0 -1 0 {math.sin(t):.6f} 0 {math.cos(t):.6f}"
             fovy="{task.camera_fovy_deg}"/>

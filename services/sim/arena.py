@@ -43,13 +43,28 @@ def top_camera_height_m(task: Task) -> float:
     return half_view / math.tan(math.radians(TOP_FOVY_DEG) / 2.0)
 
 
+# The arena's look (sky, checker floor, lights), shared with scenes that must look like it (the spatial probe).
+HEADLIGHT_XML = '    <headlight ambient="0.35 0.35 0.35" diffuse="0.35 0.35 0.35" specular="0 0 0"/>'
+LOOK_ASSETS_XML = """    <texture name="sky" type="skybox" builtin="gradient" rgb1="0.62 0.72 0.85" rgb2="0.95 0.95 0.97"
+             width="64" height="64"/>
+    <texture name="grid" type="2d" builtin="checker" width="256" height="256"
+             rgb1="0.55 0.55 0.55" rgb2="0.45 0.45 0.45" mark="edge" markrgb="0.3 0.3 0.3"/>
+    <!-- texuniform: texrepeat 4 gives 0.25 m checker cells (visible motion cues) -->
+    <material name="floor" texture="grid" texrepeat="4 4" texuniform="true" reflectance="0"/>"""
+
+
+def sun_xml(shadows: bool) -> str:
+    # Tilted: a straight-down light gives shadow acne when shadows are on.
+    return ('    <light name="sun" directional="true" pos="0 0 3" dir="0.4 0.3 -1" diffuse="0.6 0.6 0.6"\n'
+            f'           specular="0.1 0.1 0.1" castshadow="{"true" if shadows else "false"}"/>')
+
+
 def build_mjcf(task: Task) -> str:
     """MJCF text for ``task``: one arena with one robot (the VecEnv runs many MjData on this model)."""
     h = task.arena_half_size_m
     t = WALL_THICKNESS_M / 2.0
     wh = WALL_HEIGHT_M / 2.0
     wall_contact = 'contype="1" conaffinity="1"' if task.walls_collide else 'contype="0" conaffinity="0"'
-    shadow = "true" if task.shadows else "false"
     buffer_px = max(task.image_size_px, MAX_TOP_VIEW_PX)
     tilt = math.radians(task.camera_tilt_deg)
     # Camera frame: x = image right (robot's -y), y = image up (robot's +z pitched forward by the tilt),
@@ -69,15 +84,10 @@ def build_mjcf(task: Task) -> str:
     <global offwidth="{buffer_px}" offheight="{buffer_px}"/>
     <quality shadowsize="{2048 if task.shadows else 0}" offsamples="{task.render_msaa_samples}"/>
     <map znear="0.002" zfar="30"/>
-    <headlight ambient="0.35 0.35 0.35" diffuse="0.35 0.35 0.35" specular="0 0 0"/>
+{HEADLIGHT_XML}
   </visual>
   <asset>
-    <texture name="sky" type="skybox" builtin="gradient" rgb1="0.62 0.72 0.85" rgb2="0.95 0.95 0.97"
-             width="64" height="64"/>
-    <texture name="grid" type="2d" builtin="checker" width="256" height="256"
-             rgb1="0.55 0.55 0.55" rgb2="0.45 0.45 0.45" mark="edge" markrgb="0.3 0.3 0.3"/>
-    <!-- texuniform: texrepeat 4 gives 0.25 m checker cells (visible motion cues) -->
-    <material name="floor" texture="grid" texrepeat="4 4" texuniform="true" reflectance="0"/>
+{LOOK_ASSETS_XML}
     <material name="wall" rgba="0.85 0.85 0.8 1"/>
     <material name="body" rgba="0.15 0.15 0.15 1"/>
     <material name="tire" rgba="0.05 0.05 0.05 1"/>
@@ -89,9 +99,7 @@ def build_mjcf(task: Task) -> str:
   </default>
 
   <worldbody>
-    <!-- tilted sun: a straight-down light gives shadow acne when shadows are on -->
-    <light name="sun" directional="true" pos="0 0 3" dir="0.4 0.3 -1" diffuse="0.6 0.6 0.6"
-           specular="0.1 0.1 0.1" castshadow="{shadow}"/>
+{sun_xml(task.shadows)}
     <geom name="floor" type="plane" size="{_f(h + 0.5)} {_f(h + 0.5)} 0.05" material="floor"/>
     <geom name="wall_n" class="wall" pos="{_vec(0, h + t, wh)}" size="{_vec(h + 2 * t, t, wh)}"/>
     <geom name="wall_s" class="wall" pos="{_vec(0, -h - t, wh)}" size="{_vec(h + 2 * t, t, wh)}"/>
