@@ -26,8 +26,8 @@ import pytest
 ROOT = Path(__file__).resolve().parents[2]
 ENGINE_ROOT = os.environ.get("VLNAV_DOCKER_ROOT", "/var/lib/vlnav-docker")
 IMAGE = "vlnav:test"
-EPISODES = 12
-KILL_AFTER = 3  # recorded episode ends before the faults
+EPISODES = 16
+KILL_AFTER = 2  # recorded episode ends before the faults (early: each sim still has most of its share)
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(2400)]
 
@@ -129,7 +129,7 @@ def test_cluster_survives_killed_sim_and_encoder_and_the_recording_reads_back(im
         deadline = time.monotonic() + 900
         while cluster.recorded_episode_ends() < KILL_AFTER:
             assert time.monotonic() < deadline, "no episodes recorded in time\n" + cluster.logs()
-            time.sleep(5)
+            time.sleep(1)
         victims = [cluster.container("sim", 2), cluster.container("encoder", 1)]
         for name in victims:
             sh("docker", "kill", name)
