@@ -180,10 +180,11 @@ class ServiceMesh:
         self.go.clear()
         before = _stats(self.session, p.run, p.replicas)
         cpu_before = sum(_cpu_s(proc.pid) for proc in self.procs)
+        names = loadgen.spread_names(prefix, p.producers, self.watch.ids())
         started = [loadgen.produce_process(
-            loadgen.ProducerSpec(run=p.run, worker=f"{prefix}{i}", batches=batches, envs=p.envs,
+            loadgen.ProducerSpec(run=p.run, worker=name, batches=batches, envs=p.envs,
                                  image_px=p.image_px, window=p.window, seed=i), self.peer, self.go)
-            for i in range(p.producers)]
+            for i, name in enumerate(names)]
         loadgen.wait_ready(started, 120)
         t_go = time.time()
         self.go.set()

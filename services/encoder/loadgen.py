@@ -78,6 +78,24 @@ def pick(worker: str, live: list[str], tried: list[str]) -> str | None:
     return next((ident for ident in ring if ident not in tried), ring[len(tried) % len(ring)])
 
 
+def spread_names(prefix: str, count: int, replicas: list[str]) -> list[str]:
+    """``count`` worker names whose stable choice among ``replicas`` covers them evenly (round robin).
+
+    crc32 is linear, so names that differ only in a last digit share low bits: sim0..sim3 all pick the same
+    one of two replicas. Stand-in workers of a benchmark pick their names so that every replica gets work.
+    """
+    names: list[str] = []
+    replicas_sorted = sorted(replicas)
+    i = 0
+    while len(names) < count:
+        target = replicas_sorted[len(names) % len(replicas_sorted)]
+        candidate = f"{prefix}{i}"
+        if pick(candidate, replicas_sorted, []) == target:
+            names.append(candidate)
+        i += 1
+    return names
+
+
 def synthetic_obs(spec: ProducerSpec, seq: int, images: np.ndarray) -> ObsBatch:
     n = spec.envs
     rows = np.arange(n, dtype=np.int64)

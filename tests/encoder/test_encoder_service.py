@@ -98,15 +98,7 @@ def test_service_embeddings_equal_in_process_and_malformed_are_skipped(mesh: dic
 
 def workers_for_both(n_each: int) -> list[str]:
     """Worker names whose stable route covers both replicas equally."""
-    names: dict[str, list[str]] = {r: [] for r in REPLICAS}
-    i = 0
-    while min(len(v) for v in names.values()) < n_each:
-        w = f"w{i}"
-        target = names[loadgen.pick(w, list(REPLICAS), [])]
-        if len(target) < n_each:
-            target.append(w)
-        i += 1
-    return [w for v in names.values() for w in v]
+    return loadgen.spread_names("w", 2 * n_each, list(REPLICAS))
 
 
 def run_producers(mesh: dict, workers: list[str], batches: int, kill: str | None = None) -> tuple[list[dict], float]:
