@@ -201,6 +201,9 @@ class ServiceMesh:
             "images": images, "span_s": span,
             "images_per_cpu_s": images / service_cpu_s if service_cpu_s > 0 else 0.0,
             "model_busy": model_s / span / p.replicas if span > 0 else 0.0,
+            "loop_s": {stage: sum(st.get("loop_s", {}).get(stage, 0.0) - before.get(ident, {}).get("loop_s", {}).get(stage, 0.0)
+                                  for ident, st in after.items()) for stage in ("forming", "answering")},
+            "model_s": model_s,
             "model_images_per_s": images / model_s if model_s > 0 else 0.0,
             "lost": sum(len(r["lost"]) for r in reports), "duplicates": sum(r["duplicates"] for r in reports),
             "latency_ms": {"p50": float(np.percentile(latency, 50)), "p99": float(np.percentile(latency, 99))},

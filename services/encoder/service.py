@@ -49,7 +49,9 @@ def run(cfg: EncoderConfig, bus_cfg: bus.BusConfig, stop: threading.Event, encod
         decoder = Decoder(lambda timeout_s: pull(inbox, timeout_s, encoder, stats), cfg.inbox_batches)
         try:
             while not stop.is_set():
+                t0 = time.perf_counter()
                 batch = batcher.next_batch(decoder.pull, stop)
+                stats.record_loop("forming", time.perf_counter() - t0)
                 if batch:
                     encode_and_answer(prepare(batch), encoder, answers, stats)
         finally:
@@ -138,11 +140,12 @@ def encode_and_answer(groups: list[Group], encoder: Encoder, answers: "Answers",
             continue
         encode_ms = (time.perf_counter() - t0) * 1e3
         queue_ms = [(t_start_ns - r.t_arrival_ns) / 1e6 for r in group.requests]
-        row = 0
+        row, t_answer = 0, time.perf_counter()
         for req, wait_ms in zip(group.requests, queue_ms):
             n = req.size
             answers.send(req.item, emb[row:row + n], wait_ms)
             row += n
+        stats.record_loop("answering", time.perf_counter() - t_answer)
         stats.record_call(len(group.texts), len(group.requests), queue_ms, encode_ms)
 
 

@@ -28,6 +28,7 @@ class EncoderStats:
         """Obs batches answered with an EmbBatch."""
         self.malformed = 0
         self.last_malformed = ""
+        self.loop_s: dict[str, float] = {}
         self.encode_s_total = 0.0
         """Seconds spent in model calls (with encoded_images: the model's own images/s inside the service)."""
         self._queue_ms: deque[float] = deque(maxlen=RECENT)
@@ -48,6 +49,12 @@ class EncoderStats:
             self._encode_ms.append(encode_ms)
             self.encode_s_total += encode_ms / 1e3
 
+    def record_loop(self, stage: str, seconds: float) -> None:
+        """Time the loop spent outside model calls: "forming" (waiting for and forming a batch, idle time
+        included), "answering" (building and publishing EmbBatch)."""
+        with self._lock:
+            self.loop_s[stage] = self.loop_s.get(stage, 0.0) + seconds
+
     def record_malformed(self, reason: str) -> int:
         with self._lock:
             self.malformed += 1
@@ -63,6 +70,7 @@ class EncoderStats:
                 "encoded_batches": self.encoded_batches,
                 "model_calls": sum(self.batch_sizes.values()),
                 "encode_s_total": self.encode_s_total,
+                "loop_s": dict(self.loop_s),
                 "malformed": self.malformed,
                 "last_malformed": self.last_malformed,
                 "batch_size_hist": {str(k): v for k, v in sorted(self.batch_sizes.items())},
