@@ -16,7 +16,6 @@ import logging
 import queue
 import threading
 import time
-import zlib
 from typing import Any
 
 import zenoh
@@ -94,13 +93,16 @@ class Mailbox:
         self.close()
 
 
-def pick_encoder(worker: str, live: list[str], tried: list[str]) -> str | None:
+def pick_encoder(worker_index: int, live: list[str], tried: list[str]) -> str | None:
     """The encoder a batch goes to: the stable choice first, then the next live ids not yet tried, then
-    the stable choice again (every one was tried)."""
+    the stable choice again (every one was tried).
+
+    The stable choice is by worker index, so W workers spread evenly over E encoders (a hash of the worker
+    id sent all of sim0..sim3 to the same one of two replicas)."""
     if not live:
         return None
     live = sorted(live)
-    start = zlib.crc32(worker.encode()) % len(live)
+    start = worker_index % len(live)
     ring = live[start:] + live[:start]
     for ident in ring:
         if ident not in tried:
@@ -198,7 +200,7 @@ class BatchLoop:
     def _route(self, pending: Pending) -> str | None:
         if self.cfg.obs_mode == "state":
             return keys.NO_ROUTE
-        route = pick_encoder(self.cfg.ident, self.encoders.ids(), pending.tried)
+        route = pick_encoder(self.cfg.worker_index, self.encoders.ids(), pending.tried)
         if route is None and not self.cfg.waits_for_emb:
             return keys.NO_ROUTE  # images still go out (recorder, live view); nobody has to encode them
         return route

@@ -320,3 +320,13 @@ def test_a_restarted_driver_gets_the_waiting_batch_again_at_once():
                     bg.close()
     assert stats["batches"] == 30 and stats["env_steps"] == 60
     assert took < 15.0  # well before the 30 s deadline: the new driver's token triggered the re-publish
+
+
+def test_workers_spread_evenly_over_encoders_and_fail_over_in_order() -> None:
+    from services.sim.service import pick_encoder
+
+    live = ["enc-b", "enc-a"]
+    assert [pick_encoder(i, live, []) for i in range(4)] == ["enc-a", "enc-b", "enc-a", "enc-b"]
+    assert pick_encoder(0, live, ["enc-a"]) == "enc-b"
+    assert pick_encoder(0, ["enc-a"], ["enc-a"]) == "enc-a"  # all tried: back to the stable one
+    assert pick_encoder(3, [], []) is None
