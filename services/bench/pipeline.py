@@ -137,7 +137,7 @@ class StepLog:
         out: dict[str, list[float]] = defaultdict(list)
         for (worker, seq), (t_obs, t_emb, queue_ms) in self.embs.items():
             act = self.acts.get((worker, seq))
-            nxt = self.embs.get((worker, seq + splits))  # groups alternate: the group's next batch
+            nxt = self.embs.get((worker, seq + splits))  # group g's k-th batch is seq k*splits + g
             if act is None or not t0_ns <= t_obs < t1_ns:
                 continue
             out["encoder (obs published -> emb published)"].append((t_emb - t_obs) / 1e9)
@@ -206,7 +206,7 @@ def _encoder_stats(session: Any, run: str) -> dict[str, Any]:
 def run(model: str = "tiny-siglip", workers: tuple[int, ...] = (1, 2, 4), envs: int = 8, seconds: float = 10.0,
         warmup_s: float = 4.0, profile: str = "paper", max_wait_ms: float = 5.0, threads: int = 1,
         log_dir: Path | None = None) -> dict[str, Any]:
-    """The whole benchmark; the headline is the largest worker count, with double buffering (splits 2)."""
+    """The whole benchmark; every worker count with and without double buffering (splits 1 and 2)."""
     log_dir = Path(log_dir or tempfile.mkdtemp(prefix="vlnav-bench-pipeline-"))
     top = max(workers)
     checkpoint = make_student_checkpoint(model, log_dir, profile)
@@ -215,14 +215,17 @@ def run(model: str = "tiny-siglip", workers: tuple[int, ...] = (1, 2, 4), envs: 
     shared_limit = 1.0 / (1.0 / sim_rate + 1.0 / enc_rate)
     rows, runs = [], {}
     for w in workers:
-        for splits in ((1, 2) if w == top else (2,)):
+        for splits in (1, 2):
             r = pipeline_rate(model, w, envs, splits, seconds, warmup_s, checkpoint, log_dir, profile, max_wait_ms,
                               threads)
             runs[(w, splits)] = r
             rows.append({"sim workers": w, "envs/worker": envs, "splits": splits,
                          "pipeline env steps/s": r["env_steps_per_s"], "encoder mean batch": r["encoder_mean_batch"],
                          "efficiency (shared-core limit)": r["env_steps_per_s"] / shared_limit})
-    head = runs[(top, 2)]
+    # Headline: the better of plain and double-buffered at the largest worker count. Double buffering pays
+    # when steps wait on latency (a remote or GPU encoder); on saturated shared cores it halves the batches.
+    best_splits = max((1, 2), key=lambda g: runs[(top, g)]["env_steps_per_s"])
+    head = runs[(top, best_splits)]
     stage_rows = [{"stage": name, "p50_ms": s["p50_us"] / 1e3, "p99_ms": s["p99_us"] / 1e3, "n": s["n"]}
                   for name, s in head["stages"].items()]
     return {
@@ -230,10 +233,12 @@ def run(model: str = "tiny-siglip", workers: tuple[int, ...] = (1, 2, 4), envs: 
         "parts_alone": {"sim env steps/s": sim_rate, "sim workers": top, "encoder images/s": enc_rate,
                         "encoder batch": top * envs, "encoder torch threads": threads, "shared-core limit steps/s": shared_limit,
                         "min(parts) steps/s": min(sim_rate, enc_rate)},
-        "double_buffering_gain": head["env_steps_per_s"] / runs[(top, 1)]["env_steps_per_s"],
+        "double_buffering_gain": runs[(top, 2)]["env_steps_per_s"] / runs[(top, 1)]["env_steps_per_s"],
+        "headline_splits": best_splits,
         "efficiency_vs_min_parts": head["env_steps_per_s"] / min(sim_rate, enc_rate),
         "ratio": {"value": head["env_steps_per_s"] / shared_limit,
-                  "of": f"pipeline env steps/s ({top} sim workers x {envs} envs, splits 2, student driving)",
+                  "of": f"pipeline env steps/s ({top} sim workers x {envs} envs, splits {best_splits}, "
+                        "student driving)",
                   "against": "shared-core limit of the sim and encoder measured alone in the same run"},
         "log_dir": str(log_dir),
     }
@@ -250,7 +255,8 @@ def render(result: dict[str, Any]) -> str:
         "parts alone: " + ", ".join(f"{k} {v:.4g}" if isinstance(v, float) else f"{k} {v}" for k, v in parts.items()),
         suite.table(result["rows"]),
         "",
-        "per-stage latency of one step (largest worker count, splits 2):",
+        f"per-stage latency of one step ({max(r['sim workers'] for r in result['rows'])} workers, "
+        f"splits {result['headline_splits']}):",
         suite.table(result["stages"]),
         "",
         f"double buffering gain (splits 2 / splits 1): {result['double_buffering_gain']:.3f}",

@@ -17,9 +17,11 @@ def test_bench_pipeline_smoke(tmp_path) -> None:
     limit = 1 / (1 / parts["sim env steps/s"] + 1 / parts["encoder images/s"])
     assert abs(parts["shared-core limit steps/s"] - limit) < 1e-6 * limit
     rows = {r["splits"]: r for r in result["rows"]}
+    best = max(rows.values(), key=lambda r: r["pipeline env steps/s"])
     assert set(rows) == {1, 2}  # double buffering measured before and after, same run
     for row in rows.values():
         assert row["pipeline env steps/s"] > 0 and row["encoder mean batch"] >= 1
-    assert abs(result["ratio"]["value"] - rows[2]["pipeline env steps/s"] / limit) < 1e-9
+    assert abs(result["ratio"]["value"] - best["pipeline env steps/s"] / limit) < 1e-9
+    assert result["headline_splits"] == best["splits"]
     stages = {s["stage"] for s in result["stages"]}
     assert {"encoder (obs published -> emb published)", "student (emb -> act)", "sim (act -> next obs)"} <= stages
