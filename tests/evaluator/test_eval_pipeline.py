@@ -22,13 +22,13 @@ def test_pipeline_end_to_end(tmp_path):
     assert "report:" in proc.stdout
     doc = json.loads((out / "report.json").read_text())
     policies = doc["policies"]
-    assert set(policies) == {"expert (pursuit)", "student (joint, spatial prompt)"}
-    expert = policies["expert (pursuit)"]["summary"]
+    assert set(policies) == {"expert (ppo)", "student (joint, spatial prompt)"}
+    expert = policies["expert (ppo)"]["summary"]
     assert expert["n"] == 3 and expert["success_rate"] == 1.0
     student = doc["records"]["student (joint, spatial prompt)"]
     # Paired by seed: the same episodes (targets, start poses) for student and expert.
     assert [(r["episode"], r["target"], r["start_pose"]) for r in student] == \
-        [(r["episode"], r["target"], r["start_pose"]) for r in doc["records"]["expert (pursuit)"]]
+        [(r["episode"], r["target"], r["start_pose"]) for r in doc["records"]["expert (ppo)"]]
     assert doc["meta"]["is_tiny"] and doc["meta"]["encoder_model"] == "tiny-siglip"
     assert doc["extras"]["demonstrations"]["expert demonstrations (spatial)"]["episodes"] == 4
     for name in ("report.md", "success.png", "cumulative_reward.png", "steps_hist.png", "bc_loss.png"):

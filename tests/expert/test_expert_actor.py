@@ -6,7 +6,7 @@ from __future__ import annotations
 import time
 
 import numpy as np
-from conftest import vlnav
+from vlnav_testing import vlnav
 
 from common import bus, keys, task as task_mod
 from common.messages import ActBatch, ObsBatch, decode

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 
-from conftest import vlnav
+from vlnav_testing import vlnav
 
 
 def test_bench_transport_writes_json(tmp_path) -> None:

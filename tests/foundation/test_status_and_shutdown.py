@@ -10,7 +10,7 @@ import subprocess
 import time
 
 from common import bus
-from conftest import VLNAV, vlnav
+from vlnav_testing import VLNAV, vlnav
 
 
 def _presence(connect: str, ident: str) -> None:

@@ -9,7 +9,6 @@ import pytest
 
 from common import bus
 from common.messages import decode
-from conftest import Service  # noqa: F401  (fixture module; imported for type clarity)
 from wire_samples import all_messages
 
 KEY = "vlnav/test/wire"
