@@ -8,16 +8,19 @@ In one run it measures
   separate processes on an embedded peer mesh, counted from the student's action batches on the bus;
 and, from the bus timestamps of the same run, the latency of each stage of one step (p50, p99).
 
-The parts compete for the same cores in the pipeline, so the limit they allow is the rate at which the cores
-do one step's sim work plus its encoder work: ``1 / (1/sim + 1/encoder)`` (the "shared-core limit"). On a
-machine where the encoder runs on its own device, the limit is ``min(sim, encoder)``; both are reported.
-Efficiency = pipeline steps/s / shared-core limit.
+The parts compete for the same C cores in the pipeline. The sim alone keeps all C cores busy, so one env
+step costs ``C / sim`` core-seconds; the encoder alone runs T torch threads, so one image costs
+``T / encoder`` core-seconds. The limit the parts allow on these cores (the "shared-core limit") is
+``min(C / (C/sim + T/encoder), sim, encoder)``: the cores doing one step's sim work plus its encoder work,
+and neither part faster than alone. Where the encoder has its own device, the limit is ``min(sim, encoder)``;
+both are reported. Efficiency = pipeline steps/s / shared-core limit.
 """
 
 from __future__ import annotations
 
 import logging
 import multiprocessing as mp
+import os
 import tempfile
 import time
 from collections import defaultdict
@@ -196,6 +199,16 @@ def pipeline_rate(model: str, workers: int, envs: int, splits: int, seconds: flo
             "encoder_mean_batch": images / calls if calls else 0.0, "stages": stages}
 
 
+def cores() -> int:
+    return len(os.sched_getaffinity(0))
+
+
+def shared_core_limit(sim_rate: float, enc_rate: float, n_cores: int, enc_threads: int) -> float:
+    """Steps/s the parts allow on ``n_cores`` shared cores (see the module docstring)."""
+    core_s_per_step = n_cores / sim_rate + min(enc_threads, n_cores) / enc_rate
+    return min(n_cores / core_s_per_step, sim_rate, enc_rate)
+
+
 def _encoder_stats(session: Any, run: str) -> dict[str, Any]:
     for info in bus.query_info(session, run, 2.0):
         if info.get("service") == "encoder":
@@ -212,7 +225,7 @@ def run(model: str = "tiny-siglip", workers: tuple[int, ...] = (1, 2, 4), envs: 
     checkpoint = make_student_checkpoint(model, log_dir, profile)
     sim_rate = sim_alone(top, envs, seconds, profile)
     enc_rate = encoder_alone(model, top * envs, seconds, profile, threads)
-    shared_limit = 1.0 / (1.0 / sim_rate + 1.0 / enc_rate)
+    shared_limit = shared_core_limit(sim_rate, enc_rate, cores(), threads)
     rows, runs = [], {}
     for w in workers:
         for splits in (1, 2):
@@ -231,7 +244,7 @@ def run(model: str = "tiny-siglip", workers: tuple[int, ...] = (1, 2, 4), envs: 
     return {
         "name": "pipeline", "model": model, "profile": profile, "rows": rows, "stages": stage_rows,
         "parts_alone": {"sim env steps/s": sim_rate, "sim workers": top, "encoder images/s": enc_rate,
-                        "encoder batch": top * envs, "encoder torch threads": threads, "shared-core limit steps/s": shared_limit,
+                        "encoder batch": top * envs, "encoder torch threads": threads, "cores": cores(), "shared-core limit steps/s": shared_limit,
                         "min(parts) steps/s": min(sim_rate, enc_rate)},
         "double_buffering_gain": runs[(top, 2)]["env_steps_per_s"] / runs[(top, 1)]["env_steps_per_s"],
         "headline_splits": best_splits,

@@ -39,6 +39,8 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         path_every_steps: Annotated[int, typer.Option("--path-every-steps", help="Path update period in the 3-D "
                                                       "scene (0: no paths).")] = 10,
         ident: Annotated[str, typer.Option("--id", help="Recorder id on the bus.")] = "recorder",
+        nice: Annotated[int, typer.Option("--nice", min=0, max=19, help="CPU niceness added at start: the sim "
+                                          "and encoder go first on shared cores (0 = none).")] = 10,
         mode: Mode = None, listen: Listen = None, connect: Connect = None, zenoh_config: ZenohConfig = None,
         multicast: Multicast = None, log_level: LogLevel = "info",
     ) -> None:
@@ -52,7 +54,7 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
             cfg = RecorderConfig(run=run, out_dir=str(out), compression=compression, chunk_size_bytes=chunk_size_bytes,
                                  compression_level=compression_level, compression_threads=compression_threads,
                                  flush_interval_s=flush_interval_s, max_file_bytes=max_file_bytes,
-                                 max_file_episodes=max_file_episodes, inbox_size=inbox_size, ident=ident,
+                                 max_file_episodes=max_file_episodes, inbox_size=inbox_size, ident=ident, nice=nice,
                                  view=ViewConfig(images=images, raw_bus=raw_bus, path_every_steps=path_every_steps))
         except ValueError as exc:
             raise typer.BadParameter(str(exc)) from None

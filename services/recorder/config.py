@@ -71,6 +71,10 @@ class RecorderConfig:
     """On stop, give up draining after this long (a run that is still publishing never goes idle)."""
     ident: str = "recorder"
     """Service id of the liveliness token vlnav/<run>/alive/recorder/<ident>."""
+    nice: int = 10
+    """CPU niceness added to the recorder process at start (0 = none): where it competes with the sim and the
+    encoder for the same cores, they go first and the recorder catches up in their idle time (its inbox bounds
+    how far behind it falls, and then backpressure, not loss, slows the run)."""
 
     def __post_init__(self) -> None:
         from common import keys

@@ -11,6 +11,7 @@ every ``flush_interval_s``).
 from __future__ import annotations
 
 import logging
+import os
 import threading
 import time
 from typing import Any
@@ -25,6 +26,8 @@ log = logging.getLogger(__name__)
 def run(cfg: RecorderConfig, bus_cfg: bus.BusConfig, stop: threading.Event,
         ready: threading.Event | None = None) -> dict[str, Any]:
     """Record until ``stop`` is set; returns the final counts (received/written per topic, files)."""
+    if cfg.nice:
+        os.nice(cfg.nice)
     with Recording(cfg) as rec, bus.open_session(bus_cfg) as session:
         inbox = bus.Inbox(session, keys.everything(cfg.run), maxsize=cfg.inbox_size, overflow="block")
         presence = bus.Presence(session, cfg.run, "recorder", cfg.ident, stats=lambda: _stats(rec, inbox))

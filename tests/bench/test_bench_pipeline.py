@@ -14,7 +14,8 @@ def test_bench_pipeline_smoke(tmp_path) -> None:
     result = json.loads(out.read_text())
     parts = result["parts_alone"]
     assert parts["sim env steps/s"] > 0 and parts["encoder images/s"] > 0
-    limit = 1 / (1 / parts["sim env steps/s"] + 1 / parts["encoder images/s"])
+    sim, enc, cores = parts["sim env steps/s"], parts["encoder images/s"], parts["cores"]
+    limit = min(cores / (cores / sim + min(1, cores) / enc), sim, enc)  # one encoder thread by default
     assert abs(parts["shared-core limit steps/s"] - limit) < 1e-6 * limit
     rows = {r["splits"]: r for r in result["rows"]}
     best = max(rows.values(), key=lambda r: r["pipeline env steps/s"])
