@@ -158,7 +158,7 @@ services:
     command: ["sim", "--run", "${VLNAV_RUN:-cluster}", "--driver", "expert", "--profile", "${VLNAV_PROFILE:-paper}",
               "--episodes", "${VLNAV_TRAIN_EPISODES:-24}", "--seed", "${VLNAV_TRAIN_SEED:-0}",
               "--envs", "${VLNAV_ENVS:-4}", "--worker-index", "{replica}", "--num-workers", "${VLNAV_SIMS:-2}",
-              "--task", "${VLNAV_SIM_TASK:-prompt_style=spatial}",
+              "--task", "${VLNAV_SIM_TASK:-prompt_style=spatial}", "--wait-for", "evaluator/expert",
               "--id", "sim{replica}-{boot}"]
     environment:
       <<: *env
@@ -218,7 +218,7 @@ services:
               "--profile", "${VLNAV_PROFILE:-paper}", "--episodes", "${VLNAV_EVAL_EPISODES:-20}",
               "--seed", "${VLNAV_EVAL_SEED:-1000}", "--envs", "${VLNAV_ENVS:-4}", "--worker-index", "{replica}",
               "--num-workers", "${VLNAV_EVAL_SIMS:-1}", "--id", "eval{replica}-{boot}",
-              "--task", "${VLNAV_SIM_TASK:-prompt_style=spatial}"]
+              "--task", "${VLNAV_SIM_TASK:-prompt_style=spatial}", "--wait-for", "evaluator/student"]
     environment:
       <<: *env
       VLNAV_SERVICE: sim
@@ -237,7 +237,7 @@ services:
     command: ["sim", "--run", "${VLNAV_RUN:-cluster}", "--driver", "expert", "--eval", "--obs-mode", "state",
               "--profile", "${VLNAV_PROFILE:-paper}", "--episodes", "${VLNAV_EVAL_EPISODES:-20}",
               "--seed", "${VLNAV_EVAL_SEED:-1000}", "--envs", "${VLNAV_ENVS:-4}", "--id", "xeval0-{boot}",
-              "--task", "${VLNAV_SIM_TASK:-prompt_style=spatial}"]
+              "--task", "${VLNAV_SIM_TASK:-prompt_style=spatial}", "--wait-for", "evaluator/expert"]
     environment:
       <<: *env
       VLNAV_SERVICE: sim

@@ -122,6 +122,9 @@ def evaluate(session, cfg: EvalConfig, stop: threading.Event, launcher: Launcher
     here are stopped before returning, whatever happens.
     """
     collector = EpisodeCollector(session, cfg.run, cfg.driver, cfg.seed, cfg.episodes)
+    # Declared once the collector listens: workers started with `--wait-for evaluator/<driver>` begin then.
+    presence = bus.Presence(session, cfg.run, "evaluator", cfg.driver,
+                            stats=lambda: {"ended": len(collector.records), "episodes": cfg.episodes})
     started: list[str] = []
     try:
         embedded = cfg.embedded == "always" or (
@@ -142,6 +145,7 @@ def evaluate(session, cfg: EvalConfig, stop: threading.Event, launcher: Launcher
     except LaunchError as exc:
         raise EvaluationError(str(exc)) from None
     finally:
+        presence.close()
         collector.close()
         if launcher is not None and started:
             launcher.stop(started)

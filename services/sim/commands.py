@@ -35,6 +35,7 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         resend_after_s: Annotated[float, typer.Option("--resend-after-s", help="Re-publish a batch unanswered for this long.")] = 5.0,
         max_steps: Annotated[int, typer.Option("--max-steps", help="Stop after this many batches (0 = no limit).")] = 0,
         stats_every_s: Annotated[float, typer.Option("--stats-every-s", help="How often the worker logs its counters.")] = 10.0,
+        wait_for: Annotated[Optional[list[str]], typer.Option("--wait-for", help="Wait until this service (kind or kind/id, e.g. evaluator/expert) is on the bus before the first episode (repeatable).")] = None,
         show_profile: Annotated[bool, typer.Option("--show-profile", help="Print the task (profile + overrides) as JSON and exit.")] = False,
         mode: Mode = None, listen: Listen = None, connect: Connect = None, zenoh_config: ZenohConfig = None,
         multicast: Multicast = None, log_level: LogLevel = "info",
@@ -49,7 +50,8 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
                             num_envs=envs, driver=driver, driver_service=driver_service, profile=profile,
                             task_overrides=parse_overrides(task_set or []), evaluation=evaluation,
                             episodes=episodes, seed=seed, obs_mode=obs_mode, wait_emb=wait_emb, splits=splits,
-                            resend_after_s=resend_after_s, max_steps=max_steps, stats_every_s=stats_every_s)
+                            resend_after_s=resend_after_s, max_steps=max_steps, stats_every_s=stats_every_s,
+                            wait_for=tuple(wait_for or ()))
         except ValueError as exc:
             raise fail(str(exc)) from None
         if show_profile:

@@ -68,6 +68,10 @@ class SimConfig:
     max_steps: int = 0
     """Stop after this many batches (benchmarks); 0 means no limit."""
 
+    wait_for: tuple[str, ...] = ()
+    """Services (``kind`` or ``kind/id``) that must be on the bus before the first episode starts, e.g.
+    ``evaluator/expert``: an evaluator started beside the worker then sees every episode end."""
+
     stats_every_s: float = 10.0
     """How often the worker logs its rate and counters."""
 
@@ -95,6 +99,9 @@ class SimConfig:
             raise ValueError(f"profile must be one of {sorted(PROFILES)}, got {self.profile!r}")
         if self.obs_mode not in OBS_MODES:
             raise ValueError(f"obs_mode must be one of {OBS_MODES}, got {self.obs_mode!r}")
+        for spec in self.wait_for:
+            for part in spec.split("/", 1):
+                keys.chunk(part, "wait_for")
         for name in ("resend_after_s", "stats_every_s"):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):

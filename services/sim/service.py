@@ -49,12 +49,27 @@ def run(cfg: SimConfig, bus_cfg: bus.BusConfig, stop: threading.Event, worker: S
             declared.callback(events.undeclare)
             logger.info("sim worker %s: %d envs, %s mode, driver %s, profile %s, episodes %s, splits %d",
                         cfg.ident, cfg.num_envs, cfg.obs_mode, cfg.driver, cfg.profile, _describe(cfg), cfg.splits)
-            BatchLoop(cfg, worker, session, mail, encoders, drivers, events, stop).run()
+            if wait_for_services(session, cfg, stop):
+                BatchLoop(cfg, worker, session, mail, encoders, drivers, events, stop).run()
     finally:
         worker.close()
     stats = worker.stats()
     logger.info("sim worker %s done: %s", cfg.ident, stats)
     return stats
+
+
+def wait_for_services(session: zenoh.Session, cfg: SimConfig, stop: threading.Event) -> bool:
+    """Sleep until every service of ``cfg.wait_for`` has a liveliness token; False if stopped first."""
+    for spec in cfg.wait_for:
+        kind, _, ident = spec.partition("/")
+        with bus.LivenessWatch(session, cfg.run, kind) as watch:
+            present = (lambda ids: ident in ids) if ident else (lambda ids: bool(ids))
+            if not present(watch.ids()):
+                logger.info("waiting for %s on run %s before the first episode", spec, cfg.run)
+            while not watch.wait_for(present, timeout_s=3600.0, stop=stop):
+                if stop.is_set():
+                    return False
+    return True
 
 
 class Mailbox:
