@@ -204,7 +204,8 @@ def test_pixels_batch_goes_to_another_encoder_when_its_encoder_disappears():
         try:
             got = decode(mute_inbox.get(timeout=30).payload, expect=ObsBatch)
             assert got.seq == 0 and got.images.shape == (1, 32, 32, 3)
-            echo = Background(scripted_actor.run_echo_encoder, run, "echo", bus.embedded_config(hub))
+            # "other" sorts after "mute", so worker 0's stable choice stays "mute" once both are live.
+            echo = Background(scripted_actor.run_echo_encoder, run, "other", bus.embedded_config(hub))
             time.sleep(0.5)  # let the echo encoder's token arrive first; seq 0 must still wait for "mute"
             # The actor answered seq 0 long ago, but without its embedding the step is not complete.
             assert sim.thread.is_alive() and made[0].counters["env_steps"] == 0
