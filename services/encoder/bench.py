@@ -180,11 +180,10 @@ class ServiceMesh:
         self.go.clear()
         before = _stats(self.session, p.run, p.replicas)
         cpu_before = sum(_cpu_s(proc.pid) for proc in self.procs)
-        names = loadgen.spread_names(prefix, p.producers, self.watch.ids())
         started = [loadgen.produce_process(
-            loadgen.ProducerSpec(run=p.run, worker=name, batches=batches, envs=p.envs,
+            loadgen.ProducerSpec(run=p.run, worker=f"{prefix}{i}", batches=batches, index=i, envs=p.envs,
                                  image_px=p.image_px, window=p.window, seed=i), self.peer, self.go)
-            for i, name in enumerate(names)]
+            for i in range(p.producers)]
         loadgen.wait_ready(started, 120)
         t_go = time.time()
         self.go.set()

@@ -12,7 +12,6 @@ from __future__ import annotations
 import logging
 import multiprocessing
 import time
-import zlib
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
@@ -38,6 +37,8 @@ class ProducerSpec:
     worker: str
     batches: int
     """Obs batches to send (seq 0 .. batches-1)."""
+    index: int = 0
+    """Worker index: the stable encoder choice is the sim worker's (services.sim.service.pick_encoder)."""
     envs: int = 16
     """Rows (images) per obs batch."""
     image_px: int = 256
@@ -68,34 +69,6 @@ class ProducerReport:
     images: int = 0
 
 
-def pick(worker: str, live: list[str], tried: list[str]) -> str | None:
-    """Stable choice crc32(worker) % len(sorted live), then the next live id not tried yet."""
-    if not live:
-        return None
-    live = sorted(live)
-    start = zlib.crc32(worker.encode()) % len(live)
-    ring = live[start:] + live[:start]
-    return next((ident for ident in ring if ident not in tried), ring[len(tried) % len(ring)])
-
-
-def spread_names(prefix: str, count: int, replicas: list[str]) -> list[str]:
-    """``count`` worker names whose stable choice among ``replicas`` covers them evenly (round robin).
-
-    crc32 is linear, so names that differ only in a last digit share low bits: sim0..sim3 all pick the same
-    one of two replicas. Stand-in workers of a benchmark pick their names so that every replica gets work.
-    """
-    names: list[str] = []
-    replicas_sorted = sorted(replicas)
-    i = 0
-    while len(names) < count:
-        target = replicas_sorted[len(names) % len(replicas_sorted)]
-        candidate = f"{prefix}{i}"
-        if pick(candidate, replicas_sorted, []) == target:
-            names.append(candidate)
-        i += 1
-    return names
-
-
 def synthetic_obs(spec: ProducerSpec, seq: int, images: np.ndarray) -> ObsBatch:
     n = spec.envs
     rows = np.arange(n, dtype=np.int64)
@@ -110,6 +83,8 @@ def produce(spec: ProducerSpec, bus_cfg: bus.BusConfig, ready: Any = None, go: A
     """Send ``spec.batches`` obs batches and collect the answers. With ``ready``/``go`` (a queue and an
     event), announce readiness once an encoder is live and wait for ``go`` before the first send, so that
     several producers start together."""
+    from services.sim.service import pick_encoder  # the sim worker's routing, so the stand-in routes alike
+
     report = ProducerReport(worker=spec.worker)
     rng = np.random.default_rng(spec.seed)
     images = rng.integers(0, 256, (spec.envs, spec.image_px, spec.image_px, 3), dtype=np.uint8)
@@ -128,7 +103,7 @@ def produce(spec: ProducerSpec, bus_cfg: bus.BusConfig, ready: Any = None, go: A
                     raise TimeoutError(f"{spec.worker}: no go signal within {spec.timeout_s} s")
 
             def send(seq: int, tried: list[str], resent: bool) -> None:
-                route = pick(spec.worker, encoders.ids(), tried)
+                route = pick_encoder(spec.index, encoders.ids(), tried)
                 if route is None:
                     pending[seq] = ("", time.time(), tried, resent)  # no encoder now: retried below
                     return

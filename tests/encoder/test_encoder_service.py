@@ -97,8 +97,8 @@ def test_service_embeddings_equal_in_process_and_malformed_are_skipped(mesh: dic
 
 
 def workers_for_both(n_each: int) -> list[str]:
-    """Worker names whose stable route covers both replicas equally."""
-    return loadgen.spread_names("w", 2 * n_each, list(REPLICAS))
+    """Worker names; with their indexes as worker index, the stable routes cover both replicas equally."""
+    return [f"w{i}" for i in range(2 * n_each)]
 
 
 def run_producers(mesh: dict, workers: list[str], batches: int, kill: str | None = None) -> tuple[list[dict], float]:
@@ -106,7 +106,7 @@ def run_producers(mesh: dict, workers: list[str], batches: int, kill: str | None
 
     go = multiprocessing.get_context("spawn").Event()
     peer = bus.embedded_config(mesh["hub"])
-    procs = [loadgen.produce_process(loadgen.ProducerSpec(run=RUN, worker=w, batches=batches, envs=4, image_px=64,
+    procs = [loadgen.produce_process(loadgen.ProducerSpec(run=RUN, worker=w, index=i, batches=batches, envs=4, image_px=64,
                                                           window=2, seed=i, timeout_s=90), peer, go)
              for i, w in enumerate(workers)]
     loadgen.wait_ready(procs, 60)
