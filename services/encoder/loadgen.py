@@ -1,7 +1,7 @@
 """A stand-in sim worker for encoder benchmarks and tests: publishes synthetic ObsBatch, counts EmbBatch.
 
 It follows the sim worker's contract without MuJoCo (so the encoder, not the renderer, is what is measured):
-each batch goes to one live encoder (sorted live ids, index crc32(worker) % count, like services/sim), at
+each batch goes to one live encoder (sorted live ids, index worker_index % count, services/sim's pick_encoder), at
 most ``window`` batches are unanswered at a time (flow control), and a batch whose encoder disappears is
 re-published (same seq) to another live one. Every answer is counted per seq, so losses and duplicates show.
 Runs in its own process (spawn) through :func:`produce_process`.
