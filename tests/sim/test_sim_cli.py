@@ -30,6 +30,8 @@ def test_bad_settings_fail_with_the_value_quoted():
     assert result.exit_code == 2 and "'video'" in result.output
     result = CliRunner().invoke(app, ["sim", "--show-profile", "--worker-index", "2", "--num-workers", "2"])
     assert result.exit_code == 2 and "worker_index" in result.output
+    result = CliRunner().invoke(app, ["sim", "--show-profile", "--wait-for", "evaluator/ex*pert"])
+    assert result.exit_code == 2 and "'ex*pert'" in result.output
 
 
 def test_sim_and_scripted_actor_processes_finish_the_run(tmp_path):
