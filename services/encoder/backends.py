@@ -34,8 +34,8 @@ FAMILIES = ("siglip", "clip", "vilt")
 KINDS = ("joint", "image", "text")
 PREPROCESS = ("auto", "torch", "processor")
 """Image preprocessing: the checkpoint's own (PIL) processor, or the same steps as tensor ops on the device
-(resize bicubic with antialias, centre crop, rescale, normalise). ``auto``: torch for SigLIP and CLIP on a GPU
-(PIL on the CPU would starve it), the processor otherwise (on a CPU it is as fast, and it is the reference);
+(resize bicubic with antialias, centre crop, rescale, normalise). ``auto``: torch for SigLIP and CLIP (on a
+CPU it resizes in uint8 like PIL, gives the same pixels and is 5-8x faster; on a GPU PIL would starve it);
 ViLT always uses its processor (its size rules and pixel mask stay there)."""
 SO400M_RANDOM = "so400m-random"
 """Full-size SigLIP So400M/14-384 architecture with seeded random weights: the real speed, no download."""
@@ -185,7 +185,7 @@ class Encoder:
         if preprocess not in PREPROCESS:
             raise ValueError(f"preprocess must be one of {PREPROCESS}, got {preprocess!r}")
         if preprocess == "auto":
-            preprocess = "torch" if source.family != "vilt" and device != "cpu" else "processor"
+            preprocess = "processor" if source.family == "vilt" else "torch"
         if preprocess == "torch" and source.family == "vilt":
             raise ValueError("preprocess='torch' is not implemented for ViLT; use processor")
         self.preprocess = preprocess
@@ -326,14 +326,16 @@ def torch_preprocess(images: np.ndarray | Sequence[np.ndarray], image_processor:
     """What a SigLIP/CLIP image processor does, as tensor ops on ``device``: [N,H,W,3] uint8 (or a list of
     such arrays, copied to the device one by one and joined there) -> [N,3,h,w].
 
-    Differs from the PIL path by PIL's rounding to uint8 after the resize (at most about 1/255 per pixel).
+    On a CPU the resize runs on uint8, as PIL's does: torch's antialiased uint8 bicubic kernel rounds the
+    same way, so the pixels equal the processor's. On other devices (no uint8 kernel) it resizes in float
+    and differs by PIL's rounding to uint8 after the resize (at most about 1/255 per pixel).
     """
     import torch
     import torch.nn.functional as F
 
     chunks = [images] if isinstance(images, np.ndarray) else list(images)
     parts = [torch.from_numpy(np.ascontiguousarray(c)).to(device, non_blocking=True) for c in chunks]
-    x = (parts[0] if len(parts) == 1 else torch.cat(parts)).permute(0, 3, 1, 2).float()
+    x = (parts[0] if len(parts) == 1 else torch.cat(parts)).permute(0, 3, 1, 2)
     size, h, w = image_processor.size, x.shape[2], x.shape[3]
     if getattr(size, "height", None) and getattr(size, "width", None):
         out_hw = (int(size.height), int(size.width))
@@ -343,13 +345,17 @@ def torch_preprocess(images: np.ndarray | Sequence[np.ndarray], image_processor:
         out_hw = (edge, max(edge, int(w * scale))) if h <= w else (max(edge, int(h * scale)), edge)
     if image_processor.do_resize and out_hw != (h, w):
         # PIL's BICUBIC filter (resample=3) downsamples with antialiasing; so does this.
-        x = F.interpolate(x, size=out_hw, mode="bicubic", antialias=True, align_corners=False).clamp_(0, 255)
+        if x.device.type == "cpu":
+            x = F.interpolate(x, size=out_hw, mode="bicubic", antialias=True, align_corners=False)
+        else:
+            x = F.interpolate(x.float(), size=out_hw, mode="bicubic", antialias=True,
+                              align_corners=False).clamp_(0, 255)
     crop = getattr(image_processor, "crop_size", None)
     if getattr(image_processor, "do_center_crop", False) and crop is not None:
         ch, cw = int(crop.height), int(crop.width)
         top, left = max(0, (x.shape[2] - ch) // 2), max(0, (x.shape[3] - cw) // 2)
         x = x[:, :, top:top + ch, left:left + cw]
-    x = x * float(image_processor.rescale_factor)
+    x = x.float() * float(image_processor.rescale_factor)
     mean = torch.tensor(image_processor.image_mean, device=x.device).view(1, 3, 1, 1)
     std = torch.tensor(image_processor.image_std, device=x.device).view(1, 3, 1, 1)
     return ((x - mean) / std).to(dtype)

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import torch
 
+from services.bench.pipeline import sample_frames
 from services.encoder import backends, tiny
 from services.encoder.backends import ModelUnavailableError, load_encoder
 
@@ -17,6 +18,12 @@ RNG = np.random.default_rng(1)
 IMAGES = RNG.integers(0, 256, (4, 96, 96, 3), dtype=np.uint8)
 TEXTS = ["the target is the red ball which is to your left.", "go to the blue ball",
          "the target is the red ball which is to your left.", "the target is the green ball which is straight ahead."]
+
+
+@pytest.fixture(scope="module")
+def frames() -> np.ndarray:
+    """Four rendered 256x256 ego frames: what the encoder is fed in a run."""
+    return sample_frames("paper", 4)[0]
 
 
 @pytest.fixture(scope="module")
@@ -44,10 +51,12 @@ def test_tiny_models_load_through_from_pretrained(encoders: dict) -> None:
 
 
 @pytest.mark.parametrize("name", ["tiny-siglip", "tiny-clip"])
-def test_joint_is_l2_of_sum_of_l2_image_and_text(encoders: dict, name: str) -> None:
+def test_joint_is_l2_of_sum_of_l2_image_and_text(encoders: dict, frames: np.ndarray, name: str) -> None:
+    # The reference preprocesses with the checkpoint's own processor; the encoder with its default (torch,
+    # which gives the same pixels on rendered frames).
     enc = encoders[name]
     model, proc = enc._model, enc._processor
-    pixels = proc.image_processor(images=list(IMAGES), return_tensors="pt")
+    pixels = proc.image_processor(images=list(frames), return_tensors="pt")
     tokens = proc.tokenizer(TEXTS, padding="max_length", truncation=True, return_tensors="pt")
     if name == "tiny-siglip":
         tokens.pop("attention_mask")
@@ -56,8 +65,8 @@ def test_joint_is_l2_of_sum_of_l2_image_and_text(encoders: dict, name: str) -> N
         txt = model.get_text_features(**tokens).pooler_output
     l2 = torch.nn.functional.normalize
     expected = l2(l2(img, dim=-1) + l2(txt, dim=-1), dim=-1).numpy()
-    np.testing.assert_allclose(enc.encode(IMAGES, TEXTS), expected, atol=1e-5)
-    np.testing.assert_allclose(load_encoder(name, kind="image").encode(IMAGES, None), l2(img, dim=-1).numpy(), atol=1e-5)
+    np.testing.assert_allclose(enc.encode(frames, TEXTS), expected, atol=1e-5)
+    np.testing.assert_allclose(load_encoder(name, kind="image").encode(frames, None), l2(img, dim=-1).numpy(), atol=1e-5)
     np.testing.assert_allclose(load_encoder(name, kind="text").encode(None, TEXTS), l2(txt, dim=-1).numpy(), atol=1e-5)
 
 
@@ -127,14 +136,21 @@ def test_local_checkpoint_directory_loads(tmp_path: Path) -> None:
     np.testing.assert_allclose(enc.encode(IMAGES, TEXTS), load_encoder("tiny-siglip").encode(IMAGES, TEXTS), atol=1e-6)
 
 
-def test_torch_preprocessing_matches_processor(encoders: dict) -> None:
+def test_torch_preprocessing_matches_processor(encoders: dict, frames: np.ndarray) -> None:
+    # On a CPU the torch path resizes in uint8 as PIL does: the same pixels, up to a rare one-level rounding
+    # difference (random noise is the worst case for it; rendered frames come out identical).
     for name in ("tiny-siglip", "tiny-clip"):
-        ref = encoders[name]
-        fast = load_encoder(name, preprocess="torch")
+        ref = load_encoder(name, preprocess="processor")
+        fast = encoders[name]
+        assert fast.preprocess == "torch"  # what auto picks on a CPU
+        np.testing.assert_allclose(fast._pixels([frames])["pixel_values"], ref._pixels([frames])["pixel_values"],
+                                   atol=1e-6)  # float rounding of rescale and normalise only
         a = fast._pixels([IMAGES])["pixel_values"]
         b = ref._pixels([IMAGES])["pixel_values"]
         assert a.shape == b.shape
-        assert (a - b).abs().mean().item() < 0.02  # pixel values span [-2, 2]; PIL rounds to uint8 after resize
+        step = 1 / 255 / min(ref._processor.image_processor.image_std)  # one uint8 level, normalised
+        assert (a - b).abs().max().item() <= step * 1.01
+        assert ((a - b).abs() > 1e-6).float().mean().item() < 0.01
         cos = (fast.encode(IMAGES, TEXTS) * ref.encode(IMAGES, TEXTS)).sum(axis=1)
         assert cos.min() > 0.999
 
