@@ -16,6 +16,7 @@ import json
 import logging
 import os
 import threading
+import warnings
 from collections import OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
@@ -173,6 +174,20 @@ def build_random_siglip(config: Any, device: str, dtype: "torch.dtype") -> tuple
 # --- the encoder -------------------------------------------------------------------------------------------
 
 
+@dataclass(frozen=True)
+class PreparedImages:
+    """Images already turned into model input by :meth:`Encoder.prepare_images` (so the service can do that
+    off the model's path); ``encode`` takes them in place of the uint8 arrays they came from."""
+
+    pixels: "torch.Tensor"
+    """[N, 3, h, w] in the model's dtype, on its device."""
+    source_shape: tuple[int, ...]
+    """[H, W, 3] of the images they came from (one batch holds one image size)."""
+
+    def __len__(self) -> int:
+        return int(self.pixels.shape[0])
+
+
 class Encoder:
     """A loaded model that turns uint8 RGB images and instructions into float32 embeddings.
 
@@ -218,12 +233,13 @@ class Encoder:
 
     # public -------------------------------------------------------------------------------------------
 
-    def encode(self, images: np.ndarray | Sequence[np.ndarray] | None, texts: Sequence[str] | None) -> np.ndarray:
+    def encode(self, images: np.ndarray | Sequence[np.ndarray | PreparedImages] | None,
+               texts: Sequence[str] | None) -> np.ndarray:
         """Embeddings [N, dim] float32 of N images [N, H, W, 3] uint8 and N instructions.
 
         ``images`` may also be a list of such arrays of one image size (the rows of several obs batches, taken
-        as they are: no copy to put them together). ``kind="image"`` needs only images, ``kind="text"`` only
-        texts; joint needs both, one text per image.
+        as they are: no copy to put them together), each possibly already through :meth:`prepare_images`.
+        ``kind="image"`` needs only images, ``kind="text"`` only texts; joint needs both, one text per image.
         """
         import torch
 
@@ -243,6 +259,18 @@ class Encoder:
         assert result.shape[0] == n
         return result
 
+    def prepare_images(self, images: np.ndarray) -> np.ndarray | PreparedImages:
+        """The preprocessing part of :meth:`encode` for one uint8 array [N, H, W, 3], done now: with torch
+        preprocessing, the model-ready pixels (the same values ``encode`` would compute; the ops release the
+        GIL, so another thread can run them while the model runs); with the checkpoint's processor, the
+        images unchanged. Raises ValueError for arrays ``encode`` would refuse."""
+        self._check_chunk(images, tuple(images.shape[1:]) if isinstance(images, np.ndarray) else None)
+        if self.preprocess != "torch":
+            return images
+        with self._no_grad():
+            pixels = torch_preprocess(images, self._processor.image_processor, self.device, self.dtype)
+        return PreparedImages(pixels, tuple(images.shape[1:]))
+
     def clear_text_cache(self) -> None:
         with self._lock:
             self._text_cache.clear()
@@ -257,12 +285,11 @@ class Encoder:
         if needs_images:
             if not images:
                 raise ValueError("images must be a non-empty uint8 array [N, H, W, 3], got none")
+            first = images[0]
+            size = first.source_shape if isinstance(first, PreparedImages) else getattr(first, "shape", (0,))[1:]
             for chunk in images:
-                if not isinstance(chunk, np.ndarray) or chunk.dtype != np.uint8 or chunk.ndim != 4 \
-                        or chunk.shape[3] != 3 or chunk.shape[0] == 0 or chunk.shape[1:] != images[0].shape[1:]:
-                    got = (chunk.dtype, chunk.shape) if isinstance(chunk, np.ndarray) else type(chunk).__name__
-                    raise ValueError(f"images must be non-empty uint8 arrays [N, H, W, 3] of one size, got {got}")
-            n = sum(chunk.shape[0] for chunk in images)
+                self._check_chunk(chunk, tuple(size))
+            n = sum(len(chunk) for chunk in images)
         if needs_texts:
             if texts is None or isinstance(texts, str) or not all(isinstance(t, str) for t in texts):
                 raise ValueError(f"texts must be a list of strings, got {type(texts).__name__}")
@@ -273,10 +300,31 @@ class Encoder:
             raise ValueError("nothing to encode")
         return n
 
-    def _pixels(self, images: list[np.ndarray]) -> dict[str, Any]:
+    def _check_chunk(self, chunk: Any, size: tuple[int, ...] | None) -> None:
+        if isinstance(chunk, PreparedImages):
+            if chunk.source_shape != size:
+                raise ValueError(f"images must be of one size, got {chunk.source_shape} and {size}")
+            return
+        if not isinstance(chunk, np.ndarray) or chunk.dtype != np.uint8 or chunk.ndim != 4 \
+                or chunk.shape[3] != 3 or chunk.shape[0] == 0 or chunk.shape[1:] != size:
+            got = (chunk.dtype, chunk.shape) if isinstance(chunk, np.ndarray) else type(chunk).__name__
+            raise ValueError(f"images must be non-empty uint8 arrays [N, H, W, 3] of one size, got {got}")
+
+    @staticmethod
+    def _no_grad() -> Any:
+        import torch
+
+        return torch.inference_mode()
+
+    def _pixels(self, images: list[np.ndarray | PreparedImages]) -> dict[str, Any]:
         if self.preprocess == "torch":
-            return {"pixel_values": torch_preprocess(images, self._processor.image_processor, self.device,
-                                                     self.dtype)}
+            import torch
+
+            parts = [c.pixels if isinstance(c, PreparedImages) else
+                     torch_preprocess(c, self._processor.image_processor, self.device, self.dtype) for c in images]
+            return {"pixel_values": parts[0] if len(parts) == 1 else torch.cat(parts)}
+        if any(isinstance(c, PreparedImages) for c in images):
+            raise ValueError("prepared images need preprocess='torch'")
         batch = self._processor.image_processor(images=[img for chunk in images for img in chunk],
                                                 return_tensors="pt")
         return {k: v.to(self.device, dtype=self.dtype if v.is_floating_point() else v.dtype, non_blocking=True)
@@ -321,10 +369,8 @@ class Encoder:
         return _l2(out.pooler_output.float())
 
 
-def torch_preprocess(images: np.ndarray | Sequence[np.ndarray], image_processor: Any, device: str,
-                     dtype: "torch.dtype") -> "torch.Tensor":
-    """What a SigLIP/CLIP image processor does, as tensor ops on ``device``: [N,H,W,3] uint8 (or a list of
-    such arrays, copied to the device one by one and joined there) -> [N,3,h,w].
+def torch_preprocess(images: np.ndarray, image_processor: Any, device: str, dtype: "torch.dtype") -> "torch.Tensor":
+    """What a SigLIP/CLIP image processor does, as tensor ops on ``device``: [N,H,W,3] uint8 -> [N,3,h,w].
 
     On a CPU the resize runs on uint8, as PIL's does: torch's antialiased uint8 bicubic kernel rounds the
     same way, so the pixels equal the processor's. On other devices (no uint8 kernel) it resizes in float
@@ -333,9 +379,11 @@ def torch_preprocess(images: np.ndarray | Sequence[np.ndarray], image_processor:
     import torch
     import torch.nn.functional as F
 
-    chunks = [images] if isinstance(images, np.ndarray) else list(images)
-    parts = [torch.from_numpy(np.ascontiguousarray(c)).to(device, non_blocking=True) for c in chunks]
-    x = (parts[0] if len(parts) == 1 else torch.cat(parts)).permute(0, 3, 1, 2)
+    # Received arrays are read-only views of the message; nothing here writes to them.
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="The given NumPy array is not writable")
+        x = torch.from_numpy(np.ascontiguousarray(images))
+    x = x.to(device, non_blocking=True).permute(0, 3, 1, 2)
     size, h, w = image_processor.size, x.shape[2], x.shape[3]
     if getattr(size, "height", None) and getattr(size, "width", None):
         out_hw = (int(size.height), int(size.width))

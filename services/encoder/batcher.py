@@ -24,6 +24,8 @@ class Request:
     item: Any
     size: int
     t_arrival_ns: int
+    prepared: Any = None
+    """What the puller already made of the item for the model (the encoder's preprocessed images), if anything."""
 
 
 Pull = Callable[[float], "Request | None"]

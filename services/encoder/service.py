@@ -2,8 +2,8 @@
 
 Observation batches routed to this replica are decoded, gathered by a DynamicBatcher, encoded in one model
 call per batch and answered one EmbBatch per obs batch, with the obs batch's ids. Malformed batches are
-logged, counted and skipped. A decoder thread decodes and checks obs batches while the loop runs the model,
-so that work stays off the model's path; batches are formed in the loop, when the model is free, so that
+logged, counted and skipped. A decoder thread decodes, checks and preprocesses obs batches (resize and
+normalise, Encoder.prepare_images) while the loop runs the model, so that work stays off the model's path; batches are formed in the loop, when the model is free, so that
 everything that arrived during the previous model call can join the next batch. The liveliness token is declared only once the subscription is up, and dropped
 first at shutdown, so workers re-route instead of waiting on a replica that is going away.
 """
@@ -87,12 +87,14 @@ def pull(inbox: bus.Inbox, timeout_s: float, encoder: Encoder, stats: EncoderSta
         try:
             obs = decode(received.payload, expect=ObsBatch)
             check_encodable(obs, encoder)
-        except MessageError as exc:
+            # Preprocessing here, on the decoder thread, overlaps the model's call on the previous batch.
+            prepared = encoder.prepare_images(obs.images) if obs.images is not None else None
+        except ValueError as exc:  # a MessageError, or images the model cannot take
             count = stats.record_malformed(f"{received.key}: {exc}")
             if count <= MALFORMED_LOG_FIRST or count % MALFORMED_LOG_EVERY == 0:
                 log.warning("skipping malformed obs batch on %s (%d so far): %s", received.key, count, exc)
             continue
-        return Request(obs, len(obs.env_ids), received.t_ns)
+        return Request(obs, len(obs.env_ids), received.t_ns, prepared)
 
 
 def check_encodable(obs: ObsBatch, encoder: Encoder) -> None:
@@ -107,8 +109,9 @@ class Group:
     """Requests of one batch that share an image size, with their images and texts put together."""
 
     requests: list[Request]
-    images: list[np.ndarray] | None
-    """The obs batches' image arrays as they arrived (the encoder takes them without joining them)."""
+    images: list[Any] | None
+    """Per obs batch, its images as prepared by the decoder thread, or as they arrived (the encoder takes
+    them without joining them first)."""
     texts: list[str]
 
 
@@ -121,7 +124,8 @@ def prepare(batch: list[Request]) -> list[Group]:
     groups = []
     for requests in by_shape.values():
         obs_list: list[ObsBatch] = [r.item for r in requests]
-        images = None if obs_list[0].images is None else [o.images for o in obs_list]
+        images = None if obs_list[0].images is None else [
+            r.prepared if r.prepared is not None else r.item.images for r in requests]
         groups.append(Group(requests, images, [t for o in obs_list for t in o.instructions]))
     return groups
 

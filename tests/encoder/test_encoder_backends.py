@@ -173,3 +173,25 @@ def test_random_siglip_builder_runs_a_shallow_so400m() -> None:
     out = enc.encode(IMAGES[:2], TEXTS[:2])
     assert enc.dim == 1152 and out.shape == (2, 1152)
     assert processor.image_processor.size.height == 384
+
+
+@pytest.mark.parametrize("name", ["tiny-siglip", "tiny-clip"])
+def test_prepared_images_encode_as_the_arrays_they_came_from(encoders: dict, frames: np.ndarray, name: str) -> None:
+    # The service preprocesses on its decoder thread; what the model then gets must not change.
+    enc = encoders[name]
+    prepared = enc.prepare_images(frames[:3])
+    assert isinstance(prepared, backends.PreparedImages) and len(prepared) == 3
+    mixed = enc.encode([prepared, frames[3:]], TEXTS)
+    np.testing.assert_allclose(mixed, enc.encode(frames, TEXTS), atol=1e-6)
+    with pytest.raises(ValueError, match="one size"):
+        enc.encode([prepared, IMAGES[:1]], TEXTS[:4])
+    with pytest.raises(ValueError, match="uint8"):
+        enc.prepare_images(frames.astype(np.float32))
+
+
+def test_processor_preprocessing_leaves_images_for_the_model_call(frames: np.ndarray) -> None:
+    enc = load_encoder("tiny-siglip", preprocess="processor")
+    assert enc.prepare_images(frames) is frames
+    torch_enc = load_encoder("tiny-siglip", preprocess="torch")
+    with pytest.raises(ValueError, match="preprocess='torch'"):
+        enc.encode([torch_enc.prepare_images(frames)], TEXTS)

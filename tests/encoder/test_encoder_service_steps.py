@@ -39,6 +39,12 @@ def test_mixed_image_sizes_become_separate_model_calls_and_rows_go_back_to_their
     encoder, answers, stats = load_encoder("tiny-siglip"), Recorder(), EncoderStats({})
     encode_and_answer(groups, encoder, answers, stats)
     assert [o.seq for o, _, _ in answers.sent] == [0, 2, 1]
+    # The same with the images prepared ahead (as the decoder thread does), for one of the three batches.
+    batch[1].prepared = encoder.prepare_images(batch[1].item.images)
+    again = Recorder()
+    encode_and_answer(prepare(batch), encoder, again, EncoderStats({}))
+    for (_, a, _), (_, b, _) in zip(answers.sent, again.sent):
+        np.testing.assert_allclose(a, b, atol=1e-6)
     for o, emb, wait_ms in answers.sent:
         np.testing.assert_allclose(emb, encoder.encode(o.images, o.instructions), atol=1e-5)
         assert wait_ms > 0
