@@ -66,7 +66,7 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
     @bench.command("pipeline")
     def pipeline(
         workers: Annotated[str, typer.Option("--workers", help="Sim worker counts to run, comma separated.")] = "1,2,4",
-        envs: Annotated[int, typer.Option("--envs", min=1, help="Envs per sim worker.")] = 8,
+        envs: Annotated[int, typer.Option("--envs", min=1, help="Envs per sim worker (32: per-batch costs spread over more frames).")] = 32,
         model: Annotated[str, typer.Option("--model", help="Encoder model (tiny-siglip offline).")] = "tiny-siglip",
         profile: Annotated[str, typer.Option("--profile", help="Task profile.")] = "paper",
         seconds: Annotated[float, typer.Option("--seconds", min=1.0, help="Timed seconds per measurement.")] = 10.0,

@@ -176,11 +176,13 @@ def pipeline_rate(model: str, workers: int, envs: int, splits: int, seconds: flo
         enc_before = _encoder_stats(session, run)
 
         def drain(until: float) -> None:
+            # Messages keep their bus timestamps, so reading them late costs nothing; waking seldom keeps
+            # this process's share of the cores small (it competes with what it measures).
             while time.monotonic() < until:
                 for inbox in inboxes:
                     while (item := inbox.get_nowait()) is not None:
                         steps.take(item)
-                time.sleep(0.005)
+                time.sleep(min(0.1, max(0.0, until - time.monotonic())))
                 launcher.check()
 
         drain(time.monotonic() + warmup_s)
@@ -216,25 +218,29 @@ def _encoder_stats(session: Any, run: str) -> dict[str, Any]:
     return {}
 
 
-def run(model: str = "tiny-siglip", workers: tuple[int, ...] = (1, 2, 4), envs: int = 8, seconds: float = 10.0,
+def run(model: str = "tiny-siglip", workers: tuple[int, ...] = (1, 2, 4), envs: int = 32, seconds: float = 10.0,
         warmup_s: float = 4.0, profile: str = "paper", max_wait_ms: float = 5.0, threads: int = 1,
         log_dir: Path | None = None) -> dict[str, Any]:
     """The whole benchmark; every worker count with and without double buffering (splits 1 and 2)."""
     log_dir = Path(log_dir or tempfile.mkdtemp(prefix="vlnav-bench-pipeline-"))
     top = max(workers)
     checkpoint = make_student_checkpoint(model, log_dir, profile)
-    sim_rate = sim_alone(top, envs, seconds, profile)
-    enc_rate = encoder_alone(model, top * envs, seconds, profile, threads)
+
+    def parts() -> tuple[float, float]:
+        return sim_alone(top, envs, seconds, profile), encoder_alone(model, top * envs, seconds, profile, threads)
+
+    # The parts alone before and after the sweep, averaged: the speed of a shared VM drifts over minutes.
+    before = parts()
+    runs = {(w, splits): pipeline_rate(model, w, envs, splits, seconds, warmup_s, checkpoint, log_dir, profile,
+                                       max_wait_ms, threads)
+            for w in workers for splits in (1, 2)}
+    after = parts()
+    sim_rate, enc_rate = (before[0] + after[0]) / 2, (before[1] + after[1]) / 2
     shared_limit = shared_core_limit(sim_rate, enc_rate, cores(), threads)
-    rows, runs = [], {}
-    for w in workers:
-        for splits in (1, 2):
-            r = pipeline_rate(model, w, envs, splits, seconds, warmup_s, checkpoint, log_dir, profile, max_wait_ms,
-                              threads)
-            runs[(w, splits)] = r
-            rows.append({"sim workers": w, "envs/worker": envs, "splits": splits,
-                         "pipeline env steps/s": r["env_steps_per_s"], "encoder mean batch": r["encoder_mean_batch"],
-                         "efficiency (shared-core limit)": r["env_steps_per_s"] / shared_limit})
+    rows = [{"sim workers": w, "envs/worker": envs, "splits": splits,
+             "pipeline env steps/s": r["env_steps_per_s"], "encoder mean batch": r["encoder_mean_batch"],
+             "efficiency (shared-core limit)": r["env_steps_per_s"] / shared_limit}
+            for (w, splits), r in runs.items()]
     # Headline: the better of plain and double-buffered at the largest worker count. Double buffering pays
     # when steps wait on latency (a remote or GPU encoder); on saturated shared cores it halves the batches.
     best_splits = max((1, 2), key=lambda g: runs[(top, g)]["env_steps_per_s"])
@@ -244,6 +250,8 @@ def run(model: str = "tiny-siglip", workers: tuple[int, ...] = (1, 2, 4), envs: 
     return {
         "name": "pipeline", "model": model, "profile": profile, "rows": rows, "stages": stage_rows,
         "parts_alone": {"sim env steps/s": sim_rate, "sim workers": top, "encoder images/s": enc_rate,
+                        "sim before/after": list(map(float, (before[0], after[0]))),
+                        "encoder before/after": list(map(float, (before[1], after[1]))),
                         "encoder batch": top * envs, "encoder torch threads": threads, "cores": cores(), "shared-core limit steps/s": shared_limit,
                         "min(parts) steps/s": min(sim_rate, enc_rate)},
         "double_buffering_gain": runs[(top, 2)]["env_steps_per_s"] / runs[(top, 1)]["env_steps_per_s"],
@@ -258,7 +266,7 @@ def run(model: str = "tiny-siglip", workers: tuple[int, ...] = (1, 2, 4), envs: 
 
 
 def quick() -> dict[str, Any]:
-    return run(workers=(1, 2), envs=8, seconds=5.0, warmup_s=3.0)
+    return run(workers=(1, 2), envs=32, seconds=5.0, warmup_s=3.0)
 
 
 def render(result: dict[str, Any]) -> str:

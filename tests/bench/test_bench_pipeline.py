@@ -14,6 +14,9 @@ def test_bench_pipeline_smoke(tmp_path) -> None:
     result = json.loads(out.read_text())
     parts = result["parts_alone"]
     assert parts["sim env steps/s"] > 0 and parts["encoder images/s"] > 0
+    # Each part measured before and after the sweep; the limit uses their means.
+    assert abs(parts["sim env steps/s"] - sum(parts["sim before/after"]) / 2) < 1e-6 * parts["sim env steps/s"]
+    assert abs(parts["encoder images/s"] - sum(parts["encoder before/after"]) / 2) < 1e-6 * parts["encoder images/s"]
     sim, enc, cores = parts["sim env steps/s"], parts["encoder images/s"], parts["cores"]
     limit = min(cores / (cores / sim + min(1, cores) / enc), sim, enc)  # one encoder thread by default
     assert abs(parts["shared-core limit steps/s"] - limit) < 1e-6 * limit
