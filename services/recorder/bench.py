@@ -196,8 +196,12 @@ def _rendered_payloads(envs: int, n: int) -> list[bytes]:
     return out
 
 
-def run(envs: int = 8, steps: int = 150, rounds: int = 2, images: str = "raw") -> dict[str, Any]:
-    """Both figures; ``ratio`` is env steps/s recording on / off."""
+def run(envs: int = 8, steps: int = 150, rounds: int = 5, images: str = "raw") -> dict[str, Any]:
+    """Both figures; ``ratio`` is env steps/s recording on / off.
+
+    Phases alternate off, on, off, on, ..., off; each "on" phase is compared with the mean of the "off" phases
+    just before and after it, and the ratio is the median of those: the speed of a shared machine drifts by
+    more than the effect measured, and neighbours in time share the drift."""
     from services.bench import suite
 
     throughput = writer_throughput(envs=envs, batches=max(20, steps // 2), images=images)
@@ -210,8 +214,8 @@ def run(envs: int = 8, steps: int = 150, rounds: int = 2, images: str = "raw") -
             bus.open_session(bus.embedded_config(hub, listen_hub=True)) as session:
         drive(session, run_name, envs=envs, steps=10, image_px=256)  # warm-up: GL context, caches
         startup_cpu_s = _idle_recorder_cpu_s(session, hub, run_name, Path(tmp) / "idle")
-        for r in range(rounds):
-            for recording in (False, True):
+        for r in range(rounds + 1):
+            for recording in ((False, True) if r < rounds else (False,)):
                 proc = None
                 if recording:
                     proc = start_recorder(hub, run_name, Path(tmp) / f"round{r}", "--images", images)
@@ -245,7 +249,8 @@ def run(envs: int = 8, steps: int = 150, rounds: int = 2, images: str = "raw") -
                 phases.append(phase)
     off = [p["steps_per_s"] for p in phases if p["phase"].startswith("off")]
     on = [p["steps_per_s"] for p in phases if p["phase"].startswith("on")]
-    ratio = float(np.median(on) / np.median(off))
+    pair_ratios = [on_r / ((off[r] + off[r + 1]) / 2) for r, on_r in enumerate(on)]
+    ratio = float(np.median(pair_ratios))
     cpu_off = np.median([p["driver_cpu_ms_per_step"] for p in phases if p["phase"].startswith("off")])
     cpu_on = np.median([p["driver_cpu_ms_per_step"] for p in phases if p["phase"].startswith("on")])
     rows = phases + [{"phase": "writer (in process)", "MB_per_s": throughput["MB_per_s"],
@@ -258,7 +263,8 @@ def run(envs: int = 8, steps: int = 150, rounds: int = 2, images: str = "raw") -
     return {"name": "record", "rows": rows, "envs": envs, "steps_per_phase": steps, "images": images,
             "writer": throughput, "writer_bus_only": bus_only, "machine": suite.machine(),
             "load_average_1min": [load_before, os.getloadavg()[0]], "idle_recorder_cpu_s": startup_cpu_s,
-            "ratio": {"value": ratio, "of": "env steps/s with recording", "against": "env steps/s without"},
+            "ratio": {"value": ratio, "rounds": pair_ratios, "of": "env steps/s with recording",
+                      "against": "env steps/s without, the phases just before and after (median over rounds)"},
             "cost_percent": round((1 - ratio) * 100, 2),
             # Contention-free view: CPU the driving process spends per step with a subscriber vs without.
             "driver_cpu_ratio_on_off": float(cpu_on / cpu_off)}

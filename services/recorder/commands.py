@@ -161,7 +161,7 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
     def bench_record(
         envs: Annotated[int, typer.Option("--envs", min=1, help="Envs per step (rendered 256x256 frames).")] = 8,
         steps: Annotated[int, typer.Option("--steps", min=10, help="Steps per phase.")] = 150,
-        rounds: Annotated[int, typer.Option("--rounds", min=1, help="off/on phase pairs, alternated.")] = 3,
+        rounds: Annotated[int, typer.Option("--rounds", min=1, help="Recording phases, each between two phases without; the ratio is the median over them.")] = 5,
         images: Images = "raw",
         json_out: JsonOut = None,
     ) -> None:
@@ -173,7 +173,8 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         result = bench_mod.run(envs=envs, steps=steps, rounds=rounds, images=images)
         typer.echo(suite.table(result["rows"]))
         r = result["ratio"]
-        typer.echo(f"ratio ({r['of']} / {r['against']}, medians): {r['value']:.3f}; "
+        typer.echo(f"ratio ({r['of']} / {r['against']}): {r['value']:.3f}; per round "
+                   + ", ".join(f"{x:.3f}" for x in r["rounds"]) + "; "
                    f"1-min load average {result['load_average_1min']} on {suite.machine()['cpus']} CPUs; "
                    f"driver CPU per step on/off: {result['driver_cpu_ratio_on_off']:.3f}")
         suite.write_json(result, json_out)
