@@ -267,7 +267,9 @@ class Encoder:
         self._check_chunk(images, tuple(images.shape[1:]) if isinstance(images, np.ndarray) else None)
         if self.preprocess != "torch":
             return images
-        with self._no_grad():
+        import torch
+
+        with torch.inference_mode():
             pixels = torch_preprocess(images, self._processor.image_processor, self.device, self.dtype)
         return PreparedImages(pixels, tuple(images.shape[1:]))
 
@@ -309,12 +311,6 @@ class Encoder:
                 or chunk.shape[3] != 3 or chunk.shape[0] == 0 or chunk.shape[1:] != size:
             got = (chunk.dtype, chunk.shape) if isinstance(chunk, np.ndarray) else type(chunk).__name__
             raise ValueError(f"images must be non-empty uint8 arrays [N, H, W, 3] of one size, got {got}")
-
-    @staticmethod
-    def _no_grad() -> Any:
-        import torch
-
-        return torch.inference_mode()
 
     def _pixels(self, images: list[np.ndarray | PreparedImages]) -> dict[str, Any]:
         if self.preprocess == "torch":
