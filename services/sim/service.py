@@ -220,8 +220,11 @@ class BatchLoop:
             return keys.NO_ROUTE  # images still go out (recorder, live view); nobody has to encode them
         return route
 
-    def _send(self, pending: Pending) -> None:
-        route = self._route(pending)
+    def _send(self, pending: Pending, keep_route: bool = False) -> None:
+        """Publish ``pending``; with ``keep_route``, to the encoder it went to before if that one is still live
+        (a re-publish meant for a driver must not hand the batch to another encoder as well)."""
+        keep = keep_route and (pending.route == keys.NO_ROUTE or pending.route in self.encoders.ids())
+        route = pending.route if keep else self._route(pending)
         if route is None:
             self._say_once("no_encoder", "waiting for an encoder (no live vlnav/%s/alive/encoder/*)", self.cfg.run)
             pending.route = None
@@ -262,7 +265,7 @@ class BatchLoop:
                 if pending.actions is None and pending.route is not None:
                     self.counters["resends"] += 1
                     logger.info("re-publishing seq %d: a driver appeared", pending.seq)
-                    self._send(pending)
+                    self._send(pending, keep_route=True)
         self._drivers_known = drivers
         live = set(self.encoders.ids())
         for pending in list(self.pending.values()):

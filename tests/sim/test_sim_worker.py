@@ -331,3 +331,38 @@ def test_workers_spread_evenly_over_encoders_and_fail_over_in_order() -> None:
     assert pick_encoder(0, live, ["enc-a"]) == "enc-b"
     assert pick_encoder(0, ["enc-a"], ["enc-a"]) == "enc-a"  # all tried: back to the stable one
     assert pick_encoder(3, [], []) is None
+
+
+def test_a_driver_appearing_gets_the_batch_again_through_the_same_encoder() -> None:
+    # The re-publish is for the driver: the encoder that has the batch keeps it; no other encoder gets a copy.
+    hub, run = bus.free_tcp_endpoint(), "simkeep"
+    cfg = SimConfig(run=run, num_envs=1, episodes=1, obs_mode="pixels", max_steps=1, resend_after_s=30.0,
+                    task_overrides=SMALL)
+    with bus.open_session(bus.embedded_config(hub, listen_hub=True)) as session:
+        inboxes = {e: bus.Inbox(session, keys.obs_for_encoder(run, e)) for e in ("a", "b")}
+        tokens = [bus.Presence(session, run, "encoder", e) for e in ("a", "b")]
+        made: list[SimWorker] = []
+
+        def run_sim(c, b, stop):
+            made.append(SimWorker(c))
+            return service.run(c, b, stop, worker=made[0])
+
+        sim = Background(run_sim, cfg, bus.embedded_config(hub))
+        actor = None
+        try:
+            first = decode(inboxes["a"].get(timeout=30).payload, expect=ObsBatch)  # worker 0's stable choice
+            assert first.seq == 0
+            actor = Background(scripted_actor.run_actor, scripted_actor.ActorConfig(run=run, policy="constant"),
+                               bus.embedded_config(hub))
+            again = inboxes["a"].get(timeout=30)
+            assert again is not None and decode(again.payload, expect=ObsBatch).seq == 0
+            assert inboxes["b"].get(timeout=1.0) is None
+            assert made[0].counters["resends"] >= 1
+        finally:
+            for bg in (sim, actor):
+                if bg is not None:
+                    bg.close()
+            for t in tokens:
+                t.close()
+            for inbox in inboxes.values():
+                inbox.close()
