@@ -31,6 +31,9 @@ if TYPE_CHECKING:
 
 log = logging.getLogger(__name__)
 
+# Received images are read-only views of their message; torch_preprocess only reads them.
+warnings.filterwarnings("ignore", message="The given NumPy array is not writable", category=UserWarning)
+
 FAMILIES = ("siglip", "clip", "vilt")
 KINDS = ("joint", "image", "text")
 PREPROCESS = ("auto", "torch", "processor")
@@ -264,7 +267,7 @@ class Encoder:
         preprocessing, the model-ready pixels (the same values ``encode`` would compute; the ops release the
         GIL, so another thread can run them while the model runs); with the checkpoint's processor, the
         images unchanged. Raises ValueError for arrays ``encode`` would refuse."""
-        self._check_chunk(images, tuple(images.shape[1:]) if isinstance(images, np.ndarray) else None)
+        self._check_chunk(images, _chunk_size(images))
         if self.preprocess != "torch":
             return images
         import torch
@@ -287,10 +290,9 @@ class Encoder:
         if needs_images:
             if not images:
                 raise ValueError("images must be a non-empty uint8 array [N, H, W, 3], got none")
-            first = images[0]
-            size = first.source_shape if isinstance(first, PreparedImages) else getattr(first, "shape", (0,))[1:]
+            size = _chunk_size(images[0])
             for chunk in images:
-                self._check_chunk(chunk, tuple(size))
+                self._check_chunk(chunk, size)
             n = sum(len(chunk) for chunk in images)
         if needs_texts:
             if texts is None or isinstance(texts, str) or not all(isinstance(t, str) for t in texts):
@@ -365,6 +367,13 @@ class Encoder:
         return _l2(out.pooler_output.float())
 
 
+def _chunk_size(chunk: Any) -> tuple[int, ...] | None:
+    """[H, W, 3] of the images in a chunk (prepared or not); None for what is not an image array."""
+    if isinstance(chunk, PreparedImages):
+        return chunk.source_shape
+    return tuple(chunk.shape[1:]) if isinstance(chunk, np.ndarray) else None
+
+
 def torch_preprocess(images: np.ndarray, image_processor: Any, device: str, dtype: "torch.dtype") -> "torch.Tensor":
     """What a SigLIP/CLIP image processor does, as tensor ops on ``device``: [N,H,W,3] uint8 -> [N,3,h,w].
 
@@ -375,11 +384,7 @@ def torch_preprocess(images: np.ndarray, image_processor: Any, device: str, dtyp
     import torch
     import torch.nn.functional as F
 
-    # Received arrays are read-only views of the message; nothing here writes to them.
-    with warnings.catch_warnings():
-        warnings.filterwarnings("ignore", message="The given NumPy array is not writable")
-        x = torch.from_numpy(np.ascontiguousarray(images))
-    x = x.to(device, non_blocking=True).permute(0, 3, 1, 2)
+    x = torch.from_numpy(np.ascontiguousarray(images)).to(device, non_blocking=True).permute(0, 3, 1, 2)
     size, h, w = image_processor.size, x.shape[2], x.shape[3]
     if getattr(size, "height", None) and getattr(size, "width", None):
         out_hw = (int(size.height), int(size.width))

@@ -3,9 +3,10 @@
 Observation batches routed to this replica are decoded, gathered by a DynamicBatcher, encoded in one model
 call per batch and answered one EmbBatch per obs batch, with the obs batch's ids. Malformed batches are
 logged, counted and skipped. A decoder thread decodes, checks and preprocesses obs batches (resize and
-normalise, Encoder.prepare_images) while the loop runs the model, so that work stays off the model's path; batches are formed in the loop, when the model is free, so that
-everything that arrived during the previous model call can join the next batch. The liveliness token is declared only once the subscription is up, and dropped
-first at shutdown, so workers re-route instead of waiting on a replica that is going away.
+normalise, Encoder.prepare_images) while the loop runs the model, so that work stays off the model's path;
+batches are formed in the loop, when the model is free, so that everything that arrived during the previous
+model call can join the next batch. The liveliness token is declared only once the subscription is up, and
+dropped first at shutdown, so workers re-route instead of waiting on a replica that is going away.
 """
 
 from __future__ import annotations
@@ -144,13 +145,14 @@ def encode_and_answer(groups: list[Group], encoder: Encoder, answers: "Answers",
             continue
         encode_ms = (time.perf_counter() - t0) * 1e3
         queue_ms = [(t_start_ns - r.t_arrival_ns) / 1e6 for r in group.requests]
+        # Counted before the answers go out: whoever has seen an answer finds it in the stats.
+        stats.record_call(len(group.texts), len(group.requests), queue_ms, encode_ms)
         row, t_answer = 0, time.perf_counter()
         for req, wait_ms in zip(group.requests, queue_ms):
             n = req.size
             answers.send(req.item, emb[row:row + n], wait_ms)
             row += n
         stats.record_loop("answering", time.perf_counter() - t_answer)
-        stats.record_call(len(group.texts), len(group.requests), queue_ms, encode_ms)
 
 
 class Decoder:

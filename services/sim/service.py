@@ -4,7 +4,7 @@ keys.episode(run, worker).
 
 A batch (one seq) is complete when its action batch has arrived and, in pixels mode with ``wait_emb``, its
 embedding batch has been seen: that is the flow control that keeps a worker from outrunning its encoder.
-In pixels mode each batch is routed to one live encoder (sorted live ids, index crc32(worker) % count); if
+In pixels mode each batch is routed to one live encoder (sorted live ids, index worker_index % count); if
 that encoder disappears, or nothing answers within ``resend_after_s``, the same batch (same seq) goes out
 again, to the next live encoder. Late, duplicate and malformed replies are counted and never applied.
 """

@@ -7,10 +7,11 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
+from common.bus import Received
 from common.messages import MessageError, ObsBatch
-from services.encoder.backends import load_encoder
+from services.encoder.backends import PreparedImages, load_encoder
 from services.encoder.batcher import Request
-from services.encoder.service import check_encodable, encode_and_answer, prepare
+from services.encoder.service import check_encodable, encode_and_answer, prepare, pull
 from services.encoder.stats import EncoderStats
 
 
@@ -73,3 +74,37 @@ def test_batches_the_model_rejects_are_counted_and_skipped() -> None:
     encode_and_answer(prepare([Request(obs(0, 2, 64), 2, 0)]), Picky(), answers, stats)  # type: ignore[arg-type]
     assert answers.sent == [] and stats.snapshot()["malformed"] == 1
     assert "too small" in stats.snapshot()["last_malformed"]
+
+
+class ListInbox:
+    """What pull() reads from an Inbox: received samples, in order."""
+
+    def __init__(self, payloads: list[bytes]) -> None:
+        self._items = [Received("vlnav/r/obs/w0/enc0", p, i) for i, p in enumerate(payloads)]
+
+    def get(self, timeout: float | None = None) -> Received | None:
+        return self._items.pop(0) if self._items else None
+
+    get_nowait = get
+
+
+def test_pull_skips_batches_whose_images_the_model_cannot_take_and_returns_the_next() -> None:
+    # Preprocessing runs in pull (the decoder thread): images the model refuses there (a processor's size
+    # rules) are counted as malformed, and the good batch behind them comes out prepared.
+    real = load_encoder("tiny-siglip")
+
+    class PickyAbout64:
+        kind, family = real.kind, real.family
+
+        def prepare_images(self, images):  # noqa: ANN001, ANN201 - a stand-in for Encoder
+            if images.shape[1] == 64:
+                raise ValueError("64 px is too small for this processor")
+            return real.prepare_images(images)
+
+    stats = EncoderStats({})
+    inbox = ListInbox([b"\x93not a message", obs(0, 2, 64).encode(), obs(1, 2, 96).encode()])
+    req = pull(inbox, 0.0, PickyAbout64(), stats)  # type: ignore[arg-type]
+    assert req is not None and req.item.seq == 1 and isinstance(req.prepared, PreparedImages)
+    snap = stats.snapshot()
+    assert snap["malformed"] == 2 and "too small" in snap["last_malformed"]
+    assert pull(inbox, 0.0, PickyAbout64(), stats) is None  # type: ignore[arg-type]
