@@ -219,7 +219,12 @@ def test_pixels_batch_goes_to_another_encoder_when_its_encoder_disappears():
             mute.close()
     assert stats["env_steps"] == 3 and stats["resends"] >= 1
     assert echo.result["encoded"] >= 3
-    assert mute_inbox.qsize() == 0  # nothing after seq 0 went to the dead encoder
+    # Nothing after seq 0 went to the dead encoder (seq 0 may have come twice: re-published to it, still
+    # live, when the actor's token appeared).
+    leftover = []
+    while (item := mute_inbox.get_nowait()) is not None:
+        leftover.append(decode(item.payload, expect=ObsBatch).seq)
+    assert set(leftover) <= {0}
 
 
 def test_pixels_without_waiting_for_embeddings_runs_with_only_an_actor():
