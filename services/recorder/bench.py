@@ -196,7 +196,8 @@ def _rendered_payloads(envs: int, n: int) -> list[bytes]:
     return out
 
 
-def run(envs: int = 8, steps: int = 150, rounds: int = 5, images: str = "raw") -> dict[str, Any]:
+def run(envs: int = 8, steps: int = 150, rounds: int = 5, images: str = "raw",
+        priority: str = "idle") -> dict[str, Any]:
     """Both figures; ``ratio`` is env steps/s recording on / off.
 
     Phases alternate off, on, off, on, ..., off; each "on" phase is compared with the mean of the "off" phases
@@ -218,7 +219,8 @@ def run(envs: int = 8, steps: int = 150, rounds: int = 5, images: str = "raw") -
             for recording in ((False, True) if r < rounds else (False,)):
                 proc = None
                 if recording:
-                    proc = start_recorder(hub, run_name, Path(tmp) / f"round{r}", "--images", images)
+                    proc = start_recorder(hub, run_name, Path(tmp) / f"round{r}", "--images", images,
+                                          "--priority", priority)
                     if not wait_alive(session, run_name, "recorder"):
                         stop_child(proc)
                         raise RuntimeError("the recorder did not come up within 30 s")
@@ -261,6 +263,7 @@ def run(envs: int = 8, steps: int = 150, rounds: int = 5, images: str = "raw") -
                       "payload_MB": bus_only["payload_MB"]},
                      {"phase": "decode only (baseline)", "frames_per_s": throughput["decode_frames_per_s"]}]
     return {"name": "record", "rows": rows, "envs": envs, "steps_per_phase": steps, "images": images,
+            "priority": priority,
             "writer": throughput, "writer_bus_only": bus_only, "machine": suite.machine(),
             "load_average_1min": [load_before, os.getloadavg()[0]], "idle_recorder_cpu_s": startup_cpu_s,
             "ratio": {"value": ratio, "rounds": pair_ratios, "of": "env steps/s with recording",

@@ -39,8 +39,9 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         path_every_steps: Annotated[int, typer.Option("--path-every-steps", help="Path update period in the 3-D "
                                                       "scene (0: no paths).")] = 10,
         ident: Annotated[str, typer.Option("--id", help="Recorder id on the bus.")] = "recorder",
-        nice: Annotated[int, typer.Option("--nice", min=0, max=19, help="CPU niceness added at start: the sim "
-                                          "and encoder go first on shared cores (0 = none).")] = 10,
+        priority: Annotated[str, typer.Option("--priority", help="CPU priority on shared cores: idle (runs in "
+                                              "the sim's and encoder's idle time; Linux SCHED_IDLE) | low "
+                                              "(nice 10) | normal.")] = "idle",
         mode: Mode = None, listen: Listen = None, connect: Connect = None, zenoh_config: ZenohConfig = None,
         multicast: Multicast = None, log_level: LogLevel = "info",
     ) -> None:
@@ -54,7 +55,8 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
             cfg = RecorderConfig(run=run, out_dir=str(out), compression=compression, chunk_size_bytes=chunk_size_bytes,
                                  compression_level=compression_level, compression_threads=compression_threads,
                                  flush_interval_s=flush_interval_s, max_file_bytes=max_file_bytes,
-                                 max_file_episodes=max_file_episodes, inbox_size=inbox_size, ident=ident, nice=nice,
+                                 max_file_episodes=max_file_episodes, inbox_size=inbox_size, ident=ident,
+                                 priority=priority,
                                  view=ViewConfig(images=images, raw_bus=raw_bus, path_every_steps=path_every_steps))
         except ValueError as exc:
             raise typer.BadParameter(str(exc)) from None
@@ -163,6 +165,8 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         steps: Annotated[int, typer.Option("--steps", min=10, help="Steps per phase.")] = 150,
         rounds: Annotated[int, typer.Option("--rounds", min=1, help="Recording phases, each between two phases without; the ratio is the median over them.")] = 5,
         images: Images = "raw",
+        priority: Annotated[str, typer.Option("--priority", help="The recorder's CPU priority: idle | low | "
+                                              "normal (as `vlnav record --priority`).")] = "idle",
         json_out: JsonOut = None,
     ) -> None:
         """Recording throughput (MB/s, frames/s) and env steps/s with a recorder on vs off, in the same run."""
@@ -170,7 +174,11 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         from services.recorder import bench as bench_mod
 
         setup_logging("bench", "warning")
-        result = bench_mod.run(envs=envs, steps=steps, rounds=rounds, images=images)
+        from services.recorder.config import PRIORITIES
+
+        if priority not in PRIORITIES:
+            raise typer.BadParameter(f"--priority must be one of {PRIORITIES}, got {priority!r}")
+        result = bench_mod.run(envs=envs, steps=steps, rounds=rounds, images=images, priority=priority)
         typer.echo(suite.table(result["rows"]))
         r = result["ratio"]
         typer.echo(f"ratio ({r['of']} / {r['against']}): {r['value']:.3f}; per round "

@@ -6,6 +6,7 @@ from dataclasses import dataclass
 
 IMAGE_MODES = ("raw", "png", "none")
 COMPRESSIONS = ("zstd", "lz4", "none")
+PRIORITIES = ("idle", "low", "normal")
 
 
 @dataclass(frozen=True)
@@ -71,16 +72,19 @@ class RecorderConfig:
     """On stop, give up draining after this long (a run that is still publishing never goes idle)."""
     ident: str = "recorder"
     """Service id of the liveliness token vlnav/<run>/alive/recorder/<ident>."""
-    nice: int = 10
-    """CPU niceness added to the recorder process at start (0 = none): where it competes with the sim and the
-    encoder for the same cores, they go first and the recorder catches up in their idle time (its inbox bounds
-    how far behind it falls, and then backpressure, not loss, slows the run)."""
+    priority: str = "idle"
+    """CPU priority of the recorder where it shares cores with the sim and the encoder: idle (Linux
+    SCHED_IDLE: it runs when a core would otherwise idle, and a waking sim or encoder thread takes the core
+    back at once), low (niceness 10) or normal. Whatever it falls behind is bounded by its inbox, and then
+    backpressure, not loss, slows the run."""
 
     def __post_init__(self) -> None:
         from common import keys
 
         keys.chunk(self.run, "run name")
         keys.chunk(self.ident, "recorder id")
+        if self.priority not in PRIORITIES:
+            raise ValueError(f"priority must be one of {PRIORITIES}, got {self.priority!r}")
         if not self.out_dir:
             raise ValueError(f"out_dir must be a directory path, got {self.out_dir!r}")
         if self.compression not in COMPRESSIONS:

@@ -26,8 +26,7 @@ log = logging.getLogger(__name__)
 def run(cfg: RecorderConfig, bus_cfg: bus.BusConfig, stop: threading.Event,
         ready: threading.Event | None = None) -> dict[str, Any]:
     """Record until ``stop`` is set; returns the final counts (received/written per topic, files)."""
-    if cfg.nice:
-        os.nice(cfg.nice)
+    lower_priority(cfg.priority)
     with Recording(cfg) as rec, bus.open_session(bus_cfg) as session:
         inbox = bus.Inbox(session, keys.everything(cfg.run), maxsize=cfg.inbox_size, overflow="block")
         presence = bus.Presence(session, cfg.run, "recorder", cfg.ident, stats=lambda: _stats(rec, inbox))
@@ -53,6 +52,26 @@ def run(cfg: RecorderConfig, bus_cfg: bus.BusConfig, stop: threading.Event,
         result = _stats(rec, inbox)
     log.info("recording finished: %s", result)
     return result
+
+
+def lower_priority(priority: str) -> str:
+    """Put every thread of this process (and, by inheritance, every thread it starts later: zenoh's, the
+    writer's) at ``priority``; returns what took effect. Call it before the bus session opens."""
+    if priority == "normal":
+        return "normal"
+    if priority == "idle" and hasattr(os, "sched_setscheduler"):
+        try:
+            # Per thread on Linux: threads already running (imports may start some) are set one by one.
+            for tid in os.listdir("/proc/self/task"):
+                try:
+                    os.sched_setscheduler(int(tid), os.SCHED_IDLE, os.sched_param(0))
+                except ProcessLookupError:  # a thread that ended meanwhile
+                    pass
+            return "idle"
+        except OSError as exc:  # e.g. a container's seccomp profile
+            log.warning("SCHED_IDLE refused (%s); running at niceness 10 instead", exc)
+    os.nice(10)
+    return "low"
 
 
 def _drain(inbox: bus.Inbox, rec: Recording, cfg: RecorderConfig) -> None:
