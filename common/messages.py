@@ -3,7 +3,9 @@
 Every payload is a msgpack map ``{"v": SCHEMA_VERSION, "msg": <kind>, ...fields}``
 (the envelope's kind is spelled ``msg`` because an embedding batch has a field named ``kind``). numpy arrays travel as
 maps ``{"dtype": "<name>", "shape": [..], "data": <bin>}`` in C order, little-endian. ``encode`` packs arrays
-straight from their buffers; ``decode`` views the received bytes with ``np.frombuffer`` (read-only arrays).
+straight from their buffers; ``decode`` views the received bytes with ``np.frombuffer`` (read-only arrays). Array
+data of :data:`BIG_BIN` bytes or more (camera frames) is copied once on the way out and not at all on the way
+in (:func:`_pack`, :func:`_unpack`): the bytes on the wire are exactly msgpack's, only the copies go.
 
 Every decoder validates types, dtypes, shapes and sizes and raises :class:`MessageError` (and nothing else)
 with a message that says what was wrong. Unknown extra fields are ignored so that newer peers can add some.
@@ -26,6 +28,9 @@ MAX_ROWS = 4096
 """Most rows (envs) one batch may carry; bounds what a malformed header can make a decoder allocate."""
 
 ALLOWED_DTYPES = {"uint8", "int8", "int32", "int64", "float16", "float32", "float64", "bool"}
+
+BIG_BIN = 1 << 16
+"""Array data from this size on is a msgpack bin32, packed and read in place (see :func:`_pack`)."""
 
 
 class MessageError(ValueError):
@@ -58,7 +63,7 @@ def unpack_array(obj: Any, name: str) -> np.ndarray:
         raise MessageError(f"{name}: dtype must be one of {sorted(ALLOWED_DTYPES)}, got {dtype!r}")
     if not isinstance(shape, list) or not all(_is_int(s) and 0 <= s <= 1 << 31 for s in shape) or len(shape) > 8:
         raise MessageError(f"{name}: shape must be a list of at most 8 non-negative ints, got {shape!r}")
-    if not isinstance(data, bytes):
+    if not isinstance(data, (bytes, memoryview)):  # memoryview: a view into the payload, from _unpack
         raise MessageError(f"{name}: data must be binary, got {type(data).__name__}")
     dt = np.dtype(dtype).newbyteorder("<") if np.dtype(dtype).itemsize > 1 else np.dtype(dtype)
     expected = math.prod(shape) * dt.itemsize
@@ -141,7 +146,7 @@ class Message:
         for name, spec in self.SPEC.items():
             value = getattr(self, name)
             body[name] = pack_array(value) if isinstance(spec, _Arr) and value is not None else value
-        return msgpack.packb(body, use_bin_type=True)
+        return _pack(body)
 
     @classmethod
     def from_body(cls, body: dict[str, Any]) -> "Message":
@@ -392,10 +397,107 @@ KINDS: dict[str, type[Message]] = {cls.KIND: cls for cls in (ObsBatch, EmbBatch,
 _UNPACK_ERRORS = (ValueError, TypeError, OverflowError, msgpack.exceptions.UnpackException)
 
 
+# --- big arrays without copies -------------------------------------------------------------------------
+#
+# msgpack.packb copies a 3 MB batch of frames into its buffer and then into the bytes it returns, and unpackb
+# copies the frames out of the payload again. On the encoder's decoder thread that copy holds the GIL and
+# stalls the model thread (whose every torch op retakes the GIL): the model call of 32 tiny-model images went
+# from 8 to 13 ms with a thread decoding obs batches beside it. So big array data is written as a bin32
+# straight after the header msgpack makes for the rest, and read by cutting it out of the payload before
+# unpacking the (small) rest, then viewing it in place.
+
+_DATA_BIN32 = b"\xa4data\xc6"
+"""The "data" key of an array map followed by a bin32 header (what msgpack writes for data >= 64 KiB)."""
+_IN_PLACE_EXT = 127
+"""msgpack ext type of the stand-in for a cut-out bin in the rest (the protocol itself never uses ext types)."""
+
+
+def _pack(body: dict[str, Any]) -> bytes:
+    """``msgpack.packb(body, use_bin_type=True)``, byte for byte, with big array data copied only once."""
+    if not any(_is_big_array(v) for v in body.values()):
+        return msgpack.packb(body, use_bin_type=True)
+    n = len(body)
+    parts: list[Any] = [bytes([0x80 | n]) if n < 16 else b"\xde" + n.to_bytes(2, "big")]
+    for name, value in body.items():
+        parts.append(msgpack.packb(name))
+        if _is_big_array(value):
+            data = value["data"]
+            # The map as packb writes it with an empty bin (c4 00) for data, less that bin: then bin32 + bytes.
+            parts.append(msgpack.packb({**value, "data": b""}, use_bin_type=True)[:-2])
+            parts += [b"\xc6" + data.nbytes.to_bytes(4, "big"), data]
+        else:
+            parts.append(msgpack.packb(value, use_bin_type=True))
+    return b"".join(parts)
+
+
+def _is_big_array(value: Any) -> bool:
+    if not isinstance(value, dict) or list(value) != ["dtype", "shape", "data"]:
+        return False
+    data = value["data"]
+    return isinstance(data, memoryview) and BIG_BIN <= data.nbytes < 1 << 32
+
+
+def _unpack(payload: bytes) -> Any:
+    """``msgpack.unpackb(payload)`` with array data of bin32 size as memoryviews into ``payload``.
+
+    The bins are found by their "data" key and length, skipping each found bin's bytes (frames are never
+    searched). Each is replaced by a stand-in ext value, the rest is unpacked, and every stand-in must then
+    sit as the "data" of a top-level array map; anything else (a lookalike inside other bytes, a stand-in
+    already in the payload) falls back to unpacking the whole payload, so the result is always unpackb's.
+    Valid UTF-8 text cannot hold a lookalike: after the c6 byte it has a continuation byte, making a length
+    of 2 GiB or more, which no payload reaches."""
+    regions = _big_bins(payload) if len(payload) > BIG_BIN else []
+    if regions:
+        pieces, pos = [], 0
+        for k, (header, end) in enumerate(regions):
+            pieces += [payload[pos:header], msgpack.ExtType(_IN_PLACE_EXT, k.to_bytes(4, "big"))]
+            pos = end
+        pieces.append(payload[pos:])
+        rest = b"".join(p if isinstance(p, bytes) else msgpack.packb(p) for p in pieces)
+        try:
+            body = msgpack.unpackb(rest, raw=False, strict_map_key=True, use_list=True)
+        except _UNPACK_ERRORS:
+            body = None
+        if isinstance(body, dict) and _put_back(body, payload, regions):
+            return body
+    return msgpack.unpackb(payload, raw=False, strict_map_key=True, use_list=True)
+
+
+def _big_bins(payload: bytes) -> list[tuple[int, int]]:
+    """(start of the bin32 header, end of its bytes) of each big array's data, in payload order."""
+    found, pos, size = [], 0, len(payload)
+    while (i := payload.find(_DATA_BIN32, pos)) >= 0:
+        header = i + len(_DATA_BIN32) - 1
+        n = int.from_bytes(payload[header + 1:header + 5], "big")
+        end = header + 5 + n
+        if n >= BIG_BIN and end <= size:
+            found.append((header, end))
+            pos = end
+        else:
+            pos = i + 1
+    return found
+
+
+def _put_back(body: dict[str, Any], payload: bytes, regions: list[tuple[int, int]]) -> bool:
+    """Replace each stand-in by a view of its bin; False unless every stand-in is exactly where one belongs."""
+    view = memoryview(payload)
+    placed = 0
+    for value in body.values():
+        data = value.get("data") if isinstance(value, dict) else None
+        if isinstance(data, msgpack.ExtType) and data.code == _IN_PLACE_EXT:
+            k = int.from_bytes(data.data, "big")
+            if k != placed:
+                return False
+            header, end = regions[k]
+            value["data"] = view[header + 5:end]
+            placed += 1
+    return placed == len(regions)
+
+
 def decode(payload: bytes | bytearray | memoryview, expect: type[Message] | None = None) -> Message:
     """Decode and validate one payload; ``expect`` restricts the kind. Raises only MessageError."""
     try:
-        body = msgpack.unpackb(bytes(payload), raw=False, strict_map_key=True, use_list=True)
+        body = _unpack(bytes(payload))
     except _UNPACK_ERRORS as exc:
         raise MessageError(f"not msgpack: {exc}") from None
     if not isinstance(body, dict):

@@ -180,6 +180,8 @@ class ServiceMesh:
         self.go.clear()
         before = _stats(self.session, p.run, p.replicas)
         cpu_before = sum(_cpu_s(proc.pid) for proc in self.procs)
+        threads_before = [_thread_cpu_s(proc.pid) for proc in self.procs]
+        host_before, own_before = _host_busy_s(), time.process_time()
         started = [loadgen.produce_process(
             loadgen.ProducerSpec(run=p.run, worker=f"{prefix}{i}", batches=batches, index=i, envs=p.envs,
                                  image_px=p.image_px, window=p.window, seed=i), self.peer, self.go)
@@ -190,6 +192,9 @@ class ServiceMesh:
         reports = loadgen.collect(started, 600)
         after = _stats(self.session, p.run, p.replicas)
         service_cpu_s = sum(_cpu_s(proc.pid) for proc in self.procs) - cpu_before
+        host_busy_s = _host_busy_s() - host_before
+        threads = _threads_busy([_thread_cpu_s(proc.pid) for proc in self.procs], threads_before,
+                                max(r["t_last_answer"] for r in reports) - t_go)
         images = sum(r["images"] for r in reports)
         span = max(r["t_last_answer"] for r in reports) - t_go
         model_s = sum(st.get("encode_s_total", 0.0) - before.get(ident, {}).get("encode_s_total", 0.0)
@@ -213,6 +218,10 @@ class ServiceMesh:
             "encoded_batches": {ident: s["encoded_batches"] - before.get(ident, {}).get("encoded_batches", 0)
                                 for ident, s in after.items()},
             "by_encoder": _sum_dicts(r["by_encoder"] for r in reports),
+            "threads_busy": threads,
+            "host_busy_cores": host_busy_s / (time.time() - t_go),
+            "producers_cores": sum(r["cpu_s"] for r in reports) / span if span > 0 else 0.0,
+            "bench_process_cores": (time.process_time() - own_before) / span if span > 0 else 0.0,
         }
 
 
@@ -272,6 +281,51 @@ def _cpu_s(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
+def _host_busy_s() -> float:
+    """CPU seconds the whole host has spent busy (all cores, all processes), from /proc/stat; 0 off Linux."""
+    import os
+
+    try:
+        cpu = Path("/proc/stat").read_text().split("\n", 1)[0].split()[1:]
+    except OSError:
+        return 0.0
+    ticks = [int(x) for x in cpu]
+    idle = ticks[3] + (ticks[4] if len(ticks) > 4 else 0)  # idle + iowait
+    return (sum(ticks[:8]) - idle) / os.sysconf("SC_CLK_TCK")
+
+
+def _thread_cpu_s(pid: int) -> dict[str, tuple[str, float]]:
+    """CPU seconds per thread of a process, by thread id: (OS thread name, seconds); empty off Linux."""
+    import os
+
+    out = {}
+    try:
+        tids = os.listdir(f"/proc/{pid}/task")
+    except OSError:
+        return out
+    for tid in tids:
+        try:
+            stat = Path(f"/proc/{pid}/task/{tid}/stat").read_text()
+        except OSError:  # ended meanwhile
+            continue
+        fields = stat.rsplit(")", 1)[1].split()
+        name = "main" if tid == str(pid) else stat[stat.index("(") + 1:stat.rindex(")")]
+        out[tid] = (name, (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK"))
+    return out
+
+
+def _threads_busy(after: list[dict], before: list[dict], span_s: float, top: int = 6) -> dict[str, float]:
+    """Cores each thread of the replicas kept busy over a round, busiest first (the main thread runs the
+    model; torch's and zenoh's threads carry their OS names; the decoder thread shows as "python")."""
+    busy: dict[str, float] = {}
+    for a, b in zip(after, before):
+        for tid, (name, cpu) in a.items():
+            used = cpu - b.get(tid, (name, 0.0))[1]
+            if used > 0:
+                busy[f"{name}/{tid}"] = used / span_s if span_s > 0 else 0.0
+    return dict(sorted(busy.items(), key=lambda kv: -kv[1])[:top])
+
+
 def _tails(procs: list[subprocess.Popen]) -> str:
     out = []
     for proc in procs:
@@ -326,6 +380,11 @@ def render(result: dict[str, Any]) -> str:
              f"obs batches per model call: {svc['obs_per_call_hist']}",
              f"queue waits (ms): {svc['queue_ms']}",
              f"model call times in the service (ms): {svc['encode_ms']}",
+             "cores busy per service thread, last round: "
+             + ", ".join(f"{k} {v:.2f}" for k, v in svc["rounds"][-1].get("threads_busy", {}).items())
+             + "; whole host, per round: " + ", ".join(f"{r.get('host_busy_cores', 0):.2f}" for r in svc["rounds"])
+             + "; producers: " + ", ".join(f"{r.get('producers_cores', 0):.2f}" for r in svc["rounds"])
+             + "; this process (bus hub): " + ", ".join(f"{r.get('bench_process_cores', 0):.2f}" for r in svc["rounds"]),
              f"lost {svc['lost']}, duplicates {svc['duplicates']}, encoded per replica {svc['encoded_batches']}",
              f"ratio: {ratio['value']:.3f} = {ratio['of']} / {ratio['against']}; per round "
              + ", ".join(f"{r:.3f}" for r in ratio["rounds"]),

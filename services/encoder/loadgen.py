@@ -67,6 +67,8 @@ class ProducerReport:
     resend_answer_t: list[float] = field(default_factory=list)
     """Wall-clock times at which re-published batches were answered (failover timing)."""
     images: int = 0
+    cpu_s: float = 0.0
+    """CPU seconds this producer process spent from its first send to its last answer."""
 
 
 def synthetic_obs(spec: ProducerSpec, seq: int, images: np.ndarray) -> ObsBatch:
@@ -114,7 +116,7 @@ def produce(spec: ProducerSpec, bus_cfg: bus.BusConfig, ready: Any = None, go: A
                 pending[seq] = (route, time.time(), [*tried, route], resent)
 
             next_seq, deadline = 0, time.monotonic() + spec.timeout_s
-            report.t_first_send = time.time()
+            report.t_first_send, cpu0 = time.time(), time.process_time()
             while (next_seq < spec.batches or pending) and time.monotonic() < deadline:
                 while len(pending) < spec.window and next_seq < spec.batches:
                     send(next_seq, [], False)
@@ -129,6 +131,7 @@ def produce(spec: ProducerSpec, bus_cfg: bus.BusConfig, ready: Any = None, go: A
                         send(seq, tried, bool(route) or _r)
                         report.resent += bool(route)
             report.lost = sorted(set(range(spec.batches)) - answered)
+            report.cpu_s = time.process_time() - cpu0
         finally:
             inbox.close()
             encoders.close()
