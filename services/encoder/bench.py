@@ -219,7 +219,8 @@ class ServiceMesh:
                                 for ident, s in after.items()},
             "by_encoder": _sum_dicts(r["by_encoder"] for r in reports),
             "threads_busy": threads,
-            "host_busy_cores": host_busy_s / (time.time() - t_go),
+            **dict(zip(("host_busy_cores", "host_kernel_cores", "host_steal_cores"),
+                       (host_busy_s / (time.time() - t_go)).tolist())),
             "producers_cores": sum(r["cpu_s"] for r in reports) / span if span > 0 else 0.0,
             "bench_process_cores": (time.process_time() - own_before) / span if span > 0 else 0.0,
         }
@@ -281,17 +282,18 @@ def _cpu_s(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-def _host_busy_s() -> float:
-    """CPU seconds the whole host has spent busy (all cores, all processes), from /proc/stat; 0 off Linux."""
+def _host_busy_s() -> np.ndarray:
+    """CPU seconds of the whole host (all cores, all processes), from /proc/stat: [busy (user, nice,
+    system, irq, softirq), of which kernel (system, irq, softirq), steal (a VM's cores run by the hypervisor
+    for someone else)]; zeros off Linux."""
     import os
 
     try:
-        cpu = Path("/proc/stat").read_text().split("\n", 1)[0].split()[1:]
+        ticks = [int(x) for x in Path("/proc/stat").read_text().split("\n", 1)[0].split()[1:9]]
     except OSError:
-        return 0.0
-    ticks = [int(x) for x in cpu]
-    idle = ticks[3] + (ticks[4] if len(ticks) > 4 else 0)  # idle + iowait
-    return (sum(ticks[:8]) - idle) / os.sysconf("SC_CLK_TCK")
+        return np.zeros(3)
+    user, nice, system, _idle, _iowait, irq, softirq, steal = ticks
+    return np.array([user + nice + system + irq + softirq, system + irq + softirq, steal]) / os.sysconf("SC_CLK_TCK")
 
 
 def _thread_cpu_s(pid: int) -> dict[str, tuple[str, float]]:
@@ -382,7 +384,9 @@ def render(result: dict[str, Any]) -> str:
              f"model call times in the service (ms): {svc['encode_ms']}",
              "cores busy per service thread, last round: "
              + ", ".join(f"{k} {v:.2f}" for k, v in svc["rounds"][-1].get("threads_busy", {}).items())
-             + "; whole host, per round: " + ", ".join(f"{r.get('host_busy_cores', 0):.2f}" for r in svc["rounds"])
+             + "; whole host busy (kernel, steal), per round: " + ", ".join(
+                 f"{r['host_busy_cores']:.2f} ({r['host_kernel_cores']:.2f}, {r['host_steal_cores']:.2f})"
+                 for r in svc["rounds"])
              + "; producers: " + ", ".join(f"{r.get('producers_cores', 0):.2f}" for r in svc["rounds"])
              + "; this process (bus hub): " + ", ".join(f"{r.get('bench_process_cores', 0):.2f}" for r in svc["rounds"]),
              f"lost {svc['lost']}, duplicates {svc['duplicates']}, encoded per replica {svc['encoded_batches']}",

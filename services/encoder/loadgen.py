@@ -71,14 +71,19 @@ class ProducerReport:
     """CPU seconds this producer process spent from its first send to its last answer."""
 
 
+IMAGE_SETS = 4
+"""Distinct image batches a producer cycles through: fresh pixels for the encoder without a copy per send."""
+
+
 def synthetic_obs(spec: ProducerSpec, seq: int, images: np.ndarray) -> ObsBatch:
+    """Obs batch ``seq``: images ``images[seq % len(images)]`` ([sets, N, H, W, 3]), as they are."""
     n = spec.envs
     rows = np.arange(n, dtype=np.int64)
     return ObsBatch(run=spec.run, worker=spec.worker, seq=seq, driver="none", profile="paper", env_ids=rows,
                     episodes=rows + 1000 * (seq // 100), episode_steps=np.full(n, seq % 100, np.int64),
                     targets=(rows % 5).astype(np.int64), state=np.zeros((n, 4), np.float32),
                     instructions=[INSTRUCTIONS[(seq + i) % len(INSTRUCTIONS)] for i in range(n)],
-                    images=np.roll(images, seq, axis=0))
+                    images=images[seq % len(images)])
 
 
 def produce(spec: ProducerSpec, bus_cfg: bus.BusConfig, ready: Any = None, go: Any = None) -> ProducerReport:
@@ -89,7 +94,7 @@ def produce(spec: ProducerSpec, bus_cfg: bus.BusConfig, ready: Any = None, go: A
 
     report = ProducerReport(worker=spec.worker)
     rng = np.random.default_rng(spec.seed)
-    images = rng.integers(0, 256, (spec.envs, spec.image_px, spec.image_px, 3), dtype=np.uint8)
+    images = rng.integers(0, 256, (IMAGE_SETS, spec.envs, spec.image_px, spec.image_px, 3), dtype=np.uint8)
     with bus.open_session(bus_cfg) as session:
         encoders = bus.LivenessWatch(session, spec.run, "encoder")
         inbox = bus.Inbox(session, keys.emb(spec.run, spec.worker))

@@ -11,6 +11,7 @@ dropped first at shutdown, so workers re-route instead of waiting on a replica t
 
 from __future__ import annotations
 
+import gc
 import logging
 import queue
 import threading
@@ -37,6 +38,10 @@ MALFORMED_LOG_EVERY = 100
 def run(cfg: EncoderConfig, bus_cfg: bus.BusConfig, stop: threading.Event, encoder: Encoder | None = None) -> dict[str, Any]:
     """Serve until ``stop`` is set; returns the final stats. Loads the model before joining the bus."""
     encoder = encoder or open_encoder(cfg)
+    # The model's ~350k objects live as long as the process: out of the collector's sight, a full collection
+    # (140 ms with the GIL held, stalling the model thread) stays cheap.
+    gc.collect()
+    gc.freeze()
     stats = EncoderStats(_describe(cfg, encoder), live=lambda: {
         "text_cache_hits": encoder.text_cache_hits, "text_cache_misses": encoder.text_cache_misses,
         "inbox_queued": inbox.qsize()})

@@ -15,6 +15,7 @@ def test_bench_record_pairs_each_recording_phase_with_its_neighbours(tmp_path) -
     result = json.loads(out.read_text())
     phases = [r for r in result["rows"] if r["phase"].startswith(("on", "off"))]
     assert [p["phase"].split()[0] for p in phases] == ["off", "on", "off", "on", "off"]
+    assert result["priority"] == "idle"  # the recorder's default
     off = [p["steps_per_s"] for p in phases if p["phase"].startswith("off")]
     on = [p["steps_per_s"] for p in phases if p["phase"].startswith("on")]
     expected = [on[r] / ((off[r] + off[r + 1]) / 2) for r in range(2)]

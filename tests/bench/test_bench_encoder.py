@@ -1,0 +1,30 @@
+"""`vlnav bench encoder` compares a real encoder service fed by stand-in workers with the raw model, and says
+where the cores went during each round."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from vlnav_testing import vlnav
+
+
+def test_bench_encoder_ratio_and_where_the_cores_went(tmp_path) -> None:
+    out = tmp_path / "encoder.json"
+    vlnav("bench", "encoder", "--producers", "2", "--envs", "4", "--batches", "8", "--rounds", "2",
+          "--raw-s", "0.3", "--image-px", "64", "--max-batch", "8", "--json", str(out), timeout=600)
+    result = json.loads(out.read_text())
+    rounds = result["service"]["rounds"]
+    assert len(rounds) == 2 and result["tiny"]
+    for r, around in zip(rounds, zip(result["raw_at_b"], result["raw_at_b"][1:])):
+        assert r["ratio"] == pytest.approx(r["images_per_s"] / (sum(around) / 2))
+        assert r["images"] == 2 * 8 * 4 and r["lost"] == 0 and r["duplicates"] == 0
+        main = [cores for name, cores in r["threads_busy"].items() if name.startswith("main/")]
+        assert main and main[0] > 0  # the model thread did the work
+        assert r["producers_cores"] > 0
+        # The whole host was at least as busy as the service's threads and the producers together.
+        assert r["host_busy_cores"] >= 0.8 * (sum(r["threads_busy"].values()) + r["producers_cores"])
+        assert 0 <= r["host_kernel_cores"] <= r["host_busy_cores"] and r["host_steal_cores"] >= 0
+    assert result["ratio"]["value"] == pytest.approx(sorted(r["ratio"] for r in rounds)[0] / 2
+                                                     + sorted(r["ratio"] for r in rounds)[1] / 2)
