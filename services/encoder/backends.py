@@ -41,6 +41,13 @@ PREPROCESS = ("auto", "torch", "processor")
 (resize bicubic with antialias, centre crop, rescale, normalise). ``auto``: torch for SigLIP and CLIP (on a
 CPU it resizes in uint8 like PIL, gives the same pixels and is 5-8x faster; on a GPU PIL would starve it);
 ViLT always uses its processor (its size rules and pixel mask stay there)."""
+GRAPH = ("auto", "trace", "eager")
+"""How the image tower runs: eager (transformers' Python modules, op by op) or trace (torch.jit.trace of the
+tower at load time, checked against eager: the whole forward then runs in C++ without the GIL, so another
+thread of the process, like the encoder service's decoder, no longer stalls it between ops; on a CPU the
+tiny model's call of 32 images went from 10.6-11.3 to 7.6-7.8 ms with a decoding thread beside it, 8.3-9.0 to
+7.8-8.3 ms alone). ``auto``: trace for SigLIP and CLIP on a CPU, eager elsewhere (ViLT's tower takes text
+too; on a GPU the ops are asynchronous and the gain is not measured)."""
 SO400M_RANDOM = "so400m-random"
 """Full-size SigLIP So400M/14-384 architecture with seeded random weights: the real speed, no download."""
 SO400M_HUB_ID = "google/siglip-so400m-patch14-384"
@@ -199,9 +206,15 @@ class Encoder:
     """
 
     def __init__(self, source: ModelSource, model: Any, processor: Any, kind: str, device: str,
-                 dtype: "torch.dtype", preprocess: str = "auto") -> None:
+                 dtype: "torch.dtype", preprocess: str = "auto", graph: str = "auto") -> None:
         if preprocess not in PREPROCESS:
             raise ValueError(f"preprocess must be one of {PREPROCESS}, got {preprocess!r}")
+        if graph not in GRAPH:
+            raise ValueError(f"graph must be one of {GRAPH}, got {graph!r}")
+        if graph == "auto":
+            graph = "trace" if source.family != "vilt" and device == "cpu" else "eager"
+        if graph == "trace" and source.family == "vilt":
+            raise ValueError("graph='trace' is not implemented for ViLT (its tower takes the text too); use eager")
         if preprocess == "auto":
             preprocess = "processor" if source.family == "vilt" else "torch"
         if preprocess == "torch" and source.family == "vilt":
@@ -220,6 +233,11 @@ class Encoder:
         self._lock = threading.Lock()
         self.text_cache_hits = 0
         self.text_cache_misses = 0
+        self._traced: Any = None
+        self.graph = "eager"
+        if graph == "trace" and kind != "text":
+            self._traced = self._trace_image_tower()
+            self.graph = "trace" if self._traced is not None else "eager"
         probe = self.encode(np.random.default_rng(0).integers(0, 256, (2, 32, 32, 3), dtype=np.uint8),
                             ["", "the target is the red ball which is to your left."])
         if not np.isfinite(probe).all():
@@ -232,7 +250,7 @@ class Encoder:
     def __repr__(self) -> str:
         return (f"Encoder(model_id={self.model_id!r}, family={self.family}, kind={self.kind}, dim={self.dim}, "
                 f"device={self.device}, dtype={str(self.dtype).removeprefix('torch.')}, preprocess={self.preprocess}, "
-                f"tiny={self.is_tiny})")
+                f"graph={self.graph}, tiny={self.is_tiny})")
 
     # public -------------------------------------------------------------------------------------------
 
@@ -335,7 +353,36 @@ class Encoder:
         return {k: v.to(self.device) for k, v in batch.items()}
 
     def _image_features(self, images: list[np.ndarray]) -> "torch.Tensor":
-        return _features(self._model.get_image_features(**self._pixels(images)))
+        pixels = self._pixels(images)
+        if self._traced is not None:
+            return self._traced(pixels["pixel_values"])
+        return _features(self._model.get_image_features(**pixels))
+
+    def _trace_image_tower(self) -> Any:
+        """The image tower traced with torch.jit.trace, or None (with a warning) if it does not give eager's
+        features on fresh inputs of other batch sizes (a trace records one path through the Python code)."""
+        import torch
+
+        rng = np.random.default_rng(1)
+        tower = _image_tower(self._model).eval()
+
+        def pixels(n: int) -> "torch.Tensor":
+            return self._pixels([rng.integers(0, 256, (n, 48, 64, 3), dtype=np.uint8)])["pixel_values"]
+
+        try:
+            with torch.inference_mode(), warnings.catch_warnings():
+                warnings.simplefilter("ignore")  # TracerWarnings about Python values recorded as constants
+                traced = torch.jit.trace(tower, (pixels(2),), check_trace=False, strict=False)
+                for n in (1, 3):
+                    x = pixels(n)
+                    want, got = tower(x), traced(x)
+                    tol = 1e-5 if self.dtype == torch.float32 else 1e-2
+                    if got.shape != want.shape or not torch.allclose(got, want, atol=tol, rtol=tol):
+                        raise ValueError(f"traced features differ from eager at batch {n}")
+        except (RuntimeError, ValueError) as exc:
+            log.warning("%s: tracing the image tower failed (%s); running it eagerly", self.model_id, exc)
+            return None
+        return traced
 
     def _text_features(self, texts: list[str]) -> "torch.Tensor":
         """L2-normalised float32 text features, each distinct string computed once and then cached."""
@@ -365,6 +412,21 @@ class Encoder:
     def _vilt(self, images: list[np.ndarray], texts: list[str]) -> "torch.Tensor":
         out = self._model(**self._tokens(texts), **self._pixels(images))
         return _l2(out.pooler_output.float())
+
+
+def _image_tower(model: Any) -> "torch.nn.Module":
+    """``get_image_features`` as a module that returns a tensor, for torch.jit.trace."""
+    import torch
+
+    class ImageTower(torch.nn.Module):
+        def __init__(self) -> None:
+            super().__init__()
+            self.model = model
+
+        def forward(self, pixel_values: "torch.Tensor") -> "torch.Tensor":
+            return _features(self.model.get_image_features(pixel_values=pixel_values))
+
+    return ImageTower()
 
 
 def _chunk_size(chunk: Any) -> tuple[int, ...] | None:
@@ -455,7 +517,7 @@ def resolve_dtype(dtype: str | None, device: str) -> "torch.dtype":
 
 
 def load_encoder(model: str, device: str = "cpu", dtype: str | None = None, kind: str = "joint",
-                 preprocess: str = "auto") -> Encoder:
+                 preprocess: str = "auto", graph: str = "auto") -> Encoder:
     """Load ``model`` (tiny name, so400m-random, directory or cached hub id) as an :class:`Encoder`.
 
     Raises ModelUnavailableError when the weights are not available locally (fast, no network) and
@@ -472,7 +534,7 @@ def load_encoder(model: str, device: str = "cpu", dtype: str | None = None, kind
         net, processor = build_random_siglip(so400m_config(), device, torch_dtype)
     else:
         net, processor = _from_pretrained(source, device, torch_dtype)
-    encoder = Encoder(source, net, processor, kind, device, torch_dtype, preprocess)
+    encoder = Encoder(source, net, processor, kind, device, torch_dtype, preprocess, graph)
     log.info("loaded %r", encoder)
     return encoder
 

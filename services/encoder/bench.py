@@ -40,11 +40,14 @@ class BenchParams:
     device: str = "cpu"
     dtype: str | None = None
     preprocess: str = "auto"
+    graph: str = "auto"
     threads: int = -1
     """torch CPU threads for raw and service; -1: 1 on CPU (stable on a shared 2-core box), torch's default on GPU."""
     producers: int = 2
     envs: int = 16
-    batches: int = 60
+    batches: int = 200
+    """Obs batches per producer per round: at about 2000 images/s a round of 200 lasts 3 s, long beside its
+    start and drain, and longer than the VM's speed stays put."""
     window: int = 2
     image_px: int = 256
     raw_s: float = 1.5
@@ -70,7 +73,8 @@ def run_bench(p: BenchParams) -> dict[str, Any]:
     threads = p.threads if p.threads >= 0 else (1 if device == "cpu" else 0)
     if threads:
         torch.set_num_threads(threads)
-    encoder = load_encoder(p.model, device=device, dtype=p.dtype, kind="joint", preprocess=p.preprocess)
+    encoder = load_encoder(p.model, device=device, dtype=p.dtype, kind="joint", preprocess=p.preprocess,
+                           graph=p.graph)
     rng = np.random.default_rng(0)
     # A pool of distinct images larger than a CPU cache, cycled through: the service sees fresh images every
     # batch, and the raw loop must not get the advantage of cache-hot inputs.
@@ -109,7 +113,8 @@ def run_bench(p: BenchParams) -> dict[str, Any]:
         "name": "encoder",
         "model": encoder.model_id, "tiny": encoder.is_tiny, "family": encoder.family, "dim": encoder.dim,
         "device": device, "gpu": torch.cuda.get_device_name(0) if device.startswith("cuda") else None,
-        "dtype": str(encoder.dtype).removeprefix("torch."), "preprocess": encoder.preprocess, "threads": threads,
+        "dtype": str(encoder.dtype).removeprefix("torch."), "preprocess": encoder.preprocess, "graph": encoder.graph,
+        "threads": threads,
         "params": asdict(p),
         "rows": rows,
         "raw_at_b": raw_b,
@@ -158,7 +163,8 @@ class ServiceMesh:
         self._stack.callback(self.watch.close)
         self.procs = [spawn_encoder(p.run, f"bench-enc{r}", hub, logdir / f"enc{r}.log", model=p.model,
                                     max_batch=p.max_batch, max_wait_ms=p.max_wait_ms, device=self.device,
-                                    dtype=p.dtype, preprocess=p.preprocess, threads=self.threads)
+                                    dtype=p.dtype, preprocess=p.preprocess, graph=p.graph,
+                                    threads=self.threads)
                       for r in range(p.replicas)]
         for proc in self.procs:
             self._stack.callback(stop_process, proc)
@@ -376,7 +382,8 @@ def render(result: dict[str, Any]) -> str:
     svc = result["service"]
     ratio = result["ratio"]
     lines = [f"encoder benchmark: {result['model']} ({label}), {result['family']}, dim {result['dim']}, "
-             f"{where}, {result['dtype']}, preprocess {result['preprocess']}, threads {result['threads']}",
+             f"{where}, {result['dtype']}, preprocess {result['preprocess']}, graph {result['graph']}, "
+             f"threads {result['threads']}",
              suite.table(result["rows"]),
              f"service batch sizes (images per model call): {svc['batch_size_hist']}",
              f"obs batches per model call: {svc['obs_per_call_hist']}",

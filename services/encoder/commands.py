@@ -19,6 +19,8 @@ Device = Annotated[str, typer.Option("--device", help="auto | cpu | cuda | cuda:
 Dtype = Annotated[Optional[str], typer.Option("--dtype", help="float32 | float16 | bfloat16 (default: float32 on CPU, float16 on GPU).")]
 Kind = Annotated[str, typer.Option("--kind", help="joint (image + text) | image | text.")]
 Preprocess = Annotated[str, typer.Option("--preprocess", help="auto | torch | processor: image preprocessing.")]
+Graph = Annotated[str, typer.Option("--graph", help="auto | trace | eager: the image tower traced with torch.jit "
+                                    "(checked against eager at load; auto: on a CPU) or run op by op.")]
 MaxBatch = Annotated[int, typer.Option("--max-batch", help="A batch closes at this many images ...")]
 MaxWait = Annotated[float, typer.Option("--max-wait-ms", help="... or this long after its first request.")]
 Threads = Annotated[int, typer.Option("--threads", help="torch CPU threads (0: torch's default).")]
@@ -41,6 +43,7 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         dtype: Dtype = None,
         kind: Kind = "joint",
         preprocess: Preprocess = "auto",
+        graph: Graph = "auto",
         threads: Threads = 0,
         ident: Annotated[str, typer.Option("--id", help="Replica id on the bus (default enc-<host>-<pid>).")] = "",
         inbox_batches: Annotated[int, typer.Option("--inbox-batches", help="Obs batches queued before delivery blocks.")] = 64,
@@ -54,8 +57,8 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         setup_logging("encoder", log_level)
         try:
             cfg = EncoderConfig(run=run, ident=ident or default_ident(), model=model, kind=kind, device=device,
-                                dtype=dtype, preprocess=preprocess, max_batch=max_batch, max_wait_ms=max_wait_ms,
-                                threads=threads, inbox_batches=inbox_batches)
+                                dtype=dtype, preprocess=preprocess, graph=graph, max_batch=max_batch,
+                                max_wait_ms=max_wait_ms, threads=threads, inbox_batches=inbox_batches)
         except ValueError as exc:
             raise fail(str(exc)) from None
         from services.encoder import service
@@ -80,10 +83,11 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         device: Device = "cpu",
         dtype: Dtype = None,
         preprocess: Preprocess = "auto",
+        graph: Graph = "auto",
         threads: Annotated[int, typer.Option("--threads", help="torch CPU threads for raw and service (0: torch's default; the CPU default 1 keeps 2-core figures stable).")] = -1,
         producers: Annotated[int, typer.Option("--producers", help="K stand-in sim workers feeding the service.")] = 2,
         envs: Annotated[int, typer.Option("--envs", help="Images per obs batch of each producer.")] = 16,
-        batches: Annotated[int, typer.Option("--batches", help="Obs batches each producer sends in the measured round.")] = 60,
+        batches: Annotated[int, typer.Option("--batches", help="Obs batches each producer sends in the measured round.")] = 200,
         window: Annotated[int, typer.Option("--window", help="Unanswered obs batches per producer.")] = 2,
         image_px: Annotated[int, typer.Option("--image-px", help="Side of the square camera images.")] = 256,
         raw_s: Annotated[float, typer.Option("--raw-s", help="Seconds of raw timing per batch size.")] = 1.5,
@@ -100,7 +104,8 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         setup_logging("bench-encoder", log_level)
         try:
             params = bench_mod.BenchParams(model=model, max_batch=max_batch, max_wait_ms=max_wait_ms, device=device,
-                                           dtype=dtype, preprocess=preprocess, threads=threads, producers=producers,
+                                           dtype=dtype, preprocess=preprocess, graph=graph, threads=threads,
+                                           producers=producers,
                                            envs=envs, batches=batches, window=window, image_px=image_px,
                                            raw_s=raw_s, replicas=replicas, rounds=rounds)
             result = bench_mod.run_bench(params)

@@ -76,7 +76,8 @@ def open_encoder(cfg: EncoderConfig) -> Encoder:
         import torch
 
         torch.set_num_threads(cfg.threads)
-    return load_encoder(cfg.model, device=cfg.device, dtype=cfg.dtype, kind=cfg.kind, preprocess=cfg.preprocess)
+    return load_encoder(cfg.model, device=cfg.device, dtype=cfg.dtype, kind=cfg.kind, preprocess=cfg.preprocess,
+                        graph=cfg.graph)
 
 
 # --- the loop's steps --------------------------------------------------------------------------------------
@@ -225,5 +226,5 @@ class Answers:
 
 def _describe(cfg: EncoderConfig, encoder: Encoder) -> dict[str, Any]:
     return {"model": encoder.model_id, "family": encoder.family, "kind": encoder.kind, "dim": encoder.dim,
-            "tiny": encoder.is_tiny, "device": encoder.device, "dtype": str(encoder.dtype).removeprefix("torch."),
+            "tiny": encoder.is_tiny, "device": encoder.device, "graph": encoder.graph, "dtype": str(encoder.dtype).removeprefix("torch."),
             "max_batch": cfg.max_batch, "max_wait_ms": cfg.max_wait_ms}

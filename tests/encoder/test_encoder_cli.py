@@ -24,6 +24,7 @@ def test_encoder_options_match_config_fields() -> None:
     (["--device", "tpu"], "device must be"),
     (["--id", "a/b"], "encoder id must match"),
     (["--max-wait-ms", "-1"], "max_wait_ms must be in 0..60000, got -1"),
+    (["--graph", "jit"], "graph must be auto | trace | eager, got 'jit'"),
 ])
 def test_bad_settings_fail_with_the_bad_value(args: list[str], message: str) -> None:
     result = CliRunner().invoke(app, ["encoder", *args])
