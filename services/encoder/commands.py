@@ -119,6 +119,6 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
     def _quick() -> dict:
         from services.encoder import bench as bench_mod
 
-        return bench_mod.run_bench(bench_mod.BenchParams(batches=30, raw_s=0.8, rounds=2))
+        return bench_mod.run_bench(bench_mod.BenchParams(batches=100, raw_s=0.8, rounds=2))
 
     suite.register("encoder", _quick)
