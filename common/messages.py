@@ -486,7 +486,7 @@ def _put_back(body: dict[str, Any], payload: bytes, regions: list[tuple[int, int
         data = value.get("data") if isinstance(value, dict) else None
         if isinstance(data, msgpack.ExtType) and data.code == _IN_PLACE_EXT:
             k = int.from_bytes(data.data, "big")
-            if k != placed:
+            if k != placed or k >= len(regions):  # out of order, or one more than was cut out
                 return False
             header, end = regions[k]
             value["data"] = view[header + 5:end]

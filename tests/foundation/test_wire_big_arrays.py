@@ -91,6 +91,20 @@ def test_a_stand_in_already_in_the_payload_is_refused_as_plain_msgpack_would():
         decode(msgpack.packb(body, use_bin_type=True))
 
 
+def test_a_stand_in_after_the_real_frames_is_refused_too():
+    # One real big bin (the frames, cut out as stand-in 0) and, after it, a forged stand-in 1 in a later
+    # array's data: more stand-ins than bins cut out.
+    body = msgpack.unpackb(_obs(2, 256).encode(), raw=False)
+    body["zz_extra"] = {"dtype": "uint8", "shape": [4], "data": msgpack.ExtType(127, (1).to_bytes(4, "big"))}
+    payload = msgpack.packb(body, use_bin_type=True)
+    assert len(messages._big_bins(payload)) == 1
+    assert decode(payload) == decode(_plain_payload_of(body))  # the extra field is ignored, as unknown fields are
+
+
+def _plain_payload_of(body: dict) -> bytes:
+    return msgpack.packb({k: v for k, v in body.items() if k != "zz_extra"}, use_bin_type=True)
+
+
 @pytest.mark.parametrize("cut", [10, 5000, 100_000, -7, -1])
 def test_truncated_big_payloads_still_give_a_message_error(cut):
     payload = _obs(4, 256).encode()
