@@ -226,5 +226,6 @@ class Answers:
 
 def _describe(cfg: EncoderConfig, encoder: Encoder) -> dict[str, Any]:
     return {"model": encoder.model_id, "family": encoder.family, "kind": encoder.kind, "dim": encoder.dim,
-            "tiny": encoder.is_tiny, "device": encoder.device, "graph": encoder.graph, "dtype": str(encoder.dtype).removeprefix("torch."),
+            "tiny": encoder.is_tiny, "device": encoder.device, "graph": encoder.graph,
+            "dtype": str(encoder.dtype).removeprefix("torch."),
             "max_batch": cfg.max_batch, "max_wait_ms": cfg.max_wait_ms}
