@@ -25,6 +25,7 @@ from typing import TYPE_CHECKING, Any, Sequence
 import numpy as np
 
 from services.encoder import tiny
+from services.encoder.config import GRAPHS
 
 if TYPE_CHECKING:
     import torch
@@ -41,13 +42,6 @@ PREPROCESS = ("auto", "torch", "processor")
 (resize bicubic with antialias, centre crop, rescale, normalise). ``auto``: torch for SigLIP and CLIP (on a
 CPU it resizes in uint8 like PIL, gives the same pixels and is 5-8x faster; on a GPU PIL would starve it);
 ViLT always uses its processor (its size rules and pixel mask stay there)."""
-GRAPH = ("auto", "trace", "eager")
-"""How the image tower runs: eager (transformers' Python modules, op by op) or trace (torch.jit.trace of the
-tower at load time, checked against eager: the whole forward then runs in C++ without the GIL, so another
-thread of the process, like the encoder service's decoder, no longer stalls it between ops; on a CPU the
-tiny model's call of 32 images went from 10.6-11.3 to 7.6-7.8 ms with a decoding thread beside it, 8.3-9.0 to
-7.8-8.3 ms alone). ``auto``: trace for SigLIP and CLIP on a CPU, eager elsewhere (ViLT's tower takes text
-too; on a GPU the ops are asynchronous and the gain is not measured)."""
 SO400M_RANDOM = "so400m-random"
 """Full-size SigLIP So400M/14-384 architecture with seeded random weights: the real speed, no download."""
 SO400M_HUB_ID = "google/siglip-so400m-patch14-384"
@@ -209,8 +203,8 @@ class Encoder:
                  dtype: "torch.dtype", preprocess: str = "auto", graph: str = "auto") -> None:
         if preprocess not in PREPROCESS:
             raise ValueError(f"preprocess must be one of {PREPROCESS}, got {preprocess!r}")
-        if graph not in GRAPH:
-            raise ValueError(f"graph must be one of {GRAPH}, got {graph!r}")
+        if graph not in GRAPHS:
+            raise ValueError(f"graph must be one of {GRAPHS}, got {graph!r}")
         if graph == "auto":
             graph = "trace" if source.family != "vilt" and device == "cpu" else "eager"
         if graph == "trace" and source.family == "vilt":
@@ -233,11 +227,7 @@ class Encoder:
         self._lock = threading.Lock()
         self.text_cache_hits = 0
         self.text_cache_misses = 0
-        self._traced: Any = None
-        self.graph = "eager"
-        if graph == "trace" and kind != "text":
-            self._traced = self._trace_image_tower()
-            self.graph = "trace" if self._traced is not None else "eager"
+        self._traced: Any = self._trace_image_tower() if graph == "trace" and kind != "text" else None
         probe = self.encode(np.random.default_rng(0).integers(0, 256, (2, 32, 32, 3), dtype=np.uint8),
                             ["", "the target is the red ball which is to your left."])
         if not np.isfinite(probe).all():
@@ -253,6 +243,18 @@ class Encoder:
                 f"graph={self.graph}, tiny={self.is_tiny})")
 
     # public -------------------------------------------------------------------------------------------
+
+    @property
+    def graph(self) -> str:
+        """trace when the image tower runs traced, eager otherwise (asked for, or the trace did not match).
+
+        eager runs transformers' Python modules op by op; trace is torch.jit.trace of the tower at load time,
+        checked against eager, after which the whole forward runs in C++ without the GIL, so another thread
+        of the process (the encoder service's decoder) no longer stalls it between ops: on a CPU the tiny
+        model's call of 32 images went from 10.6-11.3 to 7.6-7.8 ms with a decoding thread beside it (8.3-9.0
+        to 7.8-8.3 ms alone). ``graph="auto"`` traces SigLIP and CLIP on a CPU and stays eager elsewhere
+        (ViLT's tower takes text too; on a GPU the ops are asynchronous and the gain is not measured)."""
+        return "trace" if self._traced is not None else "eager"
 
     def encode(self, images: np.ndarray | Sequence[np.ndarray | PreparedImages] | None,
                texts: Sequence[str] | None) -> np.ndarray:

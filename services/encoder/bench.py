@@ -185,24 +185,24 @@ class ServiceMesh:
         p = self.p
         self.go.clear()
         before = _stats(self.session, p.run, p.replicas)
-        cpu_before = sum(_cpu_s(proc.pid) for proc in self.procs)
-        threads_before = [_thread_cpu_s(proc.pid) for proc in self.procs]
-        host_before, own_before = _host_busy_s(), time.process_time()
         started = [loadgen.produce_process(
             loadgen.ProducerSpec(run=p.run, worker=f"{prefix}{i}", batches=batches, index=i, envs=p.envs,
                                  image_px=p.image_px, window=p.window, seed=i), self.peer, self.go)
             for i in range(p.producers)]
         loadgen.wait_ready(started, 120)
+        # CPU counters from the go signal on: the producers' start-up is not part of the round.
+        cpu_before = sum(_cpu_s(proc.pid) for proc in self.procs)
+        threads_before = [_thread_cpu_s(proc.pid) for proc in self.procs]
+        host_before, own_before = _host_busy_s(), time.process_time()
         t_go = time.time()
         self.go.set()
         reports = loadgen.collect(started, 600)
         after = _stats(self.session, p.run, p.replicas)
-        service_cpu_s = sum(_cpu_s(proc.pid) for proc in self.procs) - cpu_before
-        host_busy_s = _host_busy_s() - host_before
-        threads = _threads_busy([_thread_cpu_s(proc.pid) for proc in self.procs], threads_before,
-                                max(r["t_last_answer"] for r in reports) - t_go)
-        images = sum(r["images"] for r in reports)
         span = max(r["t_last_answer"] for r in reports) - t_go
+        service_cpu_s = sum(_cpu_s(proc.pid) for proc in self.procs) - cpu_before
+        host_busy_s, host_span_s = _host_busy_s() - host_before, time.time() - t_go
+        threads = _threads_busy([_thread_cpu_s(proc.pid) for proc in self.procs], threads_before, span)
+        images = sum(r["images"] for r in reports)
         model_s = sum(st.get("encode_s_total", 0.0) - before.get(ident, {}).get("encode_s_total", 0.0)
                       for ident, st in after.items())
         latency = [ms for r in reports for ms in r["latency_ms"]]
@@ -226,7 +226,7 @@ class ServiceMesh:
             "by_encoder": _sum_dicts(r["by_encoder"] for r in reports),
             "threads_busy": threads,
             **dict(zip(("host_busy_cores", "host_kernel_cores", "host_steal_cores"),
-                       (host_busy_s / (time.time() - t_go)).tolist())),
+                       (host_busy_s / host_span_s).tolist())),
             "producers_cores": sum(r["cpu_s"] for r in reports) / span if span > 0 else 0.0,
             "bench_process_cores": (time.process_time() - own_before) / span if span > 0 else 0.0,
         }
@@ -279,13 +279,18 @@ def stop_process(proc: subprocess.Popen, timeout_s: float = 20) -> int | None:
 
 def _cpu_s(pid: int) -> float:
     """CPU seconds (user + system) a process has used so far, from /proc (0 where that is not readable)."""
-    import os
-
     try:
-        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        return _stat_cpu_s(Path(f"/proc/{pid}/stat").read_text())[1]
     except OSError:
         return 0.0
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def _stat_cpu_s(stat: str) -> tuple[str, float]:
+    """(name, user + system CPU seconds) from a /proc/<pid>[/task/<tid>]/stat line."""
+    import os
+
+    fields = stat.rsplit(")", 1)[1].split()  # the name, in parentheses, may hold spaces
+    return stat[stat.index("(") + 1:stat.rindex(")")], (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def _host_busy_s() -> np.ndarray:
@@ -313,12 +318,10 @@ def _thread_cpu_s(pid: int) -> dict[str, tuple[str, float]]:
         return out
     for tid in tids:
         try:
-            stat = Path(f"/proc/{pid}/task/{tid}/stat").read_text()
+            name, cpu = _stat_cpu_s(Path(f"/proc/{pid}/task/{tid}/stat").read_text())
         except OSError:  # ended meanwhile
             continue
-        fields = stat.rsplit(")", 1)[1].split()
-        name = "main" if tid == str(pid) else stat[stat.index("(") + 1:stat.rindex(")")]
-        out[tid] = (name, (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK"))
+        out[tid] = ("main" if tid == str(pid) else name, cpu)
     return out
 
 

@@ -7,6 +7,8 @@ from dataclasses import dataclass
 from common import keys
 
 KINDS = ("joint", "image", "text")
+GRAPHS = ("auto", "trace", "eager")
+"""How the image tower runs; what each means: Encoder.graph in services/encoder/backends.py."""
 DEVICES_HELP = "auto | cpu | cuda | cuda:N"
 
 
@@ -36,7 +38,7 @@ class EncoderConfig:
     """auto | torch | processor: image preprocessing (backends.PREPROCESS)."""
 
     graph: str = "auto"
-    """auto | trace | eager: how the image tower runs (backends.GRAPH; auto: traced on a CPU)."""
+    """auto | trace | eager: how the image tower runs (GRAPHS; auto: traced on a CPU)."""
 
     max_batch: int = 32
     """A batch closes once it holds this many images (an obs batch larger than this is encoded alone)."""
@@ -57,8 +59,8 @@ class EncoderConfig:
             raise ValueError(f"kind must be one of {KINDS}, got {self.kind!r}")
         if not (self.device in ("auto", "cpu", "cuda") or self.device.startswith("cuda:")):
             raise ValueError(f"device must be {DEVICES_HELP}, got {self.device!r}")
-        if self.graph not in ("auto", "trace", "eager"):
-            raise ValueError(f"graph must be auto | trace | eager, got {self.graph!r}")
+        if self.graph not in GRAPHS:
+            raise ValueError(f"graph must be {' | '.join(GRAPHS)}, got {self.graph!r}")
         if self.max_batch < 1:
             raise ValueError(f"max_batch must be >= 1, got {self.max_batch}")
         if not 0 <= self.max_wait_ms <= 60_000:
