@@ -23,3 +23,8 @@ def test_bench_record_pairs_each_recording_phase_with_its_neighbours(tmp_path) -
     assert result["ratio"]["value"] == pytest.approx(sum(expected) / 2)  # median of two
     # Every published observation batch was recorded, in every recording phase.
     assert all(p["obs_recorded"] == 20 for p in phases if p["phase"].startswith("on"))
+
+
+def test_bench_record_refuses_an_unknown_priority_before_running() -> None:
+    result = vlnav("bench", "record", "--priority", "high", check=False, timeout=60)
+    assert result.returncode == 2 and "'high'" in result.stderr
