@@ -37,7 +37,7 @@ def encode_accounting(directory: Path) -> dict:
     batch (1 = encoded once), and how the batches were shared out between the encoders."""
     sys.path.insert(0, str(ROOT))
     from common.messages import EmbBatch, ObsBatch, decode
-    from services.recorder import dataset
+    from common import dataset
 
     obs: Counter = Counter()
     emb: Counter = Counter()

@@ -43,7 +43,7 @@ RUN = "benchpipe"
 
 def _sim_loop(profile: str, envs: int, seconds: float, out: Any) -> None:
     from common.task import get_profile
-    from services.sim.bench import env_loop
+    from services.bench.sim import env_loop
 
     out.put(env_loop(get_profile(profile), envs, "pixels", seconds)["env_steps_per_s"])
 
@@ -64,7 +64,7 @@ def sim_alone(workers: int, envs: int, seconds: float, profile: str) -> float:
 def sample_frames(profile: str, n: int) -> tuple[np.ndarray, list[str]]:
     """n real ego frames and their instructions, from n episodes of the profile."""
     from common.task import get_profile
-    from services.sim.env import VecEnv
+    from common.env import VecEnv
 
     with VecEnv(get_profile(profile), n, obs_mode="pixels") as env:
         for i in range(n):
@@ -155,7 +155,7 @@ class StepLog:
 def pipeline_rate(model: str, workers: int, envs: int, splits: int, seconds: float, warmup_s: float,
                   checkpoint: Path, log_dir: Path, profile: str, max_wait_ms: float, threads: int) -> dict[str, Any]:
     """Steps/s of the whole loop with W sim workers, one encoder and one student, each its own process."""
-    from services.evaluator.launcher import Launcher, hub_session
+    from services.stack.launcher import Launcher, hub_session
 
     run = f"{RUN}{workers}x{envs}s{splits}"
     with hub_session() as (session, hub), Launcher(log_dir / run, hub) as launcher:

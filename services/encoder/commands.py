@@ -98,7 +98,7 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
     ) -> None:
         """Raw in-process images/s at batch sizes 1..B, service images/s under K producers, histogram, ratio."""
         from services.bench import suite
-        from services.encoder import bench as bench_mod
+        from services.bench import encoder as bench_mod
         from services.encoder.backends import ModelUnavailableError
 
         setup_logging("bench-encoder", log_level)
@@ -117,7 +117,7 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
     from services.bench import suite
 
     def _quick() -> dict:
-        from services.encoder import bench as bench_mod
+        from services.bench import encoder as bench_mod
 
         return bench_mod.run_bench(bench_mod.BenchParams(batches=100, raw_s=0.8, rounds=2))
 

@@ -62,9 +62,10 @@ def evaluate_cmd(
     """Evaluate one policy on episodes 0..N-1 of a seed; starts sims and the actor itself when none run."""
     from common import bus
     from services.evaluator.config import EvalConfig
-    from services.evaluator.launcher import Launcher, hub_session
+    from services.stack.launcher import Launcher, hub_session
     from services.evaluator.metrics import summarize
-    from services.evaluator.service import EvaluationError, evaluate
+    from services.evaluator.service import EvaluationError
+    from services.stack.evaluate import evaluate
 
     setup_logging("evaluate", log_level)
     try:
@@ -140,7 +141,7 @@ def pipeline_cmd(
     same seeds, controls, report. Every service runs as its own process on a peer mesh (no router)."""
     from common import bus
     from services.evaluator.config import PipelineConfig
-    from services.evaluator.pipeline import Pipeline, PipelineError, StageUI
+    from services.stack.pipeline import Pipeline, PipelineError, StageUI
 
     setup_logging("pipeline", log_level)
     try:
@@ -180,9 +181,9 @@ def compare_cmd(
 ) -> None:
     """One set of demonstrations re-encoded per model, one BC per model, the same evaluation seeds; table + chart."""
     from common import bus
-    from services.evaluator.compare import compare
+    from services.stack.compare import compare
     from services.evaluator.config import PipelineConfig
-    from services.evaluator.pipeline import PipelineError, StageUI
+    from services.stack.pipeline import PipelineError, StageUI
 
     setup_logging("compare", log_level)
     names = [m.strip() for m in models.split(",") if m.strip()]
@@ -214,7 +215,7 @@ def probe_spatial_cmd(
     log_level: LogLevel = "warning",
 ) -> None:
     """The paper's Table 1: cosine distances of joint embeddings, same versus different 3x3 grid cell."""
-    from services.evaluator.probe import ProbeError, run_probe
+    from services.stack.probe import ProbeError, run_probe
 
     setup_logging("probe", log_level)
     try:

@@ -111,8 +111,8 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         log_level: LogLevel = "warning",
     ) -> None:
         """Success rate and mean/min/max steps of an expert on seeded episodes (beside the paper's expert)."""
-        from services.evaluator.launcher import LaunchError
-        from services.expert import evaluate
+        from services.stack.launcher import LaunchError
+        from services.stack import expert_eval as evaluate
         from services.expert.config import EvalConfig
 
         setup_logging("expert-eval", log_level)
@@ -143,7 +143,7 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
     ) -> None:
         """Time of one expert answer per batch: PPO (features + MLP) against the pursuit expert (baseline)."""
         from services.bench import suite
-        from services.expert import bench as bench_mod
+        from services.bench import expert as bench_mod
 
         result = bench_mod.measure(rows, batches)
         typer.echo(suite.table(result["rows"]))
@@ -151,6 +151,6 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         suite.write_json(result, json_out)
 
     from services.bench import suite as _suite
-    from services.expert import bench as _bench
+    from services.bench import expert as _bench
 
     _suite.register("expert", lambda: _bench.measure(8, 300))

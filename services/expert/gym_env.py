@@ -23,7 +23,7 @@ class StateVecEnv(Sb3VecEnv):
     """``num_envs`` robots of ``task`` (training spawn ranges), episodes drawn from (seed, counter)."""
 
     def __init__(self, task: Task, num_envs: int, seed: int) -> None:
-        from services.sim.env import VecEnv
+        from common.env import VecEnv
 
         self.task = task
         self.sim = VecEnv(task, num_envs, obs_mode="state")

@@ -199,7 +199,7 @@ def bench_learner(
     student's round trip against the policy's in-process time."""
     setup_logging("bench", log_level)
     from services.bench import suite
-    from services.learner import bench
+    from services.bench import learner as bench
 
     result = bench.run(samples=samples, dim=dim, epochs=epochs, online_s=online_s, workers=workers, envs=envs,
                        rate_hz=rate_hz, student_steps=student_steps)
@@ -218,7 +218,7 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
     bench.command("learner")(bench_learner)
 
     def quick() -> dict:
-        from services.learner import bench as bench_mod
+        from services.bench import learner as bench_mod
 
         return bench_mod.run(samples=4000, dim=768, epochs=1, online_s=4.0, workers=2, envs=8, rate_hz=10.0,
                              student_steps=50)

@@ -2,7 +2,7 @@
 
 An ``.npz`` holds ``emb`` [M, D] float, ``actions`` [M, 2] float and ``episodes`` [M] int, and may hold
 ``model`` and ``kind`` (0-d strings) naming the encoder. MCAP recordings are read with the recorder's
-dataset reader (services/recorder/dataset.py), which joins embeddings with an actor's actions by ids.
+dataset reader (common/dataset.py), which joins embeddings with an actor's actions by ids.
 A directory stands for every ``*.npz`` and ``*.mcap`` file in it.
 """
 
@@ -102,7 +102,7 @@ def _load_npz(path: Path) -> TrainingData:
 
 
 def _load_mcap(paths: list[Path], actor: str, outcomes: list[str] | None) -> TrainingData:
-    from services.recorder import dataset
+    from common import dataset
 
     try:
         demos = dataset.load(paths, actor=actor, outcomes=outcomes)

@@ -88,7 +88,7 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         """Publish recorded observation batches back onto the bus, byte for byte."""
         from common import bus
         from services.recorder import replay as replay_mod
-        from services.recorder.dataset import RecordingError
+        from common.dataset import RecordingError
 
         setup_logging("replay", log_level)
         try:
@@ -117,8 +117,8 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         log_level: LogLevel = "info",
     ) -> None:
         """Write the same demonstrations with embeddings of another model (one set of demos, several encoders)."""
-        from services.recorder import reencode as reencode_mod
-        from services.recorder.dataset import RecordingError
+        from services.stack import reencode as reencode_mod
+        from common.dataset import RecordingError
 
         setup_logging("reencode", log_level)
         try:
@@ -171,7 +171,7 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
     ) -> None:
         """Recording throughput (MB/s, frames/s) and env steps/s with a recorder on vs off, in the same run."""
         from services.bench import suite
-        from services.recorder import bench as bench_mod
+        from services.bench import recorder as bench_mod
 
         setup_logging("bench", "warning")
         from services.recorder.config import PRIORITIES
@@ -193,6 +193,6 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
 
 
 def _quick_bench() -> dict:
-    from services.recorder import bench as bench_mod
+    from services.bench import recorder as bench_mod
 
     return bench_mod.run(envs=4, steps=60, rounds=1, images="raw")

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from common import bus, keys
-from services.recorder import dataset
+from common import dataset
 
 log = logging.getLogger(__name__)
 

@@ -4,7 +4,7 @@ A :class:`View` writes into one ``foxglove.Context``: whatever sinks that contex
 WebSocket server) get the channels. Topics (``<w>`` worker id, ``<i>`` env id):
 
 * ``/bus/obs/<w>``, ``/bus/emb/<w>``, ``/bus/act/<actor>/<w>``, ``/bus/episode/<w>``, ``/bus/policy``:
-  every bus payload byte for byte in a ``vlnav.BusMessage`` protobuf (services/recorder/schema.py).
+  every bus payload byte for byte in a ``vlnav.BusMessage`` protobuf (common/recording_schema.py).
 * ``/env/<w>/<i>/camera``: foxglove.RawImage rgb8 (or CompressedImage png), frame ``<w>/<i>/camera``.
 * ``/tf``: foxglove.FrameTransforms, world -> ``<w>/<i>/base_link`` -> ``<w>/<i>/camera`` (optical frame:
   x right, y down, z forward) from each observation's privileged state.
@@ -32,7 +32,7 @@ import numpy as np
 
 from common import messages
 from common.messages import ActBatch, EpisodeEvent, MessageError, ObsBatch
-from services.recorder import schema
+from common import recording_schema as schema
 from services.recorder.config import RecorderConfig, ViewConfig
 
 log = logging.getLogger(__name__)
@@ -52,7 +52,7 @@ EPISODE_SCHEMA = {"type": "object", "title": "vlnav.EpisodeEvent",
 def camera_in_base_link(tilt_deg: float) -> tuple[tuple[float, float, float], tuple[float, float, float, float]]:
     """Translation (m) and rotation (x, y, z, w) of the ego camera's optical frame in base_link.
 
-    Mirrors services/sim/arena.py: the camera sits at (0.042, 0, 0.05) and looks along the robot's +x pitched
+    Mirrors common/arena.py: the camera sits at (0.042, 0, 0.05) and looks along the robot's +x pitched
     down by the tilt. Optical convention (what Foxglove projects images with): x right, y down, z forward.
     """
     t = math.radians(tilt_deg)
@@ -246,7 +246,7 @@ class View:
     def _arena_scene(self, task: Any, t: int) -> Any:
         from foxglove.messages import CubePrimitive, SceneEntity, SceneUpdate, SpherePrimitive, TextPrimitive
 
-        from services.sim.arena import WALL_HEIGHT_M, WALL_THICKNESS_M
+        from common.arena import WALL_HEIGHT_M, WALL_THICKNESS_M
 
         h, th, wh = task.arena_half_size_m, WALL_THICKNESS_M, WALL_HEIGHT_M
         grey, wall = _color(0.5, 0.5, 0.5, 1.0), _color(0.85, 0.85, 0.8, 0.6)

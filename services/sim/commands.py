@@ -127,7 +127,7 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
     ) -> None:
         """Env steps/s (rendering and state-only, one core) and a zenoh sim worker vs the same loop in-process."""
         from services.bench import suite
-        from services.sim import bench as bench_mod
+        from services.bench import sim as bench_mod
 
         setup_logging("bench", "warning")
         result = bench_mod.run(envs=envs, seconds=seconds, image_px=image_px, rounds=rounds, latency_ms=latency_ms,
@@ -142,7 +142,7 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
     from services.bench import suite as _suite
 
     def _quick() -> dict:
-        from services.sim import bench as bench_mod
+        from services.bench import sim as bench_mod
 
         return bench_mod.run(envs=8, seconds=1.5, image_px=256, rounds=2)
 

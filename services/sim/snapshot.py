@@ -12,7 +12,7 @@ def write(out: Path, profile: str, seed: int, episode: int, steps: int, top_px: 
     from PIL import Image
 
     from common.task import get_profile
-    from services.sim.env import VecEnv
+    from common.env import VecEnv
     from services.sim.scripted_actor import pursuit
 
     if steps < 0:

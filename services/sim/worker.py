@@ -56,7 +56,7 @@ class SimWorker:
     """A VecEnv plus the episode schedule and message building of one sim worker."""
 
     def __init__(self, cfg: SimConfig, env: Any = None) -> None:
-        from services.sim.env import VecEnv
+        from common.env import VecEnv
 
         self.cfg = cfg
         self.task = cfg.task()

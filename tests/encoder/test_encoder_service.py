@@ -17,9 +17,9 @@ import pytest
 from common import bus, keys
 from common.messages import EmbBatch, ObsBatch, decode
 from services import status as status_mod
-from services.encoder import loadgen
+from services.bench import loadgen
 from services.encoder.backends import load_encoder
-from services.encoder.bench import spawn_encoder, stop_process
+from services.bench.encoder import spawn_encoder, stop_process
 
 RUN = "enctest"
 REPLICAS = ("enc-a", "enc-b")

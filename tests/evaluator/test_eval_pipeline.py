@@ -9,7 +9,7 @@ import sys
 
 import pytest
 
-from services.evaluator.launcher import vlnav_argv
+from services.stack.launcher import vlnav_argv
 
 
 @pytest.mark.slow

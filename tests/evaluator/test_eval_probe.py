@@ -7,7 +7,7 @@ import json
 import numpy as np
 
 from common.task import get_profile
-from services.evaluator import probe
+from services.stack import probe
 
 
 def test_sphere_centre_lands_in_its_cell():

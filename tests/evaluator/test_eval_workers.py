@@ -6,9 +6,9 @@ import json
 import threading
 
 from services.evaluator.config import EvalConfig
-from services.evaluator.launcher import Launcher, hub_session
+from services.stack.launcher import Launcher, hub_session
 from services.evaluator.metrics import summarize
-from services.evaluator.service import evaluate
+from services.stack.evaluate import evaluate
 
 # Which worker or env slot ran an episode is allowed to differ; nothing else is.
 PLACEMENT = ("worker", "env_id")
@@ -38,8 +38,8 @@ def test_one_and_two_workers_agree(tmp_path):
 
 def test_auto_uses_running_services(tmp_path):
     """With sims of the run already alive, evaluate starts nothing and collects what they produce."""
-    from services.evaluator import stack
-    from services.evaluator.launcher import vlnav_argv
+    from services.stack import description as stack
+    from services.stack.launcher import vlnav_argv
 
     cfg = EvalConfig(run="live", driver="expert", expert_policy="scripted", episodes=4, seed=2, workers=1, envs=4,
                      embedded="auto", timeout_s=240)

@@ -13,7 +13,7 @@ from common.messages import ActBatch, ObsBatch, decode
 from services.expert.config import ServeConfig
 from services.expert.pursuit import PursuitExpert
 from services.expert.service import Actor
-from services.sim.env import VecEnv
+from common.env import VecEnv
 
 
 def _obs_batch(run: str, worker: str, seq: int, profile: str = "paper", n: int = 3,
@@ -94,7 +94,7 @@ def test_serve_refuses_missing_checkpoint(tmp_path) -> None:
 def test_evaluation_over_bus_matches_in_process(tmp_path) -> None:
     """A real `vlnav sim` worker driven by a real `vlnav expert serve` runs the same episodes as the
     in-process evaluation (episodes are fixed by seed and index; pursuit is deterministic)."""
-    from services.expert import evaluate
+    from services.stack import expert_eval as evaluate
     from services.expert.config import EvalConfig
 
     cfg = EvalConfig(profile="reference", policy="pursuit", episodes=6, num_envs=3, seed=11)

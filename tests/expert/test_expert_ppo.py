@@ -11,10 +11,11 @@ import pytest
 from typer.testing import CliRunner
 
 from services.cli import app
-from services.expert import evaluate, features
+from services.expert import features
+from services.stack import expert_eval as evaluate
 from services.expert.config import EvalConfig, default_checkpoint
 from services.expert.ppo import PPOExpert, load_sidecar
-from services.sim.env import VecEnv
+from common.env import VecEnv
 from common import task as task_mod
 
 

@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from common import task as task_mod
-from services.expert import evaluate, features
+from services.expert import features
+from services.stack import expert_eval as evaluate
 from services.expert.config import EvalConfig
 from services.expert.pursuit import PursuitExpert, PursuitGains, _clips_other
 

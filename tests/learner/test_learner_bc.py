@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from services.learner.bench import synthetic
+from services.bench.learner import synthetic
 from services.learner.model import BCPolicy
 from services.learner.train import TrainConfig, split_by_episode, train_bc
 

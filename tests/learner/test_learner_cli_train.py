@@ -11,7 +11,7 @@ import numpy as np
 
 from common import keys
 from common.messages import ActBatch, EmbBatch, EpisodeEvent
-from services.learner.bench import synthetic
+from services.bench.learner import synthetic
 from services.learner.checkpoint import load_checkpoint
 
 VLNAV = [sys.executable, "-m", "services"]

@@ -11,7 +11,7 @@ import numpy as np
 from common import bus, keys
 from common.messages import PolicyUpdate, decode
 from services.learner import service
-from services.learner.bench import publish_stream, synthetic
+from services.bench.learner import publish_stream, synthetic
 from services.learner.checkpoint import from_policy_update, load_checkpoint
 from services.learner.config import LearnerConfig
 from services.learner.joiner import JoinedBatch

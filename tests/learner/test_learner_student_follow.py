@@ -8,7 +8,7 @@ import time
 
 from common import bus, keys
 from common.messages import ActBatch, decode
-from services.learner.bench import publish_stream
+from services.bench.learner import publish_stream
 
 
 def _peer(hub: str) -> list[str]:

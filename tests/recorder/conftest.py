@@ -44,7 +44,7 @@ def terminate(proc: subprocess.Popen, timeout_s: float = 30.0) -> str:
 @pytest.fixture(scope="session")
 def recorded(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Recorded]:
     from common import bus
-    from services.recorder import bench
+    from services.bench import recorder as bench
 
     tmp = tmp_path_factory.mktemp("recorded")
     hub = bus.free_tcp_endpoint()

@@ -115,7 +115,7 @@ def test_actions_instructions_and_episodes_are_json(recorded):
 
 
 def test_dataset_joins_embeddings_with_expert_actions_and_filters_by_outcome(recorded):
-    from services.recorder import dataset
+    from common import dataset
 
     d = dataset.load(recorded.files)
     assert len(d) == STEPS * ENVS and d.emb.shape == (STEPS * ENVS, 64) and d.model == "synthetic"
@@ -134,7 +134,7 @@ def test_dataset_joins_embeddings_with_expert_actions_and_filters_by_outcome(rec
 def test_recorded_payloads_are_the_published_bytes(recorded):
     import hashlib
 
-    from services.recorder import dataset
+    from common import dataset
 
     digests = [hashlib.sha256(r.payload).hexdigest() for r in dataset.iter_bus(recorded.files, ["obs"])]
     assert digests == recorded.published["obs_sha256"]

@@ -48,7 +48,7 @@ async def _client(port: int, want_topic: str, timeout_s: float) -> tuple[list[st
 def test_live_view_serves_transforms_over_websocket(tmp_path):
     from foxglove.messages import FrameTransforms
 
-    from services.recorder import bench
+    from services.bench import recorder as bench
 
     port = _free_port()
     hub = bus.free_tcp_endpoint()

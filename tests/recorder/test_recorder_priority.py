@@ -28,7 +28,7 @@ def _policies_and_nices(pid: int) -> list[tuple[int, int]]:
 
 @pytest.mark.skipif(not hasattr(os, "SCHED_IDLE"), reason="SCHED_IDLE is Linux only")
 def test_every_thread_of_a_running_recorder_is_at_idle_priority(tmp_path):
-    from services.recorder import bench
+    from services.bench import recorder as bench
 
     hub = bus.free_tcp_endpoint()
     with bus.open_session(bus.embedded_config(hub, listen_hub=True)) as session:

@@ -34,7 +34,8 @@ def test_replay_reproduces_the_recorded_batches_byte_for_byte(recorded):
 
 
 def test_replay_at_recorded_rate_takes_the_recorded_time(recorded, tmp_path):
-    from services.recorder import dataset, replay
+    from services.recorder import replay
+    from common import dataset
 
     recs = list(dataset.iter_bus(recorded.files, ["obs"]))
     span_s = (recs[-1].recv_ns - recs[0].recv_ns) / 1e9
@@ -51,7 +52,7 @@ def test_replay_at_recorded_rate_takes_the_recorded_time(recorded, tmp_path):
 
 
 def test_reencode_writes_new_embeddings_for_the_same_demonstrations(recorded, tmp_path):
-    from services.recorder import dataset
+    from common import dataset
 
     out = tmp_path / "tiny_clip.mcap"
     proc = subprocess.run([*VLNAV, "reencode", *map(str, recorded.files), "--model", "tiny-clip", "--out", str(out),

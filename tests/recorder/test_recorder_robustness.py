@@ -12,13 +12,13 @@ import numpy as np
 import pytest
 
 from common import bus, keys
-from services.recorder import dataset
+from common import dataset
 
 VLNAV = [sys.executable, "-m", "services"]
 
 
 def test_sigkilled_recording_still_reads(tmp_path):
-    from services.recorder import bench
+    from services.bench import recorder as bench
 
     hub = bus.free_tcp_endpoint()
     with bus.open_session(bus.embedded_config(hub, listen_hub=True)) as session:
@@ -124,7 +124,7 @@ def test_rotation_by_size(recorded, tmp_path):
 
 
 def test_bus_message_wrapper_matches_protobuf():
-    from services.recorder import schema
+    from common import recording_schema as schema
 
     payload = bytes(np.random.default_rng(0).integers(0, 256, 300_000, dtype=np.uint8))
     data = schema.encode("vlnav/r/obs/w0/e0", payload, 1_700_000_000_123_456_789)

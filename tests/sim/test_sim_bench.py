@@ -2,7 +2,7 @@
 
 import math
 
-from services.sim import bench
+from services.bench import sim as bench
 
 
 def test_bench_sim_measures_every_row():

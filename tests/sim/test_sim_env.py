@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from common.task import EpisodeSpec, get_profile
-from services.sim.env import VecEnv
+from common.env import VecEnv
 
 PAPER = get_profile("paper")
 

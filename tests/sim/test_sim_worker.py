@@ -15,7 +15,7 @@ from common.messages import ActBatch, EpisodeEvent, ObsBatch, decode
 from common.task import episode_spec
 from services.sim import scripted_actor, service
 from services.sim.config import SimConfig
-from services.sim.env import VecEnv
+from common.env import VecEnv
 from services.sim.worker import Rejected, SimWorker
 
 SMALL = (("image_size_px", 32),)
@@ -329,7 +329,7 @@ def test_a_restarted_driver_gets_the_waiting_batch_again_at_once():
 
 
 def test_workers_spread_evenly_over_encoders_and_fail_over_in_order() -> None:
-    from services.sim.service import pick_encoder
+    from common.routing import pick_encoder
 
     live = ["enc-b", "enc-a"]
     assert [pick_encoder(i, live, []) for i in range(4)] == ["enc-a", "enc-b", "enc-a", "enc-b"]

@@ -42,7 +42,7 @@ class NavEnv(gym.Env):
 
     def __init__(self, task: Task | str = "paper", seed: int = 0, first_episode: int = 0, episode_stride: int = 1,
                  render_mode: str | None = None) -> None:
-        from services.sim.env import VecEnv
+        from common.env import VecEnv
 
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
@@ -94,7 +94,7 @@ class NavVectorEnv(gym.vector.VectorEnv):
     metadata = {"autoreset_mode": AutoresetMode.SAME_STEP}
 
     def __init__(self, task: Task | str = "paper", num_envs: int = 8, seed: int = 0, first_episode: int = 0) -> None:
-        from services.sim.env import VecEnv
+        from common.env import VecEnv
 
         self.task = _task(task)
         self.num_envs = int(num_envs)

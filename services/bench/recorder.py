@@ -48,7 +48,7 @@ def drive(session: Any, run: str, worker: str = "w0", envs: int = 4, steps: int 
     in order, and the achieved steps/s.
     """
     from common import task as task_mod
-    from services.sim.env import VecEnv
+    from common.env import VecEnv
 
     task = task_mod.get_profile(profile, image_size_px=image_px)
     pubs = {name: bus.declare_publisher(session, key) for name, key in (
@@ -178,7 +178,7 @@ def writer_throughput(envs: int = 8, batches: int = 60, images: str = "raw") -> 
 
 def _rendered_payloads(envs: int, n: int) -> list[bytes]:
     from common import task as task_mod
-    from services.sim.env import VecEnv
+    from common.env import VecEnv
 
     task = task_mod.get_profile("paper")
     out = []

@@ -1,7 +1,7 @@
 """A stand-in sim worker for encoder benchmarks and tests: publishes synthetic ObsBatch, counts EmbBatch.
 
 It follows the sim worker's contract without MuJoCo (so the encoder, not the renderer, is what is measured):
-each batch goes to one live encoder (sorted live ids, index worker_index % count, services/sim's pick_encoder), at
+each batch goes to one live encoder (sorted live ids, index worker_index % count, common/routing.py), at
 most ``window`` batches are unanswered at a time (flow control), and a batch whose encoder disappears is
 re-published (same seq) to another live one. Every answer is counted per seq, so losses and duplicates show.
 Runs in its own process (spawn) through :func:`produce_process`.
@@ -38,7 +38,7 @@ class ProducerSpec:
     batches: int
     """Obs batches to send (seq 0 .. batches-1)."""
     index: int = 0
-    """Worker index: the stable encoder choice is the sim worker's (services.sim.service.pick_encoder)."""
+    """Worker index: the stable encoder choice is the sim worker's (common.routing.pick_encoder)."""
     envs: int = 16
     """Rows (images) per obs batch."""
     image_px: int = 256
@@ -90,7 +90,7 @@ def produce(spec: ProducerSpec, bus_cfg: bus.BusConfig, ready: Any = None, go: A
     """Send ``spec.batches`` obs batches and collect the answers. With ``ready``/``go`` (a queue and an
     event), announce readiness once an encoder is live and wait for ``go`` before the first send, so that
     several producers start together."""
-    from services.sim.service import pick_encoder  # the sim worker's routing, so the stand-in routes alike
+    from common.routing import pick_encoder  # the sim worker's routing, so the stand-in routes alike
 
     report = ProducerReport(worker=spec.worker)
     rng = np.random.default_rng(spec.seed)

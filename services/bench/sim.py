@@ -117,7 +117,7 @@ def _median(rows: list[dict[str, Any]]) -> dict[str, Any]:
 
 # ---------------------------------------------------------------------- bare env loop
 def env_loop(task: Any, envs: int, mode: str, seconds: float) -> dict[str, Any]:
-    from services.sim.env import VecEnv
+    from common.env import VecEnv
 
     actions = np.tile([0.8, 1.0], (envs, 1))
     episode = envs

@@ -17,7 +17,7 @@ import numpy as np
 
 from common import task as task_mod
 from common.task import EpisodeSpec, Task
-from services.sim import arena
+from common import arena
 
 logger = logging.getLogger(__name__)
 

@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 
 from common.task import Task, get_profile, instruction
-from services.sim import arena
+from common import arena
 
 log = logging.getLogger(__name__)
 

@@ -11,8 +11,8 @@ import time
 from pathlib import Path
 
 from services.evaluator.config import PipelineConfig
-from services.evaluator.launcher import Launcher, hub_session
-from services.evaluator.pipeline import Pipeline, PipelineError, StageUI, Variant
+from services.stack.launcher import Launcher, hub_session
+from services.stack.pipeline import Pipeline, PipelineError, StageUI, Variant
 
 log = logging.getLogger(__name__)
 

@@ -22,7 +22,7 @@ log = logging.getLogger(__name__)
 
 def run_in_process(cfg: EvalConfig, expert: Expert | None = None) -> list[dict[str, Any]]:
     """Episode summaries (``VecEnv.episode_summary``) of ``cfg.episodes`` episodes, in episode order."""
-    from services.sim.env import VecEnv
+    from common.env import VecEnv
 
     expert = expert or make(cfg.policy, cfg.profile, cfg.checkpoint, cfg.sample, sample_seed=cfg.seed)
     n = min(cfg.num_envs, cfg.episodes)
@@ -76,7 +76,7 @@ def run_over_bus(cfg: EvalConfig, log_dir: Path, run: str = "expert-eval", timeo
     """
     from common import bus, keys
     from common.messages import EpisodeEvent, MessageError, decode
-    from services.evaluator.launcher import Launcher, hub_session
+    from services.stack.launcher import Launcher, hub_session
 
     serve = ["expert", "serve", "--run", run, "--policy", cfg.policy, "--id", "eval"]
     if cfg.checkpoint is not None:

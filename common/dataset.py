@@ -21,7 +21,7 @@ import numpy as np
 
 from common import messages
 from common.messages import ActBatch, EmbBatch, EpisodeEvent, MessageError, ObsBatch
-from services.recorder import schema
+from common import recording_schema as schema
 
 log = logging.getLogger(__name__)
 

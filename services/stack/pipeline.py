@@ -19,10 +19,11 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, Callable, Iterator
 
-from services.evaluator import stack
+from services.stack import description as stack
 from services.evaluator.config import EvalConfig, PipelineConfig
-from services.evaluator.launcher import LaunchError, Launcher, hub_session
-from services.evaluator.service import EpisodeCollector, EvaluationError, evaluate
+from services.stack.launcher import LaunchError, Launcher, hub_session
+from services.evaluator.service import EpisodeCollector, EvaluationError
+from services.stack.evaluate import evaluate
 
 log = logging.getLogger(__name__)
 
@@ -232,7 +233,7 @@ class Pipeline:
 
     def _blocking(self, name: str, args: list[str], timeout_s: float | None = None) -> None:
         """Run one `vlnav` command to completion (not a bus service: no bus options)."""
-        from services.evaluator.launcher import vlnav_argv
+        from services.stack.launcher import vlnav_argv
 
         child = self.launcher.start(name, vlnav_argv(*args), bus_args=False)
         try:

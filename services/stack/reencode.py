@@ -16,7 +16,7 @@ from typing import Any
 
 from common import keys, messages
 from common.messages import EmbBatch, MessageError, ObsBatch
-from services.recorder import dataset
+from common import dataset
 from services.recorder.config import IMAGE_MODES, RecorderConfig, ViewConfig
 from services.recorder.writer import Recording
 

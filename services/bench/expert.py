@@ -14,7 +14,7 @@ from common import task as task_mod
 def measure(batch_rows: int = 8, batches: int = 300, profile: str = "paper") -> dict[str, Any]:
     from services.bench import suite
     from services.expert.policies import make
-    from services.sim.env import VecEnv
+    from common.env import VecEnv
 
     task = task_mod.get_profile(profile)
     with VecEnv(task, batch_rows, obs_mode="state") as env:

@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 
 from common import bus
-from services.encoder import loadgen
+from services.bench import loadgen
 
 log = logging.getLogger(__name__)
 

@@ -1,0 +1,111 @@
+"""`vlnav evaluate`: an evaluation run against a running cluster, or on services started here for it.
+
+When no sim worker of the run is alive it starts what the evaluation needs (sim workers, the driving actor,
+for a student also an encoder) as child processes on the embedded mesh, and stops them afterwards; against a
+running cluster it only listens (services.evaluator.service.EpisodeCollector).
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+from common import bus
+from services.evaluator.config import EvalConfig
+from services.evaluator.service import EpisodeCollector, EvaluationError, Progress
+from services.stack import description as stack
+from services.stack.launcher import LaunchError, Launcher
+
+log = logging.getLogger(__name__)
+
+
+def start_actor(launcher: Launcher, session, cfg: EvalConfig, stop: threading.Event | None = None) -> None:
+    """Start (and wait for) the driving actor of ``cfg`` and, for a student, its encoder."""
+    if cfg.driver == "expert":
+        launcher.start_vlnav(f"{cfg.run}-expert", *stack.expert_args(cfg.run, cfg.expert_policy,
+                                                                      cfg.expert_checkpoint, cfg.profile),
+                             service="expert")
+        launcher.wait_alive(session, cfg.run, "expert", 1, cfg.start_timeout_s, stop)
+        return
+    if not cfg.checkpoint:
+        raise EvaluationError("an embedded student evaluation needs --checkpoint (a BC checkpoint)")
+    if not Path(cfg.checkpoint).exists():
+        raise EvaluationError(f"student checkpoint not found: {cfg.checkpoint!r}")
+    launcher.start_vlnav(f"{cfg.run}-encoder", *stack.encoder_args(cfg.run, cfg.model, "enc0", cfg.emb_kind),
+                         service="encoder")
+    launcher.start_vlnav(f"{cfg.run}-student", *stack.student_args(cfg.run, cfg.checkpoint), service="student")
+    launcher.wait_alive(session, cfg.run, "encoder", 1, cfg.start_timeout_s, stop)
+    launcher.wait_alive(session, cfg.run, "student", 1, cfg.start_timeout_s, stop)
+
+
+def sim_spec(cfg: EvalConfig) -> stack.SimSpec:
+    # The expert reads privileged state only: no rendering or encoding needed for it.
+    return stack.SimSpec(run=cfg.run, driver=cfg.driver, episodes=cfg.episodes, seed=cfg.seed, profile=cfg.profile,
+                         workers=cfg.workers, envs=cfg.envs,
+                         obs_mode="state" if cfg.driver == "expert" else "pixels",
+                         evaluation=True, prompt_style=cfg.prompt_style)
+
+
+def evaluate(session, cfg: EvalConfig, stop: threading.Event, launcher: Launcher | None = None,
+             progress: Progress | None = None) -> list[dict[str, Any]]:
+    """Episode records of episodes 0..cfg.episodes-1 (sorted by episode), starting services if needed.
+
+    ``session`` must be the hub of ``launcher``'s mesh when services are started. Embedded children started
+    here are stopped before returning, whatever happens.
+    """
+    collector = EpisodeCollector(session, cfg.run, cfg.driver, cfg.seed, cfg.episodes)
+    # Declared once the collector listens: workers started with `--wait-for evaluator/<driver>` begin then.
+    presence = bus.Presence(session, cfg.run, "evaluator", cfg.driver,
+                            stats=lambda: {"ended": len(collector.records), "episodes": cfg.episodes})
+    started: list[str] = []
+    try:
+        embedded = cfg.embedded == "always" or (
+            cfg.embedded == "auto" and not bus.alive(session, cfg.run, "sim", timeout_s=1.0))
+        if embedded:
+            if launcher is None:
+                raise EvaluationError("no sim worker is alive for run %r and no launcher was given" % cfg.run)
+            before = set(launcher.children)
+            start_actor(launcher, session, cfg, stop)
+            spec = sim_spec(cfg)
+            for i in range(cfg.workers):
+                launcher.start_vlnav(f"{cfg.run}-sim{i}", *stack.sim_args(spec, i), service="sim")
+            started = [n for n in launcher.children if n not in before]
+            log.info("evaluation %s: started %s", cfg.run, ", ".join(started))
+        else:
+            log.info("evaluation %s: using the running services (no embedded start)", cfg.run)
+        _wait(collector, cfg, stop, launcher, started, progress)
+    except LaunchError as exc:
+        raise EvaluationError(str(exc)) from None
+    finally:
+        presence.close()
+        collector.close()
+        if launcher is not None and started:
+            launcher.stop(started)
+    if collector.counts["duplicate"]:
+        log.info("ignored %d duplicate end events", collector.counts["duplicate"])
+    return collector.sorted_records()
+
+
+def _wait(collector: EpisodeCollector, cfg: EvalConfig, stop: threading.Event, launcher: Launcher | None,
+          started: list[str], progress: Progress | None) -> None:
+    deadline = time.monotonic() + cfg.timeout_s
+    sims = [n for n in started if "-sim" in n]
+    while not collector.done:
+        if stop.is_set():
+            raise EvaluationError(f"stopped with {len(collector.records)}/{cfg.episodes} episodes ended")
+        if time.monotonic() > deadline:
+            raise EvaluationError(f"timed out after {cfg.timeout_s:.0f} s: {len(collector.records)}/"
+                                  f"{cfg.episodes} episodes ended; missing {collector.missing()[:10]}")
+        if collector.drain(0.5) and progress is not None:
+            progress(len(collector.records), cfg.episodes, collector.successes)
+        if launcher is not None and started:
+            launcher.check(started)
+            if sims and all(not launcher.children[n].alive() for n in sims if n in launcher.children):
+                # Every worker exited cleanly: its last events are already in flight; take them, then judge.
+                collector.drain(1.0)
+                if not collector.done:
+                    raise EvaluationError(f"sim workers finished but episodes {collector.missing()[:10]} never "
+                                          "ended (lost events?)")
