@@ -1,51 +1,360 @@
-"""Pieces every `vlnav` command shares: the bus options, logging set-up, and running a service until stopped."""
+"""The config is the CLI: a frozen dataclass states a command's parameters once, and this module derives the
+typer options (names, help, defaults, repeatable lists, choices), builds and validates the config, and runs
+the command with one error policy (``common.errors``).
+
+A field's help is its attribute docstring; ``opt(...)`` in a field's metadata adds what a name alone cannot
+say (another flag spelling, an alias, a parser from CLI text). Every command also takes ``--config FILE``
+(JSON or TOML of field values, below the options given) and ``--print-config`` (the resolved config as JSON),
+and a service command the bus options. ``save_config``/``load_config`` write and read the same JSON, which
+is how the launcher starts a child: ``vlnav sim --config RUN_DIR/configs/sim0.json``.
+"""
 
 from __future__ import annotations
 
+import ast
+import dataclasses
+import enum
+import functools
+import inspect
+import json
 import logging
 import os
 import sys
-from typing import Annotated, Optional
+import textwrap
+import threading
+import tomllib
+import types
+import typing
+from collections.abc import Callable
+from pathlib import Path
+from typing import Annotated, Any, Optional, Union
 
 import typer
 
 from common.bus import BusConfig
+from common.errors import UserError, VlnavError
+
+log = logging.getLogger(__name__)
 
 DEFAULT_CONNECT = "tcp/127.0.0.1:7447"
 """Where services look for the bus when nothing is configured: a `vlnav router` on this host."""
 
-# --- bus options, repeated in every service command (typer has no shared option groups) -----------------
+# --- field metadata -------------------------------------------------------------------------------------
 
-Mode = Annotated[Optional[str], typer.Option("--mode", help="Zenoh mode: peer | client | router. Env VLNAV_MODE.", rich_help_panel="Bus")]
-Listen = Annotated[Optional[list[str]], typer.Option("--listen", help="Endpoint to listen on (repeatable), e.g. tcp/0.0.0.0:7447. Env VLNAV_LISTEN.", rich_help_panel="Bus")]
-Connect = Annotated[Optional[list[str]], typer.Option("--connect", help=f"Endpoint to connect to (repeatable). Env VLNAV_CONNECT. Default {DEFAULT_CONNECT} when neither listen nor connect is set.", rich_help_panel="Bus")]
-ZenohConfig = Annotated[Optional[str], typer.Option("--zenoh-config", help="JSON5 zenoh config file applied first (TLS, auth). Env VLNAV_ZENOH_CONFIG.", rich_help_panel="Bus")]
-Multicast = Annotated[Optional[bool], typer.Option("--multicast/--no-multicast", help="Multicast scouting (off by default). Env VLNAV_MULTICAST.", rich_help_panel="Bus")]
+
+@dataclasses.dataclass(frozen=True)
+class Opt:
+    """How one config field appears on the command line (everything optional)."""
+
+    flag: str | None = None
+    """The option's name; default ``--field-name``."""
+    aliases: tuple[str, ...] = ()
+    """Other accepted spellings (e.g. ``--color-only`` beside ``--colour-only``)."""
+    parse: Callable[[Any], Any] | None = None
+    """CLI value -> field value (e.g. ``["a=1"]`` -> ``(("a", 1),)``); the CLI type is then ``cli_type``."""
+    cli_type: Any = None
+    """Type of the CLI value when ``parse`` is given (default str, or list[str] for a tuple field)."""
+    positional: bool = False
+    """An argument instead of an option."""
+    envvar: str | None = None
+    """Environment variable read when the option is absent."""
+    choices: tuple[str, ...] = ()
+    """Accepted values of a text field (checked by the CLI, listed in --help)."""
+    help: str | None = None
+    """Help text; default the field's docstring."""
+    cli: bool = True
+    """False keeps the field off the command line (set by code or by --config only)."""
+
+
+def opt(**kwargs: Any) -> dict[str, Opt]:
+    """Field metadata: ``field(default=8, metadata=opt(flag="--envs"))``."""
+    return {"cli": Opt(**kwargs)}
+
+
+def field_opt(f: dataclasses.Field) -> Opt:
+    return f.metadata.get("cli") or Opt()
+
+
+@functools.cache
+def field_docs(cls: type) -> dict[str, str]:
+    """Attribute docstrings of a dataclass and its bases (the string right under ``name: type = ...``)."""
+    docs: dict[str, str] = {}
+    for klass in reversed(cls.__mro__):
+        if not dataclasses.is_dataclass(klass):
+            continue
+        try:
+            tree = ast.parse(textwrap.dedent(inspect.getsource(klass)))
+        except (OSError, TypeError):  # no source (frozen app): help falls back to the name
+            continue
+        body = tree.body[0].body if tree.body and isinstance(tree.body[0], ast.ClassDef) else []
+        for node, nxt in zip(body, body[1:]):
+            if (isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name)
+                    and isinstance(nxt, ast.Expr) and isinstance(nxt.value, ast.Constant)
+                    and isinstance(nxt.value.value, str)):
+                docs[node.target.id] = inspect.cleandoc(nxt.value.value)
+    return docs
+
+
+def flag_of(f: dataclasses.Field) -> str:
+    return field_opt(f).flag or "--" + f.name.replace("_", "-")
+
+
+def cli_fields(cls: type) -> list[dataclasses.Field]:
+    return [f for f in dataclasses.fields(cls) if f.init and field_opt(f).cli]
+
+
+# --- values: JSON-able dicts <-> configs ------------------------------------------------------------------
+
+
+def _hints(cls: type) -> dict[str, Any]:
+    return typing.get_type_hints(cls)
+
+
+def _strip_optional(tp: Any) -> tuple[Any, bool]:
+    if typing.get_origin(tp) in (Union, types.UnionType):
+        args = [a for a in typing.get_args(tp) if a is not type(None)]
+        if len(args) == 1 and len(typing.get_args(tp)) == 2:
+            return args[0], True
+    return tp, False
+
+
+def coerce(tp: Any, value: Any) -> Any:
+    """A JSON or CLI value as the field type wants it: lists become tuples, text becomes a Path or an Enum."""
+    tp, optional = _strip_optional(tp)
+    if value is None:
+        return None
+    origin = typing.get_origin(tp)
+    if origin is tuple:
+        args = typing.get_args(tp)
+        if not isinstance(value, (list, tuple)):
+            raise UserError(f"expected a list, got {value!r}")
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(coerce(args[0], v) for v in value)
+        if args and len(args) != len(value):
+            raise UserError(f"expected {len(args)} values, got {value!r}")
+        return tuple(coerce(a, v) for a, v in zip(args, value)) if args else tuple(value)
+    if isinstance(tp, type) and issubclass(tp, enum.Enum):
+        return value if isinstance(value, tp) else tp(value)
+    if tp is Path:
+        return Path(value)
+    if tp is float and isinstance(value, int) and not isinstance(value, bool):
+        return float(value)
+    return value
+
+
+def to_dict(cfg: Any) -> dict[str, Any]:
+    """A config as JSON-able values (tuples as lists, Paths and Enums as text)."""
+    def plain(v: Any) -> Any:
+        if isinstance(v, (list, tuple)):
+            return [plain(x) for x in v]
+        if isinstance(v, enum.Enum):
+            return v.value
+        if isinstance(v, Path):
+            return str(v)
+        if dataclasses.is_dataclass(v) and not isinstance(v, type):
+            return to_dict(v)
+        return v
+    return {f.name: plain(getattr(cfg, f.name)) for f in dataclasses.fields(cfg) if f.init}
+
+
+def build(cls: type, values: dict[str, Any]) -> Any:
+    """``cls(**values)`` with values coerced to the field types; any problem is a one-line UserError."""
+    hints = _hints(cls)
+    known = {f.name for f in dataclasses.fields(cls) if f.init}
+    unknown = sorted(set(values) - known)
+    if unknown:
+        raise UserError(f"unknown {cls.__name__} field(s) {', '.join(unknown)}; known: {', '.join(sorted(known))}")
+    try:
+        return cls(**{k: coerce(hints[k], v) for k, v in values.items()})
+    except VlnavError:
+        raise
+    except (TypeError, ValueError) as exc:
+        raise UserError(str(exc)) from None
+
+
+def save_config(cfg: Any, path: str | Path) -> Path:
+    """Write a resolved config (with its class, so a reader knows what it is) as JSON."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    kind = f"{type(cfg).__module__}.{type(cfg).__qualname__}"
+    path.write_text(json.dumps({"config": kind, "fields": to_dict(cfg)}, indent=2) + "\n")
+    return path
+
+
+def read_values(path: str | Path) -> dict[str, Any]:
+    """Field values of a config file: JSON written by ``save_config`` (or a bare object), or TOML."""
+    path = Path(path)
+    if not path.is_file():
+        raise UserError(f"config file not found: {str(path)!r}")
+    try:
+        text = path.read_text()
+        data = tomllib.loads(text) if path.suffix == ".toml" else json.loads(text)
+    except (ValueError, UnicodeDecodeError) as exc:
+        raise UserError(f"config file {str(path)!r} does not parse: {exc}") from None
+    if not isinstance(data, dict):
+        raise UserError(f"config file {str(path)!r} must hold an object of field values")
+    fields = data.get("fields", data) if "config" in data else data
+    if not isinstance(fields, dict):
+        raise UserError(f"config file {str(path)!r}: 'fields' must be an object")
+    return {k.replace("-", "_"): v for k, v in fields.items()}
+
+
+def load_config(cls: type, path: str | Path, **overrides: Any) -> Any:
+    return build(cls, {**read_values(path), **overrides})
+
+
+def to_argv(cfg: Any) -> list[str]:
+    """Options that rebuild ``cfg`` from the command line (only fields that differ from their default)."""
+    argv: list[str] = []
+    positional: list[str] = []
+    for f in cli_fields(type(cfg)):
+        meta, value = field_opt(f), getattr(cfg, f.name)
+        default = f.default if f.default is not dataclasses.MISSING else (
+            f.default_factory() if f.default_factory is not dataclasses.MISSING else dataclasses.MISSING)
+        if value == default and not meta.positional:
+            continue
+        if meta.parse is not None:
+            raise ValueError(f"{f.name}: a parsed field has no argv form; start the child with --config")
+        plain = to_dict(cfg)[f.name]
+        if meta.positional:
+            positional += [str(v) for v in plain] if isinstance(plain, list) else [str(plain)]
+        elif isinstance(value, bool):
+            argv.append(flag_of(f) if value else "--no-" + flag_of(f)[2:])
+        elif isinstance(plain, list) and typing.get_origin(_strip_optional(_hints(type(cfg))[f.name])[0]) is tuple \
+                and typing.get_args(_strip_optional(_hints(type(cfg))[f.name])[0])[-1] is Ellipsis:
+            for v in plain:
+                argv += [flag_of(f), str(v)]
+        elif isinstance(plain, list):
+            argv += [flag_of(f), *map(str, plain)]
+        elif value is not None:
+            argv += [flag_of(f), str(plain)]
+    return positional + argv
+
+
+# --- typer parameters from fields -------------------------------------------------------------------------
+
+
+def _cli_type(f: dataclasses.Field, tp: Any) -> tuple[Any, bool]:
+    """(type typer sees, whether the CLI list must become a tuple)."""
+    meta = field_opt(f)
+    tp, _ = _strip_optional(tp)
+    if meta.parse is not None:
+        return meta.cli_type or (list[str] if typing.get_origin(tp) is tuple else str), False
+    if typing.get_origin(tp) is tuple:
+        args = typing.get_args(tp)
+        if len(args) == 2 and args[1] is Ellipsis:
+            return list[args[0]], True  # type: ignore[valid-type]
+        return tp, False
+    return tp, False
+
+
+def _cli_default(f: dataclasses.Field, hint: Any) -> Any:
+    """The field's default as typer shows and parses it (MISSING for a required field)."""
+    if f.default is not dataclasses.MISSING:
+        default = f.default
+    elif f.default_factory is not dataclasses.MISSING:
+        default = f.default_factory()
+    else:
+        return dataclasses.MISSING
+    if field_opt(f).parse is not None or default is None:
+        return None
+    if isinstance(default, tuple):
+        args = typing.get_args(_strip_optional(hint)[0])
+        if len(args) == 2 and args[1] is Ellipsis:
+            return list(default) or None
+        return default
+    if isinstance(default, enum.Enum):
+        return default.value
+    return default
+
+
+def _parameter(cls: type, f: dataclasses.Field, hint: Any, panel: str | None) -> inspect.Parameter:
+    meta = field_opt(f)
+    help_text = (meta.help or field_docs(cls).get(f.name, "")).replace("``", "")
+    if meta.choices:  # checked in config_from_options: this typer has no choice type for plain text
+        help_text = f"{help_text} One of: {' | '.join(meta.choices)}."
+    default = _cli_default(f, hint)
+    cli_tp, _ = _cli_type(f, hint)
+    if meta.positional:
+        info: Any = typer.Argument(help=help_text, metavar=f.name.upper(), show_default=False)
+    else:
+        base, _ = _strip_optional(hint)
+        names = [flag_of(f), *meta.aliases]
+        if base is bool and meta.parse is None:
+            names = [f"{flag_of(f)}/--no-{flag_of(f)[2:]}", *meta.aliases]
+        envvar = meta.envvar or ("VLNAV_RUN" if f.name == "run" else None)
+        info = typer.Option(*names, envvar=envvar, rich_help_panel=panel, help=help_text,
+                            show_default=default not in (None, "", [], ()))
+    if default is dataclasses.MISSING:
+        return inspect.Parameter(f.name, inspect.Parameter.KEYWORD_ONLY, annotation=Annotated[cli_tp, info])
+    annotation = Annotated[cli_tp if default is not None else Optional[cli_tp], info]
+    return inspect.Parameter(f.name, inspect.Parameter.KEYWORD_ONLY, annotation=annotation, default=default)
+
+
+def config_parameters(cls: type, panel: str | None = None) -> list[inspect.Parameter]:
+    hints = _hints(cls)
+    params = [_parameter(cls, f, hints[f.name], panel) for f in cli_fields(cls)]
+    return sorted(params, key=lambda p: p.default is not inspect.Parameter.empty)  # required ones first
+
+
+def config_from_options(cls: type, options: dict[str, Any], config_file: str | None = None) -> Any:
+    """The config from a file's values, then the options the user gave (absent or None = not given)."""
+    values = read_values(config_file) if config_file else {}
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    for name, value in options.items():
+        if value is None or name not in fields:
+            continue
+        meta = field_opt(fields[name])
+        if meta.choices and value not in meta.choices:
+            raise UserError(f"{flag_of(fields[name])} must be one of {' | '.join(meta.choices)}, got {value!r}")
+        if meta.parse is not None:
+            try:
+                value = meta.parse(value)
+            except ValueError as exc:
+                raise UserError(f"{flag_of(fields[name])}: {exc}") from None
+        values[name] = value
+    return build(cls, values)
+
+
+# --- the shared options -----------------------------------------------------------------------------------
+
+BUS_PANEL = "Bus"
+Mode = Annotated[Optional[str], typer.Option("--mode", help="Zenoh mode: peer | client | router. Env VLNAV_MODE.", rich_help_panel=BUS_PANEL)]
+Listen = Annotated[Optional[list[str]], typer.Option("--listen", help="Endpoint to listen on (repeatable), e.g. tcp/127.0.0.1:7447. Env VLNAV_LISTEN.", rich_help_panel=BUS_PANEL)]
+Connect = Annotated[Optional[list[str]], typer.Option("--connect", help=f"Endpoint to connect to (repeatable). Env VLNAV_CONNECT. Default {DEFAULT_CONNECT} when neither listen nor connect is set.", rich_help_panel=BUS_PANEL)]
+ZenohConfig = Annotated[Optional[str], typer.Option("--zenoh-config", help="JSON5 zenoh config file applied first (TLS, auth). Env VLNAV_ZENOH_CONFIG.", rich_help_panel=BUS_PANEL)]
+Multicast = Annotated[Optional[bool], typer.Option("--multicast/--no-multicast", help="Multicast scouting (off by default). Env VLNAV_MULTICAST.", rich_help_panel=BUS_PANEL)]
 Run = Annotated[str, typer.Option("--run", help="Run name: every key of a run starts with vlnav/<run>/. Env VLNAV_RUN.", envvar="VLNAV_RUN")]
 LogLevel = Annotated[str, typer.Option("--log-level", help="debug | info | warning | error", envvar="VLNAV_LOG_LEVEL")]
+ConfigFile = Annotated[Optional[str], typer.Option("--config", help="JSON or TOML file of this command's settings; options given here override it.")]
+PrintConfig = Annotated[bool, typer.Option("--print-config", help="Print the resolved settings as JSON and exit.")]
+
+_BUS_NAMES = ("mode", "listen", "connect", "zenoh_config", "multicast")
+_COMMON_NAMES = ("log_level", "config", "print_config")
 
 
 def bus_config(mode: str | None, listen: list[str] | None, connect: list[str] | None,
                zenoh_config: str | None, multicast: bool | None) -> BusConfig:
-    """BusConfig from CLI options over the environment; exits with a clear message on bad settings."""
+    """BusConfig from CLI options over the environment; a UserError on bad settings."""
     try:
         cfg = BusConfig.from_env(mode=mode, listen=tuple(listen or ()), connect=tuple(connect or ()),
                                  config_file=zenoh_config, multicast=multicast)
         if not cfg.listen and not cfg.connect and not cfg.multicast and not cfg.config_file and cfg.mode != "router":
             cfg = BusConfig.from_env(mode=mode, connect=(DEFAULT_CONNECT,), config_file=zenoh_config, multicast=multicast)
     except ValueError as exc:
-        raise typer.BadParameter(str(exc)) from None
+        raise UserError(str(exc)) from None
     return cfg
 
 
 QUIET_LOGGERS = ("zenoh", "foxglove", "transformers", "urllib3", "matplotlib", "PIL", "httpx", "filelock")
+LOG_LEVELS = ("debug", "info", "warning", "error")
 
 
 def setup_logging(service: str, level: str = "info") -> None:
     """One format for every process: time, service, pid, level, logger. Quiet noisy libraries by name."""
     numeric = getattr(logging, level.upper(), None)
-    if not isinstance(numeric, int):
-        raise typer.BadParameter(f"--log-level must be debug|info|warning|error, got {level!r}")
+    if level.lower() not in LOG_LEVELS or not isinstance(numeric, int):
+        raise UserError(f"--log-level must be one of {'|'.join(LOG_LEVELS)}, got {level!r}")
     logging.basicConfig(
         level=numeric, stream=sys.stderr, force=True,
         format=f"%(asctime)s {service}[{os.getpid()}] %(levelname)s %(name)s: %(message)s",
@@ -54,7 +363,112 @@ def setup_logging(service: str, level: str = "info") -> None:
         logging.getLogger(name).setLevel(max(numeric, logging.WARNING))
 
 
-def fail(message: str, code: int = 2) -> "typer.Exit":
-    """Print a clear error for the user and return the Exit to raise."""
-    typer.secho(f"error: {message}", fg=typer.colors.RED, err=True)
+def report(exc: BaseException) -> typer.Exit:
+    """Print one line for the user and return the Exit to raise (2 for the user's errors, else 1)."""
+    code = exc.exit_code if isinstance(exc, VlnavError) else 1
+    text = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+    typer.secho(f"error: {text}", fg=typer.colors.RED, err=True)
     return typer.Exit(code)
+
+
+def fail(message: str, code: int = 2) -> typer.Exit:
+    """Print a clear error for the user and return the Exit to raise."""
+    return report(UserError(message) if code == 2 else VlnavError(message))
+
+
+# --- commands ---------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass
+class Invocation:
+    """What a command's body gets beside its config."""
+
+    name: str
+    bus: BusConfig | None
+    stop: threading.Event
+    extra: dict[str, Any]
+    """Values of the command's extra options (those not in the config)."""
+
+
+Body = Callable[[Any, Invocation], Any]
+
+
+def _given(ctx: typer.Context, name: str) -> bool:
+    """Whether the user set an option (on the command line or through its environment variable)."""
+    source = ctx.get_parameter_source(name)
+    return source is not None and source.name in ("COMMANDLINE", "ENVIRONMENT", "PROMPT")
+
+
+@dataclasses.dataclass(frozen=True)
+class Command:
+    """One `vlnav` command, declared beside its service: its config class states the options."""
+
+    name: str
+    config: type
+    body: Body
+    """``body(cfg, invocation)``; an int it returns is the exit status."""
+    help: str | None = None
+    """First line of --help; default the config class's docstring."""
+    group: str | None = None
+    """Parent command (``expert`` for `vlnav expert serve`), None for a top-level one."""
+    bus: bool = True
+    """Whether the command joins the bus (adds the bus options)."""
+    log_level: str = "info"
+    extra: tuple[tuple[str, Any], ...] = ()
+    """(name, Annotated typer option) of options that are not config fields (e.g. --show-profile)."""
+    service: str | None = None
+    """Name in log lines; default the command's name."""
+
+
+def register(app: typer.Typer, cmd: Command, groups: dict[str, typer.Typer] | None = None) -> None:
+    """Add ``cmd`` to ``app`` (or to its group's sub-app, taken from ``groups``)."""
+    target = app if cmd.group is None else (groups or {})[cmd.group]
+    build_command(target, cmd)
+
+
+def build_command(app: typer.Typer, cmd: Command) -> Callable[..., None]:
+    """Register ``cmd``: options from its config's fields (+ extra, + the bus options when it joins the
+    bus); the body runs as ``body(cfg, invocation)`` under the error policy."""
+    from common import bus as bus_mod
+
+    cls, extra = cmd.config, dict(cmd.extra)
+    params = config_parameters(cls)
+    for pname, annotation in extra.items():
+        default = False if typing.get_args(annotation)[0] is bool else None
+        params.append(inspect.Parameter(pname, inspect.Parameter.KEYWORD_ONLY, annotation=annotation, default=default))
+    common_params: dict[str, tuple[Any, Any]] = {"config": (ConfigFile, None), "print_config": (PrintConfig, False),
+                                                 "log_level": (LogLevel, cmd.log_level)}
+    if cmd.bus:
+        common_params.update({"mode": (Mode, None), "listen": (Listen, None), "connect": (Connect, None),
+                              "zenoh_config": (ZenohConfig, None), "multicast": (Multicast, None)})
+    clash = set(common_params) & {p.name for p in params}
+    if clash:
+        raise TypeError(f"{cls.__name__}: field(s) {sorted(clash)} clash with the shared options")
+    params += [inspect.Parameter(n, inspect.Parameter.KEYWORD_ONLY, annotation=a, default=d)
+               for n, (a, d) in common_params.items()]
+
+    def callback(ctx: typer.Context, **kwargs: Any) -> None:
+        try:
+            setup_logging(cmd.service or cmd.name, kwargs["log_level"])
+            given = {f.name: kwargs.get(f.name) for f in cli_fields(cls) if _given(ctx, f.name)}
+            cfg = config_from_options(cls, given, kwargs["config"])
+            if kwargs["print_config"]:
+                typer.echo(json.dumps(to_dict(cfg), indent=2))
+                return
+            bus_cfg = bus_config(*(kwargs[n] for n in _BUS_NAMES)) if cmd.bus else None
+            stop = bus_mod.install_signal_handlers()
+            result = cmd.body(cfg, Invocation(cmd.name, bus_cfg, stop, {k: kwargs[k] for k in extra}))
+        except (VlnavError, ConnectionError, FileNotFoundError) as exc:
+            raise report(exc) from None
+        if isinstance(result, int) and not isinstance(result, bool) and result:
+            raise typer.Exit(result)
+
+    doc = cmd.help or inspect.cleandoc(cls.__doc__ or "")
+    ctx_param = inspect.Parameter("ctx", inspect.Parameter.POSITIONAL_OR_KEYWORD, annotation=typer.Context)
+    params = [ctx_param, *params]
+    callback.__signature__ = inspect.Signature(params)  # type: ignore[attr-defined]
+    callback.__annotations__ = {p.name: p.annotation for p in params}
+    callback.__name__ = cmd.name.replace("-", "_")
+    callback.__doc__ = doc
+    app.command(cmd.name, help=doc)(callback)
+    return callback

@@ -14,6 +14,7 @@ from typing import Annotated, Optional
 import typer
 
 from common import __version__, bus
+from common.cli import register
 from common.cli import (Connect, Listen, LogLevel, Mode, Multicast, ZenohConfig, bus_config, fail,
                         setup_logging)
 
@@ -103,15 +104,17 @@ def router(
         raise fail(str(exc)) from None
 
 
+GROUPS: dict[str, typer.Typer] = {"bench": bench_app}
+
+
 def _register_all() -> None:
     for name in COMMAND_MODULES:
-        try:
-            module = importlib.import_module(name)
-        except ModuleNotFoundError as exc:
-            if exc.name == name:  # a service package without commands yet
-                continue
-            raise
-        module.register(app, bench_app)
+        module = importlib.import_module(name)
+        if hasattr(module, "COMMANDS"):
+            for cmd in module.COMMANDS:
+                register(app, cmd, GROUPS)
+        else:
+            module.register(app, bench_app)
 
 
 _register_all()

@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 from common import keys
+from common.cli import opt
 from common.task import PROFILES
 
 OBS_MODES = ("pixels", "state")
@@ -25,10 +27,10 @@ class SimConfig:
     num_workers: int = 1
     """W, the number of sim workers of the run that share the episode indices."""
 
-    worker_id: str = ""
+    worker_id: str = field(default="", metadata=opt(flag="--id"))
     """Id on the bus (key chunk); empty means ``sim<worker_index>``."""
 
-    num_envs: int = 8
+    num_envs: int = field(default=8, metadata=opt(aliases=("--envs",)))
     """Envs stepped together; each step publishes one batch with one row per active env."""
 
     driver: str = "expert"
@@ -37,13 +39,14 @@ class SimConfig:
     driver_service: str = ""
     """Liveliness service kind that shows the driver is up; empty means the same as ``driver``."""
 
-    profile: str = "paper"
-    """Task profile name (common.task.PROFILES)."""
+    profile: str = field(default="paper", metadata=opt(choices=tuple(sorted(PROFILES))))
+    """Task profile (common.task.PROFILES); `--show-profile` prints what it holds."""
 
-    task_overrides: tuple[tuple[str, Any], ...] = ()
-    """(field, value) pairs replacing fields of the profile, e.g. (("prompt_style", "color-only"),)."""
+    task_overrides: tuple[tuple[str, Any], ...] = field(default=(), metadata=opt(
+        flag="--task", parse=lambda items: parse_overrides(items), cli_type=list[str]))
+    """Task fields replacing the profile's, as field=value (repeatable), e.g. --task prompt_style=color-only."""
 
-    evaluation: bool = False
+    evaluation: bool = field(default=False, metadata=opt(flag="--eval"))
     """Use the profile's evaluation spawn ranges instead of the training ones."""
 
     episodes: int = 0
@@ -52,7 +55,7 @@ class SimConfig:
     seed: int = 0
     """Run seed; with an episode index it fixes that episode's start pose and target."""
 
-    obs_mode: str = "pixels"
+    obs_mode: str = field(default="pixels", metadata=opt(choices=OBS_MODES))
     """'pixels' renders ego images and routes each batch to a live encoder; 'state' sends state only."""
 
     wait_emb: bool = True
@@ -69,8 +72,8 @@ class SimConfig:
     """Stop after this many batches (benchmarks); 0 means no limit."""
 
     wait_for: tuple[str, ...] = ()
-    """Services (``kind`` or ``kind/id``) that must be on the bus before the first episode starts, e.g.
-    ``evaluator/expert``: an evaluator started beside the worker then sees every episode end."""
+    """A service (kind or kind/id, e.g. evaluator/expert) that must be on the bus before the first episode
+    starts (repeatable): an evaluator started beside the worker then sees every episode end."""
 
     stats_every_s: float = 10.0
     """How often the worker logs its rate and counters."""
@@ -157,3 +160,29 @@ def parse_overrides(items: list[str] | tuple[str, ...]) -> tuple[tuple[str, Any]
         out.append((name.strip(), value))
     return tuple(out)
 
+
+
+@dataclass(frozen=True)
+class SnapshotConfig:
+    """`vlnav sim-render`: an ego frame and a top-down frame of one episode, as PNG (the README's pictures)."""
+
+    out: Path = Path("docs/img")
+    """Folder for ego.png and top.png."""
+    profile: str = field(default="paper", metadata=opt(choices=tuple(sorted(PROFILES))))
+    """Task profile."""
+    seed: int = 0
+    """Run seed."""
+    episode: int = 0
+    """Episode index."""
+    steps: int = 20
+    """Pursuit steps driven before the snapshot."""
+    top_px: int = 512
+    """Side of the top-down image in pixels."""
+
+    def __post_init__(self) -> None:
+        for name in ("seed", "episode", "steps"):
+            value = getattr(self, name)
+            if not _is_int(value) or value < 0:
+                raise ValueError(f"{name} must be a non-negative int, got {value!r}")
+        if not _is_int(self.top_px) or not 16 <= self.top_px <= 4096:
+            raise ValueError(f"top_px must be an int in [16, 4096], got {self.top_px!r}")

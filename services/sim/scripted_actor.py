@@ -17,12 +17,13 @@ import logging
 import math
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
-from common import bus, keys, task as task_mod
-from common.messages import ActBatch, EmbBatch, MessageError, ObsBatch, decode
+from common import bus, keys, node as node_mod, task as task_mod
+from common.cli import opt
+from common.messages import ActBatch, EmbBatch, ObsBatch
 
 logger = logging.getLogger(__name__)
 
@@ -34,20 +35,21 @@ _LEFT = task_mod.STATE_INDEX["goal_left_m"]
 
 @dataclass(frozen=True)
 class ActorConfig:
-    """A scripted actor."""
+    """A scripted actor that drives sim workers without the expert or student (tests, benchmarks)."""
 
     run: str = "default"
     """Run name."""
     actor: str = "expert"
     """Actor name: answers go to keys.act(run, actor, worker); also its liveliness service kind."""
-    policy: str = "pursuit"
+    policy: str = field(default="pursuit", metadata=opt(choices=POLICIES))
     """'constant' (always ``constant_action``) or 'pursuit' (turn towards the goal, then drive)."""
-    constant_action: tuple[float, float] = (1.0, 1.0)
-    """Left and right wheel command of the constant policy, each in [-1, 1]."""
-    source: str = "obs"
+    constant_action: tuple[float, float] = field(default=(1.0, 1.0), metadata=opt(
+        flag="--constant", parse=lambda text: parse_pair(text), cli_type=str))
+    """Left,right wheel command of the constant policy, each in [-1, 1], e.g. 1,1."""
+    source: str = field(default="obs", metadata=opt(choices=("obs", "emb")))
     """'obs' answers observation batches (like the expert), 'emb' answers embedding batches (like the
     student; the pursuit policy needs state, so it then falls back to constant)."""
-    ident: str = "scripted"
+    ident: str = field(default="scripted", metadata=opt(flag="--id"))
     """Id of the liveliness token."""
     latency_ms: float = 0.0
     """Each batch is answered this long after it arrived, without holding up the next one: stands in for
@@ -65,6 +67,16 @@ class ActorConfig:
             raise ValueError(f"constant_action must be two numbers in [-1, 1], got {self.constant_action!r}")
         if not (isinstance(self.latency_ms, (int, float)) and 0.0 <= self.latency_ms < 60_000):
             raise ValueError(f"latency_ms must be in [0, 60000), got {self.latency_ms!r}")
+
+
+def parse_pair(text: str) -> tuple[float, float]:
+    """``"left,right"`` -> two floats."""
+    parts = text.split(",")
+    try:
+        left, right = (float(v) for v in parts)
+    except ValueError:
+        raise ValueError(f"expected two comma-separated numbers like 1,1, got {text!r}") from None
+    return left, right
 
 
 def pursuit(state: np.ndarray) -> np.ndarray:
@@ -89,83 +101,43 @@ def act_for(cfg: ActorConfig, msg: ObsBatch | EmbBatch) -> ActBatch:
 
 def run_actor(cfg: ActorConfig, bus_cfg: bus.BusConfig, stop: threading.Event) -> dict[str, int]:
     """Answer batches until ``stop``; returns counters."""
-    counts = {"answered": 0, "malformed": 0}
-    expect = ObsBatch if cfg.source == "obs" else EmbBatch
-    key = keys.obs_all(cfg.run) if cfg.source == "obs" else keys.emb_all(cfg.run)
-    with bus.open_session(bus_cfg) as session:
-        inbox = bus.Inbox(session, key)
-        presence = bus.Presence(session, cfg.run, cfg.actor, cfg.ident, stats=lambda: dict(counts))
-        publishers: dict[str, object] = {}
-        due: list[tuple[float, int, ActBatch]] = []  # answers held back by latency_ms, soonest first
-        tick = itertools.count()  # tie-break: ActBatch does not order
+    due: list[tuple[float, int, ActBatch]] = []  # answers held back by latency_ms, soonest first
+    tick = itertools.count()  # tie-break: ActBatch does not order
 
-        def send(answer: ActBatch) -> None:
-            pub = publishers.get(answer.worker)
-            if pub is None:
-                pub = publishers[answer.worker] = bus.declare_publisher(session, keys.act(cfg.run, cfg.actor, answer.worker))
-            pub.put(answer.encode())
-            counts["answered"] += 1
+    with node_mod.open_node(bus_cfg, cfg.run, cfg.actor, cfg.ident, stop=stop, logger=logger,
+                            counters=("received", "answered", "malformed")) as node:
+        def answer(_key: str, msg: ObsBatch | EmbBatch) -> ActBatch | None:
+            reply = act_for(cfg, msg)
+            if not cfg.latency_ms:
+                return reply
+            heapq.heappush(due, (time.monotonic() + cfg.latency_ms / 1000.0, next(tick), reply))
+            return None
 
-        try:
-            while not stop.is_set():
-                while due and due[0][0] <= time.monotonic():
-                    send(heapq.heappop(due)[2])
-                wait_s = min(max(due[0][0] - time.monotonic(), 0.0), 0.2) if due else 0.2
-                item = inbox.get(timeout=wait_s)
-                if item is None:
-                    continue
-                try:
-                    msg = decode(item.payload, expect=expect)
-                except MessageError as exc:
-                    counts["malformed"] += 1
-                    logger.warning("malformed %s on %s: %s", cfg.source, item.key, exc)
-                    continue
-                answer = act_for(cfg, msg)
-                if cfg.latency_ms:
-                    heapq.heappush(due, (time.monotonic() + cfg.latency_ms / 1000.0, next(tick), answer))
-                else:
-                    send(answer)
-        finally:
-            inbox.close()
-            presence.close()
-            for pub in publishers.values():
-                pub.undeclare()
-    return counts
+        def flush_due() -> float | None:
+            while due and due[0][0] <= time.monotonic():
+                node_mod.send(node, cfg.actor, heapq.heappop(due)[2])
+            return due[0][0] - time.monotonic() if due else None
+
+        node_mod.run_actor(node, cfg.actor, cfg.source, answer, idle=flush_due)
+        return node.counters.snapshot()
 
 
 def run_echo_encoder(run: str, ident: str, bus_cfg: bus.BusConfig, stop: threading.Event) -> dict[str, int]:
     """A stand-in encoder replica ``ident``: answers each batch routed to it with its images' mean colour."""
-    counts = {"encoded": 0, "malformed": 0}
-    with bus.open_session(bus_cfg) as session:
-        inbox = bus.Inbox(session, keys.obs_for_encoder(run, ident))
-        presence = bus.Presence(session, run, "encoder", ident, stats=lambda: dict(counts))
-        publishers: dict[str, object] = {}
-        try:
-            while not stop.is_set():
-                item = inbox.get(timeout=0.2)
-                if item is None:
-                    continue
-                try:
-                    msg = decode(item.payload, expect=ObsBatch)
-                except MessageError as exc:
-                    counts["malformed"] += 1
-                    logger.warning("malformed obs on %s: %s", item.key, exc)
-                    continue
-                if msg.images is None:
-                    emb = np.zeros((len(msg.env_ids), 3), dtype=np.float32)
-                else:
-                    emb = msg.images.reshape(len(msg.env_ids), -1, 3).mean(axis=1).astype(np.float32) / 255.0
-                out = EmbBatch(run=run, worker=msg.worker, seq=msg.seq, encoder=ident, model="echo", kind="image",
-                               env_ids=msg.env_ids, episodes=msg.episodes, episode_steps=msg.episode_steps,
-                               emb=emb, t_obs_ns=msg.t_ns)
-                pub = publishers.get(msg.worker)
-                if pub is None:
-                    pub = publishers[msg.worker] = bus.declare_publisher(session, keys.emb(run, msg.worker))
-                pub.put(out.encode())
-                counts["encoded"] += 1
-        finally:
-            inbox.close()
-            presence.close()
-            for pub in publishers.values():
-                pub.undeclare()
-    return counts
+    with node_mod.open_node(bus_cfg, run, "encoder", ident, stop=stop, logger=logger,
+                            counters=("encoded", "malformed")) as node:
+        box = node.inbox(keys.obs_for_encoder(run, ident))
+        node.announce()
+        for _, msg in node.receive(box, ObsBatch):
+            if msg is None:
+                continue
+            if msg.images is None:
+                emb = np.zeros((len(msg.env_ids), 3), dtype=np.float32)
+            else:
+                emb = msg.images.reshape(len(msg.env_ids), -1, 3).mean(axis=1).astype(np.float32) / 255.0
+            out = EmbBatch(run=run, worker=msg.worker, seq=msg.seq, encoder=ident, model="echo", kind="image",
+                           env_ids=msg.env_ids, episodes=msg.episodes, episode_steps=msg.episode_steps,
+                           emb=emb, t_obs_ns=msg.t_ns)
+            node.put(keys.emb(run, msg.worker), out.encode())
+            node.counters["encoded"] += 1
+        return node.counters.snapshot()

@@ -1,0 +1,176 @@
+"""The node runtime every service and actor runs on: one session, its presence, its inboxes and publishers,
+its counters, rate-limited logging, one stop event, and the actor loop (written once here).
+
+A service opens a ``Node``, declares its inboxes, then ``announce()``s itself (so a peer that sees the
+liveliness token can rely on being heard), and loops until ``node.stop`` is set; leaving the ``with`` block
+closes everything it declared, in reverse order.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import threading
+from collections import Counter
+from collections.abc import Callable, Iterable, Iterator
+from typing import Any
+
+import zenoh
+
+from common import bus, keys
+from common.messages import ActBatch, EmbBatch, MessageError, ObsBatch, decode
+
+POLL_S = 0.2
+"""How often a loop with nothing to do looks at the stop event."""
+
+
+class Counters(Counter[str]):
+    """A service's counters: every declared name is present from the start, zeros included."""
+
+    def __init__(self, names: Iterable[str] = ()) -> None:
+        super().__init__({name: 0 for name in names})
+
+    def snapshot(self) -> dict[str, int]:
+        return dict(self)
+
+
+class RateLimitedLog:
+    """Logs the first ``first`` occurrences of each kind of message, then every ``every``-th: a peer that
+    sends one bad message per step must not flood the log, and the count still says how many there were."""
+
+    def __init__(self, logger: logging.Logger, first: int = 10, every: int = 100) -> None:
+        self.logger, self.first, self.every = logger, first, every
+        self.seen: Counter[str] = Counter()
+
+    def __call__(self, kind: str, level: int, msg: str, *args: Any) -> bool:
+        """Log ``msg % args`` unless rate-limited; returns whether it was logged."""
+        self.seen[kind] += 1
+        n = self.seen[kind]
+        if n <= self.first or n % self.every == 0:
+            self.logger.log(level, msg + " (%d so far)", *args, n)
+            return True
+        return False
+
+
+class Node:
+    """One service instance on the bus: ``service`` kind, ``ident`` id, in ``run``."""
+
+    def __init__(self, session: zenoh.Session, run: str, service: str, ident: str, *,
+                 stop: threading.Event | None = None, counters: Iterable[str] = (),
+                 info: Callable[[], dict[str, Any]] | None = None, logger: logging.Logger | None = None) -> None:
+        self.session, self.run, self.service, self.ident = session, run, service, ident
+        self.stop = stop if stop is not None else threading.Event()
+        self.counters = Counters(counters)
+        self.log = logger or logging.getLogger(f"vlnav.{service}")
+        self.limited = RateLimitedLog(self.log)
+        self._info = info
+        self._inboxes: list[bus.Inbox] = []
+        self._publishers: dict[str, zenoh.Publisher] = {}
+        self._presence: bus.Presence | None = None
+
+    # --- declarations -----------------------------------------------------------------------------------
+
+    def inbox(self, key: str, maxsize: int = 0, overflow: str = "block") -> bus.Inbox:
+        """A queue of the samples on ``key``; closed with the node."""
+        box = bus.Inbox(self.session, key, maxsize=maxsize, overflow=overflow)
+        self._inboxes.append(box)
+        return box
+
+    def publisher(self, key: str, must_arrive: bool = True) -> zenoh.Publisher:
+        """The publisher of ``key``, declared at first use and kept (one per worker, per key)."""
+        pub = self._publishers.get(key)
+        if pub is None:
+            pub = self._publishers[key] = bus.declare_publisher(self.session, key, must_arrive=must_arrive)
+        return pub
+
+    def put(self, key: str, payload: bytes) -> None:
+        self.publisher(key).put(payload)
+
+    def stats(self) -> dict[str, Any]:
+        """What ``vlnav status`` shows: the counters, then the service's own info."""
+        return {**self.counters.snapshot(), **(self._info() if self._info else {})}
+
+    def announce(self) -> None:
+        """Declare the liveliness token and the info queryable: call once the inboxes are declared."""
+        if self._presence is None:
+            self._presence = bus.Presence(self.session, self.run, self.service, self.ident, stats=self.stats)
+
+    # --- life cycle ---------------------------------------------------------------------------------------
+
+    def close(self) -> None:
+        if self._presence is not None:
+            self._presence.close()
+            self._presence = None
+        for box in reversed(self._inboxes):
+            box.close()
+        self._inboxes.clear()
+        for pub in self._publishers.values():
+            with contextlib.suppress(zenoh.ZError):
+                pub.undeclare()
+        self._publishers.clear()
+
+    def __enter__(self) -> Node:
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+    def receive(self, box: bus.Inbox, expect: type,
+                timeout_s: float | Callable[[], float] = POLL_S) -> Iterator[tuple[str, Any]]:
+        """(key, message) of each well-formed message on ``box`` until stopped; malformed ones are counted
+        under ``malformed`` and logged (rate-limited), never returned. Yields (``""``, None) when idle.
+        ``timeout_s`` may be a callable, asked before each wait."""
+        while not self.stop.is_set():
+            item = box.get(timeout=timeout_s() if callable(timeout_s) else timeout_s)
+            if item is None:
+                yield "", None
+                continue
+            try:
+                msg = decode(item.payload, expect=expect)
+            except MessageError as exc:
+                self.counters["malformed"] += 1
+                self.limited("malformed", logging.WARNING, "malformed message on %s: %s", item.key, exc)
+                continue
+            yield item.key, msg
+
+
+@contextlib.contextmanager
+def open_node(bus_cfg: bus.BusConfig, run: str, service: str, ident: str, **kwargs: Any) -> Iterator[Node]:
+    """A session and a node on it, both closed on exit."""
+    with bus.open_session(bus_cfg) as session, Node(session, run, service, ident, **kwargs) as node:
+        yield node
+
+
+# --- the actor loop ---------------------------------------------------------------------------------------
+
+Answer = Callable[[str, Any], "ActBatch | None"]
+"""answer(key, batch) -> the ActBatch to publish, or None (rejected: the answerer counted and logged why)."""
+
+
+def run_actor(node: Node, actor: str, source: str, answer: Answer, *, maxsize: int = 0, overflow: str = "block",
+              idle: Callable[[], float | None] | None = None) -> None:
+    """Answer every batch of ``source`` ('obs' or 'emb') of the node's run on keys.act(run, actor, worker),
+    until stopped. ``idle()`` runs before each wait for a batch (policy swaps, delayed answers) and may
+    return how long that wait may last at most. Counts received and answered batches."""
+    expect = ObsBatch if source == "obs" else EmbBatch
+    key = keys.obs_all(node.run) if source == "obs" else keys.emb_all(node.run)
+    box = node.inbox(key, maxsize=maxsize, overflow=overflow)
+    node.announce()
+
+    def timeout() -> float:
+        wait = idle() if idle is not None else None
+        return POLL_S if wait is None else min(max(wait, 0.0), POLL_S)
+
+    for key_, msg in node.receive(box, expect, timeout_s=timeout):
+        if msg is None:
+            continue
+        node.counters["received"] += 1
+        reply = answer(key_, msg)
+        if reply is not None:
+            send(node, actor, reply)
+
+
+def send(node: Node, actor: str, reply: ActBatch) -> None:
+    """Publish one action batch to its worker and count it."""
+    node.put(keys.act(node.run, actor, reply.worker), reply.encode())
+    node.counters["answered"] += 1
