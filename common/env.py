@@ -21,7 +21,7 @@ from common import arena
 
 logger = logging.getLogger(__name__)
 
-OBS_MODES = ("pixels", "state")
+from common.vocab import OBS_MODES
 
 
 @dataclass(frozen=True)

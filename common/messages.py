@@ -313,7 +313,7 @@ class ActBatch(Message):
         _finite(self.KIND, "actions", self.actions)
 
 
-OUTCOMES = ("success", "timeout", "out_of_bounds", "wrong_sphere")
+from common.vocab import OUTCOMES  # noqa: E402  (re-exported: readers of the wire use it)
 
 
 @dataclass(eq=False)

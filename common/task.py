@@ -32,8 +32,7 @@ AUTHORS_X_SHIFT_M = -1.15
 
 DIRECTIONS = ("left", "right", "ahead")
 DIRECTION_RULES = ("offset", "angle")
-PROMPT_STYLES = ("spatial", "color-only")
-OUTCOMES = ("success", "wrong_sphere", "out_of_bounds", "timeout")
+from common.vocab import OUTCOMES, PROMPT_STYLES, normalize  # noqa: E402  (re-exported)
 
 # Privileged state vector, in order. The first ten are the authors' expert observation
 # (robot position, root quaternion wxyz, goal position); the rest are derived quantities an
@@ -242,6 +241,7 @@ class Task:
             raise ValueError(f"direction_threshold must be >= 0, got {self.direction_threshold!r}")
         if self.direction_rule == "angle" and self.direction_threshold >= 180.0:
             raise ValueError(f"direction_threshold (degrees) must be < 180, got {self.direction_threshold!r}")
+        object.__setattr__(self, "prompt_style", normalize(self.prompt_style))  # colour-only is accepted too
         if self.prompt_style not in PROMPT_STYLES:
             raise ValueError(f"prompt_style must be one of {PROMPT_STYLES}, got {self.prompt_style!r}")
         for fname in ("reward_distance_weight", "reward_success_bonus", "reward_heading_weight",

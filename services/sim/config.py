@@ -11,7 +11,7 @@ from common import keys
 from common.cli import opt
 from common.task import PROFILES
 
-OBS_MODES = ("pixels", "state")
+from common.vocab import OBS_MODES
 
 
 @dataclass(frozen=True)

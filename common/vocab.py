@@ -1,0 +1,55 @@
+"""vlnav's vocabulary, defined once: each concept has one spelling in options, fields and JSON keys.
+
+The enums are ``StrEnum``s, so a member equals its text (``EmbeddingKind.JOINT == "joint"``) and a value read
+from the wire or a file compares as is. ``normalize`` maps the other spellings users type (``colour-only``)
+onto the one the project writes.
+"""
+
+from __future__ import annotations
+
+import enum
+
+
+class Outcome(enum.StrEnum):
+    """How an episode ended, in the order reports list them."""
+
+    SUCCESS = "success"
+    WRONG_SPHERE = "wrong_sphere"
+    OUT_OF_BOUNDS = "out_of_bounds"
+    TIMEOUT = "timeout"
+
+
+class EmbeddingKind(enum.StrEnum):
+    """What an embedding describes: image and instruction together (the paper's), or one of them alone."""
+
+    JOINT = "joint"
+    IMAGE = "image"
+    TEXT = "text"
+
+
+class ObsMode(enum.StrEnum):
+    """What a sim worker sends: rendered images routed to an encoder, or privileged state only."""
+
+    PIXELS = "pixels"
+    STATE = "state"
+
+
+class PromptStyle(enum.StrEnum):
+    """The instruction's wording: colour and direction (the paper's), or colour only (a control)."""
+
+    SPATIAL = "spatial"
+    COLOR_ONLY = "color-only"
+
+
+OUTCOMES = tuple(o.value for o in Outcome)
+EMBEDDING_KINDS = tuple(k.value for k in EmbeddingKind)
+OBS_MODES = tuple(m.value for m in ObsMode)
+PROMPT_STYLES = tuple(s.value for s in PromptStyle)
+
+ALIASES = {"colour-only": "color-only", "colour_only": "color-only", "color_only": "color-only"}
+"""Other spellings accepted where users type a value."""
+
+
+def normalize(value: str) -> str:
+    """The project's spelling of a value a user typed."""
+    return ALIASES.get(value, value)
