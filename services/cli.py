@@ -27,6 +27,7 @@ COMMAND_MODULES = (
     "services.recorder.commands",
     "services.learner.commands",
     "services.evaluator.commands",
+    "services.stack.commands",
     "services.bench.commands",
 )
 
@@ -104,17 +105,33 @@ def router(
         raise fail(str(exc)) from None
 
 
-GROUPS: dict[str, typer.Typer] = {"bench": bench_app}
+GROUPS: dict[str, typer.Typer] = {
+    "bench": bench_app,
+    "expert": typer.Typer(help="The privileged expert: PPO on state, an analytic pursuit expert, the expert actor.",
+                          no_args_is_help=True),
+    "learner": typer.Typer(help="Behaviour cloning: offline from recordings (train) or online from the bus (serve).",
+                           no_args_is_help=True),
+    "probe": typer.Typer(help="Probes of what an encoder's embeddings hold (the paper's Table 1).",
+                         no_args_is_help=True),
+}
 
 
 def _register_all() -> None:
     for name in COMMAND_MODULES:
-        module = importlib.import_module(name)
+        try:
+            module = importlib.import_module(name)
+        except ModuleNotFoundError as exc:
+            if exc.name == name:  # not written yet (during the move to COMMANDS)
+                continue
+            raise
         if hasattr(module, "COMMANDS"):
             for cmd in module.COMMANDS:
                 register(app, cmd, GROUPS)
         else:
             module.register(app, bench_app)
+    for name, group in GROUPS.items():
+        if name != "bench" and group.registered_commands:  # bench was added above, before its commands
+            app.add_typer(group, name=name)
 
 
 _register_all()
