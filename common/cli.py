@@ -460,6 +460,8 @@ def build_command(app: typer.Typer, cmd: Command) -> Callable[..., None]:
             result = cmd.body(cfg, Invocation(cmd.name, bus_cfg, stop, {k: kwargs[k] for k in extra}))
         except (VlnavError, ConnectionError, FileNotFoundError) as exc:
             raise report(exc) from None
+        except ValueError as exc:  # a library's check of what the user passed in (a file, a value)
+            raise report(UserError(str(exc))) from None
         if isinstance(result, int) and not isinstance(result, bool) and result:
             raise typer.Exit(result)
 

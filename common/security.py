@@ -9,10 +9,10 @@ first and the CLI's mode/listen/connect on top. This module writes such files:
 - User/password: the router holds a dictionary file of ``user:password`` lines and refuses sessions that do
   not present one of them; each client presents its user and password.
 
-    python -m common.security pki DIR --name router --name localhost --ip 127.0.0.1   # test/dev certificates
-    python -m common.security config OUT.json5 --role router --ca DIR/ca.pem --cert DIR/router.pem \\
+    vlnav tls pki DIR --name router --name localhost --ip 127.0.0.1   # test/dev certificates
+    vlnav tls config OUT.json5 --role router --ca DIR/ca.pem --cert DIR/router.pem \\
         --key DIR/router.key --credentials DIR/credentials.txt
-    python -m common.security config OUT.json5 --role client --ca DIR/ca.pem --user alice --password ...
+    vlnav tls config OUT.json5 --role client --ca DIR/ca.pem --user alice --password ...
 
 Remember that CLI endpoints override the file's: with TLS, pass ``--connect tls/...`` (compose.yaml does it
 through VLNAV_PROTO). See docs/deployment.md.
@@ -20,11 +20,9 @@ through VLNAV_PROTO). See docs/deployment.md.
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import subprocess
-import sys
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -187,54 +185,3 @@ def _openssl(*args: Any) -> None:
 
 def _abs(path: str) -> str:
     return str(Path(path).resolve())
-
-
-# --- command line ------------------------------------------------------------------------------------
-
-
-def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m common.security", description=__doc__.split("\n\n")[0])
-    sub = p.add_subparsers(dest="cmd", required=True)
-    pk = sub.add_parser("pki", help="make a throw-away CA and a certificate signed by it (openssl)")
-    pk.add_argument("directory")
-    pk.add_argument("--name", action="append", default=[], help="DNS name the certificate covers (repeatable)")
-    pk.add_argument("--ip", action="append", default=[], help="IP address the certificate covers (repeatable)")
-    pk.add_argument("--stem", default="router", help="file stem of the certificate and key")
-    cf = sub.add_parser("config", help="write a zenoh JSON5 config for one role")
-    cf.add_argument("out")
-    cf.add_argument("--role", choices=ROLES, required=True)
-    cf.add_argument("--ca", default="", help="CA certificate (PEM)")
-    cf.add_argument("--cert", default="", help="this process's certificate (PEM)")
-    cf.add_argument("--key", default="", help="its private key (PEM)")
-    cf.add_argument("--mtls", action="store_true", help="mutual TLS")
-    cf.add_argument("--user", default="")
-    cf.add_argument("--password", default=os.environ.get("VLNAV_ZENOH_PASSWORD", ""),
-                    help="password (default: $VLNAV_ZENOH_PASSWORD, which keeps it out of the process list)")
-    cf.add_argument("--credentials", default="", help="dictionary file of accepted user:password lines")
-    cf.add_argument("--listen", action="append", default=[])
-    cf.add_argument("--connect", action="append", default=[])
-    cr = sub.add_parser("credentials", help="write a dictionary file from USER=PASSWORD pairs")
-    cr.add_argument("out")
-    cr.add_argument("pairs", nargs="+")
-    a = p.parse_args(argv)
-    try:
-        if a.cmd == "pki":
-            pki = make_pki(a.directory, tuple(a.name or ["localhost"]), tuple(a.ip), a.stem)
-            print(f"{pki.ca_certificate}\n{pki.certificate}\n{pki.private_key}")
-        elif a.cmd == "credentials":
-            users = dict(pair.split("=", 1) for pair in a.pairs if "=" in pair)
-            if len(users) != len(a.pairs):
-                raise ValueError(f"pairs must look like USER=PASSWORD, got {a.pairs!r}")
-            print(write_credentials(a.out, users))
-        else:
-            sec = Security(ca_certificate=a.ca, certificate=a.cert, private_key=a.key, mutual_tls=a.mtls,
-                           user=a.user, password=a.password, credentials_file=a.credentials)
-            print(write_config(a.out, sec, a.role, tuple(a.listen), tuple(a.connect)))
-    except (ValueError, RuntimeError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

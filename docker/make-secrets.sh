@@ -23,9 +23,9 @@ for n in "$@"; do names+=(--name "$n"); done
 rm -f "$dir"/ca.pem "$dir"/ca.key "$dir"/router.* "$dir"/credentials.txt "$dir"/cluster.json5
 docker run --rm --user root -v "$(cd "$dir" && pwd):/run/vlnav" -e VLNAV_ZENOH_PASSWORD="$password" --entrypoint sh "$image" -c "
     set -e
-    python3 -m common.security pki /run/vlnav --stem router ${names[*]} --ip 127.0.0.1 >/dev/null
-    python3 -m common.security credentials /run/vlnav/credentials.txt '$user='\"\$VLNAV_ZENOH_PASSWORD\" >/dev/null
-    python3 -m common.security config /run/vlnav/cluster.json5 --role client --ca /run/vlnav/ca.pem \
+    vlnav tls pki /run/vlnav --stem router ${names[*]} --ip 127.0.0.1 >/dev/null
+    vlnav tls credentials /run/vlnav/credentials.txt '$user='\"\$VLNAV_ZENOH_PASSWORD\" >/dev/null
+    vlnav tls config /run/vlnav/cluster.json5 --role client --ca /run/vlnav/ca.pem \
         --cert /run/vlnav/router.pem --key /run/vlnav/router.key --credentials /run/vlnav/credentials.txt \
         --user '$user' >/dev/null
     rm -f /run/vlnav/ca.srl

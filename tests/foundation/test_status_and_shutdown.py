@@ -68,7 +68,7 @@ def test_router_exits_zero_within_5s_of_sigterm(endpoint: str) -> None:
                             text=True)
     try:
         with bus.open_session(bus.BusConfig(mode="peer", connect=(endpoint,))) as session:
-            _wait_until(lambda: bus.alive(session, "cluster", "router", 0.5) != [], 30)
+            _wait_until(lambda: bus.alive(session, "default", "router", 0.5) != [], 30)
         proc.send_signal(signal.SIGTERM)
         t0 = time.monotonic()
         assert proc.wait(5) == 0, proc.stdout.read()

@@ -1,0 +1,155 @@
+"""The config is the CLI (common/cli.py): options derive from config fields, every command documents every
+field, files and options combine, and every user error is one line with exit 2."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import pytest
+import typer
+from typer.testing import CliRunner
+
+from common import cli
+from common.errors import RuntimeFailure, UserError
+from vlnav_testing import vlnav
+
+
+@dataclasses.dataclass(frozen=True)
+class Demo:
+    """A demo command."""
+
+    files: tuple[str, ...] = dataclasses.field(default=(), metadata=cli.opt(positional=True))
+    """Inputs."""
+    num_envs: int = dataclasses.field(default=8, metadata=cli.opt(aliases=("--envs",)))
+    """Envs stepped together."""
+    rate_hz: float = 30.0
+    """Control rate."""
+    mode: str = dataclasses.field(default="fast", metadata=cli.opt(choices=("fast", "slow")))
+    """How to run."""
+    verbose: bool = False
+    """Say more."""
+    tags: tuple[str, ...] = ()
+    """A tag (repeatable)."""
+    pair: tuple[float, float] = dataclasses.field(default=(1.0, 1.0), metadata=cli.opt(
+        parse=lambda s: tuple(float(v) for v in s.split(",")), cli_type=str))
+    """Two numbers as a,b."""
+
+    def __post_init__(self) -> None:
+        if self.num_envs < 1:
+            raise ValueError(f"num_envs must be >= 1, got {self.num_envs!r}")
+
+
+def _flat(help_text: str) -> str:
+    """--help text with the table borders out and wrapped cells joined again."""
+    return " ".join(help_text.replace("│", " ").split())
+
+
+def _app(body) -> typer.Typer:
+    app = typer.Typer()
+    cli.register(app, cli.Command("demo", Demo, body, bus=False))
+    app.command("other")(lambda: None)  # a second command keeps typer's subcommand form
+    return app
+
+
+def test_options_come_from_fields_and_help_documents_each(tmp_path: Path) -> None:
+    seen = []
+    app = _app(lambda cfg, inv: seen.append(cfg))
+    out = _flat(CliRunner().invoke(app, ["demo", "--help"]).output)
+    for flag in ("--num-envs", "--envs", "--rate-hz", "--mode", "--verbose", "--no-verbose", "--tags", "--pair",
+                 "Envs stepped together", "Control rate", "One of: fast | slow", "--config", "--print-config"):
+        assert flag in out, flag
+    res = CliRunner().invoke(app, ["demo", "a", "b", "--envs", "3", "--tags", "x", "--tags", "y", "--pair", "0.5,2",
+                                   "--verbose"])
+    assert res.exit_code == 0, res.output
+    assert seen[-1] == Demo(files=("a", "b"), num_envs=3, tags=("x", "y"), pair=(0.5, 2.0), verbose=True)
+
+
+def test_a_file_gives_values_and_options_override_it(tmp_path: Path) -> None:
+    seen = []
+    app = _app(lambda cfg, inv: seen.append(cfg))
+    saved = cli.save_config(Demo(num_envs=5, rate_hz=10.0, tags=("t",)), tmp_path / "demo.json")
+    assert CliRunner().invoke(app, ["demo", "--config", str(saved), "--rate-hz", "20"]).exit_code == 0
+    assert seen[-1] == Demo(num_envs=5, rate_hz=20.0, tags=("t",))
+    toml = tmp_path / "demo.toml"
+    toml.write_text('num_envs = 2\nmode = "slow"\n')
+    assert CliRunner().invoke(app, ["demo", "--config", str(toml)]).exit_code == 0
+    assert seen[-1] == Demo(num_envs=2, mode="slow")
+    assert cli.load_config(Demo, saved) == Demo(num_envs=5, rate_hz=10.0, tags=("t",))
+    res = CliRunner().invoke(app, ["demo", "--envs", "4", "--print-config"])
+    assert json.loads(res.output)["num_envs"] == 4
+
+
+@pytest.mark.parametrize("args, needle", [
+    (["--envs", "0"], "num_envs must be >= 1, got 0"),
+    (["--mode", "medium"], "--mode must be one of fast | slow, got 'medium'"),
+    (["--pair", "1,x"], "--pair"),
+    (["--config", "/nonexistent/demo.json"], "config file not found"),
+])
+def test_bad_values_are_one_line_and_exit_2(args: list[str], needle: str) -> None:
+    res = CliRunner().invoke(_app(lambda cfg, inv: None), ["demo", *args])
+    assert res.exit_code == 2, res.output
+    assert needle in res.output and res.output.count("\n") == 1 and "Traceback" not in res.output
+
+
+def test_unknown_fields_in_a_file_are_named(tmp_path: Path) -> None:
+    bad = tmp_path / "bad.json"
+    bad.write_text('{"num_envs": 2, "bogus": 1}')
+    res = CliRunner().invoke(_app(lambda cfg, inv: None), ["demo", "--config", str(bad)])
+    assert res.exit_code == 2 and "unknown Demo field(s) bogus" in res.output
+
+
+def test_a_runtime_failure_exits_1_in_one_line() -> None:
+    def body(cfg, inv):
+        raise RuntimeFailure("the encoder died\nsecond line")
+    res = CliRunner().invoke(_app(body), ["demo"])
+    assert res.exit_code == 1 and res.output == "error: the encoder died\n"
+
+
+def test_to_argv_round_trips_through_the_options() -> None:
+    seen = []
+    app = _app(lambda cfg, inv: seen.append(cfg))
+    cfg = Demo(files=("f",), num_envs=2, mode="slow", verbose=True, tags=("a", "b"))
+    assert CliRunner().invoke(app, ["demo", *cli.to_argv(cfg)]).exit_code == 0
+    assert seen[-1] == cfg
+
+
+def test_user_error_is_a_value_error() -> None:
+    assert issubclass(UserError, ValueError)  # config checks that raise ValueError read the same
+
+
+def _all_commands() -> list[tuple[str, cli.Command]]:
+    import importlib
+
+    from services import cli as vcli
+
+    out = []
+    for name in vcli.COMMAND_MODULES:
+        try:
+            module = importlib.import_module(name)
+        except ModuleNotFoundError:  # a slot not filled in this build
+            continue
+        for cmd in getattr(module, "COMMANDS", ()):
+            out.append((" ".join(filter(None, (cmd.group, cmd.name))), cmd))
+    return out
+
+
+@pytest.mark.parametrize("path, cmd", _all_commands(), ids=lambda v: v if isinstance(v, str) else "")
+def test_every_command_documents_every_field(path: str, cmd: cli.Command) -> None:
+    from services.cli import app
+
+    flat = _flat(CliRunner().invoke(app, [*path.split(), "--help"]).output)
+    for f in cli.cli_fields(cmd.config):
+        meta = cli.field_opt(f)
+        assert (f.name.upper() if meta.positional else cli.flag_of(f)) in flat, f"{path}: {f.name}"
+        doc = (meta.help or cli.field_docs(cmd.config).get(f.name, "")).replace("``", "")
+        assert doc, f"{path}: field {f.name} has no help"
+        assert " ".join(doc.split())[:30] in flat, f"{path}: help of {f.name}"
+
+
+def test_tls_tooling_is_a_vlnav_command(tmp_path: Path) -> None:
+    out = vlnav("tls", "credentials", str(tmp_path / "c.txt"), "alice=pw").stdout.strip()
+    assert Path(out).read_text() == "alice:pw\n" and (Path(out).stat().st_mode & 0o777) == 0o600
+    bad = vlnav("tls", "config", str(tmp_path / "x.json5"), "--ca", "/nonexistent.pem", check=False)
+    assert bad.returncode == 2 and bad.stderr.strip().count("\n") == 0 and "not found" in bad.stderr
