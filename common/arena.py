@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from typing import Any
 
 from common.task import Task
 
@@ -141,7 +142,7 @@ def build_mjcf(task: Task) -> str:
 """
 
 
-def build_model(task: Task):
+def build_model(task: Task) -> Any:
     """Compiled ``mujoco.MjModel`` for ``task``."""
     import mujoco
 

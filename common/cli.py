@@ -71,7 +71,7 @@ def opt(**kwargs: Any) -> dict[str, Opt]:
     return {"cli": Opt(**kwargs)}
 
 
-def field_opt(f: dataclasses.Field) -> Opt:
+def field_opt(f: dataclasses.Field[Any]) -> Opt:
     return f.metadata.get("cli") or Opt()
 
 
@@ -95,11 +95,11 @@ def field_docs(cls: type) -> dict[str, str]:
     return docs
 
 
-def flag_of(f: dataclasses.Field) -> str:
+def flag_of(f: dataclasses.Field[Any]) -> str:
     return field_opt(f).flag or "--" + f.name.replace("_", "-")
 
 
-def cli_fields(cls: type) -> list[dataclasses.Field]:
+def cli_fields(cls: type) -> list[dataclasses.Field[Any]]:
     return [f for f in dataclasses.fields(cls) if f.init and field_opt(f).cli]
 
 
@@ -234,7 +234,7 @@ def to_argv(cfg: Any) -> list[str]:
 # --- typer parameters from fields -------------------------------------------------------------------------
 
 
-def _cli_type(f: dataclasses.Field, tp: Any) -> tuple[Any, bool]:
+def _cli_type(f: dataclasses.Field[Any], tp: Any) -> tuple[Any, bool]:
     """(type typer sees, whether the CLI list must become a tuple)."""
     meta = field_opt(f)
     tp, _ = _strip_optional(tp)
@@ -243,12 +243,12 @@ def _cli_type(f: dataclasses.Field, tp: Any) -> tuple[Any, bool]:
     if typing.get_origin(tp) is tuple:
         args = typing.get_args(tp)
         if len(args) == 2 and args[1] is Ellipsis:
-            return list[args[0]], True  # type: ignore[valid-type]
+            return list.__class_getitem__(args[0]), True
         return tp, False
     return tp, False
 
 
-def _cli_default(f: dataclasses.Field, hint: Any) -> Any:
+def _cli_default(f: dataclasses.Field[Any], hint: Any) -> Any:
     """The field's default as typer shows and parses it (MISSING for a required field)."""
     if f.default is not dataclasses.MISSING:
         default = f.default
@@ -268,7 +268,7 @@ def _cli_default(f: dataclasses.Field, hint: Any) -> Any:
     return default
 
 
-def _parameter(cls: type, f: dataclasses.Field, hint: Any, panel: str | None) -> inspect.Parameter:
+def _parameter(cls: type, f: dataclasses.Field[Any], hint: Any, panel: str | None) -> inspect.Parameter:
     meta = field_opt(f)
     help_text = (meta.help or field_docs(cls).get(f.name, "")).replace("``", "")
     if meta.choices:  # checked in config_from_options: this typer has no choice type for plain text
@@ -286,8 +286,9 @@ def _parameter(cls: type, f: dataclasses.Field, hint: Any, panel: str | None) ->
         info = typer.Option(*names, envvar=envvar, rich_help_panel=panel, help=help_text,
                             show_default=default not in (None, "", [], ()))
     if default is dataclasses.MISSING:
-        return inspect.Parameter(f.name, inspect.Parameter.KEYWORD_ONLY, annotation=Annotated[cli_tp, info])
-    annotation = Annotated[cli_tp if default is not None else Optional[cli_tp], info]
+        return inspect.Parameter(f.name, inspect.Parameter.KEYWORD_ONLY,
+                                 annotation=Annotated[cli_tp, info])
+    annotation = Annotated[cli_tp if default is not None else Optional[cli_tp], info]  # type: ignore[valid-type]
     return inspect.Parameter(f.name, inspect.Parameter.KEYWORD_ONLY, annotation=annotation, default=default)
 
 

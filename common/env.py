@@ -234,7 +234,7 @@ class VecEnv:
         names = self.task.sphere_names
         instructions = [task_mod.instruction(self.task, names[targets[k]], directions[k]) for k in range(len(ids))]
         images = None
-        if self._renderer is not None:
+        if self._renderer is not None and self.image_shape is not None:
             images = np.empty((len(ids), *self.image_shape), dtype=np.uint8)
             for k, env in enumerate(ids):
                 self._renderer.update_scene(self._datas[env], camera=self._ego_cam)

@@ -56,7 +56,7 @@ class NavEnv(gym.Env):
         self._seed, self._first, self._stride = int(seed), int(first_episode), int(episode_stride)
         self._episode = self._first
 
-    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict]:
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict[str, Any]]:
         super().reset(seed=seed)
         if seed is not None:
             self._seed, self._episode = int(seed), self._first
@@ -65,7 +65,7 @@ class NavEnv(gym.Env):
         self._episode = episode + self._stride
         return self._obs()
 
-    def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict]:
+    def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         result = self.sim.step(np.asarray(action, dtype=np.float64).reshape(1, 2))
         obs, info = self._obs()
         if result.done[0]:
@@ -80,7 +80,7 @@ class NavEnv(gym.Env):
     def close(self) -> None:
         self.sim.close()
 
-    def _obs(self) -> tuple[np.ndarray, dict]:
+    def _obs(self) -> tuple[np.ndarray, dict[str, Any]]:
         o = self.sim.observe()
         info = {"instruction": o.instructions[0], "direction": o.directions[0], "target": int(o.targets[0]),
                 "episode": self._episode - self._stride, "episode_steps": int(o.episode_steps[0])}
@@ -105,7 +105,7 @@ class NavVectorEnv(gym.vector.VectorEnv):
         self._seed, self._first = int(seed), int(first_episode)
         self._next = self._first
 
-    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict]:
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict[str, Any]]:
         if seed is not None:
             self._seed = int(seed)
         self._next = self._first
@@ -114,7 +114,7 @@ class NavVectorEnv(gym.vector.VectorEnv):
         o = self.sim.observe()
         return o.state.copy(), {"instruction": np.array(o.instructions, dtype=object)}
 
-    def step(self, actions: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict]:
+    def step(self, actions: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
         result = self.sim.step(np.asarray(actions, dtype=np.float64).reshape(self.num_envs, 2))
         done = result.done.copy()
         truncated = result.truncated.copy()

@@ -15,6 +15,7 @@ docs/protocol.md is the language-neutral description of the same rules.
 from __future__ import annotations
 
 import dataclasses
+import typing
 import math
 import time
 from dataclasses import dataclass, field
@@ -52,7 +53,8 @@ def pack_array(a: np.ndarray) -> dict[str, Any]:
         a = a.astype(a.dtype.newbyteorder("<"))
     a = np.ascontiguousarray(a)
     # A flat byte view, no copy (memoryview.cast refuses shapes with a zero in them).
-    return {"dtype": a.dtype.name, "shape": list(a.shape), "data": memoryview(a.reshape(-1).view(np.uint8))}
+    data = memoryview(a.reshape(-1).view(np.uint8))  # type: ignore[arg-type]
+    return {"dtype": a.dtype.name, "shape": list(a.shape), "data": data}
 
 
 def unpack_array(obj: Any, name: str) -> np.ndarray:
@@ -126,12 +128,13 @@ def _check_field(cls_kind: str, name: str, spec: Any, value: Any) -> Any:
         return float(value)
     if not isinstance(value, _SCALARS[base]):
         raise MessageError(f"{where}: expected {base}, got {type(value).__name__}")
-    if base == "str_list" and not all(isinstance(s, str) for s in value):
+    if base == "str_list" and not all(isinstance(s, str) for s in typing.cast(list[Any], value)):
         raise MessageError(f"{where}: expected a list of strings")
     if base == "float_list":
-        if not all(isinstance(s, (int, float)) and not isinstance(s, bool) for s in value):
+        items = typing.cast(list[Any], value)
+        if not all(isinstance(s, (int, float)) and not isinstance(s, bool) for s in items):
             raise MessageError(f"{where}: expected a list of numbers")
-        return [float(s) for s in value]
+        return [float(s) for s in items]
     return value
 
 
@@ -175,7 +178,7 @@ class Message:
     __hash__ = None  # type: ignore[assignment]
 
 
-def _rows(kind: str, n: int, **arrays: np.ndarray | list | None) -> None:
+def _rows(kind: str, n: int, **arrays: np.ndarray | list[Any] | None) -> None:
     if not 0 < n <= MAX_ROWS:
         raise MessageError(f"{kind}: batch must have 1..{MAX_ROWS} rows, got {n}")
     for name, a in arrays.items():
@@ -378,7 +381,7 @@ class PolicyUpdate(Message):
 
     run: str
     version: int
-    meta: dict
+    meta: dict[str, Any]
     weights: bytes
     t_ns: int = field(default_factory=now_ns)
 
@@ -520,4 +523,4 @@ def decode(payload: bytes | bytearray | memoryview, expect: type[Message] | None
 
 
 def fields_of(cls: type[Message]) -> list[str]:
-    return [f.name for f in dataclasses.fields(cls)]
+    return [f.name for f in dataclasses.fields(cls)]  # type: ignore[arg-type]
