@@ -2,7 +2,7 @@
 VENV ?= .venv
 export MUJOCO_GL ?= egl
 
-.PHONY: setup pipeline test bench clean
+.PHONY: setup pipeline test check bench clean
 
 setup:
 	./scripts/setup.sh
@@ -12,6 +12,11 @@ pipeline: setup  ## the whole experiment on this machine (tiny encoder, no route
 
 test: setup  ## every test, real processes and real zenoh
 	$(VENV)/bin/python -m pytest -q $(ARGS)
+
+check: setup  ## lint, format and type checks (ruff, mypy strict on common/), as CI runs them
+	$(VENV)/bin/ruff check .
+	$(VENV)/bin/ruff format --check .
+	$(VENV)/bin/mypy common
 
 bench: setup  ## every benchmark; JSON and Markdown in runs/bench
 	$(VENV)/bin/vlnav bench $(ARGS)

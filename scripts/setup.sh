@@ -22,7 +22,8 @@ if [ ! -x "$VENV/bin/python" ]; then
     echo "setup: creating $VENV" >&2
     "$PYTHON" -m venv "$VENV"
 fi
-if ! "$VENV/bin/python" -c "import common, services, torch, zenoh, mujoco, transformers, pytest" 2>/dev/null; then
+if ! "$VENV/bin/python" -c "import common, services, torch, zenoh, mujoco, transformers, pytest, mypy" 2>/dev/null \
+        || [ ! -x "$VENV/bin/ruff" ]; then
     echo "setup: installing dependencies (about a minute)" >&2
     "$VENV/bin/pip" install -q --upgrade pip
     # The CPU wheel: an unpinned torch would pull a multi-GB CUDA build. Users with a GPU install their own first.
