@@ -475,3 +475,39 @@ def build_command(app: typer.Typer, cmd: Command) -> Callable[..., None]:
     callback.__doc__ = doc
     app.command(cmd.name, help=doc)(callback)
     return callback
+
+
+# --- serial mode: the same command bodies in threads of one process ---------------------------------------
+
+
+class InProcess:
+    """A command body running in a thread of this process, with its own stop event: the serial mode of the
+    launcher, for tests that would rather not pay a process start per service."""
+
+    def __init__(self, cmd: Command, cfg: Any, bus_cfg: BusConfig | None, name: str | None = None,
+                 extra: dict[str, Any] | None = None) -> None:
+        self.name = name or cmd.name
+        self.stop_event = threading.Event()
+        self.error: BaseException | None = None
+        self.result: Any = None
+        extras = {n: False if typing.get_args(a)[0] is bool else None for n, a in cmd.extra}
+        inv = Invocation(cmd.name, bus_cfg, self.stop_event, {**extras, **(extra or {})})
+
+        def target() -> None:
+            try:
+                self.result = cmd.body(cfg, inv)
+            except BaseException as exc:  # kept for the launcher to report; the thread must not die silently
+                self.error = exc
+                log.error("%s (in-process) failed: %s", self.name, exc)
+
+        self.thread = threading.Thread(target=target, name=f"vlnav-{self.name}", daemon=True)
+        self.thread.start()
+
+    def alive(self) -> bool:
+        return self.thread.is_alive()
+
+    def stop(self, timeout_s: float = 10.0) -> bool:
+        """Set its stop event and wait; returns whether it ended in time."""
+        self.stop_event.set()
+        self.thread.join(timeout_s)
+        return not self.thread.is_alive()

@@ -27,7 +27,7 @@ def sim(cfg: SimConfig, inv: Invocation) -> None:
 def scripted_actor(cfg: ActorConfig, inv: Invocation) -> Any:
     from services.sim.scripted_actor import run_actor
 
-    run_actor(cfg, inv.bus, inv.stop)
+    return run_actor(cfg, inv.bus, inv.stop)
 
 
 def sim_render(cfg: SnapshotConfig, inv: Invocation) -> None:

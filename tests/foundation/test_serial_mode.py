@@ -1,0 +1,41 @@
+"""Serial mode (common.cli.InProcess): the same command bodies that `vlnav <command>` runs, as threads of one
+process on a real zenoh mesh, so a test can run a stack without a process start per service."""
+
+from __future__ import annotations
+
+import threading
+
+from common import bus
+from common.cli import InProcess
+from services.evaluator.service import EpisodeCollector
+from services.sim import commands as sim_commands
+from services.sim.config import SimConfig
+from services.sim.scripted_actor import ActorConfig
+
+
+def _command(name: str):
+    return next(c for c in sim_commands.COMMANDS if c.name == name)
+
+
+def test_a_sim_worker_and_an_actor_run_as_threads_and_finish_their_episodes(endpoint: str) -> None:
+    hub = bus.embedded_config(endpoint, listen_hub=True)
+    peer = bus.embedded_config(endpoint)
+    with bus.open_session(hub) as session:
+        collector = EpisodeCollector(session, "serial", "expert", seed=3, episodes=6)
+        actor = InProcess(_command("scripted-actor"), ActorConfig(run="serial", ident="pursuit"), peer)
+        sims = [InProcess(_command("sim"), SimConfig(run="serial", obs_mode="state", num_envs=2, episodes=6, seed=3,
+                                                     worker_index=i, num_workers=2, wait_for=("expert",)), peer,
+                          name=f"sim{i}") for i in range(2)]
+        try:
+            for sim in sims:
+                sim.thread.join(60)
+                assert not sim.alive() and sim.error is None, sim.error
+            collector.drain(2.0)
+            assert collector.done, collector.missing()
+            assert sorted(r["episode"] for r in collector.sorted_records()) == list(range(6))
+            assert actor.alive()  # a service thread runs until its own stop event
+        finally:
+            assert actor.stop(10.0)
+            collector.close()
+    assert actor.error is None and actor.result["answered"] > 0
+    assert threading.active_count() < 50  # nothing left spinning per service
