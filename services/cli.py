@@ -22,6 +22,7 @@ COMMAND_MODULES = (
     "services.commands",
     "services.sim.commands",
     "services.expert.commands",
+    "services.stack.expert_commands",
     "services.encoder.commands",
     "services.recorder.commands",
     "services.learner.commands",

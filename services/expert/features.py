@@ -14,6 +14,7 @@ from __future__ import annotations
 import numpy as np
 
 from common import task as task_mod
+from common.pursuit import bearing, check_state, robot_and_goal_xy, toward
 
 _I = task_mod.STATE_INDEX
 
@@ -50,54 +51,32 @@ _CLEARANCE_SCALE_M = 1.0
 _RADIUS_SCALE_M = 0.3
 
 
-def check_state(state: np.ndarray) -> np.ndarray:
-    """``state`` as float64 [n, state_dim]; ValueError naming the shape otherwise (or non-finite values)."""
-    arr = np.asarray(state)
-    if arr.ndim != 2 or arr.shape[1] != task_mod.state_dim:
-        raise ValueError(f"state must have shape [n, {task_mod.state_dim}] (common.task.STATE_FIELDS), "
-                         f"got {list(arr.shape)}")
-    if not np.issubdtype(arr.dtype, np.floating):
-        raise ValueError(f"state must be floating point, got dtype {arr.dtype}")
-    arr = arr.astype(np.float64, copy=False)
-    if not np.all(np.isfinite(arr)):
-        raise ValueError("state must be finite")
-    return arr
-
-
-def bearing(state: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(bearing cos, bearing sin, distance m) of the goal seen from the robot, from a checked state."""
-    fwd = state[:, _I["goal_forward_m"]]
-    left = state[:, _I["goal_left_m"]]
-    dist = np.hypot(fwd, left)
-    safe = np.where(dist > 1e-9, dist, 1.0)
-    cos_b = np.where(dist > 1e-9, fwd / safe, 1.0)
-    sin_b = np.where(dist > 1e-9, left / safe, 0.0)
-    return cos_b, sin_b, dist
-
-
 def features(state: np.ndarray, task: task_mod.Task) -> np.ndarray:
     """float32 [n, feature_dim] policy inputs from privileged states [n, state_dim] of ``task``."""
     s = check_state(state)
     cos_b, sin_b, dist = bearing(s)
     o_cos, o_sin, o_clear = _nearest_other(s, task)
-    out = np.stack([
-        cos_b,
-        sin_b,
-        np.minimum(dist / _DISTANCE_SCALE_M, 1.0),
-        s[:, _I["speed_forward_mps"]] / _SPEED_SCALE_MPS,
-        s[:, _I["yaw_rate_radps"]] / _YAW_RATE_SCALE_RADPS,
-        s[:, _I["robot_x_m"]] / _POSITION_SCALE_M,
-        s[:, _I["robot_y_m"]] / _POSITION_SCALE_M,
-        s[:, _I["yaw_cos"]],
-        s[:, _I["yaw_sin"]],
-        s[:, _I["goal_y_m"]] / _POSITION_SCALE_M,
-        np.clip(s[:, _I["goal_forward_m"]] / _NEAR_SCALE_M, -1.0, 1.0),
-        np.clip(s[:, _I["goal_left_m"]] / _NEAR_SCALE_M, -1.0, 1.0),
-        o_cos,
-        o_sin,
-        np.minimum(o_clear / _CLEARANCE_SCALE_M, 1.0),
-        np.full(len(s), task.success_radius_m / _RADIUS_SCALE_M),
-    ], axis=1)
+    out = np.stack(
+        [
+            cos_b,
+            sin_b,
+            np.minimum(dist / _DISTANCE_SCALE_M, 1.0),
+            s[:, _I["speed_forward_mps"]] / _SPEED_SCALE_MPS,
+            s[:, _I["yaw_rate_radps"]] / _YAW_RATE_SCALE_RADPS,
+            s[:, _I["robot_x_m"]] / _POSITION_SCALE_M,
+            s[:, _I["robot_y_m"]] / _POSITION_SCALE_M,
+            s[:, _I["yaw_cos"]],
+            s[:, _I["yaw_sin"]],
+            s[:, _I["goal_y_m"]] / _POSITION_SCALE_M,
+            np.clip(s[:, _I["goal_forward_m"]] / _NEAR_SCALE_M, -1.0, 1.0),
+            np.clip(s[:, _I["goal_left_m"]] / _NEAR_SCALE_M, -1.0, 1.0),
+            o_cos,
+            o_sin,
+            np.minimum(o_clear / _CLEARANCE_SCALE_M, 1.0),
+            np.full(len(s), task.success_radius_m / _RADIUS_SCALE_M),
+        ],
+        axis=1,
+    )
     return np.clip(out, -5.0, 5.0).astype(np.float32)
 
 
@@ -106,8 +85,7 @@ def _nearest_other(s: np.ndarray, task: task_mod.Task) -> tuple[np.ndarray, np.n
     sphere that is not the goal; (1, 0, large) when the task has a single sphere."""
     n = len(s)
     spheres = np.asarray(task.sphere_xy_m, dtype=np.float64)
-    robot = s[:, [_I["robot_x_m"], _I["robot_y_m"]]]
-    goal = s[:, [_I["goal_x_m"], _I["goal_y_m"]]]
+    robot, goal = robot_and_goal_xy(s)
     rel = spheres[None, :, :] - robot[:, None, :]  # [n, k, 2]
     dist = np.linalg.norm(rel, axis=2)
     is_goal = np.linalg.norm(spheres[None] - goal[:, None, :], axis=2) < 1e-6
@@ -115,8 +93,5 @@ def _nearest_other(s: np.ndarray, task: task_mod.Task) -> tuple[np.ndarray, np.n
     if not np.isfinite(dist).any():
         return np.ones(n), np.zeros(n), np.full(n, 10.0)
     k = np.argmin(dist, axis=1)
-    d = rel[np.arange(n), k]
-    c, sn = s[:, _I["yaw_cos"]], s[:, _I["yaw_sin"]]
-    fwd, left = c * d[:, 0] + sn * d[:, 1], -sn * d[:, 0] + c * d[:, 1]
-    nd = np.maximum(np.hypot(fwd, left), 1e-9)
-    return fwd / nd, left / nd, dist[np.arange(n), k] - task.success_radius_m
+    cos_o, sin_o, _ = toward(s, rel[np.arange(n), k])
+    return cos_o, sin_o, dist[np.arange(n), k] - task.success_radius_m

@@ -8,6 +8,7 @@ from typing import Protocol
 import numpy as np
 
 from common import task as task_mod
+from common.errors import UserError
 from services.expert.config import POLICIES, default_checkpoint
 
 
@@ -19,19 +20,21 @@ class Expert(Protocol):
         ...
 
 
-def make(policy: str, profile: str, checkpoint: Path | None = None, sample: bool = False,
-         sample_seed: int = 0) -> Expert:
+def make(
+    policy: str, profile: str, checkpoint: Path | None = None, sample: bool = False, sample_seed: int = 0
+) -> Expert:
     """The expert ``policy`` for task ``profile`` (PPO: ``checkpoint`` or the repository's one for the profile).
 
-    Raises ValueError for an unknown policy or profile, FileNotFoundError for a missing checkpoint.
+    Raises ValueError for an unknown policy or profile, ``ppo.CheckpointError`` (a UserError) for a checkpoint
+    that is missing or does not fit.
     """
     task = task_mod.get_profile(profile)
     if policy == "pursuit":
-        from services.expert.pursuit import PursuitExpert
+        from common.pursuit import PursuitExpert
 
         return PursuitExpert(task)
     if policy == "ppo":
         from services.expert.ppo import PPOExpert
 
         return PPOExpert(checkpoint or default_checkpoint(profile), task, sample=sample, sample_seed=sample_seed)
-    raise ValueError(f"policy must be one of {POLICIES}, got {policy!r}")
+    raise UserError(f"policy must be one of {POLICIES}, got {policy!r}")

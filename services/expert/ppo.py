@@ -13,12 +13,15 @@ import json
 import logging
 import time
 from collections import deque
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
+from common.errors import UserError
 from common.task import Task
+from common.vocab import Outcome
 from services.expert import features as feat
 from services.expert.config import TrainConfig
 
@@ -29,6 +32,10 @@ ProgressFn = Callable[[int, int, dict[str, Any]], None]
 
 CURVE_FIELDS = ("timesteps", "wall_s", "episodes", "mean_return", "mean_steps", "success_rate")
 _WINDOW = 100  # episodes averaged in each learning-curve row
+
+
+class CheckpointError(UserError):
+    """A PPO checkpoint that is missing or was not made for this code (features, sidecar)."""
 
 
 def sidecar_path(checkpoint: Path) -> Path:
@@ -43,7 +50,7 @@ def train(cfg: TrainConfig, progress: ProgressFn | None = None) -> dict[str, Any
     from stable_baselines3.common.vec_env import VecNormalize
 
     from common import task as task_mod
-    from services.expert.gym_env import StateVecEnv
+    from services.expert.sb3_env import StateVecEnv
 
     torch.set_num_threads(cfg.torch_threads)
     task = task_mod.get_profile(cfg.profile)
@@ -52,9 +59,19 @@ def train(cfg: TrainConfig, progress: ProgressFn | None = None) -> dict[str, Any
     # the checkpoint needs nothing but itself at inference.
     venv = VecNormalize(env, norm_obs=False, norm_reward=True, gamma=cfg.gamma)
     model = PPO(
-        "MlpPolicy", venv, n_steps=cfg.n_steps, batch_size=cfg.batch_size, n_epochs=cfg.n_epochs,
-        learning_rate=cfg.learning_rate, gamma=cfg.gamma, gae_lambda=cfg.gae_lambda, clip_range=cfg.clip_range,
-        ent_coef=cfg.ent_coef, seed=cfg.seed, device="cpu", verbose=0,
+        "MlpPolicy",
+        venv,
+        n_steps=cfg.n_steps,
+        batch_size=cfg.batch_size,
+        n_epochs=cfg.n_epochs,
+        learning_rate=cfg.learning_rate,
+        gamma=cfg.gamma,
+        gae_lambda=cfg.gae_lambda,
+        clip_range=cfg.clip_range,
+        ent_coef=cfg.ent_coef,
+        seed=cfg.seed,
+        device="cpu",
+        verbose=0,
         policy_kwargs={"net_arch": {"pi": list(cfg.hidden_units), "vf": list(cfg.hidden_units)}},
     )
     curve: list[dict[str, Any]] = []
@@ -75,7 +92,7 @@ def train(cfg: TrainConfig, progress: ProgressFn | None = None) -> dict[str, Any
                 if "outcome" in info:
                     self.returns.append(float(info["episode"]["r"]))
                     self.lengths.append(int(info["episode"]["l"]))
-                    self.successes.append(info["outcome"] == "success")
+                    self.successes.append(info["outcome"] == Outcome.SUCCESS)
                     self.episodes += 1
             return True
 
@@ -83,9 +100,12 @@ def train(cfg: TrainConfig, progress: ProgressFn | None = None) -> dict[str, Any
             if not self.returns:
                 return
             row = {
-                "timesteps": int(self.num_timesteps), "wall_s": round(time.monotonic() - t0, 2),
-                "episodes": self.episodes, "mean_return": float(np.mean(self.returns)),
-                "mean_steps": float(np.mean(self.lengths)), "success_rate": float(np.mean(self.successes)),
+                "timesteps": int(self.num_timesteps),
+                "wall_s": round(time.monotonic() - t0, 2),
+                "episodes": self.episodes,
+                "mean_return": float(np.mean(self.returns)),
+                "mean_steps": float(np.mean(self.lengths)),
+                "success_rate": float(np.mean(self.successes)),
             }
             curve.append(row)
             log.debug("ppo %s", row)
@@ -100,10 +120,13 @@ def train(cfg: TrainConfig, progress: ProgressFn | None = None) -> dict[str, Any
     out.parent.mkdir(parents=True, exist_ok=True)
     model.save(out)
     meta = {
-        "format": "vlnav-expert-ppo", "feature_version": feat.FEATURE_VERSION, "features": list(feat.FEATURE_NAMES),
-        "profile": cfg.profile, "train": {k: (Path(v).name if isinstance(v, Path) else v)
-                                          for k, v in dataclasses.asdict(cfg).items()},
-        "wall_s": round(time.monotonic() - t0, 1), "final": curve[-1] if curve else None,
+        "format": "vlnav-expert-ppo",
+        "feature_version": feat.FEATURE_VERSION,
+        "features": list(feat.FEATURE_NAMES),
+        "profile": cfg.profile,
+        "train": {k: (Path(v).name if isinstance(v, Path) else v) for k, v in dataclasses.asdict(cfg).items()},
+        "wall_s": round(time.monotonic() - t0, 1),
+        "final": curve[-1] if curve else None,
     }
     sidecar_path(out).write_text(json.dumps(meta, indent=2) + "\n")
     write_curve(curve, out.with_name(out.stem + "_curve.csv"), out.with_name(out.stem + "_curve.png"))
@@ -156,7 +179,7 @@ class PPOExpert:
 
         checkpoint = Path(checkpoint)
         if not checkpoint.is_file():
-            raise FileNotFoundError(f"PPO checkpoint not found: {str(checkpoint)!r}")
+            raise CheckpointError(f"PPO checkpoint not found: {str(checkpoint)!r}")
         self.meta = load_sidecar(checkpoint)
         self.checkpoint = checkpoint
         self.task = task
@@ -164,8 +187,10 @@ class PPOExpert:
         self._torch = torch
         self.model = PPO.load(checkpoint, device="cpu")
         if tuple(self.model.observation_space.shape or ()) != (feat.feature_dim,):
-            raise ValueError(f"checkpoint {str(checkpoint)!r} expects observations of shape "
-                             f"{self.model.observation_space.shape}, features have ({feat.feature_dim},)")
+            raise CheckpointError(
+                f"checkpoint {str(checkpoint)!r} expects observations of shape "
+                f"{self.model.observation_space.shape}, features have ({feat.feature_dim},)"
+            )
         self.model.policy.set_training_mode(False)
         self._gen = torch.Generator().manual_seed(int(sample_seed))
 
@@ -199,16 +224,19 @@ def clipped_mean(mu: Any, sigma: Any) -> Any:
 
 
 def load_sidecar(checkpoint: Path) -> dict[str, Any]:
-    """The checkpoint's JSON sidecar; ValueError if it is missing or made for other features."""
+    """The checkpoint's JSON sidecar; CheckpointError if it is missing or made for other features."""
     path = sidecar_path(checkpoint)
     try:
         meta = json.loads(path.read_text())
     except FileNotFoundError:
-        raise ValueError(f"checkpoint {str(checkpoint)!r} has no sidecar {str(path)!r}; "
-                         "train it with `vlnav expert train`") from None
+        raise CheckpointError(
+            f"checkpoint {str(checkpoint)!r} has no sidecar {str(path)!r}; train it with `vlnav expert train`"
+        ) from None
     except json.JSONDecodeError as exc:
-        raise ValueError(f"sidecar {str(path)!r} is not JSON: {exc}") from None
+        raise CheckpointError(f"sidecar {str(path)!r} is not JSON: {exc}") from None
     if meta.get("format") != "vlnav-expert-ppo" or meta.get("feature_version") != feat.FEATURE_VERSION:
-        raise ValueError(f"checkpoint {str(checkpoint)!r} was made for feature version "
-                         f"{meta.get('feature_version')!r}, this code uses {feat.FEATURE_VERSION}")
+        raise CheckpointError(
+            f"checkpoint {str(checkpoint)!r} was made for feature version "
+            f"{meta.get('feature_version')!r}, this code uses {feat.FEATURE_VERSION}"
+        )
     return meta

@@ -3,8 +3,9 @@ with an ActBatch on keys.act(run, "expert", worker) (same worker, seq and env_id
 Presence(service="expert").
 
 It answers every batch, whoever drives the worker: the learner pairs expert actions with the student's
-embeddings for DAgger. Batches that do not decode, lack the state fields or name an unknown profile get a
-logged error (rate-limited) and a counter, never a reply; the service carries on.
+embeddings for DAgger. Batches that lack the state fields, are empty or name a profile it has no expert for
+get a logged error (rate-limited) and a counter, never a reply; so do batches that do not decode (counted
+under ``malformed`` too, by the node runtime). The service carries on.
 """
 
 from __future__ import annotations
@@ -14,10 +15,11 @@ import threading
 from typing import Any
 
 import numpy as np
-import zenoh
 
-from common import bus, keys, task as task_mod
+from common import bus, keys
+from common import task as task_mod
 from common.messages import ActBatch, MessageError, ObsBatch, decode
+from common.node import Counters, RateLimitedLog, open_node, run_actor
 from services.expert.config import ServeConfig, default_checkpoint
 from services.expert.policies import Expert, make
 
@@ -25,60 +27,60 @@ log = logging.getLogger(__name__)
 
 ACTOR = "expert"
 SERVICE = "expert"
-_POLL_S = 0.2  # how often the loop looks at the stop event while no batch arrives
+COUNTERS = ("received", "answered", "rejected", "rows")
+"""What `vlnav status` shows of the actor, present from the start."""
 
 
-def run(cfg: ServeConfig, bus_cfg: bus.BusConfig, stop: threading.Event) -> dict[str, int]:
-    """Answer observation batches until ``stop``; returns the counters."""
+def run(cfg: ServeConfig, bus_cfg: bus.BusConfig, stop: threading.Event) -> dict[str, Any]:
+    """Answer observation batches until ``stop``; returns the final stats (counters, policy)."""
     actor = Actor(cfg)
     actor.preload()  # a broken checkpoint fails here, before the bus opens
-    with bus.open_session(bus_cfg) as session:
-        presence = bus.Presence(session, cfg.run, SERVICE, cfg.ident, stats=actor.stats)
-        inbox = bus.Inbox(session, keys.obs_all(cfg.run), maxsize=cfg.inbox_size, overflow="block")
-        publishers: dict[str, zenoh.Publisher] = {}
-        log.info("expert %s: policy %s%s on %s", cfg.ident, cfg.policy, " (sampled)" if cfg.sample else "",
-                 keys.obs_all(cfg.run))
-        try:
-            while not stop.is_set():
-                item = inbox.get(timeout=_POLL_S)
-                if item is None:
-                    continue
-                reply = actor.answer(item.key, item.payload)
-                if reply is None:
-                    continue
-                pub = publishers.get(reply.worker)
-                if pub is None:
-                    pub = publishers[reply.worker] = bus.declare_publisher(
-                        session, keys.act(cfg.run, ACTOR, reply.worker))
-                pub.put(reply.encode())
-                actor.counters["answered"] += 1
-        finally:
-            inbox.close()
-            for pub in publishers.values():
-                pub.undeclare()
-            presence.close()
-    log.info("expert %s stopped: %s", cfg.ident, actor.stats())
-    return actor.stats()
+    with open_node(
+        bus_cfg, cfg.run, SERVICE, cfg.ident, stop=stop, logger=log, counters=(*COUNTERS, "malformed"), info=actor.info
+    ) as node:
+        # Count and log through the node from here on: its counters are what its presence reports.
+        actor.counters, actor.limited = node.counters, node.limited
+        log.info(
+            "expert %s: policy %s%s on %s",
+            cfg.ident,
+            cfg.policy,
+            " (sampled)" if cfg.sample else "",
+            keys.obs_all(cfg.run),
+        )
+        run_actor(node, ACTOR, "obs", actor.answer_batch, maxsize=cfg.inbox_size, overflow="block")
+        stats = node.stats()
+    log.info("expert %s stopped: %s", cfg.ident, stats)
+    return stats
 
 
 class Actor:
-    """Bus-free core of the service: bytes of an ObsBatch in, an ActBatch (or None) out."""
+    """Bus-free core of the service: an ObsBatch (or its bytes) in, an ActBatch (or None) out."""
 
     def __init__(self, cfg: ServeConfig) -> None:
         self.cfg = cfg
         self._experts: dict[str, Expert] = {}
-        self.counters = {"received": 0, "answered": 0, "rejected": 0, "rows": 0}
+        self.counters = Counters(COUNTERS)
+        self.limited = RateLimitedLog(log)
 
-    def stats(self) -> dict[str, Any]:
-        return {**self.counters, "policy": self.cfg.policy, "sample": self.cfg.sample}
+    def info(self) -> dict[str, Any]:
+        """The service's own part of its stats. ``rejected`` counts every batch that got no reply, those
+        that did not decode (which the node runtime counts as ``malformed``) included."""
+        return {
+            "rejected": self.counters["rejected"] + self.counters.get("malformed", 0),
+            "policy": self.cfg.policy,
+            "sample": self.cfg.sample,
+        }
 
     def preload(self) -> None:
         """Make the expert of every known profile now; raises for an explicit checkpoint that does not load.
         Profiles without a repository checkpoint are only logged: their batches will be rejected."""
         for profile in sorted(task_mod.PROFILES):
             if self.cfg.policy == "ppo" and self.cfg.checkpoint is None and not default_checkpoint(profile).is_file():
-                log.warning("no PPO checkpoint for profile %r (%s): its batches will be rejected",
-                            profile, default_checkpoint(profile))
+                log.warning(
+                    "no PPO checkpoint for profile %r (%s): its batches will be rejected",
+                    profile,
+                    default_checkpoint(profile),
+                )
                 continue
             self.expert_for(profile)
 
@@ -91,32 +93,43 @@ class Actor:
         return expert
 
     def answer(self, key: str, payload: bytes) -> ActBatch | None:
+        """The answer to one encoded batch (counted as received; an undecodable one is rejected)."""
         self.counters["received"] += 1
         try:
             obs = decode(payload, expect=ObsBatch)
         except MessageError as exc:
             return self._reject(key, f"undecodable observation batch: {exc}")
-        assert isinstance(obs, ObsBatch)
+        return self.answer_batch(key, obs)
+
+    def answer_batch(self, key: str, obs: ObsBatch) -> ActBatch | None:
+        """The answer to one decoded batch, or None (rejected: counted and logged)."""
         if obs.state.shape[1] != task_mod.state_dim:
-            return self._reject(key, f"state has {obs.state.shape[1]} fields, the expert needs "
-                                     f"{task_mod.state_dim} (common.task.STATE_FIELDS); was the worker "
-                                     f"started without privileged state?")
+            return self._reject(
+                key,
+                f"state has {obs.state.shape[1]} fields, the expert needs "
+                f"{task_mod.state_dim} (common.task.STATE_FIELDS); was the worker "
+                f"started without privileged state?",
+            )
         if len(obs.env_ids) == 0:
             # An empty ActBatch cannot travel (zero-size arrays do not pack), and there is nothing to answer.
             return self._reject(key, "empty observation batch (no env rows)")
         try:
             expert = self.expert_for(obs.profile)
-        except (ValueError, FileNotFoundError) as exc:
+        except ValueError as exc:  # unknown profile, or a checkpoint that does not load (CheckpointError)
             return self._reject(key, f"no {self.cfg.policy} expert for profile {obs.profile!r}: {exc}")
         actions = expert.act(obs.state)
         self.counters["rows"] += len(obs.env_ids)
-        return ActBatch(run=obs.run, worker=obs.worker, seq=obs.seq, actor=ACTOR, env_ids=obs.env_ids.copy(),
-                        actions=np.asarray(actions, dtype=np.float32))
+        return ActBatch(
+            run=obs.run,
+            worker=obs.worker,
+            seq=obs.seq,
+            actor=ACTOR,
+            env_ids=obs.env_ids.copy(),
+            actions=np.asarray(actions, dtype=np.float32),
+        )
 
     def _reject(self, key: str, reason: str) -> None:
         self.counters["rejected"] += 1
-        n = self.counters["rejected"]
         # Rate-limited: a misconfigured worker sends one bad batch per step.
-        if n <= 10 or n % 100 == 0:
-            log.error("rejected batch on %s (%d rejected so far): %s", key, n, reason)
+        self.limited("rejected", logging.ERROR, "rejected batch on %s: %s", key, reason)
         return None

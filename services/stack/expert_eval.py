@@ -14,13 +14,13 @@ from typing import Any
 
 import numpy as np
 
-from services.expert.config import EvalConfig
+from services.expert.config import ExpertEvalConfig
 from services.expert.policies import Expert, make
 
 log = logging.getLogger(__name__)
 
 
-def run_in_process(cfg: EvalConfig, expert: Expert | None = None) -> list[dict[str, Any]]:
+def run_in_process(cfg: ExpertEvalConfig, expert: Expert | None = None) -> list[dict[str, Any]]:
     """Episode summaries (``VecEnv.episode_summary``) of ``cfg.episodes`` episodes, in episode order."""
     from common.env import VecEnv
 
@@ -66,7 +66,7 @@ def summarise(results: list[dict[str, Any]]) -> dict[str, Any]:
     }
 
 
-def run_over_bus(cfg: EvalConfig, log_dir: Path, run: str = "expert-eval", timeout_s: float = 600.0,
+def run_over_bus(cfg: ExpertEvalConfig, log_dir: Path, run: str = "expert-eval", timeout_s: float = 600.0,
                  stop: threading.Event | None = None) -> list[dict[str, Any]]:
     """The same episodes through real processes on an embedded zenoh mesh: `vlnav expert serve` drives one
     `vlnav sim --obs-mode state` worker; the records are the worker's EpisodeEvent 'end' messages.

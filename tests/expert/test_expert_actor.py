@@ -8,25 +8,37 @@ import time
 import numpy as np
 from vlnav_testing import vlnav
 
-from common import bus, keys, task as task_mod
-from common.messages import ActBatch, ObsBatch, decode
-from services.expert.config import ServeConfig
-from services.expert.pursuit import PursuitExpert
-from services.expert.service import Actor
+from common import bus, keys
+from common import task as task_mod
 from common.env import VecEnv
+from common.messages import ActBatch, ObsBatch, decode
+from common.pursuit import PursuitExpert
+from services.expert.config import ServeConfig
+from services.expert.service import Actor
 
 
-def _obs_batch(run: str, worker: str, seq: int, profile: str = "paper", n: int = 3,
-               env_ids: list[int] | None = None) -> ObsBatch:
+def _obs_batch(
+    run: str, worker: str, seq: int, profile: str = "paper", n: int = 3, env_ids: list[int] | None = None
+) -> ObsBatch:
     task = task_mod.get_profile(profile)
     with VecEnv(task, n, obs_mode="state") as env:
         for i in range(n):
             env.reset(i, 7, i)
         o = env.observe()
     ids = np.asarray(env_ids if env_ids is not None else list(range(n)), dtype=np.int64)
-    return ObsBatch(run=run, worker=worker, seq=seq, driver="expert", profile=profile, env_ids=ids,
-                    episodes=np.arange(n, dtype=np.int64), episode_steps=o.episode_steps.astype(np.int32),
-                    targets=o.targets, state=o.state, instructions=o.instructions)
+    return ObsBatch(
+        run=run,
+        worker=worker,
+        seq=seq,
+        driver="expert",
+        profile=profile,
+        env_ids=ids,
+        episodes=np.arange(n, dtype=np.int64),
+        episode_steps=o.episode_steps.astype(np.int32),
+        targets=o.targets,
+        state=o.state,
+        instructions=o.instructions,
+    )
 
 
 def test_actor_core_answers_and_rejects() -> None:
@@ -48,8 +60,22 @@ def test_actor_core_answers_and_rejects() -> None:
 
 def test_serve_over_zenoh(endpoint: str, start_service) -> None:
     run = "exptest"
-    svc = start_service("expert", "serve", "--run", run, "--policy", "ppo", "--id", "t1", "--log-level", "info",
-                        "--mode", "peer", "--listen", endpoint)
+    svc = start_service(
+        "expert",
+        "serve",
+        "--run",
+        run,
+        "--policy",
+        "ppo",
+        "--id",
+        "t1",
+        "--log-level",
+        "info",
+        "--mode",
+        "peer",
+        "--listen",
+        endpoint,
+    )
     with bus.open_session(bus.BusConfig(mode="peer", connect=(endpoint,))) as session:
         with bus.LivenessWatch(session, run, "expert") as watch:
             assert watch.wait_for(lambda ids: "t1" in ids, timeout_s=60), svc.log()
@@ -59,8 +85,10 @@ def test_serve_over_zenoh(endpoint: str, start_service) -> None:
             stateless = _obs_batch(run, "wA", 0)
             stateless.state = stateless.state[:, :10]
             session.put(keys.obs(run, "wA", keys.NO_ROUTE), stateless.encode())
-            sent = {("wA", 1): _obs_batch(run, "wA", 1, env_ids=[2, 5, 9]),
-                    ("wB", 0): _obs_batch(run, "wB", 0, profile="reference", n=4)}
+            sent = {
+                ("wA", 1): _obs_batch(run, "wA", 1, env_ids=[2, 5, 9]),
+                ("wB", 0): _obs_batch(run, "wB", 0, profile="reference", n=4),
+            }
             for (worker, _), obs in sent.items():
                 session.put(keys.obs(run, worker, keys.NO_ROUTE), obs.encode())
             replies = {}
@@ -83,7 +111,7 @@ def test_serve_over_zenoh(endpoint: str, start_service) -> None:
     assert svc.proc.poll() is None, "the actor must keep running after bad input"
     svc.stop()
     log = svc.log_path.read_text()
-    assert "undecodable observation batch" in log and "without privileged state" in log
+    assert "malformed message" in log and "without privileged state" in log
 
 
 def test_serve_refuses_missing_checkpoint(tmp_path) -> None:
@@ -94,15 +122,16 @@ def test_serve_refuses_missing_checkpoint(tmp_path) -> None:
 def test_evaluation_over_bus_matches_in_process(tmp_path) -> None:
     """A real `vlnav sim` worker driven by a real `vlnav expert serve` runs the same episodes as the
     in-process evaluation (episodes are fixed by seed and index; pursuit is deterministic)."""
+    from services.expert.config import ExpertEvalConfig
     from services.stack import expert_eval as evaluate
-    from services.expert.config import EvalConfig
 
-    cfg = EvalConfig(profile="reference", policy="pursuit", episodes=6, num_envs=3, seed=11)
+    cfg = ExpertEvalConfig(profile="reference", policy="pursuit", episodes=6, num_envs=3, seed=11)
     over_bus = evaluate.run_over_bus(cfg, tmp_path / "logs", run="expbus", timeout_s=120)
     local = evaluate.run_in_process(cfg)
     assert [r["episode"] for r in over_bus] == list(range(6))
-    assert [(r["target"], r["outcome"], r["steps"]) for r in over_bus] == \
-        [(r["target"], r["outcome"], r["steps"]) for r in local]
+    assert [(r["target"], r["outcome"], r["steps"]) for r in over_bus] == [
+        (r["target"], r["outcome"], r["steps"]) for r in local
+    ]
 
 
 def test_serve_options_match_config_fields() -> None:

@@ -10,13 +10,13 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
+from common import task as task_mod
+from common.env import VecEnv
 from services.cli import app
 from services.expert import features
-from services.stack import expert_eval as evaluate
-from services.expert.config import EvalConfig, default_checkpoint
+from services.expert.config import ExpertEvalConfig, default_checkpoint
 from services.expert.ppo import PPOExpert, load_sidecar
-from common.env import VecEnv
-from common import task as task_mod
+from services.stack import expert_eval as evaluate
 
 
 def _states(profile: str, n: int = 16) -> np.ndarray:
@@ -28,13 +28,26 @@ def _states(profile: str, n: int = 16) -> np.ndarray:
 
 
 def _mean_return(checkpoint: Path) -> float:
-    cfg = EvalConfig(profile="paper", checkpoint=checkpoint, episodes=16, spawn="train", seed=5)
+    cfg = ExpertEvalConfig(profile="paper", checkpoint=checkpoint, episodes=16, spawn="train", seed=5)
     return evaluate.summarise(evaluate.run_in_process(cfg))["mean_return"]
 
 
 def _train(out: Path, timesteps: int) -> None:
-    result = CliRunner().invoke(app, ["expert", "train", "--profile", "paper", "--timesteps", str(timesteps),
-                                      "--out", str(out), "--log-level", "warning"])
+    result = CliRunner().invoke(
+        app,
+        [
+            "expert",
+            "train",
+            "--profile",
+            "paper",
+            "--timesteps",
+            str(timesteps),
+            "--out",
+            str(out),
+            "--log-level",
+            "warning",
+        ],
+    )
     assert result.exit_code == 0, result.output
 
 
@@ -86,6 +99,6 @@ def test_checkpoint_refused_for_other_features(tmp_path: Path) -> None:
 
 @pytest.mark.parametrize("profile", ["paper", "reference"])
 def test_repository_checkpoint_meets_acceptance(profile: str) -> None:
-    summary = evaluate.summarise(evaluate.run_in_process(EvalConfig(profile=profile, policy="ppo", episodes=200)))
+    summary = evaluate.summarise(evaluate.run_in_process(ExpertEvalConfig(profile=profile, policy="ppo", episodes=200)))
     assert summary["success_rate"] >= 0.99, summary
     assert summary["max_steps"] < task_mod.get_profile(profile).max_steps

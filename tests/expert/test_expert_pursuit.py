@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 
 from common import task as task_mod
+from common.pursuit import PursuitExpert, PursuitGains, _clips_other
 from services.expert import features
+from services.expert.config import ExpertEvalConfig
 from services.stack import expert_eval as evaluate
-from services.expert.config import EvalConfig
-from services.expert.pursuit import PursuitExpert, PursuitGains, _clips_other
 
 
 def _state(robot_xy: tuple[float, float], yaw: float, goal_xy: tuple[float, float]) -> np.ndarray:
@@ -42,7 +42,9 @@ def test_features_give_goal_bearing_in_robot_frame() -> None:
     assert f[0, names.index("goal_forward_near")] == 1.0 and f[0, names.index("goal_left_near")] == 0.0
 
 
-@pytest.mark.parametrize("bad", [np.zeros((3, 5)), np.zeros(task_mod.state_dim), np.full((1, task_mod.state_dim), np.nan)])
+@pytest.mark.parametrize(
+    "bad", [np.zeros((3, 5)), np.zeros(task_mod.state_dim), np.full((1, task_mod.state_dim), np.nan)]
+)
 def test_features_reject_bad_state(bad: np.ndarray) -> None:
     with pytest.raises(ValueError, match="state must"):
         features.features(bad, task_mod.get_profile("paper"))
@@ -73,7 +75,7 @@ def test_pursuit_detours_around_a_wrong_sphere() -> None:
 
 @pytest.mark.parametrize("profile", ["paper", "reference"])
 def test_pursuit_reaches_every_target(profile: str) -> None:
-    results = evaluate.run_in_process(EvalConfig(profile=profile, policy="pursuit", episodes=40, spawn="train"))
+    results = evaluate.run_in_process(ExpertEvalConfig(profile=profile, policy="pursuit", episodes=40, spawn="train"))
     summary = evaluate.summarise(results)
     assert summary["outcomes"] == {"success": 40}
     assert [r["episode"] for r in results] == list(range(40))

@@ -9,7 +9,8 @@ and timeouts are flagged ``TimeLimit.truncated`` so PPO bootstraps their value.
 
 from __future__ import annotations
 
-from typing import Any, Sequence
+from collections.abc import Sequence
+from typing import Any
 
 import gymnasium as gym
 import numpy as np

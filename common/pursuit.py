@@ -1,4 +1,7 @@
-"""Analytic pursuit expert: turn on the spot toward the goal, then drive at it with proportional steering.
+"""Analytic pursuit controller: turn on the spot toward the goal, then drive at it with proportional steering.
+
+Shared by the expert service (`--policy pursuit`) and the sim's scripted actor: it needs nothing but the
+privileged state (``common.task.STATE_FIELDS``), and the task when it should steer around wrong spheres.
 
 It reads the goal in the robot's frame, so it needs no training and is exact enough to serve as a
 reference expert in tests and comparisons with the PPO expert. Given the task, it also avoids the other
@@ -17,7 +20,48 @@ import numpy as np
 
 from common import task as task_mod
 from common.task import Task
-from services.expert import features as feat
+
+_I = task_mod.STATE_INDEX
+
+
+def check_state(state: np.ndarray) -> np.ndarray:
+    """``state`` as float64 [n, state_dim]; ValueError naming the shape otherwise (or non-finite values)."""
+    arr = np.asarray(state)
+    if arr.ndim != 2 or arr.shape[1] != task_mod.state_dim:
+        raise ValueError(
+            f"state must have shape [n, {task_mod.state_dim}] (common.task.STATE_FIELDS), got {list(arr.shape)}"
+        )
+    if not np.issubdtype(arr.dtype, np.floating):
+        raise ValueError(f"state must be floating point, got dtype {arr.dtype}")
+    arr = arr.astype(np.float64, copy=False)
+    if not np.all(np.isfinite(arr)):
+        raise ValueError("state must be finite")
+    return arr
+
+
+def bearing(state: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(bearing cos, bearing sin, distance m) of the goal seen from the robot, from a checked state."""
+    fwd = state[:, _I["goal_forward_m"]]
+    left = state[:, _I["goal_left_m"]]
+    dist = np.hypot(fwd, left)
+    safe = np.where(dist > 1e-9, dist, 1.0)
+    cos_b = np.where(dist > 1e-9, fwd / safe, 1.0)
+    sin_b = np.where(dist > 1e-9, left / safe, 0.0)
+    return cos_b, sin_b, dist
+
+
+def robot_and_goal_xy(state: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """World positions [n, 2] of the robot and of its goal, from a checked state."""
+    return state[:, [_I["robot_x_m"], _I["robot_y_m"]]], state[:, [_I["goal_x_m"], _I["goal_y_m"]]]
+
+
+def toward(state: np.ndarray, offset: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(bearing cos, bearing sin, distance m) of a world-frame ``offset`` [n, 2] from the robot, seen in the
+    robot's frame (its heading from a checked state)."""
+    c, sn = state[:, _I["yaw_cos"]], state[:, _I["yaw_sin"]]
+    fwd, left = c * offset[:, 0] + sn * offset[:, 1], -sn * offset[:, 0] + c * offset[:, 1]
+    dist = np.maximum(np.hypot(fwd, left), 1e-9)
+    return fwd / dist, left / dist, dist
 
 
 @dataclass(frozen=True)
@@ -61,13 +105,16 @@ class PursuitExpert:
         """Without ``task`` it drives straight at the goal (it then knows nothing of the other spheres)."""
         self.gains = gains or PursuitGains()
         self.task = task
-        self._spheres = np.asarray(task.sphere_xy_m, dtype=np.float64) if task is not None else None
-        self._row_normal = _row_normal(self._spheres) if task is not None else None
+        self._spheres: np.ndarray | None = None
+        self._row_normal: np.ndarray | None = None
+        if task is not None:
+            self._spheres = np.asarray(task.sphere_xy_m, dtype=np.float64)
+            self._row_normal = _row_normal(self._spheres)
 
     def act(self, state: np.ndarray) -> np.ndarray:
         g = self.gains
-        s = feat.check_state(state)
-        cos_b, sin_b, dist = feat.bearing(s)
+        s = check_state(state)
+        cos_b, sin_b, dist = bearing(s)
         if self._spheres is not None:
             cos_b, sin_b, dist = self._detour(s, cos_b, sin_b, dist)
         angle = np.arctan2(sin_b, cos_b)  # + = goal to the left
@@ -83,27 +130,20 @@ class PursuitExpert:
         peak = np.maximum(np.abs(acts).max(axis=1, keepdims=True), 1.0)
         return (acts / peak).astype(np.float32)
 
-    def _detour(self, s: np.ndarray, cos_b: np.ndarray, sin_b: np.ndarray,
-                dist: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def _detour(
+        self, s: np.ndarray, cos_b: np.ndarray, sin_b: np.ndarray, dist: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Replace the bearing of rows whose straight path clips a wrong sphere by that of a waypoint."""
         assert self.task is not None and self._spheres is not None and self._row_normal is not None
-        robot = s[:, [_I["robot_x_m"], _I["robot_y_m"]]]
-        goal = s[:, [_I["goal_x_m"], _I["goal_y_m"]]]
+        robot, goal = robot_and_goal_xy(s)
         blocked = _clips_other(robot, goal, self._spheres, self.task.success_radius_m + self.gains.clearance_m)
         if not blocked.any():
             return cos_b, sin_b, dist
         side = np.sign(((robot - goal) @ self._row_normal)[:, None])
         side[side == 0] = 1.0
         waypoint = goal + side * self.gains.approach_m * self._row_normal
-        d = waypoint - robot
-        c, sn = s[:, _I["yaw_cos"]], s[:, _I["yaw_sin"]]
-        fwd, left = c * d[:, 0] + sn * d[:, 1], -sn * d[:, 0] + c * d[:, 1]
-        wdist = np.maximum(np.hypot(fwd, left), 1e-9)
-        return (np.where(blocked, fwd / wdist, cos_b), np.where(blocked, left / wdist, sin_b),
-                np.where(blocked, wdist, dist))
-
-
-_I = task_mod.STATE_INDEX
+        w_cos, w_sin, w_dist = toward(s, waypoint - robot)
+        return (np.where(blocked, w_cos, cos_b), np.where(blocked, w_sin, sin_b), np.where(blocked, w_dist, dist))
 
 
 def _row_normal(spheres: np.ndarray) -> np.ndarray:
