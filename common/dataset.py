@@ -13,21 +13,25 @@ from __future__ import annotations
 
 import logging
 import struct
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterable, Iterator
+from typing import Any
 
 import numpy as np
 
 from common import messages
-from common.messages import ActBatch, EmbBatch, EpisodeEvent, MessageError, ObsBatch
 from common import recording_schema as schema
+from common.errors import UserError
+from common.messages import ActBatch, EmbBatch, EpisodeEvent, MessageError, ObsBatch
+from common.vocab import OUTCOMES
 
 log = logging.getLogger(__name__)
 
 
-class RecordingError(Exception):
-    """A recording cannot be read; the message names the file and what is wrong."""
+class RecordingError(UserError):
+    """A recording cannot be read; the message names the file and what is wrong (the user named the file:
+    one line, exit 2)."""
 
 
 @dataclass(frozen=True)
@@ -155,9 +159,9 @@ def _episode_filter(paths: list[Path], outcomes: Iterable[str] | None) -> Any:
     if outcomes is None:
         return None
     allowed = set(outcomes)
-    bad = allowed - set(messages.OUTCOMES)
+    bad = allowed - set(OUTCOMES)
     if bad:
-        raise ValueError(f"unknown outcomes {sorted(bad)}; known: {list(messages.OUTCOMES)}")
+        raise UserError(f"unknown outcomes {sorted(bad)}; known: {list(OUTCOMES)}")
     ends = episode_outcomes(paths)
     return {k for k, v in ends.items() if v in allowed}
 

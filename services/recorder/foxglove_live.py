@@ -9,10 +9,12 @@ from __future__ import annotations
 
 import logging
 import threading
-import time
 
 from common import bus, keys
+from common import node as node_mod
+from common.errors import UserError
 from services.recorder.config import LiveConfig
+from services.recorder.service import pump
 from services.recorder.writer import View
 
 log = logging.getLogger(__name__)
@@ -27,29 +29,18 @@ def run(cfg: LiveConfig, bus_cfg: bus.BusConfig, stop: threading.Event,
     try:
         server = foxglove.start_server(name=f"vlnav {cfg.run}", host=cfg.host, port=cfg.port, context=ctx)
     except RuntimeError as exc:  # foxglove raises FoxgloveError (a RuntimeError), e.g. port in use
-        raise OSError(f"cannot serve Foxglove WebSocket on {cfg.host}:{cfg.port}: {exc}") from None
+        raise UserError(f"cannot serve Foxglove WebSocket on {cfg.host}:{cfg.port}: {exc}") from None
     log.info("Foxglove WebSocket server for run %s on ws://%s:%d", cfg.run, cfg.host, server.port)
-    view = View(ctx, cfg.run, cfg.view)
+    view = View(ctx, cfg.run, cfg)
     try:
-        with bus.open_session(bus_cfg) as session:
-            inbox = bus.Inbox(session, keys.everything(cfg.run), maxsize=cfg.inbox_size, overflow="drop_oldest")
-            presence = bus.Presence(session, cfg.run, "foxglove", f"ws{server.port}",
-                                    stats=lambda: {**view.counts(), "dropped": inbox.dropped, "port": server.port})
+        with node_mod.open_node(bus_cfg, cfg.run, "foxglove", f"ws{server.port}", stop=stop, logger=log,
+                                info=lambda: {**view.counts(), "dropped": inbox.dropped, "port": server.port}) as node:
+            inbox = node.inbox(keys.everything(cfg.run), maxsize=cfg.inbox_size, overflow="drop_oldest")
+            node.announce()
             if ready is not None:
                 ready.set()
-            last = time.monotonic()
-            try:
-                while not stop.is_set():
-                    item = inbox.get(timeout=0.2)
-                    if item is not None:
-                        view.handle(item.key, item.payload, item.t_ns)
-                    if time.monotonic() - last > 10.0:
-                        log.info("live view: %d samples shown, %d dropped",
-                                 sum(view.received.values()), inbox.dropped)
-                        last = time.monotonic()
-            finally:
-                presence.close()
-                inbox.close()
+            pump(inbox, stop, view.handle, every_s=10.0, report=lambda: log.info(
+                "live view: %d samples shown, %d dropped", sum(view.received.values()), inbox.dropped))
     finally:
         server.stop()
     result = {**view.counts(), "dropped": inbox.dropped}

@@ -14,9 +14,11 @@ import logging
 import os
 import threading
 import time
+from collections.abc import Callable
 from typing import Any
 
 from common import bus, keys
+from common import node as node_mod
 from services.recorder.config import RecorderConfig
 from services.recorder.writer import Recording
 
@@ -27,31 +29,43 @@ def run(cfg: RecorderConfig, bus_cfg: bus.BusConfig, stop: threading.Event,
         ready: threading.Event | None = None) -> dict[str, Any]:
     """Record until ``stop`` is set; returns the final counts (received/written per topic, files)."""
     lower_priority(cfg.priority)
-    with Recording(cfg) as rec, bus.open_session(bus_cfg) as session:
-        inbox = bus.Inbox(session, keys.everything(cfg.run), maxsize=cfg.inbox_size, overflow="block")
-        presence = bus.Presence(session, cfg.run, "recorder", cfg.ident, stats=lambda: _stats(rec, inbox))
-        if ready is not None:
-            ready.set()
-        last_stats = time.monotonic()
-        try:
-            while not stop.is_set():
-                item = inbox.get(timeout=0.2)
-                if item is not None:
+    with Recording(cfg) as rec:
+        with node_mod.open_node(bus_cfg, cfg.run, "recorder", cfg.ident, stop=stop, logger=log,
+                                info=lambda: _stats(rec, inbox)) as node:
+            inbox = node.inbox(keys.everything(cfg.run), maxsize=cfg.inbox_size, overflow="block")
+            node.announce()
+            if ready is not None:
+                ready.set()
+            try:
+                pump(inbox, stop, rec.write, idle=rec.tick, every_s=cfg.stats_interval_s,
+                     report=lambda: log.info("recorded %s", _stats(rec, inbox)))
+                _drain(inbox, rec, cfg)
+            finally:
+                node.close()  # presence and subscription go; the session stays open for what is queued
+                while (item := inbox.get_nowait()) is not None:  # what arrived before the close
                     rec.write(item.key, item.payload, item.t_ns)
-                else:
-                    rec.tick()
-                if cfg.stats_interval_s and time.monotonic() - last_stats >= cfg.stats_interval_s:
-                    log.info("recorded %s", _stats(rec, inbox))
-                    last_stats = time.monotonic()
-            _drain(inbox, rec, cfg)
-        finally:
-            presence.close()
-            inbox.close()
-            while (item := inbox.get_nowait()) is not None:  # what arrived before the close
-                rec.write(item.key, item.payload, item.t_ns)
         result = _stats(rec, inbox)
     log.info("recording finished: %s", result)
     return result
+
+
+def pump(inbox: bus.Inbox, stop: threading.Event, handle: Callable[[str, bytes, int], None],
+         idle: Callable[[], None] | None = None, every_s: float = 0.0,
+         report: Callable[[], None] | None = None) -> None:
+    """Hand each sample of ``inbox`` to ``handle(key, payload, t_ns)`` until ``stop``; ``idle()`` when nothing
+    came within a poll, ``report()`` every ``every_s`` (0 = never). Nothing else runs per sample: this is the
+    recorder's hot loop."""
+    last = time.monotonic()
+    while not stop.is_set():
+        item = inbox.get(timeout=node_mod.POLL_S)
+        if item is not None:
+            handle(item.key, item.payload, item.t_ns)
+        elif idle is not None:
+            idle()
+        if every_s and time.monotonic() - last >= every_s:
+            if report is not None:
+                report()
+            last = time.monotonic()
 
 
 def lower_priority(priority: str) -> str:

@@ -31,13 +31,19 @@ from typing import Any
 import numpy as np
 
 from common import messages
-from common.messages import ActBatch, EpisodeEvent, MessageError, ObsBatch
 from common import recording_schema as schema
+from common.errors import UserError
+from common.messages import ActBatch, EpisodeEvent, MessageError, ObsBatch
+from common.node import RateLimitedLog
 from services.recorder.config import RecorderConfig, ViewConfig
 
 log = logging.getLogger(__name__)
 
 WORLD = "world"
+
+
+class RecordingExists(UserError, FileExistsError):
+    """The file a recording would start exists: recordings are never overwritten."""
 
 ACTION_SCHEMA = {"type": "object", "title": "vlnav.Action", "properties": {
     "left": {"type": "number"}, "right": {"type": "number"}, "seq": {"type": "integer"},
@@ -115,6 +121,7 @@ class View:
         self.episode_ends = 0
         self._tracks: dict[tuple[str, int], _EnvTrack] = {}
         self._profiles_warned: set[str] = set()
+        self._limited = RateLimitedLog(log)
         self.use_context(context)
 
     def use_context(self, context: Any) -> None:
@@ -139,9 +146,9 @@ class View:
         try:
             msg = messages.decode(payload)
         except MessageError as exc:
-            if self.undecodable[topic] == 0:
-                log.warning("undecodable payload on %s (recorded raw, not shown): %s", key, exc)
             self.undecodable[topic] += 1
+            self._limited(f"undecodable {topic}", logging.WARNING, "undecodable payload on %s (recorded raw, "
+                          "not shown): %s", key, exc)
             return
         if isinstance(msg, ObsBatch):
             self._obs(msg, recv_ns)
@@ -153,8 +160,7 @@ class View:
     # --- per message kind ------------------------------------------------------------------------
 
     def _obs(self, m: ObsBatch, t: int) -> None:
-        from foxglove.messages import (CompressedImage, FrameTransform, FrameTransforms, Quaternion, RawImage,
-                                       Vector3)
+        from foxglove.messages import CompressedImage, FrameTransform, FrameTransforms, Quaternion, RawImage, Vector3
 
         task = self._task(m.profile)
         if task is not None and m.profile not in self._scene_profiles:
@@ -383,18 +389,19 @@ class Recording:
         self._last_flush = time.monotonic()
         self._unflushed = False
         self._since_size_check = 0
-        self.view = View(None, cfg.run, cfg.view)
+        self.view = View(None, cfg.run, cfg)
         self._open(0)
 
     def _open(self, index: int) -> None:
-        import foxglove
         from foxglove.mcap import MCAPCompression, MCAPWriteOptions
+
+        import foxglove
 
         path = self.out_dir / file_name(self.cfg.run, index)
         if index == 0 and self._first_path is not None:
             path = self._first_path
         if path.exists():
-            raise FileExistsError(f"{path} exists; recordings are never overwritten (choose another --out or --run)")
+            raise RecordingExists(f"{path} exists; recordings are never overwritten (choose another --out or --run)")
         compression = {"zstd": MCAPCompression.Zstd, "lz4": MCAPCompression.Lz4, "none": None}[self.cfg.compression]
         options = MCAPWriteOptions(compression=compression, chunk_size=self.cfg.chunk_size_bytes, profile="vlnav",
                                    compression_level=self.cfg.compression_level,
@@ -448,7 +455,7 @@ class Recording:
         if self._writer is not None:
             self._finish()
 
-    def __enter__(self) -> "Recording":
+    def __enter__(self) -> Recording:
         return self
 
     def __exit__(self, *exc: Any) -> None:
