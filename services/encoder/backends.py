@@ -24,8 +24,10 @@ from typing import TYPE_CHECKING, Any, Sequence
 
 import numpy as np
 
+from common.errors import UserError
+from common.vocab import EMBEDDING_KINDS
 from services.encoder import tiny
-from services.encoder.config import GRAPHS
+from services.encoder.config import GRAPHS, PREPROCESS, check_choice, check_device
 
 if TYPE_CHECKING:
     import torch
@@ -36,12 +38,6 @@ log = logging.getLogger(__name__)
 warnings.filterwarnings("ignore", message="The given NumPy array is not writable", category=UserWarning)
 
 FAMILIES = ("siglip", "clip", "vilt")
-KINDS = ("joint", "image", "text")
-PREPROCESS = ("auto", "torch", "processor")
-"""Image preprocessing: the checkpoint's own (PIL) processor, or the same steps as tensor ops on the device
-(resize bicubic with antialias, centre crop, rescale, normalise). ``auto``: torch for SigLIP and CLIP (on a
-CPU it resizes in uint8 like PIL, gives the same pixels and is 5-8x faster; on a GPU PIL would starve it);
-ViLT always uses its processor (its size rules and pixel mask stay there)."""
 SO400M_RANDOM = "so400m-random"
 """Full-size SigLIP So400M/14-384 architecture with seeded random weights: the real speed, no download."""
 SO400M_HUB_ID = "google/siglip-so400m-patch14-384"
@@ -51,8 +47,9 @@ TEXT_CACHE_SIZE = 4096
 """Instructions kept in the text-embedding cache (the task produces a few dozen distinct ones)."""
 
 
-class ModelUnavailableError(RuntimeError):
-    """The weights of a model cannot be found locally; the message says how to provide them."""
+class ModelUnavailableError(UserError):
+    """The weights of a model cannot be found locally (or its device is missing); the message says how to
+    provide them. The user's to fix: `vlnav encoder` prints it as one line and exits 2."""
 
 
 @dataclass(frozen=True)
@@ -73,7 +70,7 @@ class ModelSource:
 def resolve(model: str) -> ModelSource:
     """Decide where ``model`` comes from and which family it is, without touching the network.
 
-    Raises ModelUnavailableError (unknown tiny name, missing directory, hub id not cached) and ValueError
+    Raises ModelUnavailableError (unknown tiny name, missing directory, hub id not cached) and UserError
     (a checkpoint of a family this project does not support).
     """
     if tiny.is_tiny_name(model):
@@ -118,19 +115,19 @@ def _download(model: str) -> ModelSource:
     try:
         path = snapshot_download(model)
     except (HfHubHTTPError, OSError) as exc:
-        raise ModelUnavailableError(f"download of {model!r} failed: {exc}\n{_how_to_provide(model)}") from None
+        raise ModelUnavailableError(f"download of {model!r} failed: {exc}; {_how_to_provide(model)}") from None
     return ModelSource(model, path, _family_of(Path(path) / "config.json", model), False)
 
 
 def _how_to_provide(model: str) -> str:
+    # One line: the CLI prints the first line of an error only.
     return (
-        f"model {model!r} is not available locally and vlnav does not wait on the network. Provide it by one of:\n"
-        f"  - on a machine with internet: `huggingface-cli download {model}` (fills ~/.cache/huggingface, or "
-        "$HF_HOME; copy that cache here),\n"
-        f"  - a checkpoint directory (save_pretrained of model + processor): --model /path/to/dir,\n"
-        f"  - allow the download from this machine: {ALLOW_DOWNLOAD_ENV}=1,\n"
-        f"  - or use an offline model: {', '.join(tiny.TINY_NAMES)} (tiny, random weights) or "
-        f"{SO400M_RANDOM} (full-size SigLIP, random weights, for speed only)."
+        f"model {model!r} is not available locally and vlnav does not wait on the network; provide it by one of: "
+        f"`huggingface-cli download {model}` on a machine with internet (fills ~/.cache/huggingface, or $HF_HOME; "
+        "copy that cache here); a checkpoint directory (save_pretrained of model + processor) as --model DIR; "
+        f"{ALLOW_DOWNLOAD_ENV}=1 to download from this machine; or an offline model: "
+        f"{', '.join(tiny.TINY_NAMES)} (tiny, random weights) or {SO400M_RANDOM} (full-size SigLIP, random "
+        "weights, for speed only)"
     )
 
 
@@ -140,7 +137,7 @@ def _family_of(config_json: Path, model: str) -> str:
     except (OSError, ValueError) as exc:
         raise ModelUnavailableError(f"model {model!r}: cannot read {config_json}: {exc}") from None
     if model_type not in FAMILIES:
-        raise ValueError(f"model {model!r} is a {model_type!r} checkpoint; supported families: {FAMILIES}")
+        raise UserError(f"model {model!r} is a {model_type!r} checkpoint; supported families: {' | '.join(FAMILIES)}")
     return model_type
 
 
@@ -201,18 +198,16 @@ class Encoder:
 
     def __init__(self, source: ModelSource, model: Any, processor: Any, kind: str, device: str,
                  dtype: "torch.dtype", preprocess: str = "auto", graph: str = "auto") -> None:
-        if preprocess not in PREPROCESS:
-            raise ValueError(f"preprocess must be one of {PREPROCESS}, got {preprocess!r}")
-        if graph not in GRAPHS:
-            raise ValueError(f"graph must be one of {GRAPHS}, got {graph!r}")
+        check_choice("preprocess", preprocess, PREPROCESS)
+        check_choice("graph", graph, GRAPHS)
         if graph == "auto":
             graph = "trace" if source.family != "vilt" and device == "cpu" else "eager"
         if graph == "trace" and source.family == "vilt":
-            raise ValueError("graph='trace' is not implemented for ViLT (its tower takes the text too); use eager")
+            raise UserError("graph='trace' is not implemented for ViLT (its tower takes the text too); use eager")
         if preprocess == "auto":
             preprocess = "processor" if source.family == "vilt" else "torch"
         if preprocess == "torch" and source.family == "vilt":
-            raise ValueError("preprocess='torch' is not implemented for ViLT; use processor")
+            raise UserError("preprocess='torch' is not implemented for ViLT; use processor")
         self.preprocess = preprocess
         self.model_id = source.model_id
         self.family = source.family
@@ -232,8 +227,8 @@ class Encoder:
                             ["", "the target is the red ball which is to your left."])
         if not np.isfinite(probe).all():
             # fp16 can overflow in deep towers; every consumer rejects non-finite embeddings, so fail here.
-            raise ValueError(f"{source.model_id} gives non-finite embeddings in {dtype} on {device}; "
-                             "try --dtype bfloat16 or float32")
+            raise UserError(f"{source.model_id} gives non-finite embeddings in {dtype} on {device}; "
+                            "try --dtype bfloat16 or float32")
         self.dim = int(probe.shape[1])
         self.clear_text_cache()
 
@@ -493,13 +488,12 @@ def resolve_device(device: str) -> str:
     """``auto`` -> cuda when a GPU is visible, else cpu; ``cpu``/``cuda``/``cuda:N`` are checked."""
     import torch
 
+    check_device(device)
     if device == "auto":
         return "cuda" if torch.cuda.is_available() else "cpu"
     if device.startswith("cuda") and not torch.cuda.is_available():
         raise ModelUnavailableError(f"device {device!r} asked for but torch sees no CUDA GPU "
                                     f"(torch {torch.__version__}); use --device cpu or auto")
-    if device != "cpu" and not device.startswith("cuda"):
-        raise ValueError(f"device must be auto, cpu, cuda or cuda:N, got {device!r}")
     return device
 
 
@@ -514,7 +508,7 @@ def resolve_dtype(dtype: str | None, device: str) -> "torch.dtype":
     if isinstance(dtype, torch.dtype):
         return dtype
     if dtype not in names:
-        raise ValueError(f"dtype must be one of {sorted(names)}, got {dtype!r}")
+        raise UserError(f"dtype must be one of {' | '.join(sorted(names))}, got {dtype!r}")
     return names[dtype]
 
 
@@ -522,14 +516,14 @@ def load_encoder(model: str, device: str = "cpu", dtype: str | None = None, kind
                  preprocess: str = "auto", graph: str = "auto") -> Encoder:
     """Load ``model`` (tiny name, so400m-random, directory or cached hub id) as an :class:`Encoder`.
 
-    Raises ModelUnavailableError when the weights are not available locally (fast, no network) and
-    ValueError for a bad kind, device or dtype. ViLT only has a joint embedding.
+    ``kind`` is the embedding kind (common.vocab.EMBEDDING_KINDS). Raises ModelUnavailableError when the
+    weights are not available locally (fast, no network) and UserError for a bad kind, device or dtype. ViLT
+    only has a joint embedding.
     """
-    if kind not in KINDS:
-        raise ValueError(f"kind must be one of {KINDS}, got {kind!r}")
+    check_choice("kind", kind, EMBEDDING_KINDS)
     source = resolve(model)
     if source.family == "vilt" and kind != "joint":
-        raise ValueError(f"ViLT fuses image and text in one stream: only kind='joint' exists, got {kind!r}")
+        raise UserError(f"ViLT fuses image and text in one stream: only kind='joint' exists, got {kind!r}")
     device = resolve_device(device)
     torch_dtype = resolve_dtype(dtype, device)
     if source.path is None:
@@ -550,6 +544,6 @@ def _from_pretrained(source: ModelSource, device: str, dtype: "torch.dtype") -> 
         net = model_class.from_pretrained(source.path, local_files_only=True, dtype=dtype)
         processor = AutoProcessor.from_pretrained(source.path, local_files_only=True)
     except OSError as exc:
-        raise ModelUnavailableError(f"cannot load {source.model_id!r} from {source.path}: {exc}\n"
+        raise ModelUnavailableError(f"cannot load {source.model_id!r} from {source.path}: {exc}; "
                                     f"{_how_to_provide(source.model_id)}") from None
     return net.to(device).eval(), processor

@@ -5,8 +5,9 @@ call per batch and answered one EmbBatch per obs batch, with the obs batch's ids
 logged, counted and skipped. A decoder thread decodes, checks and preprocesses obs batches (resize and
 normalise, Encoder.prepare_images) while the loop runs the model, so that work stays off the model's path;
 batches are formed in the loop, when the model is free, so that everything that arrived during the previous
-model call can join the next batch. The liveliness token is declared only once the subscription is up, and
-dropped first at shutdown, so workers re-route instead of waiting on a replica that is going away.
+model call can join the next batch. The replica runs on a common.node.Node: its liveliness token is declared
+only once the subscription is up, and dropped first at shutdown, so workers re-route instead of waiting on a
+replica that is going away.
 """
 
 from __future__ import annotations
@@ -20,10 +21,11 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-import zenoh
 
 from common import bus, keys
+from common.errors import RuntimeFailure
 from common.messages import EmbBatch, MessageError, ObsBatch, decode
+from common.node import Node, RateLimitedLog, open_node
 from services.encoder.backends import Encoder, load_encoder
 from services.encoder.batcher import DynamicBatcher, Request
 from services.encoder.config import EncoderConfig
@@ -31,12 +33,13 @@ from services.encoder.stats import EncoderStats
 
 log = logging.getLogger(__name__)
 
-MALFORMED_LOG_FIRST = 10
-MALFORMED_LOG_EVERY = 100
+_limited = RateLimitedLog(log)
+"""Rate limit of pull()'s warnings when no node's is given (the service passes its node's)."""
 
 
 def run(cfg: EncoderConfig, bus_cfg: bus.BusConfig, stop: threading.Event, encoder: Encoder | None = None) -> dict[str, Any]:
     """Serve until ``stop`` is set; returns the final stats. Loads the model before joining the bus."""
+    cfg = cfg.resolved()
     encoder = encoder or open_encoder(cfg)
     # The model's ~350k objects live as long as the process: out of the collector's sight, a full collection
     # (140 ms with the GIL held, stalling the model thread) stays cheap.
@@ -45,14 +48,15 @@ def run(cfg: EncoderConfig, bus_cfg: bus.BusConfig, stop: threading.Event, encod
     stats = EncoderStats(_describe(cfg, encoder), live=lambda: {
         "text_cache_hits": encoder.text_cache_hits, "text_cache_misses": encoder.text_cache_misses,
         "inbox_queued": inbox.qsize()})
-    with bus.open_session(bus_cfg) as session:
-        inbox = bus.Inbox(session, keys.obs_for_encoder(cfg.run, cfg.ident), maxsize=cfg.inbox_batches)
-        answers = Answers(session, cfg, encoder)
-        presence = bus.Presence(session, cfg.run, "encoder", cfg.ident, stats=stats.snapshot)
+    key = keys.obs_for_encoder(cfg.run, cfg.ident)
+    with open_node(bus_cfg, cfg.run, "encoder", cfg.ident, stop=stop, info=stats.snapshot, logger=log) as node:
+        inbox = node.inbox(key, maxsize=cfg.inbox_batches)
+        answers = Answers(node, cfg, encoder)
+        node.announce()
         log.info("encoder %s serving %s on %s (max batch %d, max wait %.1f ms)", cfg.ident, encoder.model_id,
-                 keys.obs_for_encoder(cfg.run, cfg.ident), cfg.max_batch, cfg.max_wait_ms)
+                 key, cfg.max_batch, cfg.max_wait_ms)
         batcher = DynamicBatcher(cfg.max_batch, cfg.max_wait_ms / 1e3)
-        decoder = Decoder(lambda timeout_s: pull(inbox, timeout_s, encoder, stats), cfg.inbox_batches)
+        decoder = Decoder(lambda timeout_s: pull(inbox, timeout_s, encoder, stats, node.limited), cfg.inbox_batches)
         try:
             while not stop.is_set():
                 t0 = time.perf_counter()
@@ -61,10 +65,8 @@ def run(cfg: EncoderConfig, bus_cfg: bus.BusConfig, stop: threading.Event, encod
                 if batch:
                     encode_and_answer(prepare(batch), encoder, answers, stats)
         finally:
-            presence.close()
+            node.close()  # the token first; a decoder still reading the closed inbox only sees it stay empty
             decoder.close()
-            inbox.close()
-            answers.close()
     final = stats.snapshot()
     log.info("encoder %s stopped: %d obs batches, %d images, %d malformed", cfg.ident, final["encoded_batches"],
              final["encoded_images"], final["malformed"])
@@ -76,15 +78,18 @@ def open_encoder(cfg: EncoderConfig) -> Encoder:
         import torch
 
         torch.set_num_threads(cfg.threads)
-    return load_encoder(cfg.model, device=cfg.device, dtype=cfg.dtype, kind=cfg.kind, preprocess=cfg.preprocess,
-                        graph=cfg.graph)
+    return load_encoder(cfg.model, device=cfg.device, dtype=cfg.dtype, kind=cfg.embedding_kind,
+                        preprocess=cfg.preprocess, graph=cfg.graph)
 
 
 # --- the loop's steps --------------------------------------------------------------------------------------
 
 
-def pull(inbox: bus.Inbox, timeout_s: float, encoder: Encoder, stats: EncoderStats) -> Request | None:
-    """Next valid obs batch as a Request, waiting at most ``timeout_s``; malformed ones are counted and skipped."""
+def pull(inbox: bus.Inbox, timeout_s: float, encoder: Encoder, stats: EncoderStats,
+         limited: RateLimitedLog = _limited) -> Request | None:
+    """Next valid obs batch as a Request, waiting at most ``timeout_s``; malformed ones are counted, logged
+    (rate-limited) and skipped. Not Node.receive: the Request keeps the sample's arrival time, and an obs
+    batch the model cannot take is as malformed as one that does not decode."""
     deadline = time.monotonic() + timeout_s
     while True:
         left = deadline - time.monotonic()
@@ -97,9 +102,8 @@ def pull(inbox: bus.Inbox, timeout_s: float, encoder: Encoder, stats: EncoderSta
             # Preprocessing here, on the decoder thread, overlaps the model's call on the previous batch.
             prepared = encoder.prepare_images(obs.images) if obs.images is not None else None
         except ValueError as exc:  # a MessageError, or images the model cannot take
-            count = stats.record_malformed(f"{received.key}: {exc}")
-            if count <= MALFORMED_LOG_FIRST or count % MALFORMED_LOG_EVERY == 0:
-                log.warning("skipping malformed obs batch on %s (%d so far): %s", received.key, count, exc)
+            stats.record_malformed(f"{received.key}: {exc}")
+            limited("malformed", logging.WARNING, "skipping malformed obs batch on %s: %s", received.key, exc)
             continue
         return Request(obs, len(obs.env_ids), received.t_ns, prepared)
 
@@ -183,6 +187,7 @@ class Decoder:
                     except queue.Full:
                         continue
         except BaseException as exc:  # handed to the loop, which re-raises it: nothing dies silently
+            log.error("decoder thread failed", exc_info=True)  # the CLI prints one line: the cause stays here
             self._error = exc
 
     def pull(self, timeout_s: float) -> Request | None:
@@ -191,7 +196,7 @@ class Decoder:
             return self._ready.get(timeout=timeout_s) if timeout_s > 0 else self._ready.get_nowait()
         except queue.Empty:
             if self._error is not None:
-                raise RuntimeError("encoder decoder thread failed") from self._error
+                raise RuntimeFailure(f"encoder decoder thread failed: {self._error!r}") from self._error
             return None
 
     def close(self) -> None:
@@ -200,28 +205,22 @@ class Decoder:
 
 
 class Answers:
-    """One publisher per worker's emb key, declared on first use."""
+    """Publishes one EmbBatch per obs batch on its worker's emb key (the node keeps one publisher per key)."""
 
-    def __init__(self, session: zenoh.Session, cfg: EncoderConfig, encoder: Encoder) -> None:
-        self._session, self._cfg, self._encoder = session, cfg, encoder
-        self._publishers: dict[str, zenoh.Publisher] = {}
+    def __init__(self, node: Node, cfg: EncoderConfig, encoder: Encoder) -> None:
+        self._node, self._cfg, self._encoder = node, cfg, encoder
+        self._keys: dict[str, str] = {}
+        """worker -> its emb key, built and checked once."""
 
     def send(self, obs: ObsBatch, emb: np.ndarray, queue_ms: float) -> None:
-        pub = self._publishers.get(obs.worker)
-        if pub is None:
-            pub = self._publishers[obs.worker] = bus.declare_publisher(self._session, keys.emb(self._cfg.run, obs.worker))
+        key = self._keys.get(obs.worker)
+        if key is None:
+            key = self._keys[obs.worker] = keys.emb(self._cfg.run, obs.worker)
         msg = EmbBatch(run=self._cfg.run, worker=obs.worker, seq=obs.seq, encoder=self._cfg.ident,
                        model=self._encoder.model_id, kind=self._encoder.kind, env_ids=obs.env_ids,
                        episodes=obs.episodes, episode_steps=obs.episode_steps, emb=emb, t_obs_ns=obs.t_ns,
                        queue_ms=queue_ms)
-        pub.put(msg.encode())
-
-    def close(self) -> None:
-        for pub in self._publishers.values():
-            try:
-                pub.undeclare()
-            except zenoh.ZError:
-                log.debug("publisher already gone at close")
+        self._node.put(key, msg.encode())
 
 
 def _describe(cfg: EncoderConfig, encoder: Encoder) -> dict[str, Any]:

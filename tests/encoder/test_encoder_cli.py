@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import dataclasses
+import subprocess
+import sys
 
 import pytest
 from typer.main import get_command
@@ -10,6 +12,7 @@ from typer.testing import CliRunner
 
 from services.cli import app
 from services.encoder.config import EncoderConfig
+
 
 def test_encoder_options_match_config_fields() -> None:
     command = get_command(app).commands["encoder"]  # type: ignore[attr-defined]
@@ -21,6 +24,8 @@ def test_encoder_options_match_config_fields() -> None:
 @pytest.mark.parametrize("args, message", [
     (["--max-batch", "0"], "max_batch must be >= 1, got 0"),
     (["--kind", "both"], "kind must be one of"),
+    (["--embedding-kind", "both"], "--embedding-kind must be one of joint | image | text, got 'both'"),
+    (["--preprocess", "pil"], "preprocess must be auto | torch | processor, got 'pil'"),
     (["--device", "tpu"], "device must be"),
     (["--id", "a/b"], "encoder id must match"),
     (["--max-wait-ms", "-1"], "max_wait_ms must be in 0..60000, got -1"),
@@ -36,6 +41,20 @@ def test_bad_settings_fail_with_the_bad_value(args: list[str], message: str) -> 
 def test_config_rejects(kwargs: dict) -> None:
     with pytest.raises(ValueError):
         EncoderConfig(**kwargs)
+
+
+def test_kind_is_an_alias_of_embedding_kind() -> None:
+    result = CliRunner().invoke(app, ["encoder", "--kind", "text", "--print-config"])
+    assert result.exit_code == 0 and '"embedding_kind": "text"' in result.output
+
+
+def test_an_unknown_tiny_model_is_one_line_and_exit_2() -> None:
+    proc = subprocess.run([sys.executable, "-c", "from services.cli import main; main()", "encoder", "--model",
+                           "tiny-sigclip", "--mode", "peer", "--listen", "tcp/127.0.0.1:0"],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2
+    assert proc.stderr.strip().splitlines() == [
+        "error: unknown tiny model 'tiny-sigclip'; built-in tiny models: tiny-siglip, tiny-clip, tiny-vilt"]
 
 
 def test_bench_is_registered_in_the_suite() -> None:
