@@ -15,6 +15,7 @@ import typer
 
 from common import __version__
 from common.cli import register
+from services.bench.commands import install_suite as install_bench_suite
 
 log = logging.getLogger(__name__)
 
@@ -44,6 +45,7 @@ bench_app = typer.Typer(
     invoke_without_command=True,
 )
 app.add_typer(bench_app, name="bench")
+install_bench_suite(bench_app)  # `vlnav bench` alone: the suite, options from its config
 
 
 def _version(value: bool) -> None:

@@ -13,17 +13,18 @@ from __future__ import annotations
 
 import logging
 import subprocess
-import sys
 import tempfile
 import time
-from dataclasses import asdict, dataclass
+import itertools
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from common import bus
-from services.bench import loadgen
+from common.cli import to_dict
+from services.bench import loadgen, procs, suite
+from services.bench.config import EncoderBench
 
 log = logging.getLogger(__name__)
 
@@ -32,39 +33,7 @@ RAW_POOL_BYTES = 64 << 20
 """Distinct input images the raw loop cycles through (bigger than any CPU cache)."""
 
 
-@dataclass(frozen=True)
-class BenchParams:
-    model: str = "tiny-siglip"
-    max_batch: int = 32
-    max_wait_ms: float = 5.0
-    device: str = "cpu"
-    dtype: str | None = None
-    preprocess: str = "auto"
-    graph: str = "auto"
-    threads: int = -1
-    """torch CPU threads for raw and service; -1: 1 on CPU (stable on a shared 2-core box), torch's default on GPU."""
-    producers: int = 2
-    envs: int = 16
-    batches: int = 200
-    """Obs batches per producer per round: at about 2000 images/s a round of 200 lasts 3 s, long beside its
-    start and drain, and longer than the VM's speed stays put."""
-    window: int = 2
-    image_px: int = 256
-    raw_s: float = 1.5
-    replicas: int = 1
-    rounds: int = 3
-    """Service rounds, each between two raw measurements at batch B; the ratio is the median over rounds."""
-    run: str = "bench-encoder"
-
-    def __post_init__(self) -> None:
-        for name in ("max_batch", "producers", "envs", "batches", "window", "replicas", "rounds"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-        if self.raw_s <= 0:
-            raise ValueError(f"raw_s must be > 0, got {self.raw_s}")
-
-
-def run_bench(p: BenchParams) -> dict[str, Any]:
+def run(p: EncoderBench) -> dict[str, Any]:
     import torch
 
     from services.encoder.backends import load_encoder, resolve_device
@@ -95,13 +64,13 @@ def run_bench(p: BenchParams) -> dict[str, Any]:
             raw_b.append(after["images_per_s"])
             raw_cpu.append(after["images_per_cpu_s"])
             # Against the raw figures measured just before and just after: load on a shared box drifts.
-            service["raw_images_per_s"] = (raw_b[-2] + raw_b[-1]) / 2
+            service["raw_images_per_s"] = suite.around(raw_b, r)
             service["ratio"] = service["images_per_s"] / service["raw_images_per_s"]
             if service.get("images_per_cpu_s"):
-                service["cpu_ratio"] = service["images_per_cpu_s"] / ((raw_cpu[-2] + raw_cpu[-1]) / 2)
+                service["cpu_ratio"] = service["images_per_cpu_s"] / suite.around(raw_cpu, r)
             rounds.append(service)
     for r, service in enumerate(rounds):
-        rows.append({"what": f"service round {r}: {p.producers} producers x {p.envs} envs, {p.replicas} replica(s)",
+        rows.append({"what": f"service round {r}: {p.producers} producers x {p.num_envs} envs, {p.replicas} replica(s)",
                      "batch": f"<= {p.max_batch}", "images_per_s": service["images_per_s"],
                      "raw_b_around": service["raw_images_per_s"], "ratio": service["ratio"],
                      "images_per_cpu_s": service.get("images_per_cpu_s", ""), "cpu_ratio": service.get("cpu_ratio", ""),
@@ -115,7 +84,7 @@ def run_bench(p: BenchParams) -> dict[str, Any]:
         "device": device, "gpu": torch.cuda.get_device_name(0) if device.startswith("cuda") else None,
         "dtype": str(encoder.dtype).removeprefix("torch."), "preprocess": encoder.preprocess, "graph": encoder.graph,
         "threads": threads,
-        "params": asdict(p),
+        "params": to_dict(p),
         "rows": rows,
         "raw_at_b": raw_b,
         "ratio": {"value": float(np.median(ratios)), "rounds": ratios, "of": "service images/s",
@@ -129,24 +98,21 @@ def run_bench(p: BenchParams) -> dict[str, Any]:
 def time_raw(encoder: Any, images: np.ndarray, texts: list[str], seconds: float) -> dict[str, float]:
     """Images/s of ``encoder.encode`` on batches ``images[k]`` ([pool, B, H, W, 3]) in turn."""
     encoder.encode(images[0], texts)  # warm-up (and text cache, which the service also has warm)
-    calls, t0, cpu0 = 0, time.perf_counter(), time.process_time()
-    while True:
-        encoder.encode(images[calls % len(images)], texts)
-        calls += 1
-        elapsed = time.perf_counter() - t0
-        if elapsed >= seconds and calls >= 3:
-            break
-    cpu_s = time.process_time() - cpu0
-    n = images.shape[1]
-    return {"images_per_s": calls * n / elapsed, "ms_per_batch": elapsed / calls * 1e3,
-            "images_per_cpu_s": calls * n / cpu_s if cpu_s > 0 else 0.0}
+    batches = itertools.cycle(images)
+
+    def step() -> int:
+        encoder.encode(next(batches), texts)
+        return images.shape[1]
+
+    t = suite.timed(step, seconds, min_calls=3)
+    return {"images_per_s": t.per_s, "ms_per_batch": t.wall_s / t.calls * 1e3, "images_per_cpu_s": t.per_cpu_s}
 
 
 class ServiceMesh:
     """A loopback peer mesh with this process as hub, ``replicas`` real `vlnav encoder` processes, and rounds
     of K stand-in workers started together."""
 
-    def __init__(self, p: BenchParams, device: str, threads: int) -> None:
+    def __init__(self, p: EncoderBench, device: str, threads: int) -> None:
         self.p, self.device, self.threads = p, device, threads
 
     def __enter__(self) -> "ServiceMesh":
@@ -159,18 +125,16 @@ class ServiceMesh:
         self.peer = bus.embedded_config(hub)
         self.session = self._stack.enter_context(bus.open_session(bus.embedded_config(hub, listen_hub=True)))
         logdir = Path(self._stack.enter_context(tempfile.TemporaryDirectory(prefix="vlnav-bench-enc-")))
-        self.watch = bus.LivenessWatch(self.session, p.run, "encoder")
-        self._stack.callback(self.watch.close)
-        self.procs = [spawn_encoder(p.run, f"bench-enc{r}", hub, logdir / f"enc{r}.log", model=p.model,
+        self.children = [spawn_encoder(p.run, f"bench-enc{r}", hub, logdir / f"enc{r}.log", model=p.model,
                                     max_batch=p.max_batch, max_wait_ms=p.max_wait_ms, device=self.device,
                                     dtype=p.dtype, preprocess=p.preprocess, graph=p.graph,
                                     threads=self.threads)
                       for r in range(p.replicas)]
-        for proc in self.procs:
-            self._stack.callback(stop_process, proc)
+        for proc in self.children:
+            self._stack.callback(procs.stop_child, proc, 20)
         try:
-            if not self.watch.wait_for(lambda ids: len(ids) >= p.replicas, 300):
-                raise RuntimeError("encoder replicas did not come up:\n" + _tails(self.procs))
+            if not procs.wait_alive(self.session, p.run, "encoder", 300, count=p.replicas):
+                raise RuntimeError("encoder replicas did not come up:\n" + _tails(self.children))
         except BaseException:
             self._stack.close()
             raise
@@ -186,22 +150,22 @@ class ServiceMesh:
         self.go.clear()
         before = _stats(self.session, p.run, p.replicas)
         started = [loadgen.produce_process(
-            loadgen.ProducerSpec(run=p.run, worker=f"{prefix}{i}", batches=batches, index=i, envs=p.envs,
+            loadgen.ProducerSpec(run=p.run, worker=f"{prefix}{i}", batches=batches, index=i, envs=p.num_envs,
                                  image_px=p.image_px, window=p.window, seed=i), self.peer, self.go)
             for i in range(p.producers)]
         loadgen.wait_ready(started, 120)
         # CPU counters from the go signal on: the producers' start-up is not part of the round.
-        cpu_before = sum(_cpu_s(proc.pid) for proc in self.procs)
-        threads_before = [_thread_cpu_s(proc.pid) for proc in self.procs]
+        cpu_before = sum(_cpu_s(proc.pid) for proc in self.children)
+        threads_before = [_thread_cpu_s(proc.pid) for proc in self.children]
         host_before, own_before = _host_busy_s(), time.process_time()
         t_go = time.time()
         self.go.set()
         reports = loadgen.collect(started, 600)
         after = _stats(self.session, p.run, p.replicas)
         span = max(r["t_last_answer"] for r in reports) - t_go
-        service_cpu_s = sum(_cpu_s(proc.pid) for proc in self.procs) - cpu_before
+        service_cpu_s = sum(_cpu_s(proc.pid) for proc in self.children) - cpu_before
         host_busy_s, host_span_s = _host_busy_s() - host_before, time.time() - t_go
-        threads = _threads_busy([_thread_cpu_s(proc.pid) for proc in self.procs], threads_before, span)
+        threads = _threads_busy([_thread_cpu_s(proc.pid) for proc in self.children], threads_before, span)
         images = sum(r["images"] for r in reports)
         model_s = sum(st.get("encode_s_total", 0.0) - before.get(ident, {}).get("encode_s_total", 0.0)
                       for ident, st in after.items())
@@ -234,47 +198,25 @@ class ServiceMesh:
 
 def _merge_rounds(rounds: list[dict[str, Any]]) -> dict[str, Any]:
     """Totals over the measured rounds (percentiles of the last round's replica stats, which span all)."""
-    hist: dict[str, int] = {}
-    obs_hist: dict[str, int] = {}
-    for r in rounds:
-        for k, v in r["batch_size_hist"].items():
-            hist[k] = hist.get(k, 0) + v
-        for k, v in r["obs_per_call_hist"].items():
-            obs_hist[k] = obs_hist.get(k, 0) + v
-    return {"rounds": rounds, "batch_size_hist": dict(sorted(hist.items(), key=lambda kv: int(kv[0]))),
-            "obs_per_call_hist": dict(sorted(obs_hist.items(), key=lambda kv: int(kv[0]))),
+    return {"rounds": rounds, "batch_size_hist": _by_size(_sum_dicts(r["batch_size_hist"] for r in rounds)),
+            "obs_per_call_hist": _by_size(_sum_dicts(r["obs_per_call_hist"] for r in rounds)),
             "lost": sum(r["lost"] for r in rounds), "duplicates": sum(r["duplicates"] for r in rounds),
             "queue_ms": rounds[-1]["queue_ms"], "encode_ms": rounds[-1]["encode_ms"],
             "encoded_batches": _sum_dicts(r["encoded_batches"] for r in rounds)}
 
 
 def spawn_encoder(run: str, ident: str, hub: str, log_path: Path, **options: Any) -> subprocess.Popen:
-    """Start a real `vlnav encoder` process joining the peer mesh at ``hub``; stderr goes to ``log_path``."""
-    argv = [sys.executable, "-c", "from services.cli import main; main()", "encoder", "--run", run, "--id", ident,
-            "--mode", "peer", "--connect", hub, "--listen", "tcp/127.0.0.1:0", "--log-level", "info"]
+    """Start a real `vlnav encoder` process joining the peer mesh at ``hub``; its output goes to ``log_path``
+    (closed by ``procs.stop_child``)."""
+    args = ["encoder", "--run", run, "--id", ident, "--log-level", "info"]
     for name, value in options.items():
         if value is not None:
-            argv += [f"--{name.replace('_', '-')}", str(value)]
-    log_file = open(log_path, "wb")  # noqa: SIM115 - the child owns it; closed in stop_process
-    proc = subprocess.Popen(argv, stdout=log_file, stderr=subprocess.STDOUT)
+            args += [f"--{name.replace('_', '-')}", str(value)]
+    log_file = open(log_path, "wb")  # noqa: SIM115 - the child owns it; closed in procs.stop_child
+    proc = procs.spawn_vlnav(hub, *args, stdout=log_file, stderr=subprocess.STDOUT)
     proc.log_path = log_path  # type: ignore[attr-defined]
     proc.log_file = log_file  # type: ignore[attr-defined]
     return proc
-
-
-def stop_process(proc: subprocess.Popen, timeout_s: float = 20) -> int | None:
-    """SIGTERM, wait, then SIGKILL; returns the exit code."""
-    if proc.poll() is None:
-        proc.terminate()
-        try:
-            proc.wait(timeout_s)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(5)
-    log_file = getattr(proc, "log_file", None)
-    if log_file is not None:
-        log_file.close()
-    return proc.returncode
 
 
 def _cpu_s(pid: int) -> float:
@@ -365,7 +307,12 @@ def _hist_diff(before: dict, after: dict, key: str) -> dict[str, int]:
             diff = count - old.get(size, 0)
             if diff:
                 total[size] = total.get(size, 0) + diff
-    return dict(sorted(total.items(), key=lambda kv: int(kv[0])))
+    return _by_size(total)
+
+
+def _by_size(counts: dict[str, int]) -> dict[str, int]:
+    """A histogram keyed by sizes as text, smallest size first."""
+    return dict(sorted(counts.items(), key=lambda kv: int(kv[0])))
 
 
 def _sum_dicts(dicts: Any) -> dict[str, int]:
@@ -377,8 +324,6 @@ def _sum_dicts(dicts: Any) -> dict[str, int]:
 
 
 def render(result: dict[str, Any]) -> str:
-    from services.bench import suite
-
     label = "TINY model, random weights" if result["tiny"] else (
         "random weights (speed only)" if "random" in result["model"] else "real checkpoint")
     where = result["gpu"] or "CPU"
@@ -400,8 +345,7 @@ def render(result: dict[str, Any]) -> str:
              + "; producers: " + ", ".join(f"{r.get('producers_cores', 0):.2f}" for r in svc["rounds"])
              + "; this process (bus hub): " + ", ".join(f"{r.get('bench_process_cores', 0):.2f}" for r in svc["rounds"]),
              f"lost {svc['lost']}, duplicates {svc['duplicates']}, encoded per replica {svc['encoded_batches']}",
-             f"ratio: {ratio['value']:.3f} = {ratio['of']} / {ratio['against']}; per round "
-             + ", ".join(f"{r:.3f}" for r in ratio["rounds"]),
+             suite.ratio_line(ratio),
              f"cpu ratio (images per CPU second of the service process / of the raw loop; insensitive to other "
              f"load on the machine): {ratio['cpu_ratio']:.3f}" if ratio.get("cpu_ratio") else ""]
     return "\n".join(lines)

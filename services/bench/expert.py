@@ -3,37 +3,27 @@ the analytic pursuit expert as the baseline, on the same real states."""
 
 from __future__ import annotations
 
-import time
 from typing import Any
 
-import numpy as np
-
 from common import task as task_mod
+from services.bench import suite
+from services.bench.config import ExpertBench
+
+PROFILE = "paper"
+"""The task whose states are answered (the repository ships its PPO checkpoint)."""
 
 
-def measure(batch_rows: int = 8, batches: int = 300, profile: str = "paper") -> dict[str, Any]:
-    from services.bench import suite
+def run(cfg: ExpertBench) -> dict[str, Any]:
     from services.expert.policies import make
-    from common.env import VecEnv
 
-    task = task_mod.get_profile(profile)
-    with VecEnv(task, batch_rows, obs_mode="state") as env:
-        for i in range(batch_rows):
-            env.reset(i, 0, i)
-        states = env.observe().state
+    states = suite.observe(task_mod.get_profile(PROFILE), cfg.rows, "state", each=lambda _k, o: o.state.copy())[0]
     rows, times = [], {}
     for name in ("pursuit", "ppo"):
-        expert = make(name, profile)
-        expert.act(states)  # warm-up (torch allocations)
-        samples = []
-        for _ in range(batches):
-            t0 = time.perf_counter()
-            expert.act(states)
-            samples.append(time.perf_counter() - t0)
+        expert = make(name, PROFILE)
+        samples = suite.durations(lambda: expert.act(states), cfg.batches)  # the untimed first call: torch allocations
         stats = suite.percentiles(samples)
         times[name] = stats["p50_us"]
-        rows.append({"expert": name, "batch_rows": batch_rows, **stats,
-                     "rows_per_s": batch_rows / (np.mean(samples))})
+        rows.append({"expert": name, "batch_rows": cfg.rows, **stats, "rows_per_s": cfg.rows / (stats["mean_us"] / 1e6)})
     return {"name": "expert", "rows": rows,
             "ratio": {"value": times["ppo"] / times["pursuit"], "of": "ppo p50 per batch",
                       "against": "pursuit p50 per batch"}}

@@ -15,11 +15,13 @@ the learner could pass every streamed sample through an optimiser step.
 from __future__ import annotations
 
 import logging
-import multiprocessing as mp
 import threading
 import time
 
 import numpy as np
+
+from services.bench import procs, suite
+from services.bench.config import LearnerBench
 
 logger = logging.getLogger(__name__)
 
@@ -27,50 +29,50 @@ RUN = "bench-learner"
 MODEL_ID = "bench-encoder"
 
 
-def run(samples: int = 10000, dim: int = 768, epochs: int = 2, online_s: float = 10.0, workers: int = 4,
-        envs: int = 8, rate_hz: float = 10.0, student_steps: int = 200) -> dict:
+def run(cfg: LearnerBench) -> dict:
     import torch
 
-    default_threads = torch.get_num_threads()
-    rows = [_offline(samples, dim, epochs, 1)]
-    if default_threads > 1:
-        rows.append(_offline(samples, dim, epochs, default_threads))
+    thread_counts = sorted({1, torch.get_num_threads()})
+    rows = [_offline(cfg.samples, cfg.dim, cfg.epochs, threads) for threads in thread_counts]
+    best = max(r["samples_per_s"] for r in rows)
+    workers, envs, rate_hz = cfg.num_workers, cfg.num_envs, cfg.rate_hz
     stream_rate = workers * envs * rate_hz
-    if online_s > 0:
-        rows.append(_online(dim, online_s, workers, envs, rate_hz))
-    if student_steps > 0:
-        rows.append(_student(dim, envs, student_steps))
-    best = max(r["samples_per_s"] for r in rows[:2])
+    if cfg.online_s > 0:
+        rows.append(_online(cfg.dim, cfg.online_s, workers, envs, rate_hz))
+    if cfg.student_steps > 0:
+        rows.append(_student(cfg.dim, envs, cfg.student_steps))
+    load = suite.load_average()
     return {
         "name": "learner",
         "rows": rows,
-        "load_average": _load_average(),
+        "load_average": load,
+        "notes": [f"load average {load}"],
         "ratio": {"value": best / stream_rate, "of": "offline training samples/s (best thread count)",
                   "against": f"stream samples/s ({workers} workers x {envs} envs x {rate_hz:g} Hz = {stream_rate:g})"},
     }
 
 
+def render(result: dict) -> str:
+    """One table per row: the cases' columns differ."""
+    return "\n".join([*(suite.table([row]) for row in result["rows"]), suite.ratio_line(result["ratio"]),
+                      *result["notes"]])
+
+
 def _offline(samples: int, dim: int, epochs: int, threads: int) -> dict:
     import torch
 
-    from services.learner.train import TrainConfig, train_bc
+    from services.learner.config import BCTrainConfig
+    from services.learner.train import train_bc
 
     X, Y, episodes = synthetic(samples, dim, seed=0)
     before = torch.get_num_threads()
     torch.set_num_threads(threads)
     try:
-        result = train_bc(X, Y, episodes, TrainConfig(epochs=epochs), progress=False)
+        result = train_bc(X, Y, episodes, BCTrainConfig(epochs=epochs), progress=False)
     finally:
         torch.set_num_threads(before)
     return {"case": f"offline train_bc ({samples} x {dim}, 256-256, batch 256)", "torch_threads": threads,
             "samples_per_s": result.samples_per_s, "val_loss": result.best_val_loss}
-
-
-def _load_average() -> list[float] | None:
-    try:
-        return [float(v) for v in open("/proc/loadavg").read().split()[:3]]
-    except OSError:
-        return None
 
 
 def _online(dim: int, online_s: float, workers: int, envs: int, rate_hz: float) -> dict:
@@ -80,15 +82,8 @@ def _online(dim: int, online_s: float, workers: int, envs: int, rate_hz: float) 
 
     hub = bus.free_tcp_endpoint()
     cfg = LearnerConfig(run=RUN, publish_every_steps=10, idle_exit_s=1.5, min_samples=64, steps_per_sample=4.0)
-    ctx = mp.get_context("spawn")
-    proc = ctx.Process(target=publish_stream, args=(hub, RUN, dim, workers, envs, rate_hz, online_s), daemon=True)
-    proc.start()
-    try:
+    with procs.spawned(publish_stream, hub, RUN, dim, workers, envs, rate_hz, online_s, join_s=30, terminate=False):
         result = service.run(cfg, bus.embedded_config(hub, listen_hub=True), threading.Event())
-    finally:
-        proc.join(timeout=30)
-        if proc.is_alive():
-            proc.terminate()
     s = result.stats
     join, policy = s["join_lag_ms"] or {}, s["policy_lag_ms"] or {}
     return {
@@ -110,7 +105,6 @@ def _student(dim: int, envs: int, steps: int) -> dict:
 
     from common import bus, keys
     from common.messages import ActBatch, EmbBatch, decode
-    from services.bench import suite
     from services.learner.checkpoint import save_checkpoint
     from services.learner.model import BCPolicy
 
@@ -121,26 +115,20 @@ def _student(dim: int, envs: int, steps: int) -> dict:
     x = np.random.default_rng(0).normal(size=(envs, dim)).astype(np.float32)
     import torch
 
-    in_process = []
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # as the student process runs
     try:
-        for _ in range(steps):
-            t0 = time.perf_counter()
-            policy.act(x)
-            in_process.append(time.perf_counter() - t0)
+        in_process = suite.durations(lambda: policy.act(x), steps)
     finally:
         torch.set_num_threads(threads)
     hub = bus.free_tcp_endpoint()
     with tempfile.TemporaryDirectory() as tmp, bus.open_session(bus.embedded_config(hub, listen_hub=True)) as session:
         ckpt = save_checkpoint(Path(tmp) / "ckpt", policy, meta)
-        proc = mp.get_context("spawn").Process(target=_student_process, args=(hub, run, str(ckpt)), daemon=True)
-        proc.start()
+        proc = procs.start(_student_process, hub, run, str(ckpt))
         answers = bus.Inbox(session, keys.act_all(run, "student"))
         try:
-            with bus.LivenessWatch(session, run, "student") as watch:
-                if not watch.wait_for(bool, timeout_s=60):
-                    raise TimeoutError("the bench student never came up")
+            if not procs.wait_alive(session, run, "student", timeout_s=60):
+                raise TimeoutError("the bench student never came up")
             pub = bus.declare_publisher(session, keys.emb(run, "w0"))
             ids = np.arange(envs)
             trips = []
@@ -160,8 +148,7 @@ def _student(dim: int, envs: int, steps: int) -> dict:
             pub.undeclare()
         finally:
             answers.close()
-            proc.terminate()
-            proc.join(timeout=30)
+            procs.end(proc, join_s=30)
     over_bus, local = suite.percentiles(trips), suite.percentiles(in_process)
     return {"case": f"student round trip, {envs} envs, dim {dim}, {steps} lock-step batches",
             "round_trip_p50_ms": over_bus["p50_us"] / 1e3, "round_trip_p99_ms": over_bus["p99_us"] / 1e3,
@@ -200,9 +187,8 @@ def publish_stream(hub: str, run: str, dim: int, workers: int, envs: int, rate_h
     rng = np.random.default_rng(1)
     W = rng.normal(size=(dim, 2)) / np.sqrt(dim)
     with bus.open_session(bus.embedded_config(hub)) as session:
-        with bus.LivenessWatch(session, run, wait_for) as watch:
-            if not watch.wait_for(bool, timeout_s=30):
-                raise TimeoutError(f"no {wait_for} came up on {hub}")
+        if not procs.wait_alive(session, run, wait_for, timeout_s=30):
+            raise TimeoutError(f"no {wait_for} came up on {hub}")
         names = [f"w{i}" for i in range(workers)]
         emb_pubs = {w: bus.declare_publisher(session, keys.emb(run, w)) for w in names}
         act_pubs = {w: bus.declare_publisher(session, keys.act(run, "expert", w)) for w in names}

@@ -31,7 +31,8 @@ import numpy as np
 
 from common import bus, keys
 from common.messages import ActBatch, EmbBatch, MessageError, decode
-from services.bench import suite
+from services.bench import procs, suite
+from services.bench.config import PipelineBench
 
 log = logging.getLogger(__name__)
 
@@ -50,27 +51,20 @@ def _sim_loop(profile: str, envs: int, seconds: float, out: Any) -> None:
 
 def sim_alone(workers: int, envs: int, seconds: float, profile: str) -> float:
     """Env steps/s of W bare rendering env loops in W processes, together."""
-    ctx = mp.get_context("spawn")
-    out = ctx.Queue()
-    procs = [ctx.Process(target=_sim_loop, args=(profile, envs, seconds, out)) for _ in range(workers)]
-    for p in procs:
-        p.start()
-    rates = [out.get(timeout=seconds + 120) for _ in procs]
-    for p in procs:
-        p.join(30)
+    out = mp.get_context("spawn").Queue()
+    loops = [procs.start(_sim_loop, profile, envs, seconds, out) for _ in range(workers)]
+    rates = [out.get(timeout=seconds + 120) for _ in loops]
+    for proc in loops:
+        procs.end(proc, join_s=30, terminate=False)
     return float(sum(rates))
 
 
 def sample_frames(profile: str, n: int) -> tuple[np.ndarray, list[str]]:
     """n real ego frames and their instructions, from n episodes of the profile."""
     from common.task import get_profile
-    from common.env import VecEnv
 
-    with VecEnv(get_profile(profile), n, obs_mode="pixels") as env:
-        for i in range(n):
-            env.reset(i, 0, i)
-        obs = env.observe()
-    return np.ascontiguousarray(obs.images), list(obs.instructions)
+    return suite.observe(get_profile(profile), n, "pixels",
+                         each=lambda _k, o: (o.images.copy(), list(o.instructions)))[0]
 
 
 def encoder_alone(model: str, batch: int, seconds: float, profile: str, threads: int) -> float:
@@ -78,17 +72,12 @@ def encoder_alone(model: str, batch: int, seconds: float, profile: str, threads:
     with the torch thread count the encoder service gets in the pipeline."""
     import torch
 
+    from services.bench.encoder import time_raw
     from services.encoder.backends import load_encoder
 
     torch.set_num_threads(threads)
     images, texts = sample_frames(profile, batch)
-    encoder = load_encoder(model, device="cpu")
-    encoder.encode(images, texts)  # warm-up: allocations, text cache
-    done, t0 = 0, time.perf_counter()
-    while time.perf_counter() - t0 < seconds:
-        encoder.encode(images, texts)
-        done += batch
-    return done / (time.perf_counter() - t0)
+    return time_raw(load_encoder(model, device="cpu"), images[None], texts, seconds)["images_per_s"]
 
 
 # --- the pipeline ------------------------------------------------------------------------------------------------
@@ -218,11 +207,11 @@ def _encoder_stats(session: Any, run: str) -> dict[str, Any]:
     return {}
 
 
-def run(model: str = "tiny-siglip", workers: tuple[int, ...] = (1, 2, 4), envs: int = 32, seconds: float = 10.0,
-        warmup_s: float = 4.0, profile: str = "paper", max_wait_ms: float = 5.0, threads: int = 1,
-        log_dir: Path | None = None) -> dict[str, Any]:
+def run(cfg: PipelineBench) -> dict[str, Any]:
     """The whole benchmark; every worker count with and without double buffering (splits 1 and 2)."""
-    log_dir = Path(log_dir or tempfile.mkdtemp(prefix="vlnav-bench-pipeline-"))
+    model, workers, envs, seconds, warmup_s = cfg.model, cfg.workers, cfg.num_envs, cfg.seconds, cfg.warmup_s
+    profile, max_wait_ms, threads = cfg.profile, cfg.max_wait_ms, cfg.threads
+    log_dir = Path(cfg.log_dir or tempfile.mkdtemp(prefix="vlnav-bench-pipeline-"))
     top = max(workers)
     checkpoint = make_student_checkpoint(model, log_dir, profile)
 
@@ -263,10 +252,6 @@ def run(model: str = "tiny-siglip", workers: tuple[int, ...] = (1, 2, 4), envs: 
                   "against": "shared-core limit of the sim and encoder measured alone in the same run"},
         "log_dir": str(log_dir),
     }
-
-
-def quick() -> dict[str, Any]:
-    return run(workers=(1, 2), envs=32, seconds=5.0, warmup_s=3.0)
 
 
 def render(result: dict[str, Any]) -> str:

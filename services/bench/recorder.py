@@ -18,9 +18,7 @@ import hashlib
 import logging
 import os
 import resource
-import signal
 import subprocess
-import sys
 import tempfile
 import threading
 import time
@@ -31,6 +29,9 @@ import numpy as np
 
 from common import bus, keys
 from common.messages import ActBatch, EmbBatch, EpisodeEvent, ObsBatch
+from services.bench import procs, suite
+from services.bench.config import RecordBench
+from services.bench.procs import stop_child, wait_alive
 
 log = logging.getLogger(__name__)
 
@@ -55,11 +56,8 @@ def drive(session: Any, run: str, worker: str = "w0", envs: int = 4, steps: int 
         ("obs", keys.obs(run, worker, "enc0")), ("emb", keys.emb(run, worker)),
         ("act", keys.act(run, "expert", worker)), ("episode", keys.episode(run, worker)))}
     counts = {name: 0 for name in pubs}
-    deadline = time.monotonic() + wait_matching_s
-    while wait_matching_s and not all(p.matching_status.matching for p in pubs.values()):
-        if time.monotonic() > deadline:
-            raise TimeoutError(f"no subscriber matched every key of run {run} within {wait_matching_s} s")
-        time.sleep(0.02)
+    if wait_matching_s and not procs.wait_matched(pubs.values(), wait_matching_s):
+        raise TimeoutError(f"no subscriber matched every key of run {run} within {wait_matching_s} s")
     digests: list[str] = []
     rng = np.random.default_rng(0)
     next_episode = 0
@@ -91,9 +89,7 @@ def drive(session: Any, run: str, worker: str = "w0", envs: int = 4, steps: int 
                 break
             o = env.observe()
             ids = o.env_ids
-            obs = ObsBatch(run=run, worker=worker, seq=seq, driver="expert", profile=profile, env_ids=ids,
-                           episodes=episode_of.copy(), episode_steps=o.episode_steps.astype(np.int32),
-                           targets=o.targets, state=o.state, instructions=o.instructions, images=o.images)
+            obs = obs_batch(o, run, worker, seq, episode_of.copy(), profile)
             payload = obs.encode()
             digests.append(hashlib.sha256(payload).hexdigest())
             put("obs", payload)
@@ -123,28 +119,19 @@ def drive(session: Any, run: str, worker: str = "w0", envs: int = 4, steps: int 
             "steps_per_s": len(digests) / elapsed, "published_bytes": published_bytes}
 
 
+def obs_batch(o: Any, run: str, worker: str, seq: int, episodes: np.ndarray, profile: str = "paper") -> ObsBatch:
+    """The ObsBatch a sim worker driven by the expert publishes for observation ``o`` of a VecEnv."""
+    return ObsBatch(run=run, worker=worker, seq=seq, driver="expert", profile=profile, env_ids=o.env_ids,
+                    episodes=episodes, episode_steps=o.episode_steps.astype(np.int32), targets=o.targets,
+                    state=o.state, instructions=o.instructions, images=o.images)
+
+
 def start_recorder(hub: str, run: str, out_dir: str | Path, *extra: str, log_file: Any = None) -> subprocess.Popen:
-    """A `vlnav record` child process on the embedded peer mesh of ``hub``."""
-    cmd = [sys.executable, "-m", "services", "record", "--run", run, "--out", str(out_dir),
-           "--mode", "peer", "--connect", hub, "--listen", "tcp/127.0.0.1:0", "--log-level", "warning", *extra]
-    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-    return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=log_file or subprocess.DEVNULL, env=env)
-
-
-def wait_alive(session: Any, run: str, service: str, timeout_s: float = 30.0) -> bool:
-    with bus.LivenessWatch(session, run, service) as watch:
-        return watch.wait_for(lambda ids: len(ids) > 0, timeout_s)
-
-
-def stop_child(proc: subprocess.Popen, timeout_s: float = 30.0) -> str:
-    """SIGTERM, wait; SIGKILL if it hangs. Returns its stdout."""
-    proc.send_signal(signal.SIGTERM)
-    try:
-        out, _ = proc.communicate(timeout=timeout_s)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        out, _ = proc.communicate()
-    return out.decode(errors="replace") if out else ""
+    """A `vlnav record` child process on the embedded peer mesh of ``hub``; its stdout (the summary) is piped
+    back (:func:`procs.stop_child` returns it)."""
+    return procs.spawn_vlnav(hub, "record", "--run", run, "--out", str(out_dir), "--log-level", "warning", *extra,
+                             stdout=subprocess.PIPE, stderr=log_file or subprocess.DEVNULL,
+                             env={**os.environ, "PYTHONUNBUFFERED": "1"})
 
 
 # --- the benchmark -------------------------------------------------------------------------------------------
@@ -178,36 +165,21 @@ def writer_throughput(envs: int = 8, batches: int = 60, images: str = "raw") -> 
 
 def _rendered_payloads(envs: int, n: int) -> list[bytes]:
     from common import task as task_mod
-    from common.env import VecEnv
 
-    task = task_mod.get_profile("paper")
-    out = []
-    with VecEnv(task, envs, "pixels") as env:
-        for i in range(envs):
-            env.reset(i, 0, i)
-        rng = np.random.default_rng(0)
-        for seq in range(n):
-            o = env.observe()
-            out.append(ObsBatch(run="bench", worker="w0", seq=seq, driver="expert", profile="paper",
-                                env_ids=o.env_ids, episodes=np.arange(envs), episode_steps=o.episode_steps,
-                                targets=o.targets, state=o.state, instructions=o.instructions,
-                                images=o.images).encode())
-            env.step(rng.uniform(-1, 1, (envs, 2)))
-    return out
+    return suite.observe(task_mod.get_profile("paper"), envs, "pixels", n,
+                         each=lambda seq, o: obs_batch(o, "bench", "w0", seq, np.arange(envs)).encode())
 
 
-def run(envs: int = 8, steps: int = 150, rounds: int = 5, images: str = "raw",
-        priority: str = "idle") -> dict[str, Any]:
+def run(cfg: RecordBench) -> dict[str, Any]:
     """Both figures; ``ratio`` is env steps/s recording on / off.
 
     Phases alternate off, on, off, on, ..., off; each "on" phase is compared with the mean of the "off" phases
     just before and after it, and the ratio is the median of those: the speed of a shared machine drifts by
     more than the effect measured, and neighbours in time share the drift."""
-    from services.bench import suite
-
-    throughput = writer_throughput(envs=envs, batches=max(20, steps // 2), images=images)
-    bus_only = writer_throughput(envs=envs, batches=max(20, steps // 2), images="none")
-    load_before = os.getloadavg()[0]
+    envs, steps, rounds = cfg.num_envs, cfg.steps, cfg.rounds
+    writers = {"writer (in process)": writer_throughput(envs, max(20, steps // 2), cfg.images),
+               "writer, bus channels only (--images none)": writer_throughput(envs, max(20, steps // 2), "none")}
+    load_before = suite.load_average()[:1]
     hub = bus.free_tcp_endpoint()
     run_name = f"bench{os.getpid()}"
     phases: list[dict[str, Any]] = []
@@ -217,71 +189,70 @@ def run(envs: int = 8, steps: int = 150, rounds: int = 5, images: str = "raw",
         startup_cpu_s = _idle_recorder_cpu_s(session, hub, run_name, Path(tmp) / "idle")
         for r in range(rounds + 1):
             for recording in ((False, True) if r < rounds else (False,)):
+                out = Path(tmp) / f"round{r}"
                 proc = None
                 if recording:
-                    proc = start_recorder(hub, run_name, Path(tmp) / f"round{r}", "--images", images,
-                                          "--priority", priority)
+                    proc = start_recorder(hub, run_name, out, "--images", cfg.images, "--priority", cfg.priority)
                     if not wait_alive(session, run_name, "recorder"):
                         stop_child(proc)
                         raise RuntimeError("the recorder did not come up within 30 s")
                     time.sleep(0.5)  # let the subscription reach this peer
                 cpu0 = time.process_time()
                 res = drive(session, run_name, envs=envs, steps=steps, image_px=256)
-                cpu_driver = time.process_time() - cpu0
-                written = ""
-                if proc is not None:
-                    t = time.perf_counter()
-                    children0 = resource.getrusage(resource.RUSAGE_CHILDREN)
-                    written = stop_child(proc)
-                    drain_s = time.perf_counter() - t
-                    children1 = resource.getrusage(resource.RUSAGE_CHILDREN)
-                    cpu_recorder = (children1.ru_utime + children1.ru_stime
-                                    - children0.ru_utime - children0.ru_stime)
                 phase = {"phase": f"{'on' if recording else 'off'} #{r}", "steps_per_s": res["steps_per_s"],
                          "frames_per_s": res["steps_per_s"] * envs,
                          "MB_per_s_published": res["published_bytes"] / 1e6 / res["elapsed_s"],
-                         "driver_cpu_ms_per_step": cpu_driver / res["steps"] * 1e3}
-                if recording:
-                    files = sorted((Path(tmp) / f"round{r}").glob("*.mcap"))
-                    phase["file_MB"] = sum(f.stat().st_size for f in files) / 1e6
-                    phase["stop_s"] = drain_s
+                         "driver_cpu_ms_per_step": (time.process_time() - cpu0) / res["steps"] * 1e3}
+                if proc is not None:
+                    t, children0 = time.perf_counter(), _children_cpu_s()
+                    written = stop_child(proc)
+                    phase["file_MB"] = sum(f.stat().st_size for f in out.glob("*.mcap")) / 1e6
+                    phase["stop_s"] = time.perf_counter() - t
                     # Recorder process CPU less what an idle recorder spends starting and stopping.
-                    phase["recorder_cpu_ms_per_step"] = max(cpu_recorder - startup_cpu_s, 0.0) / res["steps"] * 1e3
+                    cpu_recorder = _children_cpu_s() - children0 - startup_cpu_s
+                    phase["recorder_cpu_ms_per_step"] = max(cpu_recorder, 0.0) / res["steps"] * 1e3
                     phase["obs_recorded"] = _obs_count(written)
                 phases.append(phase)
-    off = [p["steps_per_s"] for p in phases if p["phase"].startswith("off")]
-    on = [p["steps_per_s"] for p in phases if p["phase"].startswith("on")]
-    pair_ratios = [on_r / ((off[r] + off[r + 1]) / 2) for r, on_r in enumerate(on)]
+    on_phases = [p for p in phases if p["phase"].startswith("on")]
+    off_phases = [p for p in phases if p["phase"].startswith("off")]
+    off = [p["steps_per_s"] for p in off_phases]
+    pair_ratios = [p["steps_per_s"] / suite.around(off, r) for r, p in enumerate(on_phases)]
     ratio = float(np.median(pair_ratios))
-    cpu_off = np.median([p["driver_cpu_ms_per_step"] for p in phases if p["phase"].startswith("off")])
-    cpu_on = np.median([p["driver_cpu_ms_per_step"] for p in phases if p["phase"].startswith("on")])
-    rows = phases + [{"phase": "writer (in process)", "MB_per_s": throughput["MB_per_s"],
-                      "frames_per_s": throughput["frames_per_s"], "file_MB": throughput["file_MB"],
-                      "payload_MB": throughput["payload_MB"]},
-                     {"phase": "writer, bus channels only (--images none)", "MB_per_s": bus_only["MB_per_s"],
-                      "frames_per_s": bus_only["frames_per_s"], "file_MB": bus_only["file_MB"],
-                      "payload_MB": bus_only["payload_MB"]},
-                     {"phase": "decode only (baseline)", "frames_per_s": throughput["decode_frames_per_s"]}]
-    return {"name": "record", "rows": rows, "envs": envs, "steps_per_phase": steps, "images": images,
-            "priority": priority,
-            "writer": throughput, "writer_bus_only": bus_only, "machine": suite.machine(),
-            "load_average_1min": [load_before, os.getloadavg()[0]], "idle_recorder_cpu_s": startup_cpu_s,
+    # Contention-free view: CPU the driving process spends per step with a subscriber vs without.
+    cpu_ratio = float(np.median([p["driver_cpu_ms_per_step"] for p in on_phases])
+                      / np.median([p["driver_cpu_ms_per_step"] for p in off_phases]))
+    throughput = writers["writer (in process)"]
+    rows = phases + [{"phase": name, **{k: w[k] for k in ("MB_per_s", "frames_per_s", "file_MB", "payload_MB")}}
+                     for name, w in writers.items()]
+    rows.append({"phase": "decode only (baseline)", "frames_per_s": throughput["decode_frames_per_s"]})
+    load = load_before + suite.load_average()[:1]
+    machine = suite.machine()
+    return {"name": "record", "rows": rows, "envs": envs, "steps_per_phase": steps, "images": cfg.images,
+            "priority": cfg.priority,
+            "writer": throughput, "writer_bus_only": writers["writer, bus channels only (--images none)"],
+            "machine": machine, "load_average_1min": load, "idle_recorder_cpu_s": startup_cpu_s,
             "ratio": {"value": ratio, "rounds": pair_ratios, "of": "env steps/s with recording",
                       "against": "env steps/s without, the phases just before and after (median over rounds)"},
             "cost_percent": round((1 - ratio) * 100, 2),
-            # Contention-free view: CPU the driving process spends per step with a subscriber vs without.
-            "driver_cpu_ratio_on_off": float(cpu_on / cpu_off)}
+            "driver_cpu_ratio_on_off": cpu_ratio,
+            "notes": [f"1-min load average {load} on {machine['cpus']} CPUs; "
+                      f"driver CPU per step on/off: {cpu_ratio:.3f}"]}
+
+
+def _children_cpu_s() -> float:
+    """CPU seconds (user + system) of the waited-for child processes so far."""
+    usage = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return usage.ru_utime + usage.ru_stime
 
 
 def _idle_recorder_cpu_s(session: Any, hub: str, run_name: str, out: Path) -> float:
     """CPU seconds of a recorder that starts, sees nothing and stops (imports, session, file): the baseline
     subtracted from the recording phases' recorder CPU."""
-    before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    before = _children_cpu_s()
     proc = start_recorder(hub, run_name + "idle", out)
     wait_alive(session, run_name + "idle", "recorder")
     stop_child(proc)
-    after = resource.getrusage(resource.RUSAGE_CHILDREN)
-    return after.ru_utime + after.ru_stime - before.ru_utime - before.ru_stime
+    return _children_cpu_s() - before
 
 
 def _obs_count(stdout: str) -> int | None:

@@ -13,20 +13,23 @@ stepping loop in one process, in the same run.
 from __future__ import annotations
 
 import logging
-import multiprocessing as mp
 import os
 import sys
 import threading
 import time
+from collections.abc import Callable
+from functools import partial
 from typing import Any
 
 import numpy as np
 
+from services.bench import procs, suite
+from services.bench.config import SimBench
+
 logger = logging.getLogger(__name__)
 
 
-def run(envs: int = 8, seconds: float = 5.0, image_px: int = 256, rounds: int = 2,
-        latency_ms: float = 30.0, state_envs: int = 64) -> dict[str, Any]:
+def run(cfg: SimBench) -> dict[str, Any]:
     """Every figure of the sim benchmark; the headline ratio is pixels mode over zenoh / in-process, in env
     steps per CPU second of the worker process (the wall-clock ratio is reported beside it).
 
@@ -36,43 +39,28 @@ def run(envs: int = 8, seconds: float = 5.0, image_px: int = 256, rounds: int = 
     """
     from common.task import get_profile
 
+    envs, seconds, image_px, rounds = cfg.num_envs, cfg.seconds, cfg.image_px, cfg.rounds
+    latency_ms, state_envs = cfg.latency_ms, cfg.state_envs
     task = get_profile("paper", image_size_px=image_px)
-    rows: list[dict[str, Any]] = []
-    for mode in ("state", "pixels"):
-        rows.append(env_loop(task, envs, mode, seconds))
+    rows: list[dict[str, Any]] = [env_loop(task, envs, mode, seconds) for mode in ("state", "pixels")]
+
+    def over_zenoh(actor: ActorProcess, mode: str, n: int = envs, splits: tuple[int, ...] = (1, 2)) -> dict:
+        return {f"s{sp}": partial(worker_over_zenoh, n, mode, image_px, seconds, sp, actor) for sp in splits}
+
     with ActorProcess() as actor:
         for mode in ("state", "pixels"):
-            runs: dict[str, list[dict[str, Any]]] = {}
-            for _ in range(rounds):
-                runs.setdefault("base", []).append(worker_in_process(envs, mode, image_px, seconds))
-                for splits in (1, 2):
-                    runs.setdefault(f"s{splits}", []).append(
-                        worker_over_zenoh(envs, mode, image_px, seconds, splits, actor))
-            base = _median(runs["base"])
-            rows.append(base)
-            for splits in (1, 2):
-                row = _median(runs[f"s{splits}"])
-                row["vs_in_process"] = row["env_steps_per_s"] / base["env_steps_per_s"]
-                row["cpu_vs_in_process"] = base["cpu_us_per_env_step"] / row["cpu_us_per_env_step"]
-                rows.append(row)
+            m = _rounds(rounds, base=partial(worker_in_process, envs, mode, image_px, seconds),
+                        **over_zenoh(actor, mode))
+            rows += [m["base"], _against(m["s1"], m["base"]), _against(m["s2"], m["base"])]
         # State-only batches are cheap, so the fixed cost of a round trip weighs on them: a bigger batch
         # shows how far it amortises.
         if state_envs != envs:
-            runs = {"base": [], "s1": []}
-            for _ in range(rounds):
-                runs["base"].append(worker_in_process(state_envs, "state", image_px, seconds))
-                runs["s1"].append(worker_over_zenoh(state_envs, "state", image_px, seconds, 1, actor))
-            base, row = _median(runs["base"]), _median(runs["s1"])
-            row["vs_in_process"] = row["env_steps_per_s"] / base["env_steps_per_s"]
-            row["cpu_vs_in_process"] = base["cpu_us_per_env_step"] / row["cpu_us_per_env_step"]
-            rows += [base, row]
+            m = _rounds(rounds, base=partial(worker_in_process, state_envs, "state", image_px, seconds),
+                        **over_zenoh(actor, "state", state_envs, (1,)))
+            rows += [m["base"], _against(m["s1"], m["base"])]
     with ActorProcess(latency_ms) as slow_actor:
-        runs = {}
-        for _ in range(rounds):
-            for splits in (1, 2):
-                runs.setdefault(f"s{splits}", []).append(
-                    worker_over_zenoh(envs, "pixels", image_px, seconds, splits, slow_actor))
-        rows += [_median(runs["s1"]), _median(runs["s2"])]
+        m = _rounds(rounds, **over_zenoh(slow_actor, "pixels"))
+        rows += [m["s1"], m["s2"]]
     by = {(r["what"], r["obs_mode"], r.get("splits", 1), r.get("actor_latency_ms", 0.0)): r
           for r in rows if r["envs"] == envs}
     zenoh_rows = {k: r for k, r in by.items() if k[0] == "worker over zenoh"}
@@ -106,6 +94,23 @@ def run(envs: int = 8, seconds: float = 5.0, image_px: int = 256, rounds: int = 
     }
 
 
+def _rounds(rounds: int, **measures: Callable[[], dict[str, Any]]) -> dict[str, dict[str, Any]]:
+    """Each measurement once per round, in turn (drift on a shared machine hits them alike); the median
+    row of each."""
+    runs: dict[str, list[dict[str, Any]]] = {name: [] for name in measures}
+    for _ in range(rounds):
+        for name, measure in measures.items():
+            runs[name].append(measure())
+    return {name: _median(rows) for name, rows in runs.items()}
+
+
+def _against(row: dict[str, Any], base: dict[str, Any]) -> dict[str, Any]:
+    """``row`` with its speed and CPU cost per env step relative to the in-process ``base``."""
+    row["vs_in_process"] = row["env_steps_per_s"] / base["env_steps_per_s"]
+    row["cpu_vs_in_process"] = base["cpu_us_per_env_step"] / row["cpu_us_per_env_step"]
+    return row
+
+
 def _median(rows: list[dict[str, Any]]) -> dict[str, Any]:
     """The row with the median env_steps_per_s (lower median for an even count), with the spread."""
     ordered = sorted(rows, key=lambda r: r["env_steps_per_s"])
@@ -125,17 +130,19 @@ def env_loop(task: Any, envs: int, mode: str, seconds: float) -> dict[str, Any]:
         for i in range(envs):
             env.reset(i, 0, i)
         env.observe()
-        steps, wall0, cpu0 = 0, time.perf_counter(), time.process_time()
-        while time.perf_counter() - wall0 < seconds:
+
+        def step() -> int:
+            nonlocal episode
             result = env.step(actions)
             for i in np.flatnonzero(result.done):
                 env.reset(int(i), 0, episode)
                 episode += 1
             env.observe()
-            steps += envs
-        wall, cpu = time.perf_counter() - wall0, time.process_time() - cpu0
-    return {"what": "env loop", "obs_mode": mode, "envs": envs, "env_steps_per_s": steps / wall,
-            "env_steps_per_cpu_s": steps / max(cpu, 1e-9), "steps": steps}
+            return envs
+
+        t = suite.timed(step, seconds)
+    return {"what": "env loop", "obs_mode": mode, "envs": envs, "env_steps_per_s": t.per_s,
+            "env_steps_per_cpu_s": t.units / max(t.cpu_s, 1e-9), "steps": t.units}
 
 
 # ---------------------------------------------------------------------- worker in one process
@@ -152,19 +159,20 @@ def worker_in_process(envs: int, mode: str, image_px: int, seconds: float) -> di
 
     actor = ActorConfig(run="bench", policy="constant", constant_action=(0.8, 1.0))
     worker = SimWorker(_cfg(envs, mode, image_px))
+
+    def step() -> int:
+        pending = worker.next_batch(0)
+        pending.actions = worker.check_actions(pending, act_for(actor, pending.batch))
+        worker.apply(pending)
+        return len(pending.batch.env_ids)
+
     try:
         worker.start()
-        steps, wall0, cpu0 = 0, time.perf_counter(), time.process_time()
-        while time.perf_counter() - wall0 < seconds:
-            pending = worker.next_batch(0)
-            pending.actions = worker.check_actions(pending, act_for(actor, pending.batch))
-            worker.apply(pending)
-            steps += len(pending.batch.env_ids)
-        wall, cpu = time.perf_counter() - wall0, time.process_time() - cpu0
+        t = suite.timed(step, seconds)
     finally:
         worker.close()
-    return {"what": "worker in-process", "obs_mode": mode, "envs": envs, "splits": 1, "env_steps_per_s": steps / wall,
-            "cpu_us_per_env_step": 1e6 * cpu / max(steps, 1), "steps": steps}
+    return {"what": "worker in-process", "obs_mode": mode, "envs": envs, "splits": 1, "env_steps_per_s": t.per_s,
+            "cpu_us_per_env_step": 1e6 * t.cpu_s / max(t.units, 1), "steps": t.units}
 
 
 # ---------------------------------------------------------------------- worker over zenoh
@@ -188,13 +196,10 @@ class ActorProcess:
         self.hub = bus.free_tcp_endpoint()
         self.run = f"bench{os.getpid()}l{int(latency_ms)}"
         self.rounds = 0
-        self._proc = mp.get_context("spawn").Process(target=_actor_process, args=(self.hub, self.run, latency_ms),
-                                                     daemon=True)
-        self._proc.start()
+        self._proc = procs.start(_actor_process, self.hub, self.run, latency_ms)
 
     def close(self) -> None:
-        self._proc.terminate()
-        self._proc.join(10)
+        procs.end(self._proc)
 
     def __enter__(self) -> "ActorProcess":
         return self

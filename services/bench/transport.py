@@ -10,13 +10,15 @@ from __future__ import annotations
 import logging
 import multiprocessing as mp
 import time
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
 
 from common import bus
 from common.messages import ObsBatch
-from services.bench import suite
+from services.bench import procs, suite
+from services.bench.config import TransportBench
 
 log = logging.getLogger(__name__)
 
@@ -60,49 +62,51 @@ def _pipe_echo(conn: Any) -> None:
 # --- measuring side ------------------------------------------------------------------------------------------
 
 
+def _round_trips(trip: Callable[[], float], n: int, warmup: int) -> list[float]:
+    """Seconds of ``n`` round trips (``trip()`` makes one and returns its time) after ``warmup`` untimed ones."""
+    return [trip() for _ in range(warmup + n)][warmup:]
+
+
 def _time_zenoh(session: Any, payload: bytes, n: int, warmup: int) -> list[float]:
     import queue
 
     replies: queue.SimpleQueue = queue.SimpleQueue()
     sub = session.declare_subscriber(PONG, lambda sample: replies.put(time.perf_counter()))
     pub = bus.declare_publisher(session, PING)
-    samples = []
+
+    def trip() -> float:
+        t0 = time.perf_counter()
+        pub.put(payload)
+        return replies.get(timeout=10.0) - t0  # stamped on arrival, in zenoh's callback thread
+
     try:
-        for i in range(warmup + n):
-            t0 = time.perf_counter()
-            pub.put(payload)
-            t1 = replies.get(timeout=10.0)
-            if i >= warmup:
-                samples.append(t1 - t0)
+        return _round_trips(trip, n, warmup)
     finally:
         pub.undeclare()
         sub.undeclare()
-    return samples
 
 
 def _time_pipe(conn: Any, payload: bytes, n: int, warmup: int) -> list[float]:
-    samples = []
-    for i in range(warmup + n):
+    def trip() -> float:
         t0 = time.perf_counter()
         conn.send_bytes(payload)
         conn.recv_bytes()
-        if i >= warmup:
-            samples.append(time.perf_counter() - t0)
-    return samples
+        return time.perf_counter() - t0
+
+    return _round_trips(trip, n, warmup)
 
 
-def run(n: int = 500, warmup: int = 50, shared_memory: bool = True) -> dict[str, Any]:
+def run(cfg: TransportBench) -> dict[str, Any]:
     """Measure both transports for every payload; returns the suite's result dict."""
+    n, warmup, shared_memory = cfg.n, cfg.warmup, cfg.shared_memory
     ctx = mp.get_context("spawn")
     hub = bus.free_tcp_endpoint()
     echo_cfg = bus.BusConfig(mode="peer", listen=(hub,), shared_memory=shared_memory)
     me_cfg = bus.BusConfig(mode="peer", connect=(hub,), shared_memory=shared_memory)
     ready, stop = ctx.Event(), ctx.Event()
-    echo = ctx.Process(target=_zenoh_echo, args=(echo_cfg, ready, stop), daemon=True)
-    echo.start()
+    echo = procs.start(_zenoh_echo, echo_cfg, ready, stop)
     parent, child = ctx.Pipe()
-    pipe_echo = ctx.Process(target=_pipe_echo, args=(child,), daemon=True)
-    pipe_echo.start()
+    pipe_echo = procs.start(_pipe_echo, child)
     rows = []
     try:
         if not ready.wait(30):
@@ -121,11 +125,8 @@ def run(n: int = 500, warmup: int = 50, shared_memory: bool = True) -> dict[str,
     finally:
         stop.set()
         parent.send_bytes(b"")
-        echo.join(10)
-        pipe_echo.join(10)
         for proc in (echo, pipe_echo):
-            if proc.is_alive():
-                proc.kill()
+            procs.end(proc, terminate=False)
     return {
         "name": "transport", "rows": rows, "n": n, "shared_memory": shared_memory,
         "ratio": {"value": rows[-1]["ratio_p50"], "of": "zenoh round-trip p50 (obs batch)",
@@ -136,15 +137,8 @@ def run(n: int = 500, warmup: int = 50, shared_memory: bool = True) -> dict[str,
 def _wait_for_subscriber(session: Any, timeout_s: float = 10.0) -> None:
     """Block until the echo's subscriber is matched, so the first timed put is not lost to discovery."""
     pub = session.declare_publisher(PING)
-    deadline = time.monotonic() + timeout_s
     try:
-        while not pub.matching_status.matching:
-            if time.monotonic() > deadline:
-                raise RuntimeError("zenoh echo subscriber not matched within 10 s")
-            time.sleep(0.01)
+        if not procs.wait_matched([pub], timeout_s):
+            raise RuntimeError(f"zenoh echo subscriber not matched within {timeout_s:g} s")
     finally:
         pub.undeclare()
-
-
-def quick() -> dict[str, Any]:
-    return run(n=200, warmup=20)

@@ -19,7 +19,8 @@ from common.messages import EmbBatch, ObsBatch, decode
 from services import status as status_mod
 from services.bench import loadgen
 from services.encoder.backends import load_encoder
-from services.bench.encoder import spawn_encoder, stop_process
+from services.bench.encoder import spawn_encoder
+from services.bench.procs import stop_child as stop_process
 
 RUN = "enctest"
 REPLICAS = ("enc-a", "enc-b")

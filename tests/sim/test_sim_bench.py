@@ -3,10 +3,11 @@
 import math
 
 from services.bench import sim as bench
+from services.bench.config import SimBench
 
 
 def test_bench_sim_measures_every_row():
-    result = bench.run(envs=2, seconds=0.3, image_px=32, rounds=1, latency_ms=20.0, state_envs=4)
+    result = bench.run(SimBench(num_envs=2, seconds=0.3, image_px=32, rounds=1, latency_ms=20.0, state_envs=4))
     rows = result["rows"]
     assert [r["what"] for r in rows].count("worker over zenoh") == 7
     assert any(r["envs"] == 4 and r["what"] == "worker over zenoh" for r in rows)
