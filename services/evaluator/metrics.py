@@ -15,11 +15,13 @@ from typing import Any
 
 import numpy as np
 
+from common.errors import UserError
+from common.vocab import OUTCOMES, Outcome
+
 log = logging.getLogger(__name__)
 
-#: Outcome of an episode; every outcome other than "success" is a failure kind.
-OUTCOMES: tuple[str, ...] = ("success", "timeout", "out_of_bounds", "wrong_sphere")
-FAILURE_KINDS: tuple[str, ...] = tuple(o for o in OUTCOMES if o != "success")
+#: Every outcome other than success is a failure kind (in common.vocab's order).
+FAILURE_KINDS: tuple[str, ...] = tuple(o for o in OUTCOMES if o != Outcome.SUCCESS)
 
 #: Required record keys and what each must hold.
 RECORD_FIELDS: dict[str, str] = {
@@ -43,11 +45,11 @@ RECORD_FIELDS: dict[str, str] = {
 _MIN_STRAIGHT_LINE_M = 1e-6
 
 
-class EpisodeRecordError(ValueError):
+class EpisodeRecordError(UserError):
     """An episode record is malformed, or a set of records is inconsistent (duplicates, empty)."""
 
 
-class PairingError(ValueError):
+class PairingError(UserError):
     """Two record sets cannot be compared episode by episode (different episodes or tasks)."""
 
 
@@ -209,8 +211,8 @@ def summarize(records: Iterable[Mapping[str, Any]]) -> dict[str, Any]:
     Raises EpisodeRecordError for bad records (see validate_records) or a target index with two names.
     """
     recs = validate_records(records)
-    succ = [r for r in recs if r["outcome"] == "success"]
-    fail = [r for r in recs if r["outcome"] != "success"]
+    succ = [r for r in recs if r["outcome"] == Outcome.SUCCESS]
+    fail = [r for r in recs if r["outcome"] != Outcome.SUCCESS]
     n, k = len(recs), len(succ)
 
     ratios, excluded = [], 0
@@ -233,7 +235,7 @@ def summarize(records: Iterable[Mapping[str, Any]]) -> dict[str, Any]:
             )
         c = per_target_counts.setdefault(t, [0, 0])
         c[0] += 1
-        c[1] += r["outcome"] == "success"
+        c[1] += r["outcome"] == Outcome.SUCCESS
     per_target = {
         names[t]: {"target": t, "n": c[0], "successes": c[1], "success_rate": c[1] / c[0]}
         for t, c in sorted(per_target_counts.items())
@@ -298,7 +300,7 @@ def paired_comparison(
                     f"(seed, episode) = {key}: start_pose {list(ra['start_pose'])} in a but "
                     f"{list(rb['start_pose'])} in b (atol {pose_atol}); these are not the same episode"
                 )
-        sa, sb = ra["outcome"] == "success", rb["outcome"] == "success"
+        sa, sb = ra["outcome"] == Outcome.SUCCESS, rb["outcome"] == Outcome.SUCCESS
         if sa and sb:
             counts["both"] += 1
             steps_a.append(ra["steps"])

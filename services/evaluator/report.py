@@ -17,6 +17,7 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+from common.errors import UserError
 from services.evaluator import paper, plots
 from services.evaluator.metrics import (
     FAILURE_KINDS,
@@ -54,14 +55,14 @@ CONTROLS_EXPLAINED = (
     "text. A student that reads the instruction is therefore handed the direction of the goal, and can "
     "steer without using the image at all. The controls say how much the image contributes: the "
     "**text-only** student (instruction embedding alone) shows how far the direction in the words carries; "
-    "the **colour-only** student (\"Go to the red ball\", no direction) must find the target in the image; "
+    "the **color-only** student (\"Go to the red ball\", no direction) must find the target in the image; "
     "the **image-only** student gets no instruction and cannot know which sphere is meant, so it sets the "
     "chance floor (about one target in five). If the joint student is no better than text-only, the image "
-    "adds little; if colour-only is far below the joint student, the direction words are doing the work."
+    "adds little; if color-only is far below the joint student, the direction words are doing the work."
 )
 
 
-class ReportInputError(ValueError):
+class ReportInputError(UserError):
     """Input to a report writer is malformed (meta, results, CSV, probe result); the message says what."""
 
 
@@ -376,7 +377,7 @@ def _report_markdown(
     L += _table(_PAPER_HEADER, [_paper_row_cells(r) for r in paper.POLICY_RESULTS.values()])
     L += ["From the authors' evaluation logs (reference-code.md):", ""]
     L += [f"- {paper.POLICY_RESULTS[k].label}: {v}" for k, v in paper.CODE_FACTS.items()] + [""]
-    L += [f"Colour-only prompts in the paper: {paper.COLOR_ONLY_PAPER}. Learned-policy returns in the paper: "
+    L += [f"Color-only prompts in the paper: {paper.COLOR_ONLY_PAPER}. Learned-policy returns in the paper: "
           f"about {paper.BC_RETURN_RANGE_PAPER[0]:g} to {paper.BC_RETURN_RANGE_PAPER[1]:g} "
           "(Sec. Results, 'Reward and Consistency'; reward scale not stated, so not comparable to ours).", ""]
 

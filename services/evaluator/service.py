@@ -1,7 +1,7 @@
 """The evaluator: collects the end events of episodes 0..N-1 of one run and seed from `keys.episode_all(run)`.
 
-Starting what an evaluation needs when nothing runs is the stack's job (services/stack/evaluate.py). Records are keyed by (seed, episode), so the result does not depend on how
-many workers or envs produced them.
+Starting what an evaluation needs when nothing runs is the stack's job (services/stack/evaluate.py). Records
+are keyed by (seed, episode), so the result does not depend on how many workers or envs produced them.
 """
 
 from __future__ import annotations
@@ -11,7 +11,9 @@ from collections import Counter
 from typing import Any, Callable
 
 from common import bus, keys
+from common.errors import RuntimeFailure
 from common.messages import EpisodeEvent, MessageError, decode
+from common.vocab import Outcome
 
 log = logging.getLogger(__name__)
 
@@ -19,7 +21,7 @@ Progress = Callable[[int, int, int], None]
 """progress(episodes done, episodes wanted, successes so far)."""
 
 
-class EvaluationError(RuntimeError):
+class EvaluationError(RuntimeFailure):
     """The evaluation could not finish (timeout, a service died); the message says what is missing."""
 
 
@@ -67,7 +69,7 @@ class EpisodeCollector:
 
     @property
     def successes(self) -> int:
-        return sum(r["outcome"] == "success" for r in self.records.values())
+        return sum(r["outcome"] == Outcome.SUCCESS for r in self.records.values())
 
     def missing(self) -> list[int]:
         return [e for e in range(self.episodes) if e not in self.records]

@@ -10,33 +10,30 @@ import threading
 import time
 from pathlib import Path
 
-from services.evaluator.config import PipelineConfig
-from services.stack.launcher import Launcher, hub_session
-from services.stack.pipeline import Pipeline, PipelineError, StageUI, Variant
+from common.errors import UserError
+from services.stack.config import CompareConfig
+from services.stack.pipeline import Pipeline, StageUI, Variant
 
 log = logging.getLogger(__name__)
 
 
-def compare(cfg: PipelineConfig, models: list[str], stop: threading.Event, ui: StageUI | None = None,
-            demos: Path | None = None) -> dict[str, Path]:
-    """Collect (or reuse) demonstrations encoded with ``models[0]``, re-encode them for the others, train and
+def compare(cfg: CompareConfig, stop: threading.Event, ui: StageUI | None = None) -> dict[str, Path]:
+    """Collect (or reuse) demonstrations encoded with the first model, re-encode them for the others, train and
     evaluate one student per model, write comparison.{md,json} and model_comparison.png under cfg.out."""
     from services.encoder.tiny import is_tiny_name
     from services.evaluator import report
     from services.evaluator.metrics import summarize
 
-    if len(set(models)) != len(models):
-        raise PipelineError(f"--models lists a model twice: {models}")
+    models, demos = list(cfg.models), cfg.demos
     if demos is not None and not (demos.is_dir() and list(demos.glob("*.mcap"))) and not demos.is_file():
-        raise PipelineError(f"--demos must be an MCAP file or a folder of them, got {demos}")
+        raise UserError(f"--demos must be an MCAP file or a folder of them, got {demos}")
     t0 = time.monotonic()
     pipe = Pipeline(cfg, stop, ui)
     pipe.out.mkdir(parents=True, exist_ok=True)
     # With reused demos, every model is re-encoded (we do not know which model encoded them).
     variants = [Variant(f"student ({m})", "joint", "spatial", m, model="" if (i == 0 and demos is None) else m)
                 for i, m in enumerate(models)]
-    with hub_session() as (session, hub), Launcher(pipe.out / "logs", hub) as launcher:
-        pipe.session, pipe.launcher = session, launcher
+    with pipe.mesh():
         if demos is None:
             demos = pipe.collect("spatial")
         elif demos.is_file():

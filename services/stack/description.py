@@ -1,76 +1,306 @@
-"""Command lines of the services an orchestrator starts, in one place (the other services own their flags).
+"""The stack: every process an orchestrated run starts, described once, as the config of the command that
+runs it (the config classes each service package defines: SimConfig, EncoderConfig, ServeConfig, ...).
 
-Each function returns the ``vlnav`` arguments (without bus options, which the launcher appends) of one
-service as its engineer's ``commands.py`` defines them.
+A :class:`Service` pairs a name with such a config; the launcher writes the config to
+``<run dir>/configs/<name>.json`` (``common.cli.save_config``) and starts ``vlnav <command> --config <file>``
+plus the bus options, so no command line is written by hand anywhere. Which command takes a config class is
+read from the ``COMMANDS`` tuples the CLI registers (``command_of``).
+
+The functions below are what `vlnav evaluate`, `vlnav pipeline`, `vlnav compare` and the expert's bus check
+start; ``cluster`` is what compose.yaml runs (tests/cluster/test_compose_config.py checks the file against it).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import dataclasses
+import functools
+import importlib
+import pkgutil
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any
+
+from common.cli import Command
+
+SCRIPTED_EXPERT_ID = "scripted-expert"
 
 
 @dataclass(frozen=True)
-class SimSpec:
-    """What a set of sim workers runs."""
+class Service:
+    """One process of a stack: a `vlnav` command started from its config."""
 
-    run: str
-    driver: str
-    episodes: int
-    seed: int
-    profile: str = "paper"
-    workers: int = 2
-    envs: int = 4
-    obs_mode: str = "pixels"
-    evaluation: bool = False
-    prompt_style: str = "spatial"
+    name: str
+    """Unique label in its launcher: the stem of its log and config files."""
+    config: Any
+    """The settings of the command that runs it (an instance of that command's config class)."""
+    kind: str | None = None
+    """Liveliness kind the process declares once it is up (sim, encoder, expert, ...), waited on by the
+    launcher; None for a job that runs to its end (reencode, train)."""
+    log_level: str | None = None
+    """--log-level of the child; None: its command's default."""
 
+    @property
+    def command(self) -> tuple[tuple[str, ...], Command]:
+        return command_of(type(self.config))
 
-def sim_args(spec: SimSpec, index: int) -> list[str]:
-    args = ["sim", "--run", spec.run, "--driver", spec.driver, "--episodes", str(spec.episodes),
-            "--seed", str(spec.seed), "--profile", spec.profile, "--envs", str(spec.envs),
-            "--worker-index", str(index), "--num-workers", str(spec.workers), "--obs-mode", spec.obs_mode,
-            "--log-level", "info"]
-    if spec.evaluation:
-        args.append("--eval")
-    if spec.prompt_style != "spatial":
-        args += ["--task", f"prompt_style={spec.prompt_style}"]
-    return args
+    def argv(self, config_file: str | Path) -> list[str]:
+        """`vlnav` arguments that start this service from ``config_file`` (bus options not included)."""
+        path, _cmd = self.command
+        level = ["--log-level", self.log_level] if self.log_level else []
+        return [*path, "--config", str(config_file), *level]
 
-
-def encoder_args(run: str, model: str, ident: str = "enc0", kind: str = "joint") -> list[str]:
-    args = ["encoder", "--run", run, "--model", model, "--id", ident]
-    if kind != "joint":
-        args += ["--kind", kind]
-    return args
+    @property
+    def joins_bus(self) -> bool:
+        return self.command[1].bus
 
 
-def expert_args(run: str, policy: str = "pursuit", checkpoint: str = "", profile: str = "paper") -> list[str]:
+def command_modules() -> list[str]:
+    """The modules that declare the services' commands: ``commands`` and ``*_commands`` of every package of
+    ``services`` but the benchmarks (the CLI registers the same modules)."""
+    import services
+
+    names = []
+    for pkg in pkgutil.iter_modules(services.__path__):
+        if not pkg.ispkg or pkg.name == "bench":
+            continue
+        folder = Path(services.__path__[0]) / pkg.name
+        names += [f"services.{pkg.name}.{m.name}" for m in pkgutil.iter_modules([str(folder)])
+                  if m.name == "commands" or m.name.endswith("_commands")]
+    return sorted(names)
+
+
+@functools.cache
+def _commands() -> dict[type, list[tuple[tuple[str, ...], Command]]]:
+    table: dict[type, list[tuple[tuple[str, ...], Command]]] = {}
+    for module_name in command_modules():
+        for cmd in getattr(importlib.import_module(module_name), "COMMANDS", ()):
+            path = (cmd.group, cmd.name) if cmd.group else (cmd.name,)
+            table.setdefault(cmd.config, []).append((path, cmd))
+    return table
+
+
+def command_of(cls: type) -> tuple[tuple[str, ...], Command]:
+    """(command path, Command) of the one `vlnav` command whose config class is ``cls``."""
+    found = _commands().get(cls, [])
+    if len(found) != 1:
+        names = ", ".join(" ".join(p) for p, _ in found) or "none"
+        raise LookupError(f"{cls.__module__}.{cls.__qualname__} must be the config of exactly one vlnav command, "
+                          f"found {names}")
+    return found[0]
+
+
+def command_named(*path: str) -> Command:
+    """The Command registered as `vlnav <path>`."""
+    for entries in _commands().values():
+        for p, cmd in entries:
+            if p == path:
+                return cmd
+    raise LookupError(f"no vlnav command {' '.join(path)!r} declares a config")
+
+
+# --- the services -----------------------------------------------------------------------------------------
+
+
+def sim_workers(base: Any, prefix: str = "") -> list[Service]:
+    """The ``base.num_workers`` workers of one SimConfig, worker i running episodes i, i+W, ..."""
+    return [Service(f"{prefix}sim{i}", replace(base, worker_index=i), "sim") for i in range(base.num_workers)]
+
+
+def sims(run: str, driver: str, episodes: int, seed: int, *, profile: str, num_workers: int, num_envs: int,
+         evaluation: bool, prompt_style: str = "spatial", obs_mode: str = "pixels", prefix: str | None = None,
+         log_level: str | None = "info") -> list[Service]:
+    """Sim workers of a stage: seeded episodes 0..episodes-1 driven by ``driver``."""
+    from services.sim.config import SimConfig
+
+    overrides = () if prompt_style == "spatial" else (("prompt_style", prompt_style),)
+    base = SimConfig(run=run, driver=driver, episodes=episodes, seed=seed, profile=profile, num_envs=num_envs,
+                     num_workers=num_workers, obs_mode=obs_mode, evaluation=evaluation, task_overrides=overrides)
+    return [replace(s, log_level=log_level) for s in sim_workers(base, f"{run}-" if prefix is None else prefix)]
+
+
+def encoder(run: str, model: str, embedding_kind: str = "joint", ident: str = "enc0",
+            name: str | None = None, **settings: Any) -> Service:
+    from services.encoder.config import EncoderConfig
+
+    cfg = EncoderConfig(run=run, model=model, ident=ident, **_kind_field(EncoderConfig, embedding_kind), **settings)
+    return Service(name or f"{run}-encoder", cfg, "encoder")
+
+
+def expert(run: str, policy: str = "pursuit", checkpoint: Path | None = None, name: str | None = None,
+           **settings: Any) -> Service:
+    """The expert actor; ``scripted`` is the sim's scripted pursuit actor (no torch: starts in a second)."""
+    name = name or f"{run}-expert"
     if policy == "scripted":
-        # The sim engineer's scripted pursuit actor: no torch import, starts in a second (tests).
-        return ["scripted-actor", "--run", run, "--actor", "expert", "--policy", "pursuit", "--id", "scripted-expert"]
-    # `expert serve` has no profile option: a PPO checkpoint records the profile it was trained on.
-    args = ["expert", "serve", "--run", run, "--policy", policy]
-    if checkpoint:
-        args += ["--checkpoint", checkpoint]
-    return args
+        from services.sim.scripted_actor import ActorConfig
+
+        return Service(name, ActorConfig(run=run, actor="expert", policy="pursuit", ident=SCRIPTED_EXPERT_ID),
+                       "expert")
+    from services.expert.config import ServeConfig
+
+    # `expert serve` has no profile: a PPO checkpoint records the profile it was trained on.
+    cfg = ServeConfig(run=run, policy=policy, checkpoint=Path(checkpoint) if checkpoint else None, **settings)
+    return Service(name, cfg, "expert")
 
 
-def student_args(run: str, checkpoint: str) -> list[str]:
-    return ["student", "--run", run, "--checkpoint", checkpoint]
+def student(run: str, checkpoint: str | Path, name: str | None = None, **settings: Any) -> Service:
+    from services.learner.config import StudentConfig
+
+    return Service(name or f"{run}-student", StudentConfig(run=run, checkpoint=Path(checkpoint), **settings),
+                   "student")
 
 
-def record_args(run: str, out_dir: str) -> list[str]:
+def recorder(run: str, out_dir: str | Path, name: str | None = None, **settings: Any) -> Service:
     """The recorder writes <out_dir>/<run>_NNN.mcap."""
-    return ["record", "--run", run, "--out", out_dir]
+    from services.recorder.config import RecorderConfig
+
+    return Service(name or f"{run}-recorder", RecorderConfig(run=run, out_dir=str(out_dir), **settings),
+                   "recorder")
 
 
-def reencode_args(files: list[str], out: str, model: str, kind: str) -> list[str]:
-    return ["reencode", *files, "--model", model, "--out", out, "--kind", kind]
+def reencode(name: str, files: list[str], out: str | Path, model: str, embedding_kind: str) -> Service:
+    from services.stack.config import ReencodeConfig
+
+    return Service(name, ReencodeConfig(files=tuple(files), model=model, out=str(out), embedding_kind=embedding_kind))
 
 
-def train_args(data: list[str], out: str, epochs: int, model: str, profile: str, prompt_style: str) -> list[str]:
-    args = ["learner", "train", "--out", out, "--epochs", str(epochs), "--encoder-model", model,
-            "--task-profile", profile, "--prompt-style", prompt_style, "--no-progress"]
-    for d in data:
-        args += ["--data", d]
-    return args
+def train(name: str, data: list[str], out: str | Path, epochs: int, model: str | None, profile: str,
+          prompt_style: str) -> Service:
+    """`vlnav learner train`: BC from recordings to a checkpoint directory."""
+    from common.cli import build
+
+    cls = command_named("learner", "train").config
+    fields = {f.name for f in dataclasses.fields(cls)}
+    values = {"data": tuple(data), "out": str(out), "epochs": epochs, "prompt_style": prompt_style,
+              "progress": False, **_one_of(fields, ("profile", "task_profile"), profile),
+              **_one_of(fields, ("encoder_model", "model"), model)}
+    return Service(name, build(cls, values))
+
+
+def _one_of(fields: set[str], names: tuple[str, ...], value: Any) -> dict[str, Any]:
+    # The learner's field names were settling while this was written (profile vs task_profile).
+    for n in names:
+        if n in fields:
+            return {n: value}
+    raise LookupError(f"none of the fields {names} exists")
+
+
+def _kind_field(cls: type, kind: str) -> dict[str, str]:
+    return _one_of({f.name for f in dataclasses.fields(cls)}, ("embedding_kind", "kind"), kind)
+
+
+# --- stacks -----------------------------------------------------------------------------------------------
+
+
+def evaluation(cfg: Any) -> tuple[list[Service], list[Service]]:
+    """What an embedded evaluation (services.stack.config.EvalConfig) starts: (actor and, for a student, its
+    encoder; sim workers). The expert reads privileged state only, so its sims neither render nor encode."""
+    if cfg.driver == "expert":
+        actors = [expert(cfg.run, cfg.expert_policy, cfg.expert_checkpoint)]
+    else:
+        actors = [encoder(cfg.run, cfg.model, cfg.embedding_kind), student(cfg.run, cfg.checkpoint)]
+    workers = sims(cfg.run, cfg.driver, cfg.episodes, cfg.seed, profile=cfg.profile, num_workers=cfg.num_workers,
+                   num_envs=cfg.num_envs, evaluation=True, prompt_style=cfg.prompt_style,
+                   obs_mode="state" if cfg.driver == "expert" else "pixels")
+    return actors, workers
+
+
+def demonstrations(cfg: Any, run: str, prompt_style: str, mcap_dir: Path) -> tuple[list[Service], list[Service]]:
+    """Expert demonstrations of a pipeline (services.stack.config.PipelineConfig): (encoder, expert, recorder;
+    sim workers in pixels mode, so the recording holds images and embeddings)."""
+    services = [encoder(run, cfg.model), expert(run, cfg.expert_policy, cfg.expert_checkpoint),
+                recorder(run, mcap_dir)]
+    workers = sims(run, "expert", cfg.train_episodes, cfg.train_seed, profile=cfg.profile,
+                   num_workers=cfg.num_workers, num_envs=cfg.envs_for(cfg.train_episodes), evaluation=False,
+                   prompt_style=prompt_style)
+    return services, workers
+
+
+def expert_check(cfg: Any, run: str) -> tuple[Service, Service]:
+    """The expert's bus check (services.expert.config.EvalConfig): `vlnav expert serve` driving one
+    state-mode sim worker on the same episodes the in-process check runs."""
+    from services.sim.config import SimConfig
+
+    settings = {"sample": True, "sample_seed": cfg.seed} if cfg.sample else {}
+    actor = expert(run, cfg.policy, cfg.checkpoint, name="expert", ident="eval", **settings)
+    worker = SimConfig(run=run, driver="expert", obs_mode="state", profile=cfg.profile, episodes=cfg.episodes,
+                       seed=cfg.seed, num_envs=min(cfg.num_envs, cfg.episodes), evaluation=cfg.spawn == "eval")
+    return actor, Service("sim", worker, "sim")
+
+
+# --- the cluster (compose.yaml) ---------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class ClusterSettings:
+    """compose.yaml's settings; each field is the environment variable VLNAV_<NAME> (same defaults)."""
+
+    run: str = "cluster"
+    model: str = "tiny-siglip"
+    sims: int = 2
+    """Sim workers of the demonstrations (scale `sim` to this)."""
+    eval_sims: int = 1
+    """Sim workers of the student's evaluation (scale `eval-sim` to this)."""
+    envs: int = 4
+    train_episodes: int = 24
+    eval_episodes: int = 20
+    train_seed: int = 0
+    eval_seed: int = 1000
+    epochs: int = 30
+    profile: str = "paper"
+    expert_policy: str = "pursuit"
+    sim_task: str = "prompt_style=spatial"
+    """One --task override of every sim worker."""
+    stage_timeout_s: float = 3600.0
+
+    @classmethod
+    def from_env(cls, env: dict[str, str]) -> "ClusterSettings":
+        from common.cli import build
+
+        return build(cls, {f.name: type(f.default)(env[f"VLNAV_{f.name.upper()}"])
+                           for f in dataclasses.fields(cls) if f"VLNAV_{f.name.upper()}" in env})
+
+
+NOT_VLNAV_COMMANDS = ("init", "watchdog", "report")
+"""compose services that run something else than a `vlnav` command (their own entrypoint)."""
+NOT_DESCRIBED = ("router",)
+"""compose services of a `vlnav` command outside the service packages (services/commands.py, which the
+stack may not import: tests/foundation/test_boundaries.py); tests/cluster/test_compose_config.py checks them."""
+
+
+def cluster(s: ClusterSettings = ClusterSettings(), replica: int = 0, boot: str = "0") -> dict[str, Service]:
+    """compose.yaml's `vlnav` services, one replica's view ({replica} and {boot} as the entry point fills them)."""
+    from services.encoder.config import EncoderConfig
+    from services.sim.config import SimConfig, parse_overrides
+    from services.stack.config import EvalConfig
+
+    runs = f"/data/runs/{s.run}"
+    task = parse_overrides([s.sim_task])
+
+    def sim(worker_id: str, **kw: Any) -> SimConfig:
+        return SimConfig(run=s.run, profile=s.profile, num_envs=s.envs, task_overrides=task,
+                         worker_id=worker_id, **kw)
+
+    def collector(driver: str, episodes: int, seed: int, json_name: str) -> EvalConfig:
+        return EvalConfig(run=s.run, driver=driver, embedded="never", episodes=episodes, seed=seed,
+                          profile=s.profile, timeout_s=s.stage_timeout_s, json_out=Path(f"{runs}/{json_name}"))
+
+    services = [
+        encoder(s.run, s.model, ident=f"enc{replica}", name="encoder", device="cpu"),
+        Service("encoder-gpu", EncoderConfig(run=s.run, model=s.model, ident=f"gpu{replica}", device="cuda",
+                                             dtype="float16"), "encoder"),
+        expert(s.run, s.expert_policy, name="expert", ident=f"expert{replica}"),
+        recorder(s.run, f"{runs}/demos", name="recorder"),
+        Service("sim", sim(f"sim{replica}-{boot}", driver="expert", episodes=s.train_episodes, seed=s.train_seed,
+                           worker_index=replica, num_workers=s.sims, wait_for=("evaluator/expert",)), "sim"),
+        Service("collect", collector("expert", s.train_episodes, s.train_seed, "collect.json")),
+        train("train", [f"{runs}/demos"], f"{runs}/bc", s.epochs, None, s.profile, "spatial"),
+        student(s.run, f"{runs}/bc", name="student", ident=f"student{replica}"),
+        Service("eval-sim", sim(f"eval{replica}-{boot}", driver="student", evaluation=True,
+                                episodes=s.eval_episodes, seed=s.eval_seed, worker_index=replica,
+                                num_workers=s.eval_sims, wait_for=("evaluator/student",)), "sim"),
+        Service("expert-sim", sim(f"xeval0-{boot}", driver="expert", evaluation=True, obs_mode="state",
+                                  episodes=s.eval_episodes, seed=s.eval_seed, wait_for=("evaluator/expert",)), "sim"),
+        Service("evaluate-student", collector("student", s.eval_episodes, s.eval_seed, "eval_student.json")),
+        Service("evaluate-expert", collector("expert", s.eval_episodes, s.eval_seed, "eval_expert.json")),
+    ]
+    return {svc.name: svc for svc in services}

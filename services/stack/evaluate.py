@@ -14,39 +14,27 @@ from pathlib import Path
 from typing import Any
 
 from common import bus
-from services.evaluator.config import EvalConfig
+from common.errors import UserError
 from services.evaluator.service import EpisodeCollector, EvaluationError, Progress
-from services.stack import description as stack
+from services.stack import description
+from services.stack.config import EvalConfig
 from services.stack.launcher import LaunchError, Launcher
 
 log = logging.getLogger(__name__)
 
 
-def start_actor(launcher: Launcher, session, cfg: EvalConfig, stop: threading.Event | None = None) -> None:
+def start_actors(launcher: Launcher, session, cfg: EvalConfig, actors: list[description.Service],
+                 stop: threading.Event | None = None) -> None:
     """Start (and wait for) the driving actor of ``cfg`` and, for a student, its encoder."""
-    if cfg.driver == "expert":
-        launcher.start_vlnav(f"{cfg.run}-expert", *stack.expert_args(cfg.run, cfg.expert_policy,
-                                                                      cfg.expert_checkpoint, cfg.profile),
-                             service="expert")
-        launcher.wait_alive(session, cfg.run, "expert", 1, cfg.start_timeout_s, stop)
-        return
-    if not cfg.checkpoint:
-        raise EvaluationError("an embedded student evaluation needs --checkpoint (a BC checkpoint)")
-    if not Path(cfg.checkpoint).exists():
-        raise EvaluationError(f"student checkpoint not found: {cfg.checkpoint!r}")
-    launcher.start_vlnav(f"{cfg.run}-encoder", *stack.encoder_args(cfg.run, cfg.model, "enc0", cfg.emb_kind),
-                         service="encoder")
-    launcher.start_vlnav(f"{cfg.run}-student", *stack.student_args(cfg.run, cfg.checkpoint), service="student")
-    launcher.wait_alive(session, cfg.run, "encoder", 1, cfg.start_timeout_s, stop)
-    launcher.wait_alive(session, cfg.run, "student", 1, cfg.start_timeout_s, stop)
-
-
-def sim_spec(cfg: EvalConfig) -> stack.SimSpec:
-    # The expert reads privileged state only: no rendering or encoding needed for it.
-    return stack.SimSpec(run=cfg.run, driver=cfg.driver, episodes=cfg.episodes, seed=cfg.seed, profile=cfg.profile,
-                         workers=cfg.workers, envs=cfg.envs,
-                         obs_mode="state" if cfg.driver == "expert" else "pixels",
-                         evaluation=True, prompt_style=cfg.prompt_style)
+    if cfg.driver == "student":
+        if cfg.checkpoint is None:
+            raise UserError("an embedded student evaluation needs --checkpoint (a BC checkpoint)")
+        if not Path(cfg.checkpoint).exists():
+            raise UserError(f"student checkpoint not found: {str(cfg.checkpoint)!r}")
+    for svc in actors:
+        launcher.start_service(svc)
+    for svc in actors:
+        launcher.wait_alive(session, cfg.run, svc.kind, 1, cfg.start_timeout_s, stop)
 
 
 def evaluate(session, cfg: EvalConfig, stop: threading.Event, launcher: Launcher | None = None,
@@ -61,22 +49,23 @@ def evaluate(session, cfg: EvalConfig, stop: threading.Event, launcher: Launcher
     presence = bus.Presence(session, cfg.run, "evaluator", cfg.driver,
                             stats=lambda: {"ended": len(collector.records), "episodes": cfg.episodes})
     started: list[str] = []
+    sims: list[str] = []
     try:
         embedded = cfg.embedded == "always" or (
             cfg.embedded == "auto" and not bus.alive(session, cfg.run, "sim", timeout_s=1.0))
         if embedded:
             if launcher is None:
                 raise EvaluationError("no sim worker is alive for run %r and no launcher was given" % cfg.run)
-            before = set(launcher.children)
-            start_actor(launcher, session, cfg, stop)
-            spec = sim_spec(cfg)
-            for i in range(cfg.workers):
-                launcher.start_vlnav(f"{cfg.run}-sim{i}", *stack.sim_args(spec, i), service="sim")
-            started = [n for n in launcher.children if n not in before]
+            actors, workers = description.evaluation(cfg)
+            started = [svc.name for svc in (*actors, *workers)]
+            start_actors(launcher, session, cfg, actors, stop)
+            for svc in workers:
+                launcher.start_service(svc)
+            sims = [svc.name for svc in workers]
             log.info("evaluation %s: started %s", cfg.run, ", ".join(started))
         else:
             log.info("evaluation %s: using the running services (no embedded start)", cfg.run)
-        _wait(collector, cfg, stop, launcher, started, progress)
+        _wait(collector, cfg, stop, launcher, started, sims, progress)
     except LaunchError as exc:
         raise EvaluationError(str(exc)) from None
     finally:
@@ -90,9 +79,8 @@ def evaluate(session, cfg: EvalConfig, stop: threading.Event, launcher: Launcher
 
 
 def _wait(collector: EpisodeCollector, cfg: EvalConfig, stop: threading.Event, launcher: Launcher | None,
-          started: list[str], progress: Progress | None) -> None:
+          started: list[str], sims: list[str], progress: Progress | None) -> None:
     deadline = time.monotonic() + cfg.timeout_s
-    sims = [n for n in started if "-sim" in n]
     while not collector.done:
         if stop.is_set():
             raise EvaluationError(f"stopped with {len(collector.records)}/{cfg.episodes} episodes ended")

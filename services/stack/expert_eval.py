@@ -78,21 +78,15 @@ def run_over_bus(cfg: ExpertEvalConfig, log_dir: Path, run: str = "expert-eval",
     from common.messages import EpisodeEvent, MessageError, decode
     from services.stack.launcher import Launcher, hub_session
 
-    serve = ["expert", "serve", "--run", run, "--policy", cfg.policy, "--id", "eval"]
-    if cfg.checkpoint is not None:
-        serve += ["--checkpoint", str(cfg.checkpoint)]
-    if cfg.sample:
-        serve += ["--sample", "--sample-seed", str(cfg.seed)]
-    sim = ["sim", "--run", run, "--obs-mode", "state", "--profile", cfg.profile, "--episodes", str(cfg.episodes),
-           "--seed", str(cfg.seed), "--envs", str(min(cfg.num_envs, cfg.episodes)), "--driver", "expert"]
-    if cfg.spawn == "eval":
-        sim.append("--eval")
+    from services.stack import description
+
+    actor, sim = description.expert_check(cfg, run)
     records: dict[int, dict[str, Any]] = {}
     with hub_session() as (session, hub), Launcher(log_dir, hub) as launcher:
         with bus.Inbox(session, keys.episode_all(run)) as inbox:
-            launcher.start_vlnav("expert", *serve, service="expert")
+            launcher.start_service(actor)
             launcher.wait_alive(session, run, "expert", 1, timeout_s=120.0, stop=stop)
-            launcher.start_vlnav("sim", *sim, service="sim")
+            launcher.start_service(sim)
             deadline = time.monotonic() + timeout_s
             while len(records) < cfg.episodes:
                 if time.monotonic() > deadline:
@@ -112,7 +106,7 @@ def run_over_bus(cfg: ExpertEvalConfig, log_dir: Path, run: str = "expert-eval",
                 assert isinstance(event, EpisodeEvent)
                 if event.event == "end":
                     records[event.episode] = event.to_record()
-            launcher.wait_exit(["sim"], timeout_s=30.0, stop=stop)
+            launcher.wait_exit([sim.name], timeout_s=30.0, stop=stop)
     return [records[k] for k in sorted(records)]
 
 

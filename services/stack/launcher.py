@@ -3,8 +3,10 @@
 The orchestrator (``vlnav evaluate``, ``vlnav pipeline``, ``vlnav compare``) opens the hub session: a
 peer listening on a free loopback endpoint. Every child gets ``--mode peer --connect <hub> --listen
 tcp/127.0.0.1:0`` and finds the others by gossip (common/bus.py ``embedded_config``), so no router runs.
-Children are separate interpreters started with subprocess (never fork: zenoh hangs after fork); their
-stdout and stderr go to one log file each in the run directory, which is where to look when one dies.
+A child is a service of the stack description (services/stack/description.py): its config is written to
+``<config_dir>/<name>.json`` and it runs ``vlnav <command> --config <file>``. Children are separate
+interpreters started with subprocess (never fork: zenoh hangs after fork); their stdout and stderr go to one
+log file each in the run directory, which is where to look when one dies.
 """
 
 from __future__ import annotations
@@ -19,9 +21,14 @@ import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import IO, Callable, Iterator
+from typing import IO, TYPE_CHECKING, Callable, Iterator
 
 from common import bus
+from common.cli import save_config
+from common.errors import RuntimeFailure
+
+if TYPE_CHECKING:
+    from services.stack.description import Service
 
 log = logging.getLogger(__name__)
 
@@ -29,7 +36,7 @@ CLI_ENTRY = ("-c", "from services.cli import main; main()")
 """How a child runs `vlnav`: the same interpreter as ours, so the venv and editable install always match."""
 
 
-class LaunchError(RuntimeError):
+class LaunchError(RuntimeFailure):
     """A child service died or did not come up in time; the message names it and the tail of its log."""
 
 
@@ -76,9 +83,10 @@ class Launcher:
     """
 
     def __init__(self, log_dir: Path, hub: str, term_timeout_s: float = 10.0,
-                 env: dict[str, str] | None = None) -> None:
+                 env: dict[str, str] | None = None, config_dir: Path | None = None) -> None:
         self.log_dir = Path(log_dir)
         self.log_dir.mkdir(parents=True, exist_ok=True)
+        self.config_dir = Path(config_dir) if config_dir is not None else self.log_dir / "configs"
         self.hub = hub
         self.term_timeout_s = term_timeout_s
         self.env = {**os.environ, **(env or {})}
@@ -112,8 +120,26 @@ class Launcher:
         log.info("started %s (pid %d), log %s", name, proc.pid, log_path)
         return child
 
+    def start_service(self, svc: "Service") -> Child:
+        """Start one service of the stack description: its config goes to ``<config_dir>/<name>.json`` and
+        the child runs `vlnav <command> --config <that file>` (plus the peer bus options if it joins the bus)."""
+        path = save_config(svc.config, self.config_dir / f"{svc.name}.json")
+        return self.start(svc.name, vlnav_argv(*svc.argv(path)), service=svc.kind, bus_args=svc.joins_bus)
+
+    def run_job(self, svc: "Service", timeout_s: float, stop: threading.Event | None = None) -> Child:
+        """Start a service that runs to its end (reencode, train) and wait for it; a LaunchError when it
+        fails or does not finish in ``timeout_s``."""
+        child = self.start_service(svc)
+        try:
+            if not self.wait_exit([svc.name], timeout_s, stop):
+                raise LaunchError(f"{svc.name} did not finish within {timeout_s:.0f} s; see {child.log_path}")
+        finally:
+            self.stop([svc.name])
+        return child
+
     def start_vlnav(self, name: str, *args: str, service: str | None = None) -> Child:
-        """Start `vlnav <args>` on the mesh."""
+        """Start `vlnav <args>` on the mesh. Only for a caller not yet moved to ``start_service``
+        (services/bench/pipeline.py)."""
         return self.start(name, vlnav_argv(*args), service=service)
 
     # --- waiting ------------------------------------------------------------------------------------

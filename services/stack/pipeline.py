@@ -12,22 +12,28 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
+import os
+import platform
 import re
 import threading
 import time
-from contextlib import contextmanager
+from contextlib import contextmanager, suppress
 from pathlib import Path
 from typing import Any, Callable, Iterator
 
-from services.stack import description as stack
-from services.evaluator.config import EvalConfig, PipelineConfig
-from services.stack.launcher import LaunchError, Launcher, hub_session
+from common.cli import to_dict
+from common.errors import RuntimeFailure
+from common.vocab import EmbeddingKind, PromptStyle
 from services.evaluator.service import EpisodeCollector, EvaluationError
+from services.stack import description
+from services.stack.config import EvalConfig, PipelineConfig
 from services.stack.evaluate import evaluate
+from services.stack.launcher import LaunchError, Launcher, hub_session
 
 log = logging.getLogger(__name__)
 
-class PipelineError(RuntimeError):
+
+class PipelineError(RuntimeFailure):
     """A stage failed; the message names the stage and points at the log of the service that failed."""
 
 
@@ -38,7 +44,7 @@ class Variant:
     label: str
     """Policy label in the report."""
     kind: str
-    """Embedding kind: joint | image | text."""
+    """Embedding kind (common.vocab.EMBEDDING_KINDS)."""
     prompt_style: str
     """Instruction style of its demonstrations and of its evaluation."""
     short: str
@@ -47,11 +53,11 @@ class Variant:
     """Encoder model of this student; empty: the pipeline's model."""
 
 
-PAPER_VARIANT = Variant("student (joint, spatial prompt)", "joint", "spatial", "joint")
+PAPER_VARIANT = Variant("student (joint, spatial prompt)", EmbeddingKind.JOINT, PromptStyle.SPATIAL, "joint")
 CONTROLS = (
-    Variant("control (text-only embedding)", "text", "spatial", "text-only"),
-    Variant("control (image-only embedding)", "image", "spatial", "image-only"),
-    Variant("control (joint, colour-only prompt)", "joint", "color-only", "colour-only"),
+    Variant("control (text-only embedding)", EmbeddingKind.TEXT, PromptStyle.SPATIAL, "text-only"),
+    Variant("control (image-only embedding)", EmbeddingKind.IMAGE, PromptStyle.SPATIAL, "image-only"),
+    Variant("control (joint, color-only prompt)", EmbeddingKind.JOINT, PromptStyle.COLOR_ONLY, "color-only"),
 )
 
 
@@ -106,8 +112,7 @@ class Pipeline:
         self.out.mkdir(parents=True, exist_ok=True)
         t0 = time.monotonic()
         variants = [PAPER_VARIANT, *(CONTROLS if self.cfg.controls else ())]
-        with hub_session() as (session, hub), Launcher(self.out / "logs", hub) as launcher:
-            self.session, self.launcher = session, launcher
+        with self.mesh():
             demos = {"spatial": self.collect("spatial")}
             if any(v.prompt_style == "color-only" for v in variants):
                 demos["color-only"] = self.collect("color-only")
@@ -120,6 +125,14 @@ class Pipeline:
         wall = time.monotonic() - t0
         return self.report(wall)
 
+    @contextmanager
+    def mesh(self) -> Iterator[None]:
+        """The hub session and the launcher of this run's children (configs and logs under --out)."""
+        with hub_session() as (session, hub), \
+                Launcher(self.out / "logs", hub, config_dir=self.out / "configs") as launcher:
+            self.session, self.launcher = session, launcher
+            yield
+
     def collect(self, prompt_style: str) -> Path:
         """Expert-driven sim workers; the recorder writes everything the run carries to MCAP."""
         cfg = self.cfg
@@ -129,24 +142,18 @@ class Pipeline:
             # A rerun of the pipeline replaces its outputs (the recorder never overwrites a file).
             for old in mcap_dir.glob("*.mcap"):
                 old.unlink()
-        names = [f"{run}-encoder", f"{run}-expert", f"{run}-recorder"]
+        services, workers = description.demonstrations(cfg, run, prompt_style, mcap_dir)
+        names, sims = [svc.name for svc in services], [svc.name for svc in workers]
         with self.ui.stage(f"demos {prompt_style}: start services"):
-            self.launcher.start_vlnav(names[0], *stack.encoder_args(run, cfg.model), service="encoder")
-            self.launcher.start_vlnav(names[1], *stack.expert_args(run, cfg.expert_policy, cfg.expert_checkpoint,
-                                                                    cfg.profile), service="expert")
-            self.launcher.start_vlnav(names[2], *stack.record_args(run, str(mcap_dir)), service="recorder")
-            for service in ("encoder", "expert", "recorder"):
-                self.launcher.wait_alive(self.session, run, service, 1, 300, self.stop, names=names)
-        spec = stack.SimSpec(run=run, driver="expert", episodes=cfg.train_episodes, seed=cfg.train_seed,
-                             profile=cfg.profile, workers=cfg.workers, envs=cfg.envs_for(cfg.train_episodes), obs_mode="pixels",
-                             evaluation=False, prompt_style=prompt_style)
+            for svc in services:
+                self.launcher.start_service(svc)
+            for svc in services:
+                self.launcher.wait_alive(self.session, run, svc.kind, 1, 300, self.stop, names=names)
         collector = EpisodeCollector(self.session, run, "expert", cfg.train_seed, cfg.train_episodes)
         try:
-            with self.ui.stage(f"demos {prompt_style}: expert episodes",
-                               cfg.train_episodes) as update:
-                sims = [f"{run}-sim{i}" for i in range(cfg.workers)]
-                for i, name in enumerate(sims):
-                    self.launcher.start_vlnav(name, *stack.sim_args(spec, i), service="sim")
+            with self.ui.stage(f"demos {prompt_style}: expert episodes", cfg.train_episodes) as update:
+                for svc in workers:
+                    self.launcher.start_service(svc)
                 deadline = time.monotonic() + cfg.timeout_s
                 while not (collector.done and all(not self.launcher.children[n].alive() for n in sims)):
                     if self.stop.is_set():
@@ -162,10 +169,10 @@ class Pipeline:
         self.results[f"expert demonstrations ({prompt_style})"] = collector.sorted_records()
         # SIGTERM makes the recorder flush and close the MCAP file.
         with self.ui.stage(f"demos {prompt_style}: close recording"):
-            self.launcher.stop([f"{run}-sim{i}" for i in range(cfg.workers)] + names, timeout_s=60)
+            self.launcher.stop([*sims, *names], timeout_s=60)
         if not list(mcap_dir.glob("*.mcap")):
             raise PipelineError(f"the recorder wrote nothing in {mcap_dir}; see "
-                                f"{self.out / 'logs' / (names[2] + '.log')}")
+                                f"{self.out / 'logs' / (services[-1].name + '.log')}")
         return mcap_dir
 
     def train(self, v: Variant, demos: Path) -> None:
@@ -179,11 +186,11 @@ class Pipeline:
                 data.unlink()
             with self.ui.stage(f"re-encode demos: {v.short}"):
                 files = [str(p) for p in sorted(demos.glob("*.mcap"))]
-                self._blocking(f"reencode-{slug}", stack.reencode_args(files, str(data), model, v.kind))
+                self._job(description.reencode(f"reencode-{slug}", files, data, model, v.kind))
         ckpt_dir = self.out / f"bc-{slug}"
         with self.ui.stage(f"train BC {v.short}"):
-            self._blocking(f"train-{slug}", stack.train_args([str(data)], str(ckpt_dir), self.cfg.epochs,
-                                                             model, self.cfg.profile, v.prompt_style))
+            self._job(description.train(f"train-{slug}", [str(data)], ckpt_dir, self.cfg.epochs, model,
+                                        self.cfg.profile, v.prompt_style))
         self.trained[v.label] = {"checkpoint": str(ckpt_dir), "data": str(data), "kind": v.kind,
                                  "prompt_style": v.prompt_style, "model": model}
 
@@ -191,8 +198,8 @@ class Pipeline:
         cfg = self.cfg
         ecfg = EvalConfig(run=f"{self.run}-eval-expert", driver="expert", episodes=cfg.eval_episodes,
                           seed=cfg.eval_seed, profile=cfg.profile, expert_policy=cfg.expert_policy,
-                          expert_checkpoint=cfg.expert_checkpoint, workers=cfg.workers, envs=cfg.envs_for(cfg.eval_episodes),
-                          timeout_s=cfg.timeout_s, embedded="always")
+                          expert_checkpoint=cfg.expert_checkpoint, num_workers=cfg.num_workers,
+                          num_envs=cfg.envs_for(cfg.eval_episodes), timeout_s=cfg.timeout_s, embedded="always")
         with self.ui.stage("evaluate expert", cfg.eval_episodes) as update:
             return self._evaluate(ecfg, update)
 
@@ -200,8 +207,9 @@ class Pipeline:
         cfg = self.cfg
         ecfg = EvalConfig(run=f"{self.run}-eval-{_slug(v)}", driver="student", episodes=cfg.eval_episodes,
                           seed=cfg.eval_seed, profile=cfg.profile, prompt_style=v.prompt_style,
-                          checkpoint=self.trained[v.label]["checkpoint"], model=v.model or cfg.model, emb_kind=v.kind,
-                          workers=cfg.workers, envs=cfg.envs_for(cfg.eval_episodes), timeout_s=cfg.timeout_s, embedded="always")
+                          checkpoint=Path(self.trained[v.label]["checkpoint"]), model=v.model or cfg.model,
+                          embedding_kind=v.kind, num_workers=cfg.num_workers,
+                          num_envs=cfg.envs_for(cfg.eval_episodes), timeout_s=cfg.timeout_s, embedded="always")
         with self.ui.stage(f"evaluate student {v.short}", cfg.eval_episodes) as update:
             return self._evaluate(ecfg, update)
 
@@ -213,7 +221,7 @@ class Pipeline:
         history = Path(self.trained[PAPER_VARIANT.label]["checkpoint"]) / "bc_loss.csv"
         demos = {k: _demo_summary(v) for k, v in self.results.items() if k.startswith("expert demonstrations")}
         extras = {"wall_time_s": round(wall_s, 1), "stage_times_s": dict(self.ui.times), "bus_run": self.run,
-                  "demonstrations": demos, "students": self.trained, "pipeline_config": dataclasses.asdict(self.cfg)}
+                  "demonstrations": demos, "students": self.trained, "pipeline_config": to_dict(self.cfg)}
         if self.notes:
             extras["notes"] = list(self.notes)
         paths = report_mod.write_report(self.out, results, meta,
@@ -231,18 +239,12 @@ class Pipeline:
         except EvaluationError as exc:
             raise PipelineError(f"evaluation {ecfg.run}: {exc}") from None
 
-    def _blocking(self, name: str, args: list[str], timeout_s: float | None = None) -> None:
-        """Run one `vlnav` command to completion (not a bus service: no bus options)."""
-        from services.stack.launcher import vlnav_argv
-
-        child = self.launcher.start(name, vlnav_argv(*args), bus_args=False)
+    def _job(self, svc: description.Service) -> None:
+        """Run one job of the stack (reencode, train) to its end."""
         try:
-            if not self.launcher.wait_exit([name], timeout_s or self.cfg.timeout_s, self.stop):
-                raise PipelineError(f"{name} did not finish; see {child.log_path}")
+            self.launcher.run_job(svc, self.cfg.timeout_s, self.stop)
         except LaunchError as exc:
             raise PipelineError(str(exc)) from None
-        finally:
-            self.launcher.stop([name])
 
 
 def _slug(v: Variant) -> str:
@@ -259,17 +261,25 @@ def _demo_summary(records: list[dict[str, Any]]) -> dict[str, Any]:
             "steps_total": int(sum(r["steps"] for r in records))}
 
 
+def _machine() -> str:
+    """Where the run happened, as the report names it (host, CPUs, the GPU when torch sees one)."""
+    gpu = ""
+    with suppress(ImportError):
+        import torch
+
+        if torch.cuda.is_available():
+            gpu = ", " + torch.cuda.get_device_name(0)
+    return f"{platform.node()} ({os.cpu_count()} CPUs{gpu})"
+
+
 def pipeline_meta(cfg: PipelineConfig) -> dict[str, Any]:
     from common import __version__
-    from services.bench import suite
 
-    m = suite.machine()
     return {
         "encoder_model": cfg.model, "is_tiny": cfg.model.startswith("tiny-"), "profile": cfg.profile,
-        "prompt_style": "spatial (paper); controls: colour-only, text-only, image-only" if cfg.controls
+        "prompt_style": "spatial (paper); controls: color-only, text-only, image-only" if cfg.controls
         else "spatial", "seed": cfg.eval_seed, "train_episodes": cfg.train_episodes,
-        "eval_episodes": cfg.eval_episodes, "vlnav_version": __version__, "date": m["date"],
-        "machine": f"{m['host']} ({m['cpus']} CPUs{', ' + m['gpu'] if 'gpu' in m else ''})",
-        "train_seed": cfg.train_seed, "expert": cfg.expert_policy, "sim workers x envs": f"{cfg.workers} x {cfg.envs or 'auto'}",
-        "bc epochs": cfg.epochs,
+        "eval_episodes": cfg.eval_episodes, "vlnav_version": __version__, "date": time.strftime("%Y-%m-%d %H:%M:%S"),
+        "machine": _machine(), "train_seed": cfg.train_seed, "expert": cfg.expert_policy,
+        "sim workers x envs": f"{cfg.num_workers} x {cfg.num_envs or 'auto'}", "bc epochs": cfg.epochs,
     }

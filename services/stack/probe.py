@@ -19,8 +19,9 @@ from typing import Any
 
 import numpy as np
 
-from common.task import Task, get_profile, instruction
 from common import arena
+from common.errors import RuntimeFailure, UserError
+from common.task import Task, get_profile, instruction
 
 log = logging.getLogger(__name__)
 
@@ -32,8 +33,8 @@ DEPTH_RANGE_M = (0.3, 0.8)
 BATCH = 32
 
 
-class ProbeError(RuntimeError):
-    """The probe could not run (no model, rendering failed); the message says why."""
+class ProbeError(RuntimeFailure):
+    """The probe could not run (rendering failed); the message says why."""
 
 
 @dataclass(frozen=True)
@@ -196,12 +197,12 @@ def run_probe(model: str, n_configs: int, seed: int, out: Path, profile: str = "
     from services.evaluator import report
 
     if n_configs < 2:
-        raise ProbeError(f"--configs must be at least 2 (a std needs two), got {n_configs}")
+        raise UserError(f"--configs must be at least 2 (a std needs two), got {n_configs}")
     task = get_profile(profile)
     try:
         encoder = load_encoder(model, kind="joint")
     except (ModelUnavailableError, ValueError, OSError) as exc:
-        raise ProbeError(f"cannot load encoder {model!r}: {exc}") from None
+        raise UserError(f"cannot load encoder {model!r}: {exc}") from None
     res = measure(encoder, task, n_configs, seed)
     images = res.pop("images")
     result = {"model": encoder.model_id, "is_tiny": bool(encoder.is_tiny), "family": encoder.family,

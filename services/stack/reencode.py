@@ -10,52 +10,19 @@ from __future__ import annotations
 
 import logging
 import time
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from common import keys, messages
+from common import dataset, keys, messages
 from common.messages import EmbBatch, MessageError, ObsBatch
-from common import dataset
-from services.recorder.config import IMAGE_MODES, RecorderConfig, ViewConfig
+from services.recorder.config import RecorderConfig
 from services.recorder.writer import Recording
+from services.stack.config import ReencodeConfig
 
 log = logging.getLogger(__name__)
 
 ENCODER_ID = "reencode"
 """The ``encoder`` field of the EmbBatches written here (no live replica made them)."""
-
-
-@dataclass(frozen=True)
-class ReencodeConfig:
-    files: tuple[str, ...]
-    """Recorded MCAP files (or directories), read in order; they must hold observation batches with images."""
-    model: str
-    """Encoder model for the new embeddings (tiny-siglip, tiny-clip, tiny-vilt, a directory or cached hub id)."""
-    out: str
-    """Output MCAP file; refused if it exists."""
-    kind: str = "joint"
-    """joint | image | text."""
-    device: str = "auto"
-    dtype: str = "auto"
-    batch_rows: int = 64
-    """Images per model call (several observation batches are encoded together)."""
-    images: str = "none"
-    """Camera channels in the output (the images stay in the raw observation batches either way)."""
-
-    def __post_init__(self) -> None:
-        if not self.files:
-            raise ValueError("reencode needs at least one input file")
-        if not self.model:
-            raise ValueError(f"model must be named, got {self.model!r}")
-        if self.kind not in ("joint", "image", "text"):
-            raise ValueError(f"kind must be joint|image|text, got {self.kind!r}")
-        if not isinstance(self.batch_rows, int) or self.batch_rows < 1:
-            raise ValueError(f"batch_rows must be an int >= 1, got {self.batch_rows!r}")
-        if self.images not in IMAGE_MODES:
-            raise ValueError(f"images must be one of {IMAGE_MODES}, got {self.images!r}")
-        if Path(self.out).exists():
-            raise ValueError(f"{self.out} exists; reencode never overwrites")
 
 
 def run(cfg: ReencodeConfig, encoder: Any = None) -> dict[str, Any]:
@@ -65,15 +32,14 @@ def run(cfg: ReencodeConfig, encoder: Any = None) -> dict[str, Any]:
         from services.encoder.backends import load_encoder
 
         encoder = load_encoder(cfg.model, device=cfg.device, dtype=None if cfg.dtype == "auto" else cfg.dtype,
-                               kind=cfg.kind)
+                               kind=cfg.embedding_kind)
     records = dataset.iter_bus(cfg.files)
     first = next(records, None)
     if first is None:
         raise dataset.RecordingError(f"{cfg.files[0]}: no bus messages recorded")
     run_name = keys.parse(first.key)[0]
     out = Path(cfg.out)
-    rec_cfg = RecorderConfig(run=run_name, out_dir=str(out.parent or "."), max_file_bytes=0,
-                             view=ViewConfig(images=cfg.images))
+    rec_cfg = RecorderConfig(run=run_name, out_dir=str(out.parent or "."), max_file_bytes=0, images=cfg.images)
     stats = {"obs_batches": 0, "emb_written": 0, "emb_dropped": 0, "copied": 0, "rows": 0, "no_images": 0}
     t0 = time.perf_counter()
     pending: list[tuple[Any, ObsBatch | None]] = []

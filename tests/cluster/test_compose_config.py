@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import json
+import logging
 import os
+import re
 import shutil
 import subprocess
 from pathlib import Path
@@ -85,3 +88,70 @@ def test_stages_follow_each_other():
     assert s["student"]["depends_on"]["train"]["condition"] == "service_completed_successfully"
     assert s["report"]["depends_on"]["evaluate-student"]["condition"] == "service_completed_successfully"
     assert s["collect"]["environment"]["VLNAV_DONE_FILE"] == s["recorder"]["environment"]["VLNAV_STOP_FILE"]
+
+
+# --- compose.yaml against the stack description (no Docker needed) -------------------------------------------
+
+_VAR = re.compile(r"\$\{(\w+)(?::?-([^}]*))?\}")
+
+
+def substituted(value, env: dict[str, str]):
+    """compose's ${VAR:-default} interpolation, plus what docker/entrypoint.sh fills in ({replica}, {boot})."""
+    if isinstance(value, dict):
+        return {k: substituted(v, env) for k, v in value.items()}
+    if isinstance(value, list):
+        return [substituted(v, env) for v in value]
+    if isinstance(value, str):
+        value = _VAR.sub(lambda m: env.get(m.group(1)) or (m.group(2) or ""), value)
+        return value.replace("{replica}", "0").replace("{boot}", "0")
+    return value
+
+
+@pytest.fixture
+def keep_logging():
+    """The commands configure logging (force=True); give pytest its handlers back afterwards."""
+    root = logging.getLogger()
+    handlers, level = root.handlers[:], root.level
+    yield
+    root.handlers[:] = handlers
+    root.setLevel(level)
+
+
+def print_config(argv: list[str], env: dict[str, str]) -> dict:
+    from typer.testing import CliRunner
+
+    from services.cli import app
+
+    clean = {k: None for k in os.environ if k.startswith("VLNAV_")}
+    done = CliRunner().invoke(app, [*argv, "--print-config"], env={**clean, **env})
+    assert done.exit_code == 0, f"vlnav {' '.join(argv)}: {done.output}"
+    return json.loads(done.output)
+
+
+@pytest.mark.parametrize("env", [{}, {"VLNAV_SIMS": "4", "VLNAV_RUN": "scaled", "VLNAV_MODEL": "tiny-clip",
+                                      "VLNAV_TRAIN_EPISODES": "40", "VLNAV_EXPERT_POLICY": "ppo",
+                                      "VLNAV_SIM_TASK": "prompt_style=color-only"}])
+def test_compose_commands_are_the_stack_description(env, keep_logging):
+    """Every `vlnav` service of compose.yaml runs the command and settings services/stack/description.py
+    states for the cluster: its command line parses (through the real CLI, in the container's environment)
+    to the very config the description builds, and no service is missing on either side."""
+    from common.cli import build
+    from services.stack import description
+
+    from services.commands import RouterConfig
+
+    compose = yaml.safe_load((ROOT / "compose.yaml").read_text())
+    services = {name: substituted(svc, env) for name, svc in compose["services"].items()
+                if name not in description.NOT_VLNAV_COMMANDS}
+    settings = description.ClusterSettings.from_env(env)
+    expected = {name: (svc.command[0], svc.config) for name, svc in description.cluster(settings).items()}
+    expected["router"] = (("router",), RouterConfig(listen=("tcp/0.0.0.0:7447",), run=settings.run))
+    assert set(description.NOT_DESCRIBED) == {"router"}
+    assert set(services) == set(expected)
+    for name, svc in services.items():
+        path, want = expected[name]
+        argv = [str(a) for a in svc["command"]]
+        assert tuple(argv[:len(path)]) == path, name
+        container_env = {k: str(v) for k, v in (svc.get("environment") or {}).items() if k.startswith("VLNAV_")}
+        got = build(type(want), print_config(argv, container_env))
+        assert got == want, name

@@ -8,7 +8,7 @@ import pytest
 
 from common import bus, keys
 from common.messages import EpisodeEvent
-from services.evaluator.config import EvalConfig, PipelineConfig
+from services.stack.config import EvalConfig, PipelineConfig
 from services.evaluator.service import EpisodeCollector
 
 
@@ -43,6 +43,6 @@ def test_configs_reject_bad_values():
         EvalConfig(driver="pilot")
     with pytest.raises(ValueError, match="eval_seed"):
         PipelineConfig(train_seed=5, eval_seed=5)
-    assert PipelineConfig(workers=2, envs=0).envs_for(30) == 15
-    assert PipelineConfig(workers=2, envs=0).envs_for(100) == 16
-    assert PipelineConfig(workers=2, envs=3).envs_for(100) == 3
+    assert PipelineConfig(num_workers=2, num_envs=0).envs_for(30) == 15
+    assert PipelineConfig(num_workers=2, num_envs=0).envs_for(100) == 16
+    assert PipelineConfig(num_workers=2, num_envs=3).envs_for(100) == 3

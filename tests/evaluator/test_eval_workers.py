@@ -5,18 +5,19 @@ from __future__ import annotations
 import json
 import threading
 
-from services.evaluator.config import EvalConfig
-from services.stack.launcher import Launcher, hub_session
 from services.evaluator.metrics import summarize
+from services.stack import description
+from services.stack.config import EvalConfig
 from services.stack.evaluate import evaluate
+from services.stack.launcher import Launcher, hub_session
 
 # Which worker or env slot ran an episode is allowed to differ; nothing else is.
 PLACEMENT = ("worker", "env_id")
 
 
 def _run(tmp_path, run, workers, envs):
-    cfg = EvalConfig(run=run, driver="expert", expert_policy="scripted", episodes=8, seed=11, workers=workers,
-                     envs=envs, embedded="always", timeout_s=240)
+    cfg = EvalConfig(run=run, driver="expert", expert_policy="scripted", episodes=8, seed=11, num_workers=workers,
+                     num_envs=envs, embedded="always", timeout_s=240)
     seen = []
     with hub_session() as (session, hub), Launcher(tmp_path / run, hub) as launcher:
         records = evaluate(session, cfg, threading.Event(), launcher, lambda d, n, ok: seen.append(d))
@@ -38,21 +39,18 @@ def test_one_and_two_workers_agree(tmp_path):
 
 def test_auto_uses_running_services(tmp_path):
     """With sims of the run already alive, evaluate starts nothing and collects what they produce."""
-    from services.stack import description as stack
-    from services.stack.launcher import vlnav_argv
-
-    cfg = EvalConfig(run="live", driver="expert", expert_policy="scripted", episodes=4, seed=2, workers=1, envs=4,
-                     embedded="auto", timeout_s=240)
-    spec = stack.SimSpec(run="live", driver="expert", episodes=4, seed=2, workers=1, envs=4, obs_mode="state",
-                         evaluation=True)
+    cfg = EvalConfig(run="live", driver="expert", expert_policy="scripted", episodes=4, seed=2, num_workers=1,
+                     num_envs=4, embedded="auto", timeout_s=240)
+    (sim,) = description.sims("live", "expert", 4, 2, profile="paper", num_workers=1, num_envs=4, evaluation=True,
+                              obs_mode="state", prefix="")
     with hub_session() as (session, hub), Launcher(tmp_path, hub) as cluster:
-        cluster.start("sim0", vlnav_argv(*stack.sim_args(spec, 0)), service="sim")
+        cluster.start_service(sim)
         cluster.wait_alive(session, "live", "sim", 1, timeout_s=120)
         # The sims wait for their driver; it appears only once the evaluator listens (started from a thread).
         result = {}
         t = threading.Thread(target=lambda: result.setdefault("r", evaluate(session, cfg, threading.Event(), None)))
         t.start()
-        cluster.start("expert", vlnav_argv(*stack.expert_args("live", "scripted")), service="expert")
+        cluster.start_service(description.expert("live", "scripted", name="expert"))
         t.join(240)
         assert not t.is_alive()
         assert set(cluster.children) == {"sim0", "expert"}  # nothing else was started

@@ -1,0 +1,115 @@
+"""`vlnav evaluate`, `vlnav pipeline`, `vlnav compare`, `vlnav probe spatial` and `vlnav reencode`: options
+from their configs (services/stack/config.py)."""
+
+from __future__ import annotations
+
+import json
+from contextlib import contextmanager
+from typing import Any, Iterator
+
+import typer
+
+from common.cli import Command, Invocation, to_dict
+from services.stack.config import CompareConfig, EvalConfig, PipelineConfig, ProbeConfig, ReencodeConfig, \
+    resolve_model
+
+
+@contextmanager
+def _progress() -> Iterator[Any]:
+    from rich.progress import (BarColumn, MofNCompleteColumn, Progress, SpinnerColumn, TextColumn,
+                               TimeElapsedColumn)
+
+    with Progress(SpinnerColumn(), TextColumn("[progress.description]{task.description}"), BarColumn(),
+                  MofNCompleteColumn(), TimeElapsedColumn(), transient=False) as progress:
+        yield progress
+
+
+def summary_line(label: str, s: dict[str, Any]) -> str:
+    lo, hi = s["success_ci95"]
+    st = s["steps_success"]
+    steps = "-" if not st["n"] else f"{st['mean']:.1f} ({st['min']:.0f}-{st['max']:.0f})"
+    return (f"{label}: success {100 * s['success_rate']:.1f} % [{100 * lo:.1f}, {100 * hi:.1f}] "
+            f"({s['successes']}/{s['n']}), steps over successes {steps}, return {s['return']['mean']:.2f}, "
+            f"failures {s['failures']}")
+
+
+def evaluate(cfg: EvalConfig, inv: Invocation) -> None:
+    """Evaluate one policy on episodes 0..N-1 of a seed; starts sims and the actor itself when none run."""
+    import dataclasses
+
+    from common import bus
+    from services.evaluator.metrics import summarize
+    from services.stack.evaluate import evaluate as run_evaluation
+    from services.stack.launcher import Launcher, hub_session
+
+    need_embedded = cfg.embedded == "always"
+    if cfg.embedded == "auto":
+        with bus.open_session(inv.bus) as session:
+            need_embedded = not bus.alive(session, cfg.run, "sim", timeout_s=1.0)
+    with _progress() as progress:
+        task = progress.add_task(f"evaluate {cfg.driver}", total=cfg.episodes)
+
+        def show(done: int, total: int, ok: int) -> None:
+            progress.update(task, completed=done, description=f"evaluate {cfg.driver} ({ok}/{done} succeeded)")
+
+        if need_embedded:
+            with hub_session() as (session, hub), \
+                    Launcher(cfg.out / "logs", hub, config_dir=cfg.out / "configs") as launcher:
+                records = run_evaluation(session, dataclasses.replace(cfg, embedded="always"), inv.stop, launcher,
+                                         show)
+        else:
+            with bus.open_session(inv.bus) as session:
+                records = run_evaluation(session, dataclasses.replace(cfg, embedded="never"), inv.stop, None, show)
+    summary = summarize(records)
+    typer.echo(summary_line(cfg.driver, summary))
+    if cfg.json_out is not None:
+        cfg.json_out.parent.mkdir(parents=True, exist_ok=True)
+        cfg.json_out.write_text(json.dumps({"config": to_dict(cfg), "summary": summary, "records": records},
+                                           indent=2))
+        typer.echo(f"wrote {cfg.json_out}")
+
+
+def pipeline(cfg: PipelineConfig, inv: Invocation) -> None:
+    from services.stack.pipeline import Pipeline, StageUI
+
+    resolve_model(cfg.model)
+    with _progress() as progress:
+        paths = Pipeline(cfg, inv.stop, StageUI(progress)).execute()
+    doc = json.loads(paths["report_json"].read_text())
+    for label, pol in doc["policies"].items():
+        typer.echo(summary_line(label, pol["summary"]))
+    typer.echo(f"wall time {doc['extras']['wall_time_s']:.0f} s; report: {paths['report_md']}")
+
+
+def compare(cfg: CompareConfig, inv: Invocation) -> None:
+    from services.stack.compare import compare as run_compare
+    from services.stack.pipeline import StageUI
+
+    for model in cfg.models:
+        resolve_model(model)
+    with _progress() as progress:
+        paths = run_compare(cfg, inv.stop, StageUI(progress))
+    typer.echo(paths["comparison_md"].read_text())
+
+
+def probe_spatial(cfg: ProbeConfig, inv: Invocation) -> None:
+    from services.stack.probe import run_probe
+
+    paths = run_probe(cfg.model, cfg.configs, cfg.seed, cfg.out, cfg.profile)
+    typer.echo(paths["spatial_probe_md"].read_text())
+
+
+def reencode(cfg: ReencodeConfig, inv: Invocation) -> None:
+    from services.stack import reencode as reencode_mod
+
+    resolve_model(cfg.model)
+    typer.echo(json.dumps(reencode_mod.run(cfg), indent=1))
+
+
+COMMANDS = (
+    Command("evaluate", EvalConfig, evaluate, log_level="warning"),
+    Command("pipeline", PipelineConfig, pipeline, bus=False, log_level="warning"),
+    Command("compare", CompareConfig, compare, bus=False, log_level="warning"),
+    Command("spatial", ProbeConfig, probe_spatial, group="probe", bus=False, log_level="warning", service="probe"),
+    Command("reencode", ReencodeConfig, reencode, bus=False),
+)

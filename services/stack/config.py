@@ -1,0 +1,321 @@
+"""Settings of the orchestration commands: `vlnav evaluate`, `vlnav pipeline`, `vlnav compare`,
+`vlnav probe spatial` and `vlnav reencode`. Each class is one command's options (common/cli.py)."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from common import keys
+from common.cli import opt
+from common.errors import UserError
+from common.task import PROFILES
+from common.vocab import EMBEDDING_KINDS, PROMPT_STYLES, normalize
+
+DRIVERS = ("student", "expert")
+EXPERT_POLICIES = ("pursuit", "ppo", "scripted")
+"""pursuit | ppo: `vlnav expert serve`; scripted: the sim's scripted pursuit actor (fast start, tests)."""
+EMBEDDED = ("auto", "always", "never")
+PROFILE_NAMES = tuple(sorted(PROFILES))
+
+MAX_AUTO_ENVS = 16
+"""Most envs per worker chosen automatically (one batch of 16 256x256 images is 3 MB)."""
+
+
+def _is_int(v: Any) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def check_ints(cfg: Any, low: int, *names: str) -> None:
+    """ValueError naming the first of ``names`` that is not an int >= ``low``."""
+    for name in names:
+        value = getattr(cfg, name)
+        if not _is_int(value) or value < low:
+            kind = "a positive int" if low == 1 else f"an int >= {low}"
+            raise ValueError(f"{name} must be {kind}, got {value!r}")
+
+
+def check_seconds(cfg: Any, *names: str) -> None:
+    for name in names:
+        v = getattr(cfg, name)
+        if not (isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v > 0):
+            raise ValueError(f"{name} must be a positive number of seconds, got {v!r}")
+
+
+def check_choice(name: str, value: Any, choices: tuple[str, ...]) -> None:
+    if value not in choices:
+        raise ValueError(f"{name} must be one of {' | '.join(choices)}, got {value!r}")
+
+
+def check_model_name(model: str) -> None:
+    """A UserError for a model name that can never load (an unknown tiny name, nothing at all); whether a hub
+    id or directory is there is known only when it is resolved (``resolve_model``)."""
+    from services.encoder.tiny import TINY_NAMES, TINY_SPECS, is_tiny_name
+
+    if not model:
+        raise UserError("model must be named, got ''")
+    if is_tiny_name(model) and model not in TINY_SPECS:
+        raise UserError(f"unknown tiny model {model!r}; built-in tiny models: {', '.join(TINY_NAMES)}")
+
+
+def resolve_model(model: str) -> None:
+    """Make sure ``model`` loads before any process is started for it (a UserError says how to provide it)."""
+    from services.encoder import backends
+
+    try:
+        backends.resolve(model)
+    except (ValueError, OSError) as exc:
+        raise UserError(str(exc).splitlines()[0]) from None
+
+
+def _prompt_style(cfg: Any) -> None:
+    # Users type colour-only too; configs, reports and run names carry the one spelling.
+    object.__setattr__(cfg, "prompt_style", normalize(cfg.prompt_style))
+    check_choice("prompt_style", cfg.prompt_style, PROMPT_STYLES)
+
+
+PROMPT_HELP = "Instruction style: spatial (the paper's) | color-only (colour-only accepted)."
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    """Evaluate one policy on episodes 0..N-1 of a seed; starts sims and the actor itself when none run."""
+
+    run: str = "default"
+    """Run whose episode events are collected (and under which embedded services start)."""
+
+    driver: str = field(default="student", metadata=opt(choices=DRIVERS))
+    """Actor that drives the sim workers."""
+
+    episodes: int = 100
+    """Episodes 0..N-1 are evaluated; with the seed they fix start poses and targets."""
+
+    seed: int = 1000
+    """Evaluation seed (the same for every policy compared)."""
+
+    profile: str = field(default="paper", metadata=opt(choices=PROFILE_NAMES, aliases=("--task-profile",)))
+    """Task profile (common.task.PROFILES)."""
+
+    prompt_style: str = field(default="spatial", metadata=opt(help=PROMPT_HELP))
+    """Instruction style of the sim workers."""
+
+    checkpoint: Path | None = None
+    """BC checkpoint of an embedded student (needed when driver=student starts one)."""
+
+    model: str = "tiny-siglip"
+    """Encoder of an embedded student (tiny-*, a hub id or a local directory)."""
+
+    embedding_kind: str = field(default="joint", metadata=opt(choices=EMBEDDING_KINDS, aliases=("--kind",)))
+    """Embedding an embedded encoder computes."""
+
+    expert_policy: str = field(default="ppo", metadata=opt(choices=EXPERT_POLICIES))
+    """Embedded expert: ppo (the paper's, checkpoint in the repo) | pursuit (analytic) | scripted (the sim's
+    scripted pursuit actor: starts in a second)."""
+
+    expert_checkpoint: Path | None = None
+    """PPO expert weights for expert_policy=ppo (none: the expert service's default)."""
+
+    num_workers: int = field(default=2, metadata=opt(aliases=("--workers",)))
+    """Embedded sim workers."""
+
+    num_envs: int = field(default=4, metadata=opt(aliases=("--envs",)))
+    """Envs per embedded sim worker."""
+
+    timeout_s: float = 900.0
+    """Give up when the episodes have not all ended after this long."""
+
+    start_timeout_s: float = 180.0
+    """How long embedded services may take to show their liveliness tokens."""
+
+    embedded: str = field(default="auto", metadata=opt(choices=EMBEDDED))
+    """auto: start services only when no sim worker of the run is alive; always; never."""
+
+    json_out: Path | None = field(default=None, metadata=opt(flag="--json"))
+    """Write the settings, the summary and every episode record here as JSON."""
+
+    out: Path = Path("runs/evaluate")
+    """Run directory of the services started here: their configs (configs/) and logs (logs/)."""
+
+    def __post_init__(self) -> None:
+        keys.chunk(self.run, "run")
+        check_choice("driver", self.driver, DRIVERS)
+        check_ints(self, 1, "episodes", "num_workers", "num_envs")
+        check_ints(self, 0, "seed")
+        check_choice("profile", self.profile, PROFILE_NAMES)
+        _prompt_style(self)
+        check_choice("embedding_kind", self.embedding_kind, EMBEDDING_KINDS)
+        check_choice("expert_policy", self.expert_policy, EXPERT_POLICIES)
+        check_choice("embedded", self.embedded, EMBEDDED)
+        check_seconds(self, "timeout_s", "start_timeout_s")
+
+
+@dataclass(frozen=True)
+class PipelineConfig:
+    """The whole experiment on this machine: demonstrations (MCAP), BC, evaluation of student and expert on the
+    same seeds, controls, report. Every service runs as its own process on a peer mesh of this command's own
+    (no router); each stage's bus run is named after --out, so there is no --run."""
+
+    out: Path = Path("runs/pipeline")
+    """Run directory: recordings, checkpoints, every service's config and log, the report."""
+
+    model: str = "tiny-siglip"
+    """Encoder: tiny-siglip (offline) or a hub id / local dir, e.g. google/siglip-so400m-patch14-384."""
+
+    profile: str = field(default="paper", metadata=opt(choices=PROFILE_NAMES, aliases=("--task-profile",)))
+    """Task profile."""
+
+    train_episodes: int = 40
+    """Expert demonstrations recorded for BC."""
+
+    eval_episodes: int = 30
+    """Evaluation episodes per policy (the same seeds for student and expert)."""
+
+    train_seed: int = 0
+    """Seed of the demonstration episodes."""
+
+    eval_seed: int = 1000
+    """Seed of the evaluation episodes (distinct from the training seed: unseen start poses)."""
+
+    expert_policy: str = field(default="ppo", metadata=opt(choices=EXPERT_POLICIES))
+    """Expert giving the demonstrations: ppo (the paper's, checkpoint in the repo) | pursuit | scripted."""
+
+    expert_checkpoint: Path | None = None
+    """PPO expert weights (expert_policy=ppo; none: the repository's)."""
+
+    num_workers: int = field(default=2, metadata=opt(aliases=("--workers",)))
+    """Sim workers."""
+
+    num_envs: int = field(default=0, metadata=opt(aliases=("--envs",)))
+    """Envs per sim worker; 0: enough for every episode of a stage to run at once (at most 16), which keeps
+    batches full: a step's cost is mostly latency when few envs are active."""
+
+    epochs: int = 30
+    """BC training epochs."""
+
+    controls: bool = True
+    """Also train and evaluate the controls: text-only and image-only embeddings, color-only prompts."""
+
+    timeout_s: float = 1800.0
+    """Per-stage limit for collecting or evaluating."""
+
+    def __post_init__(self) -> None:
+        check_ints(self, 0, "num_envs", "train_seed", "eval_seed")
+        check_ints(self, 1, "train_episodes", "eval_episodes", "num_workers", "epochs")
+        if self.train_seed == self.eval_seed:
+            raise ValueError(f"eval_seed must differ from train_seed (unseen episodes), got {self.eval_seed!r}")
+        check_choice("profile", self.profile, PROFILE_NAMES)
+        check_choice("expert_policy", self.expert_policy, EXPERT_POLICIES)
+        if not str(self.out):
+            raise ValueError("out must name a run directory, got ''")
+        check_model_name(self.model)
+        check_seconds(self, "timeout_s")
+
+    def envs_for(self, episodes: int) -> int:
+        """Envs per worker for a stage of ``episodes`` episodes."""
+        if self.num_envs:
+            return self.num_envs
+        return max(1, min(MAX_AUTO_ENVS, -(-episodes // self.num_workers)))
+
+
+def _models(text: str) -> tuple[str, ...]:
+    return tuple(m.strip() for m in text.split(",") if m.strip())
+
+
+@dataclass(frozen=True)
+class CompareConfig(PipelineConfig):
+    """One set of demonstrations re-encoded per model, one BC per model, the same evaluation seeds; table + chart."""
+
+    out: Path = Path("runs/compare")
+    """Run directory."""
+
+    model: str = field(default="", metadata=opt(cli=False))
+    """The first of ``models`` (it encodes the demonstrations collected here)."""
+
+    controls: bool = field(default=False, metadata=opt(cli=False))
+    """No controls in a comparison."""
+
+    models: tuple[str, ...] = field(default=("tiny-siglip", "tiny-clip", "tiny-vilt"), metadata=opt(
+        parse=_models, cli_type=str))
+    """Comma-separated encoders, e.g. tiny-siglip,tiny-clip,tiny-vilt."""
+
+    demos: Path | None = None
+    """Reuse this recording of expert demonstrations (an MCAP file or a folder of them) instead of collecting one."""
+
+    def __post_init__(self) -> None:
+        if not self.models:
+            raise UserError("--models needs at least one model")
+        if len(set(self.models)) != len(self.models):
+            raise UserError(f"--models lists a model twice: {', '.join(self.models)}")
+        for m in self.models:
+            check_model_name(m)
+        object.__setattr__(self, "model", self.models[0])
+        super().__post_init__()
+
+
+@dataclass(frozen=True)
+class ProbeConfig:
+    """The paper's Table 1: cosine distances of joint embeddings, same versus different 3x3 grid cell."""
+
+    model: str = "tiny-siglip"
+    """Encoder (tiny-siglip, tiny-clip, tiny-vilt or a hub id)."""
+
+    configs: int = 45
+    """Reference images (each with a same- and a different-cell partner); at least 2."""
+
+    seed: int = 0
+    """Seed of the sphere colours and placements."""
+
+    profile: str = field(default="paper", metadata=opt(choices=PROFILE_NAMES, aliases=("--task-profile",)))
+    """Task profile whose camera, sphere size and colours the probe scene uses."""
+
+    out: Path = Path("runs/probe")
+    """Output folder."""
+
+    def __post_init__(self) -> None:
+        check_model_name(self.model)
+        check_ints(self, 2, "configs")
+        check_ints(self, 0, "seed")
+        check_choice("profile", self.profile, PROFILE_NAMES)
+
+
+@dataclass(frozen=True)
+class ReencodeConfig:
+    """Write the same demonstrations with embeddings of another model (one set of demos, several encoders)."""
+
+    files: tuple[str, ...] = field(metadata=opt(positional=True))
+    """Recorded MCAP files (or folders of them) with images (pixels mode), read in order."""
+
+    model: str
+    """Encoder model for the new embeddings: tiny-siglip | tiny-clip | tiny-vilt | a directory | a cached hub id."""
+
+    out: str
+    """Output MCAP file; refused if it exists."""
+
+    embedding_kind: str = field(default="joint", metadata=opt(choices=EMBEDDING_KINDS, aliases=("--kind",)))
+    """What the new embeddings are made of."""
+
+    device: str = "auto"
+    """cpu | cuda | cuda:N | auto."""
+
+    dtype: str = "auto"
+    """float32 | float16 | bfloat16 | auto."""
+
+    batch_rows: int = 64
+    """Images per model call (several observation batches are encoded together)."""
+
+    images: str = field(default="none", metadata=opt(choices=("raw", "png", "none")))
+    """Camera channels in the output (the images stay in the raw observation batches either way)."""
+
+    def __post_init__(self) -> None:
+        from services.recorder.config import IMAGE_MODES
+
+        if not self.files:
+            raise UserError("reencode needs at least one input file")
+        check_model_name(self.model)
+        check_choice("embedding_kind", self.embedding_kind, EMBEDDING_KINDS)
+        check_ints(self, 1, "batch_rows")
+        check_choice("images", self.images, IMAGE_MODES)
+        if Path(self.out).exists():
+            raise UserError(f"{self.out} exists; reencode never overwrites")
