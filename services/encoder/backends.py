@@ -18,9 +18,10 @@ import os
 import threading
 import warnings
 from collections import OrderedDict
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Sequence
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -76,7 +77,8 @@ def resolve(model: str) -> ModelSource:
     if tiny.is_tiny_name(model):
         if model not in tiny.TINY_SPECS:
             raise ModelUnavailableError(
-                f"unknown tiny model {model!r}; built-in tiny models: {', '.join(tiny.TINY_NAMES)}")
+                f"unknown tiny model {model!r}; built-in tiny models: {', '.join(tiny.TINY_NAMES)}"
+            )
         path = tiny.ensure_tiny(model)
         return ModelSource(model, str(path), tiny.TINY_SPECS[model].family, True)
     if model == SO400M_RANDOM:
@@ -103,7 +105,8 @@ def _cached_hub_file(repo_id: str, filename: str) -> str | None:
     except ValueError:  # not a valid repo id
         raise ModelUnavailableError(
             f"{repo_id!r} is neither a tiny model ({', '.join(tiny.TINY_NAMES)}), {SO400M_RANDOM!r}, "
-            "an existing directory, nor a hub id like google/siglip-so400m-patch14-384") from None
+            "an existing directory, nor a hub id like google/siglip-so400m-patch14-384"
+        ) from None
     return found if isinstance(found, str) else None
 
 
@@ -148,16 +151,22 @@ def so400m_config(num_layers: int = 27) -> Any:
     """SiglipConfig of google/siglip-so400m-patch14-384 (``num_layers`` lower only for quick checks)."""
     from transformers import SiglipConfig
 
-    tower = {"hidden_size": 1152, "num_hidden_layers": num_layers, "num_attention_heads": 16,
-             "intermediate_size": 4304}
+    tower = {"hidden_size": 1152, "num_hidden_layers": num_layers, "num_attention_heads": 16, "intermediate_size": 4304}
     # pad = eos = 1 as in the real SigLIP sentencepiece vocabulary (and in tiny.build_tokenizer's).
-    text = {**tower, "vocab_size": 32000, "max_position_embeddings": 64, "pad_token_id": 1, "eos_token_id": 1,
-            "bos_token_id": None, "projection_size": 1152}
+    text = {
+        **tower,
+        "vocab_size": 32000,
+        "max_position_embeddings": 64,
+        "pad_token_id": 1,
+        "eos_token_id": 1,
+        "bos_token_id": None,
+        "projection_size": 1152,
+    }
     vision = {**tower, "image_size": 384, "patch_size": 14}
     return SiglipConfig(text_config=text, vision_config=vision)
 
 
-def build_random_siglip(config: Any, device: str, dtype: "torch.dtype") -> tuple[Any, Any]:
+def build_random_siglip(config: Any, device: str, dtype: torch.dtype) -> tuple[Any, Any]:
     """SiglipModel with seeded random weights built directly on ``device`` (no host copy), cast to ``dtype``,
     and a processor (the project's tokenizer, SigLIP's image processor at the config's image size)."""
     import torch
@@ -180,7 +189,7 @@ class PreparedImages:
     """Images already turned into model input by :meth:`Encoder.prepare_images` (so the service can do that
     off the model's path); ``encode`` takes them in place of the uint8 arrays they came from."""
 
-    pixels: "torch.Tensor"
+    pixels: torch.Tensor
     """[N, 3, h, w] in the model's dtype, on its device."""
     source_shape: tuple[int, ...]
     """[H, W, 3] of the images they came from (one batch holds one image size)."""
@@ -196,8 +205,17 @@ class Encoder:
     is guarded so that a benchmark thread may share it.
     """
 
-    def __init__(self, source: ModelSource, model: Any, processor: Any, kind: str, device: str,
-                 dtype: "torch.dtype", preprocess: str = "auto", graph: str = "auto") -> None:
+    def __init__(
+        self,
+        source: ModelSource,
+        model: Any,
+        processor: Any,
+        kind: str,
+        device: str,
+        dtype: torch.dtype,
+        preprocess: str = "auto",
+        graph: str = "auto",
+    ) -> None:
         check_choice("preprocess", preprocess, PREPROCESS)
         check_choice("graph", graph, GRAPHS)
         if graph == "auto":
@@ -223,19 +241,24 @@ class Encoder:
         self.text_cache_hits = 0
         self.text_cache_misses = 0
         self._traced: Any = self._trace_image_tower() if graph == "trace" and kind != "text" else None
-        probe = self.encode(np.random.default_rng(0).integers(0, 256, (2, 32, 32, 3), dtype=np.uint8),
-                            ["", "the target is the red ball which is to your left."])
+        probe = self.encode(
+            np.random.default_rng(0).integers(0, 256, (2, 32, 32, 3), dtype=np.uint8),
+            ["", "the target is the red ball which is to your left."],
+        )
         if not np.isfinite(probe).all():
             # fp16 can overflow in deep towers; every consumer rejects non-finite embeddings, so fail here.
-            raise UserError(f"{source.model_id} gives non-finite embeddings in {dtype} on {device}; "
-                            "try --dtype bfloat16 or float32")
+            raise UserError(
+                f"{source.model_id} gives non-finite embeddings in {dtype} on {device}; try --dtype bfloat16 or float32"
+            )
         self.dim = int(probe.shape[1])
         self.clear_text_cache()
 
     def __repr__(self) -> str:
-        return (f"Encoder(model_id={self.model_id!r}, family={self.family}, kind={self.kind}, dim={self.dim}, "
-                f"device={self.device}, dtype={str(self.dtype).removeprefix('torch.')}, preprocess={self.preprocess}, "
-                f"graph={self.graph}, tiny={self.is_tiny})")
+        return (
+            f"Encoder(model_id={self.model_id!r}, family={self.family}, kind={self.kind}, dim={self.dim}, "
+            f"device={self.device}, dtype={str(self.dtype).removeprefix('torch.')}, preprocess={self.preprocess}, "
+            f"graph={self.graph}, tiny={self.is_tiny})"
+        )
 
     # public -------------------------------------------------------------------------------------------
 
@@ -251,8 +274,9 @@ class Encoder:
         (ViLT's tower takes text too; on a GPU the ops are asynchronous and the gain is not measured)."""
         return "trace" if self._traced is not None else "eager"
 
-    def encode(self, images: np.ndarray | Sequence[np.ndarray | PreparedImages] | None,
-               texts: Sequence[str] | None) -> np.ndarray:
+    def encode(
+        self, images: np.ndarray | Sequence[np.ndarray | PreparedImages] | None, texts: Sequence[str] | None
+    ) -> np.ndarray:
         """Embeddings [N, dim] float32 of N images [N, H, W, 3] uint8 and N instructions.
 
         ``images`` may also be a list of such arrays of one image size (the rows of several obs batches, taken
@@ -324,8 +348,14 @@ class Encoder:
             if chunk.source_shape != size:
                 raise ValueError(f"images must be of one size, got {chunk.source_shape} and {size}")
             return
-        if not isinstance(chunk, np.ndarray) or chunk.dtype != np.uint8 or chunk.ndim != 4 \
-                or chunk.shape[3] != 3 or chunk.shape[0] == 0 or chunk.shape[1:] != size:
+        if (
+            not isinstance(chunk, np.ndarray)
+            or chunk.dtype != np.uint8
+            or chunk.ndim != 4
+            or chunk.shape[3] != 3
+            or chunk.shape[0] == 0
+            or chunk.shape[1:] != size
+        ):
             got = (chunk.dtype, chunk.shape) if isinstance(chunk, np.ndarray) else type(chunk).__name__
             raise ValueError(f"images must be non-empty uint8 arrays [N, H, W, 3] of one size, got {got}")
 
@@ -333,23 +363,29 @@ class Encoder:
         if self.preprocess == "torch":
             import torch
 
-            parts = [c.pixels if isinstance(c, PreparedImages) else
-                     torch_preprocess(c, self._processor.image_processor, self.device, self.dtype) for c in images]
+            parts = [
+                c.pixels
+                if isinstance(c, PreparedImages)
+                else torch_preprocess(c, self._processor.image_processor, self.device, self.dtype)
+                for c in images
+            ]
             return {"pixel_values": parts[0] if len(parts) == 1 else torch.cat(parts)}
         if any(isinstance(c, PreparedImages) for c in images):
             raise ValueError("prepared images need preprocess='torch'")
-        batch = self._processor.image_processor(images=[img for chunk in images for img in chunk],
-                                                return_tensors="pt")
-        return {k: v.to(self.device, dtype=self.dtype if v.is_floating_point() else v.dtype, non_blocking=True)
-                for k, v in batch.items()}
+        batch = self._processor.image_processor(images=[img for chunk in images for img in chunk], return_tensors="pt")
+        return {
+            k: v.to(self.device, dtype=self.dtype if v.is_floating_point() else v.dtype, non_blocking=True)
+            for k, v in batch.items()
+        }
 
     def _tokens(self, texts: list[str]) -> dict[str, Any]:
         # max_length, not True: a text's tokens (and so its embedding) must not depend on the batch.
-        batch = self._processor.tokenizer(texts, padding="max_length", truncation=True,
-                                          max_length=self._max_tokens, return_tensors="pt")
+        batch = self._processor.tokenizer(
+            texts, padding="max_length", truncation=True, max_length=self._max_tokens, return_tensors="pt"
+        )
         return {k: v.to(self.device) for k, v in batch.items()}
 
-    def _image_features(self, images: list[np.ndarray]) -> "torch.Tensor":
+    def _image_features(self, images: list[np.ndarray]) -> torch.Tensor:
         pixels = self._pixels(images)
         if self._traced is not None:
             return self._traced(pixels["pixel_values"])
@@ -363,7 +399,7 @@ class Encoder:
         rng = np.random.default_rng(1)
         tower = _image_tower(self._model).eval()
 
-        def pixels(n: int) -> "torch.Tensor":
+        def pixels(n: int) -> torch.Tensor:
             return self._pixels([rng.integers(0, 256, (n, 48, 64, 3), dtype=np.uint8)])["pixel_values"]
 
         try:
@@ -381,7 +417,7 @@ class Encoder:
             return None
         return traced
 
-    def _text_features(self, texts: list[str]) -> "torch.Tensor":
+    def _text_features(self, texts: list[str]) -> torch.Tensor:
         """L2-normalised float32 text features, each distinct string computed once and then cached."""
         import torch
 
@@ -396,7 +432,7 @@ class Encoder:
                 tokens.pop("attention_mask", None)
             fresh = _l2(_features(self._model.get_text_features(**tokens)).float())
             with self._lock:
-                for text, row in zip(missing, fresh):
+                for text, row in zip(missing, fresh, strict=True):
                     self._text_cache[text] = row
                 while len(self._text_cache) > TEXT_CACHE_SIZE:
                     self._text_cache.popitem(last=False)
@@ -406,12 +442,12 @@ class Encoder:
             return _l2(_features(self._model.get_text_features(**self._tokens(texts))).float())
         return torch.stack(rows)
 
-    def _vilt(self, images: list[np.ndarray], texts: list[str]) -> "torch.Tensor":
+    def _vilt(self, images: list[np.ndarray], texts: list[str]) -> torch.Tensor:
         out = self._model(**self._tokens(texts), **self._pixels(images))
         return _l2(out.pooler_output.float())
 
 
-def _image_tower(model: Any) -> "torch.nn.Module":
+def _image_tower(model: Any) -> torch.nn.Module:
     """``get_image_features`` as a module that returns a tensor, for torch.jit.trace."""
     import torch
 
@@ -420,7 +456,7 @@ def _image_tower(model: Any) -> "torch.nn.Module":
             super().__init__()
             self.model = model
 
-        def forward(self, pixel_values: "torch.Tensor") -> "torch.Tensor":
+        def forward(self, pixel_values: torch.Tensor) -> torch.Tensor:
             return _features(self.model.get_image_features(pixel_values=pixel_values))
 
     return ImageTower()
@@ -433,7 +469,7 @@ def _chunk_size(chunk: Any) -> tuple[int, ...] | None:
     return tuple(chunk.shape[1:]) if isinstance(chunk, np.ndarray) else None
 
 
-def torch_preprocess(images: np.ndarray, image_processor: Any, device: str, dtype: "torch.dtype") -> "torch.Tensor":
+def torch_preprocess(images: np.ndarray, image_processor: Any, device: str, dtype: torch.dtype) -> torch.Tensor:
     """What a SigLIP/CLIP image processor does, as tensor ops on ``device``: [N,H,W,3] uint8 -> [N,3,h,w].
 
     On a CPU the resize runs on uint8, as PIL's does: torch's antialiased uint8 bicubic kernel rounds the
@@ -456,26 +492,27 @@ def torch_preprocess(images: np.ndarray, image_processor: Any, device: str, dtyp
         if x.device.type == "cpu":
             x = F.interpolate(x, size=out_hw, mode="bicubic", antialias=True, align_corners=False)
         else:
-            x = F.interpolate(x.float(), size=out_hw, mode="bicubic", antialias=True,
-                              align_corners=False).clamp_(0, 255)
+            x = F.interpolate(x.float(), size=out_hw, mode="bicubic", antialias=True, align_corners=False).clamp_(
+                0, 255
+            )
     crop = getattr(image_processor, "crop_size", None)
     if getattr(image_processor, "do_center_crop", False) and crop is not None:
         ch, cw = int(crop.height), int(crop.width)
         top, left = max(0, (x.shape[2] - ch) // 2), max(0, (x.shape[3] - cw) // 2)
-        x = x[:, :, top:top + ch, left:left + cw]
+        x = x[:, :, top : top + ch, left : left + cw]
     x = x.float() * float(image_processor.rescale_factor)
     mean = torch.tensor(image_processor.image_mean, device=x.device).view(1, 3, 1, 1)
     std = torch.tensor(image_processor.image_std, device=x.device).view(1, 3, 1, 1)
     return ((x - mean) / std).to(dtype)
 
 
-def _features(out: Any) -> "torch.Tensor":
+def _features(out: Any) -> torch.Tensor:
     # transformers 5 returns a model output (pooled features in pooler_output); 4.x returned the tensor.
     pooled = getattr(out, "pooler_output", None)
     return (pooled if pooled is not None else out).float()
 
 
-def _l2(x: "torch.Tensor") -> "torch.Tensor":
+def _l2(x: torch.Tensor) -> torch.Tensor:
     import torch
 
     return torch.nn.functional.normalize(x.float(), p=2.0, dim=-1)
@@ -492,17 +529,26 @@ def resolve_device(device: str) -> str:
     if device == "auto":
         return "cuda" if torch.cuda.is_available() else "cpu"
     if device.startswith("cuda") and not torch.cuda.is_available():
-        raise ModelUnavailableError(f"device {device!r} asked for but torch sees no CUDA GPU "
-                                    f"(torch {torch.__version__}); use --device cpu or auto")
+        raise ModelUnavailableError(
+            f"device {device!r} asked for but torch sees no CUDA GPU "
+            f"(torch {torch.__version__}); use --device cpu or auto"
+        )
     return device
 
 
-def resolve_dtype(dtype: str | None, device: str) -> "torch.dtype":
+def resolve_dtype(dtype: str | None, device: str) -> torch.dtype:
     """None -> float32 on CPU, float16 on GPU; else float32 | float16 | bfloat16 (fp32/fp16/bf16)."""
     import torch
 
-    names = {"float32": torch.float32, "fp32": torch.float32, "float16": torch.float16, "fp16": torch.float16,
-             "half": torch.float16, "bfloat16": torch.bfloat16, "bf16": torch.bfloat16}
+    names = {
+        "float32": torch.float32,
+        "fp32": torch.float32,
+        "float16": torch.float16,
+        "fp16": torch.float16,
+        "half": torch.float16,
+        "bfloat16": torch.bfloat16,
+        "bf16": torch.bfloat16,
+    }
     if dtype is None:
         return torch.float32 if device == "cpu" else torch.float16
     if isinstance(dtype, torch.dtype):
@@ -512,8 +558,14 @@ def resolve_dtype(dtype: str | None, device: str) -> "torch.dtype":
     return names[dtype]
 
 
-def load_encoder(model: str, device: str = "cpu", dtype: str | None = None, kind: str = "joint",
-                 preprocess: str = "auto", graph: str = "auto") -> Encoder:
+def load_encoder(
+    model: str,
+    device: str = "cpu",
+    dtype: str | None = None,
+    kind: str = "joint",
+    preprocess: str = "auto",
+    graph: str = "auto",
+) -> Encoder:
     """Load ``model`` (tiny name, so400m-random, directory or cached hub id) as an :class:`Encoder`.
 
     ``kind`` is the embedding kind (common.vocab.EMBEDDING_KINDS). Raises ModelUnavailableError when the
@@ -535,7 +587,7 @@ def load_encoder(model: str, device: str = "cpu", dtype: str | None = None, kind
     return encoder
 
 
-def _from_pretrained(source: ModelSource, device: str, dtype: "torch.dtype") -> tuple[Any, Any]:
+def _from_pretrained(source: ModelSource, device: str, dtype: torch.dtype) -> tuple[Any, Any]:
     # Explicit imports: a star import from transformers would shadow names of this module.
     from transformers import AutoProcessor, CLIPModel, SiglipModel, ViltModel
 
@@ -544,6 +596,7 @@ def _from_pretrained(source: ModelSource, device: str, dtype: "torch.dtype") -> 
         net = model_class.from_pretrained(source.path, local_files_only=True, dtype=dtype)
         processor = AutoProcessor.from_pretrained(source.path, local_files_only=True)
     except OSError as exc:
-        raise ModelUnavailableError(f"cannot load {source.model_id!r} from {source.path}: {exc}; "
-                                    f"{_how_to_provide(source.model_id)}") from None
+        raise ModelUnavailableError(
+            f"cannot load {source.model_id!r} from {source.path}: {exc}; {_how_to_provide(source.model_id)}"
+        ) from None
     return net.to(device).eval(), processor

@@ -10,8 +10,9 @@ from __future__ import annotations
 
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Any
 
 IDLE_POLL_S = 0.1
 """How often an idle batcher wakes to look at the stop event."""

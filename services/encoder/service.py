@@ -37,7 +37,9 @@ _limited = RateLimitedLog(log)
 """Rate limit of pull()'s warnings when no node's is given (the service passes its node's)."""
 
 
-def run(cfg: EncoderConfig, bus_cfg: bus.BusConfig, stop: threading.Event, encoder: Encoder | None = None) -> dict[str, Any]:
+def run(
+    cfg: EncoderConfig, bus_cfg: bus.BusConfig, stop: threading.Event, encoder: Encoder | None = None
+) -> dict[str, Any]:
     """Serve until ``stop`` is set; returns the final stats. Loads the model before joining the bus."""
     cfg = cfg.resolved()
     encoder = encoder or open_encoder(cfg)
@@ -45,16 +47,27 @@ def run(cfg: EncoderConfig, bus_cfg: bus.BusConfig, stop: threading.Event, encod
     # (140 ms with the GIL held, stalling the model thread) stays cheap.
     gc.collect()
     gc.freeze()
-    stats = EncoderStats(_describe(cfg, encoder), live=lambda: {
-        "text_cache_hits": encoder.text_cache_hits, "text_cache_misses": encoder.text_cache_misses,
-        "inbox_queued": inbox.qsize()})
+    stats = EncoderStats(
+        _describe(cfg, encoder),
+        live=lambda: {
+            "text_cache_hits": encoder.text_cache_hits,
+            "text_cache_misses": encoder.text_cache_misses,
+            "inbox_queued": inbox.qsize(),
+        },
+    )
     key = keys.obs_for_encoder(cfg.run, cfg.ident)
     with open_node(bus_cfg, cfg.run, "encoder", cfg.ident, stop=stop, info=stats.snapshot, logger=log) as node:
         inbox = node.inbox(key, maxsize=cfg.inbox_batches)
         answers = Answers(node, cfg, encoder)
         node.announce()
-        log.info("encoder %s serving %s on %s (max batch %d, max wait %.1f ms)", cfg.ident, encoder.model_id,
-                 key, cfg.max_batch, cfg.max_wait_ms)
+        log.info(
+            "encoder %s serving %s on %s (max batch %d, max wait %.1f ms)",
+            cfg.ident,
+            encoder.model_id,
+            key,
+            cfg.max_batch,
+            cfg.max_wait_ms,
+        )
         batcher = DynamicBatcher(cfg.max_batch, cfg.max_wait_ms / 1e3)
         decoder = Decoder(lambda timeout_s: pull(inbox, timeout_s, encoder, stats, node.limited), cfg.inbox_batches)
         try:
@@ -68,8 +81,13 @@ def run(cfg: EncoderConfig, bus_cfg: bus.BusConfig, stop: threading.Event, encod
             node.close()  # the token first; a decoder still reading the closed inbox only sees it stay empty
             decoder.close()
     final = stats.snapshot()
-    log.info("encoder %s stopped: %d obs batches, %d images, %d malformed", cfg.ident, final["encoded_batches"],
-             final["encoded_images"], final["malformed"])
+    log.info(
+        "encoder %s stopped: %d obs batches, %d images, %d malformed",
+        cfg.ident,
+        final["encoded_batches"],
+        final["encoded_images"],
+        final["malformed"],
+    )
     return final
 
 
@@ -78,15 +96,22 @@ def open_encoder(cfg: EncoderConfig) -> Encoder:
         import torch
 
         torch.set_num_threads(cfg.threads)
-    return load_encoder(cfg.model, device=cfg.device, dtype=cfg.dtype, kind=cfg.embedding_kind,
-                        preprocess=cfg.preprocess, graph=cfg.graph)
+    return load_encoder(
+        cfg.model,
+        device=cfg.device,
+        dtype=cfg.dtype,
+        kind=cfg.embedding_kind,
+        preprocess=cfg.preprocess,
+        graph=cfg.graph,
+    )
 
 
 # --- the loop's steps --------------------------------------------------------------------------------------
 
 
-def pull(inbox: bus.Inbox, timeout_s: float, encoder: Encoder, stats: EncoderStats,
-         limited: RateLimitedLog = _limited) -> Request | None:
+def pull(
+    inbox: bus.Inbox, timeout_s: float, encoder: Encoder, stats: EncoderStats, limited: RateLimitedLog = _limited
+) -> Request | None:
     """Next valid obs batch as a Request, waiting at most ``timeout_s``; malformed ones are counted, logged
     (rate-limited) and skipped. Not Node.receive: the Request keeps the sample's arrival time, and an obs
     batch the model cannot take is as malformed as one that does not decode."""
@@ -135,13 +160,16 @@ def prepare(batch: list[Request]) -> list[Group]:
     groups = []
     for requests in by_shape.values():
         obs_list: list[ObsBatch] = [r.item for r in requests]
-        images = None if obs_list[0].images is None else [
-            r.prepared if r.prepared is not None else r.item.images for r in requests]
+        images = (
+            None
+            if obs_list[0].images is None
+            else [r.prepared if r.prepared is not None else r.item.images for r in requests]
+        )
         groups.append(Group(requests, images, [t for o in obs_list for t in o.instructions]))
     return groups
 
 
-def encode_and_answer(groups: list[Group], encoder: Encoder, answers: "Answers", stats: EncoderStats) -> None:
+def encode_and_answer(groups: list[Group], encoder: Encoder, answers: Answers, stats: EncoderStats) -> None:
     """Run the model on each group, then publish one EmbBatch per request."""
     for group in groups:
         t_start_ns = time.time_ns()
@@ -158,9 +186,9 @@ def encode_and_answer(groups: list[Group], encoder: Encoder, answers: "Answers",
         # Counted before the answers go out: whoever has seen an answer finds it in the stats.
         stats.record_call(len(group.texts), len(group.requests), queue_ms, encode_ms)
         row, t_answer = 0, time.perf_counter()
-        for req, wait_ms in zip(group.requests, queue_ms):
+        for req, wait_ms in zip(group.requests, queue_ms, strict=True):
             n = req.size
-            answers.send(req.item, emb[row:row + n], wait_ms)
+            answers.send(req.item, emb[row : row + n], wait_ms)
             row += n
         stats.record_loop("answering", time.perf_counter() - t_answer)
 
@@ -216,15 +244,33 @@ class Answers:
         key = self._keys.get(obs.worker)
         if key is None:
             key = self._keys[obs.worker] = keys.emb(self._cfg.run, obs.worker)
-        msg = EmbBatch(run=self._cfg.run, worker=obs.worker, seq=obs.seq, encoder=self._cfg.ident,
-                       model=self._encoder.model_id, kind=self._encoder.kind, env_ids=obs.env_ids,
-                       episodes=obs.episodes, episode_steps=obs.episode_steps, emb=emb, t_obs_ns=obs.t_ns,
-                       queue_ms=queue_ms)
+        msg = EmbBatch(
+            run=self._cfg.run,
+            worker=obs.worker,
+            seq=obs.seq,
+            encoder=self._cfg.ident,
+            model=self._encoder.model_id,
+            kind=self._encoder.kind,
+            env_ids=obs.env_ids,
+            episodes=obs.episodes,
+            episode_steps=obs.episode_steps,
+            emb=emb,
+            t_obs_ns=obs.t_ns,
+            queue_ms=queue_ms,
+        )
         self._node.put(key, msg.encode())
 
 
 def _describe(cfg: EncoderConfig, encoder: Encoder) -> dict[str, Any]:
-    return {"model": encoder.model_id, "family": encoder.family, "kind": encoder.kind, "dim": encoder.dim,
-            "tiny": encoder.is_tiny, "device": encoder.device, "graph": encoder.graph,
-            "dtype": str(encoder.dtype).removeprefix("torch."),
-            "max_batch": cfg.max_batch, "max_wait_ms": cfg.max_wait_ms}
+    return {
+        "model": encoder.model_id,
+        "family": encoder.family,
+        "kind": encoder.kind,
+        "dim": encoder.dim,
+        "tiny": encoder.is_tiny,
+        "device": encoder.device,
+        "graph": encoder.graph,
+        "dtype": str(encoder.dtype).removeprefix("torch."),
+        "max_batch": cfg.max_batch,
+        "max_wait_ms": cfg.max_wait_ms,
+    }

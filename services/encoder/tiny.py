@@ -44,10 +44,53 @@ MARKER_FILE = "vlnav_tiny.json"
 # Words of the instruction templates (paper and authors' code, spatial and colour-only prompts) plus a few
 # near synonyms, so that every instruction the task can produce maps to known tokens and not to <unk>.
 VOCAB_WORDS: tuple[str, ...] = (
-    "the", "a", "an", "target", "is", "ball", "sphere", "which", "to", "your", "you", "left", "right",
-    "straight", "ahead", "in", "front", "of", "behind", "move", "toward", "towards", "go", "drive", "turn",
-    "find", "reach", "and", "at", "on", "red", "green", "blue", "yellow", "pink", "orange", "purple",
-    "white", "black", "colour", "color", ".", ",", "!", "?", "'", "-",
+    "the",
+    "a",
+    "an",
+    "target",
+    "is",
+    "ball",
+    "sphere",
+    "which",
+    "to",
+    "your",
+    "you",
+    "left",
+    "right",
+    "straight",
+    "ahead",
+    "in",
+    "front",
+    "of",
+    "behind",
+    "move",
+    "toward",
+    "towards",
+    "go",
+    "drive",
+    "turn",
+    "find",
+    "reach",
+    "and",
+    "at",
+    "on",
+    "red",
+    "green",
+    "blue",
+    "yellow",
+    "pink",
+    "orange",
+    "purple",
+    "white",
+    "black",
+    "colour",
+    "color",
+    ".",
+    ",",
+    "!",
+    "?",
+    "'",
+    "-",
 )
 
 
@@ -78,13 +121,10 @@ class TinySpec:
         if self.family not in ("siglip", "clip", "vilt"):
             raise ValueError(f"TinySpec.family must be siglip, clip or vilt, got {self.family!r}")
         if self.hidden_size % self.num_heads:
-            raise ValueError(
-                f"TinySpec.num_heads={self.num_heads} does not divide hidden_size={self.hidden_size}"
-            )
+            raise ValueError(f"TinySpec.num_heads={self.num_heads} does not divide hidden_size={self.hidden_size}")
         if self.image_size_px % self.patch_size_px:
             raise ValueError(
-                f"TinySpec.patch_size_px={self.patch_size_px} does not divide "
-                f"image_size_px={self.image_size_px}"
+                f"TinySpec.patch_size_px={self.patch_size_px} does not divide image_size_px={self.image_size_px}"
             )
 
 

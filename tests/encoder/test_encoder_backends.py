@@ -16,8 +16,12 @@ from services.encoder.backends import ModelUnavailableError, load_encoder
 
 RNG = np.random.default_rng(1)
 IMAGES = RNG.integers(0, 256, (4, 96, 96, 3), dtype=np.uint8)
-TEXTS = ["the target is the red ball which is to your left.", "go to the blue ball",
-         "the target is the red ball which is to your left.", "the target is the green ball which is straight ahead."]
+TEXTS = [
+    "the target is the red ball which is to your left.",
+    "go to the blue ball",
+    "the target is the red ball which is to your left.",
+    "the target is the green ball which is straight ahead.",
+]
 
 
 @pytest.fixture(scope="module")
@@ -66,7 +70,9 @@ def test_joint_is_l2_of_sum_of_l2_image_and_text(encoders: dict, frames: np.ndar
     l2 = torch.nn.functional.normalize
     expected = l2(l2(img, dim=-1) + l2(txt, dim=-1), dim=-1).numpy()
     np.testing.assert_allclose(enc.encode(frames, TEXTS), expected, atol=1e-5)
-    np.testing.assert_allclose(load_encoder(name, kind="image").encode(frames, None), l2(img, dim=-1).numpy(), atol=1e-5)
+    np.testing.assert_allclose(
+        load_encoder(name, kind="image").encode(frames, None), l2(img, dim=-1).numpy(), atol=1e-5
+    )
     np.testing.assert_allclose(load_encoder(name, kind="text").encode(None, TEXTS), l2(txt, dim=-1).numpy(), atol=1e-5)
 
 
@@ -75,7 +81,9 @@ def test_vilt_is_normalised_pooled_output(encoders: dict) -> None:
     inputs = enc._processor(images=list(IMAGES), text=TEXTS, padding="max_length", truncation=True, return_tensors="pt")
     with torch.inference_mode():
         pooled = enc._model(**inputs).pooler_output
-    np.testing.assert_allclose(enc.encode(IMAGES, TEXTS), torch.nn.functional.normalize(pooled, dim=-1).numpy(), atol=1e-5)
+    np.testing.assert_allclose(
+        enc.encode(IMAGES, TEXTS), torch.nn.functional.normalize(pooled, dim=-1).numpy(), atol=1e-5
+    )
     with pytest.raises(ValueError, match="only kind='joint'"):
         load_encoder("tiny-vilt", kind="image")
 
@@ -115,13 +123,18 @@ def test_bad_inputs_are_rejected(encoders: dict) -> None:
         enc.encode(IMAGES, TEXTS[:2])
 
 
-@pytest.mark.parametrize("model, match", [
-    ("google/siglip-so400m-patch14-384", "huggingface-cli download"),
-    ("some-org/not-a-model", "not available locally"),
-    ("tiny-bert", "built-in tiny models"),
-    ("/nonexistent/checkpoint/dir", "does not exist"),
-])
-def test_unavailable_models_fail_fast_with_instructions(model: str, match: str, monkeypatch: pytest.MonkeyPatch) -> None:
+@pytest.mark.parametrize(
+    "model, match",
+    [
+        ("google/siglip-so400m-patch14-384", "huggingface-cli download"),
+        ("some-org/not-a-model", "not available locally"),
+        ("tiny-bert", "built-in tiny models"),
+        ("/nonexistent/checkpoint/dir", "does not exist"),
+    ],
+)
+def test_unavailable_models_fail_fast_with_instructions(
+    model: str, match: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
     monkeypatch.delenv(backends.ALLOW_DOWNLOAD_ENV, raising=False)
     t0 = time.monotonic()
     with pytest.raises(ModelUnavailableError, match=match):
@@ -143,8 +156,9 @@ def test_torch_preprocessing_matches_processor(encoders: dict, frames: np.ndarra
         ref = load_encoder(name, preprocess="processor")
         fast = encoders[name]
         assert fast.preprocess == "torch"  # what auto picks on a CPU
-        np.testing.assert_allclose(fast._pixels([frames])["pixel_values"], ref._pixels([frames])["pixel_values"],
-                                   atol=1e-6)  # float rounding of rescale and normalise only
+        np.testing.assert_allclose(
+            fast._pixels([frames])["pixel_values"], ref._pixels([frames])["pixel_values"], atol=1e-6
+        )  # float rounding of rescale and normalise only
         a = fast._pixels([IMAGES])["pixel_values"]
         b = ref._pixels([IMAGES])["pixel_values"]
         assert a.shape == b.shape

@@ -21,16 +21,19 @@ def test_encoder_options_match_config_fields() -> None:
         assert f.name in options, f"no option for EncoderConfig.{f.name}"
 
 
-@pytest.mark.parametrize("args, message", [
-    (["--max-batch", "0"], "max_batch must be >= 1, got 0"),
-    (["--kind", "both"], "kind must be one of"),
-    (["--embedding-kind", "both"], "--embedding-kind must be one of joint | image | text, got 'both'"),
-    (["--preprocess", "pil"], "preprocess must be auto | torch | processor, got 'pil'"),
-    (["--device", "tpu"], "device must be"),
-    (["--id", "a/b"], "encoder id must match"),
-    (["--max-wait-ms", "-1"], "max_wait_ms must be in 0..60000, got -1"),
-    (["--graph", "jit"], "graph must be auto | trace | eager, got 'jit'"),
-])
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--max-batch", "0"], "max_batch must be >= 1, got 0"),
+        (["--kind", "both"], "kind must be one of"),
+        (["--embedding-kind", "both"], "--embedding-kind must be one of joint | image | text, got 'both'"),
+        (["--preprocess", "pil"], "preprocess must be auto | torch | processor, got 'pil'"),
+        (["--device", "tpu"], "device must be"),
+        (["--id", "a/b"], "encoder id must match"),
+        (["--max-wait-ms", "-1"], "max_wait_ms must be in 0..60000, got -1"),
+        (["--graph", "jit"], "graph must be auto | trace | eager, got 'jit'"),
+    ],
+)
 def test_bad_settings_fail_with_the_bad_value(args: list[str], message: str) -> None:
     result = CliRunner().invoke(app, ["encoder", *args])
     assert result.exit_code == 2
@@ -49,12 +52,27 @@ def test_kind_is_an_alias_of_embedding_kind() -> None:
 
 
 def test_an_unknown_tiny_model_is_one_line_and_exit_2() -> None:
-    proc = subprocess.run([sys.executable, "-c", "from services.cli import main; main()", "encoder", "--model",
-                           "tiny-sigclip", "--mode", "peer", "--listen", "tcp/127.0.0.1:0"],
-                          capture_output=True, text=True, timeout=120)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-c",
+            "from services.cli import main; main()",
+            "encoder",
+            "--model",
+            "tiny-sigclip",
+            "--mode",
+            "peer",
+            "--listen",
+            "tcp/127.0.0.1:0",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert proc.returncode == 2
     assert proc.stderr.strip().splitlines() == [
-        "error: unknown tiny model 'tiny-sigclip'; built-in tiny models: tiny-siglip, tiny-clip, tiny-vilt"]
+        "error: unknown tiny model 'tiny-sigclip'; built-in tiny models: tiny-siglip, tiny-clip, tiny-vilt"
+    ]
 
 
 def test_bench_is_registered_in_the_suite() -> None:

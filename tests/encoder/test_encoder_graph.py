@@ -51,5 +51,7 @@ def test_a_trace_that_differs_from_eager_is_dropped(monkeypatch, caplog):
     assert enc.graph == "eager" and "tracing the image tower failed" in caplog.text
     monkeypatch.undo()
     images = RNG.integers(0, 256, (3, 64, 64, 3), dtype=np.uint8)
-    np.testing.assert_array_equal(enc.encode(images, TEXTS + TEXTS[:1]),
-                                  load_encoder("tiny-siglip", graph="eager").encode(images, TEXTS + TEXTS[:1]))
+    np.testing.assert_array_equal(
+        enc.encode(images, TEXTS + TEXTS[:1]),
+        load_encoder("tiny-siglip", graph="eager").encode(images, TEXTS + TEXTS[:1]),
+    )

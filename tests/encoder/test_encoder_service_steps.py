@@ -18,10 +18,20 @@ from services.encoder.stats import EncoderStats
 def obs(seq: int, n: int, px: int, images: bool = True) -> ObsBatch:
     ids = np.arange(n, dtype=np.int64) + seq * 100
     rng = np.random.default_rng(seq)
-    return ObsBatch(run="r", worker=f"w{seq % 2}", seq=seq, driver="expert", profile="paper", env_ids=ids,
-                    episodes=ids, episode_steps=ids, targets=ids % 5, state=np.zeros((n, 4), np.float32),
-                    instructions=[f"go to the {c} ball" for c in ("red", "blue", "green")[:1] * n],
-                    images=rng.integers(0, 256, (n, px, px, 3), dtype=np.uint8) if images else None)
+    return ObsBatch(
+        run="r",
+        worker=f"w{seq % 2}",
+        seq=seq,
+        driver="expert",
+        profile="paper",
+        env_ids=ids,
+        episodes=ids,
+        episode_steps=ids,
+        targets=ids % 5,
+        state=np.zeros((n, 4), np.float32),
+        instructions=[f"go to the {c} ball" for c in ("red", "blue", "green")[:1] * n],
+        images=rng.integers(0, 256, (n, px, px, 3), dtype=np.uint8) if images else None,
+    )
 
 
 class Recorder:
@@ -44,7 +54,7 @@ def test_mixed_image_sizes_become_separate_model_calls_and_rows_go_back_to_their
     batch[1].prepared = encoder.prepare_images(batch[1].item.images)
     again = Recorder()
     encode_and_answer(prepare(batch), encoder, again, EncoderStats({}))
-    for (_, a, _), (_, b, _) in zip(answers.sent, again.sent):
+    for (_, a, _), (_, b, _) in zip(answers.sent, again.sent, strict=True):
         np.testing.assert_allclose(a, b, atol=1e-6)
     for o, emb, wait_ms in answers.sent:
         np.testing.assert_allclose(emb, encoder.encode(o.images, o.instructions), atol=1e-5)
@@ -53,8 +63,10 @@ def test_mixed_image_sizes_become_separate_model_calls_and_rows_go_back_to_their
     assert snap["batch_size_hist"] == {"2": 1, "7": 1} and snap["encoded_batches"] == 3 and snap["encoded_images"] == 9
 
 
-@pytest.mark.parametrize("kind, family, ok", [("joint", "siglip", False), ("image", "clip", False),
-                                              ("text", "siglip", True), ("text", "vilt", False)])
+@pytest.mark.parametrize(
+    "kind, family, ok",
+    [("joint", "siglip", False), ("image", "clip", False), ("text", "siglip", True), ("text", "vilt", False)],
+)
 def test_obs_without_images_is_malformed_unless_text_only(kind: str, family: str, ok: bool) -> None:
     encoder = SimpleNamespace(kind=kind, family=family)
     o = obs(0, 2, 64, images=False)
