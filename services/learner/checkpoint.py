@@ -42,6 +42,8 @@ from safetensors import SafetensorError
 from safetensors.torch import load as st_load
 from safetensors.torch import save as st_save
 
+from common.errors import UserError
+from common.vocab import EMBEDDING_KINDS
 from services.learner.model import BCPolicy
 
 logger = logging.getLogger(__name__)
@@ -50,7 +52,6 @@ FORMAT_NAME = "vlnav.bc_policy"
 FORMAT_VERSION = 1
 WEIGHTS_FILE = "model.safetensors"
 CONFIG_FILE = "config.json"
-EMBEDDING_KINDS = ("joint", "image", "text")
 BYTES_METADATA_KEY = "vlnav_config"
 
 # Fields the caller supplies in ``meta`` (name -> type); the architecture fields come from the model.
@@ -69,8 +70,8 @@ ARCHITECTURE_FIELDS = ("embedding_dim", "hidden_sizes", "output_dim", "standardi
 _FORMAT_FIELDS = ("format", "format_version")
 
 
-class CheckpointError(ValueError):
-    """A checkpoint (directory or bytes) is missing, incomplete, corrupt or inconsistent."""
+class CheckpointError(UserError):
+    """A checkpoint (directory or bytes) is missing, incomplete, corrupt or inconsistent (a ValueError too)."""
 
 
 class CheckpointMismatchError(CheckpointError):

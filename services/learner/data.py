@@ -1,8 +1,8 @@
 """Offline training data for `vlnav learner train`: arrays from ``.npz`` files or MCAP recordings.
 
 An ``.npz`` holds ``emb`` [M, D] float, ``actions`` [M, 2] float and ``episodes`` [M] int, and may hold
-``model`` and ``kind`` (0-d strings) naming the encoder. MCAP recordings are read with the recorder's
-dataset reader (common/dataset.py), which joins embeddings with an actor's actions by ids.
+``model`` and ``kind`` (0-d strings) naming the encoder and the embedding kind. MCAP recordings are read with
+the recorder's dataset reader (common/dataset.py), which joins embeddings with an actor's actions by ids.
 A directory stands for every ``*.npz`` and ``*.mcap`` file in it.
 """
 
@@ -15,9 +15,15 @@ from pathlib import Path
 
 import numpy as np
 
+from common.errors import UserError
+
 logger = logging.getLogger(__name__)
 
 SUFFIXES = (".npz", ".mcap")
+
+
+class DataError(UserError):
+    """Training data that cannot be read or used: a missing or unreadable file, no samples, files that disagree."""
 
 
 @dataclass
@@ -29,27 +35,28 @@ class TrainingData:
     episodes: np.ndarray
     model: str | None = None
     """Encoder model id, when the data says."""
-    kind: str = "joint"
+    embedding_kind: str | None = None
+    """Embedding kind, when the data says."""
     files: list[str] = field(default_factory=list)
     extra: dict = field(default_factory=dict)
     """Anything else the reader reported (outcomes, task profile, prompt style)."""
 
 
 def expand(paths: list[Path]) -> list[Path]:
-    """Files named, plus the ``*.npz`` / ``*.mcap`` files of directories named, sorted; ValueError if none."""
+    """Files named, plus the ``*.npz`` / ``*.mcap`` files of directories named, sorted; DataError if none."""
     files: list[Path] = []
     for p in map(Path, paths):
         if p.is_dir():
             found = sorted(f for f in p.iterdir() if f.suffix in SUFFIXES and f.is_file())
             if not found:
-                raise ValueError(f"directory {p} holds no .npz or .mcap files")
+                raise DataError(f"directory {p} holds no .npz or .mcap files")
             files += found
         elif p.is_file():
             if p.suffix not in SUFFIXES:
-                raise ValueError(f"{p}: unknown data file type {p.suffix!r} (expected .npz or .mcap)")
+                raise DataError(f"{p}: unknown data file type {p.suffix!r} (expected .npz or .mcap)")
             files.append(p)
         else:
-            raise ValueError(f"{p} does not exist")
+            raise DataError(f"{p} does not exist")
     return files
 
 
@@ -60,8 +67,8 @@ def load(paths: list[Path], actor: str = "expert", outcomes: list[str] | None = 
     and ``outcomes`` (keep only episodes that ended so) apply to MCAP recordings.
 
     Raises:
-        ValueError: a file is unreadable, lacks an array, holds no samples, or the files disagree on
-            encoder or embedding size.
+        DataError: a file is unreadable, lacks an array, holds no samples, or the files disagree on
+            encoder, embedding kind or embedding size.
     """
     files = expand(paths)
     parts = [_load_npz(f) for f in files if f.suffix == ".npz"]
@@ -70,20 +77,23 @@ def load(paths: list[Path], actor: str = "expert", outcomes: list[str] | None = 
         parts.append(_load_mcap(mcaps, actor, outcomes))
     for p in parts:
         if len(p.X) == 0:
-            raise ValueError(f"no training samples in {p.files or [str(f) for f in files]}")
+            raise DataError(f"no training samples in {p.files or [str(f) for f in files]}")
     models = {p.model for p in parts if p.model}
     if len(models) > 1:
-        raise ValueError(f"the data files come from different encoders: {sorted(models)}")
+        raise DataError(f"the data files come from different encoders: {sorted(models)}")
+    kinds = {p.embedding_kind for p in parts if p.embedding_kind}
+    if len(kinds) > 1:
+        raise DataError(f"the data files hold different embedding kinds: {sorted(kinds)}")
     dims = {p.X.shape[1] for p in parts}
     if len(dims) > 1:
-        raise ValueError(f"the data files have different embedding sizes: {sorted(dims)}")
+        raise DataError(f"the data files have different embedding sizes: {sorted(dims)}")
     extra: dict = {}
     for p in parts:
         extra.update(p.extra)
     return TrainingData(
         X=np.concatenate([p.X for p in parts]), Y=np.concatenate([p.Y for p in parts]),
         episodes=np.concatenate([p.episodes for p in parts]), model=models.pop() if models else None,
-        kind=parts[0].kind, files=[str(f) for f in files], extra=extra,
+        embedding_kind=kinds.pop() if kinds else None, files=[str(f) for f in files], extra=extra,
     )
 
 
@@ -92,13 +102,13 @@ def _load_npz(path: Path) -> TrainingData:
         with np.load(path, allow_pickle=False) as z:
             missing = [k for k in ("emb", "actions", "episodes") if k not in z.files]
             if missing:
-                raise ValueError(f"{path}: missing arrays {missing} (has {z.files})")
+                raise DataError(f"{path}: missing arrays {missing} (has {z.files})")
             model = str(z["model"]) if "model" in z.files else None
-            kind = str(z["kind"]) if "kind" in z.files else "joint"
-            return TrainingData(X=z["emb"], Y=z["actions"], episodes=z["episodes"], model=model, kind=kind,
-                                files=[str(path)])
+            kind = str(z["kind"]) if "kind" in z.files else None
+            return TrainingData(X=z["emb"], Y=z["actions"], episodes=z["episodes"], model=model,
+                                embedding_kind=kind, files=[str(path)])
     except (OSError, EOFError, zipfile.BadZipFile) as exc:
-        raise ValueError(f"{path}: not a readable .npz: {exc}") from None
+        raise DataError(f"{path}: not a readable .npz: {exc}") from None
 
 
 def _load_mcap(paths: list[Path], actor: str, outcomes: list[str] | None) -> TrainingData:
@@ -107,8 +117,8 @@ def _load_mcap(paths: list[Path], actor: str, outcomes: list[str] | None) -> Tra
     try:
         demos = dataset.load(paths, actor=actor, outcomes=outcomes)
     except dataset.RecordingError as exc:
-        raise ValueError(str(exc)) from None
+        raise DataError(str(exc)) from None
     logger.info("read %d joined rows from %d recordings: %s", len(demos), len(paths), demos.stats)
     return TrainingData(X=demos.emb, Y=demos.actions, episodes=demos.episodes, model=demos.model,
-                        kind=demos.kind or "joint", files=[str(p) for p in paths],
+                        embedding_kind=demos.kind, files=[str(p) for p in paths],
                         extra={"recording_stats": demos.stats})

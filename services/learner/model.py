@@ -16,9 +16,10 @@ import numpy as np
 import torch
 from torch import nn
 
+from services.learner.config import DEFAULT_HIDDEN_SIZES
+
 logger = logging.getLogger(__name__)
 
-DEFAULT_HIDDEN_SIZES: tuple[int, ...] = (256, 256)
 ACTION_DIM = 2
 
 # Dimensions whose training std is below this are left unscaled (std treated as 1) rather than divided

@@ -81,7 +81,7 @@ class OnlineTrainer:
         self.instance = uuid.uuid4().hex[:12]
         """Tells this learner's versions apart from a restarted learner's (students accept either)."""
         self.model_id: str | None = None
-        self.kind: str | None = None
+        self.embedding_kind: str | None = None
         self.dim: int | None = None
         self.model: BCPolicy | None = None
         self.train_buf: RingBuffer | None = None
@@ -112,11 +112,11 @@ class OnlineTrainer:
         n = len(batch.env_ids)
         if self.model is None:
             self._start(batch.model, batch.kind, batch.emb.shape[1])
-        if (batch.model, batch.kind, batch.emb.shape[1]) != (self.model_id, self.kind, self.dim):
+        if (batch.model, batch.kind, batch.emb.shape[1]) != (self.model_id, self.embedding_kind, self.dim):
             if self.rejected_rows == 0:
                 logger.error(
                     "refusing embeddings of %s/%s dim %d: this learner trains on %s/%s dim %d",
-                    batch.model, batch.kind, batch.emb.shape[1], self.model_id, self.kind, self.dim,
+                    batch.model, batch.kind, batch.emb.shape[1], self.model_id, self.embedding_kind, self.dim,
                 )
             self.rejected_rows += n
             return 0
@@ -136,7 +136,7 @@ class OnlineTrainer:
         return episodes % self.cfg.val_every_n_episodes == 0
 
     def _start(self, model_id: str, kind: str, dim: int) -> None:
-        self.model_id, self.kind, self.dim = model_id, kind, dim
+        self.model_id, self.embedding_kind, self.dim = model_id, kind, dim
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(self.cfg.seed)
             self.model = BCPolicy(dim, self.cfg.hidden_sizes, ACTION_DIM, standardize=self.cfg.standardize)
@@ -223,8 +223,8 @@ class OnlineTrainer:
             _keep(self._policy_lag_ms, (time.time_ns() - self.train_buf.newest_ready_ns()) / 1e6)
         meta = {
             "encoder_model_id": self.model_id,
-            "embedding_kind": self.kind,
-            "task_profile": self.cfg.task_profile,
+            "embedding_kind": self.embedding_kind,
+            "task_profile": self.cfg.profile,
             "prompt_style": self.cfg.prompt_style,
             "vlnav_version": __version__,
             "policy_version": self.version,

@@ -12,12 +12,12 @@ import threading
 import time
 from dataclasses import dataclass
 
-import torch
 import zenoh
 
 from common import bus, keys
-from common.messages import ActBatch, EmbBatch, MessageError, decode
-from services.learner.checkpoint import save_checkpoint, to_policy_update
+from common.messages import ActBatch, EmbBatch
+from common.node import Node, open_node
+from services.learner.checkpoint import check_destination, save_checkpoint, to_policy_update
 from services.learner.config import LearnerConfig
 from services.learner.joiner import StreamJoiner
 from services.learner.online import OnlineTrainer
@@ -38,33 +38,39 @@ class LearnerResult:
 
 
 def run(cfg: LearnerConfig, bus_cfg: bus.BusConfig, stop: threading.Event) -> LearnerResult:
-    """Learn until ``stop`` is set, ``max_steps`` are done or the stream has been idle ``idle_exit_s``."""
-    if cfg.torch_threads:
-        torch.set_num_threads(cfg.torch_threads)
+    """Learn until ``stop`` is set, ``max_steps`` are done or the stream has been idle ``idle_exit_s``.
+
+    Raises:
+        CheckpointError: ``cfg.out`` holds something that is not a checkpoint (checked before learning).
+    """
+    if cfg.out is not None:
+        check_destination(cfg.out)
+    cfg.apply_threads()
     trainer = OnlineTrainer(cfg)
     joiner = StreamJoiner(cfg.join)
     latest = _Latest()
     published: list[int] = []
-    bad = {"decode_errors": 0}
 
-    def stats() -> dict:
-        return {**trainer.stats(), "join": dict(joiner.counters), "pending": joiner.pending(), **bad}
+    def info() -> dict:
+        return {**trainer.stats(), "join": dict(joiner.counters), "pending": joiner.pending()}
 
-    with bus.open_session(bus_cfg) as session:
-        policy_pub = bus.declare_publisher(session, keys.policy(cfg.run))
-        queryable = session.declare_queryable(keys.policy(cfg.run), latest.answer)
-        emb_in = bus.Inbox(session, keys.emb_all(cfg.run), maxsize=cfg.inbox_size)
-        act_in = bus.Inbox(session, keys.act_all(cfg.run, cfg.expert_actor), maxsize=cfg.inbox_size)
-        presence = bus.Presence(session, cfg.run, "learner", cfg.ident, stats=stats)
+    with open_node(bus_cfg, cfg.run, "learner", cfg.ident, stop=stop, counters=("malformed",), info=info,
+                   logger=logger) as node:
+        policy_key = keys.policy(cfg.run)
+        node.publisher(policy_key)
+        queryable = node.session.declare_queryable(policy_key, latest.answer)
+        emb_in = node.inbox(keys.emb_all(cfg.run), maxsize=cfg.inbox_size)
+        act_in = node.inbox(keys.act_all(cfg.run, cfg.expert_actor), maxsize=cfg.inbox_size)
+        node.announce()
         try:
             logger.info("learning on run %s from actor %s", cfg.run, cfg.expert_actor)
             while not stop.is_set():
-                got = _drain(emb_in, act_in, joiner, trainer, bad, wait_s=0 if trainer.can_step() else _POLL_S)
+                got = _drain(node, emb_in, act_in, joiner, trainer, wait_s=0 if trainer.can_step() else _POLL_S)
                 joiner.expire()
                 if trainer.can_step():
                     trainer.step()
                     if trainer.should_publish():
-                        _publish(cfg, trainer, policy_pub, latest, published)
+                        _publish(node, cfg, trainer, latest, published)
                 if cfg.max_steps and trainer.steps >= cfg.max_steps:
                     logger.info("reached max_steps %d", cfg.max_steps)
                     break
@@ -76,18 +82,15 @@ def run(cfg: LearnerConfig, bus_cfg: bus.BusConfig, stop: threading.Event) -> Le
                 logger.warning("stopping before any training step (%d samples, %d needed): nothing to publish",
                                trainer.rows_received, cfg.min_samples)
             elif latest.step != trainer.steps:
-                _publish(cfg, trainer, policy_pub, latest, published, final=True)
+                _publish(node, cfg, trainer, latest, published, final=True)
             if cfg.out is not None and latest.policy is not None:
                 save_checkpoint(cfg.out, *latest.policy)
         finally:
-            presence.close()
-            emb_in.close()
-            act_in.close()
             queryable.undeclare()
-            policy_pub.undeclare()
-    logger.info("learner done: %s", {k: v for k, v in stats().items() if k != "join"})
+        stats = node.stats()
+    logger.info("learner done: %s", {k: v for k, v in stats.items() if k != "join"})
     logger.info("join counters: %s", joiner.counters)
-    return LearnerResult(stats=stats(), join=dict(joiner.counters), published_versions=published)
+    return LearnerResult(stats=stats, join=dict(joiner.counters), published_versions=published)
 
 
 # --- helpers -------------------------------------------------------------------------------------
@@ -117,41 +120,37 @@ class _Latest:
             query.reply(query.key_expr, payload)
 
 
-def _drain(emb_in: bus.Inbox, act_in: bus.Inbox, joiner: StreamJoiner, trainer: OnlineTrainer,
-           bad: dict, wait_s: float) -> int:
+def _drain(node: Node, emb_in: bus.Inbox, act_in: bus.Inbox, joiner: StreamJoiner, trainer: OnlineTrainer,
+           wait_s: float) -> int:
+    """Feed the joiner up to _DRAIN_MAX messages, the two streams alternately; the first embedding batch may
+    be waited for ``wait_s``. Returns how many well-formed messages were taken."""
     got = 0
-    first = emb_in.get(timeout=wait_s) if wait_s else emb_in.get_nowait()
-    items = [(first, EmbBatch)] if first is not None else []
+    first = _take(node, emb_in, EmbBatch, wait_s)
+    pending = [first] if first is not None else []
     while got < _DRAIN_MAX:
-        if not items:
-            r = act_in.get_nowait()
-            if r is not None:
-                items.append((r, ActBatch))
-            r = emb_in.get_nowait()
-            if r is not None:
-                items.append((r, EmbBatch))
-            if not items:
+        if not pending:
+            pending = [m for m in (_take(node, act_in, ActBatch), _take(node, emb_in, EmbBatch)) if m is not None]
+            if not pending:
                 break
-        received, cls = items.pop(0)
+        msg = pending.pop(0)
         got += 1
-        try:
-            msg = decode(received.payload, expect=cls)
-        except MessageError as exc:
-            bad["decode_errors"] += 1
-            if bad["decode_errors"] <= 5:
-                logger.warning("dropping undecodable message on %s: %s", received.key, exc)
-            continue
-        joined = joiner.add_emb(msg) if cls is EmbBatch else joiner.add_act(msg)
+        joined = joiner.add_emb(msg) if isinstance(msg, EmbBatch) else joiner.add_act(msg)
         if joined is not None:
             trainer.add(joined)
     return got
 
 
-def _publish(cfg: LearnerConfig, trainer: OnlineTrainer, pub, latest: _Latest, published: list[int],
+def _take(node: Node, box: bus.Inbox, expect: type, timeout_s: float = 0.0):
+    """The next well-formed message on ``box``, or None after ``timeout_s`` (node.receive counts and logs the
+    malformed ones)."""
+    return next(node.receive(box, expect, timeout_s=timeout_s), ("", None))[1]
+
+
+def _publish(node: Node, cfg: LearnerConfig, trainer: OnlineTrainer, latest: _Latest, published: list[int],
              final: bool = False) -> None:
     policy, meta = trainer.snapshot(final=final)
     payload = to_policy_update(cfg.run, policy, meta).encode()
-    pub.put(payload)
+    node.put(keys.policy(cfg.run), payload)
     latest.set(payload, trainer.steps, (policy, meta))
     published.append(trainer.version)
     logger.info(

@@ -1,5 +1,5 @@
-"""`vlnav student`: subscribes keys.emb_all(run), answers every EmbBatch with an ActBatch on
-keys.act(run, actor, worker) carrying the acting policy's version; with ``follow`` it also subscribes
+"""`vlnav student`: answers every EmbBatch of keys.emb_all(run) with an ActBatch on keys.act(run, actor,
+worker) carrying the acting policy's version (common.node.run_actor); with ``follow`` it also subscribes
 keys.policy(follow) and swaps new versions in between two batches, so no step goes unanswered.
 
 A policy acts only on the embeddings it was trained for: the first batch of each (model id, embedding
@@ -15,18 +15,24 @@ import threading
 import time
 from dataclasses import dataclass, field
 
-import torch
-
 from common import bus, keys
+from common import node as node_mod
+from common.errors import RuntimeFailure
 from common.messages import ActBatch, EmbBatch, MessageError, PolicyUpdate, decode
-from services.learner.checkpoint import (CheckpointError, CheckpointMismatchError, check_compatible,
-                                         from_policy_update, load_checkpoint)
+from services.learner.checkpoint import CheckpointError, check_compatible, from_policy_update, load_checkpoint
 from services.learner.config import StudentConfig
 from services.learner.model import BCPolicy
 
 logger = logging.getLogger(__name__)
 
-_POLL_S = 0.05
+COUNTERS = ("received", "answered", "answered_rows", "malformed", "swaps", "refused_updates", "stale_updates")
+"""The node's counters (`vlnav status`): received and answered embedding batches (run_actor counts them),
+rows answered, malformed messages (embeddings, policy updates, worker ids no key can hold), and what became
+of followed policy updates."""
+
+
+class NoPolicyError(RuntimeFailure):
+    """Following with no checkpoint, no policy came within ``first_policy_timeout_s``."""
 
 
 @dataclass
@@ -46,6 +52,9 @@ class Acting:
 
 @dataclass
 class StudentStats:
+    """What one ``run`` did (the summary `vlnav student` prints)."""
+
+    received: int = 0
     answered_batches: int = 0
     answered_rows: int = 0
     swaps: int = 0
@@ -64,150 +73,160 @@ def run(cfg: StudentConfig, bus_cfg: bus.BusConfig, stop: threading.Event) -> St
     Raises:
         CheckpointError: the checkpoint cannot be read.
         CheckpointMismatchError: the stream's encoder or embedding size differs from the policy's.
-        TimeoutError: following, with no checkpoint, and no policy came within ``first_policy_timeout_s``.
+        NoPolicyError: following, with no checkpoint, and no policy came within ``first_policy_timeout_s``.
     """
-    if cfg.torch_threads:
-        torch.set_num_threads(cfg.torch_threads)
-    acting = None
-    if cfg.checkpoint is not None:
-        model, meta = load_checkpoint(cfg.checkpoint)
-        acting = _acting(model, meta, str(cfg.checkpoint), cfg.device)
-    stats = StudentStats()
-    seen_stream: set[tuple[str, int]] = set()
-
-    with bus.open_session(bus_cfg) as session:
+    cfg.apply_threads()
+    student = Student(cfg)
+    with node_mod.open_node(bus_cfg, cfg.run, "student", cfg.ident, stop=stop, logger=logger, counters=COUNTERS,
+                            info=student.info) as node:
+        student.attach(node)
         # drop_oldest, not block: a driving sim worker has few batches outstanding and re-publishes one left
         # unanswered, while a blocked student would stall the encoders' must-arrive publishers, and with them
         # the learner it is waiting for (a student following a learner on an expert-driven run).
-        emb_in = bus.Inbox(session, keys.emb_all(cfg.run), maxsize=cfg.inbox_size, overflow="drop_oldest")
-        pol_in = bus.Inbox(session, keys.policy(cfg.follow), maxsize=4, overflow="drop_oldest") if cfg.follow else None
-        presence = bus.Presence(session, cfg.run, "student", cfg.ident, stats=lambda: {
-            **stats.__dict__, "versions": dict(stats.versions),  # a copy: this runs on a zenoh thread
-            "dropped_batches": emb_in.dropped,
-            "policy_version": None if acting is None else acting.version})
-        publishers: dict[str, object] = {}
-        try:
-            if cfg.follow:
-                acting = _swap(acting, _ask_latest(session, cfg), seen_stream, stats, cfg)
-            t_wait = time.monotonic()
-            while not stop.is_set():
-                if pol_in is not None:  # between two batches: the only place the policy changes
-                    while (r := pol_in.get_nowait()) is not None:
-                        acting = _swap(acting, _decode_update(r.payload, stats), seen_stream, stats, cfg)
-                if acting is None:
-                    if cfg.first_policy_timeout_s and time.monotonic() - t_wait > cfg.first_policy_timeout_s:
-                        raise TimeoutError(f"no policy on {keys.policy(cfg.follow)} within {cfg.first_policy_timeout_s} s")
-                    r = pol_in.get(timeout=_POLL_S)
-                    if r is not None:
-                        acting = _swap(acting, _decode_update(r.payload, stats), seen_stream, stats, cfg)
-                    continue  # embeddings wait in their bounded inbox; beyond it the oldest are dropped
-                r = emb_in.get(timeout=_POLL_S)
-                if r is None:
-                    continue
-                try:
-                    msg = decode(r.payload, expect=EmbBatch)
-                except MessageError as exc:
-                    stats.decode_errors += 1
-                    logger.warning("dropping undecodable embedding batch on %s: %s", r.key, exc)
-                    continue
-                _answer(session, cfg, acting, msg, publishers, seen_stream, stats)
-        finally:
-            for pub in publishers.values():
-                pub.undeclare()
-            presence.close()
-            emb_in.close()
-            if pol_in is not None:
-                pol_in.close()
-    stats.dropped_batches = emb_in.dropped
+        node_mod.run_actor(node, cfg.actor, "emb", student.answer, maxsize=cfg.inbox_size, overflow="drop_oldest",
+                           idle=student.between_batches)
+        stats = student.summary()
     logger.info("student done: %d batches answered, %d dropped, versions %s", stats.answered_batches,
                 stats.dropped_batches, stats.versions)
     return stats
 
 
-# --- helpers -------------------------------------------------------------------------------------
+class Student:
+    """The acting policy, its swaps, and the answers: ``answer`` and ``between_batches`` are run_actor's."""
 
+    def __init__(self, cfg: StudentConfig) -> None:
+        self.cfg = cfg
+        self.acting: Acting | None = None
+        if cfg.checkpoint is not None:
+            self.acting = self._acting(*load_checkpoint(cfg.checkpoint), str(cfg.checkpoint))
+        self.seen_stream: set[tuple[str, int]] = set()
+        """(model id, dim) of every embedding stream answered so far: an update must fit all of them."""
+        self.versions: dict[int, int] = {}
+        self.workers: set[str] = set()
+        """Worker ids already known to make valid action keys."""
+        self.node: node_mod.Node | None = None
+        self.policy_in: bus.Inbox | None = None
+        self._asked = cfg.follow is None
+        self._t_wait = 0.0
 
-def _answer(session, cfg: StudentConfig, acting: Acting, msg: EmbBatch, publishers: dict, seen_stream: set,
-            stats: StudentStats) -> None:
-    """Check the stream against the policy (once per encoder and size), act, publish the ActBatch."""
-    stream = (msg.model, int(msg.emb.shape[1]))
-    if stream not in acting.checked:
-        check_compatible(acting.meta, *stream)  # raises CheckpointMismatchError: the student stops
-        acting.checked.add(stream)
-        seen_stream.add(stream)
-    pub = publishers.get(msg.worker)
-    if pub is None:
-        try:
-            key = keys.act(cfg.run, cfg.actor, msg.worker)
-        except ValueError as exc:  # a worker id that cannot be a key chunk: nobody could read the answer
-            stats.decode_errors += 1
-            logger.warning("dropping embedding batch of worker %r: %s", msg.worker, exc)
-            return
-        pub = publishers[msg.worker] = bus.declare_publisher(session, key)
-    reply = ActBatch(run=cfg.run, worker=msg.worker, seq=msg.seq, actor=cfg.actor, env_ids=msg.env_ids,
-                     actions=acting.model.act(msg.emb), policy_version=acting.version)
-    pub.put(reply.encode())
-    stats.answered_batches += 1
-    stats.answered_rows += len(msg.env_ids)
-    stats.versions[acting.version] = stats.versions.get(acting.version, 0) + 1
+    def attach(self, node: node_mod.Node) -> None:
+        """Start on ``node``: the policy inbox is declared before run_actor announces the student."""
+        self.node = node
+        if self.cfg.follow:
+            self.policy_in = node.inbox(keys.policy(self.cfg.follow), maxsize=4, overflow="drop_oldest")
 
+    # --- run_actor's callbacks ---------------------------------------------------------------------------
 
-def _acting(model: BCPolicy, meta: dict, source: str, device: str) -> Acting:
-    model.to(device)
-    logger.info("acting with policy v%d from %s (encoder %s, dim %d)", meta["policy_version"], source,
-                meta["encoder_model_id"], meta["embedding_dim"])
-    return Acting(model=model, meta=meta, source=source)
-
-
-def _ask_latest(session, cfg: StudentConfig) -> PolicyUpdate | None:
-    """The learner's newest policy, if one answers in time (a late joiner does not wait for the next one)."""
-    newest = None
-    for reply in session.get(keys.policy(cfg.follow), timeout=cfg.latest_query_timeout_s):
-        if reply.ok is None:
-            continue
-        try:
-            msg = decode(reply.ok.payload.to_bytes(), expect=PolicyUpdate)
-        except MessageError as exc:
-            logger.warning("unreadable policy reply from %s: %s", reply.ok.key_expr, exc)
-            continue
-        if newest is None or msg.version > newest.version:
-            newest = msg
-    return newest
-
-
-def _decode_update(payload: bytes, stats: StudentStats) -> PolicyUpdate | None:
-    try:
-        return decode(payload, expect=PolicyUpdate)
-    except MessageError as exc:
-        stats.decode_errors += 1
-        logger.warning("dropping undecodable policy update: %s", exc)
+    def between_batches(self) -> float | None:
+        """Swap in pending policy updates: the only place the policy changes. Without a policy yet, wait here
+        for one, so embeddings stay queued meanwhile (beyond ``inbox_size`` the oldest are dropped)."""
+        if not self._asked:  # first call: the embedding inbox exists now, so nothing sent meanwhile is lost
+            self._asked = True
+            self._swap(self._ask_latest())
+            self._t_wait = time.monotonic()
+        if self.policy_in is None:
+            return None
+        while (update := self._take_update(0.0)) is not None:
+            self._swap(update)
+        while self.acting is None and not self.node.stop.is_set():
+            timeout = self.cfg.first_policy_timeout_s
+            if timeout and time.monotonic() - self._t_wait > timeout:
+                raise NoPolicyError(f"no policy on {keys.policy(self.cfg.follow)} within {timeout} s")
+            self._swap(self._take_update(node_mod.POLL_S))
         return None
 
+    def answer(self, _key: str, msg: EmbBatch) -> ActBatch | None:
+        """The acting policy's actions for one batch, after checking the stream once per encoder and size."""
+        if self.acting is None:  # stopped while still waiting for a first policy
+            return None
+        stream = (msg.model, int(msg.emb.shape[1]))
+        if stream not in self.acting.checked:
+            check_compatible(self.acting.meta, *stream)  # raises CheckpointMismatchError: the student stops
+            self.acting.checked.add(stream)
+            self.seen_stream.add(stream)
+        if msg.worker not in self.workers:
+            try:
+                keys.act(self.cfg.run, self.cfg.actor, msg.worker)
+            except ValueError as exc:  # a worker id that cannot be a key chunk: nobody could read the answer
+                self.node.counters["malformed"] += 1
+                self.node.limited("worker", logging.WARNING, "dropping embedding batch of worker %r: %s",
+                                  msg.worker, exc)
+                return None
+            self.workers.add(msg.worker)
+        version = self.acting.version
+        self.node.counters["answered_rows"] += len(msg.env_ids)
+        self.versions[version] = self.versions.get(version, 0) + 1
+        return ActBatch(run=self.cfg.run, worker=msg.worker, seq=msg.seq, actor=self.cfg.actor, env_ids=msg.env_ids,
+                        actions=self.acting.model.act(msg.emb), policy_version=version)
 
-def _swap(acting: Acting | None, update: PolicyUpdate | None, seen_stream: set, stats: StudentStats,
-          cfg: StudentConfig) -> Acting | None:
-    """``acting`` replaced by ``update`` when it is newer (or from a restarted learner) and fits the stream."""
-    if update is None:
-        return acting
-    try:
-        model, meta = from_policy_update(update)
-    except CheckpointError as exc:
-        stats.refused_updates += 1
-        logger.error("refusing policy update v%d: %s", update.version, exc)
-        return acting
-    if acting is not None:
-        same_learner = meta.get("extra", {}).get("learner_instance") == acting.meta.get("extra", {}).get("learner_instance")
-        if same_learner and meta["policy_version"] <= acting.version:
-            stats.stale_updates += 1
-            return acting
-    for stream in seen_stream:
+    # --- status -----------------------------------------------------------------------------------------
+
+    def info(self) -> dict:
+        """Beside the counters in `vlnav status` (runs on a zenoh thread: copies, no live dicts)."""
+        return {"versions": dict(self.versions), "dropped_batches": self._dropped(),
+                "policy_version": None if self.acting is None else self.acting.version}
+
+    def summary(self) -> StudentStats:
+        c = self.node.counters
+        return StudentStats(received=c["received"], answered_batches=c["answered"], answered_rows=c["answered_rows"],
+                            swaps=c["swaps"], refused_updates=c["refused_updates"], stale_updates=c["stale_updates"],
+                            decode_errors=c["malformed"], dropped_batches=self._dropped(), versions=dict(self.versions))
+
+    def _dropped(self) -> int:
+        if self.node is None:
+            return 0
+        # run_actor declares the embedding inbox; the drops are counted on it.
+        key = keys.emb_all(self.cfg.run)
+        return sum(box.dropped for box in self.node._inboxes if box.key == key)
+
+    # --- policies ---------------------------------------------------------------------------------------
+
+    def _acting(self, model: BCPolicy, meta: dict, source: str) -> Acting:
+        model.to(self.cfg.device)
+        logger.info("acting with policy v%d from %s (encoder %s, dim %d)", meta["policy_version"], source,
+                    meta["encoder_model_id"], meta["embedding_dim"])
+        return Acting(model=model, meta=meta, source=source)
+
+    def _take_update(self, timeout_s: float) -> PolicyUpdate | None:
+        """The next well-formed policy update, or None after ``timeout_s`` (node.receive counts malformed ones)."""
+        return next(self.node.receive(self.policy_in, PolicyUpdate, timeout_s=timeout_s), ("", None))[1]
+
+    def _ask_latest(self) -> PolicyUpdate | None:
+        """The learner's newest policy, if one answers in time (a late joiner does not wait for the next one)."""
+        newest = None
+        for reply in self.node.session.get(keys.policy(self.cfg.follow), timeout=self.cfg.latest_query_timeout_s):
+            if reply.ok is None:
+                continue
+            try:
+                msg = decode(reply.ok.payload.to_bytes(), expect=PolicyUpdate)
+            except MessageError as exc:
+                self.node.limited("reply", logging.WARNING, "unreadable policy reply from %s: %s",
+                                  reply.ok.key_expr, exc)
+                continue
+            if newest is None or msg.version > newest.version:
+                newest = msg
+        return newest
+
+    def _swap(self, update: PolicyUpdate | None) -> None:
+        """Act with ``update`` when it is newer (or from a restarted learner) and fits the stream seen so far."""
+        if update is None:
+            return
+        counters = self.node.counters
         try:
-            check_compatible(meta, *stream)
-        except CheckpointMismatchError as exc:
-            stats.refused_updates += 1
-            logger.error("refusing policy update v%d: %s", meta["policy_version"], exc)
-            return acting
-    stats.swaps += 1
-    new = _acting(model, meta, f"{keys.policy(cfg.follow)} v{meta['policy_version']}", cfg.device)
-    new.checked = set(seen_stream)
-    return new
+            model, meta = from_policy_update(update)
+            acting = self.acting
+            if acting is not None:
+                same_learner = (meta.get("extra", {}).get("learner_instance")
+                                == acting.meta.get("extra", {}).get("learner_instance"))
+                if same_learner and meta["policy_version"] <= acting.version:
+                    counters["stale_updates"] += 1
+                    return
+            for stream in self.seen_stream:
+                check_compatible(meta, *stream)
+        except CheckpointError as exc:  # a mismatch too: the current policy stays
+            counters["refused_updates"] += 1
+            self.node.limited("refused", logging.ERROR, "refusing policy update v%d: %s", update.version, exc)
+            return
+        counters["swaps"] += 1
+        self.acting = self._acting(model, meta, f"{keys.policy(self.cfg.follow)} v{meta['policy_version']}")
+        self.acting.checked = set(self.seen_stream)

@@ -19,11 +19,12 @@ import numpy as np
 import torch
 from torch import nn
 
-from services.learner.model import ACTION_DIM, DEFAULT_HIDDEN_SIZES, BCPolicy
+from common.errors import UserError
+from services.learner.config import BCTrainConfig, OfflineConfig
+from services.learner.model import ACTION_DIM, BCPolicy
 
 logger = logging.getLogger(__name__)
 
-LR_SCHEDULES = ("cosine", "exponential", "constant")
 LOSS_CSV = "bc_loss.csv"
 LOSS_PNG = "bc_loss.png"
 
@@ -31,57 +32,8 @@ LOSS_PNG = "bc_loss.png"
 _EVAL_CHUNK_ROWS = 8192
 
 
-@dataclass(frozen=True)
-class TrainConfig:
-    """Hyper-parameters of one behaviour-cloning run."""
-
-    hidden_sizes: tuple[int, ...] = DEFAULT_HIDDEN_SIZES
-    """Width of each hidden ReLU layer of the MLP, input to output (paper: 256, 256)."""
-    lr: float = 1e-3
-    """Initial Adam learning rate."""
-    lr_schedule: str = "cosine"
-    """How the learning rate decays per step: "cosine", "exponential" or "constant"."""
-    lr_final_fraction: float = 0.1
-    """Learning rate at the last step as a fraction of ``lr`` (ignored for "constant")."""
-    batch_size: int = 256
-    """Samples per optimiser step."""
-    epochs: int = 30
-    """Passes over the training split."""
-    val_fraction: float = 0.1
-    """Fraction of episodes (not frames) held out for validation; 0 disables validation."""
-    seed: int = 0
-    """Seed of the episode split, weight initialisation and batch order."""
-    standardize: bool = True
-    """Standardise inputs with the training split's per-dimension mean and std."""
-    weight_decay: float = 0.0
-    """Adam L2 weight decay."""
-    device: str = "cpu"
-    """Torch device to train on ("cpu", "cuda", "cuda:1", ...)."""
-
-    def __post_init__(self) -> None:
-        object.__setattr__(self, "hidden_sizes", tuple(self.hidden_sizes))
-        if any(isinstance(h, bool) or not isinstance(h, int) or h < 1 for h in self.hidden_sizes):
-            raise ValueError(f"hidden_sizes must be positive ints, got {self.hidden_sizes!r}")
-        if not (isinstance(self.lr, (int, float)) and math.isfinite(self.lr) and self.lr > 0):
-            raise ValueError(f"lr must be a positive finite number, got {self.lr!r}")
-        if self.lr_schedule not in LR_SCHEDULES:
-            raise ValueError(f"lr_schedule must be one of {LR_SCHEDULES}, got {self.lr_schedule!r}")
-        if not (isinstance(self.lr_final_fraction, (int, float)) and 0 < self.lr_final_fraction <= 1):
-            raise ValueError(f"lr_final_fraction must be in (0, 1], got {self.lr_final_fraction!r}")
-        for name in ("batch_size", "epochs"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise ValueError(f"{name} must be a positive int, got {value!r}")
-        if not (isinstance(self.val_fraction, (int, float)) and 0 <= self.val_fraction < 1):
-            raise ValueError(f"val_fraction must be in [0, 1), got {self.val_fraction!r}")
-        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
-            raise ValueError(f"seed must be a non-negative int, got {self.seed!r}")
-        if not (isinstance(self.weight_decay, (int, float)) and self.weight_decay >= 0):
-            raise ValueError(f"weight_decay must be >= 0, got {self.weight_decay!r}")
-        try:
-            torch.device(self.device)
-        except (RuntimeError, TypeError) as exc:
-            raise ValueError(f"device is not a torch device: {self.device!r} ({exc})") from None
+class TrainInputError(UserError):
+    """Training arrays that cannot be trained on (empty, misshapen, not finite)."""
 
 
 @dataclass(frozen=True)
@@ -106,7 +58,7 @@ class TrainResult:
     """Training throughput: samples through forward, backward and optimiser step per second of wall time."""
     train_time_s: float = 0.0
     """Wall time of the whole run, validation included."""
-    config: TrainConfig = field(default_factory=TrainConfig)
+    config: BCTrainConfig = field(default_factory=BCTrainConfig)
     """The configuration used."""
 
     @property
@@ -144,7 +96,7 @@ def train_bc(
     X: np.ndarray,
     Y: np.ndarray,
     episode_ids: np.ndarray,
-    cfg: TrainConfig,
+    cfg: BCTrainConfig,
     out_dir: Path | None = None,
     progress: bool = True,
 ) -> TrainResult:
@@ -155,7 +107,7 @@ def train_bc(
     and ``bc_loss.png``.
 
     Raises:
-        ValueError: empty input, wrong dimensions or dtypes, mismatched lengths, NaN/inf in X or Y.
+        TrainInputError: empty input, wrong dimensions or dtypes, mismatched lengths, NaN/inf in X or Y.
     """
     X, Y, episode_ids = _validate_inputs(X, Y, episode_ids)
     t_start = time.perf_counter()
@@ -246,6 +198,48 @@ def train_bc(
     return result
 
 
+def run_offline(cfg: OfflineConfig) -> TrainResult:
+    """`vlnav learner train`: read the data, train, and save the checkpoint with its loss curves in it.
+
+    Raises:
+        UserError: the destination cannot be replaced (checked before training), the data cannot be read or
+            does not name its encoder, or it contradicts ``encoder_model`` / ``embedding_kind``.
+    """
+    import tempfile
+
+    from common import __version__
+    from services.learner import data as data_mod
+    from services.learner.checkpoint import check_destination, save_checkpoint
+
+    cfg.apply_threads()
+    check_destination(cfg.out)
+    ds = data_mod.load(list(cfg.data), actor=cfg.actor, outcomes=list(cfg.outcomes) or None)
+    model_id = _named_once("--encoder-model", "encoded by", cfg.encoder_model, ds.model)
+    if not model_id:
+        raise UserError("the data does not name its encoder: pass --encoder-model")
+    kind = _named_once("--embedding-kind", "of kind", cfg.embedding_kind, ds.embedding_kind) or "joint"
+    with tempfile.TemporaryDirectory() as curves:
+        result = train_bc(ds.X, ds.Y, ds.episodes, cfg, out_dir=Path(curves), progress=cfg.progress)
+        extra_files = {f.name: f.read_bytes() for f in Path(curves).iterdir()}
+    stats = {"recording_stats": ds.extra["recording_stats"]} if "recording_stats" in ds.extra else {}
+    meta = {
+        "encoder_model_id": model_id, "embedding_kind": kind,
+        "task_profile": cfg.profile, "prompt_style": cfg.prompt_style,
+        "vlnav_version": __version__, "policy_version": 0,
+        "training_data": {**result.data_summary(), "files": ds.files, "actor": cfg.actor,
+                          "outcomes": list(cfg.outcomes) or None, **stats},
+    }
+    save_checkpoint(cfg.out, result.model, meta, extra_files=extra_files)
+    return result
+
+
+def _named_once(flag: str, verb: str, given: str | None, in_data: str | None) -> str | None:
+    """What the user named, else what the data names; a UserError when both name something different."""
+    if given and in_data and given != in_data:
+        raise UserError(f"{flag} {given!r} but the data was {verb} {in_data!r}")
+    return given or in_data
+
+
 def split_by_episode(
     episode_ids: np.ndarray, val_fraction: float, seed: int
 ) -> tuple[np.ndarray, np.ndarray, tuple[int, ...], tuple[int, ...]]:
@@ -314,32 +308,32 @@ def write_loss_curves(history: list[dict], out_dir: Path) -> tuple[Path, Path]:
 def _validate_inputs(X, Y, episode_ids) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     for name, arr in (("X", X), ("Y", Y), ("episode_ids", episode_ids)):
         if not isinstance(arr, np.ndarray):
-            raise ValueError(f"{name} must be a numpy array, got {type(arr).__name__}")
+            raise TrainInputError(f"{name} must be a numpy array, got {type(arr).__name__}")
     if X.ndim != 2:
-        raise ValueError(f"X must be 2-D [M, D], got shape {X.shape}")
+        raise TrainInputError(f"X must be 2-D [M, D], got shape {X.shape}")
     if Y.ndim != 2 or Y.shape[1] != ACTION_DIM:
-        raise ValueError(f"Y must have shape [M, {ACTION_DIM}], got {Y.shape}")
+        raise TrainInputError(f"Y must have shape [M, {ACTION_DIM}], got {Y.shape}")
     if episode_ids.ndim != 1:
-        raise ValueError(f"episode_ids must be 1-D [M], got shape {episode_ids.shape}")
+        raise TrainInputError(f"episode_ids must be 1-D [M], got shape {episode_ids.shape}")
     if not (X.shape[0] == Y.shape[0] == episode_ids.shape[0]):
-        raise ValueError(
+        raise TrainInputError(
             f"lengths differ: X has {X.shape[0]} rows, Y {Y.shape[0]}, episode_ids {episode_ids.shape[0]}"
         )
     if X.shape[0] == 0:
-        raise ValueError("no samples: X, Y and episode_ids are empty")
+        raise TrainInputError("no samples: X, Y and episode_ids are empty")
     if X.shape[1] == 0:
-        raise ValueError(f"X has zero columns (shape {X.shape})")
+        raise TrainInputError(f"X has zero columns (shape {X.shape})")
     for name, arr in (("X", X), ("Y", Y)):
         if not np.issubdtype(arr.dtype, np.floating):
-            raise ValueError(f"{name} must be a floating array (float32), got dtype {arr.dtype}")
+            raise TrainInputError(f"{name} must be a floating array (float32), got dtype {arr.dtype}")
     if not np.issubdtype(episode_ids.dtype, np.integer):
-        raise ValueError(f"episode_ids must be integers, got dtype {episode_ids.dtype}")
+        raise TrainInputError(f"episode_ids must be integers, got dtype {episode_ids.dtype}")
     X = np.ascontiguousarray(X, dtype=np.float32)
     Y = np.ascontiguousarray(Y, dtype=np.float32)
     for name, arr in (("X", X), ("Y", Y)):
         bad_row = _first_non_finite_row(arr)
         if bad_row is not None:
-            raise ValueError(f"{name} contains NaN or inf (first in row {bad_row})")
+            raise TrainInputError(f"{name} contains NaN or inf (first in row {bad_row})")
     n_outside = int(np.count_nonzero(np.abs(Y) > 1.0))
     if n_outside:
         logger.warning(
@@ -358,7 +352,7 @@ def _first_non_finite_row(arr: np.ndarray) -> int | None:
     return None
 
 
-def _lr_factor(cfg: TrainConfig, total_steps: int):
+def _lr_factor(cfg: BCTrainConfig, total_steps: int):
     final = cfg.lr_final_fraction
     span = max(total_steps - 1, 1)
 

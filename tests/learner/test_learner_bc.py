@@ -10,12 +10,12 @@ import torch
 
 from services.bench.learner import synthetic
 from services.learner.model import BCPolicy
-from services.learner.train import TrainConfig, split_by_episode, train_bc
+from services.learner.train import BCTrainConfig, split_by_episode, train_bc
 
 
 def test_bc_fits_a_known_mapping_to_low_validation_loss(tmp_path):
     X, Y, episodes = synthetic(3000, 16, seed=3, steps_per_episode=50)
-    result = train_bc(X, Y, episodes, TrainConfig(epochs=20, batch_size=64, seed=1), out_dir=tmp_path, progress=False)
+    result = train_bc(X, Y, episodes, BCTrainConfig(epochs=20, batch_size=64, seed=1), out_dir=tmp_path, progress=False)
     # Predicting the mean would score Var(Y); the MLP must do far better on episodes it never saw.
     baseline = float(np.mean((Y - Y.mean(axis=0)) ** 2))
     assert result.best_val_loss < 0.05 * baseline
@@ -47,8 +47,8 @@ def test_standardisation_rescues_a_tiny_signal():
     Y = np.stack([np.tanh(X[:, 0] * 1e4), -np.tanh(X[:, 0] * 1e4)], axis=1).astype(np.float32)
     episodes = np.arange(n) // 40
     cfg = dict(epochs=8, batch_size=64, hidden_sizes=(64, 64))
-    on = train_bc(X, Y, episodes, TrainConfig(**cfg), progress=False)
-    off = train_bc(X, Y, episodes, TrainConfig(**cfg, standardize=False), progress=False)
+    on = train_bc(X, Y, episodes, BCTrainConfig(**cfg), progress=False)
+    off = train_bc(X, Y, episodes, BCTrainConfig(**cfg, standardize=False), progress=False)
     assert on.best_val_loss < 0.2 * off.best_val_loss
 
 
@@ -72,4 +72,4 @@ def test_bad_inputs_are_refused(bad, match):
     args = dict(X=np.zeros((10, 4), np.float32), Y=np.zeros((10, 2), np.float32), episode_ids=np.arange(10))
     args.update(bad)
     with pytest.raises(ValueError, match=match):
-        train_bc(args["X"], args["Y"], args["episode_ids"], TrainConfig(epochs=1), progress=False)
+        train_bc(args["X"], args["Y"], args["episode_ids"], BCTrainConfig(epochs=1), progress=False)

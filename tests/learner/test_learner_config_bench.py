@@ -19,7 +19,7 @@ from services.learner.config import JoinConfig, LearnerConfig, StudentConfig
     (dict(run="bad/run"), "run name"),
     (dict(steps_per_sample=float("nan")), "steps_per_sample must be a finite number"),
     (dict(prompt_style="paper"), "prompt_style must be one of"),
-    (dict(task_profile="nope"), "task_profile must be one of"),
+    (dict(profile="nope"), "profile must be one of"),
 ])
 def test_learner_config_errors_quote_the_value(kwargs, match):
     with pytest.raises(ValueError, match=match):
