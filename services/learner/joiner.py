@@ -4,8 +4,8 @@ The two halves of a training sample travel on different keys from different proc
 expert), so they arrive in any order, sometimes twice (a sim worker re-publishes a batch when its encoder
 disappears; the expert answers every copy) and sometimes never (a process died). The joiner keeps each
 half until its partner comes, joins row by row on env_id, and counts everything it could not use. Memory
-is bounded: at most ``max_pending`` halves (and ``max_pending_bytes`` of arrays) wait, and ``remember_joined`` finished (worker, seq) pairs are
-remembered to recognise late duplicates.
+is bounded: at most ``max_pending`` halves (and ``max_pending_bytes`` of arrays) wait, and ``remember_joined``
+finished (worker, seq) pairs are remembered to recognise late duplicates.
 """
 
 from __future__ import annotations
