@@ -11,11 +11,11 @@
 
 from __future__ import annotations
 
+import itertools
 import logging
 import subprocess
 import tempfile
 import time
-import itertools
 from pathlib import Path
 from typing import Any
 
@@ -115,7 +115,7 @@ class ServiceMesh:
     def __init__(self, p: EncoderBench, device: str, threads: int) -> None:
         self.p, self.device, self.threads = p, device, threads
 
-    def __enter__(self) -> "ServiceMesh":
+    def __enter__(self) -> ServiceMesh:
         import contextlib
         import multiprocessing
 
@@ -190,7 +190,7 @@ class ServiceMesh:
             "by_encoder": _sum_dicts(r["by_encoder"] for r in reports),
             "threads_busy": threads,
             **dict(zip(("host_busy_cores", "host_kernel_cores", "host_steal_cores"),
-                       (host_busy_s / host_span_s).tolist())),
+                       (host_busy_s / host_span_s).tolist(), strict=True)),
             "producers_cores": sum(r["cpu_s"] for r in reports) / span if span > 0 else 0.0,
             "bench_process_cores": (time.process_time() - own_before) / span if span > 0 else 0.0,
         }
@@ -271,7 +271,7 @@ def _threads_busy(after: list[dict], before: list[dict], span_s: float, top: int
     """Cores each thread of the replicas kept busy over a round, busiest first (the main thread runs the
     model; torch's and zenoh's threads carry their OS names; the decoder thread shows as "python")."""
     busy: dict[str, float] = {}
-    for a, b in zip(after, before):
+    for a, b in zip(after, before, strict=True):
         for tid, (name, cpu) in a.items():
             used = cpu - b.get(tid, (name, 0.0))[1]
             if used > 0:

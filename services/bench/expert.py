@@ -20,7 +20,8 @@ def run(cfg: ExpertBench) -> dict[str, Any]:
     rows, times = [], {}
     for name in ("pursuit", "ppo"):
         expert = make(name, PROFILE)
-        samples = suite.durations(lambda: expert.act(states), cfg.batches)  # the untimed first call: torch allocations
+        # The untimed first call takes torch's allocations.
+        samples = suite.durations(lambda expert=expert: expert.act(states), cfg.batches)
         stats = suite.percentiles(samples)
         times[name] = stats["p50_us"]
         rows.append({"expert": name, "batch_rows": cfg.rows, **stats, "rows_per_s": cfg.rows / (stats["mean_us"] / 1e6)})

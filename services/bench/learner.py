@@ -17,6 +17,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from typing import Any
 
 import numpy as np
 
@@ -104,7 +105,7 @@ def _student(dim: int, envs: int, steps: int) -> dict:
     from pathlib import Path
 
     from common import bus, keys
-    from common.messages import ActBatch, EmbBatch, decode
+    from common.messages import ActBatch, decode
     from services.learner.checkpoint import save_checkpoint
     from services.learner.model import BCPolicy
 
@@ -133,8 +134,7 @@ def _student(dim: int, envs: int, steps: int) -> dict:
             ids = np.arange(envs)
             trips = []
             for seq in range(steps + 10):  # the first 10 warm up
-                msg = EmbBatch(run=run, worker="w0", seq=seq, encoder="e0", model=MODEL_ID, kind="joint", env_ids=ids,
-                               episodes=ids, episode_steps=np.zeros(envs, np.int64), emb=x, t_obs_ns=time.time_ns())
+                msg = _emb_batch(run, "w0", seq, x, ids, np.zeros(envs, np.int64))
                 t0 = time.perf_counter()
                 pub.put(msg.encode())
                 while True:
@@ -169,6 +169,16 @@ def _student_process(hub: str, run: str, checkpoint: str) -> None:
     student.run(StudentConfig(run=run, checkpoint=checkpoint), bus.embedded_config(hub), stop)
 
 
+def _emb_batch(run: str, worker: str, seq: int, x: np.ndarray, episodes: np.ndarray,
+               episode_steps: np.ndarray) -> Any:
+    """Embeddings ``x`` (one row per env 0..N-1) of a stand-in encoder, stamped now."""
+    from common.messages import EmbBatch
+
+    return EmbBatch(run=run, worker=worker, seq=seq, encoder="enc-0", model=MODEL_ID, kind="joint",
+                    env_ids=np.arange(len(x)), episodes=episodes, episode_steps=episode_steps, emb=x,
+                    t_obs_ns=time.time_ns())
+
+
 def synthetic(n: int, dim: int, seed: int = 0, steps_per_episode: int = 100) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Embeddings with a known smooth mapping to actions in (-1, 1), in whole episodes."""
     rng = np.random.default_rng(seed)
@@ -182,7 +192,7 @@ def publish_stream(hub: str, run: str, dim: int, workers: int, envs: int, rate_h
                    wait_for: str = "learner") -> None:
     """A stand-in pipeline (run in a spawned process): EmbBatch + expert ActBatch per worker step."""
     from common import bus, keys
-    from common.messages import ActBatch, EmbBatch
+    from common.messages import ActBatch
 
     rng = np.random.default_rng(1)
     W = rng.normal(size=(dim, 2)) / np.sqrt(dim)
@@ -199,9 +209,7 @@ def publish_stream(hub: str, run: str, dim: int, workers: int, envs: int, rate_h
             for i, w in enumerate(names):
                 x = rng.normal(size=(envs, dim)).astype(np.float32)
                 episodes = (seq // 50) * workers * envs + i * envs + env_ids
-                emb = EmbBatch(run=run, worker=w, seq=seq, encoder="enc-0", model=MODEL_ID, kind="joint",
-                               env_ids=env_ids, episodes=episodes, episode_steps=np.full(envs, seq % 50),
-                               emb=x, t_obs_ns=time.time_ns())
+                emb = _emb_batch(run, w, seq, x, episodes, np.full(envs, seq % 50))
                 act = ActBatch(run=run, worker=w, seq=seq, actor="expert", env_ids=env_ids,
                                actions=np.tanh(x @ W).astype(np.float32))
                 halves = [(emb_pubs[w], emb), (act_pubs[w], act)]

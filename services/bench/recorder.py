@@ -153,7 +153,7 @@ def writer_throughput(envs: int = 8, batches: int = 60, images: str = "raw") -> 
         cfg = RecorderConfig(run="bench", out_dir=tmp, view=ViewConfig(images=images))
         t = time.perf_counter()
         with Recording(cfg) as rec:
-            for i, p in enumerate(payloads):
+            for p in payloads:
                 rec.write(keys.obs("bench", "w0", "enc0"), p, time.time_ns())
         write_s = time.perf_counter() - t
         file_bytes = sum(f.stat().st_size for f in rec.files)

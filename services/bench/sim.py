@@ -201,7 +201,7 @@ class ActorProcess:
     def close(self) -> None:
         procs.end(self._proc)
 
-    def __enter__(self) -> "ActorProcess":
+    def __enter__(self) -> ActorProcess:
         return self
 
     def __exit__(self, *exc: object) -> None:

@@ -20,8 +20,15 @@ from pathlib import Path
 from types import ModuleType
 from typing import Any
 
-from services.bench.config import (EncoderBench, ExpertBench, LearnerBench, PipelineBench, RecordBench, SimBench,
-                                   TransportBench)
+from services.bench.config import (
+    EncoderBench,
+    ExpertBench,
+    LearnerBench,
+    PipelineBench,
+    RecordBench,
+    SimBench,
+    TransportBench,
+)
 
 MODULES: dict[type, str] = {
     SimBench: "services.bench.sim", ExpertBench: "services.bench.expert", EncoderBench: "services.bench.encoder",
@@ -205,8 +212,3 @@ def section(name: str, result: dict[str, Any]) -> str:
     """One benchmark's part of the suite's Markdown."""
     return f"## {name}\n\n{table(result.get('rows', []))}\n\n{ratio_line(result.get('ratio', {}), bold=True)}\n"
 
-
-def register(name: str, fn: Callable[[], dict[str, Any]]) -> None:
-    """Ignored: a service's own registration from before the suite's table (``SUITE``) existed.
-
-    Transitional, while service commands modules still call it; delete once none does."""

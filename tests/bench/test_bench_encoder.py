@@ -6,7 +6,6 @@ from __future__ import annotations
 import json
 
 import pytest
-
 from vlnav_testing import vlnav
 
 
@@ -17,7 +16,7 @@ def test_bench_encoder_ratio_and_where_the_cores_went(tmp_path) -> None:
     result = json.loads(out.read_text())
     rounds = result["service"]["rounds"]
     assert len(rounds) == 2 and result["tiny"]
-    for r, around in zip(rounds, zip(result["raw_at_b"], result["raw_at_b"][1:])):
+    for r, around in zip(rounds, zip(result["raw_at_b"], result["raw_at_b"][1:], strict=False), strict=True):
         assert r["ratio"] == pytest.approx(r["images_per_s"] / (sum(around) / 2))
         assert r["images"] == 2 * 8 * 4 and r["lost"] == 0 and r["duplicates"] == 0
         main = [cores for name, cores in r["threads_busy"].items() if name.startswith("main/")]
