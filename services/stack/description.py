@@ -12,6 +12,7 @@ start; ``cluster`` is what compose.yaml runs (tests/cluster/test_compose_config.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
 import importlib
@@ -47,7 +48,7 @@ class Service:
         """`vlnav` arguments that start this service from ``config_file`` (bus options not included)."""
         path, _cmd = self.command
         level = ["--log-level", self.log_level] if self.log_level else []
-        return [*path, "--config", str(config_file), *level]
+        return [*path, *required_argv(self.config), "--config", str(config_file), *level]
 
     @property
     def joins_bus(self) -> bool:
@@ -67,6 +68,23 @@ def command_modules() -> list[str]:
         names += [f"services.{pkg.name}.{m.name}" for m in pkgutil.iter_modules([str(folder)])
                   if m.name == "commands" or m.name.endswith("_commands")]
     return sorted(names)
+
+
+def required_argv(cfg: Any) -> list[str]:
+    """The fields without a default, as options: the CLI asks for those on the command line even when the
+    --config file holds them (common.cli makes such a field a required option)."""
+    from common.cli import cli_fields, field_opt, flag_of, to_dict
+
+    plain, positional, options = to_dict(cfg), [], []
+    for f in cli_fields(type(cfg)):
+        if f.default is not dataclasses.MISSING or f.default_factory is not dataclasses.MISSING:
+            continue
+        values = plain[f.name] if isinstance(plain[f.name], list) else [plain[f.name]]
+        if field_opt(f).positional:
+            positional += [str(v) for v in values]
+        else:
+            options += [a for v in values for a in (flag_of(f), str(v))]
+    return [*positional, *options]
 
 
 @functools.cache
@@ -98,6 +116,41 @@ def command_named(*path: str) -> Command:
     raise LookupError(f"no vlnav command {' '.join(path)!r} declares a config")
 
 
+def config_of_argv(argv: list[str], env: dict[str, str | None] | None = None, command: Command | None = None,
+                   prefix: int | None = None) -> Any:
+    """The config a `vlnav` command line resolves to, through that command's own options (its environment
+    variables and --config files included), without running it. ``command`` (default: looked up by the
+    first words of ``argv``) is the Command; ``prefix`` how many words name it."""
+    import json
+    import logging
+
+    import typer
+    from typer.testing import CliRunner
+
+    from common.cli import build, register
+
+    if command is None:
+        for n in (2, 1):
+            with contextlib.suppress(LookupError):
+                command, prefix = command_named(*argv[:n]), n
+                break
+        else:
+            raise LookupError(f"no vlnav command starts {' '.join(argv[:2])!r}")
+    app = typer.Typer()
+    register(app, dataclasses.replace(command, group=None))
+    app.command("-")(lambda: None)  # two commands: typer then keeps the command's name on the line
+    root = logging.getLogger()
+    handlers, level = root.handlers[:], root.level
+    try:  # the command sets up logging as a process would; the caller's logging stays as it was
+        done = CliRunner().invoke(app, [command.name, *argv[prefix or 1:], "--print-config"], env=env)
+    finally:
+        root.handlers[:] = handlers
+        root.setLevel(level)
+    if done.exit_code != 0:
+        raise ValueError(f"vlnav {' '.join(argv)}: {done.output.strip()}")
+    return build(command.config, json.loads(done.output))
+
+
 # --- the services -----------------------------------------------------------------------------------------
 
 
@@ -122,7 +175,7 @@ def encoder(run: str, model: str, embedding_kind: str = "joint", ident: str = "e
             name: str | None = None, **settings: Any) -> Service:
     from services.encoder.config import EncoderConfig
 
-    cfg = EncoderConfig(run=run, model=model, ident=ident, **_kind_field(EncoderConfig, embedding_kind), **settings)
+    cfg = EncoderConfig(run=run, model=model, ident=ident, embedding_kind=embedding_kind, **settings)
     return Service(name or f"{run}-encoder", cfg, "encoder")
 
 
@@ -166,26 +219,11 @@ def reencode(name: str, files: list[str], out: str | Path, model: str, embedding
 def train(name: str, data: list[str], out: str | Path, epochs: int, model: str | None, profile: str,
           prompt_style: str) -> Service:
     """`vlnav learner train`: BC from recordings to a checkpoint directory."""
-    from common.cli import build
+    from services.learner.config import OfflineConfig
 
-    cls = command_named("learner", "train").config
-    fields = {f.name for f in dataclasses.fields(cls)}
-    values = {"data": tuple(data), "out": str(out), "epochs": epochs, "prompt_style": prompt_style,
-              "progress": False, **_one_of(fields, ("profile", "task_profile"), profile),
-              **_one_of(fields, ("encoder_model", "model"), model)}
-    return Service(name, build(cls, values))
-
-
-def _one_of(fields: set[str], names: tuple[str, ...], value: Any) -> dict[str, Any]:
-    # The learner's field names were settling while this was written (profile vs task_profile).
-    for n in names:
-        if n in fields:
-            return {n: value}
-    raise LookupError(f"none of the fields {names} exists")
-
-
-def _kind_field(cls: type, kind: str) -> dict[str, str]:
-    return _one_of({f.name for f in dataclasses.fields(cls)}, ("embedding_kind", "kind"), kind)
+    return Service(name, OfflineConfig(data=tuple(Path(d) for d in data), out=Path(out), epochs=epochs,
+                                       encoder_model=model, profile=profile, prompt_style=prompt_style,
+                                       progress=False))
 
 
 # --- stacks -----------------------------------------------------------------------------------------------

@@ -23,14 +23,19 @@ from services.stack.launcher import LaunchError, Launcher
 log = logging.getLogger(__name__)
 
 
-def start_actors(launcher: Launcher, session, cfg: EvalConfig, actors: list[description.Service],
-                 stop: threading.Event | None = None) -> None:
-    """Start (and wait for) the driving actor of ``cfg`` and, for a student, its encoder."""
+def embedded_stack(cfg: EvalConfig) -> tuple[list[description.Service], list[description.Service]]:
+    """(actors, sim workers) an embedded evaluation starts; a UserError when a student has no checkpoint."""
     if cfg.driver == "student":
         if cfg.checkpoint is None:
             raise UserError("an embedded student evaluation needs --checkpoint (a BC checkpoint)")
         if not Path(cfg.checkpoint).exists():
             raise UserError(f"student checkpoint not found: {str(cfg.checkpoint)!r}")
+    return description.evaluation(cfg)
+
+
+def start_actors(launcher: Launcher, session, cfg: EvalConfig, actors: list[description.Service],
+                 stop: threading.Event | None = None) -> None:
+    """Start (and wait for) the driving actor of ``cfg`` and, for a student, its encoder."""
     for svc in actors:
         launcher.start_service(svc)
     for svc in actors:
@@ -56,7 +61,7 @@ def evaluate(session, cfg: EvalConfig, stop: threading.Event, launcher: Launcher
         if embedded:
             if launcher is None:
                 raise EvaluationError("no sim worker is alive for run %r and no launcher was given" % cfg.run)
-            actors, workers = description.evaluation(cfg)
+            actors, workers = embedded_stack(cfg)
             started = [svc.name for svc in (*actors, *workers)]
             start_actors(launcher, session, cfg, actors, stop)
             for svc in workers:

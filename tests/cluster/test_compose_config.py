@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import json
-import logging
 import os
 import re
 import shutil
@@ -107,51 +105,30 @@ def substituted(value, env: dict[str, str]):
     return value
 
 
-@pytest.fixture
-def keep_logging():
-    """The commands configure logging (force=True); give pytest its handlers back afterwards."""
-    root = logging.getLogger()
-    handlers, level = root.handlers[:], root.level
-    yield
-    root.handlers[:] = handlers
-    root.setLevel(level)
-
-
-def print_config(argv: list[str], env: dict[str, str]) -> dict:
-    from typer.testing import CliRunner
-
-    from services.cli import app
-
-    clean = {k: None for k in os.environ if k.startswith("VLNAV_")}
-    done = CliRunner().invoke(app, [*argv, "--print-config"], env={**clean, **env})
-    assert done.exit_code == 0, f"vlnav {' '.join(argv)}: {done.output}"
-    return json.loads(done.output)
-
-
 @pytest.mark.parametrize("env", [{}, {"VLNAV_SIMS": "4", "VLNAV_RUN": "scaled", "VLNAV_MODEL": "tiny-clip",
                                       "VLNAV_TRAIN_EPISODES": "40", "VLNAV_EXPERT_POLICY": "ppo",
                                       "VLNAV_SIM_TASK": "prompt_style=color-only"}])
-def test_compose_commands_are_the_stack_description(env, keep_logging):
+def test_compose_commands_are_the_stack_description(env):
     """Every `vlnav` service of compose.yaml runs the command and settings services/stack/description.py
     states for the cluster: its command line parses (through the real CLI, in the container's environment)
     to the very config the description builds, and no service is missing on either side."""
-    from common.cli import build
+    from services import commands as top_level
     from services.stack import description
-
-    from services.commands import RouterConfig
 
     compose = yaml.safe_load((ROOT / "compose.yaml").read_text())
     services = {name: substituted(svc, env) for name, svc in compose["services"].items()
                 if name not in description.NOT_VLNAV_COMMANDS}
     settings = description.ClusterSettings.from_env(env)
     expected = {name: (svc.command[0], svc.config) for name, svc in description.cluster(settings).items()}
-    expected["router"] = (("router",), RouterConfig(listen=("tcp/0.0.0.0:7447",), run=settings.run))
+    router = next(c for c in top_level.COMMANDS if c.name == "router")
+    expected["router"] = (("router",), top_level.RouterConfig(listen=("tcp/0.0.0.0:7447",), run=settings.run))
     assert set(description.NOT_DESCRIBED) == {"router"}
     assert set(services) == set(expected)
     for name, svc in services.items():
         path, want = expected[name]
         argv = [str(a) for a in svc["command"]]
         assert tuple(argv[:len(path)]) == path, name
-        container_env = {k: str(v) for k, v in (svc.get("environment") or {}).items() if k.startswith("VLNAV_")}
-        got = build(type(want), print_config(argv, container_env))
+        container_env = {**{k: None for k in os.environ if k.startswith("VLNAV_")},
+                         **{k: str(v) for k, v in (svc.get("environment") or {}).items()}}
+        got = description.config_of_argv(argv, container_env, router if name == "router" else None)
         assert got == want, name
