@@ -15,14 +15,18 @@ from services.bench import suite
 from services.bench.config import SuiteBench
 
 
-def bench(cfg: Any, inv: Invocation) -> None:
-    """Measure one benchmark, print its table, ratio and notes, and write the JSON if asked."""
+def _measure(cfg: Any) -> dict[str, Any]:
     try:
-        result = suite.measure(cfg)
+        return suite.measure(cfg)
     except VlnavError:
         raise
     except (RuntimeError, TimeoutError) as exc:  # a child that did not come up, a peer that went quiet
         raise RuntimeFailure(str(exc)) from exc
+
+
+def bench(cfg: Any, inv: Invocation) -> None:
+    """Measure one benchmark, print its table, ratio and notes, and write the JSON if asked."""
+    result = _measure(cfg)
     typer.echo(suite.render_result(cfg, result))
     suite.write_json(result, cfg.json_out)
 
@@ -32,8 +36,7 @@ def run_suite(cfg: SuiteBench, inv: Invocation) -> None:
     results, sections = {}, [f"# vlnav bench\n\nMachine: `{json.dumps(suite.machine())}`\n"]
     for name in cfg.only or suite.SUITE:
         typer.echo(f"== bench {name}", err=True)
-        bench_cfg = suite.SUITE[name]
-        results[name] = suite.measure(bench_cfg)
+        results[name] = _measure(suite.SUITE[name])
         sections.append(suite.section(name, results[name]))
         typer.echo(sections[-1])
     suite.write_json({"results": results}, cfg.json_out)

@@ -44,11 +44,10 @@ def run(p: EncoderBench) -> dict[str, Any]:
         torch.set_num_threads(threads)
     encoder = load_encoder(p.model, device=device, dtype=p.dtype, kind="joint", preprocess=p.preprocess,
                            graph=p.graph)
-    rng = np.random.default_rng(0)
     # A pool of distinct images larger than a CPU cache, cycled through: the service sees fresh images every
     # batch, and the raw loop must not get the advantage of cache-hot inputs.
     pool = max(2, -(-RAW_POOL_BYTES // (p.max_batch * p.image_px * p.image_px * 3)))
-    images = rng.integers(0, 256, (pool, p.max_batch, p.image_px, p.image_px, 3), dtype=np.uint8)
+    images = loadgen.random_images(pool, p.max_batch, p.image_px)
     texts = [loadgen.INSTRUCTIONS[i % len(loadgen.INSTRUCTIONS)] for i in range(p.max_batch)]
     sizes = sorted({*(1 << k for k in range(p.max_batch.bit_length()) if 1 << k <= p.max_batch), p.max_batch})
     rows = [{"what": "raw in-process", "batch": bs, **time_raw(encoder, images[:, :bs], texts[:bs], p.raw_s)}

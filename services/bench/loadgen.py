@@ -75,6 +75,11 @@ IMAGE_SETS = 4
 """Distinct image batches a producer cycles through: fresh pixels for the encoder without a copy per send."""
 
 
+def random_images(sets: int, n: int, image_px: int, seed: int = 0) -> np.ndarray:
+    """``sets`` batches of ``n`` random square RGB camera images: [sets, n, px, px, 3] uint8."""
+    return np.random.default_rng(seed).integers(0, 256, (sets, n, image_px, image_px, 3), dtype=np.uint8)
+
+
 def synthetic_obs(spec: ProducerSpec, seq: int, images: np.ndarray) -> ObsBatch:
     """Obs batch ``seq``: images ``images[seq % len(images)]`` ([sets, N, H, W, 3]), as they are."""
     n = spec.envs
@@ -93,8 +98,7 @@ def produce(spec: ProducerSpec, bus_cfg: bus.BusConfig, ready: Any = None, go: A
     from common.routing import pick_encoder  # the sim worker's routing, so the stand-in routes alike
 
     report = ProducerReport(worker=spec.worker)
-    rng = np.random.default_rng(spec.seed)
-    images = rng.integers(0, 256, (IMAGE_SETS, spec.envs, spec.image_px, spec.image_px, 3), dtype=np.uint8)
+    images = random_images(IMAGE_SETS, spec.envs, spec.image_px, spec.seed)
     with bus.open_session(bus_cfg) as session:
         encoders = bus.LivenessWatch(session, spec.run, "encoder")
         inbox = bus.Inbox(session, keys.emb(spec.run, spec.worker))

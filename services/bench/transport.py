@@ -13,11 +13,8 @@ import time
 from collections.abc import Callable
 from typing import Any
 
-import numpy as np
-
 from common import bus
-from common.messages import ObsBatch
-from services.bench import procs, suite
+from services.bench import loadgen, procs, suite
 from services.bench.config import TransportBench
 
 log = logging.getLogger(__name__)
@@ -27,14 +24,8 @@ PONG = "vlnav/bench/transport/pong"
 
 
 def payloads() -> dict[str, bytes]:
-    rng = np.random.default_rng(0)
-    n = 8
-    obs = ObsBatch(
-        run="bench", worker="w0", seq=0, driver="expert", profile="paper", env_ids=np.arange(n),
-        episodes=np.arange(n), episode_steps=np.zeros(n, np.int64), targets=np.zeros(n, np.int64),
-        state=np.zeros((n, 10), np.float32), instructions=["The target is the red ball which is straight ahead."] * n,
-        images=rng.integers(0, 255, (n, 256, 256, 3), dtype=np.uint8),
-    )
+    spec = loadgen.ProducerSpec(run="bench", worker="w0", batches=1, envs=8, image_px=256)
+    obs = loadgen.synthetic_obs(spec, 0, loadgen.random_images(1, spec.envs, spec.image_px))
     return {"64 B": bytes(64), "obs batch 8x256x256x3": obs.encode()}
 
 
