@@ -27,6 +27,7 @@ def serve(cfg: LearnerConfig, inv: Invocation) -> None:
     """Learn online from the bus: join embeddings with expert actions, train, publish policy updates."""
     from services.learner import service
 
+    assert inv.bus is not None
     result = service.run(cfg, inv.bus, inv.stop)
     typer.echo(json.dumps({"published_versions": result.published_versions[-5:], **result.stats}, default=str))
 
@@ -35,6 +36,7 @@ def student(cfg: StudentConfig, inv: Invocation) -> None:
     """The student actor: answer every embedding batch of the run with the BC policy's wheel commands."""
     from services.learner import student as student_mod
 
+    assert inv.bus is not None
     stats = student_mod.run(cfg, inv.bus, inv.stop)
     typer.echo(json.dumps(stats.__dict__, default=str))
 

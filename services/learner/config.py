@@ -249,7 +249,7 @@ class LearnerConfig(PolicyTraining):
         if self.min_samples is None:
             object.__setattr__(self, "min_samples", min(DEFAULT_MIN_SAMPLES, self.buffer_rows))
         _positive_int("min_samples", self.min_samples)
-        if self.min_samples > self.buffer_rows:
+        if self.min_samples > self.buffer_rows:  # type: ignore[operator]  # an int by now
             raise ValueError(f"min_samples ({self.min_samples}) exceeds buffer_rows ({self.buffer_rows})")
         if self.out is not None:
             object.__setattr__(self, "out", Path(self.out))

@@ -76,10 +76,13 @@ def run(cfg: StudentConfig, bus_cfg: bus.BusConfig, stop: threading.Event) -> St
         NoPolicyError: following, with no checkpoint, and no policy came within ``first_policy_timeout_s``.
     """
     cfg.apply_threads()
-    student = Student(cfg)
+    acting = None  # read before joining the bus: an unreadable checkpoint fails at once
+    if cfg.checkpoint is not None:
+        acting = _acting(*load_checkpoint(cfg.checkpoint), str(cfg.checkpoint), cfg.device)
+    student: Student  # info is asked for once run_actor has announced the student, so after it exists
     with node_mod.open_node(bus_cfg, cfg.run, "student", cfg.ident, stop=stop, logger=logger, counters=COUNTERS,
-                            info=student.info) as node:
-        student.attach(node)
+                            info=lambda: student.info()) as node:
+        student = Student(cfg, node, acting)
         # drop_oldest, not block: a driving sim worker has few batches outstanding and re-publishes one left
         # unanswered, while a blocked student would stall the encoders' must-arrive publishers, and with them
         # the learner it is waiting for (a student following a learner on an expert-driven run).
@@ -94,26 +97,18 @@ def run(cfg: StudentConfig, bus_cfg: bus.BusConfig, stop: threading.Event) -> St
 class Student:
     """The acting policy, its swaps, and the answers: ``answer`` and ``between_batches`` are run_actor's."""
 
-    def __init__(self, cfg: StudentConfig) -> None:
-        self.cfg = cfg
-        self.acting: Acting | None = None
-        if cfg.checkpoint is not None:
-            self.acting = self._acting(*load_checkpoint(cfg.checkpoint), str(cfg.checkpoint))
+    def __init__(self, cfg: StudentConfig, node: node_mod.Node, acting: Acting | None) -> None:
+        self.cfg, self.node, self.acting = cfg, node, acting
         self.seen_stream: set[tuple[str, int]] = set()
         """(model id, dim) of every embedding stream answered so far: an update must fit all of them."""
         self.versions: dict[int, int] = {}
         self.workers: set[str] = set()
         """Worker ids already known to make valid action keys."""
-        self.node: node_mod.Node | None = None
-        self.policy_in: bus.Inbox | None = None
+        self.policy_key = keys.policy(cfg.follow) if cfg.follow else ""
+        # declared here, before run_actor announces the student
+        self.policy_in = node.inbox(self.policy_key, maxsize=4, overflow="drop_oldest") if cfg.follow else None
         self._asked = cfg.follow is None
         self._t_wait = 0.0
-
-    def attach(self, node: node_mod.Node) -> None:
-        """Start on ``node``: the policy inbox is declared before run_actor announces the student."""
-        self.node = node
-        if self.cfg.follow:
-            self.policy_in = node.inbox(keys.policy(self.cfg.follow), maxsize=4, overflow="drop_oldest")
 
     # --- run_actor's callbacks ---------------------------------------------------------------------------
 
@@ -126,13 +121,13 @@ class Student:
             self._t_wait = time.monotonic()
         if self.policy_in is None:
             return None
-        while (update := self._take_update(0.0)) is not None:
+        while (update := self._take_update(self.policy_in, 0.0)) is not None:
             self._swap(update)
         while self.acting is None and not self.node.stop.is_set():
             timeout = self.cfg.first_policy_timeout_s
             if timeout and time.monotonic() - self._t_wait > timeout:
-                raise NoPolicyError(f"no policy on {keys.policy(self.cfg.follow)} within {timeout} s")
-            self._swap(self._take_update(node_mod.POLL_S))
+                raise NoPolicyError(f"no policy on {self.policy_key} within {timeout} s")
+            self._swap(self._take_update(self.policy_in, node_mod.POLL_S))
         return None
 
     def answer(self, _key: str, msg: EmbBatch) -> ActBatch | None:
@@ -173,32 +168,25 @@ class Student:
                             decode_errors=c["malformed"], dropped_batches=self._dropped(), versions=dict(self.versions))
 
     def _dropped(self) -> int:
-        if self.node is None:
-            return 0
         # run_actor declares the embedding inbox; the drops are counted on it.
         key = keys.emb_all(self.cfg.run)
         return sum(box.dropped for box in self.node._inboxes if box.key == key)
 
     # --- policies ---------------------------------------------------------------------------------------
 
-    def _acting(self, model: BCPolicy, meta: dict, source: str) -> Acting:
-        model.to(self.cfg.device)
-        logger.info("acting with policy v%d from %s (encoder %s, dim %d)", meta["policy_version"], source,
-                    meta["encoder_model_id"], meta["embedding_dim"])
-        return Acting(model=model, meta=meta, source=source)
-
-    def _take_update(self, timeout_s: float) -> PolicyUpdate | None:
+    def _take_update(self, box: bus.Inbox, timeout_s: float) -> PolicyUpdate | None:
         """The next well-formed policy update, or None after ``timeout_s`` (node.receive counts malformed ones)."""
-        return next(self.node.receive(self.policy_in, PolicyUpdate, timeout_s=timeout_s), ("", None))[1]
+        update: PolicyUpdate | None = next(self.node.receive(box, PolicyUpdate, timeout_s=timeout_s), ("", None))[1]
+        return update
 
     def _ask_latest(self) -> PolicyUpdate | None:
         """The learner's newest policy, if one answers in time (a late joiner does not wait for the next one)."""
-        newest = None
-        for reply in self.node.session.get(keys.policy(self.cfg.follow), timeout=self.cfg.latest_query_timeout_s):
+        newest: PolicyUpdate | None = None
+        for reply in self.node.session.get(self.policy_key, timeout=self.cfg.latest_query_timeout_s):
             if reply.ok is None:
                 continue
             try:
-                msg = decode(reply.ok.payload.to_bytes(), expect=PolicyUpdate)
+                msg: PolicyUpdate = decode(reply.ok.payload.to_bytes(), expect=PolicyUpdate)  # type: ignore[assignment]
             except MessageError as exc:
                 self.node.limited("reply", logging.WARNING, "unreadable policy reply from %s: %s",
                                   reply.ok.key_expr, exc)
@@ -228,5 +216,12 @@ class Student:
             self.node.limited("refused", logging.ERROR, "refusing policy update v%d: %s", update.version, exc)
             return
         counters["swaps"] += 1
-        self.acting = self._acting(model, meta, f"{keys.policy(self.cfg.follow)} v{meta['policy_version']}")
+        self.acting = _acting(model, meta, f"{self.policy_key} v{meta['policy_version']}", self.cfg.device)
         self.acting.checked = set(self.seen_stream)
+
+
+def _acting(model: BCPolicy, meta: dict, source: str, device: str) -> Acting:
+    model.to(device)
+    logger.info("acting with policy v%d from %s (encoder %s, dim %d)", meta["policy_version"], source,
+                meta["encoder_model_id"], meta["embedding_dim"])
+    return Acting(model=model, meta=meta, source=source)
