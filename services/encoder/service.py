@@ -21,6 +21,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+import zenoh
 
 from common import bus, keys
 from common.errors import RuntimeFailure
@@ -233,17 +234,18 @@ class Decoder:
 
 
 class Answers:
-    """Publishes one EmbBatch per obs batch on its worker's emb key (the node keeps one publisher per key)."""
+    """Publishes one EmbBatch per obs batch on its worker's emb key, through the node's publisher of that key
+    (declared at first use, undeclared with the node)."""
 
     def __init__(self, node: Node, cfg: EncoderConfig, encoder: Encoder) -> None:
         self._node, self._cfg, self._encoder = node, cfg, encoder
-        self._keys: dict[str, str] = {}
-        """worker -> its emb key, built and checked once."""
+        self._publishers: dict[str, zenoh.Publisher] = {}
+        """worker -> the node's publisher of its emb key: one lookup per answer, the key built once."""
 
     def send(self, obs: ObsBatch, emb: np.ndarray, queue_ms: float) -> None:
-        key = self._keys.get(obs.worker)
-        if key is None:
-            key = self._keys[obs.worker] = keys.emb(self._cfg.run, obs.worker)
+        pub = self._publishers.get(obs.worker)
+        if pub is None:
+            pub = self._publishers[obs.worker] = self._node.publisher(keys.emb(self._cfg.run, obs.worker))
         msg = EmbBatch(
             run=self._cfg.run,
             worker=obs.worker,
@@ -258,7 +260,7 @@ class Answers:
             t_obs_ns=obs.t_ns,
             queue_ms=queue_ms,
         )
-        self._node.put(key, msg.encode())
+        pub.put(msg.encode())
 
 
 def _describe(cfg: EncoderConfig, encoder: Encoder) -> dict[str, Any]:
