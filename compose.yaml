@@ -157,7 +157,7 @@ services:
     <<: *vlnav
     command: ["sim", "--run", "${VLNAV_RUN:-cluster}", "--driver", "expert", "--profile", "${VLNAV_PROFILE:-paper}",
               "--episodes", "${VLNAV_TRAIN_EPISODES:-24}", "--seed", "${VLNAV_TRAIN_SEED:-0}",
-              "--envs", "${VLNAV_ENVS:-4}", "--worker-index", "{replica}", "--num-workers", "${VLNAV_SIMS:-2}",
+              "--num-envs", "${VLNAV_ENVS:-4}", "--worker-index", "{replica}", "--num-workers", "${VLNAV_SIMS:-2}",
               "--task", "${VLNAV_SIM_TASK:-prompt_style=spatial}", "--wait-for", "evaluator/expert",
               "--id", "sim{replica}-{boot}"]
     environment:
@@ -189,7 +189,7 @@ services:
     <<: *oneshot
     command: ["learner", "train", "--data", "/data/runs/${VLNAV_RUN:-cluster}/demos",
               "--out", "/data/runs/${VLNAV_RUN:-cluster}/bc", "--epochs", "${VLNAV_EPOCHS:-30}",
-              "--task-profile", "${VLNAV_PROFILE:-paper}", "--no-progress"]
+              "--profile", "${VLNAV_PROFILE:-paper}", "--no-progress"]
     environment:
       <<: *env
       VLNAV_STOP_FILE: ""
@@ -216,7 +216,7 @@ services:
     <<: *vlnav
     command: ["sim", "--run", "${VLNAV_RUN:-cluster}", "--driver", "student", "--eval",
               "--profile", "${VLNAV_PROFILE:-paper}", "--episodes", "${VLNAV_EVAL_EPISODES:-20}",
-              "--seed", "${VLNAV_EVAL_SEED:-1000}", "--envs", "${VLNAV_ENVS:-4}", "--worker-index", "{replica}",
+              "--seed", "${VLNAV_EVAL_SEED:-1000}", "--num-envs", "${VLNAV_ENVS:-4}", "--worker-index", "{replica}",
               "--num-workers", "${VLNAV_EVAL_SIMS:-1}", "--id", "eval{replica}-{boot}",
               "--task", "${VLNAV_SIM_TASK:-prompt_style=spatial}", "--wait-for", "evaluator/student"]
     environment:
@@ -236,7 +236,7 @@ services:
     <<: *vlnav
     command: ["sim", "--run", "${VLNAV_RUN:-cluster}", "--driver", "expert", "--eval", "--obs-mode", "state",
               "--profile", "${VLNAV_PROFILE:-paper}", "--episodes", "${VLNAV_EVAL_EPISODES:-20}",
-              "--seed", "${VLNAV_EVAL_SEED:-1000}", "--envs", "${VLNAV_ENVS:-4}", "--id", "xeval0-{boot}",
+              "--seed", "${VLNAV_EVAL_SEED:-1000}", "--num-envs", "${VLNAV_ENVS:-4}", "--id", "xeval0-{boot}",
               "--task", "${VLNAV_SIM_TASK:-prompt_style=spatial}", "--wait-for", "evaluator/expert"]
     environment:
       <<: *env
