@@ -98,14 +98,14 @@ def plot_success(
     hi = np.array([100 * summaries[lab]["success_ci95"][1] for lab in labels])
     ax.bar(x, rates, width=0.6, color=[colors[lab] for lab in labels], alpha=0.85, label="ours (95 % Wilson CI)")
     ax.errorbar(x, rates, yerr=[rates - lo, hi - rates], fmt="none", ecolor="0.2", capsize=5, lw=1.3)
-    for xi, lab, r in zip(x, labels, rates):
+    for xi, lab, r in zip(x, labels, rates, strict=True):
         k, n = summaries[lab]["successes"], summaries[lab]["n"]
         # White on the bar; black above an empty or very short bar, where white would be invisible.
         short = r < 12
         ax.text(xi, r + 1.5 if short else 1.5, f"{r:.0f} %\n{k}/{n}", ha="center", va="bottom", fontsize=8,
                 color="black" if short else "white", fontweight="bold")
     shown_paper = False
-    for xi, lab in zip(x, labels):
+    for xi, lab in zip(x, labels, strict=True):
         if lab not in paper_points:
             continue
         pct, ci, _name = paper_points[lab]
@@ -142,7 +142,7 @@ def plot_steps_hist(
     bins = np.linspace(0.0, top * 1.05, 31)
     fig = _figure(8.0, 1.6 * len(labels) + 1.4)
     axes = np.atleast_1d(fig.subplots(len(labels), 1, sharex=True))
-    for ax, lab in zip(axes, labels):
+    for ax, lab in zip(axes, labels, strict=True):
         s = steps[lab]
         c = colors[lab]
         if s.size:
@@ -216,7 +216,7 @@ def plot_model_comparison(
     w = 0.38
     x = np.arange(len(groups))
     shown = set()
-    for xi, g in zip(x, groups):
+    for xi, g in zip(x, groups, strict=True):
         if g.get("ours") is not None:
             pct, lo, hi, k, n = g["ours"]
             ax.bar(xi - w / 2, pct, w, color="tab:blue", alpha=0.85, label=None if "o" in shown else "ours (95 % Wilson CI)")
@@ -253,7 +253,7 @@ def plot_spatial_probe(
     ax = fig.subplots()
     w = 0.38
     x = np.arange(len(rows))
-    for xi, r in zip(x, rows):
+    for xi, r in zip(x, rows, strict=True):
         hatch = None if r["ours"] else "//"
         ax.bar(xi - w / 2, r["same_mean"], w, yerr=r["same_std"], capsize=4, color="tab:green", alpha=0.8,
                hatch=hatch, edgecolor="0.2", label="same cell" if xi == 0 else None)

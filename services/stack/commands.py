@@ -4,20 +4,19 @@ from their configs (services/stack/config.py)."""
 from __future__ import annotations
 
 import json
+from collections.abc import Iterator
 from contextlib import contextmanager
-from typing import Any, Iterator
+from typing import Any
 
 import typer
 
 from common.cli import Command, Invocation, to_dict
-from services.stack.config import CompareConfig, EvalConfig, PipelineConfig, ProbeConfig, ReencodeConfig, \
-    resolve_model
+from services.stack.config import CompareConfig, EvalConfig, PipelineConfig, ProbeConfig, ReencodeConfig, resolve_model
 
 
 @contextmanager
 def _progress() -> Iterator[Any]:
-    from rich.progress import (BarColumn, MofNCompleteColumn, Progress, SpinnerColumn, TextColumn,
-                               TimeElapsedColumn)
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
 
     with Progress(SpinnerColumn(), TextColumn("[progress.description]{task.description}"), BarColumn(),
                   MofNCompleteColumn(), TimeElapsedColumn(), transient=False) as progress:

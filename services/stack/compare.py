@@ -46,7 +46,7 @@ def compare(cfg: CompareConfig, stop: threading.Event, ui: StageUI | None = None
         for v in variants:
             pipe.train(v, demos)
         rows = []
-        for v, m in zip(variants, models):
+        for v, m in zip(variants, models, strict=True):
             records = pipe.evaluate_student(v)
             pipe.results[v.label] = records
             rows.append({"model": m, "is_tiny": is_tiny_name(m), "summary": summarize(records)})

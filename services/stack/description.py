@@ -291,7 +291,7 @@ class ClusterSettings:
     stage_timeout_s: float = 3600.0
 
     @classmethod
-    def from_env(cls, env: dict[str, str]) -> "ClusterSettings":
+    def from_env(cls, env: dict[str, str]) -> ClusterSettings:
         from common.cli import build
 
         return build(cls, {f.name: type(f.default)(env[f"VLNAV_{f.name.upper()}"])

@@ -18,7 +18,7 @@ from common.errors import UserError
 from services.evaluator.service import EpisodeCollector, EvaluationError, Progress
 from services.stack import description
 from services.stack.config import EvalConfig
-from services.stack.launcher import LaunchError, Launcher
+from services.stack.launcher import Launcher, LaunchError
 
 log = logging.getLogger(__name__)
 
@@ -60,7 +60,7 @@ def evaluate(session, cfg: EvalConfig, stop: threading.Event, launcher: Launcher
             cfg.embedded == "auto" and not bus.alive(session, cfg.run, "sim", timeout_s=1.0))
         if embedded:
             if launcher is None:
-                raise EvaluationError("no sim worker is alive for run %r and no launcher was given" % cfg.run)
+                raise EvaluationError(f"no sim worker is alive for run {cfg.run!r} and no launcher was given")
             actors, workers = embedded_stack(cfg)
             started = [svc.name for svc in (*actors, *workers)]
             start_actors(launcher, session, cfg, actors, stop)

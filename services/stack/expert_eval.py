@@ -76,9 +76,8 @@ def run_over_bus(cfg: ExpertEvalConfig, log_dir: Path, run: str = "expert-eval",
     """
     from common import bus, keys
     from common.messages import EpisodeEvent, MessageError, decode
-    from services.stack.launcher import Launcher, hub_session
-
     from services.stack import description
+    from services.stack.launcher import Launcher, hub_session
 
     actor, sim = description.expert_check(cfg, run)
     records: dict[int, dict[str, Any]] = {}

@@ -19,9 +19,10 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import IO, TYPE_CHECKING, Callable, Iterator
+from typing import IO, TYPE_CHECKING
 
 from common import bus
 from common.cli import save_config
@@ -120,13 +121,13 @@ class Launcher:
         log.info("started %s (pid %d), log %s", name, proc.pid, log_path)
         return child
 
-    def start_service(self, svc: "Service") -> Child:
+    def start_service(self, svc: Service) -> Child:
         """Start one service of the stack description: its config goes to ``<config_dir>/<name>.json`` and
         the child runs `vlnav <command> --config <that file>` (plus the peer bus options if it joins the bus)."""
         path = save_config(svc.config, self.config_dir / f"{svc.name}.json")
         return self.start(svc.name, vlnav_argv(*svc.argv(path)), service=svc.kind, bus_args=svc.joins_bus)
 
-    def run_job(self, svc: "Service", timeout_s: float, stop: threading.Event | None = None) -> Child:
+    def run_job(self, svc: Service, timeout_s: float, stop: threading.Event | None = None) -> Child:
         """Start a service that runs to its end (reencode, train) and wait for it; a LaunchError when it
         fails or does not finish in ``timeout_s``."""
         child = self.start_service(svc)
@@ -234,7 +235,7 @@ class Launcher:
                 return list(self.children.values())
             return [self.children[n] for n in names if n in self.children]
 
-    def __enter__(self) -> "Launcher":
+    def __enter__(self) -> Launcher:
         return self
 
     def __exit__(self, *exc: object) -> None:

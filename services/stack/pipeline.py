@@ -17,9 +17,10 @@ import platform
 import re
 import threading
 import time
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager, suppress
 from pathlib import Path
-from typing import Any, Callable, Iterator
+from typing import Any
 
 from common.cli import to_dict
 from common.errors import RuntimeFailure
@@ -28,7 +29,7 @@ from services.evaluator.service import EpisodeCollector, EvaluationError
 from services.stack import description
 from services.stack.config import EvalConfig, PipelineConfig
 from services.stack.evaluate import evaluate
-from services.stack.launcher import LaunchError, Launcher, hub_session
+from services.stack.launcher import Launcher, LaunchError, hub_session
 
 log = logging.getLogger(__name__)
 

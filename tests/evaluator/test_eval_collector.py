@@ -8,8 +8,8 @@ import pytest
 
 from common import bus, keys
 from common.messages import EpisodeEvent
-from services.stack.config import EvalConfig, PipelineConfig
 from services.evaluator.service import EpisodeCollector
+from services.stack.config import EvalConfig, PipelineConfig
 
 
 def ev(episode, driver="student", seed=3, event="end", outcome="success", worker="sim0"):

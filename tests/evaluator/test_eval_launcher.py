@@ -7,7 +7,7 @@ import time
 
 import pytest
 
-from services.stack.launcher import LaunchError, Launcher, hub_session
+from services.stack.launcher import Launcher, LaunchError, hub_session
 
 # A trivial service: joins the mesh from the bus options it is given, declares a presence token, stops on SIGTERM
 # (or ignores it when told to, to exercise the SIGKILL escalation).

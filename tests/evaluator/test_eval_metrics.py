@@ -8,8 +8,14 @@ import random
 import pytest
 
 from common.messages import EpisodeEvent
-from services.evaluator.metrics import (EpisodeRecordError, PairingError, mcnemar_exact_p, paired_comparison,
-                                        summarize, wilson_interval)
+from services.evaluator.metrics import (
+    EpisodeRecordError,
+    PairingError,
+    mcnemar_exact_p,
+    paired_comparison,
+    summarize,
+    wilson_interval,
+)
 
 
 def rec(episode, outcome="success", steps=100, ret=-5.0, seed=7, target=0, path=2.0, straight=1.0, worker="w0"):

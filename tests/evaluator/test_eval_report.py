@@ -5,10 +5,10 @@ from __future__ import annotations
 import json
 
 import pytest
+from test_eval_metrics import rec, stream  # same folder (pytest puts it on sys.path)
 
 from services.evaluator import report
 from services.evaluator.metrics import summarize
-from test_eval_metrics import rec, stream  # same folder (pytest puts it on sys.path)
 
 
 def meta(**kw):
