@@ -7,13 +7,13 @@ are keyed by (seed, episode), so the result does not depend on how many workers 
 from __future__ import annotations
 
 import logging
-from collections import Counter
 from collections.abc import Callable
 from typing import Any
 
-from common import bus, keys
+from common import keys
 from common.errors import RuntimeFailure
-from common.messages import EpisodeEvent, MessageError, decode
+from common.messages import EpisodeEvent
+from common.node import Counters, Node
 from common.vocab import Outcome
 
 log = logging.getLogger(__name__)
@@ -27,31 +27,41 @@ class EvaluationError(RuntimeFailure):
 
 
 class EpisodeCollector:
-    """Subscribes to a run's episode events and keeps the first end event of each wanted episode."""
+    """Subscribes to a run's episode events and keeps the first end event of each wanted episode.
+
+    It is the evaluator node of the run (kind ``evaluator``, id the driver): ``announce`` declares its
+    liveliness token, which sim workers started with ``--wait-for evaluator/<driver>`` wait for.
+    """
 
     def __init__(self, session, run: str, driver: str, seed: int, episodes: int) -> None:
         self.run, self.driver, self.seed, self.episodes = run, driver, seed, episodes
         self.records: dict[int, dict[str, Any]] = {}
-        self.counts: Counter[str] = Counter()
-        self._inbox = bus.Inbox(session, keys.episode_all(run))
+        self.node = Node(session, run, "evaluator", driver, logger=log,
+                         counters=("start", "other", "duplicate", "malformed"),
+                         info=lambda: {"ended": len(self.records), "episodes": episodes})
+        self._inbox = self.node.inbox(keys.episode_all(run))
+
+    @property
+    def counts(self) -> Counters:
+        """Events not taken: start events, other drivers/seeds/episodes, duplicates, malformed ones."""
+        return self.node.counters
+
+    def announce(self) -> None:
+        """Declare the evaluator's liveliness token (call once the subscription is up)."""
+        self.node.announce()
 
     def drain(self, timeout_s: float) -> int:
-        """Handle what arrives within ``timeout_s`` (returns at the first quiet moment after one sample);
+        """Handle what arrives within ``timeout_s`` (returns at the first quiet moment after one event);
         returns how many new wanted episodes ended."""
+        waits = iter((timeout_s,))
         new = 0
-        item = self._inbox.get(timeout=timeout_s)
-        while item is not None:
-            new += self._handle(item.payload)
-            item = self._inbox.get_nowait()
+        for _key, ev in self.node.receive(self._inbox, EpisodeEvent, lambda: next(waits, 0.0)):
+            if ev is None:
+                break
+            new += self._take(ev)
         return new
 
-    def _handle(self, payload: bytes) -> int:
-        try:
-            ev = decode(payload, expect=EpisodeEvent)
-        except MessageError as exc:
-            self.counts["bad"] += 1
-            log.warning("ignored a malformed episode event: %s", exc)
-            return 0
+    def _take(self, ev: EpisodeEvent) -> int:
         if ev.event != "end":
             self.counts["start"] += 1
             return 0
@@ -79,4 +89,4 @@ class EpisodeCollector:
         return [self.records[e] for e in sorted(self.records)]
 
     def close(self) -> None:
-        self._inbox.close()
+        self.node.close()

@@ -51,8 +51,7 @@ def evaluate(session, cfg: EvalConfig, stop: threading.Event, launcher: Launcher
     """
     collector = EpisodeCollector(session, cfg.run, cfg.driver, cfg.seed, cfg.episodes)
     # Declared once the collector listens: workers started with `--wait-for evaluator/<driver>` begin then.
-    presence = bus.Presence(session, cfg.run, "evaluator", cfg.driver,
-                            stats=lambda: {"ended": len(collector.records), "episodes": cfg.episodes})
+    collector.announce()
     started: list[str] = []
     sims: list[str] = []
     try:
@@ -74,7 +73,6 @@ def evaluate(session, cfg: EvalConfig, stop: threading.Event, launcher: Launcher
     except LaunchError as exc:
         raise EvaluationError(str(exc)) from None
     finally:
-        presence.close()
         collector.close()
         if launcher is not None and started:
             launcher.stop(started)

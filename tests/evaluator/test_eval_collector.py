@@ -35,7 +35,7 @@ def test_collector_keeps_first_end_of_wanted_episodes(endpoint):
     recs = col.sorted_records()
     assert [r["outcome"] for r in recs] == ["success", "wrong_sphere", "success"]
     assert col.successes == 2
-    assert col.counts["duplicate"] == 1 and col.counts["bad"] == 1 and col.counts["other"] == 3
+    assert col.counts["duplicate"] == 1 and col.counts["malformed"] == 1 and col.counts["other"] == 3
 
 
 def test_configs_reject_bad_values():
