@@ -16,7 +16,7 @@ import struct
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 
@@ -211,17 +211,14 @@ def iter_demonstrations(paths: Iterable[str | Path], actor: str = "expert", outc
     model = kind = None
     for _rec, m in _decoded(iter_bus(files, ("emb", "act"))):
         if isinstance(m, EmbBatch):
-            ident, table, stat = (m.run, m.worker, m.seq), embs, "emb_batches"
             model, kind = m.model, m.kind
+            ident = _admit(embs, m, joined, stats, "emb_batches")
         elif isinstance(m, ActBatch) and m.actor == actor:
-            ident, table, stat = (m.run, m.worker, m.seq), acts, "act_batches"
+            ident = _admit(acts, m, joined, stats, "act_batches")
         else:
             continue
-        stats[stat] += 1
-        if ident in joined or ident in table:
-            stats["duplicates"] += 1
+        if ident is None:
             continue
-        table[ident] = m
         if ident in embs and ident in acts:
             block = _join(embs.pop(ident), acts.pop(ident), keep, stats)
             joined.add(ident)
@@ -237,7 +234,23 @@ def iter_demonstrations(paths: Iterable[str | Path], actor: str = "expert", outc
         yield _demos(buf, model, kind, files, stats)
 
 
-def _join(e: EmbBatch, a: ActBatch, keep: set | None, stats: dict[str, int]) -> dict[str, np.ndarray] | None:
+_Batch = TypeVar("_Batch", EmbBatch, ActBatch)
+
+
+def _admit(table: dict[tuple[str, str, int], _Batch], m: _Batch, joined: set[tuple[str, str, int]],
+           stats: dict[str, int], stat: str) -> tuple[str, str, int] | None:
+    """Keep ``m`` in ``table`` under its (run, worker, seq) and return that, or count it as a duplicate (a
+    failover resend) and return None."""
+    ident = (m.run, m.worker, m.seq)
+    stats[stat] += 1
+    if ident in joined or ident in table:
+        stats["duplicates"] += 1
+        return None
+    table[ident] = m
+    return ident
+
+
+def _join(e: EmbBatch, a: ActBatch, keep: set[tuple[str, int]] | None, stats: dict[str, int]) -> dict[str, np.ndarray] | None:
     pos = {int(env): i for i, env in enumerate(a.env_ids)}
     erows = [i for i, env in enumerate(e.env_ids) if int(env) in pos]
     if keep is not None:
