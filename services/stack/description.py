@@ -160,15 +160,15 @@ def sim_workers(base: Any, prefix: str = "") -> list[Service]:
 
 
 def sims(run: str, driver: str, episodes: int, seed: int, *, profile: str, num_workers: int, num_envs: int,
-         evaluation: bool, prompt_style: str = "spatial", obs_mode: str = "pixels", prefix: str | None = None,
-         log_level: str | None = "info") -> list[Service]:
+         evaluation: bool, prompt_style: str = "spatial", obs_mode: str = "pixels",
+         prefix: str | None = None) -> list[Service]:
     """Sim workers of a stage: seeded episodes 0..episodes-1 driven by ``driver``."""
     from services.sim.config import SimConfig
 
     overrides = () if prompt_style == "spatial" else (("prompt_style", prompt_style),)
     base = SimConfig(run=run, driver=driver, episodes=episodes, seed=seed, profile=profile, num_envs=num_envs,
                      num_workers=num_workers, obs_mode=obs_mode, evaluation=evaluation, task_overrides=overrides)
-    return [replace(s, log_level=log_level) for s in sim_workers(base, f"{run}-" if prefix is None else prefix)]
+    return sim_workers(base, f"{run}-" if prefix is None else prefix)
 
 
 def encoder(run: str, model: str, embedding_kind: str = "joint", ident: str = "enc0",
