@@ -133,6 +133,10 @@ class Node:
                 continue
             yield item.key, msg
 
+    def take(self, box: bus.Inbox, expect: type, timeout_s: float = POLL_S) -> Any:
+        """The next well-formed message on ``box`` within about ``timeout_s``, or None (stopped or idle)."""
+        return next(self.receive(box, expect, timeout_s=timeout_s), ("", None))[1]
+
 
 @contextlib.contextmanager
 def open_node(bus_cfg: bus.BusConfig, run: str, service: str, ident: str, **kwargs: Any) -> Iterator[Node]:
@@ -147,14 +151,20 @@ Answer = Callable[[str, Any], "ActBatch | None"]
 """answer(key, batch) -> the ActBatch to publish, or None (rejected: the answerer counted and logged why)."""
 
 
-def run_actor(node: Node, actor: str, source: str, answer: Answer, *, maxsize: int = 0, overflow: str = "block",
+def actor_inbox(node: Node, source: str, maxsize: int = 0, overflow: str = "block") -> bus.Inbox:
+    """The inbox of every batch of ``source`` ('obs' or 'emb') of the node's run."""
+    key = keys.obs_all(node.run) if source == "obs" else keys.emb_all(node.run)
+    return node.inbox(key, maxsize=maxsize, overflow=overflow)
+
+
+def run_actor(node: Node, actor: str, source: str, answer: Answer, *, box: bus.Inbox | None = None,
               idle: Callable[[], float | None] | None = None) -> None:
     """Answer every batch of ``source`` ('obs' or 'emb') of the node's run on keys.act(run, actor, worker),
-    until stopped. ``idle()`` runs before each wait for a batch (policy swaps, delayed answers) and may
-    return how long that wait may last at most. Counts received and answered batches."""
+    until stopped. ``box`` is the inbox to read (default: ``actor_inbox(node, source)``, unbounded and
+    blocking). ``idle()`` runs before each wait for a batch (policy swaps, delayed answers) and may return how
+    long that wait may last at most. Counts received and answered batches."""
     expect = ObsBatch if source == "obs" else EmbBatch
-    key = keys.obs_all(node.run) if source == "obs" else keys.emb_all(node.run)
-    box = node.inbox(key, maxsize=maxsize, overflow=overflow)
+    box = box if box is not None else actor_inbox(node, source)
     node.announce()
 
     def timeout() -> float:

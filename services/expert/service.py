@@ -19,7 +19,7 @@ import numpy as np
 from common import bus, keys
 from common import task as task_mod
 from common.messages import ActBatch, MessageError, ObsBatch, decode
-from common.node import Counters, RateLimitedLog, open_node, run_actor
+from common.node import Counters, RateLimitedLog, actor_inbox, open_node, run_actor
 from services.expert.config import ServeConfig, default_checkpoint
 from services.expert.policies import Expert, make
 
@@ -47,7 +47,7 @@ def run(cfg: ServeConfig, bus_cfg: bus.BusConfig, stop: threading.Event) -> dict
             " (sampled)" if cfg.sample else "",
             keys.obs_all(cfg.run),
         )
-        run_actor(node, ACTOR, "obs", actor.answer_batch, maxsize=cfg.inbox_size, overflow="block")
+        run_actor(node, ACTOR, "obs", actor.answer_batch, box=actor_inbox(node, "obs", maxsize=cfg.inbox_size))
         stats = node.stats()
     log.info("expert %s stopped: %s", cfg.ident, stats)
     return stats

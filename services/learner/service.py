@@ -125,11 +125,11 @@ def _drain(node: Node, emb_in: bus.Inbox, act_in: bus.Inbox, joiner: StreamJoine
     """Feed the joiner up to _DRAIN_MAX messages, the two streams alternately; the first embedding batch may
     be waited for ``wait_s``. Returns how many well-formed messages were taken."""
     got = 0
-    first = _take(node, emb_in, EmbBatch, wait_s)
+    first = node.take(emb_in, EmbBatch, wait_s)
     pending = [first] if first is not None else []
     while got < _DRAIN_MAX:
         if not pending:
-            pending = [m for m in (_take(node, act_in, ActBatch), _take(node, emb_in, EmbBatch)) if m is not None]
+            pending = [m for m in (node.take(act_in, ActBatch, 0.0), node.take(emb_in, EmbBatch, 0.0)) if m is not None]
             if not pending:
                 break
         msg = pending.pop(0)
@@ -139,11 +139,6 @@ def _drain(node: Node, emb_in: bus.Inbox, act_in: bus.Inbox, joiner: StreamJoine
             trainer.add(joined)
     return got
 
-
-def _take(node: Node, box: bus.Inbox, expect: type, timeout_s: float = 0.0):
-    """The next well-formed message on ``box``, or None after ``timeout_s`` (node.receive counts and logs the
-    malformed ones)."""
-    return next(node.receive(box, expect, timeout_s=timeout_s), ("", None))[1]
 
 
 def _publish(node: Node, cfg: LearnerConfig, trainer: OnlineTrainer, latest: _Latest, published: list[int],

@@ -86,8 +86,8 @@ def run(cfg: StudentConfig, bus_cfg: bus.BusConfig, stop: threading.Event) -> St
         # drop_oldest, not block: a driving sim worker has few batches outstanding and re-publishes one left
         # unanswered, while a blocked student would stall the encoders' must-arrive publishers, and with them
         # the learner it is waiting for (a student following a learner on an expert-driven run).
-        node_mod.run_actor(node, cfg.actor, "emb", student.answer, maxsize=cfg.inbox_size, overflow="drop_oldest",
-                           idle=student.between_batches)
+        student.emb_box = node_mod.actor_inbox(node, "emb", maxsize=cfg.inbox_size, overflow="drop_oldest")
+        node_mod.run_actor(node, cfg.actor, "emb", student.answer, box=student.emb_box, idle=student.between_batches)
         stats = student.summary()
     logger.info("student done: %d batches answered, %d dropped, versions %s", stats.answered_batches,
                 stats.dropped_batches, stats.versions)
@@ -165,18 +165,14 @@ class Student:
         c = self.node.counters
         return StudentStats(received=c["received"], answered_batches=c["answered"], answered_rows=c["answered_rows"],
                             swaps=c["swaps"], refused_updates=c["refused_updates"], stale_updates=c["stale_updates"],
-                            decode_errors=c["malformed"], dropped_batches=self._dropped(), versions=dict(self.versions))
-
-    def _dropped(self) -> int:
-        # run_actor declares the embedding inbox; the drops are counted on it.
-        key = keys.emb_all(self.cfg.run)
-        return sum(box.dropped for box in self.node._inboxes if box.key == key)
+                            decode_errors=c["malformed"], dropped_batches=self.emb_box.dropped if self.emb_box else 0,
+                            versions=dict(self.versions))
 
     # --- policies ---------------------------------------------------------------------------------------
 
     def _take_update(self, box: bus.Inbox, timeout_s: float) -> PolicyUpdate | None:
         """The next well-formed policy update, or None after ``timeout_s`` (node.receive counts malformed ones)."""
-        update: PolicyUpdate | None = next(self.node.receive(box, PolicyUpdate, timeout_s=timeout_s), ("", None))[1]
+        update: PolicyUpdate | None = self.node.take(box, PolicyUpdate, timeout_s)
         return update
 
     def _ask_latest(self) -> PolicyUpdate | None:
