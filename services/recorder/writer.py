@@ -262,10 +262,10 @@ class View:
             cubes.append(CubePrimitive(pose=_pose(x, y, wh / 2), size=_vec(sx, sy, wh), color=wall))
         d = 2 * task.sphere_radius_m
         spheres = [SpherePrimitive(pose=_pose(x, y, task.sphere_radius_m), size=_vec(d, d, d), color=_color(*rgba))
-                   for (x, y), rgba in zip(task.sphere_xy_m, task.sphere_rgba)]
+                   for (x, y), rgba in zip(task.sphere_xy_m, task.sphere_rgba, strict=True)]
         texts = [TextPrimitive(pose=_pose(x, y, 3 * task.sphere_radius_m), billboard=True, font_size=14.0,
                                scale_invariant=True, color=_color(1, 1, 1, 1), text=f"{i}: {name}")
-                 for i, ((x, y), name) in enumerate(zip(task.sphere_xy_m, task.sphere_names))]
+                 for i, ((x, y), name) in enumerate(zip(task.sphere_xy_m, task.sphere_names, strict=True))]
         arena = SceneEntity(timestamp=_stamp(t), frame_id=WORLD, id=f"arena/{task.name}", cubes=cubes,
                             spheres=spheres, texts=texts)
         return SceneUpdate(entities=[arena])

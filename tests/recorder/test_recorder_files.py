@@ -22,14 +22,14 @@ ENVS, STEPS, IMAGE_PX, RUN = 4, 40, 64, "rectest"
 def _decoded(path, topics=None):
     with open(path, "rb") as f:
         reader = make_reader(f, decoder_factories=[DecoderFactory()], validate_crcs=True)
-        for schema, channel, message, decoded in reader.iter_decoded_messages(topics=topics, log_time_order=True):
+        for _schema, channel, message, decoded in reader.iter_decoded_messages(topics=topics, log_time_order=True):
             yield channel.topic, message, decoded
 
 
 def test_per_topic_counts_match_what_was_published(recorded):
     pub = recorded.published["counts"]
     got = recorded.recorder_summary["received"]
-    assert got == {f"/bus/obs/w0": pub["obs"], "/bus/emb/w0": pub["emb"], "/bus/act/expert/w0": pub["act"],
+    assert got == {"/bus/obs/w0": pub["obs"], "/bus/emb/w0": pub["emb"], "/bus/act/expert/w0": pub["act"],
                    "/bus/episode/w0": pub["episode"]}
     assert pub["obs"] == STEPS
     # And the file holds exactly that many bus messages per channel.
@@ -53,7 +53,7 @@ def test_every_channel_is_decodable_by_foxglove(recorded):
 def test_independent_reader_decodes_images_transforms_and_scene(recorded):
     path = recorded.files[0]
     obs = {}
-    for topic, _m, d in _decoded(path, ["/bus/obs/w0"]):
+    for _topic, _m, d in _decoded(path, ["/bus/obs/w0"]):
         o = messages.decode(d.payload, expect=ObsBatch)
         obs[o.t_ns] = o
     assert len(obs) == STEPS
@@ -121,7 +121,7 @@ def test_dataset_joins_embeddings_with_expert_actions_and_filters_by_outcome(rec
     assert len(d) == STEPS * ENVS and d.emb.shape == (STEPS * ENVS, 64) and d.model == "synthetic"
     assert d.stats["joined_batches"] == STEPS and d.stats["duplicates"] == 0
     # Rows come back with the ids they were published with: (seq, env_id) is unique.
-    assert len(set(zip(d.seqs.tolist(), d.env_ids.tolist()))) == len(d)
+    assert len(set(zip(d.seqs.tolist(), d.env_ids.tolist(), strict=True))) == len(d)
     outcomes = dataset.episode_outcomes(recorded.files)
     ok = dataset.load(recorded.files, outcomes=["success"])
     assert 0 < len(ok) < len(d)
@@ -155,7 +155,7 @@ def test_layout_panels_point_at_recorded_topics(recorded):
     with open(recorded.files[0], "rb") as f:
         topics = {c.topic for c in make_reader(f).get_summary().channels.values()}
     named = set()
-    for panel, cfg in layout["configById"].items():
+    for cfg in layout["configById"].values():
         for path in [cfg.get("topicPath"), cfg.get("topicToRender"), cfg.get("imageMode", {}).get("imageTopic"),
                      *[p["value"] for p in cfg.get("paths", [])], *cfg.get("topics", {})]:
             if path:

@@ -34,8 +34,8 @@ def test_replay_reproduces_the_recorded_batches_byte_for_byte(recorded):
 
 
 def test_replay_at_recorded_rate_takes_the_recorded_time(recorded, tmp_path):
-    from services.recorder import replay
     from common import dataset
+    from services.recorder import replay
 
     recs = list(dataset.iter_bus(recorded.files, ["obs"]))
     span_s = (recs[-1].recv_ns - recs[0].recv_ns) / 1e9

@@ -11,8 +11,7 @@ from dataclasses import fields
 import numpy as np
 import pytest
 
-from common import bus, keys
-from common import dataset
+from common import bus, dataset
 
 VLNAV = [sys.executable, "-m", "services"]
 
@@ -33,10 +32,11 @@ def test_sigkilled_recording_still_reads(tmp_path):
             proc.wait()
     files = sorted((tmp_path / "out").glob("*.mcap"))
     assert len(files) == 1
+    from mcap.exceptions import McapError
     from mcap.reader import make_reader
 
     with open(files[0], "rb") as f:
-        with pytest.raises(Exception):  # no footer: indexed readers give up...
+        with pytest.raises(McapError):  # no footer: indexed readers give up...
             make_reader(f).get_summary()
     recs = list(dataset.iter_bus(files, ["obs"]))  # ...the dataset reader reads the complete chunks linearly
     assert len(recs) == published["counts"]["obs"] == 30
@@ -171,3 +171,23 @@ def test_record_options_match_config_fields():
     wanted = ({f.name for f in fields(RecorderConfig)} | {f.name for f in fields(ViewConfig)}) - {
         "view", "out_dir", "stats_interval_s", "max_envs_viewed", "drain_idle_s", "drain_max_s"}
     assert wanted - {"ident"} <= options and "ident" in options
+
+
+def test_each_command_reads_its_settings_from_its_config(tmp_path):
+    import json
+
+    from common import cli
+    from services.recorder.config import RecorderConfig, ReplayConfig, ViewConfig
+
+    # The view fields are options of `record` itself; the older nested spelling still builds the same config.
+    assert RecorderConfig(out_dir="x", view=ViewConfig(images="none")) == RecorderConfig(out_dir="x", images="none")
+    proc = subprocess.run([*VLNAV, "record", "--out", str(tmp_path / "o"), "--images", "png", "--id", "r2",
+                           "--print-config"], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0, proc.stderr
+    assert cli.build(RecorderConfig, json.loads(proc.stdout)) == RecorderConfig(
+        out_dir=str(tmp_path / "o"), images="png", ident="r2")
+    # A config file may spell the replay rate as the command line does.
+    (tmp_path / "replay.toml").write_text('files = ["a.mcap"]\nrate = "max"\n')
+    assert cli.load_config(ReplayConfig, tmp_path / "replay.toml").rate is None
+    proc = subprocess.run([*VLNAV, "replay", "a.mcap", "--rate", "0"], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2 and "'0'" in proc.stderr and "Traceback" not in proc.stderr

@@ -15,8 +15,8 @@ RUN = "recsim"
 
 
 def test_recording_a_real_sim_run_keeps_every_batch(tmp_path):
-    from services.bench import recorder as bench
     from common import dataset
+    from services.bench import recorder as bench
 
     hub = bus.free_tcp_endpoint()
     peer = ["--mode", "peer", "--connect", hub, "--listen", "tcp/127.0.0.1:0"]
