@@ -10,7 +10,6 @@ from typing import Any
 from common import keys
 from common.cli import opt
 from common.task import PROFILES
-
 from common.vocab import OBS_MODES
 
 

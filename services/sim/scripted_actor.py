@@ -11,26 +11,27 @@ being heard.
 
 from __future__ import annotations
 
+import functools
 import heapq
 import itertools
 import logging
-import math
 import threading
 import time
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from common import bus, keys, node as node_mod, task as task_mod
+from common import bus, keys
+from common import node as node_mod
+from common import task as task_mod
 from common.cli import opt
 from common.messages import ActBatch, EmbBatch, ObsBatch
+from common.pursuit import PursuitExpert
 
 logger = logging.getLogger(__name__)
 
 POLICIES = ("constant", "pursuit")
 
-_FWD = task_mod.STATE_INDEX["goal_forward_m"]
-_LEFT = task_mod.STATE_INDEX["goal_left_m"]
 
 
 @dataclass(frozen=True)
@@ -79,20 +80,21 @@ def parse_pair(text: str) -> tuple[float, float]:
     return left, right
 
 
-def pursuit(state: np.ndarray) -> np.ndarray:
-    """Wheel commands [n, 2] that turn the robot towards its goal and drive there (privileged state in)."""
-    bearing = np.arctan2(state[:, _LEFT], state[:, _FWD])
-    turn = np.clip(2.0 * bearing, -1.0, 1.0)
-    # Slow down while the goal is off to the side so the robot turns on the spot instead of circling.
-    forward = np.clip(1.0 - np.abs(bearing) / (math.pi / 4), 0.0, 1.0)
-    return np.clip(np.stack([forward - turn, forward + turn], axis=1), -1.0, 1.0).astype(np.float32)
+@functools.cache
+def pursuit_for(profile: str) -> PursuitExpert:
+    """The shared pursuit controller (common.pursuit) for a task profile; one that this build does not know
+    gets the controller that only drives at the goal."""
+    try:
+        return PursuitExpert(task_mod.get_profile(profile))
+    except ValueError:
+        return PursuitExpert()
 
 
 def act_for(cfg: ActorConfig, msg: ObsBatch | EmbBatch) -> ActBatch:
     """The answer of the scripted policy to one batch."""
     n = len(msg.env_ids)
     if cfg.policy == "pursuit" and isinstance(msg, ObsBatch):
-        actions = pursuit(np.asarray(msg.state, dtype=np.float64))
+        actions = pursuit_for(msg.profile).act(np.asarray(msg.state, dtype=np.float64))
     else:
         actions = np.tile(np.asarray(cfg.constant_action, dtype=np.float32), (n, 1))
     return ActBatch(run=msg.run, worker=msg.worker, seq=msg.seq, actor=cfg.actor,

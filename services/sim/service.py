@@ -20,9 +20,9 @@ from typing import Any
 
 import zenoh
 
-from common.routing import pick_encoder
 from common import bus, keys
 from common.messages import ActBatch, EmbBatch, MessageError, decode
+from common.routing import pick_encoder
 from services.sim.config import SimConfig
 from services.sim.worker import Pending, Rejected, SimWorker
 
@@ -64,7 +64,9 @@ def wait_for_services(session: zenoh.Session, cfg: SimConfig, stop: threading.Ev
     for spec in cfg.wait_for:
         kind, _, ident = spec.partition("/")
         with bus.LivenessWatch(session, cfg.run, kind) as watch:
-            present = (lambda ids: ident in ids) if ident else (lambda ids: bool(ids))
+            def present(ids: list[str], ident: str = ident) -> bool:  # bound now: the lambda runs in this pass only
+                return ident in ids if ident else bool(ids)
+
             if not present(watch.ids()):
                 logger.info("waiting for %s on run %s before the first episode", spec, cfg.run)
             while not watch.wait_for(present, timeout_s=3600.0, stop=stop):
@@ -102,7 +104,7 @@ class Mailbox:
             except zenoh.ZError:
                 logger.debug("subscriber already gone at close")
 
-    def __enter__(self) -> "Mailbox":
+    def __enter__(self) -> Mailbox:
         return self
 
     def __exit__(self, *exc: object) -> None:

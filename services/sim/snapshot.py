@@ -11,13 +11,14 @@ def write(out: Path, profile: str, seed: int, episode: int, steps: int, top_px: 
     """Drive episode ``episode`` of ``seed`` for ``steps`` pursuit steps, then write ego.png and top.png."""
     from PIL import Image
 
-    from common.task import get_profile
     from common.env import VecEnv
-    from services.sim.scripted_actor import pursuit
+    from common.pursuit import PursuitExpert
+    from common.task import get_profile
 
     if steps < 0:
         raise ValueError(f"steps must be >= 0, got {steps!r}")
     task = get_profile(profile)
+    expert = PursuitExpert(task)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     with VecEnv(task, 1, obs_mode="pixels") as env:
@@ -25,7 +26,7 @@ def write(out: Path, profile: str, seed: int, episode: int, steps: int, top_px: 
         for _ in range(steps):
             if env.done[0]:
                 break
-            env.step(pursuit(env.observe().state.astype(np.float64)))
+            env.step(expert.act(env.observe().state.astype(np.float64)))
         obs = env.observe()
         ego, top = obs.images[0], env.render_top(0, size=top_px)
     paths = [out / "ego.png", out / "top.png"]

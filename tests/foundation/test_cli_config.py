@@ -10,10 +10,10 @@ from pathlib import Path
 import pytest
 import typer
 from typer.testing import CliRunner
+from vlnav_testing import vlnav
 
 from common import cli
 from common.errors import RuntimeFailure, UserError
-from vlnav_testing import vlnav
 
 
 @dataclasses.dataclass(frozen=True)

@@ -9,8 +9,9 @@ import signal
 import subprocess
 import time
 
-from common import bus
 from vlnav_testing import VLNAV, vlnav
+
+from common import bus
 
 
 def _presence(connect: str, ident: str) -> None:

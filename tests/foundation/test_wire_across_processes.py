@@ -6,15 +6,15 @@ import multiprocessing as mp
 import time
 
 import pytest
+from wire_samples import all_messages
 
 from common import bus
 from common.messages import decode
-from wire_samples import all_messages
 
 KEY = "vlnav/test/wire"
 
 
-def _sender(cfg: bus.BusConfig, done: "mp.synchronize.Event") -> None:
+def _sender(cfg: bus.BusConfig, done: mp.synchronize.Event) -> None:
     with bus.open_session(cfg) as session:
         pub = bus.declare_publisher(session, KEY)
         deadline = time.monotonic() + 20

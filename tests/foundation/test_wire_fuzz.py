@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from wire_samples import all_messages
 
 from common.messages import KINDS, MessageError, decode
-from wire_samples import all_messages
 
 VALID = [m.encode() for m in all_messages()]
 FUZZ = settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
