@@ -274,6 +274,11 @@ def _parameter(cls: type, f: dataclasses.Field[Any], hint: Any, panel: str | Non
     if meta.choices:  # checked in config_from_options: this typer has no choice type for plain text
         help_text = f"{help_text} One of: {' | '.join(meta.choices)}."
     default = _cli_default(f, hint)
+    # A field without a default is required by the config, not by typer: a --config file may give it, and
+    # config_from_options names what is still missing.
+    required = default is dataclasses.MISSING
+    if required:
+        help_text, default = f"{help_text} (required)", None
     cli_tp, _ = _cli_type(f, hint)
     if meta.positional:
         info: Any = typer.Argument(help=help_text, metavar=f.name.upper(), show_default=False)
@@ -285,17 +290,13 @@ def _parameter(cls: type, f: dataclasses.Field[Any], hint: Any, panel: str | Non
         envvar = meta.envvar or ("VLNAV_RUN" if f.name == "run" else None)
         info = typer.Option(*names, envvar=envvar, rich_help_panel=panel, help=help_text,
                             show_default=default not in (None, "", [], ()))
-    if default is dataclasses.MISSING:
-        return inspect.Parameter(f.name, inspect.Parameter.KEYWORD_ONLY,
-                                 annotation=Annotated[cli_tp, info])
     annotation = Annotated[cli_tp if default is not None else Optional[cli_tp], info]  # type: ignore[valid-type]
     return inspect.Parameter(f.name, inspect.Parameter.KEYWORD_ONLY, annotation=annotation, default=default)
 
 
 def config_parameters(cls: type, panel: str | None = None) -> list[inspect.Parameter]:
     hints = _hints(cls)
-    params = [_parameter(cls, f, hints[f.name], panel) for f in cli_fields(cls)]
-    return sorted(params, key=lambda p: p.default is not inspect.Parameter.empty)  # required ones first
+    return [_parameter(cls, f, hints[f.name], panel) for f in cli_fields(cls)]
 
 
 def config_from_options(cls: type, options: dict[str, Any], config_file: str | None = None) -> Any:
@@ -314,6 +315,11 @@ def config_from_options(cls: type, options: dict[str, Any], config_file: str | N
             except ValueError as exc:
                 raise UserError(f"{flag_of(fields[name])}: {exc}") from None
         values[name] = value
+    missing = [f for f in cli_fields(cls) if f.name not in values
+               and f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING]
+    if missing:
+        names = ", ".join(f.name.upper() if field_opt(f).positional else flag_of(f) for f in missing)
+        raise UserError(f"missing {names} (give it on the command line or in --config)")
     return build(cls, values)
 
 

@@ -27,7 +27,6 @@ COMMAND_MODULES = (
     "services.encoder.commands",
     "services.recorder.commands",
     "services.learner.commands",
-    "services.evaluator.commands",
     "services.stack.commands",
     "services.bench.commands",
 )

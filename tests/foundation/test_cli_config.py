@@ -153,3 +153,26 @@ def test_tls_tooling_is_a_vlnav_command(tmp_path: Path) -> None:
     assert Path(out).read_text() == "alice:pw\n" and (Path(out).stat().st_mode & 0o777) == 0o600
     bad = vlnav("tls", "config", str(tmp_path / "x.json5"), "--ca", "/nonexistent.pem", check=False)
     assert bad.returncode == 2 and bad.stderr.strip().count("\n") == 0 and "not found" in bad.stderr
+
+
+@dataclasses.dataclass(frozen=True)
+class Needs:
+    """A command with a required field."""
+
+    out: str
+    """Where to write."""
+    n: int = 1
+    """How many."""
+
+
+def test_a_required_field_may_come_from_the_file_and_is_named_when_missing(tmp_path: Path) -> None:
+    seen = []
+    app = typer.Typer()
+    cli.register(app, cli.Command("needs", Needs, lambda cfg, inv: seen.append(cfg), bus=False))
+    app.command("other")(lambda: None)
+    res = CliRunner().invoke(app, ["needs"])
+    assert res.exit_code == 2 and "missing --out" in res.output
+    saved = cli.save_config(Needs(out="x", n=3), tmp_path / "needs.json")
+    assert CliRunner().invoke(app, ["needs", "--config", str(saved)]).exit_code == 0
+    assert seen[-1] == Needs(out="x", n=3)
+    assert "(required)" in _flat(CliRunner().invoke(app, ["needs", "--help"]).output)
