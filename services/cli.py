@@ -15,21 +15,14 @@ import typer
 
 from common import __version__
 from common.cli import register
+from services.stack.description import command_modules
 from services.bench.commands import install_suite as install_bench_suite
 
 log = logging.getLogger(__name__)
 
-COMMAND_MODULES = (
-    "services.commands",
-    "services.sim.commands",
-    "services.expert.commands",
-    "services.stack.expert_commands",
-    "services.encoder.commands",
-    "services.recorder.commands",
-    "services.learner.commands",
-    "services.stack.commands",
-    "services.bench.commands",
-)
+COMMAND_MODULES = ("services.commands", *command_modules(), "services.bench.commands")
+"""Every module with a COMMANDS tuple: the top-level tools, each package's ``commands``/``*_commands`` (found
+the same way the stack description finds them), the benchmarks."""
 
 app = typer.Typer(
     name="vlnav",
@@ -76,17 +69,8 @@ GROUPS: dict[str, typer.Typer] = {
 
 def _register_all() -> None:
     for name in COMMAND_MODULES:
-        try:
-            module = importlib.import_module(name)
-        except ModuleNotFoundError as exc:
-            if exc.name == name:  # not written yet (during the move to COMMANDS)
-                continue
-            raise
-        if hasattr(module, "COMMANDS"):
-            for cmd in module.COMMANDS:
-                register(app, cmd, GROUPS)
-        else:
-            module.register(app, bench_app)
+        for cmd in importlib.import_module(name).COMMANDS:
+            register(app, cmd, GROUPS)
     for name, group in GROUPS.items():
         if name != "bench" and group.registered_commands:  # bench was added above, before its commands
             app.add_typer(group, name=name)

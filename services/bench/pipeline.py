@@ -144,23 +144,27 @@ class StepLog:
 def pipeline_rate(model: str, workers: int, envs: int, splits: int, seconds: float, warmup_s: float,
                   checkpoint: Path, log_dir: Path, profile: str, max_wait_ms: float, threads: int) -> dict[str, Any]:
     """Steps/s of the whole loop with W sim workers, one encoder and one student, each its own process."""
+    from dataclasses import replace
+
+    from services.sim.config import SimConfig
+    from services.stack import description
     from services.stack.launcher import Launcher, hub_session
 
     run = f"{RUN}{workers}x{envs}s{splits}"
     with hub_session() as (session, hub), Launcher(log_dir / run, hub) as launcher:
         steps = StepLog()
         inboxes = [bus.Inbox(session, keys.act_all(run, "student")), bus.Inbox(session, keys.emb_all(run))]
-        launcher.start_vlnav("encoder", "encoder", "--run", run, "--model", model, "--device", "cpu",
-                             "--max-batch", str(workers * envs), "--max-wait-ms", str(max_wait_ms),
-                             "--threads", str(threads), "--log-level", "warning", service="encoder")
-        launcher.start_vlnav("student", "student", "--run", run, "--checkpoint", str(checkpoint),
-                             "--log-level", "warning", service="student")
+        quiet = {"log_level": "warning"}
+        launcher.start_service(replace(description.encoder(run, model, name="encoder", device="cpu",
+                                                           max_batch=workers * envs, max_wait_ms=max_wait_ms,
+                                                           threads=threads), **quiet))
+        launcher.start_service(replace(description.student(run, checkpoint, name="student"), **quiet))
         launcher.wait_alive(session, run, "encoder", 1, timeout_s=180)
         launcher.wait_alive(session, run, "student", 1, timeout_s=180)
-        for i in range(workers):
-            launcher.start_vlnav(f"sim{i}", "sim", "--run", run, "--profile", profile, "--envs", str(envs),
-                                 "--driver", "student", "--worker-index", str(i), "--num-workers", str(workers),
-                                 "--splits", str(splits), "--episodes", "0", "--log-level", "warning", service="sim")
+        base = SimConfig(run=run, profile=profile, num_envs=envs, driver="student", num_workers=workers,
+                         splits=splits, episodes=0)
+        for svc in description.sim_workers(base):
+            launcher.start_service(replace(svc, **quiet))
         launcher.wait_alive(session, run, "sim", workers, timeout_s=180)
         enc_before = _encoder_stats(session, run)
 

@@ -140,7 +140,7 @@ def start_recorder(hub: str, run: str, out_dir: str | Path, *extra: str, log_fil
 def writer_throughput(envs: int = 8, batches: int = 60, images: str = "raw") -> dict[str, Any]:
     """Payloads of real rendered batches pushed through a Recording, against only decoding them."""
     from common import messages
-    from services.recorder.config import RecorderConfig, ViewConfig
+    from services.recorder.config import RecorderConfig
     from services.recorder.writer import Recording
 
     payloads = _rendered_payloads(envs, min(batches, 20))
@@ -150,7 +150,7 @@ def writer_throughput(envs: int = 8, batches: int = 60, images: str = "raw") -> 
         messages.decode(p)
     decode_s = time.perf_counter() - t
     with tempfile.TemporaryDirectory(prefix="vlnav-bench-") as tmp:
-        cfg = RecorderConfig(run="bench", out_dir=tmp, view=ViewConfig(images=images))
+        cfg = RecorderConfig(run="bench", out_dir=tmp, images=images)
         t = time.perf_counter()
         with Recording(cfg) as rec:
             for p in payloads:

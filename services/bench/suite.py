@@ -12,7 +12,6 @@ from __future__ import annotations
 import importlib
 import json
 import os
-import platform
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -20,6 +19,7 @@ from pathlib import Path
 from types import ModuleType
 from typing import Any
 
+from common.machine import machine
 from services.bench.config import (
     EncoderBench,
     ExpertBench,
@@ -151,19 +151,6 @@ def load_average() -> list[float]:
 # --- reporting -------------------------------------------------------------------------------------------
 
 
-def machine() -> dict[str, Any]:
-    """What the figures were measured on."""
-    info: dict[str, Any] = {"host": platform.node(), "cpus": os.cpu_count(), "python": platform.python_version(),
-                            "platform": platform.platform(), "date": time.strftime("%Y-%m-%d %H:%M:%S")}
-    try:
-        import torch
-
-        info["torch"] = torch.__version__
-        if torch.cuda.is_available():
-            info["gpu"] = torch.cuda.get_device_name(0)
-    except ImportError:
-        pass
-    return info
 
 
 def table(rows: list[dict[str, Any]], columns: list[str] | None = None) -> str:

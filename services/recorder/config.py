@@ -7,7 +7,7 @@ their options too (``--images``, ``--raw-bus``, ``--path-every-steps``, ``--max-
 
 from __future__ import annotations
 
-from dataclasses import InitVar, dataclass, field, fields
+from dataclasses import dataclass, field
 from typing import Any
 
 from common import keys
@@ -54,7 +54,6 @@ class ViewConfig:
         _int_in("max_envs_viewed", self.max_envs_viewed, 0)
 
 
-VIEW_FIELDS = tuple(f.name for f in fields(ViewConfig))
 
 
 @dataclass(frozen=True)
@@ -98,13 +97,8 @@ class RecorderConfig(ViewConfig):
     SCHED_IDLE: it runs when a core would otherwise idle, and a waking sim or encoder thread takes the core
     back at once), low (niceness 10) or normal. Whatever it falls behind is bounded by its inbox, and then
     backpressure, not loss, slows the run."""
-    view: InitVar[ViewConfig | None] = None
-    """Deprecated spelling of the view fields (``view=ViewConfig(images=...)``): its values replace them."""
 
-    def __post_init__(self, view: ViewConfig | None = None) -> None:
-        if view is not None:
-            for name in VIEW_FIELDS:
-                object.__setattr__(self, name, getattr(view, name))
+    def __post_init__(self) -> None:
         super().__post_init__()
         keys.chunk(self.run, "run name")
         keys.chunk(self.ident, "recorder id")

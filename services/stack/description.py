@@ -48,7 +48,7 @@ class Service:
         """`vlnav` arguments that start this service from ``config_file`` (bus options not included)."""
         path, _cmd = self.command
         level = ["--log-level", self.log_level] if self.log_level else []
-        return [*path, *required_argv(self.config), "--config", str(config_file), *level]
+        return [*path, "--config", str(config_file), *level]
 
     @property
     def joins_bus(self) -> bool:
@@ -68,23 +68,6 @@ def command_modules() -> list[str]:
         names += [f"services.{pkg.name}.{m.name}" for m in pkgutil.iter_modules([str(folder)])
                   if m.name == "commands" or m.name.endswith("_commands")]
     return sorted(names)
-
-
-def required_argv(cfg: Any) -> list[str]:
-    """The fields without a default, as options: the CLI asks for those on the command line even when the
-    --config file holds them (common.cli makes such a field a required option)."""
-    from common.cli import cli_fields, field_opt, flag_of, to_dict
-
-    plain, positional, options = to_dict(cfg), [], []
-    for f in cli_fields(type(cfg)):
-        if f.default is not dataclasses.MISSING or f.default_factory is not dataclasses.MISSING:
-            continue
-        values = plain[f.name] if isinstance(plain[f.name], list) else [plain[f.name]]
-        if field_opt(f).positional:
-            positional += [str(v) for v in values]
-        else:
-            options += [a for v in values for a in (flag_of(f), str(v))]
-    return [*positional, *options]
 
 
 @functools.cache

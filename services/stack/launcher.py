@@ -138,11 +138,6 @@ class Launcher:
             self.stop([svc.name])
         return child
 
-    def start_vlnav(self, name: str, *args: str, service: str | None = None) -> Child:
-        """Start `vlnav <args>` on the mesh. Only for a caller not yet moved to ``start_service``
-        (services/bench/pipeline.py)."""
-        return self.start(name, vlnav_argv(*args), service=service)
-
     # --- waiting ------------------------------------------------------------------------------------
 
     def check(self, names: list[str] | None = None) -> None:

@@ -12,18 +12,17 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
-import os
-import platform
 import re
 import threading
 import time
 from collections.abc import Callable, Iterator
-from contextlib import contextmanager, suppress
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
 from common.cli import to_dict
 from common.errors import RuntimeFailure
+from common.machine import describe
 from common.vocab import EmbeddingKind, PromptStyle
 from services.evaluator.service import EpisodeCollector, EvaluationError
 from services.stack import description
@@ -262,17 +261,6 @@ def _demo_summary(records: list[dict[str, Any]]) -> dict[str, Any]:
             "steps_total": int(sum(r["steps"] for r in records))}
 
 
-def _machine() -> str:
-    """Where the run happened, as the report names it (host, CPUs, the GPU when torch sees one)."""
-    gpu = ""
-    with suppress(ImportError):
-        import torch
-
-        if torch.cuda.is_available():
-            gpu = ", " + torch.cuda.get_device_name(0)
-    return f"{platform.node()} ({os.cpu_count()} CPUs{gpu})"
-
-
 def pipeline_meta(cfg: PipelineConfig) -> dict[str, Any]:
     from common import __version__
 
@@ -281,6 +269,6 @@ def pipeline_meta(cfg: PipelineConfig) -> dict[str, Any]:
         "prompt_style": "spatial (paper); controls: color-only, text-only, image-only" if cfg.controls
         else "spatial", "seed": cfg.eval_seed, "train_episodes": cfg.train_episodes,
         "eval_episodes": cfg.eval_episodes, "vlnav_version": __version__, "date": time.strftime("%Y-%m-%d %H:%M:%S"),
-        "machine": _machine(), "train_seed": cfg.train_seed, "expert": cfg.expert_policy,
+        "machine": describe(), "train_seed": cfg.train_seed, "expert": cfg.expert_policy,
         "sim workers x envs": f"{cfg.num_workers} x {cfg.num_envs or 'auto'}", "bc epochs": cfg.epochs,
     }

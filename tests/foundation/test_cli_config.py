@@ -126,10 +126,7 @@ def _all_commands() -> list[tuple[str, cli.Command]]:
 
     out = []
     for name in vcli.COMMAND_MODULES:
-        try:
-            module = importlib.import_module(name)
-        except ModuleNotFoundError:  # a slot not filled in this build
-            continue
+        module = importlib.import_module(name)
         for cmd in getattr(module, "COMMANDS", ()):
             out.append((" ".join(filter(None, (cmd.group, cmd.name))), cmd))
     return out

@@ -179,8 +179,7 @@ def test_each_command_reads_its_settings_from_its_config(tmp_path):
     from common import cli
     from services.recorder.config import RecorderConfig, ReplayConfig, ViewConfig
 
-    # The view fields are options of `record` itself; the older nested spelling still builds the same config.
-    assert RecorderConfig(out_dir="x", view=ViewConfig(images="none")) == RecorderConfig(out_dir="x", images="none")
+    # The view fields are options of `record` itself.
     proc = subprocess.run([*VLNAV, "record", "--out", str(tmp_path / "o"), "--images", "png", "--id", "r2",
                            "--print-config"], capture_output=True, text=True, timeout=60)
     assert proc.returncode == 0, proc.stderr
