@@ -56,8 +56,10 @@ LOOK_ASSETS_XML = """    <texture name="sky" type="skybox" builtin="gradient" rg
 
 def sun_xml(shadows: bool) -> str:
     # Tilted: a straight-down light gives shadow acne when shadows are on.
-    return ('    <light name="sun" directional="true" pos="0 0 3" dir="0.4 0.3 -1" diffuse="0.6 0.6 0.6"\n'
-            f'           specular="0.1 0.1 0.1" castshadow="{"true" if shadows else "false"}"/>')
+    return (
+        '    <light name="sun" directional="true" pos="0 0 3" dir="0.4 0.3 -1" diffuse="0.6 0.6 0.6"\n'
+        f'           specular="0.1 0.1 0.1" castshadow="{"true" if shadows else "false"}"/>'
+    )
 
 
 def build_mjcf(task: Task) -> str:
@@ -74,7 +76,7 @@ def build_mjcf(task: Task) -> str:
     spheres = "\n".join(
         f'    <geom name="{sphere_geom_name(i)}" class="target" pos="{_vec(x, y, task.sphere_radius_m)}" '
         f'rgba="{_vec(*rgba)}"/>'
-        for i, ((x, y), rgba) in enumerate(zip(task.sphere_xy_m, task.sphere_rgba))
+        for i, ((x, y), rgba) in enumerate(zip(task.sphere_xy_m, task.sphere_rgba, strict=True))
     )
     top_z = top_camera_height_m(task)
     return f"""<mujoco model="vlnav_{task.name}">

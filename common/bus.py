@@ -20,9 +20,10 @@ import socket
 import sys
 import threading
 import time
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterator
+from typing import Any
 
 import zenoh
 
@@ -68,7 +69,7 @@ class BusConfig:
             raise ValueError(f"zenoh config file not found: {self.config_file!r}")
 
     @classmethod
-    def from_env(cls, environ: dict[str, str] | None = None, **overrides: Any) -> "BusConfig":
+    def from_env(cls, environ: dict[str, str] | None = None, **overrides: Any) -> BusConfig:
         """Defaults, then VLNAV_MODE / VLNAV_LISTEN / VLNAV_CONNECT (comma separated) / VLNAV_MULTICAST /
         VLNAV_ZENOH_CONFIG, then ``overrides`` whose value is not None."""
         env = os.environ if environ is None else environ
@@ -127,8 +128,9 @@ def open_session(cfg: BusConfig) -> Iterator[zenoh.Session]:
                     f"connect={list(cfg.connect)}): {exc}"
                 ) from None
             if not said:
-                log.info("no router at %s yet; retrying for up to %.0f s", ", ".join(cfg.connect),
-                         cfg.connect_timeout_s)
+                log.info(
+                    "no router at %s yet; retrying for up to %.0f s", ", ".join(cfg.connect), cfg.connect_timeout_s
+                )
                 said = True
             time.sleep(0.25)
     try:
@@ -249,7 +251,7 @@ class Inbox:
         with contextlib.suppress(zenoh.ZError):
             self._sub.undeclare()
 
-    def __enter__(self) -> "Inbox":
+    def __enter__(self) -> Inbox:
         return self
 
     def __exit__(self, *exc: Any) -> None:
@@ -261,8 +263,13 @@ class Inbox:
 
 def service_identity(service: str, ident: str, run: str) -> dict[str, Any]:
     return {
-        "service": service, "id": ident, "run": run, "host": socket.gethostname(), "pid": os.getpid(),
-        "started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "version": __version__,
+        "service": service,
+        "id": ident,
+        "run": run,
+        "host": socket.gethostname(),
+        "pid": os.getpid(),
+        "started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        "version": __version__,
     }
 
 
@@ -274,8 +281,14 @@ class Presence:
     start time, version, stats).
     """
 
-    def __init__(self, session: zenoh.Session, run: str, service: str, ident: str,
-                 stats: Callable[[], dict[str, Any]] | None = None) -> None:
+    def __init__(
+        self,
+        session: zenoh.Session,
+        run: str,
+        service: str,
+        ident: str,
+        stats: Callable[[], dict[str, Any]] | None = None,
+    ) -> None:
         from common import keys  # keys imports nothing heavy; kept local to avoid a cycle in docs tools
 
         self.identity = service_identity(service, ident, run)
@@ -298,7 +311,7 @@ class Presence:
         with contextlib.suppress(zenoh.ZError):
             self._token.undeclare()
 
-    def __enter__(self) -> "Presence":
+    def __enter__(self) -> Presence:
         return self
 
     def __exit__(self, *exc: Any) -> None:
@@ -311,7 +324,9 @@ def _json_default(o: Any) -> Any:
     return str(o)
 
 
-def alive(session: zenoh.Session, run: str = "*", service: str = "*", timeout_s: float = 1.0) -> list[tuple[str, str, str]]:
+def alive(
+    session: zenoh.Session, run: str = "*", service: str = "*", timeout_s: float = 1.0
+) -> list[tuple[str, str, str]]:
     """(run, service, id) of every live token matching; the liveliness set, not a cached view."""
     from common import keys
 
@@ -361,7 +376,9 @@ class LivenessWatch:
         with self._lock:
             return sorted(self._ids)
 
-    def wait_for(self, predicate: Callable[[list[str]], bool], timeout_s: float, stop: threading.Event | None = None) -> bool:
+    def wait_for(
+        self, predicate: Callable[[list[str]], bool], timeout_s: float, stop: threading.Event | None = None
+    ) -> bool:
         deadline = time.monotonic() + timeout_s
         while not predicate(self.ids()):
             left = deadline - time.monotonic()
@@ -375,7 +392,7 @@ class LivenessWatch:
         with contextlib.suppress(zenoh.ZError):
             self._sub.undeclare()
 
-    def __enter__(self) -> "LivenessWatch":
+    def __enter__(self) -> LivenessWatch:
         return self
 
     def __exit__(self, *exc: Any) -> None:

@@ -27,7 +27,7 @@ import types
 import typing
 from collections.abc import Callable
 from pathlib import Path
-from typing import Annotated, Any, Optional, Union
+from typing import Annotated, Any, Union
 
 import typer
 
@@ -87,10 +87,14 @@ def field_docs(cls: type) -> dict[str, str]:
         except (OSError, TypeError):  # no source (frozen app): help falls back to the name
             continue
         body = tree.body[0].body if tree.body and isinstance(tree.body[0], ast.ClassDef) else []
-        for node, nxt in zip(body, body[1:]):
-            if (isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name)
-                    and isinstance(nxt, ast.Expr) and isinstance(nxt.value, ast.Constant)
-                    and isinstance(nxt.value.value, str)):
+        for node, nxt in zip(body, body[1:], strict=False):
+            if (
+                isinstance(node, ast.AnnAssign)
+                and isinstance(node.target, ast.Name)
+                and isinstance(nxt, ast.Expr)
+                and isinstance(nxt.value, ast.Constant)
+                and isinstance(nxt.value.value, str)
+            ):
                 docs[node.target.id] = inspect.cleandoc(nxt.value.value)
     return docs
 
@@ -132,7 +136,7 @@ def coerce(tp: Any, value: Any) -> Any:
             return tuple(coerce(args[0], v) for v in value)
         if args and len(args) != len(value):
             raise UserError(f"expected {len(args)} values, got {value!r}")
-        return tuple(coerce(a, v) for a, v in zip(args, value)) if args else tuple(value)
+        return tuple(coerce(a, v) for a, v in zip(args, value, strict=True)) if args else tuple(value)
     if isinstance(tp, type) and issubclass(tp, enum.Enum):
         return value if isinstance(value, tp) else tp(value)
     if tp is Path:
@@ -144,6 +148,7 @@ def coerce(tp: Any, value: Any) -> Any:
 
 def to_dict(cfg: Any) -> dict[str, Any]:
     """A config as JSON-able values (tuples as lists, Paths and Enums as text)."""
+
     def plain(v: Any) -> Any:
         if isinstance(v, (list, tuple)):
             return [plain(x) for x in v]
@@ -154,6 +159,7 @@ def to_dict(cfg: Any) -> dict[str, Any]:
         if dataclasses.is_dataclass(v) and not isinstance(v, type):
             return to_dict(v)
         return v
+
     return {f.name: plain(getattr(cfg, f.name)) for f in dataclasses.fields(cfg) if f.init}
 
 
@@ -209,8 +215,11 @@ def to_argv(cfg: Any) -> list[str]:
     positional: list[str] = []
     for f in cli_fields(type(cfg)):
         meta, value = field_opt(f), getattr(cfg, f.name)
-        default = f.default if f.default is not dataclasses.MISSING else (
-            f.default_factory() if f.default_factory is not dataclasses.MISSING else dataclasses.MISSING)
+        default = (
+            f.default
+            if f.default is not dataclasses.MISSING
+            else (f.default_factory() if f.default_factory is not dataclasses.MISSING else dataclasses.MISSING)
+        )
         if value == default and not meta.positional:
             continue
         if meta.parse is not None:
@@ -220,8 +229,11 @@ def to_argv(cfg: Any) -> list[str]:
             positional += [str(v) for v in plain] if isinstance(plain, list) else [str(plain)]
         elif isinstance(value, bool):
             argv.append(flag_of(f) if value else "--no-" + flag_of(f)[2:])
-        elif isinstance(plain, list) and typing.get_origin(_strip_optional(_hints(type(cfg))[f.name])[0]) is tuple \
-                and typing.get_args(_strip_optional(_hints(type(cfg))[f.name])[0])[-1] is Ellipsis:
+        elif (
+            isinstance(plain, list)
+            and typing.get_origin(_strip_optional(_hints(type(cfg))[f.name])[0]) is tuple
+            and typing.get_args(_strip_optional(_hints(type(cfg))[f.name])[0])[-1] is Ellipsis
+        ):
             for v in plain:
                 argv += [flag_of(f), str(v)]
         elif isinstance(plain, list):
@@ -288,9 +300,10 @@ def _parameter(cls: type, f: dataclasses.Field[Any], hint: Any, panel: str | Non
         if base is bool and meta.parse is None:
             names = [f"{flag_of(f)}/--no-{flag_of(f)[2:]}", *meta.aliases]
         envvar = meta.envvar or ("VLNAV_RUN" if f.name == "run" else None)
-        info = typer.Option(*names, envvar=envvar, rich_help_panel=panel, help=help_text,
-                            show_default=default not in (None, "", [], ()))
-    annotation = Annotated[cli_tp if default is not None else Optional[cli_tp], info]  # type: ignore[valid-type]
+        info = typer.Option(
+            *names, envvar=envvar, rich_help_panel=panel, help=help_text, show_default=default not in (None, "", [], ())
+        )
+    annotation = Annotated[cli_tp if default is not None else cli_tp | None, info]  # type: ignore[valid-type]
     return inspect.Parameter(f.name, inspect.Parameter.KEYWORD_ONLY, annotation=annotation, default=default)
 
 
@@ -315,8 +328,11 @@ def config_from_options(cls: type, options: dict[str, Any], config_file: str | N
             except ValueError as exc:
                 raise UserError(f"{flag_of(fields[name])}: {exc}") from None
         values[name] = value
-    missing = [f for f in cli_fields(cls) if f.name not in values
-               and f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING]
+    missing = [
+        f
+        for f in cli_fields(cls)
+        if f.name not in values and f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING
+    ]
     if missing:
         names = ", ".join(f.name.upper() if field_opt(f).positional else flag_of(f) for f in missing)
         raise UserError(f"missing {names} (give it on the command line or in --config)")
@@ -326,28 +342,79 @@ def config_from_options(cls: type, options: dict[str, Any], config_file: str | N
 # --- the shared options -----------------------------------------------------------------------------------
 
 BUS_PANEL = "Bus"
-Mode = Annotated[Optional[str], typer.Option("--mode", help="Zenoh mode: peer | client | router. Env VLNAV_MODE.", rich_help_panel=BUS_PANEL)]
-Listen = Annotated[Optional[list[str]], typer.Option("--listen", help="Endpoint to listen on (repeatable), e.g. tcp/127.0.0.1:7447. Env VLNAV_LISTEN.", rich_help_panel=BUS_PANEL)]
-Connect = Annotated[Optional[list[str]], typer.Option("--connect", help=f"Endpoint to connect to (repeatable). Env VLNAV_CONNECT. Default {DEFAULT_CONNECT} when neither listen nor connect is set.", rich_help_panel=BUS_PANEL)]
-ZenohConfig = Annotated[Optional[str], typer.Option("--zenoh-config", help="JSON5 zenoh config file applied first (TLS, auth). Env VLNAV_ZENOH_CONFIG.", rich_help_panel=BUS_PANEL)]
-Multicast = Annotated[Optional[bool], typer.Option("--multicast/--no-multicast", help="Multicast scouting (off by default). Env VLNAV_MULTICAST.", rich_help_panel=BUS_PANEL)]
-Run = Annotated[str, typer.Option("--run", help="Run name: every key of a run starts with vlnav/<run>/. Env VLNAV_RUN.", envvar="VLNAV_RUN")]
+Mode = Annotated[
+    str | None,
+    typer.Option("--mode", help="Zenoh mode: peer | client | router. Env VLNAV_MODE.", rich_help_panel=BUS_PANEL),
+]
+Listen = Annotated[
+    list[str] | None,
+    typer.Option(
+        "--listen",
+        help="Endpoint to listen on (repeatable), e.g. tcp/127.0.0.1:7447. Env VLNAV_LISTEN.",
+        rich_help_panel=BUS_PANEL,
+    ),
+]
+Connect = Annotated[
+    list[str] | None,
+    typer.Option(
+        "--connect",
+        help=f"Endpoint to connect to (repeatable). Env VLNAV_CONNECT. Default {DEFAULT_CONNECT} when neither listen nor connect is set.",
+        rich_help_panel=BUS_PANEL,
+    ),
+]
+ZenohConfig = Annotated[
+    str | None,
+    typer.Option(
+        "--zenoh-config",
+        help="JSON5 zenoh config file applied first (TLS, auth). Env VLNAV_ZENOH_CONFIG.",
+        rich_help_panel=BUS_PANEL,
+    ),
+]
+Multicast = Annotated[
+    bool | None,
+    typer.Option(
+        "--multicast/--no-multicast",
+        help="Multicast scouting (off by default). Env VLNAV_MULTICAST.",
+        rich_help_panel=BUS_PANEL,
+    ),
+]
+Run = Annotated[
+    str,
+    typer.Option(
+        "--run", help="Run name: every key of a run starts with vlnav/<run>/. Env VLNAV_RUN.", envvar="VLNAV_RUN"
+    ),
+]
 LogLevel = Annotated[str, typer.Option("--log-level", help="debug | info | warning | error", envvar="VLNAV_LOG_LEVEL")]
-ConfigFile = Annotated[Optional[str], typer.Option("--config", help="JSON or TOML file of this command's settings; options given here override it.")]
+ConfigFile = Annotated[
+    str | None,
+    typer.Option("--config", help="JSON or TOML file of this command's settings; options given here override it."),
+]
 PrintConfig = Annotated[bool, typer.Option("--print-config", help="Print the resolved settings as JSON and exit.")]
 
 _BUS_NAMES = ("mode", "listen", "connect", "zenoh_config", "multicast")
 _COMMON_NAMES = ("log_level", "config", "print_config")
 
 
-def bus_config(mode: str | None, listen: list[str] | None, connect: list[str] | None,
-               zenoh_config: str | None, multicast: bool | None) -> BusConfig:
+def bus_config(
+    mode: str | None,
+    listen: list[str] | None,
+    connect: list[str] | None,
+    zenoh_config: str | None,
+    multicast: bool | None,
+) -> BusConfig:
     """BusConfig from CLI options over the environment; a UserError on bad settings."""
     try:
-        cfg = BusConfig.from_env(mode=mode, listen=tuple(listen or ()), connect=tuple(connect or ()),
-                                 config_file=zenoh_config, multicast=multicast)
+        cfg = BusConfig.from_env(
+            mode=mode,
+            listen=tuple(listen or ()),
+            connect=tuple(connect or ()),
+            config_file=zenoh_config,
+            multicast=multicast,
+        )
         if not cfg.listen and not cfg.connect and not cfg.multicast and not cfg.config_file and cfg.mode != "router":
-            cfg = BusConfig.from_env(mode=mode, connect=(DEFAULT_CONNECT,), config_file=zenoh_config, multicast=multicast)
+            cfg = BusConfig.from_env(
+                mode=mode, connect=(DEFAULT_CONNECT,), config_file=zenoh_config, multicast=multicast
+            )
     except ValueError as exc:
         raise UserError(str(exc)) from None
     return cfg
@@ -363,7 +430,9 @@ def setup_logging(service: str, level: str = "info") -> None:
     if level.lower() not in LOG_LEVELS or not isinstance(numeric, int):
         raise UserError(f"--log-level must be one of {'|'.join(LOG_LEVELS)}, got {level!r}")
     logging.basicConfig(
-        level=numeric, stream=sys.stderr, force=True,
+        level=numeric,
+        stream=sys.stderr,
+        force=True,
         format=f"%(asctime)s {service}[{os.getpid()}] %(levelname)s %(name)s: %(message)s",
     )
     for name in QUIET_LOGGERS:
@@ -443,16 +512,28 @@ def build_command(app: typer.Typer, cmd: Command) -> Callable[..., None]:
     for pname, annotation in extra.items():
         default = False if typing.get_args(annotation)[0] is bool else None
         params.append(inspect.Parameter(pname, inspect.Parameter.KEYWORD_ONLY, annotation=annotation, default=default))
-    common_params: dict[str, tuple[Any, Any]] = {"config": (ConfigFile, None), "print_config": (PrintConfig, False),
-                                                 "log_level": (LogLevel, cmd.log_level)}
+    common_params: dict[str, tuple[Any, Any]] = {
+        "config": (ConfigFile, None),
+        "print_config": (PrintConfig, False),
+        "log_level": (LogLevel, cmd.log_level),
+    }
     if cmd.bus:
-        common_params.update({"mode": (Mode, None), "listen": (Listen, None), "connect": (Connect, None),
-                              "zenoh_config": (ZenohConfig, None), "multicast": (Multicast, None)})
+        common_params.update(
+            {
+                "mode": (Mode, None),
+                "listen": (Listen, None),
+                "connect": (Connect, None),
+                "zenoh_config": (ZenohConfig, None),
+                "multicast": (Multicast, None),
+            }
+        )
     clash = set(common_params) & {p.name for p in params}
     if clash:
         raise TypeError(f"{cls.__name__}: field(s) {sorted(clash)} clash with the shared options")
-    params += [inspect.Parameter(n, inspect.Parameter.KEYWORD_ONLY, annotation=a, default=d)
-               for n, (a, d) in common_params.items()]
+    params += [
+        inspect.Parameter(n, inspect.Parameter.KEYWORD_ONLY, annotation=a, default=d)
+        for n, (a, d) in common_params.items()
+    ]
 
     def callback(ctx: typer.Context, **kwargs: Any) -> None:
         try:
@@ -490,8 +571,14 @@ class InProcess:
     """A command body running in a thread of this process, with its own stop event: the serial mode of the
     launcher, for tests that would rather not pay a process start per service."""
 
-    def __init__(self, cmd: Command, cfg: Any, bus_cfg: BusConfig | None, name: str | None = None,
-                 extra: dict[str, Any] | None = None) -> None:
+    def __init__(
+        self,
+        cmd: Command,
+        cfg: Any,
+        bus_cfg: BusConfig | None,
+        name: str | None = None,
+        extra: dict[str, Any] | None = None,
+    ) -> None:
         self.name = name or cmd.name
         self.stop_event = threading.Event()
         self.error: BaseException | None = None

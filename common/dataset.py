@@ -109,7 +109,8 @@ def _iter_file(path: Path, kinds: tuple[str, ...] | None) -> Iterator[tuple[str,
         n = 0
         try:
             for _schema, channel, message in NonSeekingReader(f, validate_crcs=True).iter_messages(
-                    log_time_order=False):
+                log_time_order=False
+            ):
                 n += 1
                 if keep(channel.topic):
                     yield channel.topic, message.data
@@ -117,8 +118,12 @@ def _iter_file(path: Path, kinds: tuple[str, ...] | None) -> Iterator[tuple[str,
             reason = str(exc) or type(exc).__name__
             if n == 0:
                 raise RecordingError(f"{path}: not a readable MCAP recording: {reason}") from None
-            log.warning("%s: no summary (the recorder was killed?); read %d messages up to the damaged end (%s)",
-                        path, n, reason)
+            log.warning(
+                "%s: no summary (the recorder was killed?); read %d messages up to the damaged end (%s)",
+                path,
+                n,
+                reason,
+            )
             return
         log.warning("%s: no summary (the recorder was killed?); read %d messages linearly", path, n)
 
@@ -193,8 +198,9 @@ class Demonstrations:
         return len(self.actions)
 
 
-def iter_demonstrations(paths: Iterable[str | Path], actor: str = "expert", outcomes: Iterable[str] | None = None,
-                        block_rows: int = 8192) -> Iterator[Demonstrations]:
+def iter_demonstrations(
+    paths: Iterable[str | Path], actor: str = "expert", outcomes: Iterable[str] | None = None, block_rows: int = 8192
+) -> Iterator[Demonstrations]:
     """Blocks of at most ``block_rows`` joined rows, streamed (memory holds the not yet joined batches only).
 
     An embedding batch and an action batch join on (run, worker, seq); rows join on env_id. Batches published
@@ -237,8 +243,13 @@ def iter_demonstrations(paths: Iterable[str | Path], actor: str = "expert", outc
 _Batch = TypeVar("_Batch", EmbBatch, ActBatch)
 
 
-def _admit(table: dict[tuple[str, str, int], _Batch], m: _Batch, joined: set[tuple[str, str, int]],
-           stats: dict[str, int], stat: str) -> tuple[str, str, int] | None:
+def _admit(
+    table: dict[tuple[str, str, int], _Batch],
+    m: _Batch,
+    joined: set[tuple[str, str, int]],
+    stats: dict[str, int],
+    stat: str,
+) -> tuple[str, str, int] | None:
     """Keep ``m`` in ``table`` under its (run, worker, seq) and return that, or count it as a duplicate (a
     failover resend) and return None."""
     ident = (m.run, m.worker, m.seq)
@@ -250,7 +261,9 @@ def _admit(table: dict[tuple[str, str, int], _Batch], m: _Batch, joined: set[tup
     return ident
 
 
-def _join(e: EmbBatch, a: ActBatch, keep: set[tuple[str, int]] | None, stats: dict[str, int]) -> dict[str, np.ndarray] | None:
+def _join(
+    e: EmbBatch, a: ActBatch, keep: set[tuple[str, int]] | None, stats: dict[str, int]
+) -> dict[str, np.ndarray] | None:
     pos = {int(env): i for i, env in enumerate(a.env_ids)}
     erows = [i for i, env in enumerate(e.env_ids) if int(env) in pos]
     if keep is not None:
@@ -261,17 +274,27 @@ def _join(e: EmbBatch, a: ActBatch, keep: set[tuple[str, int]] | None, stats: di
         return None
     idx = np.asarray(erows)
     arows = np.asarray([pos[int(e.env_ids[i])] for i in erows])
-    return {"emb": e.emb[idx], "actions": a.actions[arows].astype(np.float32), "episodes": e.episodes[idx],
-            "episode_steps": e.episode_steps[idx], "env_ids": e.env_ids[idx],
-            "seqs": np.full(len(idx), e.seq, dtype=np.int64), "workers": np.full(len(idx), e.worker, dtype=object)}
+    return {
+        "emb": e.emb[idx],
+        "actions": a.actions[arows].astype(np.float32),
+        "episodes": e.episodes[idx],
+        "episode_steps": e.episode_steps[idx],
+        "env_ids": e.env_ids[idx],
+        "seqs": np.full(len(idx), e.seq, dtype=np.int64),
+        "workers": np.full(len(idx), e.worker, dtype=object),
+    }
 
 
-def _demos(buf: list[dict[str, np.ndarray]], model: str | None, kind: str | None, files: list[Path],
-           stats: dict[str, int]) -> Demonstrations:
+def _demos(
+    buf: list[dict[str, np.ndarray]], model: str | None, kind: str | None, files: list[Path], stats: dict[str, int]
+) -> Demonstrations:
     names = ("emb", "actions", "episodes", "episode_steps", "env_ids", "seqs", "workers")
     if not buf:
-        empty = {"emb": np.zeros((0, 0), np.float32), "actions": np.zeros((0, 2), np.float32),
-                 "workers": np.zeros(0, dtype=object)}
+        empty = {
+            "emb": np.zeros((0, 0), np.float32),
+            "actions": np.zeros((0, 2), np.float32),
+            "workers": np.zeros(0, dtype=object),
+        }
         arrays = {n: empty.get(n, np.zeros(0, np.int64)) for n in names}
     else:
         arrays = {n: np.concatenate([b[n] for b in buf]) for n in names}
@@ -279,8 +302,9 @@ def _demos(buf: list[dict[str, np.ndarray]], model: str | None, kind: str | None
     return Demonstrations(**arrays, model=model, kind=kind, files=[str(f) for f in files], stats=dict(stats))
 
 
-def load(paths: str | Path | Iterable[str | Path], actor: str = "expert",
-         outcomes: Iterable[str] | None = None) -> Demonstrations:
+def load(
+    paths: str | Path | Iterable[str | Path], actor: str = "expert", outcomes: Iterable[str] | None = None
+) -> Demonstrations:
     """Every joined row of the recordings in memory (see :func:`iter_demonstrations`)."""
     if isinstance(paths, (str, Path)):
         paths = [paths]
@@ -296,8 +320,9 @@ def load(paths: str | Path | Iterable[str | Path], actor: str = "expert",
 # --- observations ----------------------------------------------------------------------------------
 
 
-def iter_observations(paths: Iterable[str | Path], outcomes: Iterable[str] | None = None,
-                      with_records: bool = False) -> Iterator[Any]:
+def iter_observations(
+    paths: Iterable[str | Path], outcomes: Iterable[str] | None = None, with_records: bool = False
+) -> Iterator[Any]:
     """Observation batches (images, instructions, state, ids), each (run, worker, seq) once, in file order.
 
     With ``outcomes``, rows of other episodes are removed (batches left empty are skipped). With
@@ -323,7 +348,18 @@ def iter_observations(paths: Iterable[str | Path], outcomes: Iterable[str] | Non
 
 
 def _select_rows(m: ObsBatch, idx: np.ndarray) -> ObsBatch:
-    return ObsBatch(run=m.run, worker=m.worker, seq=m.seq, driver=m.driver, profile=m.profile,
-                    env_ids=m.env_ids[idx], episodes=m.episodes[idx], episode_steps=m.episode_steps[idx],
-                    targets=m.targets[idx], state=m.state[idx], instructions=[m.instructions[i] for i in idx],
-                    images=None if m.images is None else m.images[idx], t_ns=m.t_ns)
+    return ObsBatch(
+        run=m.run,
+        worker=m.worker,
+        seq=m.seq,
+        driver=m.driver,
+        profile=m.profile,
+        env_ids=m.env_ids[idx],
+        episodes=m.episodes[idx],
+        episode_steps=m.episode_steps[idx],
+        targets=m.targets[idx],
+        state=m.state[idx],
+        instructions=[m.instructions[i] for i in idx],
+        images=None if m.images is None else m.images[idx],
+        t_ns=m.t_ns,
+    )

@@ -10,18 +10,18 @@ from __future__ import annotations
 
 import logging
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 
+from common import arena
 from common import task as task_mod
 from common.task import EpisodeSpec, Task
-from common import arena
+from common.vocab import OBS_MODES
 
 logger = logging.getLogger(__name__)
-
-from common.vocab import OBS_MODES
 
 
 @dataclass(frozen=True)
@@ -149,8 +149,8 @@ class VecEnv:
         d = self._datas[i]
         mujoco.mj_resetData(self.model, d)
         q = self._root_qpos
-        d.qpos[q:q + 3] = (spec.x, spec.y, arena.ROBOT_REST_Z_M)
-        d.qpos[q + 3:q + 7] = (math.cos(spec.yaw / 2.0), 0.0, 0.0, math.sin(spec.yaw / 2.0))
+        d.qpos[q : q + 3] = (spec.x, spec.y, arena.ROBOT_REST_Z_M)
+        d.qpos[q + 3 : q + 7] = (math.cos(spec.yaw / 2.0), 0.0, 0.0, math.sin(spec.yaw / 2.0))
         mujoco.mj_forward(self.model, d)
         self._started[i] = True
         self._done[i] = False
@@ -209,15 +209,16 @@ class VecEnv:
             r = task_mod.reward(self.task, dist, cos_h, step_outcomes)
             self._returns[act_ids] += r
             reward[rows] = r
-            for k, (row, env) in enumerate(zip(rows, act_ids)):
+            for k, (row, env) in enumerate(zip(rows, act_ids, strict=True)):
                 outcome = step_outcomes[k]
                 if outcome is not None:
                     self._done[env] = True
                     self._outcomes[env] = outcome
                     outcomes[row] = outcome
                     truncated[row] = outcome == "timeout"
-        return StepResult(env_ids=ids.copy(), reward=reward, done=self._done[ids].copy(), truncated=truncated,
-                          outcome=outcomes)
+        return StepResult(
+            env_ids=ids.copy(), reward=reward, done=self._done[ids].copy(), truncated=truncated, outcome=outcomes
+        )
 
     # ------------------------------------------------------------------ observations
     def observe(self, env_ids: Sequence[int] | np.ndarray | None = None) -> Observation:
@@ -239,8 +240,15 @@ class VecEnv:
             for k, env in enumerate(ids):
                 self._renderer.update_scene(self._datas[env], camera=self._ego_cam)
                 self._renderer.render(out=images[k])
-        return Observation(env_ids=ids.copy(), images=images, instructions=instructions, state=state,
-                           targets=targets, episode_steps=self._steps[ids].copy(), directions=directions)
+        return Observation(
+            env_ids=ids.copy(),
+            images=images,
+            instructions=instructions,
+            state=state,
+            targets=targets,
+            episode_steps=self._steps[ids].copy(),
+            directions=directions,
+        )
 
     def render_ego(self, env_id: int) -> np.ndarray:
         """Ego camera image of one env (uint8 [H, W, 3]); pixels mode only."""
@@ -271,9 +279,12 @@ class VecEnv:
                 rgba[3] = 0.35
                 x, y = self._sphere_xy[target]
                 mujoco.mjv_initGeom(
-                    scene.geoms[scene.ngeom], mujoco.mjtGeom.mjGEOM_CYLINDER,
+                    scene.geoms[scene.ngeom],
+                    mujoco.mjtGeom.mjGEOM_CYLINDER,
                     np.array([self.task.success_radius_m, self.task.success_radius_m, 0.001]),
-                    np.array([x, y, 0.001]), np.eye(3).flatten(), rgba,
+                    np.array([x, y, 0.001]),
+                    np.eye(3).flatten(),
+                    rgba,
                 )
                 scene.ngeom += 1
         return renderer.render()
@@ -286,7 +297,7 @@ class VecEnv:
         """float64 [n]: angle between the robot's up axis and the world vertical, degrees."""
         ids = self._ids(env_ids)
         q = self._root_qpos
-        quat = np.array([self._datas[i].qpos[q + 3:q + 7] for i in ids])
+        quat = np.array([self._datas[i].qpos[q + 3 : q + 7] for i in ids])
         w, x, y, z = quat.T
         up_z = 1.0 - 2.0 * (x * x + y * y)  # z component of the body z axis
         return np.degrees(np.arccos(np.clip(up_z, -1.0, 1.0)))
@@ -374,12 +385,18 @@ class VecEnv:
             dx, dy = gx - pose[k, 0], gy - pose[k, 1]
             # Free joint: linear velocity in the world frame, angular velocity in the body frame.
             vx, vy = d.qvel[v], d.qvel[v + 1]
-            omega_world_z = float(d.xmat[self._robot_bid].reshape(3, 3)[2] @ d.qvel[v + 3:v + 6])
+            omega_world_z = float(d.xmat[self._robot_bid].reshape(3, 3)[2] @ d.qvel[v + 3 : v + 6])
             state[k] = (
-                *d.qpos[q:q + 7],
-                gx, gy, self.task.sphere_radius_m,
-                c, s,
-                c * dx + s * dy, -s * dx + c * dy, math.hypot(dx, dy),
-                c * vx + s * vy, omega_world_z,
+                *d.qpos[q : q + 7],
+                gx,
+                gy,
+                self.task.sphere_radius_m,
+                c,
+                s,
+                c * dx + s * dy,
+                -s * dx + c * dy,
+                math.hypot(dx, dy),
+                c * vx + s * vy,
+                omega_world_z,
             )
         return state

@@ -19,7 +19,6 @@ from gymnasium.vector import AutoresetMode
 from common import task as task_mod
 from common.task import Task
 
-
 STATE_BOUND = 50.0
 """Bound of every state value in the observation space: positions stay within the arena (metres),
 speeds within a few m/s and rad/s; a finite box keeps normalising wrappers and checkers happy."""
@@ -40,15 +39,22 @@ class NavEnv(gym.Env):
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 30}
 
-    def __init__(self, task: Task | str = "paper", seed: int = 0, first_episode: int = 0, episode_stride: int = 1,
-                 render_mode: str | None = None) -> None:
+    def __init__(
+        self,
+        task: Task | str = "paper",
+        seed: int = 0,
+        first_episode: int = 0,
+        episode_stride: int = 1,
+        render_mode: str | None = None,
+    ) -> None:
         from common.env import VecEnv
 
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
         if episode_stride < 1 or first_episode < 0:
-            raise ValueError(f"first_episode must be >= 0 and episode_stride >= 1, got {first_episode!r}, "
-                             f"{episode_stride!r}")
+            raise ValueError(
+                f"first_episode must be >= 0 and episode_stride >= 1, got {first_episode!r}, {episode_stride!r}"
+            )
         self.task = _task(task)
         self.render_mode = render_mode
         self.observation_space, self.action_space = _spaces()
@@ -56,7 +62,9 @@ class NavEnv(gym.Env):
         self._seed, self._first, self._stride = int(seed), int(first_episode), int(episode_stride)
         self._episode = self._first
 
-    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict[str, Any]]:
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
         super().reset(seed=seed)
         if seed is not None:
             self._seed, self._episode = int(seed), self._first
@@ -82,8 +90,13 @@ class NavEnv(gym.Env):
 
     def _obs(self) -> tuple[np.ndarray, dict[str, Any]]:
         o = self.sim.observe()
-        info = {"instruction": o.instructions[0], "direction": o.directions[0], "target": int(o.targets[0]),
-                "episode": self._episode - self._stride, "episode_steps": int(o.episode_steps[0])}
+        info = {
+            "instruction": o.instructions[0],
+            "direction": o.directions[0],
+            "target": int(o.targets[0]),
+            "episode": self._episode - self._stride,
+            "episode_steps": int(o.episode_steps[0]),
+        }
         return o.state[0].copy(), info
 
 
@@ -105,7 +118,9 @@ class NavVectorEnv(gym.vector.VectorEnv):
         self._seed, self._first = int(seed), int(first_episode)
         self._next = self._first
 
-    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict[str, Any]]:
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
         if seed is not None:
             self._seed = int(seed)
         self._next = self._first

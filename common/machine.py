@@ -11,8 +11,13 @@ from typing import Any
 
 def machine() -> dict[str, Any]:
     """Host, CPU count, Python, platform, date, and torch's version and GPU when torch is installed."""
-    info: dict[str, Any] = {"host": platform.node(), "cpus": os.cpu_count(), "python": platform.python_version(),
-                            "platform": platform.platform(), "date": time.strftime("%Y-%m-%d %H:%M:%S")}
+    info: dict[str, Any] = {
+        "host": platform.node(),
+        "cpus": os.cpu_count(),
+        "python": platform.python_version(),
+        "platform": platform.platform(),
+        "date": time.strftime("%Y-%m-%d %H:%M:%S"),
+    }
     with contextlib.suppress(ImportError):
         import torch
 

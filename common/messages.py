@@ -15,9 +15,9 @@ docs/protocol.md is the language-neutral description of the same rules.
 from __future__ import annotations
 
 import dataclasses
-import typing
 import math
 import time
+import typing
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
@@ -152,7 +152,7 @@ class Message:
         return _pack(body)
 
     @classmethod
-    def from_body(cls, body: dict[str, Any]) -> "Message":
+    def from_body(cls, body: dict[str, Any]) -> Message:
         values = {name: _check_field(cls.KIND, name, spec, body.get(name)) for name, spec in cls.SPEC.items()}
         msg = cls(**values)
         msg.validate()
@@ -169,7 +169,9 @@ class Message:
             if isinstance(spec, _Arr):
                 if (a is None) != (b is None):
                     return False
-                if a is not None and (a.dtype != b.dtype or a.shape != b.shape or not np.array_equal(a, b, equal_nan=True)):
+                if a is not None and (
+                    a.dtype != b.dtype or a.shape != b.shape or not np.array_equal(a, b, equal_nan=True)
+                ):
                     return False
             elif a != b:
                 return False
@@ -227,16 +229,33 @@ class ObsBatch(Message):
 
     KIND: ClassVar[str] = "obs"
     SPEC: ClassVar[dict[str, Any]] = {
-        "run": "str", "worker": "str", "seq": "int", "driver": "str", "profile": "str",
-        "env_ids": _Arr(INT_IDS, 1), "episodes": _Arr(INT_IDS, 1), "episode_steps": _Arr(INT_IDS, 1),
-        "targets": _Arr(("int8", "int32", "int64"), 1), "state": _Arr(("float32", "float64"), 2),
-        "instructions": "str_list", "images": _Arr(("uint8",), 4, optional=True), "t_ns": "int",
+        "run": "str",
+        "worker": "str",
+        "seq": "int",
+        "driver": "str",
+        "profile": "str",
+        "env_ids": _Arr(INT_IDS, 1),
+        "episodes": _Arr(INT_IDS, 1),
+        "episode_steps": _Arr(INT_IDS, 1),
+        "targets": _Arr(("int8", "int32", "int64"), 1),
+        "state": _Arr(("float32", "float64"), 2),
+        "instructions": "str_list",
+        "images": _Arr(("uint8",), 4, optional=True),
+        "t_ns": "int",
     }
 
     def validate(self) -> None:
         n = len(self.env_ids)
-        _rows(self.KIND, n, episodes=self.episodes, episode_steps=self.episode_steps, targets=self.targets,
-              state=self.state, instructions=self.instructions, images=self.images)
+        _rows(
+            self.KIND,
+            n,
+            episodes=self.episodes,
+            episode_steps=self.episode_steps,
+            targets=self.targets,
+            state=self.state,
+            instructions=self.instructions,
+            images=self.images,
+        )
         _unique_ids(self.KIND, self.env_ids)
         _finite(self.KIND, "state", self.state)
         if self.seq < 0:
@@ -272,9 +291,19 @@ class EmbBatch(Message):
 
     KIND: ClassVar[str] = "emb"
     SPEC: ClassVar[dict[str, Any]] = {
-        "run": "str", "worker": "str", "seq": "int", "encoder": "str", "model": "str", "kind": "str",
-        "env_ids": _Arr(INT_IDS, 1), "episodes": _Arr(INT_IDS, 1), "episode_steps": _Arr(INT_IDS, 1),
-        "emb": _Arr(FLOATS, 2), "t_obs_ns": "int", "queue_ms": "float", "t_ns": "int",
+        "run": "str",
+        "worker": "str",
+        "seq": "int",
+        "encoder": "str",
+        "model": "str",
+        "kind": "str",
+        "env_ids": _Arr(INT_IDS, 1),
+        "episodes": _Arr(INT_IDS, 1),
+        "episode_steps": _Arr(INT_IDS, 1),
+        "emb": _Arr(FLOATS, 2),
+        "t_obs_ns": "int",
+        "queue_ms": "float",
+        "t_ns": "int",
     }
 
     def validate(self) -> None:
@@ -304,8 +333,14 @@ class ActBatch(Message):
 
     KIND: ClassVar[str] = "act"
     SPEC: ClassVar[dict[str, Any]] = {
-        "run": "str", "worker": "str", "seq": "int", "actor": "str", "env_ids": _Arr(INT_IDS, 1),
-        "actions": _Arr(("float32", "float64"), 2), "policy_version": "int", "t_ns": "int",
+        "run": "str",
+        "worker": "str",
+        "seq": "int",
+        "actor": "str",
+        "env_ids": _Arr(INT_IDS, 1),
+        "actions": _Arr(("float32", "float64"), 2),
+        "policy_version": "int",
+        "t_ns": "int",
     }
 
     def validate(self) -> None:
@@ -346,10 +381,24 @@ class EpisodeEvent(Message):
 
     KIND: ClassVar[str] = "episode"
     SPEC: ClassVar[dict[str, Any]] = {
-        "run": "str", "worker": "str", "event": "str", "episode": "int", "seed": "int", "env_id": "int",
-        "target": "int", "target_name": "str", "start_pose": "float_list", "driver": "str", "profile": "str",
-        "outcome": "str?", "steps": "int", "ret": "float", "path_length": "float", "straight_line": "float",
-        "final_distance": "float", "t_ns": "int",
+        "run": "str",
+        "worker": "str",
+        "event": "str",
+        "episode": "int",
+        "seed": "int",
+        "env_id": "int",
+        "target": "int",
+        "target_name": "str",
+        "start_pose": "float_list",
+        "driver": "str",
+        "profile": "str",
+        "outcome": "str?",
+        "steps": "int",
+        "ret": "float",
+        "path_length": "float",
+        "straight_line": "float",
+        "final_distance": "float",
+        "t_ns": "int",
     }
 
     def validate(self) -> None:
@@ -368,10 +417,20 @@ class EpisodeEvent(Message):
     def to_record(self) -> dict[str, Any]:
         """The evaluator's episode record (services/evaluator/metrics.py)."""
         return {
-            "episode": self.episode, "seed": self.seed, "env_id": self.env_id, "worker": self.worker,
-            "target": self.target, "target_name": self.target_name, "start_pose": list(self.start_pose),
-            "outcome": self.outcome, "steps": self.steps, "return": self.ret, "path_length": self.path_length,
-            "straight_line": self.straight_line, "final_distance": self.final_distance, "driver": self.driver,
+            "episode": self.episode,
+            "seed": self.seed,
+            "env_id": self.env_id,
+            "worker": self.worker,
+            "target": self.target,
+            "target_name": self.target_name,
+            "start_pose": list(self.start_pose),
+            "outcome": self.outcome,
+            "steps": self.steps,
+            "return": self.ret,
+            "path_length": self.path_length,
+            "straight_line": self.straight_line,
+            "final_distance": self.final_distance,
+            "driver": self.driver,
         }
 
 
@@ -471,7 +530,7 @@ def _big_bins(payload: bytes) -> list[tuple[int, int]]:
     found, pos, size = [], 0, len(payload)
     while (i := payload.find(_DATA_BIN32, pos)) >= 0:
         header = i + len(_DATA_BIN32) - 1
-        n = int.from_bytes(payload[header + 1:header + 5], "big")
+        n = int.from_bytes(payload[header + 1 : header + 5], "big")
         end = header + 5 + n
         if n >= BIG_BIN and end <= size:
             found.append((header, end))
@@ -492,7 +551,7 @@ def _put_back(body: dict[str, Any], payload: bytes, regions: list[tuple[int, int
             if k != placed or k >= len(regions):  # out of order, or one more than was cut out
                 return False
             header, end = regions[k]
-            value["data"] = view[header + 5:end]
+            value["data"] = view[header + 5 : end]
             placed += 1
     return placed == len(regions)
 

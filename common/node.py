@@ -55,9 +55,18 @@ class RateLimitedLog:
 class Node:
     """One service instance on the bus: ``service`` kind, ``ident`` id, in ``run``."""
 
-    def __init__(self, session: zenoh.Session, run: str, service: str, ident: str, *,
-                 stop: threading.Event | None = None, counters: Iterable[str] = (),
-                 info: Callable[[], dict[str, Any]] | None = None, logger: logging.Logger | None = None) -> None:
+    def __init__(
+        self,
+        session: zenoh.Session,
+        run: str,
+        service: str,
+        ident: str,
+        *,
+        stop: threading.Event | None = None,
+        counters: Iterable[str] = (),
+        info: Callable[[], dict[str, Any]] | None = None,
+        logger: logging.Logger | None = None,
+    ) -> None:
         self.session, self.run, self.service, self.ident = session, run, service, ident
         self.stop = stop if stop is not None else threading.Event()
         self.counters = Counters(counters)
@@ -115,8 +124,9 @@ class Node:
     def __exit__(self, *exc: Any) -> None:
         self.close()
 
-    def receive(self, box: bus.Inbox, expect: type,
-                timeout_s: float | Callable[[], float] = POLL_S) -> Iterator[tuple[str, Any]]:
+    def receive(
+        self, box: bus.Inbox, expect: type, timeout_s: float | Callable[[], float] = POLL_S
+    ) -> Iterator[tuple[str, Any]]:
         """(key, message) of each well-formed message on ``box`` until stopped; malformed ones are counted
         under ``malformed`` and logged (rate-limited), never returned. Yields (``""``, None) when idle.
         ``timeout_s`` may be a callable, asked before each wait."""
@@ -157,8 +167,15 @@ def actor_inbox(node: Node, source: str, maxsize: int = 0, overflow: str = "bloc
     return node.inbox(key, maxsize=maxsize, overflow=overflow)
 
 
-def run_actor(node: Node, actor: str, source: str, answer: Answer, *, box: bus.Inbox | None = None,
-              idle: Callable[[], float | None] | None = None) -> None:
+def run_actor(
+    node: Node,
+    actor: str,
+    source: str,
+    answer: Answer,
+    *,
+    box: bus.Inbox | None = None,
+    idle: Callable[[], float | None] | None = None,
+) -> None:
     """Answer every batch of ``source`` ('obs' or 'emb') of the node's run on keys.act(run, actor, worker),
     until stopped. ``box`` is the inbox to read (default: ``actor_inbox(node, source)``, unbounded and
     blocking). ``idle()`` runs before each wait for a batch (policy swaps, delayed answers) and may return how

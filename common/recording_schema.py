@@ -31,7 +31,8 @@ def file_descriptor_set() -> bytes:
     m.name = "BusMessage"
     T = descriptor_pb2.FieldDescriptorProto
     for number, (name, ftype) in enumerate(
-            (("key", T.TYPE_STRING), ("payload", T.TYPE_BYTES), ("recv_ns", T.TYPE_INT64)), start=1):
+        (("key", T.TYPE_STRING), ("payload", T.TYPE_BYTES), ("recv_ns", T.TYPE_INT64)), start=1
+    ):
         fld = m.field.add()
         fld.name, fld.number, fld.type, fld.label = name, number, ftype, T.LABEL_OPTIONAL
     return fds.SerializeToString()
@@ -53,8 +54,18 @@ def encode(key: str, payload: bytes, recv_ns: int) -> bytes:
     """Protobuf wire bytes of BusMessage, written by hand: the payload (up to megabytes of images) is copied
     once, where building a google.protobuf message would copy it twice more."""
     kb = key.encode()
-    return b"".join((b"\x0a", _varint(len(kb)), kb, b"\x12", _varint(len(payload)), payload,
-                     b"\x18", _varint(recv_ns & 0xFFFFFFFFFFFFFFFF)))
+    return b"".join(
+        (
+            b"\x0a",
+            _varint(len(kb)),
+            kb,
+            b"\x12",
+            _varint(len(payload)),
+            payload,
+            b"\x18",
+            _varint(recv_ns & 0xFFFFFFFFFFFFFFFF),
+        )
+    )
 
 
 @lru_cache(maxsize=1)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+
 def pick_encoder(worker_index: int, live: list[str], tried: list[str]) -> str | None:
     """The encoder a batch goes to: the stable choice first, then the next live ids not yet tried, then
     the stable choice again (every one was tried).

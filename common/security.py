@@ -57,11 +57,15 @@ class Security:
             if path and not Path(path).is_file():
                 raise ValueError(f"{name} file not found: {path!r}")
         if bool(self.certificate) != bool(self.private_key):
-            raise ValueError(f"certificate and private_key go together, got certificate={self.certificate!r}, "
-                             f"private_key={self.private_key!r}")
+            raise ValueError(
+                f"certificate and private_key go together, got certificate={self.certificate!r}, "
+                f"private_key={self.private_key!r}"
+            )
         if bool(self.user) != bool(self.password):
-            raise ValueError(f"user and password go together, got user={self.user!r} and "
-                             f"{'a password' if self.password else 'no password'}")
+            raise ValueError(
+                f"user and password go together, got user={self.user!r} and "
+                f"{'a password' if self.password else 'no password'}"
+            )
         if ":" in self.user:
             raise ValueError(f"user must not contain ':' (the dictionary file separator), got {self.user!r}")
 
@@ -70,7 +74,9 @@ class Security:
         return bool(self.ca_certificate or self.certificate)
 
 
-def zenoh_config(sec: Security, role: str, listen: tuple[str, ...] = (), connect: tuple[str, ...] = ()) -> dict[str, Any]:
+def zenoh_config(
+    sec: Security, role: str, listen: tuple[str, ...] = (), connect: tuple[str, ...] = ()
+) -> dict[str, Any]:
     """The zenoh config (as a dict) of a ``role`` process with these security settings.
 
     Multicast scouting stays off: a secured cluster names its endpoints.
@@ -96,8 +102,12 @@ def zenoh_config(sec: Security, role: str, listen: tuple[str, ...] = (), connect
             tls["root_ca_certificate"] = _abs(sec.ca_certificate)
         if sec.certificate:
             # The same identity serves both directions: routers of several hosts connect to each other.
-            tls.update(listen_certificate=_abs(sec.certificate), listen_private_key=_abs(sec.private_key),
-                       connect_certificate=_abs(sec.certificate), connect_private_key=_abs(sec.private_key))
+            tls.update(
+                listen_certificate=_abs(sec.certificate),
+                listen_private_key=_abs(sec.private_key),
+                connect_certificate=_abs(sec.certificate),
+                connect_private_key=_abs(sec.private_key),
+            )
         transport["link"] = {"tls": tls}
     if sec.user or sec.credentials_file:
         usrpwd: dict[str, Any] = {}
@@ -111,8 +121,9 @@ def zenoh_config(sec: Security, role: str, listen: tuple[str, ...] = (), connect
     return conf
 
 
-def write_config(path: str | Path, sec: Security, role: str, listen: tuple[str, ...] = (),
-                 connect: tuple[str, ...] = ()) -> Path:
+def write_config(
+    path: str | Path, sec: Security, role: str, listen: tuple[str, ...] = (), connect: tuple[str, ...] = ()
+) -> Path:
     """Write the JSON5 (plain JSON is valid JSON5) config file; readable by its owner only (it may hold a
     password). The result loads with zenoh.Config.from_file."""
     path = Path(path)
@@ -146,8 +157,13 @@ class Pki:
     private_key: Path
 
 
-def make_pki(directory: str | Path, names: tuple[str, ...] = ("localhost",), ips: tuple[str, ...] = ("127.0.0.1",),
-             stem: str = "router", days: int = 30) -> Pki:
+def make_pki(
+    directory: str | Path,
+    names: tuple[str, ...] = ("localhost",),
+    ips: tuple[str, ...] = ("127.0.0.1",),
+    stem: str = "router",
+    days: int = 30,
+) -> Pki:
     """A throw-away CA (ca.pem, ca.key) and a certificate ``<stem>.pem``/``<stem>.key`` for ``names`` and
     ``ips``, made with the ``openssl`` command (P-256 keys). For tests and first set-ups, not a real PKI:
     the CA key lies beside the certificates. An existing CA in ``directory`` is reused, so several
@@ -156,17 +172,64 @@ def make_pki(directory: str | Path, names: tuple[str, ...] = ("localhost",), ips
     d.mkdir(parents=True, exist_ok=True)
     ca, ca_key = d / "ca.pem", d / "ca.key"
     if not ca.is_file():
-        _openssl("req", "-x509", "-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:prime256v1", "-nodes",
-                 "-keyout", ca_key, "-out", ca, "-days", str(days), "-subj", "/CN=vlnav cluster CA",
-                 "-addext", "basicConstraints=critical,CA:TRUE", "-addext", "keyUsage=critical,keyCertSign,cRLSign")
+        _openssl(
+            "req",
+            "-x509",
+            "-newkey",
+            "ec",
+            "-pkeyopt",
+            "ec_paramgen_curve:prime256v1",
+            "-nodes",
+            "-keyout",
+            ca_key,
+            "-out",
+            ca,
+            "-days",
+            str(days),
+            "-subj",
+            "/CN=vlnav cluster CA",
+            "-addext",
+            "basicConstraints=critical,CA:TRUE",
+            "-addext",
+            "keyUsage=critical,keyCertSign,cRLSign",
+        )
     key, csr, cert, ext = d / f"{stem}.key", d / f"{stem}.csr", d / f"{stem}.pem", d / f"{stem}.ext"
-    _openssl("req", "-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:prime256v1", "-nodes", "-keyout", key,
-             "-out", csr, "-subj", f"/CN={names[0] if names else stem}")
+    _openssl(
+        "req",
+        "-newkey",
+        "ec",
+        "-pkeyopt",
+        "ec_paramgen_curve:prime256v1",
+        "-nodes",
+        "-keyout",
+        key,
+        "-out",
+        csr,
+        "-subj",
+        f"/CN={names[0] if names else stem}",
+    )
     san = ",".join([f"DNS:{n}" for n in names] + [f"IP:{i}" for i in ips])
-    ext.write_text(f"subjectAltName={san}\nbasicConstraints=critical,CA:FALSE\n"
-                   "keyUsage=critical,digitalSignature,keyEncipherment\nextendedKeyUsage=serverAuth,clientAuth\n")
-    _openssl("x509", "-req", "-in", csr, "-CA", ca, "-CAkey", ca_key, "-CAcreateserial", "-out", cert,
-             "-days", str(days), "-extfile", ext)
+    ext.write_text(
+        f"subjectAltName={san}\nbasicConstraints=critical,CA:FALSE\n"
+        "keyUsage=critical,digitalSignature,keyEncipherment\nextendedKeyUsage=serverAuth,clientAuth\n"
+    )
+    _openssl(
+        "x509",
+        "-req",
+        "-in",
+        csr,
+        "-CA",
+        ca,
+        "-CAkey",
+        ca_key,
+        "-CAcreateserial",
+        "-out",
+        cert,
+        "-days",
+        str(days),
+        "-extfile",
+        ext,
+    )
     csr.unlink()
     ext.unlink()
     for p in (key, ca_key):

@@ -32,7 +32,7 @@ AUTHORS_X_SHIFT_M = -1.15
 
 DIRECTIONS = ("left", "right", "ahead")
 DIRECTION_RULES = ("offset", "angle")
-from common.vocab import OUTCOMES, PROMPT_STYLES, normalize  # noqa: E402  (re-exported)
+from common.vocab import PROMPT_STYLES, normalize  # noqa: E402  (re-exported)
 
 # Privileged state vector, in order. The first ten are the authors' expert observation
 # (robot position, root quaternion wxyz, goal position); the rest are derived quantities an
@@ -206,12 +206,18 @@ class Task:
         for xy in self.sphere_xy_m:
             if len(xy) != 2 or not all(abs(float(c)) < self.arena_half_size_m for c in xy):
                 raise ValueError(
-                    f"sphere_xy_m entries must be (x, y) inside the arena "
-                    f"(|c| < {self.arena_half_size_m}), got {xy!r}"
+                    f"sphere_xy_m entries must be (x, y) inside the arena (|c| < {self.arena_half_size_m}), got {xy!r}"
                 )
         _positive("sphere_radius_m", self.sphere_radius_m)
-        for fname in ("spawn_x_range_m", "spawn_y_range_m", "eval_spawn_x_range_m", "eval_spawn_y_range_m",
-                      "spawn_yaw_range_rad", "out_of_bounds_x_m", "out_of_bounds_y_m"):
+        for fname in (
+            "spawn_x_range_m",
+            "spawn_y_range_m",
+            "eval_spawn_x_range_m",
+            "eval_spawn_y_range_m",
+            "spawn_yaw_range_rad",
+            "out_of_bounds_x_m",
+            "out_of_bounds_y_m",
+        ):
             _range(fname, getattr(self, fname))
         for fname in ("spawn_x_range_m", "spawn_y_range_m", "eval_spawn_x_range_m", "eval_spawn_y_range_m"):
             lo, hi = getattr(self, fname)
@@ -244,15 +250,18 @@ class Task:
         object.__setattr__(self, "prompt_style", normalize(self.prompt_style))  # colour-only is accepted too
         if self.prompt_style not in PROMPT_STYLES:
             raise ValueError(f"prompt_style must be one of {PROMPT_STYLES}, got {self.prompt_style!r}")
-        for fname in ("reward_distance_weight", "reward_success_bonus", "reward_heading_weight",
-                      "reward_out_of_bounds_penalty", "reward_wrong_sphere_penalty"):
+        for fname in (
+            "reward_distance_weight",
+            "reward_success_bonus",
+            "reward_heading_weight",
+            "reward_out_of_bounds_penalty",
+            "reward_wrong_sphere_penalty",
+        ):
             value = getattr(self, fname)
             if not (isinstance(value, (int, float)) and math.isfinite(value)):
                 raise ValueError(f"{fname} must be a finite number, got {value!r}")
         if self.render_msaa_samples not in (0, 1, 2, 4, 8, 16):
-            raise ValueError(
-                f"render_msaa_samples must be one of 0, 1, 2, 4, 8, 16, got {self.render_msaa_samples!r}"
-            )
+            raise ValueError(f"render_msaa_samples must be one of 0, 1, 2, 4, 8, 16, got {self.render_msaa_samples!r}")
 
     # ------------------------------------------------------------------ derived
     @property
@@ -307,8 +316,7 @@ class Task:
 
 
 def _positive(name: str, value: Any) -> None:
-    if not (isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
-            and value > 0):
+    if not (isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value) and value > 0):
         raise ValueError(f"{name} must be a positive finite number, got {value!r}")
 
 
@@ -484,8 +492,9 @@ def classify(task: Task, robot_xy: Any, targets: Any, steps: Any) -> list[str | 
 
 def reward(task: Task, distance_m: Any, heading_cos_value: Any, outcomes: list[str | None]) -> np.ndarray:
     """Per-step reward: -w_d * distance + w_h * heading cos + success bonus - penalties (float32 [n])."""
-    r = (-task.reward_distance_weight * np.asarray(distance_m, dtype=np.float64)
-         + task.reward_heading_weight * np.asarray(heading_cos_value, dtype=np.float64))
+    r = -task.reward_distance_weight * np.asarray(
+        distance_m, dtype=np.float64
+    ) + task.reward_heading_weight * np.asarray(heading_cos_value, dtype=np.float64)
     r = np.atleast_1d(r).copy()
     for i, outcome in enumerate(outcomes):
         if outcome == "success":

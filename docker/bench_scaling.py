@@ -36,8 +36,8 @@ def encode_accounting(directory: Path) -> dict:
     """From the recording: observation batches published (unique by worker and seq), embedding batches per
     batch (1 = encoded once), and how the batches were shared out between the encoders."""
     sys.path.insert(0, str(ROOT))
-    from common.messages import EmbBatch, ObsBatch, decode
     from common import dataset
+    from common.messages import EmbBatch, ObsBatch, decode
 
     obs: Counter = Counter()
     emb: Counter = Counter()
@@ -49,15 +49,28 @@ def encode_accounting(directory: Path) -> dict:
         elif isinstance(m, EmbBatch):
             emb[(m.worker, m.seq)] += 1
             per_encoder[m.encoder] += 1
-    return {"obs_batches": len(obs), "obs_published": sum(obs.values()),
-            "encoded_once": sum(1 for k in obs if emb[k] == 1), "encoded_twice_or_more": sum(1 for k in obs if emb[k] > 1),
-            "never_encoded": sum(1 for k in obs if emb[k] == 0), "batches_per_encoder": dict(sorted(per_encoder.items()))}
+    return {
+        "obs_batches": len(obs),
+        "obs_published": sum(obs.values()),
+        "encoded_once": sum(1 for k in obs if emb[k] == 1),
+        "encoded_twice_or_more": sum(1 for k in obs if emb[k] > 1),
+        "never_encoded": sum(1 for k in obs if emb[k] == 0),
+        "batches_per_encoder": dict(sorted(per_encoder.items())),
+    }
 
 
 def measure(image: str, sims: int, encoders: int, episodes: int, envs: int, task: str) -> dict:
     project = f"vlnavbench{sims}x{encoders}{os.getpid()}"
-    env = {**os.environ, "VLNAV_IMAGE": image, "VLNAV_RUN": "bench", "VLNAV_TRAIN_EPISODES": str(episodes),
-           "VLNAV_SIMS": str(sims), "VLNAV_ENVS": str(envs), "VLNAV_SIM_TASK": task, "VLNAV_ROUTER_PORT": "0"}
+    env = {
+        **os.environ,
+        "VLNAV_IMAGE": image,
+        "VLNAV_RUN": "bench",
+        "VLNAV_TRAIN_EPISODES": str(episodes),
+        "VLNAV_SIMS": str(sims),
+        "VLNAV_ENVS": str(envs),
+        "VLNAV_SIM_TASK": task,
+        "VLNAV_ROUTER_PORT": "0",
+    }
     compose = ["docker-compose", "-p", project, "-f", "compose.yaml"]
     try:
         sh(*compose, "up", "-d", "--scale", f"sim={sims}", "--scale", f"encoder={encoders}", "sim", "collect", env=env)
@@ -79,9 +92,16 @@ def measure(image: str, sims: int, encoders: int, episodes: int, envs: int, task
         with tempfile.TemporaryDirectory() as tmp:
             sh("docker", "cp", f"{project}_recorder_1:/data/runs/bench/demos", tmp, env=env)
             accounting = encode_accounting(Path(tmp))
-        return {"setting": f"{sims} sim x {encoders} encoder", "sims": sims, "encoders": encoders,
-                "episodes": len(summary["records"]), "env_steps": steps, "wall_s": round(wall, 1),
-                "env_steps_per_s": round(steps / wall, 2), **accounting}
+        return {
+            "setting": f"{sims} sim x {encoders} encoder",
+            "sims": sims,
+            "encoders": encoders,
+            "episodes": len(summary["records"]),
+            "env_steps": steps,
+            "wall_s": round(wall, 1),
+            "env_steps_per_s": round(steps / wall, 2),
+            **accounting,
+        }
     finally:
         sh(*compose, "down", "-v", "-t", "10", env=env, check=False)
 
@@ -101,12 +121,16 @@ def main() -> int:
         rows.append(measure(a.image, sims, encoders, a.episodes, a.envs, a.task))
         rows[-1]["ratio"] = round(rows[-1]["env_steps_per_s"] / rows[0]["env_steps_per_s"], 2)
         print(json.dumps(rows[-1]), flush=True)
-    print("| setting | episodes | env steps | wall s | env steps/s | ratio | obs batches | encoded once | twice+ "
-          "| never | per encoder |\n|---|---|---|---|---|---|---|---|---|---|---|")
+    print(
+        "| setting | episodes | env steps | wall s | env steps/s | ratio | obs batches | encoded once | twice+ "
+        "| never | per encoder |\n|---|---|---|---|---|---|---|---|---|---|---|"
+    )
     for r in rows:
-        print(f"| {r['setting']} | {r['episodes']} | {r['env_steps']} | {r['wall_s']} | {r['env_steps_per_s']} "
-              f"| {r['ratio']} | {r['obs_batches']} | {r['encoded_once']} | {r['encoded_twice_or_more']} "
-              f"| {r['never_encoded']} | {r['batches_per_encoder']} |")
+        print(
+            f"| {r['setting']} | {r['episodes']} | {r['env_steps']} | {r['wall_s']} | {r['env_steps_per_s']} "
+            f"| {r['ratio']} | {r['obs_batches']} | {r['encoded_once']} | {r['encoded_twice_or_more']} "
+            f"| {r['never_encoded']} | {r['batches_per_encoder']} |"
+        )
     if a.json:
         Path(a.json).write_text(json.dumps({"rows": rows, "nproc": os.cpu_count()}, indent=2))
     return 0

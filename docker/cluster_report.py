@@ -35,13 +35,18 @@ def meta(run_dir: Path, collect: dict, student: dict) -> dict:
 
     model = os.environ.get("VLNAV_MODEL", "tiny-siglip")
     return {
-        "encoder_model": model, "is_tiny": model.startswith("tiny-"),
+        "encoder_model": model,
+        "is_tiny": model.startswith("tiny-"),
         "profile": student["config"].get("profile", os.environ.get("VLNAV_PROFILE", "paper")),
         "prompt_style": student["config"].get("prompt_style", "spatial"),
-        "seed": int(student["config"]["seed"]), "train_episodes": int(collect["config"]["episodes"]),
-        "eval_episodes": int(student["config"]["episodes"]), "vlnav_version": __version__,
-        "date": time.strftime("%Y-%m-%d %H:%M"), "machine": f"docker compose on {socket.gethostname()}",
-        "train_seed": int(collect["config"]["seed"]), "expert": os.environ.get("VLNAV_EXPERT_POLICY", "pursuit"),
+        "seed": int(student["config"]["seed"]),
+        "train_episodes": int(collect["config"]["episodes"]),
+        "eval_episodes": int(student["config"]["episodes"]),
+        "vlnav_version": __version__,
+        "date": time.strftime("%Y-%m-%d %H:%M"),
+        "machine": f"docker compose on {socket.gethostname()}",
+        "train_seed": int(collect["config"]["seed"]),
+        "expert": os.environ.get("VLNAV_EXPERT_POLICY", "pursuit"),
         "bus run": run_dir.name,
     }
 
@@ -62,13 +67,19 @@ def main(argv: list[str]) -> int:
         results = {expert_label: expert["records"], "student (joint, spatial prompt)": student["records"]}
         history = run_dir / "bc" / "bc_loss.csv"
         extras = {"demonstrations": collect["summary"], "cluster": "docker compose (compose.yaml)"}
-        paths = report_mod.write_report(run_dir / "report", results, meta(run_dir, collect, student),
-                                        bc_history_csv=history if history.is_file() else None, extras=extras)
+        paths = report_mod.write_report(
+            run_dir / "report",
+            results,
+            meta(run_dir, collect, student),
+            bc_history_csv=history if history.is_file() else None,
+            extras=extras,
+        )
         for name, path in paths.items():
             log.info("%s: %s", name, path)
         s, e = student["summary"], expert["summary"]
-        log.info("student success %.3f, expert success %.3f over %d episodes",
-                 s["success_rate"], e["success_rate"], s["n"])
+        log.info(
+            "student success %.3f, expert success %.3f over %d episodes", s["success_rate"], e["success_rate"], s["n"]
+        )
         return 0
     finally:
         (run_dir / ".done").touch()

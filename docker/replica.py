@@ -53,7 +53,7 @@ def ptr_query(address: str, server: tuple[str, int] = DOCKER_DNS, timeout_s: flo
     names = []
     for _ in range(an):
         pos = _skip_name(reply, pos)
-        rtype, _cls, _ttl, rdlen = struct.unpack(">HHIH", reply[pos:pos + 10])
+        rtype, _cls, _ttl, rdlen = struct.unpack(">HHIH", reply[pos : pos + 10])
         pos += 10
         if rtype == 12:
             names.append(_read_name(reply, pos))
@@ -80,7 +80,7 @@ def _read_name(msg: bytes, pos: int) -> str:
         if n & 0xC0 == 0xC0:
             pos = ((n & 0x3F) << 8) | msg[pos + 1]
             continue
-        parts.append(msg[pos + 1:pos + 1 + n].decode("ascii", "replace"))
+        parts.append(msg[pos + 1 : pos + 1 + n].decode("ascii", "replace"))
         pos += n + 1
     return ".".join(parts)
 

@@ -9,14 +9,14 @@ from __future__ import annotations
 
 import importlib
 import logging
-from typing import Annotated, Optional
+from typing import Annotated
 
 import typer
 
 from common import __version__
 from common.cli import register
-from services.stack.description import command_modules
 from services.bench.commands import install_suite as install_bench_suite
+from services.stack.description import command_modules
 
 log = logging.getLogger(__name__)
 
@@ -27,7 +27,7 @@ the same way the stack description finds them), the benchmarks."""
 app = typer.Typer(
     name="vlnav",
     help="Frozen vision-language embeddings driving a MuJoCo robot: services on a zenoh bus, MCAP recording, "
-         "behaviour cloning and evaluation. Start with `vlnav pipeline` (the whole experiment on this machine).",
+    "behaviour cloning and evaluation. Start with `vlnav pipeline` (the whole experiment on this machine).",
     no_args_is_help=True,
     pretty_exceptions_enable=False,
     add_completion=False,
@@ -48,22 +48,28 @@ def _version(value: bool) -> None:
 
 @app.callback()
 def _root(
-    version: Annotated[Optional[bool], typer.Option("--version", callback=_version, is_eager=True,
-                                                    help="Print the version and exit.")] = None,
+    version: Annotated[
+        bool | None, typer.Option("--version", callback=_version, is_eager=True, help="Print the version and exit.")
+    ] = None,
 ) -> None:
     """vlnav: how far can frozen vision-language embeddings drive a robot?"""
 
 
 GROUPS: dict[str, typer.Typer] = {
     "bench": bench_app,
-    "expert": typer.Typer(help="The privileged expert: PPO on state, an analytic pursuit expert, the expert actor.",
-                          no_args_is_help=True),
-    "learner": typer.Typer(help="Behaviour cloning: offline from recordings (train) or online from the bus (serve).",
-                           no_args_is_help=True),
-    "tls": typer.Typer(help="TLS and passwords for a cluster: a throw-away CA, zenoh configs, credentials "
-                       "(docs/deployment.md).", no_args_is_help=True),
-    "probe": typer.Typer(help="Probes of what an encoder's embeddings hold (the paper's Table 1).",
-                         no_args_is_help=True),
+    "expert": typer.Typer(
+        help="The privileged expert: PPO on state, an analytic pursuit expert, the expert actor.", no_args_is_help=True
+    ),
+    "learner": typer.Typer(
+        help="Behaviour cloning: offline from recordings (train) or online from the bus (serve).", no_args_is_help=True
+    ),
+    "tls": typer.Typer(
+        help="TLS and passwords for a cluster: a throw-away CA, zenoh configs, credentials (docs/deployment.md).",
+        no_args_is_help=True,
+    ),
+    "probe": typer.Typer(
+        help="Probes of what an encoder's embeddings hold (the paper's Table 1).", no_args_is_help=True
+    ),
 }
 
 

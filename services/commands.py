@@ -104,9 +104,15 @@ class TlsConfigConfig:
 
 
 def tls_config(cfg: TlsConfigConfig, inv: Invocation) -> None:
-    sec = security.Security(ca_certificate=cfg.ca, certificate=cfg.cert, private_key=cfg.key, mutual_tls=cfg.mtls,
-                            user=cfg.user, password=cfg.password or os.environ.get("VLNAV_ZENOH_PASSWORD", ""),
-                            credentials_file=cfg.credentials)
+    sec = security.Security(
+        ca_certificate=cfg.ca,
+        certificate=cfg.cert,
+        private_key=cfg.key,
+        mutual_tls=cfg.mtls,
+        user=cfg.user,
+        password=cfg.password or os.environ.get("VLNAV_ZENOH_PASSWORD", ""),
+        credentials_file=cfg.credentials,
+    )
     typer.echo(str(security.write_config(cfg.out, sec, cfg.role, cfg.listen, cfg.connect)))
 
 

@@ -29,7 +29,7 @@ def render(rows: list[dict[str, Any]], as_json: bool) -> str:
     headers = ("run", "service", "id", "host", "pid", "started", "version")
     table = [headers] + [tuple(str(row.get(h, "?")) for h in headers) for row in rows]
     widths = [max(len(line[i]) for line in table) for i in range(len(headers))]
-    lines = ["  ".join(cell.ljust(w) for cell, w in zip(line, widths)) for line in table]
+    lines = ["  ".join(cell.ljust(w) for cell, w in zip(line, widths, strict=False)) for line in table]
     for row in rows:
         stats = row.get("stats")
         if stats:

@@ -18,8 +18,9 @@ VLNAV = [sys.executable, "-m", "services"]
 
 def vlnav(*args: str, timeout: float = 120, check: bool = True, env: dict | None = None) -> subprocess.CompletedProcess:
     """Run one `vlnav` command to completion and return its output."""
-    proc = subprocess.run([*VLNAV, *args], capture_output=True, text=True, timeout=timeout,
-                          env={**os.environ, **(env or {})})
+    proc = subprocess.run(
+        [*VLNAV, *args], capture_output=True, text=True, timeout=timeout, env={**os.environ, **(env or {})}
+    )
     if check and proc.returncode != 0:
         raise AssertionError(f"vlnav {' '.join(args)} exited {proc.returncode}\n{proc.stdout}\n{proc.stderr}")
     return proc
@@ -32,8 +33,9 @@ class Service:
         self.args = args
         self.log_path = log_dir / f"{args[0]}-{time.monotonic_ns()}.log"
         self._log = open(self.log_path, "w")
-        self.proc = subprocess.Popen([*VLNAV, *args], stdout=self._log, stderr=subprocess.STDOUT,
-                                     env={**os.environ, **(env or {})})
+        self.proc = subprocess.Popen(
+            [*VLNAV, *args], stdout=self._log, stderr=subprocess.STDOUT, env={**os.environ, **(env or {})}
+        )
 
     def stop(self, timeout: float = 5.0) -> int:
         if self.proc.poll() is None:

@@ -48,8 +48,10 @@ def run_suite(cfg: SuiteBench, inv: Invocation) -> None:
 SUITE_COMMAND = Command("bench", SuiteBench, run_suite, bus=False, log_level="warning")
 """`vlnav bench` itself: the callback of the bench group (see :func:`install_suite`)."""
 
-COMMANDS = tuple(Command(name, type(cfg), bench, group="bench", bus=False, log_level="warning", service="bench")
-                 for name, cfg in suite.SUITE.items())
+COMMANDS = tuple(
+    Command(name, type(cfg), bench, group="bench", bus=False, log_level="warning", service="bench")
+    for name, cfg in suite.SUITE.items()
+)
 """`vlnav bench <name>` for every benchmark of the suite."""
 
 

@@ -30,8 +30,12 @@ def _names(text: str) -> tuple[str, ...]:
     return tuple(n.strip() for n in text.split(",") if n.strip())
 
 
-def _check(cfg: Any, positive: tuple[str, ...] = (), non_negative: tuple[str, ...] = (),
-           at_least: tuple[tuple[str, int], ...] = ()) -> None:
+def _check(
+    cfg: Any,
+    positive: tuple[str, ...] = (),
+    non_negative: tuple[str, ...] = (),
+    at_least: tuple[tuple[str, int], ...] = (),
+) -> None:
     """Range checks shared by the configs; the message names the field and the bad value."""
     for name in positive:
         value = getattr(cfg, name)
@@ -73,8 +77,7 @@ class SimBench(BenchOutput):
     """Envs of the extra state-only pair (how far a bigger batch amortises the round trip)."""
 
     def __post_init__(self) -> None:
-        _check(self, positive=("num_envs", "seconds", "image_px", "rounds", "state_envs"),
-               non_negative=("latency_ms",))
+        _check(self, positive=("num_envs", "seconds", "image_px", "rounds", "state_envs"), non_negative=("latency_ms",))
 
 
 @dataclass(frozen=True)
@@ -119,9 +122,22 @@ class EncoderBench(BenchOutput):
     """Run name of the mesh the replicas and producers join."""
 
     def __post_init__(self) -> None:
-        _check(self, positive=("max_batch", "producers", "num_envs", "batches", "window", "image_px", "raw_s",
-                               "replicas", "rounds"),
-               non_negative=("max_wait_ms",), at_least=(("threads", -1),))
+        _check(
+            self,
+            positive=(
+                "max_batch",
+                "producers",
+                "num_envs",
+                "batches",
+                "window",
+                "image_px",
+                "raw_s",
+                "replicas",
+                "rounds",
+            ),
+            non_negative=("max_wait_ms",),
+            at_least=(("threads", -1),),
+        )
         if not self.model:
             raise ValueError("model must not be empty")
 
@@ -162,8 +178,11 @@ class LearnerBench(BenchOutput):
     """Lock-step batches through a student process (0: skip)."""
 
     def __post_init__(self) -> None:
-        _check(self, positive=("samples", "dim", "epochs", "num_workers", "num_envs", "rate_hz"),
-               non_negative=("online_s", "student_steps"))
+        _check(
+            self,
+            positive=("samples", "dim", "epochs", "num_workers", "num_envs", "rate_hz"),
+            non_negative=("online_s", "student_steps"),
+        )
 
 
 @dataclass(frozen=True)
@@ -216,8 +235,7 @@ class PipelineBench(BenchOutput):
     """Envs per sim worker (32: per-batch costs spread over more frames)."""
     model: str = "tiny-siglip"
     """Encoder model (tiny-siglip offline)."""
-    profile: str = field(default="paper", metadata=opt(aliases=("--task-profile",),
-                                                       choices=tuple(sorted(PROFILES))))
+    profile: str = field(default="paper", metadata=opt(aliases=("--task-profile",), choices=tuple(sorted(PROFILES))))
     """Task profile."""
     seconds: float = 10.0
     """Timed seconds per measurement."""
@@ -233,8 +251,9 @@ class PipelineBench(BenchOutput):
     def __post_init__(self) -> None:
         if not self.workers or any(isinstance(w, bool) or not isinstance(w, int) or w < 1 for w in self.workers):
             raise ValueError(f"workers must be positive integers, got {','.join(map(str, self.workers)) or '(none)'}")
-        _check(self, positive=("num_envs", "threads"), non_negative=("warmup_s", "max_wait_ms"),
-               at_least=(("seconds", 1),))
+        _check(
+            self, positive=("num_envs", "threads"), non_negative=("warmup_s", "max_wait_ms"), at_least=(("seconds", 1),)
+        )
         if self.profile not in PROFILES:
             raise ValueError(f"profile must be one of {sorted(PROFILES)}, got {self.profile!r}")
 

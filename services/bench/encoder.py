@@ -42,16 +42,17 @@ def run(p: EncoderBench) -> dict[str, Any]:
     threads = p.threads if p.threads >= 0 else (1 if device == "cpu" else 0)
     if threads:
         torch.set_num_threads(threads)
-    encoder = load_encoder(p.model, device=device, dtype=p.dtype, kind="joint", preprocess=p.preprocess,
-                           graph=p.graph)
+    encoder = load_encoder(p.model, device=device, dtype=p.dtype, kind="joint", preprocess=p.preprocess, graph=p.graph)
     # A pool of distinct images larger than a CPU cache, cycled through: the service sees fresh images every
     # batch, and the raw loop must not get the advantage of cache-hot inputs.
     pool = max(2, -(-RAW_POOL_BYTES // (p.max_batch * p.image_px * p.image_px * 3)))
     images = loadgen.random_images(pool, p.max_batch, p.image_px)
     texts = [loadgen.INSTRUCTIONS[i % len(loadgen.INSTRUCTIONS)] for i in range(p.max_batch)]
     sizes = sorted({*(1 << k for k in range(p.max_batch.bit_length()) if 1 << k <= p.max_batch), p.max_batch})
-    rows = [{"what": "raw in-process", "batch": bs, **time_raw(encoder, images[:, :bs], texts[:bs], p.raw_s)}
-            for bs in sizes]
+    rows = [
+        {"what": "raw in-process", "batch": bs, **time_raw(encoder, images[:, :bs], texts[:bs], p.raw_s)}
+        for bs in sizes
+    ]
     raw_b = [rows[-1]["images_per_s"]]
     raw_cpu = [rows[-1]["images_per_cpu_s"]]
     rounds: list[dict[str, Any]] = []
@@ -69,27 +70,46 @@ def run(p: EncoderBench) -> dict[str, Any]:
                 service["cpu_ratio"] = service["images_per_cpu_s"] / suite.around(raw_cpu, r)
             rounds.append(service)
     for r, service in enumerate(rounds):
-        rows.append({"what": f"service round {r}: {p.producers} producers x {p.num_envs} envs, {p.replicas} replica(s)",
-                     "batch": f"<= {p.max_batch}", "images_per_s": service["images_per_s"],
-                     "raw_b_around": service["raw_images_per_s"], "ratio": service["ratio"],
-                     "images_per_cpu_s": service.get("images_per_cpu_s", ""), "cpu_ratio": service.get("cpu_ratio", ""),
-                     "model_busy": service["model_busy"], "model_images_per_s": service["model_images_per_s"],
-                     "latency_p50_ms": service["latency_ms"]["p50"], "latency_p99_ms": service["latency_ms"]["p99"]})
+        rows.append(
+            {
+                "what": f"service round {r}: {p.producers} producers x {p.num_envs} envs, {p.replicas} replica(s)",
+                "batch": f"<= {p.max_batch}",
+                "images_per_s": service["images_per_s"],
+                "raw_b_around": service["raw_images_per_s"],
+                "ratio": service["ratio"],
+                "images_per_cpu_s": service.get("images_per_cpu_s", ""),
+                "cpu_ratio": service.get("cpu_ratio", ""),
+                "model_busy": service["model_busy"],
+                "model_images_per_s": service["model_images_per_s"],
+                "latency_p50_ms": service["latency_ms"]["p50"],
+                "latency_p99_ms": service["latency_ms"]["p99"],
+            }
+        )
     ratios = [s["ratio"] for s in rounds]
     cpu_ratios = [s["cpu_ratio"] for s in rounds if "cpu_ratio" in s]
     return {
         "name": "encoder",
-        "model": encoder.model_id, "tiny": encoder.is_tiny, "family": encoder.family, "dim": encoder.dim,
-        "device": device, "gpu": torch.cuda.get_device_name(0) if device.startswith("cuda") else None,
-        "dtype": str(encoder.dtype).removeprefix("torch."), "preprocess": encoder.preprocess, "graph": encoder.graph,
+        "model": encoder.model_id,
+        "tiny": encoder.is_tiny,
+        "family": encoder.family,
+        "dim": encoder.dim,
+        "device": device,
+        "gpu": torch.cuda.get_device_name(0) if device.startswith("cuda") else None,
+        "dtype": str(encoder.dtype).removeprefix("torch."),
+        "preprocess": encoder.preprocess,
+        "graph": encoder.graph,
         "threads": threads,
         "params": to_dict(p),
         "rows": rows,
         "raw_at_b": raw_b,
-        "ratio": {"value": float(np.median(ratios)), "rounds": ratios, "of": "service images/s",
-                  "against": f"raw in-process images/s at batch {p.max_batch} measured around each round "
-                             f"(median of {len(ratios)} rounds)",
-                  "cpu_ratio": float(np.median(cpu_ratios)) if cpu_ratios else None},
+        "ratio": {
+            "value": float(np.median(ratios)),
+            "rounds": ratios,
+            "of": "service images/s",
+            "against": f"raw in-process images/s at batch {p.max_batch} measured around each round "
+            f"(median of {len(ratios)} rounds)",
+            "cpu_ratio": float(np.median(cpu_ratios)) if cpu_ratios else None,
+        },
         "service": _merge_rounds(rounds),
     }
 
@@ -124,11 +144,23 @@ class ServiceMesh:
         self.peer = bus.embedded_config(hub)
         self.session = self._stack.enter_context(bus.open_session(bus.embedded_config(hub, listen_hub=True)))
         logdir = Path(self._stack.enter_context(tempfile.TemporaryDirectory(prefix="vlnav-bench-enc-")))
-        self.children = [spawn_encoder(p.run, f"bench-enc{r}", hub, logdir / f"enc{r}.log", model=p.model,
-                                    max_batch=p.max_batch, max_wait_ms=p.max_wait_ms, device=self.device,
-                                    dtype=p.dtype, preprocess=p.preprocess, graph=p.graph,
-                                    threads=self.threads)
-                      for r in range(p.replicas)]
+        self.children = [
+            spawn_encoder(
+                p.run,
+                f"bench-enc{r}",
+                hub,
+                logdir / f"enc{r}.log",
+                model=p.model,
+                max_batch=p.max_batch,
+                max_wait_ms=p.max_wait_ms,
+                device=self.device,
+                dtype=p.dtype,
+                preprocess=p.preprocess,
+                graph=p.graph,
+                threads=self.threads,
+            )
+            for r in range(p.replicas)
+        ]
         for proc in self.children:
             self._stack.callback(procs.stop_child, proc, 20)
         try:
@@ -148,10 +180,23 @@ class ServiceMesh:
         p = self.p
         self.go.clear()
         before = _stats(self.session, p.run, p.replicas)
-        started = [loadgen.produce_process(
-            loadgen.ProducerSpec(run=p.run, worker=f"{prefix}{i}", batches=batches, index=i, envs=p.num_envs,
-                                 image_px=p.image_px, window=p.window, seed=i), self.peer, self.go)
-            for i in range(p.producers)]
+        started = [
+            loadgen.produce_process(
+                loadgen.ProducerSpec(
+                    run=p.run,
+                    worker=f"{prefix}{i}",
+                    batches=batches,
+                    index=i,
+                    envs=p.num_envs,
+                    image_px=p.image_px,
+                    window=p.window,
+                    seed=i,
+                ),
+                self.peer,
+                self.go,
+            )
+            for i in range(p.producers)
+        ]
         loadgen.wait_ready(started, 120)
         # CPU counters from the go signal on: the producers' start-up is not part of the round.
         cpu_before = sum(_cpu_s(proc.pid) for proc in self.children)
@@ -166,30 +211,46 @@ class ServiceMesh:
         host_busy_s, host_span_s = _host_busy_s() - host_before, time.time() - t_go
         threads = _threads_busy([_thread_cpu_s(proc.pid) for proc in self.children], threads_before, span)
         images = sum(r["images"] for r in reports)
-        model_s = sum(st.get("encode_s_total", 0.0) - before.get(ident, {}).get("encode_s_total", 0.0)
-                      for ident, st in after.items())
+        model_s = sum(
+            st.get("encode_s_total", 0.0) - before.get(ident, {}).get("encode_s_total", 0.0)
+            for ident, st in after.items()
+        )
         latency = [ms for r in reports for ms in r["latency_ms"]]
         return {
             "images_per_s": images / span if span > 0 else 0.0,
-            "images": images, "span_s": span,
+            "images": images,
+            "span_s": span,
             "images_per_cpu_s": images / service_cpu_s if service_cpu_s > 0 else 0.0,
             "model_busy": model_s / span / p.replicas if span > 0 else 0.0,
-            "loop_s": {stage: sum(st.get("loop_s", {}).get(stage, 0.0) - before.get(ident, {}).get("loop_s", {}).get(stage, 0.0)
-                                  for ident, st in after.items()) for stage in ("forming", "answering")},
+            "loop_s": {
+                stage: sum(
+                    st.get("loop_s", {}).get(stage, 0.0) - before.get(ident, {}).get("loop_s", {}).get(stage, 0.0)
+                    for ident, st in after.items()
+                )
+                for stage in ("forming", "answering")
+            },
             "model_s": model_s,
             "model_images_per_s": images / model_s if model_s > 0 else 0.0,
-            "lost": sum(len(r["lost"]) for r in reports), "duplicates": sum(r["duplicates"] for r in reports),
+            "lost": sum(len(r["lost"]) for r in reports),
+            "duplicates": sum(r["duplicates"] for r in reports),
             "latency_ms": {"p50": float(np.percentile(latency, 50)), "p99": float(np.percentile(latency, 99))},
             "batch_size_hist": _hist_diff(before, after, "batch_size_hist"),
             "obs_per_call_hist": _hist_diff(before, after, "obs_per_call_hist"),
             "queue_ms": {ident: s.get("queue_ms") for ident, s in after.items()},
             "encode_ms": {ident: s.get("encode_ms") for ident, s in after.items()},
-            "encoded_batches": {ident: s["encoded_batches"] - before.get(ident, {}).get("encoded_batches", 0)
-                                for ident, s in after.items()},
+            "encoded_batches": {
+                ident: s["encoded_batches"] - before.get(ident, {}).get("encoded_batches", 0)
+                for ident, s in after.items()
+            },
             "by_encoder": _sum_dicts(r["by_encoder"] for r in reports),
             "threads_busy": threads,
-            **dict(zip(("host_busy_cores", "host_kernel_cores", "host_steal_cores"),
-                       (host_busy_s / host_span_s).tolist(), strict=True)),
+            **dict(
+                zip(
+                    ("host_busy_cores", "host_kernel_cores", "host_steal_cores"),
+                    (host_busy_s / host_span_s).tolist(),
+                    strict=True,
+                )
+            ),
             "producers_cores": sum(r["cpu_s"] for r in reports) / span if span > 0 else 0.0,
             "bench_process_cores": (time.process_time() - own_before) / span if span > 0 else 0.0,
         }
@@ -197,11 +258,16 @@ class ServiceMesh:
 
 def _merge_rounds(rounds: list[dict[str, Any]]) -> dict[str, Any]:
     """Totals over the measured rounds (percentiles of the last round's replica stats, which span all)."""
-    return {"rounds": rounds, "batch_size_hist": _by_size(_sum_dicts(r["batch_size_hist"] for r in rounds)),
-            "obs_per_call_hist": _by_size(_sum_dicts(r["obs_per_call_hist"] for r in rounds)),
-            "lost": sum(r["lost"] for r in rounds), "duplicates": sum(r["duplicates"] for r in rounds),
-            "queue_ms": rounds[-1]["queue_ms"], "encode_ms": rounds[-1]["encode_ms"],
-            "encoded_batches": _sum_dicts(r["encoded_batches"] for r in rounds)}
+    return {
+        "rounds": rounds,
+        "batch_size_hist": _by_size(_sum_dicts(r["batch_size_hist"] for r in rounds)),
+        "obs_per_call_hist": _by_size(_sum_dicts(r["obs_per_call_hist"] for r in rounds)),
+        "lost": sum(r["lost"] for r in rounds),
+        "duplicates": sum(r["duplicates"] for r in rounds),
+        "queue_ms": rounds[-1]["queue_ms"],
+        "encode_ms": rounds[-1]["encode_ms"],
+        "encoded_batches": _sum_dicts(r["encoded_batches"] for r in rounds),
+    }
 
 
 def spawn_encoder(run: str, ident: str, hub: str, log_path: Path, **options: Any) -> subprocess.Popen:
@@ -231,7 +297,7 @@ def _stat_cpu_s(stat: str) -> tuple[str, float]:
     import os
 
     fields = stat.rsplit(")", 1)[1].split()  # the name, in parentheses, may hold spaces
-    return stat[stat.index("(") + 1:stat.rindex(")")], (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    return stat[stat.index("(") + 1 : stat.rindex(")")], (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def _host_busy_s() -> np.ndarray:
@@ -291,8 +357,11 @@ def _stats(session: Any, run: str, replicas: int) -> dict[str, dict[str, Any]]:
     """Stats of the live replicas; asks again when a reply is missing (a loaded machine can be late)."""
     found: dict[str, dict[str, Any]] = {}
     for _ in range(5):
-        found = {i["id"]: i.get("stats", {}) for i in bus.query_info(session, run, 2.0)
-                 if i.get("service") == "encoder" and "stats" in i}
+        found = {
+            i["id"]: i.get("stats", {})
+            for i in bus.query_info(session, run, 2.0)
+            if i.get("service") == "encoder" and "stats" in i
+        }
         if len(found) >= replicas:
             break
     return found
@@ -323,28 +392,39 @@ def _sum_dicts(dicts: Any) -> dict[str, int]:
 
 
 def render(result: dict[str, Any]) -> str:
-    label = "TINY model, random weights" if result["tiny"] else (
-        "random weights (speed only)" if "random" in result["model"] else "real checkpoint")
+    label = (
+        "TINY model, random weights"
+        if result["tiny"]
+        else ("random weights (speed only)" if "random" in result["model"] else "real checkpoint")
+    )
     where = result["gpu"] or "CPU"
     svc = result["service"]
     ratio = result["ratio"]
-    lines = [f"encoder benchmark: {result['model']} ({label}), {result['family']}, dim {result['dim']}, "
-             f"{where}, {result['dtype']}, preprocess {result['preprocess']}, graph {result['graph']}, "
-             f"threads {result['threads']}",
-             suite.table(result["rows"]),
-             f"service batch sizes (images per model call): {svc['batch_size_hist']}",
-             f"obs batches per model call: {svc['obs_per_call_hist']}",
-             f"queue waits (ms): {svc['queue_ms']}",
-             f"model call times in the service (ms): {svc['encode_ms']}",
-             "cores busy per service thread, last round: "
-             + ", ".join(f"{k} {v:.2f}" for k, v in svc["rounds"][-1].get("threads_busy", {}).items())
-             + "; whole host busy (kernel, steal), per round: " + ", ".join(
-                 f"{r['host_busy_cores']:.2f} ({r['host_kernel_cores']:.2f}, {r['host_steal_cores']:.2f})"
-                 for r in svc["rounds"])
-             + "; producers: " + ", ".join(f"{r.get('producers_cores', 0):.2f}" for r in svc["rounds"])
-             + "; this process (bus hub): " + ", ".join(f"{r.get('bench_process_cores', 0):.2f}" for r in svc["rounds"]),
-             f"lost {svc['lost']}, duplicates {svc['duplicates']}, encoded per replica {svc['encoded_batches']}",
-             suite.ratio_line(ratio),
-             f"cpu ratio (images per CPU second of the service process / of the raw loop; insensitive to other "
-             f"load on the machine): {ratio['cpu_ratio']:.3f}" if ratio.get("cpu_ratio") else ""]
+    lines = [
+        f"encoder benchmark: {result['model']} ({label}), {result['family']}, dim {result['dim']}, "
+        f"{where}, {result['dtype']}, preprocess {result['preprocess']}, graph {result['graph']}, "
+        f"threads {result['threads']}",
+        suite.table(result["rows"]),
+        f"service batch sizes (images per model call): {svc['batch_size_hist']}",
+        f"obs batches per model call: {svc['obs_per_call_hist']}",
+        f"queue waits (ms): {svc['queue_ms']}",
+        f"model call times in the service (ms): {svc['encode_ms']}",
+        "cores busy per service thread, last round: "
+        + ", ".join(f"{k} {v:.2f}" for k, v in svc["rounds"][-1].get("threads_busy", {}).items())
+        + "; whole host busy (kernel, steal), per round: "
+        + ", ".join(
+            f"{r['host_busy_cores']:.2f} ({r['host_kernel_cores']:.2f}, {r['host_steal_cores']:.2f})"
+            for r in svc["rounds"]
+        )
+        + "; producers: "
+        + ", ".join(f"{r.get('producers_cores', 0):.2f}" for r in svc["rounds"])
+        + "; this process (bus hub): "
+        + ", ".join(f"{r.get('bench_process_cores', 0):.2f}" for r in svc["rounds"]),
+        f"lost {svc['lost']}, duplicates {svc['duplicates']}, encoded per replica {svc['encoded_batches']}",
+        suite.ratio_line(ratio),
+        f"cpu ratio (images per CPU second of the service process / of the raw loop; insensitive to other "
+        f"load on the machine): {ratio['cpu_ratio']:.3f}"
+        if ratio.get("cpu_ratio")
+        else "",
+    ]
     return "\n".join(lines)

@@ -24,7 +24,15 @@ def run(cfg: ExpertBench) -> dict[str, Any]:
         samples = suite.durations(lambda expert=expert: expert.act(states), cfg.batches)
         stats = suite.percentiles(samples)
         times[name] = stats["p50_us"]
-        rows.append({"expert": name, "batch_rows": cfg.rows, **stats, "rows_per_s": cfg.rows / (stats["mean_us"] / 1e6)})
-    return {"name": "expert", "rows": rows,
-            "ratio": {"value": times["ppo"] / times["pursuit"], "of": "ppo p50 per batch",
-                      "against": "pursuit p50 per batch"}}
+        rows.append(
+            {"expert": name, "batch_rows": cfg.rows, **stats, "rows_per_s": cfg.rows / (stats["mean_us"] / 1e6)}
+        )
+    return {
+        "name": "expert",
+        "rows": rows,
+        "ratio": {
+            "value": times["ppo"] / times["pursuit"],
+            "of": "ppo p50 per batch",
+            "against": "pursuit p50 per batch",
+        },
+    }

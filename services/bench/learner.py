@@ -48,15 +48,19 @@ def run(cfg: LearnerBench) -> dict:
         "rows": rows,
         "load_average": load,
         "notes": [f"load average {load}"],
-        "ratio": {"value": best / stream_rate, "of": "offline training samples/s (best thread count)",
-                  "against": f"stream samples/s ({workers} workers x {envs} envs x {rate_hz:g} Hz = {stream_rate:g})"},
+        "ratio": {
+            "value": best / stream_rate,
+            "of": "offline training samples/s (best thread count)",
+            "against": f"stream samples/s ({workers} workers x {envs} envs x {rate_hz:g} Hz = {stream_rate:g})",
+        },
     }
 
 
 def render(result: dict) -> str:
     """One table per row: the cases' columns differ."""
-    return "\n".join([*(suite.table([row]) for row in result["rows"]), suite.ratio_line(result["ratio"]),
-                      *result["notes"]])
+    return "\n".join(
+        [*(suite.table([row]) for row in result["rows"]), suite.ratio_line(result["ratio"]), *result["notes"]]
+    )
 
 
 def _offline(samples: int, dim: int, epochs: int, threads: int) -> dict:
@@ -72,8 +76,12 @@ def _offline(samples: int, dim: int, epochs: int, threads: int) -> dict:
         result = train_bc(X, Y, episodes, BCTrainConfig(epochs=epochs), progress=False)
     finally:
         torch.set_num_threads(before)
-    return {"case": f"offline train_bc ({samples} x {dim}, 256-256, batch 256)", "torch_threads": threads,
-            "samples_per_s": result.samples_per_s, "val_loss": result.best_val_loss}
+    return {
+        "case": f"offline train_bc ({samples} x {dim}, 256-256, batch 256)",
+        "torch_threads": threads,
+        "samples_per_s": result.samples_per_s,
+        "val_loss": result.best_val_loss,
+    }
 
 
 def _online(dim: int, online_s: float, workers: int, envs: int, rate_hz: float) -> dict:
@@ -89,13 +97,19 @@ def _online(dim: int, online_s: float, workers: int, envs: int, rate_hz: float) 
     join, policy = s["join_lag_ms"] or {}, s["policy_lag_ms"] or {}
     return {
         "case": f"online learner, {workers}x{envs} envs at {rate_hz:g} Hz, dim {dim}, {online_s:g} s",
-        "torch_threads": cfg.torch_threads, "stream_samples_per_s": workers * envs * rate_hz,
-        "samples_per_s": s["train_samples_per_s"], "rows_received": s["rows_received"],
-        "expected_rows": int(workers * envs * rate_hz * online_s), "steps": s["steps"],
+        "torch_threads": cfg.torch_threads,
+        "stream_samples_per_s": workers * envs * rate_hz,
+        "samples_per_s": s["train_samples_per_s"],
+        "rows_received": s["rows_received"],
+        "expected_rows": int(workers * envs * rate_hz * online_s),
+        "steps": s["steps"],
         "policy_versions": len(result.published_versions),
-        "join_lag_p50_ms": join.get("p50"), "join_lag_p99_ms": join.get("p99"),
-        "policy_lag_p50_ms": policy.get("p50"), "policy_lag_p99_ms": policy.get("p99"),
-        "val_loss": s["val_loss"], "missing": result.join["missing_emb"] + result.join["missing_act"],
+        "join_lag_p50_ms": join.get("p50"),
+        "join_lag_p99_ms": join.get("p99"),
+        "policy_lag_p50_ms": policy.get("p50"),
+        "policy_lag_p99_ms": policy.get("p99"),
+        "val_loss": s["val_loss"],
+        "missing": result.join["missing_emb"] + result.join["missing_act"],
     }
 
 
@@ -111,8 +125,15 @@ def _student(dim: int, envs: int, steps: int) -> dict:
 
     run = "bench-student"
     policy = BCPolicy(dim)
-    meta = {"encoder_model_id": MODEL_ID, "embedding_kind": "joint", "task_profile": "paper", "prompt_style": "spatial",
-            "vlnav_version": "bench", "training_data": {}, "policy_version": 0}
+    meta = {
+        "encoder_model_id": MODEL_ID,
+        "embedding_kind": "joint",
+        "task_profile": "paper",
+        "prompt_style": "spatial",
+        "vlnav_version": "bench",
+        "training_data": {},
+        "policy_version": 0,
+    }
     x = np.random.default_rng(0).normal(size=(envs, dim)).astype(np.float32)
     import torch
 
@@ -150,10 +171,14 @@ def _student(dim: int, envs: int, steps: int) -> dict:
             answers.close()
             procs.end(proc, join_s=30)
     over_bus, local = suite.percentiles(trips), suite.percentiles(in_process)
-    return {"case": f"student round trip, {envs} envs, dim {dim}, {steps} lock-step batches",
-            "round_trip_p50_ms": over_bus["p50_us"] / 1e3, "round_trip_p99_ms": over_bus["p99_us"] / 1e3,
-            "policy_act_p50_ms": local["p50_us"] / 1e3, "torch_threads": 1,
-            "bus_overhead_p50_ms": (over_bus["p50_us"] - local["p50_us"]) / 1e3}
+    return {
+        "case": f"student round trip, {envs} envs, dim {dim}, {steps} lock-step batches",
+        "round_trip_p50_ms": over_bus["p50_us"] / 1e3,
+        "round_trip_p99_ms": over_bus["p99_us"] / 1e3,
+        "policy_act_p50_ms": local["p50_us"] / 1e3,
+        "torch_threads": 1,
+        "bus_overhead_p50_ms": (over_bus["p50_us"] - local["p50_us"]) / 1e3,
+    }
 
 
 def _student_process(hub: str, run: str, checkpoint: str) -> None:
@@ -169,17 +194,28 @@ def _student_process(hub: str, run: str, checkpoint: str) -> None:
     student.run(StudentConfig(run=run, checkpoint=checkpoint), bus.embedded_config(hub), stop)
 
 
-def _emb_batch(run: str, worker: str, seq: int, x: np.ndarray, episodes: np.ndarray,
-               episode_steps: np.ndarray) -> Any:
+def _emb_batch(run: str, worker: str, seq: int, x: np.ndarray, episodes: np.ndarray, episode_steps: np.ndarray) -> Any:
     """Embeddings ``x`` (one row per env 0..N-1) of a stand-in encoder, stamped now."""
     from common.messages import EmbBatch
 
-    return EmbBatch(run=run, worker=worker, seq=seq, encoder="enc-0", model=MODEL_ID, kind="joint",
-                    env_ids=np.arange(len(x)), episodes=episodes, episode_steps=episode_steps, emb=x,
-                    t_obs_ns=time.time_ns())
+    return EmbBatch(
+        run=run,
+        worker=worker,
+        seq=seq,
+        encoder="enc-0",
+        model=MODEL_ID,
+        kind="joint",
+        env_ids=np.arange(len(x)),
+        episodes=episodes,
+        episode_steps=episode_steps,
+        emb=x,
+        t_obs_ns=time.time_ns(),
+    )
 
 
-def synthetic(n: int, dim: int, seed: int = 0, steps_per_episode: int = 100) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def synthetic(
+    n: int, dim: int, seed: int = 0, steps_per_episode: int = 100
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Embeddings with a known smooth mapping to actions in (-1, 1), in whole episodes."""
     rng = np.random.default_rng(seed)
     X = rng.normal(size=(n, dim)).astype(np.float32)
@@ -188,8 +224,9 @@ def synthetic(n: int, dim: int, seed: int = 0, steps_per_episode: int = 100) -> 
     return X, Y, np.arange(n) // steps_per_episode
 
 
-def publish_stream(hub: str, run: str, dim: int, workers: int, envs: int, rate_hz: float, duration_s: float,
-                   wait_for: str = "learner") -> None:
+def publish_stream(
+    hub: str, run: str, dim: int, workers: int, envs: int, rate_hz: float, duration_s: float, wait_for: str = "learner"
+) -> None:
     """A stand-in pipeline (run in a spawned process): EmbBatch + expert ActBatch per worker step."""
     from common import bus, keys
     from common.messages import ActBatch
@@ -210,10 +247,16 @@ def publish_stream(hub: str, run: str, dim: int, workers: int, envs: int, rate_h
                 x = rng.normal(size=(envs, dim)).astype(np.float32)
                 episodes = (seq // 50) * workers * envs + i * envs + env_ids
                 emb = _emb_batch(run, w, seq, x, episodes, np.full(envs, seq % 50))
-                act = ActBatch(run=run, worker=w, seq=seq, actor="expert", env_ids=env_ids,
-                               actions=np.tanh(x @ W).astype(np.float32))
+                act = ActBatch(
+                    run=run,
+                    worker=w,
+                    seq=seq,
+                    actor="expert",
+                    env_ids=env_ids,
+                    actions=np.tanh(x @ W).astype(np.float32),
+                )
                 halves = [(emb_pubs[w], emb), (act_pubs[w], act)]
-                for pub, msg in (halves if seq % 2 == 0 else halves[::-1]):
+                for pub, msg in halves if seq % 2 == 0 else halves[::-1]:
                     pub.put(msg.encode())
             seq += 1
             time.sleep(max(0.0, t0 + seq / rate_hz - time.monotonic()))

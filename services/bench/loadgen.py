@@ -84,11 +84,20 @@ def synthetic_obs(spec: ProducerSpec, seq: int, images: np.ndarray) -> ObsBatch:
     """Obs batch ``seq``: images ``images[seq % len(images)]`` ([sets, N, H, W, 3]), as they are."""
     n = spec.envs
     rows = np.arange(n, dtype=np.int64)
-    return ObsBatch(run=spec.run, worker=spec.worker, seq=seq, driver="none", profile="paper", env_ids=rows,
-                    episodes=rows + 1000 * (seq // 100), episode_steps=np.full(n, seq % 100, np.int64),
-                    targets=(rows % 5).astype(np.int64), state=np.zeros((n, 4), np.float32),
-                    instructions=[INSTRUCTIONS[(seq + i) % len(INSTRUCTIONS)] for i in range(n)],
-                    images=images[seq % len(images)])
+    return ObsBatch(
+        run=spec.run,
+        worker=spec.worker,
+        seq=seq,
+        driver="none",
+        profile="paper",
+        env_ids=rows,
+        episodes=rows + 1000 * (seq // 100),
+        episode_steps=np.full(n, seq % 100, np.int64),
+        targets=(rows % 5).astype(np.int64),
+        state=np.zeros((n, 4), np.float32),
+        instructions=[INSTRUCTIONS[(seq + i) % len(INSTRUCTIONS)] for i in range(n)],
+        images=images[seq % len(images)],
+    )
 
 
 def produce(spec: ProducerSpec, bus_cfg: bus.BusConfig, ready: Any = None, go: Any = None) -> ProducerReport:

@@ -63,8 +63,9 @@ def sample_frames(profile: str, n: int) -> tuple[np.ndarray, list[str]]:
     """n real ego frames and their instructions, from n episodes of the profile."""
     from common.task import get_profile
 
-    return suite.observe(get_profile(profile), n, "pixels",
-                         each=lambda _k, o: (o.images.copy(), list(o.instructions)))[0]
+    return suite.observe(get_profile(profile), n, "pixels", each=lambda _k, o: (o.images.copy(), list(o.instructions)))[
+        0
+    ]
 
 
 def encoder_alone(model: str, batch: int, seconds: float, profile: str, threads: int) -> float:
@@ -95,9 +96,15 @@ def make_student_checkpoint(model: str, out_dir: Path, profile: str) -> Path:
 
     torch.manual_seed(0)
     dim = load_encoder(model, device="cpu").dim
-    meta = {"encoder_model_id": model, "embedding_kind": "joint", "task_profile": profile, "prompt_style": "spatial",
-            "vlnav_version": __version__, "training_data": {"what": "none: random weights for benchmarking"},
-            "policy_version": 0}
+    meta = {
+        "encoder_model_id": model,
+        "embedding_kind": "joint",
+        "task_profile": profile,
+        "prompt_style": "spatial",
+        "vlnav_version": __version__,
+        "training_data": {"what": "none: random weights for benchmarking"},
+        "policy_version": 0,
+    }
     return save_checkpoint(out_dir / "bench-student", BCPolicy(dim), meta)
 
 
@@ -141,8 +148,19 @@ class StepLog:
         return out
 
 
-def pipeline_rate(model: str, workers: int, envs: int, splits: int, seconds: float, warmup_s: float,
-                  checkpoint: Path, log_dir: Path, profile: str, max_wait_ms: float, threads: int) -> dict[str, Any]:
+def pipeline_rate(
+    model: str,
+    workers: int,
+    envs: int,
+    splits: int,
+    seconds: float,
+    warmup_s: float,
+    checkpoint: Path,
+    log_dir: Path,
+    profile: str,
+    max_wait_ms: float,
+    threads: int,
+) -> dict[str, Any]:
     """Steps/s of the whole loop with W sim workers, one encoder and one student, each its own process."""
     from dataclasses import replace
 
@@ -155,14 +173,26 @@ def pipeline_rate(model: str, workers: int, envs: int, splits: int, seconds: flo
         steps = StepLog()
         inboxes = [bus.Inbox(session, keys.act_all(run, "student")), bus.Inbox(session, keys.emb_all(run))]
         quiet = {"log_level": "warning"}
-        launcher.start_service(replace(description.encoder(run, model, name="encoder", device="cpu",
-                                                           max_batch=workers * envs, max_wait_ms=max_wait_ms,
-                                                           threads=threads), **quiet))
+        launcher.start_service(
+            replace(
+                description.encoder(
+                    run,
+                    model,
+                    name="encoder",
+                    device="cpu",
+                    max_batch=workers * envs,
+                    max_wait_ms=max_wait_ms,
+                    threads=threads,
+                ),
+                **quiet,
+            )
+        )
         launcher.start_service(replace(description.student(run, checkpoint, name="student"), **quiet))
         launcher.wait_alive(session, run, "encoder", 1, timeout_s=180)
         launcher.wait_alive(session, run, "student", 1, timeout_s=180)
-        base = SimConfig(run=run, profile=profile, num_envs=envs, driver="student", num_workers=workers,
-                         splits=splits, episodes=0)
+        base = SimConfig(
+            run=run, profile=profile, num_envs=envs, driver="student", num_workers=workers, splits=splits, episodes=0
+        )
         for svc in description.sim_workers(base):
             launcher.start_service(replace(svc, **quiet))
         launcher.wait_alive(session, run, "sim", workers, timeout_s=180)
@@ -190,8 +220,14 @@ def pipeline_rate(model: str, workers: int, envs: int, splits: int, seconds: flo
     calls = enc_after.get("model_calls", 0) - enc_before.get("model_calls", 0)
     images = enc_after.get("encoded_images", 0) - enc_before.get("encoded_images", 0)
     stages = {name: suite.percentiles(v) for name, v in steps.stage_latencies(t0, t1, splits).items() if v}
-    return {"workers": workers, "envs": envs, "splits": splits, "env_steps_per_s": rate,
-            "encoder_mean_batch": images / calls if calls else 0.0, "stages": stages}
+    return {
+        "workers": workers,
+        "envs": envs,
+        "splits": splits,
+        "env_steps_per_s": rate,
+        "encoder_mean_batch": images / calls if calls else 0.0,
+        "stages": stages,
+    }
 
 
 def cores() -> int:
@@ -224,36 +260,61 @@ def run(cfg: PipelineBench) -> dict[str, Any]:
 
     # The parts alone before and after the sweep, averaged: the speed of a shared VM drifts over minutes.
     before = parts()
-    runs = {(w, splits): pipeline_rate(model, w, envs, splits, seconds, warmup_s, checkpoint, log_dir, profile,
-                                       max_wait_ms, threads)
-            for w in workers for splits in (1, 2)}
+    runs = {
+        (w, splits): pipeline_rate(
+            model, w, envs, splits, seconds, warmup_s, checkpoint, log_dir, profile, max_wait_ms, threads
+        )
+        for w in workers
+        for splits in (1, 2)
+    }
     after = parts()
     sim_rate, enc_rate = (before[0] + after[0]) / 2, (before[1] + after[1]) / 2
     shared_limit = shared_core_limit(sim_rate, enc_rate, cores(), threads)
-    rows = [{"sim workers": w, "envs/worker": envs, "splits": splits,
-             "pipeline env steps/s": r["env_steps_per_s"], "encoder mean batch": r["encoder_mean_batch"],
-             "efficiency (shared-core limit)": r["env_steps_per_s"] / shared_limit}
-            for (w, splits), r in runs.items()]
+    rows = [
+        {
+            "sim workers": w,
+            "envs/worker": envs,
+            "splits": splits,
+            "pipeline env steps/s": r["env_steps_per_s"],
+            "encoder mean batch": r["encoder_mean_batch"],
+            "efficiency (shared-core limit)": r["env_steps_per_s"] / shared_limit,
+        }
+        for (w, splits), r in runs.items()
+    ]
     # Headline: the better of plain and double-buffered at the largest worker count. Double buffering pays
     # when steps wait on latency (a remote or GPU encoder); on saturated shared cores it halves the batches.
     best_splits = max((1, 2), key=lambda g: runs[(top, g)]["env_steps_per_s"])
     head = runs[(top, best_splits)]
-    stage_rows = [{"stage": name, "p50_ms": s["p50_us"] / 1e3, "p99_ms": s["p99_us"] / 1e3, "n": s["n"]}
-                  for name, s in head["stages"].items()]
+    stage_rows = [
+        {"stage": name, "p50_ms": s["p50_us"] / 1e3, "p99_ms": s["p99_us"] / 1e3, "n": s["n"]}
+        for name, s in head["stages"].items()
+    ]
     return {
-        "name": "pipeline", "model": model, "profile": profile, "rows": rows, "stages": stage_rows,
-        "parts_alone": {"sim env steps/s": sim_rate, "sim workers": top, "encoder images/s": enc_rate,
-                        "sim before/after": list(map(float, (before[0], after[0]))),
-                        "encoder before/after": list(map(float, (before[1], after[1]))),
-                        "encoder batch": top * envs, "encoder torch threads": threads, "cores": cores(), "shared-core limit steps/s": shared_limit,
-                        "min(parts) steps/s": min(sim_rate, enc_rate)},
+        "name": "pipeline",
+        "model": model,
+        "profile": profile,
+        "rows": rows,
+        "stages": stage_rows,
+        "parts_alone": {
+            "sim env steps/s": sim_rate,
+            "sim workers": top,
+            "encoder images/s": enc_rate,
+            "sim before/after": list(map(float, (before[0], after[0]))),
+            "encoder before/after": list(map(float, (before[1], after[1]))),
+            "encoder batch": top * envs,
+            "encoder torch threads": threads,
+            "cores": cores(),
+            "shared-core limit steps/s": shared_limit,
+            "min(parts) steps/s": min(sim_rate, enc_rate),
+        },
         "double_buffering_gain": runs[(top, 2)]["env_steps_per_s"] / runs[(top, 1)]["env_steps_per_s"],
         "headline_splits": best_splits,
         "efficiency_vs_min_parts": head["env_steps_per_s"] / min(sim_rate, enc_rate),
-        "ratio": {"value": head["env_steps_per_s"] / shared_limit,
-                  "of": f"pipeline env steps/s ({top} sim workers x {envs} envs, splits {best_splits}, "
-                        "student driving)",
-                  "against": "shared-core limit of the sim and encoder measured alone in the same run"},
+        "ratio": {
+            "value": head["env_steps_per_s"] / shared_limit,
+            "of": f"pipeline env steps/s ({top} sim workers x {envs} envs, splits {best_splits}, student driving)",
+            "against": "shared-core limit of the sim and encoder measured alone in the same run",
+        },
         "log_dir": str(log_dir),
     }
 

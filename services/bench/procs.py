@@ -17,8 +17,13 @@ from common import bus
 from services.stack.launcher import peer_args, vlnav_argv
 
 
-def spawn_vlnav(hub: str, *args: str, stdout: int | IO[bytes] | None = None,
-                stderr: int | IO[bytes] | None = None, env: dict[str, str] | None = None) -> subprocess.Popen:
+def spawn_vlnav(
+    hub: str,
+    *args: str,
+    stdout: int | IO[bytes] | None = None,
+    stderr: int | IO[bytes] | None = None,
+    env: dict[str, str] | None = None,
+) -> subprocess.Popen:
     """`vlnav <args>` as a child on the peer mesh of ``hub`` (this interpreter, so the venv matches)."""
     return subprocess.Popen([*vlnav_argv(*args), *peer_args(hub)], stdout=stdout, stderr=stderr, env=env)
 
@@ -73,7 +78,9 @@ def end(proc: mp.Process, join_s: float = 10.0, terminate: bool = True) -> None:
 
 
 @contextlib.contextmanager
-def spawned(target: Callable[..., Any], *args: Any, join_s: float = 10.0, terminate: bool = True) -> Iterator[mp.Process]:
+def spawned(
+    target: Callable[..., Any], *args: Any, join_s: float = 10.0, terminate: bool = True
+) -> Iterator[mp.Process]:
     """:func:`start` for the length of a ``with`` block; :func:`end` after it."""
     proc = start(target, *args)
     try:

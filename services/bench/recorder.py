@@ -38,9 +38,18 @@ log = logging.getLogger(__name__)
 EMB_DIM = 64
 
 
-def drive(session: Any, run: str, worker: str = "w0", envs: int = 4, steps: int = 50, image_px: int = 64,
-          episode_len: int = 20, profile: str = "paper", stop: threading.Event | None = None,
-          wait_matching_s: float = 0.0) -> dict[str, Any]:
+def drive(
+    session: Any,
+    run: str,
+    worker: str = "w0",
+    envs: int = 4,
+    steps: int = 50,
+    image_px: int = 64,
+    episode_len: int = 20,
+    profile: str = "paper",
+    stop: threading.Event | None = None,
+    wait_matching_s: float = 0.0,
+) -> dict[str, Any]:
     """Step a real pixels-mode VecEnv and publish what a sim worker, an encoder and the expert would.
 
     Episodes last ``episode_len`` steps (ending "success" on even episodes, "timeout" on odd ones) so that
@@ -52,9 +61,15 @@ def drive(session: Any, run: str, worker: str = "w0", envs: int = 4, steps: int 
     from common.env import VecEnv
 
     task = task_mod.get_profile(profile, image_size_px=image_px)
-    pubs = {name: bus.declare_publisher(session, key) for name, key in (
-        ("obs", keys.obs(run, worker, "enc0")), ("emb", keys.emb(run, worker)),
-        ("act", keys.act(run, "expert", worker)), ("episode", keys.episode(run, worker)))}
+    pubs = {
+        name: bus.declare_publisher(session, key)
+        for name, key in (
+            ("obs", keys.obs(run, worker, "enc0")),
+            ("emb", keys.emb(run, worker)),
+            ("act", keys.act(run, "expert", worker)),
+            ("episode", keys.episode(run, worker)),
+        )
+    }
     counts = {name: 0 for name in pubs}
     if wait_matching_s and not procs.wait_matched(pubs.values(), wait_matching_s):
         raise TimeoutError(f"no subscriber matched every key of run {run} within {wait_matching_s} s")
@@ -75,9 +90,22 @@ def drive(session: Any, run: str, worker: str = "w0", envs: int = 4, steps: int 
         episode_of[i] = next_episode
         env.reset(i, 0, next_episode)
         spec = task_mod.episode_spec(task, 0, next_episode)
-        put("episode", EpisodeEvent(run=run, worker=worker, event="start", episode=next_episode, seed=0, env_id=i,
-                                    target=spec.target, target_name=task.sphere_names[spec.target],
-                                    start_pose=[spec.x, spec.y, spec.yaw], driver="expert", profile=profile).encode())
+        put(
+            "episode",
+            EpisodeEvent(
+                run=run,
+                worker=worker,
+                event="start",
+                episode=next_episode,
+                seed=0,
+                env_id=i,
+                target=spec.target,
+                target_name=task.sphere_names[spec.target],
+                start_pose=[spec.x, spec.y, spec.yaw],
+                driver="expert",
+                profile=profile,
+            ).encode(),
+        )
         next_episode += 1
 
     t0 = time.perf_counter()
@@ -94,44 +122,100 @@ def drive(session: Any, run: str, worker: str = "w0", envs: int = 4, steps: int 
             digests.append(hashlib.sha256(payload).hexdigest())
             put("obs", payload)
             emb = rng.standard_normal((envs, EMB_DIM)).astype(np.float32)
-            put("emb", EmbBatch(run=run, worker=worker, seq=seq, encoder="enc0", model="synthetic", kind="joint",
-                                env_ids=ids, episodes=obs.episodes, episode_steps=obs.episode_steps, emb=emb,
-                                t_obs_ns=obs.t_ns).encode())
+            put(
+                "emb",
+                EmbBatch(
+                    run=run,
+                    worker=worker,
+                    seq=seq,
+                    encoder="enc0",
+                    model="synthetic",
+                    kind="joint",
+                    env_ids=ids,
+                    episodes=obs.episodes,
+                    episode_steps=obs.episode_steps,
+                    emb=emb,
+                    t_obs_ns=obs.t_ns,
+                ).encode(),
+            )
             actions = rng.uniform(-1, 1, (envs, 2)).astype(np.float32)
-            put("act", ActBatch(run=run, worker=worker, seq=seq, actor="expert", env_ids=ids,
-                                actions=actions).encode())
+            put("act", ActBatch(run=run, worker=worker, seq=seq, actor="expert", env_ids=ids, actions=actions).encode())
             env.step(actions)
             for i in range(envs):
                 s = env.episode_summary(i)
                 if s["steps"] >= episode_len or env.done[i]:
                     outcome = "success" if episode_of[i] % 2 == 0 else "timeout"
-                    put("episode", EpisodeEvent(
-                        run=run, worker=worker, event="end", episode=int(episode_of[i]), seed=0, env_id=i,
-                        target=s["target"], target_name=s["target_name"], start_pose=s["start_pose"],
-                        driver="expert", profile=profile, outcome=outcome, steps=s["steps"], ret=s["return"],
-                        path_length=s["path_length"], straight_line=s["straight_line"],
-                        final_distance=s["final_distance"]).encode())
+                    put(
+                        "episode",
+                        EpisodeEvent(
+                            run=run,
+                            worker=worker,
+                            event="end",
+                            episode=int(episode_of[i]),
+                            seed=0,
+                            env_id=i,
+                            target=s["target"],
+                            target_name=s["target_name"],
+                            start_pose=s["start_pose"],
+                            driver="expert",
+                            profile=profile,
+                            outcome=outcome,
+                            steps=s["steps"],
+                            ret=s["return"],
+                            path_length=s["path_length"],
+                            straight_line=s["straight_line"],
+                            final_distance=s["final_distance"],
+                        ).encode(),
+                    )
                     start(env, i)
     elapsed = time.perf_counter() - t0
     for p in pubs.values():
         p.undeclare()
-    return {"counts": counts, "obs_sha256": digests, "steps": len(digests), "elapsed_s": elapsed,
-            "steps_per_s": len(digests) / elapsed, "published_bytes": published_bytes}
+    return {
+        "counts": counts,
+        "obs_sha256": digests,
+        "steps": len(digests),
+        "elapsed_s": elapsed,
+        "steps_per_s": len(digests) / elapsed,
+        "published_bytes": published_bytes,
+    }
 
 
 def obs_batch(o: Any, run: str, worker: str, seq: int, episodes: np.ndarray, profile: str = "paper") -> ObsBatch:
     """The ObsBatch a sim worker driven by the expert publishes for observation ``o`` of a VecEnv."""
-    return ObsBatch(run=run, worker=worker, seq=seq, driver="expert", profile=profile, env_ids=o.env_ids,
-                    episodes=episodes, episode_steps=o.episode_steps.astype(np.int32), targets=o.targets,
-                    state=o.state, instructions=o.instructions, images=o.images)
+    return ObsBatch(
+        run=run,
+        worker=worker,
+        seq=seq,
+        driver="expert",
+        profile=profile,
+        env_ids=o.env_ids,
+        episodes=episodes,
+        episode_steps=o.episode_steps.astype(np.int32),
+        targets=o.targets,
+        state=o.state,
+        instructions=o.instructions,
+        images=o.images,
+    )
 
 
 def start_recorder(hub: str, run: str, out_dir: str | Path, *extra: str, log_file: Any = None) -> subprocess.Popen:
     """A `vlnav record` child process on the embedded peer mesh of ``hub``; its stdout (the summary) is piped
     back (:func:`procs.stop_child` returns it)."""
-    return procs.spawn_vlnav(hub, "record", "--run", run, "--out", str(out_dir), "--log-level", "warning", *extra,
-                             stdout=subprocess.PIPE, stderr=log_file or subprocess.DEVNULL,
-                             env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    return procs.spawn_vlnav(
+        hub,
+        "record",
+        "--run",
+        run,
+        "--out",
+        str(out_dir),
+        "--log-level",
+        "warning",
+        *extra,
+        stdout=subprocess.PIPE,
+        stderr=log_file or subprocess.DEVNULL,
+        env={**os.environ, "PYTHONUNBUFFERED": "1"},
+    )
 
 
 # --- the benchmark -------------------------------------------------------------------------------------------
@@ -159,15 +243,27 @@ def writer_throughput(envs: int = 8, batches: int = 60, images: str = "raw") -> 
         file_bytes = sum(f.stat().st_size for f in rec.files)
     mb = sum(map(len, payloads)) / 1e6
     frames = envs * len(payloads)
-    return {"payload_MB": mb, "file_MB": file_bytes / 1e6, "write_s": write_s, "decode_only_s": decode_s,
-            "MB_per_s": mb / write_s, "frames_per_s": frames / write_s, "decode_frames_per_s": frames / decode_s}
+    return {
+        "payload_MB": mb,
+        "file_MB": file_bytes / 1e6,
+        "write_s": write_s,
+        "decode_only_s": decode_s,
+        "MB_per_s": mb / write_s,
+        "frames_per_s": frames / write_s,
+        "decode_frames_per_s": frames / decode_s,
+    }
 
 
 def _rendered_payloads(envs: int, n: int) -> list[bytes]:
     from common import task as task_mod
 
-    return suite.observe(task_mod.get_profile("paper"), envs, "pixels", n,
-                         each=lambda seq, o: obs_batch(o, "bench", "w0", seq, np.arange(envs)).encode())
+    return suite.observe(
+        task_mod.get_profile("paper"),
+        envs,
+        "pixels",
+        n,
+        each=lambda seq, o: obs_batch(o, "bench", "w0", seq, np.arange(envs)).encode(),
+    )
 
 
 def run(cfg: RecordBench) -> dict[str, Any]:
@@ -177,18 +273,22 @@ def run(cfg: RecordBench) -> dict[str, Any]:
     just before and after it, and the ratio is the median of those: the speed of a shared machine drifts by
     more than the effect measured, and neighbours in time share the drift."""
     envs, steps, rounds = cfg.num_envs, cfg.steps, cfg.rounds
-    writers = {"writer (in process)": writer_throughput(envs, max(20, steps // 2), cfg.images),
-               "writer, bus channels only (--images none)": writer_throughput(envs, max(20, steps // 2), "none")}
+    writers = {
+        "writer (in process)": writer_throughput(envs, max(20, steps // 2), cfg.images),
+        "writer, bus channels only (--images none)": writer_throughput(envs, max(20, steps // 2), "none"),
+    }
     load_before = suite.load_average()[:1]
     hub = bus.free_tcp_endpoint()
     run_name = f"bench{os.getpid()}"
     phases: list[dict[str, Any]] = []
-    with tempfile.TemporaryDirectory(prefix="vlnav-bench-") as tmp, \
-            bus.open_session(bus.embedded_config(hub, listen_hub=True)) as session:
+    with (
+        tempfile.TemporaryDirectory(prefix="vlnav-bench-") as tmp,
+        bus.open_session(bus.embedded_config(hub, listen_hub=True)) as session,
+    ):
         drive(session, run_name, envs=envs, steps=10, image_px=256)  # warm-up: GL context, caches
         startup_cpu_s = _idle_recorder_cpu_s(session, hub, run_name, Path(tmp) / "idle")
         for r in range(rounds + 1):
-            for recording in ((False, True) if r < rounds else (False,)):
+            for recording in (False, True) if r < rounds else (False,):
                 out = Path(tmp) / f"round{r}"
                 proc = None
                 if recording:
@@ -199,10 +299,13 @@ def run(cfg: RecordBench) -> dict[str, Any]:
                     time.sleep(0.5)  # let the subscription reach this peer
                 cpu0 = time.process_time()
                 res = drive(session, run_name, envs=envs, steps=steps, image_px=256)
-                phase = {"phase": f"{'on' if recording else 'off'} #{r}", "steps_per_s": res["steps_per_s"],
-                         "frames_per_s": res["steps_per_s"] * envs,
-                         "MB_per_s_published": res["published_bytes"] / 1e6 / res["elapsed_s"],
-                         "driver_cpu_ms_per_step": (time.process_time() - cpu0) / res["steps"] * 1e3}
+                phase = {
+                    "phase": f"{'on' if recording else 'off'} #{r}",
+                    "steps_per_s": res["steps_per_s"],
+                    "frames_per_s": res["steps_per_s"] * envs,
+                    "MB_per_s_published": res["published_bytes"] / 1e6 / res["elapsed_s"],
+                    "driver_cpu_ms_per_step": (time.process_time() - cpu0) / res["steps"] * 1e3,
+                }
                 if proc is not None:
                     t, children0 = time.perf_counter(), _children_cpu_s()
                     written = stop_child(proc)
@@ -219,24 +322,40 @@ def run(cfg: RecordBench) -> dict[str, Any]:
     pair_ratios = [p["steps_per_s"] / suite.around(off, r) for r, p in enumerate(on_phases)]
     ratio = float(np.median(pair_ratios))
     # Contention-free view: CPU the driving process spends per step with a subscriber vs without.
-    cpu_ratio = float(np.median([p["driver_cpu_ms_per_step"] for p in on_phases])
-                      / np.median([p["driver_cpu_ms_per_step"] for p in off_phases]))
+    cpu_ratio = float(
+        np.median([p["driver_cpu_ms_per_step"] for p in on_phases])
+        / np.median([p["driver_cpu_ms_per_step"] for p in off_phases])
+    )
     throughput = writers["writer (in process)"]
-    rows = phases + [{"phase": name, **{k: w[k] for k in ("MB_per_s", "frames_per_s", "file_MB", "payload_MB")}}
-                     for name, w in writers.items()]
+    rows = phases + [
+        {"phase": name, **{k: w[k] for k in ("MB_per_s", "frames_per_s", "file_MB", "payload_MB")}}
+        for name, w in writers.items()
+    ]
     rows.append({"phase": "decode only (baseline)", "frames_per_s": throughput["decode_frames_per_s"]})
     load = load_before + suite.load_average()[:1]
     machine = suite.machine()
-    return {"name": "record", "rows": rows, "envs": envs, "steps_per_phase": steps, "images": cfg.images,
-            "priority": cfg.priority,
-            "writer": throughput, "writer_bus_only": writers["writer, bus channels only (--images none)"],
-            "machine": machine, "load_average_1min": load, "idle_recorder_cpu_s": startup_cpu_s,
-            "ratio": {"value": ratio, "rounds": pair_ratios, "of": "env steps/s with recording",
-                      "against": "env steps/s without, the phases just before and after (median over rounds)"},
-            "cost_percent": round((1 - ratio) * 100, 2),
-            "driver_cpu_ratio_on_off": cpu_ratio,
-            "notes": [f"1-min load average {load} on {machine['cpus']} CPUs; "
-                      f"driver CPU per step on/off: {cpu_ratio:.3f}"]}
+    return {
+        "name": "record",
+        "rows": rows,
+        "envs": envs,
+        "steps_per_phase": steps,
+        "images": cfg.images,
+        "priority": cfg.priority,
+        "writer": throughput,
+        "writer_bus_only": writers["writer, bus channels only (--images none)"],
+        "machine": machine,
+        "load_average_1min": load,
+        "idle_recorder_cpu_s": startup_cpu_s,
+        "ratio": {
+            "value": ratio,
+            "rounds": pair_ratios,
+            "of": "env steps/s with recording",
+            "against": "env steps/s without, the phases just before and after (median over rounds)",
+        },
+        "cost_percent": round((1 - ratio) * 100, 2),
+        "driver_cpu_ratio_on_off": cpu_ratio,
+        "notes": [f"1-min load average {load} on {machine['cpus']} CPUs; driver CPU per step on/off: {cpu_ratio:.3f}"],
+    }
 
 
 def _children_cpu_s() -> float:

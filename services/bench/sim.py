@@ -49,20 +49,27 @@ def run(cfg: SimBench) -> dict[str, Any]:
 
     with ActorProcess() as actor:
         for mode in ("state", "pixels"):
-            m = _rounds(rounds, base=partial(worker_in_process, envs, mode, image_px, seconds),
-                        **over_zenoh(actor, mode))
+            m = _rounds(
+                rounds, base=partial(worker_in_process, envs, mode, image_px, seconds), **over_zenoh(actor, mode)
+            )
             rows += [m["base"], _against(m["s1"], m["base"]), _against(m["s2"], m["base"])]
         # State-only batches are cheap, so the fixed cost of a round trip weighs on them: a bigger batch
         # shows how far it amortises.
         if state_envs != envs:
-            m = _rounds(rounds, base=partial(worker_in_process, state_envs, "state", image_px, seconds),
-                        **over_zenoh(actor, "state", state_envs, (1,)))
+            m = _rounds(
+                rounds,
+                base=partial(worker_in_process, state_envs, "state", image_px, seconds),
+                **over_zenoh(actor, "state", state_envs, (1,)),
+            )
             rows += [m["base"], _against(m["s1"], m["base"])]
     with ActorProcess(latency_ms) as slow_actor:
         m = _rounds(rounds, **over_zenoh(slow_actor, "pixels"))
         rows += [m["s1"], m["s2"]]
-    by = {(r["what"], r["obs_mode"], r.get("splits", 1), r.get("actor_latency_ms", 0.0)): r
-          for r in rows if r["envs"] == envs}
+    by = {
+        (r["what"], r["obs_mode"], r.get("splits", 1), r.get("actor_latency_ms", 0.0)): r
+        for r in rows
+        if r["envs"] == envs
+    }
     zenoh_rows = {k: r for k, r in by.items() if k[0] == "worker over zenoh"}
     pixels_ratio = zenoh_rows[("worker over zenoh", "pixels", 1, 0.0)]["vs_in_process"]
     # Per CPU second, not per wall second: on a shared, oversubscribed machine the scheduler hands a
@@ -76,21 +83,36 @@ def run(cfg: SimBench) -> dict[str, Any]:
         f"splits 2 {zenoh_rows[('worker over zenoh', 'state', 2, 0.0)]['vs_in_process']:.3f}",
         f"pixels over zenoh / in-process (wall clock): splits 1 {pixels_ratio:.3f}, "
         f"splits 2 {zenoh_rows[('worker over zenoh', 'pixels', 2, 0.0)]['vs_in_process']:.3f}",
-        "CPU per env step, in-process / over zenoh (1.0 = no overhead): " + ", ".join(
+        "CPU per env step, in-process / over zenoh (1.0 = no overhead): "
+        + ", ".join(
             f"{m} splits {sp} {zenoh_rows[('worker over zenoh', m, sp, 0.0)]['cpu_vs_in_process']:.3f}"
-            for m in ("state", "pixels") for sp in (1, 2)),
-        *[f"state with {r['envs']} envs over zenoh / in-process: {r['vs_in_process']:.3f} (wall), "
-          f"{r['cpu_vs_in_process']:.3f} (CPU)" for r in rows if r["envs"] != envs and r["what"] == "worker over zenoh"],
+            for m in ("state", "pixels")
+            for sp in (1, 2)
+        ),
+        *[
+            f"state with {r['envs']} envs over zenoh / in-process: {r['vs_in_process']:.3f} (wall), "
+            f"{r['cpu_vs_in_process']:.3f} (CPU)"
+            for r in rows
+            if r["envs"] != envs and r["what"] == "worker over zenoh"
+        ],
         f"double buffering with a {latency_ms:g} ms actor: splits 2 / splits 1 = {lat2 / lat1:.3f} "
         f"({lat2:.1f} vs {lat1:.1f} env steps/s)",
     ]
     return {
-        "name": "sim", "envs": envs, "seconds": seconds, "image_px": image_px, "rounds": rounds, "rows": rows,
-        "notes": notes, "double_buffering_gain": lat2 / lat1,
+        "name": "sim",
+        "envs": envs,
+        "seconds": seconds,
+        "image_px": image_px,
+        "rounds": rounds,
+        "rows": rows,
+        "notes": notes,
+        "double_buffering_gain": lat2 / lat1,
         "wall_ratio_pixels": pixels_ratio,
-        "ratio": {"value": pixels_cpu_ratio,
-                  "of": f"zenoh sim worker, {image_px}px, splits 1 (env steps per CPU second of the worker)",
-                  "against": "the same worker loop in-process (env steps per CPU second)"},
+        "ratio": {
+            "value": pixels_cpu_ratio,
+            "of": f"zenoh sim worker, {image_px}px, splits 1 (env steps per CPU second of the worker)",
+            "against": "the same worker loop in-process (env steps per CPU second)",
+        },
     }
 
 
@@ -141,16 +163,31 @@ def env_loop(task: Any, envs: int, mode: str, seconds: float) -> dict[str, Any]:
             return envs
 
         t = suite.timed(step, seconds)
-    return {"what": "env loop", "obs_mode": mode, "envs": envs, "env_steps_per_s": t.per_s,
-            "env_steps_per_cpu_s": t.units / max(t.cpu_s, 1e-9), "steps": t.units}
+    return {
+        "what": "env loop",
+        "obs_mode": mode,
+        "envs": envs,
+        "env_steps_per_s": t.per_s,
+        "env_steps_per_cpu_s": t.units / max(t.cpu_s, 1e-9),
+        "steps": t.units,
+    }
 
 
 # ---------------------------------------------------------------------- worker in one process
 def _cfg(envs: int, mode: str, image_px: int, splits: int = 1, run: str = "bench", worker_id: str = ""):
     from services.sim.config import SimConfig
 
-    return SimConfig(run=run, worker_id=worker_id, num_envs=envs, obs_mode=mode, wait_emb=False, splits=splits,
-                     episodes=0, task_overrides=(("image_size_px", image_px),), stats_every_s=3600.0)
+    return SimConfig(
+        run=run,
+        worker_id=worker_id,
+        num_envs=envs,
+        obs_mode=mode,
+        wait_emb=False,
+        splits=splits,
+        episodes=0,
+        task_overrides=(("image_size_px", image_px),),
+        stats_every_s=3600.0,
+    )
 
 
 def worker_in_process(envs: int, mode: str, image_px: int, seconds: float) -> dict[str, Any]:
@@ -171,8 +208,15 @@ def worker_in_process(envs: int, mode: str, image_px: int, seconds: float) -> di
         t = suite.timed(step, seconds)
     finally:
         worker.close()
-    return {"what": "worker in-process", "obs_mode": mode, "envs": envs, "splits": 1, "env_steps_per_s": t.per_s,
-            "cpu_us_per_env_step": 1e6 * t.cpu_s / max(t.units, 1), "steps": t.units}
+    return {
+        "what": "worker in-process",
+        "obs_mode": mode,
+        "envs": envs,
+        "splits": 1,
+        "env_steps_per_s": t.per_s,
+        "cpu_us_per_env_step": 1e6 * t.cpu_s / max(t.units, 1),
+        "steps": t.units,
+    }
 
 
 # ---------------------------------------------------------------------- worker over zenoh
@@ -181,8 +225,11 @@ def _actor_process(hub: str, run: str, latency_ms: float) -> None:
     from services.sim.scripted_actor import ActorConfig, run_actor
 
     stop = bus.install_signal_handlers()  # as `vlnav scripted-actor` does (also the GIL switch interval)
-    run_actor(ActorConfig(run=run, policy="constant", constant_action=(0.8, 1.0), ident="bench",
-                          latency_ms=latency_ms), bus.embedded_config(hub, listen_hub=True), stop)
+    run_actor(
+        ActorConfig(run=run, policy="constant", constant_action=(0.8, 1.0), ident="bench", latency_ms=latency_ms),
+        bus.embedded_config(hub, listen_hub=True),
+        stop,
+    )
 
 
 class ActorProcess:
@@ -208,8 +255,9 @@ class ActorProcess:
         self.close()
 
 
-def worker_over_zenoh(envs: int, mode: str, image_px: int, seconds: float, splits: int,
-                      actor: ActorProcess) -> dict[str, Any]:
+def worker_over_zenoh(
+    envs: int, mode: str, image_px: int, seconds: float, splits: int, actor: ActorProcess
+) -> dict[str, Any]:
     """``service.run`` driven by ``actor`` in another process; steady-state env steps/s and CPU per step."""
     from common import bus
     from services.sim import service
@@ -244,6 +292,14 @@ def worker_over_zenoh(envs: int, mode: str, image_px: int, seconds: float, split
     timer.join(5)
     steps = cpu.get("steps1", 0) - cpu.get("steps0", 0)
     cpu_us = 1e6 * (cpu["t1"] - cpu["t0"]) / steps if steps > 0 else float("nan")
-    return {"what": "worker over zenoh", "obs_mode": mode, "envs": envs, "splits": splits,
-            "env_steps_per_s": stats["steady_env_steps_per_s"], "cpu_us_per_env_step": cpu_us,
-            "steps": stats.get("env_steps", 0), "resends": stats.get("resends", 0), "actor_latency_ms": actor.latency_ms}
+    return {
+        "what": "worker over zenoh",
+        "obs_mode": mode,
+        "envs": envs,
+        "splits": splits,
+        "env_steps_per_s": stats["steady_env_steps_per_s"],
+        "cpu_us_per_env_step": cpu_us,
+        "steps": stats.get("env_steps", 0),
+        "resends": stats.get("resends", 0),
+        "actor_latency_ms": actor.latency_ms,
+    }

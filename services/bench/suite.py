@@ -31,9 +31,13 @@ from services.bench.config import (
 )
 
 MODULES: dict[type, str] = {
-    SimBench: "services.bench.sim", ExpertBench: "services.bench.expert", EncoderBench: "services.bench.encoder",
-    RecordBench: "services.bench.recorder", LearnerBench: "services.bench.learner",
-    TransportBench: "services.bench.transport", PipelineBench: "services.bench.pipeline",
+    SimBench: "services.bench.sim",
+    ExpertBench: "services.bench.expert",
+    EncoderBench: "services.bench.encoder",
+    RecordBench: "services.bench.recorder",
+    LearnerBench: "services.bench.learner",
+    TransportBench: "services.bench.transport",
+    PipelineBench: "services.bench.pipeline",
 }
 """Config class -> the module that measures it."""
 
@@ -42,8 +46,9 @@ SUITE: dict[str, Any] = {
     "expert": ExpertBench(rows=8, batches=300),
     "encoder": EncoderBench(batches=100, raw_s=0.8, rounds=2),
     "record": RecordBench(num_envs=4, steps=60, rounds=1, images="raw"),
-    "learner": LearnerBench(samples=4000, dim=768, epochs=1, online_s=4.0, num_workers=2, num_envs=8, rate_hz=10.0,
-                            student_steps=50),
+    "learner": LearnerBench(
+        samples=4000, dim=768, epochs=1, online_s=4.0, num_workers=2, num_envs=8, rate_hz=10.0, student_steps=50
+    ),
     "transport": TransportBench(n=200),
     "pipeline": PipelineBench(workers=(1, 2), num_envs=32, seconds=5.0, warmup_s=3.0),
 }
@@ -104,8 +109,9 @@ def durations(fn: Callable[[], Any], n: int) -> list[float]:
     return out
 
 
-def observe(task: Any, envs: int, mode: str, count: int = 1, each: Callable[[int, Any], Any] = lambda _k, o: o,
-            seed: int = 0) -> list[Any]:
+def observe(
+    task: Any, envs: int, mode: str, count: int = 1, each: Callable[[int, Any], Any] = lambda _k, o: o, seed: int = 0
+) -> list[Any]:
     """``each(k, observation)`` of ``count`` successive observations of ``envs`` envs of ``task`` (episodes
     0 .. envs-1, seeded random actions between observations). ``each`` runs while the envs are open: an
     observation's arrays may be reused by the next one."""
@@ -130,8 +136,12 @@ def percentiles(samples_s: list[float]) -> dict[str, float]:
     import numpy as np
 
     a = np.asarray(samples_s) * 1e6
-    return {"p50_us": float(np.percentile(a, 50)), "p99_us": float(np.percentile(a, 99)), "mean_us": float(a.mean()),
-            "n": int(a.size)}
+    return {
+        "p50_us": float(np.percentile(a, 50)),
+        "p99_us": float(np.percentile(a, 99)),
+        "mean_us": float(a.mean()),
+        "n": int(a.size),
+    }
 
 
 def around(baselines: list[float], i: int) -> float:
@@ -149,8 +159,6 @@ def load_average() -> list[float]:
 
 
 # --- reporting -------------------------------------------------------------------------------------------
-
-
 
 
 def table(rows: list[dict[str, Any]], columns: list[str] | None = None) -> str:
@@ -198,4 +206,3 @@ def write_json(result: dict[str, Any], path: str | Path | None) -> None:
 def section(name: str, result: dict[str, Any]) -> str:
     """One benchmark's part of the suite's Markdown."""
     return f"## {name}\n\n{table(result.get('rows', []))}\n\n{ratio_line(result.get('ratio', {}), bold=True)}\n"
-

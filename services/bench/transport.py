@@ -107,21 +107,32 @@ def run(cfg: TransportBench) -> dict[str, Any]:
             for name, payload in payloads().items():
                 z = suite.percentiles(_time_zenoh(session, payload, n, warmup))
                 p = suite.percentiles(_time_pipe(parent, payload, n, warmup))
-                rows.append({
-                    "payload": name, "bytes": len(payload),
-                    "zenoh_p50_us": z["p50_us"], "zenoh_p99_us": z["p99_us"],
-                    "pipe_p50_us": p["p50_us"], "pipe_p99_us": p["p99_us"],
-                    "ratio_p50": z["p50_us"] / p["p50_us"],
-                })
+                rows.append(
+                    {
+                        "payload": name,
+                        "bytes": len(payload),
+                        "zenoh_p50_us": z["p50_us"],
+                        "zenoh_p99_us": z["p99_us"],
+                        "pipe_p50_us": p["p50_us"],
+                        "pipe_p99_us": p["p99_us"],
+                        "ratio_p50": z["p50_us"] / p["p50_us"],
+                    }
+                )
     finally:
         stop.set()
         parent.send_bytes(b"")
         for proc in (echo, pipe_echo):
             procs.end(proc, terminate=False)
     return {
-        "name": "transport", "rows": rows, "n": n, "shared_memory": shared_memory,
-        "ratio": {"value": rows[-1]["ratio_p50"], "of": "zenoh round-trip p50 (obs batch)",
-                  "against": "multiprocessing Pipe round-trip p50, same bytes, same run"},
+        "name": "transport",
+        "rows": rows,
+        "n": n,
+        "shared_memory": shared_memory,
+        "ratio": {
+            "value": rows[-1]["ratio_p50"],
+            "of": "zenoh round-trip p50 (obs batch)",
+            "against": "multiprocessing Pipe round-trip p50, same bytes, same run",
+        },
     }
 
 

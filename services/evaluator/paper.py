@@ -17,8 +17,7 @@ from typing import Any
 TRIPLE_COUNT_FACTOR = 3
 
 PAPER_CITATION = (
-    "Can Pretrained Vision-Language Embeddings Alone Guide Robot Navigation? "
-    "(code: github.com/oadamharoon/text2nav)"
+    "Can Pretrained Vision-Language Embeddings Alone Guide Robot Navigation? (code: github.com/oadamharoon/text2nav)"
 )
 
 
@@ -169,7 +168,9 @@ class PaperSpatialProbe:
         return dataclasses.asdict(self)
 
 
-_SPATIAL_TABLE = "Sec. Vision-Language Model Selection, Table 1 'VLM spatial sensitivity analysis' (tab:spatial_vlm_eval)"
+_SPATIAL_TABLE = (
+    "Sec. Vision-Language Model Selection, Table 1 'VLM spatial sensitivity analysis' (tab:spatial_vlm_eval)"
+)
 _SPATIAL_TEXT = "Sec. Vision-Language Model Selection, text after Table 1"
 
 SPATIAL_PROBE: dict[str, PaperSpatialProbe] = {
@@ -237,8 +238,16 @@ def encoder_family(model_id: str | None) -> str | None:
     return None
 
 
-_CONTROL_MARKERS = ("text-only", "text only", "image-only", "image only", "color-only", "colour-only",
-                    "color only", "colour only")
+_CONTROL_MARKERS = (
+    "text-only",
+    "text only",
+    "image-only",
+    "image only",
+    "color-only",
+    "colour-only",
+    "color only",
+    "colour only",
+)
 
 
 def match_policy(label: str, encoder_model: str | None = None) -> str | None:

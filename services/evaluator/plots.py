@@ -102,16 +102,33 @@ def plot_success(
         k, n = summaries[lab]["successes"], summaries[lab]["n"]
         # White on the bar; black above an empty or very short bar, where white would be invisible.
         short = r < 12
-        ax.text(xi, r + 1.5 if short else 1.5, f"{r:.0f} %\n{k}/{n}", ha="center", va="bottom", fontsize=8,
-                color="black" if short else "white", fontweight="bold")
+        ax.text(
+            xi,
+            r + 1.5 if short else 1.5,
+            f"{r:.0f} %\n{k}/{n}",
+            ha="center",
+            va="bottom",
+            fontsize=8,
+            color="black" if short else "white",
+            fontweight="bold",
+        )
     shown_paper = False
     for xi, lab in zip(x, labels, strict=True):
         if lab not in paper_points:
             continue
         pct, ci, _name = paper_points[lab]
         yerr = None if ci is None else [[pct - ci[0]], [ci[1] - pct]]
-        ax.errorbar(xi + 0.38, pct, yerr=yerr, fmt="D", color=_PAPER_COLOR, ms=7, capsize=4, lw=1.0,
-                    label=None if shown_paper else "paper (printed value and CI)")
+        ax.errorbar(
+            xi + 0.38,
+            pct,
+            yerr=yerr,
+            fmt="D",
+            color=_PAPER_COLOR,
+            ms=7,
+            capsize=4,
+            lw=1.0,
+            label=None if shown_paper else "paper (printed value and CI)",
+        )
         shown_paper = True
     ax.set_xticks(x, [lab.replace(" (", "\n(") for lab in labels], fontsize=9)
     ax.set_ylabel("success rate (%)")
@@ -151,8 +168,13 @@ def plot_steps_hist(
         else:
             ax.text(0.5, 0.5, "no successful episode", transform=ax.transAxes, ha="center", va="center")
         if lab in paper_means:
-            ax.axvline(paper_means[lab], color=_PAPER_COLOR, ls="--", lw=1.5,
-                       label=f"paper: mean {paper_means[lab]:.1f} (real steps)")
+            ax.axvline(
+                paper_means[lab],
+                color=_PAPER_COLOR,
+                ls="--",
+                lw=1.5,
+                label=f"paper: mean {paper_means[lab]:.1f} (real steps)",
+            )
         ax.set_ylabel("episodes", fontsize=8)
         ax.set_title(lab, fontsize=9, loc="left")
         ax.grid(alpha=0.3)
@@ -179,8 +201,13 @@ def plot_bc_loss(
     if np.isfinite(val).any():
         ax.plot(epoch, val, "-s", ms=3, color="tab:orange", label="validation loss")
     if paper_final is not None:
-        ax.axhline(paper_final, color=_PAPER_COLOR, ls="--", lw=1.2,
-                   label=f"paper: final loss about {paper_final} (their epochs differ)")
+        ax.axhline(
+            paper_final,
+            color=_PAPER_COLOR,
+            ls="--",
+            lw=1.2,
+            label=f"paper: final loss about {paper_final} (their epochs differ)",
+        )
     positive = np.concatenate([train[np.isfinite(train) & (train > 0)], val[np.isfinite(val) & (val > 0)]])
     if positive.size:
         ax.set_yscale("log")
@@ -219,10 +246,25 @@ def plot_model_comparison(
     for xi, g in zip(x, groups, strict=True):
         if g.get("ours") is not None:
             pct, lo, hi, k, n = g["ours"]
-            ax.bar(xi - w / 2, pct, w, color="tab:blue", alpha=0.85, label=None if "o" in shown else "ours (95 % Wilson CI)")
+            ax.bar(
+                xi - w / 2,
+                pct,
+                w,
+                color="tab:blue",
+                alpha=0.85,
+                label=None if "o" in shown else "ours (95 % Wilson CI)",
+            )
             ax.errorbar(xi - w / 2, pct, yerr=[[pct - lo], [hi - pct]], fmt="none", ecolor="0.2", capsize=4)
-            ax.text(xi - w / 2, 1.5, f"{pct:.0f} %\n{k}/{n}", ha="center", va="bottom", fontsize=8, color="white",
-                    fontweight="bold")
+            ax.text(
+                xi - w / 2,
+                1.5,
+                f"{pct:.0f} %\n{k}/{n}",
+                ha="center",
+                va="bottom",
+                fontsize=8,
+                color="white",
+                fontweight="bold",
+            )
             shown.add("o")
         if g.get("paper") is not None:
             pct, ci = g["paper"]
@@ -255,10 +297,30 @@ def plot_spatial_probe(
     x = np.arange(len(rows))
     for xi, r in zip(x, rows, strict=True):
         hatch = None if r["ours"] else "//"
-        ax.bar(xi - w / 2, r["same_mean"], w, yerr=r["same_std"], capsize=4, color="tab:green", alpha=0.8,
-               hatch=hatch, edgecolor="0.2", label="same cell" if xi == 0 else None)
-        ax.bar(xi + w / 2, r["diff_mean"], w, yerr=r["diff_std"], capsize=4, color="tab:purple", alpha=0.8,
-               hatch=hatch, edgecolor="0.2", label="different cell" if xi == 0 else None)
+        ax.bar(
+            xi - w / 2,
+            r["same_mean"],
+            w,
+            yerr=r["same_std"],
+            capsize=4,
+            color="tab:green",
+            alpha=0.8,
+            hatch=hatch,
+            edgecolor="0.2",
+            label="same cell" if xi == 0 else None,
+        )
+        ax.bar(
+            xi + w / 2,
+            r["diff_mean"],
+            w,
+            yerr=r["diff_std"],
+            capsize=4,
+            color="tab:purple",
+            alpha=0.8,
+            hatch=hatch,
+            edgecolor="0.2",
+            label="different cell" if xi == 0 else None,
+        )
         if r["same_mean"] > 0:
             rel = 100 * (r["diff_mean"] - r["same_mean"]) / r["same_mean"]
             top = max(r["same_mean"] + r["same_std"], r["diff_mean"] + r["diff_std"])

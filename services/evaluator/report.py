@@ -50,12 +50,12 @@ META_FIELDS: dict[str, tuple[type | tuple[type, ...], str]] = {
 }
 
 CONTROLS_EXPLAINED = (
-    "The spatial instruction (\"... which is to your left / right / straight ahead\") is recomputed every "
+    'The spatial instruction ("... which is to your left / right / straight ahead") is recomputed every '
     "step from privileged state: the simulator knows where the target is and puts its direction into the "
     "text. A student that reads the instruction is therefore handed the direction of the goal, and can "
     "steer without using the image at all. The controls say how much the image contributes: the "
     "**text-only** student (instruction embedding alone) shows how far the direction in the words carries; "
-    "the **color-only** student (\"Go to the red ball\", no direction) must find the target in the image; "
+    'the **color-only** student ("Go to the red ball", no direction) must find the target in the image; '
     "the **image-only** student gets no instruction and cannot know which sphere is meant, so it sets the "
     "chance floor (about one target in five). If the joint student is no better than text-only, the image "
     "adds little; if color-only is far below the joint student, the direction words are doing the work."
@@ -72,10 +72,7 @@ class ReportInputError(UserError):
 def tiny_banner(encoder_model: str) -> str:
     """The warning printed at the top of every report made with a tiny random-weight encoder."""
     real = {"siglip": "SigLIP", "clip": "CLIP", "vilt": "ViLT"}.get(paper.encoder_family(encoder_model) or "", "SigLIP")
-    return (
-        f"results obtained with a tiny RANDOM-WEIGHT encoder: they say nothing about {real}; "
-        "they test the system"
-    )
+    return f"results obtained with a tiny RANDOM-WEIGHT encoder: they say nothing about {real}; they test the system"
 
 
 def _check_meta(meta: Any) -> dict[str, Any]:
@@ -131,7 +128,9 @@ def read_bc_history(path: Path) -> dict[str, list[float | None]]:
                 try:
                     v = float(cell)
                 except ValueError:
-                    raise ReportInputError(f"BC history CSV {path}, line {line}: {c}={cell!r} is not a number") from None
+                    raise ReportInputError(
+                        f"BC history CSV {path}, line {line}: {c}={cell!r} is not a number"
+                    ) from None
                 out[c].append(v if math.isfinite(v) else None)
     if not out["epoch"]:
         raise ReportInputError(f"BC history CSV {path} has no rows")
@@ -179,8 +178,10 @@ def _paper_row_cells(row: paper.PaperPolicyResult) -> list[str]:
     else:
         rng = "" if row.steps_min is None else f" ({row.steps_min:.0f}–{row.steps_max:.0f})"
         printed = f"{row.steps_mean:.1f}{rng}"
-        rng_r = "" if row.steps_min is None else (
-            f" ({row.real_steps(row.steps_min):.0f}–{row.real_steps(row.steps_max):.0f})"
+        rng_r = (
+            ""
+            if row.steps_min is None
+            else (f" ({row.real_steps(row.steps_min):.0f}–{row.real_steps(row.steps_max):.0f})")
         )
         real = f"{row.real_steps(row.steps_mean):.1f}{rng_r}" + (" ÷3" if row.steps_triple_counted else "")
     return [
@@ -196,8 +197,14 @@ def _paper_row_cells(row: paper.PaperPolicyResult) -> list[str]:
 
 
 _PAPER_HEADER = [
-    "paper row", "n", "success %", "95 % CI as printed", "Wilson 95 % CI on the paper's counts",
-    "steps (successes) as printed: mean (min–max)", "in real policy steps", "source",
+    "paper row",
+    "n",
+    "success %",
+    "95 % CI as printed",
+    "Wilson 95 % CI on the paper's counts",
+    "steps (successes) as printed: mean (min–max)",
+    "in real policy steps",
+    "source",
 ]
 
 
@@ -279,12 +286,14 @@ def write_report(
     paths["cumulative_reward_png"] = plots.plot_returns(out_dir / "cumulative_reward.png", records, colors, is_tiny)
     paper_points = {
         lab: (paper.POLICY_RESULTS[k].success_pct, paper.POLICY_RESULTS[k].ci95_pct, paper.POLICY_RESULTS[k].label)
-        for lab, k in matches.items() if k is not None
+        for lab, k in matches.items()
+        if k is not None
     }
     paths["success_png"] = plots.plot_success(out_dir / "success.png", summaries, paper_points, colors, is_tiny)
     paper_means = {
         lab: paper.POLICY_RESULTS[k].real_steps(paper.POLICY_RESULTS[k].steps_mean)
-        for lab, k in matches.items() if k is not None and paper.POLICY_RESULTS[k].steps_mean is not None
+        for lab, k in matches.items()
+        if k is not None and paper.POLICY_RESULTS[k].steps_mean is not None
     }
     paths["steps_hist_png"] = plots.plot_steps_hist(out_dir / "steps_hist.png", records, paper_means, colors, is_tiny)
     if history is not None:
@@ -298,9 +307,7 @@ def write_report(
         "schema": REPORT_SCHEMA,
         "meta": meta,
         "tiny_banner": tiny_banner(meta["encoder_model"]) if is_tiny else None,
-        "policies": {
-            lab: {"summary": summaries[lab], "paper_row": matches[lab]} for lab in records
-        },
+        "policies": {lab: {"summary": summaries[lab], "paper_row": matches[lab]} for lab in records},
         "paired": paired,
         "expert_label": expert_label,
         "paper": paper.paper_figures(),
@@ -333,26 +340,50 @@ def _report_markdown(
     rows = [[desc, f"`{meta[k]}`" if k == "encoder_model" else meta[k]] for k, (_, desc) in META_FIELDS.items()]
     rows += [[k, meta[k]] for k in meta if k not in META_FIELDS]
     L += _table(["setting", "value"], rows)
-    L += [f"Task as the paper's text defines it: {paper.TASK_PAPER_TEXT}. As the authors' code ran it: "
-          f"{paper.TASK_CODE}. Our profile `{meta['profile']}` decides which applies here.", ""]
+    L += [
+        f"Task as the paper's text defines it: {paper.TASK_PAPER_TEXT}. As the authors' code ran it: "
+        f"{paper.TASK_CODE}. Our profile `{meta['profile']}` decides which applies here.",
+        "",
+    ]
     for lab, s in summaries.items():
         if meta["eval_episodes"] and s["n"] != meta["eval_episodes"]:
             L += [f"Note: policy *{lab}* has {s['n']} episodes, meta says {meta['eval_episodes']}.", ""]
 
-    L += ["## Our results", "",
-          "Success with a 95 % Wilson interval; steps are real policy steps (one per action) over successful "
-          "episodes; path ratio = path length / straight-line distance over successes (1.0 = straight).", ""]
+    L += [
+        "## Our results",
+        "",
+        "Success with a 95 % Wilson interval; steps are real policy steps (one per action) over successful "
+        "episodes; path ratio = path length / straight-line distance over successes (1.0 = straight).",
+        "",
+    ]
     rows = []
     for lab, s in summaries.items():
         ret = s["return"]
-        rows.append([
-            lab, s["n"], _pct_ci(s["success_rate"], s["success_ci95"]), _steps_cell(s["steps_success"]),
-            _num(s["steps_success"]["median"]),
-            f"{ret['mean']:.2f} ± {_num(ret['std'], 2)}", _num(s["path_ratio"]["mean"], 2),
-            *[s["failures"][k] for k in FAILURE_KINDS],
-        ])
-    L += _table(["policy", "episodes", "success % [95 % CI]", "steps: mean (min–max)", "steps: median",
-                 "return: mean ± std", "path ratio", *[f"fail: {k}" for k in FAILURE_KINDS]], rows)
+        rows.append(
+            [
+                lab,
+                s["n"],
+                _pct_ci(s["success_rate"], s["success_ci95"]),
+                _steps_cell(s["steps_success"]),
+                _num(s["steps_success"]["median"]),
+                f"{ret['mean']:.2f} ± {_num(ret['std'], 2)}",
+                _num(s["path_ratio"]["mean"], 2),
+                *[s["failures"][k] for k in FAILURE_KINDS],
+            ]
+        )
+    L += _table(
+        [
+            "policy",
+            "episodes",
+            "success % [95 % CI]",
+            "steps: mean (min–max)",
+            "steps: median",
+            "return: mean ± std",
+            "path ratio",
+            *[f"fail: {k}" for k in FAILURE_KINDS],
+        ],
+        rows,
+    )
 
     targets: dict[int, str] = {}
     for s in summaries.values():
@@ -368,58 +399,114 @@ def _report_markdown(
         rows.append([lab, *cells])
     L += ["### Success by target", ""] + _table(["policy", *order], rows)
 
-    L += ["## The paper's figures", "",
-          "As printed, with where each number comes from. The paper's intervals match a normal approximation; "
-          "ours are Wilson intervals, so the Wilson interval on the paper's counts is given for a like-for-like "
-          "view. The authors' BC evaluation counted every policy step three times (reference-code.md: every BC "
-          "count is divisible by 3), so their BC step counts are divided by 3 to give real policy steps; "
-          "the expert's were counted correctly.", ""]
+    L += [
+        "## The paper's figures",
+        "",
+        "As printed, with where each number comes from. The paper's intervals match a normal approximation; "
+        "ours are Wilson intervals, so the Wilson interval on the paper's counts is given for a like-for-like "
+        "view. The authors' BC evaluation counted every policy step three times (reference-code.md: every BC "
+        "count is divisible by 3), so their BC step counts are divided by 3 to give real policy steps; "
+        "the expert's were counted correctly.",
+        "",
+    ]
     L += _table(_PAPER_HEADER, [_paper_row_cells(r) for r in paper.POLICY_RESULTS.values()])
     L += ["From the authors' evaluation logs (reference-code.md):", ""]
     L += [f"- {paper.POLICY_RESULTS[k].label}: {v}" for k, v in paper.CODE_FACTS.items()] + [""]
-    L += [f"Color-only prompts in the paper: {paper.COLOR_ONLY_PAPER}. Learned-policy returns in the paper: "
-          f"about {paper.BC_RETURN_RANGE_PAPER[0]:g} to {paper.BC_RETURN_RANGE_PAPER[1]:g} "
-          "(Sec. Results, 'Reward and Consistency'; reward scale not stated, so not comparable to ours).", ""]
+    L += [
+        f"Color-only prompts in the paper: {paper.COLOR_ONLY_PAPER}. Learned-policy returns in the paper: "
+        f"about {paper.BC_RETURN_RANGE_PAPER[0]:g} to {paper.BC_RETURN_RANGE_PAPER[1]:g} "
+        "(Sec. Results, 'Reward and Consistency'; reward scale not stated, so not comparable to ours).",
+        "",
+    ]
 
     rows = []
     for lab, key in matches.items():
         s = summaries[lab]
         if key is None:
-            rows.append([lab, "no matching row", _pct_ci(s["success_rate"], s["success_ci95"]), "–",
-                         _steps_cell(s["steps_success"]), "–"])
+            rows.append(
+                [
+                    lab,
+                    "no matching row",
+                    _pct_ci(s["success_rate"], s["success_ci95"]),
+                    "–",
+                    _steps_cell(s["steps_success"]),
+                    "–",
+                ]
+            )
             continue
         pr = paper.POLICY_RESULTS[key]
         p_steps = "–" if pr.steps_mean is None else f"{pr.real_steps(pr.steps_mean):.1f}"
         if pr.steps_min is not None:
             p_steps += f" ({pr.real_steps(pr.steps_min):.0f}–{pr.real_steps(pr.steps_max):.0f})"
-        rows.append([lab, pr.label, _pct_ci(s["success_rate"], s["success_ci95"]), f"{pr.success_pct:.1f}",
-                     _steps_cell(s["steps_success"]), p_steps])
+        rows.append(
+            [
+                lab,
+                pr.label,
+                _pct_ci(s["success_rate"], s["success_ci95"]),
+                f"{pr.success_pct:.1f}",
+                _steps_cell(s["steps_success"]),
+                p_steps,
+            ]
+        )
     L += ["### Ours beside the paper", ""]
-    L += _table(["our policy", "paper row", "ours: success % [95 % CI]", "paper: success %",
-                 "ours: steps mean (min–max)", "paper: real steps mean (min–max)"], rows)
+    L += _table(
+        [
+            "our policy",
+            "paper row",
+            "ours: success % [95 % CI]",
+            "paper: success %",
+            "ours: steps mean (min–max)",
+            "paper: real steps mean (min–max)",
+        ],
+        rows,
+    )
 
     L += ["## Paired comparison with the expert", ""]
     if expert_label is None:
-        L += ["No expert policy in this run (no label starts with \"expert\"): no paired comparison.", ""]
+        L += ['No expert policy in this run (no label starts with "expert"): no paired comparison.', ""]
     elif not paired:
         L += [f"Only the expert *{expert_label}* was evaluated: nothing to pair.", ""]
     else:
-        L += [f"Episodes matched by (seed, episode) against *{expert_label}*. McNemar's exact test on the "
-              "discordant pairs: a small p says the two success rates differ beyond chance on these episodes. "
-              "Steps are compared on the episodes both solved.", ""]
+        L += [
+            f"Episodes matched by (seed, episode) against *{expert_label}*. McNemar's exact test on the "
+            "discordant pairs: a small p says the two success rates differ beyond chance on these episodes. "
+            "Steps are compared on the episodes both solved.",
+            "",
+        ]
         rows, errors = [], []
         for lab, p in paired.items():
             if "error" in p:
                 errors.append(f"- *{lab}*: not paired: {p['error']}")
                 continue
             sb = p["steps_both"]
-            rows.append([lab, p["n"], p["both"], p["only_a"], p["only_b"], p["neither"],
-                         f"{100 * p['difference']:+.1f}", f"{p['mcnemar_p']:.3g}",
-                         f"{_num(sb['mean_a'])} / {_num(sb['mean_b'])}"])
+            rows.append(
+                [
+                    lab,
+                    p["n"],
+                    p["both"],
+                    p["only_a"],
+                    p["only_b"],
+                    p["neither"],
+                    f"{100 * p['difference']:+.1f}",
+                    f"{p['mcnemar_p']:.3g}",
+                    f"{_num(sb['mean_a'])} / {_num(sb['mean_b'])}",
+                ]
+            )
         if rows:
-            L += _table(["student", "episodes", "both succeed", "only student", "only expert", "neither",
-                         "success difference (points)", "McNemar exact p", "steps when both succeed: student / expert"],
-                        rows)
+            L += _table(
+                [
+                    "student",
+                    "episodes",
+                    "both succeed",
+                    "only student",
+                    "only expert",
+                    "neither",
+                    "success difference (points)",
+                    "McNemar exact p",
+                    "steps when both succeed: student / expert",
+                ],
+                rows,
+            )
         L += errors + ([""] if errors else [])
 
     L += ["## How to read the controls", "", CONTROLS_EXPLAINED, ""]
@@ -436,9 +523,12 @@ def _report_markdown(
             L += [f"![{cap}]({paths[key].name})", "", f"*{cap}*", ""]
     if history is not None:
         last = history["train_loss"][-1]
-        L += [f"Final train loss {_num(last, 4)} at epoch {history['epoch'][-1]:g}; the paper: about "
-              f"{paper.BC_LOSS_PAPER_FINAL} (Sec. Results, 'Learning Dynamics'); authors' logs by epoch "
-              f"{paper.BC_LOSS_CODE_BY_EPOCH} ({paper.BC_LOSS_NOTE}).", ""]
+        L += [
+            f"Final train loss {_num(last, 4)} at epoch {history['epoch'][-1]:g}; the paper: about "
+            f"{paper.BC_LOSS_PAPER_FINAL} (Sec. Results, 'Learning Dynamics'); authors' logs by epoch "
+            f"{paper.BC_LOSS_CODE_BY_EPOCH} ({paper.BC_LOSS_NOTE}).",
+            "",
+        ]
 
     if extras:
         L += ["## Additional information", ""]
@@ -473,10 +563,13 @@ def write_comparison(
         if not isinstance(r, Mapping) or not {"model", "is_tiny", "summary"} <= set(r):
             raise ReportInputError(f"comparison row #{i} must have keys model, is_tiny, summary; got {r!r:.200}")
         if not isinstance(r["model"], str) or not isinstance(r["is_tiny"], bool):
-            raise ReportInputError(f"comparison row #{i}: model must be str and is_tiny bool, got {r['model']!r}, "
-                                   f"{r['is_tiny']!r}")
+            raise ReportInputError(
+                f"comparison row #{i}: model must be str and is_tiny bool, got {r['model']!r}, {r['is_tiny']!r}"
+            )
         s = r["summary"]
-        if not isinstance(s, Mapping) or not {"n", "successes", "success_rate", "success_ci95", "steps_success"} <= set(s):
+        if not isinstance(s, Mapping) or not {"n", "successes", "success_rate", "success_ci95", "steps_success"} <= set(
+            s
+        ):
             raise ReportInputError(f"comparison row #{i} ({r['model']}): summary is not a metrics.summarize() result")
     if paper_rows is None:
         paper_rows = [paper.POLICY_RESULTS[k] for k in ("bc_siglip", "bc_clip", "bc_vilt")]
@@ -494,13 +587,22 @@ def write_comparison(
         if pr is not None:
             used.add(pr.key)
         lo, hi = s["success_ci95"]
-        groups.append({
-            "name": r["model"].split("/")[-1] + (" (tiny)" if r["is_tiny"] else ""),
-            "ours": (100 * s["success_rate"], 100 * lo, 100 * hi, s["successes"], s["n"]),
-            "paper": None if pr is None else (pr.success_pct, pr.ci95_pct),
-        })
-        table.append({"model": r["model"], "is_tiny": r["is_tiny"], "family": fam,
-                      "summary": dict(s), "paper_row": None if pr is None else pr.key})
+        groups.append(
+            {
+                "name": r["model"].split("/")[-1] + (" (tiny)" if r["is_tiny"] else ""),
+                "ours": (100 * s["success_rate"], 100 * lo, 100 * hi, s["successes"], s["n"]),
+                "paper": None if pr is None else (pr.success_pct, pr.ci95_pct),
+            }
+        )
+        table.append(
+            {
+                "model": r["model"],
+                "is_tiny": r["is_tiny"],
+                "family": fam,
+                "summary": dict(s),
+                "paper_row": None if pr is None else pr.key,
+            }
+        )
     for pr in paper_rows:
         if pr.key not in used:
             groups.append({"name": f"{pr.family} (paper only)", "ours": None, "paper": (pr.success_pct, pr.ci95_pct)})
@@ -512,30 +614,60 @@ def write_comparison(
     L = ["# vlnav model comparison", ""]
     if any_tiny:
         tiny = [r["model"] for r in rows if r["is_tiny"]]
-        L += [f"> **WARNING: {', '.join(tiny)}: tiny RANDOM-WEIGHT encoder(s); these results say nothing about the "
-              "real models; they test the system.**", ""]
+        L += [
+            f"> **WARNING: {', '.join(tiny)}: tiny RANDOM-WEIGHT encoder(s); these results say nothing about the "
+            "real models; they test the system.**",
+            "",
+        ]
     md_rows = []
     for t in table:
         s = t["summary"]
         pr = paper.POLICY_RESULTS.get(t["paper_row"]) if t["paper_row"] else None
         pr = next((p for p in paper_rows if p.key == t["paper_row"]), pr)
-        md_rows.append([
-            f"`{t['model']}`", "yes" if t["is_tiny"] else "no", s["n"], _pct_ci(s["success_rate"], s["success_ci95"]),
-            _steps_cell(s["steps_success"]),
-            "–" if pr is None else f"{pr.success_pct:.1f}" + ("" if pr.ci95_pct is None else
-                                                               f" [{pr.ci95_pct[0]:.1f}, {pr.ci95_pct[1]:.1f}]"),
-            "–" if pr is None or pr.steps_mean is None else
-            f"{pr.steps_mean:.1f} printed = {pr.real_steps(pr.steps_mean):.1f} real",
-            "–" if pr is None else pr.source,
-        ])
-    L += _table(["model", "tiny", "episodes", "ours: success % [95 % Wilson CI]", "ours: steps mean (min–max)",
-                 "paper: success % [printed CI]", "paper: steps (successes)", "source"], md_rows)
-    L += ["The paper's BC step counts were triple-counted (reference-code.md); 'real' divides by 3.", "",
-          f"![Success by model]({paths['model_comparison_png'].name})", ""]
+        md_rows.append(
+            [
+                f"`{t['model']}`",
+                "yes" if t["is_tiny"] else "no",
+                s["n"],
+                _pct_ci(s["success_rate"], s["success_ci95"]),
+                _steps_cell(s["steps_success"]),
+                "–"
+                if pr is None
+                else f"{pr.success_pct:.1f}"
+                + ("" if pr.ci95_pct is None else f" [{pr.ci95_pct[0]:.1f}, {pr.ci95_pct[1]:.1f}]"),
+                "–"
+                if pr is None or pr.steps_mean is None
+                else f"{pr.steps_mean:.1f} printed = {pr.real_steps(pr.steps_mean):.1f} real",
+                "–" if pr is None else pr.source,
+            ]
+        )
+    L += _table(
+        [
+            "model",
+            "tiny",
+            "episodes",
+            "ours: success % [95 % Wilson CI]",
+            "ours: steps mean (min–max)",
+            "paper: success % [printed CI]",
+            "paper: steps (successes)",
+            "source",
+        ],
+        md_rows,
+    )
+    L += [
+        "The paper's BC step counts were triple-counted (reference-code.md); 'real' divides by 3.",
+        "",
+        f"![Success by model]({paths['model_comparison_png'].name})",
+        "",
+    ]
     paths["comparison_md"] = out_dir / "comparison.md"
     paths["comparison_md"].write_text("\n".join(L))
-    doc = {"schema": COMPARISON_SCHEMA, "rows": table, "paper_rows": [p.to_dict() for p in paper_rows],
-           "files": {k: p.name for k, p in paths.items()}}
+    doc = {
+        "schema": COMPARISON_SCHEMA,
+        "rows": table,
+        "paper_rows": [p.to_dict() for p in paper_rows],
+        "files": {k: p.name for k, p in paths.items()},
+    }
     _check_json(doc, "comparison rows")
     paths["comparison_json"] = _write_json(out_dir / "comparison.json", doc)
     return paths
@@ -593,10 +725,24 @@ def write_spatial_probe(out_dir: Path, result: Mapping[str, Any]) -> dict[str, P
     fam = paper.encoder_family(res["model"])
     paper_rows = sorted(paper.SPATIAL_PROBE.values(), key=lambda p: p.family != fam)
 
-    plot_rows = [{"name": res["model"].split("/")[-1] + (" (tiny, ours)" if res["is_tiny"] else " (ours)"),
-                  **{k: float(res[k]) for k in _PROBE_NUMBERS}, "ours": True}]
-    plot_rows += [{"name": f"{p.model}\n(paper)", "same_mean": p.same_mean, "same_std": p.same_std,
-                   "diff_mean": p.diff_mean, "diff_std": p.diff_std, "ours": False} for p in paper_rows]
+    plot_rows = [
+        {
+            "name": res["model"].split("/")[-1] + (" (tiny, ours)" if res["is_tiny"] else " (ours)"),
+            **{k: float(res[k]) for k in _PROBE_NUMBERS},
+            "ours": True,
+        }
+    ]
+    plot_rows += [
+        {
+            "name": f"{p.model}\n(paper)",
+            "same_mean": p.same_mean,
+            "same_std": p.same_std,
+            "diff_mean": p.diff_mean,
+            "diff_std": p.diff_std,
+            "ours": False,
+        }
+        for p in paper_rows
+    ]
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     paths = {"spatial_probe_png": plots.plot_spatial_probe(out_dir / "spatial_probe.png", plot_rows, res["is_tiny"])}
@@ -604,17 +750,36 @@ def write_spatial_probe(out_dir: Path, result: Mapping[str, Any]) -> dict[str, P
     L = ["# vlnav spatial probe", ""]
     if res["is_tiny"]:
         L += [f"> **WARNING: {tiny_banner(res['model'])}.**", ""]
-    L += [f"Cosine distance between joint image-text embeddings of a reference image and an image with the same "
-          f"coloured sphere in the same 3x3 grid cell, or in a different cell ({res['n_images']} images). "
-          "Relative difference = (different - same) / same of the means, as the paper's text computes it.", ""]
+    L += [
+        f"Cosine distance between joint image-text embeddings of a reference image and an image with the same "
+        f"coloured sphere in the same 3x3 grid cell, or in a different cell ({res['n_images']} images). "
+        "Relative difference = (different - same) / same of the means, as the paper's text computes it.",
+        "",
+    ]
     rel = res["relative_difference"]
-    rows = [[f"`{res['model']}` (ours)", "Same Cell", f"{res['same_mean']:.4f}", f"{res['same_std']:.4f}",
-             "–" if rel is None else f"{100 * rel:.1f} %", "this run"],
-            ["", "Different Cell", f"{res['diff_mean']:.4f}", f"{res['diff_std']:.4f}", "", ""]]
+    rows = [
+        [
+            f"`{res['model']}` (ours)",
+            "Same Cell",
+            f"{res['same_mean']:.4f}",
+            f"{res['same_std']:.4f}",
+            "–" if rel is None else f"{100 * rel:.1f} %",
+            "this run",
+        ],
+        ["", "Different Cell", f"{res['diff_mean']:.4f}", f"{res['diff_std']:.4f}", "", ""],
+    ]
     for p in paper_rows:
-        rows += [[f"{p.model} (paper)", "Same Cell", f"{p.same_mean:.4f}", f"{p.same_std:.4f}",
-                  f"{p.relative_difference_pct:.1f} %", p.source],
-                 ["", "Different Cell", f"{p.diff_mean:.4f}", f"{p.diff_std:.4f}", "", ""]]
+        rows += [
+            [
+                f"{p.model} (paper)",
+                "Same Cell",
+                f"{p.same_mean:.4f}",
+                f"{p.same_std:.4f}",
+                f"{p.relative_difference_pct:.1f} %",
+                p.source,
+            ],
+            ["", "Different Cell", f"{p.diff_mean:.4f}", f"{p.diff_std:.4f}", "", ""],
+        ]
     L += _table(["model", "spatial relation", "mean distance (μ)", "std (σ)", "relative difference", "source"], rows)
     per_cell = res.get("per_cell")
     if isinstance(per_cell, Mapping) and per_cell and all(isinstance(v, Mapping) for v in per_cell.values()):
@@ -626,10 +791,13 @@ def write_spatial_probe(out_dir: Path, result: Mapping[str, Any]) -> dict[str, P
     L += [f"![Spatial probe]({paths['spatial_probe_png'].name})", ""]
     paths["spatial_probe_md"] = out_dir / "spatial_probe.md"
     paths["spatial_probe_md"].write_text("\n".join(L))
-    doc = {"schema": SPATIAL_SCHEMA, "result": res,
-           "paper": {p.family: p.to_dict() for p in paper_rows},
-           "tiny_banner": tiny_banner(res["model"]) if res["is_tiny"] else None,
-           "files": {k: p.name for k, p in paths.items()}}
+    doc = {
+        "schema": SPATIAL_SCHEMA,
+        "result": res,
+        "paper": {p.family: p.to_dict() for p in paper_rows},
+        "tiny_banner": tiny_banner(res["model"]) if res["is_tiny"] else None,
+        "files": {k: p.name for k, p in paths.items()},
+    }
     paths["spatial_probe_json"] = _write_json(out_dir / "spatial_probe.json", doc)
     return paths
 

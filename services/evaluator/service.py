@@ -36,9 +36,15 @@ class EpisodeCollector:
     def __init__(self, session, run: str, driver: str, seed: int, episodes: int) -> None:
         self.run, self.driver, self.seed, self.episodes = run, driver, seed, episodes
         self.records: dict[int, dict[str, Any]] = {}
-        self.node = Node(session, run, "evaluator", driver, logger=log,
-                         counters=("start", "other", "duplicate", "malformed"),
-                         info=lambda: {"ended": len(self.records), "episodes": episodes})
+        self.node = Node(
+            session,
+            run,
+            "evaluator",
+            driver,
+            logger=log,
+            counters=("start", "other", "duplicate", "malformed"),
+            info=lambda: {"ended": len(self.records), "episodes": episodes},
+        )
         self._inbox = self.node.inbox(keys.episode_all(run))
 
     @property

@@ -34,7 +34,7 @@ import shutil
 import struct
 import sys
 import uuid
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
 
 import torch
@@ -220,7 +220,7 @@ def _build_config(model: BCPolicy, meta: dict) -> dict:
         if name not in meta:
             raise CheckpointError(f"meta is missing {name!r} (required: {sorted(META_FIELDS)})")
         config[name] = meta[name]
-    config["created_utc"] = meta.get("created_utc") or datetime.now(timezone.utc).isoformat(timespec="seconds")
+    config["created_utc"] = meta.get("created_utc") or datetime.now(UTC).isoformat(timespec="seconds")
     config["extra"] = meta.get("extra", {})
     return _validate_config(config, source="meta")
 
@@ -245,7 +245,9 @@ def _validate_config(config: object, source: str) -> dict:
     if not config["encoder_model_id"]:
         raise CheckpointError(f"{source}: encoder_model_id is empty")
     if config["embedding_kind"] not in EMBEDDING_KINDS:
-        raise CheckpointError(f"{source}: embedding_kind must be one of {EMBEDDING_KINDS}, got {config['embedding_kind']!r}")
+        raise CheckpointError(
+            f"{source}: embedding_kind must be one of {EMBEDDING_KINDS}, got {config['embedding_kind']!r}"
+        )
     if config["policy_version"] < 0:
         raise CheckpointError(f"{source}: policy_version must be >= 0, got {config['policy_version']!r}")
     for name in ("embedding_dim", "output_dim"):

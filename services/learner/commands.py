@@ -18,9 +18,11 @@ def train(cfg: OfflineConfig, inv: Invocation) -> None:
     from services.learner.train import LOSS_CSV, LOSS_PNG, run_offline
 
     r = run_offline(cfg)
-    typer.echo(f"checkpoint {cfg.out}: {r.n_train} train / {r.n_val} validation samples, best epoch {r.best_epoch}, "
-               f"val loss {r.best_val_loss}, {r.samples_per_s:.0f} samples/s; "
-               f"loss curves {cfg.out / LOSS_CSV}, {cfg.out / LOSS_PNG}")
+    typer.echo(
+        f"checkpoint {cfg.out}: {r.n_train} train / {r.n_val} validation samples, best epoch {r.best_epoch}, "
+        f"val loss {r.best_val_loss}, {r.samples_per_s:.0f} samples/s; "
+        f"loss curves {cfg.out / LOSS_CSV}, {cfg.out / LOSS_PNG}"
+    )
 
 
 def serve(cfg: LearnerConfig, inv: Invocation) -> None:

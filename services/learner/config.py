@@ -74,8 +74,9 @@ class TorchSettings:
 class PolicyTraining(TorchSettings):
     """Network, optimiser and task settings that offline and online behaviour cloning share."""
 
-    hidden_sizes: tuple[int, ...] = field(default=DEFAULT_HIDDEN_SIZES, metadata=opt(
-        flag="--hidden", parse=parse_hidden, cli_type=str))
+    hidden_sizes: tuple[int, ...] = field(
+        default=DEFAULT_HIDDEN_SIZES, metadata=opt(flag="--hidden", parse=parse_hidden, cli_type=str)
+    )
     """Width of each hidden ReLU layer of the MLP, input to output, comma separated (default 256,256, the
     paper's; empty: a linear policy)."""
     lr: float = 1e-3
@@ -290,4 +291,3 @@ class StudentConfig(TorchSettings):
         _non_negative_number("first_policy_timeout_s", self.first_policy_timeout_s)
         _non_negative_number("latest_query_timeout_s", self.latest_query_timeout_s)
         _positive_int("inbox_size", self.inbox_size)
-

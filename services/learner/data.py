@@ -91,9 +91,13 @@ def load(paths: list[Path], actor: str = "expert", outcomes: list[str] | None = 
     for p in parts:
         extra.update(p.extra)
     return TrainingData(
-        X=np.concatenate([p.X for p in parts]), Y=np.concatenate([p.Y for p in parts]),
-        episodes=np.concatenate([p.episodes for p in parts]), model=models.pop() if models else None,
-        embedding_kind=kinds.pop() if kinds else None, files=[str(f) for f in files], extra=extra,
+        X=np.concatenate([p.X for p in parts]),
+        Y=np.concatenate([p.Y for p in parts]),
+        episodes=np.concatenate([p.episodes for p in parts]),
+        model=models.pop() if models else None,
+        embedding_kind=kinds.pop() if kinds else None,
+        files=[str(f) for f in files],
+        extra=extra,
     )
 
 
@@ -105,8 +109,9 @@ def _load_npz(path: Path) -> TrainingData:
                 raise DataError(f"{path}: missing arrays {missing} (has {z.files})")
             model = str(z["model"]) if "model" in z.files else None
             kind = str(z["kind"]) if "kind" in z.files else None
-            return TrainingData(X=z["emb"], Y=z["actions"], episodes=z["episodes"], model=model,
-                                embedding_kind=kind, files=[str(path)])
+            return TrainingData(
+                X=z["emb"], Y=z["actions"], episodes=z["episodes"], model=model, embedding_kind=kind, files=[str(path)]
+            )
     except (OSError, EOFError, zipfile.BadZipFile) as exc:
         raise DataError(f"{path}: not a readable .npz: {exc}") from None
 
@@ -119,6 +124,12 @@ def _load_mcap(paths: list[Path], actor: str, outcomes: list[str] | None) -> Tra
     except dataset.RecordingError as exc:
         raise DataError(str(exc)) from None
     logger.info("read %d joined rows from %d recordings: %s", len(demos), len(paths), demos.stats)
-    return TrainingData(X=demos.emb, Y=demos.actions, episodes=demos.episodes, model=demos.model,
-                        embedding_kind=demos.kind, files=[str(p) for p in paths],
-                        extra={"recording_stats": demos.stats})
+    return TrainingData(
+        X=demos.emb,
+        Y=demos.actions,
+        episodes=demos.episodes,
+        model=demos.model,
+        embedding_kind=demos.kind,
+        files=[str(p) for p in paths],
+        extra={"recording_stats": demos.stats},
+    )

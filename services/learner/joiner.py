@@ -13,8 +13,8 @@ from __future__ import annotations
 import logging
 import time
 from collections import OrderedDict
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import numpy as np
 
@@ -53,8 +53,17 @@ class JoinedBatch:
 
 
 COUNTERS = (
-    "emb_received", "act_received", "joined_batches", "joined_rows", "duplicate_emb", "duplicate_act",
-    "late_emb", "late_act", "missing_emb", "missing_act", "unmatched_rows",
+    "emb_received",
+    "act_received",
+    "joined_batches",
+    "joined_rows",
+    "duplicate_emb",
+    "duplicate_act",
+    "late_emb",
+    "late_act",
+    "missing_emb",
+    "missing_act",
+    "unmatched_rows",
 )
 
 
@@ -111,7 +120,9 @@ class StreamJoiner:
 
     # --- internals ---------------------------------------------------------------------------------
 
-    def _add(self, key: tuple[str, int], emb: EmbBatch | None = None, act: ActBatch | None = None) -> JoinedBatch | None:
+    def _add(
+        self, key: tuple[str, int], emb: EmbBatch | None = None, act: ActBatch | None = None
+    ) -> JoinedBatch | None:
         half = "emb" if emb is not None else "act"
         if key in self._done:
             self.counters[("duplicate_" if self._done[key] else "late_") + half] += 1
@@ -121,7 +132,8 @@ class StreamJoiner:
             self._pending[key] = (self._clock(), emb, act)
             self.pending_bytes += _nbytes(emb, act)
             while len(self._pending) > self.cfg.max_pending or (
-                    self.pending_bytes > self.cfg.max_pending_bytes and len(self._pending) > 1):
+                self.pending_bytes > self.cfg.max_pending_bytes and len(self._pending) > 1
+            ):
                 self._give_up(next(iter(self._pending)))
             return None
         t, have_emb, have_act = entry
@@ -162,13 +174,17 @@ class StreamJoiner:
                 return None
         self.counters["joined_rows"] += len(rows_emb)
         return JoinedBatch(
-            worker=emb.worker, seq=emb.seq, model=emb.model, kind=emb.kind,
+            worker=emb.worker,
+            seq=emb.seq,
+            model=emb.model,
+            kind=emb.kind,
             env_ids=np.asarray(emb.env_ids[rows_emb], dtype=np.int64),
             episodes=np.asarray(emb.episodes[rows_emb], dtype=np.int64),
             episode_steps=np.asarray(emb.episode_steps[rows_emb], dtype=np.int64),
             emb=np.asarray(emb.emb[rows_emb], dtype=np.float32),
             actions=np.asarray(act.actions[rows_act], dtype=np.float32),
-            t_emb_ns=emb.t_ns, t_act_ns=act.t_ns,
+            t_emb_ns=emb.t_ns,
+            t_act_ns=act.t_ns,
         )
 
 

@@ -47,7 +47,7 @@ class RingBuffer:
     def add(self, x: np.ndarray, y: np.ndarray, episodes: np.ndarray, t_ready_ns: int) -> None:
         n = len(x)
         if n > self.capacity:  # only the newest rows fit
-            x, y, episodes = x[-self.capacity:], y[-self.capacity:], episodes[-self.capacity:]
+            x, y, episodes = x[-self.capacity :], y[-self.capacity :], episodes[-self.capacity :]
             n = self.capacity
         self._grow(self.size + n)
         idx = (self._next + np.arange(n)) % len(self.x)
@@ -116,7 +116,12 @@ class OnlineTrainer:
             if self.rejected_rows == 0:
                 logger.error(
                     "refusing embeddings of %s/%s dim %d: this learner trains on %s/%s dim %d",
-                    batch.model, batch.kind, batch.emb.shape[1], self.model_id, self.embedding_kind, self.dim,
+                    batch.model,
+                    batch.kind,
+                    batch.emb.shape[1],
+                    self.model_id,
+                    self.embedding_kind,
+                    self.dim,
                 )
             self.rejected_rows += n
             return 0
@@ -254,7 +259,9 @@ class OnlineTrainer:
             "val_rows": 0 if self.val_buf is None else self.val_buf.size,
             "train_loss": None if math.isnan(self.last_loss) else self.last_loss,
             "val_loss": self.last_val_loss,
-            "train_samples_per_s": (self.steps * self.cfg.batch_size / self._step_time_s) if self._step_time_s else None,
+            "train_samples_per_s": (self.steps * self.cfg.batch_size / self._step_time_s)
+            if self._step_time_s
+            else None,
             "join_lag_ms": _pct(self._join_lag_ms),
             "policy_lag_ms": _pct(self._policy_lag_ms),
         }
@@ -271,5 +278,9 @@ def _pct(samples: list[float]) -> dict | None:
     if not samples:
         return None
     a = np.asarray(samples)
-    return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)), "max": float(a.max()),
-            "n": int(a.size)}
+    return {
+        "p50": float(np.percentile(a, 50)),
+        "p99": float(np.percentile(a, 99)),
+        "max": float(a.max()),
+        "n": int(a.size),
+    }

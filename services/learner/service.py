@@ -54,8 +54,9 @@ def run(cfg: LearnerConfig, bus_cfg: bus.BusConfig, stop: threading.Event) -> Le
     def info() -> dict:
         return {**trainer.stats(), "join": dict(joiner.counters), "pending": joiner.pending()}
 
-    with open_node(bus_cfg, cfg.run, "learner", cfg.ident, stop=stop, counters=("malformed",), info=info,
-                   logger=logger) as node:
+    with open_node(
+        bus_cfg, cfg.run, "learner", cfg.ident, stop=stop, counters=("malformed",), info=info, logger=logger
+    ) as node:
         policy_key = keys.policy(cfg.run)
         node.publisher(policy_key)
         queryable = node.session.declare_queryable(policy_key, latest.answer)
@@ -74,13 +75,20 @@ def run(cfg: LearnerConfig, bus_cfg: bus.BusConfig, stop: threading.Event) -> Le
                 if cfg.max_steps and trainer.steps >= cfg.max_steps:
                     logger.info("reached max_steps %d", cfg.max_steps)
                     break
-                if (not got and cfg.idle_exit_s and trainer.rows_received
-                        and time.monotonic() - trainer.t_last_sample > cfg.idle_exit_s):
+                if (
+                    not got
+                    and cfg.idle_exit_s
+                    and trainer.rows_received
+                    and time.monotonic() - trainer.t_last_sample > cfg.idle_exit_s
+                ):
                     logger.info("no new samples for %.1f s: stopping", cfg.idle_exit_s)
                     break
             if not trainer.steps:
-                logger.warning("stopping before any training step (%d samples, %d needed): nothing to publish",
-                               trainer.rows_received, cfg.min_samples)
+                logger.warning(
+                    "stopping before any training step (%d samples, %d needed): nothing to publish",
+                    trainer.rows_received,
+                    cfg.min_samples,
+                )
             elif latest.step != trainer.steps:
                 _publish(node, cfg, trainer, latest, published, final=True)
             if cfg.out is not None and latest.policy is not None:
@@ -120,8 +128,9 @@ class _Latest:
             query.reply(query.key_expr, payload)
 
 
-def _drain(node: Node, emb_in: bus.Inbox, act_in: bus.Inbox, joiner: StreamJoiner, trainer: OnlineTrainer,
-           wait_s: float) -> int:
+def _drain(
+    node: Node, emb_in: bus.Inbox, act_in: bus.Inbox, joiner: StreamJoiner, trainer: OnlineTrainer, wait_s: float
+) -> int:
     """Feed the joiner up to _DRAIN_MAX messages, the two streams alternately; the first embedding batch may
     be waited for ``wait_s``. Returns how many well-formed messages were taken."""
     got = 0
@@ -140,9 +149,9 @@ def _drain(node: Node, emb_in: bus.Inbox, act_in: bus.Inbox, joiner: StreamJoine
     return got
 
 
-
-def _publish(node: Node, cfg: LearnerConfig, trainer: OnlineTrainer, latest: _Latest, published: list[int],
-             final: bool = False) -> None:
+def _publish(
+    node: Node, cfg: LearnerConfig, trainer: OnlineTrainer, latest: _Latest, published: list[int], final: bool = False
+) -> None:
     policy, meta = trainer.snapshot(final=final)
     payload = to_policy_update(cfg.run, policy, meta).encode()
     node.put(keys.policy(cfg.run), payload)
@@ -150,6 +159,10 @@ def _publish(node: Node, cfg: LearnerConfig, trainer: OnlineTrainer, latest: _La
     published.append(trainer.version)
     logger.info(
         "published policy v%d%s: step %d, train loss %.5f, val loss %s, %d samples",
-        trainer.version, " (final)" if final else "", trainer.steps, trainer.last_loss,
-        "n/a" if trainer.last_val_loss is None else f"{trainer.last_val_loss:.5f}", trainer.rows_received,
+        trainer.version,
+        " (final)" if final else "",
+        trainer.steps,
+        trainer.last_loss,
+        "n/a" if trainer.last_val_loss is None else f"{trainer.last_val_loss:.5f}",
+        trainer.rows_received,
     )

@@ -80,8 +80,9 @@ def run(cfg: StudentConfig, bus_cfg: bus.BusConfig, stop: threading.Event) -> St
     if cfg.checkpoint is not None:
         acting = _acting(*load_checkpoint(cfg.checkpoint), str(cfg.checkpoint), cfg.device)
     student: Student  # info is asked for once run_actor has announced the student, so after it exists
-    with node_mod.open_node(bus_cfg, cfg.run, "student", cfg.ident, stop=stop, logger=logger, counters=COUNTERS,
-                            info=lambda: student.info()) as node:
+    with node_mod.open_node(
+        bus_cfg, cfg.run, "student", cfg.ident, stop=stop, logger=logger, counters=COUNTERS, info=lambda: student.info()
+    ) as node:
         student = Student(cfg, node, acting)
         # drop_oldest, not block: a driving sim worker has few batches outstanding and re-publishes one left
         # unanswered, while a blocked student would stall the encoders' must-arrive publishers, and with them
@@ -89,8 +90,12 @@ def run(cfg: StudentConfig, bus_cfg: bus.BusConfig, stop: threading.Event) -> St
         student.emb_box = node_mod.actor_inbox(node, "emb", maxsize=cfg.inbox_size, overflow="drop_oldest")
         node_mod.run_actor(node, cfg.actor, "emb", student.answer, box=student.emb_box, idle=student.between_batches)
         stats = student.summary()
-    logger.info("student done: %d batches answered, %d dropped, versions %s", stats.answered_batches,
-                stats.dropped_batches, stats.versions)
+    logger.info(
+        "student done: %d batches answered, %d dropped, versions %s",
+        stats.answered_batches,
+        stats.dropped_batches,
+        stats.versions,
+    )
     return stats
 
 
@@ -144,29 +149,47 @@ class Student:
                 keys.act(self.cfg.run, self.cfg.actor, msg.worker)
             except ValueError as exc:  # a worker id that cannot be a key chunk: nobody could read the answer
                 self.node.counters["malformed"] += 1
-                self.node.limited("worker", logging.WARNING, "dropping embedding batch of worker %r: %s",
-                                  msg.worker, exc)
+                self.node.limited(
+                    "worker", logging.WARNING, "dropping embedding batch of worker %r: %s", msg.worker, exc
+                )
                 return None
             self.workers.add(msg.worker)
         version = self.acting.version
         self.node.counters["answered_rows"] += len(msg.env_ids)
         self.versions[version] = self.versions.get(version, 0) + 1
-        return ActBatch(run=self.cfg.run, worker=msg.worker, seq=msg.seq, actor=self.cfg.actor, env_ids=msg.env_ids,
-                        actions=self.acting.model.act(msg.emb), policy_version=version)
+        return ActBatch(
+            run=self.cfg.run,
+            worker=msg.worker,
+            seq=msg.seq,
+            actor=self.cfg.actor,
+            env_ids=msg.env_ids,
+            actions=self.acting.model.act(msg.emb),
+            policy_version=version,
+        )
 
     # --- status -----------------------------------------------------------------------------------------
 
     def info(self) -> dict:
         """Beside the counters in `vlnav status` (runs on a zenoh thread: copies, no live dicts)."""
-        return {"versions": dict(self.versions), "dropped_batches": self._dropped(),
-                "policy_version": None if self.acting is None else self.acting.version}
+        return {
+            "versions": dict(self.versions),
+            "dropped_batches": self._dropped(),
+            "policy_version": None if self.acting is None else self.acting.version,
+        }
 
     def summary(self) -> StudentStats:
         c = self.node.counters
-        return StudentStats(received=c["received"], answered_batches=c["answered"], answered_rows=c["answered_rows"],
-                            swaps=c["swaps"], refused_updates=c["refused_updates"], stale_updates=c["stale_updates"],
-                            decode_errors=c["malformed"], dropped_batches=self.emb_box.dropped if self.emb_box else 0,
-                            versions=dict(self.versions))
+        return StudentStats(
+            received=c["received"],
+            answered_batches=c["answered"],
+            answered_rows=c["answered_rows"],
+            swaps=c["swaps"],
+            refused_updates=c["refused_updates"],
+            stale_updates=c["stale_updates"],
+            decode_errors=c["malformed"],
+            dropped_batches=self.emb_box.dropped if self.emb_box else 0,
+            versions=dict(self.versions),
+        )
 
     # --- policies ---------------------------------------------------------------------------------------
 
@@ -184,8 +207,9 @@ class Student:
             try:
                 msg: PolicyUpdate = decode(reply.ok.payload.to_bytes(), expect=PolicyUpdate)  # type: ignore[assignment]
             except MessageError as exc:
-                self.node.limited("reply", logging.WARNING, "unreadable policy reply from %s: %s",
-                                  reply.ok.key_expr, exc)
+                self.node.limited(
+                    "reply", logging.WARNING, "unreadable policy reply from %s: %s", reply.ok.key_expr, exc
+                )
                 continue
             if newest is None or msg.version > newest.version:
                 newest = msg
@@ -200,8 +224,9 @@ class Student:
             model, meta = from_policy_update(update)
             acting = self.acting
             if acting is not None:
-                same_learner = (meta.get("extra", {}).get("learner_instance")
-                                == acting.meta.get("extra", {}).get("learner_instance"))
+                same_learner = meta.get("extra", {}).get("learner_instance") == acting.meta.get("extra", {}).get(
+                    "learner_instance"
+                )
                 if same_learner and meta["policy_version"] <= acting.version:
                     counters["stale_updates"] += 1
                     return
@@ -218,6 +243,11 @@ class Student:
 
 def _acting(model: BCPolicy, meta: dict, source: str, device: str) -> Acting:
     model.to(device)
-    logger.info("acting with policy v%d from %s (encoder %s, dim %d)", meta["policy_version"], source,
-                meta["encoder_model_id"], meta["embedding_dim"])
+    logger.info(
+        "acting with policy v%d from %s (encoder %s, dim %d)",
+        meta["policy_version"],
+        source,
+        meta["encoder_model_id"],
+        meta["embedding_dim"],
+    )
     return Acting(model=model, meta=meta, source=source)

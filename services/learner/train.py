@@ -114,7 +114,11 @@ def train_bc(
     train_rows, val_rows, train_eps, val_eps = split_by_episode(episode_ids, cfg.val_fraction, cfg.seed)
     logger.info(
         "BC: %d train samples (%d episodes), %d validation samples (%d episodes), dim %d",
-        train_rows.size, len(train_eps), val_rows.size, len(val_eps), X.shape[1],
+        train_rows.size,
+        len(train_eps),
+        val_rows.size,
+        len(val_eps),
+        X.shape[1],
     )
 
     device = torch.device(cfg.device)
@@ -191,7 +195,10 @@ def train_bc(
     )
     logger.info(
         "BC done: best epoch %d (val %s, train %.5f), %.0f samples/s",
-        best_epoch, result.best_val_loss, history[best_epoch - 1]["train_loss"], samples_per_s,
+        best_epoch,
+        result.best_val_loss,
+        history[best_epoch - 1]["train_loss"],
+        samples_per_s,
     )
     if out_dir is not None:
         write_loss_curves(history, Path(out_dir))
@@ -223,11 +230,19 @@ def run_offline(cfg: OfflineConfig) -> TrainResult:
         extra_files = {f.name: f.read_bytes() for f in Path(curves).iterdir()}
     stats = {"recording_stats": ds.extra["recording_stats"]} if "recording_stats" in ds.extra else {}
     meta = {
-        "encoder_model_id": model_id, "embedding_kind": kind,
-        "task_profile": cfg.profile, "prompt_style": cfg.prompt_style,
-        "vlnav_version": __version__, "policy_version": 0,
-        "training_data": {**result.data_summary(), "files": ds.files, "actor": cfg.actor,
-                          "outcomes": list(cfg.outcomes) or None, **stats},
+        "encoder_model_id": model_id,
+        "embedding_kind": kind,
+        "task_profile": cfg.profile,
+        "prompt_style": cfg.prompt_style,
+        "vlnav_version": __version__,
+        "policy_version": 0,
+        "training_data": {
+            **result.data_summary(),
+            "files": ds.files,
+            "actor": cfg.actor,
+            "outcomes": list(cfg.outcomes) or None,
+            **stats,
+        },
     }
     save_checkpoint(cfg.out, result.model, meta, extra_files=extra_files)
     return result
@@ -254,7 +269,8 @@ def split_by_episode(
         if episodes.size < 2:
             logger.warning(
                 "only %d episode in the data: no validation split is possible (val_loss will be None, "
-                "the last epoch's weights are kept)", episodes.size,
+                "the last epoch's weights are kept)",
+                episodes.size,
             )
         else:
             n_val = min(max(1, round(val_fraction * episodes.size)), episodes.size - 1)
@@ -289,7 +305,7 @@ def write_loss_curves(history: list[dict], out_dir: Path) -> tuple[Path, Path]:
     ax.plot(epochs, [row["train_loss"] for row in history], marker=".", label="train")
     val_points = [(row["epoch"], row["val_loss"]) for row in history if row["val_loss"] is not None]
     if val_points:
-        ax.plot(*zip(*val_points), marker=".", label="validation")
+        ax.plot(*zip(*val_points, strict=True), marker=".", label="validation")
     ax.set_yscale("log")
     ax.set_xlabel("epoch")
     ax.set_ylabel("MSE")

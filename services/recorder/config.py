@@ -54,8 +54,6 @@ class ViewConfig:
         _int_in("max_envs_viewed", self.max_envs_viewed, 0)
 
 
-
-
 @dataclass(frozen=True)
 class RecorderConfig(ViewConfig):
     """Record every topic of a run into MCAP files that Foxglove opens and the dataset reader trains from."""
@@ -77,7 +75,7 @@ class RecorderConfig(ViewConfig):
     """Target uncompressed chunk size. Larger chunks compress better; a SIGKILL loses the open chunk."""
     flush_interval_s: float = 2.0
     """Close the open chunk at least this often, bounding what a SIGKILL can lose (0 = only when full)."""
-    max_file_bytes: int = 2 * 1024 ** 3
+    max_file_bytes: int = 2 * 1024**3
     """Start a new file once the current one reaches this size on disk (0 = no size limit)."""
     max_file_episodes: int = 0
     """Start a new file after this many episode ends (0 = no episode limit)."""
@@ -111,11 +109,13 @@ class RecorderConfig(ViewConfig):
         _int_in("compression_level", self.compression_level, 0, 19)
         if self.compression_threads is not None:
             _int_in("compression_threads", self.compression_threads, 0)
-        _int_in("chunk_size_bytes", self.chunk_size_bytes, 4096, 1024 ** 3)
+        _int_in("chunk_size_bytes", self.chunk_size_bytes, 4096, 1024**3)
         _int_in("max_file_bytes", self.max_file_bytes, 0)
         if 0 < self.max_file_bytes < self.chunk_size_bytes:
-            raise ValueError(f"max_file_bytes ({self.max_file_bytes}) must be 0 or at least chunk_size_bytes "
-                             f"({self.chunk_size_bytes})")
+            raise ValueError(
+                f"max_file_bytes ({self.max_file_bytes}) must be 0 or at least chunk_size_bytes "
+                f"({self.chunk_size_bytes})"
+            )
         _int_in("max_file_episodes", self.max_file_episodes, 0)
         _int_in("inbox_size", self.inbox_size, 1)
         for name in ("flush_interval_s", "stats_interval_s", "drain_idle_s", "drain_max_s"):

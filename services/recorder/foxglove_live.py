@@ -20,8 +20,7 @@ from services.recorder.writer import View
 log = logging.getLogger(__name__)
 
 
-def run(cfg: LiveConfig, bus_cfg: bus.BusConfig, stop: threading.Event,
-        ready: threading.Event | None = None) -> dict:
+def run(cfg: LiveConfig, bus_cfg: bus.BusConfig, stop: threading.Event, ready: threading.Event | None = None) -> dict:
     """Serve until ``stop``; returns the view's counts and the inbox's drops."""
     import foxglove
 
@@ -33,14 +32,28 @@ def run(cfg: LiveConfig, bus_cfg: bus.BusConfig, stop: threading.Event,
     log.info("Foxglove WebSocket server for run %s on ws://%s:%d", cfg.run, cfg.host, server.port)
     view = View(ctx, cfg.run, cfg)
     try:
-        with node_mod.open_node(bus_cfg, cfg.run, "foxglove", f"ws{server.port}", stop=stop, logger=log,
-                                info=lambda: {**view.counts(), "dropped": inbox.dropped, "port": server.port}) as node:
+        with node_mod.open_node(
+            bus_cfg,
+            cfg.run,
+            "foxglove",
+            f"ws{server.port}",
+            stop=stop,
+            logger=log,
+            info=lambda: {**view.counts(), "dropped": inbox.dropped, "port": server.port},
+        ) as node:
             inbox = node.inbox(keys.everything(cfg.run), maxsize=cfg.inbox_size, overflow="drop_oldest")
             node.announce()
             if ready is not None:
                 ready.set()
-            pump(inbox, stop, view.handle, every_s=10.0, report=lambda: log.info(
-                "live view: %d samples shown, %d dropped", sum(view.received.values()), inbox.dropped))
+            pump(
+                inbox,
+                stop,
+                view.handle,
+                every_s=10.0,
+                report=lambda: log.info(
+                    "live view: %d samples shown, %d dropped", sum(view.received.values()), inbox.dropped
+                ),
+            )
     finally:
         server.stop()
     result = {**view.counts(), "dropped": inbox.dropped}

@@ -31,8 +31,15 @@ def run(cfg: ReplayConfig, bus_cfg: bus.BusConfig, stop: threading.Event) -> dic
         return {"published": 0, "by_kind": {}, "elapsed_s": 0.0}
     counts: dict[str, int] = {}
     t_start = time.monotonic()
-    with node_mod.open_node(bus_cfg, cfg.run or keys.parse(first.key)[0], "replay", cfg.ident, stop=stop,
-                            counters=("published",), logger=log) as node:
+    with node_mod.open_node(
+        bus_cfg,
+        cfg.run or keys.parse(first.key)[0],
+        "replay",
+        cfg.ident,
+        stop=stop,
+        counters=("published",),
+        logger=log,
+    ) as node:
         node.announce()
         waited = False
         t0_rec, t0_wall = first.recv_ns, None
@@ -56,8 +63,12 @@ def run(cfg: ReplayConfig, bus_cfg: bus.BusConfig, stop: threading.Event) -> dic
             counts[kind] = counts.get(kind, 0) + 1
     published = node.counters["published"]
     elapsed = time.monotonic() - t_start
-    result = {"published": published, "by_kind": counts, "elapsed_s": round(elapsed, 3),
-              "per_s": round(published / elapsed, 1) if elapsed > 0 else None}
+    result = {
+        "published": published,
+        "by_kind": counts,
+        "elapsed_s": round(elapsed, 3),
+        "per_s": round(published / elapsed, 1) if elapsed > 0 else None,
+    }
     log.info("replay done: %s", result)
     return result
 

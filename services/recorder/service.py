@@ -25,20 +25,28 @@ from services.recorder.writer import Recording
 log = logging.getLogger(__name__)
 
 
-def run(cfg: RecorderConfig, bus_cfg: bus.BusConfig, stop: threading.Event,
-        ready: threading.Event | None = None) -> dict[str, Any]:
+def run(
+    cfg: RecorderConfig, bus_cfg: bus.BusConfig, stop: threading.Event, ready: threading.Event | None = None
+) -> dict[str, Any]:
     """Record until ``stop`` is set; returns the final counts (received/written per topic, files)."""
     lower_priority(cfg.priority)
     with Recording(cfg) as rec:
-        with node_mod.open_node(bus_cfg, cfg.run, "recorder", cfg.ident, stop=stop, logger=log,
-                                info=lambda: _stats(rec, inbox)) as node:
+        with node_mod.open_node(
+            bus_cfg, cfg.run, "recorder", cfg.ident, stop=stop, logger=log, info=lambda: _stats(rec, inbox)
+        ) as node:
             inbox = node.inbox(keys.everything(cfg.run), maxsize=cfg.inbox_size, overflow="block")
             node.announce()
             if ready is not None:
                 ready.set()
             try:
-                pump(inbox, stop, rec.write, idle=rec.tick, every_s=cfg.stats_interval_s,
-                     report=lambda: log.info("recorded %s", _stats(rec, inbox)))
+                pump(
+                    inbox,
+                    stop,
+                    rec.write,
+                    idle=rec.tick,
+                    every_s=cfg.stats_interval_s,
+                    report=lambda: log.info("recorded %s", _stats(rec, inbox)),
+                )
                 _drain(inbox, rec, cfg)
             finally:
                 node.close()  # presence and subscription go; the session stays open for what is queued
@@ -49,9 +57,14 @@ def run(cfg: RecorderConfig, bus_cfg: bus.BusConfig, stop: threading.Event,
     return result
 
 
-def pump(inbox: bus.Inbox, stop: threading.Event, handle: Callable[[str, bytes, int], None],
-         idle: Callable[[], None] | None = None, every_s: float = 0.0,
-         report: Callable[[], None] | None = None) -> None:
+def pump(
+    inbox: bus.Inbox,
+    stop: threading.Event,
+    handle: Callable[[str, bytes, int], None],
+    idle: Callable[[], None] | None = None,
+    every_s: float = 0.0,
+    report: Callable[[], None] | None = None,
+) -> None:
     """Hand each sample of ``inbox`` to ``handle(key, payload, t_ns)`` until ``stop``; ``idle()`` when nothing
     came within a poll, ``report()`` every ``every_s`` (0 = never). Nothing else runs per sample: this is the
     recorder's hot loop."""
@@ -101,6 +114,13 @@ def _drain(inbox: bus.Inbox, rec: Recording, cfg: RecorderConfig) -> None:
 
 def _stats(rec: Recording, inbox: bus.Inbox) -> dict[str, Any]:
     counts = rec.view.counts()
-    return {"files": [str(p) for p in rec.files], "bytes_in": rec.bytes_in, "subscribed": inbox.received,
-            "queued": inbox.qsize(), "received": counts["received"], "written": counts["written"],
-            "undecodable": counts["undecodable"], "episode_ends": counts["episode_ends"]}
+    return {
+        "files": [str(p) for p in rec.files],
+        "bytes_in": rec.bytes_in,
+        "subscribed": inbox.received,
+        "queued": inbox.qsize(),
+        "received": counts["received"],
+        "written": counts["written"],
+        "undecodable": counts["undecodable"],
+        "episode_ends": counts["episode_ends"],
+    }

@@ -45,14 +45,34 @@ WORLD = "world"
 class RecordingExists(UserError, FileExistsError):
     """The file a recording would start exists: recordings are never overwritten."""
 
-ACTION_SCHEMA = {"type": "object", "title": "vlnav.Action", "properties": {
-    "left": {"type": "number"}, "right": {"type": "number"}, "seq": {"type": "integer"},
-    "episode_step": {"type": "integer"}, "policy_version": {"type": "integer"}}}
-INSTRUCTION_SCHEMA = {"type": "object", "title": "vlnav.Instruction", "properties": {
-    "text": {"type": "string"}, "episode": {"type": "integer"}, "episode_step": {"type": "integer"},
-    "target": {"type": "integer"}, "target_name": {"type": "string"}}}
-EPISODE_SCHEMA = {"type": "object", "title": "vlnav.EpisodeEvent",
-                  "properties": {name: {} for name in messages.fields_of(EpisodeEvent)}}
+
+ACTION_SCHEMA = {
+    "type": "object",
+    "title": "vlnav.Action",
+    "properties": {
+        "left": {"type": "number"},
+        "right": {"type": "number"},
+        "seq": {"type": "integer"},
+        "episode_step": {"type": "integer"},
+        "policy_version": {"type": "integer"},
+    },
+}
+INSTRUCTION_SCHEMA = {
+    "type": "object",
+    "title": "vlnav.Instruction",
+    "properties": {
+        "text": {"type": "string"},
+        "episode": {"type": "integer"},
+        "episode_step": {"type": "integer"},
+        "target": {"type": "integer"},
+        "target_name": {"type": "string"},
+    },
+}
+EPISODE_SCHEMA = {
+    "type": "object",
+    "title": "vlnav.EpisodeEvent",
+    "properties": {name: {} for name in messages.fields_of(EpisodeEvent)},
+}
 
 
 def camera_in_base_link(tilt_deg: float) -> tuple[tuple[float, float, float], tuple[float, float, float, float]]:
@@ -62,9 +82,9 @@ def camera_in_base_link(tilt_deg: float) -> tuple[tuple[float, float, float], tu
     down by the tilt. Optical convention (what Foxglove projects images with): x right, y down, z forward.
     """
     t = math.radians(tilt_deg)
-    x_opt = np.array([0.0, -1.0, 0.0])                      # image right = robot's right
-    y_opt = -np.array([math.sin(t), 0.0, math.cos(t)])       # image down
-    z_opt = np.cross(x_opt, y_opt)                           # viewing direction
+    x_opt = np.array([0.0, -1.0, 0.0])  # image right = robot's right
+    y_opt = -np.array([math.sin(t), 0.0, math.cos(t)])  # image down
+    z_opt = np.cross(x_opt, y_opt)  # viewing direction
     return (0.042, 0.0, 0.05), _quat_from_matrix(np.stack([x_opt, y_opt, z_opt], axis=1))
 
 
@@ -147,8 +167,13 @@ class View:
             msg = messages.decode(payload)
         except MessageError as exc:
             self.undecodable[topic] += 1
-            self._limited(f"undecodable {topic}", logging.WARNING, "undecodable payload on %s (recorded raw, "
-                          "not shown): %s", key, exc)
+            self._limited(
+                f"undecodable {topic}",
+                logging.WARNING,
+                "undecodable payload on %s (recorded raw, not shown): %s",
+                key,
+                exc,
+            )
             return
         if isinstance(msg, ObsBatch):
             self._obs(msg, recv_ns)
@@ -175,19 +200,36 @@ class View:
             track = self._tracks.setdefault((m.worker, env), _EnvTrack())
             s = m.state[row]
             base = f"{name}/base_link"
-            transforms.append(FrameTransform(
-                timestamp=ts, parent_frame_id=WORLD, child_frame_id=base,
-                translation=Vector3(x=float(s[0]), y=float(s[1]), z=float(s[2])),
-                rotation=Quaternion(x=float(s[4]), y=float(s[5]), z=float(s[6]), w=float(s[3]))))
-            transforms.append(FrameTransform(
-                timestamp=ts, parent_frame_id=base, child_frame_id=f"{name}/camera",
-                translation=Vector3(x=cam_t[0], y=cam_t[1], z=cam_t[2]),
-                rotation=Quaternion(x=cam_q[0], y=cam_q[1], z=cam_q[2], w=cam_q[3])))
+            transforms.append(
+                FrameTransform(
+                    timestamp=ts,
+                    parent_frame_id=WORLD,
+                    child_frame_id=base,
+                    translation=Vector3(x=float(s[0]), y=float(s[1]), z=float(s[2])),
+                    rotation=Quaternion(x=float(s[4]), y=float(s[5]), z=float(s[6]), w=float(s[3])),
+                )
+            )
+            transforms.append(
+                FrameTransform(
+                    timestamp=ts,
+                    parent_frame_id=base,
+                    child_frame_id=f"{name}/camera",
+                    translation=Vector3(x=cam_t[0], y=cam_t[1], z=cam_t[2]),
+                    rotation=Quaternion(x=cam_q[0], y=cam_q[1], z=cam_q[2], w=cam_q[3]),
+                )
+            )
             if m.images is not None and self.cfg.images != "none":
                 img = m.images[row]
                 if self.cfg.images == "raw":
-                    msg = RawImage(timestamp=ts, frame_id=f"{name}/camera", width=img.shape[1], height=img.shape[0],
-                                   encoding="rgb8", step=img.shape[1] * 3, data=img.tobytes())
+                    msg = RawImage(
+                        timestamp=ts,
+                        frame_id=f"{name}/camera",
+                        width=img.shape[1],
+                        height=img.shape[0],
+                        encoding="rgb8",
+                        step=img.shape[1] * 3,
+                        data=img.tobytes(),
+                    )
                     self._log(f"/env/{name}/camera", "raw_image", msg, t)
                 else:
                     msg = CompressedImage(timestamp=ts, frame_id=f"{name}/camera", data=_png(img), format="png")
@@ -209,9 +251,18 @@ class View:
             if text != track.instruction:
                 track.instruction = text
                 target_name = task.sphere_names[target] if task is not None and target < task.num_spheres else ""
-                self._log(f"/env/{name}/instruction", "json:instruction",
-                          {"text": text, "episode": episode, "episode_step": int(m.episode_steps[row]),
-                           "target": target, "target_name": target_name}, t)
+                self._log(
+                    f"/env/{name}/instruction",
+                    "json:instruction",
+                    {
+                        "text": text,
+                        "episode": episode,
+                        "episode_step": int(m.episode_steps[row]),
+                        "target": target,
+                        "target_name": target_name,
+                    },
+                    t,
+                )
                 self._log("/instructions", "log", _log_record(ts, name, text), t)
         if transforms:
             self._log("/tf", "tf", FrameTransforms(transforms=transforms), t)
@@ -223,17 +274,27 @@ class View:
     def _act(self, m: ActBatch, t: int) -> None:
         for row in range(min(len(m.env_ids), self.cfg.max_envs_viewed)):
             env = int(m.env_ids[row])
-            self._log(f"/env/{m.worker}/{env}/action/{m.actor}", "json:action",
-                      {"left": float(m.actions[row, 0]), "right": float(m.actions[row, 1]), "seq": m.seq,
-                       "policy_version": m.policy_version}, t)
+            self._log(
+                f"/env/{m.worker}/{env}/action/{m.actor}",
+                "json:action",
+                {
+                    "left": float(m.actions[row, 0]),
+                    "right": float(m.actions[row, 1]),
+                    "seq": m.seq,
+                    "policy_version": m.policy_version,
+                },
+                t,
+            )
 
     def _episode(self, m: EpisodeEvent, t: int) -> None:
         body = {name: getattr(m, name) for name in messages.fields_of(EpisodeEvent)}
         self._log("/episodes", "json:episode", body, t)
         if m.event == "end":
             self.episode_ends += 1
-            text = (f"episode {m.episode} {m.outcome}: {m.steps} steps, return {m.ret:.2f}, "
-                    f"final distance {m.final_distance:.3f} m")
+            text = (
+                f"episode {m.episode} {m.outcome}: {m.steps} steps, return {m.ret:.2f}, "
+                f"final distance {m.final_distance:.3f} m"
+            )
             self._log("/instructions", "log", _log_record(_stamp(m.t_ns), f"{m.worker}/{m.env_id}", text), t)
 
     # --- scene -----------------------------------------------------------------------------------
@@ -257,17 +318,32 @@ class View:
         h, th, wh = task.arena_half_size_m, WALL_THICKNESS_M, WALL_HEIGHT_M
         grey, wall = _color(0.5, 0.5, 0.5, 1.0), _color(0.85, 0.85, 0.8, 0.6)
         cubes = [CubePrimitive(pose=_pose(0, 0, -0.005), size=_vec(2 * h + 1.0, 2 * h + 1.0, 0.01), color=grey)]
-        for x, y, sx, sy in ((0, h + th / 2, 2 * h + 2 * th, th), (0, -h - th / 2, 2 * h + 2 * th, th),
-                             (h + th / 2, 0, th, 2 * h), (-h - th / 2, 0, th, 2 * h)):
+        for x, y, sx, sy in (
+            (0, h + th / 2, 2 * h + 2 * th, th),
+            (0, -h - th / 2, 2 * h + 2 * th, th),
+            (h + th / 2, 0, th, 2 * h),
+            (-h - th / 2, 0, th, 2 * h),
+        ):
             cubes.append(CubePrimitive(pose=_pose(x, y, wh / 2), size=_vec(sx, sy, wh), color=wall))
         d = 2 * task.sphere_radius_m
-        spheres = [SpherePrimitive(pose=_pose(x, y, task.sphere_radius_m), size=_vec(d, d, d), color=_color(*rgba))
-                   for (x, y), rgba in zip(task.sphere_xy_m, task.sphere_rgba, strict=True)]
-        texts = [TextPrimitive(pose=_pose(x, y, 3 * task.sphere_radius_m), billboard=True, font_size=14.0,
-                               scale_invariant=True, color=_color(1, 1, 1, 1), text=f"{i}: {name}")
-                 for i, ((x, y), name) in enumerate(zip(task.sphere_xy_m, task.sphere_names, strict=True))]
-        arena = SceneEntity(timestamp=_stamp(t), frame_id=WORLD, id=f"arena/{task.name}", cubes=cubes,
-                            spheres=spheres, texts=texts)
+        spheres = [
+            SpherePrimitive(pose=_pose(x, y, task.sphere_radius_m), size=_vec(d, d, d), color=_color(*rgba))
+            for (x, y), rgba in zip(task.sphere_xy_m, task.sphere_rgba, strict=True)
+        ]
+        texts = [
+            TextPrimitive(
+                pose=_pose(x, y, 3 * task.sphere_radius_m),
+                billboard=True,
+                font_size=14.0,
+                scale_invariant=True,
+                color=_color(1, 1, 1, 1),
+                text=f"{i}: {name}",
+            )
+            for i, ((x, y), name) in enumerate(zip(task.sphere_xy_m, task.sphere_names, strict=True))
+        ]
+        arena = SceneEntity(
+            timestamp=_stamp(t), frame_id=WORLD, id=f"arena/{task.name}", cubes=cubes, spheres=spheres, texts=texts
+        )
         return SceneUpdate(entities=[arena])
 
     def _env_entities(self, task: Any, name: str, target: int, ts: Any, with_robot: bool) -> list[Any]:
@@ -275,32 +351,79 @@ class View:
 
         out = []
         if with_robot:
-            out.append(SceneEntity(timestamp=ts, frame_id=f"{name}/base_link", id=f"{name}/robot", frame_locked=True,
-                                   cubes=[CubePrimitive(pose=_pose(-0.035, 0, 0.015), size=_vec(0.15, 0.08, 0.05),
-                                                        color=_color(0.15, 0.15, 0.15, 1.0)),
-                                          CubePrimitive(pose=_pose(0.042, 0, 0.05), size=_vec(0.02, 0.03, 0.02),
-                                                        color=_color(0.1, 0.4, 0.1, 1.0))]))
+            out.append(
+                SceneEntity(
+                    timestamp=ts,
+                    frame_id=f"{name}/base_link",
+                    id=f"{name}/robot",
+                    frame_locked=True,
+                    cubes=[
+                        CubePrimitive(
+                            pose=_pose(-0.035, 0, 0.015),
+                            size=_vec(0.15, 0.08, 0.05),
+                            color=_color(0.15, 0.15, 0.15, 1.0),
+                        ),
+                        CubePrimitive(
+                            pose=_pose(0.042, 0, 0.05), size=_vec(0.02, 0.03, 0.02), color=_color(0.1, 0.4, 0.1, 1.0)
+                        ),
+                    ],
+                )
+            )
         if 0 <= target < task.num_spheres:
             x, y = task.sphere_xy_m[target]
             r, g, b, _ = task.sphere_rgba[target]
             radius = task.success_radius_m
-            out.append(SceneEntity(
-                timestamp=ts, frame_id=WORLD, id=f"{name}/target",
-                cylinders=[CylinderPrimitive(pose=_pose(x, y, 0.002), size=_vec(2 * radius, 2 * radius, 0.004),
-                                             bottom_scale=1.0, top_scale=1.0, color=_color(r, g, b, 0.3))],
-                texts=[TextPrimitive(pose=_pose(x, y, 0.2), billboard=True, font_size=12.0, scale_invariant=True,
-                                     color=_color(r, g, b, 1.0), text=f"{name} target: {task.sphere_names[target]}")]))
+            out.append(
+                SceneEntity(
+                    timestamp=ts,
+                    frame_id=WORLD,
+                    id=f"{name}/target",
+                    cylinders=[
+                        CylinderPrimitive(
+                            pose=_pose(x, y, 0.002),
+                            size=_vec(2 * radius, 2 * radius, 0.004),
+                            bottom_scale=1.0,
+                            top_scale=1.0,
+                            color=_color(r, g, b, 0.3),
+                        )
+                    ],
+                    texts=[
+                        TextPrimitive(
+                            pose=_pose(x, y, 0.2),
+                            billboard=True,
+                            font_size=12.0,
+                            scale_invariant=True,
+                            color=_color(r, g, b, 1.0),
+                            text=f"{name} target: {task.sphere_names[target]}",
+                        )
+                    ],
+                )
+            )
         return out
 
     def _path_entity(self, name: str, track: _EnvTrack, task: Any, ts: Any) -> Any:
         from foxglove.messages import LinePrimitive, LinePrimitiveLineType, Point3, SceneEntity
 
-        r, g, b = (task.sphere_rgba[track.target][:3] if task is not None and 0 <= track.target < task.num_spheres
-                   else (1.0, 1.0, 1.0))
+        r, g, b = (
+            task.sphere_rgba[track.target][:3]
+            if task is not None and 0 <= track.target < task.num_spheres
+            else (1.0, 1.0, 1.0)
+        )
         points = [Point3(x=x, y=y, z=0.01) for x, y in track.path]
-        return SceneEntity(timestamp=ts, frame_id=WORLD, id=f"{name}/path", lines=[LinePrimitive(
-            type=LinePrimitiveLineType.LineStrip, thickness=2.0, scale_invariant=True, points=points,
-            color=_color(r, g, b, 1.0))])
+        return SceneEntity(
+            timestamp=ts,
+            frame_id=WORLD,
+            id=f"{name}/path",
+            lines=[
+                LinePrimitive(
+                    type=LinePrimitiveLineType.LineStrip,
+                    thickness=2.0,
+                    scale_invariant=True,
+                    points=points,
+                    color=_color(r, g, b, 1.0),
+                )
+            ],
+        )
 
     # --- channels --------------------------------------------------------------------------------
 
@@ -317,20 +440,35 @@ class View:
 
         ctx = self._ctx
         if kind == "bus":
-            return foxglove.Channel(topic, message_encoding="protobuf", context=ctx,
-                                    schema=foxglove.Schema(name=schema.SCHEMA_NAME, encoding="protobuf",
-                                                           data=schema.file_descriptor_set()))
-        typed = {"raw_image": ch.RawImageChannel, "png_image": ch.CompressedImageChannel,
-                 "tf": ch.FrameTransformsChannel, "scene": ch.SceneUpdateChannel, "log": ch.LogChannel}
+            return foxglove.Channel(
+                topic,
+                message_encoding="protobuf",
+                context=ctx,
+                schema=foxglove.Schema(name=schema.SCHEMA_NAME, encoding="protobuf", data=schema.file_descriptor_set()),
+            )
+        typed = {
+            "raw_image": ch.RawImageChannel,
+            "png_image": ch.CompressedImageChannel,
+            "tf": ch.FrameTransformsChannel,
+            "scene": ch.SceneUpdateChannel,
+            "log": ch.LogChannel,
+        }
         if kind in typed:
             return typed[kind](topic, context=ctx)
-        json_schema = {"json:action": ACTION_SCHEMA, "json:instruction": INSTRUCTION_SCHEMA,
-                       "json:episode": EPISODE_SCHEMA}[kind]
+        json_schema = {
+            "json:action": ACTION_SCHEMA,
+            "json:instruction": INSTRUCTION_SCHEMA,
+            "json:episode": EPISODE_SCHEMA,
+        }[kind]
         return foxglove.Channel(topic, schema=json_schema, context=ctx)
 
     def counts(self) -> dict[str, Any]:
-        return {"received": dict(self.received), "written": dict(self.written),
-                "undecodable": dict(self.undecodable), "episode_ends": self.episode_ends}
+        return {
+            "received": dict(self.received),
+            "written": dict(self.written),
+            "undecodable": dict(self.undecodable),
+            "episode_ends": self.episode_ends,
+        }
 
 
 def _stamp(t_ns: int) -> Any:
@@ -403,9 +541,13 @@ class Recording:
         if path.exists():
             raise RecordingExists(f"{path} exists; recordings are never overwritten (choose another --out or --run)")
         compression = {"zstd": MCAPCompression.Zstd, "lz4": MCAPCompression.Lz4, "none": None}[self.cfg.compression]
-        options = MCAPWriteOptions(compression=compression, chunk_size=self.cfg.chunk_size_bytes, profile="vlnav",
-                                   compression_level=self.cfg.compression_level,
-                                   compression_threads=self.cfg.compression_threads)
+        options = MCAPWriteOptions(
+            compression=compression,
+            chunk_size=self.cfg.chunk_size_bytes,
+            profile="vlnav",
+            compression_level=self.cfg.compression_level,
+            compression_threads=self.cfg.compression_threads,
+        )
         ctx = foxglove.Context()
         self._writer = foxglove.open_mcap(str(path), context=ctx, writer_options=options)
         self.view.use_context(ctx)
@@ -443,10 +585,15 @@ class Recording:
 
     def _finish(self) -> None:
         counts = self.view.counts()
-        self._writer.write_metadata("vlnav.recording", {
-            "run": self.cfg.run, "file_index": str(len(self.files) - 1),
-            "counts_total": json.dumps(counts), "config": json.dumps(asdict(self.cfg)),
-        })
+        self._writer.write_metadata(
+            "vlnav.recording",
+            {
+                "run": self.cfg.run,
+                "file_index": str(len(self.files) - 1),
+                "counts_total": json.dumps(counts),
+                "config": json.dumps(asdict(self.cfg)),
+            },
+        )
         self._writer.close()
         self._writer = None
         log.info("finished %s (%.1f MB)", self.files[-1], os.path.getsize(self.files[-1]) / 1e6)
@@ -460,4 +607,3 @@ class Recording:
 
     def __exit__(self, *exc: Any) -> None:
         self.close()
-

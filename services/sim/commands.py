@@ -11,7 +11,9 @@ from common.cli import Command, Invocation
 from services.sim.config import SimConfig, SnapshotConfig
 from services.sim.scripted_actor import ActorConfig
 
-ShowProfile = Annotated[bool, typer.Option("--show-profile", help="Print the task (profile + overrides) as JSON and exit.")]
+ShowProfile = Annotated[
+    bool, typer.Option("--show-profile", help="Print the task (profile + overrides) as JSON and exit.")
+]
 
 
 def sim(cfg: SimConfig, inv: Invocation) -> None:

@@ -41,8 +41,9 @@ class SimConfig:
     profile: str = field(default="paper", metadata=opt(choices=tuple(sorted(PROFILES))))
     """Task profile (common.task.PROFILES); `--show-profile` prints what it holds."""
 
-    task_overrides: tuple[tuple[str, Any], ...] = field(default=(), metadata=opt(
-        flag="--task", parse=lambda items: parse_overrides(items), cli_type=list[str]))
+    task_overrides: tuple[tuple[str, Any], ...] = field(
+        default=(), metadata=opt(flag="--task", parse=lambda items: parse_overrides(items), cli_type=list[str])
+    )
     """Task fields replacing the profile's, as field=value (repeatable), e.g. --task prompt_style=color-only."""
 
     evaluation: bool = field(default=False, metadata=opt(flag="--eval"))
@@ -89,8 +90,9 @@ class SimConfig:
             if not _is_int(value) or value < 1:
                 raise ValueError(f"{name} must be a positive int, got {value!r}")
         if not _is_int(self.worker_index) or not 0 <= self.worker_index < self.num_workers:
-            raise ValueError(f"worker_index must be an int in [0, num_workers={self.num_workers}), "
-                             f"got {self.worker_index!r}")
+            raise ValueError(
+                f"worker_index must be an int in [0, num_workers={self.num_workers}), got {self.worker_index!r}"
+            )
         for name in ("episodes", "seed", "max_steps"):
             value = getattr(self, name)
             if not _is_int(value) or value < 0:
@@ -158,7 +160,6 @@ def parse_overrides(items: list[str] | tuple[str, ...]) -> tuple[tuple[str, Any]
             value = raw
         out.append((name.strip(), value))
     return tuple(out)
-
 
 
 @dataclass(frozen=True)

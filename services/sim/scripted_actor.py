@@ -33,7 +33,6 @@ logger = logging.getLogger(__name__)
 POLICIES = ("constant", "pursuit")
 
 
-
 @dataclass(frozen=True)
 class ActorConfig:
     """A scripted actor that drives sim workers without the expert or student (tests, benchmarks)."""
@@ -44,8 +43,9 @@ class ActorConfig:
     """Actor name: answers go to keys.act(run, actor, worker); also its liveliness service kind."""
     policy: str = field(default="pursuit", metadata=opt(choices=POLICIES))
     """'constant' (always ``constant_action``) or 'pursuit' (turn towards the goal, then drive)."""
-    constant_action: tuple[float, float] = field(default=(1.0, 1.0), metadata=opt(
-        flag="--constant", parse=lambda text: parse_pair(text), cli_type=str))
+    constant_action: tuple[float, float] = field(
+        default=(1.0, 1.0), metadata=opt(flag="--constant", parse=lambda text: parse_pair(text), cli_type=str)
+    )
     """Left,right wheel command of the constant policy, each in [-1, 1], e.g. 1,1."""
     source: str = field(default="obs", metadata=opt(choices=("obs", "emb")))
     """'obs' answers observation batches (like the expert), 'emb' answers embedding batches (like the
@@ -97,8 +97,9 @@ def act_for(cfg: ActorConfig, msg: ObsBatch | EmbBatch) -> ActBatch:
         actions = pursuit_for(msg.profile).act(np.asarray(msg.state, dtype=np.float64))
     else:
         actions = np.tile(np.asarray(cfg.constant_action, dtype=np.float32), (n, 1))
-    return ActBatch(run=msg.run, worker=msg.worker, seq=msg.seq, actor=cfg.actor,
-                    env_ids=np.asarray(msg.env_ids), actions=actions)
+    return ActBatch(
+        run=msg.run, worker=msg.worker, seq=msg.seq, actor=cfg.actor, env_ids=np.asarray(msg.env_ids), actions=actions
+    )
 
 
 def run_actor(cfg: ActorConfig, bus_cfg: bus.BusConfig, stop: threading.Event) -> dict[str, int]:
@@ -106,8 +107,10 @@ def run_actor(cfg: ActorConfig, bus_cfg: bus.BusConfig, stop: threading.Event) -
     due: list[tuple[float, int, ActBatch]] = []  # answers held back by latency_ms, soonest first
     tick = itertools.count()  # tie-break: ActBatch does not order
 
-    with node_mod.open_node(bus_cfg, cfg.run, cfg.actor, cfg.ident, stop=stop, logger=logger,
-                            counters=("received", "answered", "malformed")) as node:
+    with node_mod.open_node(
+        bus_cfg, cfg.run, cfg.actor, cfg.ident, stop=stop, logger=logger, counters=("received", "answered", "malformed")
+    ) as node:
+
         def answer(_key: str, msg: ObsBatch | EmbBatch) -> ActBatch | None:
             reply = act_for(cfg, msg)
             if not cfg.latency_ms:
@@ -126,8 +129,9 @@ def run_actor(cfg: ActorConfig, bus_cfg: bus.BusConfig, stop: threading.Event) -
 
 def run_echo_encoder(run: str, ident: str, bus_cfg: bus.BusConfig, stop: threading.Event) -> dict[str, int]:
     """A stand-in encoder replica ``ident``: answers each batch routed to it with its images' mean colour."""
-    with node_mod.open_node(bus_cfg, run, "encoder", ident, stop=stop, logger=logger,
-                            counters=("encoded", "malformed")) as node:
+    with node_mod.open_node(
+        bus_cfg, run, "encoder", ident, stop=stop, logger=logger, counters=("encoded", "malformed")
+    ) as node:
         box = node.inbox(keys.obs_for_encoder(run, ident))
         node.announce()
         for _, msg in node.receive(box, ObsBatch):
@@ -137,9 +141,19 @@ def run_echo_encoder(run: str, ident: str, bus_cfg: bus.BusConfig, stop: threadi
                 emb = np.zeros((len(msg.env_ids), 3), dtype=np.float32)
             else:
                 emb = msg.images.reshape(len(msg.env_ids), -1, 3).mean(axis=1).astype(np.float32) / 255.0
-            out = EmbBatch(run=run, worker=msg.worker, seq=msg.seq, encoder=ident, model="echo", kind="image",
-                           env_ids=msg.env_ids, episodes=msg.episodes, episode_steps=msg.episode_steps,
-                           emb=emb, t_obs_ns=msg.t_ns)
+            out = EmbBatch(
+                run=run,
+                worker=msg.worker,
+                seq=msg.seq,
+                encoder=ident,
+                model="echo",
+                kind="image",
+                env_ids=msg.env_ids,
+                episodes=msg.episodes,
+                episode_steps=msg.episode_steps,
+                emb=emb,
+                t_obs_ns=msg.t_ns,
+            )
             node.put(keys.emb(run, msg.worker), out.encode())
             node.counters["encoded"] += 1
         return node.counters.snapshot()

@@ -32,7 +32,9 @@ POLL_WHILE_WAITING_S = 0.1
 """Wake-up period while waiting for an encoder or driver to appear (a sleep, not a spin)."""
 
 
-def run(cfg: SimConfig, bus_cfg: bus.BusConfig, stop: threading.Event, worker: SimWorker | None = None) -> dict[str, Any]:
+def run(
+    cfg: SimConfig, bus_cfg: bus.BusConfig, stop: threading.Event, worker: SimWorker | None = None
+) -> dict[str, Any]:
     """Run one sim worker until its episodes are done, ``cfg.max_steps`` batches were applied, or ``stop``.
 
     A ``worker`` passed in must have been made in this thread (pixels mode: its EGL context is current
@@ -45,11 +47,20 @@ def run(cfg: SimConfig, bus_cfg: bus.BusConfig, stop: threading.Event, worker: S
             encoders = declared.enter_context(bus.LivenessWatch(session, cfg.run, "encoder"))
             drivers = declared.enter_context(bus.LivenessWatch(session, cfg.run, cfg.driver_kind))
             mail = declared.enter_context(
-                Mailbox(session, keys.act(cfg.run, cfg.driver, cfg.ident), keys.emb(cfg.run, cfg.ident)))
+                Mailbox(session, keys.act(cfg.run, cfg.driver, cfg.ident), keys.emb(cfg.run, cfg.ident))
+            )
             events = bus.declare_publisher(session, keys.episode(cfg.run, cfg.ident))
             declared.callback(events.undeclare)
-            logger.info("sim worker %s: %d envs, %s mode, driver %s, profile %s, episodes %s, splits %d",
-                        cfg.ident, cfg.num_envs, cfg.obs_mode, cfg.driver, cfg.profile, _describe(cfg), cfg.splits)
+            logger.info(
+                "sim worker %s: %d envs, %s mode, driver %s, profile %s, episodes %s, splits %d",
+                cfg.ident,
+                cfg.num_envs,
+                cfg.obs_mode,
+                cfg.driver,
+                cfg.profile,
+                _describe(cfg),
+                cfg.splits,
+            )
             if wait_for_services(session, cfg, stop):
                 BatchLoop(cfg, worker, session, mail, encoders, drivers, events, stop).run()
     finally:
@@ -64,6 +75,7 @@ def wait_for_services(session: zenoh.Session, cfg: SimConfig, stop: threading.Ev
     for spec in cfg.wait_for:
         kind, _, ident = spec.partition("/")
         with bus.LivenessWatch(session, cfg.run, kind) as watch:
+
             def present(ids: list[str], ident: str = ident) -> bool:  # bound now: the lambda runs in this pass only
                 return ident in ids if ident else bool(ids)
 
@@ -111,13 +123,20 @@ class Mailbox:
         self.close()
 
 
-
 class BatchLoop:
     """Publishes each group's batch, collects replies, applies complete batches, re-publishes late ones."""
 
-    def __init__(self, cfg: SimConfig, worker: SimWorker, session: zenoh.Session, mail: Mailbox,
-                 encoders: bus.LivenessWatch, drivers: bus.LivenessWatch, events: zenoh.Publisher,
-                 stop: threading.Event) -> None:
+    def __init__(
+        self,
+        cfg: SimConfig,
+        worker: SimWorker,
+        session: zenoh.Session,
+        mail: Mailbox,
+        encoders: bus.LivenessWatch,
+        drivers: bus.LivenessWatch,
+        events: zenoh.Publisher,
+        stop: threading.Event,
+    ) -> None:
         self.cfg, self.worker, self.session, self.mail = cfg, worker, session, mail
         self.encoders, self.drivers, self.events, self.stop = encoders, drivers, events, stop
         self.pending: dict[int, Pending] = {}
@@ -170,8 +189,13 @@ class BatchLoop:
         pending = self.pending.get(msg.seq)
         if pending is None:
             kind = "stale" if self.worker.published(msg.seq) else "bad"
-            self._count(f"{kind}_{topic}", "%s batch for seq %d ignored (%s)", topic, msg.seq,
-                        "already applied" if kind == "stale" else "never published")
+            self._count(
+                f"{kind}_{topic}",
+                "%s batch for seq %d ignored (%s)",
+                topic,
+                msg.seq,
+                "already applied" if kind == "stale" else "never published",
+            )
             return
         try:
             if topic == "act":
@@ -221,7 +245,9 @@ class BatchLoop:
             logger.info("encoder %s is alive: routing batches to it", route)
         pub = self.publishers.get(route)
         if pub is None:
-            pub = self.publishers[route] = bus.declare_publisher(self.session, keys.obs(self.cfg.run, self.cfg.ident, route))
+            pub = self.publishers[route] = bus.declare_publisher(
+                self.session, keys.obs(self.cfg.run, self.cfg.ident, route)
+            )
         pub.put(pending.payload)
         pending.route, pending.sent_at = route, time.monotonic()
         pending.sends += 1
@@ -238,11 +264,21 @@ class BatchLoop:
         drivers = set(self.drivers.ids())
         if not drivers:
             if self._drivers_known:
-                self._say_once("no_driver", "driver %s is gone (no live vlnav/%s/alive/%s/*): waiting",
-                               self.cfg.driver, self.cfg.run, self.cfg.driver_kind)
+                self._say_once(
+                    "no_driver",
+                    "driver %s is gone (no live vlnav/%s/alive/%s/*): waiting",
+                    self.cfg.driver,
+                    self.cfg.run,
+                    self.cfg.driver_kind,
+                )
             elif not self._driver_seen:  # an actor without a token that answers is fine: say nothing
-                self._say_once("no_driver", "waiting for driver %s (no live vlnav/%s/alive/%s/*)",
-                               self.cfg.driver, self.cfg.run, self.cfg.driver_kind)
+                self._say_once(
+                    "no_driver",
+                    "waiting for driver %s (no live vlnav/%s/alive/%s/*)",
+                    self.cfg.driver,
+                    self.cfg.run,
+                    self.cfg.driver_kind,
+                )
         elif drivers - self._drivers_known:
             # A driver that joined (or came back) after our put never saw it: zenoh keeps no history.
             if "no_driver" in self._said:
@@ -258,8 +294,12 @@ class BatchLoop:
         for pending in list(self.pending.values()):
             if pending.route is None:
                 continue
-            lost = (self.cfg.waits_for_emb and not pending.emb_seen and pending.route != keys.NO_ROUTE
-                    and pending.route not in live)
+            lost = (
+                self.cfg.waits_for_emb
+                and not pending.emb_seen
+                and pending.route != keys.NO_ROUTE
+                and pending.route not in live
+            )
             if lost:
                 self._resend(pending, f"encoder {pending.route} is gone")
             elif now - pending.sent_at >= self.cfg.resend_after_s:
@@ -299,4 +339,3 @@ def _describe(cfg: SimConfig) -> str:
     if mine is None:
         return f"{cfg.worker_index}, {cfg.worker_index + cfg.num_workers}, ... (until stopped)"
     return f"{len(mine)} of {cfg.episodes} (worker {cfg.worker_index} of {cfg.num_workers})"
-

@@ -33,5 +33,6 @@ def write(out: Path, profile: str, seed: int, episode: int, steps: int, top_px: 
     Image.fromarray(ego).save(paths[0])
     Image.fromarray(top).save(paths[1])
     (out / "snapshot.txt").write_text(
-        f"profile={profile} seed={seed} episode={episode} steps={steps}\ninstruction: {obs.instructions[0]}\n")
+        f"profile={profile} seed={seed} episode={episode} steps={steps}\ninstruction: {obs.instructions[0]}\n"
+    )
     return [*paths, out / "snapshot.txt"]

@@ -110,10 +110,18 @@ class SimWorker:
         seq = self._group_batches[group] * len(self.groups) + group
         self._group_batches[group] += 1
         batch = ObsBatch(
-            run=self.cfg.run, worker=self.cfg.ident, seq=seq, driver=self.cfg.driver,
-            profile=self.task.name, env_ids=ids, episodes=self._episode[ids].copy(),
-            episode_steps=obs.episode_steps.astype(np.int32), targets=obs.targets, state=obs.state,
-            instructions=list(obs.instructions), images=obs.images,
+            run=self.cfg.run,
+            worker=self.cfg.ident,
+            seq=seq,
+            driver=self.cfg.driver,
+            profile=self.task.name,
+            env_ids=ids,
+            episodes=self._episode[ids].copy(),
+            episode_steps=obs.episode_steps.astype(np.int32),
+            targets=obs.targets,
+            state=obs.state,
+            instructions=list(obs.instructions),
+            images=obs.images,
         )
         self.next_seq = max(self.next_seq, seq + 1)
         self.counters["batches"] += 1
@@ -168,10 +176,14 @@ class SimWorker:
         if self._first_step_at is not None and self._last_step_at > self._first_step_at:
             # From the first applied batch on: leaves out start-up and waiting for the driver to appear.
             steady = (self.counters["env_steps"] - self._first_step_envs) / (self._last_step_at - self._first_step_at)
-        return {**self.counters, "outcomes": dict(self.outcomes), "active_envs": int(self._active.sum()),
-                "env_steps_per_s": round(self.counters["env_steps"] / elapsed, 2),
-                "steady_env_steps_per_s": round(steady, 2),
-                "next_seq": self.next_seq}
+        return {
+            **self.counters,
+            "outcomes": dict(self.outcomes),
+            "active_envs": int(self._active.sum()),
+            "env_steps_per_s": round(self.counters["env_steps"] / elapsed, 2),
+            "steady_env_steps_per_s": round(steady, 2),
+            "next_seq": self.next_seq,
+        }
 
     def close(self) -> None:
         self.env.close()
@@ -189,11 +201,21 @@ class SimWorker:
     def _event(self, kind: str, summary: dict[str, Any]) -> EpisodeEvent:
         end = kind == "end"
         return EpisodeEvent(
-            run=self.cfg.run, worker=self.cfg.ident, event=kind, episode=summary["episode"], seed=summary["seed"],
-            env_id=summary["env_id"], target=summary["target"], target_name=summary["target_name"],
-            start_pose=summary["start_pose"], driver=self.cfg.driver, profile=self.task.name,
-            outcome=summary["outcome"] if end else None, steps=summary["steps"] if end else 0,
-            ret=summary["return"] if end else 0.0, path_length=summary["path_length"] if end else 0.0,
+            run=self.cfg.run,
+            worker=self.cfg.ident,
+            event=kind,
+            episode=summary["episode"],
+            seed=summary["seed"],
+            env_id=summary["env_id"],
+            target=summary["target"],
+            target_name=summary["target_name"],
+            start_pose=summary["start_pose"],
+            driver=self.cfg.driver,
+            profile=self.task.name,
+            outcome=summary["outcome"] if end else None,
+            steps=summary["steps"] if end else 0,
+            ret=summary["return"] if end else 0.0,
+            path_length=summary["path_length"] if end else 0.0,
             straight_line=summary["straight_line"],
             final_distance=summary["final_distance"] if end else summary["straight_line"],
         )
@@ -215,4 +237,3 @@ def _reorder(want_ids: np.ndarray, got_ids: np.ndarray, values: np.ndarray, what
         return values
     order = {int(e): r for r, e in enumerate(got)}
     return values[[order[int(e)] for e in want_ids]]
-

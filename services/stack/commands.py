@@ -18,8 +18,14 @@ from services.stack.config import CompareConfig, EvalConfig, PipelineConfig, Pro
 def _progress() -> Iterator[Any]:
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
 
-    with Progress(SpinnerColumn(), TextColumn("[progress.description]{task.description}"), BarColumn(),
-                  MofNCompleteColumn(), TimeElapsedColumn(), transient=False) as progress:
+    with Progress(
+        SpinnerColumn(),
+        TextColumn("[progress.description]{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeElapsedColumn(),
+        transient=False,
+    ) as progress:
         yield progress
 
 
@@ -27,9 +33,11 @@ def summary_line(label: str, s: dict[str, Any]) -> str:
     lo, hi = s["success_ci95"]
     st = s["steps_success"]
     steps = "-" if not st["n"] else f"{st['mean']:.1f} ({st['min']:.0f}-{st['max']:.0f})"
-    return (f"{label}: success {100 * s['success_rate']:.1f} % [{100 * lo:.1f}, {100 * hi:.1f}] "
-            f"({s['successes']}/{s['n']}), steps over successes {steps}, return {s['return']['mean']:.2f}, "
-            f"failures {s['failures']}")
+    return (
+        f"{label}: success {100 * s['success_rate']:.1f} % [{100 * lo:.1f}, {100 * hi:.1f}] "
+        f"({s['successes']}/{s['n']}), steps over successes {steps}, return {s['return']['mean']:.2f}, "
+        f"failures {s['failures']}"
+    )
 
 
 def evaluate(cfg: EvalConfig, inv: Invocation) -> None:
@@ -52,10 +60,11 @@ def evaluate(cfg: EvalConfig, inv: Invocation) -> None:
             progress.update(task, completed=done, description=f"evaluate {cfg.driver} ({ok}/{done} succeeded)")
 
         if need_embedded:
-            with hub_session() as (session, hub), \
-                    Launcher(cfg.out / "logs", hub, config_dir=cfg.out / "configs") as launcher:
-                records = run_evaluation(session, dataclasses.replace(cfg, embedded="always"), inv.stop, launcher,
-                                         show)
+            with (
+                hub_session() as (session, hub),
+                Launcher(cfg.out / "logs", hub, config_dir=cfg.out / "configs") as launcher,
+            ):
+                records = run_evaluation(session, dataclasses.replace(cfg, embedded="always"), inv.stop, launcher, show)
         else:
             with bus.open_session(inv.bus) as session:
                 records = run_evaluation(session, dataclasses.replace(cfg, embedded="never"), inv.stop, None, show)
@@ -63,8 +72,7 @@ def evaluate(cfg: EvalConfig, inv: Invocation) -> None:
     typer.echo(summary_line(cfg.driver, summary))
     if cfg.json_out is not None:
         cfg.json_out.parent.mkdir(parents=True, exist_ok=True)
-        cfg.json_out.write_text(json.dumps({"config": to_dict(cfg), "summary": summary, "records": records},
-                                           indent=2))
+        cfg.json_out.write_text(json.dumps({"config": to_dict(cfg), "summary": summary, "records": records}, indent=2))
         typer.echo(f"wrote {cfg.json_out}")
 
 

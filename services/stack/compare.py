@@ -31,8 +31,10 @@ def compare(cfg: CompareConfig, stop: threading.Event, ui: StageUI | None = None
     pipe = Pipeline(cfg, stop, ui)
     pipe.out.mkdir(parents=True, exist_ok=True)
     # With reused demos, every model is re-encoded (we do not know which model encoded them).
-    variants = [Variant(f"student ({m})", "joint", "spatial", m, model="" if (i == 0 and demos is None) else m)
-                for i, m in enumerate(models)]
+    variants = [
+        Variant(f"student ({m})", "joint", "spatial", m, model="" if (i == 0 and demos is None) else m)
+        for i, m in enumerate(models)
+    ]
     with pipe.mesh():
         if demos is None:
             demos = pipe.collect("spatial")
@@ -51,8 +53,14 @@ def compare(cfg: CompareConfig, stop: threading.Event, ui: StageUI | None = None
             pipe.results[v.label] = records
             rows.append({"model": m, "is_tiny": is_tiny_name(m), "summary": summarize(records)})
     paths = report.write_comparison(pipe.out, rows)
-    extras = {"wall_time_s": round(time.monotonic() - t0, 1), "stage_times_s": dict(pipe.ui.times),
-              "students": pipe.trained, "eval_seed": cfg.eval_seed, "eval_episodes": cfg.eval_episodes,
-              "train_episodes": cfg.train_episodes, "records": pipe.results}
+    extras = {
+        "wall_time_s": round(time.monotonic() - t0, 1),
+        "stage_times_s": dict(pipe.ui.times),
+        "students": pipe.trained,
+        "eval_seed": cfg.eval_seed,
+        "eval_episodes": cfg.eval_episodes,
+        "train_episodes": cfg.train_episodes,
+        "records": pipe.results,
+    }
     (pipe.out / "compare_run.json").write_text(json.dumps(extras, indent=2, default=str))
     return paths

@@ -236,8 +236,9 @@ class CompareConfig(PipelineConfig):
     controls: bool = field(default=False, metadata=opt(cli=False))
     """No controls in a comparison."""
 
-    models: tuple[str, ...] = field(default=("tiny-siglip", "tiny-clip", "tiny-vilt"), metadata=opt(
-        parse=_models, cli_type=str))
+    models: tuple[str, ...] = field(
+        default=("tiny-siglip", "tiny-clip", "tiny-vilt"), metadata=opt(parse=_models, cli_type=str)
+    )
     """Comma-separated encoders, e.g. tiny-siglip,tiny-clip,tiny-vilt."""
 
     demos: Path | None = None

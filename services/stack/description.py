@@ -65,8 +65,11 @@ def command_modules() -> list[str]:
         if not pkg.ispkg or pkg.name == "bench":
             continue
         folder = Path(services.__path__[0]) / pkg.name
-        names += [f"services.{pkg.name}.{m.name}" for m in pkgutil.iter_modules([str(folder)])
-                  if m.name == "commands" or m.name.endswith("_commands")]
+        names += [
+            f"services.{pkg.name}.{m.name}"
+            for m in pkgutil.iter_modules([str(folder)])
+            if m.name == "commands" or m.name.endswith("_commands")
+        ]
     return sorted(names)
 
 
@@ -85,8 +88,9 @@ def command_of(cls: type) -> tuple[tuple[str, ...], Command]:
     found = _commands().get(cls, [])
     if len(found) != 1:
         names = ", ".join(" ".join(p) for p, _ in found) or "none"
-        raise LookupError(f"{cls.__module__}.{cls.__qualname__} must be the config of exactly one vlnav command, "
-                          f"found {names}")
+        raise LookupError(
+            f"{cls.__module__}.{cls.__qualname__} must be the config of exactly one vlnav command, found {names}"
+        )
     return found[0]
 
 
@@ -99,8 +103,9 @@ def command_named(*path: str) -> Command:
     raise LookupError(f"no vlnav command {' '.join(path)!r} declares a config")
 
 
-def config_of_argv(argv: list[str], env: dict[str, str | None] | None = None, command: Command | None = None,
-                   prefix: int | None = None) -> Any:
+def config_of_argv(
+    argv: list[str], env: dict[str, str | None] | None = None, command: Command | None = None, prefix: int | None = None
+) -> Any:
     """The config a `vlnav` command line resolves to, through that command's own options (its environment
     variables and --config files included), without running it. ``command`` (default: looked up by the
     first words of ``argv``) is the Command; ``prefix`` how many words name it."""
@@ -125,7 +130,7 @@ def config_of_argv(argv: list[str], env: dict[str, str | None] | None = None, co
     root = logging.getLogger()
     handlers, level = root.handlers[:], root.level
     try:  # the command sets up logging as a process would; the caller's logging stays as it was
-        done = CliRunner().invoke(app, [command.name, *argv[prefix or 1:], "--print-config"], env=env)
+        done = CliRunner().invoke(app, [command.name, *argv[prefix or 1 :], "--print-config"], env=env)
     finally:
         root.handlers[:] = handlers
         root.setLevel(level)
@@ -142,35 +147,57 @@ def sim_workers(base: Any, prefix: str = "") -> list[Service]:
     return [Service(f"{prefix}sim{i}", replace(base, worker_index=i), "sim") for i in range(base.num_workers)]
 
 
-def sims(run: str, driver: str, episodes: int, seed: int, *, profile: str, num_workers: int, num_envs: int,
-         evaluation: bool, prompt_style: str = "spatial", obs_mode: str = "pixels",
-         prefix: str | None = None) -> list[Service]:
+def sims(
+    run: str,
+    driver: str,
+    episodes: int,
+    seed: int,
+    *,
+    profile: str,
+    num_workers: int,
+    num_envs: int,
+    evaluation: bool,
+    prompt_style: str = "spatial",
+    obs_mode: str = "pixels",
+    prefix: str | None = None,
+) -> list[Service]:
     """Sim workers of a stage: seeded episodes 0..episodes-1 driven by ``driver``."""
     from services.sim.config import SimConfig
 
     overrides = () if prompt_style == "spatial" else (("prompt_style", prompt_style),)
-    base = SimConfig(run=run, driver=driver, episodes=episodes, seed=seed, profile=profile, num_envs=num_envs,
-                     num_workers=num_workers, obs_mode=obs_mode, evaluation=evaluation, task_overrides=overrides)
+    base = SimConfig(
+        run=run,
+        driver=driver,
+        episodes=episodes,
+        seed=seed,
+        profile=profile,
+        num_envs=num_envs,
+        num_workers=num_workers,
+        obs_mode=obs_mode,
+        evaluation=evaluation,
+        task_overrides=overrides,
+    )
     return sim_workers(base, f"{run}-" if prefix is None else prefix)
 
 
-def encoder(run: str, model: str, embedding_kind: str = "joint", ident: str = "enc0",
-            name: str | None = None, **settings: Any) -> Service:
+def encoder(
+    run: str, model: str, embedding_kind: str = "joint", ident: str = "enc0", name: str | None = None, **settings: Any
+) -> Service:
     from services.encoder.config import EncoderConfig
 
     cfg = EncoderConfig(run=run, model=model, ident=ident, embedding_kind=embedding_kind, **settings)
     return Service(name or f"{run}-encoder", cfg, "encoder")
 
 
-def expert(run: str, policy: str = "pursuit", checkpoint: Path | None = None, name: str | None = None,
-           **settings: Any) -> Service:
+def expert(
+    run: str, policy: str = "pursuit", checkpoint: Path | None = None, name: str | None = None, **settings: Any
+) -> Service:
     """The expert actor; ``scripted`` is the sim's scripted pursuit actor (no torch: starts in a second)."""
     name = name or f"{run}-expert"
     if policy == "scripted":
         from services.sim.scripted_actor import ActorConfig
 
-        return Service(name, ActorConfig(run=run, actor="expert", policy="pursuit", ident=SCRIPTED_EXPERT_ID),
-                       "expert")
+        return Service(name, ActorConfig(run=run, actor="expert", policy="pursuit", ident=SCRIPTED_EXPERT_ID), "expert")
     from services.expert.config import ServeConfig
 
     # `expert serve` has no profile: a PPO checkpoint records the profile it was trained on.
@@ -181,16 +208,14 @@ def expert(run: str, policy: str = "pursuit", checkpoint: Path | None = None, na
 def student(run: str, checkpoint: str | Path, name: str | None = None, **settings: Any) -> Service:
     from services.learner.config import StudentConfig
 
-    return Service(name or f"{run}-student", StudentConfig(run=run, checkpoint=Path(checkpoint), **settings),
-                   "student")
+    return Service(name or f"{run}-student", StudentConfig(run=run, checkpoint=Path(checkpoint), **settings), "student")
 
 
 def recorder(run: str, out_dir: str | Path, name: str | None = None, **settings: Any) -> Service:
     """The recorder writes <out_dir>/<run>_NNN.mcap."""
     from services.recorder.config import RecorderConfig
 
-    return Service(name or f"{run}-recorder", RecorderConfig(run=run, out_dir=str(out_dir), **settings),
-                   "recorder")
+    return Service(name or f"{run}-recorder", RecorderConfig(run=run, out_dir=str(out_dir), **settings), "recorder")
 
 
 def reencode(name: str, files: list[str], out: str | Path, model: str, embedding_kind: str) -> Service:
@@ -199,14 +224,24 @@ def reencode(name: str, files: list[str], out: str | Path, model: str, embedding
     return Service(name, ReencodeConfig(files=tuple(files), model=model, out=str(out), embedding_kind=embedding_kind))
 
 
-def train(name: str, data: list[str], out: str | Path, epochs: int, model: str | None, profile: str,
-          prompt_style: str) -> Service:
+def train(
+    name: str, data: list[str], out: str | Path, epochs: int, model: str | None, profile: str, prompt_style: str
+) -> Service:
     """`vlnav learner train`: BC from recordings to a checkpoint directory."""
     from services.learner.config import OfflineConfig
 
-    return Service(name, OfflineConfig(data=tuple(Path(d) for d in data), out=Path(out), epochs=epochs,
-                                       encoder_model=model, profile=profile, prompt_style=prompt_style,
-                                       progress=False))
+    return Service(
+        name,
+        OfflineConfig(
+            data=tuple(Path(d) for d in data),
+            out=Path(out),
+            epochs=epochs,
+            encoder_model=model,
+            profile=profile,
+            prompt_style=prompt_style,
+            progress=False,
+        ),
+    )
 
 
 # --- stacks -----------------------------------------------------------------------------------------------
@@ -219,20 +254,36 @@ def evaluation(cfg: Any) -> tuple[list[Service], list[Service]]:
         actors = [expert(cfg.run, cfg.expert_policy, cfg.expert_checkpoint)]
     else:
         actors = [encoder(cfg.run, cfg.model, cfg.embedding_kind), student(cfg.run, cfg.checkpoint)]
-    workers = sims(cfg.run, cfg.driver, cfg.episodes, cfg.seed, profile=cfg.profile, num_workers=cfg.num_workers,
-                   num_envs=cfg.num_envs, evaluation=True, prompt_style=cfg.prompt_style,
-                   obs_mode="state" if cfg.driver == "expert" else "pixels")
+    workers = sims(
+        cfg.run,
+        cfg.driver,
+        cfg.episodes,
+        cfg.seed,
+        profile=cfg.profile,
+        num_workers=cfg.num_workers,
+        num_envs=cfg.num_envs,
+        evaluation=True,
+        prompt_style=cfg.prompt_style,
+        obs_mode="state" if cfg.driver == "expert" else "pixels",
+    )
     return actors, workers
 
 
 def demonstrations(cfg: Any, run: str, prompt_style: str, mcap_dir: Path) -> tuple[list[Service], list[Service]]:
     """Expert demonstrations of a pipeline (services.stack.config.PipelineConfig): (encoder, expert, recorder;
     sim workers in pixels mode, so the recording holds images and embeddings)."""
-    services = [encoder(run, cfg.model), expert(run, cfg.expert_policy, cfg.expert_checkpoint),
-                recorder(run, mcap_dir)]
-    workers = sims(run, "expert", cfg.train_episodes, cfg.train_seed, profile=cfg.profile,
-                   num_workers=cfg.num_workers, num_envs=cfg.envs_for(cfg.train_episodes), evaluation=False,
-                   prompt_style=prompt_style)
+    services = [encoder(run, cfg.model), expert(run, cfg.expert_policy, cfg.expert_checkpoint), recorder(run, mcap_dir)]
+    workers = sims(
+        run,
+        "expert",
+        cfg.train_episodes,
+        cfg.train_seed,
+        profile=cfg.profile,
+        num_workers=cfg.num_workers,
+        num_envs=cfg.envs_for(cfg.train_episodes),
+        evaluation=False,
+        prompt_style=prompt_style,
+    )
     return services, workers
 
 
@@ -243,8 +294,16 @@ def expert_check(cfg: Any, run: str) -> tuple[Service, Service]:
 
     settings = {"sample": True, "sample_seed": cfg.seed} if cfg.sample else {}
     actor = expert(run, cfg.policy, cfg.checkpoint, name="expert", ident="eval", **settings)
-    worker = SimConfig(run=run, driver="expert", obs_mode="state", profile=cfg.profile, episodes=cfg.episodes,
-                       seed=cfg.seed, num_envs=min(cfg.num_envs, cfg.episodes), evaluation=cfg.spawn == "eval")
+    worker = SimConfig(
+        run=run,
+        driver="expert",
+        obs_mode="state",
+        profile=cfg.profile,
+        episodes=cfg.episodes,
+        seed=cfg.seed,
+        num_envs=min(cfg.num_envs, cfg.episodes),
+        evaluation=cfg.spawn == "eval",
+    )
     return actor, Service("sim", worker, "sim")
 
 
@@ -277,8 +336,14 @@ class ClusterSettings:
     def from_env(cls, env: dict[str, str]) -> ClusterSettings:
         from common.cli import build
 
-        return build(cls, {f.name: type(f.default)(env[f"VLNAV_{f.name.upper()}"])
-                           for f in dataclasses.fields(cls) if f"VLNAV_{f.name.upper()}" in env})
+        return build(
+            cls,
+            {
+                f.name: type(f.default)(env[f"VLNAV_{f.name.upper()}"])
+                for f in dataclasses.fields(cls)
+                if f"VLNAV_{f.name.upper()}" in env
+            },
+        )
 
 
 NOT_VLNAV_COMMANDS = ("init", "watchdog", "report")
@@ -298,29 +363,72 @@ def cluster(s: ClusterSettings = ClusterSettings(), replica: int = 0, boot: str 
     task = parse_overrides([s.sim_task])
 
     def sim(worker_id: str, **kw: Any) -> SimConfig:
-        return SimConfig(run=s.run, profile=s.profile, num_envs=s.envs, task_overrides=task,
-                         worker_id=worker_id, **kw)
+        return SimConfig(run=s.run, profile=s.profile, num_envs=s.envs, task_overrides=task, worker_id=worker_id, **kw)
 
     def collector(driver: str, episodes: int, seed: int, json_name: str) -> EvalConfig:
-        return EvalConfig(run=s.run, driver=driver, embedded="never", episodes=episodes, seed=seed,
-                          profile=s.profile, timeout_s=s.stage_timeout_s, json_out=Path(f"{runs}/{json_name}"))
+        return EvalConfig(
+            run=s.run,
+            driver=driver,
+            embedded="never",
+            episodes=episodes,
+            seed=seed,
+            profile=s.profile,
+            timeout_s=s.stage_timeout_s,
+            json_out=Path(f"{runs}/{json_name}"),
+        )
 
     services = [
         encoder(s.run, s.model, ident=f"enc{replica}", name="encoder", device="cpu"),
-        Service("encoder-gpu", EncoderConfig(run=s.run, model=s.model, ident=f"gpu{replica}", device="cuda",
-                                             dtype="float16"), "encoder"),
+        Service(
+            "encoder-gpu",
+            EncoderConfig(run=s.run, model=s.model, ident=f"gpu{replica}", device="cuda", dtype="float16"),
+            "encoder",
+        ),
         expert(s.run, s.expert_policy, name="expert", ident=f"expert{replica}"),
         recorder(s.run, f"{runs}/demos", name="recorder"),
-        Service("sim", sim(f"sim{replica}-{boot}", driver="expert", episodes=s.train_episodes, seed=s.train_seed,
-                           worker_index=replica, num_workers=s.sims, wait_for=("evaluator/expert",)), "sim"),
+        Service(
+            "sim",
+            sim(
+                f"sim{replica}-{boot}",
+                driver="expert",
+                episodes=s.train_episodes,
+                seed=s.train_seed,
+                worker_index=replica,
+                num_workers=s.sims,
+                wait_for=("evaluator/expert",),
+            ),
+            "sim",
+        ),
         Service("collect", collector("expert", s.train_episodes, s.train_seed, "collect.json")),
         train("train", [f"{runs}/demos"], f"{runs}/bc", s.epochs, None, s.profile, "spatial"),
         student(s.run, f"{runs}/bc", name="student", ident=f"student{replica}"),
-        Service("eval-sim", sim(f"eval{replica}-{boot}", driver="student", evaluation=True,
-                                episodes=s.eval_episodes, seed=s.eval_seed, worker_index=replica,
-                                num_workers=s.eval_sims, wait_for=("evaluator/student",)), "sim"),
-        Service("expert-sim", sim(f"xeval0-{boot}", driver="expert", evaluation=True, obs_mode="state",
-                                  episodes=s.eval_episodes, seed=s.eval_seed, wait_for=("evaluator/expert",)), "sim"),
+        Service(
+            "eval-sim",
+            sim(
+                f"eval{replica}-{boot}",
+                driver="student",
+                evaluation=True,
+                episodes=s.eval_episodes,
+                seed=s.eval_seed,
+                worker_index=replica,
+                num_workers=s.eval_sims,
+                wait_for=("evaluator/student",),
+            ),
+            "sim",
+        ),
+        Service(
+            "expert-sim",
+            sim(
+                f"xeval0-{boot}",
+                driver="expert",
+                evaluation=True,
+                obs_mode="state",
+                episodes=s.eval_episodes,
+                seed=s.eval_seed,
+                wait_for=("evaluator/expert",),
+            ),
+            "sim",
+        ),
         Service("evaluate-student", collector("student", s.eval_episodes, s.eval_seed, "eval_student.json")),
         Service("evaluate-expert", collector("expert", s.eval_episodes, s.eval_seed, "eval_expert.json")),
     ]

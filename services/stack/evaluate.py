@@ -33,8 +33,9 @@ def embedded_stack(cfg: EvalConfig) -> tuple[list[description.Service], list[des
     return description.evaluation(cfg)
 
 
-def start_actors(launcher: Launcher, session, cfg: EvalConfig, actors: list[description.Service],
-                 stop: threading.Event | None = None) -> None:
+def start_actors(
+    launcher: Launcher, session, cfg: EvalConfig, actors: list[description.Service], stop: threading.Event | None = None
+) -> None:
     """Start (and wait for) the driving actor of ``cfg`` and, for a student, its encoder."""
     for svc in actors:
         launcher.start_service(svc)
@@ -42,8 +43,9 @@ def start_actors(launcher: Launcher, session, cfg: EvalConfig, actors: list[desc
         launcher.wait_alive(session, cfg.run, svc.kind, 1, cfg.start_timeout_s, stop)
 
 
-def evaluate(session, cfg: EvalConfig, stop: threading.Event, launcher: Launcher | None = None,
-             progress: Progress | None = None) -> list[dict[str, Any]]:
+def evaluate(
+    session, cfg: EvalConfig, stop: threading.Event, launcher: Launcher | None = None, progress: Progress | None = None
+) -> list[dict[str, Any]]:
     """Episode records of episodes 0..cfg.episodes-1 (sorted by episode), starting services if needed.
 
     ``session`` must be the hub of ``launcher``'s mesh when services are started. Embedded children started
@@ -56,7 +58,8 @@ def evaluate(session, cfg: EvalConfig, stop: threading.Event, launcher: Launcher
     sims: list[str] = []
     try:
         embedded = cfg.embedded == "always" or (
-            cfg.embedded == "auto" and not bus.alive(session, cfg.run, "sim", timeout_s=1.0))
+            cfg.embedded == "auto" and not bus.alive(session, cfg.run, "sim", timeout_s=1.0)
+        )
         if embedded:
             if launcher is None:
                 raise EvaluationError(f"no sim worker is alive for run {cfg.run!r} and no launcher was given")
@@ -81,15 +84,24 @@ def evaluate(session, cfg: EvalConfig, stop: threading.Event, launcher: Launcher
     return collector.sorted_records()
 
 
-def _wait(collector: EpisodeCollector, cfg: EvalConfig, stop: threading.Event, launcher: Launcher | None,
-          started: list[str], sims: list[str], progress: Progress | None) -> None:
+def _wait(
+    collector: EpisodeCollector,
+    cfg: EvalConfig,
+    stop: threading.Event,
+    launcher: Launcher | None,
+    started: list[str],
+    sims: list[str],
+    progress: Progress | None,
+) -> None:
     deadline = time.monotonic() + cfg.timeout_s
     while not collector.done:
         if stop.is_set():
             raise EvaluationError(f"stopped with {len(collector.records)}/{cfg.episodes} episodes ended")
         if time.monotonic() > deadline:
-            raise EvaluationError(f"timed out after {cfg.timeout_s:.0f} s: {len(collector.records)}/"
-                                  f"{cfg.episodes} episodes ended; missing {collector.missing()[:10]}")
+            raise EvaluationError(
+                f"timed out after {cfg.timeout_s:.0f} s: {len(collector.records)}/"
+                f"{cfg.episodes} episodes ended; missing {collector.missing()[:10]}"
+            )
         if collector.drain(0.5) and progress is not None:
             progress(len(collector.records), cfg.episodes, collector.successes)
         if launcher is not None and started:
@@ -98,5 +110,6 @@ def _wait(collector: EpisodeCollector, cfg: EvalConfig, stop: threading.Event, l
                 # Every worker exited cleanly: its last events are already in flight; take them, then judge.
                 collector.drain(1.0)
                 if not collector.done:
-                    raise EvaluationError(f"sim workers finished but episodes {collector.missing()[:10]} never "
-                                          "ended (lost events?)")
+                    raise EvaluationError(
+                        f"sim workers finished but episodes {collector.missing()[:10]} never ended (lost events?)"
+                    )

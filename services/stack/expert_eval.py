@@ -66,8 +66,13 @@ def summarise(results: list[dict[str, Any]]) -> dict[str, Any]:
     }
 
 
-def run_over_bus(cfg: ExpertEvalConfig, log_dir: Path, run: str = "expert-eval", timeout_s: float = 600.0,
-                 stop: threading.Event | None = None) -> list[dict[str, Any]]:
+def run_over_bus(
+    cfg: ExpertEvalConfig,
+    log_dir: Path,
+    run: str = "expert-eval",
+    timeout_s: float = 600.0,
+    stop: threading.Event | None = None,
+) -> list[dict[str, Any]]:
     """The same episodes through real processes on an embedded zenoh mesh: `vlnav expert serve` drives one
     `vlnav sim --obs-mode state` worker; the records are the worker's EpisodeEvent 'end' messages.
 
@@ -89,8 +94,10 @@ def run_over_bus(cfg: ExpertEvalConfig, log_dir: Path, run: str = "expert-eval",
             deadline = time.monotonic() + timeout_s
             while len(records) < cfg.episodes:
                 if time.monotonic() > deadline:
-                    raise TimeoutError(f"only {len(records)} of {cfg.episodes} episodes ended within {timeout_s:.0f} s;"
-                                       f" logs in {log_dir}")
+                    raise TimeoutError(
+                        f"only {len(records)} of {cfg.episodes} episodes ended within {timeout_s:.0f} s;"
+                        f" logs in {log_dir}"
+                    )
                 if stop is not None and stop.is_set():
                     break
                 launcher.check()
@@ -115,16 +122,21 @@ PAPER_EXPERT = {"success_rate": 1.0, "mean_steps": 113.97, "min_steps": 73, "max
 
 def render(summary: dict[str, Any]) -> str:
     """A two-row table: this expert beside the paper's expert."""
+
     def fmt(v: Any, spec: str) -> str:
         return "-" if v is None else format(v, spec)
 
     head = f"{'expert':<34} {'episodes':>8} {'success':>8} {'mean':>8} {'min':>5} {'max':>5}"
     label = f"{summary['policy']}{' (sampled)' if summary['sample'] else ''} {summary['profile']} {summary['via']}"
-    ours = (f"{label:<34} {summary['episodes']:>8} {fmt(summary['success_rate'], '.1%'):>8} "
-            f"{fmt(summary['mean_steps'], '.2f'):>8} {fmt(summary['min_steps'], 'd'):>5} "
-            f"{fmt(summary['max_steps'], 'd'):>5}")
+    ours = (
+        f"{label:<34} {summary['episodes']:>8} {fmt(summary['success_rate'], '.1%'):>8} "
+        f"{fmt(summary['mean_steps'], '.2f'):>8} {fmt(summary['min_steps'], 'd'):>5} "
+        f"{fmt(summary['max_steps'], 'd'):>5}"
+    )
     p = PAPER_EXPERT
-    paper = (f"{'paper expert (authors, reference)':<34} {215:>8} {p['success_rate']:>8.1%} {p['mean_steps']:>8.2f} "
-             f"{p['min_steps']:>5} {p['max_steps']:>5}")
+    paper = (
+        f"{'paper expert (authors, reference)':<34} {215:>8} {p['success_rate']:>8.1%} {p['mean_steps']:>8.2f} "
+        f"{p['min_steps']:>5} {p['max_steps']:>5}"
+    )
     outcomes = ", ".join(f"{k} {v}" for k, v in sorted(summary["outcomes"].items()))
     return "\n".join([head, ours, paper, f"outcomes: {outcomes}; steps of successful episodes"])

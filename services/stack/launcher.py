@@ -83,8 +83,14 @@ class Launcher:
     ``term_timeout_s``.
     """
 
-    def __init__(self, log_dir: Path, hub: str, term_timeout_s: float = 10.0,
-                 env: dict[str, str] | None = None, config_dir: Path | None = None) -> None:
+    def __init__(
+        self,
+        log_dir: Path,
+        hub: str,
+        term_timeout_s: float = 10.0,
+        env: dict[str, str] | None = None,
+        config_dir: Path | None = None,
+    ) -> None:
         self.log_dir = Path(log_dir)
         self.log_dir.mkdir(parents=True, exist_ok=True)
         self.config_dir = Path(config_dir) if config_dir is not None else self.log_dir / "configs"
@@ -113,8 +119,14 @@ class Launcher:
         log_file = open(log_path, "ab")  # noqa: SIM115 - closed in _reap
         log_file.write(f"$ {' '.join(full)}\n".encode())
         log_file.flush()
-        proc = subprocess.Popen(full, stdout=log_file, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                                env=self.env, start_new_session=True)
+        proc = subprocess.Popen(
+            full,
+            stdout=log_file,
+            stderr=subprocess.STDOUT,
+            stdin=subprocess.DEVNULL,
+            env=self.env,
+            start_new_session=True,
+        )
         child = Child(name, full, proc, log_path, log_file, service)
         with self._lock:
             self.children[name] = child
@@ -145,11 +157,20 @@ class Launcher:
         for child in self._select(names):
             rc = child.proc.poll()
             if rc is not None and rc != 0:
-                raise LaunchError(f"{child.name} exited with status {rc}; last lines of {child.log_path}:\n"
-                                  f"{child.log_tail()}")
+                raise LaunchError(
+                    f"{child.name} exited with status {rc}; last lines of {child.log_path}:\n{child.log_tail()}"
+                )
 
-    def wait_alive(self, session, run: str, service: str, count: int, timeout_s: float = 120.0,
-                   stop: threading.Event | None = None, names: list[str] | None = None) -> list[str]:
+    def wait_alive(
+        self,
+        session,
+        run: str,
+        service: str,
+        count: int,
+        timeout_s: float = 120.0,
+        stop: threading.Event | None = None,
+        names: list[str] | None = None,
+    ) -> list[str]:
         """Wait until ``count`` tokens of ``service`` are live in ``run``; return their ids.
 
         Fails early (LaunchError) when a child of ``names`` (default: those started for ``service``) exits.
@@ -164,19 +185,28 @@ class Launcher:
                 self.check(watched)
                 for child in self._select(watched):
                     if not child.alive():
-                        raise LaunchError(f"{child.name} exited (status {child.proc.returncode}) before its "
-                                          f"{service} token appeared:\n{child.log_tail()}")
+                        raise LaunchError(
+                            f"{child.name} exited (status {child.proc.returncode}) before its "
+                            f"{service} token appeared:\n{child.log_tail()}"
+                        )
                 if stop is not None and stop.is_set():
                     raise LaunchError(f"stopped while waiting for {service}")
                 if time.monotonic() > deadline:
                     tails = "\n".join(f"--- {c.name}:\n{c.log_tail(8)}" for c in self._select(watched))
-                    raise LaunchError(f"only {len(ids)} of {count} {service} service(s) came up in run {run!r} "
-                                      f"within {timeout_s:.0f} s\n{tails}")
+                    raise LaunchError(
+                        f"only {len(ids)} of {count} {service} service(s) came up in run {run!r} "
+                        f"within {timeout_s:.0f} s\n{tails}"
+                    )
                 watch.changed.wait(0.2)
                 watch.changed.clear()
 
-    def wait_exit(self, names: list[str], timeout_s: float, stop: threading.Event | None = None,
-                  poll: Callable[[], None] | None = None) -> bool:
+    def wait_exit(
+        self,
+        names: list[str],
+        timeout_s: float,
+        stop: threading.Event | None = None,
+        poll: Callable[[], None] | None = None,
+    ) -> bool:
         """Wait until the named children exit by themselves; True if all did in time. ``poll`` is called
         about every 0.2 s (progress display). A child that exits with an error raises LaunchError."""
         deadline = time.monotonic() + timeout_s

@@ -128,8 +128,10 @@ class Pipeline:
     @contextmanager
     def mesh(self) -> Iterator[None]:
         """The hub session and the launcher of this run's children (configs and logs under --out)."""
-        with hub_session() as (session, hub), \
-                Launcher(self.out / "logs", hub, config_dir=self.out / "configs") as launcher:
+        with (
+            hub_session() as (session, hub),
+            Launcher(self.out / "logs", hub, config_dir=self.out / "configs") as launcher,
+        ):
             self.session, self.launcher = session, launcher
             yield
 
@@ -159,8 +161,10 @@ class Pipeline:
                     if self.stop.is_set():
                         raise PipelineError("stopped while collecting demonstrations")
                     if time.monotonic() > deadline:
-                        raise PipelineError(f"demonstrations: {len(collector.records)}/{cfg.train_episodes} "
-                                            f"episodes after {cfg.timeout_s:.0f} s; see {self.out / 'logs'}")
+                        raise PipelineError(
+                            f"demonstrations: {len(collector.records)}/{cfg.train_episodes} "
+                            f"episodes after {cfg.timeout_s:.0f} s; see {self.out / 'logs'}"
+                        )
                     if collector.drain(0.5):
                         update(len(collector.records), collector.successes)
                     self.launcher.check([*names, *sims])
@@ -171,8 +175,9 @@ class Pipeline:
         with self.ui.stage(f"demos {prompt_style}: close recording"):
             self.launcher.stop([*sims, *names], timeout_s=60)
         if not list(mcap_dir.glob("*.mcap")):
-            raise PipelineError(f"the recorder wrote nothing in {mcap_dir}; see "
-                                f"{self.out / 'logs' / (services[-1].name + '.log')}")
+            raise PipelineError(
+                f"the recorder wrote nothing in {mcap_dir}; see {self.out / 'logs' / (services[-1].name + '.log')}"
+            )
         return mcap_dir
 
     def train(self, v: Variant, demos: Path) -> None:
@@ -189,27 +194,54 @@ class Pipeline:
                 self._job(description.reencode(f"reencode-{slug}", files, data, model, v.kind))
         ckpt_dir = self.out / f"bc-{slug}"
         with self.ui.stage(f"train BC {v.short}"):
-            self._job(description.train(f"train-{slug}", [str(data)], ckpt_dir, self.cfg.epochs, model,
-                                        self.cfg.profile, v.prompt_style))
-        self.trained[v.label] = {"checkpoint": str(ckpt_dir), "data": str(data), "kind": v.kind,
-                                 "prompt_style": v.prompt_style, "model": model}
+            self._job(
+                description.train(
+                    f"train-{slug}", [str(data)], ckpt_dir, self.cfg.epochs, model, self.cfg.profile, v.prompt_style
+                )
+            )
+        self.trained[v.label] = {
+            "checkpoint": str(ckpt_dir),
+            "data": str(data),
+            "kind": v.kind,
+            "prompt_style": v.prompt_style,
+            "model": model,
+        }
 
     def evaluate_expert(self) -> list[dict[str, Any]]:
         cfg = self.cfg
-        ecfg = EvalConfig(run=f"{self.run}-eval-expert", driver="expert", episodes=cfg.eval_episodes,
-                          seed=cfg.eval_seed, profile=cfg.profile, expert_policy=cfg.expert_policy,
-                          expert_checkpoint=cfg.expert_checkpoint, num_workers=cfg.num_workers,
-                          num_envs=cfg.envs_for(cfg.eval_episodes), timeout_s=cfg.timeout_s, embedded="always")
+        ecfg = EvalConfig(
+            run=f"{self.run}-eval-expert",
+            driver="expert",
+            episodes=cfg.eval_episodes,
+            seed=cfg.eval_seed,
+            profile=cfg.profile,
+            expert_policy=cfg.expert_policy,
+            expert_checkpoint=cfg.expert_checkpoint,
+            num_workers=cfg.num_workers,
+            num_envs=cfg.envs_for(cfg.eval_episodes),
+            timeout_s=cfg.timeout_s,
+            embedded="always",
+        )
         with self.ui.stage("evaluate expert", cfg.eval_episodes) as update:
             return self._evaluate(ecfg, update)
 
     def evaluate_student(self, v: Variant) -> list[dict[str, Any]]:
         cfg = self.cfg
-        ecfg = EvalConfig(run=f"{self.run}-eval-{_slug(v)}", driver="student", episodes=cfg.eval_episodes,
-                          seed=cfg.eval_seed, profile=cfg.profile, prompt_style=v.prompt_style,
-                          checkpoint=Path(self.trained[v.label]["checkpoint"]), model=v.model or cfg.model,
-                          embedding_kind=v.kind, num_workers=cfg.num_workers,
-                          num_envs=cfg.envs_for(cfg.eval_episodes), timeout_s=cfg.timeout_s, embedded="always")
+        ecfg = EvalConfig(
+            run=f"{self.run}-eval-{_slug(v)}",
+            driver="student",
+            episodes=cfg.eval_episodes,
+            seed=cfg.eval_seed,
+            profile=cfg.profile,
+            prompt_style=v.prompt_style,
+            checkpoint=Path(self.trained[v.label]["checkpoint"]),
+            model=v.model or cfg.model,
+            embedding_kind=v.kind,
+            num_workers=cfg.num_workers,
+            num_envs=cfg.envs_for(cfg.eval_episodes),
+            timeout_s=cfg.timeout_s,
+            embedded="always",
+        )
         with self.ui.stage(f"evaluate student {v.short}", cfg.eval_episodes) as update:
             return self._evaluate(ecfg, update)
 
@@ -220,22 +252,31 @@ class Pipeline:
         results = {k: v for k, v in self.results.items() if not k.startswith("expert demonstrations")}
         history = Path(self.trained[PAPER_VARIANT.label]["checkpoint"]) / "bc_loss.csv"
         demos = {k: _demo_summary(v) for k, v in self.results.items() if k.startswith("expert demonstrations")}
-        extras = {"wall_time_s": round(wall_s, 1), "stage_times_s": dict(self.ui.times), "bus_run": self.run,
-                  "demonstrations": demos, "students": self.trained, "pipeline_config": to_dict(self.cfg)}
+        extras = {
+            "wall_time_s": round(wall_s, 1),
+            "stage_times_s": dict(self.ui.times),
+            "bus_run": self.run,
+            "demonstrations": demos,
+            "students": self.trained,
+            "pipeline_config": to_dict(self.cfg),
+        }
         if self.notes:
             extras["notes"] = list(self.notes)
-        paths = report_mod.write_report(self.out, results, meta,
-                                        bc_history_csv=history if history.is_file() else None, extras=extras)
-        (self.out / "pipeline.json").write_text(json.dumps({"report": {k: str(p) for k, p in paths.items()},
-                                                            **extras}, indent=2, default=str))
+        paths = report_mod.write_report(
+            self.out, results, meta, bc_history_csv=history if history.is_file() else None, extras=extras
+        )
+        (self.out / "pipeline.json").write_text(
+            json.dumps({"report": {k: str(p) for k, p in paths.items()}, **extras}, indent=2, default=str)
+        )
         return paths
 
     # --- helpers ----------------------------------------------------------------------------------
 
     def _evaluate(self, ecfg: EvalConfig, update: Callable[..., None]) -> list[dict[str, Any]]:
         try:
-            return evaluate(self.session, ecfg, self.stop, self.launcher,
-                            progress=lambda done, total, ok: update(done, ok))
+            return evaluate(
+                self.session, ecfg, self.stop, self.launcher, progress=lambda done, total, ok: update(done, ok)
+            )
         except EvaluationError as exc:
             raise PipelineError(f"evaluation {ecfg.run}: {exc}") from None
 
@@ -256,19 +297,31 @@ def _demo_summary(records: list[dict[str, Any]]) -> dict[str, Any]:
     from services.evaluator.metrics import summarize
 
     s = summarize(records)
-    return {"episodes": s["n"], "successes": s["successes"], "success_rate": s["success_rate"],
-            "steps_mean": s["steps_success"]["mean"],
-            "steps_total": int(sum(r["steps"] for r in records))}
+    return {
+        "episodes": s["n"],
+        "successes": s["successes"],
+        "success_rate": s["success_rate"],
+        "steps_mean": s["steps_success"]["mean"],
+        "steps_total": int(sum(r["steps"] for r in records)),
+    }
 
 
 def pipeline_meta(cfg: PipelineConfig) -> dict[str, Any]:
     from common import __version__
 
     return {
-        "encoder_model": cfg.model, "is_tiny": cfg.model.startswith("tiny-"), "profile": cfg.profile,
-        "prompt_style": "spatial (paper); controls: color-only, text-only, image-only" if cfg.controls
-        else "spatial", "seed": cfg.eval_seed, "train_episodes": cfg.train_episodes,
-        "eval_episodes": cfg.eval_episodes, "vlnav_version": __version__, "date": time.strftime("%Y-%m-%d %H:%M:%S"),
-        "machine": describe(), "train_seed": cfg.train_seed, "expert": cfg.expert_policy,
-        "sim workers x envs": f"{cfg.num_workers} x {cfg.num_envs or 'auto'}", "bc epochs": cfg.epochs,
+        "encoder_model": cfg.model,
+        "is_tiny": cfg.model.startswith("tiny-"),
+        "profile": cfg.profile,
+        "prompt_style": "spatial (paper); controls: color-only, text-only, image-only" if cfg.controls else "spatial",
+        "seed": cfg.eval_seed,
+        "train_episodes": cfg.train_episodes,
+        "eval_episodes": cfg.eval_episodes,
+        "vlnav_version": __version__,
+        "date": time.strftime("%Y-%m-%d %H:%M:%S"),
+        "machine": describe(),
+        "train_seed": cfg.train_seed,
+        "expert": cfg.expert_policy,
+        "sim workers x envs": f"{cfg.num_workers} x {cfg.num_envs or 'auto'}",
+        "bc epochs": cfg.epochs,
     }

@@ -149,8 +149,15 @@ def make_configs(task: Task, n: int, seed: int) -> list[dict[str, Any]]:
         cell = i % (GRID * GRID)  # every cell equally often as the reference
         other = int(rng.choice([c for c in range(GRID * GRID) if c != cell]))
         text = instruction(task.with_overrides(prompt_style="spatial"), task.sphere_names[color], direction_word(cell))
-        out.append({"color": color, "ref": place(task, cell, rng), "same": place(task, cell, rng),
-                    "diff": place(task, other, rng), "text": text})
+        out.append(
+            {
+                "color": color,
+                "ref": place(task, cell, rng),
+                "same": place(task, cell, rng),
+                "diff": place(task, other, rng),
+                "text": text,
+            }
+        )
     return out
 
 
@@ -165,27 +172,40 @@ def measure(encoder, task: Task, n_configs: int, seed: int) -> dict[str, Any]:
     configs = make_configs(task, n_configs, seed)
     scene = Scene(task)
     try:
-        images = {role: np.stack([scene.render(c[role], task.sphere_rgba[c["color"]]) for c in configs])
-                  for role in ("ref", "same", "diff")}
+        images = {
+            role: np.stack([scene.render(c[role], task.sphere_rgba[c["color"]]) for c in configs])
+            for role in ("ref", "same", "diff")
+        }
     finally:
         scene.close()
     texts = [c["text"] for c in configs]
-    emb = {role: np.concatenate([encoder.encode(images[role][i:i + BATCH], texts[i:i + BATCH])
-                                 for i in range(0, n_configs, BATCH)]) for role in images}
+    emb = {
+        role: np.concatenate(
+            [encoder.encode(images[role][i : i + BATCH], texts[i : i + BATCH]) for i in range(0, n_configs, BATCH)]
+        )
+        for role in images
+    }
     same = cosine_distance(emb["ref"], emb["same"])
     diff = cosine_distance(emb["ref"], emb["diff"])
     per_cell = {}
     for cell in range(GRID * GRID):
         rows = [i for i, c in enumerate(configs) if c["ref"].cell == cell]
         if rows:
-            per_cell[f"r{cell // GRID}c{cell % GRID}"] = {"n": len(rows), "same_mean": float(same[rows].mean()),
-                                                          "diff_mean": float(diff[rows].mean())}
+            per_cell[f"r{cell // GRID}c{cell % GRID}"] = {
+                "n": len(rows),
+                "same_mean": float(same[rows].mean()),
+                "diff_mean": float(diff[rows].mean()),
+            }
     same_mean, diff_mean = float(same.mean()), float(diff.mean())
     return {
-        "same_mean": same_mean, "same_std": float(same.std(ddof=1)) if n_configs > 1 else 0.0,
-        "diff_mean": diff_mean, "diff_std": float(diff.std(ddof=1)) if n_configs > 1 else 0.0,
+        "same_mean": same_mean,
+        "same_std": float(same.std(ddof=1)) if n_configs > 1 else 0.0,
+        "diff_mean": diff_mean,
+        "diff_std": float(diff.std(ddof=1)) if n_configs > 1 else 0.0,
         "relative_difference": (diff_mean - same_mean) / same_mean if same_mean > 0 else None,
-        "n_configs": n_configs, "n_images": 3 * n_configs, "per_cell": per_cell,
+        "n_configs": n_configs,
+        "n_images": 3 * n_configs,
+        "per_cell": per_cell,
         "same_lower_fraction": float(np.mean(same < diff)),
         "images": images,
     }
@@ -205,9 +225,16 @@ def run_probe(model: str, n_configs: int, seed: int, out: Path, profile: str = "
         raise UserError(f"cannot load encoder {model!r}: {exc}") from None
     res = measure(encoder, task, n_configs, seed)
     images = res.pop("images")
-    result = {"model": encoder.model_id, "is_tiny": bool(encoder.is_tiny), "family": encoder.family,
-              "profile": profile, "seed": seed, "camera_height_m": CAMERA_HEIGHT_M,
-              "depth_range_m": list(DEPTH_RANGE_M), **res}
+    result = {
+        "model": encoder.model_id,
+        "is_tiny": bool(encoder.is_tiny),
+        "family": encoder.family,
+        "profile": profile,
+        "seed": seed,
+        "camera_height_m": CAMERA_HEIGHT_M,
+        "depth_range_m": list(DEPTH_RANGE_M),
+        **res,
+    }
     paths = report.write_spatial_probe(out, result)
     paths["examples_png"] = _contact_sheet(Path(out) / "spatial_probe_examples.png", images)
     return paths

@@ -31,8 +31,9 @@ def run(cfg: ReencodeConfig, encoder: Any = None) -> dict[str, Any]:
     if encoder is None:
         from services.encoder.backends import load_encoder
 
-        encoder = load_encoder(cfg.model, device=cfg.device, dtype=None if cfg.dtype == "auto" else cfg.dtype,
-                               kind=cfg.embedding_kind)
+        encoder = load_encoder(
+            cfg.model, device=cfg.device, dtype=None if cfg.dtype == "auto" else cfg.dtype, kind=cfg.embedding_kind
+        )
     records = dataset.iter_bus(cfg.files)
     first = next(records, None)
     if first is None:
@@ -69,8 +70,14 @@ def run(cfg: ReencodeConfig, encoder: Any = None) -> dict[str, Any]:
                 pending, rows = [], 0
         _flush(pending, encoder, rec, stats)
     elapsed = time.perf_counter() - t0
-    result = {"out": str(out), "model": getattr(encoder, "model_id", cfg.model), "kind": encoder.kind, **stats,
-              "elapsed_s": round(elapsed, 2), "rows_per_s": round(stats["rows"] / elapsed, 1) if elapsed else None}
+    result = {
+        "out": str(out),
+        "model": getattr(encoder, "model_id", cfg.model),
+        "kind": encoder.kind,
+        **stats,
+        "elapsed_s": round(elapsed, 2),
+        "rows_per_s": round(stats["rows"] / elapsed, 1) if elapsed else None,
+    }
     if stats["emb_written"] == 0:
         log.warning("no observation batch with images in %s: nothing was encoded", list(cfg.files))
     log.info("reencode done: %s", result)
@@ -93,9 +100,19 @@ def _flush(pending: list[tuple[Any, ObsBatch | None]], encoder: Any, rec: Record
         if obs is None:
             continue
         n = len(obs.env_ids)
-        msg = EmbBatch(run=obs.run, worker=obs.worker, seq=obs.seq, encoder=ENCODER_ID, model=encoder.model_id,
-                       kind=encoder.kind, env_ids=obs.env_ids, episodes=obs.episodes, episode_steps=obs.episode_steps,
-                       emb=np.ascontiguousarray(emb_rows[row:row + n]), t_obs_ns=obs.t_ns)
+        msg = EmbBatch(
+            run=obs.run,
+            worker=obs.worker,
+            seq=obs.seq,
+            encoder=ENCODER_ID,
+            model=encoder.model_id,
+            kind=encoder.kind,
+            env_ids=obs.env_ids,
+            episodes=obs.episodes,
+            episode_steps=obs.episode_steps,
+            emb=np.ascontiguousarray(emb_rows[row : row + n]),
+            t_obs_ns=obs.t_ns,
+        )
         row += n
         # One nanosecond after its observation batch, so time-ordered readers see it right after.
         rec.write(keys.emb(obs.run, obs.worker), msg.encode(), r.recv_ns + 1)

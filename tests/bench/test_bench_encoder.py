@@ -11,8 +11,27 @@ from vlnav_testing import vlnav
 
 def test_bench_encoder_ratio_and_where_the_cores_went(tmp_path) -> None:
     out = tmp_path / "encoder.json"
-    vlnav("bench", "encoder", "--producers", "2", "--envs", "4", "--batches", "8", "--rounds", "2",
-          "--raw-s", "0.3", "--image-px", "64", "--max-batch", "8", "--json", str(out), timeout=600)
+    vlnav(
+        "bench",
+        "encoder",
+        "--producers",
+        "2",
+        "--envs",
+        "4",
+        "--batches",
+        "8",
+        "--rounds",
+        "2",
+        "--raw-s",
+        "0.3",
+        "--image-px",
+        "64",
+        "--max-batch",
+        "8",
+        "--json",
+        str(out),
+        timeout=600,
+    )
     result = json.loads(out.read_text())
     rounds = result["service"]["rounds"]
     assert len(rounds) == 2 and result["tiny"]
@@ -25,5 +44,6 @@ def test_bench_encoder_ratio_and_where_the_cores_went(tmp_path) -> None:
         # The whole host was at least as busy as the service's threads and the producers together.
         assert r["host_busy_cores"] >= 0.8 * (sum(r["threads_busy"].values()) + r["producers_cores"])
         assert 0 <= r["host_kernel_cores"] <= r["host_busy_cores"] and r["host_steal_cores"] >= 0
-    assert result["ratio"]["value"] == pytest.approx(sorted(r["ratio"] for r in rounds)[0] / 2
-                                                     + sorted(r["ratio"] for r in rounds)[1] / 2)
+    assert result["ratio"]["value"] == pytest.approx(
+        sorted(r["ratio"] for r in rounds)[0] / 2 + sorted(r["ratio"] for r in rounds)[1] / 2
+    )

@@ -9,8 +9,23 @@ from vlnav_testing import vlnav
 
 def test_bench_pipeline_smoke(tmp_path) -> None:
     out = tmp_path / "pipeline.json"
-    vlnav("bench", "pipeline", "--workers", "1", "--envs", "4", "--seconds", "3", "--warmup-s", "2",
-          "--log-dir", str(tmp_path / "logs"), "--json", str(out), timeout=600)
+    vlnav(
+        "bench",
+        "pipeline",
+        "--workers",
+        "1",
+        "--envs",
+        "4",
+        "--seconds",
+        "3",
+        "--warmup-s",
+        "2",
+        "--log-dir",
+        str(tmp_path / "logs"),
+        "--json",
+        str(out),
+        timeout=600,
+    )
     result = json.loads(out.read_text())
     parts = result["parts_alone"]
     assert parts["sim env steps/s"] > 0 and parts["encoder images/s"] > 0

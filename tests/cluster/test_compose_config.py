@@ -30,8 +30,9 @@ def resolved(env: dict[str, str] | None = None, profiles: tuple[str, ...] = ()) 
     args = [*cmd, "-f", str(ROOT / "compose.yaml")]
     for p in profiles:
         args += ["--profile", p]
-    done = subprocess.run([*args, "config"], capture_output=True, text=True, cwd=ROOT, timeout=60,
-                          env={**os.environ, **(env or {})})
+    done = subprocess.run(
+        [*args, "config"], capture_output=True, text=True, cwd=ROOT, timeout=60, env={**os.environ, **(env or {})}
+    )
     assert done.returncode == 0, done.stderr
     return yaml.safe_load(done.stdout)
 
@@ -105,9 +106,20 @@ def substituted(value, env: dict[str, str]):
     return value
 
 
-@pytest.mark.parametrize("env", [{}, {"VLNAV_SIMS": "4", "VLNAV_RUN": "scaled", "VLNAV_MODEL": "tiny-clip",
-                                      "VLNAV_TRAIN_EPISODES": "40", "VLNAV_EXPERT_POLICY": "ppo",
-                                      "VLNAV_SIM_TASK": "prompt_style=color-only"}])
+@pytest.mark.parametrize(
+    "env",
+    [
+        {},
+        {
+            "VLNAV_SIMS": "4",
+            "VLNAV_RUN": "scaled",
+            "VLNAV_MODEL": "tiny-clip",
+            "VLNAV_TRAIN_EPISODES": "40",
+            "VLNAV_EXPERT_POLICY": "ppo",
+            "VLNAV_SIM_TASK": "prompt_style=color-only",
+        },
+    ],
+)
 def test_compose_commands_are_the_stack_description(env):
     """Every `vlnav` service of compose.yaml runs the command and settings services/stack/description.py
     states for the cluster: its command line parses (through the real CLI, in the container's environment)
@@ -116,8 +128,11 @@ def test_compose_commands_are_the_stack_description(env):
     from services.stack import description
 
     compose = yaml.safe_load((ROOT / "compose.yaml").read_text())
-    services = {name: substituted(svc, env) for name, svc in compose["services"].items()
-                if name not in description.NOT_VLNAV_COMMANDS}
+    services = {
+        name: substituted(svc, env)
+        for name, svc in compose["services"].items()
+        if name not in description.NOT_VLNAV_COMMANDS
+    }
     settings = description.ClusterSettings.from_env(env)
     expected = {name: (svc.command[0], svc.config) for name, svc in description.cluster(settings).items()}
     router = next(c for c in top_level.COMMANDS if c.name == "router")
@@ -127,8 +142,10 @@ def test_compose_commands_are_the_stack_description(env):
     for name, svc in services.items():
         path, want = expected[name]
         argv = [str(a) for a in svc["command"]]
-        assert tuple(argv[:len(path)]) == path, name
-        container_env = {**{k: None for k in os.environ if k.startswith("VLNAV_")},
-                         **{k: str(v) for k, v in (svc.get("environment") or {}).items()}}
+        assert tuple(argv[: len(path)]) == path, name
+        container_env = {
+            **{k: None for k in os.environ if k.startswith("VLNAV_")},
+            **{k: str(v) for k, v in (svc.get("environment") or {}).items()},
+        }
         got = description.config_of_argv(argv, container_env, router if name == "router" else None)
         assert got == want, name

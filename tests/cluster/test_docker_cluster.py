@@ -32,9 +32,12 @@ KILL_AFTER = 2  # recorded episode ends before the faults (early: each sim still
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(2400)]
 
 
-def sh(*args: str, timeout: float = 900, check: bool = True, env: dict | None = None, **kw) -> subprocess.CompletedProcess:
-    done = subprocess.run(list(args), capture_output=True, text=True, timeout=timeout, cwd=ROOT,
-                          env={**os.environ, **(env or {})}, **kw)
+def sh(
+    *args: str, timeout: float = 900, check: bool = True, env: dict | None = None, **kw
+) -> subprocess.CompletedProcess:
+    done = subprocess.run(
+        list(args), capture_output=True, text=True, timeout=timeout, cwd=ROOT, env={**os.environ, **(env or {})}, **kw
+    )
     if check and done.returncode != 0:
         raise AssertionError(f"{' '.join(args)} -> {done.returncode}\n{done.stdout[-3000:]}\n{done.stderr[-3000:]}")
     return done
@@ -53,8 +56,11 @@ def engine():
         pytest.skip("starting a Docker engine (and apt-get install docker.io) needs root")
     if shutil.which("apt-get") is None and shutil.which("dockerd") is None:
         pytest.skip("no dockerd and no apt-get to install docker.io")
-    needed = [p for p, exe in (("docker.io", "dockerd"), ("docker-compose", "docker-compose"),
-                               ("debootstrap", "debootstrap")) if shutil.which(exe) is None]
+    needed = [
+        p
+        for p, exe in (("docker.io", "dockerd"), ("docker-compose", "docker-compose"), ("debootstrap", "debootstrap"))
+        if shutil.which(exe) is None
+    ]
     if needed:
         apt_install(*needed)
     out = sh("docker/start-dockerd.sh", env={"VLNAV_DOCKER_ROOT": ENGINE_ROOT}, timeout=300)
@@ -78,8 +84,19 @@ class Cluster:
         self.project, self.env = project, env
 
     def compose(self, *args: str, timeout: float = 600, check: bool = True) -> subprocess.CompletedProcess:
-        return sh("docker-compose", "-p", self.project, "-f", "compose.yaml", "--profile", "self-heal", *args,
-                  timeout=timeout, check=check, env=self.env)
+        return sh(
+            "docker-compose",
+            "-p",
+            self.project,
+            "-f",
+            "compose.yaml",
+            "--profile",
+            "self-heal",
+            *args,
+            timeout=timeout,
+            check=check,
+            env=self.env,
+        )
 
     def container(self, service: str, index: int = 1) -> str:
         out = self.compose("ps", "-q", service).stdout.split()
@@ -90,8 +107,20 @@ class Cluster:
 
     def status(self) -> list[dict]:
         """`vlnav status` run inside the router's container (the bus is reachable from there)."""
-        done = sh("docker", "exec", self.container("router"), "vlnav", "status", "--json", "--run", "*",
-                  "--timeout-s", "2", check=False, timeout=60)
+        done = sh(
+            "docker",
+            "exec",
+            self.container("router"),
+            "vlnav",
+            "status",
+            "--json",
+            "--run",
+            "*",
+            "--timeout-s",
+            "2",
+            check=False,
+            timeout=60,
+        )
         return json.loads(done.stdout) if done.returncode == 0 and done.stdout.strip() else []
 
     def recorded_episode_ends(self) -> int:
@@ -109,14 +138,23 @@ def test_cluster_survives_killed_sim_and_encoder_and_the_recording_reads_back(im
 
     run = "ci"
     project = f"vlnavci{os.getpid()}"
-    env = {"VLNAV_IMAGE": image, "VLNAV_RUN": run, "VLNAV_TRAIN_EPISODES": str(EPISODES), "VLNAV_SIMS": "2",
-           "VLNAV_ENVS": "2", "VLNAV_SIM_TASK": "max_steps=90", "VLNAV_ROUTER_PORT": "0",
-           "VLNAV_DOCKER_SOCKET": engine_socket(), "VLNAV_STAGE_TIMEOUT_S": "1500"}
+    env = {
+        "VLNAV_IMAGE": image,
+        "VLNAV_RUN": run,
+        "VLNAV_TRAIN_EPISODES": str(EPISODES),
+        "VLNAV_SIMS": "2",
+        "VLNAV_ENVS": "2",
+        "VLNAV_SIM_TASK": "max_steps=90",
+        "VLNAV_ROUTER_PORT": "0",
+        "VLNAV_DOCKER_SOCKET": engine_socket(),
+        "VLNAV_STAGE_TIMEOUT_S": "1500",
+    }
     cluster = Cluster(project, env)
     t0 = time.monotonic()
     try:
-        cluster.compose("up", "-d", "--scale", "sim=2", "--scale", "encoder=2", "sim", "collect", "watchdog",
-                        timeout=900)
+        cluster.compose(
+            "up", "-d", "--scale", "sim=2", "--scale", "encoder=2", "sim", "collect", "watchdog", timeout=900
+        )
         deadline = time.monotonic() + 300
         while True:
             kinds = sorted(r["service"] for r in cluster.status() if r.get("run") == run)
@@ -165,9 +203,16 @@ def test_cluster_survives_killed_sim_and_encoder_and_the_recording_reads_back(im
         assert ends == set(range(EPISODES)), (sorted(ends), sorted(per_topic)[:20])
         demos = dataset.load(files)
         assert len(demos) > 0 and set(demos.episodes.tolist()) <= set(range(EPISODES))
-        report = {"up_s": round(t_up), "killed_at_s": round(t_kill), "done_s": round(t_done),
-                  "episodes": EPISODES, "mcap_files": len(files), "messages": sum(per_topic.values()),
-                  "demo_rows": len(demos), "join_stats": demos.stats}
+        report = {
+            "up_s": round(t_up),
+            "killed_at_s": round(t_kill),
+            "done_s": round(t_done),
+            "episodes": EPISODES,
+            "mcap_files": len(files),
+            "messages": sum(per_topic.values()),
+            "demo_rows": len(demos),
+            "join_stats": demos.stats,
+        }
         print(json.dumps(report))
     finally:
         cluster.compose("stop", "-t", "5", "watchdog", check=False)
@@ -183,8 +228,16 @@ def test_compose_up_runs_a_whole_experiment_and_exits_cleanly(image, tmp_path):
     """`docker compose up` alone: collect, train, evaluate, report, then every container exits with 0."""
     run = "exp"
     project = f"vlnavexp{os.getpid()}"
-    env = {"VLNAV_IMAGE": image, "VLNAV_RUN": run, "VLNAV_TRAIN_EPISODES": "8", "VLNAV_EVAL_EPISODES": "4",
-           "VLNAV_ENVS": "2", "VLNAV_SIM_TASK": "max_steps=90", "VLNAV_EPOCHS": "5", "VLNAV_ROUTER_PORT": "0"}
+    env = {
+        "VLNAV_IMAGE": image,
+        "VLNAV_RUN": run,
+        "VLNAV_TRAIN_EPISODES": "8",
+        "VLNAV_EVAL_EPISODES": "4",
+        "VLNAV_ENVS": "2",
+        "VLNAV_SIM_TASK": "max_steps=90",
+        "VLNAV_EPOCHS": "5",
+        "VLNAV_ROUTER_PORT": "0",
+    }
     compose = ["docker-compose", "-p", project, "-f", "compose.yaml"]
     t0 = time.monotonic()
     try:
@@ -192,8 +245,12 @@ def test_compose_up_runs_a_whole_experiment_and_exits_cleanly(image, tmp_path):
         wall_s = time.monotonic() - t0
         assert up.returncode == 0, up.stdout[-5000:] + up.stderr[-3000:]
         ids = sh(*compose, "ps", "-q", env=env).stdout.split()
-        states = {sh("docker", "inspect", "-f", "{{.Name}}", c).stdout.strip():
-                  sh("docker", "inspect", "-f", "{{.State.Status}} {{.State.ExitCode}}", c).stdout.strip() for c in ids}
+        states = {
+            sh("docker", "inspect", "-f", "{{.Name}}", c).stdout.strip(): sh(
+                "docker", "inspect", "-f", "{{.State.Status}} {{.State.ExitCode}}", c
+            ).stdout.strip()
+            for c in ids
+        }
         assert len(states) >= 14 and all(s == "exited 0" for s in states.values()), states
         out = tmp_path / "run"
         sh("docker", "cp", f"{project}_report_1:/data/runs/{run}", str(out))
@@ -214,8 +271,14 @@ def test_tls_and_password_cluster_in_containers(image, tmp_path):
     config, or on plain tcp, cannot join."""
     secrets = tmp_path / "secrets"
     project = f"vlnavtls{os.getpid()}"
-    env = {"VLNAV_IMAGE": image, "VLNAV_RUN": "tls", "VLNAV_SECRETS_DIR": str(secrets), "VLNAV_PROTO": "tls",
-           "VLNAV_ZENOH_CONFIG": "/run/vlnav/cluster.json5", "VLNAV_ROUTER_PORT": "0"}
+    env = {
+        "VLNAV_IMAGE": image,
+        "VLNAV_RUN": "tls",
+        "VLNAV_SECRETS_DIR": str(secrets),
+        "VLNAV_PROTO": "tls",
+        "VLNAV_ZENOH_CONFIG": "/run/vlnav/cluster.json5",
+        "VLNAV_ROUTER_PORT": "0",
+    }
     sh("docker/make-secrets.sh", env=env, timeout=300)
     compose = ["docker-compose", "-p", project, "-f", "compose.yaml"]
     try:
@@ -230,13 +293,44 @@ def test_tls_and_password_cluster_in_containers(image, tmp_path):
             assert time.monotonic() < deadline, (services, done.stderr[-500:])
             time.sleep(3)
         network = f"{project}_default"
-        outsider = ["docker", "run", "--rm", "--network", network, "-e", "VLNAV_CONNECT_TIMEOUT_S=2", image,
-                    "status", "--mode", "client", "--run", "tls"]
+        outsider = [
+            "docker",
+            "run",
+            "--rm",
+            "--network",
+            network,
+            "-e",
+            "VLNAV_CONNECT_TIMEOUT_S=2",
+            image,
+            "status",
+            "--mode",
+            "client",
+            "--run",
+            "tls",
+        ]
         assert sh(*outsider, "--connect", "tcp/router:7447", check=False, timeout=120).returncode != 0
         assert sh(*outsider, "--connect", "tls/router:7447", check=False, timeout=120).returncode != 0
-        inside = sh("docker", "run", "--rm", "--network", network, "-v", f"{secrets}:/run/vlnav:ro", image,
-                    "status", "--mode", "client", "--connect", "tls/router:7447", "--zenoh-config",
-                    "/run/vlnav/cluster.json5", "--run", "tls", "--json", timeout=120)
+        inside = sh(
+            "docker",
+            "run",
+            "--rm",
+            "--network",
+            network,
+            "-v",
+            f"{secrets}:/run/vlnav:ro",
+            image,
+            "status",
+            "--mode",
+            "client",
+            "--connect",
+            "tls/router:7447",
+            "--zenoh-config",
+            "/run/vlnav/cluster.json5",
+            "--run",
+            "tls",
+            "--json",
+            timeout=120,
+        )
         assert sorted(r["service"] for r in json.loads(inside.stdout)) == ["expert", "router"]
     finally:
         sh(*compose, "down", "-v", "-t", "10", check=False, timeout=300, env=env)

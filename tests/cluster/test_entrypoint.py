@@ -35,8 +35,12 @@ def fake(tmp_path):
     exe = bindir / "vlnav"
     exe.write_text(FAKE_VLNAV)
     exe.chmod(0o755)
-    env = {**os.environ, "PATH": f"{bindir}:{os.environ['PATH']}", "FAKE_ARGS": str(tmp_path / "args"),
-           "VLNAV_REPLICA": "3"}
+    env = {
+        **os.environ,
+        "PATH": f"{bindir}:{os.environ['PATH']}",
+        "FAKE_ARGS": str(tmp_path / "args"),
+        "VLNAV_REPLICA": "3",
+    }
     for k in ("VLNAV_STOP_FILE", "VLNAV_DONE_FILE"):
         env.pop(k, None)
     return tmp_path, env

@@ -20,7 +20,9 @@ import zenoh
 
 from common import bus, security
 
-pytestmark = pytest.mark.skipif(shutil.which("openssl") is None, reason="needs the openssl command (apt-get install openssl)")
+pytestmark = pytest.mark.skipif(
+    shutil.which("openssl") is None, reason="needs the openssl command (apt-get install openssl)"
+)
 
 VLNAV = [str(Path(sys.executable).with_name("vlnav"))]
 ROOT = Path(__file__).resolve().parents[2]
@@ -44,8 +46,13 @@ def services_seen(done: subprocess.CompletedProcess) -> list[str]:
 class Router:
     def __init__(self, config: Path, endpoint: str, run: str, log: Path) -> None:
         self.log = log.open("w")
-        self.proc = subprocess.Popen([*VLNAV, "router", "--zenoh-config", str(config), "--listen", endpoint,
-                                      "--run", run], stdout=self.log, stderr=subprocess.STDOUT, env=ENV, cwd=ROOT)
+        self.proc = subprocess.Popen(
+            [*VLNAV, "router", "--zenoh-config", str(config), "--listen", endpoint, "--run", run],
+            stdout=self.log,
+            stderr=subprocess.STDOUT,
+            env=ENV,
+            cwd=ROOT,
+        )
 
     def wait_up(self, log: Path, timeout_s: float = 30.0) -> None:
         deadline = time.monotonic() + timeout_s
@@ -74,8 +81,15 @@ def pki(tmp_path_factory):
 
 def test_configs_load_in_zenoh_and_keep_secrets_private(pki):
     d, server, client, _other, creds = pki
-    sec = security.Security(str(server.ca_certificate), str(server.certificate), str(server.private_key),
-                            mutual_tls=True, user="alice", password="correct horse", credentials_file=str(creds))
+    sec = security.Security(
+        str(server.ca_certificate),
+        str(server.certificate),
+        str(server.private_key),
+        mutual_tls=True,
+        user="alice",
+        password="correct horse",
+        credentials_file=str(creds),
+    )
     path = security.write_config(d / "r.json5", sec, "router", listen=("tls/127.0.0.1:7447",))
     zenoh.Config.from_file(str(path))  # unknown or mistyped keys would raise here
     assert oct(path.stat().st_mode & 0o777) == "0o600" and oct(creds.stat().st_mode & 0o777) == "0o600"
@@ -101,16 +115,26 @@ def test_tls_with_password_between_real_processes(pki, tmp_path):
     d, server, _client, other, creds = pki
     endpoint = bus.free_tcp_endpoint().replace("tcp/", "tls/")
     port = endpoint.rsplit(":", 1)[1]
-    rsec = security.Security(str(server.ca_certificate), str(server.certificate), str(server.private_key),
-                             credentials_file=str(creds))
+    rsec = security.Security(
+        str(server.ca_certificate), str(server.certificate), str(server.private_key), credentials_file=str(creds)
+    )
     rconf = security.write_config(tmp_path / "router.json5", rsec, "router")
-    good = security.write_config(tmp_path / "good.json5", security.Security(
-        str(server.ca_certificate), user="alice", password="correct horse"), "client")
-    wrong_pw = security.write_config(tmp_path / "wrong.json5", security.Security(
-        str(server.ca_certificate), user="alice", password="guess"), "client")
+    good = security.write_config(
+        tmp_path / "good.json5",
+        security.Security(str(server.ca_certificate), user="alice", password="correct horse"),
+        "client",
+    )
+    wrong_pw = security.write_config(
+        tmp_path / "wrong.json5",
+        security.Security(str(server.ca_certificate), user="alice", password="guess"),
+        "client",
+    )
     no_pw = security.write_config(tmp_path / "nopw.json5", security.Security(str(server.ca_certificate)), "client")
-    wrong_ca = security.write_config(tmp_path / "wrongca.json5", security.Security(
-        str(other.ca_certificate), user="alice", password="correct horse"), "client")
+    wrong_ca = security.write_config(
+        tmp_path / "wrongca.json5",
+        security.Security(str(other.ca_certificate), user="alice", password="correct horse"),
+        "client",
+    )
 
     router = Router(rconf, endpoint, "sec", tmp_path / "router.log")
     try:
@@ -135,10 +159,20 @@ def test_mutual_tls_needs_a_client_certificate(pki, tmp_path):
     d, server, client, _other, _creds = pki
     endpoint = bus.free_tcp_endpoint().replace("tcp/", "tls/")
     port = endpoint.rsplit(":", 1)[1]
-    rconf = security.write_config(tmp_path / "router.json5", security.Security(
-        str(server.ca_certificate), str(server.certificate), str(server.private_key), mutual_tls=True), "router")
-    with_cert = security.write_config(tmp_path / "mtls.json5", security.Security(
-        str(client.ca_certificate), str(client.certificate), str(client.private_key), mutual_tls=True), "client")
+    rconf = security.write_config(
+        tmp_path / "router.json5",
+        security.Security(
+            str(server.ca_certificate), str(server.certificate), str(server.private_key), mutual_tls=True
+        ),
+        "router",
+    )
+    with_cert = security.write_config(
+        tmp_path / "mtls.json5",
+        security.Security(
+            str(client.ca_certificate), str(client.certificate), str(client.private_key), mutual_tls=True
+        ),
+        "client",
+    )
     no_cert = security.write_config(tmp_path / "nocert.json5", security.Security(str(server.ca_certificate)), "client")
     router = Router(rconf, endpoint, "mtls", tmp_path / "router.log")
     try:
@@ -156,14 +190,31 @@ def test_two_routers_joined_over_tls_carry_a_client_to_the_other_host(pki, tmp_p
     ep_a = bus.free_tcp_endpoint().replace("tcp/", "tls/")
     ep_b = bus.free_tcp_endpoint().replace("tcp/", "tls/")
     port_a, port_b = ep_a.rsplit(":", 1)[1], ep_b.rsplit(":", 1)[1]
-    conf_a = security.write_config(tmp_path / "router-a.json5", security.Security(
-        str(server.ca_certificate), str(server.certificate), str(server.private_key),
-        credentials_file=str(creds)), "router")
-    conf_b = security.write_config(tmp_path / "router-b.json5", security.Security(
-        str(server.ca_certificate), str(server.certificate), str(server.private_key), user="bob",
-        password="battery", credentials_file=str(creds)), "router", connect=(f"tls/localhost:{port_a}",))
-    client = security.write_config(tmp_path / "client.json5", security.Security(
-        str(server.ca_certificate), user="alice", password="correct horse"), "client")
+    conf_a = security.write_config(
+        tmp_path / "router-a.json5",
+        security.Security(
+            str(server.ca_certificate), str(server.certificate), str(server.private_key), credentials_file=str(creds)
+        ),
+        "router",
+    )
+    conf_b = security.write_config(
+        tmp_path / "router-b.json5",
+        security.Security(
+            str(server.ca_certificate),
+            str(server.certificate),
+            str(server.private_key),
+            user="bob",
+            password="battery",
+            credentials_file=str(creds),
+        ),
+        "router",
+        connect=(f"tls/localhost:{port_a}",),
+    )
+    client = security.write_config(
+        tmp_path / "client.json5",
+        security.Security(str(server.ca_certificate), user="alice", password="correct horse"),
+        "client",
+    )
     a = Router(conf_a, ep_a, "hostA", tmp_path / "a.log")
     b = Router(conf_b, ep_b, "hostB", tmp_path / "b.log")
     try:

@@ -8,8 +8,9 @@ import signal
 import subprocess
 import sys
 import time
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
 
 import numpy as np
 import pytest
@@ -18,9 +19,9 @@ from common import bus, keys
 from common.messages import EmbBatch, ObsBatch, decode
 from services import status as status_mod
 from services.bench import loadgen
-from services.encoder.backends import load_encoder
 from services.bench.encoder import spawn_encoder
 from services.bench.procs import stop_child as stop_process
+from services.encoder.backends import load_encoder
 
 RUN = "enctest"
 REPLICAS = ("enc-a", "enc-b")
@@ -31,8 +32,20 @@ def mesh(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
     logs = tmp_path_factory.mktemp("encoder-logs")
     hub = bus.free_tcp_endpoint()
     with bus.open_session(bus.embedded_config(hub, listen_hub=True)) as session:
-        procs = {ident: spawn_encoder(RUN, ident, hub, logs / f"{ident}.log", model="tiny-siglip", device="cpu",
-                                      threads=1, max_batch=16, max_wait_ms=5) for ident in REPLICAS}
+        procs = {
+            ident: spawn_encoder(
+                RUN,
+                ident,
+                hub,
+                logs / f"{ident}.log",
+                model="tiny-siglip",
+                device="cpu",
+                threads=1,
+                max_batch=16,
+                max_wait_ms=5,
+            )
+            for ident in REPLICAS
+        }
         watch = bus.LivenessWatch(session, RUN, "encoder")
         try:
             if not watch.wait_for(lambda ids: set(REPLICAS) <= set(ids), 120):
@@ -57,10 +70,20 @@ def replica_stats(session: Any, expect: tuple[str, ...] = ()) -> dict[str, dict[
 
 def obs_batch(worker: str, seq: int, n: int, rng: np.random.Generator, images: bool = True) -> ObsBatch:
     ids = np.arange(10, 10 + n, dtype=np.int64)
-    return ObsBatch(run=RUN, worker=worker, seq=seq, driver="expert", profile="paper", env_ids=ids,
-                    episodes=ids * 7, episode_steps=ids + seq, targets=ids % 5, state=np.zeros((n, 4), np.float32),
-                    instructions=[loadgen.INSTRUCTIONS[(seq + i) % 5] for i in range(n)],
-                    images=rng.integers(0, 256, (n, 256, 256, 3), dtype=np.uint8) if images else None)
+    return ObsBatch(
+        run=RUN,
+        worker=worker,
+        seq=seq,
+        driver="expert",
+        profile="paper",
+        env_ids=ids,
+        episodes=ids * 7,
+        episode_steps=ids + seq,
+        targets=ids % 5,
+        state=np.zeros((n, 4), np.float32),
+        instructions=[loadgen.INSTRUCTIONS[(seq + i) % 5] for i in range(n)],
+        images=rng.integers(0, 256, (n, 256, 256, 3), dtype=np.uint8) if images else None,
+    )
 
 
 def test_service_embeddings_equal_in_process_and_malformed_are_skipped(mesh: dict) -> None:
@@ -84,7 +107,13 @@ def test_service_embeddings_equal_in_process_and_malformed_are_skipped(mesh: dic
     reference = load_encoder("tiny-siglip", device="cpu")
     for obs in sent:
         emb = got[obs.seq]
-        assert (emb.worker, emb.encoder, emb.model, emb.kind, emb.t_obs_ns) == ("tw0", "enc-a", "tiny-siglip", "joint", obs.t_ns)
+        assert (emb.worker, emb.encoder, emb.model, emb.kind, emb.t_obs_ns) == (
+            "tw0",
+            "enc-a",
+            "tiny-siglip",
+            "joint",
+            obs.t_ns,
+        )
         np.testing.assert_array_equal(emb.env_ids, obs.env_ids)
         np.testing.assert_array_equal(emb.episodes, obs.episodes)
         np.testing.assert_array_equal(emb.episode_steps, obs.episode_steps)
@@ -107,9 +136,16 @@ def run_producers(mesh: dict, workers: list[str], batches: int, kill: str | None
 
     go = multiprocessing.get_context("spawn").Event()
     peer = bus.embedded_config(mesh["hub"])
-    procs = [loadgen.produce_process(loadgen.ProducerSpec(run=RUN, worker=w, index=i, batches=batches, envs=4, image_px=64,
-                                                          window=2, seed=i, timeout_s=90), peer, go)
-             for i, w in enumerate(workers)]
+    procs = [
+        loadgen.produce_process(
+            loadgen.ProducerSpec(
+                run=RUN, worker=w, index=i, batches=batches, envs=4, image_px=64, window=2, seed=i, timeout_s=90
+            ),
+            peer,
+            go,
+        )
+        for i, w in enumerate(workers)
+    ]
     loadgen.wait_ready(procs, 60)
     go.set()
     t_kill = 0.0
@@ -117,7 +153,9 @@ def run_producers(mesh: dict, workers: list[str], batches: int, kill: str | None
         # Kill once the victim has answered part of this round.
         start = replica_stats(mesh["session"], (kill,))[kill]["encoded_batches"]
         deadline = time.monotonic() + 30
-        while replica_stats(mesh["session"], (kill,))[kill]["encoded_batches"] < start + 5 and time.monotonic() < deadline:
+        while (
+            replica_stats(mesh["session"], (kill,))[kill]["encoded_batches"] < start + 5 and time.monotonic() < deadline
+        ):
             time.sleep(0.1)
         mesh["procs"][kill].send_signal(signal.SIGKILL)
         t_kill = time.time()
@@ -151,8 +189,11 @@ def test_killing_a_replica_mid_run_loses_nothing(mesh: dict) -> None:
     resent = sum(r["resent"] for r in reports)
     assert resent >= 1  # enc-a's workers had batches in flight when it died
     first_failover_answer = min(t for r in reports for t in r["resend_answer_t"])
-    logging.getLogger(__name__).info("failover: first re-published batch answered %.3f s after the kill (%d re-published)",
-                                     first_failover_answer - t_kill, resent)
+    logging.getLogger(__name__).info(
+        "failover: first re-published batch answered %.3f s after the kill (%d re-published)",
+        first_failover_answer - t_kill,
+        resent,
+    )
     assert first_failover_answer - t_kill < 2.0, "a dead replica's workers must be served again within 2 s"
     # After the kill everything went to the survivor.
     assert mesh["watch"].ids() == ["enc-b"]
@@ -160,9 +201,25 @@ def test_killing_a_replica_mid_run_loses_nothing(mesh: dict) -> None:
 
 def test_cli_fails_fast_on_unavailable_model() -> None:
     t0 = time.monotonic()
-    proc = subprocess.run([sys.executable, "-c", "from services.cli import main; main()", "encoder", "--model",
-                           "google/siglip-so400m-patch14-384", "--device", "cpu", "--mode", "peer", "--listen",
-                           "tcp/127.0.0.1:0"], capture_output=True, text=True, timeout=120)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-c",
+            "from services.cli import main; main()",
+            "encoder",
+            "--model",
+            "google/siglip-so400m-patch14-384",
+            "--device",
+            "cpu",
+            "--mode",
+            "peer",
+            "--listen",
+            "tcp/127.0.0.1:0",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert proc.returncode == 2
     assert "huggingface-cli download" in proc.stderr and "tiny-siglip" in proc.stderr
     assert time.monotonic() - t0 < 60

@@ -13,18 +13,41 @@ from services.stack.config import EvalConfig, PipelineConfig
 
 
 def ev(episode, driver="student", seed=3, event="end", outcome="success", worker="sim0"):
-    return EpisodeEvent(run="c", worker=worker, event=event, episode=episode, seed=seed, env_id=0, target=1,
-                        target_name="green", start_pose=[0.0, 0.0, 0.0], driver=driver, profile="paper",
-                        outcome=outcome if event == "end" else None, steps=10).encode()
+    return EpisodeEvent(
+        run="c",
+        worker=worker,
+        event=event,
+        episode=episode,
+        seed=seed,
+        env_id=0,
+        target=1,
+        target_name="green",
+        start_pose=[0.0, 0.0, 0.0],
+        driver=driver,
+        profile="paper",
+        outcome=outcome if event == "end" else None,
+        steps=10,
+    ).encode()
 
 
 def test_collector_keeps_first_end_of_wanted_episodes(endpoint):
-    with bus.open_session(bus.embedded_config(endpoint, listen_hub=True)) as hub, \
-            bus.open_session(bus.embedded_config(endpoint)) as peer:
+    with (
+        bus.open_session(bus.embedded_config(endpoint, listen_hub=True)) as hub,
+        bus.open_session(bus.embedded_config(endpoint)) as peer,
+    ):
         col = EpisodeCollector(hub, "c", "student", 3, 3)
         time.sleep(0.5)  # let the subscription reach the peer (no token to wait on for a plain subscriber)
-        payloads = [ev(0, event="start"), ev(0), ev(0, outcome="timeout", worker="sim1"), ev(1, driver="expert"),
-                    ev(1, seed=4), ev(7), b"junk", ev(1, outcome="wrong_sphere"), ev(2)]
+        payloads = [
+            ev(0, event="start"),
+            ev(0),
+            ev(0, outcome="timeout", worker="sim1"),
+            ev(1, driver="expert"),
+            ev(1, seed=4),
+            ev(7),
+            b"junk",
+            ev(1, outcome="wrong_sphere"),
+            ev(2),
+        ]
         for p in payloads:
             bus.put(peer, keys.episode("c", "sim0"), p)
         deadline = time.monotonic() + 10

@@ -51,7 +51,6 @@ def test_sigterm_ignored_escalates_to_sigkill(tmp_path):
 
 def test_child_that_dies_is_reported_with_its_log(tmp_path):
     with hub_session() as (session, hub), Launcher(tmp_path, hub) as launcher:
-        launcher.start("broken", [sys.executable, "-c", "import sys; print('boom here'); sys.exit(3)"],
-                       service="toy")
+        launcher.start("broken", [sys.executable, "-c", "import sys; print('boom here'); sys.exit(3)"], service="toy")
         with pytest.raises(LaunchError, match="boom here"):
             launcher.wait_alive(session, "lt", "toy", 1, timeout_s=30)

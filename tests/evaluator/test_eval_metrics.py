@@ -19,11 +19,25 @@ from services.evaluator.metrics import (
 
 
 def rec(episode, outcome="success", steps=100, ret=-5.0, seed=7, target=0, path=2.0, straight=1.0, worker="w0"):
-    return EpisodeEvent(run="r", worker=worker, event="end", episode=episode, seed=seed, env_id=episode % 3,
-                        target=target, target_name=["red", "green", "blue"][target], start_pose=[0.1, 0.2, 0.3],
-                        driver="expert", profile="paper", outcome=outcome, steps=steps, ret=ret,
-                        path_length=path, straight_line=straight, final_distance=0.0 if outcome == "success" else 1.5
-                        ).to_record()
+    return EpisodeEvent(
+        run="r",
+        worker=worker,
+        event="end",
+        episode=episode,
+        seed=seed,
+        env_id=episode % 3,
+        target=target,
+        target_name=["red", "green", "blue"][target],
+        start_pose=[0.1, 0.2, 0.3],
+        driver="expert",
+        profile="paper",
+        outcome=outcome,
+        steps=steps,
+        ret=ret,
+        path_length=path,
+        straight_line=straight,
+        final_distance=0.0 if outcome == "success" else 1.5,
+    ).to_record()
 
 
 def stream():

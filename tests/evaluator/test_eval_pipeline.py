@@ -14,9 +14,24 @@ from services.stack.launcher import vlnav_argv
 @pytest.mark.slow
 def test_pipeline_end_to_end(tmp_path):
     out = tmp_path / "run"
-    proc = subprocess.run(vlnav_argv("pipeline", "--train-episodes", "4", "--eval-episodes", "3", "--epochs", "3",
-                                     "--no-controls", "--out", str(out)),
-                          capture_output=True, text=True, timeout=280, env={**os.environ, "MUJOCO_GL": "egl"})
+    proc = subprocess.run(
+        vlnav_argv(
+            "pipeline",
+            "--train-episodes",
+            "4",
+            "--eval-episodes",
+            "3",
+            "--epochs",
+            "3",
+            "--no-controls",
+            "--out",
+            str(out),
+        ),
+        capture_output=True,
+        text=True,
+        timeout=280,
+        env={**os.environ, "MUJOCO_GL": "egl"},
+    )
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     assert "report:" in proc.stdout
     doc = json.loads((out / "report.json").read_text())
@@ -26,8 +41,9 @@ def test_pipeline_end_to_end(tmp_path):
     assert expert["n"] == 3 and expert["success_rate"] == 1.0
     student = doc["records"]["student (joint, spatial prompt)"]
     # Paired by seed: the same episodes (targets, start poses) for student and expert.
-    assert [(r["episode"], r["target"], r["start_pose"]) for r in student] == \
-        [(r["episode"], r["target"], r["start_pose"]) for r in doc["records"]["expert (ppo)"]]
+    assert [(r["episode"], r["target"], r["start_pose"]) for r in student] == [
+        (r["episode"], r["target"], r["start_pose"]) for r in doc["records"]["expert (ppo)"]
+    ]
     assert doc["meta"]["is_tiny"] and doc["meta"]["encoder_model"] == "tiny-siglip"
     assert doc["extras"]["demonstrations"]["expert demonstrations (spatial)"]["episodes"] == 4
     for name in ("report.md", "success.png", "cumulative_reward.png", "steps_hist.png", "bc_loss.png"):

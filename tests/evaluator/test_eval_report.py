@@ -12,8 +12,18 @@ from services.evaluator.metrics import summarize
 
 
 def meta(**kw):
-    base = dict(encoder_model="tiny-siglip", is_tiny=True, profile="paper", prompt_style="spatial", seed=3,
-                train_episodes=10, eval_episodes=20, vlnav_version="0.1.0", date="2025-01-01", machine="test")
+    base = dict(
+        encoder_model="tiny-siglip",
+        is_tiny=True,
+        profile="paper",
+        prompt_style="spatial",
+        seed=3,
+        train_episodes=10,
+        eval_episodes=20,
+        vlnav_version="0.1.0",
+        date="2025-01-01",
+        machine="test",
+    )
     return {**base, **kw}
 
 
@@ -22,8 +32,13 @@ def test_evaluation_report(tmp_path):
     expert = [rec(r["episode"], steps=90, target=r["target"]) for r in student]
     csv = tmp_path / "hist.csv"
     csv.write_text("epoch,train_loss,val_loss,lr\n1,0.5,0.6,0.001\n2,0.2,,0.0009\n")
-    paths = report.write_report(tmp_path / "rep", {"expert (pursuit)": expert, "student (joint, spatial)": student},
-                                meta(), bc_history_csv=csv, extras={"wall_s": 12.5})
+    paths = report.write_report(
+        tmp_path / "rep",
+        {"expert (pursuit)": expert, "student (joint, spatial)": student},
+        meta(),
+        bc_history_csv=csv,
+        extras={"wall_s": 12.5},
+    )
     for key in ("report_md", "report_json", "success_png", "cumulative_reward_png", "steps_hist_png", "bc_loss_png"):
         assert paths[key].is_file() and paths[key].stat().st_size > 0
     md = paths["report_md"].read_text()
@@ -52,7 +67,14 @@ def test_comparison_and_probe(tmp_path):
     paths = report.write_comparison(tmp_path, rows)
     assert paths["model_comparison_png"].is_file()
     assert "62.0" in paths["comparison_md"].read_text()  # the paper's CLIP row
-    res = {"model": "tiny-siglip", "is_tiny": True, "same_mean": 0.02, "same_std": 0.01, "diff_mean": 0.03,
-           "diff_std": 0.01, "n_images": 90}
+    res = {
+        "model": "tiny-siglip",
+        "is_tiny": True,
+        "same_mean": 0.02,
+        "same_std": 0.01,
+        "diff_mean": 0.03,
+        "diff_std": 0.01,
+        "n_images": 90,
+    }
     p = report.write_spatial_probe(tmp_path, res)
     assert "50.0 %" in p["spatial_probe_md"].read_text() and "26.5 %" in p["spatial_probe_md"].read_text()

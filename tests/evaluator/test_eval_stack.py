@@ -19,15 +19,19 @@ def stacks(tmp_path):
     ckpt = tmp_path / "bc"
     ckpt.mkdir()
     pipe = PipelineConfig(out=tmp_path / "run", expert_policy="pursuit")
-    yield from description.evaluation(EvalConfig(driver="student", checkpoint=ckpt, embedding_kind="text",
-                                                 prompt_style="colour-only", num_workers=2))
+    yield from description.evaluation(
+        EvalConfig(driver="student", checkpoint=ckpt, embedding_kind="text", prompt_style="colour-only", num_workers=2)
+    )
     yield from description.evaluation(EvalConfig(driver="expert", expert_policy="scripted"))
     yield from description.evaluation(EvalConfig(driver="expert", expert_policy="pursuit"))
     yield from description.demonstrations(pipe, "r-demos-color", "color-only", tmp_path / "demos")
     yield list(description.expert_check(ExpertEvalConfig(policy="pursuit", episodes=3, num_envs=8), "check"))
-    yield [description.reencode("reencode", [str(tmp_path / "a.mcap")], tmp_path / "b.mcap", "tiny-clip", "image"),
-           description.train("train", [str(tmp_path / "demos")], tmp_path / "bc2", 3, "tiny-siglip", "paper",
-                             "color-only")]
+    yield [
+        description.reencode("reencode", [str(tmp_path / "a.mcap")], tmp_path / "b.mcap", "tiny-clip", "image"),
+        description.train(
+            "train", [str(tmp_path / "demos")], tmp_path / "bc2", 3, "tiny-siglip", "paper", "color-only"
+        ),
+    ]
 
 
 def test_every_child_starts_from_the_config_file_the_launcher_writes(tmp_path):
@@ -37,12 +41,13 @@ def test_every_child_starts_from_the_config_file_the_launcher_writes(tmp_path):
         assert cmd.config is type(svc.config)
         config_file = save_config(svc.config, tmp_path / "configs" / f"{svc.name}.json")
         argv = svc.argv(config_file)
-        assert argv[:len(path)] == list(path) and argv[argv.index("--config") + 1] == str(config_file)
+        assert argv[: len(path)] == list(path) and argv[argv.index("--config") + 1] == str(config_file)
         # What the child's own command makes of that command line is the config that was described.
         assert description.config_of_argv(argv) == svc.config, svc.name
     sims = [svc.config for svc in description.evaluation(EvalConfig(checkpoint=tmp_path / "bc", num_workers=3))[1]]
-    assert [(s.worker_index, s.num_workers, s.obs_mode, s.evaluation) for s in sims] == \
-        [(i, 3, "pixels", True) for i in range(3)]
+    assert [(s.worker_index, s.num_workers, s.obs_mode, s.evaluation) for s in sims] == [
+        (i, 3, "pixels", True) for i in range(3)
+    ]
 
 
 def test_color_only_has_one_spelling(tmp_path):
@@ -54,17 +59,25 @@ def test_color_only_has_one_spelling(tmp_path):
     assert CompareConfig(models=("tiny-clip", "tiny-vilt")).model == "tiny-clip"
 
 
-@pytest.mark.parametrize("args", [
-    ["pipeline", "--model", "tiny-sigclip"],
-    ["reencode", "missing.mcap", "--model", "tiny-sigclip", "--out", "new.mcap"],
-    ["compare", "--models", "tiny-siglip,tiny-sigclip"],
-    ["pipeline", "--model", "no-such-org/no-such-model", "--no-controls"],
-    ["evaluate", "--driver", "pilot"],
-])
+@pytest.mark.parametrize(
+    "args",
+    [
+        ["pipeline", "--model", "tiny-sigclip"],
+        ["reencode", "missing.mcap", "--model", "tiny-sigclip", "--out", "new.mcap"],
+        ["compare", "--models", "tiny-siglip,tiny-sigclip"],
+        ["pipeline", "--model", "no-such-org/no-such-model", "--no-controls"],
+        ["evaluate", "--driver", "pilot"],
+    ],
+)
 def test_user_errors_are_one_line_exit_2(args, tmp_path):
-    proc = subprocess.run(vlnav_argv(*args, *(["--out", str(tmp_path / "o")] if args[0] != "reencode" else [])),
-                          capture_output=True, text=True, timeout=120, cwd=tmp_path,
-                          env={**os.environ, "MUJOCO_GL": "egl"})
+    proc = subprocess.run(
+        vlnav_argv(*args, *(["--out", str(tmp_path / "o")] if args[0] != "reencode" else [])),
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=tmp_path,
+        env={**os.environ, "MUJOCO_GL": "egl"},
+    )
     assert proc.returncode == 2, proc.stderr
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("error:"), proc.stderr

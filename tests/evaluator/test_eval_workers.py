@@ -16,8 +16,17 @@ PLACEMENT = ("worker", "env_id")
 
 
 def _run(tmp_path, run, workers, envs):
-    cfg = EvalConfig(run=run, driver="expert", expert_policy="scripted", episodes=8, seed=11, num_workers=workers,
-                     num_envs=envs, embedded="always", timeout_s=240)
+    cfg = EvalConfig(
+        run=run,
+        driver="expert",
+        expert_policy="scripted",
+        episodes=8,
+        seed=11,
+        num_workers=workers,
+        num_envs=envs,
+        embedded="always",
+        timeout_s=240,
+    )
     seen = []
     with hub_session() as (session, hub), Launcher(tmp_path / run, hub) as launcher:
         records = evaluate(session, cfg, threading.Event(), launcher, lambda d, n, ok: seen.append(d))
@@ -39,10 +48,20 @@ def test_one_and_two_workers_agree(tmp_path):
 
 def test_auto_uses_running_services(tmp_path):
     """With sims of the run already alive, evaluate starts nothing and collects what they produce."""
-    cfg = EvalConfig(run="live", driver="expert", expert_policy="scripted", episodes=4, seed=2, num_workers=1,
-                     num_envs=4, embedded="auto", timeout_s=240)
-    (sim,) = description.sims("live", "expert", 4, 2, profile="paper", num_workers=1, num_envs=4, evaluation=True,
-                              obs_mode="state", prefix="")
+    cfg = EvalConfig(
+        run="live",
+        driver="expert",
+        expert_policy="scripted",
+        episodes=4,
+        seed=2,
+        num_workers=1,
+        num_envs=4,
+        embedded="auto",
+        timeout_s=240,
+    )
+    (sim,) = description.sims(
+        "live", "expert", 4, 2, profile="paper", num_workers=1, num_envs=4, evaluation=True, obs_mode="state", prefix=""
+    )
     with hub_session() as (session, hub), Launcher(tmp_path, hub) as cluster:
         cluster.start_service(sim)
         cluster.wait_alive(session, "live", "sim", 1, timeout_s=120)

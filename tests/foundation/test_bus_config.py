@@ -17,12 +17,15 @@ def test_environment_then_overrides() -> None:
     assert cfg.mode == "peer" and cfg.connect == ("tcp/127.0.0.1:1",)
 
 
-@pytest.mark.parametrize("kwargs, match", [
-    ({"mode": "satellite"}, "bus mode"),
-    ({"connect": ("localhost:7447",)}, "endpoint must look like"),
-    ({"mode": "client"}, "needs at least one --connect"),
-    ({"config_file": "/nonexistent/zenoh.json5"}, "not found"),
-])
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        ({"mode": "satellite"}, "bus mode"),
+        ({"connect": ("localhost:7447",)}, "endpoint must look like"),
+        ({"mode": "client"}, "needs at least one --connect"),
+        ({"config_file": "/nonexistent/zenoh.json5"}, "not found"),
+    ],
+)
 def test_bad_settings_name_the_value(kwargs: dict, match: str) -> None:
     with pytest.raises(ValueError, match=match):
         bus.BusConfig(**kwargs)
@@ -53,7 +56,10 @@ def test_client_without_router_fails_fast_and_clearly(endpoint: str) -> None:
 
 
 def test_a_full_stream_inbox_drops_oldest_and_never_blocks_the_session(endpoint: str) -> None:
-    with bus.open_session(bus.BusConfig(listen=(endpoint,))) as a, bus.open_session(bus.BusConfig(connect=(endpoint,))) as b:
+    with (
+        bus.open_session(bus.BusConfig(listen=(endpoint,))) as a,
+        bus.open_session(bus.BusConfig(connect=(endpoint,))) as b,
+    ):
         stream = bus.Inbox(a, "vlnav/t/stream", maxsize=2, overflow="drop_oldest")  # never drained
         control = bus.Inbox(a, "vlnav/t/control")
         pub_s, pub_c = bus.declare_publisher(b, "vlnav/t/stream"), bus.declare_publisher(b, "vlnav/t/control")

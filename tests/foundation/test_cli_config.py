@@ -32,8 +32,9 @@ class Demo:
     """Say more."""
     tags: tuple[str, ...] = ()
     """A tag (repeatable)."""
-    pair: tuple[float, float] = dataclasses.field(default=(1.0, 1.0), metadata=cli.opt(
-        parse=lambda s: tuple(float(v) for v in s.split(",")), cli_type=str))
+    pair: tuple[float, float] = dataclasses.field(
+        default=(1.0, 1.0), metadata=cli.opt(parse=lambda s: tuple(float(v) for v in s.split(",")), cli_type=str)
+    )
     """Two numbers as a,b."""
 
     def __post_init__(self) -> None:
@@ -57,11 +58,25 @@ def test_options_come_from_fields_and_help_documents_each(tmp_path: Path) -> Non
     seen = []
     app = _app(lambda cfg, inv: seen.append(cfg))
     out = _flat(CliRunner().invoke(app, ["demo", "--help"]).output)
-    for flag in ("--num-envs", "--envs", "--rate-hz", "--mode", "--verbose", "--no-verbose", "--tags", "--pair",
-                 "Envs stepped together", "Control rate", "One of: fast | slow", "--config", "--print-config"):
+    for flag in (
+        "--num-envs",
+        "--envs",
+        "--rate-hz",
+        "--mode",
+        "--verbose",
+        "--no-verbose",
+        "--tags",
+        "--pair",
+        "Envs stepped together",
+        "Control rate",
+        "One of: fast | slow",
+        "--config",
+        "--print-config",
+    ):
         assert flag in out, flag
-    res = CliRunner().invoke(app, ["demo", "a", "b", "--envs", "3", "--tags", "x", "--tags", "y", "--pair", "0.5,2",
-                                   "--verbose"])
+    res = CliRunner().invoke(
+        app, ["demo", "a", "b", "--envs", "3", "--tags", "x", "--tags", "y", "--pair", "0.5,2", "--verbose"]
+    )
     assert res.exit_code == 0, res.output
     assert seen[-1] == Demo(files=("a", "b"), num_envs=3, tags=("x", "y"), pair=(0.5, 2.0), verbose=True)
 
@@ -81,12 +96,15 @@ def test_a_file_gives_values_and_options_override_it(tmp_path: Path) -> None:
     assert json.loads(res.output)["num_envs"] == 4
 
 
-@pytest.mark.parametrize("args, needle", [
-    (["--envs", "0"], "num_envs must be >= 1, got 0"),
-    (["--mode", "medium"], "--mode must be one of fast | slow, got 'medium'"),
-    (["--pair", "1,x"], "--pair"),
-    (["--config", "/nonexistent/demo.json"], "config file not found"),
-])
+@pytest.mark.parametrize(
+    "args, needle",
+    [
+        (["--envs", "0"], "num_envs must be >= 1, got 0"),
+        (["--mode", "medium"], "--mode must be one of fast | slow, got 'medium'"),
+        (["--pair", "1,x"], "--pair"),
+        (["--config", "/nonexistent/demo.json"], "config file not found"),
+    ],
+)
 def test_bad_values_are_one_line_and_exit_2(args: list[str], needle: str) -> None:
     res = CliRunner().invoke(_app(lambda cfg, inv: None), ["demo", *args])
     assert res.exit_code == 2, res.output
@@ -103,6 +121,7 @@ def test_unknown_fields_in_a_file_are_named(tmp_path: Path) -> None:
 def test_a_runtime_failure_exits_1_in_one_line() -> None:
     def body(cfg, inv):
         raise RuntimeFailure("the encoder died\nsecond line")
+
     res = CliRunner().invoke(_app(body), ["demo"])
     assert res.exit_code == 1 and res.output == "error: the encoder died\n"
 

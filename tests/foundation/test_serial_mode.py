@@ -23,9 +23,24 @@ def test_a_sim_worker_and_an_actor_run_as_threads_and_finish_their_episodes(endp
     with bus.open_session(hub) as session:
         collector = EpisodeCollector(session, "serial", "expert", seed=3, episodes=6)
         actor = InProcess(_command("scripted-actor"), ActorConfig(run="serial", ident="pursuit"), peer)
-        sims = [InProcess(_command("sim"), SimConfig(run="serial", obs_mode="state", num_envs=2, episodes=6, seed=3,
-                                                     worker_index=i, num_workers=2, wait_for=("expert",)), peer,
-                          name=f"sim{i}") for i in range(2)]
+        sims = [
+            InProcess(
+                _command("sim"),
+                SimConfig(
+                    run="serial",
+                    obs_mode="state",
+                    num_envs=2,
+                    episodes=6,
+                    seed=3,
+                    worker_index=i,
+                    num_workers=2,
+                    wait_for=("expert",),
+                ),
+                peer,
+                name=f"sim{i}",
+            )
+            for i in range(2)
+        ]
         try:
             for sim in sims:
                 sim.thread.join(60)

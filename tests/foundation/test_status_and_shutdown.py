@@ -17,8 +17,10 @@ from common import bus
 def _presence(connect: str, ident: str) -> None:
     """A minimal service: joins the bus through the router and announces itself until killed."""
     stop = bus.install_signal_handlers()
-    with bus.open_session(bus.BusConfig(mode="client", connect=(connect,))) as session, \
-            bus.Presence(session, "rs", "probe", ident, stats=lambda: {"beats": 1}):
+    with (
+        bus.open_session(bus.BusConfig(mode="client", connect=(connect,))) as session,
+        bus.Presence(session, "rs", "probe", ident, stats=lambda: {"beats": 1}),
+    ):
         stop.wait()
 
 
@@ -43,8 +45,13 @@ def test_status_lists_live_services_and_drops_a_killed_one(endpoint: str, start_
     for p in procs:
         p.start()
     try:
-        _wait_until(lambda: {(r["service"], r["id"]) for r in _status(endpoint)} >= {("probe", "p0"), ("probe", "p1"),
-                                                                                      ("router", "0")}, 30)
+        _wait_until(
+            lambda: (
+                {(r["service"], r["id"]) for r in _status(endpoint)}
+                >= {("probe", "p0"), ("probe", "p1"), ("router", "0")}
+            ),
+            30,
+        )
         row = next(r for r in _status(endpoint) if r["id"] == "p0")
         assert row["pid"] == procs[0].pid and row["host"] and row["version"] and row["started"]
         assert row["stats"] == {"beats": 1}
@@ -65,8 +72,9 @@ def test_status_lists_live_services_and_drops_a_killed_one(endpoint: str, start_
 
 
 def test_router_exits_zero_within_5s_of_sigterm(endpoint: str) -> None:
-    proc = subprocess.Popen([*VLNAV, "router", "--listen", endpoint], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                            text=True)
+    proc = subprocess.Popen(
+        [*VLNAV, "router", "--listen", endpoint], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
+    )
     try:
         with bus.open_session(bus.BusConfig(mode="peer", connect=(endpoint,))) as session:
             _wait_until(lambda: bus.alive(session, "default", "router", 0.5) != [], 30)

@@ -13,15 +13,30 @@ from common import messages
 from common.messages import MessageError, ObsBatch, decode
 
 
-def _obs(n: int = 4, px: int = 128, instructions: list[str] | None = None, images: np.ndarray | None = None,
-         state: np.ndarray | None = None, seq: int = 3) -> ObsBatch:
+def _obs(
+    n: int = 4,
+    px: int = 128,
+    instructions: list[str] | None = None,
+    images: np.ndarray | None = None,
+    state: np.ndarray | None = None,
+    seq: int = 3,
+) -> ObsBatch:
     rng = np.random.default_rng(seq)
     ids = np.arange(n, dtype=np.int64)
-    return ObsBatch(run="r", worker="w0", seq=seq, driver="expert", profile="paper", env_ids=ids, episodes=ids,
-                    episode_steps=ids.astype(np.int32), targets=ids % 3,
-                    state=state if state is not None else rng.standard_normal((n, 12)).astype(np.float32),
-                    instructions=instructions or [f"go to the ball {i}" for i in range(n)],
-                    images=images if images is not None else rng.integers(0, 256, (n, px, px, 3), np.uint8))
+    return ObsBatch(
+        run="r",
+        worker="w0",
+        seq=seq,
+        driver="expert",
+        profile="paper",
+        env_ids=ids,
+        episodes=ids,
+        episode_steps=ids.astype(np.int32),
+        targets=ids % 3,
+        state=state if state is not None else rng.standard_normal((n, 12)).astype(np.float32),
+        instructions=instructions or [f"go to the ball {i}" for i in range(n)],
+        images=images if images is not None else rng.integers(0, 256, (n, px, px, 3), np.uint8),
+    )
 
 
 def _plain_msgpack(msg: messages.Message) -> bytes:
@@ -63,7 +78,7 @@ def test_pixels_that_hold_a_header_lookalike_are_skipped_not_searched():
     fake = b"\xa4data\xc6" + (70_000).to_bytes(4, "big")
     flat = images.reshape(-1)
     for at in (0, 1000, 100_000):
-        flat[at:at + len(fake)] = np.frombuffer(fake, np.uint8)
+        flat[at : at + len(fake)] = np.frombuffer(fake, np.uint8)
     msg = _obs(2, images=images)
     assert decode(msg.encode()) == msg
 
@@ -72,7 +87,7 @@ def test_a_lookalike_inside_a_small_array_falls_back_to_the_plain_decode():
     # state's bytes (a bin8/bin16, never skipped) hold a fake header whose length reaches into the frames.
     fake = b"\xa4data\xc6" + (70_000).to_bytes(4, "big")
     raw = bytearray(np.zeros((4, 12), np.float32).tobytes())
-    raw[8:8 + len(fake)] = fake
+    raw[8 : 8 + len(fake)] = fake
     state = np.frombuffer(bytes(raw), np.float32).reshape(4, 12).copy()
     state[~np.isfinite(state)] = 0.0  # keep it a valid message: only the header bytes matter here
     raw = bytearray(state.tobytes())
@@ -115,8 +130,8 @@ def test_truncated_big_payloads_still_give_a_message_error(cut):
 def test_a_wrong_length_in_the_frames_header_is_a_message_error():
     payload = bytearray(_obs(4, 256).encode())
     at = payload.index(b"\xa4data\xc6", payload.index(b"images"))
-    n = int.from_bytes(payload[at + 6:at + 10], "big")
-    payload[at + 6:at + 10] = (n - 3).to_bytes(4, "big")
+    n = int.from_bytes(payload[at + 6 : at + 10], "big")
+    payload[at + 6 : at + 10] = (n - 3).to_bytes(4, "big")
     with pytest.raises(MessageError):
         decode(bytes(payload))
 

@@ -40,7 +40,11 @@ def test_mutated_bytes(valid: bytes, data: st.DataObject) -> None:
 
 
 _values = st.recursive(
-    st.none() | st.booleans() | st.integers(-(2**63), 2**64 - 1) | st.floats() | st.text(max_size=20)
+    st.none()
+    | st.booleans()
+    | st.integers(-(2**63), 2**64 - 1)
+    | st.floats()
+    | st.text(max_size=20)
     | st.binary(max_size=64),
     lambda children: st.lists(children, max_size=4) | st.dictionaries(st.text(max_size=8), children, max_size=4),
     max_leaves=12,
@@ -69,15 +73,18 @@ def test_valid_payloads_decode_and_wrong_kind_is_refused(payload: bytes) -> None
         decode(payload, expect=other)
 
 
-@pytest.mark.parametrize("case, fix, match", [
-    ("wrong shape", lambda b: b["actions"].update(shape=[4, 3], data=bytes(4 * 3 * 4)), "wheel commands"),
-    ("size mismatch", lambda b: b["actions"].update(data=b"\x00" * 5), "data bytes"),
-    ("bad dtype", lambda b: b["actions"].update(dtype="object"), "dtype"),
-    ("NaN action", lambda b: b["actions"].update(data=np.full((4, 2), np.nan, np.float32).tobytes()), "NaN"),
-    ("rows disagree", lambda b: b["env_ids"].update(shape=[3], data=bytes(24)), "rows"),
-    ("version", lambda b: b.update(v=99), "schema version"),
-    ("missing field", lambda b: b.pop("seq"), "missing"),
-])
+@pytest.mark.parametrize(
+    "case, fix, match",
+    [
+        ("wrong shape", lambda b: b["actions"].update(shape=[4, 3], data=bytes(4 * 3 * 4)), "wheel commands"),
+        ("size mismatch", lambda b: b["actions"].update(data=b"\x00" * 5), "data bytes"),
+        ("bad dtype", lambda b: b["actions"].update(dtype="object"), "dtype"),
+        ("NaN action", lambda b: b["actions"].update(data=np.full((4, 2), np.nan, np.float32).tobytes()), "NaN"),
+        ("rows disagree", lambda b: b["env_ids"].update(shape=[3], data=bytes(24)), "rows"),
+        ("version", lambda b: b.update(v=99), "schema version"),
+        ("missing field", lambda b: b.pop("seq"), "missing"),
+    ],
+)
 def test_errors_say_what_was_wrong(case: str, fix, match: str) -> None:
     act = next(m for m in all_messages() if m.KIND == "act")
     body = msgpack.unpackb(act.encode(), raw=False)

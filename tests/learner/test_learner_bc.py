@@ -63,11 +63,14 @@ def test_refit_standardizer_keeps_the_function():
     assert torch.allclose(model.input_mean, torch.from_numpy(x.mean(axis=0)), atol=1e-5)
 
 
-@pytest.mark.parametrize("bad, match", [
-    (dict(Y=np.zeros((10, 3), np.float32)), "shape"),
-    (dict(episode_ids=np.zeros(9, np.int64)), "lengths differ"),
-    (dict(X=np.full((10, 4), np.nan, np.float32)), "NaN"),
-])
+@pytest.mark.parametrize(
+    "bad, match",
+    [
+        (dict(Y=np.zeros((10, 3), np.float32)), "shape"),
+        (dict(episode_ids=np.zeros(9, np.int64)), "lengths differ"),
+        (dict(X=np.full((10, 4), np.nan, np.float32)), "NaN"),
+    ],
+)
 def test_bad_inputs_are_refused(bad, match):
     args = dict(X=np.zeros((10, 4), np.float32), Y=np.zeros((10, 2), np.float32), episode_ids=np.arange(10))
     args.update(bad)

@@ -8,12 +8,26 @@ import numpy as np
 import pytest
 
 from common.messages import PolicyUpdate, decode
-from services.learner.checkpoint import (CheckpointError, CheckpointMismatchError, check_compatible,
-                                         from_policy_update, load_checkpoint, save_checkpoint, to_policy_update)
+from services.learner.checkpoint import (
+    CheckpointError,
+    CheckpointMismatchError,
+    check_compatible,
+    from_policy_update,
+    load_checkpoint,
+    save_checkpoint,
+    to_policy_update,
+)
 from services.learner.model import BCPolicy
 
-META = {"encoder_model_id": "tiny-siglip", "embedding_kind": "joint", "task_profile": "paper",
-        "prompt_style": "spatial", "vlnav_version": "0.1.0", "training_data": {"n_train": 10}, "policy_version": 3}
+META = {
+    "encoder_model_id": "tiny-siglip",
+    "embedding_kind": "joint",
+    "task_profile": "paper",
+    "prompt_style": "spatial",
+    "vlnav_version": "0.1.0",
+    "training_data": {"n_train": 10},
+    "policy_version": 3,
+}
 
 
 def _model(dim=12, seed=0):

@@ -18,15 +18,29 @@ VLNAV = [sys.executable, "-m", "services"]
 
 
 def _train(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([*VLNAV, "learner", "train", "--no-progress", "--threads", "1", *args],
-                          capture_output=True, text=True, timeout=240)
+    return subprocess.run(
+        [*VLNAV, "learner", "train", "--no-progress", "--threads", "1", *args],
+        capture_output=True,
+        text=True,
+        timeout=240,
+    )
 
 
 def test_train_from_npz_writes_a_checkpoint_with_curves(tmp_path):
     X, Y, episodes = synthetic(1500, 8, seed=2, steps_per_episode=30)
     np.savez(tmp_path / "demos.npz", emb=X, actions=Y, episodes=episodes, model=np.array("tiny-clip"))
-    proc = _train("--data", str(tmp_path), "--out", str(tmp_path / "ckpt"), "--epochs", "12", "--hidden", "64,64",
-                  "--batch-size", "64")
+    proc = _train(
+        "--data",
+        str(tmp_path),
+        "--out",
+        str(tmp_path / "ckpt"),
+        "--epochs",
+        "12",
+        "--hidden",
+        "64,64",
+        "--batch-size",
+        "64",
+    )
     assert proc.returncode == 0, proc.stderr
     model, config = load_checkpoint(tmp_path / "ckpt")
     assert config["encoder_model_id"] == "tiny-clip" and config["embedding_dim"] == 8
@@ -62,20 +76,45 @@ def test_train_from_an_mcap_recording(tmp_path):
             rows = slice(seq * envs, (seq + 1) * envs)
             ids = np.arange(envs)
             episodes = (seq // 20) * envs + ids  # 12 episodes of 20 steps
-            e = EmbBatch(run=run, worker="w0", seq=seq, encoder="e0", model="tiny-siglip", kind="joint", env_ids=ids,
-                         episodes=episodes, episode_steps=np.full(envs, seq % 20), emb=X[rows], t_obs_ns=0)
-            a = ActBatch(run=run, worker="w0", seq=seq, actor="expert", env_ids=ids[::-1].copy(),
-                         actions=Y[rows][::-1].copy())  # rows in another order: joined by env id
+            e = EmbBatch(
+                run=run,
+                worker="w0",
+                seq=seq,
+                encoder="e0",
+                model="tiny-siglip",
+                kind="joint",
+                env_ids=ids,
+                episodes=episodes,
+                episode_steps=np.full(envs, seq % 20),
+                emb=X[rows],
+                t_obs_ns=0,
+            )
+            a = ActBatch(
+                run=run, worker="w0", seq=seq, actor="expert", env_ids=ids[::-1].copy(), actions=Y[rows][::-1].copy()
+            )  # rows in another order: joined by env id
             rec.write(keys.emb(run, "w0"), e.encode(), time.time_ns())
             rec.write(keys.act(run, "expert", "w0"), a.encode(), time.time_ns())
             if seq % 20 == 19:
-                for env, ep in zip(ids, episodes):
-                    end = EpisodeEvent(run=run, worker="w0", event="end", episode=int(ep), seed=0, env_id=int(env),
-                                       target=0, target_name="red", start_pose=[0, 0, 0], driver="expert",
-                                       profile="paper", outcome="success" if env % 2 == 0 else "timeout", steps=20)
+                for env, ep in zip(ids, episodes, strict=True):
+                    end = EpisodeEvent(
+                        run=run,
+                        worker="w0",
+                        event="end",
+                        episode=int(ep),
+                        seed=0,
+                        env_id=int(env),
+                        target=0,
+                        target_name="red",
+                        start_pose=[0, 0, 0],
+                        driver="expert",
+                        profile="paper",
+                        outcome="success" if env % 2 == 0 else "timeout",
+                        steps=20,
+                    )
                     rec.write(keys.episode(run, "w0"), end.encode(), time.time_ns())
-    proc = _train("--data", str(tmp_path / "rec"), "--out", str(tmp_path / "ckpt"), "--epochs", "2",
-                  "--outcome", "success")
+    proc = _train(
+        "--data", str(tmp_path / "rec"), "--out", str(tmp_path / "ckpt"), "--epochs", "2", "--outcome", "success"
+    )
     assert proc.returncode == 0, proc.stderr
     _, config = load_checkpoint(tmp_path / "ckpt")
     assert config["encoder_model_id"] == "tiny-siglip" and config["embedding_dim"] == dim

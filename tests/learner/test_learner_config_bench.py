@@ -11,16 +11,19 @@ import pytest
 from services.learner.config import JoinConfig, LearnerConfig, StudentConfig
 
 
-@pytest.mark.parametrize("kwargs, match", [
-    (dict(batch_size=0), "batch_size must be an int >= 1, got 0"),
-    (dict(lr=-1.0), "lr must be a positive finite number, got -1.0"),
-    (dict(min_samples=10, buffer_rows=5), r"min_samples \(10\) exceeds buffer_rows \(5\)"),
-    (dict(val_every_n_episodes=1), "every episode to validation"),
-    (dict(run="bad/run"), "run name"),
-    (dict(steps_per_sample=float("nan")), "steps_per_sample must be a finite number"),
-    (dict(prompt_style="paper"), "prompt_style must be one of"),
-    (dict(profile="nope"), "profile must be one of"),
-])
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        (dict(batch_size=0), "batch_size must be an int >= 1, got 0"),
+        (dict(lr=-1.0), "lr must be a positive finite number, got -1.0"),
+        (dict(min_samples=10, buffer_rows=5), r"min_samples \(10\) exceeds buffer_rows \(5\)"),
+        (dict(val_every_n_episodes=1), "every episode to validation"),
+        (dict(run="bad/run"), "run name"),
+        (dict(steps_per_sample=float("nan")), "steps_per_sample must be a finite number"),
+        (dict(prompt_style="paper"), "prompt_style must be one of"),
+        (dict(profile="nope"), "profile must be one of"),
+    ],
+)
 def test_learner_config_errors_quote_the_value(kwargs, match):
     with pytest.raises(ValueError, match=match):
         LearnerConfig(**{"run": "r", **kwargs})
@@ -35,9 +38,34 @@ def test_join_and_student_config_errors():
 
 def test_bench_learner_reports_throughput_lag_and_ratio(tmp_path):
     out = tmp_path / "bench.json"
-    proc = subprocess.run([sys.executable, "-m", "services", "bench", "learner", "--samples", "600", "--dim", "16",
-                           "--epochs", "1", "--online-s", "2", "--workers", "1", "--envs", "4", "--student-steps", "20", "--json", str(out)],
-                          capture_output=True, text=True, timeout=200)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "services",
+            "bench",
+            "learner",
+            "--samples",
+            "600",
+            "--dim",
+            "16",
+            "--epochs",
+            "1",
+            "--online-s",
+            "2",
+            "--workers",
+            "1",
+            "--envs",
+            "4",
+            "--student-steps",
+            "20",
+            "--json",
+            str(out),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=200,
+    )
     assert proc.returncode == 0, proc.stderr
     result = json.loads(out.read_text())
     assert result["name"] == "learner" and result["ratio"]["value"] > 0
@@ -58,7 +86,11 @@ def test_learner_registers_its_quick_benchmark_and_commands():
 
     assert "learner" in suite.SUITE
     runner = CliRunner()
-    for args in (["learner", "train", "--help"], ["learner", "serve", "--help"], ["student", "--help"],
-                 ["bench", "learner", "--help"]):
+    for args in (
+        ["learner", "train", "--help"],
+        ["learner", "serve", "--help"],
+        ["student", "--help"],
+        ["bench", "learner", "--help"],
+    ):
         result = runner.invoke(app, args)
         assert result.exit_code == 0, (args, result.output)

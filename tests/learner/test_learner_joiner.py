@@ -14,8 +14,19 @@ from services.learner.joiner import StreamJoiner
 def emb(worker, seq, env_ids=(0, 1, 2), dim=4):
     ids = np.asarray(env_ids, np.int64)
     x = np.stack([np.full(dim, seq * 10 + e, np.float32) for e in ids])
-    return EmbBatch(run="r", worker=worker, seq=seq, encoder="e0", model="m", kind="joint", env_ids=ids,
-                    episodes=ids + 100, episode_steps=np.full(len(ids), seq), emb=x, t_obs_ns=0)
+    return EmbBatch(
+        run="r",
+        worker=worker,
+        seq=seq,
+        encoder="e0",
+        model="m",
+        kind="joint",
+        env_ids=ids,
+        episodes=ids + 100,
+        episode_steps=np.full(len(ids), seq),
+        emb=x,
+        t_obs_ns=0,
+    )
 
 
 def act(worker, seq, env_ids=(0, 1, 2)):

@@ -10,8 +10,8 @@ import numpy as np
 
 from common import bus, keys
 from common.messages import PolicyUpdate, decode
-from services.learner import service
 from services.bench.learner import publish_stream, synthetic
+from services.learner import service
 from services.learner.checkpoint import from_policy_update, load_checkpoint
 from services.learner.config import LearnerConfig
 from services.learner.joiner import JoinedBatch
@@ -20,9 +20,19 @@ from services.learner.online import OnlineTrainer, RingBuffer
 
 def _batch(X, Y, episodes, rows, seq, model="m"):
     n = rows.stop - rows.start
-    return JoinedBatch(worker="w0", seq=seq, model=model, kind="joint", env_ids=np.arange(n),
-                       episodes=episodes[rows], episode_steps=np.zeros(n, np.int64), emb=X[rows], actions=Y[rows],
-                       t_emb_ns=time.time_ns(), t_act_ns=time.time_ns())
+    return JoinedBatch(
+        worker="w0",
+        seq=seq,
+        model=model,
+        kind="joint",
+        env_ids=np.arange(n),
+        episodes=episodes[rows],
+        episode_steps=np.zeros(n, np.int64),
+        emb=X[rows],
+        actions=Y[rows],
+        t_emb_ns=time.time_ns(),
+        t_act_ns=time.time_ns(),
+    )
 
 
 def test_ring_buffer_keeps_the_newest_rows():
@@ -58,8 +68,9 @@ def test_trainer_learns_holds_out_episodes_and_refuses_another_encoder():
 
 def test_budget_limits_steps_per_received_sample():
     X, Y, episodes = synthetic(1000, 4)
-    trainer = OnlineTrainer(LearnerConfig(run="r", min_samples=100, steps_per_sample=2.0, batch_size=50,
-                                          val_every_n_episodes=0))
+    trainer = OnlineTrainer(
+        LearnerConfig(run="r", min_samples=100, steps_per_sample=2.0, batch_size=50, val_every_n_episodes=0)
+    )
     trainer.add(_batch(X, Y, episodes, slice(0, 500), 0))
     while trainer.can_step():
         trainer.step()
@@ -69,8 +80,16 @@ def test_budget_limits_steps_per_received_sample():
 def test_serve_learns_from_a_stream_publishes_and_answers_late_joiners(tmp_path):
     run, dim = "learn-online", 8
     hub = bus.free_tcp_endpoint()
-    cfg = LearnerConfig(run=run, min_samples=64, publish_every_steps=25, steps_per_sample=0, batch_size=64,
-                        hidden_sizes=(32, 32), idle_exit_s=2.0, out=tmp_path / "final")
+    cfg = LearnerConfig(
+        run=run,
+        min_samples=64,
+        publish_every_steps=25,
+        steps_per_sample=0,
+        batch_size=64,
+        hidden_sizes=(32, 32),
+        idle_exit_s=2.0,
+        out=tmp_path / "final",
+    )
     stop = threading.Event()
     result = {}
     with bus.open_session(bus.embedded_config(hub, listen_hub=True)) as session:

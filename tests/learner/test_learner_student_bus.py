@@ -27,16 +27,34 @@ def _policy(seed: int) -> BCPolicy:
 
 
 def _meta(version: int, model_id: str = MODEL_ID, instance: str = "L1") -> dict:
-    return {"encoder_model_id": model_id, "embedding_kind": "joint", "task_profile": "paper",
-            "prompt_style": "spatial", "vlnav_version": "0.1.0", "training_data": {}, "policy_version": version,
-            "extra": {"learner_instance": instance}}
+    return {
+        "encoder_model_id": model_id,
+        "embedding_kind": "joint",
+        "task_profile": "paper",
+        "prompt_style": "spatial",
+        "vlnav_version": "0.1.0",
+        "training_data": {},
+        "policy_version": version,
+        "extra": {"learner_instance": instance},
+    }
 
 
 def _emb(run: str, worker: str, seq: int, env_ids, model_id: str = MODEL_ID, dim: int = DIM) -> EmbBatch:
     ids = np.asarray(env_ids, np.int64)
     x = np.random.default_rng(seq).normal(size=(len(ids), dim)).astype(np.float32)
-    return EmbBatch(run=run, worker=worker, seq=seq, encoder="enc-0", model=model_id, kind="joint", env_ids=ids,
-                    episodes=ids, episode_steps=np.full(len(ids), seq), emb=x, t_obs_ns=time.time_ns())
+    return EmbBatch(
+        run=run,
+        worker=worker,
+        seq=seq,
+        encoder="enc-0",
+        model=model_id,
+        kind="joint",
+        env_ids=ids,
+        episodes=ids,
+        episode_steps=np.full(len(ids), seq),
+        emb=x,
+        t_obs_ns=time.time_ns(),
+    )
 
 
 def _peer(hub: str) -> list[str]:
@@ -97,8 +115,9 @@ def test_hot_swap_changes_the_version_with_no_missed_step(tmp_path, endpoint, st
     save_checkpoint(tmp_path / "ckpt", v0, _meta(0))
     with bus.open_session(bus.embedded_config(endpoint, listen_hub=True)) as session:
         answers = bus.Inbox(session, keys.act_all(run, "student"))
-        svc = start_service("student", "--run", run, "--checkpoint", str(tmp_path / "ckpt"), "--follow", run,
-                            *_peer(endpoint))
+        svc = start_service(
+            "student", "--run", run, "--checkpoint", str(tmp_path / "ckpt"), "--follow", run, *_peer(endpoint)
+        )
         _wait_student(session, run, svc)
         policy_pub = bus.declare_publisher(session, keys.policy(run))
         versions, sent = [], {}
@@ -149,10 +168,13 @@ def test_late_student_gets_the_latest_policy_by_query(endpoint, start_service):
     svc.stop()
 
 
-@pytest.mark.parametrize("model_id, dim, expected", [
-    ("tiny-clip", DIM, "encoder model: checkpoint 'tiny-siglip', stream 'tiny-clip'"),
-    (MODEL_ID, 32, f"embedding size: checkpoint {DIM}, stream 32"),
-])
+@pytest.mark.parametrize(
+    "model_id, dim, expected",
+    [
+        ("tiny-clip", DIM, "encoder model: checkpoint 'tiny-siglip', stream 'tiny-clip'"),
+        (MODEL_ID, 32, f"embedding size: checkpoint {DIM}, stream 32"),
+    ],
+)
 def test_mismatched_checkpoint_is_refused(tmp_path, endpoint, start_service, model_id, dim, expected):
     run = "stu-mismatch"
     save_checkpoint(tmp_path / "ckpt", _policy(0), _meta(0))

@@ -19,15 +19,32 @@ def test_student_follows_the_online_learner(tmp_path, endpoint, start_service):
     run, dim, workers, envs, rate_hz, seconds = "follow-e2e", 8, 2, 4, 20.0, 5.0
     with bus.open_session(bus.embedded_config(endpoint, listen_hub=True)) as session:
         answers = bus.Inbox(session, keys.act_all(run, "student"))
-        learner = start_service("learner", "serve", "--run", run, "--publish-every", "20", "--min-samples", "64",
-                                "--batch-size", "64", "--hidden", "32,32", "--idle-exit-s", "3",
-                                "--out", str(tmp_path / "online"), *_peer(endpoint))
+        learner = start_service(
+            "learner",
+            "serve",
+            "--run",
+            run,
+            "--publish-every",
+            "20",
+            "--min-samples",
+            "64",
+            "--batch-size",
+            "64",
+            "--hidden",
+            "32,32",
+            "--idle-exit-s",
+            "3",
+            "--out",
+            str(tmp_path / "online"),
+            *_peer(endpoint),
+        )
         student = start_service("student", "--run", run, "--follow", run, *_peer(endpoint))
         for service, svc in (("learner", learner), ("student", student)):
             with bus.LivenessWatch(session, run, service) as watch:
                 assert watch.wait_for(bool, timeout_s=90), svc.log_path.read_text()
-        stream = mp.get_context("spawn").Process(target=publish_stream,
-                                                 args=(endpoint, run, dim, workers, envs, rate_hz, seconds))
+        stream = mp.get_context("spawn").Process(
+            target=publish_stream, args=(endpoint, run, dim, workers, envs, rate_hz, seconds)
+        )
         stream.start()
         stream.join(timeout=120)
         assert stream.exitcode == 0

@@ -31,8 +31,23 @@ class Recorded:
 
 
 def start_recorder(hub: str, run: str, out: Path, log_path: Path, *extra: str) -> subprocess.Popen:
-    cmd = [*VLNAV, "record", "--run", run, "--out", str(out), "--mode", "peer", "--connect", hub,
-           "--listen", "tcp/127.0.0.1:0", "--log-level", "info", *extra]
+    cmd = [
+        *VLNAV,
+        "record",
+        "--run",
+        run,
+        "--out",
+        str(out),
+        "--mode",
+        "peer",
+        "--connect",
+        hub,
+        "--listen",
+        "tcp/127.0.0.1:0",
+        "--log-level",
+        "info",
+        *extra,
+    ]
     return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=open(log_path, "wb"), env=dict(os.environ))
 
 
@@ -58,5 +73,9 @@ def recorded(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Recorded]:
             out = terminate(proc)
     assert proc.returncode == 0, (tmp / "recorder.log").read_text()
     summary = json.loads(out)
-    yield Recorded(files=[Path(f) for f in summary["files"]], published=published, recorder_summary=summary,
-                   log=(tmp / "recorder.log").read_text())
+    yield Recorded(
+        files=[Path(f) for f in summary["files"]],
+        published=published,
+        recorder_summary=summary,
+        log=(tmp / "recorder.log").read_text(),
+    )

@@ -29,8 +29,12 @@ def _decoded(path, topics=None):
 def test_per_topic_counts_match_what_was_published(recorded):
     pub = recorded.published["counts"]
     got = recorded.recorder_summary["received"]
-    assert got == {"/bus/obs/w0": pub["obs"], "/bus/emb/w0": pub["emb"], "/bus/act/expert/w0": pub["act"],
-                   "/bus/episode/w0": pub["episode"]}
+    assert got == {
+        "/bus/obs/w0": pub["obs"],
+        "/bus/emb/w0": pub["emb"],
+        "/bus/act/expert/w0": pub["act"],
+        "/bus/episode/w0": pub["episode"],
+    }
     assert pub["obs"] == STEPS
     # And the file holds exactly that many bus messages per channel.
     with open(recorded.files[0], "rb") as f:
@@ -45,8 +49,11 @@ def test_every_channel_is_decodable_by_foxglove(recorded):
         summary = make_reader(f).get_summary()
     for channel in summary.channels.values():
         sch = summary.schemas[channel.schema_id]
-        assert (channel.message_encoding, sch.encoding) in {("protobuf", "protobuf"), ("json", "jsonschema")}, \
-            (channel.topic, channel.message_encoding, sch.encoding)
+        assert (channel.message_encoding, sch.encoding) in {("protobuf", "protobuf"), ("json", "jsonschema")}, (
+            channel.topic,
+            channel.message_encoding,
+            sch.encoding,
+        )
         assert sch.data, channel.topic
 
 
@@ -75,8 +82,9 @@ def test_independent_reader_decodes_images_transforms_and_scene(recorded):
             assert (cam.parent_frame_id, cam.child_frame_id) == (f"w0/{env}/base_link", f"w0/{env}/camera")
             s = o.state[env]
             np.testing.assert_allclose([base.translation.x, base.translation.y, base.translation.z], s[:3], atol=1e-6)
-            np.testing.assert_allclose([base.rotation.w, base.rotation.x, base.rotation.y, base.rotation.z], s[3:7],
-                                       atol=1e-6)
+            np.testing.assert_allclose(
+                [base.rotation.w, base.rotation.x, base.rotation.y, base.rotation.z], s[3:7], atol=1e-6
+            )
         n_tf += 1
     assert n_tf == STEPS
     entities = {}
@@ -156,8 +164,13 @@ def test_layout_panels_point_at_recorded_topics(recorded):
         topics = {c.topic for c in make_reader(f).get_summary().channels.values()}
     named = set()
     for cfg in layout["configById"].values():
-        for path in [cfg.get("topicPath"), cfg.get("topicToRender"), cfg.get("imageMode", {}).get("imageTopic"),
-                     *[p["value"] for p in cfg.get("paths", [])], *cfg.get("topics", {})]:
+        for path in [
+            cfg.get("topicPath"),
+            cfg.get("topicToRender"),
+            cfg.get("imageMode", {}).get("imageTopic"),
+            *[p["value"] for p in cfg.get("paths", [])],
+            *cfg.get("topics", {}),
+        ]:
             if path:
                 named.add(path.split(".")[0].replace("/sim0/", "/w0/"))
     assert named, "the layout names no topics"

@@ -25,8 +25,7 @@ def _free_port() -> int:
 async def _client(port: int, want_topic: str, timeout_s: float) -> tuple[list[str], bytes]:
     import websockets
 
-    async with websockets.connect(f"ws://127.0.0.1:{port}", subprotocols=["foxglove.sdk.v1"],
-                                  max_size=None) as ws:
+    async with websockets.connect(f"ws://127.0.0.1:{port}", subprotocols=["foxglove.sdk.v1"], max_size=None) as ws:
         topics: dict[str, int] = {}
         async with asyncio.timeout(timeout_s):
             while want_topic not in topics:
@@ -35,14 +34,15 @@ async def _client(port: int, want_topic: str, timeout_s: float) -> tuple[list[st
                     body = json.loads(msg)
                     if body.get("op") == "advertise":
                         topics.update({c["topic"]: c["id"] for c in body["channels"]})
-            await ws.send(json.dumps({"op": "subscribe",
-                                      "subscriptions": [{"id": 7, "channelId": topics[want_topic]}]}))
+            await ws.send(
+                json.dumps({"op": "subscribe", "subscriptions": [{"id": 7, "channelId": topics[want_topic]}]})
+            )
             while True:
                 msg = await ws.recv()
                 if isinstance(msg, bytes) and msg[0] == 0x01:  # message data
-                    sub_id, = struct.unpack_from("<I", msg, 1)
+                    (sub_id,) = struct.unpack_from("<I", msg, 1)
                     assert sub_id == 7
-                    return sorted(topics), msg[1 + 4 + 8:]
+                    return sorted(topics), msg[1 + 4 + 8 :]
 
 
 def test_live_view_serves_transforms_over_websocket(tmp_path):
@@ -53,15 +53,33 @@ def test_live_view_serves_transforms_over_websocket(tmp_path):
     port = _free_port()
     hub = bus.free_tcp_endpoint()
     with bus.open_session(bus.embedded_config(hub, listen_hub=True)) as session:
-        proc = subprocess.Popen([*VLNAV, "foxglove", "--run", "live", "--port", str(port), "--mode", "peer",
-                                 "--connect", hub, "--listen", "tcp/127.0.0.1:0"],
-                                stdout=subprocess.PIPE, stderr=open(tmp_path / "live.log", "wb"))
+        proc = subprocess.Popen(
+            [
+                *VLNAV,
+                "foxglove",
+                "--run",
+                "live",
+                "--port",
+                str(port),
+                "--mode",
+                "peer",
+                "--connect",
+                hub,
+                "--listen",
+                "tcp/127.0.0.1:0",
+            ],
+            stdout=subprocess.PIPE,
+            stderr=open(tmp_path / "live.log", "wb"),
+        )
         try:
             assert bench.wait_alive(session, "live", "foxglove", timeout_s=60), (tmp_path / "live.log").read_text()
             bench.drive(session, "live", envs=2, steps=5, image_px=32, wait_matching_s=20)
             stop = threading.Event()
-            feeder = threading.Thread(target=bench.drive, args=(session, "live"),
-                                      kwargs={"envs": 2, "steps": 400, "image_px": 32, "stop": stop})
+            feeder = threading.Thread(
+                target=bench.drive,
+                args=(session, "live"),
+                kwargs={"envs": 2, "steps": 400, "image_px": 32, "stop": stop},
+            )
             feeder.start()
             try:
                 topics, payload = asyncio.run(_client(port, "/tf", timeout_s=30))
@@ -91,6 +109,10 @@ def test_port_in_use_is_a_clear_error():
         s.bind(("127.0.0.1", 0))
         s.listen()
         port = s.getsockname()[1]
-        proc = subprocess.run([*VLNAV, "foxglove", "--run", "busy", "--port", str(port), "--mode", "peer",
-                               "--listen", "tcp/127.0.0.1:0"], capture_output=True, text=True, timeout=60)
+        proc = subprocess.run(
+            [*VLNAV, "foxglove", "--run", "busy", "--port", str(port), "--mode", "peer", "--listen", "tcp/127.0.0.1:0"],
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
     assert proc.returncode == 2 and str(port) in proc.stderr and "Traceback" not in proc.stderr, proc.stderr

@@ -21,7 +21,7 @@ def _policies_and_nices(pid: int) -> list[tuple[int, int]]:
             stat = open(f"/proc/{pid}/task/{tid}/stat").read()
         except FileNotFoundError:  # the thread ended meanwhile
             continue
-        rest = stat[stat.rindex(")") + 2:].split()  # fields from the 3rd on: the name may hold spaces
+        rest = stat[stat.rindex(")") + 2 :].split()  # fields from the 3rd on: the name may hold spaces
         out.append((int(rest[POLICY_FIELD - 3]), int(rest[NICE_FIELD - 3])))
     return out
 
@@ -44,10 +44,12 @@ def test_every_thread_of_a_running_recorder_is_at_idle_priority(tmp_path):
 
 @pytest.mark.parametrize("priority,policy,nice", [("low", 0, 10), ("normal", 0, 0)])
 def test_low_and_normal_priorities(priority, policy, nice):
-    code = ("import os, threading, time; from services.recorder.service import lower_priority; "
-            f"print(lower_priority({priority!r})); "
-            "t = threading.Thread(target=time.sleep, args=(1,)); t.start(); "
-            "print(os.sched_getscheduler(0), os.getpriority(os.PRIO_PROCESS, 0)); t.join()")
+    code = (
+        "import os, threading, time; from services.recorder.service import lower_priority; "
+        f"print(lower_priority({priority!r})); "
+        "t = threading.Thread(target=time.sleep, args=(1,)); t.start(); "
+        "print(os.sched_getscheduler(0), os.getpriority(os.PRIO_PROCESS, 0)); t.join()"
+    )
     base = os.getpriority(os.PRIO_PROCESS, 0)
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True)
     took, numbers = out.stdout.split("\n")[:2]
@@ -60,7 +62,11 @@ def test_an_unknown_priority_is_refused_with_its_name(tmp_path):
 
     with pytest.raises(ValueError, match="'high'"):
         RecorderConfig(run="r", out_dir="x", priority="high")
-    out = subprocess.run([sys.executable, "-m", "services", "record", "--run", "r", "--out", str(tmp_path),
-                          "--priority", "high"], capture_output=True, text=True, timeout=60)
+    out = subprocess.run(
+        [sys.executable, "-m", "services", "record", "--run", "r", "--out", str(tmp_path), "--priority", "high"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert out.returncode == 2 and "'high'" in out.stderr
     assert not list(tmp_path.iterdir())  # nothing written

@@ -21,8 +21,9 @@ def test_sigkilled_recording_still_reads(tmp_path):
 
     hub = bus.free_tcp_endpoint()
     with bus.open_session(bus.embedded_config(hub, listen_hub=True)) as session:
-        proc = bench.start_recorder(hub, "killed", tmp_path / "out", "--flush-interval-s", "0.2",
-                                    log_file=open(tmp_path / "rec.log", "wb"))
+        proc = bench.start_recorder(
+            hub, "killed", tmp_path / "out", "--flush-interval-s", "0.2", log_file=open(tmp_path / "rec.log", "wb")
+        )
         try:
             assert bench.wait_alive(session, "killed", "recorder", timeout_s=60)
             published = bench.drive(session, "killed", envs=2, steps=30, image_px=32, wait_matching_s=20)
@@ -54,7 +55,7 @@ def _bad_files(tmp_path, good):
     tiny.write_bytes(data[:10])
     corrupt = tmp_path / "corrupt.mcap"
     mid = len(data) // 2
-    corrupt.write_bytes(data[:mid] + bytes(b ^ 0xFF for b in data[mid:mid + 4096]) + data[mid + 4096:])
+    corrupt.write_bytes(data[:mid] + bytes(b ^ 0xFF for b in data[mid : mid + 4096]) + data[mid + 4096 :])
     return garbage, tiny, corrupt
 
 
@@ -63,8 +64,12 @@ def test_bad_files_give_a_clear_error_naming_the_file(recorded, tmp_path):
     for path in (garbage, tiny, corrupt, tmp_path / "missing.mcap"):
         with pytest.raises(dataset.RecordingError, match=str(path.name)):
             list(dataset.iter_bus([path]))
-        proc = subprocess.run([*VLNAV, "replay", str(path), "--rate", "max", "--mode", "peer",
-                               "--listen", "tcp/127.0.0.1:0"], capture_output=True, text=True, timeout=60)
+        proc = subprocess.run(
+            [*VLNAV, "replay", str(path), "--rate", "max", "--mode", "peer", "--listen", "tcp/127.0.0.1:0"],
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
         assert proc.returncode == 2, proc.stderr
         assert path.name in proc.stderr and "Traceback" not in proc.stderr
 
@@ -100,8 +105,11 @@ def test_files_rotate_by_episode_count_and_each_file_stands_alone(recorded, tmp_
         with open(path, "rb") as f:
             summary = make_reader(f).get_summary()
         topics = {c.topic for c in summary.channels.values()}
-        n_obs = sum(n for cid, n in summary.statistics.channel_message_counts.items()
-                    if summary.channels[cid].topic == "/bus/obs/w0")
+        n_obs = sum(
+            n
+            for cid, n in summary.statistics.channel_message_counts.items()
+            if summary.channels[cid].topic == "/bus/obs/w0"
+        )
         if n_obs:  # a file with observations shows the arena and the robots on its own
             assert {"/scene", "/tf", "/env/w0/0/camera"} <= topics
         total += n_obs
@@ -114,8 +122,9 @@ def test_rotation_by_size(recorded, tmp_path):
     from services.recorder.config import RecorderConfig
     from services.recorder.writer import Recording
 
-    cfg = RecorderConfig(run="size", out_dir=str(tmp_path), chunk_size_bytes=64 * 1024, max_file_bytes=64 * 1024,
-                         compression="none")
+    cfg = RecorderConfig(
+        run="size", out_dir=str(tmp_path), chunk_size_bytes=64 * 1024, max_file_bytes=64 * 1024, compression="none"
+    )
     with Recording(cfg) as rec:
         for r in dataset.iter_bus(recorded.files):
             rec.write(r.key, r.payload, r.recv_ns)
@@ -140,9 +149,13 @@ def test_camera_frame_looks_forward_and_down():
 
     _t, (x, y, z, w) = camera_in_base_link(10.0)
     # Rotate the optical z axis (viewing direction) into base_link.
-    r = np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-                  [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-                  [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+    r = np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
     np.testing.assert_allclose(r @ [0, 0, 1], [np.cos(np.radians(10)), 0, -np.sin(np.radians(10))], atol=1e-9)
     np.testing.assert_allclose(r @ [1, 0, 0], [0, -1, 0], atol=1e-9)  # image right = robot's right
 
@@ -169,7 +182,13 @@ def test_record_options_match_config_fields():
     cmd = next(c for c in typer.main.get_command(app).commands.values() if c.name == "record")
     options = {p.name for p in cmd.params}
     wanted = ({f.name for f in fields(RecorderConfig)} | {f.name for f in fields(ViewConfig)}) - {
-        "view", "out_dir", "stats_interval_s", "max_envs_viewed", "drain_idle_s", "drain_max_s"}
+        "view",
+        "out_dir",
+        "stats_interval_s",
+        "max_envs_viewed",
+        "drain_idle_s",
+        "drain_max_s",
+    }
     assert wanted - {"ident"} <= options and "ident" in options
 
 
@@ -177,14 +196,19 @@ def test_each_command_reads_its_settings_from_its_config(tmp_path):
     import json
 
     from common import cli
-    from services.recorder.config import RecorderConfig, ReplayConfig, ViewConfig
+    from services.recorder.config import RecorderConfig, ReplayConfig
 
     # The view fields are options of `record` itself.
-    proc = subprocess.run([*VLNAV, "record", "--out", str(tmp_path / "o"), "--images", "png", "--id", "r2",
-                           "--print-config"], capture_output=True, text=True, timeout=60)
+    proc = subprocess.run(
+        [*VLNAV, "record", "--out", str(tmp_path / "o"), "--images", "png", "--id", "r2", "--print-config"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert proc.returncode == 0, proc.stderr
     assert cli.build(RecorderConfig, json.loads(proc.stdout)) == RecorderConfig(
-        out_dir=str(tmp_path / "o"), images="png", ident="r2")
+        out_dir=str(tmp_path / "o"), images="png", ident="r2"
+    )
     # A config file may spell the replay rate as the command line does.
     (tmp_path / "replay.toml").write_text('files = ["a.mcap"]\nrate = "max"\n')
     assert cli.load_config(ReplayConfig, tmp_path / "replay.toml").rate is None

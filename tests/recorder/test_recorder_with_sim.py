@@ -21,20 +21,44 @@ def test_recording_a_real_sim_run_keeps_every_batch(tmp_path):
     hub = bus.free_tcp_endpoint()
     peer = ["--mode", "peer", "--connect", hub, "--listen", "tcp/127.0.0.1:0"]
     procs = []
-    with bus.open_session(bus.embedded_config(hub, listen_hub=True)) as session, \
-            bus.Inbox(session, keys.obs_all(RUN)) as witness:
+    with (
+        bus.open_session(bus.embedded_config(hub, listen_hub=True)) as session,
+        bus.Inbox(session, keys.obs_all(RUN)) as witness,
+    ):
         try:
             rec = bench.start_recorder(hub, RUN, tmp_path / "out", log_file=open(tmp_path / "rec.log", "wb"))
             procs.append(rec)
             assert bench.wait_alive(session, RUN, "recorder", timeout_s=60)
-            actor = subprocess.Popen([*VLNAV, "scripted-actor", "--run", RUN, "--actor", "expert", "--policy",
-                                      "pursuit", *peer], stderr=open(tmp_path / "actor.log", "wb"))
+            actor = subprocess.Popen(
+                [*VLNAV, "scripted-actor", "--run", RUN, "--actor", "expert", "--policy", "pursuit", *peer],
+                stderr=open(tmp_path / "actor.log", "wb"),
+            )
             procs.append(actor)
             assert bench.wait_alive(session, RUN, "expert", timeout_s=60)
             time.sleep(0.5)  # the recorder's subscription has reached this peer; let it reach the sim's too
-            sim = subprocess.run([*VLNAV, "sim", "--run", RUN, "--envs", "2", "--episodes", "4", "--obs-mode",
-                                  "pixels", "--no-wait-emb", "--task", "image_size_px=32", "--task", "max_steps=25",
-                                  *peer], capture_output=True, text=True, timeout=180)
+            sim = subprocess.run(
+                [
+                    *VLNAV,
+                    "sim",
+                    "--run",
+                    RUN,
+                    "--envs",
+                    "2",
+                    "--episodes",
+                    "4",
+                    "--obs-mode",
+                    "pixels",
+                    "--no-wait-emb",
+                    "--task",
+                    "image_size_px=32",
+                    "--task",
+                    "max_steps=25",
+                    *peer,
+                ],
+                capture_output=True,
+                text=True,
+                timeout=180,
+            )
             assert sim.returncode == 0, sim.stderr[-3000:]
             time.sleep(0.5)
         finally:

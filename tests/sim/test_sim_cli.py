@@ -17,8 +17,19 @@ VLNAV = str(Path(sys.executable).with_name("vlnav"))
 
 
 def test_show_profile_prints_the_task_with_overrides():
-    result = CliRunner().invoke(app, ["sim", "--show-profile", "--profile", "reference",
-                                      "--task", "prompt_style=color-only", "--task", "max_steps=50"])
+    result = CliRunner().invoke(
+        app,
+        [
+            "sim",
+            "--show-profile",
+            "--profile",
+            "reference",
+            "--task",
+            "prompt_style=color-only",
+            "--task",
+            "max_steps=50",
+        ],
+    )
     assert result.exit_code == 0, result.output
     task = json.loads(result.output)
     assert task["name"] == "reference" and task["success_radius_m"] == 0.3
@@ -38,12 +49,48 @@ def test_sim_and_scripted_actor_processes_finish_the_run(tmp_path):
     hub = bus.free_tcp_endpoint()
     env = {**os.environ, "MUJOCO_GL": "egl"}
     common = ["--run", "clitest", "--mode", "peer"]
-    actor = subprocess.Popen([VLNAV, "scripted-actor", *common, "--connect", hub, "--listen", "tcp/127.0.0.1:0",
-                              "--policy", "pursuit", "--log-level", "warning"], env=env)
+    actor = subprocess.Popen(
+        [
+            VLNAV,
+            "scripted-actor",
+            *common,
+            "--connect",
+            hub,
+            "--listen",
+            "tcp/127.0.0.1:0",
+            "--policy",
+            "pursuit",
+            "--log-level",
+            "warning",
+        ],
+        env=env,
+    )
     try:
-        sim = subprocess.run([VLNAV, "sim", *common, "--listen", hub, "--obs-mode", "state", "--envs", "2",
-                              "--episodes", "3", "--worker-index", "0", "--num-workers", "1",
-                              "--resend-after-s", "1"], env=env, capture_output=True, text=True, timeout=120)
+        sim = subprocess.run(
+            [
+                VLNAV,
+                "sim",
+                *common,
+                "--listen",
+                hub,
+                "--obs-mode",
+                "state",
+                "--envs",
+                "2",
+                "--episodes",
+                "3",
+                "--worker-index",
+                "0",
+                "--num-workers",
+                "1",
+                "--resend-after-s",
+                "1",
+            ],
+            env=env,
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
     finally:
         actor.terminate()
         actor.wait(20)
@@ -61,9 +108,26 @@ def test_sim_without_a_driver_waits_quietly_and_stops_on_sigterm(tmp_path):
     log = tmp_path / "sim.log"
     env = {**os.environ, "MUJOCO_GL": "egl"}
     with log.open("w") as err:
-        sim = subprocess.Popen([VLNAV, "sim", "--run", "nodriver", "--mode", "peer", "--listen", bus.free_tcp_endpoint(),
-                                "--obs-mode", "state", "--envs", "2", "--resend-after-s", "0.5"],
-                               env=env, stderr=err)
+        sim = subprocess.Popen(
+            [
+                VLNAV,
+                "sim",
+                "--run",
+                "nodriver",
+                "--mode",
+                "peer",
+                "--listen",
+                bus.free_tcp_endpoint(),
+                "--obs-mode",
+                "state",
+                "--envs",
+                "2",
+                "--resend-after-s",
+                "0.5",
+            ],
+            env=env,
+            stderr=err,
+        )
         try:
             deadline = time.monotonic() + 60
             while "waiting for driver" not in log.read_text() and time.monotonic() < deadline:

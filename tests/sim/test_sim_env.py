@@ -5,8 +5,8 @@ import math
 import numpy as np
 import pytest
 
-from common.task import EpisodeSpec, get_profile
 from common.env import VecEnv
+from common.task import EpisodeSpec, get_profile
 
 PAPER = get_profile("paper")
 
@@ -156,7 +156,11 @@ def test_ego_camera_looks_forward_with_left_on_the_left():
         env.reset(0, 0, 0, spec=EpisodeSpec(target=0, x=0.5, y=0.0, yaw=0.0))  # facing the spheres
         env.reset(1, 0, 1, spec=EpisodeSpec(target=0, x=0.5, y=0.0, yaw=math.pi))  # back to them
         facing, away = env.observe().images
-    red, yellow, pink = _columns(facing, (255, 0, 0)), _columns(facing, (255, 230, 0)), _columns(facing, (255, 100, 180))
+    red, yellow, pink = (
+        _columns(facing, (255, 0, 0)),
+        _columns(facing, (255, 230, 0)),
+        _columns(facing, (255, 100, 180)),
+    )
     assert red is not None and abs(red - 128) < 20  # straight ahead: the middle of the image
     assert yellow is not None and pink is not None and yellow < red < pink  # yellow is at +y, the robot's left
     assert _columns(away, (255, 0, 0)) is None

@@ -42,8 +42,9 @@ def test_episode_spec_depends_only_on_seed_and_episode():
         assert 0 <= spec.target < task.num_spheres
     assert len({s.target for s in a}) == task.num_spheres  # every target drawn in 50 episodes
     ev = task.for_evaluation()
-    assert all(ev.eval_spawn_x_range_m[0] <= T.episode_spec(ev, 0, e).x <= ev.eval_spawn_x_range_m[1]
-               for e in range(20))
+    assert all(
+        ev.eval_spawn_x_range_m[0] <= T.episode_spec(ev, 0, e).x <= ev.eval_spawn_x_range_m[1] for e in range(20)
+    )
 
 
 @pytest.mark.parametrize("profile", ["paper", "reference"])
@@ -64,10 +65,13 @@ def test_angle_threshold_is_a_setting():
 
 def test_instruction_templates():
     paper = T.get_profile("paper")
-    assert T.instruction(paper, "red", "left") == \
-        "The target is the red ball which is to your left. Move toward the ball."
-    assert T.instruction(paper, "pink", "ahead") == \
-        "The target is the pink ball which is straight ahead. Move toward the ball."
+    assert (
+        T.instruction(paper, "red", "left") == "The target is the red ball which is to your left. Move toward the ball."
+    )
+    assert (
+        T.instruction(paper, "pink", "ahead")
+        == "The target is the pink ball which is straight ahead. Move toward the ball."
+    )
     plain = T.get_profile("paper", prompt_style="color-only")
     assert T.instruction(plain, "blue", "right") == "Go to the blue ball."
     assert len(T.all_instructions(paper)) == 15 and len(T.all_instructions(plain)) == 5
@@ -86,6 +90,10 @@ def test_heading_term_rewards_facing_the_goal():
 def test_classify_precedence():
     task = T.get_profile("paper")
     red, green = task.sphere_xy_m[0], task.sphere_xy_m[1]
-    out = T.classify(task, np.array([red, green, (-1.4, 0.0), (0.0, 0.0), (0.0, 0.0)]),
-                     np.array([0, 0, 0, 0, 0]), np.array([1, 1, 1, 1000, 3]))
+    out = T.classify(
+        task,
+        np.array([red, green, (-1.4, 0.0), (0.0, 0.0), (0.0, 0.0)]),
+        np.array([0, 0, 0, 0, 0]),
+        np.array([1, 1, 1, 1000, 3]),
+    )
     assert out == ["success", "wrong_sphere", "out_of_bounds", "timeout", None]

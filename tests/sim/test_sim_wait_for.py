@@ -10,12 +10,28 @@ from common.messages import EpisodeEvent, decode
 
 def test_worker_waits_for_the_evaluator_before_its_first_episode(endpoint: str, start_service) -> None:
     run = "waitfor"
-    with bus.open_session(bus.BusConfig(mode="peer", listen=(endpoint,))) as session, \
-            bus.Inbox(session, keys.episode_all(run)) as events:
+    with (
+        bus.open_session(bus.BusConfig(mode="peer", listen=(endpoint,))) as session,
+        bus.Inbox(session, keys.episode_all(run)) as events,
+    ):
         peer = ["--mode", "peer", "--connect", endpoint, "--listen", "tcp/127.0.0.1:0"]
         start_service("scripted-actor", "--run", run, "--actor", "expert", "--policy", "pursuit", *peer)
-        sim = start_service("sim", "--run", run, "--obs-mode", "state", "--envs", "2", "--episodes", "2",
-                            "--driver", "expert", "--wait-for", "evaluator/expert", *peer)
+        sim = start_service(
+            "sim",
+            "--run",
+            run,
+            "--obs-mode",
+            "state",
+            "--envs",
+            "2",
+            "--episodes",
+            "2",
+            "--driver",
+            "expert",
+            "--wait-for",
+            "evaluator/expert",
+            *peer,
+        )
         with bus.LivenessWatch(session, run, "sim") as sims:
             assert sims.wait_for(bool, timeout_s=60), sim.log()
         time.sleep(2.0)

@@ -11,11 +11,11 @@ import numpy as np
 import pytest
 
 from common import bus, keys
+from common.env import VecEnv
 from common.messages import ActBatch, EpisodeEvent, ObsBatch, decode
 from common.task import episode_spec
 from services.sim import scripted_actor, service
 from services.sim.config import SimConfig
-from common.env import VecEnv
 from services.sim.worker import Rejected, SimWorker
 
 SMALL = (("image_size_px", 32),)
@@ -23,8 +23,14 @@ SMALL = (("image_size_px", 32),)
 
 # ---------------------------------------------------------------------- bus-free
 def _episodes_of(worker_index, num_workers, episodes, envs):
-    cfg = SimConfig(worker_index=worker_index, num_workers=num_workers, episodes=episodes, num_envs=envs,
-                    obs_mode="state", task_overrides=(("max_steps", 1),))
+    cfg = SimConfig(
+        worker_index=worker_index,
+        num_workers=num_workers,
+        episodes=episodes,
+        num_envs=envs,
+        obs_mode="state",
+        task_overrides=(("max_steps", 1),),
+    )
     worker = SimWorker(cfg)
     events = worker.start()
     while not worker.finished:
@@ -62,8 +68,14 @@ def test_actions_are_matched_by_env_id():
     worker = SimWorker(SimConfig(num_envs=3, obs_mode="state", episodes=3))
     worker.start()
     pending = worker.next_batch(0)
-    msg = ActBatch(run="default", worker="sim0", seq=0, actor="expert", env_ids=np.array([2, 0, 1]),
-                   actions=np.array([[0.2, 0.2], [0.0, 0.0], [0.1, 0.1]], dtype=np.float32))
+    msg = ActBatch(
+        run="default",
+        worker="sim0",
+        seq=0,
+        actor="expert",
+        env_ids=np.array([2, 0, 1]),
+        actions=np.array([[0.2, 0.2], [0.0, 0.0], [0.1, 0.1]], dtype=np.float32),
+    )
     np.testing.assert_allclose(worker.check_actions(pending, msg)[:, 0], [0.0, 0.1, 0.2], atol=1e-6)
     msg.env_ids = np.array([0, 1, 5])
     with pytest.raises(Rejected, match="do not match"):
@@ -151,15 +163,28 @@ def test_bad_action_messages_are_counted_never_applied():
         pub = bus.declare_publisher(session, keys.act(run, "expert", "sim0"))
         bg = Background(lambda c, b, stop: service.run(c, b, stop, worker=worker), cfg, bus.embedded_config(hub))
         try:
+
             def answer(seq, ids, actions, worker_id="sim0"):
-                return ActBatch(run=run, worker=worker_id, seq=seq, actor="expert", env_ids=np.asarray(ids),
-                                actions=np.asarray(actions, dtype=np.float32)).encode()
+                return ActBatch(
+                    run=run,
+                    worker=worker_id,
+                    seq=seq,
+                    actor="expert",
+                    env_ids=np.asarray(ids),
+                    actions=np.asarray(actions, dtype=np.float32),
+                ).encode()
 
             first = decode(obs_inbox.get(timeout=30).payload, expect=ObsBatch)
             ids = first.env_ids
             good = np.ones((2, 2))
-            for payload in (b"\x93not msgpack", answer(0, ids, [[np.nan, 0], [0, 0]]), answer(0, ids, np.ones((2, 3))),
-                            answer(0, [0, 7], good), answer(0, ids, good, worker_id="sim9"), answer(99, ids, good)):
+            for payload in (
+                b"\x93not msgpack",
+                answer(0, ids, [[np.nan, 0], [0, 0]]),
+                answer(0, ids, np.ones((2, 3))),
+                answer(0, [0, 7], good),
+                answer(0, ids, good, worker_id="sim9"),
+                answer(99, ids, good),
+            ):
                 pub.put(payload)
             pub.put(answer(0, ids, good))
             second = first
@@ -186,13 +211,15 @@ def test_bad_action_messages_are_counted_never_applied():
 
 def test_pixels_batch_goes_to_another_encoder_when_its_encoder_disappears():
     hub, run = bus.free_tcp_endpoint(), "simroute"
-    cfg = SimConfig(run=run, num_envs=1, episodes=1, obs_mode="pixels", max_steps=3, resend_after_s=30.0,
-                    task_overrides=SMALL)
+    cfg = SimConfig(
+        run=run, num_envs=1, episodes=1, obs_mode="pixels", max_steps=3, resend_after_s=30.0, task_overrides=SMALL
+    )
     with bus.open_session(bus.embedded_config(hub, listen_hub=True)) as session:
         mute_inbox = bus.Inbox(session, keys.obs_for_encoder(run, "mute"))
         mute = bus.Presence(session, run, "encoder", "mute")
-        actor = Background(scripted_actor.run_actor, scripted_actor.ActorConfig(run=run, policy="constant"),
-                           bus.embedded_config(hub))
+        actor = Background(
+            scripted_actor.run_actor, scripted_actor.ActorConfig(run=run, policy="constant"), bus.embedded_config(hub)
+        )
         made: list[SimWorker] = []
 
         def run_sim(c, b, stop):
@@ -229,12 +256,24 @@ def test_pixels_batch_goes_to_another_encoder_when_its_encoder_disappears():
 
 def test_pixels_without_waiting_for_embeddings_runs_with_only_an_actor():
     hub, run = bus.free_tcp_endpoint(), "simnoemb"
-    cfg = SimConfig(run=run, num_envs=2, episodes=0, obs_mode="pixels", wait_emb=False, max_steps=4,
-                    resend_after_s=1.0, task_overrides=SMALL, splits=2)
+    cfg = SimConfig(
+        run=run,
+        num_envs=2,
+        episodes=0,
+        obs_mode="pixels",
+        wait_emb=False,
+        max_steps=4,
+        resend_after_s=1.0,
+        task_overrides=SMALL,
+        splits=2,
+    )
     with bus.open_session(bus.embedded_config(hub, listen_hub=True)) as session:
         with bus.Inbox(session, keys.obs(run, "sim0", keys.NO_ROUTE)) as unrouted:
-            actor = Background(scripted_actor.run_actor, scripted_actor.ActorConfig(run=run, policy="constant"),
-                               bus.embedded_config(hub))
+            actor = Background(
+                scripted_actor.run_actor,
+                scripted_actor.ActorConfig(run=run, policy="constant"),
+                bus.embedded_config(hub),
+            )
             try:
                 stop = threading.Event()
                 timer = _guard(stop, 60.0)
@@ -253,32 +292,67 @@ def test_two_workers_share_the_run_s_episodes_over_one_actor():
     hub, run = bus.free_tcp_endpoint(), "simtwo"
     with bus.open_session(bus.embedded_config(hub, listen_hub=True)) as session:
         with bus.Inbox(session, keys.episode_all(run)) as inbox:
-            actor = Background(scripted_actor.run_actor, scripted_actor.ActorConfig(run=run, policy="pursuit"),
-                               bus.embedded_config(hub))
-            sims = [Background(service.run, SimConfig(run=run, worker_index=i, num_workers=2, episodes=5,
-                                                      num_envs=2, obs_mode="state", resend_after_s=1.0),
-                               bus.embedded_config(hub)) for i in range(2)]
+            actor = Background(
+                scripted_actor.run_actor,
+                scripted_actor.ActorConfig(run=run, policy="pursuit"),
+                bus.embedded_config(hub),
+            )
+            sims = [
+                Background(
+                    service.run,
+                    SimConfig(
+                        run=run,
+                        worker_index=i,
+                        num_workers=2,
+                        episodes=5,
+                        num_envs=2,
+                        obs_mode="state",
+                        resend_after_s=1.0,
+                    ),
+                    bus.embedded_config(hub),
+                )
+                for i in range(2)
+            ]
             try:
                 stats = [s.join(90) for s in sims]
             finally:
                 for bg in (*sims, actor):
                     bg.close()
             time.sleep(0.3)
-            ends = [e for e in (decode(i.payload, expect=EpisodeEvent) for i in iter(inbox.get_nowait, None))
-                    if e.event == "end"]
+            ends = [
+                e
+                for e in (decode(i.payload, expect=EpisodeEvent) for i in iter(inbox.get_nowait, None))
+                if e.event == "end"
+            ]
     assert [s["episodes"] for s in stats] == [3, 2]
-    assert sorted((e.worker, e.episode) for e in ends) == [("sim0", 0), ("sim0", 2), ("sim0", 4), ("sim1", 1), ("sim1", 3)]
+    assert sorted((e.worker, e.episode) for e in ends) == [
+        ("sim0", 0),
+        ("sim0", 2),
+        ("sim0", 4),
+        ("sim1", 1),
+        ("sim1", 3),
+    ]
 
 
 def test_student_flow_obs_to_encoder_to_actor_on_embeddings():
     hub, run = bus.free_tcp_endpoint(), "simstudent"
-    cfg = SimConfig(run=run, num_envs=2, episodes=0, obs_mode="pixels", driver="student", max_steps=5,
-                    resend_after_s=2.0, task_overrides=SMALL)
+    cfg = SimConfig(
+        run=run,
+        num_envs=2,
+        episodes=0,
+        obs_mode="pixels",
+        driver="student",
+        max_steps=5,
+        resend_after_s=2.0,
+        task_overrides=SMALL,
+    )
     with bus.open_session(bus.embedded_config(hub, listen_hub=True)):
         encoder = Background(scripted_actor.run_echo_encoder, run, "enc0", bus.embedded_config(hub))
-        student = Background(scripted_actor.run_actor,
-                             scripted_actor.ActorConfig(run=run, actor="student", policy="constant", source="emb"),
-                             bus.embedded_config(hub))
+        student = Background(
+            scripted_actor.run_actor,
+            scripted_actor.ActorConfig(run=run, actor="student", policy="constant", source="emb"),
+            bus.embedded_config(hub),
+        )
         try:
             stop = threading.Event()
             timer = _guard(stop, 60.0)
@@ -341,8 +415,9 @@ def test_workers_spread_evenly_over_encoders_and_fail_over_in_order() -> None:
 def test_a_driver_appearing_gets_the_batch_again_through_the_same_encoder() -> None:
     # The re-publish is for the driver: the encoder that has the batch keeps it; no other encoder gets a copy.
     hub, run = bus.free_tcp_endpoint(), "simkeep"
-    cfg = SimConfig(run=run, num_envs=1, episodes=1, obs_mode="pixels", max_steps=1, resend_after_s=30.0,
-                    task_overrides=SMALL)
+    cfg = SimConfig(
+        run=run, num_envs=1, episodes=1, obs_mode="pixels", max_steps=1, resend_after_s=30.0, task_overrides=SMALL
+    )
     with bus.open_session(bus.embedded_config(hub, listen_hub=True)) as session:
         inboxes = {e: bus.Inbox(session, keys.obs_for_encoder(run, e)) for e in ("a", "b")}
         tokens = [bus.Presence(session, run, "encoder", e) for e in ("a", "b")]
@@ -357,8 +432,11 @@ def test_a_driver_appearing_gets_the_batch_again_through_the_same_encoder() -> N
         try:
             first = decode(inboxes["a"].get(timeout=30).payload, expect=ObsBatch)  # worker 0's stable choice
             assert first.seq == 0
-            actor = Background(scripted_actor.run_actor, scripted_actor.ActorConfig(run=run, policy="constant"),
-                               bus.embedded_config(hub))
+            actor = Background(
+                scripted_actor.run_actor,
+                scripted_actor.ActorConfig(run=run, policy="constant"),
+                bus.embedded_config(hub),
+            )
             again = inboxes["a"].get(timeout=30)
             assert again is not None and decode(again.payload, expect=ObsBatch).seq == 0
             assert inboxes["b"].get(timeout=1.0) is None
