@@ -104,6 +104,8 @@ class Student:
 
     def __init__(self, cfg: StudentConfig, node: node_mod.Node, acting: Acting | None) -> None:
         self.cfg, self.node, self.acting = cfg, node, acting
+        self.emb_box: bus.Inbox | None = None
+        """The embedding inbox (drop-oldest), declared by run(); its drops are counted there."""
         self.seen_stream: set[tuple[str, int]] = set()
         """(model id, dim) of every embedding stream answered so far: an update must fit all of them."""
         self.versions: dict[int, int] = {}
@@ -169,11 +171,15 @@ class Student:
 
     # --- status -----------------------------------------------------------------------------------------
 
+    @property
+    def dropped(self) -> int:
+        return self.emb_box.dropped if self.emb_box is not None else 0
+
     def info(self) -> dict:
         """Beside the counters in `vlnav status` (runs on a zenoh thread: copies, no live dicts)."""
         return {
             "versions": dict(self.versions),
-            "dropped_batches": self._dropped(),
+            "dropped_batches": self.dropped,
             "policy_version": None if self.acting is None else self.acting.version,
         }
 
@@ -187,7 +193,7 @@ class Student:
             refused_updates=c["refused_updates"],
             stale_updates=c["stale_updates"],
             decode_errors=c["malformed"],
-            dropped_batches=self.emb_box.dropped if self.emb_box else 0,
+            dropped_batches=self.dropped,
             versions=dict(self.versions),
         )
 

@@ -25,7 +25,7 @@ from pathlib import Path
 from typing import IO, TYPE_CHECKING
 
 from common import bus
-from common.cli import save_config
+from common.cli import InProcess, save_config
 from common.errors import RuntimeFailure
 
 if TYPE_CHECKING:
@@ -48,7 +48,7 @@ class Child:
     name: str
     """Unique label in this launcher, also the log file's stem."""
     argv: list[str]
-    proc: subprocess.Popen
+    proc: subprocess.Popen[bytes] | InThread
     log_path: Path
     log_file: IO[bytes]
     service: str | None = None
@@ -63,6 +63,39 @@ class Child:
             text = self.log_path.read_text(errors="replace").splitlines()
             return "\n".join(text[-lines:])
         return "(no log)"
+
+
+class InThread:
+    """What the launcher uses of a ``subprocess.Popen``, for a service running as a thread of this process
+    (serial mode, ``common.cli.InProcess``): SIGTERM and SIGKILL both set its stop event."""
+
+    def __init__(self, runner: InProcess, log_path: Path) -> None:
+        self.runner, self.log_path = runner, log_path
+        self.pid = os.getpid()
+        self.returncode: int | None = None
+
+    def poll(self) -> int | None:
+        if self.runner.alive():
+            return None
+        if self.returncode is None:
+            self.returncode = 0 if self.runner.error is None else 1
+            if self.runner.error is not None:
+                with open(self.log_path, "a") as f:
+                    f.write(f"error: {self.runner.error}\n")
+        return self.returncode
+
+    def send_signal(self, _signum: int) -> None:
+        self.runner.stop_event.set()
+
+    def kill(self) -> None:
+        self.runner.stop_event.set()
+
+    def wait(self, timeout: float | None = None) -> int:
+        self.runner.thread.join(timeout)
+        code = self.poll()
+        if code is None:
+            raise subprocess.TimeoutExpired(self.runner.name, timeout or 0.0)
+        return code
 
 
 def vlnav_argv(*args: str) -> list[str]:
@@ -90,7 +123,11 @@ class Launcher:
         term_timeout_s: float = 10.0,
         env: dict[str, str] | None = None,
         config_dir: Path | None = None,
+        serial: bool = False,
     ) -> None:
+        """``serial``: services of the stack description run as threads of this process (the same command
+        bodies, each with its own stop event) instead of child processes: for tests, where a process start
+        per service costs more than the work."""
         self.log_dir = Path(log_dir)
         self.log_dir.mkdir(parents=True, exist_ok=True)
         self.config_dir = Path(config_dir) if config_dir is not None else self.log_dir / "configs"
@@ -104,6 +141,7 @@ class Launcher:
         # with 2 threads and 1.4 ms with 1. Users can still set their own.
         self.env.setdefault("OMP_NUM_THREADS", "1")
         self.env.setdefault("MKL_NUM_THREADS", "1")
+        self.serial = serial
         self.children: dict[str, Child] = {}
         self._lock = threading.Lock()
 
@@ -137,7 +175,24 @@ class Launcher:
         """Start one service of the stack description: its config goes to ``<config_dir>/<name>.json`` and
         the child runs `vlnav <command> --config <that file>` (plus the peer bus options if it joins the bus)."""
         path = save_config(svc.config, self.config_dir / f"{svc.name}.json")
+        if self.serial:
+            return self._start_in_thread(svc, path)
         return self.start(svc.name, vlnav_argv(*svc.argv(path)), service=svc.kind, bus_args=svc.joins_bus)
+
+    def _start_in_thread(self, svc: Service, config_path: Path) -> Child:
+        if svc.name in self.children and self.children[svc.name].alive():
+            raise LaunchError(f"a service named {svc.name!r} is already running")
+        _, cmd = svc.command
+        log_path = self.log_dir / f"{svc.name}.log"
+        log_path.write_text(f"in-process (serial mode) from {config_path}; its log lines are this process's\n")
+        runner = InProcess(cmd, svc.config, bus.embedded_config(self.hub) if svc.joins_bus else None, svc.name)
+        child = Child(
+            svc.name, svc.argv(config_path), InThread(runner, log_path), log_path, open(log_path, "ab"), svc.kind
+        )  # noqa: SIM115 - closed in _reap
+        with self._lock:
+            self.children[svc.name] = child
+        log.info("started %s in this process (serial mode)", svc.name)
+        return child
 
     def run_job(self, svc: Service, timeout_s: float, stop: threading.Event | None = None) -> Child:
         """Start a service that runs to its end (reencode, train) and wait for it; a LaunchError when it

@@ -15,7 +15,7 @@ from services.stack.launcher import Launcher, hub_session
 PLACEMENT = ("worker", "env_id")
 
 
-def _run(tmp_path, run, workers, envs):
+def _run(tmp_path, run, workers, envs, serial=False):
     cfg = EvalConfig(
         run=run,
         driver="expert",
@@ -28,7 +28,7 @@ def _run(tmp_path, run, workers, envs):
         timeout_s=240,
     )
     seen = []
-    with hub_session() as (session, hub), Launcher(tmp_path / run, hub) as launcher:
+    with hub_session() as (session, hub), Launcher(tmp_path / run, hub, serial=serial) as launcher:
         records = evaluate(session, cfg, threading.Event(), launcher, lambda d, n, ok: seen.append(d))
         assert launcher.children == {}, "embedded services must be stopped after the evaluation"
     assert seen[-1] == 8
@@ -44,6 +44,18 @@ def test_one_and_two_workers_agree(tmp_path):
     assert strip[0] == strip[1]
     assert json.dumps(summarize(one)) == json.dumps(summarize(two))
     assert summarize(one)["success_rate"] > 0.5  # the scripted pursuit expert reaches most targets
+
+
+def test_serial_mode_runs_the_same_stack_in_this_process(tmp_path):
+    """The same stack description, its services as threads of this process: the same records."""
+    serial = _run(tmp_path, "s1", workers=2, envs=2, serial=True)
+    procs = _run(tmp_path, "p1", workers=2, envs=2)
+    assert [{k: v for k, v in r.items() if k not in PLACEMENT} for r in serial] == [
+        {k: v for k, v in r.items() if k not in PLACEMENT} for r in procs
+    ]
+    assert (tmp_path / "s1" / "configs" / "s1-sim0.json").is_file()  # the run records each service's config
+    assert "in-process" in (tmp_path / "s1" / "s1-sim0.log").read_text()
+    assert not [t.name for t in threading.enumerate() if t.name.startswith("vlnav-")]  # every service stopped
 
 
 def test_auto_uses_running_services(tmp_path):

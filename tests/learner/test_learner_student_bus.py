@@ -101,7 +101,11 @@ def test_student_answers_every_batch_with_its_ids(tmp_path, endpoint, start_serv
                 assert r.key == keys.act(run, "student", msg.worker)
                 got[(msg.worker, msg.seq)] = msg
         answers.close()
+        (info,) = [i for i in bus.query_info(session, run, timeout_s=2.0) if i.get("service") == "student"]
     assert set(got) == set(sent), svc.log_path.read_text()
+    # What `vlnav status` shows: every counter, zeros included, and the student's own figures.
+    assert info["stats"]["answered"] == len(sent) and info["stats"]["dropped_batches"] == 0, info
+    assert "callback error" not in svc.log_path.read_text()
     for k, reply in got.items():
         assert reply.actor == "student" and reply.policy_version == 7
         assert reply.env_ids.tolist() == sent[k].env_ids.tolist()
