@@ -3,12 +3,11 @@
 from __future__ import annotations
 
 import dataclasses
-import subprocess
-import sys
 
 import pytest
 from typer.main import get_command
 from typer.testing import CliRunner
+from vlnav_testing import vlnav
 
 from services.cli import app
 from services.encoder.config import EncoderConfig
@@ -52,23 +51,7 @@ def test_kind_is_an_alias_of_embedding_kind() -> None:
 
 
 def test_an_unknown_tiny_model_is_one_line_and_exit_2() -> None:
-    proc = subprocess.run(
-        [
-            sys.executable,
-            "-c",
-            "from services.cli import main; main()",
-            "encoder",
-            "--model",
-            "tiny-sigclip",
-            "--mode",
-            "peer",
-            "--listen",
-            "tcp/127.0.0.1:0",
-        ],
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
+    proc = vlnav("encoder", "--model", "tiny-sigclip", "--mode", "peer", "--listen", "tcp/127.0.0.1:0", check=False)
     assert proc.returncode == 2
     assert proc.stderr.strip().splitlines() == [
         "error: unknown tiny model 'tiny-sigclip'; built-in tiny models: tiny-siglip, tiny-clip, tiny-vilt"

@@ -5,8 +5,6 @@ from __future__ import annotations
 
 import logging
 import signal
-import subprocess
-import sys
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -14,6 +12,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from vlnav_testing import vlnav
 
 from common import bus, keys
 from common.messages import EmbBatch, ObsBatch, decode
@@ -201,24 +200,17 @@ def test_killing_a_replica_mid_run_loses_nothing(mesh: dict) -> None:
 
 def test_cli_fails_fast_on_unavailable_model() -> None:
     t0 = time.monotonic()
-    proc = subprocess.run(
-        [
-            sys.executable,
-            "-c",
-            "from services.cli import main; main()",
-            "encoder",
-            "--model",
-            "google/siglip-so400m-patch14-384",
-            "--device",
-            "cpu",
-            "--mode",
-            "peer",
-            "--listen",
-            "tcp/127.0.0.1:0",
-        ],
-        capture_output=True,
-        text=True,
-        timeout=120,
+    proc = vlnav(
+        "encoder",
+        "--model",
+        "google/siglip-so400m-patch14-384",
+        "--device",
+        "cpu",
+        "--mode",
+        "peer",
+        "--listen",
+        "tcp/127.0.0.1:0",
+        check=False,
     )
     assert proc.returncode == 2
     assert "huggingface-cli download" in proc.stderr and "tiny-siglip" in proc.stderr

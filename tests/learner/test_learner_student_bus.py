@@ -12,6 +12,7 @@ from common import bus, keys
 from common.messages import ActBatch, EmbBatch, decode
 from services.learner.checkpoint import save_checkpoint, to_policy_update
 from services.learner.model import BCPolicy
+from services.stack.launcher import peer_args
 
 DIM = 12
 MODEL_ID = "tiny-siglip"
@@ -58,7 +59,7 @@ def _emb(run: str, worker: str, seq: int, env_ids, model_id: str = MODEL_ID, dim
 
 
 def _peer(hub: str) -> list[str]:
-    return ["--mode", "peer", "--connect", hub, "--listen", "tcp/127.0.0.1:0", "--log-level", "info"]
+    return [*peer_args(hub), "--log-level", "info"]
 
 
 def _wait_student(session, run: str, svc, timeout_s: float = 90.0) -> None:

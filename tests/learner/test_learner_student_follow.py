@@ -9,10 +9,11 @@ import time
 from common import bus, keys
 from common.messages import ActBatch, decode
 from services.bench.learner import publish_stream
+from services.stack.launcher import peer_args
 
 
 def _peer(hub: str) -> list[str]:
-    return ["--mode", "peer", "--connect", hub, "--listen", "tcp/127.0.0.1:0", "--log-level", "info"]
+    return [*peer_args(hub), "--log-level", "info"]
 
 
 def test_student_follows_the_online_learner(tmp_path, endpoint, start_service):

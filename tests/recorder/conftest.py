@@ -15,6 +15,8 @@ from typing import Any
 
 import pytest
 
+from services.stack.launcher import peer_args
+
 VLNAV = [sys.executable, "-m", "services"]
 RUN = "rectest"
 ENVS = 4
@@ -38,12 +40,7 @@ def start_recorder(hub: str, run: str, out: Path, log_path: Path, *extra: str) -
         run,
         "--out",
         str(out),
-        "--mode",
-        "peer",
-        "--connect",
-        hub,
-        "--listen",
-        "tcp/127.0.0.1:0",
+        *peer_args(hub),
         "--log-level",
         "info",
         *extra,

@@ -12,6 +12,7 @@ import sys
 import threading
 
 from common import bus
+from services.stack.launcher import peer_args
 
 VLNAV = [sys.executable, "-m", "services"]
 
@@ -61,12 +62,7 @@ def test_live_view_serves_transforms_over_websocket(tmp_path):
                 "live",
                 "--port",
                 str(port),
-                "--mode",
-                "peer",
-                "--connect",
-                hub,
-                "--listen",
-                "tcp/127.0.0.1:0",
+                *peer_args(hub),
             ],
             stdout=subprocess.PIPE,
             stderr=open(tmp_path / "live.log", "wb"),

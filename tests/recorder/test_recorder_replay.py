@@ -10,6 +10,7 @@ import time
 import numpy as np
 
 from common import bus, keys
+from services.stack.launcher import peer_args
 
 VLNAV = [sys.executable, "-m", "services"]
 ENVS, STEPS = 4, 40
@@ -32,12 +33,7 @@ def test_replay_reproduces_the_recorded_batches_byte_for_byte(recorded):
                 "replayed",
                 "--route",
                 "encX",
-                "--mode",
-                "peer",
-                "--connect",
-                hub,
-                "--listen",
-                "tcp/127.0.0.1:0",
+                *peer_args(hub),
             ],
             capture_output=True,
             text=True,

@@ -9,6 +9,7 @@ import sys
 import time
 
 from common import bus, keys
+from services.stack.launcher import peer_args
 
 VLNAV = [sys.executable, "-m", "services"]
 RUN = "recsim"
@@ -19,7 +20,7 @@ def test_recording_a_real_sim_run_keeps_every_batch(tmp_path):
     from services.bench import recorder as bench
 
     hub = bus.free_tcp_endpoint()
-    peer = ["--mode", "peer", "--connect", hub, "--listen", "tcp/127.0.0.1:0"]
+    peer = peer_args(hub)
     procs = []
     with (
         bus.open_session(bus.embedded_config(hub, listen_hub=True)) as session,

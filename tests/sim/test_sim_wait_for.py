@@ -6,6 +6,7 @@ import time
 
 from common import bus, keys
 from common.messages import EpisodeEvent, decode
+from services.stack.launcher import peer_args
 
 
 def test_worker_waits_for_the_evaluator_before_its_first_episode(endpoint: str, start_service) -> None:
@@ -14,7 +15,7 @@ def test_worker_waits_for_the_evaluator_before_its_first_episode(endpoint: str, 
         bus.open_session(bus.BusConfig(mode="peer", listen=(endpoint,))) as session,
         bus.Inbox(session, keys.episode_all(run)) as events,
     ):
-        peer = ["--mode", "peer", "--connect", endpoint, "--listen", "tcp/127.0.0.1:0"]
+        peer = peer_args(endpoint)
         start_service("scripted-actor", "--run", run, "--actor", "expert", "--policy", "pursuit", *peer)
         sim = start_service(
             "sim",

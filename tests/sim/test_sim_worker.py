@@ -120,6 +120,16 @@ class Background:
         self.thread.join(10)
 
 
+def _run_guarded(cfg: SimConfig, hub: str, seconds: float = 60.0) -> tuple[dict, threading.Event]:
+    """Run the worker in this thread on the mesh of ``hub``, stopped after ``seconds`` at the latest."""
+    stop = threading.Event()
+    timer = _guard(stop, seconds)
+    try:
+        return service.run(cfg, bus.embedded_config(hub), stop), stop
+    finally:
+        timer.cancel()
+
+
 def _guard(stop: threading.Event, seconds: float) -> threading.Timer:
     timer = threading.Timer(seconds, stop.set)
     timer.daemon = True
@@ -275,10 +285,7 @@ def test_pixels_without_waiting_for_embeddings_runs_with_only_an_actor():
                 bus.embedded_config(hub),
             )
             try:
-                stop = threading.Event()
-                timer = _guard(stop, 60.0)
-                stats = service.run(cfg, bus.embedded_config(hub), stop)
-                timer.cancel()
+                stats, _ = _run_guarded(cfg, hub)
             finally:
                 actor.close()
             batches = [decode(i.payload, expect=ObsBatch) for i in iter(unrouted.get_nowait, None)]
@@ -354,10 +361,7 @@ def test_student_flow_obs_to_encoder_to_actor_on_embeddings():
             bus.embedded_config(hub),
         )
         try:
-            stop = threading.Event()
-            timer = _guard(stop, 60.0)
-            stats = service.run(cfg, bus.embedded_config(hub), stop)
-            timer.cancel()
+            stats, stop = _run_guarded(cfg, hub)
         finally:
             student.close()
             encoder.close()
