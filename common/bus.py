@@ -28,6 +28,7 @@ from typing import Any
 import zenoh
 
 from common import __version__
+from common.closing import Closing
 
 log = logging.getLogger(__name__)
 
@@ -194,7 +195,7 @@ class Received:
     t_ns: int
 
 
-class Inbox:
+class Inbox(Closing):
     """A callback subscriber that hands samples to the consuming thread through a queue.
 
     ``maxsize=0`` is unbounded (small control messages). With a bound, ``overflow="block"`` makes a full queue
@@ -203,16 +204,21 @@ class Inbox:
     session is never wedged at close: a blocked callback gives up once the inbox is closed.
     """
 
-    def __init__(self, session: zenoh.Session, key: str, maxsize: int = 0, overflow: str = "block") -> None:
+    def __init__(
+        self, session: zenoh.Session, key: str | tuple[str, ...], maxsize: int = 0, overflow: str = "block"
+    ) -> None:
+        """``key``: one key expression, or several merged into this one queue (``Received.key`` tells which),
+        so one thread can wait on them all."""
         if overflow not in ("block", "drop_oldest"):
             raise ValueError(f"overflow must be block|drop_oldest, got {overflow!r}")
-        self.key = key
+        self.keys = (key,) if isinstance(key, str) else tuple(key)
+        self.key = self.keys[0]
         self._q: queue.Queue[Received] = queue.Queue(maxsize)
         self._overflow = overflow
         self._closed = threading.Event()
         self.received = 0
         self.dropped = 0
-        self._sub = session.declare_subscriber(key, self._on_sample)
+        self._subs = [session.declare_subscriber(k, self._on_sample) for k in self.keys]
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         item = Received(str(sample.key_expr), sample.payload.to_bytes(), time.time_ns())
@@ -248,14 +254,9 @@ class Inbox:
 
     def close(self) -> None:
         self._closed.set()
-        with contextlib.suppress(zenoh.ZError):
-            self._sub.undeclare()
-
-    def __enter__(self) -> Inbox:
-        return self
-
-    def __exit__(self, *exc: Any) -> None:
-        self.close()
+        for sub in self._subs:
+            with contextlib.suppress(zenoh.ZError):
+                sub.undeclare()
 
 
 # --- liveliness and identity ---------------------------------------------------------------------
@@ -273,7 +274,7 @@ def service_identity(service: str, ident: str, run: str) -> dict[str, Any]:
     }
 
 
-class Presence:
+class Presence(Closing):
     """A service's liveliness token plus a queryable that answers who it is and its live counters.
 
     The token (``vlnav/<run>/alive/<service>/<id>``) disappears when the process dies, which is what
@@ -311,12 +312,6 @@ class Presence:
         with contextlib.suppress(zenoh.ZError):
             self._token.undeclare()
 
-    def __enter__(self) -> Presence:
-        return self
-
-    def __exit__(self, *exc: Any) -> None:
-        self.close()
-
 
 def _json_default(o: Any) -> Any:
     if hasattr(o, "tolist"):
@@ -352,7 +347,7 @@ def query_info(session: zenoh.Session, run: str = "*", timeout_s: float = 1.0) -
     return out
 
 
-class LivenessWatch:
+class LivenessWatch(Closing):
     """Keeps the live ids of one service kind current from liveliness PUT/DELETE events."""
 
     def __init__(self, session: zenoh.Session, run: str, service: str) -> None:
@@ -391,12 +386,6 @@ class LivenessWatch:
     def close(self) -> None:
         with contextlib.suppress(zenoh.ZError):
             self._sub.undeclare()
-
-    def __enter__(self) -> LivenessWatch:
-        return self
-
-    def __exit__(self, *exc: Any) -> None:
-        self.close()
 
 
 def free_tcp_endpoint(host: str = "127.0.0.1") -> str:

@@ -18,6 +18,7 @@ import numpy as np
 
 from common import arena
 from common import task as task_mod
+from common.closing import Closing
 from common.task import EpisodeSpec, Task
 from common.vocab import OBS_MODES
 
@@ -61,7 +62,7 @@ class Observation:
     """'left' | 'right' | 'ahead' of the target by the task's direction rule (what the text says)."""
 
 
-class VecEnv:
+class VecEnv(Closing):
     """N independent envs of one task sharing a model and (in pixels mode) one renderer."""
 
     def __init__(self, task: Task, num_envs: int, obs_mode: str = "pixels") -> None:
@@ -122,12 +123,6 @@ class VecEnv:
         for r in self._top_renderers.values():
             r.close()
         self._top_renderers.clear()
-
-    def __enter__(self) -> VecEnv:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
 
     # ------------------------------------------------------------------ episodes
     def reset(self, env_id: int, seed: int, episode: int, *, spec: EpisodeSpec | None = None) -> None:

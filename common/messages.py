@@ -206,6 +206,15 @@ INT_IDS = ("int32", "int64")
 FLOATS = ("float16", "float32", "float64")
 
 
+# Fields every batch of one worker step starts with, and the per-row ids of obs and emb batches (wire order).
+_BATCH_HEAD: dict[str, Any] = {"run": "str", "worker": "str", "seq": "int"}
+_ROW_IDS: dict[str, Any] = {
+    "env_ids": _Arr(INT_IDS, 1),
+    "episodes": _Arr(INT_IDS, 1),
+    "episode_steps": _Arr(INT_IDS, 1),
+}
+
+
 @dataclass(eq=False)
 class ObsBatch(Message):
     """One step of N envs of one sim worker: what the robot sees, plus privileged state for the expert."""
@@ -229,14 +238,10 @@ class ObsBatch(Message):
 
     KIND: ClassVar[str] = "obs"
     SPEC: ClassVar[dict[str, Any]] = {
-        "run": "str",
-        "worker": "str",
-        "seq": "int",
+        **_BATCH_HEAD,
         "driver": "str",
         "profile": "str",
-        "env_ids": _Arr(INT_IDS, 1),
-        "episodes": _Arr(INT_IDS, 1),
-        "episode_steps": _Arr(INT_IDS, 1),
+        **_ROW_IDS,
         "targets": _Arr(("int8", "int32", "int64"), 1),
         "state": _Arr(("float32", "float64"), 2),
         "instructions": "str_list",
@@ -291,15 +296,11 @@ class EmbBatch(Message):
 
     KIND: ClassVar[str] = "emb"
     SPEC: ClassVar[dict[str, Any]] = {
-        "run": "str",
-        "worker": "str",
-        "seq": "int",
+        **_BATCH_HEAD,
         "encoder": "str",
         "model": "str",
         "kind": "str",
-        "env_ids": _Arr(INT_IDS, 1),
-        "episodes": _Arr(INT_IDS, 1),
-        "episode_steps": _Arr(INT_IDS, 1),
+        **_ROW_IDS,
         "emb": _Arr(FLOATS, 2),
         "t_obs_ns": "int",
         "queue_ms": "float",
@@ -333,9 +334,7 @@ class ActBatch(Message):
 
     KIND: ClassVar[str] = "act"
     SPEC: ClassVar[dict[str, Any]] = {
-        "run": "str",
-        "worker": "str",
-        "seq": "int",
+        **_BATCH_HEAD,
         "actor": "str",
         "env_ids": _Arr(INT_IDS, 1),
         "actions": _Arr(("float32", "float64"), 2),

@@ -18,6 +18,7 @@ from typing import Any
 import zenoh
 
 from common import bus, keys
+from common.closing import Closing
 from common.messages import ActBatch, EmbBatch, MessageError, ObsBatch, decode
 
 POLL_S = 0.2
@@ -52,7 +53,7 @@ class RateLimitedLog:
         return False
 
 
-class Node:
+class Node(Closing):
     """One service instance on the bus: ``service`` kind, ``ident`` id, in ``run``."""
 
     def __init__(
@@ -117,12 +118,6 @@ class Node:
             with contextlib.suppress(zenoh.ZError):
                 pub.undeclare()
         self._publishers.clear()
-
-    def __enter__(self) -> Node:
-        return self
-
-    def __exit__(self, *exc: Any) -> None:
-        self.close()
 
     def receive(
         self, box: bus.Inbox, expect: type, timeout_s: float | Callable[[], float] = POLL_S

@@ -157,6 +157,10 @@ class Pki:
     private_key: Path
 
 
+_NEW_EC_KEY = ("-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:prime256v1", "-nodes", "-keyout")
+"""openssl req arguments for a new unencrypted P-256 key, written to the path that follows."""
+
+
 def make_pki(
     directory: str | Path,
     names: tuple[str, ...] = ("localhost",),
@@ -175,12 +179,7 @@ def make_pki(
         _openssl(
             "req",
             "-x509",
-            "-newkey",
-            "ec",
-            "-pkeyopt",
-            "ec_paramgen_curve:prime256v1",
-            "-nodes",
-            "-keyout",
+            *_NEW_EC_KEY,
             ca_key,
             "-out",
             ca,
@@ -196,12 +195,7 @@ def make_pki(
     key, csr, cert, ext = d / f"{stem}.key", d / f"{stem}.csr", d / f"{stem}.pem", d / f"{stem}.ext"
     _openssl(
         "req",
-        "-newkey",
-        "ec",
-        "-pkeyopt",
-        "ec_paramgen_curve:prime256v1",
-        "-nodes",
-        "-keyout",
+        *_NEW_EC_KEY,
         key,
         "-out",
         csr,

@@ -23,6 +23,7 @@ from typing import Any
 
 import numpy as np
 
+from common.closing import Closing
 from services.bench import procs, suite
 from services.bench.config import SimBench
 
@@ -232,7 +233,7 @@ def _actor_process(hub: str, run: str, latency_ms: float) -> None:
     )
 
 
-class ActorProcess:
+class ActorProcess(Closing):
     """The scripted constant actor in a spawned process that listens on a loopback hub; worker runs of
     several rounds connect to it (one start-up for all of them)."""
 
@@ -247,12 +248,6 @@ class ActorProcess:
 
     def close(self) -> None:
         procs.end(self._proc)
-
-    def __enter__(self) -> ActorProcess:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
 
 
 def worker_over_zenoh(

@@ -173,37 +173,25 @@ _SPATIAL_TABLE = (
 )
 _SPATIAL_TEXT = "Sec. Vision-Language Model Selection, text after Table 1"
 
+# Table 1 (same-cell mu, sigma; different-cell mu, sigma) and the text's relative difference, row by row.
+_SPATIAL_ROWS = (
+    ("vilt", "ViLT (VQA)", 0.0380, 0.0374, 0.0442, 0.0447, 16.3),
+    ("clip", "CLIP (ViT-B/32)", 0.0276, 0.0130, 0.0312, 0.0144, 13.0),
+    ("siglip", "SigLIP (So400M-Patch14-384)", 0.0245, 0.0118, 0.0310, 0.0145, 26.5),
+)
+
 SPATIAL_PROBE: dict[str, PaperSpatialProbe] = {
-    "vilt": PaperSpatialProbe(
-        model="ViLT (VQA)",
-        family="vilt",
-        same_mean=0.0380,  # Table 1, ViLT, Same Cell, mu
-        same_std=0.0374,  # Table 1, ViLT, Same Cell, sigma
-        diff_mean=0.0442,  # Table 1, ViLT, Different Cell, mu
-        diff_std=0.0447,  # Table 1, ViLT, Different Cell, sigma
-        relative_difference_pct=16.3,  # _SPATIAL_TEXT: "ViLT (16.3% difference)"
+    family: PaperSpatialProbe(
+        model,
+        family,
+        same_m,
+        same_s,
+        diff_m,
+        diff_s,
+        rel,
         source=_SPATIAL_TABLE + "; relative difference: " + _SPATIAL_TEXT,
-    ),
-    "clip": PaperSpatialProbe(
-        model="CLIP (ViT-B/32)",
-        family="clip",
-        same_mean=0.0276,  # Table 1, CLIP, Same Cell, mu
-        same_std=0.0130,  # Table 1, CLIP, Same Cell, sigma
-        diff_mean=0.0312,  # Table 1, CLIP, Different Cell, mu
-        diff_std=0.0144,  # Table 1, CLIP, Different Cell, sigma
-        relative_difference_pct=13.0,  # _SPATIAL_TEXT: "CLIP (13.0% difference)"
-        source=_SPATIAL_TABLE + "; relative difference: " + _SPATIAL_TEXT,
-    ),
-    "siglip": PaperSpatialProbe(
-        model="SigLIP (So400M-Patch14-384)",
-        family="siglip",
-        same_mean=0.0245,  # Table 1, SigLIP, Same Cell, mu
-        same_std=0.0118,  # Table 1, SigLIP, Same Cell, sigma
-        diff_mean=0.0310,  # Table 1, SigLIP, Different Cell, mu
-        diff_std=0.0145,  # Table 1, SigLIP, Different Cell, sigma
-        relative_difference_pct=26.5,  # _SPATIAL_TEXT: "SigLIP ... (26.5% difference)"
-        source=_SPATIAL_TABLE + "; relative difference: " + _SPATIAL_TEXT,
-    ),
+    )
+    for family, model, same_m, same_s, diff_m, diff_s, rel in _SPATIAL_ROWS
 }
 
 #: BC training loss: the paper's text, and the authors' logged values by epoch (reference-code.md, "BC policy").

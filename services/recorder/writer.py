@@ -32,6 +32,7 @@ import numpy as np
 
 from common import messages
 from common import recording_schema as schema
+from common.closing import Closing
 from common.errors import UserError
 from common.messages import ActBatch, EpisodeEvent, MessageError, ObsBatch
 from common.node import RateLimitedLog
@@ -508,7 +509,7 @@ def file_name(run: str, index: int) -> str:
     return f"{run}_{index:03d}.mcap"
 
 
-class Recording:
+class Recording(Closing):
     """A run recorded into ``<out_dir>/<run>_000.mcap``, ``_001``, ...: a new file (with its own
     foxglove.Context) when the current one reaches ``max_file_bytes`` or ``max_file_episodes`` episode ends.
 
@@ -601,9 +602,3 @@ class Recording:
     def close(self) -> None:
         if self._writer is not None:
             self._finish()
-
-    def __enter__(self) -> Recording:
-        return self
-
-    def __exit__(self, *exc: Any) -> None:
-        self.close()

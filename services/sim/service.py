@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import contextlib
 import logging
-import queue
 import threading
 import time
 from typing import Any
@@ -47,7 +46,8 @@ def run(
             encoders = declared.enter_context(bus.LivenessWatch(session, cfg.run, "encoder"))
             drivers = declared.enter_context(bus.LivenessWatch(session, cfg.run, cfg.driver_kind))
             mail = declared.enter_context(
-                Mailbox(session, keys.act(cfg.run, cfg.driver, cfg.ident), keys.emb(cfg.run, cfg.ident))
+                # Actions and embeddings in one queue, so one thread waits on both.
+                bus.Inbox(session, (keys.act(cfg.run, cfg.driver, cfg.ident), keys.emb(cfg.run, cfg.ident)))
             )
             events = bus.declare_publisher(session, keys.episode(cfg.run, cfg.ident))
             declared.callback(events.undeclare)
@@ -87,42 +87,6 @@ def wait_for_services(session: zenoh.Session, cfg: SimConfig, stop: threading.Ev
     return True
 
 
-class Mailbox:
-    """Action and embedding batches for this worker, merged into one queue so one thread waits on both."""
-
-    def __init__(self, session: zenoh.Session, act_key: str, emb_key: str) -> None:
-        self._q: queue.Queue[tuple[str, bytes]] = queue.Queue()
-        self._subs = [
-            session.declare_subscriber(act_key, lambda s: self._q.put(("act", s.payload.to_bytes()))),
-            session.declare_subscriber(emb_key, lambda s: self._q.put(("emb", s.payload.to_bytes()))),
-        ]
-
-    def get(self, timeout_s: float) -> tuple[str, bytes] | None:
-        try:
-            return self._q.get(timeout=max(timeout_s, 0.0))
-        except queue.Empty:
-            return None
-
-    def get_nowait(self) -> tuple[str, bytes] | None:
-        try:
-            return self._q.get_nowait()
-        except queue.Empty:
-            return None
-
-    def close(self) -> None:
-        for sub in self._subs:
-            try:
-                sub.undeclare()
-            except zenoh.ZError:
-                logger.debug("subscriber already gone at close")
-
-    def __enter__(self) -> Mailbox:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
-
-
 class BatchLoop:
     """Publishes each group's batch, collects replies, applies complete batches, re-publishes late ones."""
 
@@ -131,7 +95,7 @@ class BatchLoop:
         cfg: SimConfig,
         worker: SimWorker,
         session: zenoh.Session,
-        mail: Mailbox,
+        mail: bus.Inbox,
         encoders: bus.LivenessWatch,
         drivers: bus.LivenessWatch,
         events: zenoh.Publisher,
@@ -156,9 +120,9 @@ class BatchLoop:
         try:
             while self.pending and not self.stop.is_set():
                 self._send_unsent()
-                item = self.mail.get(self._wait_s())
+                item = self.mail.get(max(self._wait_s(), 0.0))
                 while item is not None:
-                    self._handle(*item)
+                    self._handle("act" if item.key == self.mail.keys[0] else "emb", item.payload)
                     # With several groups in flight replies never stop coming: look at stop in between.
                     item = None if self.stop.is_set() else self.mail.get_nowait()
                 self._resend_late()

@@ -365,6 +365,19 @@ def cluster(s: ClusterSettings = ClusterSettings(), replica: int = 0, boot: str 
     def sim(worker_id: str, **kw: Any) -> SimConfig:
         return SimConfig(run=s.run, profile=s.profile, num_envs=s.envs, task_overrides=task, worker_id=worker_id, **kw)
 
+    def stage_sim(worker_id: str, driver: str, episodes: int, seed: int, workers: int, **kw: Any) -> SimConfig:
+        """A replica's worker of a stage, starting once that stage's evaluator listens."""
+        return sim(
+            worker_id,
+            driver=driver,
+            episodes=episodes,
+            seed=seed,
+            worker_index=replica,
+            num_workers=workers,
+            wait_for=(f"evaluator/{driver}",),
+            **kw,
+        )
+
     def collector(driver: str, episodes: int, seed: int, json_name: str) -> EvalConfig:
         return EvalConfig(
             run=s.run,
@@ -386,34 +399,13 @@ def cluster(s: ClusterSettings = ClusterSettings(), replica: int = 0, boot: str 
         ),
         expert(s.run, s.expert_policy, name="expert", ident=f"expert{replica}"),
         recorder(s.run, f"{runs}/demos", name="recorder"),
-        Service(
-            "sim",
-            sim(
-                f"sim{replica}-{boot}",
-                driver="expert",
-                episodes=s.train_episodes,
-                seed=s.train_seed,
-                worker_index=replica,
-                num_workers=s.sims,
-                wait_for=("evaluator/expert",),
-            ),
-            "sim",
-        ),
+        Service("sim", stage_sim(f"sim{replica}-{boot}", "expert", s.train_episodes, s.train_seed, s.sims), "sim"),
         Service("collect", collector("expert", s.train_episodes, s.train_seed, "collect.json")),
         train("train", [f"{runs}/demos"], f"{runs}/bc", s.epochs, None, s.profile, "spatial"),
         student(s.run, f"{runs}/bc", name="student", ident=f"student{replica}"),
         Service(
             "eval-sim",
-            sim(
-                f"eval{replica}-{boot}",
-                driver="student",
-                evaluation=True,
-                episodes=s.eval_episodes,
-                seed=s.eval_seed,
-                worker_index=replica,
-                num_workers=s.eval_sims,
-                wait_for=("evaluator/student",),
-            ),
+            stage_sim(f"eval{replica}-{boot}", "student", s.eval_episodes, s.eval_seed, s.eval_sims, evaluation=True),
             "sim",
         ),
         Service(

@@ -207,40 +207,39 @@ class Pipeline:
             "model": model,
         }
 
-    def evaluate_expert(self) -> list[dict[str, Any]]:
+    def _eval_config(self, name: str, driver: str, **settings: Any) -> EvalConfig:
+        """An embedded evaluation of this pipeline: its seed, episodes, profile, workers and deadline."""
         cfg = self.cfg
-        ecfg = EvalConfig(
-            run=f"{self.run}-eval-expert",
-            driver="expert",
+        return EvalConfig(
+            run=f"{self.run}-eval-{name}",
+            driver=driver,
             episodes=cfg.eval_episodes,
             seed=cfg.eval_seed,
             profile=cfg.profile,
-            expert_policy=cfg.expert_policy,
-            expert_checkpoint=cfg.expert_checkpoint,
             num_workers=cfg.num_workers,
             num_envs=cfg.envs_for(cfg.eval_episodes),
             timeout_s=cfg.timeout_s,
             embedded="always",
+            **settings,
+        )
+
+    def evaluate_expert(self) -> list[dict[str, Any]]:
+        cfg = self.cfg
+        ecfg = self._eval_config(
+            "expert", "expert", expert_policy=cfg.expert_policy, expert_checkpoint=cfg.expert_checkpoint
         )
         with self.ui.stage("evaluate expert", cfg.eval_episodes) as update:
             return self._evaluate(ecfg, update)
 
     def evaluate_student(self, v: Variant) -> list[dict[str, Any]]:
         cfg = self.cfg
-        ecfg = EvalConfig(
-            run=f"{self.run}-eval-{_slug(v)}",
-            driver="student",
-            episodes=cfg.eval_episodes,
-            seed=cfg.eval_seed,
-            profile=cfg.profile,
+        ecfg = self._eval_config(
+            _slug(v),
+            "student",
             prompt_style=v.prompt_style,
             checkpoint=Path(self.trained[v.label]["checkpoint"]),
             model=v.model or cfg.model,
             embedding_kind=v.kind,
-            num_workers=cfg.num_workers,
-            num_envs=cfg.envs_for(cfg.eval_episodes),
-            timeout_s=cfg.timeout_s,
-            embedded="always",
         )
         with self.ui.stage(f"evaluate student {v.short}", cfg.eval_episodes) as update:
             return self._evaluate(ecfg, update)

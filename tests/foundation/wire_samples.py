@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 
 from common.messages import ActBatch, EmbBatch, EpisodeEvent, Message, ObsBatch, PolicyUpdate
@@ -11,6 +13,20 @@ def all_messages() -> list[Message]:
     rng = np.random.default_rng(7)
     n = 4
     ids = np.array([3, 0, 7, 1], np.int64)
+    start = EpisodeEvent(
+        run="r1",
+        worker="w0",
+        event="start",
+        episode=42,
+        seed=0,
+        env_id=7,
+        target=2,
+        target_name="blue",
+        start_pose=[-1.0, 0.1, 0.5],
+        driver="expert",
+        profile="paper",
+        t_ns=1,
+    )
     return [
         ObsBatch(
             run="r1",
@@ -67,32 +83,10 @@ def all_messages() -> list[Message]:
             policy_version=3,
             t_ns=300,
         ),
-        EpisodeEvent(
-            run="r1",
-            worker="w0",
-            event="start",
-            episode=42,
-            seed=0,
-            env_id=7,
-            target=2,
-            target_name="blue",
-            start_pose=[-1.0, 0.1, 0.5],
-            driver="expert",
-            profile="paper",
-            t_ns=1,
-        ),
-        EpisodeEvent(
-            run="r1",
-            worker="w0",
+        start,
+        dataclasses.replace(
+            start,
             event="end",
-            episode=42,
-            seed=0,
-            env_id=7,
-            target=2,
-            target_name="blue",
-            start_pose=[-1.0, 0.1, 0.5],
-            driver="expert",
-            profile="paper",
             outcome="success",
             steps=113,
             ret=-12.5,
