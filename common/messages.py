@@ -249,6 +249,35 @@ class ObsBatch(Message):
         "t_ns": "int",
     }
 
+    @classmethod
+    def from_observation(
+        cls,
+        obs: Any,
+        run: str,
+        worker: str,
+        seq: int,
+        driver: str,
+        profile: str,
+        episodes: np.ndarray,
+        env_ids: np.ndarray | None = None,
+    ) -> ObsBatch:
+        """The batch a sim worker publishes for ``obs``, a ``common.env.Observation`` (``env_ids`` default:
+        the observation's own)."""
+        return cls(
+            run=run,
+            worker=worker,
+            seq=seq,
+            driver=driver,
+            profile=profile,
+            env_ids=obs.env_ids if env_ids is None else env_ids,
+            episodes=episodes,
+            episode_steps=obs.episode_steps.astype(np.int32),
+            targets=obs.targets,
+            state=obs.state,
+            instructions=list(obs.instructions),
+            images=obs.images,
+        )
+
     def validate(self) -> None:
         n = len(self.env_ids)
         _rows(
@@ -412,6 +441,33 @@ class EpisodeEvent(Message):
         for name in ("ret", "path_length", "straight_line", "final_distance"):
             if not math.isfinite(getattr(self, name)):
                 raise MessageError(f"episode.{name}: not finite")
+
+    @classmethod
+    def from_summary(
+        cls, run: str, worker: str, event: str, summary: dict[str, Any], driver: str, profile: str
+    ) -> EpisodeEvent:
+        """The start or end event of an episode from its env's ``episode_summary`` (common/env.py): a start
+        carries the start and the straight-line distance, an end the outcome and the statistics too."""
+        end = event == "end"
+        return cls(
+            run=run,
+            worker=worker,
+            event=event,
+            episode=summary["episode"],
+            seed=summary["seed"],
+            env_id=summary["env_id"],
+            target=summary["target"],
+            target_name=summary["target_name"],
+            start_pose=summary["start_pose"],
+            driver=driver,
+            profile=profile,
+            outcome=summary["outcome"] if end else None,
+            steps=summary["steps"] if end else 0,
+            ret=summary["return"] if end else 0.0,
+            path_length=summary["path_length"] if end else 0.0,
+            straight_line=summary["straight_line"],
+            final_distance=summary["final_distance"] if end else summary["straight_line"],
+        )
 
     def to_record(self) -> dict[str, Any]:
         """The evaluator's episode record (services/evaluator/metrics.py)."""

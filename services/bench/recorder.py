@@ -89,22 +89,9 @@ def drive(
         nonlocal next_episode
         episode_of[i] = next_episode
         env.reset(i, 0, next_episode)
-        spec = task_mod.episode_spec(task, 0, next_episode)
         put(
             "episode",
-            EpisodeEvent(
-                run=run,
-                worker=worker,
-                event="start",
-                episode=next_episode,
-                seed=0,
-                env_id=i,
-                target=spec.target,
-                target_name=task.sphere_names[spec.target],
-                start_pose=[spec.x, spec.y, spec.yaw],
-                driver="expert",
-                profile=profile,
-            ).encode(),
+            EpisodeEvent.from_summary(run, worker, "start", env.episode_summary(i), "expert", profile).encode(),
         )
         next_episode += 1
 
@@ -144,29 +131,9 @@ def drive(
             for i in range(envs):
                 s = env.episode_summary(i)
                 if s["steps"] >= episode_len or env.done[i]:
-                    outcome = "success" if episode_of[i] % 2 == 0 else "timeout"
-                    put(
-                        "episode",
-                        EpisodeEvent(
-                            run=run,
-                            worker=worker,
-                            event="end",
-                            episode=int(episode_of[i]),
-                            seed=0,
-                            env_id=i,
-                            target=s["target"],
-                            target_name=s["target_name"],
-                            start_pose=s["start_pose"],
-                            driver="expert",
-                            profile=profile,
-                            outcome=outcome,
-                            steps=s["steps"],
-                            ret=s["return"],
-                            path_length=s["path_length"],
-                            straight_line=s["straight_line"],
-                            final_distance=s["final_distance"],
-                        ).encode(),
-                    )
+                    # Cut short by the benchmark: an outcome stands in for the one the episode did not reach.
+                    s["outcome"] = s["outcome"] or ("success" if episode_of[i] % 2 == 0 else "timeout")
+                    put("episode", EpisodeEvent.from_summary(run, worker, "end", s, "expert", profile).encode())
                     start(env, i)
     elapsed = time.perf_counter() - t0
     for p in pubs.values():
@@ -183,20 +150,7 @@ def drive(
 
 def obs_batch(o: Any, run: str, worker: str, seq: int, episodes: np.ndarray, profile: str = "paper") -> ObsBatch:
     """The ObsBatch a sim worker driven by the expert publishes for observation ``o`` of a VecEnv."""
-    return ObsBatch(
-        run=run,
-        worker=worker,
-        seq=seq,
-        driver="expert",
-        profile=profile,
-        env_ids=o.env_ids,
-        episodes=episodes,
-        episode_steps=o.episode_steps.astype(np.int32),
-        targets=o.targets,
-        state=o.state,
-        instructions=o.instructions,
-        images=o.images,
-    )
+    return ObsBatch.from_observation(o, run, worker, seq, "expert", profile, episodes)
 
 
 def start_recorder(hub: str, run: str, out_dir: str | Path, *extra: str, log_file: Any = None) -> subprocess.Popen:

@@ -109,19 +109,8 @@ class SimWorker:
         # a seq names its group and a group's next batch is seq + splits.
         seq = self._group_batches[group] * len(self.groups) + group
         self._group_batches[group] += 1
-        batch = ObsBatch(
-            run=self.cfg.run,
-            worker=self.cfg.ident,
-            seq=seq,
-            driver=self.cfg.driver,
-            profile=self.task.name,
-            env_ids=ids,
-            episodes=self._episode[ids].copy(),
-            episode_steps=obs.episode_steps.astype(np.int32),
-            targets=obs.targets,
-            state=obs.state,
-            instructions=list(obs.instructions),
-            images=obs.images,
+        batch = ObsBatch.from_observation(
+            obs, self.cfg.run, self.cfg.ident, seq, self.cfg.driver, self.task.name, self._episode[ids].copy(), ids
         )
         self.next_seq = max(self.next_seq, seq + 1)
         self.counters["batches"] += 1
@@ -199,26 +188,7 @@ class SimWorker:
         return self._event("start", self.env.episode_summary(env_id))
 
     def _event(self, kind: str, summary: dict[str, Any]) -> EpisodeEvent:
-        end = kind == "end"
-        return EpisodeEvent(
-            run=self.cfg.run,
-            worker=self.cfg.ident,
-            event=kind,
-            episode=summary["episode"],
-            seed=summary["seed"],
-            env_id=summary["env_id"],
-            target=summary["target"],
-            target_name=summary["target_name"],
-            start_pose=summary["start_pose"],
-            driver=self.cfg.driver,
-            profile=self.task.name,
-            outcome=summary["outcome"] if end else None,
-            steps=summary["steps"] if end else 0,
-            ret=summary["return"] if end else 0.0,
-            path_length=summary["path_length"] if end else 0.0,
-            straight_line=summary["straight_line"],
-            final_distance=summary["final_distance"] if end else summary["straight_line"],
-        )
+        return EpisodeEvent.from_summary(self.cfg.run, self.cfg.ident, kind, summary, self.cfg.driver, self.task.name)
 
 
 def _episode_source(cfg: SimConfig) -> Iterator[int]:

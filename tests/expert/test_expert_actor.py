@@ -26,19 +26,7 @@ def _obs_batch(
             env.reset(i, 7, i)
         o = env.observe()
     ids = np.asarray(env_ids if env_ids is not None else list(range(n)), dtype=np.int64)
-    return ObsBatch(
-        run=run,
-        worker=worker,
-        seq=seq,
-        driver="expert",
-        profile=profile,
-        env_ids=ids,
-        episodes=np.arange(n, dtype=np.int64),
-        episode_steps=o.episode_steps.astype(np.int32),
-        targets=o.targets,
-        state=o.state,
-        instructions=o.instructions,
-    )
+    return ObsBatch.from_observation(o, run, worker, seq, "expert", profile, np.arange(n, dtype=np.int64), ids)
 
 
 def test_actor_core_answers_and_rejects() -> None:
