@@ -1,4 +1,6 @@
-"""Helpers every test area shares: running `vlnav` commands as real processes.
+"""What every test area shares, as a pytest plugin (tests/conftest.py loads it with ``pytest_plugins``): running
+`vlnav` commands as real processes (``vlnav``, ``Service``) and the fixtures ``endpoint`` (a free loopback
+endpoint) and ``start_service`` (a `vlnav` service stopped at teardown).
 
 A module of its own (not conftest.py) because several test folders have a conftest.py, and a spawned child
 importing "conftest" would find whichever comes first on its sys.path.
@@ -10,7 +12,10 @@ import os
 import subprocess
 import sys
 import time
+from collections.abc import Iterator
 from pathlib import Path
+
+import pytest
 
 VLNAV = [sys.executable, "-m", "services"]
 """The `vlnav` command, run by the interpreter running the tests."""
@@ -51,3 +56,25 @@ class Service:
     def log(self) -> str:
         self._log.flush()
         return self.log_path.read_text()
+
+
+@pytest.fixture
+def endpoint() -> str:
+    from common.bus import free_tcp_endpoint
+
+    return free_tcp_endpoint()
+
+
+@pytest.fixture
+def start_service(tmp_path: Path) -> Iterator:
+    """``start_service("router", "--listen", ep)`` runs a `vlnav` service; every one is stopped at teardown."""
+    started: list[Service] = []
+
+    def start(*args: str, env: dict | None = None) -> Service:
+        svc = Service(*args, log_dir=tmp_path, env=env)
+        started.append(svc)
+        return svc
+
+    yield start
+    for svc in started:
+        svc.stop()

@@ -4,9 +4,6 @@ test-side publisher that steps the real VecEnv (pixels mode) and publishes what 
 from __future__ import annotations
 
 import json
-import os
-import signal
-import subprocess
 import sys
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -14,8 +11,6 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-
-from services.stack.launcher import peer_args
 
 VLNAV = [sys.executable, "-m", "services"]
 RUN = "rectest"
@@ -32,42 +27,23 @@ class Recorded:
     log: str
 
 
-def start_recorder(hub: str, run: str, out: Path, log_path: Path, *extra: str) -> subprocess.Popen:
-    cmd = [
-        *VLNAV,
-        "record",
-        "--run",
-        run,
-        "--out",
-        str(out),
-        *peer_args(hub),
-        "--log-level",
-        "info",
-        *extra,
-    ]
-    return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=open(log_path, "wb"), env=dict(os.environ))
-
-
-def terminate(proc: subprocess.Popen, timeout_s: float = 30.0) -> str:
-    proc.send_signal(signal.SIGTERM)
-    out, _ = proc.communicate(timeout=timeout_s)
-    return out.decode()
-
-
 @pytest.fixture(scope="session")
 def recorded(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Recorded]:
     from common import bus
     from services.bench import recorder as bench
+    from services.bench.procs import stop_child
 
     tmp = tmp_path_factory.mktemp("recorded")
     hub = bus.free_tcp_endpoint()
     with bus.open_session(bus.embedded_config(hub, listen_hub=True)) as session:
-        proc = start_recorder(hub, RUN, tmp / "out", tmp / "recorder.log")
+        proc = bench.start_recorder(
+            hub, RUN, tmp / "out", "--log-level", "info", log_file=open(tmp / "recorder.log", "wb")
+        )
         try:
             assert bench.wait_alive(session, RUN, "recorder", timeout_s=60), (tmp / "recorder.log").read_text()
             published = bench.drive(session, RUN, envs=ENVS, steps=STEPS, image_px=IMAGE_PX, wait_matching_s=20)
         finally:
-            out = terminate(proc)
+            out = stop_child(proc)
     assert proc.returncode == 0, (tmp / "recorder.log").read_text()
     summary = json.loads(out)
     yield Recorded(
