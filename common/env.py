@@ -106,6 +106,9 @@ class VecEnv(Closing):
         self._seeds = np.full(n, -1, dtype=np.int64)
         self._episodes = np.full(n, -1, dtype=np.int64)
         self._outcomes: list[str | None] = [None] * n
+        self._directions: list[str | None] = [None] * n
+        """The direction word each env's instruction says now (decided by task.instruction_update); None until
+        the episode's first observation."""
 
         self._renderer = None
         self._top_renderers: dict[int, Any] = {}
@@ -158,6 +161,7 @@ class VecEnv(Closing):
         self._seeds[i] = int(seed)
         self._episodes[i] = int(episode)
         self._outcomes[i] = None
+        self._directions[i] = None
 
     def step(self, actions: np.ndarray, env_ids: Sequence[int] | np.ndarray | None = None) -> StepResult:
         """Apply one policy step: ``actions`` float [n, 2] (left, right wheel in [-1, 1], clipped) for
@@ -223,10 +227,11 @@ class VecEnv(Closing):
         pose = self._poses(ids)
         state = self._state(ids, pose)
         targets = self._targets[ids].copy()
-        directions = [
-            task_mod.direction(self.task, pose[k, :2], float(pose[k, 2]), self._sphere_xy[targets[k]])
-            for k in range(len(ids))
-        ]
+        for k, i in enumerate(ids):
+            if self._directions[i] is None or task_mod.refreshes_instruction(self.task, int(self._steps[i])):
+                goal = self._sphere_xy[targets[k]]
+                self._directions[i] = task_mod.direction(self.task, pose[k, :2], float(pose[k, 2]), goal)
+        directions = [str(self._directions[i]) for i in ids]
         names = self.task.sphere_names
         instructions = [task_mod.instruction(self.task, names[targets[k]], directions[k]) for k in range(len(ids))]
         images = None

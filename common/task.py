@@ -154,6 +154,16 @@ class Task:
     """Threshold of the direction rule: metres for 'offset', degrees for 'angle'; |value| <= threshold
     is 'ahead'."""
 
+    instruction_update: str | int = "episode"
+    """When the instruction's direction word is decided: 'episode' (at the episode's first step, then kept: the
+    paper's Algorithm 1 fixes l before the episode loop), 'step' (every policy step: the authors' code, where
+    the words follow the goal's bearing and so hand it to a text-only policy) or an integer K (every K steps)."""
+
+    wrong_sphere_ends: bool = True
+    """Whether reaching a sphere other than the target ends the episode as 'wrong_sphere'. vlnav's choice for
+    'paper' (the paper defines no failures); off in 'reference', as in the authors' code, whose only failure was
+    leaving the arena (its 0.3 m success discs around spheres 0.5 m apart overlap)."""
+
     prompt_style: str = "spatial"
     """'spatial' = colour and direction (the paper's template), 'color-only' = 'Go to the red ball.'"""
 
@@ -247,6 +257,13 @@ class Task:
             raise ValueError(f"direction_threshold must be >= 0, got {self.direction_threshold!r}")
         if self.direction_rule == "angle" and self.direction_threshold >= 180.0:
             raise ValueError(f"direction_threshold (degrees) must be < 180, got {self.direction_threshold!r}")
+        update = self.instruction_update
+        if not (
+            update in ("episode", "step") or (isinstance(update, int) and not isinstance(update, bool) and update >= 1)
+        ):
+            raise ValueError(f"instruction_update must be 'episode', 'step' or a positive int K, got {update!r}")
+        if not isinstance(self.wrong_sphere_ends, bool):
+            raise ValueError(f"wrong_sphere_ends must be true or false, got {self.wrong_sphere_ends!r}")
         object.__setattr__(self, "prompt_style", normalize(self.prompt_style))  # colour-only is accepted too
         if self.prompt_style not in PROMPT_STYLES:
             raise ValueError(f"prompt_style must be one of {PROMPT_STYLES}, got {self.prompt_style!r}")
@@ -357,6 +374,8 @@ PROFILES: dict[str, Task] = {
         reward_heading_weight=0.2,
         reward_out_of_bounds_penalty=10.0,
         reward_wrong_sphere_penalty=10.0,
+        instruction_update="step",
+        wrong_sphere_ends=False,
     ),
 }
 
@@ -424,6 +443,14 @@ def direction(task: Task, robot_xy: Any, robot_yaw: float, goal_xy: Any) -> str:
     return "ahead"
 
 
+def refreshes_instruction(task: Task, episode_step: int) -> bool:
+    """Whether the direction word is decided anew at this step of an episode (always at step 0)."""
+    update = task.instruction_update
+    if episode_step == 0 or update == "step":
+        return True
+    return isinstance(update, int) and episode_step % update == 0
+
+
 def instruction(task: Task, target_name: str, direction_word: str) -> str:
     """The instruction text for this target and direction, in the task's prompt style."""
     if target_name not in task.sphere_names:
@@ -460,7 +487,7 @@ def heading_cos(robot_yaw: Any, robot_xy: Any, goal_xy: Any) -> np.ndarray:
 def classify(task: Task, robot_xy: Any, targets: Any, steps: Any) -> list[str | None]:
     """Outcome of each env after a policy step, or None while the episode goes on.
 
-    Order of precedence: success, wrong_sphere, out_of_bounds, timeout (``steps`` counts policy
+    Order of precedence: success, wrong_sphere (only where ``task.wrong_sphere_ends``), out_of_bounds, timeout (``steps`` counts policy
     steps taken in the episode, including this one).
     """
     xy = np.atleast_2d(np.asarray(robot_xy, dtype=np.float64))
@@ -471,7 +498,7 @@ def classify(task: Task, robot_xy: Any, targets: Any, steps: Any) -> list[str | 
     within = dist < task.success_radius_m
     rows = np.arange(len(xy))
     hit_target = within[rows, targets]
-    hit_other = within.any(axis=1) & ~hit_target
+    hit_other = within.any(axis=1) & ~hit_target & task.wrong_sphere_ends
     (x0, x1), (y0, y1) = task.out_of_bounds_x_m, task.out_of_bounds_y_m
     out = (xy[:, 0] < x0) | (xy[:, 0] > x1) | (xy[:, 1] < y0) | (xy[:, 1] > y1)
     timeout = steps >= task.max_steps

@@ -158,3 +158,14 @@ def test_every_sim_config_field_has_an_option():
     options = {opt for param in command.params for opt in param.opts}
     for field in dataclasses.fields(SimConfig):
         assert renamed.get(field.name, "--" + field.name.replace("_", "-")) in options, field.name
+
+
+def test_instruction_timing_and_the_wrong_sphere_rule_are_task_fields_on_the_command_line() -> None:
+    runner = CliRunner()
+    shown = json.loads(runner.invoke(app, ["sim", "--profile", "reference", "--show-profile"]).output)
+    assert shown["instruction_update"] == "step" and shown["wrong_sphere_ends"] is False
+    every = runner.invoke(app, ["sim", "--task", "instruction_update=5", "--show-profile"])
+    assert json.loads(every.output)["instruction_update"] == 5
+    for bad, needle in (("instruction_update=0", "got 0"), ("wrong_sphere_ends=maybe", "got 'maybe'")):
+        res = runner.invoke(app, ["sim", "--task", bad, "--show-profile"])
+        assert res.exit_code == 2 and needle in res.output and res.output.count("\n") == 1, res.output

@@ -71,12 +71,16 @@ def test_instruction_direction_follows_pose(y, word):
     assert obs.images.std() > 5  # a real picture, not a blank buffer
 
 
-def test_instruction_is_recomputed_every_step(env):
-    env.reset(0, 0, 0, spec=EpisodeSpec(target=0, x=0.0, y=0.0, yaw=0.0))
-    assert env.observe().directions == ["ahead"]
-    for _ in range(3):
-        env.step(np.array([[-1.0, 1.0]]))  # turn left: the goal moves to the right
-    assert env.observe().directions == ["right"]
+@pytest.mark.parametrize("update, then", [("step", "right"), ("episode", "ahead")])
+def test_instruction_is_recomputed_every_step_only_when_asked(update: str, then: str) -> None:
+    with VecEnv(PAPER.with_overrides(instruction_update=update), 1, obs_mode="state") as env:
+        env.reset(0, 0, 0, spec=EpisodeSpec(target=0, x=0.0, y=0.0, yaw=0.0))
+        assert env.observe().directions == ["ahead"]
+        for _ in range(3):
+            env.step(np.array([[-1.0, 1.0]]))  # turn left: the goal moves to the right
+        assert env.observe().directions == [then]
+        env.reset(0, 0, 1, spec=EpisodeSpec(target=0, x=0.0, y=0.0, yaw=-1.0))  # a new episode decides anew
+        assert env.observe().directions == ["left"]
 
 
 def test_reaching_the_target_is_success(env):
@@ -164,3 +168,42 @@ def test_ego_camera_looks_forward_with_left_on_the_left():
     assert red is not None and abs(red - 128) < 20  # straight ahead: the middle of the image
     assert yellow is not None and pink is not None and yellow < red < pink  # yellow is at +y, the robot's left
     assert _columns(away, (255, 0, 0)) is None
+
+
+def test_without_the_wrong_sphere_rule_the_robot_drives_on_through_another_sphere():
+    task = PAPER.with_overrides(wrong_sphere_ends=False)
+    with VecEnv(task, 1, obs_mode="state") as env:
+        env.reset(0, 0, 0, spec=EpisodeSpec(target=1, x=1.0, y=0.0, yaw=0.0))  # red lies ahead, wants green
+        outcomes = [env.step(np.ones((1, 2))).outcome[0] for _ in range(100)]
+    assert "wrong_sphere" not in outcomes and next(o for o in outcomes if o) == "out_of_bounds"
+
+
+def _spin_directions(task, steps: int) -> list[str]:
+    """The instruction's direction word at each step while the robot turns on the spot (goal sweeps by)."""
+    with VecEnv(task, 1, obs_mode="state") as env:
+        env.reset(0, 0, 0, spec=EpisodeSpec(target=2, x=0.0, y=0.0, yaw=0.0))
+        words = []
+        for _ in range(steps):
+            o = env.observe()
+            words.append(o.directions[0])
+            assert o.instructions[0].endswith("Move toward the ball.") and o.instructions[0].count(words[-1][:4]) == 1
+            env.step(np.array([[-0.6, 0.6]]))
+    return words
+
+
+@pytest.mark.parametrize("profile", ["paper", "reference"])
+def test_instruction_timing(profile: str) -> None:
+    task = get_profile(profile)
+    per_step = _spin_directions(task.with_overrides(instruction_update="step"), 60)
+    assert len(set(per_step)) >= 2  # turning on the spot moves the goal across the threshold
+    per_episode = _spin_directions(task.with_overrides(instruction_update="episode"), 60)
+    assert per_episode == [per_step[0]] * 60  # fixed at the episode's first step
+    every_7 = _spin_directions(task.with_overrides(instruction_update=7), 60)
+    assert every_7 == [per_step[(k // 7) * 7] for k in range(60)]  # changes only on multiples of K
+    assert task.instruction_update == ("episode" if profile == "paper" else "step")
+
+
+@pytest.mark.parametrize("bad", [0, -3, "sometimes", True, 2.5])
+def test_bad_instruction_update_is_named(bad) -> None:
+    with pytest.raises(ValueError, match="instruction_update must be"):
+        PAPER.with_overrides(instruction_update=bad)
