@@ -189,6 +189,8 @@ class Demonstrations:
     seqs: np.ndarray
     workers: np.ndarray
     """str [M] sim worker id."""
+    runs: np.ndarray
+    """str [M] run name."""
     model: str | None = None
     kind: str | None = None
     files: list[str] = field(default_factory=list)
@@ -196,6 +198,10 @@ class Demonstrations:
 
     def __len__(self) -> int:
         return len(self.actions)
+
+
+ROW_FIELDS = ("emb", "actions", "episodes", "episode_steps", "env_ids", "seqs", "workers", "runs")
+"""The per-row arrays of :class:`Demonstrations`."""
 
 
 def iter_demonstrations(
@@ -282,22 +288,23 @@ def _join(
         "env_ids": e.env_ids[idx],
         "seqs": np.full(len(idx), e.seq, dtype=np.int64),
         "workers": np.full(len(idx), e.worker, dtype=object),
+        "runs": np.full(len(idx), e.run, dtype=object),
     }
 
 
 def _demos(
     buf: list[dict[str, np.ndarray]], model: str | None, kind: str | None, files: list[Path], stats: dict[str, int]
 ) -> Demonstrations:
-    names = ("emb", "actions", "episodes", "episode_steps", "env_ids", "seqs", "workers")
     if not buf:
         empty = {
             "emb": np.zeros((0, 0), np.float32),
             "actions": np.zeros((0, 2), np.float32),
             "workers": np.zeros(0, dtype=object),
+            "runs": np.zeros(0, dtype=object),
         }
-        arrays = {n: empty.get(n, np.zeros(0, np.int64)) for n in names}
+        arrays = {n: empty.get(n, np.zeros(0, np.int64)) for n in ROW_FIELDS}
     else:
-        arrays = {n: np.concatenate([b[n] for b in buf]) for n in names}
+        arrays = {n: np.concatenate([b[n] for b in buf]) for n in ROW_FIELDS}
     arrays["episodes"] = arrays["episodes"].astype(np.int64)
     return Demonstrations(**arrays, model=model, kind=kind, files=[str(f) for f in files], stats=dict(stats))
 
@@ -305,16 +312,26 @@ def _demos(
 def load(
     paths: str | Path | Iterable[str | Path], actor: str = "expert", outcomes: Iterable[str] | None = None
 ) -> Demonstrations:
-    """Every joined row of the recordings in memory (see :func:`iter_demonstrations`)."""
+    """Every joined row of the recordings in memory (see :func:`iter_demonstrations`), in canonical order
+    (:func:`canonical_order`)."""
     if isinstance(paths, (str, Path)):
         paths = [paths]
     blocks = list(iter_demonstrations(paths, actor=actor, outcomes=outcomes))
     last = blocks[-1]
-    if len(blocks) == 1:
-        return last
-    names = ("emb", "actions", "episodes", "episode_steps", "env_ids", "seqs", "workers")
-    arrays = {n: np.concatenate([getattr(b, n) for b in blocks if len(b)]) for n in names}
+    filled = [b for b in blocks if len(b)] or [last]
+    arrays = {n: np.concatenate([getattr(b, n) for b in filled]) for n in ROW_FIELDS}
+    order = canonical_order(arrays["runs"], arrays["episodes"], arrays["episode_steps"], arrays["env_ids"])
+    arrays = {n: a[order] for n, a in arrays.items()}
     return Demonstrations(**arrays, model=last.model, kind=last.kind, files=last.files, stats=last.stats)
+
+
+def canonical_order(runs: np.ndarray, episodes: np.ndarray, steps: np.ndarray, env_ids: np.ndarray) -> np.ndarray:
+    """Row indices sorted by (run, episode, step, env): the order a recording's rows train in, whatever order
+    the workers' batches arrived in (another interleave of two workers must give the same minibatches)."""
+    if len(episodes) == 0:
+        return np.zeros(0, dtype=np.int64)
+    run_codes = np.unique(runs.astype(str), return_inverse=True)[1]
+    return np.lexsort((env_ids, steps, episodes, run_codes))
 
 
 # --- observations ----------------------------------------------------------------------------------
