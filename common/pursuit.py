@@ -111,7 +111,7 @@ class PursuitExpert:
             self._spheres = np.asarray(task.sphere_xy_m, dtype=np.float64)
             self._row_normal = _row_normal(self._spheres)
 
-    def act(self, state: np.ndarray) -> np.ndarray:
+    def act(self, state: np.ndarray, rows: np.ndarray | None = None) -> np.ndarray:
         g = self.gains
         s = check_state(state)
         cos_b, sin_b, dist = bearing(s)

@@ -15,8 +15,10 @@ from services.expert.config import POLICIES, default_checkpoint
 class Expert(Protocol):
     name: str
 
-    def act(self, state: np.ndarray) -> np.ndarray:
-        """float32 [n, 2] wheel commands in [-1, 1] for privileged states [n, state_dim]."""
+    def act(self, state: np.ndarray, rows: np.ndarray | None = None) -> np.ndarray:
+        """float32 [n, 2] wheel commands in [-1, 1] for privileged states [n, state_dim]. ``rows`` [n, 2] are
+        each row's (episode, episode step): a sampling expert draws each row's noise from them, so the same
+        row gets the same action however the batches were formed."""
         ...
 
 

@@ -167,8 +167,10 @@ class PPOExpert:
 
     ``task`` is the profile of the observations (the features use its sphere layout and success radius).
     Deterministic unless ``sample``: the mean of the action the robot executes, E[clip(a, -1, 1)] under the
-    policy's Gaussian (see :func:`clipped_mean`); sampled actions come from a torch generator
-    seeded with ``sample_seed``, so a run is repeatable.
+    policy's Gaussian (see :func:`clipped_mean`). A sampled action's noise is drawn from
+    ``numpy.random.default_rng([sample_seed, episode, step])`` for each row when the rows are known (the
+    expert actor passes them), so a run repeats however its batches were formed; without them, from one torch
+    generator seeded with ``sample_seed``.
     """
 
     name = "ppo"
@@ -192,17 +194,33 @@ class PPOExpert:
                 f"{self.model.observation_space.shape}, features have ({feat.feature_dim},)"
             )
         self.model.policy.set_training_mode(False)
-        self._gen = torch.Generator().manual_seed(int(sample_seed))
+        self.sample_seed = int(sample_seed)
+        self._gen = torch.Generator().manual_seed(self.sample_seed)
 
-    def act(self, state: np.ndarray) -> np.ndarray:
+    def act(self, state: np.ndarray, rows: np.ndarray | None = None) -> np.ndarray:
         x = self._torch.as_tensor(feat.features(state, self.task))
         with self._torch.no_grad():
             dist = self.model.policy.get_distribution(x).distribution  # torch Normal over the 2 wheels
             if self.sample:
-                a = dist.mean + dist.stddev * self._torch.randn(dist.mean.shape, generator=self._gen)
+                noise = (
+                    self._torch.randn(dist.mean.shape, generator=self._gen)
+                    if rows is None
+                    else (
+                        self._torch.as_tensor(
+                            row_noise(self.sample_seed, rows, dist.mean.shape[1]), dtype=dist.mean.dtype
+                        )
+                    )
+                )
+                a = dist.mean + dist.stddev * noise
             else:
                 a = clipped_mean(dist.mean.double(), dist.stddev.double())
         return np.clip(a.numpy(), -1.0, 1.0).astype(np.float32)
+
+
+def row_noise(seed: int, rows: np.ndarray, dim: int) -> np.ndarray:
+    """Standard normal noise [n, dim], row i drawn from ``default_rng([seed, episode_i, step_i])``."""
+    rows = np.asarray(rows, dtype=np.int64).reshape(-1, 2)
+    return np.stack([np.random.default_rng([seed, int(e), int(s)]).standard_normal(dim) for e, s in rows])
 
 
 def clipped_mean(mu: Any, sigma: Any) -> Any:

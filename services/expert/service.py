@@ -117,7 +117,7 @@ class Actor:
             expert = self.expert_for(obs.profile)
         except ValueError as exc:  # unknown profile, or a checkpoint that does not load (CheckpointError)
             return self._reject(key, f"no {self.cfg.policy} expert for profile {obs.profile!r}: {exc}")
-        actions = expert.act(obs.state)
+        actions = expert.act(obs.state, np.stack([obs.episodes, obs.episode_steps], axis=1))
         self.counters["rows"] += len(obs.env_ids)
         return ActBatch(
             run=obs.run,

@@ -16,6 +16,7 @@ from common.vocab import EMBEDDING_KINDS, PROMPT_STYLES, normalize
 
 DRIVERS = ("student", "expert")
 EXPERT_POLICIES = ("pursuit", "ppo", "scripted")
+EXPERT_ACTIONS = ("mean", "sampled")
 """pursuit | ppo: `vlnav expert serve`; scripted: the sim's scripted pursuit actor (fast start, tests)."""
 EMBEDDED = ("auto", "always", "never")
 PROFILE_NAMES = tuple(sorted(PROFILES))
@@ -184,6 +185,11 @@ class PipelineConfig:
     expert_checkpoint: Path | None = None
     """PPO expert weights (expert_policy=ppo; none: the repository's)."""
 
+    expert_actions: str = field(default="mean", metadata=opt(choices=EXPERT_ACTIONS))
+    """The PPO expert's demonstration actions: mean (the action the robot executes on average; vlnav's
+    default) or sampled (drawn from its Gaussian, as the authors recorded them; each row's draw is seeded by
+    (train seed, episode, step), so a run repeats)."""
+
     num_workers: int = field(default=2, metadata=opt(aliases=("--workers",)))
     """Sim workers."""
 
@@ -207,6 +213,12 @@ class PipelineConfig:
             raise ValueError(f"eval_seed must differ from train_seed (unseen episodes), got {self.eval_seed!r}")
         check_choice("profile", self.profile, PROFILE_NAMES)
         check_choice("expert_policy", self.expert_policy, EXPERT_POLICIES)
+        check_choice("expert_actions", self.expert_actions, EXPERT_ACTIONS)
+        if self.expert_actions == "sampled" and self.expert_policy != "ppo":
+            raise ValueError(
+                f"expert_actions=sampled needs expert_policy=ppo (pursuit is deterministic), "
+                f"got expert_policy={self.expert_policy!r}"
+            )
         if not str(self.out):
             raise ValueError("out must name a run directory, got ''")
         check_model_name(self.model)

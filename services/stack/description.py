@@ -272,7 +272,12 @@ def evaluation(cfg: Any) -> tuple[list[Service], list[Service]]:
 def demonstrations(cfg: Any, run: str, prompt_style: str, mcap_dir: Path) -> tuple[list[Service], list[Service]]:
     """Expert demonstrations of a pipeline (services.stack.config.PipelineConfig): (encoder, expert, recorder;
     sim workers in pixels mode, so the recording holds images and embeddings)."""
-    services = [encoder(run, cfg.model), expert(run, cfg.expert_policy, cfg.expert_checkpoint), recorder(run, mcap_dir)]
+    sampled = {"sample": True, "sample_seed": cfg.train_seed} if cfg.expert_actions == "sampled" else {}
+    services = [
+        encoder(run, cfg.model),
+        expert(run, cfg.expert_policy, cfg.expert_checkpoint, **sampled),
+        recorder(run, mcap_dir),
+    ]
     workers = sims(
         run,
         "expert",

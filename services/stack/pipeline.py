@@ -23,6 +23,7 @@ from typing import Any
 from common.cli import to_dict
 from common.errors import RuntimeFailure
 from common.machine import describe
+from common.task import get_profile
 from common.vocab import EmbeddingKind, PromptStyle
 from services.evaluator.service import EpisodeCollector, EvaluationError
 from services.stack import description
@@ -321,6 +322,9 @@ def pipeline_meta(cfg: PipelineConfig) -> dict[str, Any]:
         "machine": describe(),
         "train_seed": cfg.train_seed,
         "expert": cfg.expert_policy,
+        "expert actions": cfg.expert_actions if cfg.expert_policy == "ppo" else "deterministic",
+        "instruction update": str(get_profile(cfg.profile).instruction_update),
+        "wrong sphere ends the episode": get_profile(cfg.profile).wrong_sphere_ends,
         "sim workers x envs": f"{cfg.num_workers} x {cfg.num_envs or 'auto'}",
         "bc epochs": cfg.epochs,
     }

@@ -82,3 +82,23 @@ def test_user_errors_are_one_line_exit_2(args, tmp_path):
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("error:"), proc.stderr
     assert not (tmp_path / "o").exists()  # refused before anything ran
+
+
+def test_expert_actions_reach_the_demonstrations_expert_and_bad_values_are_named(tmp_path) -> None:
+    from typer.testing import CliRunner
+
+    from services.cli import app
+
+    sampled = PipelineConfig(out=tmp_path / "run", expert_actions="sampled")
+    services, _ = description.demonstrations(sampled, "r", "spatial", tmp_path / "demos")
+    (expert,) = [s for s in services if s.kind == "expert"]
+    assert expert.config.sample is True and expert.config.sample_seed == sampled.train_seed
+    mean = PipelineConfig(out=tmp_path / "run")
+    (expert,) = [s for s in description.demonstrations(mean, "r", "spatial", tmp_path / "d")[0] if s.kind == "expert"]
+    assert expert.config.sample is False
+    for args, needle in (
+        (["--expert-actions", "noisy"], "'noisy'"),
+        (["--expert-actions", "sampled", "--expert-policy", "pursuit"], "needs expert_policy=ppo"),
+    ):
+        res = CliRunner().invoke(app, ["pipeline", *args, "--print-config"])
+        assert res.exit_code == 2 and needle in res.output and res.output.count("\n") == 1, res.output

@@ -102,3 +102,26 @@ def test_repository_checkpoint_meets_acceptance(profile: str) -> None:
     summary = evaluate.summarise(evaluate.run_in_process(ExpertEvalConfig(profile=profile, policy="ppo", episodes=200)))
     assert summary["success_rate"] >= 0.99, summary
     assert summary["max_steps"] < task_mod.get_profile(profile).max_steps
+
+
+def test_sampled_actions_repeat_for_the_same_seed_episode_and_step() -> None:
+    from services.expert.policies import make
+    from services.expert.ppo import row_noise
+
+    task = task_mod.get_profile("paper")
+    with VecEnv(task, 4, obs_mode="state") as env:
+        for i in range(4):
+            env.reset(i, 0, i)
+        state = env.observe().state
+    rows = np.array([[0, 0], [1, 0], [2, 5], [3, 9]])
+    a = make("ppo", "paper", sample=True, sample_seed=7)
+    b = make("ppo", "paper", sample=True, sample_seed=7)
+    first = a.act(state, rows)
+    np.testing.assert_array_equal(first, b.act(state, rows))  # another actor, the same draws
+    # Rows in another batch (another order, a batch of one) keep their draws; the network's forward may round
+    # its last bit differently for another batch shape (the deterministic mode's business, not the draw's).
+    np.testing.assert_array_equal(row_noise(7, rows, 2)[[3, 0]], row_noise(7, rows[[3, 0]], 2))
+    np.testing.assert_allclose(first[[3, 0]], a.act(state[[3, 0]], rows[[3, 0]]), atol=1e-6)
+    np.testing.assert_allclose(first[2:3], a.act(state[2:3], rows[2:3]), atol=1e-6)
+    assert not np.array_equal(first, make("ppo", "paper", sample=True, sample_seed=8).act(state, rows))
+    assert not np.array_equal(first, make("ppo", "paper").act(state, rows))  # the mean is not a draw
