@@ -25,7 +25,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from common.errors import UserError
+from common.errors import RuntimeFailure, UserError
 from common.vocab import EMBEDDING_KINDS
 from services.encoder import tiny
 from services.encoder.config import GRAPHS, PREPROCESS, check_choice, check_device
@@ -215,8 +215,15 @@ class Encoder:
         dtype: torch.dtype,
         preprocess: str = "auto",
         graph: str = "auto",
+        call_rows: int = 0,
     ) -> None:
+        """``call_rows`` > 0 is the deterministic mode: every model call has exactly that many rows (split, and
+        padded with blank rows), so a row's embedding does not depend on which rows came with it (on a CPU a
+        call of 1-5 rows rounds differently from a call of 6 or more); checked at load."""
         check_choice("preprocess", preprocess, PREPROCESS)
+        if isinstance(call_rows, bool) or not isinstance(call_rows, int) or call_rows < 0:
+            raise UserError(f"call_rows must be a non-negative int, got {call_rows!r}")
+        self.call_rows = call_rows
         check_choice("graph", graph, GRAPHS)
         if graph == "auto":
             graph = "trace" if source.family != "vilt" and device == "cpu" else "eager"
@@ -252,6 +259,8 @@ class Encoder:
             )
         self.dim = int(probe.shape[1])
         self.clear_text_cache()
+        if call_rows:
+            self._check_row_independence()
 
     def __repr__(self) -> str:
         return (
@@ -300,6 +309,37 @@ class Encoder:
             result = out.float().cpu().numpy()
         assert result.shape[0] == n
         return result
+
+    def _check_row_independence(self) -> None:
+        """A probe row must give the same bits alone, in a call of 3 and in a full call, or the deterministic
+        mode promises what this model and device do not keep: refuse to start."""
+        rng = np.random.default_rng(2)
+        n = max(self.call_rows + 1, 3)
+        images = rng.integers(0, 256, (n, 48, 48, 3), dtype=np.uint8)
+        texts = [f"the {c} ball is to your left." for c in ("red", "green", "blue")] * n
+        full = self.encode(images, texts[:n])
+        self.clear_text_cache()
+        for rows in (1, 3):
+            part = self.encode(images[:rows], texts[:rows])
+            self.clear_text_cache()
+            if not np.array_equal(part, full[:rows]):
+                raise RuntimeFailure(
+                    f"{self.model_id}: a row's embedding differs between a call of {rows} and of {n} rows even "
+                    f"with every call padded to {self.call_rows}; the deterministic mode cannot hold on {self.device}"
+                )
+
+    def _fixed_calls(self, n: int, fn: Any) -> torch.Tensor:
+        """``fn(start, stop, pad)`` -> features of rows start..stop followed by ``pad`` blank rows: one call of
+        all ``n`` rows, or in the deterministic mode calls of exactly ``call_rows`` rows."""
+        import torch
+
+        if not self.call_rows:
+            return fn(0, n, 0)
+        parts = []
+        for start in range(0, n, self.call_rows):
+            stop = min(start + self.call_rows, n)
+            parts.append(fn(start, stop, self.call_rows - (stop - start))[: stop - start])
+        return torch.cat(parts)
 
     def prepare_images(self, images: np.ndarray) -> np.ndarray | PreparedImages:
         """The preprocessing part of :meth:`encode` for one uint8 array [N, H, W, 3], done now: with torch
@@ -386,10 +426,20 @@ class Encoder:
         return {k: v.to(self.device) for k, v in batch.items()}
 
     def _image_features(self, images: list[np.ndarray]) -> torch.Tensor:
+        import torch
+
         pixels = self._pixels(images)
-        if self._traced is not None:
-            return self._traced(pixels["pixel_values"])
-        return _features(self._model.get_image_features(**pixels))
+        values = pixels["pixel_values"]
+
+        def call(start: int, stop: int, pad: int) -> torch.Tensor:
+            x = values[start:stop]
+            if pad:
+                x = torch.cat([x, torch.zeros((pad, *x.shape[1:]), dtype=x.dtype, device=x.device)])
+            if self._traced is not None:
+                return self._traced(x)
+            return _features(self._model.get_image_features(**{**pixels, "pixel_values": x}))
+
+        return self._fixed_calls(len(values), call)
 
     def _trace_image_tower(self) -> Any:
         """The image tower traced with torch.jit.trace, or None (with a warning) if it does not give eager's
@@ -426,11 +476,15 @@ class Encoder:
             self.text_cache_hits += len(texts) - len(missing)
             self.text_cache_misses += len(missing)
         if missing:
-            tokens = self._tokens(missing)
-            if self.family == "siglip":
-                # SigLIP's text tower was trained without an attention mask (pad tokens attended).
-                tokens.pop("attention_mask", None)
-            fresh = _l2(_features(self._model.get_text_features(**tokens)).float())
+
+            def call(start: int, stop: int, pad: int) -> torch.Tensor:
+                tokens = self._tokens(missing[start:stop] + [""] * pad)
+                if self.family == "siglip":
+                    # SigLIP's text tower was trained without an attention mask (pad tokens attended).
+                    tokens.pop("attention_mask", None)
+                return _features(self._model.get_text_features(**tokens))
+
+            fresh = _l2(self._fixed_calls(len(missing), call).float())
             with self._lock:
                 for text, row in zip(missing, fresh, strict=True):
                     self._text_cache[text] = row
@@ -565,6 +619,7 @@ def load_encoder(
     kind: str = "joint",
     preprocess: str = "auto",
     graph: str = "auto",
+    call_rows: int = 0,
 ) -> Encoder:
     """Load ``model`` (tiny name, so400m-random, directory or cached hub id) as an :class:`Encoder`.
 
@@ -582,7 +637,7 @@ def load_encoder(
         net, processor = build_random_siglip(so400m_config(), device, torch_dtype)
     else:
         net, processor = _from_pretrained(source, device, torch_dtype)
-    encoder = Encoder(source, net, processor, kind, device, torch_dtype, preprocess, graph)
+    encoder = Encoder(source, net, processor, kind, device, torch_dtype, preprocess, graph, call_rows)
     log.info("loaded %r", encoder)
     return encoder
 

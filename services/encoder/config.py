@@ -79,6 +79,11 @@ class EncoderConfig:
     threads: int = 0
     """torch intra-op threads on CPU; 0 leaves torch's default (one per core)."""
 
+    deterministic: bool = False
+    """Deterministic mode: every model call has exactly max_batch rows (padded), so a row's embedding does not
+    depend on which rows shared its call (checked at load). The default of `vlnav pipeline`, `evaluate`,
+    `compare` and `reencode`; off (dynamic batching, the throughput mode) for a cluster's replicas."""
+
     inbox_batches: int = 64
     """Obs batches queued before zenoh delivery blocks (backpressure on the workers, nothing dropped)."""
 

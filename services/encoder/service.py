@@ -104,6 +104,7 @@ def open_encoder(cfg: EncoderConfig) -> Encoder:
         kind=cfg.embedding_kind,
         preprocess=cfg.preprocess,
         graph=cfg.graph,
+        call_rows=cfg.max_batch if cfg.deterministic else 0,
     )
 
 

@@ -133,8 +133,11 @@ class BCPolicy(nn.Module):
             x = (x - self.input_mean) / self.input_std
         return self.net(x)
 
-    def act(self, emb: np.ndarray) -> np.ndarray:
+    def act(self, emb: np.ndarray, call_rows: int = 0) -> np.ndarray:
         """Actions for a batch of embeddings: ``emb`` [N, D] float -> [N, 2] float32 in [-1, 1].
+
+        ``call_rows`` > 0 runs the network on calls of exactly that many rows (padded with zeros), so a row's
+        action does not depend on which rows came with it (a matrix product's rounding depends on its shape).
 
         Raises:
             ValueError: ``emb`` is not a 2-D floating numpy array with D columns, or has NaN/inf.
@@ -156,7 +159,12 @@ class BCPolicy(nn.Module):
         self.eval()
         try:
             with torch.inference_mode():
-                out = self(x)
+                if call_rows:
+                    pad = (-len(x)) % call_rows
+                    padded = torch.cat([x, x.new_zeros((pad, x.shape[1]))]) if pad else x
+                    out = torch.cat([self(chunk) for chunk in padded.split(call_rows)])[: len(x)]
+                else:
+                    out = self(x)
         finally:
             self.train(was_training)
         return out.to("cpu").numpy().astype(np.float32, copy=False)

@@ -31,6 +31,11 @@ rows answered, malformed messages (embeddings, policy updates, worker ids no key
 of followed policy updates."""
 
 
+POLICY_CALL_ROWS = 32
+"""Rows of every policy call (padded): a row's action is then the same bits whatever else its batch held,
+so a student's episodes repeat however the workers' batches were formed (cheap for a 256-256 MLP)."""
+
+
 class NoPolicyError(RuntimeFailure):
     """Following with no checkpoint, no policy came within ``first_policy_timeout_s``."""
 
@@ -165,7 +170,7 @@ class Student:
             seq=msg.seq,
             actor=self.cfg.actor,
             env_ids=msg.env_ids,
-            actions=self.acting.model.act(msg.emb),
+            actions=self.acting.model.act(msg.emb, call_rows=POLICY_CALL_ROWS),
             policy_version=version,
         )
 

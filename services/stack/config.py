@@ -13,10 +13,14 @@ from common.cli import opt
 from common.errors import UserError
 from common.task import PROFILES
 from common.vocab import EMBEDDING_KINDS, PROMPT_STYLES, normalize
+from services.encoder.config import EncoderConfig
 
 DRIVERS = ("student", "expert")
 EXPERT_POLICIES = ("pursuit", "ppo", "scripted")
 EXPERT_ACTIONS = ("mean", "sampled")
+DETERMINISTIC_ROWS = EncoderConfig.max_batch
+"""Rows of every model call in the deterministic mode: the live encoder's max_batch, so a re-encoded row is the
+same bits as the live one."""
 """pursuit | ppo: `vlnav expert serve`; scripted: the sim's scripted pursuit actor (fast start, tests)."""
 EMBEDDED = ("auto", "always", "never")
 PROFILE_NAMES = tuple(sorted(PROFILES))
@@ -139,6 +143,10 @@ class EvalConfig:
     out: Path = Path("runs/evaluate")
     """Run directory of the services started here: their configs (configs/) and logs (logs/)."""
 
+    deterministic: bool = True
+    """Deterministic encoding (the encoder's --deterministic): every model call of one shape, so a run's
+    embeddings, and so its students, repeat bit for bit; --no-deterministic: dynamic batching (throughput)."""
+
     def __post_init__(self) -> None:
         keys.chunk(self.run, "run")
         check_choice("driver", self.driver, DRIVERS)
@@ -205,6 +213,10 @@ class PipelineConfig:
 
     timeout_s: float = 1800.0
     """Per-stage limit for collecting or evaluating."""
+
+    deterministic: bool = True
+    """Deterministic encoding (the encoder's --deterministic): every model call of one shape, so a run's
+    embeddings, and so its students, repeat bit for bit; --no-deterministic: dynamic batching (throughput)."""
 
     def __post_init__(self) -> None:
         check_ints(self, 0, "num_envs", "train_seed", "eval_seed")
@@ -320,6 +332,9 @@ class ReencodeConfig:
 
     images: str = field(default="none", metadata=opt(choices=("raw", "png", "none")))
     """Camera channels in the output (the images stay in the raw observation batches either way)."""
+    deterministic: bool = True
+    """Every model call of 32 rows (padded), so each row's embedding is the same bits as in the pipeline's
+    live encoder; --no-deterministic encodes each observation batch as one call."""
 
     def __post_init__(self) -> None:
         from services.recorder.config import IMAGE_MODES

@@ -218,10 +218,15 @@ def recorder(run: str, out_dir: str | Path, name: str | None = None, **settings:
     return Service(name or f"{run}-recorder", RecorderConfig(run=run, out_dir=str(out_dir), **settings), "recorder")
 
 
-def reencode(name: str, files: list[str], out: str | Path, model: str, embedding_kind: str) -> Service:
+def reencode(
+    name: str, files: list[str], out: str | Path, model: str, embedding_kind: str, deterministic: bool = True
+) -> Service:
     from services.stack.config import ReencodeConfig
 
-    return Service(name, ReencodeConfig(files=tuple(files), model=model, out=str(out), embedding_kind=embedding_kind))
+    cfg = ReencodeConfig(
+        files=tuple(files), model=model, out=str(out), embedding_kind=embedding_kind, deterministic=deterministic
+    )
+    return Service(name, cfg)
 
 
 def train(
@@ -253,7 +258,10 @@ def evaluation(cfg: Any) -> tuple[list[Service], list[Service]]:
     if cfg.driver == "expert":
         actors = [expert(cfg.run, cfg.expert_policy, cfg.expert_checkpoint)]
     else:
-        actors = [encoder(cfg.run, cfg.model, cfg.embedding_kind), student(cfg.run, cfg.checkpoint)]
+        actors = [
+            encoder(cfg.run, cfg.model, cfg.embedding_kind, deterministic=cfg.deterministic),
+            student(cfg.run, cfg.checkpoint),
+        ]
     workers = sims(
         cfg.run,
         cfg.driver,
@@ -274,7 +282,7 @@ def demonstrations(cfg: Any, run: str, prompt_style: str, mcap_dir: Path) -> tup
     sim workers in pixels mode, so the recording holds images and embeddings)."""
     sampled = {"sample": True, "sample_seed": cfg.train_seed} if cfg.expert_actions == "sampled" else {}
     services = [
-        encoder(run, cfg.model),
+        encoder(run, cfg.model, deterministic=cfg.deterministic),
         expert(run, cfg.expert_policy, cfg.expert_checkpoint, **sampled),
         recorder(run, mcap_dir),
     ]

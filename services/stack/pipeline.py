@@ -192,7 +192,7 @@ class Pipeline:
                 data.unlink()
             with self.ui.stage(f"re-encode demos: {v.short}"):
                 files = [str(p) for p in sorted(demos.glob("*.mcap"))]
-                self._job(description.reencode(f"reencode-{slug}", files, data, model, v.kind))
+                self._job(description.reencode(f"reencode-{slug}", files, data, model, v.kind, self.cfg.deterministic))
         ckpt_dir = self.out / f"bc-{slug}"
         with self.ui.stage(f"train BC {v.short}"):
             self._job(
@@ -221,6 +221,7 @@ class Pipeline:
             num_envs=cfg.envs_for(cfg.eval_episodes),
             timeout_s=cfg.timeout_s,
             embedded="always",
+            deterministic=cfg.deterministic,
             **settings,
         )
 

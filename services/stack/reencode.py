@@ -17,7 +17,7 @@ from common import dataset, keys, messages
 from common.messages import EmbBatch, MessageError, ObsBatch
 from services.recorder.config import RecorderConfig
 from services.recorder.writer import Recording
-from services.stack.config import ReencodeConfig
+from services.stack.config import DETERMINISTIC_ROWS, ReencodeConfig
 
 log = logging.getLogger(__name__)
 
@@ -32,7 +32,11 @@ def run(cfg: ReencodeConfig, encoder: Any = None) -> dict[str, Any]:
         from services.encoder.backends import load_encoder
 
         encoder = load_encoder(
-            cfg.model, device=cfg.device, dtype=None if cfg.dtype == "auto" else cfg.dtype, kind=cfg.embedding_kind
+            cfg.model,
+            device=cfg.device,
+            dtype=None if cfg.dtype == "auto" else cfg.dtype,
+            kind=cfg.embedding_kind,
+            call_rows=DETERMINISTIC_ROWS if cfg.deterministic else 0,
         )
     records = dataset.iter_bus(cfg.files)
     first = next(records, None)

@@ -209,3 +209,22 @@ def test_processor_preprocessing_leaves_images_for_the_model_call(frames: np.nda
     torch_enc = load_encoder("tiny-siglip", preprocess="torch")
     with pytest.raises(ValueError, match="preprocess='torch'"):
         enc.encode([torch_enc.prepare_images(frames)], TEXTS)
+
+
+def test_deterministic_mode_gives_a_row_the_same_bits_alone_in_three_and_in_a_full_call() -> None:
+    from services.encoder.backends import load_encoder
+
+    rng = np.random.default_rng(11)
+    images = rng.integers(0, 256, (40, 64, 64, 3), dtype=np.uint8)
+    texts = [f"The target is the {c} ball which is to your left. Move toward the ball." for c in "abcd"] * 10
+    for kind in ("joint", "image", "text"):
+        enc = load_encoder("tiny-siglip", kind=kind, call_rows=32)
+        full = enc.encode(images, texts)
+        enc.clear_text_cache()
+        alone = np.concatenate([enc.encode(images[i : i + 1], texts[i : i + 1]) for i in range(4)])
+        enc.clear_text_cache()
+        three = enc.encode(images[:3], texts[:3])
+        assert np.array_equal(alone, full[:4]) and np.array_equal(three, full[:3]), kind
+    # Without it, calls of other shapes round differently on this CPU (why the mode exists).
+    dyn = load_encoder("tiny-siglip", kind="image")
+    assert not np.array_equal(dyn.encode(images[:1], None), dyn.encode(images, None)[:1])

@@ -76,3 +76,17 @@ def test_bad_inputs_are_refused(bad, match):
     args.update(bad)
     with pytest.raises(ValueError, match=match):
         train_bc(args["X"], args["Y"], args["episode_ids"], BCTrainConfig(epochs=1), progress=False)
+
+
+def test_a_padded_policy_call_gives_each_row_the_same_action_whatever_its_batch() -> None:
+    import torch
+
+    from services.learner.model import BCPolicy
+
+    torch.manual_seed(0)
+    policy = BCPolicy(64)
+    x = np.random.default_rng(0).standard_normal((40, 64)).astype(np.float32)
+    full = policy.act(x, call_rows=32)
+    alone = np.concatenate([policy.act(x[i : i + 1], call_rows=32) for i in range(5)])
+    assert np.array_equal(alone, full[:5]) and np.array_equal(policy.act(x[:3], call_rows=32), full[:3])
+    np.testing.assert_allclose(full, policy.act(x), atol=1e-5)  # the same function, other rounding at most
