@@ -24,6 +24,9 @@ from typing import Any, ClassVar
 import msgpack
 import numpy as np
 
+from common.errors import UserError
+from common.vocab import OUTCOMES
+
 SCHEMA_VERSION = 1
 MAX_ROWS = 4096
 """Most rows (envs) one batch may carry; bounds what a malformed header can make a decoder allocate."""
@@ -34,8 +37,8 @@ BIG_BIN = 1 << 16
 """Array data from this size on is a msgpack bin32, packed and read in place (see :func:`_pack`)."""
 
 
-class MessageError(ValueError):
-    """A payload that is not a valid vlnav message; the text says which field and why."""
+class MessageError(UserError):
+    """A payload that is not a valid vlnav message; the text says which field and why (a ValueError too)."""
 
 
 def now_ns() -> int:
@@ -377,9 +380,6 @@ class ActBatch(Message):
         if self.actions.shape[1] != 2:
             raise MessageError(f"act.actions: expected [N, 2] wheel commands, got shape {list(self.actions.shape)}")
         _finite(self.KIND, "actions", self.actions)
-
-
-from common.vocab import OUTCOMES  # noqa: E402  (re-exported: readers of the wire use it)
 
 
 @dataclass(eq=False)

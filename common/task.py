@@ -27,12 +27,13 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
+from common.vocab import PROMPT_STYLES, normalize
+
 # Shift applied to the authors' x coordinates to put them into our origin-centred arena.
 AUTHORS_X_SHIFT_M = -1.15
 
 DIRECTIONS = ("left", "right", "ahead")
 DIRECTION_RULES = ("offset", "angle")
-from common.vocab import PROMPT_STYLES, normalize  # noqa: E402  (re-exported)
 
 # Privileged state vector, in order. The first ten are the authors' expert observation
 # (robot position, root quaternion wxyz, goal position); the rest are derived quantities an

@@ -118,6 +118,9 @@ class EncoderBench(BenchOutput):
     """Encoder replicas serving the producers."""
     rounds: int = 3
     """Service rounds, each between two raw measurements at batch B; the ratio is their median."""
+    deterministic_rounds: int = 3
+    """Pairs of neighbouring rounds, dynamic batching then the deterministic mode (every call padded to
+    max_batch), each pair on its own replica: the ratio deterministic / dynamic is their median. 0 skips it."""
     run: str = field(default="bench-encoder", metadata=opt(cli=False))
     """Run name of the mesh the replicas and producers join."""
 

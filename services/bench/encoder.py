@@ -69,6 +69,7 @@ def run(p: EncoderBench) -> dict[str, Any]:
             if service.get("images_per_cpu_s"):
                 service["cpu_ratio"] = service["images_per_cpu_s"] / suite.around(raw_cpu, r)
             rounds.append(service)
+    deterministic = _deterministic_ratio(p, device, threads) if p.deterministic_rounds else None
     for r, service in enumerate(rounds):
         rows.append(
             {
@@ -111,6 +112,33 @@ def run(p: EncoderBench) -> dict[str, Any]:
             "cpu_ratio": float(np.median(cpu_ratios)) if cpu_ratios else None,
         },
         "service": _merge_rounds(rounds),
+        "deterministic": deterministic,
+    }
+
+
+def _deterministic_ratio(p: EncoderBench, device: str, threads: int) -> dict[str, Any]:
+    """Service images/s in the deterministic mode against dynamic batching, in neighbouring rounds of one run
+    (one replica of each mode up at once; the one not measured idles)."""
+    from dataclasses import replace
+
+    pairs = []
+    with (
+        ServiceMesh(replace(p, replicas=1, run=f"{p.run}-dyn"), device, threads) as dyn,
+        ServiceMesh(replace(p, replicas=1, run=f"{p.run}-det"), device, threads, deterministic=True) as det,
+    ):
+        dyn.round("warm", 3)
+        det.round("warm", 3)
+        for r in range(p.deterministic_rounds):
+            d = dyn.round(f"m{r}dyn", p.batches)["images_per_s"]
+            e = det.round(f"m{r}det", p.batches)["images_per_s"]
+            pairs.append({"dynamic_images_per_s": d, "deterministic_images_per_s": e, "ratio": e / d})
+    ratios = [x["ratio"] for x in pairs]
+    return {
+        "value": float(np.median(ratios)),
+        "rounds": ratios,
+        "pairs": pairs,
+        "of": "service images/s in the deterministic mode (every model call padded to max_batch)",
+        "against": f"service images/s with dynamic batching, the neighbouring round (median of {len(ratios)} pairs)",
     }
 
 
@@ -131,8 +159,8 @@ class ServiceMesh:
     """A loopback peer mesh with this process as hub, ``replicas`` real `vlnav encoder` processes, and rounds
     of K stand-in workers started together."""
 
-    def __init__(self, p: EncoderBench, device: str, threads: int) -> None:
-        self.p, self.device, self.threads = p, device, threads
+    def __init__(self, p: EncoderBench, device: str, threads: int, deterministic: bool = False) -> None:
+        self.p, self.device, self.threads, self.deterministic = p, device, threads, deterministic
 
     def __enter__(self) -> ServiceMesh:
         import contextlib
@@ -158,6 +186,7 @@ class ServiceMesh:
                 preprocess=p.preprocess,
                 graph=p.graph,
                 threads=self.threads,
+                deterministic=self.deterministic,
             )
             for r in range(p.replicas)
         ]
@@ -275,8 +304,11 @@ def spawn_encoder(run: str, ident: str, hub: str, log_path: Path, **options: Any
     (closed by ``procs.stop_child``)."""
     args = ["encoder", "--run", run, "--id", ident, "--log-level", "info"]
     for name, value in options.items():
-        if value is not None:
-            args += [f"--{name.replace('_', '-')}", str(value)]
+        flag = name.replace("_", "-")
+        if isinstance(value, bool):
+            args.append(f"--{flag}" if value else f"--no-{flag}")
+        elif value is not None:
+            args += [f"--{flag}", str(value)]
     log_file = open(log_path, "wb")  # noqa: SIM115 - the child owns it; closed in procs.stop_child
     proc = procs.spawn_vlnav(hub, *args, stdout=log_file, stderr=subprocess.STDOUT)
     proc.log_path = log_path  # type: ignore[attr-defined]
@@ -426,5 +458,6 @@ def render(result: dict[str, Any]) -> str:
         f"load on the machine): {ratio['cpu_ratio']:.3f}"
         if ratio.get("cpu_ratio")
         else "",
+        ("deterministic mode: " + suite.ratio_line(result["deterministic"])) if result.get("deterministic") else "",
     ]
     return "\n".join(lines)

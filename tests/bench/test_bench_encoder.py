@@ -47,3 +47,6 @@ def test_bench_encoder_ratio_and_where_the_cores_went(tmp_path) -> None:
     assert result["ratio"]["value"] == pytest.approx(
         sorted(r["ratio"] for r in rounds)[0] / 2 + sorted(r["ratio"] for r in rounds)[1] / 2
     )
+    det = result["deterministic"]  # neighbouring rounds: deterministic mode against dynamic batching
+    assert len(det["pairs"]) == 3 and all(p["deterministic_images_per_s"] > 0 for p in det["pairs"])
+    assert det["value"] == pytest.approx(sorted(p["ratio"] for p in det["pairs"])[1])
