@@ -216,6 +216,7 @@ class ServiceMesh:
                     worker=f"{prefix}{i}",
                     batches=batches,
                     index=i,
+                    encoders=p.replicas,
                     envs=p.num_envs,
                     image_px=p.image_px,
                     window=p.window,

@@ -45,8 +45,11 @@ class ProducerSpec:
     window: int = 2
     """Unanswered batches allowed at once."""
     seed: int = 0
+    encoders: int = 1
+    """Live encoder replicas to wait for before the first send (so the stable choice is made among all of
+    them, not among those whose liveliness reached this producer first)."""
     wait_encoder_s: float = 60.0
-    """How long to wait for the first live encoder."""
+    """How long to wait for them."""
     timeout_s: float = 300.0
     """Give up (and report what is missing) after this long."""
 
@@ -115,8 +118,11 @@ def produce(spec: ProducerSpec, bus_cfg: bus.BusConfig, ready: Any = None, go: A
         pending: dict[int, tuple[str, float, list[str], bool]] = {}  # seq -> route, t_sent, tried, resent
         answered: set[int] = set()
         try:
-            if not encoders.wait_for(bool, spec.wait_encoder_s):
-                raise TimeoutError(f"no live encoder in run {spec.run!r} after {spec.wait_encoder_s} s")
+            if not encoders.wait_for(lambda ids: len(ids) >= spec.encoders, spec.wait_encoder_s):
+                raise TimeoutError(
+                    f"{len(encoders.ids())} of {spec.encoders} live encoder(s) in run {spec.run!r} "
+                    f"after {spec.wait_encoder_s} s"
+                )
             if ready is not None and go is not None:
                 ready.put(("ready", spec.worker))
                 if not go.wait(spec.timeout_s):

@@ -138,7 +138,16 @@ def run_producers(mesh: dict, workers: list[str], batches: int, kill: str | None
     procs = [
         loadgen.produce_process(
             loadgen.ProducerSpec(
-                run=RUN, worker=w, index=i, batches=batches, envs=4, image_px=64, window=2, seed=i, timeout_s=90
+                run=RUN,
+                worker=w,
+                index=i,
+                batches=batches,
+                envs=4,
+                image_px=64,
+                window=2,
+                seed=i,
+                timeout_s=90,
+                encoders=len(mesh["watch"].ids()),
             ),
             peer,
             go,
