@@ -19,7 +19,7 @@ def test_bench_encoder_ratio_and_where_the_cores_went(tmp_path) -> None:
         "--envs",
         "4",
         "--batches",
-        "8",
+        "40",  # a round of 8 lasted about 50 ms, a few of /proc's 10 ms ticks: host-busy figures were noise
         "--rounds",
         "2",
         "--raw-s",
@@ -37,7 +37,7 @@ def test_bench_encoder_ratio_and_where_the_cores_went(tmp_path) -> None:
     assert len(rounds) == 2 and result["tiny"]
     for r, around in zip(rounds, zip(result["raw_at_b"], result["raw_at_b"][1:], strict=False), strict=True):
         assert r["ratio"] == pytest.approx(r["images_per_s"] / (sum(around) / 2))
-        assert r["images"] == 2 * 8 * 4 and r["lost"] == 0 and r["duplicates"] == 0
+        assert r["images"] == 2 * 40 * 4 and r["lost"] == 0 and r["duplicates"] == 0
         main = [cores for name, cores in r["threads_busy"].items() if name.startswith("main/")]
         assert main and main[0] > 0  # the model thread did the work
         assert r["producers_cores"] > 0
