@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 
 from common.errors import UserError
+from common.fixed_calls import in_fixed_calls
 from common.task import Task
 from common.vocab import Outcome
 from services.expert import features as feat
@@ -31,6 +32,8 @@ ProgressFn = Callable[[int, int, dict[str, Any]], None]
 """Called after every rollout with (timesteps done, timesteps total, latest learning-curve row)."""
 
 CURVE_FIELDS = ("timesteps", "wall_s", "episodes", "mean_return", "mean_steps", "success_rate")
+POLICY_CALL_ROWS = 32
+"""Rows of every policy call (padded): a row's action must not depend on how many envs shared its batch."""
 _WINDOW = 100  # episodes averaged in each learning-curve row
 
 
@@ -197,10 +200,17 @@ class PPOExpert:
         self.sample_seed = int(sample_seed)
         self._gen = torch.Generator().manual_seed(self.sample_seed)
 
+    def _moments(self, x: Any) -> Any:
+        """[n, 4]: the policy Gaussian's mean and std of each wheel."""
+        d = self.model.policy.get_distribution(x).distribution
+        return self._torch.cat([d.mean, d.stddev], dim=1)
+
     def act(self, state: np.ndarray, rows: np.ndarray | None = None) -> np.ndarray:
         x = self._torch.as_tensor(feat.features(state, self.task))
         with self._torch.no_grad():
-            dist = self.model.policy.get_distribution(x).distribution  # torch Normal over the 2 wheels
+            # Calls of one shape: a row's action must not depend on how many envs shared its batch.
+            mean, std = in_fixed_calls(x, POLICY_CALL_ROWS, self._moments).chunk(2, dim=1)
+            dist = self._torch.distributions.Normal(mean, std)  # over the 2 wheels
             if self.sample:
                 noise = (
                     self._torch.randn(dist.mean.shape, generator=self._gen)

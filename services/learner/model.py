@@ -16,6 +16,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from common.fixed_calls import in_fixed_calls
 from services.learner.config import DEFAULT_HIDDEN_SIZES
 
 logger = logging.getLogger(__name__)
@@ -159,12 +160,7 @@ class BCPolicy(nn.Module):
         self.eval()
         try:
             with torch.inference_mode():
-                if call_rows:
-                    pad = (-len(x)) % call_rows
-                    padded = torch.cat([x, x.new_zeros((pad, x.shape[1]))]) if pad else x
-                    out = torch.cat([self(chunk) for chunk in padded.split(call_rows)])[: len(x)]
-                else:
-                    out = self(x)
+                out = in_fixed_calls(x, call_rows, self)
         finally:
             self.train(was_training)
         return out.to("cpu").numpy().astype(np.float32, copy=False)
