@@ -19,6 +19,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from common import fingerprint
 from common.errors import UserError
 from services.learner.config import BCTrainConfig, OfflineConfig
 from services.learner.model import ACTION_DIM, BCPolicy
@@ -58,6 +59,9 @@ class TrainResult:
     """Training throughput: samples through forward, backward and optimiser step per second of wall time."""
     train_time_s: float = 0.0
     """Wall time of the whole run, validation included."""
+    data_sha256: str = ""
+    """Fingerprint of the training arrays (embeddings, actions, episode ids) in the order given: equal for two
+    runs on the same demonstrations (common.fingerprint)."""
     config: BCTrainConfig = field(default_factory=BCTrainConfig)
     """The configuration used."""
 
@@ -78,6 +82,8 @@ class TrainResult:
             "train_loss": best["train_loss"],
             "val_loss": best["val_loss"],
             "samples_per_s": self.samples_per_s,
+            "data_sha256": self.data_sha256,
+            "gradient_steps": sum(-(-self.n_train // self.config.batch_size) for _ in self.history),
             "config": {
                 "hidden_sizes": list(self.config.hidden_sizes),
                 "lr": self.config.lr,
@@ -192,6 +198,7 @@ def train_bc(
         samples_per_s=samples_per_s,
         train_time_s=time.perf_counter() - t_start,
         config=cfg,
+        data_sha256=fingerprint.of_arrays(X, Y, episode_ids),
     )
     logger.info(
         "BC done: best epoch %d (val %s, train %.5f), %.0f samples/s",
