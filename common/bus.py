@@ -4,6 +4,12 @@ Settings come, in rising priority, from defaults, ``VLNAV_*`` environment variab
 config file, and CLI options (:func:`bus_options` in services/cli.py builds them). Multicast scouting is off
 unless asked for (it costs ~0.5 s per open and fails in containers); shared memory stays on.
 
+Listening is loopback-only unless an endpoint is named: zenoh's own defaults listen on every interface
+(``tcp/[::]:0`` for a peer, ``tcp/[::]:7447`` for a router), which put every service of a default run on the
+network without authentication. Here a peer listens on ``tcp/127.0.0.1:0``, a router on
+``tcp/127.0.0.1:7447``, a client nowhere, unless ``listen`` or the config file names endpoints; the file's
+mode holds unless ``mode`` is given.
+
 Sessions are context managers that always close, after undeclaring callbacks first: an unclosed session with
 Python callbacks hangs the interpreter at exit (notes/zenoh.md, gotcha 1).
 """
@@ -34,15 +40,109 @@ log = logging.getLogger(__name__)
 
 MODES = ("peer", "client", "router")
 
+DEFAULT_LISTEN = {"peer": ("tcp/127.0.0.1:0",), "router": ("tcp/127.0.0.1:7447",), "client": ()}
+"""Where each mode listens when neither the options nor the config file name endpoints: loopback only."""
+
+_LOCAL_PROTOCOLS = ("unixsock-stream", "unixpipe", "vsock")
+_SECURE_PROTOCOLS = ("tls", "quic")
+
+
+@dataclass(frozen=True)
+class FileSettings:
+    """What a zenoh config file says about the settings vlnav also sets (None: the file leaves it to zenoh)."""
+
+    mode: str | None = None
+    listen: tuple[str, ...] | None = None
+    connect: tuple[str, ...] | None = None
+    tls: bool = False
+    """The file configures TLS (a CA or a certificate)."""
+    auth: bool = False
+    """The file configures user/password authentication (a user, or a listener's dictionary)."""
+    user: str = ""
+    ca: str = ""
+    """The CA a client checks the router's certificate against."""
+    cert: str = ""
+    """The certificate this process presents when it connects (mutual TLS)."""
+    key: str = ""
+    verify_name: bool = True
+
+
+def _endpoints(raw: Any, mode: str) -> tuple[str, ...] | None:
+    """A config's endpoint list: a plain list, or zenoh's per-mode map ({"router": [...], "peer": [...]})."""
+    if isinstance(raw, dict):
+        raw = raw.get(mode)
+    if isinstance(raw, list):
+        return tuple(str(e) for e in raw)
+    return None
+
+
+def read_config_file(path: str, mode: str | None = None) -> FileSettings:
+    """Parse ``path`` with zenoh's own reader (JSON5, zenoh's validation) and pick out what vlnav needs."""
+    try:
+        conf = zenoh.Config.from_file(path)
+    except zenoh.ZError as exc:
+        raise ValueError(f"zenoh config file {path!r} does not load: {exc}") from None
+
+    def get(key: str) -> Any:
+        try:
+            return json.loads(conf.get_json(key))
+        except (zenoh.ZError, ValueError):
+            return None
+
+    # zenoh's default config already holds per-mode listen maps; only a list, or a map the file wrote, counts.
+    default_listen = json.loads(zenoh.Config().get_json("listen/endpoints"))
+    file_mode = get("mode")
+    mode = mode or (file_mode if isinstance(file_mode, str) else None) or "peer"
+    raw_listen = get("listen/endpoints")
+    tls = get("transport/link/tls") or {}
+    usrpwd = get("transport/auth/usrpwd") or {}
+    return FileSettings(
+        mode=file_mode if isinstance(file_mode, str) else None,
+        listen=None if raw_listen == default_listen else _endpoints(raw_listen, mode),
+        connect=_endpoints(get("connect/endpoints"), mode) or None,
+        tls=bool(tls.get("root_ca_certificate") or tls.get("listen_certificate") or tls.get("connect_certificate")),
+        auth=bool(usrpwd.get("user") or usrpwd.get("dictionary_file")),
+        user=str(usrpwd.get("user") or ""),
+        ca=str(tls.get("root_ca_certificate") or ""),
+        cert=str(tls.get("connect_certificate") or ""),
+        key=str(tls.get("connect_private_key") or ""),
+        verify_name=tls.get("verify_name_on_connect") is not False,
+    )
+
+
+def endpoint_host(endpoint: str) -> tuple[str, str, str]:
+    """(protocol, host, port) of ``proto/host:port`` (IPv6 hosts in brackets; a ``#`` tail of options dropped)."""
+    proto, _, address = endpoint.partition("/")
+    address = address.split("#", 1)[0].split("?", 1)[0]
+    host, _, port = address.rpartition(":")
+    return proto, host.strip("[]"), port
+
+
+def is_loopback_endpoint(endpoint: str) -> bool:
+    """Whether only this host can reach ``endpoint`` (loopback addresses, localhost, unix sockets)."""
+    proto, host, _ = endpoint_host(endpoint)
+    if proto in _LOCAL_PROTOCOLS:
+        return True
+    if host == "localhost":
+        return True
+    try:
+        import ipaddress
+
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False  # a host name: it may resolve to anything
+
 
 @dataclass(frozen=True)
 class BusConfig:
     """How a service joins the bus."""
 
-    mode: str = "peer"
-    """peer | client | router. Clients need a reachable router (they fail at open otherwise)."""
+    mode: str = ""
+    """peer | client | router; empty: the config file's mode, else peer. Clients need a reachable router (they
+    fail at open otherwise)."""
     listen: tuple[str, ...] = ()
-    """Endpoints to listen on, e.g. tcp/0.0.0.0:7447 or unixsock-stream//tmp/vlnav.sock."""
+    """Endpoints to listen on, e.g. tcp/0.0.0.0:7447 or unixsock-stream//tmp/vlnav.sock; empty: the config
+    file's, else loopback only (DEFAULT_LISTEN)."""
     connect: tuple[str, ...] = ()
     """Endpoints to connect to (a router, or a peer that listens)."""
     multicast: bool = False
@@ -59,15 +159,51 @@ class BusConfig:
     """How long a client keeps retrying to reach a router at open (services may start before it)."""
 
     def __post_init__(self) -> None:
+        if self.config_file is not None and not Path(self.config_file).is_file():
+            raise ValueError(f"zenoh config file not found: {self.config_file!r}")
+        if not self.mode:
+            # Frozen: the resolved mode is written once here, so every reader sees a concrete mode.
+            object.__setattr__(self, "mode", self.file.mode or "peer")
         if self.mode not in MODES:
             raise ValueError(f"bus mode must be one of {MODES}, got {self.mode!r}")
         for ep in (*self.listen, *self.connect):
             if "/" not in ep:
                 raise ValueError(f"endpoint must look like tcp/HOST:PORT or unixsock-stream//PATH, got {ep!r}")
-        if self.mode == "client" and not self.connect:
+        if self.mode == "client" and not self.connect_endpoints():
             raise ValueError("client mode needs at least one --connect endpoint (a router)")
-        if self.config_file is not None and not Path(self.config_file).is_file():
-            raise ValueError(f"zenoh config file not found: {self.config_file!r}")
+
+    @property
+    def file(self) -> FileSettings:
+        """What the config file says (empty settings without a file)."""
+        if self.config_file is None:
+            return FileSettings()
+        return read_config_file(self.config_file, self.mode or None)
+
+    def listen_endpoints(self) -> tuple[str, ...]:
+        """Where this session listens: the options, else the file, else loopback only."""
+        if self.listen:
+            return self.listen
+        from_file = self.file.listen
+        return from_file if from_file is not None else DEFAULT_LISTEN[self.mode]
+
+    def connect_endpoints(self) -> tuple[str, ...]:
+        return self.connect or self.file.connect or ()
+
+    @property
+    def secured(self) -> bool:
+        """TLS or user/password authentication is configured (file or extra insertions)."""
+        f = self.file
+        return (
+            f.tls or f.auth or any(path.startswith(("transport/link/tls", "transport/auth")) for path, _ in self.extra)
+        )
+
+    def exposed_plain_listeners(self) -> list[str]:
+        """Listen endpoints that other hosts can reach without TLS (plain tcp/udp/ws on a non-loopback address)."""
+        return [
+            ep
+            for ep in self.listen_endpoints()
+            if endpoint_host(ep)[0] not in _SECURE_PROTOCOLS and not is_loopback_endpoint(ep)
+        ]
 
     @classmethod
     def from_env(cls, environ: dict[str, str] | None = None, **overrides: Any) -> BusConfig:
@@ -100,8 +236,8 @@ class BusConfig:
             "scouting/gossip/enabled": self.gossip,
             "transport/shared_memory/enabled": self.shared_memory,
         }
-        if self.listen:
-            settings["listen/endpoints"] = list(self.listen)
+        # Always a plain list: zenoh's per-mode default map would listen on every interface.
+        settings["listen/endpoints"] = list(self.listen_endpoints())
         if self.connect:
             settings["connect/endpoints"] = list(self.connect)
         for path, value in (*settings.items(), *self.extra):
@@ -124,10 +260,7 @@ def open_session(cfg: BusConfig) -> Iterator[zenoh.Session]:
             break
         except zenoh.ZError as exc:
             if time.monotonic() >= deadline or _stop.is_set():
-                raise ConnectionError(
-                    f"cannot open a zenoh {cfg.mode} session (listen={list(cfg.listen)}, "
-                    f"connect={list(cfg.connect)}): {exc}"
-                ) from None
+                raise ConnectionError(f"cannot open a zenoh {cfg.mode} session: {explain_refusal(cfg, exc)}") from None
             if not said:
                 log.info(
                     "no router at %s yet; retrying for up to %.0f s", ", ".join(cfg.connect), cfg.connect_timeout_s
@@ -138,6 +271,86 @@ def open_session(cfg: BusConfig) -> Iterator[zenoh.Session]:
         yield session
     finally:
         session.close()
+
+
+def explain_refusal(cfg: BusConfig, exc: Exception) -> str:
+    """One line on why ``zenoh.open`` failed. Zenoh's error only says "Unable to connect to any of [...]" (its
+    reasons go to its own log, on stdout, when that is on), so each endpoint is probed here the way zenoh
+    dials it: name resolution, TCP, the TLS handshake with the config's CA and certificate; what is left after
+    a good handshake is the session itself, where a router refuses missing or wrong credentials."""
+    endpoints = cfg.connect_endpoints()
+    if not endpoints:
+        return f"listen={list(cfg.listen_endpoints())}: {str(exc).split(' at /', 1)[0]}"
+    reasons = [probe_endpoint(ep, cfg.file) for ep in endpoints]
+    return "; ".join(reasons)
+
+
+def probe_endpoint(endpoint: str, sec: FileSettings, timeout_s: float = 2.0) -> str:
+    """Why a session to ``endpoint`` fails, as far as a probe from here can tell (see explain_refusal)."""
+    import ssl
+
+    proto, host, port_text = endpoint_host(endpoint)
+    if proto not in ("tcp", "tls") or not port_text.isdigit():
+        return f"{endpoint}: unreachable (not probed: {proto}/ endpoints)"
+    port = int(port_text)
+    try:
+        sock = socket.create_connection((host, port), timeout=timeout_s)
+    except socket.gaierror:
+        return f"{endpoint}: unknown host {host!r}"
+    except ConnectionRefusedError:
+        return f"{endpoint}: unreachable: nothing listens there (connection refused)"
+    except TimeoutError:
+        return f"{endpoint}: unreachable: no answer within {timeout_s:.0f} s"
+    except OSError as e:
+        return f"{endpoint}: unreachable: {e.strerror or e}"
+    auth_hint = (
+        f"authentication refused: the router does not accept user {sec.user!r} with this password"
+        if sec.user
+        else "authentication refused: the router demands a user and password and this config presents none"
+    )
+    with contextlib.closing(sock):
+        if proto == "tcp":
+            if _speaks_tls(sock, host):
+                return (
+                    f"{endpoint}: the router speaks TLS there: connect to tls/{host}:{port} with a CA (--zenoh-config)"
+                )
+            return f"{endpoint}: reached, but the session was refused: {auth_hint}"
+        ctx = ssl.create_default_context(cafile=sec.ca or None)
+        ctx.check_hostname = sec.verify_name
+        try:
+            if sec.cert:
+                ctx.load_cert_chain(sec.cert, sec.key or None)
+            with ctx.wrap_socket(sock, server_hostname=host) as tls:
+                tls.settimeout(0.5)
+                try:
+                    # TLS 1.3 reports a refused client certificate after the handshake, on the first read.
+                    tls.recv(1)
+                except TimeoutError:
+                    pass
+        except ssl.SSLCertVerificationError as e:
+            return f"{endpoint}: TLS refused: the router's certificate does not verify ({e.verify_message})" + (
+                f" against CA {sec.ca}" if sec.ca else " (no CA configured: give the cluster's CA in --zenoh-config)"
+            )
+        except ssl.SSLError as e:
+            if "CERTIFICATE_REQUIRED" in str(e).upper() or "certificate required" in str(e):
+                return f"{endpoint}: TLS refused: the router demands a client certificate (mutual TLS)"
+            return f"{endpoint}: TLS refused: {e.reason or e}"
+        except OSError as e:
+            return f"{endpoint}: TLS handshake broke off: {e}"
+        return f"{endpoint}: TLS is fine, but the session was refused: {auth_hint}"
+
+
+def _speaks_tls(sock: socket.socket, host: str) -> bool:
+    import ssl
+
+    ctx = ssl.create_default_context()
+    ctx.check_hostname = False
+    ctx.verify_mode = ssl.CERT_NONE
+    try:
+        with ctx.wrap_socket(sock, server_hostname=host, do_handshake_on_connect=True):
+            return True
+    except (ssl.SSLError, OSError):
+        return False
 
 
 # --- shutdown ------------------------------------------------------------------------------------

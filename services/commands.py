@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import os
 from dataclasses import dataclass, field
 
@@ -37,19 +38,34 @@ def status(cfg: StatusConfig, inv: Invocation) -> None:
 class RouterConfig:
     """Run a zenoh router (a Python session in router mode) that clients of a cluster connect to."""
 
-    listen: tuple[str, ...] = ("tcp/0.0.0.0:7447",)
-    """Endpoint to listen on (repeatable)."""
+    listen: tuple[str, ...] = ()
+    """Endpoint to listen on (repeatable), e.g. tls/0.0.0.0:7447; replaces the config file's. Default: the
+    file's listen endpoints, else tcp/127.0.0.1:7447 (this host only)."""
     run: str = "default"
     """Run name under which the router announces itself (env VLNAV_RUN)."""
     zenoh_config: str | None = None
     """JSON5 zenoh config file applied first (TLS, auth). Env VLNAV_ZENOH_CONFIG."""
+    insecure: bool = False
+    """Allow a plain-TCP listener that other hosts can reach although TLS or passwords are configured
+    (passwords and data would cross the network in the clear)."""
 
 
 def router(cfg: RouterConfig, inv: Invocation) -> None:
     from services import router as router_mod
 
-    bus_cfg = bus.BusConfig.from_env(mode="router", listen=cfg.listen, connect=(), config_file=cfg.zenoh_config)
-    bus_cfg = bus.BusConfig(**{**bus_cfg.__dict__, "mode": "router", "connect": ()})
+    try:
+        bus_cfg = bus.BusConfig.from_env(mode="router", listen=cfg.listen, config_file=cfg.zenoh_config)
+        # A router dials only what its config file names (routers of other hosts), never VLNAV_CONNECT,
+        # which a cluster's environment sets for its clients.
+        bus_cfg = dataclasses.replace(bus_cfg, connect=())
+    except ValueError as exc:
+        raise UserError(str(exc)) from None
+    exposed = bus_cfg.exposed_plain_listeners()
+    if bus_cfg.secured and exposed and not cfg.insecure:
+        raise UserError(
+            f"refusing to listen on {', '.join(exposed)}: plain TCP that other hosts reach, while TLS or "
+            "passwords are configured; listen on tls/HOST:PORT (or a loopback address), or pass --insecure"
+        )
     router_mod.run(bus_cfg, inv.stop, run_name=cfg.run)
 
 
