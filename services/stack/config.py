@@ -100,20 +100,21 @@ class EvalConfig:
     seed: int = 1000
     """Evaluation seed (the same for every policy compared)."""
 
-    profile: str = field(default="paper", metadata=opt(choices=PROFILE_NAMES, aliases=("--task-profile",)))
-    """Task profile (common.task.PROFILES)."""
+    profile: str | None = field(default=None, metadata=opt(choices=PROFILE_NAMES, aliases=("--task-profile",)))
+    """Task profile (common.task.PROFILES; default: a student's checkpoint's, else paper)."""
 
-    prompt_style: str = field(default="spatial", metadata=opt(help=PROMPT_HELP))
-    """Instruction style of the sim workers."""
+    prompt_style: str | None = field(default=None, metadata=opt(help=PROMPT_HELP))
+    """Instruction style of the sim workers (default: a student's checkpoint's, else spatial)."""
 
     checkpoint: Path | None = None
     """BC checkpoint of an embedded student (needed when driver=student starts one)."""
 
-    model: str = "tiny-siglip"
-    """Encoder of an embedded student (tiny-*, a hub id or a local directory)."""
+    model: str | None = None
+    """Encoder of an embedded student (tiny-*, a hub id or a local directory; default: the checkpoint's, else
+    tiny-siglip)."""
 
-    embedding_kind: str = field(default="joint", metadata=opt(choices=EMBEDDING_KINDS, aliases=("--kind",)))
-    """Embedding an embedded encoder computes."""
+    embedding_kind: str | None = field(default=None, metadata=opt(choices=EMBEDDING_KINDS, aliases=("--kind",)))
+    """Embedding an embedded encoder computes (default: the checkpoint's, else joint)."""
 
     expert_policy: str = field(default="ppo", metadata=opt(choices=EXPERT_POLICIES))
     """Embedded expert: ppo (the paper's, checkpoint in the repo) | pursuit (analytic) | scripted (the sim's
@@ -152,6 +153,22 @@ class EvalConfig:
         check_choice("driver", self.driver, DRIVERS)
         check_ints(self, 1, "episodes", "num_workers", "num_envs")
         check_ints(self, 0, "seed")
+        if self.prompt_style is not None:
+            _prompt_style(self)
+        # What a student's checkpoint records fills the options left unset; one given must agree with it.
+        from services.learner.facts import student_settings
+
+        unset = {"model": "tiny-siglip", "embedding_kind": "joint", "profile": "paper", "prompt_style": "spatial"}
+        flags = {
+            "model": "--model",
+            "embedding_kind": "--kind",
+            "profile": "--profile",
+            "prompt_style": "--prompt-style",
+        }
+        given = {name: getattr(self, name) for name in unset}
+        settled = student_settings(given, self.checkpoint if self.driver == "student" else None, flags)
+        for name, default in unset.items():
+            object.__setattr__(self, name, default if settled[name] is None else settled[name])
         check_choice("profile", self.profile, PROFILE_NAMES)
         _prompt_style(self)
         check_choice("embedding_kind", self.embedding_kind, EMBEDDING_KINDS)
