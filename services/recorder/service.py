@@ -122,5 +122,6 @@ def _stats(rec: Recording, inbox: bus.Inbox) -> dict[str, Any]:
         "received": counts["received"],
         "written": counts["written"],
         "undecodable": counts["undecodable"],
+        "rejected": counts["rejected"],
         "episode_ends": counts["episode_ends"],
     }

@@ -1,18 +1,25 @@
 """Turns bus messages into Foxglove channels (:class:`View`) and into rotating MCAP files (:class:`Recording`).
 
 A :class:`View` writes into one ``foxglove.Context``: whatever sinks that context has (an MCAP file, a
-WebSocket server) get the channels. Topics (``<w>`` worker id, ``<i>`` env id):
+WebSocket server) get the channels. Topics are grouped by lifetime, so that a viewer that seeks (and then
+restores only the latest message of each topic) finds everything again. ``<w>`` is the worker id and
+``<i>`` the env id, both taken from the bus key and the batch rows, never from other payload fields:
 
 * ``/bus/obs/<w>``, ``/bus/emb/<w>``, ``/bus/act/<actor>/<w>``, ``/bus/episode/<w>``, ``/bus/policy``:
   every bus payload byte for byte in a ``vlnav.BusMessage`` protobuf (common/recording_schema.py).
+* ``/arena`` (latched): foxglove.SceneUpdate, one arena (floor, walls, labelled spheres) per env world.
+* ``/env/<w>/<i>/tf``: foxglove.FrameTransforms, the whole chain world -> ``<w>/<i>/world`` (the env's own
+  world, offset on a grid) -> ``<w>/<i>/base_link`` -> ``<w>/<i>/camera`` (optical frame).
+* ``/env/<w>/<i>/scene``: foxglove.SceneUpdate, that env's robot, target disc with its label and path,
+  always all three together.
+* ``/env/<w>/<i>/calibration`` (latched): foxglove.CameraCalibration of the ego camera.
 * ``/env/<w>/<i>/camera``: foxglove.RawImage rgb8 (or CompressedImage png), frame ``<w>/<i>/camera``.
-* ``/tf``: foxglove.FrameTransforms, world -> ``<w>/<i>/base_link`` -> ``<w>/<i>/camera`` (optical frame:
-  x right, y down, z forward) from each observation's privileged state.
-* ``/scene``: foxglove.SceneUpdate: floor, walls and spheres of the task profile, each robot's body, a
-  translucent disc of the success radius around each env's target, and each robot's path.
-* ``/env/<w>/<i>/instruction`` (JSON, on change) and ``/instructions`` (foxglove.Log, on change).
-* ``/env/<w>/<i>/action/<actor>``: JSON ``{left, right, seq, policy_version}`` to plot.
-* ``/episodes``: JSON episode start/end events (outcome, return, path length...).
+* ``/env/<w>/<i>/instruction`` (JSON, on change); ``/env/<w>/<i>/action/<actor>`` (JSON, every action).
+* ``/episodes`` (JSON episode starts and ends), ``/log`` (foxglove.Log: instructions, episode ends and
+  what was kept out), ``/rejected`` (JSON: each bus message kept out of the per-env channels, and why).
+
+"Latched" channels are written when something new appears, again at the start of each file, after each
+chunk the recording closes, every :data:`LATCH_EVERY_NS` of log time and every ``latch_bytes`` of data.
 """
 
 from __future__ import annotations
@@ -30,7 +37,7 @@ from typing import Any
 
 import numpy as np
 
-from common import messages
+from common import keys, messages
 from common import recording_schema as schema
 from common.closing import Closing
 from common.errors import UserError
@@ -41,24 +48,55 @@ from services.recorder.config import RecorderConfig, ViewConfig
 log = logging.getLogger(__name__)
 
 WORLD = "world"
+ENV_SPACING_M = 20.0
+"""Distance between neighbouring env worlds (envs along x, workers along -y): far enough that a 3-D view
+of one env's arena shows no other env."""
+LATCH_EVERY_NS = 1_000_000_000
+"""Latched channels are re-sent at least this often (log time), for seeks and for live viewers joining."""
+SEQS_KEPT = 4096
+"""Observation batches remembered per worker to check the action batches that answer them."""
+HELD_ACTS = 256
+"""Action batches that arrived before their observation batch, held until it comes (then checked)."""
 
 
 class RecordingExists(UserError, FileExistsError):
     """The file a recording would start exists: recordings are never overwritten."""
 
 
-ACTION_SCHEMA = {
+def _json_type(spec: Any) -> dict[str, Any]:
+    """JSON-schema type of one message field spec (common/messages.py): every property gets a "type" that
+    Foxglove's JSON-schema parser knows (no type lists: an optional field is left out when it is None)."""
+    table: dict[str, dict[str, Any]] = {
+        "str": {"type": "string"},
+        "str?": {"type": "string"},
+        "int": {"type": "integer"},
+        "float": {"type": "number"},
+        "float_list": {"type": "array", "items": {"type": "number"}},
+    }
+    if spec not in table:
+        raise TypeError(f"no JSON-schema type for message field spec {spec!r}")
+    return dict(table[spec])
+
+
+ACTION_SCHEMA: dict[str, Any] = {
     "type": "object",
     "title": "vlnav.Action",
+    "description": "One env's row of an action batch that answers a recorded observation batch.",
     "properties": {
-        "left": {"type": "number"},
-        "right": {"type": "number"},
-        "seq": {"type": "integer"},
-        "episode_step": {"type": "integer"},
+        "left": {"type": "number", "description": "left wheel command in [-1, 1]"},
+        "right": {"type": "number", "description": "right wheel command in [-1, 1]"},
+        "seq": {"type": "integer", "description": "the observation batch answered (per worker)"},
+        "episode": {"type": "integer"},
+        "episode_step": {"type": "integer", "description": "step of the episode the batch was observed at"},
         "policy_version": {"type": "integer"},
+        "driving": {
+            "type": "boolean",
+            "description": "whether this actor drove the batch (its actions moved the robot)",
+        },
     },
+    "required": ["left", "right", "seq", "episode", "episode_step", "policy_version", "driving"],
 }
-INSTRUCTION_SCHEMA = {
+INSTRUCTION_SCHEMA: dict[str, Any] = {
     "type": "object",
     "title": "vlnav.Instruction",
     "properties": {
@@ -68,11 +106,34 @@ INSTRUCTION_SCHEMA = {
         "target": {"type": "integer"},
         "target_name": {"type": "string"},
     },
+    "required": ["text", "episode", "episode_step", "target", "target_name"],
 }
-EPISODE_SCHEMA = {
+EPISODE_SCHEMA: dict[str, Any] = {
     "type": "object",
     "title": "vlnav.EpisodeEvent",
-    "properties": {name: {} for name in messages.fields_of(EpisodeEvent)},
+    "description": "EpisodeEvent fields (common/messages.py); outcome only on end events.",
+    "properties": {name: _json_type(spec) for name, spec in EpisodeEvent.SPEC.items()},
+    "required": [name for name, spec in EpisodeEvent.SPEC.items() if not spec.endswith("?")],
+}
+REJECTED_SCHEMA: dict[str, Any] = {
+    "type": "object",
+    "title": "vlnav.Rejected",
+    "description": "A bus message recorded raw on its /bus channel but kept out of the per-env channels.",
+    "properties": {
+        "key": {"type": "string", "description": "the bus key it came on"},
+        "topic": {"type": "string", "description": "its raw /bus channel"},
+        "reason": {"type": "string"},
+        "detail": {"type": "string"},
+        "seq": {"type": "integer", "description": "batch seq (-1 for episode events and undecodable payloads)"},
+        "recv_ns": {"type": "integer", "description": "log time of the raw message"},
+    },
+    "required": ["key", "topic", "reason", "detail", "seq", "recv_ns"],
+}
+JSON_SCHEMAS: dict[str, dict[str, Any]] = {
+    "json:action": ACTION_SCHEMA,
+    "json:instruction": INSTRUCTION_SCHEMA,
+    "json:episode": EPISODE_SCHEMA,
+    "json:rejected": REJECTED_SCHEMA,
 }
 
 
@@ -87,6 +148,12 @@ def camera_in_base_link(tilt_deg: float) -> tuple[tuple[float, float, float], tu
     y_opt = -np.array([math.sin(t), 0.0, math.cos(t)])  # image down
     z_opt = np.cross(x_opt, y_opt)  # viewing direction
     return (0.042, 0.0, 0.05), _quat_from_matrix(np.stack([x_opt, y_opt, z_opt], axis=1))
+
+
+def focal_length_px(size_px: int, fovy_deg: float) -> float:
+    """Pinhole focal length of MuJoCo's camera: its fovy is the vertical field of view, so
+    f = (height / 2) / tan(fovy / 2); pixels are square, so fx = fy."""
+    return (size_px / 2.0) / math.tan(math.radians(fovy_deg) / 2.0)
 
 
 def _quat_from_matrix(m: np.ndarray) -> tuple[float, float, float, float]:
@@ -118,40 +185,79 @@ def _png(image: np.ndarray) -> bytes:
 
 @dataclass
 class _EnvTrack:
-    """What the view remembers about one env between observation batches."""
+    """What the view remembers about one env (of one worker)."""
 
+    name: str
+    """``<w>/<i>``: prefix of its topics and frames."""
+    origin: tuple[float, float]
+    """Where its world sits in the common world frame."""
+    task: Any
     episode: int = -1
     target: int = -1
     instruction: str = ""
     path: list[tuple[float, float]] = field(default_factory=list)
     steps_since_path: int = 0
-    static_sent: bool = False
+    pose: tuple[tuple[float, float, float], tuple[float, float, float, float]] | None = None
+    """Last base_link pose in the env world: translation, (x, y, z, w)."""
+    pose_ns: int = 0
+    image_size: tuple[int, int] | None = None
+    """(width, height) of its camera images, once one was shown."""
+
+
+@dataclass
+class _Batch:
+    """What an action batch is checked against: the recorded observation batch it answers."""
+
+    driver: str
+    rows: dict[int, tuple[int, int]]
+    """env_id -> (episode, episode_step)."""
 
 
 class View:
     """Writes the channels above for each bus message handed to :meth:`handle`, into ``context``."""
 
-    def __init__(self, context: Any, run: str, cfg: ViewConfig = ViewConfig()) -> None:
+    def __init__(self, context: Any, run: str, cfg: ViewConfig = ViewConfig(), latch_bytes: int = 0) -> None:
         self.run = run
         self.cfg = cfg
+        self.latch_bytes = latch_bytes
+        """Re-send the latched channels after this many bytes of data (0: by time only)."""
         self.received: collections.Counter[str] = collections.Counter()
         """Bus messages handed in, by bus topic (/bus/obs/<w>, ...)."""
         self.written: collections.Counter[str] = collections.Counter()
         """MCAP messages logged, by channel topic."""
         self.undecodable: collections.Counter[str] = collections.Counter()
+        self.rejected: collections.Counter[str] = collections.Counter()
+        """Bus messages kept out of the per-env channels, by reason."""
         self.episode_ends = 0
+        """Distinct episode ends (a repeated end event counts once)."""
+        self.latched = 0
+        """How many times the latched channels were re-sent."""
         self._tracks: dict[tuple[str, int], _EnvTrack] = {}
+        self._workers: dict[str, int] = {}
+        self._batches: dict[str, collections.OrderedDict[int, _Batch]] = {}
+        self._max_seq: dict[str, int] = {}
+        self._acts_seen: collections.OrderedDict[tuple[str, str, int], None] = collections.OrderedDict()
+        self._held: collections.OrderedDict[tuple[str, str, int], tuple[str, ActBatch, int]] = collections.OrderedDict()
+        self._events_seen: set[tuple[str, int, int, str]] = set()
         self._profiles_warned: set[str] = set()
         self._limited = RateLimitedLog(log)
+        self._cam_cache: dict[str, Any] = {}
         self.use_context(context)
 
     def use_context(self, context: Any) -> None:
-        """Write into a new context from now on (a new file): channels and static scene are declared again."""
+        """Write into a new context from now on (a new file): channels are declared again and the first
+        message re-sends everything known (arena, calibrations, each env's scene and transforms), so each
+        file opens on its own."""
         self._ctx = context
         self._channels: dict[str, Any] = {}
-        self._scene_profiles: set[str] = set()
-        for track in self._tracks.values():
-            track.static_sent = False
+        self._fresh = True
+        self._latch_due = True
+        self._last_latch_ns = -(2**62)
+        self._bytes_since_latch = 0
+
+    def latch_soon(self) -> None:
+        """Re-send the latched channels with the next message (the recording has just closed a chunk)."""
+        self._latch_due = True
 
     # --- entry point -----------------------------------------------------------------------------
 
@@ -159,9 +265,22 @@ class View:
         """Record one bus sample: raw on its /bus channel, then decoded into the view channels."""
         topic = schema.bus_topic(key)
         self.received[topic] += 1
+        self._bytes_since_latch += len(payload)
+        if self._fresh and not self._tracks:
+            self._fresh = False  # nothing known yet: what comes is written as it comes
+        if self._tracks and (
+            self._fresh
+            or self._latch_due
+            or recv_ns - self._last_latch_ns >= LATCH_EVERY_NS
+            or (self.latch_bytes and self._bytes_since_latch >= self.latch_bytes)
+        ):
+            self._latch(recv_ns)
         if self.cfg.raw_bus:
             self._log(topic, "bus", schema.encode(key, payload, recv_ns), recv_ns)
-        kind = topic.split("/")[2]
+        try:
+            run, kind, rest = keys.parse(key)
+        except ValueError:
+            return
         if kind not in ("obs", "act", "episode"):
             return  # embeddings and policies have nothing to show beyond the raw channel
         try:
@@ -175,83 +294,98 @@ class View:
                 key,
                 exc,
             )
+            self._reject(key, "undecodable", str(exc), -1, recv_ns)
             return
+        mismatch = _key_mismatch(run, kind, rest, msg)
+        if mismatch:
+            self._reject(key, "key_mismatch", mismatch, getattr(msg, "seq", -1), recv_ns)
+            return
+        worker = rest[-1] if kind == "act" else rest[0]
         if isinstance(msg, ObsBatch):
-            self._obs(msg, recv_ns)
+            self._obs(key, worker, msg, recv_ns)
         elif isinstance(msg, ActBatch):
-            self._act(msg, recv_ns)
+            self._act(key, worker, rest[0], msg, recv_ns)
         elif isinstance(msg, EpisodeEvent):
-            self._episode(msg, recv_ns)
+            self._episode(key, worker, msg, recv_ns)
+
+    def finish(self) -> None:
+        """Before a file is closed: action batches still waiting for an observation batch never got one."""
+        while self._held:
+            _, (key, m, t) = self._held.popitem(last=False)
+            self._reject(key, "unknown_batch", f"seq {m.seq} was never observed", m.seq, t)
 
     # --- per message kind ------------------------------------------------------------------------
 
-    def _obs(self, m: ObsBatch, t: int) -> None:
-        from foxglove.messages import CompressedImage, FrameTransform, FrameTransforms, Quaternion, RawImage, Vector3
-
+    def _obs(self, key: str, worker: str, m: ObsBatch, t: int) -> None:
+        batches = self._batches.setdefault(worker, collections.OrderedDict())
+        if m.seq in batches:
+            # The sim publishes a batch again when its answer is late: shown once, like the sim applies it once.
+            self._reject(key, "resent", f"observation batch seq {m.seq} again", m.seq, t)
+            return
+        batches[m.seq] = _Batch(
+            m.driver,
+            {int(e): (int(ep), int(st)) for e, ep, st in zip(m.env_ids, m.episodes, m.episode_steps, strict=True)},
+        )
+        while len(batches) > SEQS_KEPT:
+            batches.popitem(last=False)
+        self._max_seq[worker] = max(self._max_seq.get(worker, -1), m.seq)
         task = self._task(m.profile)
-        if task is not None and m.profile not in self._scene_profiles:
-            self._log("/scene", "scene", self._arena_scene(task, t), t)
-            self._scene_profiles.add(m.profile)
+        if task is not None:
+            self._show_obs(worker, m, task, t)
+        for held_key in [k for k in self._held if k[0] == worker and k[2] == m.seq]:
+            key2, act, t2 = self._held.pop(held_key)
+            self._act(key2, worker, act.actor, act, t2)
+
+    def _show_obs(self, worker: str, m: ObsBatch, task: Any, t: int) -> None:
+        from foxglove.messages import CompressedImage, RawImage
+
         ts = _stamp(m.t_ns)
-        cam_t, cam_q = camera_in_base_link(task.camera_tilt_deg if task is not None else 0.0)
-        transforms, scene_entities = [], []
-        for row in range(min(len(m.env_ids), self.cfg.max_envs_viewed)):
-            env = int(m.env_ids[row])
-            name = f"{m.worker}/{env}"
-            track = self._tracks.setdefault((m.worker, env), _EnvTrack())
+        rows = [r for r, e in enumerate(m.env_ids) if int(e) < self.cfg.max_envs_viewed]
+        tracks = [self._track(worker, int(m.env_ids[r]), task, t) for r in rows]
+        for row, track in zip(rows, tracks, strict=True):
+            name = track.name
             s = m.state[row]
-            base = f"{name}/base_link"
-            transforms.append(
-                FrameTransform(
-                    timestamp=ts,
-                    parent_frame_id=WORLD,
-                    child_frame_id=base,
-                    translation=Vector3(x=float(s[0]), y=float(s[1]), z=float(s[2])),
-                    rotation=Quaternion(x=float(s[4]), y=float(s[5]), z=float(s[6]), w=float(s[3])),
-                )
+            track.pose = (
+                (float(s[0]), float(s[1]), float(s[2])),
+                (float(s[4]), float(s[5]), float(s[6]), float(s[3])),
             )
-            transforms.append(
-                FrameTransform(
-                    timestamp=ts,
-                    parent_frame_id=base,
-                    child_frame_id=f"{name}/camera",
-                    translation=Vector3(x=cam_t[0], y=cam_t[1], z=cam_t[2]),
-                    rotation=Quaternion(x=cam_q[0], y=cam_q[1], z=cam_q[2], w=cam_q[3]),
-                )
-            )
+            track.pose_ns = m.t_ns
+            self._log_tf(track, t)
+            episode, target = int(m.episodes[row]), int(m.targets[row])
+            scene_due = episode != track.episode or target != track.target
+            if scene_due:
+                track.episode, track.target, track.path, track.steps_since_path = episode, target, [], 0
+            track.path.append((float(s[0]), float(s[1])))
+            track.steps_since_path += 1
+            if self.cfg.path_every_steps and track.steps_since_path >= self.cfg.path_every_steps:
+                scene_due = True
+            if scene_due:
+                self._log_scene(track, t)
             if m.images is not None and self.cfg.images != "none":
                 img = m.images[row]
+                size = (int(img.shape[1]), int(img.shape[0]))
+                if track.image_size != size:
+                    track.image_size = size
+                    self._log_calibration(track, t)
                 if self.cfg.images == "raw":
                     msg = RawImage(
                         timestamp=ts,
                         frame_id=f"{name}/camera",
-                        width=img.shape[1],
-                        height=img.shape[0],
+                        width=size[0],
+                        height=size[1],
                         encoding="rgb8",
-                        step=img.shape[1] * 3,
+                        step=size[0] * 3,
                         data=img.tobytes(),
                     )
                     self._log(f"/env/{name}/camera", "raw_image", msg, t)
                 else:
                     msg = CompressedImage(timestamp=ts, frame_id=f"{name}/camera", data=_png(img), format="png")
                     self._log(f"/env/{name}/camera", "png_image", msg, t)
-            episode, target = int(m.episodes[row]), int(m.targets[row])
-            new_episode = episode != track.episode
-            if new_episode:
-                track.episode, track.path, track.steps_since_path = episode, [], 0
-            if task is not None and (new_episode or target != track.target or not track.static_sent):
-                track.target = target
-                scene_entities += self._env_entities(task, name, target, ts, with_robot=not track.static_sent)
-                track.static_sent = True
-            track.path.append((float(s[0]), float(s[1])))
-            track.steps_since_path += 1
-            if self.cfg.path_every_steps and track.steps_since_path >= self.cfg.path_every_steps:
-                scene_entities.append(self._path_entity(name, track, task, ts))
-                track.steps_since_path = 0
+                self._bytes_since_latch += img.nbytes
             text = m.instructions[row]
             if text != track.instruction:
                 track.instruction = text
-                target_name = task.sphere_names[target] if task is not None and target < task.num_spheres else ""
+                target_name = task.sphere_names[target] if 0 <= target < task.num_spheres else ""
                 self._log(
                     f"/env/{name}/instruction",
                     "json:instruction",
@@ -264,39 +398,105 @@ class View:
                     },
                     t,
                 )
-                self._log("/instructions", "log", _log_record(ts, name, text), t)
-        if transforms:
-            self._log("/tf", "tf", FrameTransforms(transforms=transforms), t)
-        if scene_entities:
-            from foxglove.messages import SceneUpdate
+                self._log("/log", "log", _log_record(ts, name, text), t)
 
-            self._log("/scene", "scene", SceneUpdate(entities=scene_entities), t)
-
-    def _act(self, m: ActBatch, t: int) -> None:
-        for row in range(min(len(m.env_ids), self.cfg.max_envs_viewed)):
-            env = int(m.env_ids[row])
+    def _act(self, key: str, worker: str, actor: str, m: ActBatch, t: int) -> None:
+        batch = self._batches.get(worker, {}).get(m.seq)
+        if batch is None:
+            if m.seq > self._max_seq.get(worker, -1):
+                # Its observation batch may still be on its way (another route through the mesh): hold it.
+                self._held[(worker, actor, m.seq)] = (key, m, t)
+                while len(self._held) > HELD_ACTS:
+                    _, (k, old, t_old) = self._held.popitem(last=False)
+                    self._reject(k, "unknown_batch", f"seq {old.seq} was never observed", old.seq, t_old)
+                return
+            self._reject(key, "unknown_batch", f"seq {m.seq} of {worker} was never observed (or long ago)", m.seq, t)
+            return
+        ids = [int(e) for e in m.env_ids]
+        if len(ids) != len(batch.rows) or set(ids) != set(batch.rows):
+            self._reject(
+                key, "env_ids_mismatch", f"env_ids {ids[:16]} for batch rows {list(batch.rows)[:16]}", m.seq, t
+            )
+            return
+        seen = (worker, actor, m.seq)
+        if seen in self._acts_seen:
+            self._reject(key, "duplicate", f"{actor} answered seq {m.seq} again", m.seq, t)
+            return
+        self._acts_seen[seen] = None
+        while len(self._acts_seen) > SEQS_KEPT * 4:
+            self._acts_seen.popitem(last=False)
+        driving = actor == batch.driver
+        for row, env in enumerate(ids):
+            if env >= self.cfg.max_envs_viewed:
+                continue
+            episode, step = batch.rows[env]
             self._log(
-                f"/env/{m.worker}/{env}/action/{m.actor}",
+                f"/env/{worker}/{env}/action/{actor}",
                 "json:action",
                 {
                     "left": float(m.actions[row, 0]),
                     "right": float(m.actions[row, 1]),
                     "seq": m.seq,
+                    "episode": episode,
+                    "episode_step": step,
                     "policy_version": m.policy_version,
+                    "driving": driving,
                 },
                 t,
             )
 
-    def _episode(self, m: EpisodeEvent, t: int) -> None:
+    def _episode(self, key: str, worker: str, m: EpisodeEvent, t: int) -> None:
+        seen = (worker, m.env_id, m.episode, m.event)
+        if seen in self._events_seen:
+            self._reject(key, f"duplicate_{m.event}", f"episode {m.episode} env {m.env_id} {m.event} again", -1, t)
+            return
+        self._events_seen.add(seen)
         body = {name: getattr(m, name) for name in messages.fields_of(EpisodeEvent)}
-        self._log("/episodes", "json:episode", body, t)
+        self._log("/episodes", "json:episode", {k: v for k, v in body.items() if v is not None}, t)
+        name = f"{worker}/{m.env_id}"
         if m.event == "end":
             self.episode_ends += 1
             text = (
                 f"episode {m.episode} {m.outcome}: {m.steps} steps, return {m.ret:.2f}, "
                 f"final distance {m.final_distance:.3f} m"
             )
-            self._log("/instructions", "log", _log_record(_stamp(m.t_ns), f"{m.worker}/{m.env_id}", text), t)
+            self._log("/log", "log", _log_record(_stamp(m.t_ns), name, text), t)
+            return
+        task = self._task(m.profile)
+        if task is None or m.env_id >= self.cfg.max_envs_viewed:
+            return
+        # A start comes before the episode's first observation: the scene shows the new target (and, for an
+        # env not seen yet, the robot at its start pose) from the first moment on.
+        track = self._track(worker, m.env_id, task, t)
+        track.episode, track.target, track.path, track.steps_since_path = m.episode, m.target, [], 0
+        if track.pose is None:
+            from common.arena import ROBOT_REST_Z_M
+
+            x, y, yaw = m.start_pose
+            track.pose = ((x, y, ROBOT_REST_Z_M), (0.0, 0.0, math.sin(yaw / 2), math.cos(yaw / 2)))
+            track.pose_ns = m.t_ns
+            self._log_tf(track, t)
+        self._log_scene(track, t)
+
+    def _reject(self, key: str, reason: str, detail: str, seq: int, t: int) -> None:
+        """Keep a message out of the per-env channels; its raw copy stays on its /bus channel, marked here."""
+        self.rejected[reason] += 1
+        topic = schema.bus_topic(key)
+        self._log(
+            "/rejected",
+            "json:rejected",
+            {"key": key, "topic": topic, "reason": reason, "detail": detail, "seq": int(seq), "recv_ns": int(t)},
+            t,
+        )
+        if reason != "resent":  # a late answer is routine; the rest say something is wrong
+            from foxglove.messages import Log, LogLevel
+
+            self._log(
+                "/log",
+                "log",
+                Log(timestamp=_stamp(t), level=LogLevel.Warning, message=f"{reason}: {detail}", name=key),
+                t,
+            )
 
     # --- scene -----------------------------------------------------------------------------------
 
@@ -311,120 +511,115 @@ class View:
                 self._profiles_warned.add(profile)
             return None
 
-    def _arena_scene(self, task: Any, t: int) -> Any:
-        from foxglove.messages import CubePrimitive, SceneEntity, SceneUpdate, SpherePrimitive, TextPrimitive
+    def _track(self, worker: str, env: int, task: Any, t: int) -> _EnvTrack:
+        track = self._tracks.get((worker, env))
+        if track is None:
+            k = self._workers.setdefault(worker, len(self._workers))
+            track = self._tracks[(worker, env)] = _EnvTrack(
+                f"{worker}/{env}", (env * ENV_SPACING_M, -k * ENV_SPACING_M), task
+            )
+            self._log_arena(t)  # the latest /arena message must hold every env's arena
+        return track
 
-        from common.arena import WALL_HEIGHT_M, WALL_THICKNESS_M
+    def _latch(self, t: int) -> None:
+        """Re-send the latched channels; in a fresh file, also each env's scene and last transforms."""
+        fresh, self._fresh = self._fresh, False
+        self._log_arena(t)
+        for track in self._tracks.values():
+            if track.image_size is not None and self.cfg.images != "none":
+                self._log_calibration(track, t)
+            if fresh:
+                if track.pose is not None:
+                    self._log_tf(track, t)
+                self._log_scene(track, t)
+        self.latched += 1
 
-        h, th, wh = task.arena_half_size_m, WALL_THICKNESS_M, WALL_HEIGHT_M
-        grey, wall = _color(0.5, 0.5, 0.5, 1.0), _color(0.85, 0.85, 0.8, 0.6)
-        cubes = [CubePrimitive(pose=_pose(0, 0, -0.005), size=_vec(2 * h + 1.0, 2 * h + 1.0, 0.01), color=grey)]
-        for x, y, sx, sy in (
-            (0, h + th / 2, 2 * h + 2 * th, th),
-            (0, -h - th / 2, 2 * h + 2 * th, th),
-            (h + th / 2, 0, th, 2 * h),
-            (-h - th / 2, 0, th, 2 * h),
-        ):
-            cubes.append(CubePrimitive(pose=_pose(x, y, wh / 2), size=_vec(sx, sy, wh), color=wall))
-        d = 2 * task.sphere_radius_m
-        spheres = [
-            SpherePrimitive(pose=_pose(x, y, task.sphere_radius_m), size=_vec(d, d, d), color=_color(*rgba))
-            for (x, y), rgba in zip(task.sphere_xy_m, task.sphere_rgba, strict=True)
+    def _log_arena(self, t: int) -> None:
+        from foxglove.messages import SceneUpdate
+
+        entities = [
+            _arena_entity(tr.task, f"{tr.name}/world", f"{tr.name}/arena", _stamp(t)) for tr in self._tracks.values()
         ]
-        texts = [
-            TextPrimitive(
-                pose=_pose(x, y, 3 * task.sphere_radius_m),
-                billboard=True,
-                font_size=14.0,
-                scale_invariant=True,
-                color=_color(1, 1, 1, 1),
-                text=f"{i}: {name}",
-            )
-            for i, ((x, y), name) in enumerate(zip(task.sphere_xy_m, task.sphere_names, strict=True))
-        ]
-        arena = SceneEntity(
-            timestamp=_stamp(t), frame_id=WORLD, id=f"arena/{task.name}", cubes=cubes, spheres=spheres, texts=texts
-        )
-        return SceneUpdate(entities=[arena])
+        self._log("/arena", "scene", SceneUpdate(entities=entities), t)
+        self._latch_due = False
+        self._last_latch_ns = t
+        self._bytes_since_latch = 0
 
-    def _env_entities(self, task: Any, name: str, target: int, ts: Any, with_robot: bool) -> list[Any]:
-        from foxglove.messages import CubePrimitive, CylinderPrimitive, SceneEntity, TextPrimitive
+    def _log_tf(self, track: _EnvTrack, t: int) -> None:
+        from foxglove.messages import FrameTransform, FrameTransforms
 
-        out = []
-        if with_robot:
-            out.append(
-                SceneEntity(
+        assert track.pose is not None
+        ts = _stamp(track.pose_ns)
+        name = track.name
+        cam_t, cam_q = self._camera_mount(track.task)
+        (x, y, z), q = track.pose
+        ox, oy = track.origin
+        tfs = FrameTransforms(
+            transforms=[
+                FrameTransform(
                     timestamp=ts,
-                    frame_id=f"{name}/base_link",
-                    id=f"{name}/robot",
-                    frame_locked=True,
-                    cubes=[
-                        CubePrimitive(
-                            pose=_pose(-0.035, 0, 0.015),
-                            size=_vec(0.15, 0.08, 0.05),
-                            color=_color(0.15, 0.15, 0.15, 1.0),
-                        ),
-                        CubePrimitive(
-                            pose=_pose(0.042, 0, 0.05), size=_vec(0.02, 0.03, 0.02), color=_color(0.1, 0.4, 0.1, 1.0)
-                        ),
-                    ],
-                )
-            )
-        if 0 <= target < task.num_spheres:
-            x, y = task.sphere_xy_m[target]
-            r, g, b, _ = task.sphere_rgba[target]
-            radius = task.success_radius_m
-            out.append(
-                SceneEntity(
+                    parent_frame_id=WORLD,
+                    child_frame_id=f"{name}/world",
+                    translation=_vec(ox, oy, 0.0),
+                    rotation=_quat(0.0, 0.0, 0.0, 1.0),
+                ),
+                FrameTransform(
                     timestamp=ts,
-                    frame_id=WORLD,
-                    id=f"{name}/target",
-                    cylinders=[
-                        CylinderPrimitive(
-                            pose=_pose(x, y, 0.002),
-                            size=_vec(2 * radius, 2 * radius, 0.004),
-                            bottom_scale=1.0,
-                            top_scale=1.0,
-                            color=_color(r, g, b, 0.3),
-                        )
-                    ],
-                    texts=[
-                        TextPrimitive(
-                            pose=_pose(x, y, 0.2),
-                            billboard=True,
-                            font_size=12.0,
-                            scale_invariant=True,
-                            color=_color(r, g, b, 1.0),
-                            text=f"{name} target: {task.sphere_names[target]}",
-                        )
-                    ],
-                )
-            )
-        return out
-
-    def _path_entity(self, name: str, track: _EnvTrack, task: Any, ts: Any) -> Any:
-        from foxglove.messages import LinePrimitive, LinePrimitiveLineType, Point3, SceneEntity
-
-        r, g, b = (
-            task.sphere_rgba[track.target][:3]
-            if task is not None and 0 <= track.target < task.num_spheres
-            else (1.0, 1.0, 1.0)
+                    parent_frame_id=f"{name}/world",
+                    child_frame_id=f"{name}/base_link",
+                    translation=_vec(x, y, z),
+                    rotation=_quat(*q),
+                ),
+                FrameTransform(
+                    timestamp=ts,
+                    parent_frame_id=f"{name}/base_link",
+                    child_frame_id=f"{name}/camera",
+                    translation=_vec(*cam_t),
+                    rotation=_quat(*cam_q),
+                ),
+            ]
         )
-        points = [Point3(x=x, y=y, z=0.01) for x, y in track.path]
-        return SceneEntity(
-            timestamp=ts,
-            frame_id=WORLD,
-            id=f"{name}/path",
-            lines=[
-                LinePrimitive(
-                    type=LinePrimitiveLineType.LineStrip,
-                    thickness=2.0,
-                    scale_invariant=True,
-                    points=points,
-                    color=_color(r, g, b, 1.0),
-                )
-            ],
+        self._log(f"/env/{name}/tf", "tf", tfs, t)
+
+    def _camera_mount(self, task: Any) -> Any:
+        mount = self._cam_cache.get(task.name)
+        if mount is None:
+            mount = self._cam_cache[task.name] = camera_in_base_link(task.camera_tilt_deg)
+        return mount
+
+    def _log_calibration(self, track: _EnvTrack, t: int) -> None:
+        from foxglove.messages import CameraCalibration
+
+        assert track.image_size is not None
+        w, h = track.image_size
+        f = focal_length_px(h, track.task.camera_fovy_deg)
+        cx, cy = w / 2.0, h / 2.0
+        msg = CameraCalibration(
+            timestamp=_stamp(t),
+            frame_id=f"{track.name}/camera",
+            width=w,
+            height=h,
+            distortion_model="plumb_bob",
+            D=[0.0] * 5,
+            K=[f, 0.0, cx, 0.0, f, cy, 0.0, 0.0, 1.0],
+            R=[1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
+            P=[f, 0.0, cx, 0.0, 0.0, f, cy, 0.0, 0.0, 0.0, 1.0, 0.0],
         )
+        self._log(f"/env/{track.name}/calibration", "calibration", msg, t)
+
+    def _log_scene(self, track: _EnvTrack, t: int) -> None:
+        """The env's robot, target and path in one message: the latest one alone is the whole env."""
+        from foxglove.messages import SceneUpdate
+
+        ts = _stamp(t)
+        entities = [_robot_entity(track.name, ts)]
+        target = _target_entity(track, ts)
+        if target is not None:
+            entities.append(target)
+        if track.path:
+            entities.append(_path_entity(track, ts))
+        self._log(f"/env/{track.name}/scene", "scene", SceneUpdate(entities=entities), t)
+        track.steps_since_path = 0
 
     # --- channels --------------------------------------------------------------------------------
 
@@ -452,24 +647,145 @@ class View:
             "png_image": ch.CompressedImageChannel,
             "tf": ch.FrameTransformsChannel,
             "scene": ch.SceneUpdateChannel,
+            "calibration": ch.CameraCalibrationChannel,
             "log": ch.LogChannel,
         }
         if kind in typed:
             return typed[kind](topic, context=ctx)
-        json_schema = {
-            "json:action": ACTION_SCHEMA,
-            "json:instruction": INSTRUCTION_SCHEMA,
-            "json:episode": EPISODE_SCHEMA,
-        }[kind]
-        return foxglove.Channel(topic, schema=json_schema, context=ctx)
+        return foxglove.Channel(topic, schema=JSON_SCHEMAS[kind], context=ctx)
 
     def counts(self) -> dict[str, Any]:
         return {
             "received": dict(self.received),
             "written": dict(self.written),
             "undecodable": dict(self.undecodable),
+            "rejected": dict(self.rejected),
             "episode_ends": self.episode_ends,
         }
+
+
+def _key_mismatch(run: str, kind: str, rest: list[str], msg: Any) -> str:
+    """Why ``msg``'s own run/worker/actor fields disagree with the key it came on ('' if they agree)."""
+    want = {"run": run}
+    if kind == "act" and len(rest) == 2:
+        want.update(actor=rest[0], worker=rest[1])
+    elif kind in ("obs", "episode") and rest:
+        want["worker"] = rest[0]
+    else:
+        return f"a {kind} key needs its worker chunk, got {'/'.join(rest)!r}"
+    wrong = [f"{k} {getattr(msg, k)!r} (key: {v!r})" for k, v in want.items() if getattr(msg, k, v) != v]
+    return ("payload says " + ", ".join(wrong)) if wrong else ""
+
+
+def _arena_entity(task: Any, frame: str, ident: str, ts: Any) -> Any:
+    from foxglove.messages import CubePrimitive, SceneEntity, SpherePrimitive, TextPrimitive
+
+    from common.arena import WALL_HEIGHT_M, WALL_THICKNESS_M
+
+    h, th, wh = task.arena_half_size_m, WALL_THICKNESS_M, WALL_HEIGHT_M
+    grey, wall = _color(0.5, 0.5, 0.5, 1.0), _color(0.85, 0.85, 0.8, 0.6)
+    cubes = [CubePrimitive(pose=_pose(0, 0, -0.005), size=_vec(2 * h + 1.0, 2 * h + 1.0, 0.01), color=grey)]
+    for x, y, sx, sy in (
+        (0, h + th / 2, 2 * h + 2 * th, th),
+        (0, -h - th / 2, 2 * h + 2 * th, th),
+        (h + th / 2, 0, th, 2 * h),
+        (-h - th / 2, 0, th, 2 * h),
+    ):
+        cubes.append(CubePrimitive(pose=_pose(x, y, wh / 2), size=_vec(sx, sy, wh), color=wall))
+    d = 2 * task.sphere_radius_m
+    spheres = [
+        SpherePrimitive(pose=_pose(x, y, task.sphere_radius_m), size=_vec(d, d, d), color=_color(*rgba))
+        for (x, y), rgba in zip(task.sphere_xy_m, task.sphere_rgba, strict=True)
+    ]
+    texts = [
+        TextPrimitive(
+            pose=_pose(x, y, 3 * task.sphere_radius_m),
+            billboard=True,
+            font_size=14.0,
+            scale_invariant=True,
+            color=_color(1, 1, 1, 1),
+            text=f"{i}: {name}",
+        )
+        for i, ((x, y), name) in enumerate(zip(task.sphere_xy_m, task.sphere_names, strict=True))
+    ]
+    return SceneEntity(
+        timestamp=ts, frame_id=frame, id=ident, frame_locked=True, cubes=cubes, spheres=spheres, texts=texts
+    )
+
+
+def _robot_entity(name: str, ts: Any) -> Any:
+    from foxglove.messages import CubePrimitive, SceneEntity
+
+    return SceneEntity(
+        timestamp=ts,
+        frame_id=f"{name}/base_link",
+        id=f"{name}/robot",
+        frame_locked=True,
+        cubes=[
+            CubePrimitive(
+                pose=_pose(-0.035, 0, 0.015), size=_vec(0.15, 0.08, 0.05), color=_color(0.15, 0.15, 0.15, 1.0)
+            ),
+            CubePrimitive(pose=_pose(0.042, 0, 0.05), size=_vec(0.02, 0.03, 0.02), color=_color(0.1, 0.4, 0.1, 1.0)),
+        ],
+    )
+
+
+def _target_entity(track: _EnvTrack, ts: Any) -> Any:
+    from foxglove.messages import CylinderPrimitive, SceneEntity, TextPrimitive
+
+    task, target = track.task, track.target
+    if not 0 <= target < task.num_spheres:
+        return None
+    x, y = task.sphere_xy_m[target]
+    r, g, b, _ = task.sphere_rgba[target]
+    radius = task.success_radius_m
+    return SceneEntity(
+        timestamp=ts,
+        frame_id=f"{track.name}/world",
+        id=f"{track.name}/target",
+        frame_locked=True,
+        cylinders=[
+            CylinderPrimitive(
+                pose=_pose(x, y, 0.002),
+                size=_vec(2 * radius, 2 * radius, 0.004),
+                bottom_scale=1.0,
+                top_scale=1.0,
+                color=_color(r, g, b, 0.3),
+            )
+        ],
+        texts=[
+            TextPrimitive(
+                pose=_pose(x, y, 0.2),
+                billboard=True,
+                font_size=12.0,
+                scale_invariant=True,
+                color=_color(r, g, b, 1.0),
+                text=f"{track.name} target: {task.sphere_names[target]}",
+            )
+        ],
+    )
+
+
+def _path_entity(track: _EnvTrack, ts: Any) -> Any:
+    from foxglove.messages import LinePrimitive, LinePrimitiveLineType, Point3, SceneEntity
+
+    task = track.task
+    r, g, b = task.sphere_rgba[track.target][:3] if 0 <= track.target < task.num_spheres else (1.0, 1.0, 1.0)
+    return SceneEntity(
+        timestamp=ts,
+        frame_id=f"{track.name}/world",
+        id=f"{track.name}/path",
+        frame_locked=True,
+        lines=[
+            LinePrimitive(
+                type=LinePrimitiveLineType.LineStrip,
+                thickness=2.0,
+                scale_invariant=True,
+                points=[Point3(x=x, y=y, z=0.01) for x, y in track.path],
+                color=_color(r, g, b, 1.0),
+            )
+        ],
+    )
 
 
 def _stamp(t_ns: int) -> Any:
@@ -484,10 +800,16 @@ def _vec(x: float, y: float, z: float) -> Any:
     return Vector3(x=float(x), y=float(y), z=float(z))
 
 
-def _pose(x: float, y: float, z: float) -> Any:
-    from foxglove.messages import Pose, Quaternion
+def _quat(x: float, y: float, z: float, w: float) -> Any:
+    from foxglove.messages import Quaternion
 
-    return Pose(position=_vec(x, y, z), orientation=Quaternion(x=0.0, y=0.0, z=0.0, w=1.0))
+    return Quaternion(x=float(x), y=float(y), z=float(z), w=float(w))
+
+
+def _pose(x: float, y: float, z: float) -> Any:
+    from foxglove.messages import Pose
+
+    return Pose(position=_vec(x, y, z), orientation=_quat(0.0, 0.0, 0.0, 1.0))
 
 
 def _color(r: float, g: float, b: float, a: float) -> Any:
@@ -528,7 +850,9 @@ class Recording(Closing):
         self._last_flush = time.monotonic()
         self._unflushed = False
         self._since_size_check = 0
-        self.view = View(None, cfg.run, cfg)
+        # A quarter of a chunk: every chunk holds the latched channels even where view messages outweigh the
+        # bus payloads counted.
+        self.view = View(None, cfg.run, cfg, latch_bytes=cfg.chunk_size_bytes // 4)
         self._open(0)
 
     def _open(self, index: int) -> None:
@@ -572,6 +896,7 @@ class Recording(Closing):
         now = time.monotonic()
         if self._unflushed and self.cfg.flush_interval_s and now - self._last_flush >= self.cfg.flush_interval_s:
             self._writer.flush()
+            self.view.latch_soon()
             self._unflushed = False
             self._last_flush = now
 
@@ -601,4 +926,5 @@ class Recording(Closing):
 
     def close(self) -> None:
         if self._writer is not None:
+            self.view.finish()
             self._finish()

@@ -72,36 +72,63 @@ def test_independent_reader_decodes_images_transforms_and_scene(recorded):
         assert img.data == o.images[env].tobytes()
         images[env] += 1
     assert images == {i: STEPS for i in range(ENVS)}
-    n_tf = 0
-    for _t, _m, tfs in _decoded(path, ["/tf"]):
-        o = obs[tfs.transforms[0].timestamp.ToNanoseconds()]
-        assert len(tfs.transforms) == 2 * ENVS
-        for env in range(ENVS):
-            base, cam = tfs.transforms[2 * env], tfs.transforms[2 * env + 1]
-            assert (base.parent_frame_id, base.child_frame_id) == ("world", f"w0/{env}/base_link")
-            assert (cam.parent_frame_id, cam.child_frame_id) == (f"w0/{env}/base_link", f"w0/{env}/camera")
-            s = o.state[env]
-            np.testing.assert_allclose([base.translation.x, base.translation.y, base.translation.z], s[:3], atol=1e-6)
-            np.testing.assert_allclose(
-                [base.rotation.w, base.rotation.x, base.rotation.y, base.rotation.z], s[3:7], atol=1e-6
-            )
-        n_tf += 1
-    assert n_tf == STEPS
-    entities = {}
-    for _t, _m, upd in _decoded(path, ["/scene"]):
-        for e in upd.entities:
-            entities[e.id] = e
+    n_tf = collections.Counter()
+    for topic, _m, tfs in _decoded(path, [f"/env/w0/{i}/tf" for i in range(ENVS)]):
+        env = int(topic.split("/")[3])
+        o = obs.get(tfs.transforms[0].timestamp.ToNanoseconds())
+        if o is None:  # the start pose of the env's first episode, from its start event
+            assert n_tf[env] == 0, "a start pose comes before any observation"
+            n_tf[env] += 1
+            continue
+        chain = [(t.parent_frame_id, t.child_frame_id) for t in tfs.transforms]
+        name = f"w0/{env}"
+        assert chain == [
+            ("world", f"{name}/world"),
+            (f"{name}/world", f"{name}/base_link"),
+            (f"{name}/base_link", f"{name}/camera"),
+        ]
+        base = tfs.transforms[1]
+        s = o.state[env]
+        np.testing.assert_allclose([base.translation.x, base.translation.y, base.translation.z], s[:3], atol=1e-6)
+        np.testing.assert_allclose(
+            [base.rotation.w, base.rotation.x, base.rotation.y, base.rotation.z], s[3:7], atol=1e-6
+        )
+        n_tf[env] += 1
+    # One per observation, and one more per env for the start pose of its first episode (before any image).
+    assert n_tf == {i: STEPS + 1 for i in range(ENVS)}
+    arena = {}
+    for _t, _m, upd in _decoded(path, ["/arena"]):
+        arena = {e.id: e for e in upd.entities}  # the latest message holds every env's arena
     task = get_profile("paper")
-    arena = entities["arena/paper"]
-    assert len(arena.cubes) == 5 and len(arena.spheres) == task.num_spheres  # floor + 4 walls
-    np.testing.assert_allclose([(s.pose.position.x, s.pose.position.y) for s in arena.spheres], task.sphere_xy_m)
-    last_obs = obs[max(obs)]
+    assert set(arena) == {f"w0/{i}/arena" for i in range(ENVS)}
     for env in range(ENVS):
-        target = entities[f"w0/{env}/target"]
-        tx, ty = task.sphere_xy_m[int(last_obs.targets[env])]
+        a = arena[f"w0/{env}/arena"]
+        assert a.frame_id == f"w0/{env}/world"
+        assert len(a.cubes) == 5 and len(a.spheres) == task.num_spheres  # floor + 4 walls
+        np.testing.assert_allclose([(s.pose.position.x, s.pose.position.y) for s in a.spheres], task.sphere_xy_m)
+    # The target each env shows last: that of its latest observation or episode start, whichever came later.
+    last_target = {}
+    for _topic, _m, d in _decoded(path, ["/bus/obs/w0", "/bus/episode/w0"]):
+        msg = messages.decode(d.payload)
+        if isinstance(msg, ObsBatch):
+            last_target.update({int(e): int(t) for e, t in zip(msg.env_ids, msg.targets, strict=True)})
+        elif msg.event == "start":
+            last_target[msg.env_id] = msg.target
+    for env in range(ENVS):
+        entities, path_points = {}, []
+        name = f"w0/{env}"
+        for _t, _m, upd in _decoded(path, [f"/env/w0/{env}/scene"]):
+            entities = {e.id: e for e in upd.entities}  # each message is the whole env
+            assert {f"{name}/robot", f"{name}/target"} <= set(entities)
+            if f"{name}/path" in entities:
+                path_points.append(len(entities[f"{name}/path"].lines[0].points))
+        # The last episode has just started (no path yet); earlier messages drew the path as it grew.
+        assert path_points and max(path_points) >= 10
+        target = entities[f"{name}/target"]
+        tx, ty = task.sphere_xy_m[last_target[env]]
         assert (target.cylinders[0].pose.position.x, target.cylinders[0].pose.position.y) == pytest.approx((tx, ty))
-        assert entities[f"w0/{env}/robot"].frame_id == f"w0/{env}/base_link"
-        assert len(entities[f"w0/{env}/path"].lines[0].points) > 0
+        assert target.frame_id == f"{name}/world" and len(target.texts) == 1
+        assert entities[f"{name}/robot"].frame_id == f"{name}/base_link"
 
 
 def test_actions_instructions_and_episodes_are_json(recorded):
@@ -168,6 +195,7 @@ def test_layout_panels_point_at_recorded_topics(recorded):
             cfg.get("topicPath"),
             cfg.get("topicToRender"),
             cfg.get("imageMode", {}).get("imageTopic"),
+            cfg.get("imageMode", {}).get("calibrationTopic"),
             *[p["value"] for p in cfg.get("paths", [])],
             *cfg.get("topics", {}),
         ]:

@@ -78,14 +78,22 @@ def test_live_view_serves_transforms_over_websocket(tmp_path):
             )
             feeder.start()
             try:
-                topics, payload = asyncio.run(_client(port, "/tf", timeout_s=30))
+                topics, payload = asyncio.run(_client(port, "/env/w0/0/tf", timeout_s=30))
             finally:
                 stop.set()
                 feeder.join()
         finally:
             proc.terminate()
             proc.wait(30)
-    assert {"/tf", "/scene", "/env/w0/0/camera", "/env/w0/1/action/expert", "/episodes"} <= set(topics)
+    assert {
+        "/arena",
+        "/env/w0/0/tf",
+        "/env/w0/0/scene",
+        "/env/w0/0/calibration",
+        "/env/w0/0/camera",
+        "/env/w0/1/action/expert",
+        "/episodes",
+    } <= set(topics)
     assert not any(t.startswith("/bus/") for t in topics)  # raw msgpack wrappers are for files only
     # Decode with the schema the server advertises for the channel (foxglove's own FileDescriptorSet).
     from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
@@ -95,8 +103,8 @@ def test_live_view_serves_transforms_over_websocket(tmp_path):
     for f in descriptor_pb2.FileDescriptorSet.FromString(schema.data).file:
         pool.Add(f)
     tfs = message_factory.GetMessageClass(pool.FindMessageTypeByName(schema.name)).FromString(payload)
-    assert tfs.transforms[0].parent_frame_id == "world"
-    assert tfs.transforms[0].child_frame_id == "w0/0/base_link"
+    chain = [(t.parent_frame_id, t.child_frame_id) for t in tfs.transforms]
+    assert chain == [("world", "w0/0/world"), ("w0/0/world", "w0/0/base_link"), ("w0/0/base_link", "w0/0/camera")]
     assert proc.returncode == 0, (tmp_path / "live.log").read_text()
 
 

@@ -111,7 +111,7 @@ def test_files_rotate_by_episode_count_and_each_file_stands_alone(recorded, tmp_
             if summary.channels[cid].topic == "/bus/obs/w0"
         )
         if n_obs:  # a file with observations shows the arena and the robots on its own
-            assert {"/scene", "/tf", "/env/w0/0/camera"} <= topics
+            assert {"/arena", "/env/w0/0/scene", "/env/w0/0/tf", "/env/w0/0/calibration", "/env/w0/0/camera"} <= topics
         total += n_obs
     assert total == 40
     with pytest.raises(FileExistsError, match="rot_000.mcap"):
