@@ -35,6 +35,7 @@ import zenoh
 
 from common import __version__
 from common.closing import Closing
+from common.errors import UserError
 
 log = logging.getLogger(__name__)
 
@@ -502,9 +503,14 @@ class Presence(Closing):
         service: str,
         ident: str,
         stats: Callable[[], dict[str, Any]] | None = None,
+        unique: bool = True,
     ) -> None:
+        """With ``unique`` (all but routers), refuse to announce while a live service of the same kind and id
+        is in the run (:func:`refuse_duplicate`)."""
         from common import keys  # keys imports nothing heavy; kept local to avoid a cycle in docs tools
 
+        if unique:
+            refuse_duplicate(session, run, service, ident)
         self.identity = service_identity(service, ident, run)
         self._stats = stats
         self._token = session.liveliness().declare_token(keys.alive(run, service, ident))
@@ -524,6 +530,43 @@ class Presence(Closing):
             self._queryable.undeclare()
         with contextlib.suppress(zenoh.ZError):
             self._token.undeclare()
+
+
+class DuplicateService(UserError):
+    """A live service of the same kind and id is already in the run."""
+
+
+def describe_service(session: zenoh.Session, run: str, service: str, ident: str, timeout_s: float = 1.0) -> str:
+    """ "pid P on host H, up since T" from a service's info reply, or why there is none."""
+    from common import keys
+
+    for reply in session.get(keys.info(run, service, ident), timeout=timeout_s):
+        if reply.ok is None:
+            continue
+        try:
+            info = json.loads(reply.ok.payload.to_string())
+            return f"pid {info['pid']} on host {info['host']}, up since {info['started']}"
+        except (ValueError, KeyError, TypeError):
+            return "its info reply is unreadable (a foreign process?)"
+    return "its info query does not answer (a hung process, or a foreign token)"
+
+
+def refuse_duplicate(
+    session: zenoh.Session, run: str, service: str, ident: str, timeout_s: float = 1.0, what: str = ""
+) -> None:
+    """Raise DuplicateService if a liveliness token of ``service``/``ident`` is live in ``run``: a second
+    encoder enc0 would encode every batch routed to enc0 again, a second student answer every batch twice.
+
+    Two services started within the same moment can both pass (each checks before the other's token exists)."""
+    from common import keys
+
+    key = keys.alive(run, service, ident)
+    if not any(reply.ok is not None for reply in session.liveliness().get(key, timeout=timeout_s)):
+        return
+    raise DuplicateService(
+        f"a {service} with id {ident!r} is already live in run {run!r} "
+        f"({describe_service(session, run, service, ident)}){what}: give this one another --id, or stop that one"
+    )
 
 
 def _json_default(o: Any) -> Any:
@@ -548,16 +591,40 @@ def alive(
 
 
 def query_info(session: zenoh.Session, run: str = "*", timeout_s: float = 1.0) -> list[dict[str, Any]]:
+    """The info replies of ``run`` that are JSON objects (others are logged and skipped)."""
     from common import keys
 
     out = []
     for reply in session.get(keys.info_all(run), timeout=timeout_s):
         if reply.ok is not None:
             try:
-                out.append(json.loads(reply.ok.payload.to_string()))
+                body = json.loads(reply.ok.payload.to_string())
             except ValueError:
+                body = None
+            if isinstance(body, dict):
+                out.append(body)
+            else:  # a foreign process can answer anything on an info key: skipped, never a crash downstream
                 log.warning("unreadable info reply from %s", reply.ok.key_expr)
     return out
+
+
+def ask_info_async(
+    session: zenoh.Session, run: str, service: str, ident: str, on_answer: Callable[[], None], timeout_s: float = 1.0
+) -> threading.Thread:
+    """Ask one service's info queryable on a thread of its own; ``on_answer()`` runs if it answers in time.
+    A liveliness token alone proves nothing: a hung process or a foreign one can hold it."""
+    from common import keys
+
+    def ask() -> None:
+        with contextlib.suppress(zenoh.ZError):
+            for reply in session.get(keys.info(run, service, ident), timeout=timeout_s):
+                if reply.ok is not None:
+                    on_answer()
+                    return
+
+    thread = threading.Thread(target=ask, name=f"info-{service}-{ident}", daemon=True)
+    thread.start()
+    return thread
 
 
 class LivenessWatch(Closing):

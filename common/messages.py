@@ -31,6 +31,9 @@ SCHEMA_VERSION = 1
 MAX_ROWS = 4096
 """Most rows (envs) one batch may carry; bounds what a malformed header can make a decoder allocate."""
 
+MAX_DIM = 1 << 31
+"""Largest size of one array dimension (zenoh's own default limit drops any message over 1 GiB)."""
+
 ALLOWED_DTYPES = {"uint8", "int8", "int32", "int64", "float16", "float32", "float64", "bool"}
 
 BIG_BIN = 1 << 16
@@ -66,8 +69,10 @@ def unpack_array(obj: Any, name: str) -> np.ndarray:
     dtype, shape, data = obj.get("dtype"), obj.get("shape"), obj.get("data")
     if not isinstance(dtype, str) or dtype not in ALLOWED_DTYPES:
         raise MessageError(f"{name}: dtype must be one of {sorted(ALLOWED_DTYPES)}, got {dtype!r}")
-    if not isinstance(shape, list) or not all(_is_int(s) and 0 <= s <= 1 << 31 for s in shape) or len(shape) > 8:
+    if not isinstance(shape, list) or not all(_is_int(s) and s >= 0 for s in shape) or len(shape) > 8:
         raise MessageError(f"{name}: shape must be a list of at most 8 non-negative ints, got {shape!r}")
+    if any(s > MAX_DIM for s in shape):
+        raise MessageError(f"{name}: shape {shape} has a dimension over {MAX_DIM} (2**31), the most one may hold")
     if not isinstance(data, (bytes, memoryview)):  # memoryview: a view into the payload, from _unpack
         raise MessageError(f"{name}: data must be binary, got {type(data).__name__}")
     dt = np.dtype(dtype).newbyteorder("<") if np.dtype(dtype).itemsize > 1 else np.dtype(dtype)
@@ -611,8 +616,40 @@ def _put_back(body: dict[str, Any], payload: bytes, regions: list[tuple[int, int
     return placed == len(regions)
 
 
-def decode(payload: bytes | bytearray | memoryview, expect: type[Message] | None = None) -> Message:
-    """Decode and validate one payload; ``expect`` restricts the kind. Raises only MessageError."""
+def decode(
+    payload: bytes | bytearray | memoryview, expect: type[Message] | None = None, key: str | None = None
+) -> Message:
+    """Decode and validate one payload; ``expect`` restricts the kind; with ``key`` the payload must agree
+    with the key it came on (:func:`check_key`). Raises only MessageError."""
+    msg = _decode(payload, expect)
+    if key is not None:
+        check_key(msg, key)
+    return msg
+
+
+def check_key(msg: Message, key: str) -> None:
+    """Raise MessageError unless the payload's run, worker and actor are those its key names: a payload must
+    not claim to be something its key is not (an `act` on `act/expert/sim0` saying `actor: "student"`, an `obs`
+    on `obs/sim0/...` saying `worker: "sim9"`)."""
+    parts = str(key).split("/")
+    if len(parts) < 3 or parts[0] != "vlnav":
+        raise MessageError(f"{msg.KIND}: not a vlnav key: {key!r}")
+    run, topic, rest = parts[1], parts[2], parts[3:]
+    claims: dict[str, str] = {"run": run}
+    expected_topic = {"obs": "obs", "emb": "emb", "act": "act", "episode": "episode", "policy": "policy"}[msg.KIND]
+    if topic != expected_topic:
+        raise MessageError(f"{msg.KIND}: a {msg.KIND!r} message on a {topic!r} key ({key})")
+    if msg.KIND in ("obs", "emb", "episode") and rest:
+        claims["worker"] = rest[0]
+    elif msg.KIND == "act" and len(rest) >= 2:
+        claims["actor"], claims["worker"] = rest[0], rest[1]
+    for name, from_key in claims.items():
+        value = getattr(msg, name)
+        if "*" not in from_key and value != from_key:
+            raise MessageError(f"{msg.KIND}.{name}: the payload says {value!r}, its key {key} says {from_key!r}")
+
+
+def _decode(payload: bytes | bytearray | memoryview, expect: type[Message] | None = None) -> Message:
     try:
         body = _unpack(bytes(payload))
     except _UNPACK_ERRORS as exc:
@@ -620,6 +657,9 @@ def decode(payload: bytes | bytearray | memoryview, expect: type[Message] | None
     if not isinstance(body, dict):
         raise MessageError(f"top level must be a map, got {type(body).__name__}")
     version = body.get("v")
+    if not _is_int(version):
+        # True == 1 and 1.0 == 1 in Python: without this a bool or float version would pass as 1.
+        raise MessageError(f"v: the schema version must be an integer, got {version!r} ({type(version).__name__})")
     if version != SCHEMA_VERSION:
         raise MessageError(f"schema version {version!r} not supported (this build speaks {SCHEMA_VERSION})")
     kind = body.get("msg")

@@ -122,8 +122,9 @@ class Node(Closing):
     def receive(
         self, box: bus.Inbox, expect: type, timeout_s: float | Callable[[], float] = POLL_S
     ) -> Iterator[tuple[str, Any]]:
-        """(key, message) of each well-formed message on ``box`` until stopped; malformed ones are counted
-        under ``malformed`` and logged (rate-limited), never returned. Yields (``""``, None) when idle.
+        """(key, message) of each well-formed message on ``box`` until stopped; malformed ones, and ones whose
+        payload contradicts their key (run, worker, actor), are counted under ``malformed`` and logged
+        (rate-limited), never returned. Yields (``""``, None) when idle.
         ``timeout_s`` may be a callable, asked before each wait."""
         while not self.stop.is_set():
             item = box.get(timeout=timeout_s() if callable(timeout_s) else timeout_s)
@@ -131,7 +132,7 @@ class Node(Closing):
                 yield "", None
                 continue
             try:
-                msg = decode(item.payload, expect=expect)
+                msg = decode(item.payload, expect=expect, key=item.key)
             except MessageError as exc:
                 self.counters["malformed"] += 1
                 self.limited("malformed", logging.WARNING, "malformed message on %s: %s", item.key, exc)

@@ -123,8 +123,14 @@ def run(
     with (
         refusal_log(log_refusals) as refusals,
         bus.open_session(cfg) as session,
+        # Not unique: the routers of several hosts of one cluster may all announce themselves as router/0.
         bus.Presence(
-            session, run_name, "router", ident, stats=lambda: {"refused": refusals.refused if refusals else 0}
+            session,
+            run_name,
+            "router",
+            ident,
+            stats=lambda: {"refused": refusals.refused if refusals else 0},
+            unique=False,
         ),
     ):
         log.info("router up: listening on %s", ", ".join(cfg.listen_endpoints()) or "(nothing)")

@@ -3,7 +3,7 @@ worker) carrying the acting policy's version (common.node.run_actor); with ``fol
 keys.policy(follow) and swaps new versions in between two batches, so no step goes unanswered.
 
 A policy acts only on the embeddings it was trained for: the first batch of each (model id, embedding
-size) is checked against the policy's config, and a mismatch stops the student with
+size, embedding kind) is checked against what the checkpoint records, and a mismatch stops the student with
 :class:`CheckpointMismatchError` (a wrong encoder gives plausible-looking but meaningless actions). A
 followed update that does not fit the stream already seen is refused and the current policy kept.
 """
@@ -48,7 +48,7 @@ class Acting:
     meta: dict
     source: str
     checked: set = field(default_factory=set)
-    """(model id, dim) pairs of the stream this policy was found compatible with."""
+    """(model id, dim, kind) of the streams this policy was found compatible with."""
 
     @property
     def version(self) -> int:
@@ -77,7 +77,7 @@ def run(cfg: StudentConfig, bus_cfg: bus.BusConfig, stop: threading.Event) -> St
 
     Raises:
         CheckpointError: the checkpoint cannot be read.
-        CheckpointMismatchError: the stream's encoder or embedding size differs from the policy's.
+        CheckpointMismatchError: the stream's encoder, embedding size or kind differs from the policy's.
         NoPolicyError: following, with no checkpoint, and no policy came within ``first_policy_timeout_s``.
     """
     cfg.apply_threads()
@@ -89,6 +89,7 @@ def run(cfg: StudentConfig, bus_cfg: bus.BusConfig, stop: threading.Event) -> St
         bus_cfg, cfg.run, "student", cfg.ident, stop=stop, logger=logger, counters=COUNTERS, info=lambda: student.info()
     ) as node:
         student = Student(cfg, node, acting)
+        refuse_rival_students(node, cfg.actor)
         # drop_oldest, not block: a driving sim worker has few batches outstanding and re-publishes one left
         # unanswered, while a blocked student would stall the encoders' must-arrive publishers, and with them
         # the learner it is waiting for (a student following a learner on an expert-driven run).
@@ -104,6 +105,27 @@ def run(cfg: StudentConfig, bus_cfg: bus.BusConfig, stop: threading.Event) -> St
     return stats
 
 
+def refuse_rival_students(node: node_mod.Node, actor: str) -> None:
+    """One student per worker: every student answers every worker's embeddings on keys.act(run, actor,
+    worker), so two live students of one actor name (whatever their ids) would race on every batch, and the
+    worker would apply whichever answer came first. Raises bus.DuplicateService naming the other one."""
+    for run, service, ident in bus.alive(node.session, node.run, "student"):
+        if ident == node.ident:
+            continue  # the same id: announcing refuses it, with its own message
+        rival_actor = None
+        for info in bus.query_info(node.session, run):
+            if isinstance(info, dict) and (info.get("service"), info.get("id")) == (service, ident):
+                stats = info.get("stats")
+                rival_actor = stats.get("actor") if isinstance(stats, dict) else None
+        if rival_actor in (actor, None):
+            who = bus.describe_service(node.session, run, service, ident)
+            raise bus.DuplicateService(
+                f"student {ident!r} ({who}) already answers as actor {actor!r} in run {run!r}: one student per "
+                "worker (both would answer every batch); stop it, or give this one another --actor and its "
+                "workers --driver"
+            )
+
+
 class Student:
     """The acting policy, its swaps, and the answers: ``answer`` and ``between_batches`` are run_actor's."""
 
@@ -111,8 +133,8 @@ class Student:
         self.cfg, self.node, self.acting = cfg, node, acting
         self.emb_box: bus.Inbox | None = None
         """The embedding inbox (drop-oldest), declared by run(); its drops are counted there."""
-        self.seen_stream: set[tuple[str, int]] = set()
-        """(model id, dim) of every embedding stream answered so far: an update must fit all of them."""
+        self.seen_stream: set[tuple[str, int, str]] = set()
+        """(model id, dim, kind) of every embedding stream answered so far: an update must fit all of them."""
         self.versions: dict[int, int] = {}
         self.workers: set[str] = set()
         """Worker ids already known to make valid action keys."""
@@ -143,10 +165,11 @@ class Student:
         return None
 
     def answer(self, _key: str, msg: EmbBatch) -> ActBatch | None:
-        """The acting policy's actions for one batch, after checking the stream once per encoder and size."""
+        """The acting policy's actions for one batch, after checking the stream once per encoder, size and kind
+        (a text-only policy fed joint embeddings acts, wrongly, without any other sign)."""
         if self.acting is None:  # stopped while still waiting for a first policy
             return None
-        stream = (msg.model, int(msg.emb.shape[1]))
+        stream = (msg.model, int(msg.emb.shape[1]), msg.kind)
         if stream not in self.acting.checked:
             check_compatible(self.acting.meta, *stream)  # raises CheckpointMismatchError: the student stops
             self.acting.checked.add(stream)
@@ -183,6 +206,7 @@ class Student:
     def info(self) -> dict:
         """Beside the counters in `vlnav status` (runs on a zenoh thread: copies, no live dicts)."""
         return {
+            "actor": self.cfg.actor,
             "versions": dict(self.versions),
             "dropped_batches": self.dropped,
             "policy_version": None if self.acting is None else self.acting.version,
@@ -255,10 +279,15 @@ class Student:
 def _acting(model: BCPolicy, meta: dict, source: str, device: str) -> Acting:
     model.to(device)
     logger.info(
-        "acting with policy v%d from %s (encoder %s, dim %d)",
+        "acting with policy v%d from %s (encoder %s, dim %d, kind %s; trained on profile %s, prompt style %s, "
+        "instruction update %s)",
         meta["policy_version"],
         source,
         meta["encoder_model_id"],
         meta["embedding_dim"],
+        meta["embedding_kind"],
+        meta["task_profile"],
+        meta["prompt_style"],
+        meta.get("instruction_update", "unrecorded"),
     )
     return Acting(model=model, meta=meta, source=source)

@@ -4,9 +4,13 @@ keys.episode(run, worker).
 
 A batch (one seq) is complete when its action batch has arrived and, in pixels mode with ``wait_emb``, its
 embedding batch has been seen: that is the flow control that keeps a worker from outrunning its encoder.
-In pixels mode each batch is routed to one live encoder (sorted live ids, index worker_index % count); if
-that encoder disappears, or nothing answers within ``resend_after_s``, the same batch (same seq) goes out
-again, to the next live encoder. Late, duplicate and malformed replies are counted and never applied.
+In pixels mode each batch is routed to one live encoder (sorted live ids, index worker_index % count, among
+the replicas that common/routing.py's EncoderHealth prefers); if that encoder disappears, or nothing answers
+within ``resend_after_s``, the same batch (same seq) goes out again, to the next live encoder, and an encoder
+that missed the deadline is demoted: batches go around it until it answers again (a trial batch now and
+then). A token whose info query never answers (a spoof, a hung process) gets no batch while another replica
+is healthy. Late, duplicate and malformed replies, and replies whose payload contradicts their key, are
+counted and never applied.
 """
 
 from __future__ import annotations
@@ -21,7 +25,7 @@ import zenoh
 
 from common import bus, keys
 from common.messages import ActBatch, EmbBatch, MessageError, decode
-from common.routing import pick_encoder
+from common.routing import EncoderHealth, pick_encoder
 from services.sim.config import SimConfig
 from services.sim.worker import Pending, Rejected, SimWorker
 
@@ -29,6 +33,9 @@ logger = logging.getLogger(__name__)
 
 POLL_WHILE_WAITING_S = 0.1
 """Wake-up period while waiting for an encoder or driver to appear (a sleep, not a spin)."""
+
+REPROBE_S = 2.0
+"""How often an encoder whose info query has not answered is asked again."""
 
 
 def run(
@@ -42,7 +49,12 @@ def run(
     try:
         # The ExitStack undeclares every callback before the session closes (else the interpreter hangs).
         with bus.open_session(bus_cfg) as session, contextlib.ExitStack() as declared:
-            declared.enter_context(bus.Presence(session, cfg.run, "sim", cfg.ident, stats=worker.stats))
+            health = EncoderHealth(retry_after_s=max(2 * cfg.resend_after_s, 10.0))
+
+            def stats() -> dict[str, Any]:
+                return {**worker.stats(), "encoders_not_healthy": health.report()}
+
+            declared.enter_context(bus.Presence(session, cfg.run, "sim", cfg.ident, stats=stats))
             encoders = declared.enter_context(bus.LivenessWatch(session, cfg.run, "encoder"))
             drivers = declared.enter_context(bus.LivenessWatch(session, cfg.run, cfg.driver_kind))
             mail = declared.enter_context(
@@ -62,7 +74,7 @@ def run(
                 cfg.splits,
             )
             if wait_for_services(session, cfg, stop):
-                BatchLoop(cfg, worker, session, mail, encoders, drivers, events, stop).run()
+                BatchLoop(cfg, worker, session, mail, encoders, drivers, events, stop, health).run()
     finally:
         worker.close()
     stats = worker.stats()
@@ -100,8 +112,12 @@ class BatchLoop:
         drivers: bus.LivenessWatch,
         events: zenoh.Publisher,
         stop: threading.Event,
+        health: EncoderHealth | None = None,
     ) -> None:
         self.cfg, self.worker, self.session, self.mail = cfg, worker, session, mail
+        self.health = health if health is not None else EncoderHealth(retry_after_s=max(2 * cfg.resend_after_s, 10.0))
+        self._probed: dict[str, float] = {}
+        """Encoder id -> when its info query was last asked (while it is unconfirmed)."""
         self.encoders, self.drivers, self.events, self.stop = encoders, drivers, events, stop
         self.pending: dict[int, Pending] = {}
         self.publishers: dict[str, zenoh.Publisher] = {}
@@ -119,10 +135,11 @@ class BatchLoop:
         next_stats = time.monotonic() + self.cfg.stats_every_s
         try:
             while self.pending and not self.stop.is_set():
+                self._probe_encoders()
                 self._send_unsent()
                 item = self.mail.get(max(self._wait_s(), 0.0))
                 while item is not None:
-                    self._handle("act" if item.key == self.mail.keys[0] else "emb", item.payload)
+                    self._handle("act" if item.key == self.mail.keys[0] else "emb", item.payload, item.key)
                     # With several groups in flight replies never stop coming: look at stop in between.
                     item = None if self.stop.is_set() else self.mail.get_nowait()
                 self._resend_late()
@@ -143,13 +160,16 @@ class BatchLoop:
             self._send(pending)
 
     # ------------------------------------------------------------------ replies
-    def _handle(self, topic: str, payload: bytes) -> None:
+    def _handle(self, topic: str, payload: bytes, key: str | None = None) -> None:
         expect = ActBatch if topic == "act" else EmbBatch
         try:
-            msg = decode(payload, expect=expect)
+            msg = decode(payload, expect=expect, key=key)
         except MessageError as exc:
             self._count(f"bad_{topic}", "malformed %s batch ignored: %s", topic, exc)
             return
+        if topic == "emb" and msg.encoder in self.encoders.ids() and self.health.answered(msg.encoder):
+            # Late answers count too: a replica that was slow, not dead, is back.
+            logger.info("encoder %s answers again: routing to it again", msg.encoder)
         pending = self.pending.get(msg.seq)
         if pending is None:
             kind = "stale" if self.worker.published(msg.seq) else "bad"
@@ -187,10 +207,27 @@ class BatchLoop:
             self._open(pending.group)
 
     # ------------------------------------------------------------------ sending and routing
+    def _probe_encoders(self) -> None:
+        """Ask the info query of every live encoder not yet confirmed (again every REPROBE_S)."""
+        if self.cfg.obs_mode == "state":
+            return
+        now = time.monotonic()
+        live = self.encoders.ids()
+        for gone in set(self._probed) - set(live):
+            del self._probed[gone]
+            self.health.gone(gone)
+        unconfirmed = self.health.report()
+        for ident in live:
+            self.health.seen(ident)
+            if ident in self._probed and (ident not in unconfirmed or now - self._probed[ident] < REPROBE_S):
+                continue
+            self._probed[ident] = now
+            bus.ask_info_async(self.session, self.cfg.run, "encoder", ident, lambda i=ident: self.health.confirmed(i))
+
     def _route(self, pending: Pending) -> str | None:
         if self.cfg.obs_mode == "state":
             return keys.NO_ROUTE
-        route = pick_encoder(self.cfg.worker_index, self.encoders.ids(), pending.tried)
+        route = pick_encoder(self.cfg.worker_index, self.encoders.ids(), pending.tried, self.health)
         if route is None and not self.cfg.waits_for_emb:
             return keys.NO_ROUTE  # images still go out (recorder, live view); nobody has to encode them
         return route
@@ -201,7 +238,10 @@ class BatchLoop:
         keep = keep_route and (pending.route == keys.NO_ROUTE or pending.route in self.encoders.ids())
         route = pending.route if keep else self._route(pending)
         if route is None:
-            self._say_once("no_encoder", "waiting for an encoder (no live vlnav/%s/alive/encoder/*)", self.cfg.run)
+            if self.encoders.ids():
+                self._say_once("no_encoder", "waiting up to 1 s for a live encoder's info reply (proof of life)")
+            else:
+                self._say_once("no_encoder", "waiting for an encoder (no live vlnav/%s/alive/encoder/*)", self.cfg.run)
             pending.route = None
             return
         if "no_encoder" in self._said:
@@ -268,6 +308,15 @@ class BatchLoop:
                 self._resend(pending, f"encoder {pending.route} is gone")
             elif now - pending.sent_at >= self.cfg.resend_after_s:
                 what = "action" if pending.actions is None else "embedding"
+                if self.cfg.waits_for_emb and not pending.emb_seen and pending.route != keys.NO_ROUTE:
+                    self.health.missed(pending.route)
+                    self.counters["encoder_demotions"] += 1
+                    logger.warning(
+                        "encoder %s missed the %g s deadline of seq %d: demoted, routing around it",
+                        pending.route,
+                        self.cfg.resend_after_s,
+                        pending.seq,
+                    )
                 self._resend(pending, f"no {what} after {self.cfg.resend_after_s:g} s")
 
     def _resend(self, pending: Pending, why: str) -> None:
@@ -277,7 +326,7 @@ class BatchLoop:
     def _wait_s(self) -> float:
         """How long the loop may sleep on the mailbox: until the earliest resend, bounded while waiting."""
         if any(p.route is None for p in self.pending.values()):
-            return POLL_WHILE_WAITING_S
+            return 0.02 if self.encoders.ids() else POLL_WHILE_WAITING_S  # 0.02: waiting on a confirmation
         soonest = min(p.sent_at for p in self.pending.values()) + self.cfg.resend_after_s
         bound = POLL_WHILE_WAITING_S if self.cfg.waits_for_emb or not self._driver_seen else 1.0
         return min(max(soonest - time.monotonic(), 0.0), bound)

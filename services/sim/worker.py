@@ -21,9 +21,27 @@ from typing import Any
 import numpy as np
 
 from common.messages import ActBatch, EmbBatch, EpisodeEvent, ObsBatch
+from common.node import Counters
 from services.sim.config import SimConfig
 
 logger = logging.getLogger(__name__)
+
+
+COUNTERS = (
+    "batches",
+    "env_steps",
+    "episodes",
+    "resends",
+    "encoder_demotions",
+    "bad_act",
+    "bad_emb",
+    "stale_act",
+    "stale_emb",
+)
+"""A sim worker's counters, present from the start (zeros included) in its info reply: published batches,
+env steps and ended episodes; re-published batches; encoders demoted for a missed deadline; replies refused
+(``bad_*``: malformed, contradicting their key, for a seq never published, wrong rows or actor) and replies
+that came again for a batch already answered (``stale_*``)."""
 
 
 class Rejected(ValueError):
@@ -69,7 +87,7 @@ class SimWorker:
         self._episodes_left: Iterator[int] = _episode_source(cfg)
         self._active = np.zeros(n, dtype=bool)
         self._episode = np.full(n, -1, dtype=np.int64)
-        self.counters: Counter[str] = Counter()
+        self.counters: Counter[str] = Counters(COUNTERS)
         self.outcomes: Counter[str] = Counter()
         self.next_seq = 0
         """One more than the highest seq published so far."""
@@ -125,6 +143,8 @@ class SimWorker:
         """The actions of ``msg`` in ``pending``'s row order; Rejected if they do not answer it."""
         if msg.run != self.cfg.run or msg.worker != self.cfg.ident:
             raise Rejected(f"act for run/worker {msg.run}/{msg.worker}, this is {self.cfg.run}/{self.cfg.ident}")
+        if msg.actor != self.cfg.driver:
+            raise Rejected(f"act from actor {msg.actor!r}, this worker's driver is {self.cfg.driver!r}")
         return _reorder(pending.batch.env_ids, msg.env_ids, np.asarray(msg.actions, dtype=np.float64), "act")
 
     def check_emb(self, pending: Pending, msg: EmbBatch) -> None:
