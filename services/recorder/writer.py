@@ -18,8 +18,9 @@ restores only the latest message of each topic) finds everything again. ``<w>`` 
 * ``/episodes`` (JSON episode starts and ends), ``/log`` (foxglove.Log: instructions, episode ends and
   what was kept out), ``/rejected`` (JSON: each bus message kept out of the per-env channels, and why).
 
-"Latched" channels are written when something new appears, again at the start of each file, after each
-chunk the recording closes, every :data:`LATCH_EVERY_NS` of log time and every ``latch_bytes`` of data.
+"Latched" channels are written when something new appears, again at the start of each file and of each chunk
+(the recording closes chunks itself, every ``chunk_size_bytes`` of data and every ``flush_interval_s``), and
+at least every :data:`LATCH_EVERY_NS` of log time (live viewers that join late).
 """
 
 from __future__ import annotations
@@ -216,11 +217,9 @@ class _Batch:
 class View:
     """Writes the channels above for each bus message handed to :meth:`handle`, into ``context``."""
 
-    def __init__(self, context: Any, run: str, cfg: ViewConfig = ViewConfig(), latch_bytes: int = 0) -> None:
+    def __init__(self, context: Any, run: str, cfg: ViewConfig = ViewConfig()) -> None:
         self.run = run
         self.cfg = cfg
-        self.latch_bytes = latch_bytes
-        """Re-send the latched channels after this many bytes of data (0: by time only)."""
         self.received: collections.Counter[str] = collections.Counter()
         """Bus messages handed in, by bus topic (/bus/obs/<w>, ...)."""
         self.written: collections.Counter[str] = collections.Counter()
@@ -232,6 +231,8 @@ class View:
         """Distinct episode ends (a repeated end event counts once)."""
         self.latched = 0
         """How many times the latched channels were re-sent."""
+        self.bytes_written = 0
+        """About how many bytes went into the context so far (payloads, images, a guess for the rest)."""
         self._tracks: dict[tuple[str, int], _EnvTrack] = {}
         self._workers: dict[str, int] = {}
         self._batches: dict[str, collections.OrderedDict[int, _Batch]] = {}
@@ -253,7 +254,6 @@ class View:
         self._fresh = True
         self._latch_due = True
         self._last_latch_ns = -(2**62)
-        self._bytes_since_latch = 0
 
     def latch_soon(self) -> None:
         """Re-send the latched channels with the next message (the recording has just closed a chunk)."""
@@ -265,15 +265,10 @@ class View:
         """Record one bus sample: raw on its /bus channel, then decoded into the view channels."""
         topic = schema.bus_topic(key)
         self.received[topic] += 1
-        self._bytes_since_latch += len(payload)
+        self.bytes_written += len(payload) + 64
         if self._fresh and not self._tracks:
             self._fresh = False  # nothing known yet: what comes is written as it comes
-        if self._tracks and (
-            self._fresh
-            or self._latch_due
-            or recv_ns - self._last_latch_ns >= LATCH_EVERY_NS
-            or (self.latch_bytes and self._bytes_since_latch >= self.latch_bytes)
-        ):
+        if self._tracks and (self._fresh or self._latch_due or recv_ns - self._last_latch_ns >= LATCH_EVERY_NS):
             self._latch(recv_ns)
         if self.cfg.raw_bus:
             self._log(topic, "bus", schema.encode(key, payload, recv_ns), recv_ns)
@@ -310,6 +305,8 @@ class View:
 
     def finish(self) -> None:
         """Before a file is closed: action batches still waiting for an observation batch never got one."""
+        if self._held and self._tracks and self._latch_due:
+            self._latch(next(iter(self._held.values()))[2])
         while self._held:
             _, (key, m, t) = self._held.popitem(last=False)
             self._reject(key, "unknown_batch", f"seq {m.seq} was never observed", m.seq, t)
@@ -381,7 +378,7 @@ class View:
                 else:
                     msg = CompressedImage(timestamp=ts, frame_id=f"{name}/camera", data=_png(img), format="png")
                     self._log(f"/env/{name}/camera", "png_image", msg, t)
-                self._bytes_since_latch += img.nbytes
+                self.bytes_written += img.nbytes
             text = m.instructions[row]
             if text != track.instruction:
                 track.instruction = text
@@ -543,7 +540,6 @@ class View:
         self._log("/arena", "scene", SceneUpdate(entities=entities), t)
         self._latch_due = False
         self._last_latch_ns = t
-        self._bytes_since_latch = 0
 
     def _log_tf(self, track: _EnvTrack, t: int) -> None:
         from foxglove.messages import FrameTransform, FrameTransforms
@@ -629,6 +625,7 @@ class View:
             channel = self._channels[topic] = self._declare(topic, kind)
         channel.log(msg, log_time=t)
         self.written[topic] += 1
+        self.bytes_written += 200  # a view message (transforms, scene, JSON) without its image bytes
 
     def _declare(self, topic: str, kind: str) -> Any:
         import foxglove
@@ -850,9 +847,8 @@ class Recording(Closing):
         self._last_flush = time.monotonic()
         self._unflushed = False
         self._since_size_check = 0
-        # A quarter of a chunk: every chunk holds the latched channels even where view messages outweigh the
-        # bus payloads counted.
-        self.view = View(None, cfg.run, cfg, latch_bytes=cfg.chunk_size_bytes // 4)
+        self._chunk_start_bytes = 0
+        self.view = View(None, cfg.run, cfg)
         self._open(0)
 
     def _open(self, index: int) -> None:
@@ -868,7 +864,9 @@ class Recording(Closing):
         compression = {"zstd": MCAPCompression.Zstd, "lz4": MCAPCompression.Lz4, "none": None}[self.cfg.compression]
         options = MCAPWriteOptions(
             compression=compression,
-            chunk_size=self.cfg.chunk_size_bytes,
+            # Chunks are closed here (write, tick), not by the writer's own size limit: each new chunk then
+            # starts with the latched channels, so a viewer that reads from any chunk on finds the arena.
+            chunk_size=None,
             profile="vlnav",
             compression_level=self.cfg.compression_level,
             compression_threads=self.cfg.compression_threads,
@@ -884,6 +882,8 @@ class Recording(Closing):
         self.view.handle(key, payload, recv_ns)
         self.bytes_in += len(payload)
         self._unflushed = True
+        if self.view.bytes_written - self._chunk_start_bytes >= self.cfg.chunk_size_bytes:
+            self._close_chunk(time.monotonic())
         self.tick()
         self._since_size_check += 1
         if self._rotation_due():
@@ -895,10 +895,14 @@ class Recording(Closing):
         arrived last is on disk (readable after a SIGKILL) even if nothing more comes."""
         now = time.monotonic()
         if self._unflushed and self.cfg.flush_interval_s and now - self._last_flush >= self.cfg.flush_interval_s:
-            self._writer.flush()
-            self.view.latch_soon()
-            self._unflushed = False
-            self._last_flush = now
+            self._close_chunk(now)
+
+    def _close_chunk(self, now: float) -> None:
+        self._writer.flush()
+        self.view.latch_soon()
+        self._chunk_start_bytes = self.view.bytes_written
+        self._unflushed = False
+        self._last_flush = now
 
     def _rotation_due(self) -> bool:
         cfg = self.cfg
