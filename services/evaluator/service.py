@@ -22,6 +22,15 @@ Progress = Callable[[int, int, int], None]
 """progress(episodes done, episodes wanted, successes so far)."""
 
 
+def progress_of(stage: Any) -> Progress:
+    """The collector's progress callback drawn on a ``common.progress.Stage`` (a bar or plain lines)."""
+
+    def update(done: int, total: int, successes: int) -> None:
+        stage.update(done, total=total, note=f"{successes}/{done} succeeded")
+
+    return update
+
+
 class EvaluationError(RuntimeFailure):
     """The evaluation could not finish (timeout, a service died); the message says what is missing."""
 

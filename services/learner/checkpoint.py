@@ -4,8 +4,11 @@ Layout::
 
     <checkpoint>/model.safetensors   weights and standardiser buffers (BCPolicy state_dict)
     <checkpoint>/config.json         format version, architecture, encoder id, embedding size and kind,
-                                     task profile, prompt style, creation time, vlnav version,
-                                     training data summary, policy version
+                                     task profile, prompt style, instruction rule, creation time, vlnav
+                                     version, training data summary, policy version
+
+The task facts (profile, prompt style, instruction rule) are what the training data showed
+(services/learner/facts.py), so `vlnav evaluate` and `vlnav student` can take them from here.
 
 Atomic replacement. A checkpoint is written complete into a hidden temporary directory next to its
 destination (``.<name>.tmp-<random>``), every file and the directory are fsynced, and only then does it
@@ -44,6 +47,7 @@ from safetensors.torch import save as st_save
 
 from common.errors import UserError
 from common.vocab import EMBEDDING_KINDS
+from services.learner.facts import check_instruction_update
 from services.learner.model import BCPolicy
 
 logger = logging.getLogger(__name__)
@@ -66,6 +70,8 @@ META_FIELDS: dict[str, type] = {
 }
 # Optional caller fields: created_utc defaults to now; extra is free-form JSON for what has no field yet.
 OPTIONAL_META_FIELDS: dict[str, type] = {"created_utc": str, "extra": dict}
+# Optional and absent from checkpoints written before it was recorded: 'episode', 'step' or an int K.
+INSTRUCTION_UPDATE = "instruction_update"
 ARCHITECTURE_FIELDS = ("embedding_dim", "hidden_sizes", "output_dim", "standardize")
 _FORMAT_FIELDS = ("format", "format_version")
 
@@ -209,6 +215,7 @@ def _build_config(model: BCPolicy, meta: dict) -> dict:
         raise CheckpointError(f"meta must be a dict, got {type(meta).__name__}")
     arch = model.architecture()
     known = set(META_FIELDS) | set(OPTIONAL_META_FIELDS) | set(ARCHITECTURE_FIELDS) | set(_FORMAT_FIELDS)
+    known.add(INSTRUCTION_UPDATE)
     unknown = sorted(set(meta) - known)
     if unknown:
         raise CheckpointError(f"meta has unknown fields {unknown}; put free-form data under 'extra'")
@@ -222,6 +229,8 @@ def _build_config(model: BCPolicy, meta: dict) -> dict:
         config[name] = meta[name]
     config["created_utc"] = meta.get("created_utc") or datetime.now(UTC).isoformat(timespec="seconds")
     config["extra"] = meta.get("extra", {})
+    if meta.get(INSTRUCTION_UPDATE) is not None:
+        config[INSTRUCTION_UPDATE] = meta[INSTRUCTION_UPDATE]
     return _validate_config(config, source="meta")
 
 
@@ -248,6 +257,11 @@ def _validate_config(config: object, source: str) -> dict:
         raise CheckpointError(
             f"{source}: embedding_kind must be one of {EMBEDDING_KINDS}, got {config['embedding_kind']!r}"
         )
+    if config.get(INSTRUCTION_UPDATE) is not None:
+        try:
+            check_instruction_update(config[INSTRUCTION_UPDATE], source)
+        except UserError as exc:
+            raise CheckpointError(str(exc)) from None
     if config["policy_version"] < 0:
         raise CheckpointError(f"{source}: policy_version must be >= 0, got {config['policy_version']!r}")
     for name in ("embedding_dim", "output_dim"):

@@ -107,10 +107,12 @@ class PolicyTraining(TorchSettings):
             raise ValueError(f"lr_final_fraction must be in (0, 1], got {self.lr_final_fraction!r}")
         _positive_int("batch_size", self.batch_size)
         _positive_int("seed", self.seed, allow_zero=True)
-        if self.profile not in PROFILES:
+        # None (offline training only): the data tells (services/learner/facts.py).
+        if self.profile is not None and self.profile not in PROFILES:
             raise ValueError(f"profile must be one of {sorted(PROFILES)}, got {self.profile!r}")
-        object.__setattr__(self, "prompt_style", normalize(self.prompt_style))
-        if self.prompt_style not in PROMPT_STYLES:
+        if self.prompt_style is not None:
+            object.__setattr__(self, "prompt_style", normalize(self.prompt_style))
+        if self.prompt_style is not None and self.prompt_style not in PROMPT_STYLES:
             raise ValueError(f"prompt_style must be one of {list(PROMPT_STYLES)}, got {self.prompt_style!r}")
 
 
@@ -155,11 +157,25 @@ class OfflineConfig(BCTrainConfig):
     embedding_kind: str | None = field(default=None, metadata=opt(aliases=("--kind",), choices=EMBEDDING_KINDS))
     """Embedding kind, when the data does not name it (then joint)."""
     progress: bool = True
-    """Show a progress bar."""
+    """Show progress (a bar on a terminal, plain lines otherwise)."""
+    profile: str | None = field(  # type: ignore[assignment]  # None: from the data
+        default=None, metadata=opt(aliases=("--task-profile",), choices=tuple(sorted(PROFILES)))
+    )
+    """Task profile of the demonstrations, recorded in the checkpoint (default: the one the recordings show,
+    paper when they show none); naming another than the data's is refused."""
+    prompt_style: str | None = None  # type: ignore[assignment]
+    """Prompt style of the demonstrations: spatial | color-only (colour-only too), recorded in the checkpoint
+    (default: the one the recordings' instructions show, spatial when they show none); naming another than the
+    data's is refused."""
+    tensorboard: Path | None = None
+    """Also log the training curves (loss per step and epoch, validation loss, learning rate) to TensorBoard
+    event files in this directory (needs the `tensorboard` package: pip install vlnav[tensorboard])."""
 
     def __post_init__(self) -> None:
         super().__post_init__()
         object.__setattr__(self, "data", tuple(Path(p) for p in self.data))
+        if self.tensorboard is not None:
+            object.__setattr__(self, "tensorboard", Path(self.tensorboard))
         object.__setattr__(self, "out", Path(self.out))
         if not self.data:
             raise ValueError("data must name at least one recording, .npz file or directory")

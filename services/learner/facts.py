@@ -150,13 +150,19 @@ def facts_of_rows(profile: str, rows: Iterable[tuple[str, int, int, str]], evide
     prompt_style = styles.pop() if styles and not unknown else None
     if unknown:
         log.warning("instructions match no prompt template (e.g. %r): the prompt style is unknown", min(unknown))
-    changes = {
-        step
-        for steps in per_episode.values()
-        for step, text in steps.items()
-        if step > 0 and step - 1 in steps and steps[step - 1] != text
-    }
-    return TaskFacts(profile, prompt_style, _rule_for(task.instruction_update, changes), evidence)
+    rules: dict[str, str | int] = {}
+    for run in sorted({run for run, _ in per_episode}):
+        changes = {
+            step
+            for (r, _), steps in per_episode.items()
+            if r == run
+            for step, text in steps.items()
+            if step > 0 and step - 1 in steps and steps[step - 1] != text
+        }
+        rules[run] = _rule_for(task.instruction_update, changes)
+    if len(set(rules.values())) > 1:
+        raise UserError(f"the recordings' runs differ in their instruction update: {rules}")
+    return TaskFacts(profile, prompt_style, next(iter(rules.values()), None), evidence)
 
 
 def _rule_for(profile_rule: str | int, changes: set[int]) -> str | int:

@@ -12,8 +12,11 @@ import csv
 import logging
 import math
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -21,6 +24,7 @@ from torch import nn
 
 from common import fingerprint
 from common.errors import UserError
+from common.progress import track
 from services.learner.config import BCTrainConfig, OfflineConfig
 from services.learner.model import ACTION_DIM, BCPolicy
 
@@ -105,12 +109,14 @@ def train_bc(
     cfg: BCTrainConfig,
     out_dir: Path | None = None,
     progress: bool = True,
+    tensorboard: Path | None = None,
 ) -> TrainResult:
     """Train a BCPolicy on embeddings ``X`` [M, D] and expert actions ``Y`` [M, 2].
 
     ``episode_ids`` [M] (integers, unique per episode across the whole data set, e.g. across workers)
     decides the validation split. With ``out_dir`` the loss curves are written there as ``bc_loss.csv``
-    and ``bc_loss.png``.
+    and ``bc_loss.png``; with ``tensorboard`` they are also logged as TensorBoard scalars in that directory
+    (``bc/train_loss``, ``bc/val_loss``, ``bc/lr`` per epoch, ``bc/batch_loss`` per step).
 
     Raises:
         TrainInputError: empty input, wrong dimensions or dtypes, mismatched lengths, NaN/inf in X or Y.
@@ -152,7 +158,8 @@ def train_bc(
     best_epoch = cfg.epochs
     step_time_s = 0.0
 
-    with _progress_bar(progress, total_steps) as bar:
+    board = track("bc training", total=total_steps, unit="steps", enabled=progress)
+    with board as bar, _tensorboard(tensorboard) as tb:
         for epoch in range(1, cfg.epochs + 1):
             lr_now = optimizer.param_groups[0]["lr"]
             model.train()
@@ -171,12 +178,19 @@ def train_bc(
                 # .item() synchronises with the device, so the timing below is honest on a GPU too.
                 loss_value = loss.item()
                 loss_sum += loss_value * rows.numel()
-                bar.advance(epoch, loss_value)
+                bar.advance(1, epoch=epoch, loss=loss_value)
+                if tb is not None:
+                    tb.add_scalar("bc/batch_loss", loss_value, bar.done)
             step_time_s += time.perf_counter() - t_epoch
             train_loss = loss_sum / train_rows.size
 
             val_loss = _mean_loss(model, X_t, Y_t, val_rows, device) if val_rows.size else None
             history.append({"epoch": epoch, "train_loss": train_loss, "val_loss": val_loss, "lr": lr_now})
+            if tb is not None:
+                tb.add_scalar("bc/train_loss", train_loss, epoch)
+                tb.add_scalar("bc/lr", lr_now, epoch)
+                if val_loss is not None:
+                    tb.add_scalar("bc/val_loss", val_loss, epoch)
             logger.debug("epoch %d: train %.5f val %s lr %.2e", epoch, train_loss, val_loss, lr_now)
             if val_loss is not None and val_loss < best_val:
                 best_val = val_loss
@@ -227,20 +241,26 @@ def run_offline(cfg: OfflineConfig) -> TrainResult:
 
     cfg.apply_threads()
     check_destination(cfg.out)
+    if cfg.tensorboard is not None:
+        require_tensorboard()
+    task = data_task(cfg)  # before the (slower) join: an option that contradicts the data fails at once
     ds = data_mod.load(list(cfg.data), actor=cfg.actor, outcomes=list(cfg.outcomes) or None)
     model_id = _named_once("--encoder-model", "encoded by", cfg.encoder_model, ds.model)
     if not model_id:
         raise UserError("the data does not name its encoder: pass --encoder-model")
     kind = _named_once("--embedding-kind", "of kind", cfg.embedding_kind, ds.embedding_kind) or "joint"
     with tempfile.TemporaryDirectory() as curves:
-        result = train_bc(ds.X, ds.Y, ds.episodes, cfg, out_dir=Path(curves), progress=cfg.progress)
+        result = train_bc(
+            ds.X, ds.Y, ds.episodes, cfg, out_dir=Path(curves), progress=cfg.progress, tensorboard=cfg.tensorboard
+        )
         extra_files = {f.name: f.read_bytes() for f in Path(curves).iterdir()}
     stats = {"recording_stats": ds.extra["recording_stats"]} if "recording_stats" in ds.extra else {}
     meta = {
         "encoder_model_id": model_id,
         "embedding_kind": kind,
-        "task_profile": cfg.profile,
-        "prompt_style": cfg.prompt_style,
+        "task_profile": task["profile"],
+        "prompt_style": task["prompt_style"],
+        "instruction_update": task["instruction_update"],
         "vlnav_version": __version__,
         "policy_version": 0,
         "training_data": {
@@ -248,11 +268,39 @@ def run_offline(cfg: OfflineConfig) -> TrainResult:
             "files": ds.files,
             "actor": cfg.actor,
             "outcomes": list(cfg.outcomes) or None,
+            "task_facts": task["sources"],
             **stats,
         },
     }
     save_checkpoint(cfg.out, result.model, meta, extra_files=extra_files)
     return result
+
+
+def data_task(cfg: OfflineConfig) -> dict:
+    """Task profile, prompt style and instruction rule for the checkpoint: what the data shows, which an option
+    given must match (a UserError naming both); where the data shows nothing, the option, else the default.
+    ``sources`` says which of the three each came from."""
+    from common.task import get_profile
+    from services.learner import data as data_mod
+    from services.learner import facts as facts_mod
+
+    shown = facts_mod.task_facts(data_mod.expand(list(cfg.data)))
+    out: dict = {"sources": {"evidence": shown.evidence or None}}
+    for name, flag, given, default in (
+        ("profile", "--profile", cfg.profile, "paper"),
+        ("prompt_style", "--prompt-style", cfg.prompt_style, "spatial"),
+    ):
+        recorded = getattr(shown, name)
+        out[name] = facts_mod.settled(flag, given, name, recorded, "the data", default=default)
+        out["sources"][name] = "data" if recorded is not None else ("option" if given is not None else "default")
+        if recorded is None:
+            logger.info(
+                "the data does not show its %s: %s %r", facts_mod.FACT_LABELS[name], out["sources"][name], out[name]
+            )
+    update = shown.instruction_update
+    out["instruction_update"] = update if update is not None else get_profile(out["profile"]).instruction_update
+    out["sources"]["instruction_update"] = "data" if update is not None else "profile"
+    return out
 
 
 def _named_once(flag: str, verb: str, given: str | None, in_data: str | None) -> str | None:
@@ -402,49 +450,32 @@ def _mean_loss(model: BCPolicy, X_t, Y_t, rows: np.ndarray, device) -> float:
     return total / (rows.size * Y_t.shape[1])
 
 
-class _progress_bar:
-    """A rich progress bar over optimiser steps, or nothing when disabled.
+@contextmanager
+def _tensorboard(log_dir: Path | None) -> Iterator[Any]:
+    """A TensorBoard SummaryWriter on ``log_dir``, or None; a UserError when the package is missing."""
+    if log_dir is None:
+        yield None
+        return
+    writer = open_tensorboard(log_dir)
+    try:
+        yield writer
+    finally:
+        writer.close()
 
-    Updates are batched to a few per second: one rich update per step halved training throughput.
-    """
 
-    _UPDATE_PERIOD_S = 0.2
+def require_tensorboard() -> Any:
+    """torch's SummaryWriter class; a UserError when the `tensorboard` package (an optional extra) is missing."""
+    try:
+        from torch.utils.tensorboard import SummaryWriter
+    except ImportError as exc:
+        raise UserError(
+            f"--tensorboard needs the tensorboard package ({exc}): pip install 'vlnav[tensorboard]'"
+        ) from None
+    return SummaryWriter
 
-    def __init__(self, enabled: bool, total_steps: int) -> None:
-        self.enabled = enabled
-        self.total_steps = total_steps
-        self._progress = None
-        self._task = None
-        self._pending_steps = 0
-        self._last_update = 0.0
 
-    def __enter__(self) -> _progress_bar:
-        if self.enabled:
-            from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
-
-            self._progress = Progress(
-                TextColumn("BC epoch {task.fields[epoch]}"),
-                BarColumn(),
-                MofNCompleteColumn(),
-                TextColumn("loss {task.fields[loss]:.4f}"),
-                TimeRemainingColumn(),
-            )
-            self._progress.__enter__()
-            self._task = self._progress.add_task("bc", total=self.total_steps, epoch=1, loss=float("nan"))
-        return self
-
-    def advance(self, epoch: int, loss: float) -> None:
-        if self._progress is None:
-            return
-        self._pending_steps += 1
-        now = time.monotonic()
-        if now - self._last_update >= self._UPDATE_PERIOD_S:
-            self._progress.update(self._task, advance=self._pending_steps, epoch=epoch, loss=loss)
-            self._pending_steps = 0
-            self._last_update = now
-
-    def __exit__(self, *exc) -> None:
-        if self._progress is not None:
-            if self._pending_steps:
-                self._progress.update(self._task, advance=self._pending_steps)
-            self._progress.__exit__(*exc)
+def open_tensorboard(log_dir: Path) -> Any:
+    """A SummaryWriter writing TensorBoard event files into ``log_dir`` (created)."""
+    writer_cls = require_tensorboard()
+    Path(log_dir).mkdir(parents=True, exist_ok=True)
+    return writer_cls(log_dir=str(log_dir))

@@ -17,19 +17,28 @@ from common import bus
 from common.errors import UserError
 from services.evaluator.service import EpisodeCollector, EvaluationError, Progress
 from services.stack import description
-from services.stack.config import EvalConfig
+from services.stack.config import EvalConfig, resolve_model
 from services.stack.launcher import Launcher, LaunchError
 
 log = logging.getLogger(__name__)
 
 
 def embedded_stack(cfg: EvalConfig) -> tuple[list[description.Service], list[description.Service]]:
-    """(actors, sim workers) an embedded evaluation starts; a UserError when a student has no checkpoint."""
+    """(actors, sim workers) an embedded evaluation starts; a UserError, before anything starts, when a student
+    has no readable checkpoint or its encoder cannot load here.
+
+    The student's encoder, embedding kind, profile and prompt style are the checkpoint's unless given (and then
+    they must agree): EvalConfig settles them when it is built (services/learner/facts.py)."""
     if cfg.driver == "student":
         if cfg.checkpoint is None:
             raise UserError("an embedded student evaluation needs --checkpoint (a BC checkpoint)")
         if not Path(cfg.checkpoint).exists():
             raise UserError(f"student checkpoint not found: {str(cfg.checkpoint)!r}")
+        from services.learner.checkpoint import load_checkpoint
+
+        load_checkpoint(cfg.checkpoint)  # a broken checkpoint is named now, not by the student 20 s later
+        assert cfg.model is not None  # settled by EvalConfig
+        resolve_model(cfg.model)
     return description.evaluation(cfg)
 
 

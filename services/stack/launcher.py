@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, TYPE_CHECKING
 
-from common import bus
+from common import bus, progress
 from common.cli import InProcess, save_config
 from common.errors import RuntimeFailure
 
@@ -34,6 +34,8 @@ if TYPE_CHECKING:
 log = logging.getLogger(__name__)
 
 CLI_ENTRY = ("-c", "from services.cli import main; main()")
+CHILD_PROGRESS_INTERVAL_S = 2.0
+"""Seconds between the plain progress lines of a child (its log), unless VLNAV_PROGRESS_INTERVAL_S says."""
 """How a child runs `vlnav`: the same interpreter as ours, so the venv and editable install always match."""
 
 
@@ -57,6 +59,17 @@ class Child:
 
     def alive(self) -> bool:
         return self.proc.poll() is None
+
+    def last_progress(self) -> str | None:
+        """The child's latest plain progress line (common.progress), without its prefix; None if none yet."""
+        try:
+            with open(self.log_path, "rb") as f:
+                f.seek(max(0, f.seek(0, os.SEEK_END) - 8192))
+                tail = f.read().decode(errors="replace").splitlines()
+        except OSError:
+            return None
+        marker = f"{progress.PREFIX} "
+        return next((line[len(marker) :] for line in reversed(tail) if line.startswith(marker)), None)
 
     def log_tail(self, lines: int = 15) -> str:
         with contextlib.suppress(OSError):
@@ -141,6 +154,8 @@ class Launcher:
         # with 2 threads and 1.4 ms with 1. Users can still set their own.
         self.env.setdefault("OMP_NUM_THREADS", "1")
         self.env.setdefault("MKL_NUM_THREADS", "1")
+        # Children log plain progress lines (their output is a file); often enough for run_job to relay them.
+        self.env.setdefault(progress.INTERVAL_ENV, str(CHILD_PROGRESS_INTERVAL_S))
         self.serial = serial
         self.children: dict[str, Child] = {}
         self._lock = threading.Lock()
@@ -194,12 +209,27 @@ class Launcher:
         log.info("started %s in this process (serial mode)", svc.name)
         return child
 
-    def run_job(self, svc: Service, timeout_s: float, stop: threading.Event | None = None) -> Child:
+    def run_job(
+        self,
+        svc: Service,
+        timeout_s: float,
+        stop: threading.Event | None = None,
+        progress: Callable[[str], None] | None = None,
+    ) -> Child:
         """Start a service that runs to its end (reencode, train) and wait for it; a LaunchError when it
-        fails or does not finish in ``timeout_s``."""
+        fails or does not finish in ``timeout_s``. ``progress`` gets each new progress line the child logs
+        (without the 'progress ' prefix), e.g. 'bc training: 1200/3000 steps (40 %), 850 steps/s, 2.1 s left'."""
         child = self.start_service(svc)
+        seen: list[str | None] = [None]
+
+        def relay() -> None:
+            line = child.last_progress()
+            if progress is not None and line is not None and line != seen[0]:
+                seen[0] = line
+                progress(line)
+
         try:
-            if not self.wait_exit([svc.name], timeout_s, stop):
+            if not self.wait_exit([svc.name], timeout_s, stop, poll=relay if progress is not None else None):
                 raise LaunchError(f"{svc.name} did not finish within {timeout_s:.0f} s; see {child.log_path}")
         finally:
             self.stop([svc.name])

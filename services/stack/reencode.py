@@ -15,6 +15,7 @@ from typing import Any
 
 from common import dataset, keys, messages
 from common.messages import EmbBatch, MessageError, ObsBatch
+from common.progress import track
 from services.recorder.config import RecorderConfig
 from services.recorder.writer import Recording
 from services.stack.config import DETERMINISTIC_ROWS, ReencodeConfig
@@ -45,16 +46,18 @@ def run(cfg: ReencodeConfig, encoder: Any = None) -> dict[str, Any]:
     run_name = keys.parse(first.key)[0]
     out = Path(cfg.out)
     rec_cfg = RecorderConfig(run=run_name, out_dir=str(out.parent or "."), max_file_bytes=0, images=cfg.images)
-    stats = {"obs_batches": 0, "emb_written": 0, "emb_dropped": 0, "copied": 0, "rows": 0, "no_images": 0}
+    # emb_replaced: the recording's own embedding batches, left out because new ones take their place.
+    stats = {"obs_batches": 0, "emb_written": 0, "emb_replaced": 0, "copied": 0, "rows": 0, "no_images": 0}
     t0 = time.perf_counter()
     pending: list[tuple[Any, ObsBatch | None]] = []
     rows = 0
     encoded: set[tuple[str, str, int]] = set()
-    with Recording(rec_cfg, first_path=out) as rec:
+    board = track(f"reencode {out.name}", total=recorded_count(cfg.files, "obs"), unit="obs batches")
+    with Recording(rec_cfg, first_path=out) as rec, board as stage:
         for r in _chain(first, records):
             kind = keys.parse(r.key)[1]
             if kind == "emb":
-                stats["emb_dropped"] += 1
+                stats["emb_replaced"] += 1
                 continue
             obs = None
             if kind == "obs":
@@ -69,10 +72,13 @@ def run(cfg: ReencodeConfig, encoder: Any = None) -> dict[str, Any]:
                     encoded.add((obs.run, obs.worker, obs.seq))
                     rows += len(obs.env_ids)
             pending.append((r, obs))
+            if kind == "obs":
+                stage.advance(1, rows=stats["rows"] + rows)
             if rows >= cfg.batch_rows:
                 _flush(pending, encoder, rec, stats)
                 pending, rows = [], 0
         _flush(pending, encoder, rec, stats)
+        stage.update(rows=stats["rows"])
     elapsed = time.perf_counter() - t0
     result = {
         "out": str(out),
@@ -123,6 +129,30 @@ def _flush(pending: list[tuple[Any, ObsBatch | None]], encoder: Any, rec: Record
         stats["emb_written"] += 1
         stats["obs_batches"] += 1
         stats["rows"] += n
+
+
+def recorded_count(files: Any, kind: str) -> int | None:
+    """Messages of ``kind`` (obs, emb, act, ...) on the /bus channels of recordings, from their summaries' counts
+    (no message is read); None when a file has no summary (a killed recorder) or cannot be read."""
+    from mcap.exceptions import McapError
+    from mcap.reader import make_reader
+
+    total = 0
+    for path in dataset.expand(files):
+        try:
+            with open(path, "rb") as f:
+                summary = make_reader(f).get_summary()
+        except (OSError, McapError, ValueError, EOFError):
+            return None
+        if summary is None or summary.statistics is None:
+            return None
+        counts = summary.statistics.channel_message_counts
+        total += sum(
+            counts.get(cid, 0)
+            for cid, ch in summary.channels.items()
+            if ch.topic.startswith("/bus/") and ch.topic.split("/")[2] == kind
+        )
+    return total
 
 
 def _chain(first: Any, rest: Any) -> Any:

@@ -1,0 +1,222 @@
+"""Checkpoints that know what they are: the task facts come from the data (not a default), `vlnav evaluate`
+takes a student's encoder, kind, profile and prompt style from its checkpoint, and an option that disagrees is
+one line naming both values, before any service starts.
+
+``record_demos`` writes a real recording (MuJoCo pixels, the pursuit expert, tiny-siglip embeddings) of the
+kind the pipeline's demonstrations are; the export tests use it too.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from vlnav_testing import vlnav
+
+from common import keys
+from common import task as task_mod
+from common.env import VecEnv
+from common.messages import ActBatch, EmbBatch, EpisodeEvent, ObsBatch
+from common.pursuit import PursuitExpert
+from services.learner import facts
+from services.learner.checkpoint import load_checkpoint
+
+
+def record_demos(
+    out_dir: Path,
+    *,
+    run: str = "demo",
+    profile: str = "paper",
+    episodes: int = 4,
+    envs: int = 2,
+    max_steps: int = 40,
+    image_px: int = 32,
+    kind: str = "joint",
+    model: str = "tiny-siglip",
+    seed: int = 0,
+    **task_overrides,
+) -> Path:
+    """A recording of ``episodes`` pursuit-expert episodes, as the recorder writes one: obs (with images), emb,
+    act and episode events of one sim worker; returns its path."""
+    from services.encoder.backends import load_encoder
+    from services.recorder.config import RecorderConfig
+    from services.recorder.writer import Recording
+
+    task = task_mod.get_profile(profile, image_size_px=image_px, max_steps=max_steps, **task_overrides)
+    encoder = load_encoder(model, kind=kind)
+    expert = PursuitExpert(task)
+    worker = "sim0"
+    episode_of = np.full(envs, -1, dtype=np.int64)
+    next_episode = 0
+    with VecEnv(task, envs, "pixels") as env, Recording(RecorderConfig(run=run, out_dir=str(out_dir))) as rec:
+
+        def put(key: str, msg) -> None:
+            rec.write(key, msg.encode(), time.time_ns())
+
+        def start(i: int) -> None:
+            nonlocal next_episode
+            env.reset(i, seed, next_episode)
+            episode_of[i] = next_episode
+            next_episode += 1
+            put(
+                keys.episode(run, worker),
+                EpisodeEvent.from_summary(run, worker, "start", env.episode_summary(i), "expert", profile),
+            )
+
+        for i in range(min(envs, episodes)):
+            start(i)
+        seq = 0
+        while (live := np.flatnonzero(episode_of >= 0)).size:
+            o = env.observe(live)
+            obs = ObsBatch.from_observation(o, run, worker, seq, "expert", profile, episode_of[live].copy())
+            put(keys.obs(run, worker, "enc0"), obs)
+            emb = encoder.encode(o.images, o.instructions)
+            put(
+                keys.emb(run, worker),
+                EmbBatch(
+                    run=run,
+                    worker=worker,
+                    seq=seq,
+                    encoder="enc0",
+                    model=model,
+                    kind=kind,
+                    env_ids=o.env_ids,
+                    episodes=obs.episodes,
+                    episode_steps=obs.episode_steps,
+                    emb=emb,
+                    t_obs_ns=obs.t_ns,
+                ),
+            )
+            actions = expert.act(o.state)
+            put(
+                keys.act(run, "expert", worker),
+                ActBatch(run=run, worker=worker, seq=seq, actor="expert", env_ids=o.env_ids, actions=actions),
+            )
+            result = env.step(actions, live)
+            for row, i in enumerate(live):
+                if result.done[row]:
+                    put(
+                        keys.episode(run, worker),
+                        EpisodeEvent.from_summary(run, worker, "end", env.episode_summary(int(i)), "expert", profile),
+                    )
+                    episode_of[i] = -1
+                    if next_episode < episodes:
+                        start(int(i))
+            seq += 1
+    return Path(rec.files[0])
+
+
+def _errors(proc) -> list[str]:
+    return [line for line in proc.stderr.splitlines() if line.startswith("error:")]
+
+
+def _train(data: Path, out: Path, *args: str, check: bool = True):
+    return vlnav(
+        "learner", "train", "--data", str(data), "--out", str(out), "--epochs", "3", "--no-progress", *args, check=check
+    )
+
+
+@pytest.fixture(scope="module")
+def color_demos(tmp_path_factory) -> Path:
+    return record_demos(tmp_path_factory.mktemp("color"), run="color", prompt_style="color-only", episodes=3)
+
+
+@pytest.fixture(scope="module")
+def text_demos(tmp_path_factory) -> Path:
+    return record_demos(tmp_path_factory.mktemp("text"), run="text", kind="text", episodes=4, max_steps=60)
+
+
+def test_colour_only_demonstrations_give_a_colour_only_checkpoint(color_demos, tmp_path):
+    _train(color_demos, tmp_path / "ck")
+    _, config = load_checkpoint(tmp_path / "ck")
+    assert (config["prompt_style"], config["task_profile"], config["instruction_update"]) == (
+        "color-only",
+        "paper",
+        "episode",
+    )
+    sources = config["training_data"]["task_facts"]
+    assert sources["prompt_style"] == "data" and sources["profile"] == "data"
+    assert "observation batches" in sources["evidence"]
+
+
+def test_an_option_that_contradicts_the_data_is_one_line_naming_both(color_demos, tmp_path):
+    proc = _train(color_demos, tmp_path / "ck", "--prompt-style", "spatial", check=False)
+    lines = _errors(proc)
+    assert proc.returncode == 2 and len(lines) == 1, proc.stderr
+    assert "spatial" in lines[0] and "color-only" in lines[0]
+    assert not (tmp_path / "ck").exists()
+
+
+def test_the_instruction_rule_is_read_from_the_data(tmp_path):
+    per_step = record_demos(tmp_path / "a", run="a", episodes=2, max_steps=60, instruction_update="step")
+    shown = facts.task_facts([per_step])
+    # The pursuit expert turns toward its goal, so a word recomputed every step changes within the episode.
+    assert (shown.profile, shown.prompt_style, shown.instruction_update) == ("paper", "spatial", "step")
+    per_episode = record_demos(tmp_path / "b", run="b", episodes=2, max_steps=60)
+    assert facts.task_facts([per_episode]).instruction_update == "episode"
+    with pytest.raises(facts.UserError, match="differ in their instruction update"):
+        facts.task_facts([per_step, per_episode])
+
+
+def test_evaluate_takes_the_text_kind_from_the_checkpoint(text_demos, tmp_path):
+    ck = tmp_path / "bc-text"
+    _train(text_demos, ck)
+    out = tmp_path / "eval"
+    proc = vlnav(
+        "evaluate",
+        "--run",
+        f"facts-{time.monotonic_ns()}",
+        "--driver",
+        "student",
+        "--checkpoint",
+        str(ck),
+        "--episodes",
+        "2",
+        "--workers",
+        "1",
+        "--envs",
+        "2",
+        "--out",
+        str(out),
+        "--json",
+        str(out / "eval.json"),
+        "--timeout-s",
+        "400",
+        timeout=600,
+    )
+    doc = json.loads((out / "eval.json").read_text())
+    assert doc["config"]["embedding_kind"] == "text" and doc["config"]["model"] == "tiny-siglip"
+    assert len(doc["records"]) == 2, proc.stdout
+    encoder_cfg = next(json.loads(p.read_text()) for p in (out / "configs").glob("*encoder*.json"))
+    assert encoder_cfg["fields"]["embedding_kind"] == "text"
+
+
+def test_evaluate_refuses_a_disagreeing_option_before_starting_anything(text_demos, tmp_path):
+    ck = tmp_path / "bc-text"
+    _train(text_demos, ck)
+    out = tmp_path / "eval"
+    t0 = time.monotonic()
+    proc = vlnav(
+        "evaluate", "--checkpoint", str(ck), "--kind", "joint", "--out", str(out), "--episodes", "2", check=False
+    )
+    lines = _errors(proc)
+    assert proc.returncode == 2 and len(lines) == 1, proc.stderr
+    assert "--kind joint" in lines[0] and "'text'" in lines[0]
+    assert not out.exists() and time.monotonic() - t0 < 60
+
+
+def test_a_checkpoint_whose_encoder_cannot_load_is_refused_before_any_service(text_demos, tmp_path):
+    ck = tmp_path / "bc"
+    _train(text_demos, ck)
+    config = json.loads((ck / "config.json").read_text())
+    config["encoder_model_id"] = "tiny-sigclip"
+    (ck / "config.json").write_text(json.dumps(config))
+    out = tmp_path / "eval"
+    proc = vlnav(
+        "evaluate", "--checkpoint", str(ck), "--out", str(out), "--episodes", "2", "--embedded", "always", check=False
+    )
+    assert proc.returncode == 2 and "tiny-sigclip" in proc.stderr, proc.stderr
+    assert not (out / "logs").exists() or not list((out / "logs").glob("*.log"))
