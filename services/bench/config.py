@@ -81,6 +81,24 @@ class SimBench(BenchOutput):
 
 
 @dataclass(frozen=True)
+class RoutingBench(BenchOutput):
+    """A sim worker's batches/s with a silent encoder replica (a token, nothing behind it) beside a healthy
+    one, against the healthy one alone (docs/protocol.md, encoder health)."""
+
+    num_envs: int = field(default=4, metadata=opt(aliases=("--envs",)))
+    """Envs of the worker."""
+    image_px: int = 64
+    """Ego image side."""
+    seconds: float = 20.0
+    """Wall seconds per round, from the worker's start (start-up waits count)."""
+    rounds: int = 2
+    """Alternating healthy-alone / silent-beside rounds; the ratio is the median of the rounds' ratios."""
+
+    def __post_init__(self) -> None:
+        _check(self, positive=("num_envs", "image_px", "seconds", "rounds"))
+
+
+@dataclass(frozen=True)
 class EncoderBench(BenchOutput):
     """Raw in-process images/s at batch sizes 1..B, service images/s under K producers, histogram, ratio."""
 

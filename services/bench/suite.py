@@ -26,6 +26,7 @@ from services.bench.config import (
     LearnerBench,
     PipelineBench,
     RecordBench,
+    RoutingBench,
     SimBench,
     TransportBench,
 )
@@ -38,6 +39,7 @@ MODULES: dict[type, str] = {
     LearnerBench: "services.bench.learner",
     TransportBench: "services.bench.transport",
     PipelineBench: "services.bench.pipeline",
+    RoutingBench: "services.bench.routing",
 }
 """Config class -> the module that measures it."""
 
@@ -51,6 +53,7 @@ SUITE: dict[str, Any] = {
     ),
     "transport": TransportBench(n=200),
     "pipeline": PipelineBench(workers=(1, 2), num_envs=32, seconds=5.0, warmup_s=3.0),
+    "routing": RoutingBench(num_envs=4, image_px=64, seconds=6.0, rounds=1),
 }
 """`vlnav bench <name>` -> the short settings `vlnav bench` runs it with, in this order."""
 

@@ -48,8 +48,10 @@ def test_collector_keeps_first_end_of_wanted_episodes(endpoint):
             ev(1, outcome="wrong_sphere"),
             ev(2),
         ]
-        for p in payloads:
-            bus.put(peer, keys.episode("c", "sim0"), p)
+        workers = ["sim0"] * len(payloads)
+        workers[2] = "sim1"  # each on its own worker's key: a payload contradicting its key is refused
+        for w, p in zip(workers, payloads, strict=True):
+            bus.put(peer, keys.episode("c", w), p)
         deadline = time.monotonic() + 10
         while not col.done and time.monotonic() < deadline:
             col.drain(0.2)
