@@ -848,6 +848,8 @@ class Recording(Closing):
         self._unflushed = False
         self._since_size_check = 0
         self._chunk_start_bytes = 0
+        self.extra_metadata: dict[str, dict[str, str]] = {}
+        """Further metadata records (name -> string map) written at the end of each file."""
         self.view = View(None, cfg.run, cfg)
         self._open(0)
 
@@ -924,6 +926,8 @@ class Recording(Closing):
                 "config": json.dumps(asdict(self.cfg)),
             },
         )
+        for name, record in self.extra_metadata.items():
+            self._writer.write_metadata(name, record)
         self._writer.close()
         self._writer = None
         log.info("finished %s (%.1f MB)", self.files[-1], os.path.getsize(self.files[-1]) / 1e6)

@@ -8,6 +8,7 @@ the paper's encoder comparison stays fair: one set of demonstrations, several en
 
 from __future__ import annotations
 
+import json
 import logging
 import time
 from pathlib import Path
@@ -54,6 +55,13 @@ def run(cfg: ReencodeConfig, encoder: Any = None) -> dict[str, Any]:
     encoded: set[tuple[str, str, int]] = set()
     board = track(f"reencode {out.name}", total=recorded_count(cfg.files, "obs"), unit="obs batches")
     with Recording(rec_cfg, first_path=out) as rec, board as stage:
+        # Without camera channels here, the file names where they are: opened together with its sources, a
+        # viewer shows the images beside the new embeddings.
+        rec.extra_metadata["vlnav.reencode"] = {
+            "model": str(getattr(encoder, "model_id", cfg.model)),
+            "sources": json.dumps([str(f) for f in dataset.expand(cfg.files)]),
+            "camera_channels": "in this file" if cfg.images != "none" else "in the sources (open them with this file)",
+        }
         for r in _chain(first, records):
             kind = keys.parse(r.key)[1]
             if kind == "emb":
