@@ -70,6 +70,9 @@ GROUPS: dict[str, typer.Typer] = {
     "probe": typer.Typer(
         help="Probes of what an encoder's embeddings hold (the paper's Table 1).", no_args_is_help=True
     ),
+    "export": typer.Typer(
+        help="Recordings as data sets other tools read (npz for learner train).", no_args_is_help=True
+    ),
 }
 
 

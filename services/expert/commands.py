@@ -13,27 +13,14 @@ from services.expert.config import ServeConfig, TrainConfig
 
 
 def train(cfg: TrainConfig, inv: Invocation) -> None:
-    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
-
+    """Train the PPO expert (stable-baselines3) on privileged state; writes checkpoint, sidecar and curve."""
+    from common.progress import track
     from services.expert import ppo
 
-    columns = (
-        TextColumn("PPO {task.fields[profile]}"),
-        BarColumn(),
-        TextColumn("{task.completed:>8.0f}/{task.total:.0f} steps"),
-        TextColumn("{task.fields[info]}"),
-        TimeElapsedColumn(),
-        TimeRemainingColumn(),
-    )
-    with Progress(*columns) as bar:
-        task_id = bar.add_task("train", total=cfg.timesteps, profile=cfg.profile, info="")
+    with track(f"PPO {cfg.profile}", total=cfg.timesteps, unit="steps") as stage:
 
         def progress(done: int, total: int, row: dict) -> None:
-            bar.update(
-                task_id,
-                completed=min(done, total),
-                info=f"success {row['success_rate']:.0%} return {row['mean_return']:.1f}",
-            )
+            stage.update(min(done, total), note=f"success {row['success_rate']:.0%}, return {row['mean_return']:.1f}")
 
         meta = ppo.train(cfg, progress)
     final = meta["final"] or {}

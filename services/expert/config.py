@@ -89,9 +89,15 @@ class TrainConfig:
     """Hidden layers of the (separate) policy and value MLPs, tanh (repeatable: one option per layer)."""
     torch_threads: int = 1
     """Torch CPU threads: a tiny MLP gains nothing from more, and the machine is shared."""
+    tensorboard: Path | None = None
+    """Also log the training curves (SB3's losses and the task's return, steps and success rate per rollout) to
+    TensorBoard event files under this directory (needs the `tensorboard` package: pip install
+    vlnav[tensorboard])."""
 
     def __post_init__(self) -> None:
         _check_profile(self.profile)
+        if self.tensorboard is not None:
+            object.__setattr__(self, "tensorboard", Path(self.tensorboard))
         if self.out is None:  # frozen: the profile's default is only known here
             object.__setattr__(self, "out", default_checkpoint(self.profile))
         for name in ("timesteps", "num_envs", "n_steps", "batch_size", "n_epochs", "torch_threads"):

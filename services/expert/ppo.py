@@ -76,6 +76,8 @@ def train(cfg: TrainConfig, progress: ProgressFn | None = None) -> dict[str, Any
         device="cpu",
         verbose=0,
         policy_kwargs={"net_arch": {"pi": list(cfg.hidden_units), "vf": list(cfg.hidden_units)}},
+        # SB3's own TensorBoard output (losses, KL, entropy, scaled rewards) plus the task's curve below.
+        tensorboard_log=str(cfg.tensorboard) if cfg.tensorboard is not None else None,
     )
     curve: list[dict[str, Any]] = []
     t0 = time.monotonic()
@@ -112,11 +114,15 @@ def train(cfg: TrainConfig, progress: ProgressFn | None = None) -> dict[str, Any
             }
             curve.append(row)
             log.debug("ppo %s", row)
+            for name in ("mean_return", "mean_steps", "success_rate"):
+                self.logger.record(f"task/{name}", row[name])  # written with SB3's scalars of this rollout
             if progress is not None:
                 progress(int(self.num_timesteps), cfg.timesteps, row)
 
+    if cfg.tensorboard is not None:
+        _require_tensorboard()
     try:
-        model.learn(total_timesteps=cfg.timesteps, callback=_Curve())
+        model.learn(total_timesteps=cfg.timesteps, callback=_Curve(), tb_log_name=f"ppo_{cfg.profile}")
     finally:
         venv.close()
     out = Path(cfg.out)
@@ -135,6 +141,15 @@ def train(cfg: TrainConfig, progress: ProgressFn | None = None) -> dict[str, Any
     write_curve(curve, out.with_name(out.stem + "_curve.csv"), out.with_name(out.stem + "_curve.png"))
     log.info("ppo checkpoint %s written (%d timesteps, %.0f s)", out, cfg.timesteps, meta["wall_s"])
     return {**meta, "curve": curve}
+
+
+def _require_tensorboard() -> None:
+    try:
+        import tensorboard  # noqa: F401  # SB3 writes through torch.utils.tensorboard, which needs it
+    except ImportError as exc:
+        raise UserError(
+            f"--tensorboard needs the tensorboard package ({exc}): pip install 'vlnav[tensorboard]'"
+        ) from None
 
 
 def write_curve(curve: list[dict[str, Any]], csv_path: Path, png_path: Path | None) -> None:

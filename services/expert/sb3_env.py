@@ -1,10 +1,10 @@
-"""stable-baselines3 VecEnv over the simulator's ``VecEnv`` in state mode (training only).
+"""stable-baselines3 VecEnv over the simulator's vector env in state mode (training only).
 
-The simulator already steps N envs in one process, so this adapter maps it onto SB3's vectorised
-interface directly instead of wrapping N single gymnasium envs: no subprocesses, no copies per env.
-Observations are ``features.features(state, task)``; finished envs are reset at once with the next episode
-index of the training seed (SB3's auto-reset convention, the last observation in ``terminal_observation``),
-and timeouts are flagged ``TimeLimit.truncated`` so PPO bootstraps their value.
+The simulator already steps N envs in one process, so SB3 gets that one vector env (common.gym_env.NavVectorEnv,
+the gymnasium vector adapter) through this thin translation instead of N single gymnasium envs: no
+subprocesses, no copies per env. Observations are ``features.features(state, task)``; finished envs are reset at
+once with the next episode index of the training seed (SB3's auto-reset convention, the last observation in
+``terminal_observation``), and timeouts are flagged ``TimeLimit.truncated`` so PPO bootstraps their value.
 """
 
 from __future__ import annotations
@@ -24,12 +24,11 @@ class StateVecEnv(Sb3VecEnv):
     """``num_envs`` robots of ``task`` (training spawn ranges), episodes drawn from (seed, counter)."""
 
     def __init__(self, task: Task, num_envs: int, seed: int) -> None:
-        from common.env import VecEnv
+        from common.gym_env import NavVectorEnv
 
         self.task = task
-        self.sim = VecEnv(task, num_envs, obs_mode="state")
-        self._seed = int(seed)
-        self._next_episode = 0
+        self.nav = NavVectorEnv(task, num_envs, seed=seed)
+        self.sim = self.nav.sim
         self._actions: np.ndarray | None = None
         self.episode_outcomes: list[str] = []
         """Outcome of every finished episode, in order (learning-curve bookkeeping)."""
@@ -38,40 +37,35 @@ class StateVecEnv(Sb3VecEnv):
         self.render_mode = None  # nothing is rendered in training; SB3 asks for it
         super().__init__(num_envs, obs_space, act_space)
 
-    def _start(self, env_id: int) -> None:
-        self.sim.reset(env_id, self._seed, self._next_episode)
-        self._next_episode += 1
-
     def reset(self) -> np.ndarray:
-        for i in range(self.num_envs):
-            self._start(i)
-        return feat.features(self.sim.observe().state, self.task)
+        state, _ = self.nav.reset()
+        return feat.features(state, self.task)
 
     def step_async(self, actions: np.ndarray) -> None:
         self._actions = np.asarray(actions, dtype=np.float64).reshape(self.num_envs, 2)
 
     def step_wait(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[dict[str, Any]]]:
         assert self._actions is not None, "step_async must come before step_wait"
-        result = self.sim.step(self._actions)
-        obs = feat.features(self.sim.observe().state, self.task)
+        state, reward, terminated, truncated, nav_infos = self.nav.step(self._actions)
+        obs = feat.features(state, self.task)
         infos: list[dict[str, Any]] = [{} for _ in range(self.num_envs)]
-        dones = result.done.copy()
-        for i in np.flatnonzero(dones):
-            summary = self.sim.episode_summary(int(i))
-            infos[i] = {
-                "terminal_observation": obs[i].copy(),
-                "TimeLimit.truncated": bool(result.truncated[i]),
-                "episode": {"r": summary["return"], "l": summary["steps"]},
-                "outcome": summary["outcome"],
-            }
-            self.episode_outcomes.append(str(summary["outcome"]))
-            self._start(int(i))
+        dones = terminated | truncated
         if dones.any():
-            obs[dones] = feat.features(self.sim.observe(np.flatnonzero(dones)).state, self.task)
-        return obs, result.reward.astype(np.float32), dones, infos
+            ended = np.flatnonzero(dones)
+            final = feat.features(nav_infos["final_obs"][ended], self.task)
+            for k, i in enumerate(ended):
+                summary = nav_infos["final_info"][i]
+                infos[i] = {
+                    "terminal_observation": final[k].copy(),
+                    "TimeLimit.truncated": bool(truncated[i]),
+                    "episode": {"r": summary["return"], "l": summary["steps"]},
+                    "outcome": summary["outcome"],
+                }
+                self.episode_outcomes.append(str(summary["outcome"]))
+        return obs, reward.astype(np.float32), dones, infos
 
     def close(self) -> None:
-        self.sim.close()
+        self.nav.close()
 
     # SB3 asks these of every VecEnv; this one has no sub-envs to address.
     def get_attr(self, attr_name: str, indices: Any = None) -> list[Any]:

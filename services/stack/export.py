@@ -1,0 +1,114 @@
+"""`vlnav export`: recordings as data sets other tools read.
+
+* ``npz``: what `vlnav learner train` reads (services/learner/data.py): ``emb`` [M, D], ``actions`` [M, 2],
+  ``episodes`` [M], the 0-d strings ``model`` and ``kind``, and the task facts the recording shows
+  (``profile``, ``prompt_style``, ``instruction_update``, services/learner/facts.py) so a checkpoint trained on
+  the file still knows them; beside them ``episode_steps``, ``env_ids`` and ``runs`` per row. Rows are the
+  recording's joined (embedding, action) pairs in canonical order (common.dataset), the same rows `learner
+  train` takes from the recording itself, so both train the same policy.
+
+An existing output is never replaced without ``--overwrite``; the file is written under a temporary name and
+renamed into place, so a reader never sees half a file.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import uuid
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from common.cli import opt
+from common.errors import UserError
+from common.vocab import OUTCOMES
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True, kw_only=True)
+class ExportNpzConfig:
+    """Write the joined (embedding, action) rows of recordings as an .npz that `vlnav learner train` reads."""
+
+    recordings: tuple[Path, ...] = field(metadata=opt(positional=True))
+    """MCAP recordings, or directories of them, read together."""
+    out: Path
+    """The .npz file to write."""
+    actor: str = "expert"
+    """Actor whose recorded actions are the targets."""
+    outcomes: tuple[str, ...] = field(default=(), metadata=opt(flag="--outcome"))
+    """Keep only episodes that ended so (repeatable), e.g. success."""
+    overwrite: bool = False
+    """Replace an existing output file (refused otherwise)."""
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "recordings", tuple(Path(p) for p in self.recordings))
+        object.__setattr__(self, "out", Path(self.out))
+        if not self.recordings:
+            raise ValueError("name at least one recording (or a directory of them)")
+        if self.out.suffix != ".npz":
+            raise ValueError(f"--out must end in .npz (numpy adds it otherwise), got {str(self.out)!r}")
+        bad = sorted(set(self.outcomes) - set(OUTCOMES))
+        if bad:
+            raise ValueError(f"unknown outcomes {bad}; known: {list(OUTCOMES)}")
+
+
+def refuse_existing(path: Path, overwrite: bool) -> None:
+    """A UserError when ``path`` exists and ``overwrite`` is off."""
+    if (path.exists() or path.is_symlink()) and not overwrite:
+        raise UserError(f"{path} exists: pass --overwrite to replace it")
+
+
+def export_npz(cfg: ExportNpzConfig) -> dict[str, Any]:
+    """Write ``cfg.out``; returns what was written (rows, episodes, dim, model, kind, task facts)."""
+    import numpy as np
+
+    from common import dataset
+    from services.learner import facts as facts_mod
+
+    refuse_existing(cfg.out, cfg.overwrite)
+    files = dataset.expand(cfg.recordings)
+    demos = dataset.load(files, actor=cfg.actor, outcomes=list(cfg.outcomes) or None)
+    if len(demos) == 0:
+        raise UserError(
+            f"no (embedding, {cfg.actor} action) rows in {[str(f) for f in files]}"
+            + (f" of episodes ending {list(cfg.outcomes)}" if cfg.outcomes else "")
+        )
+    task = facts_mod.task_facts(files)
+    arrays: dict[str, Any] = {
+        "emb": np.ascontiguousarray(demos.emb, dtype=np.float32),
+        "actions": np.ascontiguousarray(demos.actions, dtype=np.float32),
+        "episodes": demos.episodes.astype(np.int64),
+        "episode_steps": demos.episode_steps.astype(np.int64),
+        "env_ids": demos.env_ids.astype(np.int64),
+        "runs": demos.runs.astype(str),
+    }
+    named = {
+        "model": demos.model,
+        "kind": demos.kind,
+        "profile": task.profile,
+        "prompt_style": task.prompt_style,
+        "instruction_update": None if task.instruction_update is None else str(task.instruction_update),
+    }
+    arrays.update({k: np.array(v) for k, v in named.items() if v is not None})
+    cfg.out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = cfg.out.with_name(f".{cfg.out.name}.tmp-{uuid.uuid4().hex[:8]}.npz")
+    try:
+        with open(tmp, "wb") as f:
+            np.savez(f, **arrays)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, cfg.out)
+    finally:
+        tmp.unlink(missing_ok=True)
+    result = {
+        "out": str(cfg.out),
+        "rows": len(demos),
+        "episodes": int(np.unique(arrays["episodes"]).size),
+        "dim": int(arrays["emb"].shape[1]),
+        **{k: v for k, v in named.items()},
+        "recordings": [str(f) for f in files],
+    }
+    log.info("exported %s", result)
+    return result
