@@ -390,9 +390,12 @@ ConfigFile = Annotated[
     typer.Option("--config", help="JSON or TOML file of this command's settings; options given here override it."),
 ]
 PrintConfig = Annotated[bool, typer.Option("--print-config", help="Print the resolved settings as JSON and exit.")]
+Verbose = Annotated[
+    bool, typer.Option("--verbose", help="Debug logging, and the libraries' warnings (hidden otherwise).")
+]
 
 _BUS_NAMES = ("mode", "listen", "connect", "zenoh_config", "multicast")
-_COMMON_NAMES = ("log_level", "config", "print_config")
+_COMMON_NAMES = ("log_level", "config", "print_config", "verbose")
 
 
 def bus_config(
@@ -437,6 +440,9 @@ def setup_logging(service: str, level: str = "info") -> None:
     )
     for name in QUIET_LOGGERS:
         logging.getLogger(name).setLevel(max(numeric, logging.WARNING))
+    from common.progress import quiet_library_warnings
+
+    quiet_library_warnings(verbose=numeric <= logging.DEBUG)
 
 
 def report(exc: BaseException) -> typer.Exit:
@@ -517,6 +523,9 @@ def build_command(app: typer.Typer, cmd: Command) -> Callable[..., None]:
         "print_config": (PrintConfig, False),
         "log_level": (LogLevel, cmd.log_level),
     }
+    own_verbose = any(p.name == "verbose" for p in params)  # a config's own --verbose keeps its meaning
+    if not own_verbose:
+        common_params["verbose"] = (Verbose, False)
     if cmd.bus:
         common_params.update(
             {
@@ -537,7 +546,8 @@ def build_command(app: typer.Typer, cmd: Command) -> Callable[..., None]:
 
     def callback(ctx: typer.Context, **kwargs: Any) -> None:
         try:
-            setup_logging(cmd.service or cmd.name, kwargs["log_level"])
+            verbose = not own_verbose and kwargs["verbose"]
+            setup_logging(cmd.service or cmd.name, "debug" if verbose else kwargs["log_level"])
             given = {f.name: kwargs.get(f.name) for f in cli_fields(cls) if _given(ctx, f.name)}
             cfg = config_from_options(cls, given, kwargs["config"])
             if kwargs["print_config"]:
