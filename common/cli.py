@@ -170,6 +170,11 @@ def build(cls: type, values: dict[str, Any]) -> Any:
     unknown = sorted(set(values) - known)
     if unknown:
         raise UserError(f"unknown {cls.__name__} field(s) {', '.join(unknown)}; known: {', '.join(sorted(known))}")
+    presets = getattr(cls, "PRESETS", None)
+    if presets is not None and "preset" in known:
+        # A preset is a layer of defaults: below a config file's values and the options given.
+        name = values.get("preset", next(f.default for f in dataclasses.fields(cls) if f.name == "preset"))
+        values = {**presets.get(name, {}), **values}
     try:
         return cls(**{k: coerce(hints[k], v) for k, v in values.items()})
     except VlnavError:

@@ -54,3 +54,9 @@ def of_records(records: Iterable[Mapping[str, Any]]) -> str:
 def short(digest: str) -> str:
     """The printed form of a digest."""
     return digest[:SHORT]
+
+
+def of_json(obj: Any) -> str:
+    """sha256 of a JSON value in canonical form (sorted keys): e.g. a table of fingerprints, so that two
+    runs can be compared by one digest."""
+    return hashlib.sha256(json.dumps(obj, sort_keys=True, separators=(",", ":")).encode()).hexdigest()

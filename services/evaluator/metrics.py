@@ -330,3 +330,65 @@ def paired_comparison(
             "ratio": (mean_a / mean_b) if (mean_a is not None and mean_b) else None,
         },
     }
+
+
+def pooled_paired_comparison(
+    pairs: Sequence[tuple[Iterable[Mapping[str, Any]], Iterable[Mapping[str, Any]]]], **kwargs: Any
+) -> dict[str, Any]:
+    """:func:`paired_comparison` of several (a, b) runs on the same episodes, pooled: e.g. the student of
+    BC seed k against its control of seed k, for every k. The discordant counts are summed and tested with
+    one exact McNemar test (each pair of runs is an independent draw of students, so the pooled pairs are
+    independent given the episodes); ``per_pair`` keeps each pair's own comparison.
+    """
+    if not pairs:
+        raise PairingError("a pooled comparison needs at least one pair of runs")
+    each = [paired_comparison(a, b, **kwargs) for a, b in pairs]
+    counts = {k: sum(p[k] for p in each) for k in ("n", "both", "only_a", "only_b", "neither")}
+    n = counts["n"]
+    rate_a = (counts["both"] + counts["only_a"]) / n
+    rate_b = (counts["both"] + counts["only_b"]) / n
+    both = [p["steps_both"] for p in each if p["steps_both"]["n_both"]]
+
+    def mean_of(key: str) -> float | None:
+        total = sum(s["n_both"] for s in both)
+        return sum(s[key] * s["n_both"] for s in both) / total if total else None
+
+    mean_a, mean_b = mean_of("mean_a"), mean_of("mean_b")
+    return {
+        **counts,
+        "runs": len(each),
+        "success_rate_a": rate_a,
+        "success_rate_b": rate_b,
+        "difference": rate_a - rate_b,
+        "mcnemar_p": mcnemar_exact_p(counts["only_a"], counts["only_b"]),
+        "steps_both": {
+            "n_both": counts["both"],
+            "mean_a": mean_a,
+            "mean_b": mean_b,
+            "ratio": (mean_a / mean_b) if (mean_a is not None and mean_b) else None,
+        },
+        "per_pair_p": [p["mcnemar_p"] for p in each],
+    }
+
+
+def across_seeds(summaries: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
+    """Success of one setting trained with several seeds: each seed's rate, their mean and spread (sample
+    std and range between seeds), and the pooled rate with its Wilson interval (which treats every episode
+    of every seed as independent, so it is narrower than the between-seed spread suggests when seeds differ)."""
+    if not summaries:
+        raise ValueError("across_seeds needs at least one summary")
+    rates = [float(s["success_rate"]) for s in summaries]
+    k, n = sum(int(s["successes"]) for s in summaries), sum(int(s["n"]) for s in summaries)
+    spread = _stats(rates)
+    return {
+        "seeds": len(rates),
+        "rates": rates,
+        "mean": spread["mean"],
+        "std": spread["std"],
+        "min": spread["min"],
+        "max": spread["max"],
+        "successes": k,
+        "n": n,
+        "pooled_rate": k / n,
+        "pooled_ci95": list(wilson_interval(k, n)),
+    }

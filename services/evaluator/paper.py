@@ -275,3 +275,28 @@ def paper_figures() -> dict[str, Any]:
         "color_only": COLOR_ONLY_PAPER,
         "triple_count_factor": TRIPLE_COUNT_FACTOR,
     }
+
+
+#: The models the paper evaluated (Sec. Vision-Language Model Selection; Sec. Baseline Evaluation).
+PAPER_MODELS = {
+    "siglip": "google/siglip-so400m-patch14-384",
+    "clip": "openai/clip-vit-base-patch32",
+    "vilt": "dandelin/vilt-b32-finetuned-vqa",
+}
+
+
+def is_paper_model(model_id: str | None) -> bool:
+    """Whether ``model_id`` is one of the paper's models (a hub id, or a local copy whose directory has the
+    hub id's name): only then do the paper's numbers stand beside ours."""
+    if not model_id:
+        return False
+    name = model_id.rstrip("/")
+    return any(name == hub or name.endswith("/" + hub.split("/")[1]) for hub in PAPER_MODELS.values())
+
+
+def not_paper_model_note(model_id: str) -> str:
+    """The banner of a report whose encoder is not the paper's."""
+    return (
+        f"Encoder `{model_id}` is not one of the paper's models ({', '.join(PAPER_MODELS.values())}): the "
+        "results are about this encoder, and the paper's figures are shown apart, not beside ours."
+    )

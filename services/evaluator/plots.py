@@ -50,68 +50,76 @@ def plot_returns(
     colors: Mapping[str, Any],
     is_tiny: bool,
 ) -> Path:
-    """Episode return per episode (left, failures marked x) and sorted returns as an empirical CDF (right)."""
+    """Episode returns per setting as a strip (left: one dot per episode, x = failed) and as an empirical CDF
+    (right). Episodes are independent draws, so no line joins them."""
     fig = _figure(12.0, 4.8)
-    ax_ep, ax_cdf = fig.subplots(1, 2, gridspec_kw={"width_ratios": [1.6, 1.0]})
-    for label, recs in records.items():
+    ax_ep, ax_cdf = fig.subplots(1, 2, gridspec_kw={"width_ratios": [1.4, 1.0]})
+    jitter = np.random.default_rng(0)  # fixed: the same data gives the same picture
+    labels = list(records)
+    for i, label in enumerate(labels):
+        recs = records[label]
         ret = np.array([float(r["return"]) for r in recs])
-        idx = np.arange(len(ret))
-        failed = np.array([r["outcome"] != "success" for r in recs])
+        failed = np.array([r["outcome"] != "success" for r in recs], dtype=bool)
         c = colors[label]
-        ax_ep.plot(idx, ret, "-", color=c, lw=1.0, alpha=0.75, label=label)
-        if failed.any():
-            ax_ep.plot(idx[failed], ret[failed], "x", color=c, ms=6, mew=1.5)
-        srt = np.sort(ret)
-        frac = np.arange(1, len(srt) + 1) / len(srt)
-        ax_cdf.step(srt, frac, where="post", color=c, lw=1.6, label=label)
-    ax_ep.set_xlabel("episode (ordered by seed, episode index)")
+        x = i + jitter.uniform(-0.25, 0.25, size=len(ret))
+        ax_ep.scatter(x[~failed], ret[~failed], s=14, color=c, alpha=0.8, marker="o")
+        ax_ep.scatter(x[failed], ret[failed], s=22, color=c, alpha=0.9, marker="x")
+        if len(ret):
+            srt = np.sort(ret)
+            ax_cdf.step(srt, np.arange(1, len(srt) + 1) / len(srt), where="post", color=c, lw=1.6, label=label)
+    ax_ep.set_xticks(np.arange(len(labels)), [_wrap(lab) for lab in labels], fontsize=8)
     ax_ep.set_ylabel("episode return (cumulative reward)")
-    ax_ep.set_title("Return per episode (x = failed episode)")
-    ax_ep.grid(alpha=0.3)
+    ax_ep.set_title("Return of each episode (o = success, x = failure)")
+    ax_ep.grid(axis="y", alpha=0.3)
     ax_cdf.set_xlabel("episode return")
     ax_cdf.set_ylabel("fraction of episodes with return <= x")
     ax_cdf.set_ylim(0, 1.02)
     ax_cdf.set_title("Distribution of returns (further right = better)")
     ax_cdf.grid(alpha=0.3)
-    ax_cdf.legend(loc="upper left", fontsize=8)
-    fig.suptitle(_title("Cumulative reward per episode", is_tiny))
+    ax_cdf.legend(loc="upper left", fontsize=7)
+    fig.suptitle(_title("Episode returns", is_tiny))
     return _save(fig, path)
+
+
+def _wrap(label: str) -> str:
+    return label.replace(" (", "\n(")
 
 
 def plot_success(
     path: Path,
-    summaries: Mapping[str, Mapping[str, Any]],
+    seeds: Mapping[str, Mapping[str, Any]],
     paper_points: Mapping[str, tuple[float, tuple[float, float] | None, str]],
     colors: Mapping[str, Any],
     is_tiny: bool,
 ) -> Path:
-    """Success rate per policy with 95 % Wilson intervals; the paper's figure as a marker where one matches.
+    """Success rate per setting: the pooled rate with its 95 % Wilson interval, each seed's rate as a dot, and
+    the paper's figure as a marker where one is given.
 
-    paper_points maps a policy label to (success %, printed 95 % CI in % or None, paper row label).
+    seeds maps a setting to :func:`services.evaluator.metrics.across_seeds` of its students; paper_points
+    maps a setting to (success %, printed 95 % CI in % or None, paper row label).
     """
-    labels = list(summaries)
+    labels = list(seeds)
     fig = _figure(max(6.0, 1.5 * len(labels) + 2.5), 5.0)
     ax = fig.subplots()
     x = np.arange(len(labels))
-    rates = np.array([100 * summaries[lab]["success_rate"] for lab in labels])
-    lo = np.array([100 * summaries[lab]["success_ci95"][0] for lab in labels])
-    hi = np.array([100 * summaries[lab]["success_ci95"][1] for lab in labels])
-    ax.bar(x, rates, width=0.6, color=[colors[lab] for lab in labels], alpha=0.85, label="ours (95 % Wilson CI)")
+    rates = np.array([100 * seeds[lab]["pooled_rate"] for lab in labels])
+    lo = np.array([100 * seeds[lab]["pooled_ci95"][0] for lab in labels])
+    hi = np.array([100 * seeds[lab]["pooled_ci95"][1] for lab in labels])
+    ax.bar(
+        x, rates, width=0.6, color=[colors[lab] for lab in labels], alpha=0.85, label="ours, pooled (95 % Wilson CI)"
+    )
     ax.errorbar(x, rates, yerr=[rates - lo, hi - rates], fmt="none", ecolor="0.2", capsize=5, lw=1.3)
-    for xi, lab, r in zip(x, labels, rates, strict=True):
-        k, n = summaries[lab]["successes"], summaries[lab]["n"]
-        # White on the bar; black above an empty or very short bar, where white would be invisible.
-        short = r < 12
-        ax.text(
-            xi,
-            r + 1.5 if short else 1.5,
-            f"{r:.0f} %\n{k}/{n}",
-            ha="center",
-            va="bottom",
-            fontsize=8,
-            color="black" if short else "white",
-            fontweight="bold",
-        )
+    shown_seed = False
+    for xi, lab in zip(x, labels, strict=True):
+        per = [100 * r for r in seeds[lab]["rates"]]
+        if len(per) > 1:
+            offsets = np.linspace(-0.18, 0.18, len(per))
+            ax.plot(xi + offsets, per, "o", ms=4, mfc="white", mec="0.15", label=None if shown_seed else "one BC seed")
+            shown_seed = True
+        # Above the interval, in black: never on an error bar, never white on an empty bar.
+        k, n = seeds[lab]["successes"], seeds[lab]["n"]
+        top = max(hi[xi], max(per, default=0.0))
+        ax.text(xi, min(top + 2.0, 101.0), f"{rates[xi]:.0f} %\n{k}/{n}", ha="center", va="bottom", fontsize=8)
     shown_paper = False
     for xi, lab in zip(x, labels, strict=True):
         if lab not in paper_points:
@@ -130,9 +138,10 @@ def plot_success(
             label=None if shown_paper else "paper (printed value and CI)",
         )
         shown_paper = True
-    ax.set_xticks(x, [lab.replace(" (", "\n(") for lab in labels], fontsize=9)
+    ax.set_xticks(x, [_wrap(lab) for lab in labels], fontsize=9)
     ax.set_ylabel("success rate (%)")
-    ax.set_ylim(0, 105)
+    ax.set_ylim(0, 115)
+    ax.set_yticks(np.arange(0, 101, 20))
     ax.set_xlim(-0.6, len(labels) - 0.4)
     ax.grid(axis="y", alpha=0.3)
     ax.legend(loc="upper right", fontsize=8, framealpha=0.9)
@@ -187,44 +196,47 @@ def plot_steps_hist(
 
 def plot_bc_loss(
     path: Path,
-    history: Mapping[str, Sequence[float | None]],
+    histories: Mapping[str, Mapping[str, Sequence[float | None]]],
     paper_final: float | None,
     is_tiny: bool,
+    kept: Sequence[int] | None = None,
 ) -> Path:
-    """BC training and validation loss per epoch (log scale) and the learning rate on a second axis."""
-    epoch = np.asarray(history["epoch"], dtype=float)
+    """BC training (dashed) and validation (solid) loss per epoch for each student (log scale), the epoch
+    whose weights were kept marked with a star (``kept``: its index per history)."""
+    from matplotlib import colormaps
+
+    cmap = colormaps["tab10"]
     fig = _figure(8.0, 4.6)
     ax = fig.subplots()
-    train = np.array([np.nan if v is None else v for v in history["train_loss"]], dtype=float)
-    val = np.array([np.nan if v is None else v for v in history["val_loss"]], dtype=float)
-    ax.plot(epoch, train, "-o", ms=3, color="tab:blue", label="train loss")
-    if np.isfinite(val).any():
-        ax.plot(epoch, val, "-s", ms=3, color="tab:orange", label="validation loss")
+    positive = []
+    for j, (label, history) in enumerate(histories.items()):
+        c = cmap(j % 10)
+        epoch = np.asarray(history["epoch"], dtype=float)
+        train = np.array([np.nan if v is None else v for v in history["train_loss"]], dtype=float)
+        val = np.array([np.nan if v is None else v for v in history["val_loss"]], dtype=float)
+        ax.plot(epoch, train, "--", lw=1.0, color=c, alpha=0.8, label=f"{label}: train")
+        if np.isfinite(val).any():
+            ax.plot(epoch, val, "-", lw=1.6, color=c, label=f"{label}: validation")
+        if kept is not None:
+            i = kept[j]
+            y = val[i] if np.isfinite(val[i]) else train[i]
+            ax.plot(epoch[i], y, "*", ms=12, color=c, mec="black", label=None if j else "epoch kept")
+        positive.append(train[np.isfinite(train) & (train > 0)])
+        positive.append(val[np.isfinite(val) & (val > 0)])
     if paper_final is not None:
         ax.axhline(
             paper_final,
             color=_PAPER_COLOR,
-            ls="--",
+            ls=":",
             lw=1.2,
-            label=f"paper: final loss about {paper_final} (their epochs differ)",
+            label=f"paper: about {paper_final} (their loss; epochs differ)",
         )
-    positive = np.concatenate([train[np.isfinite(train) & (train > 0)], val[np.isfinite(val) & (val > 0)]])
-    if positive.size:
+    if np.concatenate(positive).size:
         ax.set_yscale("log")
     ax.set_xlabel("epoch")
     ax.set_ylabel("MSE loss")
     ax.grid(alpha=0.3, which="both")
-    lr = np.array([np.nan if v is None else v for v in history["lr"]], dtype=float)
-    handles, names = ax.get_legend_handles_labels()
-    if np.isfinite(lr).any():
-        ax_lr = ax.twinx()
-        ax_lr.plot(epoch, lr, ":", color="tab:green", lw=1.5, label="learning rate (right axis)")
-        if np.all(lr[np.isfinite(lr)] > 0):
-            ax_lr.set_yscale("log")
-        ax_lr.set_ylabel("learning rate", color="tab:green")
-        h2, n2 = ax_lr.get_legend_handles_labels()
-        handles, names = handles + h2, names + n2
-    ax.legend(handles, names, fontsize=8, loc="upper right")
+    ax.legend(fontsize=7, loc="upper right", ncol=2 if len(histories) > 3 else 1)
     ax.set_title(_title("Behaviour-cloning loss", is_tiny))
     return _save(fig, path)
 

@@ -17,13 +17,15 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+from common import fingerprint
 from common.errors import UserError
 from services.evaluator import paper, plots
 from services.evaluator.metrics import (
     FAILURE_KINDS,
     EpisodeRecordError,
     PairingError,
-    paired_comparison,
+    across_seeds,
+    pooled_paired_comparison,
     summarize,
     validate_records,
     wilson_interval,
@@ -48,18 +50,6 @@ META_FIELDS: dict[str, tuple[type | tuple[type, ...], str]] = {
     "date": (str, "date"),
     "machine": (str, "machine"),
 }
-
-CONTROLS_EXPLAINED = (
-    'The spatial instruction ("... which is to your left / right / straight ahead") is recomputed every '
-    "step from privileged state: the simulator knows where the target is and puts its direction into the "
-    "text. A student that reads the instruction is therefore handed the direction of the goal, and can "
-    "steer without using the image at all. The controls say how much the image contributes: the "
-    "**text-only** student (instruction embedding alone) shows how far the direction in the words carries; "
-    'the **color-only** student ("Go to the red ball", no direction) must find the target in the image; '
-    "the **image-only** student gets no instruction and cannot know which sphere is meant, so it sets the "
-    "chance floor (about one target in five). If the joint student is no better than text-only, the image "
-    "adds little; if color-only is far below the joint student, the direction words are doing the work."
-)
 
 
 class ReportInputError(UserError):
@@ -220,17 +210,26 @@ def write_report(
     *,
     paper_match: Mapping[str, str | None] | None = None,
     expert_label: str | None = None,
+    groups: Mapping[str, Sequence[str]] | None = None,
+    comparisons: Sequence[tuple[str, str]] | None = None,
+    bc_histories: Mapping[str, Path] | None = None,
+    fingerprints: Mapping[str, Mapping[str, str]] | None = None,
 ) -> dict[str, Path]:
     """Write report.md, report.json and the plots for one evaluation run into out_dir.
 
-    results maps a policy label (e.g. "expert (ppo)", "student (joint, spatial)") to its episode
-    records; meta holds META_FIELDS (extra keys are listed too); bc_history_csv is a CSV with columns
-    epoch, train_loss, val_loss, lr; extras is any JSON-serialisable mapping, stored in report.json and
-    listed in report.md. paper_match overrides which paper row (a key of paper.POLICY_RESULTS, or None)
-    a label is set beside; by default paper.match_policy decides. expert_label names the policy the
-    students are paired against (default: the first label starting with "expert"; none, no pairing).
-    Returns {"report_md", "report_json", "cumulative_reward_png", "success_png", "steps_hist_png"} and
-    "bc_loss_png" when a CSV is given. Raises ReportInputError / EpisodeRecordError for bad input.
+    results maps a policy label (e.g. "expert (ppo)", "student (joint, spatial) · seed 0") to its episode
+    records; meta holds META_FIELDS (extra keys are listed too, as settings); extras is any JSON-serialisable
+    mapping, stored in report.json (scalars and flat mappings also in report.md).
+
+    groups maps a setting (e.g. "student (joint, spatial prompt)") to its labels, one per BC seed; a label in
+    no group is a setting of its own. comparisons are (setting a, setting b) pairs tested with McNemar's exact
+    test on paired episodes, pooled over seeds (seed k of a against seed k of b; a one-label setting such as
+    the expert is set against every seed); by default every setting is compared with the expert.
+    bc_history_csv / bc_histories: BC loss CSVs (epoch, train_loss, val_loss, lr), one or one per label.
+    fingerprints: {"demonstrations": {name: sha256}, "checkpoints": {label: sha256}}; the per-episode
+    outcomes' fingerprints are computed here. paper_match overrides which paper row (a key of
+    paper.POLICY_RESULTS, or None) a setting is set beside; the paper's numbers stand beside ours only when
+    the encoder is the paper's model (paper.is_paper_model). Raises ReportInputError / EpisodeRecordError.
     """
     meta = _check_meta(meta)
     if not isinstance(results, Mapping) or not results:
@@ -251,55 +250,69 @@ def write_report(
             summaries[label] = summarize(records[label])
         except EpisodeRecordError as e:
             raise EpisodeRecordError(f"policy {label!r}: {e}") from e
+    settings = _settings(records, groups)
 
+    comparable = paper.is_paper_model(meta["encoder_model"])
     matches: dict[str, str | None] = {}
-    for label in records:
-        key = (paper_match or {}).get(label, paper.match_policy(label, meta["encoder_model"]))
+    for name in settings:
+        key = (paper_match or {}).get(name, paper.match_policy(name, meta["encoder_model"]))
         if key is not None and key not in paper.POLICY_RESULTS:
             raise ReportInputError(
-                f"paper_match[{label!r}] = {key!r} is not a paper row; choose from {list(paper.POLICY_RESULTS)}"
+                f"paper_match[{name!r}] = {key!r} is not a paper row; choose from {list(paper.POLICY_RESULTS)}"
             )
-        matches[label] = key
+        matches[name] = key
 
     if expert_label is None:
-        expert_label = next((lab for lab in records if lab.lower().startswith("expert")), None)
-    elif expert_label not in records:
-        raise ReportInputError(f"expert_label {expert_label!r} is not one of the policies {list(records)}")
-    paired: dict[str, dict[str, Any]] = {}
-    if expert_label is not None:
-        for label in records:
-            if label == expert_label:
-                continue
-            try:
-                paired[label] = {"against": expert_label, **paired_comparison(records[label], records[expert_label])}
-            except PairingError as e:
-                log.warning("no paired comparison of %r with %r: %s", label, expert_label, e)
-                paired[label] = {"against": expert_label, "error": str(e)}
+        expert_label = next((lab for lab in settings if lab.lower().startswith("expert")), None)
+    elif expert_label not in settings:
+        raise ReportInputError(f"expert_label {expert_label!r} is not one of the policies {list(settings)}")
+    if comparisons is None:
+        comparisons = [(name, expert_label) for name in settings if expert_label is not None and name != expert_label]
+    paired = _comparisons(settings, records, comparisons)
+    seeds = {name: across_seeds([summaries[lab] for lab in labs]) for name, labs in settings.items()}
 
-    history = read_bc_history(bc_history_csv) if bc_history_csv is not None else None
+    histories: dict[str, dict[str, list[float | None]]] = {}
+    for lab, csv_path in (bc_histories or {}).items():
+        histories[lab] = read_bc_history(csv_path)
+    if bc_history_csv is not None and not histories:
+        histories[next(iter(settings))] = read_bc_history(bc_history_csv)
+
+    outcome_prints = {lab: fingerprint.of_records(recs) for lab, recs in records.items()}
+    prints = {k: dict(v) for k, v in (fingerprints or {}).items()}
+    prints["episode outcomes"] = outcome_prints
+    prints["run"] = {"everything above": fingerprint.of_json(prints)}
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     is_tiny = meta["is_tiny"]
-    colors = plots.policy_colors(list(records))
+    colors = plots.policy_colors(list(settings))
+    pooled = {name: _pooled_records(settings[name], records) for name in settings}
     paths: dict[str, Path] = {}
-    paths["cumulative_reward_png"] = plots.plot_returns(out_dir / "cumulative_reward.png", records, colors, is_tiny)
+    paths["cumulative_reward_png"] = plots.plot_returns(out_dir / "cumulative_reward.png", pooled, colors, is_tiny)
     paper_points = {
         lab: (paper.POLICY_RESULTS[k].success_pct, paper.POLICY_RESULTS[k].ci95_pct, paper.POLICY_RESULTS[k].label)
         for lab, k in matches.items()
-        if k is not None
+        if k is not None and comparable
     }
-    paths["success_png"] = plots.plot_success(out_dir / "success.png", summaries, paper_points, colors, is_tiny)
+    paths["success_png"] = plots.plot_success(out_dir / "success.png", seeds, paper_points, colors, is_tiny)
     paper_means = {
         lab: paper.POLICY_RESULTS[k].real_steps(paper.POLICY_RESULTS[k].steps_mean)
         for lab, k in matches.items()
-        if k is not None and paper.POLICY_RESULTS[k].steps_mean is not None
+        if k is not None and comparable and paper.POLICY_RESULTS[k].steps_mean is not None
     }
-    paths["steps_hist_png"] = plots.plot_steps_hist(out_dir / "steps_hist.png", records, paper_means, colors, is_tiny)
-    if history is not None:
-        paths["bc_loss_png"] = plots.plot_bc_loss(out_dir / "bc_loss.png", history, paper.BC_LOSS_PAPER_FINAL, is_tiny)
+    paths["steps_hist_png"] = plots.plot_steps_hist(out_dir / "steps_hist.png", pooled, paper_means, colors, is_tiny)
+    if histories:
+        paths["bc_loss_png"] = plots.plot_bc_loss(
+            out_dir / "bc_loss.png",
+            histories,
+            paper.BC_LOSS_PAPER_FINAL,
+            is_tiny,
+            [best_epoch(h) for h in histories.values()],
+        )
 
-    md = _report_markdown(meta, summaries, matches, paired, expert_label, history, extras, paths)
+    md = _report_markdown(
+        meta, summaries, settings, seeds, matches, comparable, paired, histories, extras, paths, prints
+    )
     paths["report_md"] = out_dir / "report.md"
     paths["report_md"].write_text(md)
 
@@ -307,11 +320,17 @@ def write_report(
         "schema": REPORT_SCHEMA,
         "meta": meta,
         "tiny_banner": tiny_banner(meta["encoder_model"]) if is_tiny else None,
-        "policies": {lab: {"summary": summaries[lab], "paper_row": matches[lab]} for lab in records},
-        "paired": paired,
+        "paper_model": comparable,
+        "settings": {
+            name: {"policies": list(labs), "seeds": seeds[name], "paper_row": matches[name]}
+            for name, labs in settings.items()
+        },
+        "policies": {lab: {"summary": summaries[lab], "fingerprint": outcome_prints[lab]} for lab in records},
+        "comparisons": paired,
         "expert_label": expert_label,
+        "fingerprints": prints,
         "paper": paper.paper_figures(),
-        "bc_history": history,
+        "bc_histories": histories,
         "extras": dict(extras) if extras is not None else None,
         "records": {lab: [dict(r) for r in recs] for lab, recs in records.items()},
         "files": {k: p.name for k, p in paths.items() if k != "report_json"},
@@ -322,26 +341,93 @@ def write_report(
     return paths
 
 
+def _settings(
+    records: Mapping[str, Sequence[Mapping[str, Any]]], groups: Mapping[str, Sequence[str]] | None
+) -> dict[str, list[str]]:
+    """Every setting with its labels, in the order the results came: a group's, or a label alone."""
+    groups = groups or {}
+    owner: dict[str, str] = {}
+    for name, labs in groups.items():
+        if not labs:
+            raise ReportInputError(f"group {name!r} has no policies")
+        for lab in labs:
+            if lab not in records:
+                raise ReportInputError(f"group {name!r} names {lab!r}, which has no results")
+            if lab in owner:
+                raise ReportInputError(f"policy {lab!r} is in two groups: {owner[lab]!r} and {name!r}")
+            owner[lab] = name
+    out: dict[str, list[str]] = {}
+    for lab in records:
+        name = owner.get(lab, lab)
+        if name in out:
+            continue
+        if name != lab and name in records:
+            raise ReportInputError(f"group {name!r} has the name of a policy that is not in it")
+        out[name] = list(groups[name]) if name in groups else [lab]
+    return out
+
+
+def _pooled_records(labels: Sequence[str], records: Mapping[str, Sequence[Mapping[str, Any]]]) -> list[Any]:
+    return [r for lab in labels for r in records[lab]]
+
+
+def _comparisons(
+    settings: Mapping[str, Sequence[str]],
+    records: Mapping[str, Sequence[Mapping[str, Any]]],
+    comparisons: Sequence[tuple[str, str]],
+) -> dict[str, dict[str, Any]]:
+    """Pooled paired tests, keyed "a vs b"; a pair that cannot be paired says why instead."""
+    out: dict[str, dict[str, Any]] = {}
+    for a, b in comparisons:
+        for name in (a, b):
+            if name not in settings:
+                raise ReportInputError(f"comparison names {name!r}, which is not a setting: {list(settings)}")
+        la, lb = settings[a], settings[b]
+        if len(la) != len(lb) and 1 not in (len(la), len(lb)):
+            raise ReportInputError(f"cannot pair {a!r} ({len(la)} seeds) with {b!r} ({len(lb)} seeds)")
+        n = max(len(la), len(lb))
+        pairs = [(records[la[i % len(la)]], records[lb[i % len(lb)]]) for i in range(n)]
+        key = f"{a} vs {b}"
+        try:
+            out[key] = {"a": a, "b": b, **pooled_paired_comparison(pairs)}
+        except PairingError as e:
+            log.warning("no paired comparison of %r with %r: %s", a, b, e)
+            out[key] = {"a": a, "b": b, "error": str(e)}
+    return out
+
+
+def _seed_cell(sd: Mapping[str, Any]) -> str:
+    if sd["seeds"] == 1:
+        return f"{100 * sd['mean']:.1f}"
+    spread = "" if sd["std"] is None else f" ± {100 * sd['std']:.1f}"
+    return f"{100 * sd['mean']:.1f}{spread} ({100 * sd['min']:.0f}–{100 * sd['max']:.0f})"
+
+
 def _report_markdown(
     meta: Mapping[str, Any],
     summaries: Mapping[str, Mapping[str, Any]],
+    settings: Mapping[str, Sequence[str]],
+    seeds: Mapping[str, Mapping[str, Any]],
     matches: Mapping[str, str | None],
+    comparable: bool,
     paired: Mapping[str, Mapping[str, Any]],
-    expert_label: str | None,
-    history: Mapping[str, list[float | None]] | None,
+    histories: Mapping[str, Mapping[str, list[float | None]]],
     extras: Mapping[str, Any] | None,
     paths: Mapping[str, Path],
+    prints: Mapping[str, Mapping[str, str]],
 ) -> str:
     L: list[str] = ["# vlnav evaluation report", ""]
     if meta["is_tiny"]:
         L += [f"> **WARNING: {tiny_banner(meta['encoder_model'])}.**", ""]
+    elif not comparable:
+        L += [f"> **{paper.not_paper_model_note(meta['encoder_model'])}**", ""]
 
-    L += ["## Settings", ""]
+    L += ["## Settings", "", "Every choice that decides the result (what the paper fixes, and what we chose).", ""]
     rows = [[desc, f"`{meta[k]}`" if k == "encoder_model" else meta[k]] for k, (_, desc) in META_FIELDS.items()]
-    rows += [[k, meta[k]] for k in meta if k not in META_FIELDS]
+    rows += [[k, _fmt_any(meta[k])] for k in meta if k not in META_FIELDS]
     L += _table(["setting", "value"], rows)
     L += [
-        f"Task as the paper's text defines it: {paper.TASK_PAPER_TEXT}. As the authors' code ran it: "
+        f"The task as the paper's text defines it: {paper.TASK_PAPER_TEXT}. As the authors' code ran it: "
         f"{paper.TASK_CODE}. Our profile `{meta['profile']}` decides which applies here.",
         "",
     ]
@@ -349,13 +435,91 @@ def _report_markdown(
         if meta["eval_episodes"] and s["n"] != meta["eval_episodes"]:
             L += [f"Note: policy *{lab}* has {s['n']} episodes, meta says {meta['eval_episodes']}.", ""]
 
+    many = any(len(labs) > 1 for labs in settings.values())
     L += [
-        "## Our results",
+        "## Results",
         "",
-        "Success with a 95 % Wilson interval; steps are real policy steps (one per action) over successful "
-        "episodes; path ratio = path length / straight-line distance over successes (1.0 = straight).",
+        "Success over the evaluation episodes (the same episodes for every policy). "
+        + (
+            "A setting trained with several BC seeds gives each seed's success, their mean ± the sample std "
+            "between seeds (range in brackets), and the pooled rate over all its episodes with a 95 % Wilson "
+            "interval (which counts every episode as independent, so it understates the between-seed spread). "
+            if many
+            else "Success with a 95 % Wilson interval. "
+        )
+        + "Steps are real policy steps over successful episodes.",
         "",
     ]
+    rows = []
+    for name, labs in settings.items():
+        sd = seeds[name]
+        pooled = [summaries[lab] for lab in labs]
+        fails = {k: sum(s["failures"][k] for s in pooled) for k in FAILURE_KINDS}
+        steps = [s["steps_success"] for s in pooled if s["steps_success"]["n"]]
+        mean_steps = sum(st["mean"] * st["n"] for st in steps) / sum(st["n"] for st in steps) if steps else None
+        rows.append(
+            [
+                name,
+                sd["seeds"],
+                " / ".join(f"{summaries[lab]['successes']}/{summaries[lab]['n']}" for lab in labs),
+                _seed_cell(sd),
+                _pct_ci(sd["pooled_rate"], sd["pooled_ci95"]),
+                _num(mean_steps),
+                *[fails[k] for k in FAILURE_KINDS],
+            ]
+        )
+    L += _table(
+        [
+            "setting",
+            "seeds",
+            "successes per seed",
+            "success %: mean ± std (range)",
+            "pooled success % [95 % CI]",
+            "steps (successes)",
+            *[f"fail: {k}" for k in FAILURE_KINDS],
+        ],
+        rows,
+    )
+
+    L += ["## Paired tests", ""]
+    if not paired:
+        L += ["Nothing to pair (one policy, or no expert and no comparisons asked for).", ""]
+    else:
+        L += [
+            "Episodes matched by (seed, episode); with several BC seeds, seed k of one setting is paired with "
+            "seed k of the other (a single-policy setting such as the expert with every seed), and the "
+            "discordant pairs are pooled into one McNemar exact test. A small p says the two success rates "
+            "differ beyond chance on these episodes; the per-seed p values show whether every seed agrees.",
+            "",
+        ]
+        rows, errors = [], []
+        for p in paired.values():
+            if "error" in p:
+                errors.append(f"- *{p['a']}* vs *{p['b']}*: not paired: {p['error']}")
+                continue
+            per = ", ".join(f"{v:.2g}" for v in p["per_pair_p"]) if p["runs"] > 1 else "–"
+            rows.append(
+                [
+                    p["a"],
+                    p["b"],
+                    p["n"],
+                    p["only_a"],
+                    p["only_b"],
+                    f"{100 * p['difference']:+.1f}",
+                    f"{p['mcnemar_p']:.3g}",
+                    per,
+                ]
+            )
+        if rows:
+            L += _table(
+                ["a", "b", "pairs", "only a succeeds", "only b succeeds", "a − b (points)", "McNemar p", "per seed"],
+                rows,
+            )
+        L += errors + ([""] if errors else [])
+
+    L += ["## How to read the controls", "", controls_explained(meta), ""]
+
+    L += ["### Each policy", ""]
     rows = []
     for lab, s in summaries.items():
         ret = s["return"]
@@ -365,7 +529,6 @@ def _report_markdown(
                 s["n"],
                 _pct_ci(s["success_rate"], s["success_ci95"]),
                 _steps_cell(s["steps_success"]),
-                _num(s["steps_success"]["median"]),
                 f"{ret['mean']:.2f} ± {_num(ret['std'], 2)}",
                 _num(s["path_ratio"]["mean"], 2),
                 *[s["failures"][k] for k in FAILURE_KINDS],
@@ -377,36 +540,117 @@ def _report_markdown(
             "episodes",
             "success % [95 % CI]",
             "steps: mean (min–max)",
-            "steps: median",
             "return: mean ± std",
             "path ratio",
             *[f"fail: {k}" for k in FAILURE_KINDS],
         ],
         rows,
     )
-
+    L += ["Path ratio = path length / straight-line distance over successes (1.0 = straight).", ""]
     targets: dict[int, str] = {}
     for s in summaries.values():
-        for name, t in s["per_target"].items():
-            targets.setdefault(t["target"], name)
+        for tname, t in s["per_target"].items():
+            targets.setdefault(t["target"], tname)
     order = [targets[t] for t in sorted(targets)]
     rows = []
-    for lab, s in summaries.items():
+    for name, labs in settings.items():
         cells = []
-        for name in order:
-            t = s["per_target"].get(name)
-            cells.append("–" if t is None else f"{t['successes']}/{t['n']} ({100 * t['success_rate']:.0f} %)")
-        rows.append([lab, *cells])
-    L += ["### Success by target", ""] + _table(["policy", *order], rows)
+        for tname in order:
+            ts = [summaries[lab]["per_target"].get(tname) for lab in labs]
+            k, n = sum(t["successes"] for t in ts if t), sum(t["n"] for t in ts if t)
+            cells.append("–" if n == 0 else f"{k}/{n} ({100 * k / n:.0f} %)")
+        rows.append([name, *cells])
+    L += ["### Success by target", ""] + _table(["setting", *order], rows)
 
+    if histories:
+        L += _training_section(histories)
+
+    L += _paper_section(settings, seeds, summaries, matches, comparable, meta)
+
+    L += ["## Fingerprints", ""]
     L += [
-        "## The paper's figures",
+        "sha256 (first 12 hex digits; the whole digest in report.json): two runs of one command repeat bit for "
+        "bit when these match. Demonstrations: embeddings, actions and episode ids in canonical order; "
+        "checkpoints: the weights file; outcomes: (seed, episode, target, outcome, steps, return) of every "
+        "episode.",
         "",
+    ]
+    rows = [[what, name, fingerprint.short(h)] for what, table in prints.items() for name, h in table.items()]
+    L += _table(["what", "of", "sha256"], rows)
+
+    L += ["## Plots", ""]
+    captions = {
+        "success_png": "Success rate per setting: the pooled rate with its 95 % Wilson interval, each BC seed as a "
+        "dot" + ("; black diamonds are the paper's printed values." if comparable else "."),
+        "cumulative_reward_png": "Return of each episode (failures marked) and the distribution of returns.",
+        "steps_hist_png": "Steps over successful episodes"
+        + ("; dashed: the paper's mean in real policy steps." if comparable else "."),
+        "bc_loss_png": "Behaviour-cloning loss per epoch (train and validation), the epoch kept marked.",
+    }
+    for key, cap in captions.items():
+        if key in paths:
+            L += [f"![{cap}]({paths[key].name})", "", f"*{cap}*", ""]
+
+    if extras:
+        L += _extras_section(extras)
+    L += ["Full data (summaries, paired tests, records, fingerprints, the paper's figures): `report.json`.", ""]
+    return "\n".join(L)
+
+
+def best_epoch(history: Mapping[str, Sequence[float | None]]) -> int:
+    """Index of the epoch whose weights training kept: the lowest validation loss, else the last epoch
+    (services/learner/train.py keeps the same)."""
+    val = history["val_loss"]
+    finite = [(v, i) for i, v in enumerate(val) if v is not None]
+    return min(finite)[1] if finite else len(val) - 1
+
+
+def _training_section(histories: Mapping[str, Mapping[str, list[float | None]]]) -> list[str]:
+    L = [
+        "## Training",
+        "",
+        f"The paper's BC loss settled \"around {paper.BC_LOSS_PAPER_FINAL}\" (Sec. Results, 'Learning Dynamics'); "
+        "whether on training or held-out data is not said, and its epochs differ from ours "
+        f"({paper.BC_LOSS_NOTE}; the authors' logs by epoch: {paper.BC_LOSS_CODE_BY_EPOCH}). The comparable "
+        "figure of ours is the validation loss on held-out episodes at the epoch kept.",
+        "",
+    ]
+    rows = []
+    for lab, h in histories.items():
+        i = best_epoch(h)
+        rows.append(
+            [
+                lab,
+                f"{h['epoch'][i]:g} of {len(h['epoch'])}",
+                _num(h["val_loss"][i], 4),
+                _num(h["train_loss"][i], 4),
+                paper.BC_LOSS_PAPER_FINAL,
+            ]
+        )
+    return L + _table(["student", "epoch kept", "validation loss", "train loss", "paper"], rows)
+
+
+def _paper_section(
+    settings: Mapping[str, Sequence[str]],
+    seeds: Mapping[str, Mapping[str, Any]],
+    summaries: Mapping[str, Mapping[str, Any]],
+    matches: Mapping[str, str | None],
+    comparable: bool,
+    meta: Mapping[str, Any],
+) -> list[str]:
+    L = ["## The paper's figures" + ("" if comparable else " (not comparable with ours)"), ""]
+    if not comparable:
+        L += [
+            f"Our encoder `{meta['encoder_model']}` is not the paper's model, so the paper's numbers stand here "
+            "on their own, for reference, not beside ours.",
+            "",
+        ]
+    L += [
         "As printed, with where each number comes from. The paper's intervals match a normal approximation; "
-        "ours are Wilson intervals, so the Wilson interval on the paper's counts is given for a like-for-like "
-        "view. The authors' BC evaluation counted every policy step three times (reference-code.md: every BC "
-        "count is divisible by 3), so their BC step counts are divided by 3 to give real policy steps; "
-        "the expert's were counted correctly.",
+        "the Wilson interval on the paper's counts is given for a like-for-like view. The authors' BC "
+        "evaluation counted every policy step three times (reference-code.md: every BC count is divisible by "
+        "3), so their BC step counts are divided by 3 to give real policy steps; the expert's were counted "
+        "correctly.",
         "",
     ]
     L += _table(_PAPER_HEADER, [_paper_row_cells(r) for r in paper.POLICY_RESULTS.values()])
@@ -418,128 +662,81 @@ def _report_markdown(
         "(Sec. Results, 'Reward and Consistency'; reward scale not stated, so not comparable to ours).",
         "",
     ]
-
+    if not comparable:
+        return L
     rows = []
-    for lab, key in matches.items():
-        s = summaries[lab]
+    for name, key in matches.items():
         if key is None:
-            rows.append(
-                [
-                    lab,
-                    "no matching row",
-                    _pct_ci(s["success_rate"], s["success_ci95"]),
-                    "–",
-                    _steps_cell(s["steps_success"]),
-                    "–",
-                ]
-            )
             continue
-        pr = paper.POLICY_RESULTS[key]
+        sd, pr = seeds[name], paper.POLICY_RESULTS[key]
         p_steps = "–" if pr.steps_mean is None else f"{pr.real_steps(pr.steps_mean):.1f}"
-        if pr.steps_min is not None:
-            p_steps += f" ({pr.real_steps(pr.steps_min):.0f}–{pr.real_steps(pr.steps_max):.0f})"
+        steps = [summaries[lab]["steps_success"] for lab in settings[name]]
         rows.append(
             [
-                lab,
+                name,
                 pr.label,
-                _pct_ci(s["success_rate"], s["success_ci95"]),
+                _pct_ci(sd["pooled_rate"], sd["pooled_ci95"]),
                 f"{pr.success_pct:.1f}",
-                _steps_cell(s["steps_success"]),
+                " / ".join(_steps_cell(st) for st in steps),
                 p_steps,
             ]
         )
     L += ["### Ours beside the paper", ""]
     L += _table(
         [
-            "our policy",
+            "our setting",
             "paper row",
-            "ours: success % [95 % CI]",
+            "ours: pooled success % [95 % CI]",
             "paper: success %",
             "ours: steps mean (min–max)",
-            "paper: real steps mean (min–max)",
+            "paper: real steps mean",
         ],
         rows,
     )
+    return L
 
-    L += ["## Paired comparison with the expert", ""]
-    if expert_label is None:
-        L += ['No expert policy in this run (no label starts with "expert"): no paired comparison.', ""]
-    elif not paired:
-        L += [f"Only the expert *{expert_label}* was evaluated: nothing to pair.", ""]
+
+def _extras_section(extras: Mapping[str, Any]) -> list[str]:
+    """Scalars as one table, flat mappings as a table each; anything deeper is in report.json only."""
+    L = ["## Run", ""]
+    scalars = [[k, _fmt_any(v)] for k, v in extras.items() if not isinstance(v, (Mapping, list, tuple))]
+    if scalars:
+        L += _table(["item", "value"], scalars)
+    deeper = []
+    for k, v in extras.items():
+        if isinstance(v, Mapping) and v and all(not isinstance(x, (Mapping, list, tuple)) for x in v.values()):
+            L += [f"**{k}**", ""] + _table(["", "value"], [[a, _fmt_any(b)] for a, b in v.items()])
+        elif isinstance(v, (Mapping, list, tuple)):
+            deeper.append(k)
+    if deeper:
+        L += [f"In report.json (`extras`): {', '.join(deeper)}.", ""]
+    return L
+
+
+def controls_explained(meta: Mapping[str, Any]) -> str:
+    """What each control says, for this run's instruction rule."""
+    update = str(meta.get("instruction update", "episode"))
+    if update == "episode":
+        words = (
+            'The spatial instruction ("... which is to your left / right / straight ahead") is computed once, '
+            "at the episode's first step, and kept (the paper's Algorithm 1): it tells where the target was at "
+            "the start, not where it is after the robot turns. "
+        )
     else:
-        L += [
-            f"Episodes matched by (seed, episode) against *{expert_label}*. McNemar's exact test on the "
-            "discordant pairs: a small p says the two success rates differ beyond chance on these episodes. "
-            "Steps are compared on the episodes both solved.",
-            "",
-        ]
-        rows, errors = [], []
-        for lab, p in paired.items():
-            if "error" in p:
-                errors.append(f"- *{lab}*: not paired: {p['error']}")
-                continue
-            sb = p["steps_both"]
-            rows.append(
-                [
-                    lab,
-                    p["n"],
-                    p["both"],
-                    p["only_a"],
-                    p["only_b"],
-                    p["neither"],
-                    f"{100 * p['difference']:+.1f}",
-                    f"{p['mcnemar_p']:.3g}",
-                    f"{_num(sb['mean_a'])} / {_num(sb['mean_b'])}",
-                ]
-            )
-        if rows:
-            L += _table(
-                [
-                    "student",
-                    "episodes",
-                    "both succeed",
-                    "only student",
-                    "only expert",
-                    "neither",
-                    "success difference (points)",
-                    "McNemar exact p",
-                    "steps when both succeed: student / expert",
-                ],
-                rows,
-            )
-        L += errors + ([""] if errors else [])
-
-    L += ["## How to read the controls", "", CONTROLS_EXPLAINED, ""]
-
-    L += ["## Plots", ""]
-    captions = {
-        "success_png": "Success rate with 95 % Wilson intervals; black diamonds are the paper's printed values.",
-        "cumulative_reward_png": "Return per episode (failures marked) and the distribution of returns.",
-        "steps_hist_png": "Steps over successful episodes; dashed: the paper's mean in real policy steps.",
-        "bc_loss_png": "Behaviour-cloning loss per epoch and learning rate.",
-    }
-    for key, cap in captions.items():
-        if key in paths:
-            L += [f"![{cap}]({paths[key].name})", "", f"*{cap}*", ""]
-    if history is not None:
-        last = history["train_loss"][-1]
-        L += [
-            f"Final train loss {_num(last, 4)} at epoch {history['epoch'][-1]:g}; the paper: about "
-            f"{paper.BC_LOSS_PAPER_FINAL} (Sec. Results, 'Learning Dynamics'); authors' logs by epoch "
-            f"{paper.BC_LOSS_CODE_BY_EPOCH} ({paper.BC_LOSS_NOTE}).",
-            "",
-        ]
-
-    if extras:
-        L += ["## Additional information", ""]
-        scalars = [[k, v] for k, v in extras.items() if not isinstance(v, (Mapping, list, tuple))]
-        if scalars:
-            L += _table(["item", "value"], scalars)
-        for k, v in extras.items():
-            if isinstance(v, (Mapping, list, tuple)):
-                L += [f"**{k}**", "", "```json", json.dumps(v, indent=2), "```", ""]
-    L += ["Full data (summaries, paired tests, records, the paper's figures): `report.json`.", ""]
-    return "\n".join(L)
+        words = (
+            f"The spatial instruction is recomputed from privileged state (instruction update: {update}): the "
+            "simulator puts the target's current direction into the words, so a student that reads them is "
+            "handed a bearing sensor and can steer without the image. "
+        )
+    return (
+        words + "The controls say what each input contributes. The **text-only** student (instruction embedding "
+        'alone) shows how far the words carry; the **color-only** student ("Go to the red ball", no direction) '
+        "must find the target in the image; the **image-only** student gets no instruction, so it cannot know "
+        "which sphere is meant: at best it reaches some sphere. It is not a chance floor either, since episodes "
+        "also end out of bounds, at a wrong sphere or at the step limit. If the joint student is no better "
+        "than text-only, the image adds little; if color-only is far below the joint student, the direction "
+        "words do the work."
+    )
 
 
 # --- model comparison --------------------------------------------------------------------------------
@@ -806,5 +1003,5 @@ def _fmt_any(v: Any) -> str:
     if v is None:
         return "–"
     if _finite(v) and not isinstance(v, int):
-        return f"{float(v):.4f}"
+        return f"{float(v):.4g}" if abs(float(v)) < 1000 else f"{float(v):.0f}"
     return str(v)

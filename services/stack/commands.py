@@ -83,9 +83,25 @@ def pipeline(cfg: PipelineConfig, inv: Invocation) -> None:
     with _progress() as progress:
         paths = Pipeline(cfg, inv.stop, StageUI(progress)).execute()
     doc = json.loads(paths["report_json"].read_text())
-    for label, pol in doc["policies"].items():
-        typer.echo(summary_line(label, pol["summary"]))
+    for name, setting in doc["settings"].items():
+        typer.echo(setting_line(name, setting["seeds"]))
+    for cmp in doc["comparisons"].values():
+        if "error" not in cmp:
+            typer.echo(
+                f"{cmp['a']} vs {cmp['b']}: {100 * cmp['difference']:+.1f} points, McNemar p {cmp['mcnemar_p']:.3g}"
+            )
     typer.echo(f"wall time {doc['extras']['wall_time_s']:.0f} s; report: {paths['report_md']}")
+
+
+def setting_line(name: str, sd: dict[str, Any]) -> str:
+    """One setting of a pipeline: each seed's success, their mean and spread, the pooled rate."""
+    per = ", ".join(f"{100 * r:.0f}" for r in sd["rates"])
+    spread = "" if sd["std"] is None else f" ± {100 * sd['std']:.1f}"
+    lo, hi = sd["pooled_ci95"]
+    return (
+        f"{name}: success % by seed [{per}], mean {100 * sd['mean']:.1f}{spread}; pooled "
+        f"{100 * sd['pooled_rate']:.1f} % [{100 * lo:.1f}, {100 * hi:.1f}] ({sd['successes']}/{sd['n']})"
+    )
 
 
 def compare(cfg: CompareConfig, inv: Invocation) -> None:

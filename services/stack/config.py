@@ -6,7 +6,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 from common import keys
 from common.cli import opt
@@ -24,6 +24,20 @@ same bits as the live one."""
 """pursuit | ppo: `vlnav expert serve`; scripted: the sim's scripted pursuit actor (fast start, tests)."""
 EMBEDDED = ("auto", "always", "never")
 PROFILE_NAMES = tuple(sorted(PROFILES))
+
+PIPELINE_PRESETS: dict[str, dict[str, Any]] = {
+    "none": {},
+    # The authors recorded 156,672 sampled-action transitions (about 1,400 episodes; reference-code.md) and
+    # evaluated 100 episodes per policy; five BC seeds are our choice, to see the spread between students.
+    "paper-scale": {
+        "train_episodes": 1400,
+        "expert_actions": "sampled",
+        "eval_episodes": 100,
+        "bc_seeds": 5,
+        "timeout_s": 6 * 3600.0,
+    },
+}
+"""`vlnav pipeline --preset`: field values applied below --config and the options given."""
 
 MAX_AUTO_ENVS = 16
 """Most envs per worker chosen automatically (one batch of 16 256x256 images is 3 MB)."""
@@ -183,6 +197,8 @@ class PipelineConfig:
     same seeds, controls, report. Every service runs as its own process on a peer mesh of this command's own
     (no router); each stage's bus run is named after --out, so there is no --run."""
 
+    PRESETS: ClassVar[dict[str, dict[str, Any]]] = PIPELINE_PRESETS
+
     out: Path = Path("runs/pipeline")
     """Run directory: recordings, checkpoints, every service's config and log, the report."""
 
@@ -201,8 +217,18 @@ class PipelineConfig:
     train_seed: int = 0
     """Seed of the demonstration episodes."""
 
-    eval_seed: int = 1000
-    """Seed of the evaluation episodes (distinct from the training seed: unseen start poses)."""
+    eval_seed: int = 2000
+    """Seed of the evaluation episodes: unseen start poses, distinct from every training seed (the
+    demonstrations' --train-seed, the shipped PPO experts' 1000, the BC seeds 0..N-1)."""
+
+    bc_seeds: int = 3
+    """Students trained per setting on the same demonstrations, with BC seeds 0..N-1 (weight initialisation,
+    batch order, held-out episodes); the report gives each seed's success, the mean and the spread."""
+
+    preset: str = field(default="none", metadata=opt(choices=tuple(PIPELINE_PRESETS)))
+    """Defaults for a whole experiment, below --config and the options given: none | paper-scale (the
+    authors' data size with sampled expert actions, 100 evaluation episodes, 5 BC seeds; docs/evaluation.md
+    gives its time)."""
 
     expert_policy: str = field(default="ppo", metadata=opt(choices=EXPERT_POLICIES))
     """Expert giving the demonstrations: ppo (the paper's, checkpoint in the repo) | pursuit | scripted."""
@@ -237,9 +263,14 @@ class PipelineConfig:
 
     def __post_init__(self) -> None:
         check_ints(self, 0, "num_envs", "train_seed", "eval_seed")
-        check_ints(self, 1, "train_episodes", "eval_episodes", "num_workers", "epochs")
+        check_ints(self, 1, "train_episodes", "eval_episodes", "num_workers", "epochs", "bc_seeds")
         if self.train_seed == self.eval_seed:
             raise ValueError(f"eval_seed must differ from train_seed (unseen episodes), got {self.eval_seed!r}")
+        if self.eval_seed < self.bc_seeds:
+            raise ValueError(
+                f"eval_seed must differ from every BC seed (0..{self.bc_seeds - 1}), got {self.eval_seed!r}"
+            )
+        check_choice("preset", self.preset, tuple(PIPELINE_PRESETS))
         check_choice("profile", self.profile, PROFILE_NAMES)
         check_choice("expert_policy", self.expert_policy, EXPERT_POLICIES)
         check_choice("expert_actions", self.expert_actions, EXPERT_ACTIONS)

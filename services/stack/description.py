@@ -230,9 +230,16 @@ def reencode(
 
 
 def train(
-    name: str, data: list[str], out: str | Path, epochs: int, model: str | None, profile: str, prompt_style: str
+    name: str,
+    data: list[str],
+    out: str | Path,
+    epochs: int,
+    model: str | None,
+    profile: str,
+    prompt_style: str,
+    seed: int = 0,
 ) -> Service:
-    """`vlnav learner train`: BC from recordings to a checkpoint directory."""
+    """`vlnav learner train`: BC from recordings to a checkpoint directory (``seed``: the BC seed)."""
     from services.learner.config import OfflineConfig
 
     return Service(
@@ -244,6 +251,7 @@ def train(
             encoder_model=model,
             profile=profile,
             prompt_style=prompt_style,
+            seed=seed,
             progress=False,
         ),
     )

@@ -15,19 +15,20 @@ import logging
 import re
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Mapping
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
+from common import fingerprint
 from common.cli import to_dict
-from common.errors import RuntimeFailure
+from common.errors import RuntimeFailure, UserError
 from common.machine import describe
 from common.task import get_profile
 from common.vocab import EmbeddingKind, PromptStyle
 from services.evaluator.service import EpisodeCollector, EvaluationError
 from services.stack import description
-from services.stack.config import EvalConfig, PipelineConfig
+from services.stack.config import DETERMINISTIC_ROWS, EvalConfig, PipelineConfig
 from services.stack.evaluate import evaluate
 from services.stack.launcher import Launcher, LaunchError, hub_session
 
@@ -109,7 +110,12 @@ class Pipeline:
 
     # --- the stages -------------------------------------------------------------------------------
 
+    @property
+    def expert_label(self) -> str:
+        return f"expert ({self.cfg.expert_policy})"
+
     def execute(self) -> dict[str, Path]:
+        check_expert_seed(self.cfg)
         self.out.mkdir(parents=True, exist_ok=True)
         t0 = time.monotonic()
         variants = [PAPER_VARIANT, *(CONTROLS if self.cfg.controls else ())]
@@ -120,9 +126,10 @@ class Pipeline:
             self.launcher.stop()  # encoder(s), expert: each evaluation below starts what it needs
             for v in variants:
                 self.train(v, demos[v.prompt_style])
-            self.results[f"expert ({self.cfg.expert_policy})"] = self.evaluate_expert()
+            self.results[self.expert_label] = self.evaluate_expert()
             for v in variants:
-                self.results[v.label] = self.evaluate_student(v)
+                for seed in range(self.cfg.bc_seeds):
+                    self.results[student_label(v, seed)] = self.evaluate_student(v, seed)
         wall = time.monotonic() - t0
         return self.report(wall)
 
@@ -193,20 +200,31 @@ class Pipeline:
             with self.ui.stage(f"re-encode demos: {v.short}"):
                 files = [str(p) for p in sorted(demos.glob("*.mcap"))]
                 self._job(description.reencode(f"reencode-{slug}", files, data, model, v.kind, self.cfg.deterministic))
-        ckpt_dir = self.out / f"bc-{slug}"
-        with self.ui.stage(f"train BC {v.short}"):
-            self._job(
-                description.train(
-                    f"train-{slug}", [str(data)], ckpt_dir, self.cfg.epochs, model, self.cfg.profile, v.prompt_style
+        for seed in range(self.cfg.bc_seeds):
+            ckpt_dir = self.out / f"bc-{slug}" / f"seed{seed}"
+            with self.ui.stage(f"train BC {v.short} seed {seed}"):
+                self._job(
+                    description.train(
+                        f"train-{slug}-seed{seed}",
+                        [str(data)],
+                        ckpt_dir,
+                        self.cfg.epochs,
+                        model,
+                        self.cfg.profile,
+                        v.prompt_style,
+                        seed=seed,
+                    )
                 )
-            )
-        self.trained[v.label] = {
-            "checkpoint": str(ckpt_dir),
-            "data": str(data),
-            "kind": v.kind,
-            "prompt_style": v.prompt_style,
-            "model": model,
-        }
+            self.trained[student_label(v, seed)] = {
+                "setting": v.label,
+                "seed": seed,
+                "checkpoint": str(ckpt_dir),
+                "data": str(data),
+                "kind": v.kind,
+                "prompt_style": v.prompt_style,
+                "model": model,
+                **_checkpoint_facts(ckpt_dir),
+            }
 
     def _eval_config(self, name: str, driver: str, **settings: Any) -> EvalConfig:
         """An embedded evaluation of this pipeline: its seed, episodes, profile, workers and deadline."""
@@ -233,38 +251,64 @@ class Pipeline:
         with self.ui.stage("evaluate expert", cfg.eval_episodes) as update:
             return self._evaluate(ecfg, update)
 
-    def evaluate_student(self, v: Variant) -> list[dict[str, Any]]:
+    def evaluate_student(self, v: Variant, seed: int) -> list[dict[str, Any]]:
         cfg = self.cfg
         ecfg = self._eval_config(
-            _slug(v),
+            f"{_slug(v)}-seed{seed}",
             "student",
             prompt_style=v.prompt_style,
-            checkpoint=Path(self.trained[v.label]["checkpoint"]),
+            checkpoint=Path(self.trained[student_label(v, seed)]["checkpoint"]),
             model=v.model or cfg.model,
             embedding_kind=v.kind,
         )
-        with self.ui.stage(f"evaluate student {v.short}", cfg.eval_episodes) as update:
+        with self.ui.stage(f"evaluate student {v.short} seed {seed}", cfg.eval_episodes) as update:
             return self._evaluate(ecfg, update)
 
     def report(self, wall_s: float) -> dict[str, Path]:
         from services.evaluator import report as report_mod
 
-        meta = pipeline_meta(self.cfg)
+        cfg = self.cfg
+        variants = [PAPER_VARIANT, *(CONTROLS if cfg.controls else ())]
         results = {k: v for k, v in self.results.items() if not k.startswith("expert demonstrations")}
-        history = Path(self.trained[PAPER_VARIANT.label]["checkpoint"]) / "bc_loss.csv"
+        groups = {v.label: [student_label(v, s) for s in range(cfg.bc_seeds)] for v in variants}
+        # The claims rest on the student against each control, and on each setting against the expert.
+        comparisons = [(PAPER_VARIANT.label, c.label) for c in variants[1:]]
+        comparisons += [(v.label, self.expert_label) for v in variants]
+        histories = {
+            lab: Path(t["checkpoint"]) / "bc_loss.csv"
+            for lab, t in self.trained.items()
+            if t["setting"] == PAPER_VARIANT.label and (Path(t["checkpoint"]) / "bc_loss.csv").is_file()
+        }
         demos = {k: _demo_summary(v) for k, v in self.results.items() if k.startswith("expert demonstrations")}
+        prints = {
+            "demonstrations": {
+                f"{t['setting']} ({Path(t['data']).name})": t["data_sha256"]
+                for t in self.trained.values()
+                if t["seed"] == 0 and t.get("data_sha256")
+            },
+            "checkpoints": {lab: t["weights_sha256"] for lab, t in self.trained.items()},
+        }
         extras = {
             "wall_time_s": round(wall_s, 1),
-            "stage_times_s": dict(self.ui.times),
             "bus_run": self.run,
+            "stage_times_s": dict(self.ui.times),
             "demonstrations": demos,
             "students": self.trained,
-            "pipeline_config": to_dict(self.cfg),
+            "pipeline_config": to_dict(cfg),
         }
         if self.notes:
             extras["notes"] = list(self.notes)
+        meta = pipeline_meta(cfg, demos, self.trained)
         paths = report_mod.write_report(
-            self.out, results, meta, bc_history_csv=history if history.is_file() else None, extras=extras
+            self.out,
+            results,
+            meta,
+            extras=extras,
+            expert_label=self.expert_label,
+            groups=groups,
+            comparisons=comparisons,
+            bc_histories=histories,
+            fingerprints=prints,
         )
         (self.out / "pipeline.json").write_text(
             json.dumps({"report": {k: str(p) for k, p in paths.items()}, **extras}, indent=2, default=str)
@@ -289,6 +333,49 @@ class Pipeline:
             raise PipelineError(str(exc)) from None
 
 
+def student_label(v: Variant, seed: int) -> str:
+    """The report's label of one trained student: its setting and BC seed."""
+    return f"{v.label} · seed {seed}"
+
+
+def check_expert_seed(cfg: PipelineConfig) -> None:
+    """A UserError when the evaluation seed is the PPO expert's training seed: its training episodes would be
+    the evaluation episodes (the sidecar JSON of the checkpoint records the seed)."""
+    if cfg.expert_policy != "ppo":
+        return
+    from services.expert.config import default_checkpoint
+
+    sidecar = Path(cfg.expert_checkpoint or default_checkpoint(cfg.profile)).with_suffix(".json")
+    try:
+        seed = json.loads(sidecar.read_text())["train"]["seed"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return  # no record of it: nothing to check against
+    if seed == cfg.eval_seed:
+        raise UserError(
+            f"--eval-seed {cfg.eval_seed} is the seed the PPO expert was trained on ({sidecar.name}): "
+            "choose another, so that evaluation episodes are unseen"
+        )
+
+
+def _checkpoint_facts(ckpt_dir: Path) -> dict[str, Any]:
+    """Fingerprints and training outcome of a BC checkpoint (its weights file and config.json)."""
+    facts: dict[str, Any] = {"weights_sha256": fingerprint.of_file(ckpt_dir / "model.safetensors")}
+    try:
+        data = json.loads((ckpt_dir / "config.json").read_text()).get("training_data", {})
+    except (OSError, ValueError):
+        return facts
+    recipe = dict(data.get("config", {}))
+    recipe["gradient_steps"] = data.get("gradient_steps")
+    facts.update(
+        data_sha256=data.get("data_sha256"),
+        best_epoch=data.get("best_epoch"),
+        val_loss=data.get("val_loss"),
+        train_loss=data.get("train_loss"),
+        recipe=recipe,
+    )
+    return facts
+
+
 def _slug(v: Variant) -> str:
     model = re.sub(r"[^A-Za-z0-9_.\-]", "_", v.model) + "-" if v.model else ""
     return f"{model}{v.kind}-{v.prompt_style}"
@@ -307,9 +394,26 @@ def _demo_summary(records: list[dict[str, Any]]) -> dict[str, Any]:
     }
 
 
-def pipeline_meta(cfg: PipelineConfig) -> dict[str, Any]:
+AUTHORS_TRANSITIONS = 156_672
+"""Transitions the authors recorded for BC (reference-code.md): sampled PPO actions over about 1,400 episodes."""
+
+
+def pipeline_meta(
+    cfg: PipelineConfig,
+    demos: Mapping[str, Mapping[str, Any]] | None = None,
+    trained: Mapping[str, Mapping[str, Any]] | None = None,
+) -> dict[str, Any]:
+    """The report's settings: every choice that decides the result, stated as the run made it."""
     from common import __version__
 
+    task = get_profile(cfg.profile)
+    unit = "deg of bearing" if task.direction_rule == "angle" else "m of sideways offset"
+    demos = demos or {}
+    spatial = demos.get("expert demonstrations (spatial)", {})
+    trained = trained or {}
+    first = next(iter(trained.values()), {})
+    recipe = first.get("recipe", {})
+    call_rows = DETERMINISTIC_ROWS if cfg.deterministic else 0
     return {
         "encoder_model": cfg.model,
         "is_tiny": cfg.model.startswith("tiny-"),
@@ -321,11 +425,43 @@ def pipeline_meta(cfg: PipelineConfig) -> dict[str, Any]:
         "vlnav_version": __version__,
         "date": time.strftime("%Y-%m-%d %H:%M:%S"),
         "machine": describe(),
-        "train_seed": cfg.train_seed,
+        "instruction update": str(task.instruction_update),
+        "direction rule": f"{task.direction_rule}: 'ahead' within ±{task.direction_threshold:g} {unit}",
+        "success": f"robot centre within {task.success_radius_m:g} m of the target's centre (planar)",
+        "step limit": f"{task.max_steps} policy steps at {task.policy_rate_hz:g} Hz",
+        "wrong sphere ends the episode": task.wrong_sphere_ends,
         "expert": cfg.expert_policy,
         "expert actions": cfg.expert_actions if cfg.expert_policy == "ppo" else "deterministic",
-        "instruction update": str(get_profile(cfg.profile).instruction_update),
-        "wrong sphere ends the episode": get_profile(cfg.profile).wrong_sphere_ends,
+        "demonstrations": (
+            f"{cfg.train_episodes} episodes, {spatial.get('steps_total', '?')} transitions (seed {cfg.train_seed}); "
+            f"the authors: {AUTHORS_TRANSITIONS:,} sampled transitions, about 1,400 episodes"
+        ),
+        "BC recipe": _recipe_text(cfg, recipe),
+        "BC seeds": f"{cfg.bc_seeds} (0..{cfg.bc_seeds - 1}) per setting",
+        "encoder input": _encoder_input(cfg.model),
+        "encoder batching": (
+            f"deterministic: every model call padded to {call_rows} rows" if call_rows else "dynamic (arrival order)"
+        ),
         "sim workers x envs": f"{cfg.num_workers} x {cfg.num_envs or 'auto'}",
-        "bc epochs": cfg.epochs,
     }
+
+
+def _recipe_text(cfg: PipelineConfig, recipe: Mapping[str, Any]) -> str:
+    if not recipe:
+        return f"{cfg.epochs} epochs"
+    hidden = ",".join(str(h) for h in recipe.get("hidden_sizes", [])) or "linear"
+    return (
+        f"MLP {hidden}, Adam lr {recipe.get('lr')} ({recipe.get('lr_schedule')}), batch {recipe.get('batch_size')}, "
+        f"{cfg.epochs} epochs = {recipe.get('gradient_steps', '?')} gradient steps, standardised inputs: "
+        f"{recipe.get('standardize')}, {100 * float(recipe.get('val_fraction', 0)):.0f} % of episodes held out "
+        "(the epoch of lowest validation loss kept)"
+    )
+
+
+def _encoder_input(model: str) -> str:
+    from services.encoder.tiny import TINY_SPECS
+
+    spec = TINY_SPECS.get(model)
+    if spec is not None:
+        return f"{spec.image_size_px} px (resized from the 256 px camera)"
+    return "the model processor's size (resized from the 256 px camera)"

@@ -37,24 +37,79 @@ def test_evaluation_report(tmp_path):
         {"expert (pursuit)": expert, "student (joint, spatial)": student},
         meta(),
         bc_history_csv=csv,
-        extras={"wall_s": 12.5},
+        extras={"wall_s": 12.5, "stage_times_s": {"train": 3.0}},
     )
     for key in ("report_md", "report_json", "success_png", "cumulative_reward_png", "steps_hist_png", "bc_loss_png"):
         assert paths[key].is_file() and paths[key].stat().st_size > 0
     md = paths["report_md"].read_text()
     assert "tiny RANDOM-WEIGHT" in md and "tiny-siglip" in md
     assert "75.0 [53.1, 88.8]" in md  # student 15/20 with Wilson interval
-    assert "100.0" in md and "74.0" in md  # the paper's expert and SigLIP rows
+    # tiny-siglip is not the paper's model: the paper's table stands apart, no "beside" table.
+    assert "The paper's figures (not comparable with ours)" in md and "Ours beside the paper" not in md
+    assert "| train | 3 |" in md and "```json" not in md  # a flat extra is a table, not a JSON dump
     doc = json.loads(paths["report_json"].read_text())
-    assert doc["policies"]["student (joint, spatial)"]["paper_row"] == "bc_siglip"
-    assert doc["paired"]["student (joint, spatial)"]["only_b"] == 5
+    assert doc["settings"]["student (joint, spatial)"]["paper_row"] == "bc_siglip"
+    assert doc["comparisons"]["student (joint, spatial) vs expert (pursuit)"]["only_b"] == 5
+    printed = doc["fingerprints"]["episode outcomes"]["student (joint, spatial)"]
+    assert len(printed) == 64 and printed[:12] in md
+
+
+def test_paper_numbers_stand_beside_ours_only_for_the_papers_model(tmp_path):
+    recs = [rec(i) for i in range(5)]
+    results = {"expert": recs, "student (joint)": recs}
+    m = meta(encoder_model="google/siglip-so400m-patch14-384", is_tiny=False, eval_episodes=5)
+    md = report.write_report(tmp_path / "a", results, m)["report_md"].read_text()
+    assert "Ours beside the paper" in md and "74.0" in md
+    m = meta(encoder_model="sim-siglip", is_tiny=False, eval_episodes=5)
+    md = report.write_report(tmp_path / "b", results, m)["report_md"].read_text()
+    assert "Ours beside the paper" not in md and "is not one of the paper's models" in md
+
+
+def test_seeds_are_grouped_and_compared_pooled(tmp_path):
+    expert = [rec(i) for i in range(10)]
+    # Two seeds of a student (6/10 and 8/10) and of a control (2/10 and 3/10), on the same episodes.
+    student = [[rec(i, "success" if i < k else "timeout") for i in range(10)] for k in (6, 8)]
+    control = [[rec(i, "success" if i < k else "timeout") for i in range(10)] for k in (2, 3)]
+    results = {"expert": expert}
+    results |= {f"student · seed {j}": r for j, r in enumerate(student)}
+    results |= {f"control · seed {j}": r for j, r in enumerate(control)}
+    paths = report.write_report(
+        tmp_path,
+        results,
+        meta(eval_episodes=10),
+        groups={
+            "student": ["student · seed 0", "student · seed 1"],
+            "control": ["control · seed 0", "control · seed 1"],
+        },
+        comparisons=[("student", "control"), ("student", "expert")],
+    )
+    doc = json.loads(paths["report_json"].read_text())
+    seeds = doc["settings"]["student"]["seeds"]
+    assert seeds["rates"] == [0.6, 0.8] and seeds["successes"] == 14 and seeds["n"] == 20
+    assert seeds["mean"] == pytest.approx(0.7) and seeds["std"] == pytest.approx(0.1414, abs=1e-4)
+    cmp = doc["comparisons"]["student vs control"]
+    # Seed k against seed k: (6 vs 2) gives 4 discordant, (8 vs 3) gives 5, all for the student.
+    assert (cmp["n"], cmp["only_a"], cmp["only_b"], cmp["runs"]) == (20, 9, 0, 2)
+    assert cmp["mcnemar_p"] == pytest.approx(2 / 2**9)
+    vs_expert = doc["comparisons"]["student vs expert"]
+    assert (vs_expert["n"], vs_expert["only_b"]) == (20, 6)  # the expert's one run is set against each seed
+    md = paths["report_md"].read_text()
+    assert "6/10 / 8/10" in md and "70.0 ± 14.1 (60–80)" in md
+
+
+def test_bad_groups_and_comparisons_rejected(tmp_path):
+    recs = [rec(i) for i in range(3)]
+    with pytest.raises(report.ReportInputError, match="no results"):
+        report.write_report(tmp_path, {"a": recs}, meta(eval_episodes=3), groups={"g": ["a", "b"]})
+    with pytest.raises(report.ReportInputError, match="not a setting"):
+        report.write_report(tmp_path, {"a": recs}, meta(eval_episodes=3), comparisons=[("a", "zz")])
 
 
 def test_controls_do_not_match_paper_rows(tmp_path):
     recs = [rec(i) for i in range(5)]
     paths = report.write_report(tmp_path, {"expert": recs, "student (text-only)": recs}, meta(eval_episodes=5))
     doc = json.loads(paths["report_json"].read_text())
-    assert doc["policies"]["student (text-only)"]["paper_row"] is None
+    assert doc["settings"]["student (text-only)"]["paper_row"] is None
 
 
 def test_bad_meta_rejected(tmp_path):
