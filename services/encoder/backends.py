@@ -26,6 +26,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from common.errors import RuntimeFailure, UserError
+from common.fixed_calls import deterministic_torch
 from common.vocab import EMBEDDING_KINDS
 from services.encoder import tiny
 from services.encoder.config import GRAPHS, PREPROCESS, check_choice, check_device
@@ -632,6 +633,8 @@ def load_encoder(
     if source.family == "vilt" and kind != "joint":
         raise UserError(f"ViLT fuses image and text in one stream: only kind='joint' exists, got {kind!r}")
     device = resolve_device(device)
+    if call_rows:
+        deterministic_torch(device)
     torch_dtype = resolve_dtype(dtype, device)
     if source.path is None:
         net, processor = build_random_siglip(so400m_config(), device, torch_dtype)
