@@ -24,6 +24,7 @@ from torch import nn
 
 from common import fingerprint
 from common.errors import UserError
+from common.fixed_calls import deterministic_torch
 from common.progress import track
 from services.learner.config import BCTrainConfig, OfflineConfig
 from services.learner.model import ACTION_DIM, BCPolicy
@@ -134,6 +135,7 @@ def train_bc(
     )
 
     device = torch.device(cfg.device)
+    deterministic_torch(str(device))  # a GPU's kernels too: a seed's student repeats bit for bit
     # A private RNG stream: the caller's global torch RNG state is left as it was.
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(cfg.seed)
