@@ -268,10 +268,28 @@ def open_session(cfg: BusConfig) -> Iterator[zenoh.Session]:
                 )
                 said = True
             time.sleep(0.25)
+    if cfg.mode == "peer" and cfg.connect_endpoints():
+        _wait_connected(session, min(cfg.connect_timeout_s, PEER_CONNECT_WAIT_S))
     try:
         yield session
     finally:
         session.close()
+
+
+PEER_CONNECT_WAIT_S = 5.0
+"""How long a peer's open waits for its first link: zenoh returns a peer's session before it has connected."""
+
+
+def _wait_connected(session: zenoh.Session, timeout_s: float) -> bool:
+    """Wait until the session has a link to a peer or router: what a service checks or declares right after
+    open (a duplicate id, its token) must reach the others."""
+    deadline = time.monotonic() + timeout_s
+    while not (list(session.info.peers_zid()) or list(session.info.routers_zid())):
+        if time.monotonic() >= deadline:
+            log.warning("no peer or router connected after %.0f s; carrying on", timeout_s)
+            return False
+        time.sleep(0.01)
+    return True
 
 
 def explain_refusal(cfg: BusConfig, exc: Exception) -> str:

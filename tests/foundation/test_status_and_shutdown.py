@@ -97,3 +97,42 @@ def test_bad_bus_settings_are_clear_errors() -> None:
     assert proc.returncode != 0 and "endpoint must look like" in proc.stderr
     proc = vlnav("status", "--mode", "hovercraft", check=False)
     assert proc.returncode != 0 and "bus mode must be one of" in proc.stderr
+
+
+def test_status_survives_every_odd_info_reply(endpoint: str, start_service) -> None:
+    """Foreign processes answering info keys with non-JSON, JSON of another shape, or another's identity:
+    each shows as unreadable on its own row, the real service is listed whole, and the table is compact."""
+    start_service("router", "--listen", endpoint, "--run", "odd")
+    odd = {
+        "notjson": b"\xff\xfe not json",
+        "list": b"[1, 2, 3]",
+        "number": b"42",
+        "shape": json.dumps({"service": "probe", "id": "shape", "pid": "twelve"}).encode(),
+        "liar": json.dumps(
+            {"service": "probe", "id": "p0", "run": "odd", "host": "h", "pid": 1, "started": "s", "version": "v"}
+        ).encode(),
+    }
+    cfg = bus.BusConfig(mode="client", connect=(endpoint,))
+    with bus.open_session(cfg) as session:
+        declared = []
+        for ident, body in odd.items():
+            key = f"vlnav/odd/info/probe/{ident}"
+            declared.append(session.declare_queryable(key, lambda q, k=key, b=body: q.reply(k, b)))
+            declared.append(session.liveliness().declare_token(f"vlnav/odd/alive/probe/{ident}"))
+        big = {f"counter_{i}": i for i in range(40)} | {"zero": 0, "nested": {"a": [1, 2, 3]}}
+        real = bus.Presence(session, "odd", "probe", "p0", stats=lambda: big)
+        try:
+            rows = {
+                r["id"]: r for r in json.loads(vlnav("status", "--run", "odd", "--json", "--connect", endpoint).stdout)
+            }
+            assert rows["p0"]["stats"] == big  # whole stats, zeros included
+            for ident in ("notjson", "list", "number", "shape", "liar"):
+                assert rows[ident]["health"].startswith("unreadable info reply"), rows[ident]
+            assert "names odd/probe/p0" in rows["liar"]["health"]
+            table = vlnav("status", "--run", "odd", "--connect", endpoint).stdout
+            assert "probe/p0: counter_0=0" in table and "zero=0" in table and "nested={a:[1,2,3]}" in table
+            assert "probe/list: ! unreadable info reply: a JSON list" in table
+        finally:
+            real.close()
+            for d in declared:
+                d.undeclare()
