@@ -146,9 +146,27 @@ def test_tls_with_password_between_real_processes(pki, tmp_path):
             "untrusted CA": status(wrong_ca, f"tls/localhost:{port}", "sec"),
             "plain tcp": status(None, f"tcp/127.0.0.1:{port}", "sec"),
         }
+        says = {
+            "wrong password": "the router does not accept user 'alice' with this password",
+            "no credentials": "the router demands a user and password and this config presents none",
+            "untrusted CA": "TLS refused: the router's certificate does not verify",
+            "plain tcp": "the router speaks TLS there: connect to tls/127.0.0.1",
+        }
         for why, done in refused.items():
             assert done.returncode != 0, f"{why}: a session opened: {done.stdout}"
             assert "cannot open a zenoh client session" in done.stderr, (why, done.stderr)
+            assert says[why] in done.stderr and len(done.stderr.strip().splitlines()) == 1, (why, done.stderr)
+        nothing = status(good, bus.free_tcp_endpoint().replace("tcp/", "tls/"), "sec")
+        assert "unreachable: nothing listens there (connection refused)" in nothing.stderr, nothing.stderr
+        log = (tmp_path / "router.log").read_text()
+        for line in (
+            "refused a connection from 127.0.0.1:",
+            "wrong user or password",
+            "no user/password presented",
+            "not TLS: a plain tcp/ client on a tls/ listener",
+            "TLS handshake failed",
+        ):
+            assert line in log, (line, log)
         # The name check: the certificate covers localhost and 127.0.0.1, not other names of the host.
         assert services_seen(status(good, f"tls/127.0.0.1:{port}", "sec")) == ["router/0"]
     finally:
@@ -178,7 +196,8 @@ def test_mutual_tls_needs_a_client_certificate(pki, tmp_path):
     try:
         router.wait_up(tmp_path / "router.log")
         assert services_seen(status(with_cert, f"tls/localhost:{port}", "mtls")) == ["router/0"]
-        assert status(no_cert, f"tls/localhost:{port}", "mtls").returncode != 0
+        done = status(no_cert, f"tls/localhost:{port}", "mtls")
+        assert done.returncode != 0 and "TLS refused" in done.stderr, done.stderr
     finally:
         assert router.stop() == 0
 
