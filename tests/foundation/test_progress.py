@@ -144,3 +144,21 @@ def test_library_warnings_are_quiet_unless_verbose():
         quiet_library_warnings(verbose=True)
         warnings.warn_explicit("old API", DeprecationWarning, "lib.py", 2, module="transformers.utils")
         assert [str(w.message) for w in seen][-1] == "old API"
+
+
+def test_the_launcher_relays_a_jobs_progress_lines(tmp_path):
+    from services.bench.learner import synthetic
+    from services.learner.config import OfflineConfig
+    from services.stack.description import Service
+    from services.stack.launcher import Launcher
+
+    X, Y, episodes = synthetic(4000, 16, seed=3, steps_per_episode=40)
+    np.savez(tmp_path / "d.npz", emb=X, actions=Y, episodes=episodes, model=np.array("tiny-siglip"))
+    job = Service("train", OfflineConfig(data=(tmp_path / "d.npz",), out=tmp_path / "ck", epochs=8, batch_size=16))
+    seen: list[str] = []
+    with Launcher(tmp_path / "logs", hub="tcp/127.0.0.1:9", env={"VLNAV_PROGRESS_INTERVAL_S": "0.1"}) as launcher:
+        launcher.run_job(job, 300, progress=seen.append)
+    assert seen and all(line.startswith("bc training: ") for line in seen)
+    assert len(set(seen)) == len(seen)  # each new line once
+    log = (tmp_path / "logs" / "train.log").read_text()
+    assert seen[-1] in log and "progress bc training: done" in log
