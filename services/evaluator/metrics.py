@@ -311,13 +311,17 @@ def paired_comparison(
             counts["only_b"] += 1
         else:
             counts["neither"] += 1
-    n = len(a)
-    rate_a = (counts["both"] + counts["only_a"]) / n
-    rate_b = (counts["both"] + counts["only_b"]) / n
     mean_a = float(np.mean(steps_a)) if steps_a else None
     mean_b = float(np.mean(steps_b)) if steps_b else None
+    return _paired_result({"n": len(a), **counts}, mean_a, mean_b)
+
+
+def _paired_result(counts: Mapping[str, int], mean_a: float | None, mean_b: float | None) -> dict[str, Any]:
+    """Rates, difference, McNemar p and steps of paired counts (n, both, only_a, only_b, neither)."""
+    n = counts["n"]
+    rate_a = (counts["both"] + counts["only_a"]) / n
+    rate_b = (counts["both"] + counts["only_b"]) / n
     return {
-        "n": n,
         **counts,
         "success_rate_a": rate_a,
         "success_rate_b": rate_b,
@@ -337,36 +341,23 @@ def pooled_paired_comparison(
 ) -> dict[str, Any]:
     """:func:`paired_comparison` of several (a, b) runs on the same episodes, pooled: e.g. the student of
     BC seed k against its control of seed k, for every k. The discordant counts are summed and tested with
-    one exact McNemar test (each pair of runs is an independent draw of students, so the pooled pairs are
-    independent given the episodes); ``per_pair`` keeps each pair's own comparison.
+    one exact McNemar test. The same episodes recur once per pair of runs, so pooled pairs are not fully
+    independent (a hard episode counts once per seed): read the pooled p beside ``per_pair_p``, each pair's
+    own test, which is the conservative view.
     """
     if not pairs:
         raise PairingError("a pooled comparison needs at least one pair of runs")
     each = [paired_comparison(a, b, **kwargs) for a, b in pairs]
     counts = {k: sum(p[k] for p in each) for k in ("n", "both", "only_a", "only_b", "neither")}
-    n = counts["n"]
-    rate_a = (counts["both"] + counts["only_a"]) / n
-    rate_b = (counts["both"] + counts["only_b"]) / n
     both = [p["steps_both"] for p in each if p["steps_both"]["n_both"]]
 
     def mean_of(key: str) -> float | None:
         total = sum(s["n_both"] for s in both)
         return sum(s[key] * s["n_both"] for s in both) / total if total else None
 
-    mean_a, mean_b = mean_of("mean_a"), mean_of("mean_b")
     return {
-        **counts,
+        **_paired_result(counts, mean_of("mean_a"), mean_of("mean_b")),
         "runs": len(each),
-        "success_rate_a": rate_a,
-        "success_rate_b": rate_b,
-        "difference": rate_a - rate_b,
-        "mcnemar_p": mcnemar_exact_p(counts["only_a"], counts["only_b"]),
-        "steps_both": {
-            "n_both": counts["both"],
-            "mean_a": mean_a,
-            "mean_b": mean_b,
-            "ratio": (mean_a / mean_b) if (mean_a is not None and mean_b) else None,
-        },
         "per_pair_p": [p["mcnemar_p"] for p in each],
     }
 

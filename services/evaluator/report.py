@@ -489,7 +489,9 @@ def _report_markdown(
             "Episodes matched by (seed, episode); with several BC seeds, seed k of one setting is paired with "
             "seed k of the other (a single-policy setting such as the expert with every seed), and the "
             "discordant pairs are pooled into one McNemar exact test. A small p says the two success rates "
-            "differ beyond chance on these episodes; the per-seed p values show whether every seed agrees.",
+            "differ beyond chance on these episodes. The episodes recur once per seed, so the pooled test "
+            "counts a hard episode once per seed: the per-seed p values, each seed's own test, are the "
+            "conservative view.",
             "",
         ]
         rows, errors = [], []
