@@ -243,6 +243,7 @@ class View:
         self._profiles_warned: set[str] = set()
         self._limited = RateLimitedLog(log)
         self._cam_cache: dict[str, Any] = {}
+        self._arena_dirty = False
         self.use_context(context)
 
     def use_context(self, context: Any) -> None:
@@ -339,6 +340,8 @@ class View:
         ts = _stamp(m.t_ns)
         rows = [r for r, e in enumerate(m.env_ids) if int(e) < self.cfg.max_envs_viewed]
         tracks = [self._track(worker, int(m.env_ids[r]), task, t) for r in rows]
+        if self._arena_dirty:
+            self._log_arena(t)
         for row, track in zip(rows, tracks, strict=True):
             name = track.name
             s = m.state[row]
@@ -465,6 +468,8 @@ class View:
         # A start comes before the episode's first observation: the scene shows the new target (and, for an
         # env not seen yet, the robot at its start pose) from the first moment on.
         track = self._track(worker, m.env_id, task, t)
+        if self._arena_dirty:
+            self._log_arena(t)
         track.episode, track.target, track.path, track.steps_since_path = m.episode, m.target, [], 0
         if track.pose is None:
             from common.arena import ROBOT_REST_Z_M
@@ -515,7 +520,7 @@ class View:
             track = self._tracks[(worker, env)] = _EnvTrack(
                 f"{worker}/{env}", (env * ENV_SPACING_M, -k * ENV_SPACING_M), task
             )
-            self._log_arena(t)  # the latest /arena message must hold every env's arena
+            self._arena_dirty = True  # the latest /arena message must hold every env's arena
         return track
 
     def _latch(self, t: int) -> None:
@@ -538,6 +543,7 @@ class View:
             _arena_entity(tr.task, f"{tr.name}/world", f"{tr.name}/arena", _stamp(t)) for tr in self._tracks.values()
         ]
         self._log("/arena", "scene", SceneUpdate(entities=entities), t)
+        self._arena_dirty = False
         self._latch_due = False
         self._last_latch_ns = t
 
