@@ -220,3 +220,32 @@ def test_a_checkpoint_whose_encoder_cannot_load_is_refused_before_any_service(te
     )
     assert proc.returncode == 2 and "tiny-sigclip" in proc.stderr, proc.stderr
     assert not (out / "logs").exists() or not list((out / "logs").glob("*.log"))
+
+
+def test_every_fact_of_the_checkpoint_settles_the_evaluation(text_demos, tmp_path):
+    from common.errors import UserError
+    from services.stack.config import EvalConfig
+
+    ck = tmp_path / "bc"
+    _train(text_demos, ck)
+    config = json.loads((ck / "config.json").read_text())
+    config.update(encoder_model_id="tiny-clip", task_profile="reference", prompt_style="color-only")
+    config["instruction_update"] = "step"  # the reference profile's rule
+    (ck / "config.json").write_text(json.dumps(config))
+    cfg = EvalConfig(checkpoint=ck)
+    assert (cfg.model, cfg.embedding_kind, cfg.profile, cfg.prompt_style) == (
+        "tiny-clip",
+        "text",
+        "reference",
+        "color-only",
+    )
+    assert EvalConfig(checkpoint=ck, model="tiny-clip", prompt_style="colour-only").prompt_style == "color-only"
+    with pytest.raises(UserError, match="--model tiny-siglip disagrees .* encoder 'tiny-clip'"):
+        EvalConfig(checkpoint=ck, model="tiny-siglip")
+    with pytest.raises(UserError, match="--profile paper disagrees .* task profile 'reference'"):
+        EvalConfig(checkpoint=ck, profile="paper")
+    assert EvalConfig(driver="expert", checkpoint=ck).profile == "paper"  # an expert has no checkpoint facts
+    config["task_profile"] = "paper"  # paper decides the words per episode, the checkpoint learnt per step
+    (ck / "config.json").write_text(json.dumps(config))
+    with pytest.raises(UserError, match="instruction_update 'step'"):
+        EvalConfig(checkpoint=ck)
