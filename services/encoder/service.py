@@ -124,7 +124,7 @@ def pull(
         if received is None:
             return None
         try:
-            obs = decode(received.payload, expect=ObsBatch)
+            obs = decode(received.payload, expect=ObsBatch, key=received.key)
             check_encodable(obs, encoder)
             # Preprocessing here, on the decoder thread, overlaps the model's call on the previous batch.
             prepared = encoder.prepare_images(obs.images) if obs.images is not None else None

@@ -96,7 +96,7 @@ class Actor:
         """The answer to one encoded batch (counted as received; an undecodable one is rejected)."""
         self.counters["received"] += 1
         try:
-            obs = decode(payload, expect=ObsBatch)
+            obs = decode(payload, expect=ObsBatch, key=key)
         except MessageError as exc:
             return self._reject(key, f"undecodable observation batch: {exc}")
         return self.answer_batch(key, obs)

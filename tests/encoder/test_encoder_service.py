@@ -91,6 +91,7 @@ def test_service_embeddings_equal_in_process_and_malformed_are_skipped(mesh: dic
     with bus.Inbox(session, keys.emb(RUN, "tw0")) as inbox:
         pub = bus.declare_publisher(session, keys.obs(RUN, "tw0", "enc-a"))
         pub.put(b"\x93not a vlnav message")
+        pub.put(obs_batch("tw7", 98, 2, rng).encode())  # a lying peer: the payload names another worker
         pub.put(obs_batch("tw0", 99, 2, rng, images=False).encode())  # valid obs, but nothing to encode
         for obs in sent:
             pub.put(obs.encode())
@@ -119,7 +120,7 @@ def test_service_embeddings_equal_in_process_and_malformed_are_skipped(mesh: dic
         assert emb.emb.dtype == np.float32 and emb.queue_ms >= 0
         np.testing.assert_allclose(emb.emb, reference.encode(obs.images, obs.instructions), atol=1e-5, rtol=0)
     stats = replica_stats(session, ("enc-a",))["enc-a"]
-    assert stats["malformed"] == 2 and "images" in stats["last_malformed"]
+    assert stats["malformed"] == 3 and "images" in stats["last_malformed"]
     assert stats["encoded_batches"] >= 4 and stats["model"] == "tiny-siglip" and stats["tiny"] is True
     assert sum(stats["batch_size_hist"].values()) == stats["model_calls"]
     assert stats["queue_ms"]["n"] >= 4

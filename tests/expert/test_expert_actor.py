@@ -32,18 +32,21 @@ def _obs_batch(
 def test_actor_core_answers_and_rejects() -> None:
     actor = Actor(ServeConfig(run="r", policy="pursuit"))
     obs = _obs_batch("r", "w1", 5, env_ids=[4, 0, 2])
-    reply = actor.answer("k", obs.encode())
+    key = keys.obs("r", "w1")
+    reply = actor.answer(key, obs.encode())
     assert reply is not None and reply.seq == 5 and reply.worker == "w1" and reply.actor == "expert"
     assert reply.env_ids.tolist() == [4, 0, 2] and reply.actions.shape == (3, 2)
     np.testing.assert_allclose(reply.actions, PursuitExpert(task_mod.get_profile("paper")).act(obs.state))
     stateless = _obs_batch("r", "w1", 6)
     stateless.state = stateless.state[:, :10]  # only the authors' 10 values, not our privileged fields
-    assert actor.answer("k", stateless.encode()) is None
-    assert actor.answer("k", b"\x00not msgpack") is None
+    assert actor.answer(key, stateless.encode()) is None
+    assert actor.answer(key, b"\x00not msgpack") is None
     unknown = _obs_batch("r", "w1", 7)
     unknown.profile = "no-such-profile"
-    assert actor.answer("k", unknown.encode()) is None
-    assert actor.counters == {"received": 4, "answered": 0, "rejected": 3, "rows": 3}
+    assert actor.answer(key, unknown.encode()) is None
+    # A batch whose payload names another worker than its key is refused (a lying peer).
+    assert actor.answer(keys.obs("r", "w9"), _obs_batch("r", "w1", 8).encode()) is None
+    assert actor.counters == {"received": 5, "answered": 0, "rejected": 4, "rows": 3}
 
 
 def test_serve_over_zenoh(endpoint: str, start_service) -> None:
