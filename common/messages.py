@@ -411,6 +411,9 @@ class EpisodeEvent(Message):
     straight_line: float = 0.0
     final_distance: float = 0.0
     t_ns: int = field(default_factory=now_ns)
+    instruction_update: str | None = None
+    """When the episode's instruction was decided (the worker's task field, overrides included): "episode",
+    "step" or a step count as text; None from senders that do not say."""
 
     KIND: ClassVar[str] = "episode"
     SPEC: ClassVar[dict[str, Any]] = {
@@ -432,6 +435,7 @@ class EpisodeEvent(Message):
         "straight_line": "float",
         "final_distance": "float",
         "t_ns": "int",
+        "instruction_update": "str?",
     }
 
     def validate(self) -> None:
@@ -443,13 +447,23 @@ class EpisodeEvent(Message):
             raise MessageError(f"episode.start_pose: expected [x, y, yaw], got {self.start_pose!r}")
         if self.steps < 0 or self.episode < 0:
             raise MessageError("episode: steps and episode must be >= 0")
+        update = self.instruction_update
+        if update is not None and update not in ("episode", "step") and not (update.isdigit() and int(update) > 0):
+            raise MessageError(f"episode.instruction_update: expected episode|step|K (K >= 1), got {update!r}")
         for name in ("ret", "path_length", "straight_line", "final_distance"):
             if not math.isfinite(getattr(self, name)):
                 raise MessageError(f"episode.{name}: not finite")
 
     @classmethod
     def from_summary(
-        cls, run: str, worker: str, event: str, summary: dict[str, Any], driver: str, profile: str
+        cls,
+        run: str,
+        worker: str,
+        event: str,
+        summary: dict[str, Any],
+        driver: str,
+        profile: str,
+        instruction_update: str | int | None = None,
     ) -> EpisodeEvent:
         """The start or end event of an episode from its env's ``episode_summary`` (common/env.py): a start
         carries the start and the straight-line distance, an end the outcome and the statistics too."""
@@ -472,6 +486,7 @@ class EpisodeEvent(Message):
             path_length=summary["path_length"] if end else 0.0,
             straight_line=summary["straight_line"],
             final_distance=summary["final_distance"] if end else summary["straight_line"],
+            instruction_update=None if instruction_update is None else str(instruction_update),
         )
 
     def to_record(self) -> dict[str, Any]:

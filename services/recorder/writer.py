@@ -240,6 +240,8 @@ class View:
         self._acts_seen: collections.OrderedDict[tuple[str, str, int], None] = collections.OrderedDict()
         self._held: collections.OrderedDict[tuple[str, str, int], tuple[str, ActBatch, int]] = collections.OrderedDict()
         self._events_seen: set[tuple[str, int, int, str]] = set()
+        self.tasks: dict[str, dict[str, str | None]] = {}
+        """Per sim worker: its task profile and instruction rule, as its episode events state them."""
         self._profiles_warned: set[str] = set()
         self._limited = RateLimitedLog(log)
         self._cam_cache: dict[str, Any] = {}
@@ -451,6 +453,7 @@ class View:
             self._reject(key, f"duplicate_{m.event}", f"episode {m.episode} env {m.env_id} {m.event} again", -1, t)
             return
         self._events_seen.add(seen)
+        self.tasks[worker] = {"profile": m.profile, "instruction_update": m.instruction_update}
         body = {name: getattr(m, name) for name in messages.fields_of(EpisodeEvent)}
         self._log("/episodes", "json:episode", {k: v for k, v in body.items() if v is not None}, t)
         name = f"{worker}/{m.env_id}"
@@ -932,6 +935,9 @@ class Recording(Closing):
                 "config": json.dumps(asdict(self.cfg)),
             },
         )
+        if self.view.tasks:
+            # What decides a recording's instructions, for readers that never saw the run (docs/recording.md).
+            self._writer.write_metadata("vlnav.task", {w: json.dumps(t) for w, t in sorted(self.view.tasks.items())})
         for name, record in self.extra_metadata.items():
             self._writer.write_metadata(name, record)
         self._writer.close()

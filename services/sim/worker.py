@@ -208,7 +208,15 @@ class SimWorker:
         return self._event("start", self.env.episode_summary(env_id))
 
     def _event(self, kind: str, summary: dict[str, Any]) -> EpisodeEvent:
-        return EpisodeEvent.from_summary(self.cfg.run, self.cfg.ident, kind, summary, self.cfg.driver, self.task.name)
+        return EpisodeEvent.from_summary(
+            self.cfg.run,
+            self.cfg.ident,
+            kind,
+            summary,
+            self.cfg.driver,
+            self.task.name,
+            self.task.instruction_update,
+        )
 
 
 def _episode_source(cfg: SimConfig) -> Iterator[int]:

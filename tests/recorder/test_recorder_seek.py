@@ -269,8 +269,11 @@ def test_per_env_actions_are_what_the_sims_accepted(sim_recorded):
     # Both scripted actors answer every batch (one drives, the other shadows): each observed row once each.
     assert actions == {(w, i, actor): n for (w, i), n in rows.items() for actor in ("expert", "student")}
     with open(path, "rb") as f:
-        (meta,) = [m for m in make_reader(f).iter_metadata() if m.name == "vlnav.recording"]
-    counts = json.loads(meta.metadata["counts_total"])
+        records = {m.name: m.metadata for m in make_reader(f).iter_metadata()}
+    counts = json.loads(records["vlnav.recording"]["counts_total"])
+    # Each worker's instruction rule, from its episode events (the paper profile's: decided per episode).
+    tasks = {w: json.loads(t) for w, t in records["vlnav.task"].items()}
+    assert set(tasks) == {"sim0", "sim1"} and {t["instruction_update"] for t in tasks.values()} == {"episode"}
     for reason, n in sim_recorded.bogus.items():
         assert rejected[reason] == n, (reason, rejected)
         assert counts["rejected"][reason] == n
