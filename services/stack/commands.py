@@ -45,7 +45,9 @@ def evaluate(cfg: EvalConfig, inv: Invocation) -> None:
     import dataclasses
 
     from common import bus
+    from common.progress import track
     from services.evaluator.metrics import summarize
+    from services.evaluator.service import progress_of
     from services.stack.evaluate import evaluate as run_evaluation
     from services.stack.launcher import Launcher, hub_session
 
@@ -53,12 +55,8 @@ def evaluate(cfg: EvalConfig, inv: Invocation) -> None:
     if cfg.embedded == "auto":
         with bus.open_session(inv.bus) as session:
             need_embedded = not bus.alive(session, cfg.run, "sim", timeout_s=1.0)
-    with _progress() as progress:
-        task = progress.add_task(f"evaluate {cfg.driver}", total=cfg.episodes)
-
-        def show(done: int, total: int, ok: int) -> None:
-            progress.update(task, completed=done, description=f"evaluate {cfg.driver} ({ok}/{done} succeeded)")
-
+    with track(f"evaluate {cfg.driver}", total=cfg.episodes, unit="episodes") as stage:
+        show = progress_of(stage)  # a bar on a terminal, plain progress lines in a log
         if need_embedded:
             with (
                 hub_session() as (session, hub),

@@ -162,3 +162,29 @@ def test_the_launcher_relays_a_jobs_progress_lines(tmp_path):
     assert len(set(seen)) == len(seen)  # each new line once
     log = (tmp_path / "logs" / "train.log").read_text()
     assert seen[-1] in log and "progress bc training: done" in log
+
+
+def test_a_piped_evaluation_prints_its_episodes_as_they_end(tmp_path):
+    proc = vlnav(
+        "evaluate",
+        "--driver",
+        "expert",
+        "--expert-policy",
+        "scripted",
+        "--episodes",
+        "3",
+        "--workers",
+        "1",
+        "--envs",
+        "3",
+        "--run",
+        "progress-eval",
+        "--out",
+        str(tmp_path / "eval"),
+        env={"VLNAV_PROGRESS_INTERVAL_S": "0"},
+        timeout=300,
+    )
+    lines = [line for line in proc.stderr.splitlines() if line.startswith("progress evaluate expert: ")]
+    assert lines[0].startswith("progress evaluate expert: 0/3 episodes (0 %)"), proc.stderr
+    assert lines[-1].startswith("progress evaluate expert: done, 3/3 episodes in ")
+    assert lines[-1].endswith("3/3 succeeded") and "success 100.0 %" in proc.stdout
