@@ -162,6 +162,10 @@ class EvalConfig:
     """Deterministic encoding (the encoder's --deterministic): every model call of one shape, so a run's
     embeddings, and so its students, repeat bit for bit; --no-deterministic: dynamic batching (throughput)."""
 
+    record: Path | None = None
+    """Record the run into this directory (MCAP files for Foxglove, docs/recording.md): a recorder starts
+    before the embedded sim workers, which wait for it, and stops once it confirms every episode is written."""
+
     def __post_init__(self) -> None:
         keys.chunk(self.run, "run")
         check_choice("driver", self.driver, DRIVERS)
