@@ -87,6 +87,15 @@ def info_all(run: str = "*") -> str:
     return f"{ROOT}/{run_part}/info/*/*"
 
 
+def recorder_flush(run: str, ident: str) -> str:
+    """Queryable of one recorder: answers once what a flush request names is on disk (docs/protocol.md)."""
+    return f"{run_prefix(run)}/recorder/{chunk(ident, 'recorder id')}/flush"
+
+
+def recorder_flush_all(run: str) -> str:
+    return f"{run_prefix(run)}/recorder/*/flush"
+
+
 def everything(run: str) -> str:
     return f"{run_prefix(run)}/**"
 

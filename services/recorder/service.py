@@ -10,6 +10,9 @@ every ``flush_interval_s``).
 
 from __future__ import annotations
 
+import collections
+import contextlib
+import json
 import logging
 import os
 import threading
@@ -17,8 +20,11 @@ import time
 from collections.abc import Callable
 from typing import Any
 
+import zenoh
+
 from common import bus, keys
 from common import node as node_mod
+from common.drain import FlushRequest
 from services.recorder.config import RecorderConfig
 from services.recorder.writer import Recording
 
@@ -35,6 +41,9 @@ def run(
             bus_cfg, cfg.run, "recorder", cfg.ident, stop=stop, logger=log, info=lambda: _stats(rec, inbox)
         ) as node:
             inbox = node.inbox(keys.everything(cfg.run), maxsize=cfg.inbox_size, overflow="block")
+            flush_key = keys.recorder_flush(cfg.run, cfg.ident)
+            flusher = Flusher(rec, inbox, lambda: _stats(rec, inbox), flush_key)
+            queryable = node.session.declare_queryable(flush_key, flusher.on_query)
             node.announce()
             if ready is not None:
                 ready.set()
@@ -46,12 +55,17 @@ def run(
                     idle=rec.tick,
                     every_s=cfg.stats_interval_s,
                     report=lambda: log.info("recorded %s", _stats(rec, inbox)),
+                    wanted=flusher.wanted,
+                    serve=flusher.serve,
                 )
                 _drain(inbox, rec, cfg)
             finally:
+                with contextlib.suppress(zenoh.ZError):
+                    queryable.undeclare()
                 node.close()  # presence and subscription go; the session stays open for what is queued
                 while (item := inbox.get_nowait()) is not None:  # what arrived before the close
                     rec.write(item.key, item.payload, item.t_ns)
+                flusher.serve(final=True)
         result = _stats(rec, inbox)
     log.info("recording finished: %s", result)
     return result
@@ -64,10 +78,12 @@ def pump(
     idle: Callable[[], None] | None = None,
     every_s: float = 0.0,
     report: Callable[[], None] | None = None,
+    wanted: threading.Event | None = None,
+    serve: Callable[[], None] | None = None,
 ) -> None:
     """Hand each sample of ``inbox`` to ``handle(key, payload, t_ns)`` until ``stop``; ``idle()`` when nothing
-    came within a poll, ``report()`` every ``every_s`` (0 = never). Nothing else runs per sample: this is the
-    recorder's hot loop."""
+    came within a poll, ``report()`` every ``every_s`` (0 = never), ``serve()`` while ``wanted`` is set (a
+    flush request waits). Nothing else runs per sample: this is the recorder's hot loop."""
     last = time.monotonic()
     while not stop.is_set():
         item = inbox.get(timeout=node_mod.POLL_S)
@@ -75,6 +91,8 @@ def pump(
             handle(item.key, item.payload, item.t_ns)
         elif idle is not None:
             idle()
+        if wanted is not None and wanted.is_set() and serve is not None:
+            serve()
         if every_s and time.monotonic() - last >= every_s:
             if report is not None:
                 report()
@@ -99,6 +117,86 @@ def lower_priority(priority: str) -> str:
             log.warning("SCHED_IDLE refused (%s); running at niceness 10 instead", exc)
     os.nice(10)
     return "low"
+
+
+class Flusher:
+    """The drain barrier's recorder side (docs/protocol.md): flush requests arrive on zenoh's thread and are
+    answered from the writer's, once what they name is written and the open chunk is on disk."""
+
+    CHECK_EVERY_S = 0.05
+    """How often a waiting request is checked while samples keep coming."""
+
+    def __init__(self, rec: Recording, inbox: bus.Inbox, stats: Callable[[], dict[str, Any]], key: str) -> None:
+        self.rec, self.inbox, self.stats, self.key = rec, inbox, stats, key
+        self.wanted = threading.Event()
+        self._lock = threading.Lock()
+        self._pending: collections.deque[tuple[zenoh.Query, FlushRequest | None, str, float, float]] = (
+            collections.deque()
+        )
+        self._checked = 0.0
+        self.answered = 0
+
+    def on_query(self, query: zenoh.Query) -> None:
+        """Zenoh's thread: parse and queue (never block it: it also delivers the samples being waited for)."""
+        text = query.payload.to_string() if query.payload is not None else ""
+        try:
+            request: FlushRequest | None = FlushRequest.from_json(text)
+            error = ""
+        except ValueError as exc:
+            request, error = None, f"malformed flush request: {exc}"
+        now = time.monotonic()
+        deadline = now + (request.timeout_s if request is not None else 0.0)
+        with self._lock:
+            self._pending.append((query, request, error, now, deadline))
+        self.wanted.set()
+
+    def serve(self, final: bool = False) -> None:
+        """Answer every request that is satisfied or past its deadline (``final``: all of them, now)."""
+        now = time.monotonic()
+        if not final and now - self._checked < self.CHECK_EVERY_S and self.inbox.qsize():
+            return
+        self._checked = now
+        with self._lock:
+            pending = list(self._pending)
+        answers = []
+        for entry in pending:
+            query, request, error, asked, deadline = entry
+            if request is None:
+                answers.append((entry, [error]))
+                continue
+            missing = self.rec.view.missing(request.episodes, request.streams, request.policy_version)
+            if not request.episodes and request.policy_version is None and self.inbox.qsize() and not final:
+                missing = ["samples still queued"]  # an empty request: what has arrived, written
+                if now < deadline:
+                    continue
+            if missing and now < deadline and not final:
+                continue
+            answers.append((entry, missing))
+        if not answers:
+            return
+        self.rec.flush()
+        for entry, missing in answers:
+            query, request, error, asked, _ = entry
+            body = {
+                "complete": not missing,
+                "missing": missing[:50],
+                "missing_count": len(missing),
+                "waited_s": round(now - asked, 3),
+                "policy_version": self.rec.view.policy_version,
+                **self.stats(),
+            }
+            if missing:
+                log.warning("flush request answered incomplete: %d missing, e.g. %s", len(missing), missing[:3])
+            with contextlib.suppress(zenoh.ZError):
+                # On its own key, not the query's wildcard: replies of several recorders stay apart.
+                query.reply(self.key, json.dumps(body))
+                query.drop()
+            self.answered += 1
+        with self._lock:
+            for entry, _ in answers:
+                self._pending.remove(entry)
+            if not self._pending:
+                self.wanted.clear()
 
 
 def _drain(inbox: bus.Inbox, rec: Recording, cfg: RecorderConfig) -> None:

@@ -42,7 +42,7 @@ from common import keys, messages
 from common import recording_schema as schema
 from common.closing import Closing
 from common.errors import UserError
-from common.messages import ActBatch, EpisodeEvent, MessageError, ObsBatch
+from common.messages import ActBatch, EmbBatch, EpisodeEvent, MessageError, ObsBatch, PolicyUpdate
 from common.node import RateLimitedLog
 from services.recorder.config import RecorderConfig, ViewConfig
 
@@ -240,6 +240,14 @@ class View:
         self._acts_seen: collections.OrderedDict[tuple[str, str, int], None] = collections.OrderedDict()
         self._held: collections.OrderedDict[tuple[str, str, int], tuple[str, ActBatch, int]] = collections.OrderedDict()
         self._events_seen: set[tuple[str, int, int, str]] = set()
+        self.rows: collections.Counter[tuple[str, str, int]] = collections.Counter()
+        """(stream, worker, episode) -> rows written: ``obs``, ``emb`` and ``act/<actor>`` rows, each step of
+        an episode once (what the drain barrier checks; resent and duplicate batches count once)."""
+        self.episode_events: set[tuple[str, int, str]] = set()
+        """(worker, episode, start|end) of every episode event written."""
+        self.policy_version = -1
+        """The newest policy version written (-1: none)."""
+        self._embs_seen: collections.OrderedDict[tuple[str, int], None] = collections.OrderedDict()
         self.tasks: dict[str, dict[str, str | None]] = {}
         """Per sim worker: its task profile and instruction rule, as its episode events state them."""
         self._profiles_warned: set[str] = set()
@@ -279,8 +287,11 @@ class View:
             run, kind, rest = keys.parse(key)
         except ValueError:
             return
-        if kind not in ("obs", "act", "episode"):
+        if kind in ("emb", "policy"):
+            self._count_only(run, kind, rest, payload)
             return  # embeddings and policies have nothing to show beyond the raw channel
+        if kind not in ("obs", "act", "episode"):
+            return
         try:
             msg = messages.decode(payload)
         except MessageError as exc:
@@ -329,6 +340,8 @@ class View:
         while len(batches) > SEQS_KEPT:
             batches.popitem(last=False)
         self._max_seq[worker] = max(self._max_seq.get(worker, -1), m.seq)
+        for ep in m.episodes:
+            self.rows[("obs", worker, int(ep))] += 1
         task = self._task(m.profile)
         if task is not None:
             self._show_obs(worker, m, task, t)
@@ -428,6 +441,9 @@ class View:
         while len(self._acts_seen) > SEQS_KEPT * 4:
             self._acts_seen.popitem(last=False)
         driving = actor == batch.driver
+        stream = f"act/{actor}"
+        for episode, _step in batch.rows.values():
+            self.rows[(stream, worker, episode)] += 1
         for row, env in enumerate(ids):
             if env >= self.cfg.max_envs_viewed:
                 continue
@@ -453,6 +469,7 @@ class View:
             self._reject(key, f"duplicate_{m.event}", f"episode {m.episode} env {m.env_id} {m.event} again", -1, t)
             return
         self._events_seen.add(seen)
+        self.episode_events.add((worker, m.episode, m.event))
         self.tasks[worker] = {"profile": m.profile, "instruction_update": m.instruction_update}
         body = {name: getattr(m, name) for name in messages.fields_of(EpisodeEvent)}
         self._log("/episodes", "json:episode", {k: v for k, v in body.items() if v is not None}, t)
@@ -482,6 +499,44 @@ class View:
             track.pose_ns = m.t_ns
             self._log_tf(track, t)
         self._log_scene(track, t)
+
+    def _count_only(self, run: str, kind: str, rest: list[str], payload: bytes) -> None:
+        """Embedding rows and policy versions, for the drain barrier only: nothing is shown of them, and one
+        that does not decode (or contradicts its key) is left uncounted, still recorded raw."""
+        try:
+            msg = messages.decode(payload, expect=EmbBatch if kind == "emb" else PolicyUpdate)
+        except MessageError:
+            return
+        if msg.run != run:
+            return
+        if isinstance(msg, PolicyUpdate):
+            self.policy_version = max(self.policy_version, msg.version)
+            return
+        if not rest or msg.worker != rest[0]:
+            return
+        seen = (rest[0], msg.seq)
+        if seen in self._embs_seen:  # a batch re-published to another replica is encoded twice
+            return
+        self._embs_seen[seen] = None
+        while len(self._embs_seen) > SEQS_KEPT * 4:
+            self._embs_seen.popitem(last=False)
+        for ep in msg.episodes:
+            self.rows[("emb", rest[0], int(ep))] += 1
+
+    def missing(self, episodes: Any, streams: Any, policy_version: int | None) -> list[str]:
+        """What of a flush request (common/drain.py: FlushRequest) is not written yet, one line each."""
+        out = []
+        for worker, episode, steps in episodes:
+            for event in ("start", "end"):
+                if (worker, episode, event) not in self.episode_events:
+                    out.append(f"{worker} episode {episode}: no {event} event")
+            for stream in streams:
+                n = self.rows[(stream, worker, episode)]
+                if n < steps:
+                    out.append(f"{worker} episode {episode}: {n}/{steps} {stream} rows")
+        if policy_version is not None and self.policy_version < policy_version:
+            out.append(f"policy version {policy_version} (newest written: {self.policy_version})")
+        return out
 
     def _reject(self, key: str, reason: str, detail: str, seq: int, t: int) -> None:
         """Keep a message out of the per-env channels; its raw copy stays on its /bus channel, marked here."""
@@ -907,6 +962,10 @@ class Recording(Closing):
         now = time.monotonic()
         if self._unflushed and self.cfg.flush_interval_s and now - self._last_flush >= self.cfg.flush_interval_s:
             self._close_chunk(now)
+
+    def flush(self) -> None:
+        """Put what was written so far on disk (closes the open chunk): the drain barrier's last step."""
+        self._close_chunk(time.monotonic())
 
     def _close_chunk(self, now: float) -> None:
         self._writer.flush()

@@ -41,13 +41,18 @@ def summary_line(label: str, s: dict[str, Any]) -> str:
 
 
 def evaluate(cfg: EvalConfig, inv: Invocation) -> None:
-    """Evaluate one policy on episodes 0..N-1 of a seed; starts sims and the actor itself when none run."""
+    """Evaluate one policy on episodes 0..N-1 of a seed; starts sims and the actor itself when none run.
+
+    Stopped by a signal, it writes the summary and the JSON of the episodes that ended, marked partial, and
+    exits 0 (1 if none had ended)."""
     import dataclasses
 
     from common import bus
+    from common.errors import RuntimeFailure
     from common.progress import track
     from services.evaluator.metrics import summarize
     from services.evaluator.service import progress_of
+    from services.stack.evaluate import EvaluationStopped
     from services.stack.evaluate import evaluate as run_evaluation
     from services.stack.launcher import Launcher, hub_session
 
@@ -57,20 +62,31 @@ def evaluate(cfg: EvalConfig, inv: Invocation) -> None:
             need_embedded = not bus.alive(session, cfg.run, "sim", timeout_s=1.0)
     with track(f"evaluate {cfg.driver}", total=cfg.episodes, unit="episodes") as stage:
         show = progress_of(stage)  # a bar on a terminal, plain progress lines in a log
-        if need_embedded:
-            with (
-                hub_session() as (session, hub),
-                Launcher(cfg.out / "logs", hub, config_dir=cfg.out / "configs") as launcher,
-            ):
-                records = run_evaluation(session, dataclasses.replace(cfg, embedded="always"), inv.stop, launcher, show)
-        else:
-            with bus.open_session(inv.bus) as session:
-                records = run_evaluation(session, dataclasses.replace(cfg, embedded="never"), inv.stop, None, show)
+        partial = ""
+        try:
+            if need_embedded:
+                with (
+                    hub_session() as (session, hub),
+                    Launcher(cfg.out / "logs", hub, config_dir=cfg.out / "configs") as launcher,
+                ):
+                    records = run_evaluation(
+                        session, dataclasses.replace(cfg, embedded="always"), inv.stop, launcher, show
+                    )
+            else:
+                with bus.open_session(inv.bus) as session:
+                    records = run_evaluation(session, dataclasses.replace(cfg, embedded="never"), inv.stop, None, show)
+        except EvaluationStopped as exc:
+            records, partial = exc.records, str(exc)
+    if partial and not records:
+        raise RuntimeFailure(f"{partial}: nothing to summarise")
     summary = summarize(records)
-    typer.echo(summary_line(cfg.driver, summary))
+    typer.echo(summary_line(cfg.driver, summary) + (f" [partial: {partial}]" if partial else ""))
     if cfg.json_out is not None:
         cfg.json_out.parent.mkdir(parents=True, exist_ok=True)
-        cfg.json_out.write_text(json.dumps({"config": to_dict(cfg), "summary": summary, "records": records}, indent=2))
+        doc = {"config": to_dict(cfg), "partial": bool(partial), "summary": summary, "records": records}
+        if partial:
+            doc["stopped"] = partial
+        cfg.json_out.write_text(json.dumps(doc, indent=2))
         typer.echo(f"wrote {cfg.json_out}")
 
 

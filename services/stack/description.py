@@ -160,8 +160,10 @@ def sims(
     prompt_style: str = "spatial",
     obs_mode: str = "pixels",
     prefix: str | None = None,
+    wait_for: tuple[str, ...] = (),
 ) -> list[Service]:
-    """Sim workers of a stage: seeded episodes 0..episodes-1 driven by ``driver``."""
+    """Sim workers of a stage: seeded episodes 0..episodes-1 driven by ``driver``; ``wait_for``: services
+    (kind or kind/id) that must be live before the first episode starts."""
     from services.sim.config import SimConfig
 
     overrides = () if prompt_style == "spatial" else (("prompt_style", prompt_style),)
@@ -176,6 +178,7 @@ def sims(
         obs_mode=obs_mode,
         evaluation=evaluation,
         task_overrides=overrides,
+        wait_for=wait_for,
     )
     return sim_workers(base, f"{run}-" if prefix is None else prefix)
 
@@ -262,7 +265,9 @@ def train(
 
 def evaluation(cfg: Any) -> tuple[list[Service], list[Service]]:
     """What an embedded evaluation (services.stack.config.EvalConfig) starts: (actor and, for a student, its
-    encoder; sim workers). The expert reads privileged state only, so its sims neither render nor encode."""
+    encoder, and with ``cfg.record`` the recorder; sim workers). The expert reads privileged state only, so its
+    sims neither render nor encode. Recorded sims wait for the recorder: zenoh keeps no history, so a first
+    batch published before the recorder subscribed would be missing from the recording."""
     if cfg.driver == "expert":
         actors = [expert(cfg.run, cfg.expert_policy, cfg.expert_checkpoint)]
     else:
@@ -270,6 +275,9 @@ def evaluation(cfg: Any) -> tuple[list[Service], list[Service]]:
             encoder(cfg.run, cfg.model, cfg.embedding_kind, deterministic=cfg.deterministic),
             student(cfg.run, cfg.checkpoint),
         ]
+    record = getattr(cfg, "record", None)
+    if record is not None:
+        actors.append(recorder(cfg.run, record))
     workers = sims(
         cfg.run,
         cfg.driver,
@@ -281,6 +289,7 @@ def evaluation(cfg: Any) -> tuple[list[Service], list[Service]]:
         evaluation=True,
         prompt_style=cfg.prompt_style,
         obs_mode="state" if cfg.driver == "expert" else "pixels",
+        wait_for=("recorder",) if record is not None else (),
     )
     return actors, workers
 
@@ -304,6 +313,7 @@ def demonstrations(cfg: Any, run: str, prompt_style: str, mcap_dir: Path) -> tup
         num_envs=cfg.envs_for(cfg.train_episodes),
         evaluation=False,
         prompt_style=prompt_style,
+        wait_for=("recorder",),
     )
     return services, workers
 

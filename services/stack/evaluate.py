@@ -7,13 +7,14 @@ running cluster it only listens (services.evaluator.service.EpisodeCollector).
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import threading
 import time
 from pathlib import Path
 from typing import Any
 
-from common import bus
+from common import bus, drain
 from common.errors import UserError
 from services.evaluator.service import EpisodeCollector, EvaluationError, Progress
 from services.stack import description
@@ -21,6 +22,62 @@ from services.stack.config import EvalConfig, resolve_model
 from services.stack.launcher import Launcher, LaunchError
 
 log = logging.getLogger(__name__)
+
+DRAIN_TIMEOUT_S = 120.0
+"""How long a finished run waits for its recorders to confirm every episode is written (an idle-priority
+recorder on a saturated host can be far behind)."""
+DRAIN_ON_STOP_S = 1.0
+"""The same after a stop signal: the process must be gone within 5 s of SIGTERM."""
+
+
+class EvaluationStopped(EvaluationError):
+    """A stop signal ended the evaluation early; ``records`` are the episodes that ended before it."""
+
+    def __init__(self, message: str, records: list[dict[str, Any]]) -> None:
+        super().__init__(message)
+        self.records = records
+
+
+class RecordingIncomplete(EvaluationError):
+    """A recorder of the run did not confirm that every episode is written."""
+
+
+def drain_recorders(
+    session,
+    run: str,
+    records: list[dict[str, Any]],
+    streams: tuple[str, ...],
+    timeout_s: float = DRAIN_TIMEOUT_S,
+    expect: list[str] | None = None,
+) -> drain.FlushResult:
+    """The drain barrier (docs/protocol.md): wait until every recorder of ``run`` (default: those live now)
+    has written each episode of ``records`` (both events, one row per step on each of ``streams``) and put it
+    on disk; a RecordingIncomplete naming what is missing otherwise. No recorder: nothing to wait for."""
+    request = drain.FlushRequest(episodes=drain.episodes_of(records), streams=streams, timeout_s=timeout_s)
+    t0 = time.monotonic()
+    result = drain.request_flush(session, run, request, expect=expect)
+    if not result.replies:
+        return result
+    if not result.complete:
+        missing = result.missing()
+        raise RecordingIncomplete(
+            f"run {run}: the recorder did not confirm every episode within {timeout_s:.0f} s: "
+            f"{len(missing)} missing, e.g. {'; '.join(missing[:5])}"
+        )
+    log.info(
+        "run %s: recorder(s) %s confirmed %d episodes on disk in %.2f s",
+        run,
+        ", ".join(sorted(result.replies)),
+        len(records),
+        time.monotonic() - t0,
+    )
+    return result
+
+
+def streams_of(cfg: EvalConfig) -> tuple[str, ...]:
+    """The row streams the recording of an evaluation must hold: observations, the driver's actions, and for a
+    student (pixels mode) the embeddings."""
+    return drain.streams_of(cfg.driver, pixels=cfg.driver == "student")
 
 
 def embedded_stack(cfg: EvalConfig) -> tuple[list[description.Service], list[description.Service]]:
@@ -81,7 +138,14 @@ def evaluate(
             log.info("evaluation %s: started %s", cfg.run, ", ".join(started))
         else:
             log.info("evaluation %s: using the running services (no embedded start)", cfg.run)
-        _wait(collector, cfg, stop, launcher, started, sims, progress)
+        try:
+            _wait(collector, cfg, stop, launcher, started, sims, progress)
+        except EvaluationStopped:
+            # What ended is kept; the recorder gets a short while to confirm it (a partial recording).
+            with contextlib.suppress(EvaluationError):
+                drain_recorders(session, cfg.run, collector.sorted_records(), streams_of(cfg), DRAIN_ON_STOP_S)
+            raise
+        drain_recorders(session, cfg.run, collector.sorted_records(), streams_of(cfg))
     except LaunchError as exc:
         raise EvaluationError(str(exc)) from None
     finally:
@@ -105,7 +169,9 @@ def _wait(
     deadline = time.monotonic() + cfg.timeout_s
     while not collector.done:
         if stop.is_set():
-            raise EvaluationError(f"stopped with {len(collector.records)}/{cfg.episodes} episodes ended")
+            raise EvaluationStopped(
+                f"stopped with {len(collector.records)}/{cfg.episodes} episodes ended", collector.sorted_records()
+            )
         if time.monotonic() > deadline:
             raise EvaluationError(
                 f"timed out after {cfg.timeout_s:.0f} s: {len(collector.records)}/"
