@@ -29,7 +29,7 @@ from common.vocab import EmbeddingKind, PromptStyle
 from services.evaluator.service import EpisodeCollector, EvaluationError
 from services.stack import description
 from services.stack.config import DETERMINISTIC_ROWS, EvalConfig, PipelineConfig
-from services.stack.evaluate import evaluate
+from services.stack.evaluate import drain_recorders, evaluate
 from services.stack.launcher import Launcher, LaunchError, hub_session
 
 log = logging.getLogger(__name__)
@@ -178,9 +178,16 @@ class Pipeline:
                     self.launcher.check([*names, *sims])
         finally:
             collector.close()
-        self.results[f"expert demonstrations ({prompt_style})"] = collector.sorted_records()
-        # SIGTERM makes the recorder flush and close the MCAP file.
+        records = collector.sorted_records()
+        self.results[f"expert demonstrations ({prompt_style})"] = records
         with self.ui.stage(f"demos {prompt_style}: close recording"):
+            # "The sims are done" is not "recorded": the drain barrier holds the stage until the recorder
+            # confirms every step of every episode is on disk; then SIGTERM makes it close the MCAP file.
+            recorder_ids = [s.config.ident for s in services if s.kind == "recorder"]
+            try:
+                drain_recorders(self.session, run, records, ("obs", "emb", "act/expert"), expect=recorder_ids)
+            except EvaluationError as exc:
+                raise PipelineError(f"demonstrations: {exc}; see {self.out / 'logs'}") from None
             self.launcher.stop([*sims, *names], timeout_s=60)
         if not list(mcap_dir.glob("*.mcap")):
             raise PipelineError(
