@@ -7,14 +7,17 @@ the commands, which keeps `vlnav --help` and `vlnav status` fast.
 
 from __future__ import annotations
 
+import functools
 import importlib
 import logging
-from typing import Annotated
+import os
+import sys
+from typing import Annotated, Any
 
 import typer
 
 from common import __version__
-from common.cli import register
+from common.cli import Command, build_command, register
 from services.bench.commands import install_suite as install_bench_suite
 from services.stack.description import command_modules
 
@@ -73,20 +76,61 @@ GROUPS: dict[str, typer.Typer] = {
     "export": typer.Typer(
         help="Recordings as data sets other tools read (npz for learner train).", no_args_is_help=True
     ),
+    # `vlnav encoder` runs the service (the group's callback, with all its options); `vlnav encoder pretrain` is
+    # a subcommand.
+    "encoder": typer.Typer(),
 }
+
+
+def _as_group_callback(group: typer.Typer, cmd: Command) -> None:
+    """Make ``cmd`` the callback of ``group``: `vlnav <group>` alone runs it, `vlnav <group> <sub>` the sub."""
+    run = build_command(typer.Typer(), cmd)  # built on a scratch app, for its options
+
+    @functools.wraps(run)  # the same options (typer reads the signature through __wrapped__)
+    def callback(ctx: typer.Context, **kwargs: Any) -> None:
+        if ctx.invoked_subcommand is None:
+            run(ctx, **kwargs)
+
+    group.callback(invoke_without_command=True, help=cmd.help)(callback)
 
 
 def _register_all() -> None:
     for name in COMMAND_MODULES:
         for cmd in importlib.import_module(name).COMMANDS:
-            register(app, cmd, GROUPS)
+            if cmd.group is None and cmd.name in GROUPS and cmd.name != "bench":
+                _as_group_callback(GROUPS[cmd.name], cmd)
+            else:
+                register(app, cmd, GROUPS)
     for name, group in GROUPS.items():
-        if name != "bench" and group.registered_commands:  # bench was added above, before its commands
+        if name != "bench" and (group.registered_commands or group.registered_callback):  # bench: added above
             app.add_typer(group, name=name)
 
 
 _register_all()
 
 
+PARENT_ENV = "VLNAV_PARENT_PID"
+"""Set by a launcher for its children: a child started so ends when that process ends, however it ends."""
+
+
+def die_with_parent() -> None:
+    """If a launcher started this process, ask Linux for SIGTERM when the launcher dies (PR_SET_PDEATHSIG),
+    so that a killed pipeline or test leaves no service running behind it."""
+    parent = os.environ.get(PARENT_ENV)
+    if not parent or not sys.platform.startswith("linux"):
+        return
+    import ctypes
+    import signal
+
+    pr_set_pdeathsig = 1
+    try:
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(pr_set_pdeathsig, signal.SIGTERM)
+    except OSError:
+        return
+    if str(os.getppid()) != parent:  # the launcher died before the request took effect
+        os.kill(os.getpid(), signal.SIGTERM)
+
+
 def main() -> None:
+    die_with_parent()
     app()

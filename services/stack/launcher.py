@@ -148,6 +148,7 @@ class Launcher:
         self.term_timeout_s = term_timeout_s
         self.env = {**os.environ, **(env or {})}
         # Children render offscreen and must not grab a display; keep EGL unless the user chose otherwise.
+        self.env["VLNAV_PARENT_PID"] = str(os.getpid())  # services.cli.die_with_parent: no orphans
         self.env.setdefault("MUJOCO_GL", "egl")
         # Several torch processes share a few cores here: with torch's default (one thread per core) each one
         # spin-waits on the others; measured on 2 loaded cores, tiny-SigLIP encoding cost 20 ms CPU per image

@@ -54,3 +54,48 @@ def test_child_that_dies_is_reported_with_its_log(tmp_path):
         launcher.start("broken", [sys.executable, "-c", "import sys; print('boom here'); sys.exit(3)"], service="toy")
         with pytest.raises(LaunchError, match="boom here"):
             launcher.wait_alive(session, "lt", "toy", 1, timeout_s=30)
+
+
+# A launcher in a process of its own that starts a real service (`vlnav router` on a free port) and then waits
+# to be killed.
+ORPHANING = r"""
+import sys, time
+from services.stack.launcher import Launcher, vlnav_argv
+from pathlib import Path
+launcher = Launcher(Path(sys.argv[1]), None)
+child = launcher.start("router", vlnav_argv("router", "--listen", "tcp/127.0.0.1:0"), bus_args=False)
+print(child.proc.pid, flush=True)
+time.sleep(120)
+"""
+
+
+def test_children_end_when_their_launcher_is_killed(tmp_path):
+    import os
+    import signal
+    import subprocess
+
+    parent = subprocess.Popen([sys.executable, "-c", ORPHANING, str(tmp_path)], stdout=subprocess.PIPE, text=True)
+    try:
+        child_pid = int(parent.stdout.readline())
+        time.sleep(3)  # the child is up and past its start-up
+        os.kill(child_pid, 0)  # alive while its launcher lives
+        parent.send_signal(signal.SIGKILL)  # no cleanup of its own can run
+        parent.wait(10)
+        deadline = time.monotonic() + 20
+        while time.monotonic() < deadline:
+            try:
+                os.kill(child_pid, 0)
+            except ProcessLookupError:
+                break
+            # Reaped by init once it exits; a zombie of ours would still answer kill 0, so read its state.
+            try:
+                if open(f"/proc/{child_pid}/stat").read().split()[2] == "Z":
+                    break
+            except FileNotFoundError:
+                break
+            time.sleep(0.2)
+        else:
+            os.kill(child_pid, signal.SIGKILL)
+            pytest.fail("the launcher's child outlived it (no PR_SET_PDEATHSIG?)")
+    finally:
+        parent.kill()
