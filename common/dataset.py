@@ -60,6 +60,14 @@ def expand(paths: Iterable[str | Path]) -> list[Path]:
     return files
 
 
+def encoder_model(paths: Iterable[str | Path]) -> str | None:
+    """The encoder model named by a recording's first embedding batch; None without embeddings."""
+    for _rec, m in _decoded(iter_bus(paths, ("emb",))):
+        if isinstance(m, EmbBatch):
+            return m.model
+    return None
+
+
 def iter_bus(paths: Iterable[str | Path], kinds: Iterable[str] | None = None) -> Iterator[BusRecord]:
     """Recorded bus samples of ``kinds`` (obs, emb, act, episode, policy; all if None), in file order."""
     from google.protobuf.message import DecodeError

@@ -10,9 +10,9 @@ import threading
 import time
 from pathlib import Path
 
-from common.errors import UserError
+from common import dataset, fingerprint
 from services.stack.config import CompareConfig
-from services.stack.pipeline import Pipeline, StageUI, Variant
+from services.stack.pipeline import Pipeline, StageUI, Variant, student_label
 
 log = logging.getLogger(__name__)
 
@@ -25,11 +25,9 @@ def compare(cfg: CompareConfig, stop: threading.Event, ui: StageUI | None = None
     from services.evaluator.metrics import summarize
 
     models, demos = list(cfg.models), cfg.demos
-    if demos is not None and not (demos.is_dir() and list(demos.glob("*.mcap"))) and not demos.is_file():
-        raise UserError(f"--demos must be an MCAP file or a folder of them, got {demos}")
     t0 = time.monotonic()
     pipe = Pipeline(cfg, stop, ui)
-    pipe.out.mkdir(parents=True, exist_ok=True)
+    pipe.open_run_dir()
     # With reused demos, every model is re-encoded (we do not know which model encoded them).
     variants = [
         Variant(f"student ({m})", "joint", "spatial", m, model="" if (i == 0 and demos is None) else m)
@@ -37,20 +35,19 @@ def compare(cfg: CompareConfig, stop: threading.Event, ui: StageUI | None = None
     ]
     with pipe.mesh():
         if demos is None:
-            demos = pipe.collect("spatial")
-        elif demos.is_file():
-            folder = pipe.out / "demos-given"
-            folder.mkdir(exist_ok=True)
-            link = folder / demos.name
-            if not link.exists():
-                link.symlink_to(demos.resolve())
-            demos = folder
+            recording = pipe.collect("spatial")
+        else:
+            files = dataset.expand([demos])
+            recording = (demos, fingerprint.of_json({str(f): fingerprint.of_file(f) for f in files}))
         for v in variants:
-            pipe.train(v, demos)
+            pipe.train(v, *recording)
         rows = []
         for v, m in zip(variants, models, strict=True):
-            records = pipe.evaluate_student(v)
-            pipe.results[v.label] = records
+            # One row per model: its BC seeds' episodes pooled (each seed is another student on the same episodes).
+            records = []
+            for seed in range(cfg.bc_seeds):
+                pipe.results[student_label(v, seed)] = pipe.evaluate_student(v, seed)
+                records += pipe.results[student_label(v, seed)]
             rows.append({"model": m, "is_tiny": is_tiny_name(m), "summary": summarize(records)})
     paths = report.write_comparison(pipe.out, rows)
     extras = {

@@ -265,7 +265,24 @@ class PipelineConfig:
     """Deterministic encoding (the encoder's --deterministic): every model call of one shape, so a run's
     embeddings, and so its students, repeat bit for bit; --no-deterministic: dynamic batching (throughput)."""
 
+    demos: Path | None = None
+    """Reuse this recording of expert demonstrations (an MCAP file or a folder of them, e.g. another run's
+    demos/) instead of collecting the spatial ones; its embeddings must come from --model."""
+
+    resume: bool = False
+    """Reuse the stages of an earlier run in --out whose inputs are unchanged and whose outputs still match
+    their fingerprints (<out>/stages.json); redo the others and what depends on them."""
+
+    overwrite: bool = False
+    """Replace an earlier run in --out (without it, or --resume, a directory holding a run is refused)."""
+
     def __post_init__(self) -> None:
+        if self.resume and self.overwrite:
+            raise ValueError("choose one of resume and overwrite")
+        if self.demos is not None:
+            demos = Path(self.demos)
+            if not (demos.is_file() or (demos.is_dir() and any(demos.glob("*.mcap")))):
+                raise ValueError(f"demos must be an MCAP file or a folder of them, got {str(demos)!r}")
         check_ints(self, 0, "num_envs", "train_seed", "eval_seed")
         check_ints(self, 1, "train_episodes", "eval_episodes", "num_workers", "epochs", "bc_seeds")
         if self.train_seed == self.eval_seed:
@@ -316,9 +333,6 @@ class CompareConfig(PipelineConfig):
         default=("tiny-siglip", "tiny-clip", "tiny-vilt"), metadata=opt(parse=_models, cli_type=str)
     )
     """Comma-separated encoders, e.g. tiny-siglip,tiny-clip,tiny-vilt."""
-
-    demos: Path | None = None
-    """Reuse this recording of expert demonstrations (an MCAP file or a folder of them) instead of collecting one."""
 
     def __post_init__(self) -> None:
         if not self.models:

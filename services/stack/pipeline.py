@@ -20,8 +20,8 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
-from common import fingerprint
-from common.cli import to_dict
+from common import dataset, fingerprint
+from common.cli import save_config, to_dict
 from common.errors import RuntimeFailure, UserError
 from common.machine import describe
 from common.task import get_profile
@@ -31,6 +31,7 @@ from services.stack import description
 from services.stack.config import DETERMINISTIC_ROWS, EvalConfig, PipelineConfig
 from services.stack.evaluate import drain_recorders, evaluate
 from services.stack.launcher import Launcher, LaunchError, hub_session
+from services.stack.ledger import Ledger, prepare_run_dir
 
 log = logging.getLogger(__name__)
 
@@ -90,6 +91,22 @@ class StageUI:
             log.info("stage %s: %.1f s", name, self.times[name])
 
 
+CONFIG_FILE = "pipeline-config.json"
+"""The resolved config of a run, in its directory: `vlnav pipeline --config <out>/pipeline-config.json`."""
+
+DEMO_INPUTS = (
+    "model",
+    "profile",
+    "train_episodes",
+    "train_seed",
+    "expert_policy",
+    "expert_checkpoint",
+    "expert_actions",
+    "deterministic",
+)
+"""The settings a demonstration recording depends on (sim workers and envs do not change it: tested)."""
+
+
 def run_name(out: Path) -> str:
     """A bus run name from the run directory's name (key chunks allow [A-Za-z0-9_.-])."""
     return re.sub(r"[^A-Za-z0-9_.\-]", "_", out.resolve().name) or "pipeline"
@@ -114,18 +131,26 @@ class Pipeline:
     def expert_label(self) -> str:
         return f"expert ({self.cfg.expert_policy})"
 
+    def open_run_dir(self) -> None:
+        """Refuse or clear an earlier run in --out as the options say; the ledger; the resolved config,
+        from which `vlnav pipeline --config <out>/pipeline-config.json` repeats the run."""
+        prepare_run_dir(self.out, self.cfg.overwrite, self.cfg.resume)
+        self.out.mkdir(parents=True, exist_ok=True)
+        self.ledger = Ledger(self.out, self.cfg.resume)
+        save_config(dataclasses.replace(self.cfg, resume=False, overwrite=False), self.out / CONFIG_FILE)
+
     def execute(self) -> dict[str, Path]:
         check_expert_seed(self.cfg)
-        self.out.mkdir(parents=True, exist_ok=True)
+        self.open_run_dir()
         t0 = time.monotonic()
         variants = [PAPER_VARIANT, *(CONTROLS if self.cfg.controls else ())]
         with self.mesh():
-            demos = {"spatial": self.collect("spatial")}
+            demos = {"spatial": self.given_demos() or self.collect("spatial")}
             if any(v.prompt_style == "color-only" for v in variants):
                 demos["color-only"] = self.collect("color-only")
             self.launcher.stop()  # encoder(s), expert: each evaluation below starts what it needs
             for v in variants:
-                self.train(v, demos[v.prompt_style])
+                self.train(v, *demos[v.prompt_style])
             self.results[self.expert_label] = self.evaluate_expert()
             for v in variants:
                 for seed in range(self.cfg.bc_seeds):
@@ -143,11 +168,40 @@ class Pipeline:
             self.session, self.launcher = session, launcher
             yield
 
-    def collect(self, prompt_style: str) -> Path:
-        """Expert-driven sim workers; the recorder writes everything the run carries to MCAP."""
+    def given_demos(self) -> tuple[Path, str] | None:
+        """--demos: the recording to learn from instead of collecting one, with its fingerprint."""
+        if self.cfg.demos is None:
+            return None
+        files = dataset.expand([self.cfg.demos])
+        encoded_by = dataset.encoder_model(files)
+        if encoded_by not in (None, self.cfg.model):
+            raise UserError(
+                f"--demos {self.cfg.demos} was encoded with {encoded_by!r}, not --model {self.cfg.model!r}: "
+                f"give --model {encoded_by} (or re-encode it with vlnav reencode)"
+            )
+        self.notes.append(f"demonstrations reused from {self.cfg.demos}")
+        return self.cfg.demos, fingerprint.of_json({str(f): fingerprint.of_file(f) for f in files})
+
+    def collect(self, prompt_style: str) -> tuple[Path, str]:
+        """Expert-driven sim workers; the recorder writes everything the run carries to MCAP. Returns the
+        recording's folder and the fingerprint of its files."""
+        cfg = self.cfg
+        mcap_dir = self.out / ("demos" if prompt_style == "spatial" else "demos-color-only")
+        stage = f"demos-{prompt_style}"
+        inputs = {"stage": stage, **{k: str(getattr(cfg, k)) for k in DEMO_INPUTS}}
+        entry = self.ledger.done(stage, inputs)
+        if entry is not None:
+            with self.ui.stage(f"demos {prompt_style}: reused"):
+                self.results[f"expert demonstrations ({prompt_style})"] = entry["result"]
+            return mcap_dir, entry["outputs_sha256"]
+        self._record(prompt_style, mcap_dir)
+        files = sorted(mcap_dir.glob("*.mcap"))
+        digest = self.ledger.record(stage, inputs, files, self.results[f"expert demonstrations ({prompt_style})"])
+        return mcap_dir, digest
+
+    def _record(self, prompt_style: str, mcap_dir: Path) -> None:
         cfg = self.cfg
         run = f"{self.run}-demos" + ("" if prompt_style == "spatial" else "-color")
-        mcap_dir = self.out / ("demos" if prompt_style == "spatial" else "demos-color-only")
         if mcap_dir.exists():
             # A rerun of the pipeline replaces its outputs (the recorder never overwrites a file).
             for old in mcap_dir.glob("*.mcap"):
@@ -193,35 +247,47 @@ class Pipeline:
             raise PipelineError(
                 f"the recorder wrote nothing in {mcap_dir}; see {self.out / 'logs' / (services[-1].name + '.log')}"
             )
-        return mcap_dir
 
-    def train(self, v: Variant, demos: Path) -> None:
-        """BC from the recording (re-encoded first for image/text-only controls)."""
+    def train(self, v: Variant, demos: Path, demos_sha256: str) -> None:
+        """BC from the recording (re-encoded first for image/text-only controls), once per BC seed."""
         slug = _slug(v)
         model = v.model or self.cfg.model
-        data = demos
+        data, data_sha256 = demos, demos_sha256
         if v.kind != "joint" or model != self.cfg.model:
             data = self.out / f"demos-{slug}.mcap"
-            if data.exists():
-                data.unlink()
-            with self.ui.stage(f"re-encode demos: {v.short}"):
-                files = [str(p) for p in sorted(demos.glob("*.mcap"))]
-                self._job(description.reencode(f"reencode-{slug}", files, data, model, v.kind, self.cfg.deterministic))
+            inputs = {"demos": demos_sha256, "model": model, "kind": v.kind, "deterministic": self.cfg.deterministic}
+            entry = self.ledger.done(f"reencode-{slug}", inputs)
+            if entry is None:
+                if data.exists():
+                    data.unlink()
+                with self.ui.stage(f"re-encode demos: {v.short}"):
+                    files = [str(p) for p in dataset.expand([demos])]
+                    self._job(
+                        description.reencode(f"reencode-{slug}", files, data, model, v.kind, self.cfg.deterministic)
+                    )
+                data_sha256 = self.ledger.record(f"reencode-{slug}", inputs, [data])
+            else:
+                data_sha256 = entry["outputs_sha256"]
         for seed in range(self.cfg.bc_seeds):
             ckpt_dir = self.out / f"bc-{slug}" / f"seed{seed}"
-            with self.ui.stage(f"train BC {v.short} seed {seed}"):
-                self._job(
-                    description.train(
-                        f"train-{slug}-seed{seed}",
-                        [str(data)],
-                        ckpt_dir,
-                        self.cfg.epochs,
-                        model,
-                        self.cfg.profile,
-                        v.prompt_style,
-                        seed=seed,
+            stage = f"train-{slug}-seed{seed}"
+            inputs = {"data": data_sha256, "epochs": self.cfg.epochs, "seed": seed, "model": model}
+            inputs |= {"profile": self.cfg.profile, "prompt_style": v.prompt_style}
+            if self.ledger.done(stage, inputs) is None:
+                with self.ui.stage(f"train BC {v.short} seed {seed}"):
+                    self._job(
+                        description.train(
+                            stage,
+                            [str(data)],
+                            ckpt_dir,
+                            self.cfg.epochs,
+                            model,
+                            self.cfg.profile,
+                            v.prompt_style,
+                            seed=seed,
+                        )
                     )
-                )
+                self.ledger.record(stage, inputs, [ckpt_dir / "model.safetensors", ckpt_dir / "bc_loss.csv"])
             self.trained[student_label(v, seed)] = {
                 "setting": v.label,
                 "seed": seed,
@@ -303,6 +369,8 @@ class Pipeline:
             "students": self.trained,
             "pipeline_config": to_dict(cfg),
         }
+        if self.ledger.reused:
+            extras["stages_reused"] = list(self.ledger.reused)
         if self.notes:
             extras["notes"] = list(self.notes)
         meta = pipeline_meta(cfg, demos, self.trained)
@@ -325,6 +393,20 @@ class Pipeline:
     # --- helpers ----------------------------------------------------------------------------------
 
     def _evaluate(self, ecfg: EvalConfig, update: Callable[..., None]) -> list[dict[str, Any]]:
+        stage = ecfg.run.removeprefix(self.run + "-")
+        inputs = {k: str(v) for k, v in to_dict(ecfg).items() if k not in ("timeout_s", "start_timeout_s", "run")}
+        if ecfg.checkpoint is not None:
+            inputs["weights"] = fingerprint.of_file(Path(ecfg.checkpoint) / "model.safetensors")
+        entry = self.ledger.done(stage, inputs)
+        if entry is not None:
+            records = entry["result"]
+            update(len(records), sum(r["outcome"] == "success" for r in records))
+            return records
+        records = self._run_evaluation(ecfg, update)
+        self.ledger.record(stage, inputs, [], records)
+        return records
+
+    def _run_evaluation(self, ecfg: EvalConfig, update: Callable[..., None]) -> list[dict[str, Any]]:
         try:
             return evaluate(
                 self.session, ecfg, self.stop, self.launcher, progress=lambda done, total, ok: update(done, ok)

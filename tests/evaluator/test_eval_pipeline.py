@@ -12,6 +12,7 @@ from services.stack.launcher import vlnav_argv
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(900)
 def test_pipeline_end_to_end(tmp_path):
     out = tmp_path / "run"
     proc = subprocess.run(
@@ -23,33 +24,42 @@ def test_pipeline_end_to_end(tmp_path):
             "3",
             "--epochs",
             "3",
+            "--bc-seeds",
+            "2",
             "--no-controls",
             "--out",
             str(out),
         ),
         capture_output=True,
         text=True,
-        timeout=280,
+        timeout=880,
         env={**os.environ, "MUJOCO_GL": "egl"},
     )
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     assert "report:" in proc.stdout
     doc = json.loads((out / "report.json").read_text())
-    policies = doc["policies"]
-    assert set(policies) == {"expert (ppo)", "student (joint, spatial prompt)"}
-    expert = policies["expert (ppo)"]["summary"]
+    settings = doc["settings"]
+    assert set(settings) == {"expert (ppo)", "student (joint, spatial prompt)"}
+    student_labels = settings["student (joint, spatial prompt)"]["policies"]
+    assert student_labels == [f"student (joint, spatial prompt) · seed {k}" for k in (0, 1)]
+    expert = doc["policies"]["expert (ppo)"]["summary"]
     assert expert["n"] == 3 and expert["success_rate"] == 1.0
-    student = doc["records"]["student (joint, spatial prompt)"]
-    # Paired by seed: the same episodes (targets, start poses) for student and expert.
-    assert [(r["episode"], r["target"], r["start_pose"]) for r in student] == [
-        (r["episode"], r["target"], r["start_pose"]) for r in doc["records"]["expert (ppo)"]
-    ]
+    for label in student_labels:
+        student = doc["records"][label]
+        # Paired by seed: the same episodes (targets, start poses) for student and expert.
+        assert [(r["episode"], r["target"], r["start_pose"]) for r in student] == [
+            (r["episode"], r["target"], r["start_pose"]) for r in doc["records"]["expert (ppo)"]
+        ]
+    assert doc["comparisons"]["student (joint, spatial prompt) vs expert (ppo)"]["n"] == 6
+    # Two BC seeds: two different students trained on one demonstration set.
+    ckpts = doc["fingerprints"]["checkpoints"]
+    assert len(set(ckpts.values())) == 2 and len(doc["fingerprints"]["demonstrations"]) == 1
     assert doc["meta"]["is_tiny"] and doc["meta"]["encoder_model"] == "tiny-siglip"
     assert doc["extras"]["demonstrations"]["expert demonstrations (spatial)"]["episodes"] == 4
     for name in ("report.md", "success.png", "cumulative_reward.png", "steps_hist.png", "bc_loss.png"):
         assert (out / name).stat().st_size > 0
     assert list((out / "demos").glob("*.mcap"))
-    assert (out / "bc-joint-spatial" / "model.safetensors").is_file()
+    assert (out / "bc-joint-spatial" / "seed1" / "model.safetensors").is_file()
     # Every service was stopped: its log ends with its own shutdown, not a kill.
     logs = sorted((out / "logs").glob("*.log"))
     assert len(logs) >= 9

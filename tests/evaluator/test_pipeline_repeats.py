@@ -1,0 +1,55 @@
+"""Bit-identical runs: the same small `vlnav pipeline` (controls on) run twice, and once with one sim worker
+instead of two, gives the same demonstrations, checkpoints and per-episode records (every service a real
+process, the encoder in its deterministic mode)."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+
+import pytest
+
+from services.stack.launcher import vlnav_argv
+
+SMALL = ("--train-episodes", "4", "--eval-episodes", "3", "--epochs", "2", "--bc-seeds", "1")
+
+
+def _pipeline(out, *extra):
+    proc = subprocess.run(
+        vlnav_argv("pipeline", *SMALL, "--out", str(out), *extra),
+        capture_output=True,
+        text=True,
+        timeout=900,
+        env={**os.environ, "MUJOCO_GL": "egl"},
+    )
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    return json.loads((out / "report.json").read_text())
+
+
+def _results(doc):
+    return {
+        lab: [(r["seed"], r["episode"], r["outcome"], r["steps"], r["return"]) for r in recs]
+        for lab, recs in doc["records"].items()
+    }
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(2700)
+def test_a_pipeline_repeats_bit_for_bit_with_one_or_two_workers(tmp_path):
+    first = _pipeline(tmp_path / "a", "--workers", "2")
+    again = _pipeline(tmp_path / "b", "--workers", "2")
+    one_worker = _pipeline(tmp_path / "c", "--workers", "1")
+    prints = first["fingerprints"]
+    # Four students (joint and three controls), each fingerprinted, and the demonstrations they learned from.
+    assert len(prints["checkpoints"]) == 4 and len(prints["demonstrations"]) == 4
+    assert len(prints["episode outcomes"]) == 5
+    for other in (again, one_worker):
+        assert other["fingerprints"] == prints
+        assert _results(other) == _results(first)
+    # The fingerprint is of the weights: the files themselves are equal.
+    for lab, t in first["extras"]["students"].items():
+        b = again["extras"]["students"][lab]
+        assert (tmp_path / "a").joinpath(*t["checkpoint"].split("/")[-2:], "model.safetensors").read_bytes() == (
+            tmp_path / "b"
+        ).joinpath(*b["checkpoint"].split("/")[-2:], "model.safetensors").read_bytes()
