@@ -65,7 +65,7 @@ class FlushRequest:
             if not all(isinstance(v, int) and not isinstance(v, bool) and v >= 0 for v in (episode, steps)):
                 raise ValueError(f"episodes: episode and steps must be ints >= 0, got {item!r}")
             episodes.append((worker, episode, steps))
-        streams = body.get("streams") or ()
+        streams = body.get("streams") or []
         if not (isinstance(streams, list) and all(isinstance(s, str) for s in streams)):
             raise ValueError(f"streams must be a list of strings, got {streams!r}")
         version = body.get("policy_version")

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import zenoh
 
-from common import bus, keys
+from common import bus, drain, keys
 from common.messages import ActBatch, EmbBatch
 from common.node import Node, open_node
 from services.learner.checkpoint import check_destination, save_checkpoint, to_policy_update
@@ -26,6 +26,8 @@ logger = logging.getLogger(__name__)
 
 _POLL_S = 0.01
 _DRAIN_MAX = 64  # messages taken per loop turn, so training steps interleave with a busy stream
+FINAL_RECORDED_S = 2.0
+"""How long the learner waits, before it closes, for the run's recorders to confirm its last policy."""
 
 
 @dataclass
@@ -93,6 +95,8 @@ def run(cfg: LearnerConfig, bus_cfg: bus.BusConfig, stop: threading.Event) -> Le
                 _publish(node, cfg, trainer, latest, published, final=True)
             if cfg.out is not None and latest.policy is not None:
                 save_checkpoint(cfg.out, *latest.policy)
+            if published:
+                _confirm_recorded(node, cfg.run, published[-1])
         finally:
             queryable.undeclare()
         stats = node.stats()
@@ -147,6 +151,19 @@ def _drain(
         if joined is not None:
             trainer.add(joined)
     return got
+
+
+def _confirm_recorded(node: Node, run: str, version: int) -> None:
+    """Wait (briefly) until every live recorder of the run has written policy ``version``: a put is only
+    handed to zenoh, and a session that closes at once can lose it (the final policy of a stopped learner
+    never reached a recorder that kept running)."""
+    result = drain.request_flush(
+        node.session, run, drain.FlushRequest(policy_version=version, timeout_s=FINAL_RECORDED_S)
+    )
+    if result.replies and not result.complete:
+        logger.warning("policy v%d not confirmed by the recorder(s): %s", version, "; ".join(result.missing()))
+    elif result.replies:
+        logger.info("policy v%d recorded by %s", version, ", ".join(sorted(result.replies)))
 
 
 def _publish(
