@@ -265,6 +265,10 @@ class PipelineConfig:
     """Deterministic encoding (the encoder's --deterministic): every model call of one shape, so a run's
     embeddings, and so its students, repeat bit for bit; --no-deterministic: dynamic batching (throughput)."""
 
+    eval_parallel: int = 3
+    """Student evaluations run at once, each its own stack of sims, encoder and student (the records do not
+    depend on it: the deterministic mode makes every episode independent of timing)."""
+
     demos: Path | None = None
     """Reuse this recording of expert demonstrations (an MCAP file or a folder of them, e.g. another run's
     demos/) instead of collecting the spatial ones; its embeddings must come from --model."""
@@ -284,7 +288,7 @@ class PipelineConfig:
             if not (demos.is_file() or (demos.is_dir() and any(demos.glob("*.mcap")))):
                 raise ValueError(f"demos must be an MCAP file or a folder of them, got {str(demos)!r}")
         check_ints(self, 0, "num_envs", "train_seed", "eval_seed")
-        check_ints(self, 1, "train_episodes", "eval_episodes", "num_workers", "epochs", "bc_seeds")
+        check_ints(self, 1, "train_episodes", "eval_episodes", "num_workers", "epochs", "bc_seeds", "eval_parallel")
         if self.train_seed == self.eval_seed:
             raise ValueError(f"eval_seed must differ from train_seed (unseen episodes), got {self.eval_seed!r}")
         if self.eval_seed < self.bc_seeds:

@@ -12,6 +12,7 @@ import json
 import logging
 import os
 import shutil
+import threading
 from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any
@@ -36,6 +37,7 @@ class Ledger:
         self.resume = resume
         self.entries: dict[str, dict[str, Any]] = {}
         self.reused: list[str] = []
+        self._lock = threading.Lock()  # stages may finish in threads (parallel evaluations)
         if resume and self.path.is_file():
             try:
                 doc = json.loads(self.path.read_text())
@@ -57,25 +59,24 @@ class Ledger:
             if not Path(path).is_file() or fingerprint.of_file(path) != digest:
                 log.info("stage %s: output %s changed or is gone, redoing it", name, path)
                 return None
-        self.reused.append(name)
+        with self._lock:
+            self.reused.append(name)
         return entry
 
     def record(self, name: str, inputs: Mapping[str, Any], outputs: Iterable[Path], result: Any = None) -> str:
         """Enter a finished stage (written at once, atomically); returns the fingerprint of its outputs."""
         files = {str(p): fingerprint.of_file(p) for p in sorted(Path(p) for p in outputs)}
-        self.entries[name] = {
-            "inputs": fingerprint.of_json(dict(inputs)),
-            "outputs": files,
-            "outputs_sha256": fingerprint.of_json(files),
-            "result": result,
-        }
-        tmp = self.path.with_suffix(".tmp")
-        tmp.write_text(json.dumps({"format": FORMAT, "stages": self.entries}, indent=1) + "\n")
-        os.replace(tmp, self.path)
-        return self.entries[name]["outputs_sha256"]
-
-    def forget(self, name: str) -> None:
-        self.entries.pop(name, None)
+        with self._lock:
+            self.entries[name] = {
+                "inputs": fingerprint.of_json(dict(inputs)),
+                "outputs": files,
+                "outputs_sha256": fingerprint.of_json(files),
+                "result": result,
+            }
+            tmp = self.path.with_suffix(".tmp")
+            tmp.write_text(json.dumps({"format": FORMAT, "stages": self.entries}, indent=1) + "\n")
+            os.replace(tmp, self.path)
+            return self.entries[name]["outputs_sha256"]
 
 
 def prepare_run_dir(out: Path, overwrite: bool, resume: bool) -> None:

@@ -16,6 +16,7 @@ import re
 import threading
 import time
 from collections.abc import Callable, Iterator, Mapping
+from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
@@ -152,9 +153,17 @@ class Pipeline:
             for v in variants:
                 self.train(v, *demos[v.prompt_style])
             self.results[self.expert_label] = self.evaluate_expert()
-            for v in variants:
-                for seed in range(self.cfg.bc_seeds):
-                    self.results[student_label(v, seed)] = self.evaluate_student(v, seed)
+            students = [(v, seed) for v in variants for seed in range(self.cfg.bc_seeds)]
+            # Several student stacks at once: one stack's step waits on its round trip (sims, encoder,
+            # student) most of the time, so another's fills the cores; records do not depend on it.
+            with ThreadPoolExecutor(self.cfg.eval_parallel, thread_name_prefix="eval") as pool:
+                runs = [pool.submit(self.evaluate_student, v, seed) for v, seed in students]
+                try:
+                    for (v, seed), run in zip(students, runs, strict=True):
+                        self.results[student_label(v, seed)] = run.result()
+                except BaseException:
+                    self.stop.set()  # the other stacks stop too, and their children with them
+                    raise
         wall = time.monotonic() - t0
         return self.report(wall)
 
