@@ -248,9 +248,10 @@ def plot_model_comparison(
 ) -> Path:
     """Grouped bars per model: our success % (Wilson CI) and the paper's (printed CI) side by side.
 
-    Each group is {"name", "ours": (pct, lo, hi, k, n) or None, "paper": (pct, ci or None) or None}.
+    Each group is {"name", "ours": (pct, lo, hi, k, n) or None, "paper": (pct, ci or None) or None}. Every
+    label stands above its bar's interval, in black, so none sits on an error bar or vanishes on an empty bar.
     """
-    fig = _figure(max(6.0, 2.0 * len(groups) + 2.0), 5.0)
+    fig = _figure(max(6.0, 2.0 * len(groups) + 2.0), 5.2)
     ax = fig.subplots()
     w = 0.38
     x = np.arange(len(groups))
@@ -267,29 +268,24 @@ def plot_model_comparison(
                 label=None if "o" in shown else "ours (95 % Wilson CI)",
             )
             ax.errorbar(xi - w / 2, pct, yerr=[[pct - lo], [hi - pct]], fmt="none", ecolor="0.2", capsize=4)
-            ax.text(
-                xi - w / 2,
-                1.5,
-                f"{pct:.0f} %\n{k}/{n}",
-                ha="center",
-                va="bottom",
-                fontsize=8,
-                color="white",
-                fontweight="bold",
-            )
+            ax.text(xi - w / 2, max(hi, pct) + 2.0, f"{pct:.0f} %\n{k}/{n}", ha="center", va="bottom", fontsize=8)
             shown.add("o")
         if g.get("paper") is not None:
             pct, ci = g["paper"]
             ax.bar(xi + w / 2, pct, w, color="0.6", alpha=0.9, label=None if "p" in shown else "paper (printed CI)")
+            top = pct
             if ci is not None:
                 ax.errorbar(xi + w / 2, pct, yerr=[[pct - ci[0]], [ci[1] - pct]], fmt="none", ecolor="0.2", capsize=4)
-            ax.text(xi + w / 2, 1.5, f"{pct:.0f} %", ha="center", va="bottom", fontsize=8, color="black")
+                top = max(pct, ci[1])
+            ax.text(xi + w / 2, top + 2.0, f"{pct:.0f} %", ha="center", va="bottom", fontsize=8)
             shown.add("p")
     ax.set_xticks(x, [g["name"] for g in groups], fontsize=9)
     ax.set_ylabel("success rate (%)")
-    ax.set_ylim(0, 105)
+    # Room above 100 % for the labels of a full bar; the legend goes below the axes, clear of every bar.
+    ax.set_ylim(0, 118)
+    ax.set_yticks(np.arange(0, 101, 20))
     ax.grid(axis="y", alpha=0.3)
-    ax.legend(loc="upper right", fontsize=8)
+    fig.legend(loc="outside lower center", ncols=2, fontsize=8, frameon=False)
     ax.set_title(_title("Success rate by vision-language model (BC student)", is_tiny))
     return _save(fig, path)
 
@@ -299,48 +295,64 @@ def plot_spatial_probe(
     rows: Sequence[Mapping[str, Any]],
     is_tiny: bool,
 ) -> Path:
-    """Same-cell vs different-cell cosine distance (mean and std) per model; ours and the paper's rows.
+    """Same-cell vs different-cell cosine distance (mean and std) per model, our rows and the paper's each on
+    an axis of its own (ours are far smaller with a tiny encoder; on one linear axis they would be invisible),
+    and the relative difference (different - same) / same of every row on one shared axis, where the scales
+    do not matter.
 
     Each row is {"name", "same_mean", "same_std", "diff_mean", "diff_std", "ours": bool}.
     """
-    fig = _figure(max(6.0, 1.8 * len(rows) + 2.0), 4.8)
-    ax = fig.subplots()
+    ours = [r for r in rows if r["ours"]]
+    theirs = [r for r in rows if not r["ours"]]
+    panels = [(p, t) for p, t in ((ours, "ours"), (theirs, "the paper's Table 1")) if p]
+    widths = [max(1.2, len(p)) for p, _ in panels] + [max(1.5, 0.8 * len(rows))]
+    fig = _figure(max(8.0, 1.6 * len(rows) + 5.0), 4.8)
+    axes = fig.subplots(1, len(panels) + 1, gridspec_kw={"width_ratios": widths})
     w = 0.38
+    for ax, (prs, title) in zip(axes, panels, strict=False):
+        x = np.arange(len(prs))
+        hatch = "//" if title != "ours" else None
+        for xi, r in zip(x, prs, strict=True):
+            for dx, key, color, label in (
+                (-w / 2, "same", "tab:green", "same cell"),
+                (w / 2, "diff", "tab:purple", "different cell"),
+            ):
+                ax.bar(
+                    xi + dx,
+                    r[f"{key}_mean"],
+                    w,
+                    yerr=r[f"{key}_std"],
+                    capsize=4,
+                    color=color,
+                    alpha=0.8,
+                    hatch=hatch,
+                    edgecolor="0.2",
+                    label=label if xi == 0 else None,
+                )
+        ax.set_xticks(x, [_wrap(r["name"]) for r in prs], fontsize=8)
+        ax.set_ylabel("cosine distance (mean ± std)")
+        ax.set_ylim(bottom=0)
+        ax.ticklabel_format(axis="y", style="sci", scilimits=(-2, 3))
+        ax.grid(axis="y", alpha=0.3)
+        ax.set_title(f"{title}: its own scale", fontsize=9)
+    # One legend below the panels: inside, it would sit on the tall error bars of a panel.
+    fig.legend(*axes[0].get_legend_handles_labels(), loc="outside lower center", ncols=2, fontsize=8, frameon=False)
+    ax_rel = axes[-1]
+    rel = [100 * (r["diff_mean"] - r["same_mean"]) / r["same_mean"] if r["same_mean"] > 0 else np.nan for r in rows]
     x = np.arange(len(rows))
-    for xi, r in zip(x, rows, strict=True):
-        hatch = None if r["ours"] else "//"
-        ax.bar(
-            xi - w / 2,
-            r["same_mean"],
-            w,
-            yerr=r["same_std"],
-            capsize=4,
-            color="tab:green",
-            alpha=0.8,
-            hatch=hatch,
-            edgecolor="0.2",
-            label="same cell" if xi == 0 else None,
-        )
-        ax.bar(
-            xi + w / 2,
-            r["diff_mean"],
-            w,
-            yerr=r["diff_std"],
-            capsize=4,
-            color="tab:purple",
-            alpha=0.8,
-            hatch=hatch,
-            edgecolor="0.2",
-            label="different cell" if xi == 0 else None,
-        )
-        if r["same_mean"] > 0:
-            rel = 100 * (r["diff_mean"] - r["same_mean"]) / r["same_mean"]
-            top = max(r["same_mean"] + r["same_std"], r["diff_mean"] + r["diff_std"])
-            ax.text(xi, top * 1.03, f"{rel:+.1f} %", ha="center", va="bottom", fontsize=8)
-    ax.set_xticks(x, [r["name"] for r in rows], fontsize=8)
-    ax.set_ylabel("cosine distance (mean ± std)")
-    ax.grid(axis="y", alpha=0.3)
-    ax.legend(loc="upper left", fontsize=8, title="hatched = paper", title_fontsize=8)
-    ax.set_title(_title("Spatial probe: same vs different grid cell (label: relative difference)", is_tiny))
-    ax.set_ylim(0, ax.get_ylim()[1] * 1.1)
+    colors = ["tab:blue" if r["ours"] else "0.6" for r in rows]
+    ax_rel.bar(x, np.nan_to_num(rel), 0.6, color=colors, edgecolor="0.2", hatch=None)
+    for xi, (r, v) in enumerate(zip(rows, rel, strict=True)):
+        text = "n/a" if not np.isfinite(v) else f"{v:+.1f} %"
+        ax_rel.text(xi, max(0.0, v if np.isfinite(v) else 0.0), text, ha="center", va="bottom", fontsize=8)
+        if not r["ours"]:
+            ax_rel.patches[xi].set_hatch("//")
+    ax_rel.axhline(0, color="0.2", lw=0.8)
+    ax_rel.set_xticks(x, [_wrap(r["name"]) for r in rows], fontsize=7)
+    ax_rel.set_ylabel("(different - same) / same (%)")
+    ax_rel.set_title("relative difference: one scale for all", fontsize=9)
+    ax_rel.grid(axis="y", alpha=0.3)
+    lo, hi = ax_rel.get_ylim()
+    ax_rel.set_ylim(min(lo, 0.0), hi * 1.12 if hi > 0 else 1.0)
+    fig.suptitle(_title("Spatial probe: cosine distance to the reference, same vs different grid cell", is_tiny))
     return _save(fig, path)
