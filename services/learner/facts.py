@@ -115,15 +115,40 @@ def _mcap_facts(paths: list[Path]) -> TaskFacts:
         return TaskFacts()
     if len(profiles) > 1:
         raise UserError(f"the recordings mix task profiles: {sorted(profiles)}")
-    return facts_of_rows(profiles.pop(), rows, evidence=f"{batches} observation batches")
+    return facts_of_rows(
+        profiles.pop(), rows, evidence=f"{batches} observation batches", recorded=_recorded_rules(paths)
+    )
 
 
-def facts_of_rows(profile: str, rows: Iterable[tuple[str, int, int, str]], evidence: str = "") -> TaskFacts:
+def _recorded_rules(paths: list[Path]) -> dict[str, set[str | int]]:
+    """Run -> the instruction rules its episode events state (recordings made before events carried one: none)."""
+    from common import dataset, messages
+    from common.messages import EpisodeEvent, MessageError
+
+    rules: dict[str, set[str | int]] = {}
+    for rec in dataset.iter_bus(paths, ("episode",)):
+        try:
+            m = messages.decode(rec.payload, expect=EpisodeEvent)
+        except MessageError:
+            continue  # the join counts what it cannot read; a fact needs only the readable events
+        if isinstance(m, EpisodeEvent) and m.instruction_update is not None:
+            update = m.instruction_update
+            rules.setdefault(m.run, set()).add(int(update) if update.isdigit() else update)
+    return rules
+
+
+def facts_of_rows(
+    profile: str,
+    rows: Iterable[tuple[str, int, int, str]],
+    evidence: str = "",
+    recorded: dict[str, set[str | int]] | None = None,
+) -> TaskFacts:
     """Facts of observation rows (run, episode, episode step, instruction) of one task profile.
 
-    The prompt style is the template the instructions match; the instruction rule is the profile's unless the
-    data contradicts it (a direction word that changes within an episode under 'episode', or off the K-step
-    grid), and then the coarsest rule the changes fit.
+    The prompt style is the template the instructions match. The instruction rule of a run is the one its
+    episode events state (``recorded``, run -> rules); for a run whose events state none (older recordings) it
+    is the profile's unless the data contradicts it (a direction word that changes within an episode under
+    'episode', or off the K-step grid), and then the coarsest rule the changes fit.
     """
     from common import task as task_mod
 
@@ -159,7 +184,12 @@ def facts_of_rows(profile: str, rows: Iterable[tuple[str, int, int, str]], evide
             for step, text in steps.items()
             if step > 0 and step - 1 in steps and steps[step - 1] != text
         }
-        rules[run] = _rule_for(task.instruction_update, changes)
+        stated = (recorded or {}).get(run, set())
+        if len(stated) > 1:
+            raise UserError(
+                f"run {run!r} of the recordings states several instruction rules: {sorted(map(str, stated))}"
+            )
+        rules[run] = next(iter(stated)) if stated else _rule_for(task.instruction_update, changes)
     if len(set(rules.values())) > 1:
         raise UserError(f"the recordings' runs differ in their instruction update: {rules}")
     return TaskFacts(profile, prompt_style, next(iter(rules.values()), None), evidence)

@@ -37,15 +37,18 @@ def record_demos(
     kind: str = "joint",
     model: str = "tiny-siglip",
     seed: int = 0,
+    state_rule: bool = True,
     **task_overrides,
 ) -> Path:
     """A recording of ``episodes`` pursuit-expert episodes, as the recorder writes one: obs (with images), emb,
-    act and episode events of one sim worker; returns its path."""
+    act and episode events of one sim worker; returns its path. ``state_rule``: the episode events state the
+    instruction rule, as the sim worker's do (off: as in recordings made before they did)."""
     from services.encoder.backends import load_encoder
     from services.recorder.config import RecorderConfig
     from services.recorder.writer import Recording
 
     task = task_mod.get_profile(profile, image_size_px=image_px, max_steps=max_steps, **task_overrides)
+    rule = task.instruction_update if state_rule else None
     encoder = load_encoder(model, kind=kind)
     expert = PursuitExpert(task)
     worker = "sim0"
@@ -63,7 +66,7 @@ def record_demos(
             next_episode += 1
             put(
                 keys.episode(run, worker),
-                EpisodeEvent.from_summary(run, worker, "start", env.episode_summary(i), "expert", profile),
+                EpisodeEvent.from_summary(run, worker, "start", env.episode_summary(i), "expert", profile, rule),
             )
 
         for i in range(min(envs, episodes)):
@@ -100,7 +103,9 @@ def record_demos(
                 if result.done[row]:
                     put(
                         keys.episode(run, worker),
-                        EpisodeEvent.from_summary(run, worker, "end", env.episode_summary(int(i)), "expert", profile),
+                        EpisodeEvent.from_summary(
+                            run, worker, "end", env.episode_summary(int(i)), "expert", profile, rule
+                        ),
                     )
                     episode_of[i] = -1
                     if next_episode < episodes:
@@ -151,12 +156,18 @@ def test_an_option_that_contradicts_the_data_is_one_line_naming_both(color_demos
 
 
 def test_the_instruction_rule_is_read_from_the_data(tmp_path):
-    per_step = record_demos(tmp_path / "a", run="a", episodes=2, max_steps=60, instruction_update="step")
+    # Recordings whose episode events do not state the rule: it is read off the instructions. The pursuit
+    # expert turns toward its goal, so a word recomputed every step changes within the episode.
+    per_step = record_demos(
+        tmp_path / "a", run="a", episodes=2, max_steps=60, instruction_update="step", state_rule=False
+    )
     shown = facts.task_facts([per_step])
-    # The pursuit expert turns toward its goal, so a word recomputed every step changes within the episode.
     assert (shown.profile, shown.prompt_style, shown.instruction_update) == ("paper", "spatial", "step")
-    per_episode = record_demos(tmp_path / "b", run="b", episodes=2, max_steps=60)
+    per_episode = record_demos(tmp_path / "b", run="b", episodes=2, max_steps=60, state_rule=False)
     assert facts.task_facts([per_episode]).instruction_update == "episode"
+    # Events that state it are taken at their word (every 7 steps: no instruction needs to change for it).
+    stated = record_demos(tmp_path / "c", run="c", episodes=2, max_steps=30, instruction_update=7)
+    assert facts.task_facts([stated]).instruction_update == 7
     with pytest.raises(facts.UserError, match="differ in their instruction update"):
         facts.task_facts([per_step, per_episode])
 
