@@ -28,7 +28,7 @@ import numpy as np
 from common.errors import RuntimeFailure, UserError
 from common.fixed_calls import deterministic_torch
 from common.vocab import EMBEDDING_KINDS
-from services.encoder import tiny
+from services.encoder import kept, tiny
 from services.encoder.config import GRAPHS, PREPROCESS, check_choice, check_device
 
 if TYPE_CHECKING:
@@ -64,6 +64,9 @@ class ModelSource:
     """Local directory or cached hub id handed to from_pretrained; None for so400m-random."""
     family: str
     is_tiny: bool
+    description: str = ""
+    """How reports name the model when its id alone would mislead (a kept model: what it was trained on, its
+    size); empty: the id says it."""
 
 
 # --- resolving a model name --------------------------------------------------------------------------------
@@ -82,6 +85,12 @@ def resolve(model: str) -> ModelSource:
             )
         path = tiny.ensure_tiny(model)
         return ModelSource(model, str(path), tiny.TINY_SPECS[model].family, True)
+    if model in kept.KEPT_MODELS:
+        try:
+            path = kept.kept_dir(model)
+        except ValueError as exc:
+            raise ModelUnavailableError(str(exc)) from None
+        return ModelSource(model, str(path), kept.KEPT_MODELS[model].family, False, kept.label(model))
     if model == SO400M_RANDOM:
         return ModelSource(model, None, "siglip", False)
     local = Path(model).expanduser()
@@ -130,8 +139,8 @@ def _how_to_provide(model: str) -> str:
         f"`huggingface-cli download {model}` on a machine with internet (fills ~/.cache/huggingface, or $HF_HOME; "
         "copy that cache here); a checkpoint directory (save_pretrained of model + processor) as --model DIR; "
         f"{ALLOW_DOWNLOAD_ENV}=1 to download from this machine; or an offline model: "
-        f"{', '.join(tiny.TINY_NAMES)} (tiny, random weights) or {SO400M_RANDOM} (full-size SigLIP, random "
-        "weights, for speed only)"
+        f"{', '.join(kept.KEPT_NAMES)} (pretrained by vlnav on its arena), {', '.join(tiny.TINY_NAMES)} (tiny, "
+        f"random weights) or {SO400M_RANDOM} (full-size SigLIP, random weights, for speed only)"
     )
 
 
@@ -238,6 +247,8 @@ class Encoder:
         self.model_id = source.model_id
         self.family = source.family
         self.is_tiny = source.is_tiny
+        self.description = source.description or source.model_id
+        """How a report names the model (a kept model's label, else its id)."""
         self.kind = kind
         self.device = device
         self.dtype = dtype
@@ -271,6 +282,15 @@ class Encoder:
         )
 
     # public -------------------------------------------------------------------------------------------
+
+    @property
+    def image_size_px(self) -> int:
+        """Side of the square input the model sees after preprocessing (its processor's size)."""
+        size = self._processor.image_processor.size
+        side = getattr(size, "height", None) or getattr(size, "shortest_edge", None)
+        if side is None and isinstance(size, dict):
+            side = size.get("height") or size.get("shortest_edge")
+        return int(side)
 
     @property
     def graph(self) -> str:

@@ -230,8 +230,11 @@ def build_config(spec: TinySpec) -> PretrainedConfig:
     )
 
 
-def build_tokenizer(family: str, max_tokens: int) -> PreTrainedTokenizerFast:
-    """Word-level tokenizer over ``VOCAB_WORDS`` with the special tokens the family's model expects.
+def build_tokenizer(
+    family: str, max_tokens: int, words: tuple[str, ...] = VOCAB_WORDS, padding_side: str = "right"
+) -> PreTrainedTokenizerFast:
+    """Word-level tokenizer over ``words`` (default ``VOCAB_WORDS``) with the special tokens the family's model
+    expects.
 
     Lower-cases, splits on whitespace and punctuation, and appends or wraps the family's special tokens:
     SigLIP ``... </s>`` (pad = ``</s>`` as in the real SigLIP tokenizer), CLIP
@@ -241,7 +244,7 @@ def build_tokenizer(family: str, max_tokens: int) -> PreTrainedTokenizerFast:
     from tokenizers.models import WordLevel
     from transformers import PreTrainedTokenizerFast
 
-    vocab = _vocabulary(family)
+    vocab = _vocabulary(family, words)
     names = _special_token_names(family)
     core = Tokenizer(WordLevel(vocab=vocab, unk_token=names["unk"]))
     core.normalizer = normalizers.Lowercase()
@@ -261,6 +264,7 @@ def build_tokenizer(family: str, max_tokens: int) -> PreTrainedTokenizerFast:
         "unk_token": names["unk"],
         "pad_token": names["pad"],
         "model_max_length": max_tokens,
+        "padding_side": padding_side,
     }
     if family == "siglip":
         kwargs["eos_token"] = names["eos"]
@@ -289,14 +293,16 @@ def build_image_processor(family: str, image_size_px: int) -> Any:
     return ViltImageProcessor(size={"shortest_edge": image_size_px}, size_divisor=32)
 
 
-def build_processor(family: str, image_size_px: int, max_tokens: int) -> ProcessorMixin:
+def build_processor(
+    family: str, image_size_px: int, max_tokens: int, words: tuple[str, ...] = VOCAB_WORDS, padding_side: str = "right"
+) -> ProcessorMixin:
     """Family processor (``SiglipProcessor`` / ``CLIPProcessor`` / ``ViltProcessor``) from the parts above."""
     from transformers import CLIPProcessor, SiglipProcessor, ViltProcessor
 
     processor_class = {"siglip": SiglipProcessor, "clip": CLIPProcessor, "vilt": ViltProcessor}[family]
     return processor_class(
         image_processor=build_image_processor(family, image_size_px),
-        tokenizer=build_tokenizer(family, max_tokens),
+        tokenizer=build_tokenizer(family, max_tokens, words, padding_side),
     )
 
 
@@ -324,7 +330,7 @@ def _special_token_names(family: str) -> dict[str, str]:
     return {"pad": "[PAD]", "unk": "[UNK]", "cls": "[CLS]", "sep": "[SEP]"}
 
 
-def _vocabulary(family: str) -> dict[str, int]:
+def _vocabulary(family: str, words: tuple[str, ...] = VOCAB_WORDS) -> dict[str, int]:
     # Special tokens where the real tokenizers keep them: SigLIP's sentencepiece starts
     # <pad>, </s>, <unk>; BERT (ViLT) starts [PAD] and keeps [UNK]/[CLS]/[SEP] low; CLIP puts them last.
     if family == "siglip":
@@ -333,8 +339,19 @@ def _vocabulary(family: str) -> dict[str, int]:
         leading, trailing = [], ["<|startoftext|>", "<|endoftext|>", "<|unk|>"]
     else:
         leading, trailing = ["[PAD]", "[UNK]", "[CLS]", "[SEP]"], []
-    tokens = leading + list(VOCAB_WORDS) + trailing
+    tokens = leading + list(words) + trailing
     return {tok: i for i, tok in enumerate(tokens)}
+
+
+def vocabulary_size(family: str, words: tuple[str, ...] = VOCAB_WORDS) -> int:
+    """Tokens of the word-level tokenizer over ``words`` (special tokens included)."""
+    return len(_vocabulary(family, words))
+
+
+def special_token_ids(family: str) -> dict[str, int]:
+    """Ids of the family's special tokens (pad, eos, ...) in the word-level tokenizer (the same whatever the words:
+    SigLIP's and ViLT's lead the vocabulary; CLIP's trail it and move with it, so use only VOCAB_WORDS there)."""
+    return _special_token_ids(family)
 
 
 def _special_token_ids(family: str) -> dict[str, int]:

@@ -1,0 +1,67 @@
+"""Models pretrained by vlnav and kept in the repository (services/encoder/models/<name>/), resolved by name.
+
+A kept model is an ordinary save_pretrained directory written by `vlnav encoder pretrain`; its weights file's
+sha256 is stated here, so a changed or damaged copy is refused instead of giving other embeddings silently. The
+model card in the directory says how it was trained and how to train it again (bit for bit, for its seed and
+thread count).
+"""
+
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass
+from pathlib import Path
+
+MODELS_DIR = Path(__file__).with_name("models")
+
+
+@dataclass(frozen=True)
+class KeptModel:
+    name: str
+    family: str
+    sha256: str
+    """sha256 of model.safetensors."""
+    parameters: int
+    description: str
+    """How reports name it: what it is, not what it resembles."""
+
+
+SIM_SIGLIP = KeptModel(
+    name="sim-siglip",
+    family="siglip",
+    sha256="",
+    parameters=0,
+    description="the SigLIP architecture pretrained by vlnav on this arena",
+)
+KEPT_MODELS: dict[str, KeptModel] = {m.name: m for m in (SIM_SIGLIP,)}
+KEPT_NAMES: tuple[str, ...] = tuple(KEPT_MODELS)
+
+
+def label(name: str) -> str:
+    """'the SigLIP architecture pretrained by vlnav on this arena (N parameters)'."""
+    m = KEPT_MODELS[name]
+    return f"{m.description} ({m.parameters:,} parameters)"
+
+
+def sha256_of(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def kept_dir(name: str) -> Path:
+    """The checked directory of kept model ``name``; ValueError if it is missing or its weights differ."""
+    m = KEPT_MODELS[name]
+    path = MODELS_DIR / name
+    weights = path / "model.safetensors"
+    if not weights.is_file():
+        raise ValueError(f"kept model {name!r}: {weights} is missing (a damaged checkout or install)")
+    got = sha256_of(weights)
+    if got != m.sha256:
+        raise ValueError(
+            f"kept model {name!r}: {weights} has sha256 {got}, expected {m.sha256}; restore it from the "
+            f"repository or retrain it as its README.md says"
+        )
+    return path
