@@ -4,29 +4,13 @@ from their configs (services/stack/config.py)."""
 from __future__ import annotations
 
 import json
-from collections.abc import Iterator
-from contextlib import contextmanager
 from typing import Any
 
 import typer
 
 from common.cli import Command, Invocation, to_dict
+from common.progress import ProgressBoard
 from services.stack.config import CompareConfig, EvalConfig, PipelineConfig, ProbeConfig, ReencodeConfig, resolve_model
-
-
-@contextmanager
-def _progress() -> Iterator[Any]:
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
-
-    with Progress(
-        SpinnerColumn(),
-        TextColumn("[progress.description]{task.description}"),
-        BarColumn(),
-        MofNCompleteColumn(),
-        TimeElapsedColumn(),
-        transient=False,
-    ) as progress:
-        yield progress
 
 
 def summary_line(label: str, s: dict[str, Any]) -> str:
@@ -36,8 +20,13 @@ def summary_line(label: str, s: dict[str, Any]) -> str:
     return (
         f"{label}: success {100 * s['success_rate']:.1f} % [{100 * lo:.1f}, {100 * hi:.1f}] "
         f"({s['successes']}/{s['n']}), steps over successes {steps}, return {s['return']['mean']:.2f}, "
-        f"failures {s['failures']}"
+        f"failures: {failures_text(s['failures'])}"
     )
+
+
+def failures_text(failures: dict[str, int]) -> str:
+    """The failure counts as words, e.g. "wrong sphere 3, out of bounds 27, timeout 0"."""
+    return ", ".join(f"{kind.replace('_', ' ')} {n}" for kind, n in failures.items())
 
 
 def evaluate(cfg: EvalConfig, inv: Invocation) -> None:
@@ -94,8 +83,8 @@ def pipeline(cfg: PipelineConfig, inv: Invocation) -> None:
     from services.stack.pipeline import Pipeline, StageUI
 
     resolve_model(cfg.model)
-    with _progress() as progress:
-        paths = Pipeline(cfg, inv.stop, StageUI(progress)).execute()
+    with ProgressBoard() as board:
+        paths = Pipeline(cfg, inv.stop, StageUI(board)).execute()
     doc = json.loads(paths["report_json"].read_text())
     for name, setting in doc["settings"].items():
         typer.echo(setting_line(name, setting["seeds"]))
@@ -124,8 +113,8 @@ def compare(cfg: CompareConfig, inv: Invocation) -> None:
 
     for model in cfg.models:
         resolve_model(model)
-    with _progress() as progress:
-        paths = run_compare(cfg, inv.stop, StageUI(progress))
+    with ProgressBoard() as board:
+        paths = run_compare(cfg, inv.stop, StageUI(board))
     typer.echo(paths["comparison_md"].read_text())
 
 

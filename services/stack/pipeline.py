@@ -25,6 +25,7 @@ from common import dataset, fingerprint
 from common.cli import save_config, to_dict
 from common.errors import RuntimeFailure, UserError
 from common.machine import describe
+from common.progress import ProgressBoard
 from common.task import get_profile
 from common.vocab import EmbeddingKind, PromptStyle
 from services.evaluator.service import EpisodeCollector, EvaluationError
@@ -66,30 +67,26 @@ CONTROLS = (
 
 
 class StageUI:
-    """Progress of each stage: a rich progress bar on a terminal, log lines otherwise."""
+    """Progress of each stage (common.progress: a bar on a terminal, plain progress lines otherwise, so a
+    redirected run shows where it is) and how long each took."""
 
-    def __init__(self, progress=None) -> None:
-        self.progress = progress
-        self.times: dict[str, float] = {}
+    def __init__(self, board: ProgressBoard | None = None) -> None:
+        self.board = board if board is not None else ProgressBoard(enabled=False)
+
+    @property
+    def times(self) -> dict[str, float]:
+        return self.board.times
 
     @contextmanager
-    def stage(self, name: str, total: int | None = None) -> Iterator[Callable[[int, int], None]]:
-        t0 = time.monotonic()
-        task = self.progress.add_task(name, total=total) if self.progress is not None else None
+    def stage(self, name: str, total: int | None = None) -> Iterator[Callable[..., None]]:
         log.info("stage %s: started", name)
+        with self.board.stage(name, total, unit="episodes" if total else "") as st:
 
-        def update(done: int, successes: int = -1) -> None:
-            if task is not None:
-                extra = f" ({successes}/{done} succeeded)" if successes >= 0 else ""
-                self.progress.update(task, completed=done, description=name + extra)
+            def update(done: int, successes: int = -1) -> None:
+                st.update(done, note=f"{successes}/{done} succeeded" if successes >= 0 else None)
 
-        try:
             yield update
-        finally:
-            self.times[name] = round(time.monotonic() - t0, 1)
-            if task is not None:
-                self.progress.update(task, completed=total if total is not None else 1, total=total or 1)
-            log.info("stage %s: %.1f s", name, self.times[name])
+        log.info("stage %s: %.1f s", name, self.times[name])
 
 
 CONFIG_FILE = "pipeline-config.json"

@@ -37,6 +37,8 @@ def test_pipeline_end_to_end(tmp_path):
     )
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     assert "report:" in proc.stdout
+    # Not a terminal: plain progress lines, stage by stage, as the run goes (not all at the end).
+    assert "progress demos spatial: expert episodes" in proc.stderr and "episodes" in proc.stderr
     doc = json.loads((out / "report.json").read_text())
     settings = doc["settings"]
     assert set(settings) == {"expert (ppo)", "student (joint, spatial prompt)"}
