@@ -420,7 +420,8 @@ def _report_markdown(
     if meta["is_tiny"]:
         L += [f"> **WARNING: {tiny_banner(meta['encoder_model'])}.**", ""]
     elif not comparable:
-        L += [f"> **{paper.not_paper_model_note(meta['encoder_model'])}**", ""]
+        what = meta.get("encoder", meta["encoder_model"])
+        L += [f"> **{paper.not_paper_model_note(meta['encoder_model'])}** Encoder: {what}.", ""]
 
     L += ["## Settings", "", "Every choice that decides the result (what the paper fixes, and what we chose).", ""]
     rows = [[desc, f"`{meta[k]}`" if k == "encoder_model" else meta[k]] for k, (_, desc) in META_FIELDS.items()]

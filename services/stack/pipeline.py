@@ -533,6 +533,7 @@ def pipeline_meta(
         ),
         "BC recipe": _recipe_text(cfg, recipe),
         "BC seeds": f"{cfg.bc_seeds} (0..{cfg.bc_seeds - 1}) per setting",
+        "encoder": encoder_description(cfg.model),
         "encoder input": _encoder_input(cfg.model),
         "encoder batching": (
             f"deterministic: every model call padded to {call_rows} rows" if call_rows else "dynamic (arrival order)"
@@ -553,10 +554,33 @@ def _recipe_text(cfg: PipelineConfig, recipe: Mapping[str, Any]) -> str:
     )
 
 
+def encoder_description(model: str) -> str:
+    """What the encoder is, in the words a report uses: a stand-in is named as one."""
+    from services.encoder import kept
+    from services.encoder.tiny import is_tiny_name
+
+    if model in kept.KEPT_NAMES:
+        return f"{model}: {kept.label(model)}, not Google's SigLIP"
+    if is_tiny_name(model):
+        return f"{model}: a tiny model with seeded random weights built by vlnav (a stand-in that tests the system)"
+    if model == "so400m-random":
+        return f"{model}: the So400M architecture with random weights (for speed only)"
+    return model
+
+
 def _encoder_input(model: str) -> str:
+    """The encoder's input size: a tiny model's spec, else the processor config of its directory."""
+    from services.encoder import backends
     from services.encoder.tiny import TINY_SPECS
 
+    camera = "resized from the 256 px camera"
     spec = TINY_SPECS.get(model)
     if spec is not None:
-        return f"{spec.image_size_px} px (resized from the 256 px camera)"
-    return "the model processor's size (resized from the 256 px camera)"
+        return f"{spec.image_size_px} px ({camera})"
+    try:
+        path = backends.resolve(model).path
+        size = json.loads((Path(path) / "preprocessor_config.json").read_text())["size"] if path else None
+    except (ValueError, OSError, KeyError, TypeError):
+        size = None
+    side = size.get("height", size.get("shortest_edge")) if isinstance(size, dict) else size
+    return f"{side} px ({camera})" if side else f"the model processor's size ({camera})"
