@@ -22,12 +22,12 @@ if [ ! -x "$VENV/bin/python" ]; then
     echo "setup: creating $VENV" >&2
     "$PYTHON" -m venv "$VENV"
 fi
-if ! "$VENV/bin/python" -c "import common, services, torch, zenoh, mujoco, transformers, pytest, mypy, tensorboard" 2>/dev/null \
+if ! "$VENV/bin/python" -c "import common, services, torch, zenoh, mujoco, transformers, pytest, mypy, tensorboard, av" 2>/dev/null \
         || [ ! -x "$VENV/bin/ruff" ]; then
     echo "setup: installing dependencies (about a minute)" >&2
     "$VENV/bin/pip" install -q --upgrade pip
     # The CPU wheel: an unpinned torch would pull a multi-GB CUDA build. Users with a GPU install their own first.
     "$VENV/bin/python" -c "import torch" 2>/dev/null || "$VENV/bin/pip" install -q "torch==${VLNAV_TORCH_VERSION:-2.13.0}"
-    "$VENV/bin/pip" install -q -e ".[test,tensorboard]"
+    "$VENV/bin/pip" install -q -e ".[test,tensorboard,video]"
 fi
 echo "setup: ready ($VENV)" >&2
