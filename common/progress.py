@@ -100,6 +100,12 @@ def progress_line(
     u = f" {unit}" if unit else ""
     count = f"{done}/{total}{u}" if total is not None else f"{done}{u}"
     rate = done / elapsed_s if elapsed_s > 0 else 0.0
+    if total is None and not done:  # a stage without countable work (start services, train a job): its time
+        text = f"{PREFIX} {stage}: {'done in ' if final else 'started, '}{format_duration(elapsed_s)}"
+        if not final:
+            text += " elapsed"
+        extra = _fields_text(note, fields or {})
+        return f"{text}, {extra}" if extra else text
     if final:
         text = f"{PREFIX} {stage}: done, {count} in {format_duration(elapsed_s)}"
         if done and elapsed_s > 0:
