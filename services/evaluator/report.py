@@ -13,6 +13,7 @@ import json
 import logging
 import math
 import numbers
+import os
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -214,6 +215,7 @@ def write_report(
     comparisons: Sequence[tuple[str, str]] | None = None,
     bc_histories: Mapping[str, Path] | None = None,
     fingerprints: Mapping[str, Mapping[str, str]] | None = None,
+    figures: Mapping[str, tuple[Path, str]] | None = None,
 ) -> dict[str, Path]:
     """Write report.md, report.json and the plots for one evaluation run into out_dir.
 
@@ -226,6 +228,7 @@ def write_report(
     test on paired episodes, pooled over seeds (seed k of a against seed k of b; a one-label setting such as
     the expert is set against every seed); by default every setting is compared with the expert.
     bc_history_csv / bc_histories: BC loss CSVs (epoch, train_loss, val_loss, lr), one or one per label.
+    figures: more pictures made elsewhere, {key: (path, caption)}, shown with the plots.
     fingerprints: {"demonstrations": {name: sha256}, "checkpoints": {label: sha256}}; the per-episode
     outcomes' fingerprints are computed here. paper_match overrides which paper row (a key of
     paper.POLICY_RESULTS, or None) a setting is set beside; the paper's numbers stand beside ours only when
@@ -310,8 +313,11 @@ def write_report(
             [best_epoch(h) for h in histories.values()],
         )
 
+    captions = {}
+    for key, (path, caption) in (figures or {}).items():
+        paths[key], captions[key] = Path(path), caption
     md = _report_markdown(
-        meta, summaries, settings, seeds, matches, comparable, paired, histories, extras, paths, prints
+        meta, summaries, settings, seeds, matches, comparable, paired, histories, extras, paths, prints, captions
     )
     paths["report_md"] = out_dir / "report.md"
     paths["report_md"].write_text(md)
@@ -415,6 +421,7 @@ def _report_markdown(
     extras: Mapping[str, Any] | None,
     paths: Mapping[str, Path],
     prints: Mapping[str, Mapping[str, str]],
+    more_captions: Mapping[str, str] | None = None,
 ) -> str:
     L: list[str] = ["# vlnav evaluation report", ""]
     if meta["is_tiny"]:
@@ -589,10 +596,15 @@ def _report_markdown(
         "steps_hist_png": "Steps over successful episodes"
         + ("; dashed: the paper's mean in real policy steps." if comparable else "."),
         "bc_loss_png": "Behaviour-cloning loss per epoch (train and validation), the epoch kept marked.",
+        **(more_captions or {}),
     }
     for key, cap in captions.items():
         if key in paths:
-            L += [f"![{cap}]({paths[key].name})", "", f"*{cap}*", ""]
+            rel = os.path.relpath(paths[key], paths["success_png"].parent)  # the report's folder
+            if paths[key].suffix == ".png":
+                L += [f"![{cap}]({rel})", "", f"*{cap}*", ""]
+            else:
+                L += [f"- [{cap}]({rel})", ""]
 
     if extras:
         L += _extras_section(extras)

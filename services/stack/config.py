@@ -265,6 +265,10 @@ class PipelineConfig:
     """Deterministic encoding (the encoder's --deterministic): every model call of one shape, so a run's
     embeddings, and so its students, repeat bit for bit; --no-deterministic: dynamic batching (throughput)."""
 
+    videos: int = 0
+    """MP4 videos of the first K evaluation episodes of each setting (BC seed 0) beside the report, from the
+    evaluations' recordings (ego view beside the top view, the instruction as a caption); needs the video extra."""
+
     eval_parallel: int = 3
     """Student evaluations run at once, each its own stack of sims, encoder and student (the records do not
     depend on it: the deterministic mode makes every episode independent of timing)."""
@@ -287,7 +291,7 @@ class PipelineConfig:
             demos = Path(self.demos)
             if not (demos.is_file() or (demos.is_dir() and any(demos.glob("*.mcap")))):
                 raise ValueError(f"demos must be an MCAP file or a folder of them, got {str(demos)!r}")
-        check_ints(self, 0, "num_envs", "train_seed", "eval_seed")
+        check_ints(self, 0, "num_envs", "train_seed", "eval_seed", "videos")
         check_ints(self, 1, "train_episodes", "eval_episodes", "num_workers", "epochs", "bc_seeds", "eval_parallel")
         if self.train_seed == self.eval_seed:
             raise ValueError(f"eval_seed must differ from train_seed (unseen episodes), got {self.eval_seed!r}")

@@ -89,6 +89,9 @@ class StageUI:
         log.info("stage %s: %.1f s", name, self.times[name])
 
 
+EVAL_RECORDINGS = "eval-recordings"
+"""<out>/eval-recordings/<stage>/: the recordings of the evaluations (one folder per evaluation stage)."""
+
 CONFIG_FILE = "pipeline-config.json"
 """The resolved config of a run, in its directory: `vlnav pipeline --config <out>/pipeline-config.json`."""
 
@@ -380,6 +383,7 @@ class Pipeline:
         if self.notes:
             extras["notes"] = list(self.notes)
         meta = pipeline_meta(cfg, demos, self.trained)
+        figures = self.pictures(variants)
         paths = report_mod.write_report(
             self.out,
             results,
@@ -390,11 +394,43 @@ class Pipeline:
             comparisons=comparisons,
             bc_histories=histories,
             fingerprints=prints,
+            figures=figures,
         )
         (self.out / "pipeline.json").write_text(
             json.dumps({"report": {k: str(p) for k, p in paths.items()}, **extras}, indent=2, default=str)
         )
         return paths
+
+    def pictures(self, variants: list[Variant]) -> dict[str, tuple[Path, str]]:
+        """Where each policy went (from the evaluations' recordings, seed 0 of each setting) and, with
+        --videos K, K episode videos per setting; nothing when the evaluations were not recorded."""
+        from services.evaluator.trajectories import trajectory_grid
+
+        stages = {self.expert_label: "eval-expert"}
+        stages |= {v.label: f"eval-{_slug(v)}-seed0" for v in variants}
+        recordings = {
+            label: [folder]
+            for label, stage in stages.items()
+            if (folder := self.out / EVAL_RECORDINGS / stage).is_dir() and any(folder.glob("*.mcap"))
+        }
+        if not recordings:
+            return {}
+        task = get_profile(self.cfg.profile)
+        figures = {
+            "trajectories_png": (
+                trajectory_grid(recordings, self.out / "trajectories.png", task),
+                "Where each policy went (top view; BC seed 0 of each setting): paths coloured by how the episode "
+                "ended, start poses as arrows, the spheres with their success radius.",
+            )
+        }
+        if self.cfg.videos:
+            from services.evaluator.video import episode_videos
+
+            videos = episode_videos(recordings, self.out / "videos", self.cfg.videos, task=task, overwrite=True)
+            for label, files in videos.items():
+                for i, f in enumerate(files):
+                    figures[f"video {label} {i}"] = (f, f"Episode video: {label} ({f.name})")
+        return figures
 
     # --- helpers ----------------------------------------------------------------------------------
 

@@ -105,6 +105,19 @@ def test_bad_groups_and_comparisons_rejected(tmp_path):
         report.write_report(tmp_path, {"a": recs}, meta(eval_episodes=3), comparisons=[("a", "zz")])
 
 
+def test_pictures_made_elsewhere_are_shown_with_the_plots(tmp_path):
+    recs = [rec(i) for i in range(3)]
+    (tmp_path / "videos").mkdir()
+    png, mp4 = tmp_path / "trajectories.png", tmp_path / "videos" / "expert-episode0.mp4"
+    png.write_bytes(b"png"), mp4.write_bytes(b"mp4")
+    figures = {"trajectories_png": (png, "Where each policy went"), "video": (mp4, "Episode video")}
+    md = report.write_report(tmp_path, {"expert": recs}, meta(eval_episodes=3), figures=figures)["report_md"]
+    text = md.read_text()
+    assert (
+        "![Where each policy went](trajectories.png)" in text and "[Episode video](videos/expert-episode0.mp4)" in text
+    )
+
+
 def test_controls_do_not_match_paper_rows(tmp_path):
     recs = [rec(i) for i in range(5)]
     paths = report.write_report(tmp_path, {"expert": recs, "student (text-only)": recs}, meta(eval_episodes=5))
