@@ -344,6 +344,27 @@ class EmbBatch(Message):
         "t_ns": "int",
     }
 
+    @classmethod
+    def answering(
+        cls, obs: ObsBatch, emb: np.ndarray, *, encoder: str, model: str, kind: str, queue_ms: float = 0.0
+    ) -> EmbBatch:
+        """The embeddings ``emb`` of ``obs`` from replica ``encoder``: the batch's run, worker, seq and row ids,
+        and its publication time as ``t_obs_ns``."""
+        return cls(
+            run=obs.run,
+            worker=obs.worker,
+            seq=obs.seq,
+            encoder=encoder,
+            model=model,
+            kind=kind,
+            env_ids=obs.env_ids,
+            episodes=obs.episodes,
+            episode_steps=obs.episode_steps,
+            emb=emb,
+            t_obs_ns=obs.t_ns,
+            queue_ms=queue_ms,
+        )
+
     def validate(self) -> None:
         n = len(self.env_ids)
         _rows(self.KIND, n, episodes=self.episodes, episode_steps=self.episode_steps, emb=self.emb)
@@ -378,6 +399,19 @@ class ActBatch(Message):
         "policy_version": "int",
         "t_ns": "int",
     }
+
+    @classmethod
+    def answering(cls, msg: ObsBatch | EmbBatch, actor: str, actions: np.ndarray, policy_version: int = 0) -> ActBatch:
+        """Actor ``actor``'s answer to ``msg``: the batch's run, worker, seq and env ids, one action row each."""
+        return cls(
+            run=msg.run,
+            worker=msg.worker,
+            seq=msg.seq,
+            actor=actor,
+            env_ids=msg.env_ids,
+            actions=actions,
+            policy_version=policy_version,
+        )
 
     def validate(self) -> None:
         _rows(self.KIND, len(self.env_ids), actions=self.actions)

@@ -1,6 +1,7 @@
 """What every test area shares, as a pytest plugin (tests/conftest.py loads it with ``pytest_plugins``): running
-`vlnav` commands as real processes (``vlnav``, ``Service``) and the fixtures ``endpoint`` (a free loopback
-endpoint) and ``start_service`` (a `vlnav` service stopped at teardown).
+`vlnav` commands as real processes (``vlnav``, ``Service``), the fixtures ``endpoint`` (a free loopback
+endpoint) and ``start_service`` (a `vlnav` service stopped at teardown), and the messages of stand-in peers
+(``emb_batch``, ``episode_event``: only what a test varies is named at the call).
 
 A module of its own (not conftest.py) because several test folders have a conftest.py, and a spawned child
 importing "conftest" would find whichever comes first on its sys.path.
@@ -14,8 +15,14 @@ import sys
 import time
 from collections.abc import Iterator
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import pytest
+
+if TYPE_CHECKING:
+    import numpy as np
+
+    from common.messages import EmbBatch, EpisodeEvent
 
 VLNAV = [sys.executable, "-m", "services"]
 """The `vlnav` command, run by the interpreter running the tests."""
@@ -56,6 +63,72 @@ class Service:
     def log(self) -> str:
         self._log.flush()
         return self.log_path.read_text()
+
+
+def emb_batch(
+    worker: str,
+    seq: int,
+    ids: Any,
+    emb: np.ndarray,
+    *,
+    run: str = "r",
+    episodes: np.ndarray | None = None,
+    episode_steps: np.ndarray | None = None,
+    encoder: str = "e0",
+    model: str = "m",
+    kind: str = "joint",
+    t_obs_ns: int = 0,
+) -> EmbBatch:
+    """A stand-in encoder's batch: rows ``ids`` embedded as ``emb``; ``episodes`` default to the env ids and
+    ``episode_steps`` to ``seq`` (one step per batch since each episode began with the stream)."""
+    import numpy as np
+
+    from common.messages import EmbBatch
+
+    env_ids = np.asarray(ids, np.int64)
+    return EmbBatch(
+        run=run,
+        worker=worker,
+        seq=seq,
+        encoder=encoder,
+        model=model,
+        kind=kind,
+        env_ids=env_ids,
+        episodes=env_ids if episodes is None else episodes,
+        episode_steps=np.full(len(env_ids), seq) if episode_steps is None else episode_steps,
+        emb=emb,
+        t_obs_ns=t_obs_ns,
+    )
+
+
+def episode_event(
+    run: str,
+    worker: str,
+    episode: int,
+    *,
+    event: str = "end",
+    outcome: str | None = "success",
+    target: int = 0,
+    profile: str = "paper",
+    **fields: Any,
+) -> EpisodeEvent:
+    """An episode's start or end event (``outcome`` only on an end) of target sphere ``target`` of
+    ``profile``, started at the origin by the expert; ``fields`` set any other field of EpisodeEvent."""
+    from common import task
+    from common.messages import EpisodeEvent
+
+    values: dict[str, Any] = {"seed": 0, "env_id": 0, "start_pose": [0.0, 0.0, 0.0], "driver": "expert", **fields}
+    return EpisodeEvent(
+        run=run,
+        worker=worker,
+        event=event,
+        episode=episode,
+        target=target,
+        target_name=task.get_profile(profile).sphere_names[target],
+        profile=profile,
+        outcome=outcome if event == "end" else None,
+        **values,
+    )
 
 
 @pytest.fixture

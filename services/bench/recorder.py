@@ -103,30 +103,14 @@ def drive(
             if stop is not None and stop.is_set():
                 break
             o = env.observe()
-            ids = o.env_ids
             obs = obs_batch(o, run, worker, seq, episode_of.copy(), profile)
             payload = obs.encode()
             digests.append(hashlib.sha256(payload).hexdigest())
             put("obs", payload)
             emb = rng.standard_normal((envs, EMB_DIM)).astype(np.float32)
-            put(
-                "emb",
-                EmbBatch(
-                    run=run,
-                    worker=worker,
-                    seq=seq,
-                    encoder="enc0",
-                    model="synthetic",
-                    kind="joint",
-                    env_ids=ids,
-                    episodes=obs.episodes,
-                    episode_steps=obs.episode_steps,
-                    emb=emb,
-                    t_obs_ns=obs.t_ns,
-                ).encode(),
-            )
+            put("emb", EmbBatch.answering(obs, emb, encoder="enc0", model="synthetic", kind="joint").encode())
             actions = rng.uniform(-1, 1, (envs, 2)).astype(np.float32)
-            put("act", ActBatch(run=run, worker=worker, seq=seq, actor="expert", env_ids=ids, actions=actions).encode())
+            put("act", ActBatch.answering(obs, "expert", actions).encode())
             env.step(actions)
             for i in range(envs):
                 s = env.episode_summary(i)

@@ -119,14 +119,7 @@ class Actor:
             return self._reject(key, f"no {self.cfg.policy} expert for profile {obs.profile!r}: {exc}")
         actions = expert.act(obs.state, np.stack([obs.episodes, obs.episode_steps], axis=1))
         self.counters["rows"] += len(obs.env_ids)
-        return ActBatch(
-            run=obs.run,
-            worker=obs.worker,
-            seq=obs.seq,
-            actor=ACTOR,
-            env_ids=obs.env_ids.copy(),
-            actions=np.asarray(actions, dtype=np.float32),
-        )
+        return ActBatch.answering(obs, ACTOR, np.asarray(actions, dtype=np.float32))
 
     def _reject(self, key: str, reason: str) -> None:
         self.counters["rejected"] += 1

@@ -187,15 +187,9 @@ class Student:
         version = self.acting.version
         self.node.counters["answered_rows"] += len(msg.env_ids)
         self.versions[version] = self.versions.get(version, 0) + 1
-        return ActBatch(
-            run=self.cfg.run,
-            worker=msg.worker,
-            seq=msg.seq,
-            actor=self.cfg.actor,
-            env_ids=msg.env_ids,
-            actions=self.acting.model.act(msg.emb, call_rows=POLICY_CALL_ROWS),
-            policy_version=version,
-        )
+        # The batch's run is this run: the node refuses a payload whose run its key does not name.
+        actions = self.acting.model.act(msg.emb, call_rows=POLICY_CALL_ROWS)
+        return ActBatch.answering(msg, self.cfg.actor, actions, policy_version=version)
 
     # --- status -----------------------------------------------------------------------------------------
 

@@ -97,9 +97,7 @@ def act_for(cfg: ActorConfig, msg: ObsBatch | EmbBatch) -> ActBatch:
         actions = pursuit_for(msg.profile).act(np.asarray(msg.state, dtype=np.float64))
     else:
         actions = np.tile(np.asarray(cfg.constant_action, dtype=np.float32), (n, 1))
-    return ActBatch(
-        run=msg.run, worker=msg.worker, seq=msg.seq, actor=cfg.actor, env_ids=np.asarray(msg.env_ids), actions=actions
-    )
+    return ActBatch.answering(msg, cfg.actor, actions)
 
 
 def run_actor(cfg: ActorConfig, bus_cfg: bus.BusConfig, stop: threading.Event) -> dict[str, int]:
@@ -141,19 +139,7 @@ def run_echo_encoder(run: str, ident: str, bus_cfg: bus.BusConfig, stop: threadi
                 emb = np.zeros((len(msg.env_ids), 3), dtype=np.float32)
             else:
                 emb = msg.images.reshape(len(msg.env_ids), -1, 3).mean(axis=1).astype(np.float32) / 255.0
-            out = EmbBatch(
-                run=run,
-                worker=msg.worker,
-                seq=msg.seq,
-                encoder=ident,
-                model="echo",
-                kind="image",
-                env_ids=msg.env_ids,
-                episodes=msg.episodes,
-                episode_steps=msg.episode_steps,
-                emb=emb,
-                t_obs_ns=msg.t_ns,
-            )
+            out = EmbBatch.answering(msg, emb, encoder=ident, model="echo", kind="image")
             node.put(keys.emb(run, msg.worker), out.encode())
             node.counters["encoded"] += 1
         return node.counters.snapshot()

@@ -5,28 +5,16 @@ from __future__ import annotations
 import time
 
 import pytest
+from vlnav_testing import episode_event
 
 from common import bus, keys
-from common.messages import EpisodeEvent
 from services.evaluator.service import EpisodeCollector
 from services.stack.config import EvalConfig, PipelineConfig
 
 
 def ev(episode, driver="student", seed=3, event="end", outcome="success", worker="sim0"):
-    return EpisodeEvent(
-        run="c",
-        worker=worker,
-        event=event,
-        episode=episode,
-        seed=seed,
-        env_id=0,
-        target=1,
-        target_name="green",
-        start_pose=[0.0, 0.0, 0.0],
-        driver=driver,
-        profile="paper",
-        outcome=outcome if event == "end" else None,
-        steps=10,
+    return episode_event(
+        "c", worker, episode, event=event, outcome=outcome, target=1, seed=seed, driver=driver, steps=10
     ).encode()
 
 

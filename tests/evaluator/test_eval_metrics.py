@@ -6,8 +6,8 @@ import math
 import random
 
 import pytest
+from vlnav_testing import episode_event
 
-from common.messages import EpisodeEvent
 from services.evaluator.metrics import (
     EpisodeRecordError,
     PairingError,
@@ -19,19 +19,15 @@ from services.evaluator.metrics import (
 
 
 def rec(episode, outcome="success", steps=100, ret=-5.0, seed=7, target=0, path=2.0, straight=1.0, worker="w0"):
-    return EpisodeEvent(
-        run="r",
-        worker=worker,
-        event="end",
-        episode=episode,
+    return episode_event(
+        "r",
+        worker,
+        episode,
+        outcome=outcome,
+        target=target,
         seed=seed,
         env_id=episode % 3,
-        target=target,
-        target_name=["red", "green", "blue"][target],
         start_pose=[0.1, 0.2, 0.3],
-        driver="expert",
-        profile="paper",
-        outcome=outcome,
         steps=steps,
         ret=ret,
         path_length=path,

@@ -10,7 +10,7 @@ import time
 import msgpack
 import numpy as np
 import pytest
-from vlnav_testing import VLNAV
+from vlnav_testing import VLNAV, episode_event
 
 from common import bus, keys
 from common.messages import ActBatch, MessageError, ObsBatch, check_key, decode
@@ -106,14 +106,10 @@ def test_a_real_worker_refuses_an_action_batch_whose_actor_lies(endpoint: str, t
 
 def test_duplicate_episode_ends_are_counted_once(endpoint: str) -> None:
     """The evaluator (the counter of episodes outside the recorder) keeps the first end of an episode."""
-    from common.messages import EpisodeEvent
     from services.evaluator.service import EpisodeCollector
 
     def end(outcome: str) -> bytes:
-        return EpisodeEvent(
-            run="d", worker="sim0", event="end", episode=0, seed=1, env_id=0, target=0, target_name="red",
-            start_pose=[0.0, 0.0, 0.0], driver="expert", profile="paper", outcome=outcome, steps=5,
-        ).encode()  # fmt: skip
+        return episode_event("d", "sim0", 0, outcome=outcome, seed=1, steps=5).encode()
 
     with (
         bus.open_session(bus.embedded_config(endpoint, listen_hub=True)) as hub,

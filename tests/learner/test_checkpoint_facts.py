@@ -77,27 +77,9 @@ def record_demos(
             obs = ObsBatch.from_observation(o, run, worker, seq, "expert", profile, episode_of[live].copy())
             put(keys.obs(run, worker, "enc0"), obs)
             emb = encoder.encode(o.images, o.instructions)
-            put(
-                keys.emb(run, worker),
-                EmbBatch(
-                    run=run,
-                    worker=worker,
-                    seq=seq,
-                    encoder="enc0",
-                    model=model,
-                    kind=kind,
-                    env_ids=o.env_ids,
-                    episodes=obs.episodes,
-                    episode_steps=obs.episode_steps,
-                    emb=emb,
-                    t_obs_ns=obs.t_ns,
-                ),
-            )
+            put(keys.emb(run, worker), EmbBatch.answering(obs, emb, encoder="enc0", model=model, kind=kind))
             actions = expert.act(o.state)
-            put(
-                keys.act(run, "expert", worker),
-                ActBatch(run=run, worker=worker, seq=seq, actor="expert", env_ids=o.env_ids, actions=actions),
-            )
+            put(keys.act(run, "expert", worker), ActBatch.answering(obs, "expert", actions))
             result = env.step(actions, live)
             for row, i in enumerate(live):
                 if result.done[row]:

@@ -8,9 +8,10 @@ import sys
 import time
 
 import numpy as np
+from vlnav_testing import emb_batch, episode_event
 
 from common import keys
-from common.messages import ActBatch, EmbBatch, EpisodeEvent
+from common.messages import ActBatch
 from services.bench.learner import synthetic
 from services.learner.checkpoint import load_checkpoint
 
@@ -76,19 +77,8 @@ def test_train_from_an_mcap_recording(tmp_path):
             rows = slice(seq * envs, (seq + 1) * envs)
             ids = np.arange(envs)
             episodes = (seq // 20) * envs + ids  # 12 episodes of 20 steps
-            e = EmbBatch(
-                run=run,
-                worker="w0",
-                seq=seq,
-                encoder="e0",
-                model="tiny-siglip",
-                kind="joint",
-                env_ids=ids,
-                episodes=episodes,
-                episode_steps=np.full(envs, seq % 20),
-                emb=X[rows],
-                t_obs_ns=0,
-            )
+            steps = np.full(envs, seq % 20)
+            e = emb_batch("w0", seq, ids, X[rows], run=run, model="tiny-siglip", episodes=episodes, episode_steps=steps)
             a = ActBatch(
                 run=run, worker="w0", seq=seq, actor="expert", env_ids=ids[::-1].copy(), actions=Y[rows][::-1].copy()
             )  # rows in another order: joined by env id
@@ -96,21 +86,8 @@ def test_train_from_an_mcap_recording(tmp_path):
             rec.write(keys.act(run, "expert", "w0"), a.encode(), time.time_ns())
             if seq % 20 == 19:
                 for env, ep in zip(ids, episodes, strict=True):
-                    end = EpisodeEvent(
-                        run=run,
-                        worker="w0",
-                        event="end",
-                        episode=int(ep),
-                        seed=0,
-                        env_id=int(env),
-                        target=0,
-                        target_name="red",
-                        start_pose=[0, 0, 0],
-                        driver="expert",
-                        profile="paper",
-                        outcome="success" if env % 2 == 0 else "timeout",
-                        steps=20,
-                    )
+                    outcome = "success" if env % 2 == 0 else "timeout"
+                    end = episode_event(run, "w0", int(ep), outcome=outcome, env_id=int(env), steps=20)
                     rec.write(keys.episode(run, "w0"), end.encode(), time.time_ns())
     proc = _train(
         "--data", str(tmp_path / "rec"), "--out", str(tmp_path / "ckpt"), "--epochs", "2", "--outcome", "success"

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from vlnav_testing import emb_batch
 
 from common.messages import ActBatch, EmbBatch
 from services.learner.config import JoinConfig
@@ -14,19 +15,7 @@ from services.learner.joiner import StreamJoiner
 def emb(worker, seq, env_ids=(0, 1, 2), dim=4):
     ids = np.asarray(env_ids, np.int64)
     x = np.stack([np.full(dim, seq * 10 + e, np.float32) for e in ids])
-    return EmbBatch(
-        run="r",
-        worker=worker,
-        seq=seq,
-        encoder="e0",
-        model="m",
-        kind="joint",
-        env_ids=ids,
-        episodes=ids + 100,
-        episode_steps=np.full(len(ids), seq),
-        emb=x,
-        t_obs_ns=0,
-    )
+    return emb_batch(worker, seq, ids, x, episodes=ids + 100)
 
 
 def act(worker, seq, env_ids=(0, 1, 2)):

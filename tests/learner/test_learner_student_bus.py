@@ -7,6 +7,7 @@ import time
 
 import numpy as np
 import pytest
+from vlnav_testing import emb_batch
 
 from common import bus, keys
 from common.messages import ActBatch, EmbBatch, decode
@@ -43,19 +44,7 @@ def _meta(version: int, model_id: str = MODEL_ID, instance: str = "L1") -> dict:
 def _emb(run: str, worker: str, seq: int, env_ids, model_id: str = MODEL_ID, dim: int = DIM) -> EmbBatch:
     ids = np.asarray(env_ids, np.int64)
     x = np.random.default_rng(seq).normal(size=(len(ids), dim)).astype(np.float32)
-    return EmbBatch(
-        run=run,
-        worker=worker,
-        seq=seq,
-        encoder="enc-0",
-        model=model_id,
-        kind="joint",
-        env_ids=ids,
-        episodes=ids,
-        episode_steps=np.full(len(ids), seq),
-        emb=x,
-        t_obs_ns=time.time_ns(),
-    )
+    return emb_batch(worker, seq, ids, x, run=run, encoder="enc-0", model=model_id, t_obs_ns=time.time_ns())
 
 
 def _peer(hub: str) -> list[str]:

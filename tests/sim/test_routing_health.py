@@ -70,11 +70,8 @@ class FakeEncoder(threading.Thread):
         for _key, obs in self.node.receive(self.box, ObsBatch):
             if obs is None or not self.healthy.is_set():
                 continue
-            emb = EmbBatch(
-                run=self.run_name, worker=obs.worker, seq=obs.seq, encoder=self.enc_id, model="fake", kind="image",
-                env_ids=obs.env_ids, episodes=obs.episodes, episode_steps=obs.episode_steps,
-                emb=np.zeros((len(obs.env_ids), 4), np.float32), t_obs_ns=obs.t_ns,
-            )  # fmt: skip
+            zeros = np.zeros((len(obs.env_ids), 4), np.float32)
+            emb = EmbBatch.answering(obs, zeros, encoder=self.enc_id, model="fake", kind="image")
             self.node.put(keys.emb(self.run_name, obs.worker), emb.encode())
             self.node.counters["encoded"] += 1
 
