@@ -25,6 +25,7 @@ import math
 import os
 import shutil
 import sys
+import threading
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -34,10 +35,10 @@ from typing import Any
 import numpy as np
 
 from common.cli import opt
-from common.errors import UserError
+from common.errors import RuntimeFailure, UserError
 from services.encoder import captions as cap
 from services.encoder import tiny
-from services.encoder.corpus import SIDES, Corpus, CorpusSpec, describe, load_or_render
+from services.encoder.corpus import SIDES, Corpus, CorpusSpec, corpus_dir, describe, load_or_render
 
 log = logging.getLogger(__name__)
 
@@ -66,7 +67,7 @@ class PretrainConfig:
     """Input side of the model, pixels (frames are rendered at the task's 256 and resized like the encoder)."""
     patch_size: int = 16
     """Side of an image patch, pixels; must divide --image-size."""
-    width: int = 128
+    width: int = 64
     """Transformer width of both towers (= embedding size)."""
     layers: int = 4
     """Layers of the image tower."""
@@ -76,18 +77,19 @@ class PretrainConfig:
     """Training frames rendered from the arena."""
     eval_frames: int = 1000
     """Held-out frames (another random stream), for the metrics."""
-    steps: int = 2000
+    steps: int = 6000
     """Optimiser steps."""
-    batch: int = 128
+    batch: int = 16
     """Frames per step (each with one drawn caption)."""
-    lr: float = 1e-3
+    lr: float = 2e-3
     """Peak learning rate (AdamW; linear warm-up over 5 % of the steps, then cosine to zero)."""
     flip: bool = True
     """Mirror half of the frames left to right (their captions' sides swapped)."""
     seed: int = 0
     """Seed of the frames, the weights, the batches and the captions."""
-    threads: int = 2
-    """torch threads (results are bit-identical for a seed and a thread count)."""
+    threads: int = 1
+    """torch threads (results are bit-identical for a seed and a thread count; on a shared 2-core machine one
+    thread ran faster than two)."""
     corpus: Path | None = None
     """Cache file of the rendered frames (.npz); default: one per frame settings under the model cache's parent."""
     progress: bool = True
@@ -218,8 +220,12 @@ class Result:
     sha256: str
 
 
-def pretrain(cfg: PretrainConfig, echo: Callable[[str], None] | None = None) -> Result:
-    """Render (or load) the corpus, train, evaluate on the held-out frames, write ``cfg.out``."""
+def pretrain(
+    cfg: PretrainConfig, echo: Callable[[str], None] | None = None, stop: threading.Event | None = None
+) -> Result:
+    """Render (or load) the corpus, train, evaluate on the held-out frames, write ``cfg.out``.
+
+    ``stop`` set (the CLI sets it on SIGTERM / Ctrl-C) ends the run before its next step, writing nothing."""
     import torch
     from transformers import SiglipModel
 
@@ -228,7 +234,9 @@ def pretrain(cfg: PretrainConfig, echo: Callable[[str], None] | None = None) -> 
     t_start, cpu_start = time.monotonic(), time.process_time()
     torch.set_num_threads(cfg.threads)
     torch.use_deterministic_algorithms(True)
-    corpus = load_or_render(cfg.corpus_spec(), cfg.corpus, progress)
+    spec = cfg.corpus_spec()
+    cached = (cfg.corpus or corpus_dir() / f"corpus-{spec.fingerprint()}.npz").exists()
+    corpus = load_or_render(spec, cfg.corpus, progress)
     train, held = corpus.part(False), corpus.part(True)
     t_corpus = time.monotonic() - t_start
 
@@ -269,6 +277,8 @@ def pretrain(cfg: PretrainConfig, echo: Callable[[str], None] | None = None) -> 
     t_train = time.monotonic()
     every = max(1, cfg.steps // 50)
     for step in range(cfg.steps):
+        if stop is not None and stop.is_set():
+            raise RuntimeFailure(f"pretraining stopped at step {step} of {cfg.steps}; nothing written to {cfg.out}")
         rows = np.sort(rng.choice(len(train), cfg.batch, replace=False))
         flips = rng.random(cfg.batch) < 0.5 if cfg.flip else np.zeros(cfg.batch, bool)
         pair = [views[int(f)][int(r)] for r, f in zip(rows, flips, strict=True)]
@@ -313,7 +323,8 @@ def pretrain(cfg: PretrainConfig, echo: Callable[[str], None] | None = None) -> 
         "config": _jsonable(dataclasses.asdict(cfg)),
         "parameters": params,
         "corpus": {
-            "fingerprint": cfg.corpus_spec().fingerprint(),
+            "fingerprint": spec.fingerprint(),
+            "cached": cached,
             **describe(train, cap.MIN_PIXELS),
             "heldout_frames": len(held),
             "profiles": list(corpus.profiles),
@@ -517,6 +528,7 @@ def model_card(name: str, info: dict[str, Any]) -> str:
     def pct(v: float | None) -> str:
         return "n/a" if v is None else f"{100 * v:.1f} %"
 
+    frames_note = ", read from the corpus cache" if corpus.get("cached") else ""
     return f"""# {name}
 
 The SigLIP architecture pretrained by vlnav on its own MuJoCo arena ({info["parameters"]:,} parameters). This
@@ -538,7 +550,7 @@ is **not** Google's SigLIP: it was trained from random weights by `vlnav encoder
 - Training: SigLIP's sigmoid loss, {c["steps"]} steps of batch {c["batch"]}, AdamW at peak lr {c["lr"]:g}
   (warm-up, cosine), left-right flips {"on" if c["flip"] else "off"}, seed {c["seed"]}, {c["threads"]} torch
   threads, deterministic algorithms (torch {info["torch"]}). Took {info["seconds"]["total"] / 60:.1f} min
-  ({info["seconds"]["corpus"] / 60:.1f} min for the frames; {info["seconds"]["cpu"] / 60:.1f} CPU minutes) on
+  ({info["seconds"]["corpus"] / 60:.1f} min for the frames{frames_note}; {info["seconds"]["cpu"] / 60:.1f} CPU minutes) on
   the machine that trained it ({info["seconds"]["host_cpus"]} CPUs, 5-minute load average
   {info["seconds"]["host_load_5min"]} at the end).
 - Weights: `model.safetensors` sha256 `{info["model_safetensors_sha256"]}`.

@@ -19,7 +19,7 @@ def encoder_pretrain(cfg: PretrainConfig, inv: Invocation) -> None:
     directory with a model card; use it as --model DIR."""
     from services.encoder.pretrain import format_metrics, pretrain
 
-    result = pretrain(cfg, echo=lambda line: typer.echo(line, err=True))
+    result = pretrain(cfg, echo=lambda line: typer.echo(line, err=True), stop=inv.stop)
     typer.echo(
         f"wrote {result.out} ({result.params:,} parameters, {result.seconds / 60:.1f} min, model.safetensors sha256 "
         f"{result.sha256}); held-out: {format_metrics(result.metrics)}"
