@@ -106,7 +106,8 @@ def start_actors(
     for svc in actors:
         launcher.start_service(svc)
     for svc in actors:
-        launcher.wait_alive(session, cfg.run, svc.kind, 1, cfg.start_timeout_s, stop)
+        # Watch this stack's own child: other evaluations may share the launcher, and theirs end as they finish.
+        launcher.wait_alive(session, cfg.run, svc.kind, 1, cfg.start_timeout_s, stop, names=[svc.name])
 
 
 def evaluate(
