@@ -9,6 +9,7 @@ import json
 
 import typer
 
+from common import bus
 from common.cli import Command, Invocation
 from services.learner.config import LearnerConfig, OfflineConfig, StudentConfig
 
@@ -32,6 +33,8 @@ def serve(cfg: LearnerConfig, inv: Invocation) -> None:
     assert inv.bus is not None
     result = service.run(cfg, inv.bus, inv.stop)
     typer.echo(json.dumps({"published_versions": result.published_versions[-5:], **result.stats}, default=str))
+    if inv.stop is bus.stop_event():  # a process of its own (not a thread of a test or of serial mode)
+        service.exit_now()
 
 
 def student(cfg: StudentConfig, inv: Invocation) -> None:

@@ -73,6 +73,17 @@ class RingBuffer:
         return int(self.t_ready_ns[(self._next - 1) % len(self.x)]) if self.size else 0
 
 
+def warm_up() -> None:
+    """Pay torch's one-time costs now: the first optimiser a process builds imports torch._dynamo (2.2 s on
+    an idle core, 8.5 s on the loaded 2-core test host). Paid at the first batch instead, it held a learner
+    stopped by SIGTERM for longer than 5 s."""
+    layer = nn.Linear(2, 2)
+    opt = torch.optim.Adam(layer.parameters(), lr=1e-3)
+    loss = layer(torch.zeros(1, 2)).sum()
+    loss.backward()
+    opt.step()
+
+
 class OnlineTrainer:
     """Trains a :class:`BCPolicy` from joined batches as they arrive; see the module docstring."""
 

@@ -20,7 +20,7 @@ from common.node import Node, open_node
 from services.learner.checkpoint import check_destination, save_checkpoint, to_policy_update
 from services.learner.config import LearnerConfig
 from services.learner.joiner import StreamJoiner
-from services.learner.online import OnlineTrainer
+from services.learner.online import OnlineTrainer, warm_up
 
 logger = logging.getLogger(__name__)
 
@@ -48,6 +48,7 @@ def run(cfg: LearnerConfig, bus_cfg: bus.BusConfig, stop: threading.Event) -> Le
     if cfg.out is not None:
         check_destination(cfg.out)
     cfg.apply_threads()
+    warm_up()  # before the token appears: a stop signal then never waits for torch's first-use imports
     trainer = OnlineTrainer(cfg)
     joiner = StreamJoiner(cfg.join)
     latest = _Latest()
@@ -103,6 +104,19 @@ def run(cfg: LearnerConfig, bus_cfg: bus.BusConfig, stop: threading.Event) -> Le
     logger.info("learner done: %s", {k: v for k, v in stats.items() if k != "join"})
     logger.info("join counters: %s", joiner.counters)
     return LearnerResult(stats=stats, join=dict(joiner.counters), published_versions=published)
+
+
+def exit_now() -> None:
+    """End the process now, output flushed, without the interpreter's teardown: once torch._dynamo is loaded
+    (every optimiser loads it) freeing its modules took 8.4 s on the loaded 2-core host, past the 5 s a
+    stopped service may take. Everything the learner writes is closed by then."""
+    import os
+    import sys
+
+    sys.stdout.flush()
+    sys.stderr.flush()
+    logging.shutdown()
+    os._exit(0)
 
 
 # --- helpers -------------------------------------------------------------------------------------

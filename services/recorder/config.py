@@ -86,8 +86,10 @@ class RecorderConfig(ViewConfig):
     """Log per-topic counts this often (0 = only at the end)."""
     drain_idle_s: float = 0.5
     """On stop, keep writing until nothing has arrived for this long (samples still in flight on the bus)."""
-    drain_max_s: float = 10.0
-    """On stop, give up draining after this long (a run that is still publishing never goes idle)."""
+    drain_max_s: float = 1.5
+    """On stop, give up draining after this long (a run that is still publishing never goes idle): a service
+    exits within 5 s of SIGTERM. A run that must be recorded whole asks the drain barrier first
+    (docs/protocol.md), so nothing it needs is left to this."""
     ident: str = field(default="recorder", metadata=opt(flag="--id"))
     """Recorder id on the bus: its liveliness token is vlnav/<run>/alive/recorder/<id>."""
     priority: str = field(default="idle", metadata=opt(choices=PRIORITIES))
