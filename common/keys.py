@@ -26,6 +26,11 @@ def run_prefix(run: str) -> str:
     return f"{ROOT}/{chunk(run, 'run name')}"
 
 
+def _any_run_prefix(run: str) -> str:
+    """:func:`run_prefix`, or every run's for ``*`` (what discovery across runs subscribes to)."""
+    return f"{ROOT}/*" if run == "*" else run_prefix(run)
+
+
 def obs(run: str, worker: str, route: str = NO_ROUTE) -> str:
     """Observation batches of one sim worker; ``route`` names the one encoder that must encode it."""
     return f"{run_prefix(run)}/obs/{chunk(worker, 'worker id')}/{chunk(route, 'route')}"
@@ -73,8 +78,7 @@ def alive(run: str, service: str, ident: str) -> str:
 
 
 def alive_all(run: str = "*", service: str = "*") -> str:
-    run_part = run if run == "*" else chunk(run, "run name")
-    return f"{ROOT}/{run_part}/alive/{service}/*"
+    return f"{_any_run_prefix(run)}/alive/{service}/*"
 
 
 def info(run: str, service: str, ident: str) -> str:
@@ -83,8 +87,7 @@ def info(run: str, service: str, ident: str) -> str:
 
 
 def info_all(run: str = "*") -> str:
-    run_part = run if run == "*" else chunk(run, "run name")
-    return f"{ROOT}/{run_part}/info/*/*"
+    return f"{_any_run_prefix(run)}/info/*/*"
 
 
 def recorder_flush(run: str, ident: str) -> str:

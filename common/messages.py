@@ -223,6 +223,11 @@ _ROW_IDS: dict[str, Any] = {
 }
 
 
+def _carried(msg: Message, *specs: dict[str, Any]) -> dict[str, Any]:
+    """What an answer copies from the batch it answers: the fields named by ``specs``."""
+    return {name: getattr(msg, name) for spec in specs for name in spec}
+
+
 @dataclass(eq=False)
 class ObsBatch(Message):
     """One step of N envs of one sim worker: what the robot sees, plus privileged state for the expert."""
@@ -350,20 +355,8 @@ class EmbBatch(Message):
     ) -> EmbBatch:
         """The embeddings ``emb`` of ``obs`` from replica ``encoder``: the batch's run, worker, seq and row ids,
         and its publication time as ``t_obs_ns``."""
-        return cls(
-            run=obs.run,
-            worker=obs.worker,
-            seq=obs.seq,
-            encoder=encoder,
-            model=model,
-            kind=kind,
-            env_ids=obs.env_ids,
-            episodes=obs.episodes,
-            episode_steps=obs.episode_steps,
-            emb=emb,
-            t_obs_ns=obs.t_ns,
-            queue_ms=queue_ms,
-        )
+        head = _carried(obs, _BATCH_HEAD, _ROW_IDS)
+        return cls(**head, encoder=encoder, model=model, kind=kind, emb=emb, t_obs_ns=obs.t_ns, queue_ms=queue_ms)
 
     def validate(self) -> None:
         n = len(self.env_ids)
@@ -403,15 +396,8 @@ class ActBatch(Message):
     @classmethod
     def answering(cls, msg: ObsBatch | EmbBatch, actor: str, actions: np.ndarray, policy_version: int = 0) -> ActBatch:
         """Actor ``actor``'s answer to ``msg``: the batch's run, worker, seq and env ids, one action row each."""
-        return cls(
-            run=msg.run,
-            worker=msg.worker,
-            seq=msg.seq,
-            actor=actor,
-            env_ids=msg.env_ids,
-            actions=actions,
-            policy_version=policy_version,
-        )
+        head = _carried(msg, _BATCH_HEAD)
+        return cls(**head, actor=actor, env_ids=msg.env_ids, actions=actions, policy_version=policy_version)
 
     def validate(self) -> None:
         _rows(self.KIND, len(self.env_ids), actions=self.actions)

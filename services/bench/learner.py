@@ -247,14 +247,7 @@ def publish_stream(
                 x = rng.normal(size=(envs, dim)).astype(np.float32)
                 episodes = (seq // 50) * workers * envs + i * envs + env_ids
                 emb = _emb_batch(run, w, seq, x, episodes, np.full(envs, seq % 50))
-                act = ActBatch(
-                    run=run,
-                    worker=w,
-                    seq=seq,
-                    actor="expert",
-                    env_ids=env_ids,
-                    actions=np.tanh(x @ W).astype(np.float32),
-                )
+                act = ActBatch.answering(emb, "expert", np.tanh(x @ W).astype(np.float32))
                 halves = [(emb_pubs[w], emb), (act_pubs[w], act)]
                 for pub, msg in halves if seq % 2 == 0 else halves[::-1]:
                     pub.put(msg.encode())

@@ -29,7 +29,17 @@ IMAGE = "vlnav:test"
 EPISODES = 16
 KILL_AFTER = 2  # recorded episode ends before the faults (early: each sim still has most of its share)
 
+SHORT = {"envs": 2, "sim_task": "max_steps=90"}
+"""compose.yaml settings of a short collection: two envs per sim, episodes of at most 90 steps."""
+
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(2400)]
+
+
+def compose_env(image: str, run: str, **settings: object) -> dict[str, str]:
+    """The variables of compose.yaml for run ``run`` on ``image``, its router on a free host port; each of
+    ``settings`` is the variable ``VLNAV_<NAME>``."""
+    env = {"VLNAV_IMAGE": image, "VLNAV_RUN": run, "VLNAV_ROUTER_PORT": "0"}
+    return env | {f"VLNAV_{name.upper()}": str(value) for name, value in settings.items()}
 
 
 def sh(
@@ -138,17 +148,9 @@ def test_cluster_survives_killed_sim_and_encoder_and_the_recording_reads_back(im
 
     run = "ci"
     project = f"vlnavci{os.getpid()}"
-    env = {
-        "VLNAV_IMAGE": image,
-        "VLNAV_RUN": run,
-        "VLNAV_TRAIN_EPISODES": str(EPISODES),
-        "VLNAV_SIMS": "2",
-        "VLNAV_ENVS": "2",
-        "VLNAV_SIM_TASK": "max_steps=90",
-        "VLNAV_ROUTER_PORT": "0",
-        "VLNAV_DOCKER_SOCKET": engine_socket(),
-        "VLNAV_STAGE_TIMEOUT_S": "1500",
-    }
+    env = compose_env(
+        image, run, train_episodes=EPISODES, sims=2, docker_socket=engine_socket(), stage_timeout_s=1500, **SHORT
+    )
     cluster = Cluster(project, env)
     t0 = time.monotonic()
     try:
@@ -228,16 +230,7 @@ def test_compose_up_runs_a_whole_experiment_and_exits_cleanly(image, tmp_path):
     """`docker compose up` alone: collect, train, evaluate, report, then every container exits with 0."""
     run = "exp"
     project = f"vlnavexp{os.getpid()}"
-    env = {
-        "VLNAV_IMAGE": image,
-        "VLNAV_RUN": run,
-        "VLNAV_TRAIN_EPISODES": "8",
-        "VLNAV_EVAL_EPISODES": "4",
-        "VLNAV_ENVS": "2",
-        "VLNAV_SIM_TASK": "max_steps=90",
-        "VLNAV_EPOCHS": "5",
-        "VLNAV_ROUTER_PORT": "0",
-    }
+    env = compose_env(image, run, train_episodes=8, eval_episodes=4, epochs=5, **SHORT)
     compose = ["docker-compose", "-p", project, "-f", "compose.yaml"]
     t0 = time.monotonic()
     try:
@@ -271,14 +264,7 @@ def test_tls_and_password_cluster_in_containers(image, tmp_path):
     config, or on plain tcp, cannot join."""
     secrets = tmp_path / "secrets"
     project = f"vlnavtls{os.getpid()}"
-    env = {
-        "VLNAV_IMAGE": image,
-        "VLNAV_RUN": "tls",
-        "VLNAV_SECRETS_DIR": str(secrets),
-        "VLNAV_PROTO": "tls",
-        "VLNAV_ZENOH_CONFIG": "/run/vlnav/cluster.json5",
-        "VLNAV_ROUTER_PORT": "0",
-    }
+    env = compose_env(image, "tls", secrets_dir=secrets, proto="tls", zenoh_config="/run/vlnav/cluster.json5")
     sh("docker/make-secrets.sh", env=env, timeout=300)
     compose = ["docker-compose", "-p", project, "-f", "compose.yaml"]
     try:

@@ -21,6 +21,11 @@ from services.sim.worker import Rejected, SimWorker
 SMALL = (("image_size_px", 32),)
 
 
+def _endless_pixels(run: str, **settings) -> SimConfig:
+    """A two-env pixels worker of small frames that runs until stopped (``episodes=0``)."""
+    return SimConfig(run=run, num_envs=2, episodes=0, obs_mode="pixels", task_overrides=SMALL, **settings)
+
+
 # ---------------------------------------------------------------------- bus-free
 def _episodes_of(worker_index, num_workers, episodes, envs):
     cfg = SimConfig(
@@ -266,17 +271,7 @@ def test_pixels_batch_goes_to_another_encoder_when_its_encoder_disappears():
 
 def test_pixels_without_waiting_for_embeddings_runs_with_only_an_actor():
     hub, run = bus.free_tcp_endpoint(), "simnoemb"
-    cfg = SimConfig(
-        run=run,
-        num_envs=2,
-        episodes=0,
-        obs_mode="pixels",
-        wait_emb=False,
-        max_steps=4,
-        resend_after_s=1.0,
-        task_overrides=SMALL,
-        splits=2,
-    )
+    cfg = _endless_pixels(run, wait_emb=False, max_steps=4, resend_after_s=1.0, splits=2)
     with bus.open_session(bus.embedded_config(hub, listen_hub=True)) as session:
         with bus.Inbox(session, keys.obs(run, "sim0", keys.NO_ROUTE)) as unrouted:
             actor = Background(
@@ -343,16 +338,7 @@ def test_two_workers_share_the_run_s_episodes_over_one_actor():
 
 def test_student_flow_obs_to_encoder_to_actor_on_embeddings():
     hub, run = bus.free_tcp_endpoint(), "simstudent"
-    cfg = SimConfig(
-        run=run,
-        num_envs=2,
-        episodes=0,
-        obs_mode="pixels",
-        driver="student",
-        max_steps=5,
-        resend_after_s=2.0,
-        task_overrides=SMALL,
-    )
+    cfg = _endless_pixels(run, driver="student", max_steps=5, resend_after_s=2.0)
     with bus.open_session(bus.embedded_config(hub, listen_hub=True)):
         encoder = Background(scripted_actor.run_echo_encoder, run, "enc0", bus.embedded_config(hub))
         student = Background(
