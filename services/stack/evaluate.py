@@ -123,6 +123,7 @@ def evaluate(
     collector.announce()
     started: list[str] = []
     sims: list[str] = []
+    recording: list[str] = []
     try:
         embedded = cfg.embedded == "always" or (
             cfg.embedded == "auto" and not bus.alive(session, cfg.run, "sim", timeout_s=1.0)
@@ -132,6 +133,7 @@ def evaluate(
                 raise EvaluationError(f"no sim worker is alive for run {cfg.run!r} and no launcher was given")
             actors, workers = embedded_stack(cfg)
             started = [svc.name for svc in (*actors, *workers)]
+            recording = [svc.name for svc in actors if svc.kind == "recorder"]
             start_actors(launcher, session, cfg, actors, stop)
             for svc in workers:
                 launcher.start_service(svc)
@@ -142,7 +144,10 @@ def evaluate(
         try:
             _wait(collector, cfg, stop, launcher, started, sims, progress)
         except EvaluationStopped:
-            # What ended is kept; the recorder gets a short while to confirm it (a partial recording).
+            # What ended is kept; the recorder gets a short while to confirm it (a partial recording), once
+            # the sims and actors are gone and the bus is quiet.
+            if launcher is not None:
+                launcher.stop([n for n in started if n not in recording])
             with contextlib.suppress(EvaluationError):
                 drain_recorders(session, cfg.run, collector.sorted_records(), streams_of(cfg), DRAIN_ON_STOP_S)
             raise
@@ -170,6 +175,7 @@ def _wait(
     deadline = time.monotonic() + cfg.timeout_s
     while not collector.done:
         if stop.is_set():
+            collector.drain(0.0)  # the end events already here count
             raise EvaluationStopped(
                 f"stopped with {len(collector.records)}/{cfg.episodes} episodes ended", collector.sorted_records()
             )
