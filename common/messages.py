@@ -188,15 +188,17 @@ class Message:
     __hash__ = None  # type: ignore[assignment]
 
 
-def _rows(kind: str, n: int, **arrays: np.ndarray | list[Any] | None) -> None:
+def _check_rows(msg: ObsBatch | EmbBatch | ActBatch) -> None:
+    """What every batch keeps (docs/protocol.md): 1..MAX_ROWS rows, one per env id, in each of its arrays and
+    lists (all of a batch's are per row), and distinct, non-negative env ids."""
+    kind, env_ids = msg.KIND, msg.env_ids
+    n = len(env_ids)
     if not 0 < n <= MAX_ROWS:
         raise MessageError(f"{kind}: batch must have 1..{MAX_ROWS} rows, got {n}")
-    for name, a in arrays.items():
-        if a is not None and len(a) != n:
+    for name, spec in msg.SPEC.items():
+        a = getattr(msg, name)
+        if (isinstance(spec, _Arr) or spec == "str_list") and a is not None and len(a) != n:
             raise MessageError(f"{kind}.{name}: {len(a)} rows, expected {n} (one per env_id)")
-
-
-def _unique_ids(kind: str, env_ids: np.ndarray) -> None:
     if len(np.unique(env_ids)) != len(env_ids):
         raise MessageError(f"{kind}.env_ids: duplicate env ids {env_ids.tolist()[:16]}")
     if (env_ids < 0).any():
@@ -292,18 +294,7 @@ class ObsBatch(Message):
         )
 
     def validate(self) -> None:
-        n = len(self.env_ids)
-        _rows(
-            self.KIND,
-            n,
-            episodes=self.episodes,
-            episode_steps=self.episode_steps,
-            targets=self.targets,
-            state=self.state,
-            instructions=self.instructions,
-            images=self.images,
-        )
-        _unique_ids(self.KIND, self.env_ids)
+        _check_rows(self)
         _finite(self.KIND, "state", self.state)
         if self.seq < 0:
             raise MessageError(f"obs.seq: must be >= 0, got {self.seq}")
@@ -359,9 +350,7 @@ class EmbBatch(Message):
         return cls(**head, encoder=encoder, model=model, kind=kind, emb=emb, t_obs_ns=obs.t_ns, queue_ms=queue_ms)
 
     def validate(self) -> None:
-        n = len(self.env_ids)
-        _rows(self.KIND, n, episodes=self.episodes, episode_steps=self.episode_steps, emb=self.emb)
-        _unique_ids(self.KIND, self.env_ids)
+        _check_rows(self)
         _finite(self.KIND, "emb", self.emb)
         if self.kind not in ("joint", "image", "text"):
             raise MessageError(f"emb.kind: expected joint|image|text, got {self.kind!r}")
@@ -400,8 +389,7 @@ class ActBatch(Message):
         return cls(**head, actor=actor, env_ids=msg.env_ids, actions=actions, policy_version=policy_version)
 
     def validate(self) -> None:
-        _rows(self.KIND, len(self.env_ids), actions=self.actions)
-        _unique_ids(self.KIND, self.env_ids)
+        _check_rows(self)
         if self.actions.shape[1] != 2:
             raise MessageError(f"act.actions: expected [N, 2] wheel commands, got shape {list(self.actions.shape)}")
         _finite(self.KIND, "actions", self.actions)
