@@ -44,7 +44,7 @@ META_FIELDS: dict[str, tuple[type | tuple[type, ...], str]] = {
     "is_tiny": (bool, "tiny random-weight encoder"),
     "profile": (str, "task profile"),
     "prompt_style": (str, "prompt style"),
-    "seed": (int, "seed"),
+    "seed": (int, "evaluation seed"),
     "train_episodes": (int, "training episodes (demonstrations)"),
     "eval_episodes": (int, "evaluation episodes per policy"),
     "vlnav_version": (str, "vlnav version"),

@@ -269,9 +269,10 @@ class PipelineConfig:
     """MP4 videos of the first K evaluation episodes of each setting (BC seed 0) beside the report, from the
     evaluations' recordings (ego view beside the top view, the instruction as a caption); needs the video extra."""
 
-    eval_parallel: int = 3
-    """Student evaluations run at once, each its own stack of sims, encoder and student (the records do not
-    depend on it: the deterministic mode makes every episode independent of timing)."""
+    parallel: int = 3
+    """Jobs run at once: the BC trainings of a setting's seeds, and the student evaluations (each its own stack
+    of sims, encoder and student). Results do not depend on it: the deterministic mode makes every episode
+    independent of timing."""
 
     demos: Path | None = None
     """Reuse this recording of expert demonstrations (an MCAP file or a folder of them, e.g. another run's
@@ -292,7 +293,7 @@ class PipelineConfig:
             if not (demos.is_file() or (demos.is_dir() and any(demos.glob("*.mcap")))):
                 raise ValueError(f"demos must be an MCAP file or a folder of them, got {str(demos)!r}")
         check_ints(self, 0, "num_envs", "train_seed", "eval_seed", "videos")
-        check_ints(self, 1, "train_episodes", "eval_episodes", "num_workers", "epochs", "bc_seeds", "eval_parallel")
+        check_ints(self, 1, "train_episodes", "eval_episodes", "num_workers", "epochs", "bc_seeds", "parallel")
         if self.train_seed == self.eval_seed:
             raise ValueError(f"eval_seed must differ from train_seed (unseen episodes), got {self.eval_seed!r}")
         if self.eval_seed < self.bc_seeds:

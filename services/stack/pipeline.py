@@ -156,14 +156,9 @@ class Pipeline:
             students = [(v, seed) for v in variants for seed in range(self.cfg.bc_seeds)]
             # Several student stacks at once: one stack's step waits on its round trip (sims, encoder,
             # student) most of the time, so another's fills the cores; records do not depend on it.
-            with ThreadPoolExecutor(self.cfg.eval_parallel, thread_name_prefix="eval") as pool:
-                runs = [pool.submit(self.evaluate_student, v, seed) for v, seed in students]
-                try:
-                    for (v, seed), run in zip(students, runs, strict=True):
-                        self.results[student_label(v, seed)] = run.result()
-                except BaseException:
-                    self.stop.set()  # the other stacks stop too, and their children with them
-                    raise
+            records = in_parallel(self, [(self.evaluate_student, (v, seed)) for v, seed in students])
+            for (v, seed), recs in zip(students, records, strict=True):
+                self.results[student_label(v, seed)] = recs
         wall = time.monotonic() - t0
         return self.report(wall)
 
@@ -277,26 +272,12 @@ class Pipeline:
                 data_sha256 = self.ledger.record(f"reencode-{slug}", inputs, [data])
             else:
                 data_sha256 = entry["outputs_sha256"]
+        # The seeds' trainings at once: each is a process that mostly starts up and reads the recording.
+        in_parallel(
+            self, [(self._train_seed, (v, seed, data, data_sha256, model)) for seed in range(self.cfg.bc_seeds)]
+        )
         for seed in range(self.cfg.bc_seeds):
             ckpt_dir = self.out / f"bc-{slug}" / f"seed{seed}"
-            stage = f"train-{slug}-seed{seed}"
-            inputs = {"data": data_sha256, "epochs": self.cfg.epochs, "seed": seed, "model": model}
-            inputs |= {"profile": self.cfg.profile, "prompt_style": v.prompt_style}
-            if self.ledger.done(stage, inputs) is None:
-                with self.ui.stage(f"train BC {v.short} seed {seed}"):
-                    self._job(
-                        description.train(
-                            stage,
-                            [str(data)],
-                            ckpt_dir,
-                            self.cfg.epochs,
-                            model,
-                            self.cfg.profile,
-                            v.prompt_style,
-                            seed=seed,
-                        )
-                    )
-                self.ledger.record(stage, inputs, [ckpt_dir / "model.safetensors", ckpt_dir / "bc_loss.csv"])
             self.trained[student_label(v, seed)] = {
                 "setting": v.label,
                 "seed": seed,
@@ -307,6 +288,22 @@ class Pipeline:
                 "model": model,
                 **_checkpoint_facts(ckpt_dir),
             }
+
+    def _train_seed(self, v: Variant, seed: int, data: Path, data_sha256: str, model: str) -> None:
+        slug = _slug(v)
+        ckpt_dir = self.out / f"bc-{slug}" / f"seed{seed}"
+        stage = f"train-{slug}-seed{seed}"
+        inputs = {"data": data_sha256, "epochs": self.cfg.epochs, "seed": seed, "model": model}
+        inputs |= {"profile": self.cfg.profile, "prompt_style": v.prompt_style}
+        if self.ledger.done(stage, inputs) is not None:
+            return
+        with self.ui.stage(f"train BC {v.short} seed {seed}"):
+            self._job(
+                description.train(
+                    stage, [str(data)], ckpt_dir, self.cfg.epochs, model, self.cfg.profile, v.prompt_style, seed=seed
+                )
+            )
+        self.ledger.record(stage, inputs, [ckpt_dir / "model.safetensors", ckpt_dir / "bc_loss.csv"])
 
     def _eval_config(self, name: str, driver: str, **settings: Any) -> EvalConfig:
         """An embedded evaluation of this pipeline: its seed, episodes, profile, workers and deadline."""
@@ -462,6 +459,18 @@ class Pipeline:
             self.launcher.run_job(svc, self.cfg.timeout_s, self.stop)
         except LaunchError as exc:
             raise PipelineError(str(exc)) from None
+
+
+def in_parallel(pipe: Pipeline, calls: list[tuple[Callable[..., Any], tuple[Any, ...]]]) -> list[Any]:
+    """``fn(*args)`` of each call, at most ``--parallel`` at once, results in order; the first failure stops
+    the others (through the run's stop event) and is raised."""
+    with ThreadPoolExecutor(pipe.cfg.parallel, thread_name_prefix="stage") as pool:
+        futures = [pool.submit(fn, *args) for fn, args in calls]
+        try:
+            return [f.result() for f in futures]
+        except BaseException:
+            pipe.stop.set()  # the other jobs stop too, and their children with them
+            raise
 
 
 def student_label(v: Variant, seed: int) -> str:
