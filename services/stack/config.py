@@ -23,6 +23,7 @@ DETERMINISTIC_ROWS = EncoderConfig.max_batch
 same bits as the live one."""
 """pursuit | ppo: `vlnav expert serve`; scripted: the sim's scripted pursuit actor (fast start, tests)."""
 EMBEDDED = ("auto", "always", "never")
+RECORD_EVALUATIONS = ("first-seed", "all", "none")
 PROFILE_NAMES = tuple(sorted(PROFILES))
 
 PIPELINE_PRESETS: dict[str, dict[str, Any]] = {
@@ -265,6 +266,11 @@ class PipelineConfig:
     """Deterministic encoding (the encoder's --deterministic): every model call of one shape, so a run's
     embeddings, and so its students, repeat bit for bit; --no-deterministic: dynamic batching (throughput)."""
 
+    record_evaluations: str = field(default="first-seed", metadata=opt(choices=RECORD_EVALUATIONS))
+    """Record evaluation runs into <out>/eval-recordings/<stage>/ (MCAP: the student's actions, paths and
+    images for Foxglove, the report's trajectory figure): first-seed (the expert and BC seed 0 of each setting),
+    all, none."""
+
     videos: int = 0
     """MP4 videos of the first K evaluation episodes of each setting (BC seed 0) beside the report, from the
     evaluations' recordings (ego view beside the top view, the instruction as a caption); needs the video extra."""
@@ -288,6 +294,7 @@ class PipelineConfig:
     def __post_init__(self) -> None:
         if self.resume and self.overwrite:
             raise ValueError("choose one of resume and overwrite")
+        check_choice("record_evaluations", self.record_evaluations, RECORD_EVALUATIONS)
         if self.demos is not None:
             demos = Path(self.demos)
             if not (demos.is_file() or (demos.is_dir() and any(demos.glob("*.mcap")))):

@@ -319,8 +319,14 @@ class Pipeline:
             timeout_s=cfg.timeout_s,
             embedded="always",
             deterministic=cfg.deterministic,
+            record=self.out / EVAL_RECORDINGS / f"eval-{name}" if self._records(name) else None,
             **settings,
         )
+
+    def _records(self, name: str) -> bool:
+        """Whether --record-evaluations records the evaluation ``name`` (expert, <slug>-seed<k>)."""
+        mode = self.cfg.record_evaluations
+        return mode == "all" or (mode == "first-seed" and (name == "expert" or name.endswith("-seed0")))
 
     def evaluate_expert(self) -> list[dict[str, Any]]:
         cfg = self.cfg
@@ -433,7 +439,9 @@ class Pipeline:
 
     def _evaluate(self, ecfg: EvalConfig, update: Callable[..., None]) -> list[dict[str, Any]]:
         stage = ecfg.run.removeprefix(self.run + "-")
-        inputs = {k: str(v) for k, v in to_dict(ecfg).items() if k not in ("timeout_s", "start_timeout_s", "run")}
+        # Recording a run changes none of its results.
+        ignored = ("timeout_s", "start_timeout_s", "run", "record")
+        inputs = {k: str(v) for k, v in to_dict(ecfg).items() if k not in ignored}
         if ecfg.checkpoint is not None:
             inputs["weights"] = fingerprint.of_file(Path(ecfg.checkpoint) / "model.safetensors")
         entry = self.ledger.done(stage, inputs)
@@ -446,6 +454,9 @@ class Pipeline:
         return records
 
     def _run_evaluation(self, ecfg: EvalConfig, update: Callable[..., None]) -> list[dict[str, Any]]:
+        if ecfg.record is not None:
+            for old in Path(ecfg.record).glob("*.mcap"):  # a redone stage replaces its recording
+                old.unlink()
         try:
             return evaluate(
                 self.session, ecfg, self.stop, self.launcher, progress=lambda done, total, ok: update(done, ok)
