@@ -88,11 +88,19 @@ def test_batches_the_model_rejects_are_counted_and_skipped() -> None:
     assert "too small" in stats.snapshot()["last_malformed"]
 
 
+def _payload(m: bytes | ObsBatch) -> bytes:
+    return m if isinstance(m, bytes) else m.encode()
+
+
 class ListInbox:
     """What pull() reads from an Inbox: received samples, in order."""
 
-    def __init__(self, payloads: list[bytes]) -> None:
-        self._items = [Received("vlnav/r/obs/w0/enc0", p, i) for i, p in enumerate(payloads)]
+    def __init__(self, items: list[bytes | ObsBatch]) -> None:
+        # A batch comes on its own worker's key (a payload must agree with its key); raw bytes on w0's.
+        self._items = [
+            Received(f"vlnav/r/obs/{'w0' if isinstance(m, bytes) else m.worker}/enc0", _payload(m), i)
+            for i, m in enumerate(items)
+        ]
 
     def get(self, timeout: float | None = None) -> Received | None:
         return self._items.pop(0) if self._items else None
@@ -114,7 +122,7 @@ def test_pull_skips_batches_whose_images_the_model_cannot_take_and_returns_the_n
             return real.prepare_images(images)
 
     stats = EncoderStats({})
-    inbox = ListInbox([b"\x93not a message", obs(0, 2, 64).encode(), obs(1, 2, 96).encode()])
+    inbox = ListInbox([b"\x93not a message", obs(0, 2, 64), obs(1, 2, 96)])
     req = pull(inbox, 0.0, PickyAbout64(), stats)  # type: ignore[arg-type]
     assert req is not None and req.item.seq == 1 and isinstance(req.prepared, PreparedImages)
     snap = stats.snapshot()
