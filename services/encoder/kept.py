@@ -29,8 +29,8 @@ class KeptModel:
 SIM_SIGLIP = KeptModel(
     name="sim-siglip",
     family="siglip",
-    sha256="",
-    parameters=0,
+    sha256="d897778743beea77b1d10b715486a83fd299995d32eace77bddbb7b47bd85922",
+    parameters=413250,
     description="the SigLIP architecture pretrained by vlnav on this arena",
 )
 KEPT_MODELS: dict[str, KeptModel] = {m.name: m for m in (SIM_SIGLIP,)}

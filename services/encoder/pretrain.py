@@ -495,6 +495,7 @@ def write_output(
     _plot(tmp / "loss.png", curve)
     (tmp / MARKER_FILE).write_text(json.dumps(info, indent=2, sort_keys=True) + "\n")
     (tmp / "README.md").write_text(model_card(out.name, info))
+    tiny.share_permissions(tmp)
     if out.exists():
         aside = out.with_name(f".{out.name}.old-{os.getpid()}")
         os.rename(out, aside)

@@ -368,6 +368,11 @@ def _is_current(target: Path, name: str) -> bool:
     return data.get("name") == name and data.get("recipe_version") == RECIPE_VERSION
 
 
+def share_permissions(directory: Path) -> None:
+    """Give a written checkpoint directory the permissions of an ordinary one (see ``_share``)."""
+    _share(directory)
+
+
 def _share(directory: Path) -> None:
     """Give the build the permissions of an ordinary directory (mkdtemp and safetensors use 0700/0600)."""
     umask = _current_umask()

@@ -1,0 +1,205 @@
+"""`vlnav encoder pretrain`: a short pretraining end to end (reloaded through load_encoder, bit for bit for a seed),
+captions that agree with the rendered geometry, the kept sim-siglip and its fingerprint, one-line errors."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from common.task import get_profile
+from services.cli import app
+from services.encoder import captions as cap
+from services.encoder import kept
+from services.encoder.backends import ModelUnavailableError, load_encoder, resolve
+from services.encoder.corpus import SIDES, EgoCamera, facts
+from services.encoder.pretrain import MARKER_FILE, PretrainConfig, pretrain
+
+TINY_RUN = dict(
+    frames=48, eval_frames=24, steps=3, batch=8, width=32, layers=1, text_layers=1, image_size=64, threads=1
+)
+
+
+@pytest.fixture(scope="module")
+def two_runs(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+    root = tmp_path_factory.mktemp("pretrain")
+    outs = []
+    for name in ("a", "b"):
+        # Separate corpus files: the frames are rendered twice, so the whole path is repeated, not only the fit.
+        cfg = PretrainConfig(out=root / name, corpus=root / f"corpus-{name}.npz", progress=False, **TINY_RUN)
+        pretrain(cfg, echo=lambda line: None)
+        outs.append(cfg.out)
+    return outs[0], outs[1]
+
+
+def test_a_short_pretraining_writes_a_loadable_checkpoint_that_embeds_a_frame(two_runs: tuple[Path, Path]) -> None:
+    out = two_runs[0]
+    for name in ("config.json", "model.safetensors", "tokenizer.json", "README.md", "loss.csv", "loss.png"):
+        assert (out / name).is_file(), name
+    info = json.loads((out / MARKER_FILE).read_text())
+    assert info["config"]["steps"] == 3 and info["parameters"] > 0
+    assert len((out / "loss.csv").read_text().splitlines()) == 1 + 3
+    card = (out / "README.md").read_text()
+    assert "pretrained by vlnav" in card and f"{info['parameters']:,} parameters" in card
+    assert "nearest sphere in view" in card
+    enc = load_encoder(str(out), kind="joint")
+    assert enc.family == "siglip" and not enc.is_tiny and enc.image_size_px == 64
+    frame = EgoCamera(get_profile("paper")).render(-1.0, 0.0, 0.0)[0][None]
+    text = "The target is the red ball which is to your left. Move toward the ball."
+    emb = enc.encode(frame, [text])
+    assert emb.shape == (1, 32) and np.isfinite(emb).all()
+    assert abs(float(np.linalg.norm(emb)) - 1.0) < 1e-5
+    # Every word of the task's instructions is in the tokenizer's vocabulary.
+    tok = enc._processor.tokenizer
+    assert tok.unk_token_id not in tok(text)["input_ids"]
+
+
+def test_a_seed_repeats_bit_for_bit(two_runs: tuple[Path, Path]) -> None:
+    a, b = (json.loads((p / MARKER_FILE).read_text())["model_safetensors_sha256"] for p in two_runs)
+    assert a == b == kept.sha256_of(two_runs[1] / "model.safetensors")
+    assert (two_runs[0] / "loss.csv").read_text().split("\n")[1].split(",")[:2] == (
+        two_runs[1] / "loss.csv"
+    ).read_text().split("\n")[1].split(",")[:2]
+
+
+def _arena_task():
+    # Robot at the origin facing +x: red ahead-left, green ahead-right, blue straight ahead (nearest), yellow
+    # behind the robot and pink beside it (both out of the 115 deg view).
+    return get_profile("paper").with_overrides(
+        sphere_xy_m=((1.0, 0.45), (1.0, -0.45), (0.9, 0.0), (-1.0, 0.0), (0.0, 1.0))
+    )
+
+
+def test_captions_agree_with_the_geometry() -> None:
+    task = _arena_task()
+    cam = EgoCamera(task)
+    try:
+        rgb, counts = cam.render(0.0, 0.0, 0.0)
+    finally:
+        cam.close()
+    dist, bearing, side = facts(task, np.array([0.0, 0.0, 0.0]))
+    pixels = counts * (128 / task.image_size_px) ** 2
+    strict, loose = cap.views(pixels, dist, side)
+    red, green, blue, yellow, pink = range(5)
+    assert strict.visible == (True, True, True, False, False)
+    assert [SIDES[strict.side[k]] for k in (red, green, blue)] == ["left", "right", "ahead"]
+    assert strict.nearest == blue
+    # The red sphere's pixels are in the left half of the image: the caption's side is the picture's.
+    red_px = np.argwhere((rgb[..., 0] > 150) & (rgb[..., 1] < 60) & (rgb[..., 2] < 60))
+    assert len(red_px) and red_px[:, 1].mean() < task.image_size_px / 2
+    names = task.sphere_names
+    rng = np.random.default_rng(0)
+    for mode in cap.CAPTION_MODES:
+        texts = {cap.draw(strict, mode, rng).text(names) for _ in range(300)}
+        assert not any("yellow" in t or "pink" in t for t in texts), texts
+        if mode == "spatial":
+            assert "the red ball is to your left." in texts and "the green ball is to your right." in texts
+            assert "the nearest ball is blue." in texts
+            assert "The target is the blue ball which is straight ahead. Move toward the ball." in texts
+        else:
+            assert not any(w in t.split() for t in texts for w in ("left", "right", "ahead", "nearest", "near", "far"))
+            assert "Go to the red ball." in texts
+    assert cap.truth(cap.Caption("side", red, SIDES.index("left")), strict, loose) == 1
+    assert cap.truth(cap.Caption("side", red, SIDES.index("right")), strict, loose) == -1
+    assert cap.truth(cap.Caption("has", yellow), strict, loose) == -1
+    # Mirrored, the red sphere is on the right.
+    flipped, _ = cap.views(pixels, dist, side, flip=True)
+    assert SIDES[flipped.side[red]] == "right"
+
+
+def test_a_faint_sphere_leaves_its_statements_undecided() -> None:
+    pixels = np.array([cap.MIN_PIXELS * 4, (cap.MIN_PIXELS + cap.FAINT_PIXELS) / 2, 0, 0, 0])
+    strict, loose = cap.views(pixels, np.array([2.0, 0.5, 1, 1, 1]), np.zeros(5, np.int8))
+    assert cap.truth(cap.Caption("has", 0), strict, loose) == 1
+    assert cap.truth(cap.Caption("has", 1), strict, loose) == 0
+    assert cap.truth(cap.Caption("nearest", 0), strict, loose) == 0  # the faint one is nearer
+    assert cap.truth(cap.Caption("has", 2), strict, loose) == -1
+
+
+def test_the_kept_model_matches_its_fingerprint_and_embeds() -> None:
+    model = kept.KEPT_MODELS["sim-siglip"]
+    path = kept.kept_dir("sim-siglip")
+    assert kept.sha256_of(path / "model.safetensors") == model.sha256
+    info = json.loads((path / MARKER_FILE).read_text())
+    assert info["model_safetensors_sha256"] == model.sha256 and info["parameters"] == model.parameters
+    assert info["config"]["image_size"] >= 128
+    assert resolve("sim-siglip").description == kept.label("sim-siglip")
+    enc = load_encoder("sim-siglip", kind="joint")
+    assert "pretrained by vlnav on this arena" in enc.description and f"{model.parameters:,}" in enc.description
+    assert sum(p.numel() for p in enc._model.parameters()) == model.parameters
+    frame = EgoCamera(get_profile("paper")).render(-1.0, 0.0, 0.0)[0][None]
+    assert np.isfinite(enc.encode(frame, ["Go to the red ball."])).all()
+
+
+def test_a_changed_kept_model_is_refused(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    copy = tmp_path / "sim-siglip"
+    shutil.copytree(kept.MODELS_DIR / "sim-siglip", copy)
+    with open(copy / "model.safetensors", "r+b") as fh:
+        fh.seek(-1, 2)
+        last = fh.read(1)
+        fh.seek(-1, 2)
+        fh.write(bytes([last[0] ^ 1]))
+    monkeypatch.setattr(kept, "MODELS_DIR", tmp_path)
+    with pytest.raises(ModelUnavailableError, match="has sha256"):
+        resolve("sim-siglip")
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--patch-size", "7"], "error: --patch-size 7 does not divide --image-size 128"),
+        (["--captions", "fancy"], "captions"),
+        (["--family", "clip"], "family"),
+        (["--steps", "0"], "error: --steps must be an int >= 1, got 0"),
+        (["--batch", "64", "--frames", "10"], "error: --batch 64 is more than --frames 10"),
+        (["--lr", "-1"], "error: --lr must be a positive number, got -1.0"),
+    ],
+)
+def test_bad_options_are_one_line_and_exit_2(tmp_path: Path, args: list[str], message: str) -> None:
+    result = CliRunner().invoke(app, ["encoder", "pretrain", "--out", str(tmp_path / "m"), *args])
+    assert result.exit_code == 2, result.output
+    assert message in result.output
+    assert not (tmp_path / "m").exists()
+
+
+def test_a_missing_out_is_named() -> None:
+    result = CliRunner().invoke(app, ["encoder", "pretrain"])
+    assert result.exit_code == 2 and "--out" in result.output
+
+
+def test_the_encoder_service_keeps_its_options_beside_the_subcommand() -> None:
+    result = CliRunner().invoke(app, ["encoder", "--kind", "text", "--print-config"])
+    assert result.exit_code == 0 and '"embedding_kind": "text"' in result.output
+    result = CliRunner().invoke(app, ["encoder", "--max-batch", "0"])
+    assert result.exit_code == 2 and "max_batch must be >= 1, got 0" in result.output
+
+
+def test_probe_retrieval_on_a_pretrained_directory(two_runs: tuple[Path, Path], tmp_path: Path) -> None:
+    result = CliRunner().invoke(
+        app, ["probe", "retrieval", "--model", str(two_runs[0]), "--frames", "12", "--out", str(tmp_path)]
+    )
+    assert result.exit_code == 0, result.output
+    data = json.loads((tmp_path / "retrieval.json").read_text())
+    assert data["captions"] == "spatial" and data["frames"] == 12 and data["image_size_px"] == 64
+    assert data["colour_frames"] + 0 <= 12 and 0.0 <= (data["colour_or_none"] or 0.0) <= 1.0
+    assert "nearest colour" in result.output
+    bad = CliRunner().invoke(app, ["probe", "retrieval", "--frames", "0"])
+    assert bad.exit_code == 2 and "--frames must be an int >= 1, got 0" in bad.output
+
+
+def test_a_stop_request_ends_the_run_and_writes_nothing(two_runs: tuple[Path, Path], tmp_path: Path) -> None:
+    import threading
+
+    from common.errors import RuntimeFailure
+
+    stop = threading.Event()
+    stop.set()
+    corpus = two_runs[0].parent / "corpus-a.npz"
+    cfg = PretrainConfig(out=tmp_path / "m", corpus=corpus, progress=False, **TINY_RUN)
+    with pytest.raises(RuntimeFailure, match="stopped at step 0 of 3"):
+        pretrain(cfg, echo=lambda line: None, stop=stop)
+    assert not cfg.out.exists()
