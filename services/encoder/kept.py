@@ -8,9 +8,10 @@ thread count).
 
 from __future__ import annotations
 
-import hashlib
 from dataclasses import dataclass
 from pathlib import Path
+
+from common import fingerprint
 
 MODELS_DIR = Path(__file__).with_name("models")
 
@@ -43,14 +44,6 @@ def label(name: str) -> str:
     return f"{m.description} ({m.parameters:,} parameters)"
 
 
-def sha256_of(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
 def kept_dir(name: str) -> Path:
     """The checked directory of kept model ``name``; ValueError if it is missing or its weights differ."""
     m = KEPT_MODELS[name]
@@ -58,7 +51,7 @@ def kept_dir(name: str) -> Path:
     weights = path / "model.safetensors"
     if not weights.is_file():
         raise ValueError(f"kept model {name!r}: {weights} is missing (a damaged checkout or install)")
-    got = sha256_of(weights)
+    got = fingerprint.of_file(weights)
     if got != m.sha256:
         raise ValueError(
             f"kept model {name!r}: {weights} has sha256 {got}, expected {m.sha256}; restore it from the "

@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import hashlib
 import json
 import logging
 import math
@@ -34,6 +33,7 @@ from typing import Any
 
 import numpy as np
 
+from common import fingerprint
 from common.cli import opt
 from common.errors import RuntimeFailure, UserError
 from services.encoder import captions as cap
@@ -468,14 +468,6 @@ def format_metrics(m: dict[str, Any]) -> str:
 # --- output --------------------------------------------------------------------------------------------------
 
 
-def sha256_of(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
 def write_output(
     cfg: PretrainConfig, model: Any, processor: Any, info: dict[str, Any], curve: list[tuple[int, float, float, float]]
 ) -> str:
@@ -486,7 +478,7 @@ def write_output(
     shutil.rmtree(tmp, ignore_errors=True)
     model.save_pretrained(tmp)
     processor.save_pretrained(tmp)
-    sha = sha256_of(tmp / "model.safetensors")
+    sha = fingerprint.of_file(tmp / "model.safetensors")
     info = {**info, "model_safetensors_sha256": sha}
     with open(tmp / "loss.csv", "w") as fh:
         fh.write("step,loss,lr,seconds\n")

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
+from common import fingerprint
 from common.task import get_profile
 from services.cli import app
 from services.encoder import captions as cap
@@ -60,7 +61,7 @@ def test_a_short_pretraining_writes_a_loadable_checkpoint_that_embeds_a_frame(tw
 
 def test_a_seed_repeats_bit_for_bit(two_runs: tuple[Path, Path]) -> None:
     a, b = (json.loads((p / MARKER_FILE).read_text())["model_safetensors_sha256"] for p in two_runs)
-    assert a == b == kept.sha256_of(two_runs[1] / "model.safetensors")
+    assert a == b == fingerprint.of_file(two_runs[1] / "model.safetensors")
     assert (two_runs[0] / "loss.csv").read_text().split("\n")[1].split(",")[:2] == (
         two_runs[1] / "loss.csv"
     ).read_text().split("\n")[1].split(",")[:2]
@@ -123,7 +124,7 @@ def test_a_faint_sphere_leaves_its_statements_undecided() -> None:
 def test_the_kept_model_matches_its_fingerprint_and_embeds() -> None:
     model = kept.KEPT_MODELS["sim-siglip"]
     path = kept.kept_dir("sim-siglip")
-    assert kept.sha256_of(path / "model.safetensors") == model.sha256
+    assert fingerprint.of_file(path / "model.safetensors") == model.sha256
     info = json.loads((path / MARKER_FILE).read_text())
     assert info["model_safetensors_sha256"] == model.sha256 and info["parameters"] == model.parameters
     assert info["config"]["image_size"] >= 128
