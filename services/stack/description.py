@@ -239,7 +239,7 @@ def train(
     epochs: int,
     model: str | None,
     profile: str,
-    prompt_style: str,
+    prompt_style: str | None,
     seed: int = 0,
 ) -> Service:
     """`vlnav learner train`: BC from recordings to a checkpoint directory (``seed``: the BC seed)."""
@@ -432,7 +432,8 @@ def cluster(s: ClusterSettings = ClusterSettings(), replica: int = 0, boot: str 
         recorder(s.run, f"{runs}/demos", name="recorder"),
         Service("sim", stage_sim(f"sim{replica}-{boot}", "expert", s.train_episodes, s.train_seed, s.sims), "sim"),
         Service("collect", collector("expert", s.train_episodes, s.train_seed, "collect.json")),
-        train("train", [f"{runs}/demos"], f"{runs}/bc", s.epochs, None, s.profile, "spatial"),
+        # The prompt style is the recording's (VLNAV_SIM_TASK may make it color-only): read from the data.
+        train("train", [f"{runs}/demos"], f"{runs}/bc", s.epochs, None, s.profile, None),
         student(s.run, f"{runs}/bc", name="student", ident=f"student{replica}"),
         Service(
             "eval-sim",
