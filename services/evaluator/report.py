@@ -721,6 +721,8 @@ def _extras_section(extras: Mapping[str, Any]) -> list[str]:
     for k, v in extras.items():
         if isinstance(v, Mapping) and v and all(not isinstance(x, (Mapping, list, tuple)) for x in v.values()):
             L += [f"**{k}**", ""] + _table(["", "value"], [[a, _fmt_any(b)] for a, b in v.items()])
+        elif isinstance(v, (list, tuple)) and v and all(isinstance(x, str) for x in v):
+            L += [f"**{k}**", ""] + [f"- {x}" for x in v] + [""]
         elif isinstance(v, (Mapping, list, tuple)):
             deeper.append(k)
     if deeper:

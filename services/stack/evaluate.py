@@ -39,7 +39,10 @@ class EvaluationStopped(EvaluationError):
 
 
 class RecordingIncomplete(EvaluationError):
-    """A recorder of the run did not confirm that every episode is written."""
+    """A recorder of the run did not confirm that every episode is written; ``records`` are the evaluation's
+    own episode records, which do not depend on the recording."""
+
+    records: list[dict[str, Any]] = []
 
 
 def drain_recorders(
@@ -151,7 +154,11 @@ def evaluate(
             with contextlib.suppress(EvaluationError):
                 drain_recorders(session, cfg.run, collector.sorted_records(), streams_of(cfg), DRAIN_ON_STOP_S)
             raise
-        drain_recorders(session, cfg.run, collector.sorted_records(), streams_of(cfg))
+        try:
+            drain_recorders(session, cfg.run, collector.sorted_records(), streams_of(cfg))
+        except RecordingIncomplete as exc:
+            exc.records = collector.sorted_records()
+            raise
     except LaunchError as exc:
         raise EvaluationError(str(exc)) from None
     finally:

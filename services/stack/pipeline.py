@@ -31,7 +31,7 @@ from common.vocab import EmbeddingKind, PromptStyle
 from services.evaluator.service import EpisodeCollector, EvaluationError
 from services.stack import description
 from services.stack.config import DETERMINISTIC_ROWS, EvalConfig, PipelineConfig
-from services.stack.evaluate import drain_recorders, evaluate
+from services.stack.evaluate import RecordingIncomplete, drain_recorders, evaluate
 from services.stack.launcher import Launcher, LaunchError, hub_session
 from services.stack.ledger import Ledger, prepare_run_dir
 
@@ -461,6 +461,12 @@ class Pipeline:
             return evaluate(
                 self.session, ecfg, self.stop, self.launcher, progress=lambda done, total, ok: update(done, ok)
             )
+        except RecordingIncomplete as exc:
+            # The records come from the episode events, not the recording: the results stand, the pictures
+            # drawn from the recording may lack the last steps, and the report says so.
+            log.warning("evaluation %s: %s", ecfg.run, exc)
+            self.notes.append(f"evaluation {ecfg.run}: its recording is incomplete ({exc})")
+            return exc.records
         except EvaluationError as exc:
             raise PipelineError(f"evaluation {ecfg.run}: {exc}") from None
 
