@@ -196,9 +196,11 @@ def _moments(seed: int, names: list[str], calm: Outcome) -> dict[str, int]:
 
 
 def test_encoder_and_expert_killed_and_restarted_lose_nothing(undisturbed: Outcome, tmp_path: Path) -> None:
-    faulty = run_stack(tmp_path, "faults-actors", _moments(19, ["enc1", "expert"], undisturbed))
+    # The expert first: while it restarts no batch is answered, so the sims wait and the encoder's later moment
+    # still comes; an encoder restart (torch, the model, its probe) can outlast a loaded machine's whole run.
+    faulty = run_stack(tmp_path, "faults-actors", _moments(19, ["expert", "enc1"], undisturbed))
     print(f"undisturbed {undisturbed.wall_s} s; faults {faulty.faults} in {faulty.wall_s} s")
-    assert [n for n, _ in faulty.faults] == ["enc1", "expert"]
+    assert [n for n, _ in faulty.faults] == ["expert", "enc1"]
     assert faulty.records == undisturbed.records and len(faulty.records) == EPISODES
     assert faulty.drained is not None and faulty.drained.complete, faulty.drain_error
     per_topic, rows, events = read_back(faulty.rec_dirs)
