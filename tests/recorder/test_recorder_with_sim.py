@@ -54,6 +54,9 @@ def test_recording_a_real_sim_run_keeps_every_batch(tmp_path):
                     "image_size_px=32",
                     "--task",
                     "max_steps=25",
+                    # Hold the first batch until the recorder is live for the sim too (it saw none, once, under load).
+                    "--wait-for",
+                    "recorder",
                     *peer,
                 ],
                 capture_output=True,
