@@ -151,3 +151,37 @@ def start_service(tmp_path: Path) -> Iterator:
     yield start
     for svc in started:
         svc.stop()
+
+
+TINY_SIGLIP_DIM = 64
+"""Embedding size of tiny-siglip."""
+
+
+def tiny_checkpoint(path: Path, full_speed: bool = False) -> Path:
+    """A BC checkpoint for tiny-siglip joint embeddings with seeded random weights; ``full_speed``: both wheels
+    forward whatever it sees (short episodes: it leaves the arena)."""
+    import numpy as np
+    import torch
+
+    from services.learner.checkpoint import save_checkpoint
+    from services.learner.model import BCPolicy
+
+    torch.manual_seed(0)
+    policy = BCPolicy(TINY_SIGLIP_DIM, (16, 16))
+    policy.fit_standardizer(np.random.default_rng(0).normal(size=(64, TINY_SIGLIP_DIM)).astype(np.float32))
+    if full_speed:
+        with torch.no_grad():
+            last = policy.net[-2]
+            last.weight.zero_()
+            last.bias.fill_(3.0)
+    meta = {
+        "encoder_model_id": "tiny-siglip",
+        "embedding_kind": "joint",
+        "task_profile": "paper",
+        "prompt_style": "spatial",
+        "training_data": {},
+        "policy_version": 0,
+        "vlnav_version": "test",
+    }
+    save_checkpoint(path, policy, meta)
+    return path

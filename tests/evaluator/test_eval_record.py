@@ -8,41 +8,17 @@ import collections
 import json
 from pathlib import Path
 
-import numpy as np
 from mcap.reader import make_reader
-from vlnav_testing import vlnav
+from vlnav_testing import tiny_checkpoint, vlnav
 
 from common import messages
 from common import recording_schema as schema
 
-TINY_SIGLIP_DIM = 64
 EPISODES = 2
 
 
 def _checkpoint(path: Path) -> Path:
-    import torch
-
-    from services.learner.checkpoint import save_checkpoint
-    from services.learner.model import BCPolicy
-
-    torch.manual_seed(0)
-    policy = BCPolicy(TINY_SIGLIP_DIM, (16, 16))
-    policy.fit_standardizer(np.random.default_rng(0).normal(size=(64, TINY_SIGLIP_DIM)).astype(np.float32))
-    with torch.no_grad():  # full speed ahead, whatever it sees: short episodes (it leaves the arena)
-        last = policy.net[-2]
-        last.weight.zero_()
-        last.bias.fill_(3.0)
-    meta = {
-        "encoder_model_id": "tiny-siglip",
-        "embedding_kind": "joint",
-        "task_profile": "paper",
-        "prompt_style": "spatial",
-        "training_data": {},
-        "policy_version": 0,
-        "vlnav_version": "test",
-    }
-    save_checkpoint(path, policy, meta)
-    return path
+    return tiny_checkpoint(path, full_speed=True)
 
 
 def test_a_recorded_student_evaluation_holds_every_step_of_every_episode(tmp_path: Path) -> None:

@@ -10,37 +10,19 @@ import signal
 import time
 from pathlib import Path
 
-import numpy as np
+from vlnav_testing import tiny_checkpoint
 
 from common import bus
-from services.learner.checkpoint import save_checkpoint
 from services.learner.config import LearnerConfig
-from services.learner.model import BCPolicy
 from services.stack import description
 from services.stack.launcher import Launcher, hub_session
 
 RUN = "sigterm"
 EXIT_S = 5.0
-TINY_SIGLIP_DIM = 64
 
 
 def _checkpoint(path: Path) -> Path:
-    import torch
-
-    torch.manual_seed(0)
-    policy = BCPolicy(TINY_SIGLIP_DIM, (16, 16))
-    policy.fit_standardizer(np.random.default_rng(0).normal(size=(64, TINY_SIGLIP_DIM)).astype(np.float32))
-    meta = {
-        "encoder_model_id": "tiny-siglip",
-        "embedding_kind": "joint",
-        "task_profile": "paper",
-        "prompt_style": "spatial",
-        "training_data": {},
-        "policy_version": 0,
-        "vlnav_version": "test",
-    }
-    save_checkpoint(path, policy, meta)
-    return path
+    return tiny_checkpoint(path, full_speed=False)
 
 
 def _batches(session, ident: str) -> int:
