@@ -279,16 +279,35 @@ def open_session(cfg: BusConfig) -> Iterator[zenoh.Session]:
 PEER_CONNECT_WAIT_S = 5.0
 """How long a peer's open waits for its first link: zenoh returns a peer's session before it has connected."""
 
+MESH_SETTLE_S = 0.3
+"""A peer's links count as settled once none has been added for this long."""
+
 
 def _wait_connected(session: zenoh.Session, timeout_s: float) -> bool:
-    """Wait until the session has a link to a peer or router: what a service checks or declares right after
-    open (a duplicate id, its token) must reach the others."""
+    """Wait until the session has a link, then until the links gossip brings stop growing: what a service
+    checks or declares right after open (a duplicate id, its token, a status query) must reach the others.
+
+    Measured (zenoh 1.10, tests/foundation/test_peer_mesh.py): a peer's liveliness get is answered by the peers it is
+    linked to, not by the router they share, so a get sent as soon as the router link is up saw none of the
+    other peers' tokens in 16 of 30 tries, and a duplicate encoder started (CI, under load)."""
     deadline = time.monotonic() + timeout_s
-    while not (list(session.info.peers_zid()) or list(session.info.routers_zid())):
+
+    def links() -> frozenset[str]:
+        return frozenset(str(z) for z in (*session.info.peers_zid(), *session.info.routers_zid()))
+
+    seen = links()
+    while not seen:
         if time.monotonic() >= deadline:
             log.warning("no peer or router connected after %.0f s; carrying on", timeout_s)
             return False
         time.sleep(0.01)
+        seen = links()
+    changed = time.monotonic()
+    while time.monotonic() - changed < MESH_SETTLE_S and time.monotonic() < deadline:
+        time.sleep(0.02)
+        now = links()
+        if now != seen:
+            seen, changed = now, time.monotonic()
     return True
 
 
@@ -570,12 +589,14 @@ def describe_service(session: zenoh.Session, run: str, service: str, ident: str,
 
 
 def refuse_duplicate(
-    session: zenoh.Session, run: str, service: str, ident: str, timeout_s: float = 1.0, what: str = ""
+    session: zenoh.Session, run: str, service: str, ident: str, timeout_s: float = 5.0, what: str = ""
 ) -> None:
     """Raise DuplicateService if a liveliness token of ``service``/``ident`` is live in ``run``: a second
     encoder enc0 would encode every batch routed to enc0 again, a second student answer every batch twice.
 
-    Two services started within the same moment can both pass (each checks before the other's token exists)."""
+    Two services started within the same moment can both pass (each checks before the other's token exists).
+    The get ends as soon as the router has answered; the long timeout only matters on a loaded machine, where
+    1 s once ran out before the answer came and a duplicate encoder started (CI, load ~2 per core)."""
     from common import keys
 
     key = keys.alive(run, service, ident)
