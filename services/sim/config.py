@@ -78,6 +78,11 @@ class SimConfig:
     stats_every_s: float = 10.0
     """How often the worker logs its rate and counters."""
 
+    drain_s: float = 10.0
+    """At the end, how long the worker keeps its session open for the run's recorders to confirm that its
+    episodes are on disk (the drain barrier, docs/protocol.md); 0 closes at once. Without it a worker that
+    exits right after its last put can take samples still in its queues with it."""
+
     def __post_init__(self) -> None:
         keys.chunk(self.run, "run")
         if self.worker_id:
@@ -110,6 +115,8 @@ class SimConfig:
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
                 raise ValueError(f"{name} must be a positive number of seconds, got {value!r}")
+        if not (isinstance(self.drain_s, (int, float)) and math.isfinite(self.drain_s) and self.drain_s >= 0):
+            raise ValueError(f"drain_s must be a number of seconds >= 0, got {self.drain_s!r}")
         self.task()  # validates the overrides now, not at the first step
 
     @property

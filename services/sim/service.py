@@ -23,7 +23,7 @@ from typing import Any
 
 import zenoh
 
-from common import bus, keys
+from common import bus, drain, keys
 from common.messages import ActBatch, EmbBatch, MessageError, decode
 from common.routing import EncoderHealth, pick_encoder
 from services.sim.config import SimConfig
@@ -74,7 +74,10 @@ def run(
                 cfg.splits,
             )
             if wait_for_services(session, cfg, stop):
-                BatchLoop(cfg, worker, session, mail, encoders, drivers, events, stop, health).run()
+                loop = BatchLoop(cfg, worker, session, mail, encoders, drivers, events, stop, health)
+                loop.run()
+                if cfg.drain_s > 0 and loop.ended:
+                    confirm_recorded(session, cfg, loop.ended)
     finally:
         worker.close()
     stats = worker.stats()
@@ -97,6 +100,37 @@ def wait_for_services(session: zenoh.Session, cfg: SimConfig, stop: threading.Ev
                 if stop.is_set():
                     return False
     return True
+
+
+def confirm_recorded(session: zenoh.Session, cfg: SimConfig, ended: list[tuple[str, int, int]]) -> bool:
+    """Hold the session open until the run's recorders confirm ``ended`` (worker, episode, steps) on every
+    stream this worker's batches fill; True when they did or none is live. Incomplete is a warning here: the
+    stage that started the worker decides what an incomplete recording means."""
+    if not drain.recorders(session, cfg.run):
+        return True
+    t0 = time.monotonic()
+    request = drain.FlushRequest(
+        episodes=tuple(sorted(ended)), streams=drain.streams_of(cfg.driver, cfg.waits_for_emb), timeout_s=cfg.drain_s
+    )
+    result = drain.request_flush(session, cfg.run, request)
+    if result.complete:
+        logger.info(
+            "sim worker %s: recorder(s) %s confirmed its %d episodes on disk in %.2f s",
+            cfg.ident,
+            ", ".join(sorted(result.replies)),
+            len(ended),
+            time.monotonic() - t0,
+        )
+        return True
+    missing = result.missing()
+    logger.warning(
+        "sim worker %s: the recorders did not confirm its episodes within %g s: %d missing, e.g. %s",
+        cfg.ident,
+        cfg.drain_s,
+        len(missing),
+        "; ".join(missing[:3]),
+    )
+    return False
 
 
 class BatchLoop:
@@ -125,6 +159,8 @@ class BatchLoop:
         self._said: set[str] = set()
         self._driver_seen = False
         self._drivers_known: set[str] = set()
+        self.ended: list[tuple[str, int, int]] = []
+        """(worker, episode, steps) of every episode this loop ended: what the drain barrier asks for."""
 
     # ------------------------------------------------------------------ main loop
     def run(self) -> None:
@@ -204,6 +240,8 @@ class BatchLoop:
             del self.pending[pending.seq]
             for event in self.worker.apply(pending):
                 self.events.put(event.encode())
+                if event.event == "end":
+                    self.ended.append((event.worker, event.episode, event.steps))
             self._open(pending.group)
 
     # ------------------------------------------------------------------ sending and routing

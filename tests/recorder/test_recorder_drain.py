@@ -16,7 +16,8 @@ import time
 from pathlib import Path
 
 import pytest
-from mcap.reader import make_reader
+from mcap.records import Channel, Message
+from mcap.stream_reader import StreamReader
 
 from common import drain, messages
 from common import recording_schema as schema
@@ -28,7 +29,7 @@ from services.stack.launcher import Launcher, hub_session
 EPISODES = 6
 
 
-def read_back(rec_dir: Path) -> tuple[collections.Counter, collections.Counter, set, int]:
+def read_back(rec_dir: Path, killed: bool = False) -> tuple[collections.Counter, collections.Counter, set, int]:
     """(messages per /bus topic, rows per (stream, worker, episode), (worker, episode, event), newest policy
     version) of every file in ``rec_dir``, through the `mcap` reader and the messages' own decoder."""
     per_topic: collections.Counter = collections.Counter()
@@ -38,32 +39,53 @@ def read_back(rec_dir: Path) -> tuple[collections.Counter, collections.Counter, 
     batches: dict = {}
     acts: dict = {}
     for path in sorted(rec_dir.glob("*.mcap")):
-        with open(path, "rb") as f:
-            for _schema, channel, message in make_reader(f, validate_crcs=True).iter_messages():
-                if not channel.topic.startswith("/bus/"):
+        for topic, data in _messages(path, killed):
+            if not topic.startswith("/bus/"):
+                continue
+            per_topic[topic] += 1
+            _key, payload, _t = schema.decode(data)
+            msg = messages.decode(payload)
+            if isinstance(msg, messages.EpisodeEvent):
+                events.add((msg.worker, msg.episode, msg.event))
+            elif isinstance(msg, messages.PolicyUpdate):
+                policy = max(policy, msg.version)
+            elif isinstance(msg, messages.ActBatch):
+                acts.setdefault((msg.actor, msg.worker, msg.seq), msg)  # a second answer: one step
+            elif isinstance(msg, (messages.ObsBatch, messages.EmbBatch)):
+                if (msg.KIND, msg.worker, msg.seq) in batches:  # re-published: one step, sent twice
                     continue
-                per_topic[channel.topic] += 1
-                _key, payload, _t = schema.decode(message.data)
-                msg = messages.decode(payload)
-                if isinstance(msg, messages.EpisodeEvent):
-                    events.add((msg.worker, msg.episode, msg.event))
-                elif isinstance(msg, messages.PolicyUpdate):
-                    policy = max(policy, msg.version)
-                elif isinstance(msg, messages.ActBatch):
-                    acts.setdefault((msg.actor, msg.worker, msg.seq), msg)  # a second answer: one step
-                elif isinstance(msg, (messages.ObsBatch, messages.EmbBatch)):
-                    if (msg.KIND, msg.worker, msg.seq) in batches:  # re-published: one step, sent twice
-                        continue
-                    batches[(msg.KIND, msg.worker, msg.seq)] = dict(
-                        zip(msg.env_ids.tolist(), msg.episodes.tolist(), strict=True)
-                    )
-                    for ep in msg.episodes:
-                        rows[(msg.KIND, msg.worker, int(ep))] += 1
+                batches[(msg.KIND, msg.worker, msg.seq)] = dict(
+                    zip(msg.env_ids.tolist(), msg.episodes.tolist(), strict=True)
+                )
+                for ep in msg.episodes:
+                    rows[(msg.KIND, msg.worker, int(ep))] += 1
     for (actor, worker, seq), act in acts.items():
         episode_of = batches.get(("obs", worker, seq), {})
         for env in act.env_ids.tolist():
             rows[(f"act/{actor}", worker, episode_of.get(env, -1))] += 1
     return per_topic, rows, events, policy
+
+
+def _messages(path: Path, killed: bool):
+    """(topic, data) of every message, read linearly with CRCs checked. With ``killed`` (a SIGKILLed recorder's
+    file: no summary, it may end inside a record after its last complete chunk) reading stops at the cut."""
+    channels: dict[int, str] = {}
+    with open(path, "rb") as f:
+        records = StreamReader(f, validate_crcs=True).records
+        while True:
+            try:
+                record = next(records)
+            except StopIteration:
+                return
+            except Exception as exc:
+                if not killed:
+                    raise
+                print(f"{path.name}: read up to its cut ({type(exc).__name__}: {exc})")
+                return
+            if isinstance(record, Channel):
+                channels[record.id] = record.topic
+            elif isinstance(record, Message):
+                yield channels[record.channel_id], record.data
 
 
 def sim_published(log_path: Path) -> dict:
@@ -146,6 +168,57 @@ def test_a_stopped_recorder_holds_the_barrier_until_everything_is_on_disk(tmp_pa
         assert per_topic[f"/bus/act/expert/{w}"] >= pub["batches"]
     # What the recorder said it had is what is in the files.
     assert reply["received"] == {k: v for k, v in per_topic.items()}, (reply["received"], per_topic)
+
+
+def test_sims_that_exit_have_their_episodes_on_disk_even_if_the_recorder_dies_at_once(tmp_path: Path) -> None:
+    """Each sim worker holds its session open until the recorders confirm its own episodes (--drain-s): when
+    its process has exited, its episodes are on disk. The recorder is SIGKILLed the moment the last worker exits,
+    with no barrier of the stage's: the killed file still holds every batch the workers published."""
+    run = "drain-sims"
+    rec_dir = tmp_path / "rec"
+    recorder = description.recorder(run, rec_dir)
+    actor = description.expert(run, "scripted")
+    workers = description.sims(
+        run,
+        "expert",
+        EPISODES,
+        0,
+        profile="paper",
+        num_workers=2,
+        num_envs=2,
+        evaluation=True,
+        obs_mode="state",
+        wait_for=("recorder",),
+    )
+    with hub_session() as (session, hub), Launcher(tmp_path / "logs", hub, config_dir=tmp_path / "configs") as launcher:
+        for svc in (recorder, actor):
+            launcher.start_service(svc)
+        for svc in (recorder, actor):
+            launcher.wait_alive(session, run, svc.kind, 1, 120)
+        for svc in workers:
+            launcher.start_service(svc)
+        deadline = time.monotonic() + 120
+        while any(launcher.children[s.name].alive() for s in workers):
+            assert time.monotonic() < deadline, "the sims did not finish"
+            launcher.check()
+            time.sleep(0.01)
+        os.kill(launcher.children[recorder.name].proc.pid, signal.SIGKILL)
+        launcher.children[recorder.name].proc.wait(10)
+        launcher.stop([actor.name])
+
+    per_topic, rows, events, _ = read_back(rec_dir, killed=True)
+    for svc in workers:
+        w = svc.config.ident
+        log_text = (tmp_path / "logs" / f"{svc.name}.log").read_text()
+        pub = sim_published(tmp_path / "logs" / f"{svc.name}.log")
+        assert f"sim worker {w}: recorder(s) recorder confirmed its {pub['episodes']} episodes on disk" in log_text
+        assert per_topic[f"/bus/obs/{w}"] == pub["batches"] + pub["resends"], (w, per_topic, pub)
+        assert per_topic[f"/bus/episode/{w}"] == 2 * pub["episodes"]
+        mine = [ep for (stream, worker, ep) in rows if stream == "obs" and worker == w]
+        assert len(mine) == pub["episodes"]
+        for ep in mine:
+            assert (w, ep, "start") in events and (w, ep, "end") in events
+            assert rows[("obs", w, ep)] == rows[("act/expert", w, ep)] > 0, (w, ep, rows)
 
 
 def test_flush_requests_it_cannot_satisfy_are_answered_with_what_is_missing(tmp_path: Path) -> None:
