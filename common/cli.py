@@ -183,6 +183,15 @@ def build(cls: type, values: dict[str, Any]) -> Any:
         raise UserError(str(exc)) from None
 
 
+def paths_in(cfg: Any, inputs: str, missing: str) -> None:
+    """In a frozen config's ``__post_init__``: field ``inputs`` as a tuple of Paths and ``out`` as a Path (code
+    may pass text, as the CLI and a config file do), and a ValueError ``missing`` when ``inputs`` names none."""
+    object.__setattr__(cfg, inputs, tuple(Path(p) for p in getattr(cfg, inputs)))
+    object.__setattr__(cfg, "out", Path(cfg.out))
+    if not getattr(cfg, inputs):
+        raise ValueError(missing)
+
+
 def save_config(cfg: Any, path: str | Path) -> Path:
     """Write a resolved config (with its class, so a reader knows what it is) as JSON."""
     path = Path(path)

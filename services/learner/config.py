@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from common import keys
-from common.cli import opt
+from common.cli import opt, paths_in
 from common.task import PROFILES
 from common.vocab import EMBEDDING_KINDS, OUTCOMES, PROMPT_STYLES, normalize
 
@@ -173,12 +173,9 @@ class OfflineConfig(BCTrainConfig):
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        object.__setattr__(self, "data", tuple(Path(p) for p in self.data))
+        paths_in(self, "data", "data must name at least one recording, .npz file or directory")
         if self.tensorboard is not None:
             object.__setattr__(self, "tensorboard", Path(self.tensorboard))
-        object.__setattr__(self, "out", Path(self.out))
-        if not self.data:
-            raise ValueError("data must name at least one recording, .npz file or directory")
         keys.chunk(self.actor, "actor name")
         bad = sorted(set(self.outcomes) - set(OUTCOMES))
         if bad:

@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from common.cli import opt
+from common.cli import opt, paths_in
 from common.errors import UserError
 from common.vocab import OUTCOMES
 
@@ -43,10 +43,7 @@ class ExportNpzConfig:
     """Replace an existing output file (refused otherwise)."""
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "recordings", tuple(Path(p) for p in self.recordings))
-        object.__setattr__(self, "out", Path(self.out))
-        if not self.recordings:
-            raise ValueError("name at least one recording (or a directory of them)")
+        paths_in(self, "recordings", "name at least one recording (or a directory of them)")
         if self.out.suffix != ".npz":
             raise ValueError(f"--out must end in .npz (numpy adds it otherwise), got {str(self.out)!r}")
         bad = sorted(set(self.outcomes) - set(OUTCOMES))

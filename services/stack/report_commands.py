@@ -22,7 +22,7 @@ from typing import Any
 import typer
 
 from common import fingerprint
-from common.cli import Command, Invocation, opt
+from common.cli import Command, Invocation, opt, paths_in
 from common.errors import UserError
 
 log = logging.getLogger(__name__)
@@ -70,10 +70,7 @@ class ReportConfig:
     """Replace an earlier combined report in --out (refused otherwise)."""
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "runs", tuple(Path(p) for p in self.runs))
-        object.__setattr__(self, "out", Path(self.out))
-        if not self.runs:
-            raise ValueError("name at least one run directory (with report.json)")
+        paths_in(self, "runs", "name at least one run directory (with report.json)")
 
 
 @dataclass

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import typer
 
-from common.cli import Command, Invocation, opt
+from common.cli import Command, Invocation, opt, paths_in
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -35,10 +35,7 @@ class VideoConfig:
     """Replace an existing output file (refused otherwise)."""
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "recordings", tuple(Path(p) for p in self.recordings))
-        object.__setattr__(self, "out", Path(self.out))
-        if not self.recordings:
-            raise ValueError("name at least one recording (or a directory of them)")
+        paths_in(self, "recordings", "name at least one recording (or a directory of them)")
         if self.episode < 0:
             raise ValueError(f"--episode must be >= 0, got {self.episode}")
         if self.out.suffix.lower() != ".mp4":
