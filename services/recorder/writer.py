@@ -79,36 +79,35 @@ def _json_type(spec: Any) -> dict[str, Any]:
     return dict(table[spec])
 
 
-ACTION_SCHEMA: dict[str, Any] = {
-    "type": "object",
-    "title": "vlnav.Action",
-    "description": "One env's row of an action batch that answers a recorded observation batch.",
-    "properties": {
-        "left": {"type": "number", "description": "left wheel command in [-1, 1]"},
-        "right": {"type": "number", "description": "right wheel command in [-1, 1]"},
-        "seq": {"type": "integer", "description": "the observation batch answered (per worker)"},
-        "episode": {"type": "integer"},
-        "episode_step": {"type": "integer", "description": "step of the episode the batch was observed at"},
-        "policy_version": {"type": "integer"},
-        "driving": {
-            "type": "boolean",
-            "description": "whether this actor drove the batch (its actions moved the robot)",
-        },
+def _object_schema(title: str, description: str, properties: dict[str, str | tuple[str, str]]) -> dict[str, Any]:
+    """JSON schema of an object with every property required; ``properties`` maps a name to its JSON type, or to
+    (type, description). An empty ``description`` is left out."""
+    props = {
+        name: {"type": spec} if isinstance(spec, str) else {"type": spec[0], "description": spec[1]}
+        for name, spec in properties.items()
+    }
+    head = {"type": "object", "title": title, **({"description": description} if description else {})}
+    return {**head, "properties": props, "required": list(props)}
+
+
+ACTION_SCHEMA = _object_schema(
+    "vlnav.Action",
+    "One env's row of an action batch that answers a recorded observation batch.",
+    {
+        "left": ("number", "left wheel command in [-1, 1]"),
+        "right": ("number", "right wheel command in [-1, 1]"),
+        "seq": ("integer", "the observation batch answered (per worker)"),
+        "episode": "integer",
+        "episode_step": ("integer", "step of the episode the batch was observed at"),
+        "policy_version": "integer",
+        "driving": ("boolean", "whether this actor drove the batch (its actions moved the robot)"),
     },
-    "required": ["left", "right", "seq", "episode", "episode_step", "policy_version", "driving"],
-}
-INSTRUCTION_SCHEMA: dict[str, Any] = {
-    "type": "object",
-    "title": "vlnav.Instruction",
-    "properties": {
-        "text": {"type": "string"},
-        "episode": {"type": "integer"},
-        "episode_step": {"type": "integer"},
-        "target": {"type": "integer"},
-        "target_name": {"type": "string"},
-    },
-    "required": ["text", "episode", "episode_step", "target", "target_name"],
-}
+)
+INSTRUCTION_SCHEMA = _object_schema(
+    "vlnav.Instruction",
+    "",
+    {"text": "string", "episode": "integer", "episode_step": "integer", "target": "integer", "target_name": "string"},
+)
 EPISODE_SCHEMA: dict[str, Any] = {
     "type": "object",
     "title": "vlnav.EpisodeEvent",
@@ -116,20 +115,18 @@ EPISODE_SCHEMA: dict[str, Any] = {
     "properties": {name: _json_type(spec) for name, spec in EpisodeEvent.SPEC.items()},
     "required": [name for name, spec in EpisodeEvent.SPEC.items() if not spec.endswith("?")],
 }
-REJECTED_SCHEMA: dict[str, Any] = {
-    "type": "object",
-    "title": "vlnav.Rejected",
-    "description": "A bus message recorded raw on its /bus channel but kept out of the per-env channels.",
-    "properties": {
-        "key": {"type": "string", "description": "the bus key it came on"},
-        "topic": {"type": "string", "description": "its raw /bus channel"},
-        "reason": {"type": "string"},
-        "detail": {"type": "string"},
-        "seq": {"type": "integer", "description": "batch seq (-1 for episode events and undecodable payloads)"},
-        "recv_ns": {"type": "integer", "description": "log time of the raw message"},
+REJECTED_SCHEMA = _object_schema(
+    "vlnav.Rejected",
+    "A bus message recorded raw on its /bus channel but kept out of the per-env channels.",
+    {
+        "key": ("string", "the bus key it came on"),
+        "topic": ("string", "its raw /bus channel"),
+        "reason": "string",
+        "detail": "string",
+        "seq": ("integer", "batch seq (-1 for episode events and undecodable payloads)"),
+        "recv_ns": ("integer", "log time of the raw message"),
     },
-    "required": ["key", "topic", "reason", "detail", "seq", "recv_ns"],
-}
+)
 JSON_SCHEMAS: dict[str, dict[str, Any]] = {
     "json:action": ACTION_SCHEMA,
     "json:instruction": INSTRUCTION_SCHEMA,
@@ -738,8 +735,24 @@ def _key_mismatch(run: str, kind: str, rest: list[str], msg: Any) -> str:
     return ("payload says " + ", ".join(wrong)) if wrong else ""
 
 
+def _entity(frame: str, ident: str, ts: Any, **primitives: Any) -> Any:
+    """A SceneEntity locked to ``frame``: it moves with that frame's transforms."""
+    from foxglove.messages import SceneEntity
+
+    return SceneEntity(timestamp=ts, frame_id=frame, id=ident, frame_locked=True, **primitives)
+
+
+def _label(x: float, y: float, z: float, font_size: float, color: Any, text: str) -> Any:
+    """Text at (x, y, z) that faces the viewer at one screen size, however far the camera is."""
+    from foxglove.messages import TextPrimitive
+
+    return TextPrimitive(
+        pose=_pose(x, y, z), billboard=True, font_size=font_size, scale_invariant=True, color=color, text=text
+    )
+
+
 def _arena_entity(task: Any, frame: str, ident: str, ts: Any) -> Any:
-    from foxglove.messages import CubePrimitive, SceneEntity, SpherePrimitive, TextPrimitive
+    from foxglove.messages import CubePrimitive, SpherePrimitive
 
     from common.arena import WALL_HEIGHT_M, WALL_THICKNESS_M
 
@@ -759,29 +772,19 @@ def _arena_entity(task: Any, frame: str, ident: str, ts: Any) -> Any:
         for (x, y), rgba in zip(task.sphere_xy_m, task.sphere_rgba, strict=True)
     ]
     texts = [
-        TextPrimitive(
-            pose=_pose(x, y, 3 * task.sphere_radius_m),
-            billboard=True,
-            font_size=14.0,
-            scale_invariant=True,
-            color=_color(1, 1, 1, 1),
-            text=f"{i}: {name}",
-        )
+        _label(x, y, 3 * task.sphere_radius_m, 14.0, _color(1, 1, 1, 1), f"{i}: {name}")
         for i, ((x, y), name) in enumerate(zip(task.sphere_xy_m, task.sphere_names, strict=True))
     ]
-    return SceneEntity(
-        timestamp=ts, frame_id=frame, id=ident, frame_locked=True, cubes=cubes, spheres=spheres, texts=texts
-    )
+    return _entity(frame, ident, ts, cubes=cubes, spheres=spheres, texts=texts)
 
 
 def _robot_entity(name: str, ts: Any) -> Any:
-    from foxglove.messages import CubePrimitive, SceneEntity
+    from foxglove.messages import CubePrimitive
 
-    return SceneEntity(
-        timestamp=ts,
-        frame_id=f"{name}/base_link",
-        id=f"{name}/robot",
-        frame_locked=True,
+    return _entity(
+        f"{name}/base_link",
+        f"{name}/robot",
+        ts,
         cubes=[
             CubePrimitive(
                 pose=_pose(-0.035, 0, 0.015), size=_vec(0.15, 0.08, 0.05), color=_color(0.15, 0.15, 0.15, 1.0)
@@ -792,7 +795,7 @@ def _robot_entity(name: str, ts: Any) -> Any:
 
 
 def _target_entity(track: _EnvTrack, ts: Any) -> Any:
-    from foxglove.messages import CylinderPrimitive, SceneEntity, TextPrimitive
+    from foxglove.messages import CylinderPrimitive
 
     task, target = track.task, track.target
     if not 0 <= target < task.num_spheres:
@@ -800,11 +803,10 @@ def _target_entity(track: _EnvTrack, ts: Any) -> Any:
     x, y = task.sphere_xy_m[target]
     r, g, b, _ = task.sphere_rgba[target]
     radius = task.success_radius_m
-    return SceneEntity(
-        timestamp=ts,
-        frame_id=f"{track.name}/world",
-        id=f"{track.name}/target",
-        frame_locked=True,
+    return _entity(
+        f"{track.name}/world",
+        f"{track.name}/target",
+        ts,
         cylinders=[
             CylinderPrimitive(
                 pose=_pose(x, y, 0.002),
@@ -814,29 +816,19 @@ def _target_entity(track: _EnvTrack, ts: Any) -> Any:
                 color=_color(r, g, b, 0.3),
             )
         ],
-        texts=[
-            TextPrimitive(
-                pose=_pose(x, y, 0.2),
-                billboard=True,
-                font_size=12.0,
-                scale_invariant=True,
-                color=_color(r, g, b, 1.0),
-                text=f"{track.name} target: {task.sphere_names[target]}",
-            )
-        ],
+        texts=[_label(x, y, 0.2, 12.0, _color(r, g, b, 1.0), f"{track.name} target: {task.sphere_names[target]}")],
     )
 
 
 def _path_entity(track: _EnvTrack, ts: Any) -> Any:
-    from foxglove.messages import LinePrimitive, LinePrimitiveLineType, Point3, SceneEntity
+    from foxglove.messages import LinePrimitive, LinePrimitiveLineType, Point3
 
     task = track.task
     r, g, b = task.sphere_rgba[track.target][:3] if 0 <= track.target < task.num_spheres else (1.0, 1.0, 1.0)
-    return SceneEntity(
-        timestamp=ts,
-        frame_id=f"{track.name}/world",
-        id=f"{track.name}/path",
-        frame_locked=True,
+    return _entity(
+        f"{track.name}/world",
+        f"{track.name}/path",
+        ts,
         lines=[
             LinePrimitive(
                 type=LinePrimitiveLineType.LineStrip,
