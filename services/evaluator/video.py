@@ -194,6 +194,22 @@ class _Target:
     def __post_init__(self) -> None:
         self.tmp = self.out.with_name(f".{self.out.name}.{uuid.uuid4().hex[:8]}.tmp.mp4")
 
+    @classmethod
+    def of(cls, key: tuple[str, int], head: EpisodeEvent, end: EpisodeEvent | None, out: Path) -> _Target:
+        """Episode ``key`` (run, episode) as its first event ``head`` places it; outcome and steps from its
+        ``end``, None while it has not ended."""
+        return cls(
+            run=key[0],
+            episode=key[1],
+            worker=head.worker,
+            env_id=head.env_id,
+            target=head.target,
+            target_name=head.target_name,
+            outcome=end.outcome if end else None,
+            steps=end.steps if end else None,
+            out=out,
+        )
+
 
 def _events(files: list[Path]) -> tuple[dict[tuple[str, int], EpisodeEvent], dict[tuple[str, int], EpisodeEvent]]:
     starts: dict[tuple[str, int], EpisodeEvent] = {}
@@ -387,17 +403,7 @@ def write_episode_video(
     head = start or end
     assert head is not None
     the_task = _task_for(task, head.profile)
-    target = _Target(
-        run=key[0],
-        episode=key[1],
-        worker=head.worker,
-        env_id=head.env_id,
-        target=head.target,
-        target_name=head.target_name,
-        outcome=end.outcome if end else None,
-        steps=end.steps if end else None,
-        out=out,
-    )
+    target = _Target.of(key, head, end, out)
     (result,) = _write(files, [target], the_task, panel_px, float(fps or the_task.policy_rate_hz))
     return result
 
@@ -446,19 +452,7 @@ def episode_videos(
             end = ends[key]
             out = out_dir / f"{trajectories.slug(label)}-episode{key[1]}.mp4"
             _refuse_existing(out, overwrite)
-            targets.append(
-                _Target(
-                    run=key[0],
-                    episode=key[1],
-                    worker=end.worker,
-                    env_id=end.env_id,
-                    target=end.target,
-                    target_name=end.target_name,
-                    outcome=end.outcome,
-                    steps=end.steps,
-                    out=out,
-                )
-            )
+            targets.append(_Target.of(key, end, end, out))
         results = _write(files, targets, the_task, panel_px, float(the_task.policy_rate_hz))
         written[label] = [Path(r["file"]) for r in results]
     return written
