@@ -75,6 +75,36 @@ _RESULTS_TABLE = "Sec. Results, Table 'Performance comparison between policies' 
 _MODEL_CMP = "Sec. Baseline Evaluation: Multi-Model Comparison (Fig. model_comparison and text)"
 _CI_PARA = "Sec. Baseline Evaluation, paragraph 'Statistical Significance'"
 
+
+def _compared(
+    key: str, label: str, family: str, success_pct: float, ci95_pct: tuple[float, float], steps_mean: float
+) -> PaperPolicyResult:
+    """A BC policy that only the multi-model comparison reports: 100 episodes each (Sec. Baseline Evaluation:
+    "evaluating each on 100 episodes"), a mean step count but no fewest or most, counted three times like
+    SigLIP's (reference-code.md)."""
+    return PaperPolicyResult(
+        key,
+        label,
+        family,
+        n_episodes=100,
+        success_pct=success_pct,
+        ci95_pct=ci95_pct,
+        steps_mean=steps_mean,
+        steps_min=None,
+        steps_max=None,
+        steps_triple_counted=True,
+        source=_MODEL_CMP + "; CI: " + _CI_PARA,
+    )
+
+
+# key, label, family; success % and mean steps from _MODEL_CMP, the interval from _CI_PARA (each quoted above its row).
+_COMPARED_ROWS = (
+    # "CLIP (62.0%)", "CLIP (62.0% [52.5% - 71.5%])", "compared to CLIP's 417.6 ... timesteps"
+    ("bc_clip", "BC on CLIP ViT-B/32 joint embedding", "clip", 62.0, (52.5, 71.5), 417.6),
+    # "ViLT (40.0%)", "ViLT (40.0% [30.4% - 49.6%])", "and ViLT's 472.0 timesteps"
+    ("bc_vilt", "BC on ViLT (VQA) embedding", "vilt", 40.0, (30.4, 49.6), 472.0),
+)
+
 POLICY_RESULTS: dict[str, PaperPolicyResult] = {
     "expert": PaperPolicyResult(
         key="expert",
@@ -102,32 +132,7 @@ POLICY_RESULTS: dict[str, PaperPolicyResult] = {
         steps_triple_counted=True,  # reference-code.md: every BC count divisible by 3; real ~123 (72-276)
         source=_RESULTS_TABLE + "; CI: " + _CI_PARA,
     ),
-    "bc_clip": PaperPolicyResult(
-        key="bc_clip",
-        label="BC on CLIP ViT-B/32 joint embedding",
-        family="clip",
-        n_episodes=100,  # Sec. Baseline Evaluation: "evaluating each on 100 episodes"
-        success_pct=62.0,  # _MODEL_CMP: "CLIP (62.0%)"
-        ci95_pct=(52.5, 71.5),  # _CI_PARA: "CLIP (62.0% [52.5% - 71.5%])"
-        steps_mean=417.6,  # _MODEL_CMP: "compared to CLIP's 417.6 ... timesteps"
-        steps_min=None,  # not printed
-        steps_max=None,  # not printed
-        steps_triple_counted=True,  # reference-code.md: "CLIP ... 417.6 counted the same way"
-        source=_MODEL_CMP + "; CI: " + _CI_PARA,
-    ),
-    "bc_vilt": PaperPolicyResult(
-        key="bc_vilt",
-        label="BC on ViLT (VQA) embedding",
-        family="vilt",
-        n_episodes=100,  # Sec. Baseline Evaluation: "evaluating each on 100 episodes"
-        success_pct=40.0,  # _MODEL_CMP: "ViLT (40.0%)"
-        ci95_pct=(30.4, 49.6),  # _CI_PARA: "ViLT (40.0% [30.4% - 49.6%])"
-        steps_mean=472.0,  # _MODEL_CMP: "and ViLT's 472.0 timesteps"
-        steps_min=None,  # not printed
-        steps_max=None,  # not printed
-        steps_triple_counted=True,  # reference-code.md: ViLT "472.0" counted the same way
-        source=_MODEL_CMP + "; CI: " + _CI_PARA,
-    ),
+    **{row[0]: _compared(*row) for row in _COMPARED_ROWS},
 }
 
 #: What the authors' evaluation logs hold, where it differs from or adds to the paper (reference-code.md).
