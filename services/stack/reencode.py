@@ -118,19 +118,8 @@ def _flush(pending: list[tuple[Any, ObsBatch | None]], encoder: Any, rec: Record
         if obs is None:
             continue
         n = len(obs.env_ids)
-        msg = EmbBatch(
-            run=obs.run,
-            worker=obs.worker,
-            seq=obs.seq,
-            encoder=ENCODER_ID,
-            model=encoder.model_id,
-            kind=encoder.kind,
-            env_ids=obs.env_ids,
-            episodes=obs.episodes,
-            episode_steps=obs.episode_steps,
-            emb=np.ascontiguousarray(emb_rows[row : row + n]),
-            t_obs_ns=obs.t_ns,
-        )
+        emb = np.ascontiguousarray(emb_rows[row : row + n])
+        msg = EmbBatch.answering(obs, emb, encoder=ENCODER_ID, model=encoder.model_id, kind=encoder.kind)
         row += n
         # One nanosecond after its observation batch, so time-ordered readers see it right after.
         rec.write(keys.emb(obs.run, obs.worker), msg.encode(), r.recv_ns + 1)
