@@ -12,6 +12,9 @@ from common.cli import opt
 from common.task import PROFILES
 from common.vocab import OBS_MODES
 
+MIX_ACTOR = "expert"
+"""The actor whose actions ``expert_mix`` mixes in."""
+
 
 @dataclass(frozen=True)
 class SimConfig:
@@ -37,6 +40,11 @@ class SimConfig:
 
     driver_service: str = ""
     """Liveliness service kind that shows the driver is up; empty means the same as ``driver``."""
+
+    expert_mix: float = 0.0
+    """DAgger's beta: the probability, per row and step, that the expert's action (keys.act(run, "expert",
+    worker)) is applied instead of the driver's; the draw is seeded by (seed, episode, step), so runs repeat.
+    A step then waits for both answers. 0: the driver alone."""
 
     profile: str = field(default="paper", metadata=opt(choices=tuple(sorted(PROFILES))))
     """Task profile (common.task.PROFILES); `--show-profile` prints what it holds."""
@@ -115,6 +123,10 @@ class SimConfig:
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
                 raise ValueError(f"{name} must be a positive number of seconds, got {value!r}")
+        if not (isinstance(self.expert_mix, (int, float)) and 0.0 <= self.expert_mix <= 1.0):
+            raise ValueError(f"expert_mix must be a probability in [0, 1], got {self.expert_mix!r}")
+        if self.expert_mix > 0 and self.driver == MIX_ACTOR:
+            raise ValueError(f"expert_mix mixes the expert into another driver's actions; the driver is {self.driver!r}")
         if not (isinstance(self.drain_s, (int, float)) and math.isfinite(self.drain_s) and self.drain_s >= 0):
             raise ValueError(f"drain_s must be a number of seconds >= 0, got {self.drain_s!r}")
         self.task()  # validates the overrides now, not at the first step
@@ -128,6 +140,11 @@ class SimConfig:
     def driver_kind(self) -> str:
         """Liveliness service kind watched for the driver."""
         return self.driver_service or self.driver
+
+    @property
+    def mixes(self) -> bool:
+        """Whether a step also waits for the expert's answer (``expert_mix`` > 0)."""
+        return self.expert_mix > 0
 
     @property
     def waits_for_emb(self) -> bool:

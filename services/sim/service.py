@@ -26,7 +26,7 @@ import zenoh
 from common import bus, drain, keys
 from common.messages import ActBatch, EmbBatch, MessageError, decode
 from common.routing import EncoderHealth, pick_encoder
-from services.sim.config import SimConfig
+from services.sim.config import MIX_ACTOR, SimConfig
 from services.sim.worker import Pending, Rejected, SimWorker
 
 logger = logging.getLogger(__name__)
@@ -59,7 +59,7 @@ def run(
             drivers = declared.enter_context(bus.LivenessWatch(session, cfg.run, cfg.driver_kind))
             mail = declared.enter_context(
                 # Actions and embeddings in one queue, so one thread waits on both.
-                bus.Inbox(session, (keys.act(cfg.run, cfg.driver, cfg.ident), keys.emb(cfg.run, cfg.ident)))
+                bus.Inbox(session, reply_keys(cfg))
             )
             events = bus.declare_publisher(session, keys.episode(cfg.run, cfg.ident))
             declared.callback(events.undeclare)
@@ -83,6 +83,13 @@ def run(
     stats = worker.stats()
     logger.info("sim worker %s done: %s", cfg.ident, stats)
     return stats
+
+
+def reply_keys(cfg: SimConfig) -> tuple[str, ...]:
+    """What the worker subscribes to: its driver's actions, its embeddings and, with ``expert_mix``, the
+    expert's actions (BatchLoop tells them apart by position)."""
+    out = (keys.act(cfg.run, cfg.driver, cfg.ident), keys.emb(cfg.run, cfg.ident))
+    return (*out, keys.act(cfg.run, MIX_ACTOR, cfg.ident)) if cfg.mixes else out
 
 
 def wait_for_services(session: zenoh.Session, cfg: SimConfig, stop: threading.Event) -> bool:
@@ -159,6 +166,8 @@ class BatchLoop:
         self._said: set[str] = set()
         self._driver_seen = False
         self._drivers_known: set[str] = set()
+        self._topics = dict(zip(mail.keys, ("act", "emb", "mix"), strict=False))
+        """Reply key -> what it carries: the driver's actions, embeddings, the expert's actions to mix in."""
         self.ended: list[tuple[str, int, int]] = []
         """(worker, episode, steps) of every episode this loop ended: what the drain barrier asks for."""
 
@@ -175,7 +184,7 @@ class BatchLoop:
                 self._send_unsent()
                 item = self.mail.get(max(self._wait_s(), 0.0))
                 while item is not None:
-                    self._handle("act" if item.key == self.mail.keys[0] else "emb", item.payload, item.key)
+                    self._handle(self._topics.get(item.key, "emb"), item.payload, item.key)
                     # With several groups in flight replies never stop coming: look at stop in between.
                     item = None if self.stop.is_set() else self.mail.get_nowait()
                 self._resend_late()
@@ -197,11 +206,11 @@ class BatchLoop:
 
     # ------------------------------------------------------------------ replies
     def _handle(self, topic: str, payload: bytes, key: str | None = None) -> None:
-        expect = ActBatch if topic == "act" else EmbBatch
+        expect = EmbBatch if topic == "emb" else ActBatch
         try:
             msg = decode(payload, expect=expect, key=key)
         except MessageError as exc:
-            self._count(f"bad_{topic}", "malformed %s batch ignored: %s", topic, exc)
+            self._count(f"bad_{_counted(topic)}", "malformed %s batch ignored: %s", topic, exc)
             return
         if topic == "emb" and msg.encoder in self.encoders.ids() and self.health.answered(msg.encoder):
             # Late answers count too: a replica that was slow, not dead, is back.
@@ -210,7 +219,7 @@ class BatchLoop:
         if pending is None:
             kind = "stale" if self.worker.published(msg.seq) else "bad"
             self._count(
-                f"{kind}_{topic}",
+                f"{kind}_{_counted(topic)}",
                 "%s batch for seq %d ignored (%s)",
                 topic,
                 msg.seq,
@@ -218,14 +227,19 @@ class BatchLoop:
             )
             return
         try:
-            if topic == "act":
-                actions = self.worker.check_actions(pending, msg)
-            else:
+            if topic == "emb":
                 self.worker.check_emb(pending, msg)
+            else:
+                actions = self.worker.check_actions(pending, msg, MIX_ACTOR if topic == "mix" else None)
         except Rejected as exc:
-            self._count(f"bad_{topic}", "%s batch for seq %d ignored: %s", topic, msg.seq, exc)
+            self._count(f"bad_{_counted(topic)}", "%s batch for seq %d ignored: %s", topic, msg.seq, exc)
             return
-        if topic == "act":
+        if topic == "mix":
+            if pending.expert_actions is not None:
+                self._count("stale_act", "duplicate expert act batch for seq %d ignored", msg.seq)
+                return
+            pending.expert_actions = actions
+        elif topic == "act":
             if pending.actions is not None:
                 self._count("stale_act", "duplicate act batch for seq %d ignored", msg.seq)
                 return
@@ -236,7 +250,7 @@ class BatchLoop:
                 self._count("stale_emb", "duplicate emb batch for seq %d ignored", msg.seq)
                 return
             pending.emb_seen = True
-        if pending.complete(self.cfg.waits_for_emb):
+        if pending.complete(self.cfg.waits_for_emb, self.cfg.mixes):
             del self.pending[pending.seq]
             for event in self.worker.apply(pending):
                 self.events.put(event.encode())
@@ -346,6 +360,8 @@ class BatchLoop:
                 self._resend(pending, f"encoder {pending.route} is gone")
             elif now - pending.sent_at >= self.cfg.resend_after_s:
                 what = "action" if pending.actions is None else "embedding"
+                if pending.actions is not None and self.cfg.mixes and pending.expert_actions is None:
+                    what = "expert action"
                 if self.cfg.waits_for_emb and not pending.emb_seen and pending.route != keys.NO_ROUTE:
                     self.health.missed(pending.route)
                     self.counters["encoder_demotions"] += 1
@@ -383,6 +399,11 @@ class BatchLoop:
         if what not in self._said:
             self._said.add(what)
             logger.info(fmt, *args)
+
+
+def _counted(topic: str) -> str:
+    """The counter family of a reply topic: the expert's mixed-in actions count as actions."""
+    return "act" if topic == "mix" else topic
 
 
 def _describe(cfg: SimConfig) -> str:

@@ -37,11 +37,16 @@ COUNTERS = (
     "bad_emb",
     "stale_act",
     "stale_emb",
+    "expert_rows",
 )
 """A sim worker's counters, present from the start (zeros included) in its info reply: published batches,
 env steps and ended episodes; re-published batches; encoders demoted for a missed deadline; replies refused
-(``bad_*``: malformed, contradicting their key, for a seq never published, wrong rows or actor) and replies
-that came again for a batch already answered (``stale_*``)."""
+(``bad_*``: malformed, contradicting their key, for a seq never published, wrong rows or actor), replies
+that came again for a batch already answered (``stale_*``), and rows stepped with the expert's action
+instead of the driver's (``expert_mix``)."""
+
+MIX_TAG = 0x6D6978
+"""Mixed into the seed of the expert-or-driver draw, so it shares no stream with the episode's own draws."""
 
 
 class Rejected(ValueError):
@@ -63,12 +68,18 @@ class Pending:
     sends: int = 0
     actions: np.ndarray | None = None
     """float64 [n, 2] in batch row order, once the driver answered."""
+    expert_actions: np.ndarray | None = None
+    """The same from the expert, once it answered (only with ``expert_mix``)."""
     emb_seen: bool = False
     tried: list[str] = field(default_factory=list)
     """Encoders this batch was routed to, in order (re-publishing picks another one)."""
 
-    def complete(self, need_emb: bool) -> bool:
-        return self.actions is not None and (self.emb_seen or not need_emb)
+    def complete(self, need_emb: bool, need_expert: bool = False) -> bool:
+        return (
+            self.actions is not None
+            and (self.emb_seen or not need_emb)
+            and (self.expert_actions is not None or not need_expert)
+        )
 
 
 class SimWorker:
@@ -139,12 +150,14 @@ class SimWorker:
         splits = len(self.groups)
         return seq >= 0 and seq // splits < self._group_batches[seq % splits]
 
-    def check_actions(self, pending: Pending, msg: ActBatch) -> np.ndarray:
-        """The actions of ``msg`` in ``pending``'s row order; Rejected if they do not answer it."""
+    def check_actions(self, pending: Pending, msg: ActBatch, actor: str | None = None) -> np.ndarray:
+        """The actions of ``msg`` in ``pending``'s row order; Rejected if they do not answer it or come from
+        another actor than ``actor`` (default: the driver)."""
+        actor = actor or self.cfg.driver
         if msg.run != self.cfg.run or msg.worker != self.cfg.ident:
             raise Rejected(f"act for run/worker {msg.run}/{msg.worker}, this is {self.cfg.run}/{self.cfg.ident}")
-        if msg.actor != self.cfg.driver:
-            raise Rejected(f"act from actor {msg.actor!r}, this worker's driver is {self.cfg.driver!r}")
+        if msg.actor != actor:
+            raise Rejected(f"act from actor {msg.actor!r}, expected {actor!r}")
         return _reorder(pending.batch.env_ids, msg.env_ids, np.asarray(msg.actions, dtype=np.float64), "act")
 
     def check_emb(self, pending: Pending, msg: EmbBatch) -> None:
@@ -159,7 +172,7 @@ class SimWorker:
         if pending.actions is None:
             raise ValueError(f"batch seq {pending.seq} has no actions yet")
         ids = pending.batch.env_ids
-        result = self.env.step(pending.actions, ids)
+        result = self.env.step(self.applied_actions(pending), ids)
         self.counters["env_steps"] += len(ids)
         now = time.monotonic()
         if self._first_step_at is None:
@@ -177,6 +190,25 @@ class SimWorker:
             if event is not None:
                 events.append(event)
         return events
+
+    def applied_actions(self, pending: Pending) -> np.ndarray:
+        """The driver's actions, with ``expert_mix`` each row replaced by the expert's when its seeded draw
+        for (seed, episode, step) falls below the mix: the same rows whatever the batching or timing."""
+        assert pending.actions is not None
+        if not self.cfg.mixes:
+            return pending.actions
+        if pending.expert_actions is None:
+            raise ValueError(f"batch seq {pending.seq} has no expert actions yet")
+        batch = pending.batch
+        take = np.array(
+            [
+                expert_draw(self.cfg.seed, int(ep), int(step)) < self.cfg.expert_mix
+                for ep, step in zip(batch.episodes, batch.episode_steps, strict=True)
+            ],
+            dtype=bool,
+        )
+        self.counters["expert_rows"] += int(take.sum())
+        return np.where(take[:, None], pending.expert_actions, pending.actions)
 
     def stats(self) -> dict[str, Any]:
         """Counters for the info queryable and the log."""
@@ -217,6 +249,13 @@ class SimWorker:
             self.task.name,
             self.task.instruction_update,
         )
+
+
+def expert_draw(seed: int, episode: int, step: int) -> float:
+    """A uniform [0, 1) number fixed by (seed, episode, step): whether the expert's action is applied."""
+    state = np.random.SeedSequence([MIX_TAG, seed, episode, step]).generate_state(2, dtype=np.uint32)
+    # 27 + 26 bits make a double's 53-bit mantissa, as numpy builds one from two 32-bit draws.
+    return ((int(state[0]) >> 5) * 67108864 + (int(state[1]) >> 6)) / 9007199254740992.0
 
 
 def _episode_source(cfg: SimConfig) -> Iterator[int]:
