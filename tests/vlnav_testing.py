@@ -1,7 +1,8 @@
 """What every test area shares, as a pytest plugin (tests/conftest.py loads it with ``pytest_plugins``): running
 `vlnav` commands as real processes (``vlnav``, ``Service``), the fixtures ``endpoint`` (a free loopback
-endpoint) and ``start_service`` (a `vlnav` service stopped at teardown), and the messages of stand-in peers
-(``emb_batch``, ``episode_event``: only what a test varies is named at the call).
+endpoint) and ``start_service`` (a `vlnav` service stopped at teardown), a run of real sims and their scripted
+drivers (``scripted_actors``, ``run_sims``), and the messages of stand-in peers (``emb_batch``,
+``episode_event``: only what a test varies is named at the call).
 
 A module of its own (not conftest.py) because several test folders have a conftest.py, and a spawned child
 importing "conftest" would find whichever comes first on its sys.path.
@@ -9,11 +10,12 @@ importing "conftest" would find whichever comes first on its sys.path.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import subprocess
 import sys
 import time
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -26,6 +28,9 @@ if TYPE_CHECKING:
 
 VLNAV = [sys.executable, "-m", "services"]
 """The `vlnav` command, run by the interpreter running the tests."""
+
+SCRIPTED_EVAL = ("evaluate", "--driver", "expert", "--expert-policy", "scripted")
+"""`vlnav evaluate` of the scripted expert: an evaluation with no model or checkpoint to load."""
 
 
 def vlnav(*args: str, timeout: float = 120, check: bool = True, env: dict | None = None) -> subprocess.CompletedProcess:
@@ -129,6 +134,49 @@ def episode_event(
         outcome=outcome if event == "end" else None,
         **values,
     )
+
+
+@contextlib.contextmanager
+def scripted_actors(
+    session: Any, hub: str, run: str, log_dir: Path, actors: dict[str, Sequence[str]]
+) -> Iterator[list[subprocess.Popen]]:
+    """`vlnav scripted-actor --actor NAME ARGS` for each entry of ``actors`` on the peer mesh of ``hub``, each
+    live in ``run`` before the next starts (logs: ``log_dir/NAME.log``); terminated when the block ends."""
+    from services.bench.procs import wait_alive
+    from services.stack.launcher import peer_args
+
+    procs: list[subprocess.Popen] = []
+    try:
+        for actor, args in actors.items():
+            log = log_dir / f"{actor}.log"
+            cmd = [*VLNAV, "scripted-actor", "--run", run, "--actor", actor, *args, *peer_args(hub)]
+            procs.append(subprocess.Popen(cmd, stderr=open(log, "wb")))
+            assert wait_alive(session, run, actor, timeout_s=60), log.read_text()
+        yield procs
+    finally:
+        for p in procs:
+            p.terminate()
+        for p in procs:
+            p.wait(30)
+
+
+def run_sims(hub: str, run: str, log_dir: Path, workers: Sequence[Sequence[str]], *args: str, timeout: float) -> None:
+    """One `vlnav sim` of ``run`` per entry of ``workers`` on the peer mesh of ``hub``, all at once, each with its
+    own options and then ``args``; each must exit 0 within ``timeout`` s (logs: ``log_dir/sim<index>.log``)."""
+    from services.stack.launcher import peer_args
+
+    time.sleep(0.5)  # a subscription that has reached this peer (a recorder's) takes a moment to reach the sims' too
+    logs = [log_dir / f"sim{index}.log" for index in range(len(workers))]
+    sims = [
+        subprocess.Popen(
+            [*VLNAV, "sim", "--run", run, "--worker-index", str(index), "--num-workers", str(len(workers)), *own]
+            + [*args, *peer_args(hub)],
+            stderr=open(log, "wb"),
+        )
+        for index, (own, log) in enumerate(zip(workers, logs, strict=True))
+    ]
+    for sim, log in zip(sims, logs, strict=True):
+        assert sim.wait(timeout=timeout) == 0, log.read_text()[-3000:]
 
 
 @pytest.fixture

@@ -11,7 +11,7 @@ import subprocess
 import time
 from pathlib import Path
 
-from vlnav_testing import VLNAV
+from vlnav_testing import SCRIPTED_EVAL, VLNAV
 
 EPISODES = 60
 
@@ -21,11 +21,7 @@ def test_a_stopped_evaluation_writes_what_ended_marked_partial(tmp_path: Path) -
     proc = subprocess.Popen(
         [
             *VLNAV,
-            "evaluate",
-            "--driver",
-            "expert",
-            "--expert-policy",
-            "scripted",
+            *SCRIPTED_EVAL,
             "--episodes",
             str(EPISODES),
             "--num-workers",

@@ -15,18 +15,13 @@ from services.stack.launcher import Launcher, hub_session
 PLACEMENT = ("worker", "env_id")
 
 
+def _scripted(**fields) -> EvalConfig:
+    """An evaluation of the scripted expert (no model to load), with time for a loaded machine."""
+    return EvalConfig(driver="expert", expert_policy="scripted", timeout_s=240, **fields)
+
+
 def _run(tmp_path, run, workers, envs, serial=False):
-    cfg = EvalConfig(
-        run=run,
-        driver="expert",
-        expert_policy="scripted",
-        episodes=8,
-        seed=11,
-        num_workers=workers,
-        num_envs=envs,
-        embedded="always",
-        timeout_s=240,
-    )
+    cfg = _scripted(run=run, episodes=8, seed=11, num_workers=workers, num_envs=envs, embedded="always")
     seen = []
     with hub_session() as (session, hub), Launcher(tmp_path / run, hub, serial=serial) as launcher:
         records = evaluate(session, cfg, threading.Event(), launcher, lambda d, n, ok: seen.append(d))
@@ -60,17 +55,7 @@ def test_serial_mode_runs_the_same_stack_in_this_process(tmp_path):
 
 def test_auto_uses_running_services(tmp_path):
     """With sims of the run already alive, evaluate starts nothing and collects what they produce."""
-    cfg = EvalConfig(
-        run="live",
-        driver="expert",
-        expert_policy="scripted",
-        episodes=4,
-        seed=2,
-        num_workers=1,
-        num_envs=4,
-        embedded="auto",
-        timeout_s=240,
-    )
+    cfg = _scripted(run="live", episodes=4, seed=2, num_workers=1, num_envs=4, embedded="auto")
     (sim,) = description.sims(
         "live", "expert", 4, 2, profile="paper", num_workers=1, num_envs=4, evaluation=True, obs_mode="state", prefix=""
     )

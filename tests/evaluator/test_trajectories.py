@@ -8,14 +8,13 @@ leaves the arena or runs into a wrong sphere), so every outcome but the rarest s
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 import time
 from collections import Counter
 from pathlib import Path
 
 import numpy as np
 import pytest
+from vlnav_testing import run_sims, scripted_actors
 
 from common import messages
 from common.errors import UserError
@@ -31,7 +30,6 @@ from services.evaluator.trajectories import (
     trajectory_grid,
 )
 
-VLNAV = [sys.executable, "-m", "services"]
 RUN = "trajtest"
 
 
@@ -44,81 +42,35 @@ def record_real_sims(
     from common import bus
     from services.bench import recorder as bench
     from services.bench.procs import stop_child
-    from services.stack.launcher import peer_args
 
     out.mkdir(parents=True, exist_ok=True)
     hub = bus.free_tcp_endpoint()
-    peer = peer_args(hub)
-    actors: list[subprocess.Popen] = []
+    # Answering late keeps the sims at a pace the recorder follows: a sim worker that exits while its last
+    # batches still queue for the recorder loses them.
+    late = ["--latency-ms", "15"]
+    actors = {
+        "expert": ["--id", "expert", "--policy", "pursuit", *late],
+        "student": ["--id", "student", "--policy", "constant", *late, "--constant", constant],
+    }
     with bus.open_session(bus.embedded_config(hub, listen_hub=True)) as session:
         rec = bench.start_recorder(hub, RUN, out / "rec", log_file=open(out / "rec.log", "wb"))
         try:
             assert bench.wait_alive(session, RUN, "recorder", timeout_s=60), (out / "rec.log").read_text()
-            for actor, policy in (("expert", ["--policy", "pursuit"]), ("student", ["--policy", "constant"])):
-                # Answering late keeps the sims at a pace the recorder follows: a sim worker that exits while
-                # its last batches still queue for the recorder loses them.
-                extra = ["--latency-ms", "15", *(["--constant", constant] if actor == "student" else [])]
-                actors.append(
-                    subprocess.Popen(
-                        [
-                            *VLNAV,
-                            "scripted-actor",
-                            "--run",
-                            RUN,
-                            "--actor",
-                            actor,
-                            "--id",
-                            actor,
-                            *policy,
-                            *extra,
-                            *peer,
-                        ],
-                        stderr=open(out / f"{actor}.log", "wb"),
-                    )
+            with scripted_actors(session, hub, RUN, out, actors):
+                run_sims(
+                    hub,
+                    RUN,
+                    out,
+                    [("--driver", "expert"), ("--driver", "student")],
+                    *("--envs", "3", "--episodes", str(2 * episodes), "--eval", "--no-wait-emb"),
+                    # The first episode waits for the recorder: its subscription reaches a sim by gossip, and
+                    # batches published before that are not recorded.
+                    *("--wait-for", "recorder"),
+                    *("--task", f"image_size_px={image_px}", "--task", f"max_steps={max_steps}"),
+                    timeout=600,
                 )
-                assert bench.wait_alive(session, RUN, actor, timeout_s=60), (out / f"{actor}.log").read_text()
-            time.sleep(0.5)  # the recorder's subscription has reached this peer; let it reach the sims' too
-            sims = [
-                subprocess.Popen(
-                    [
-                        *VLNAV,
-                        "sim",
-                        "--run",
-                        RUN,
-                        "--worker-index",
-                        str(index),
-                        "--num-workers",
-                        "2",
-                        "--envs",
-                        "3",
-                        "--episodes",
-                        str(2 * episodes),
-                        "--driver",
-                        driver,
-                        "--eval",
-                        "--no-wait-emb",
-                        # The first episode waits for the recorder: its subscription reaches a sim by gossip,
-                        # and batches published before that are not recorded.
-                        "--wait-for",
-                        "recorder",
-                        "--task",
-                        f"image_size_px={image_px}",
-                        "--task",
-                        f"max_steps={max_steps}",
-                        *peer,
-                    ],
-                    stderr=open(out / f"sim{index}.log", "wb"),
-                )
-                for index, driver in ((0, "expert"), (1, "student"))
-            ]
-            for index, sim in enumerate(sims):
-                assert sim.wait(timeout=600) == 0, (out / f"sim{index}.log").read_text()[-3000:]
-            time.sleep(0.5)
+                time.sleep(0.5)
         finally:
-            for p in actors:
-                p.terminate()
-            for p in actors:
-                p.wait(30)
             summary = stop_child(rec)
     assert rec.returncode == 0, (out / "rec.log").read_text()
     return [Path(f) for f in json.loads(summary)["files"]]

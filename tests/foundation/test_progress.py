@@ -10,7 +10,7 @@ import re
 import warnings
 
 import numpy as np
-from vlnav_testing import vlnav
+from vlnav_testing import SCRIPTED_EVAL, vlnav
 
 from common.progress import ProgressBoard, progress_line, quiet_library_warnings, track
 
@@ -166,11 +166,7 @@ def test_the_launcher_relays_a_jobs_progress_lines(tmp_path):
 
 def test_a_piped_evaluation_prints_its_episodes_as_they_end(tmp_path):
     proc = vlnav(
-        "evaluate",
-        "--driver",
-        "expert",
-        "--expert-policy",
-        "scripted",
+        *SCRIPTED_EVAL,
         "--episodes",
         "3",
         "--workers",

@@ -4,7 +4,6 @@ test-side publisher that steps the real VecEnv (pixels mode) and publishes what 
 from __future__ import annotations
 
 import json
-import sys
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -12,7 +11,6 @@ from typing import Any
 
 import pytest
 
-VLNAV = [sys.executable, "-m", "services"]
 RUN = "rectest"
 ENVS = 4
 STEPS = 40
@@ -20,10 +18,18 @@ IMAGE_PX = 64
 
 
 @dataclass
-class Recorded:
-    files: list[Path]
+class Recording:
+    summary: dict[str, Any]
+    """What `vlnav record` printed as it stopped."""
+
+    @property
+    def files(self) -> list[Path]:
+        return [Path(f) for f in self.summary["files"]]
+
+
+@dataclass
+class Recorded(Recording):
     published: dict[str, Any]
-    recorder_summary: dict[str, Any]
     log: str
 
 
@@ -46,12 +52,7 @@ def recorded(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Recorded]:
             out = stop_child(proc)
     assert proc.returncode == 0, (tmp / "recorder.log").read_text()
     summary = json.loads(out)
-    yield Recorded(
-        files=[Path(f) for f in summary["files"]],
-        published=published,
-        recorder_summary=summary,
-        log=(tmp / "recorder.log").read_text(),
-    )
+    yield Recorded(summary=summary, published=published, log=(tmp / "recorder.log").read_text())
 
 
 # --- a recording of real sims ---------------------------------------------------------------------------
@@ -62,9 +63,7 @@ SIM_EPISODES = 6
 
 
 @dataclass
-class SimRecorded:
-    files: list[Path]
-    summary: dict[str, Any]
+class SimRecorded(Recording):
     bogus: dict[str, int]
     """What the test side published that the recorder must keep out of the per-env channels, by reason."""
 
@@ -76,21 +75,18 @@ def sim_recorded(tmp_path_factory: pytest.TempPathFactory) -> Iterator[SimRecord
     boundaries to seek to. After the sims finish, the test side publishes an action batch whose payload names
     another worker than its key, one whose rows do not match the batch, one for a batch never published and an
     episode end a second time."""
-    import subprocess
     import time
 
     import numpy as np
+    from vlnav_testing import run_sims, scripted_actors
 
     from common import bus, keys, messages
     from common.messages import ActBatch
     from services.bench import recorder as bench
     from services.bench.procs import stop_child, wait_matched
-    from services.stack.launcher import peer_args
 
     tmp = tmp_path_factory.mktemp("sim_recorded")
     hub = bus.free_tcp_endpoint()
-    peer = peer_args(hub)
-    procs: list[subprocess.Popen] = []
     with (
         bus.open_session(bus.embedded_config(hub, listen_hub=True)) as session,
         bus.Inbox(session, keys.episode_all(SIM_RUN)) as episodes,
@@ -100,94 +96,49 @@ def sim_recorded(tmp_path_factory: pytest.TempPathFactory) -> Iterator[SimRecord
         )
         try:
             assert bench.wait_alive(session, SIM_RUN, "recorder", timeout_s=60), (tmp / "rec.log").read_text()
-            for actor in ("expert", "student"):
-                procs.append(
-                    subprocess.Popen(
-                        [
-                            *VLNAV,
-                            "scripted-actor",
-                            "--run",
-                            SIM_RUN,
-                            "--actor",
-                            actor,
-                            "--id",
-                            f"scripted-{actor}",
-                            *peer,
-                        ],
-                        stderr=open(tmp / f"{actor}.log", "wb"),
+            actors = {actor: ["--id", f"scripted-{actor}"] for actor in ("expert", "student")}
+            with scripted_actors(session, hub, SIM_RUN, tmp, actors):
+                run_sims(
+                    hub,
+                    SIM_RUN,
+                    tmp,
+                    [("--driver", "expert", "--splits", "1"), ("--driver", "student", "--splits", "2")],
+                    *("--envs", "2", "--episodes", str(SIM_EPISODES), "--no-wait-emb"),
+                    *("--task", f"image_size_px={SIM_PX}", "--task", "max_steps=25"),
+                    timeout=300,
+                )
+                ends = []
+                while (item := episodes.get(timeout=0.5)) is not None:
+                    msg = messages.decode(item.payload)
+                    if msg.event == "end" and msg.worker == "sim0":
+                        ends.append(item.payload)
+                assert ends, "no episode end of sim0 reached the test"
+                fake = {
+                    # key act/expert/sim0, payload names sim1: must not show up as sim1's actions
+                    "key_mismatch": (keys.act(SIM_RUN, "expert", "sim0"), "sim1", 0, [0, 1]),
+                    "env_ids_mismatch": (keys.act(SIM_RUN, "expert", "sim0"), "sim0", 1, [0, 7]),
+                    "unknown_batch": (keys.act(SIM_RUN, "expert", "sim0"), "sim0", 10**6, [0, 1]),
+                }
+                pubs = {k: bus.declare_publisher(session, key) for k, (key, *_rest) in fake.items()}
+                dup = bus.declare_publisher(session, keys.episode(SIM_RUN, "sim0"))
+                assert wait_matched([*pubs.values(), dup], 20)
+                for reason, (_key, worker, seq, ids) in fake.items():
+                    act = ActBatch(
+                        run=SIM_RUN,
+                        worker=worker,
+                        seq=seq,
+                        actor="expert",
+                        env_ids=np.array(ids, dtype=np.int64),
+                        actions=np.zeros((len(ids), 2), dtype=np.float32),
                     )
-                )
-                assert bench.wait_alive(session, SIM_RUN, actor, timeout_s=60), (tmp / f"{actor}.log").read_text()
-            time.sleep(0.5)  # the recorder's subscription has reached this peer; let it reach the sims' too
-            sims = [
-                subprocess.Popen(
-                    [
-                        *VLNAV,
-                        "sim",
-                        "--run",
-                        SIM_RUN,
-                        "--worker-index",
-                        str(index),
-                        "--num-workers",
-                        "2",
-                        "--envs",
-                        "2",
-                        "--episodes",
-                        str(SIM_EPISODES),
-                        "--driver",
-                        driver,
-                        "--splits",
-                        str(splits),
-                        "--no-wait-emb",
-                        "--task",
-                        f"image_size_px={SIM_PX}",
-                        "--task",
-                        "max_steps=25",
-                        *peer,
-                    ],
-                    stderr=open(tmp / f"sim{index}.log", "wb"),
-                )
-                for index, driver, splits in ((0, "expert", 1), (1, "student", 2))
-            ]
-            for index, sim in enumerate(sims):
-                assert sim.wait(timeout=300) == 0, (tmp / f"sim{index}.log").read_text()[-3000:]
-            ends = []
-            while (item := episodes.get(timeout=0.5)) is not None:
-                msg = messages.decode(item.payload)
-                if msg.event == "end" and msg.worker == "sim0":
-                    ends.append(item.payload)
-            assert ends, "no episode end of sim0 reached the test"
-            fake = {
-                # key act/expert/sim0, payload names sim1: must not show up as sim1's actions
-                "key_mismatch": (keys.act(SIM_RUN, "expert", "sim0"), "sim1", 0, [0, 1]),
-                "env_ids_mismatch": (keys.act(SIM_RUN, "expert", "sim0"), "sim0", 1, [0, 7]),
-                "unknown_batch": (keys.act(SIM_RUN, "expert", "sim0"), "sim0", 10**6, [0, 1]),
-            }
-            pubs = {k: bus.declare_publisher(session, key) for k, (key, *_rest) in fake.items()}
-            dup = bus.declare_publisher(session, keys.episode(SIM_RUN, "sim0"))
-            assert wait_matched([*pubs.values(), dup], 20)
-            for reason, (_key, worker, seq, ids) in fake.items():
-                act = ActBatch(
-                    run=SIM_RUN,
-                    worker=worker,
-                    seq=seq,
-                    actor="expert",
-                    env_ids=np.array(ids, dtype=np.int64),
-                    actions=np.zeros((len(ids), 2), dtype=np.float32),
-                )
-                pubs[reason].put(act.encode())
-            dup.put(ends[0])
-            time.sleep(1.0)
+                    pubs[reason].put(act.encode())
+                dup.put(ends[0])
+                time.sleep(1.0)
         finally:
-            for p in procs:
-                p.terminate()
-            for p in procs:
-                p.wait(30)
             out = stop_child(rec)
     assert rec.returncode == 0, (tmp / "rec.log").read_text()
     summary = json.loads(out)
     yield SimRecorded(
-        files=[Path(f) for f in summary["files"]],
         summary=summary,
         bogus={"key_mismatch": 1, "env_ids_mismatch": 1, "unknown_batch": 1, "duplicate_end": 1},
     )

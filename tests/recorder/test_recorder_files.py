@@ -28,7 +28,7 @@ def _decoded(path, topics=None):
 
 def test_per_topic_counts_match_what_was_published(recorded):
     pub = recorded.published["counts"]
-    got = recorded.recorder_summary["received"]
+    got = recorded.summary["received"]
     assert got == {
         "/bus/obs/w0": pub["obs"],
         "/bus/emb/w0": pub["emb"],
