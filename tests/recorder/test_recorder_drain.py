@@ -14,6 +14,7 @@ import signal
 import threading
 import time
 from pathlib import Path
+from typing import Any
 
 import pytest
 from mcap.records import Channel, Message
@@ -23,6 +24,7 @@ from common import drain, messages
 from common import recording_schema as schema
 from services.evaluator.service import EpisodeCollector
 from services.stack import description
+from services.stack.description import Service
 from services.stack.evaluate import drain_recorders
 from services.stack.launcher import Launcher, hub_session
 
@@ -95,9 +97,11 @@ def sim_published(log_path: Path) -> dict:
     return ast.literal_eval(found[-1])
 
 
-def test_a_stopped_recorder_holds_the_barrier_until_everything_is_on_disk(tmp_path: Path) -> None:
-    run = "drain"
-    rec_dir = tmp_path / "rec"
+def _start_recorder_and_expert(
+    launcher: Launcher, session: Any, run: str, rec_dir: Path
+) -> tuple[Service, Service, list[Service]]:
+    """Starts a recorder and the scripted expert of ``run`` and waits until both are live; returns them and the
+    two state-mode sim workers (not started) of EPISODES evaluation episodes that wait for the recorder."""
     recorder = description.recorder(run, rec_dir)
     actor = description.expert(run, "scripted")
     workers = description.sims(
@@ -112,11 +116,18 @@ def test_a_stopped_recorder_holds_the_barrier_until_everything_is_on_disk(tmp_pa
         obs_mode="state",
         wait_for=("recorder",),
     )
+    for svc in (recorder, actor):
+        launcher.start_service(svc)
+    for svc in (recorder, actor):
+        launcher.wait_alive(session, run, svc.kind, 1, 120)
+    return recorder, actor, workers
+
+
+def test_a_stopped_recorder_holds_the_barrier_until_everything_is_on_disk(tmp_path: Path) -> None:
+    run = "drain"
+    rec_dir = tmp_path / "rec"
     with hub_session() as (session, hub), Launcher(tmp_path / "logs", hub, config_dir=tmp_path / "configs") as launcher:
-        for svc in (recorder, actor):
-            launcher.start_service(svc)
-        for svc in (recorder, actor):
-            launcher.wait_alive(session, run, svc.kind, 1, 120)
+        recorder, actor, workers = _start_recorder_and_expert(launcher, session, run, rec_dir)
         collector = EpisodeCollector(session, run, "expert", 0, EPISODES)
         try:
             for svc in workers:
@@ -176,25 +187,8 @@ def test_sims_that_exit_have_their_episodes_on_disk_even_if_the_recorder_dies_at
     with no barrier of the stage's: the killed file still holds every batch the workers published."""
     run = "drain-sims"
     rec_dir = tmp_path / "rec"
-    recorder = description.recorder(run, rec_dir)
-    actor = description.expert(run, "scripted")
-    workers = description.sims(
-        run,
-        "expert",
-        EPISODES,
-        0,
-        profile="paper",
-        num_workers=2,
-        num_envs=2,
-        evaluation=True,
-        obs_mode="state",
-        wait_for=("recorder",),
-    )
     with hub_session() as (session, hub), Launcher(tmp_path / "logs", hub, config_dir=tmp_path / "configs") as launcher:
-        for svc in (recorder, actor):
-            launcher.start_service(svc)
-        for svc in (recorder, actor):
-            launcher.wait_alive(session, run, svc.kind, 1, 120)
+        recorder, actor, workers = _start_recorder_and_expert(launcher, session, run, rec_dir)
         for svc in workers:
             launcher.start_service(svc)
         deadline = time.monotonic() + 120
