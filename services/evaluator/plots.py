@@ -34,14 +34,16 @@ def policy_colors(labels: Sequence[str]) -> dict[str, Any]:
     return {label: cmap(i % 10) for i, label in enumerate(labels)}
 
 
-def _save(fig, path: Path) -> Path:
+def _save(fig, path: Path, title: str, is_tiny: bool, ax=None) -> Path:
+    """Titles the figure (or its one axes ``ax``) and writes it; a tiny encoder's plot says it is a system test."""
+    title += "\n(tiny random-weight encoder: a system test, not a model result)" if is_tiny else ""
+    if ax is None:
+        fig.suptitle(title)
+    else:
+        ax.set_title(title)
     fig.savefig(path, dpi=_DPI)
     log.debug("wrote %s", path)
     return path
-
-
-def _title(text: str, is_tiny: bool) -> str:
-    return text + ("\n(tiny random-weight encoder: a system test, not a model result)" if is_tiny else "")
 
 
 def plot_returns(
@@ -77,8 +79,7 @@ def plot_returns(
     ax_cdf.set_title("Distribution of returns (further right = better)")
     ax_cdf.grid(alpha=0.3)
     ax_cdf.legend(loc="upper left", fontsize=7)
-    fig.suptitle(_title("Episode returns", is_tiny))
-    return _save(fig, path)
+    return _save(fig, path, "Episode returns", is_tiny)
 
 
 def _wrap(label: str) -> str:
@@ -145,8 +146,7 @@ def plot_success(
     ax.set_xlim(-0.6, len(labels) - 0.4)
     ax.grid(axis="y", alpha=0.3)
     ax.legend(loc="upper right", fontsize=8, framealpha=0.9)
-    ax.set_title(_title("Success rate", is_tiny))
-    return _save(fig, path)
+    return _save(fig, path, "Success rate", is_tiny, ax)
 
 
 def plot_steps_hist(
@@ -190,8 +190,7 @@ def plot_steps_hist(
         if ax.get_legend_handles_labels()[0]:
             ax.legend(fontsize=7, loc="upper right")
     axes[-1].set_xlabel("policy steps to success")
-    fig.suptitle(_title("Steps over successful episodes", is_tiny))
-    return _save(fig, path)
+    return _save(fig, path, "Steps over successful episodes", is_tiny)
 
 
 def plot_bc_loss(
@@ -237,15 +236,10 @@ def plot_bc_loss(
     ax.set_ylabel("MSE loss")
     ax.grid(alpha=0.3, which="both")
     ax.legend(fontsize=7, loc="upper right", ncol=2 if len(histories) > 3 else 1)
-    ax.set_title(_title("Behaviour-cloning loss", is_tiny))
-    return _save(fig, path)
+    return _save(fig, path, "Behaviour-cloning loss", is_tiny, ax)
 
 
-def plot_model_comparison(
-    path: Path,
-    groups: Sequence[Mapping[str, Any]],
-    is_tiny: bool,
-) -> Path:
+def plot_model_comparison(path: Path, groups: Sequence[Mapping[str, Any]], is_tiny: bool) -> Path:
     """Grouped bars per model: our success % (Wilson CI) and the paper's (printed CI) side by side.
 
     Each group is {"name", "ours": (pct, lo, hi, k, n) or None, "paper": (pct, ci or None) or None}. Every
@@ -286,15 +280,10 @@ def plot_model_comparison(
     ax.set_yticks(np.arange(0, 101, 20))
     ax.grid(axis="y", alpha=0.3)
     fig.legend(loc="outside lower center", ncols=2, fontsize=8, frameon=False)
-    ax.set_title(_title("Success rate by vision-language model (BC student)", is_tiny))
-    return _save(fig, path)
+    return _save(fig, path, "Success rate by vision-language model (BC student)", is_tiny, ax)
 
 
-def plot_spatial_probe(
-    path: Path,
-    rows: Sequence[Mapping[str, Any]],
-    is_tiny: bool,
-) -> Path:
+def plot_spatial_probe(path: Path, rows: Sequence[Mapping[str, Any]], is_tiny: bool) -> Path:
     """Same-cell vs different-cell cosine distance (mean and std) per model, our rows and the paper's each on
     an axis of its own (ours are far smaller with a tiny encoder; on one linear axis they would be invisible),
     and the relative difference (different - same) / same of every row on one shared axis, where the scales
@@ -354,5 +343,4 @@ def plot_spatial_probe(
     ax_rel.grid(axis="y", alpha=0.3)
     lo, hi = ax_rel.get_ylim()
     ax_rel.set_ylim(min(lo, 0.0), hi * 1.12 if hi > 0 else 1.0)
-    fig.suptitle(_title("Spatial probe: cosine distance to the reference, same vs different grid cell", is_tiny))
-    return _save(fig, path)
+    return _save(fig, path, "Spatial probe: cosine distance to the reference, same vs different grid cell", is_tiny)
