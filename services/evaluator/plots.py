@@ -344,3 +344,26 @@ def plot_spatial_probe(path: Path, rows: Sequence[Mapping[str, Any]], is_tiny: b
     lo, hi = ax_rel.get_ylim()
     ax_rel.set_ylim(min(lo, 0.0), hi * 1.12 if hi > 0 else 1.0)
     return _save(fig, path, "Spatial probe: cosine distance to the reference, same vs different grid cell", is_tiny)
+
+
+def plot_dagger_curve(path: Path, points: Sequence[Mapping[str, Any]], is_tiny: bool) -> Path:
+    """DAgger's learning curve: one point per iteration (``labels``: the expert labels learnt from;
+    ``success_rates``: one per BC seed), the seeds as dots and their mean as a line, each point named by its
+    iteration and beta (iteration 0 is BC on the demonstrations)."""
+    fig = _figure(6.8, 4.4)
+    ax = fig.subplots()
+    xs = [p["labels"] for p in points]
+    means = [100 * float(np.mean(p["success_rates"])) for p in points]
+    for p in points:
+        rates = [100 * r for r in p["success_rates"]]
+        ax.scatter([p["labels"]] * len(rates), rates, color="0.55", s=16, zorder=3)
+    ax.plot(xs, means, marker="o", color="tab:blue", label="mean over BC seeds; dots: seeds", zorder=4)
+    for p, x, y in zip(points, xs, means, strict=True):
+        ax.annotate(f"it {p['iteration']}, β={p['beta']:.2g}", (x, y), textcoords="offset points", xytext=(0, 8))
+    ax.set_xlabel("expert labels learnt from (policy steps)")
+    ax.set_ylabel("success (%)")
+    ax.set_ylim(-4, 108)
+    ax.margins(x=0.15)
+    ax.grid(alpha=0.3)
+    ax.legend(loc="upper left", fontsize="small")
+    return _save(fig, path, "DAgger: success per iteration", is_tiny, ax)

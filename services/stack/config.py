@@ -196,6 +196,10 @@ class EvalConfig:
         check_seconds(self, "timeout_s", "start_timeout_s")
 
 
+DAGGER_SEED_STEP = 100
+"""DAgger iteration i runs its episodes with seed train_seed + DAGGER_SEED_STEP * i: new start poses."""
+
+
 @dataclass(frozen=True)
 class PipelineConfig:
     """The whole experiment on this machine: demonstrations (MCAP), BC, evaluation of student and expert on the
@@ -259,6 +263,19 @@ class PipelineConfig:
     controls: bool = True
     """Also train and evaluate the controls: text-only and image-only embeddings, color-only prompts."""
 
+    dagger_iterations: int = 0
+    """DAgger iterations after BC for the paper's setting (Ross, Gordon and Bagnell 2011; ours, not the
+    paper's): in iteration i the student of iteration i-1 drives --dagger-episodes new episodes with the
+    expert's action mixed in at beta = --dagger-beta ** i, the expert labels every step, and BC retrains on
+    every label so far (docs/learner.md). 0: BC only."""
+
+    dagger_episodes: int = 20
+    """Episodes of each DAgger iteration (seed --train-seed + 100 i)."""
+
+    dagger_beta: float = 0.5
+    """p of DAgger's schedule beta_i = p ** i: the probability that a step of iteration i applies the expert's
+    action instead of the student's."""
+
     timeout_s: float = 1800.0
     """Per-stage limit for collecting or evaluating."""
 
@@ -299,7 +316,16 @@ class PipelineConfig:
             demos = Path(self.demos)
             if not (demos.is_file() or (demos.is_dir() and any(demos.glob("*.mcap")))):
                 raise ValueError(f"demos must be an MCAP file or a folder of them, got {str(demos)!r}")
-        check_ints(self, 0, "num_envs", "train_seed", "eval_seed", "videos")
+        check_ints(self, 0, "num_envs", "train_seed", "eval_seed", "videos", "dagger_iterations")
+        check_ints(self, 1, "dagger_episodes")
+        if not (isinstance(self.dagger_beta, (int, float)) and 0.0 <= self.dagger_beta <= 1.0):
+            raise ValueError(f"dagger_beta must be a probability in [0, 1], got {self.dagger_beta!r}")
+        dagger_seeds = [self.train_seed + DAGGER_SEED_STEP * i for i in range(1, self.dagger_iterations + 1)]
+        if self.eval_seed in dagger_seeds:
+            raise ValueError(
+                f"eval_seed {self.eval_seed} is the seed of a DAgger iteration (train_seed + {DAGGER_SEED_STEP} i): "
+                "choose another, so that evaluation episodes are unseen"
+            )
         check_ints(self, 1, "train_episodes", "eval_episodes", "num_workers", "epochs", "bc_seeds", "parallel")
         if self.train_seed == self.eval_seed:
             raise ValueError(f"eval_seed must differ from train_seed (unseen episodes), got {self.eval_seed!r}")
@@ -344,6 +370,11 @@ class CompareConfig(PipelineConfig):
 
     controls: bool = field(default=False, metadata=opt(cli=False))
     """No controls in a comparison."""
+
+    dagger_iterations: int = field(default=0, metadata=opt(cli=False))
+    dagger_episodes: int = field(default=20, metadata=opt(cli=False))
+    dagger_beta: float = field(default=0.5, metadata=opt(cli=False))
+    """A comparison of encoders is BC only."""
 
     models: tuple[str, ...] = field(
         default=("tiny-siglip", "tiny-clip", "tiny-vilt"), metadata=opt(parse=_models, cli_type=str)

@@ -161,9 +161,10 @@ def sims(
     obs_mode: str = "pixels",
     prefix: str | None = None,
     wait_for: tuple[str, ...] = (),
+    expert_mix: float = 0.0,
 ) -> list[Service]:
     """Sim workers of a stage: seeded episodes 0..episodes-1 driven by ``driver``; ``wait_for``: services
-    (kind or kind/id) that must be live before the first episode starts."""
+    (kind or kind/id) that must be live before the first episode starts; ``expert_mix``: DAgger's beta."""
     from services.sim.config import SimConfig
 
     overrides = () if prompt_style == "spatial" else (("prompt_style", prompt_style),)
@@ -179,6 +180,7 @@ def sims(
         evaluation=evaluation,
         task_overrides=overrides,
         wait_for=wait_for,
+        expert_mix=expert_mix,
     )
     return sim_workers(base, f"{run}-" if prefix is None else prefix)
 
@@ -314,6 +316,33 @@ def demonstrations(cfg: Any, run: str, prompt_style: str, mcap_dir: Path) -> tup
         evaluation=False,
         prompt_style=prompt_style,
         wait_for=("recorder",),
+    )
+    return services, workers
+
+
+def dagger_iteration(
+    cfg: Any, run: str, checkpoint: Path, mcap_dir: Path, beta: float, seed: int
+) -> tuple[list[Service], list[Service]]:
+    """One DAgger iteration of a pipeline: (encoder, expert labelling every batch, the student of the last
+    iteration, recorder; sim workers driven by the student with the expert mixed in at ``beta``)."""
+    sampled = {"sample": True, "sample_seed": seed} if cfg.expert_actions == "sampled" else {}
+    services = [
+        encoder(run, cfg.model, deterministic=cfg.deterministic),
+        expert(run, cfg.expert_policy, cfg.expert_checkpoint, **sampled),
+        student(run, checkpoint),
+        recorder(run, mcap_dir),
+    ]
+    workers = sims(
+        run,
+        "student",
+        cfg.dagger_episodes,
+        seed,
+        profile=cfg.profile,
+        num_workers=cfg.num_workers,
+        num_envs=cfg.envs_for(cfg.dagger_episodes),
+        evaluation=False,
+        wait_for=("recorder", "expert"),
+        expert_mix=beta,
     )
     return services, workers
 

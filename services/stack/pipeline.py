@@ -29,7 +29,7 @@ from common.progress import ProgressBoard
 from common.task import get_profile
 from common.vocab import EmbeddingKind, PromptStyle
 from services.evaluator.service import EpisodeCollector, EvaluationError
-from services.stack import description
+from services.stack import dagger, description
 from services.stack.config import DETERMINISTIC_ROWS, EvalConfig, PipelineConfig
 from services.stack.evaluate import RecordingIncomplete, drain_recorders, evaluate
 from services.stack.launcher import Launcher, LaunchError, hub_session
@@ -56,6 +56,8 @@ class Variant:
     """Name in progress lines."""
     model: str = ""
     """Encoder model of this student; empty: the pipeline's model."""
+    method: str = "bc"
+    """bc, or dagger<i>: the student of DAgger iteration i (services/stack/dagger.py)."""
 
 
 PAPER_VARIANT = Variant("student (joint, spatial prompt)", EmbeddingKind.JOINT, PromptStyle.SPATIAL, "joint")
@@ -152,8 +154,12 @@ class Pipeline:
             self.launcher.stop()  # encoder(s), expert: each evaluation below starts what it needs
             for v in variants:
                 self.train(v, *demos[v.prompt_style])
-            self.results[self.expert_label] = self.evaluate_expert()
             students = [(v, seed) for v in variants for seed in range(self.cfg.bc_seeds)]
+            if self.cfg.dagger_iterations:
+                seeds = range(self.cfg.bc_seeds)
+                in_parallel(self, [(dagger.run_chain, (self, PAPER_VARIANT, k, *demos["spatial"])) for k in seeds])
+                students += [(v, k) for v in self.dagger_variants() for k in seeds]
+            self.results[self.expert_label] = self.evaluate_expert()
             # Several student stacks at once: one stack's step waits on its round trip (sims, encoder,
             # student) most of the time, so another's fills the cores; records do not depend on it.
             records = in_parallel(self, [(self.evaluate_student, (v, seed)) for v, seed in students])
@@ -161,6 +167,15 @@ class Pipeline:
                 self.results[student_label(v, seed)] = recs
         wall = time.monotonic() - t0
         return self.report(wall)
+
+    def dagger_variants(self) -> list[Variant]:
+        """The students of DAgger iterations 1..N (the last one is the report's DAgger setting)."""
+        return [dagger.variant(PAPER_VARIANT, i) for i in range(1, self.cfg.dagger_iterations + 1)]
+
+    def settings(self) -> list[Variant]:
+        """The settings of the report's table: the paper's, its controls, and DAgger's last iteration."""
+        variants = [PAPER_VARIANT, *(CONTROLS if self.cfg.controls else ())]
+        return variants + self.dagger_variants()[-1:]
 
     @contextmanager
     def mesh(self) -> Iterator[None]:
@@ -206,30 +221,48 @@ class Pipeline:
     def _record(self, prompt_style: str, mcap_dir: Path) -> None:
         cfg = self.cfg
         run = f"{self.run}-demos" + ("" if prompt_style == "spatial" else "-color")
+        services, workers = description.demonstrations(cfg, run, prompt_style, mcap_dir)
+        self.results[f"expert demonstrations ({prompt_style})"] = self.record_stage(
+            f"demos {prompt_style}", run, services, workers, "expert", cfg.train_seed, cfg.train_episodes, mcap_dir
+        )
+
+    def record_stage(
+        self,
+        name: str,
+        run: str,
+        services: list[description.Service],
+        workers: list[description.Service],
+        driver: str,
+        seed: int,
+        episodes: int,
+        mcap_dir: Path,
+    ) -> list[dict[str, Any]]:
+        """Start ``services``, then ``workers`` driven by ``driver``; collect their episodes; hold the stage
+        until the recorder confirms every step on disk (obs, emb and the expert's actions: what BC learns
+        from); stop everything. Returns the episode records."""
         if mcap_dir.exists():
             # A rerun of the pipeline replaces its outputs (the recorder never overwrites a file).
             for old in mcap_dir.glob("*.mcap"):
                 old.unlink()
-        services, workers = description.demonstrations(cfg, run, prompt_style, mcap_dir)
         names, sims = [svc.name for svc in services], [svc.name for svc in workers]
-        with self.ui.stage(f"demos {prompt_style}: start services"):
+        with self.ui.stage(f"{name}: start services"):
             for svc in services:
                 self.launcher.start_service(svc)
             for svc in services:
                 self.launcher.wait_alive(self.session, run, svc.kind, 1, 300, self.stop, names=names)
-        collector = EpisodeCollector(self.session, run, "expert", cfg.train_seed, cfg.train_episodes)
+        collector = EpisodeCollector(self.session, run, driver, seed, episodes)
         try:
-            with self.ui.stage(f"demos {prompt_style}: expert episodes", cfg.train_episodes) as update:
+            with self.ui.stage(f"{name}: {driver} episodes", episodes) as update:
                 for svc in workers:
                     self.launcher.start_service(svc)
-                deadline = time.monotonic() + cfg.timeout_s
+                deadline = time.monotonic() + self.cfg.timeout_s
                 while not (collector.done and all(not self.launcher.children[n].alive() for n in sims)):
                     if self.stop.is_set():
-                        raise PipelineError("stopped while collecting demonstrations")
+                        raise PipelineError(f"{name}: stopped while collecting episodes")
                     if time.monotonic() > deadline:
                         raise PipelineError(
-                            f"demonstrations: {len(collector.records)}/{cfg.train_episodes} "
-                            f"episodes after {cfg.timeout_s:.0f} s; see {self.out / 'logs'}"
+                            f"{name}: {len(collector.records)}/{episodes} "
+                            f"episodes after {self.cfg.timeout_s:.0f} s; see {self.out / 'logs'}"
                         )
                     if collector.drain(0.5):
                         update(len(collector.records), collector.successes)
@@ -237,20 +270,21 @@ class Pipeline:
         finally:
             collector.close()
         records = collector.sorted_records()
-        self.results[f"expert demonstrations ({prompt_style})"] = records
-        with self.ui.stage(f"demos {prompt_style}: close recording"):
+        with self.ui.stage(f"{name}: close recording"):
             # "The sims are done" is not "recorded": the drain barrier holds the stage until the recorder
             # confirms every step of every episode is on disk; then SIGTERM makes it close the MCAP file.
             recorder_ids = [s.config.ident for s in services if s.kind == "recorder"]
             try:
                 drain_recorders(self.session, run, records, ("obs", "emb", "act/expert"), expect=recorder_ids)
             except EvaluationError as exc:
-                raise PipelineError(f"demonstrations: {exc}; see {self.out / 'logs'}") from None
+                raise PipelineError(f"{name}: {exc}; see {self.out / 'logs'}") from None
             self.launcher.stop([*sims, *names], timeout_s=60)
         if not list(mcap_dir.glob("*.mcap")):
             raise PipelineError(
-                f"the recorder wrote nothing in {mcap_dir}; see {self.out / 'logs' / (services[-1].name + '.log')}"
+                f"{name}: the recorder wrote nothing in {mcap_dir}; "
+                f"see {self.out / 'logs' / (services[-1].name + '.log')}"
             )
+        return records
 
     def train(self, v: Variant, demos: Path, demos_sha256: str) -> None:
         """BC from the recording (re-encoded first for image/text-only controls), once per BC seed."""
@@ -274,36 +308,45 @@ class Pipeline:
                 data_sha256 = entry["outputs_sha256"]
         # The seeds' trainings at once: each is a process that mostly starts up and reads the recording.
         in_parallel(
-            self, [(self._train_seed, (v, seed, data, data_sha256, model)) for seed in range(self.cfg.bc_seeds)]
+            self, [(self.train_student, (v, seed, [(data, data_sha256)], model)) for seed in range(self.cfg.bc_seeds)]
         )
-        for seed in range(self.cfg.bc_seeds):
-            ckpt_dir = self.out / f"bc-{slug}" / f"seed{seed}"
-            self.trained[student_label(v, seed)] = {
-                "setting": v.label,
-                "seed": seed,
-                "checkpoint": str(ckpt_dir),
-                "data": str(data),
-                "kind": v.kind,
-                "prompt_style": v.prompt_style,
-                "model": model,
-                **_checkpoint_facts(ckpt_dir),
-            }
 
-    def _train_seed(self, v: Variant, seed: int, data: Path, data_sha256: str, model: str) -> None:
+    def train_student(self, v: Variant, seed: int, data: list[tuple[Path, str]], model: str | None = None) -> Path:
+        """BC with seed ``seed`` on the recordings ``data`` ((path, fingerprint) each), unless an earlier run's
+        stage with the same inputs is reused; the student is registered for the report. Its checkpoint dir."""
         slug = _slug(v)
+        model = model or v.model or self.cfg.model
         ckpt_dir = self.out / f"bc-{slug}" / f"seed{seed}"
         stage = f"train-{slug}-seed{seed}"
-        inputs = {"data": data_sha256, "epochs": self.cfg.epochs, "seed": seed, "model": model}
-        inputs |= {"profile": self.cfg.profile, "prompt_style": v.prompt_style}
-        if self.ledger.done(stage, inputs) is not None:
-            return
-        with self.ui.stage(f"train BC {v.short} seed {seed}"):
-            self._job(
-                description.train(
-                    stage, [str(data)], ckpt_dir, self.cfg.epochs, model, self.cfg.profile, v.prompt_style, seed=seed
+        digests = [sha for _, sha in data]
+        inputs = {"data": digests[0] if len(digests) == 1 else digests, "epochs": self.cfg.epochs, "seed": seed}
+        inputs |= {"model": model, "profile": self.cfg.profile, "prompt_style": v.prompt_style}
+        if self.ledger.done(stage, inputs) is None:
+            with self.ui.stage(f"train BC {v.short} seed {seed}"):
+                self._job(
+                    description.train(
+                        stage,
+                        [str(path) for path, _ in data],
+                        ckpt_dir,
+                        self.cfg.epochs,
+                        model,
+                        self.cfg.profile,
+                        v.prompt_style,
+                        seed=seed,
+                    )
                 )
-            )
-        self.ledger.record(stage, inputs, [ckpt_dir / "model.safetensors", ckpt_dir / "bc_loss.csv"])
+            self.ledger.record(stage, inputs, [ckpt_dir / "model.safetensors", ckpt_dir / "bc_loss.csv"])
+        self.trained[student_label(v, seed)] = {
+            "setting": v.label,
+            "seed": seed,
+            "checkpoint": str(ckpt_dir),
+            "data": ", ".join(str(path) for path, _ in data),
+            "kind": v.kind,
+            "prompt_style": v.prompt_style,
+            "model": model,
+            **_checkpoint_facts(ckpt_dir),
+        }
+        return ckpt_dir
 
     def _eval_config(self, name: str, driver: str, **settings: Any) -> EvalConfig:
         """An embedded evaluation of this pipeline: its seed, episodes, profile, workers and deadline."""
@@ -351,13 +394,21 @@ class Pipeline:
 
     def report(self, wall_s: float) -> dict[str, Path]:
         from services.evaluator import report as report_mod
+        from services.evaluator.plots import plot_dagger_curve
 
         cfg = self.cfg
-        variants = [PAPER_VARIANT, *(CONTROLS if cfg.controls else ())]
-        results = {k: v for k, v in self.results.items() if not k.startswith("expert demonstrations")}
+        variants = self.settings()
+        curve_only = {student_label(v, s) for v in self.dagger_variants()[:-1] for s in range(cfg.bc_seeds)}
+        results = {
+            k: v
+            for k, v in self.results.items()
+            if not k.startswith(("expert demonstrations", "DAgger episodes")) and k not in curve_only
+        }
         groups = {v.label: [student_label(v, s) for s in range(cfg.bc_seeds)] for v in variants}
-        # The claims rest on the student against each control, and on each setting against the expert.
-        comparisons = [(PAPER_VARIANT.label, c.label) for c in variants[1:]]
+        # The claims rest on the student against each control (and DAgger against BC), and on each setting
+        # against the expert.
+        comparisons = [(PAPER_VARIANT.label, c.label) for c in variants[1:] if c.method == "bc"]
+        comparisons += [(c.label, PAPER_VARIANT.label) for c in variants if c.method != "bc"]
         comparisons += [(v.label, self.expert_label) for v in variants]
         histories = {
             lab: Path(t["checkpoint"]) / "bc_loss.csv"
@@ -387,6 +438,13 @@ class Pipeline:
             extras["notes"] = list(self.notes)
         meta = pipeline_meta(cfg, demos, self.trained)
         figures = self.pictures(variants)
+        if cfg.dagger_iterations:
+            extras["dagger"] = self.dagger_curve()
+            figures["dagger_curve_png"] = (
+                plot_dagger_curve(self.out / "dagger_curve.png", extras["dagger"], meta["is_tiny"]),
+                "DAgger's learning curve: success of each iteration's students (dots: BC seeds; line: their mean) "
+                "against the expert labels they learnt from; iteration 0 is BC on the demonstrations.",
+            )
         paths = report_mod.write_report(
             self.out,
             results,
@@ -403,6 +461,19 @@ class Pipeline:
             json.dumps({"report": {k: str(p) for k, p in paths.items()}, **extras}, indent=2, default=str)
         )
         return paths
+
+    def dagger_curve(self) -> list[dict[str, Any]]:
+        """Per iteration 0..N: the expert labels used (mean over BC seeds) and each seed's success rate."""
+        seeds = range(self.cfg.bc_seeds)
+        demo_labels = sum(int(r["steps"]) for r in self.results["expert demonstrations (spatial)"])
+        points = []
+        for i, v in enumerate([PAPER_VARIANT, *self.dagger_variants()]):
+            labs = [student_label(v, k) for k in seeds]
+            used = [self.trained[lab].get("labels", demo_labels) for lab in labs]
+            rates = [sum(r["outcome"] == "success" for r in self.results[lab]) / len(self.results[lab]) for lab in labs]
+            beta = dagger.beta(self.cfg, i) if i else 1.0
+            points.append({"iteration": i, "beta": beta, "labels": sum(used) / len(used), "success_rates": rates})
+        return points
 
     def pictures(self, variants: list[Variant]) -> dict[str, tuple[Path, str]]:
         """Where each policy went (from the evaluations' recordings, seed 0 of each setting) and, with
@@ -535,7 +606,8 @@ def _checkpoint_facts(ckpt_dir: Path) -> dict[str, Any]:
 
 def _slug(v: Variant) -> str:
     model = re.sub(r"[^A-Za-z0-9_.\-]", "_", v.model) + "-" if v.model else ""
-    return f"{model}{v.kind}-{v.prompt_style}"
+    method = "" if v.method == "bc" else f"{v.method}-"
+    return f"{method}{model}{v.kind}-{v.prompt_style}"
 
 
 def _demo_summary(records: list[dict[str, Any]]) -> dict[str, Any]:
@@ -601,6 +673,19 @@ def pipeline_meta(
             f"deterministic: every model call padded to {call_rows} rows" if call_rows else "dynamic (arrival order)"
         ),
         "sim workers x envs": f"{cfg.num_workers} x {cfg.num_envs or 'auto'}",
+        **(_dagger_settings(cfg, trained) if cfg.dagger_iterations else {}),
+    }
+
+
+def _dagger_settings(cfg: PipelineConfig, trained: Mapping[str, Mapping[str, Any]]) -> dict[str, str]:
+    """DAgger's rows of the settings table (ours, not the paper's)."""
+    labels = [t["labels"] for t in trained.values() if t.get("iterations") == cfg.dagger_iterations]
+    used = f"{sum(labels) / len(labels):,.0f} expert labels per DAgger student (mean over seeds)" if labels else "?"
+    return {
+        "DAgger (ours)": (
+            f"{cfg.dagger_iterations} iterations x {cfg.dagger_episodes} episodes (seed train seed + 100 i), "
+            f"beta_i = {cfg.dagger_beta:g}^i, BC retrained on every label so far; {used}"
+        )
     }
 
 

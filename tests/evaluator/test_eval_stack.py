@@ -25,6 +25,7 @@ def stacks(tmp_path):
     yield from description.evaluation(EvalConfig(driver="expert", expert_policy="scripted"))
     yield from description.evaluation(EvalConfig(driver="expert", expert_policy="pursuit"))
     yield from description.demonstrations(pipe, "r-demos-color", "color-only", tmp_path / "demos")
+    yield from description.dagger_iteration(pipe, "r-dagger1-s0", ckpt, tmp_path / "dagger", 0.5, 100)
     yield list(description.expert_check(ExpertEvalConfig(policy="pursuit", episodes=3, num_envs=8), "check"))
     yield [
         description.reencode("reencode", [str(tmp_path / "a.mcap")], tmp_path / "b.mcap", "tiny-clip", "image"),
@@ -99,6 +100,26 @@ def test_expert_actions_reach_the_demonstrations_expert_and_bad_values_are_named
     for args, needle in (
         (["--expert-actions", "noisy"], "'noisy'"),
         (["--expert-actions", "sampled", "--expert-policy", "pursuit"], "needs expert_policy=ppo"),
+    ):
+        res = CliRunner().invoke(app, ["pipeline", *args, "--print-config"])
+        assert res.exit_code == 2 and needle in res.output and res.output.count("\n") == 1, res.output
+
+
+def test_a_dagger_iteration_mixes_the_expert_into_the_students_drive_and_bad_values_are_named(tmp_path) -> None:
+    from typer.testing import CliRunner
+
+    from services.cli import app
+
+    pipe = PipelineConfig(out=tmp_path / "run", dagger_iterations=2, dagger_beta=0.5)
+    services, sims = description.dagger_iteration(pipe, "r", tmp_path / "bc", tmp_path / "d", 0.25, 200)
+    assert sorted(s.kind for s in services) == ["encoder", "expert", "recorder", "student"]
+    assert {(s.config.driver, s.config.expert_mix, s.config.seed) for s in sims} == {("student", 0.25, 200)}
+    assert "expert" in sims[0].config.wait_for and "recorder" in sims[0].config.wait_for
+    for args, needle in (
+        (["--dagger-beta", "1.5"], "dagger_beta must be a probability in [0, 1], got 1.5"),
+        (["--dagger-iterations", "-1"], "dagger_iterations"),
+        (["--dagger-episodes", "0"], "dagger_episodes"),
+        (["--dagger-iterations", "2", "--eval-seed", "200"], "eval_seed 200 is the seed of a DAgger iteration"),
     ):
         res = CliRunner().invoke(app, ["pipeline", *args, "--print-config"])
         assert res.exit_code == 2 and needle in res.output and res.output.count("\n") == 1, res.output

@@ -1,0 +1,91 @@
+"""DAgger as a user runs it: `vlnav pipeline --dagger-iterations N`, every service a real process. The
+iteration's recording holds, for every step, the student's and the expert's actions and the embeddings; the
+sims applied the expert's action on about beta of the rows; the student of iteration i learnt from every label
+so far; the report holds the DAgger setting, its paired comparison with BC and the learning curve."""
+
+from __future__ import annotations
+
+import ast
+import collections
+import json
+import os
+import re
+import subprocess
+
+import pytest
+from mcap.reader import make_reader
+
+from common import messages
+from common import recording_schema as schema
+from services.stack.launcher import vlnav_argv
+
+BC = "student (joint, spatial prompt)"
+DAGGER = "DAgger, iteration 1 (joint, spatial prompt)"
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(900)
+def test_dagger_pipeline_end_to_end(tmp_path):
+    out = tmp_path / "run"
+    args = ("--train-episodes", "3", "--eval-episodes", "2", "--epochs", "2", "--bc-seeds", "1", "--no-controls")
+    proc = subprocess.run(
+        vlnav_argv("pipeline", *args, "--dagger-iterations", "1", "--dagger-episodes", "2", "--out", str(out)),
+        capture_output=True,
+        text=True,
+        timeout=880,
+        env={**os.environ, "MUJOCO_GL": "egl"},
+    )
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    doc = json.loads((out / "report.json").read_text())
+    assert set(doc["settings"]) == {"expert (ppo)", BC, DAGGER}
+    assert f"{DAGGER} vs {BC}" in doc["comparisons"]
+    curve = doc["extras"]["dagger"]
+    assert [p["iteration"] for p in curve] == [0, 1] and [p["beta"] for p in curve] == [1.0, 0.5]
+    demo_steps = doc["extras"]["demonstrations"]["expert demonstrations (spatial)"]["steps_total"]
+    assert curve[0]["labels"] == demo_steps < curve[1]["labels"]
+    assert (out / "dagger_curve.png").stat().st_size > 10_000 and "dagger_curve.png" in (out / "report.md").read_text()
+
+    # The iteration's recording: every step of its episodes on obs, emb, act/student and act/expert.
+    rows: collections.Counter = collections.Counter()
+    ends = {}
+    batches: dict = {}
+    acts: dict = {}
+    for path in sorted((out / "dagger" / "seed0" / "iter1").glob("*.mcap")):
+        with open(path, "rb") as f:
+            for _s, channel, message in make_reader(f, validate_crcs=True).iter_messages():
+                if not channel.topic.startswith("/bus/"):
+                    continue
+                msg = messages.decode(schema.decode(message.data)[1])
+                if isinstance(msg, messages.EpisodeEvent) and msg.event == "end":
+                    ends[(msg.worker, msg.episode)] = msg.steps
+                elif isinstance(msg, (messages.ObsBatch, messages.EmbBatch)):
+                    batches.setdefault(
+                        (msg.KIND, msg.worker, msg.seq),
+                        dict(zip(msg.env_ids.tolist(), msg.episodes.tolist(), strict=True)),
+                    )
+                elif isinstance(msg, messages.ActBatch):
+                    acts.setdefault((msg.actor, msg.worker, msg.seq), msg.env_ids.tolist())
+    for (kind, worker, _seq), episodes in batches.items():
+        for ep in episodes.values():
+            rows[(kind, worker, ep)] += 1
+    # An answer can be written before the batch it answers (another route through the mesh): matched at the end.
+    for (actor, worker, seq), env_ids in acts.items():
+        for env in env_ids:
+            rows[(f"act/{actor}", worker, batches[("obs", worker, seq)][env])] += 1
+    assert len(ends) == 2
+    for (worker, episode), steps in ends.items():
+        for stream in ("obs", "emb", "act/student", "act/expert"):
+            assert rows[(stream, worker, episode)] == steps, (stream, worker, episode, rows)
+
+    # The sims mixed the expert in at beta 0.5.
+    applied = expert = 0
+    for log in (out / "logs").glob("run-dagger1-s0-sim*.log"):
+        stats = ast.literal_eval(re.findall(r"sim worker \S+ done: (\{.*\})", log.read_text())[-1])
+        applied += stats["env_steps"]
+        expert += stats["expert_rows"]
+    assert applied == sum(ends.values()) and 0.3 < expert / applied < 0.7, (expert, applied)
+
+    # The DAgger student learnt from the demonstrations and the iteration: every label so far.
+    facts = json.loads((out / "bc-dagger1-joint-spatial" / "seed0" / "config.json").read_text())["training_data"]
+    assert facts["n_train"] + facts["n_val"] == curve[1]["labels"] == demo_steps + sum(ends.values())
+    assert len(facts["files"]) == 2
