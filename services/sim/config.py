@@ -126,7 +126,9 @@ class SimConfig:
         if not (isinstance(self.expert_mix, (int, float)) and 0.0 <= self.expert_mix <= 1.0):
             raise ValueError(f"expert_mix must be a probability in [0, 1], got {self.expert_mix!r}")
         if self.expert_mix > 0 and self.driver == MIX_ACTOR:
-            raise ValueError(f"expert_mix mixes the expert into another driver's actions; the driver is {self.driver!r}")
+            raise ValueError(
+                f"expert_mix mixes the expert into another driver's actions; the driver is {self.driver!r}"
+            )
         if not (isinstance(self.drain_s, (int, float)) and math.isfinite(self.drain_s) and self.drain_s >= 0):
             raise ValueError(f"drain_s must be a number of seconds >= 0, got {self.drain_s!r}")
         self.task()  # validates the overrides now, not at the first step
