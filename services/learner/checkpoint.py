@@ -48,7 +48,7 @@ from safetensors.torch import save as st_save
 from common.errors import UserError
 from common.vocab import EMBEDDING_KINDS
 from services.learner.facts import check_instruction_update
-from services.learner.model import BCPolicy
+from services.learner.model import MAX_CONTEXT, BCPolicy
 
 logger = logging.getLogger(__name__)
 
@@ -72,7 +72,7 @@ META_FIELDS: dict[str, type] = {
 OPTIONAL_META_FIELDS: dict[str, type] = {"created_utc": str, "extra": dict}
 # Optional and absent from checkpoints written before it was recorded: 'episode', 'step' or an int K.
 INSTRUCTION_UPDATE = "instruction_update"
-ARCHITECTURE_FIELDS = ("embedding_dim", "hidden_sizes", "output_dim", "standardize")
+ARCHITECTURE_FIELDS = ("embedding_dim", "hidden_sizes", "output_dim", "standardize", "context")
 _FORMAT_FIELDS = ("format", "format_version")
 
 
@@ -270,6 +270,9 @@ def _validate_config(config: object, source: str) -> dict:
     hidden = config.get("hidden_sizes")
     if not isinstance(hidden, list) or not all(_is_int(h) and h > 0 for h in hidden):
         raise CheckpointError(f"{source}: hidden_sizes must be a list of positive ints, got {hidden!r}")
+    context = config.get("context", 1)
+    if not _is_int(context) or not 1 <= context <= MAX_CONTEXT:
+        raise CheckpointError(f"{source}: context must be an int in [1, {MAX_CONTEXT}], got {context!r}")
     if not isinstance(config.get("standardize"), bool):
         raise CheckpointError(f"{source}: standardize must be true or false, got {config.get('standardize')!r}")
     _dump_json(config)  # refuse what another language could not read back (NaN, inf, non-JSON types)
@@ -301,7 +304,11 @@ def _build_model(config: dict, weights: bytes, source: str) -> BCPolicy:
     except (SafetensorError, ValueError, RuntimeError) as exc:
         raise CheckpointError(f"{source}: not a readable safetensors file: {exc}") from None
     model = BCPolicy(
-        config["embedding_dim"], tuple(config["hidden_sizes"]), config["output_dim"], config["standardize"]
+        config["embedding_dim"],
+        tuple(config["hidden_sizes"]),
+        config["output_dim"],
+        config["standardize"],
+        context=config.get("context", 1),  # checkpoints from before students had memory: 1
     )
     expected = {k: tuple(v.shape) for k, v in model.state_dict().items()}
     got = {k: tuple(v.shape) for k, v in tensors.items()}

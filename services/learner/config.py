@@ -158,6 +158,9 @@ class OfflineConfig(BCTrainConfig):
     """Embedding kind, when the data does not name it (then joint)."""
     progress: bool = True
     """Show progress (a bar on a terminal, plain lines otherwise)."""
+    context: int = 1
+    """Embeddings per input row: the current one and the K - 1 before it in the episode (a student with
+    memory, services/learner/context.py); 1: the current one only, the paper's student."""
     profile: str | None = field(  # type: ignore[assignment]  # None: from the data
         default=None, metadata=opt(aliases=("--task-profile",), choices=tuple(sorted(PROFILES)))
     )
@@ -177,6 +180,8 @@ class OfflineConfig(BCTrainConfig):
         if self.tensorboard is not None:
             object.__setattr__(self, "tensorboard", Path(self.tensorboard))
         keys.chunk(self.actor, "actor name")
+        if isinstance(self.context, bool) or not isinstance(self.context, int) or not 1 <= self.context <= 64:
+            raise ValueError(f"context must be an int in [1, 64], got {self.context!r}")
         bad = sorted(set(self.outcomes) - set(OUTCOMES))
         if bad:
             raise ValueError(f"unknown outcomes {bad}; known: {list(OUTCOMES)}")

@@ -101,6 +101,20 @@ def load(paths: list[Path], actor: str = "expert", outcomes: list[str] | None = 
     )
 
 
+EPISODES_PER_RUN = 1 << 40
+"""Room for each run's episode indices in the ids of :func:`episode_ids`."""
+
+
+def episode_ids(runs: np.ndarray, episodes: np.ndarray) -> np.ndarray:
+    """Episode ids unique across runs: a recording's episode indices are global per run only, and data of
+    several runs (DAgger's iterations beside the demonstrations) must not share an id (the validation split
+    and the memory of services/learner/context.py go by episode). The first run's ids are its indices."""
+    if len(runs) == 0:
+        return episodes
+    codes = np.unique(runs.astype(str), return_inverse=True)[1].astype(np.int64)
+    return codes * EPISODES_PER_RUN + episodes.astype(np.int64)
+
+
 def _load_npz(path: Path) -> TrainingData:
     try:
         with np.load(path, allow_pickle=False) as z:
@@ -127,7 +141,7 @@ def _load_mcap(paths: list[Path], actor: str, outcomes: list[str] | None) -> Tra
     return TrainingData(
         X=demos.emb,
         Y=demos.actions,
-        episodes=demos.episodes,
+        episodes=episode_ids(demos.runs, demos.episodes),
         model=demos.model,
         embedding_kind=demos.kind,
         files=[str(p) for p in paths],

@@ -28,16 +28,21 @@ ACTION_DIM = 2
 # float noise at inference time into huge inputs. Same rule as scikit-learn's StandardScaler.
 STD_FLOOR = 1e-6
 
+MAX_CONTEXT = 64
+"""The most embeddings one input row may stack."""
+
 # Rows per chunk when fitting the standardiser, so that 150k x 1152 float32 embeddings never need a
 # float64 copy of the whole array.
 _FIT_CHUNK_ROWS = 8192
 
 
 class BCPolicy(nn.Module):
-    """MLP policy ``embedding [N, D] -> action [N, 2]`` with tanh output and input standardisation.
+    """MLP policy ``embedding [N, K * D] -> action [N, 2]`` with tanh output and input standardisation.
 
     Args:
         in_dim: embedding size D.
+        context: K, the embeddings per input row: the current one, then the K - 1 before it in the episode
+            (services/learner/context.py); 1, the paper's student, sees the current one only.
         hidden_sizes: width of each hidden ReLU layer, input to output (may be empty: a linear policy).
         out_dim: action size (2 wheel commands).
         standardize: subtract ``input_mean`` and divide by ``input_std`` before the first layer.
@@ -50,10 +55,13 @@ class BCPolicy(nn.Module):
         hidden_sizes: Sequence[int] = DEFAULT_HIDDEN_SIZES,
         out_dim: int = ACTION_DIM,
         standardize: bool = True,
+        context: int = 1,
     ) -> None:
         super().__init__()
         if isinstance(in_dim, bool) or not isinstance(in_dim, int) or in_dim < 1:
             raise ValueError(f"in_dim must be a positive int, got {in_dim!r}")
+        if isinstance(context, bool) or not isinstance(context, int) or not 1 <= context <= MAX_CONTEXT:
+            raise ValueError(f"context must be an int in [1, {MAX_CONTEXT}], got {context!r}")
         if isinstance(out_dim, bool) or not isinstance(out_dim, int) or out_dim < 1:
             raise ValueError(f"out_dim must be a positive int, got {out_dim!r}")
         hidden = tuple(hidden_sizes)
@@ -61,19 +69,22 @@ class BCPolicy(nn.Module):
             if isinstance(h, bool) or not isinstance(h, int) or h < 1:
                 raise ValueError(f"hidden_sizes must be positive ints, got {hidden_sizes!r}")
         self.in_dim = in_dim
+        self.context = context
+        self.width = in_dim * context
+        """Columns of an input row: ``context`` embeddings side by side."""
         self.hidden_sizes = hidden
         self.out_dim = out_dim
         self.standardize = bool(standardize)
 
         layers: list[nn.Module] = []
-        width = in_dim
+        width = self.width
         for h in hidden:
             layers += [nn.Linear(width, h), nn.ReLU()]
             width = h
         layers += [nn.Linear(width, out_dim), nn.Tanh()]
         self.net = nn.Sequential(*layers)
-        self.register_buffer("input_mean", torch.zeros(in_dim))
-        self.register_buffer("input_std", torch.ones(in_dim))
+        self.register_buffer("input_mean", torch.zeros(self.width))
+        self.register_buffer("input_std", torch.ones(self.width))
 
     @property
     def device(self) -> torch.device:
@@ -84,25 +95,25 @@ class BCPolicy(nn.Module):
 
         Accumulates in float64 over chunks, so the result is accurate and memory stays bounded.
         """
-        if x.ndim != 2 or x.shape[1] != self.in_dim:
-            raise ValueError(f"expected embeddings of shape [N, {self.in_dim}], got {x.shape}")
+        if x.ndim != 2 or x.shape[1] != self.width:
+            raise ValueError(f"expected embeddings of shape [N, {self.width}], got {x.shape}")
         idx = np.arange(x.shape[0]) if rows is None else np.asarray(rows)
         if idx.size == 0:
             raise ValueError("cannot fit the standardiser on zero rows")
-        total = np.zeros(self.in_dim, dtype=np.float64)
+        total = np.zeros(self.width, dtype=np.float64)
         for start in range(0, idx.size, _FIT_CHUNK_ROWS):
             total += x[idx[start : start + _FIT_CHUNK_ROWS]].sum(axis=0, dtype=np.float64)
         mean = total / idx.size
         # Second pass on deviations: the one-pass sum-of-squares formula loses the tiny variances that
         # this standardiser exists to rescue.
-        sq = np.zeros(self.in_dim, dtype=np.float64)
+        sq = np.zeros(self.width, dtype=np.float64)
         for start in range(0, idx.size, _FIT_CHUNK_ROWS):
             dev = x[idx[start : start + _FIT_CHUNK_ROWS]].astype(np.float64) - mean
             sq += np.einsum("ij,ij->j", dev, dev)
         std = np.sqrt(sq / idx.size)
         n_flat = int(np.count_nonzero(std < STD_FLOOR))
         if n_flat:
-            logger.info("%d of %d embedding dimensions are constant in training; left unscaled", n_flat, self.in_dim)
+            logger.info("%d of %d input dimensions are constant in training; left unscaled", n_flat, self.width)
         std = np.where(std < STD_FLOOR, 1.0, std)
         with torch.no_grad():
             self.input_mean.copy_(torch.from_numpy(mean.astype(np.float32)))
@@ -135,7 +146,7 @@ class BCPolicy(nn.Module):
         return self.net(x)
 
     def act(self, emb: np.ndarray, call_rows: int = 0) -> np.ndarray:
-        """Actions for a batch of embeddings: ``emb`` [N, D] float -> [N, 2] float32 in [-1, 1].
+        """Actions for a batch of embeddings: ``emb`` [N, K * D] float -> [N, 2] float32 in [-1, 1].
 
         ``call_rows`` > 0 runs the network on calls of exactly that many rows (padded with zeros), so a row's
         action does not depend on which rows came with it (a matrix product's rounding depends on its shape).
@@ -145,9 +156,9 @@ class BCPolicy(nn.Module):
         """
         if not isinstance(emb, np.ndarray):
             raise ValueError(f"emb must be a numpy array, got {type(emb).__name__}")
-        if emb.ndim != 2 or emb.shape[1] != self.in_dim:
+        if emb.ndim != 2 or emb.shape[1] != self.width:
             hint = " (a single embedding needs emb[None])" if emb.ndim == 1 else ""
-            raise ValueError(f"emb must have shape [N, {self.in_dim}], got {emb.shape}{hint}")
+            raise ValueError(f"emb must have shape [N, {self.width}], got {emb.shape}{hint}")
         if not np.issubdtype(emb.dtype, np.floating):
             raise ValueError(f"emb must be a floating array (float32), got dtype {emb.dtype}")
         if not np.isfinite(emb).all():
@@ -172,4 +183,5 @@ class BCPolicy(nn.Module):
             "hidden_sizes": list(self.hidden_sizes),
             "output_dim": self.out_dim,
             "standardize": self.standardize,
+            "context": self.context,
         }

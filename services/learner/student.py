@@ -21,6 +21,7 @@ from common.errors import RuntimeFailure
 from common.messages import ActBatch, EmbBatch, MessageError, PolicyUpdate, decode
 from services.learner.checkpoint import CheckpointError, check_compatible, from_policy_update, load_checkpoint
 from services.learner.config import StudentConfig
+from services.learner.context import Memory
 from services.learner.model import BCPolicy
 
 logger = logging.getLogger(__name__)
@@ -143,6 +144,8 @@ class Student:
         self.policy_in = node.inbox(self.policy_key, maxsize=4, overflow="drop_oldest") if cfg.follow else None
         self._asked = cfg.follow is None
         self._t_wait = 0.0
+        self.memory = Memory(acting.model.context if acting is not None else 1)
+        """Each env's last embeddings, for a policy with memory (services/learner/context.py)."""
 
     # --- run_actor's callbacks ---------------------------------------------------------------------------
 
@@ -188,7 +191,11 @@ class Student:
         self.node.counters["answered_rows"] += len(msg.env_ids)
         self.versions[version] = self.versions.get(version, 0) + 1
         # The batch's run is this run: the node refuses a payload whose run its key does not name.
-        actions = self.acting.model.act(msg.emb, call_rows=POLICY_CALL_ROWS)
+        model = self.acting.model
+        if self.memory.k != model.context:  # a policy update of another context: start its memory afresh
+            self.memory = Memory(model.context)
+        rows = self.memory.rows(msg.worker, msg.env_ids, msg.episodes, msg.episode_steps, msg.emb)
+        actions = model.act(rows, call_rows=POLICY_CALL_ROWS)
         return ActBatch.answering(msg, self.cfg.actor, actions, policy_version=version)
 
     # --- status -----------------------------------------------------------------------------------------

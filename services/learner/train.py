@@ -111,8 +111,10 @@ def train_bc(
     out_dir: Path | None = None,
     progress: bool = True,
     tensorboard: Path | None = None,
+    context: int = 1,
 ) -> TrainResult:
-    """Train a BCPolicy on embeddings ``X`` [M, D] and expert actions ``Y`` [M, 2].
+    """Train a BCPolicy on embeddings ``X`` [M, D] (or ``context`` embeddings side by side, [M, K * D]:
+    services/learner/context.py) and expert actions ``Y`` [M, 2].
 
     ``episode_ids`` [M] (integers, unique per episode across the whole data set, e.g. across workers)
     decides the validation split. With ``out_dir`` the loss curves are written there as ``bc_loss.csv``
@@ -139,7 +141,9 @@ def train_bc(
     # A private RNG stream: the caller's global torch RNG state is left as it was.
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(cfg.seed)
-        model = BCPolicy(X.shape[1], cfg.hidden_sizes, Y.shape[1], standardize=cfg.standardize)
+        model = BCPolicy(
+            X.shape[1] // context, cfg.hidden_sizes, Y.shape[1], standardize=cfg.standardize, context=context
+        )
     if cfg.standardize:
         model.fit_standardizer(X, train_rows)
     model.to(device)
@@ -251,9 +255,18 @@ def run_offline(cfg: OfflineConfig) -> TrainResult:
     if not model_id:
         raise UserError("the data does not name its encoder: pass --encoder-model")
     kind = _named_once("--embedding-kind", "of kind", cfg.embedding_kind, ds.embedding_kind) or "joint"
+    from services.learner.context import stack
+
     with tempfile.TemporaryDirectory() as curves:
         result = train_bc(
-            ds.X, ds.Y, ds.episodes, cfg, out_dir=Path(curves), progress=cfg.progress, tensorboard=cfg.tensorboard
+            stack(ds.X, ds.episodes, cfg.context),
+            ds.Y,
+            ds.episodes,
+            cfg,
+            out_dir=Path(curves),
+            progress=cfg.progress,
+            tensorboard=cfg.tensorboard,
+            context=cfg.context,
         )
         extra_files = {f.name: f.read_bytes() for f in Path(curves).iterdir()}
     stats = {"recording_stats": ds.extra["recording_stats"]} if "recording_stats" in ds.extra else {}
