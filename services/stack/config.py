@@ -263,6 +263,10 @@ class PipelineConfig:
     controls: bool = True
     """Also train and evaluate the controls: text-only and image-only embeddings, color-only prompts."""
 
+    context: int = 1
+    """K > 1 also trains and evaluates a student with memory: the paper's setting with the last K embeddings of
+    the episode side by side as its input (services/learner/context.py; ours, not the paper's); 1: none."""
+
     dagger_iterations: int = 0
     """DAgger iterations after BC for the paper's setting (Ross, Gordon and Bagnell 2011; ours, not the
     paper's): in iteration i the student of iteration i-1 drives --dagger-episodes new episodes with the
@@ -318,6 +322,8 @@ class PipelineConfig:
                 raise ValueError(f"demos must be an MCAP file or a folder of them, got {str(demos)!r}")
         check_ints(self, 0, "num_envs", "train_seed", "eval_seed", "videos", "dagger_iterations")
         check_ints(self, 1, "dagger_episodes")
+        if not 1 <= self.context <= 64:
+            raise ValueError(f"context must be an int in [1, 64], got {self.context!r}")
         if not (isinstance(self.dagger_beta, (int, float)) and 0.0 <= self.dagger_beta <= 1.0):
             raise ValueError(f"dagger_beta must be a probability in [0, 1], got {self.dagger_beta!r}")
         dagger_seeds = [self.train_seed + DAGGER_SEED_STEP * i for i in range(1, self.dagger_iterations + 1)]
@@ -371,6 +377,7 @@ class CompareConfig(PipelineConfig):
     controls: bool = field(default=False, metadata=opt(cli=False))
     """No controls in a comparison."""
 
+    context: int = field(default=1, metadata=opt(cli=False))
     dagger_iterations: int = field(default=0, metadata=opt(cli=False))
     dagger_episodes: int = field(default=20, metadata=opt(cli=False))
     dagger_beta: float = field(default=0.5, metadata=opt(cli=False))

@@ -243,8 +243,10 @@ def train(
     profile: str,
     prompt_style: str | None,
     seed: int = 0,
+    context: int = 1,
 ) -> Service:
-    """`vlnav learner train`: BC from recordings to a checkpoint directory (``seed``: the BC seed)."""
+    """`vlnav learner train`: BC from recordings to a checkpoint directory (``seed``: the BC seed; ``context``:
+    embeddings per input row)."""
     from services.learner.config import OfflineConfig
 
     return Service(
@@ -258,6 +260,7 @@ def train(
             prompt_style=prompt_style,
             seed=seed,
             progress=False,
+            context=context,
         ),
     )
 

@@ -58,6 +58,8 @@ class Variant:
     """Encoder model of this student; empty: the pipeline's model."""
     method: str = "bc"
     """bc, or dagger<i>: the student of DAgger iteration i (services/stack/dagger.py)."""
+    context: int = 1
+    """Embeddings per input row (a student with memory when > 1: services/learner/context.py)."""
 
 
 PAPER_VARIANT = Variant("student (joint, spatial prompt)", EmbeddingKind.JOINT, PromptStyle.SPATIAL, "joint")
@@ -66,6 +68,17 @@ CONTROLS = (
     Variant("control (image-only embedding)", EmbeddingKind.IMAGE, PromptStyle.SPATIAL, "image-only"),
     Variant("control (joint, color-only prompt)", EmbeddingKind.JOINT, PromptStyle.COLOR_ONLY, "color-only"),
 )
+
+
+def memory_variant(k: int) -> Variant:
+    """The paper's setting with memory: the last ``k`` embeddings of the episode as its input."""
+    return Variant(
+        f"student with memory (joint, spatial prompt, last {k} embeddings)",
+        EmbeddingKind.JOINT,
+        PromptStyle.SPATIAL,
+        f"memory {k}",
+        context=k,
+    )
 
 
 class StageUI:
@@ -146,7 +159,7 @@ class Pipeline:
         check_expert_seed(self.cfg)
         self.open_run_dir()
         t0 = time.monotonic()
-        variants = [PAPER_VARIANT, *(CONTROLS if self.cfg.controls else ())]
+        variants = self.bc_variants()
         with self.mesh():
             demos = {"spatial": self.given_demos() or self.collect("spatial")}
             if any(v.prompt_style == "color-only" for v in variants):
@@ -172,10 +185,16 @@ class Pipeline:
         """The students of DAgger iterations 1..N (the last one is the report's DAgger setting)."""
         return [dagger.variant(PAPER_VARIANT, i) for i in range(1, self.cfg.dagger_iterations + 1)]
 
-    def settings(self) -> list[Variant]:
-        """The settings of the report's table: the paper's, its controls, and DAgger's last iteration."""
+    def bc_variants(self) -> list[Variant]:
+        """The students BC trains on the demonstrations: the paper's setting, its controls, one with memory."""
         variants = [PAPER_VARIANT, *(CONTROLS if self.cfg.controls else ())]
-        return variants + self.dagger_variants()[-1:]
+        if self.cfg.context > 1:
+            variants.append(memory_variant(self.cfg.context))
+        return variants
+
+    def settings(self) -> list[Variant]:
+        """The settings of the report's table: the BC students and DAgger's last iteration."""
+        return self.bc_variants() + self.dagger_variants()[-1:]
 
     @contextmanager
     def mesh(self) -> Iterator[None]:
@@ -321,6 +340,8 @@ class Pipeline:
         digests = [sha for _, sha in data]
         inputs = {"data": digests[0] if len(digests) == 1 else digests, "epochs": self.cfg.epochs, "seed": seed}
         inputs |= {"model": model, "profile": self.cfg.profile, "prompt_style": v.prompt_style}
+        if v.context > 1:
+            inputs["context"] = v.context
         if self.ledger.done(stage, inputs) is None:
             with self.ui.stage(f"train BC {v.short} seed {seed}"):
                 self._job(
@@ -333,6 +354,7 @@ class Pipeline:
                         self.cfg.profile,
                         v.prompt_style,
                         seed=seed,
+                        context=v.context,
                     )
                 )
             self.ledger.record(stage, inputs, [ckpt_dir / "model.safetensors", ckpt_dir / "bc_loss.csv"])
@@ -407,8 +429,10 @@ class Pipeline:
         groups = {v.label: [student_label(v, s) for s in range(cfg.bc_seeds)] for v in variants}
         # The claims rest on the student against each control (and DAgger against BC), and on each setting
         # against the expert.
-        comparisons = [(PAPER_VARIANT.label, c.label) for c in variants[1:] if c.method == "bc"]
-        comparisons += [(c.label, PAPER_VARIANT.label) for c in variants if c.method != "bc"]
+        # A control tests the paper's student; a student with memory or DAgger is tested against it.
+        improved = [c for c in variants if c.method != "bc" or c.context > 1]
+        comparisons = [(PAPER_VARIANT.label, c.label) for c in variants[1:] if c not in improved]
+        comparisons += [(c.label, PAPER_VARIANT.label) for c in improved]
         comparisons += [(v.label, self.expert_label) for v in variants]
         histories = {
             lab: Path(t["checkpoint"]) / "bc_loss.csv"
@@ -607,7 +631,8 @@ def _checkpoint_facts(ckpt_dir: Path) -> dict[str, Any]:
 def _slug(v: Variant) -> str:
     model = re.sub(r"[^A-Za-z0-9_.\-]", "_", v.model) + "-" if v.model else ""
     method = "" if v.method == "bc" else f"{v.method}-"
-    return f"{method}{model}{v.kind}-{v.prompt_style}"
+    memory = f"ctx{v.context}-" if v.context > 1 else ""
+    return f"{method}{memory}{model}{v.kind}-{v.prompt_style}"
 
 
 def _demo_summary(records: list[dict[str, Any]]) -> dict[str, Any]:
@@ -674,6 +699,16 @@ def pipeline_meta(
         ),
         "sim workers x envs": f"{cfg.num_workers} x {cfg.num_envs or 'auto'}",
         **(_dagger_settings(cfg, trained) if cfg.dagger_iterations else {}),
+        **(
+            {
+                "student with memory (ours)": (
+                    f"input: the last {cfg.context} joint embeddings of the episode side by side, newest first "
+                    "(the first one repeated before the episode's first step); the same BC recipe and demonstrations"
+                )
+            }
+            if cfg.context > 1
+            else {}
+        ),
     }
 
 

@@ -1,7 +1,9 @@
-"""DAgger as a user runs it: `vlnav pipeline --dagger-iterations N`, every service a real process. The
+"""DAgger and a student with memory as a user runs them: `vlnav pipeline --dagger-iterations N --context K`,
+every service a real process. The
 iteration's recording holds, for every step, the student's and the expert's actions and the embeddings; the
 sims applied the expert's action on about beta of the rows; the student of iteration i learnt from every label
-so far; the report holds the DAgger setting, its paired comparison with BC and the learning curve."""
+so far; the report holds the DAgger setting, its paired comparison with BC and the learning curve; the
+student with memory was trained on stacked embeddings and evaluated like the others."""
 
 from __future__ import annotations
 
@@ -21,6 +23,7 @@ from services.stack.launcher import vlnav_argv
 
 BC = "student (joint, spatial prompt)"
 DAGGER = "DAgger, iteration 1 (joint, spatial prompt)"
+MEMORY = "student with memory (joint, spatial prompt, last 2 embeddings)"
 
 
 @pytest.mark.slow
@@ -29,7 +32,9 @@ def test_dagger_pipeline_end_to_end(tmp_path):
     out = tmp_path / "run"
     args = ("--train-episodes", "3", "--eval-episodes", "2", "--epochs", "2", "--bc-seeds", "1", "--no-controls")
     proc = subprocess.run(
-        vlnav_argv("pipeline", *args, "--dagger-iterations", "1", "--dagger-episodes", "2", "--out", str(out)),
+        vlnav_argv(
+            "pipeline", *args, "--dagger-iterations", "1", "--dagger-episodes", "2", "--context", "2", "--out", str(out)
+        ),
         capture_output=True,
         text=True,
         timeout=880,
@@ -37,8 +42,10 @@ def test_dagger_pipeline_end_to_end(tmp_path):
     )
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     doc = json.loads((out / "report.json").read_text())
-    assert set(doc["settings"]) == {"expert (ppo)", BC, DAGGER}
-    assert f"{DAGGER} vs {BC}" in doc["comparisons"]
+    assert set(doc["settings"]) == {"expert (ppo)", BC, DAGGER, MEMORY}
+    assert f"{DAGGER} vs {BC}" in doc["comparisons"] and f"{MEMORY} vs {BC}" in doc["comparisons"]
+    memory = json.loads((out / "bc-ctx2-joint-spatial" / "seed0" / "config.json").read_text())
+    assert memory["context"] == 2 and len(doc["records"][f"{MEMORY} · seed 0"]) == 2
     curve = doc["extras"]["dagger"]
     assert [p["iteration"] for p in curve] == [0, 1] and [p["beta"] for p in curve] == [1.0, 0.5]
     demo_steps = doc["extras"]["demonstrations"]["expert demonstrations (spatial)"]["steps_total"]
