@@ -1,4 +1,4 @@
-"""`vlnav evaluate`, `vlnav pipeline`, `vlnav compare`, `vlnav probe spatial` and `vlnav reencode`: options
+"""`vlnav evaluate`, `vlnav pipeline` (and `vlnav dagger`, the pipeline with DAgger), `vlnav compare`, `vlnav probe spatial` and `vlnav reencode`: options
 from their configs (services/stack/config.py)."""
 
 from __future__ import annotations
@@ -10,7 +10,15 @@ import typer
 
 from common.cli import Command, Invocation, to_dict
 from common.progress import ProgressBoard
-from services.stack.config import CompareConfig, EvalConfig, PipelineConfig, ProbeConfig, ReencodeConfig, resolve_model
+from services.stack.config import (
+    CompareConfig,
+    DaggerConfig,
+    EvalConfig,
+    PipelineConfig,
+    ProbeConfig,
+    ReencodeConfig,
+    resolve_model,
+)
 
 
 def summary_line(label: str, s: dict[str, Any]) -> str:
@@ -135,6 +143,7 @@ def reencode(cfg: ReencodeConfig, inv: Invocation) -> None:
 COMMANDS = (
     Command("evaluate", EvalConfig, evaluate, log_level="warning"),
     Command("pipeline", PipelineConfig, pipeline, bus=False, log_level="warning"),
+    Command("dagger", DaggerConfig, pipeline, bus=False, log_level="warning"),
     Command("compare", CompareConfig, compare, bus=False, log_level="warning"),
     Command("spatial", ProbeConfig, probe_spatial, group="probe", bus=False, log_level="warning", service="probe"),
     Command("reencode", ReencodeConfig, reencode, bus=False),

@@ -365,6 +365,28 @@ def _models(text: str) -> tuple[str, ...]:
 
 
 @dataclass(frozen=True)
+class DaggerConfig(PipelineConfig):
+    """`vlnav dagger`: the paper's setting by BC, then DAgger iterations on the bus, the expert beside them; the
+    pipeline with --dagger-iterations 2 --no-controls by default (docs/evaluation.md, "DAgger")."""
+
+    out: Path = Path("runs/dagger")
+    """Run directory."""
+
+    controls: bool = False
+    """Also train and evaluate the controls (text-only, image-only, colour-only)."""
+
+    dagger_iterations: int = 2
+    """DAgger iterations after BC (at least 1): in iteration i the student of iteration i-1 drives
+    --dagger-episodes new episodes with the expert's action mixed in at beta = --dagger-beta ** i, the expert
+    labels every step, and BC retrains on every label so far."""
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.dagger_iterations < 1:
+            raise ValueError(f"dagger_iterations must be >= 1 for vlnav dagger, got {self.dagger_iterations!r}")
+
+
+@dataclass(frozen=True)
 class CompareConfig(PipelineConfig):
     """One set of demonstrations re-encoded per model, one BC per model, the same evaluation seeds; table + chart."""
 

@@ -3,6 +3,7 @@ back from the file the launcher writes; the orchestration commands' user errors 
 
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 
@@ -123,3 +124,8 @@ def test_a_dagger_iteration_mixes_the_expert_into_the_students_drive_and_bad_val
     ):
         res = CliRunner().invoke(app, ["pipeline", *args, "--print-config"])
         assert res.exit_code == 2 and needle in res.output and res.output.count("\n") == 1, res.output
+    # `vlnav dagger` is the pipeline with DAgger on and the controls off, and needs at least one iteration.
+    shown = json.loads(CliRunner().invoke(app, ["dagger", "--print-config"]).output)
+    assert (shown["dagger_iterations"], shown["controls"], shown["out"]) == (2, False, "runs/dagger")
+    res = CliRunner().invoke(app, ["dagger", "--dagger-iterations", "0", "--print-config"])
+    assert res.exit_code == 2 and "must be >= 1 for vlnav dagger, got 0" in res.output
