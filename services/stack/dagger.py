@@ -28,6 +28,11 @@ def beta(cfg: PipelineConfig, iteration: int) -> float:
     return float(cfg.dagger_beta**iteration)
 
 
+def episode_budget(cfg: PipelineConfig) -> int:
+    """Expert-labelled episodes of a DAgger student: the demonstrations' and every iteration's."""
+    return cfg.train_episodes + cfg.dagger_iterations * cfg.dagger_episodes
+
+
 def episode_seed(cfg: PipelineConfig, iteration: int) -> int:
     return cfg.train_seed + DAGGER_SEED_STEP * iteration
 

@@ -81,6 +81,17 @@ def memory_variant(k: int) -> Variant:
     )
 
 
+BUDGET_VARIANT = Variant(
+    "BC at DAgger's episodes (joint, spatial prompt)",
+    EmbeddingKind.JOINT,
+    PromptStyle.SPATIAL,
+    "BC budget",
+    method="budget",
+)
+"""BC on as many expert episodes as DAgger's demonstrations and iterations together (the same seed, so the
+first of them are the demonstrations' episodes): what DAgger's extra labels would give as plain demonstrations."""
+
+
 class StageUI:
     """Progress of each stage (common.progress: a bar on a terminal, plain progress lines otherwise, so a
     redirected run shows where it is) and how long each took."""
@@ -121,6 +132,11 @@ DEMO_INPUTS = (
     "deterministic",
 )
 """The settings a demonstration recording depends on (sim workers and envs do not change it: tested)."""
+
+
+def demos_key(prompt_style: str, episodes: int | None = None) -> str:
+    """The results' key of a demonstration set (``episodes``: one other than --train-episodes)."""
+    return f"expert demonstrations ({prompt_style}" + (f", {episodes} episodes)" if episodes else ")")
 
 
 def run_name(out: Path) -> str:
@@ -172,6 +188,9 @@ class Pipeline:
                 seeds = range(self.cfg.bc_seeds)
                 in_parallel(self, [(dagger.run_chain, (self, PAPER_VARIANT, k, *demos["spatial"])) for k in seeds])
                 students += [(v, k) for v in self.dagger_variants() for k in seeds]
+                # BC given as many expert episodes as DAgger's demonstrations and iterations together.
+                self.train(BUDGET_VARIANT, *self.collect("spatial", dagger.episode_budget(self.cfg)))
+                students += [(BUDGET_VARIANT, k) for k in seeds]
             self.results[self.expert_label] = self.evaluate_expert()
             # Several student stacks at once: one stack's step waits on its round trip (sims, encoder,
             # student) most of the time, so another's fills the cores; records do not depend on it.
@@ -193,8 +212,10 @@ class Pipeline:
         return variants
 
     def settings(self) -> list[Variant]:
-        """The settings of the report's table: the BC students and DAgger's last iteration."""
-        return self.bc_variants() + self.dagger_variants()[-1:]
+        """The settings of the report's table: the BC students, DAgger's last iteration and BC at its budget."""
+        return (
+            self.bc_variants() + self.dagger_variants()[-1:] + ([BUDGET_VARIANT] if self.cfg.dagger_iterations else [])
+        )
 
     @contextmanager
     def mesh(self) -> Iterator[None]:
@@ -220,30 +241,35 @@ class Pipeline:
         self.notes.append(f"demonstrations reused from {self.cfg.demos}")
         return self.cfg.demos, fingerprint.of_json({str(f): fingerprint.of_file(f) for f in files})
 
-    def collect(self, prompt_style: str) -> tuple[Path, str]:
+    def collect(self, prompt_style: str, episodes: int | None = None) -> tuple[Path, str]:
         """Expert-driven sim workers; the recorder writes everything the run carries to MCAP. Returns the
-        recording's folder and the fingerprint of its files."""
-        cfg = self.cfg
-        mcap_dir = self.out / ("demos" if prompt_style == "spatial" else "demos-color-only")
-        stage = f"demos-{prompt_style}"
+        recording's folder and the fingerprint of its files. ``episodes`` other than --train-episodes: a
+        larger set of the same seed (its first episodes are the demonstrations'), in a folder of its own."""
+        cfg = self.cfg if episodes is None else dataclasses.replace(self.cfg, train_episodes=episodes)
+        suffix = "" if episodes is None else f"-{episodes}"
+        mcap_dir = self.out / (("demos" if prompt_style == "spatial" else "demos-color-only") + suffix)
+        stage = f"demos-{prompt_style}{suffix}"
+        key = demos_key(prompt_style, episodes)
         inputs = {"stage": stage, **{k: str(getattr(cfg, k)) for k in DEMO_INPUTS}}
         entry = self.ledger.done(stage, inputs)
         if entry is not None:
-            with self.ui.stage(f"demos {prompt_style}: reused"):
-                self.results[f"expert demonstrations ({prompt_style})"] = entry["result"]
+            with self.ui.stage(f"demos {prompt_style}{suffix}: reused"):
+                self.results[key] = entry["result"]
             return mcap_dir, entry["outputs_sha256"]
-        self._record(prompt_style, mcap_dir)
-        files = sorted(mcap_dir.glob("*.mcap"))
-        digest = self.ledger.record(stage, inputs, files, self.results[f"expert demonstrations ({prompt_style})"])
-        return mcap_dir, digest
-
-    def _record(self, prompt_style: str, mcap_dir: Path) -> None:
-        cfg = self.cfg
-        run = f"{self.run}-demos" + ("" if prompt_style == "spatial" else "-color")
+        run = f"{self.run}-demos" + ("" if prompt_style == "spatial" else "-color") + suffix
         services, workers = description.demonstrations(cfg, run, prompt_style, mcap_dir)
-        self.results[f"expert demonstrations ({prompt_style})"] = self.record_stage(
-            f"demos {prompt_style}", run, services, workers, "expert", cfg.train_seed, cfg.train_episodes, mcap_dir
+        self.results[key] = self.record_stage(
+            f"demos {prompt_style}{suffix}",
+            run,
+            services,
+            workers,
+            "expert",
+            cfg.train_seed,
+            cfg.train_episodes,
+            mcap_dir,
         )
+        files = sorted(mcap_dir.glob("*.mcap"))
+        return mcap_dir, self.ledger.record(stage, inputs, files, self.results[key])
 
     def record_stage(
         self,
@@ -433,6 +459,8 @@ class Pipeline:
         improved = [c for c in variants if c.method != "bc" or c.context > 1]
         comparisons = [(PAPER_VARIANT.label, c.label) for c in variants[1:] if c not in improved]
         comparisons += [(c.label, PAPER_VARIANT.label) for c in improved]
+        if cfg.dagger_iterations:  # DAgger against BC given as many expert episodes
+            comparisons.append((self.dagger_variants()[-1].label, BUDGET_VARIANT.label))
         comparisons += [(v.label, self.expert_label) for v in variants]
         histories = {
             lab: Path(t["checkpoint"]) / "bc_loss.csv"
@@ -698,7 +726,7 @@ def pipeline_meta(
             f"deterministic: every model call padded to {call_rows} rows" if call_rows else "dynamic (arrival order)"
         ),
         "sim workers x envs": f"{cfg.num_workers} x {cfg.num_envs or 'auto'}",
-        **(_dagger_settings(cfg, trained) if cfg.dagger_iterations else {}),
+        **(_dagger_settings(cfg, trained, demos) if cfg.dagger_iterations else {}),
         **(
             {
                 "student with memory (ours)": (
@@ -712,15 +740,23 @@ def pipeline_meta(
     }
 
 
-def _dagger_settings(cfg: PipelineConfig, trained: Mapping[str, Mapping[str, Any]]) -> dict[str, str]:
+def _dagger_settings(
+    cfg: PipelineConfig, trained: Mapping[str, Mapping[str, Any]], demos: Mapping[str, Mapping[str, Any]]
+) -> dict[str, str]:
     """DAgger's rows of the settings table (ours, not the paper's)."""
     labels = [t["labels"] for t in trained.values() if t.get("iterations") == cfg.dagger_iterations]
     used = f"{sum(labels) / len(labels):,.0f} expert labels per DAgger student (mean over seeds)" if labels else "?"
+    budget = dagger.episode_budget(cfg)
+    steps = demos.get(demos_key("spatial", budget), {}).get("steps_total", "?")
     return {
         "DAgger (ours)": (
             f"{cfg.dagger_iterations} iterations x {cfg.dagger_episodes} episodes (seed train seed + 100 i), "
             f"beta_i = {cfg.dagger_beta:g}^i, BC retrained on every label so far; {used}"
-        )
+        ),
+        "BC at DAgger's episodes (ours)": (
+            f"{budget} expert demonstration episodes of seed {cfg.train_seed} (the first {cfg.train_episodes} are "
+            f"the demonstrations'), {steps} transitions"
+        ),
     }
 
 

@@ -24,6 +24,7 @@ from services.stack.launcher import vlnav_argv
 BC = "student (joint, spatial prompt)"
 DAGGER = "DAgger, iteration 1 (joint, spatial prompt)"
 MEMORY = "student with memory (joint, spatial prompt, last 2 embeddings)"
+BUDGET = "BC at DAgger's episodes (joint, spatial prompt)"
 
 
 @pytest.mark.slow
@@ -42,8 +43,11 @@ def test_dagger_pipeline_end_to_end(tmp_path):
     )
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     doc = json.loads((out / "report.json").read_text())
-    assert set(doc["settings"]) == {"expert (ppo)", BC, DAGGER, MEMORY}
-    assert f"{DAGGER} vs {BC}" in doc["comparisons"] and f"{MEMORY} vs {BC}" in doc["comparisons"]
+    assert set(doc["settings"]) == {"expert (ppo)", BC, DAGGER, MEMORY, BUDGET}
+    for a, b in ((DAGGER, BC), (MEMORY, BC), (DAGGER, BUDGET)):
+        assert f"{a} vs {b}" in doc["comparisons"]
+    # BC at DAgger's episodes: the demonstrations' 3 episodes and the iteration's 2, as expert demonstrations.
+    assert doc["extras"]["demonstrations"]["expert demonstrations (spatial, 5 episodes)"]["episodes"] == 5
     memory = json.loads((out / "bc-ctx2-joint-spatial" / "seed0" / "config.json").read_text())
     assert memory["context"] == 2 and len(doc["records"][f"{MEMORY} · seed 0"]) == 2
     curve = doc["extras"]["dagger"]
