@@ -346,10 +346,13 @@ def plot_spatial_probe(path: Path, rows: Sequence[Mapping[str, Any]], is_tiny: b
     return _save(fig, path, "Spatial probe: cosine distance to the reference, same vs different grid cell", is_tiny)
 
 
-def plot_dagger_curve(path: Path, points: Sequence[Mapping[str, Any]], is_tiny: bool) -> Path:
+def plot_dagger_curve(
+    path: Path, points: Sequence[Mapping[str, Any]], is_tiny: bool, bc: Mapping[str, Any] | None = None
+) -> Path:
     """DAgger's learning curve: one point per iteration (``labels``: the expert labels learnt from;
     ``success_rates``: one per BC seed), the seeds as dots and their mean as a line, each point named by its
-    iteration and beta (iteration 0 is BC on the demonstrations)."""
+    iteration and beta (iteration 0 is BC on the demonstrations); ``bc``: BC on as many expert episodes, a
+    diamond."""
     fig = _figure(6.8, 4.4)
     ax = fig.subplots()
     xs = [p["labels"] for p in points]
@@ -357,7 +360,19 @@ def plot_dagger_curve(path: Path, points: Sequence[Mapping[str, Any]], is_tiny: 
     for p in points:
         rates = [100 * r for r in p["success_rates"]]
         ax.scatter([p["labels"]] * len(rates), rates, color="0.55", s=16, zorder=3)
-    ax.plot(xs, means, marker="o", color="tab:blue", label="mean over BC seeds; dots: seeds", zorder=4)
+    ax.plot(xs, means, marker="o", color="tab:blue", label="DAgger, mean over BC seeds; dots: seeds", zorder=4)
+    if bc is not None:
+        rates = [100 * r for r in bc["success_rates"]]
+        ax.scatter([bc["labels"]] * len(rates), rates, color="tab:orange", alpha=0.5, s=16, zorder=3)
+        ax.scatter(
+            [bc["labels"]],
+            [float(np.mean(rates))],
+            marker="D",
+            s=60,
+            color="tab:orange",
+            zorder=5,
+            label="BC on as many expert episodes",
+        )
     for p, x, y in zip(points, xs, means, strict=True):
         ax.annotate(f"it {p['iteration']}, β={p['beta']:.2g}", (x, y), textcoords="offset points", xytext=(0, 8))
     ax.set_xlabel("expert labels learnt from (policy steps)")

@@ -492,10 +492,15 @@ class Pipeline:
         figures = self.pictures(variants)
         if cfg.dagger_iterations:
             extras["dagger"] = self.dagger_curve()
+            extras["bc_at_dagger_episodes"] = self.curve_point(BUDGET_VARIANT, dagger.episode_budget(cfg))
+            curve = plot_dagger_curve(
+                self.out / "dagger_curve.png", extras["dagger"], meta["is_tiny"], extras["bc_at_dagger_episodes"]
+            )
             figures["dagger_curve_png"] = (
-                plot_dagger_curve(self.out / "dagger_curve.png", extras["dagger"], meta["is_tiny"]),
+                curve,
                 "DAgger's learning curve: success of each iteration's students (dots: BC seeds; line: their mean) "
-                "against the expert labels they learnt from; iteration 0 is BC on the demonstrations.",
+                "against the expert labels they learnt from; iteration 0 is BC on the demonstrations; the diamond is "
+                "BC on as many expert episodes as DAgger's.",
             )
         paths = report_mod.write_report(
             self.out,
@@ -516,16 +521,20 @@ class Pipeline:
 
     def dagger_curve(self) -> list[dict[str, Any]]:
         """Per iteration 0..N: the expert labels used (mean over BC seeds) and each seed's success rate."""
-        seeds = range(self.cfg.bc_seeds)
-        demo_labels = sum(int(r["steps"]) for r in self.results["expert demonstrations (spatial)"])
         points = []
         for i, v in enumerate([PAPER_VARIANT, *self.dagger_variants()]):
-            labs = [student_label(v, k) for k in seeds]
-            used = [self.trained[lab].get("labels", demo_labels) for lab in labs]
-            rates = [sum(r["outcome"] == "success" for r in self.results[lab]) / len(self.results[lab]) for lab in labs]
             beta = dagger.beta(self.cfg, i) if i else 1.0
-            points.append({"iteration": i, "beta": beta, "labels": sum(used) / len(used), "success_rates": rates})
+            points.append({"iteration": i, "beta": beta, **self.curve_point(v)})
         return points
+
+    def curve_point(self, v: Variant, episodes: int | None = None) -> dict[str, Any]:
+        """A setting's expert labels (mean over BC seeds; BC's: its demonstrations' transitions) and each BC
+        seed's success rate."""
+        labs = [student_label(v, k) for k in range(self.cfg.bc_seeds)]
+        demo_labels = sum(int(r["steps"]) for r in self.results[demos_key("spatial", episodes)])
+        used = [self.trained[lab].get("labels", demo_labels) for lab in labs]
+        rates = [sum(r["outcome"] == "success" for r in self.results[lab]) / len(self.results[lab]) for lab in labs]
+        return {"labels": sum(used) / len(used), "success_rates": rates}
 
     def pictures(self, variants: list[Variant]) -> dict[str, tuple[Path, str]]:
         """Where each policy went (from the evaluations' recordings, seed 0 of each setting) and, with
