@@ -75,7 +75,9 @@ def test_a_checkpoint_keeps_its_context_and_old_ones_read_as_one(tmp_path) -> No
     # A checkpoint written before students had memory has no context: it reads as 1.
     config_file = tmp_path / "ck" / "config.json"
     text = config_file.read_text()
-    config_file.write_text(text.replace('"context": 3, ', "").replace('"context": 3,', "").replace(', "context": 3', ""))
+    config_file.write_text(
+        text.replace('"context": 3, ', "").replace('"context": 3,', "").replace(', "context": 3', "")
+    )
     with pytest.raises(Exception, match="shape"):  # its 12-wide weights no longer fit a context of 1
         load_checkpoint(tmp_path / "ck")
     with pytest.raises(ValueError, match="context must be an int in \\[1, 64\\], got 0"):
