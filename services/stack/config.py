@@ -326,6 +326,11 @@ class PipelineConfig:
             raise ValueError(f"context must be an int in [1, 64], got {self.context!r}")
         if not (isinstance(self.dagger_beta, (int, float)) and 0.0 <= self.dagger_beta <= 1.0):
             raise ValueError(f"dagger_beta must be a probability in [0, 1], got {self.dagger_beta!r}")
+        if self.dagger_iterations and self.demos is not None:
+            raise ValueError(
+                "dagger_iterations needs demonstrations collected by this run (it counts their labels and "
+                "collects BC at DAgger's episodes from the same seed): leave out demos"
+            )
         dagger_seeds = [self.train_seed + DAGGER_SEED_STEP * i for i in range(1, self.dagger_iterations + 1)]
         if self.eval_seed in dagger_seeds:
             raise ValueError(

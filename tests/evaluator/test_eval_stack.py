@@ -124,6 +124,11 @@ def test_a_dagger_iteration_mixes_the_expert_into_the_students_drive_and_bad_val
     ):
         res = CliRunner().invoke(app, ["pipeline", *args, "--print-config"])
         assert res.exit_code == 2 and needle in res.output and res.output.count("\n") == 1, res.output
+    (tmp_path / "given.mcap").write_bytes(b"")
+    res = CliRunner().invoke(
+        app, ["pipeline", "--dagger-iterations", "1", "--demos", str(tmp_path / "given.mcap"), "--print-config"]
+    )
+    assert res.exit_code == 2 and "leave out demos" in res.output, res.output
     # `vlnav dagger` is the pipeline with DAgger on and the controls off, and needs at least one iteration.
     shown = json.loads(CliRunner().invoke(app, ["dagger", "--print-config"]).output)
     assert (shown["dagger_iterations"], shown["controls"], shown["out"]) == (2, False, "runs/dagger")
