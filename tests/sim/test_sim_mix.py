@@ -25,7 +25,7 @@ def _actor_main(hub: str, run: str, actor: str, policy: str) -> None:
     scripted_actor.run_actor(cfg, bus.embedded_config(hub), stop)
 
 
-def _run(beta: float, run: str) -> dict:
+def _run(beta: float, run: str, driver: str = "student") -> dict:
     hub = bus.free_tcp_endpoint()
     ctx = mp.get_context("spawn")
     actors = [
@@ -36,7 +36,7 @@ def _run(beta: float, run: str) -> dict:
         a.start()
     cfg = SimConfig(
         run=run,
-        driver="student",
+        driver=driver,
         num_envs=2,
         episodes=EPISODES,
         obs_mode="state",
@@ -63,6 +63,9 @@ def test_beta_one_is_the_expert_and_beta_zero_the_driver() -> None:
     expert = _run(1.0, "mix1")
     assert expert["outcomes"] == {"success": EPISODES}
     assert expert["expert_rows"] == expert["env_steps"]
+    # Beta 1 is the expert driving: the same steps as a worker the expert drives itself.
+    driven = _run(0.0, "mixe", driver="expert")
+    assert (driven["env_steps"], driven["outcomes"]) == (expert["env_steps"], expert["outcomes"])
     student = _run(0.0, "mix0")  # a spinning robot never reaches its sphere
     assert "success" not in student["outcomes"] and student["expert_rows"] == 0
 
