@@ -1,8 +1,9 @@
 """What every test area shares, as a pytest plugin (tests/conftest.py loads it with ``pytest_plugins``): running
 `vlnav` commands as real processes (``vlnav``, ``Service``), the fixtures ``endpoint`` (a free loopback
 endpoint) and ``start_service`` (a `vlnav` service stopped at teardown), a run of real sims and their scripted
-drivers (``scripted_actors``, ``run_sims``), and the messages of stand-in peers (``emb_batch``,
-``episode_event``: only what a test varies is named at the call).
+drivers (``scripted_actors``, ``run_sims``), command lines a command must refuse (``bad_options``,
+``user_error``), and the messages of stand-in peers (``emb_batch``, ``episode_event``: only what a test varies
+is named at the call).
 
 A module of its own (not conftest.py) because several test folders have a conftest.py, and a spawned child
 importing "conftest" would find whichever comes first on its sys.path.
@@ -31,6 +32,23 @@ VLNAV = [sys.executable, "-m", "services"]
 
 SCRIPTED_EVAL = ("evaluate", "--driver", "expert", "--expert-policy", "scripted")
 """`vlnav evaluate` of the scripted expert: an evaluation with no model or checkpoint to load."""
+
+
+def bad_options(*cases: tuple[list[str], str]) -> pytest.MarkDecorator:
+    """Parametrize a test by ``args``, options a command must refuse, and ``message``, what its one error line
+    must say (checked with :func:`user_error`)."""
+    return pytest.mark.parametrize("args, message", cases)
+
+
+def user_error(app: Any, argv: Sequence[str]) -> str:
+    """What `app` prints for ``argv``, a command line it must refuse as a UserError: common/errors.py's policy
+    for every command is exit 2 and one line, no traceback."""
+    from typer.testing import CliRunner
+
+    result = CliRunner().invoke(app, list(argv))
+    assert result.exit_code == 2, result.output
+    assert result.output.count("\n") == 1 and "Traceback" not in result.output, result.output
+    return result.output
 
 
 def vlnav(*args: str, timeout: float = 120, check: bool = True, env: dict | None = None) -> subprocess.CompletedProcess:

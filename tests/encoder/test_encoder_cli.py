@@ -7,7 +7,7 @@ import dataclasses
 import pytest
 from typer.main import get_command
 from typer.testing import CliRunner
-from vlnav_testing import vlnav
+from vlnav_testing import bad_options, user_error, vlnav
 
 from services.cli import app
 from services.encoder.config import EncoderConfig
@@ -20,23 +20,18 @@ def test_encoder_options_match_config_fields() -> None:
         assert f.name in options, f"no option for EncoderConfig.{f.name}"
 
 
-@pytest.mark.parametrize(
-    "args, message",
-    [
-        (["--max-batch", "0"], "max_batch must be >= 1, got 0"),
-        (["--kind", "both"], "kind must be one of"),
-        (["--embedding-kind", "both"], "--embedding-kind must be one of joint | image | text, got 'both'"),
-        (["--preprocess", "pil"], "preprocess must be auto | torch | processor, got 'pil'"),
-        (["--device", "tpu"], "device must be"),
-        (["--id", "a/b"], "encoder id must match"),
-        (["--max-wait-ms", "-1"], "max_wait_ms must be in 0..60000, got -1"),
-        (["--graph", "jit"], "graph must be auto | trace | eager, got 'jit'"),
-    ],
+@bad_options(
+    (["--max-batch", "0"], "max_batch must be >= 1, got 0"),
+    (["--kind", "both"], "kind must be one of"),
+    (["--embedding-kind", "both"], "--embedding-kind must be one of joint | image | text, got 'both'"),
+    (["--preprocess", "pil"], "preprocess must be auto | torch | processor, got 'pil'"),
+    (["--device", "tpu"], "device must be"),
+    (["--id", "a/b"], "encoder id must match"),
+    (["--max-wait-ms", "-1"], "max_wait_ms must be in 0..60000, got -1"),
+    (["--graph", "jit"], "graph must be auto | trace | eager, got 'jit'"),
 )
 def test_bad_settings_fail_with_the_bad_value(args: list[str], message: str) -> None:
-    result = CliRunner().invoke(app, ["encoder", *args])
-    assert result.exit_code == 2
-    assert message in result.output
+    assert message in user_error(app, ["encoder", *args])
 
 
 @pytest.mark.parametrize("kwargs", [{"threads": -1}, {"inbox_batches": 0}, {"model": ""}, {"run": "a b"}])

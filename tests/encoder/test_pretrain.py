@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from typer.testing import CliRunner
+from vlnav_testing import bad_options, user_error
 
 from common import fingerprint
 from common.task import get_profile
@@ -149,21 +150,16 @@ def test_a_changed_kept_model_is_refused(tmp_path: Path, monkeypatch: pytest.Mon
         resolve("sim-siglip")
 
 
-@pytest.mark.parametrize(
-    "args, message",
-    [
-        (["--patch-size", "7"], "error: --patch-size 7 does not divide --image-size 128"),
-        (["--captions", "fancy"], "captions"),
-        (["--family", "clip"], "family"),
-        (["--steps", "0"], "error: --steps must be an int >= 1, got 0"),
-        (["--batch", "64", "--frames", "10"], "error: --batch 64 is more than --frames 10"),
-        (["--lr", "-1"], "error: --lr must be a positive number, got -1.0"),
-    ],
+@bad_options(
+    (["--patch-size", "7"], "error: --patch-size 7 does not divide --image-size 128"),
+    (["--captions", "fancy"], "captions"),
+    (["--family", "clip"], "family"),
+    (["--steps", "0"], "error: --steps must be an int >= 1, got 0"),
+    (["--batch", "64", "--frames", "10"], "error: --batch 64 is more than --frames 10"),
+    (["--lr", "-1"], "error: --lr must be a positive number, got -1.0"),
 )
 def test_bad_options_are_one_line_and_exit_2(tmp_path: Path, args: list[str], message: str) -> None:
-    result = CliRunner().invoke(app, ["encoder", "pretrain", "--out", str(tmp_path / "m"), *args])
-    assert result.exit_code == 2, result.output
-    assert message in result.output
+    assert message in user_error(app, ["encoder", "pretrain", "--out", str(tmp_path / "m"), *args])
     assert not (tmp_path / "m").exists()
 
 

@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 import typer
 from typer.testing import CliRunner
-from vlnav_testing import vlnav
+from vlnav_testing import bad_options, user_error, vlnav
 
 from common import cli
 from common.errors import RuntimeFailure, UserError
@@ -96,19 +96,14 @@ def test_a_file_gives_values_and_options_override_it(tmp_path: Path) -> None:
     assert json.loads(res.output)["num_envs"] == 4
 
 
-@pytest.mark.parametrize(
-    "args, needle",
-    [
-        (["--envs", "0"], "num_envs must be >= 1, got 0"),
-        (["--mode", "medium"], "--mode must be one of fast | slow, got 'medium'"),
-        (["--pair", "1,x"], "--pair"),
-        (["--config", "/nonexistent/demo.json"], "config file not found"),
-    ],
+@bad_options(
+    (["--envs", "0"], "num_envs must be >= 1, got 0"),
+    (["--mode", "medium"], "--mode must be one of fast | slow, got 'medium'"),
+    (["--pair", "1,x"], "--pair"),
+    (["--config", "/nonexistent/demo.json"], "config file not found"),
 )
-def test_bad_values_are_one_line_and_exit_2(args: list[str], needle: str) -> None:
-    res = CliRunner().invoke(_app(lambda cfg, inv: None), ["demo", *args])
-    assert res.exit_code == 2, res.output
-    assert needle in res.output and res.output.count("\n") == 1 and "Traceback" not in res.output
+def test_bad_values_are_one_line_and_exit_2(args: list[str], message: str) -> None:
+    assert message in user_error(_app(lambda cfg, inv: None), ["demo", *args])
 
 
 def test_unknown_fields_in_a_file_are_named(tmp_path: Path) -> None:
