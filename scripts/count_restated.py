@@ -23,7 +23,7 @@ counted is every further statement, in four categories:
   (`config_of_argv`) checks all but the services the description lists in NOT_VLNAV_COMMANDS.
 
 Each is one statement; `lines` counts the distinct source lines they start on (the older code kept a whole
-config call on one long line, so it has fewer lines than statements). Not counted: tests, positional copies
+config call on one long line, so it has fewer lines than statements). Not counted: tests, this script, positional copies
 (`sims(cfg.run, cfg.driver, ...)`), and a helper's parameter list that repeats config fields
 (services/stack/description.py's `sims`). Flags in shell scripts are shown apart (`sh`), outside the total.
 `--list` prints every counted place.
@@ -57,6 +57,8 @@ OLD_STACK_PATHS = {
     "services/recorder/reencode.py",
 }
 CATEGORIES = ("option", "copy", "flag", "compose")
+SELF = "scripts/count_restated.py"
+"""This counter: its own options and git flags would count from the revision that adds it."""
 
 
 def git(*args: str) -> str:
@@ -193,7 +195,7 @@ def main() -> int:
     counted: dict[str, list[tuple[str, int, str]]] = defaultdict(list)
     shell: dict[str, list[tuple[int, str]]] = {}
     for path in sorted(files):
-        if is_test(path):
+        if is_test(path) or path == SELF:
             continue
         if path.endswith(".py"):
             for cat, line, what in python_places(path, git("show", f"{rev}:{path}")):
