@@ -145,7 +145,8 @@ services:
   # --- stage 1: demonstrations ---------------------------------------------------------------------
   recorder:
     <<: *vlnav
-    command: ["record", "--run", "${VLNAV_RUN:-cluster}", "--out", "/data/runs/${VLNAV_RUN:-cluster}/demos"]
+    command: ["record", "--run", "${VLNAV_RUN:-cluster}", "--out", "/data/runs/${VLNAV_RUN:-cluster}/demos",
+              "--resume"]   # restart: on-failure continues the recording in its folder (docs/recording.md)
     environment:
       <<: *env
       VLNAV_SERVICE: recorder

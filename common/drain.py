@@ -27,6 +27,52 @@ REPLY_SLACK_S = 2.0
 
 
 @dataclass(frozen=True)
+class Check:
+    """A sim worker's question: which of its publications are on disk. Answered right after the recorder's
+    next chunk close (or at once when nothing is waiting to be flushed), never by forcing one: a worker
+    asks every second or so, and forced closes would cut the chunks small."""
+
+    worker: str
+    first_seq: int
+    last_seq: int
+    """Its observation batches first_seq..last_seq (none when last_seq < first_seq); one is on disk once it
+    and every stream's answer are."""
+    events: tuple[tuple[int, str], ...] = ()
+    """(episode, start|end) episode events."""
+
+    MAX_SEQS = 100_000
+    MAX_EVENTS = 100_000
+
+    def to_json(self) -> dict[str, Any]:
+        seqs = [self.first_seq, self.last_seq] if self.last_seq >= self.first_seq else []
+        return {"worker": self.worker, "seqs": seqs, "events": [list(e) for e in self.events]}
+
+    @classmethod
+    def from_json(cls, body: Any) -> Check:
+        if not isinstance(body, dict) or not isinstance(body.get("worker"), str):
+            raise ValueError(f"check must be an object with a worker, got {body!r:.80}")
+        seqs = body.get("seqs")
+        if seqs == []:
+            seqs = [0, -1]
+        elif not (isinstance(seqs, list) and len(seqs) == 2 and all(_count(v) for v in seqs) and seqs[0] <= seqs[1]):
+            raise ValueError(f"check.seqs must be [] or [first, last] with 0 <= first <= last, got {seqs!r:.80}")
+        if seqs[1] - seqs[0] >= cls.MAX_SEQS:
+            raise ValueError(f"check.seqs spans more than {cls.MAX_SEQS} batches")
+        events = body.get("events") or []
+        if not isinstance(events, list) or len(events) > cls.MAX_EVENTS:
+            raise ValueError(f"check.events must be a list of at most {cls.MAX_EVENTS} items")
+        for item in events:
+            if not (isinstance(item, list) and len(item) == 2 and _count(item[0]) and item[1] in ("start", "end")):
+                raise ValueError(f"check.events: each item must be [episode, start|end], got {item!r:.80}")
+        return cls(body["worker"], seqs[0], seqs[1], tuple((e, ev) for e, ev in events))
+
+
+def _count(value: Any) -> bool:
+    """An int >= 0 that is not a bool (JSON true would pass isinstance(int))."""
+    return isinstance(value, int) and not isinstance(value, bool) and value >= 0
+
+
+@dataclass(frozen=True)
 class FlushRequest:
     """What a recorder must have written before it answers."""
 
@@ -38,16 +84,19 @@ class FlushRequest:
     """A policy update of at least this version."""
     timeout_s: float = 10.0
     """How long the recorder may wait for it before answering with what is missing."""
+    check: Check | None = None
+    """A worker's question about its own publications (answered with ``unwritten``, see Check)."""
 
     def to_json(self) -> str:
-        return json.dumps(
-            {
-                "episodes": [list(e) for e in self.episodes],
-                "streams": list(self.streams),
-                "policy_version": self.policy_version,
-                "timeout_s": self.timeout_s,
-            }
-        )
+        body: dict[str, Any] = {
+            "episodes": [list(e) for e in self.episodes],
+            "streams": list(self.streams),
+            "policy_version": self.policy_version,
+            "timeout_s": self.timeout_s,
+        }
+        if self.check is not None:
+            body["check"] = self.check.to_json()
+        return json.dumps(body)
 
     @classmethod
     def from_json(cls, text: str) -> FlushRequest:
@@ -62,7 +111,7 @@ class FlushRequest:
             if not (isinstance(item, list) and len(item) == 3 and isinstance(item[0], str)):
                 raise ValueError(f"episodes: each item must be [worker, episode, steps], got {item!r}")
             worker, episode, steps = item
-            if not all(isinstance(v, int) and not isinstance(v, bool) and v >= 0 for v in (episode, steps)):
+            if not all(_count(v) for v in (episode, steps)):
                 raise ValueError(f"episodes: episode and steps must be ints >= 0, got {item!r}")
             episodes.append((worker, episode, steps))
         streams = body.get("streams") or []
@@ -74,7 +123,8 @@ class FlushRequest:
         timeout = body.get("timeout_s", 10.0)
         if not isinstance(timeout, (int, float)) or isinstance(timeout, bool) or not 0 <= timeout <= 3600:
             raise ValueError(f"timeout_s must be a number in [0, 3600], got {timeout!r}")
-        return cls(tuple(episodes), tuple(streams), version, float(timeout))
+        check = Check.from_json(body["check"]) if body.get("check") is not None else None
+        return cls(tuple(episodes), tuple(streams), version, float(timeout), check)
 
 
 @dataclass

@@ -63,6 +63,11 @@ class RecorderConfig(ViewConfig):
     out_dir: str = field(kw_only=True, metadata=opt(flag="--out"))
     """Directory of the MCAP files (<run>_<NNN>.mcap); created if missing; existing files are never
     overwritten."""
+    resume: bool = False
+    """Continue this run's recording in out_dir after a restart: the files already there (a killed
+    recorder's too, read up to its cut) count as written for the drain barrier and the sims' checks, and new
+    files take the next indexes (still never overwriting). Sim workers publish again what no recorder
+    confirmed on disk, so a recorder restarted with --resume leaves the recording whole."""
     compression: str = field(default="zstd", metadata=opt(choices=COMPRESSIONS))
     """Chunk compression: zstd (about 19x smaller on MuJoCo frames at ~800 MB/s), lz4 or none."""
     compression_level: int = 1

@@ -43,6 +43,7 @@ def run(
             inbox = node.inbox(keys.everything(cfg.run), maxsize=cfg.inbox_size, overflow="block")
             flush_key = keys.recorder_flush(cfg.run, cfg.ident)
             flusher = Flusher(rec, inbox, lambda: _stats(rec, inbox), flush_key)
+            rec.on_chunk_closed = flusher.on_chunk_closed
             queryable = node.session.declare_queryable(flush_key, flusher.on_query)
             node.announce()
             if ready is not None:
@@ -164,6 +165,11 @@ class Flusher:
             if request is None:
                 answers.append((entry, [error]))
                 continue
+            if request.check is not None:
+                # Answered at the next chunk close (on_chunk_closed), at once if nothing waits to be flushed.
+                if final or not self.rec.unflushed or now >= deadline:
+                    answers.append((entry, []))
+                continue
             missing = self.rec.view.missing(request.episodes, request.streams, request.policy_version)
             if not request.episodes and request.policy_version is None and self.inbox.qsize() and not final:
                 missing = ["samples still queued"]  # an empty request: what has arrived, written
@@ -174,29 +180,55 @@ class Flusher:
             answers.append((entry, missing))
         if not answers:
             return
-        self.rec.flush()
+        if not self._take([entry for entry, _ in answers]):
+            return
+        if self.rec.unflushed:
+            self.rec.flush()  # its on_chunk_closed answers checks still pending; these are taken already
         for entry, missing in answers:
-            query, request, error, asked, _ = entry
-            body = {
-                "complete": not missing,
-                "missing": missing[:50],
-                "missing_count": len(missing),
-                "waited_s": round(now - asked, 3),
-                "policy_version": self.rec.view.policy_version,
-                **self.stats(),
-            }
-            if missing:
-                log.warning("flush request answered incomplete: %d missing, e.g. %s", len(missing), missing[:3])
-            with contextlib.suppress(zenoh.ZError):
-                # On its own key, not the query's wildcard: replies of several recorders stay apart.
-                query.reply(self.key, json.dumps(body))
-                query.drop()
-            self.answered += 1
+            self._reply(entry, missing, now)
+
+    def on_chunk_closed(self) -> None:
+        """The writer's thread, right after a chunk went to disk: what the view holds now is on disk, the
+        moment a worker's check asks about."""
+        if not self.wanted.is_set():
+            return
         with self._lock:
-            for entry, _ in answers:
-                self._pending.remove(entry)
+            checks = [e for e in self._pending if e[1] is not None and e[1].check is not None]
+        if checks and self._take(checks):
+            now = time.monotonic()
+            for entry in checks:
+                self._reply(entry, [], now)
+
+    def _take(self, entries: list[Any]) -> bool:
+        with self._lock:
+            if any(e not in self._pending for e in entries):
+                return False
+            for e in entries:
+                self._pending.remove(e)
             if not self._pending:
                 self.wanted.clear()
+        return True
+
+    def _reply(self, entry: Any, missing: list[str], now: float) -> None:
+        query, request, error, asked, _ = entry
+        body: dict[str, Any] = {
+            "complete": not missing,
+            "missing": missing[:50],
+            "missing_count": len(missing),
+            "waited_s": round(now - asked, 3),
+            "policy_version": self.rec.view.policy_version,
+            **self.stats(),
+        }
+        if request is not None and request.check is not None:
+            body["unwritten"] = unwritten = self.rec.view.unwritten(request.check, request.streams)
+            body["complete"] = not (unwritten["seqs"] or unwritten["events"])
+        elif missing:
+            log.warning("flush request answered incomplete: %d missing, e.g. %s", len(missing), missing[:3])
+        with contextlib.suppress(zenoh.ZError):
+            # On its own key, not the query's wildcard: replies of several recorders stay apart.
+            query.reply(self.key, json.dumps(body))
+            query.drop()
+        self.answered += 1
 
 
 def _drain(inbox: bus.Inbox, rec: Recording, cfg: RecorderConfig) -> None:
@@ -222,4 +254,5 @@ def _stats(rec: Recording, inbox: bus.Inbox) -> dict[str, Any]:
         "undecodable": counts["undecodable"],
         "rejected": counts["rejected"],
         "episode_ends": counts["episode_ends"],
+        "resumed": rec.resumed,
     }

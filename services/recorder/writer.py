@@ -32,6 +32,7 @@ import logging
 import math
 import os
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -535,6 +536,23 @@ class View:
             out.append(f"policy version {policy_version} (newest written: {self.policy_version})")
         return out
 
+    def unwritten(self, check: Any, streams: Any) -> dict[str, list[Any]]:
+        """What of a worker's check (common/drain.py: Check) is not written: observation batches lacking
+        themselves or any stream's answer (``seqs``), and episode events (``events``)."""
+        w = check.worker
+        batches = self._batches.get(w, {})
+        acts = [s.split("/", 1)[1] for s in streams if s.startswith("act/")]
+
+        def whole(seq: int) -> bool:
+            if seq not in batches or ("emb" in streams and (w, seq) not in self._embs_seen):
+                return False
+            return all((w, actor, seq) in self._acts_seen for actor in acts)
+
+        return {
+            "seqs": [s for s in range(check.first_seq, check.last_seq + 1) if not whole(s)],
+            "events": [[ep, ev] for ep, ev in check.events if (w, ep, ev) not in self.episode_events],
+        }
+
     def _reject(self, key: str, reason: str, detail: str, seq: int, t: int) -> None:
         """Keep a message out of the per-env channels; its raw copy stays on its /bus channel, marked here."""
         self.rejected[reason] += 1
@@ -681,6 +699,8 @@ class View:
     # --- channels --------------------------------------------------------------------------------
 
     def _log(self, topic: str, kind: str, msg: Any, t: int) -> None:
+        if self._ctx is None:  # counting only: a resumed recording reading back the files already written
+            return
         channel = self._channels.get(topic)
         if channel is None:
             channel = self._channels[topic] = self._declare(topic, kind)
@@ -711,6 +731,13 @@ class View:
         if kind in typed:
             return typed[kind](topic, context=ctx)
         return foxglove.Channel(topic, schema=JSON_SCHEMAS[kind], context=ctx)
+
+    def forget_counts(self) -> None:
+        """Zero what this process received and wrote (the per-file metadata counts), keeping what the drain
+        barrier checks (rows, episode events, seen batches, policy version)."""
+        for counter in (self.received, self.written, self.undecodable, self.rejected):
+            counter.clear()
+        self.latched = self.bytes_written = 0
 
     def counts(self) -> dict[str, Any]:
         return {
@@ -884,6 +911,12 @@ def file_name(run: str, index: int) -> str:
     return f"{run}_{index:03d}.mcap"
 
 
+def _file_index(run: str, path: Path) -> int:
+    """The index of a file named by file_name(run, ...), -1 for any other name."""
+    digits = path.name[len(run) + 1 : -len(".mcap")]
+    return int(digits) if path.name.startswith(f"{run}_") and digits.isdigit() else -1
+
+
 class Recording(Closing):
     """A run recorded into ``<out_dir>/<run>_000.mcap``, ``_001``, ...: a new file (with its own
     foxglove.Context) when the current one reaches ``max_file_bytes`` or ``max_file_episodes`` episode ends.
@@ -904,17 +937,50 @@ class Recording(Closing):
         self._unflushed = False
         self._since_size_check = 0
         self._chunk_start_bytes = 0
+        self.on_chunk_closed: Callable[[], None] | None = None
+        """Called on the writer's thread after each chunk went to disk (the recorder's Flusher)."""
         self.extra_metadata: dict[str, dict[str, str]] = {}
         """Further metadata records (name -> string map) written at the end of each file."""
         self.view = View(None, cfg.run, cfg)
+        self._index_base = 0
+        self.resumed: dict[str, int] = {}
+        """With ``cfg.resume``: files and bus messages read back from what was already in out_dir."""
+        if cfg.resume:
+            self._resume()
         self._open(0)
+
+    def _resume(self) -> None:
+        """Count what earlier recorders of this run wrote into out_dir (a SIGKILLed one's file up to its cut)
+        as if this recorder had written it, so that the drain barrier and the sims' checks see it on disk;
+        this recorder's files take the next indexes."""
+        from common import dataset
+
+        found = sorted(p for p in self.out_dir.glob(f"{self.cfg.run}_*.mcap") if _file_index(self.cfg.run, p) >= 0)
+        messages_read = 0
+        for path in found:
+            try:  # a killed recorder's file is read up to its cut (dataset.iter_bus warns)
+                for record in dataset.iter_bus([path]):
+                    self.view.handle(record.key, record.payload, record.recv_ns)
+                    messages_read += 1
+            except dataset.RecordingError as exc:  # killed before its first chunk: nothing of it counts
+                log.warning("resume: %s", exc)
+        if found:
+            self._index_base = max(_file_index(self.cfg.run, p) for p in found) + 1
+        self.view.forget_counts()
+        self.resumed = {"files": len(found), "messages": messages_read}
+        log.info(
+            "resuming run %s in %s: %d files, %d bus messages counted",
+            self.cfg.run,
+            self.out_dir,
+            *self.resumed.values(),
+        )
 
     def _open(self, index: int) -> None:
         from foxglove.mcap import MCAPCompression, MCAPWriteOptions
 
         import foxglove
 
-        path = self.out_dir / file_name(self.cfg.run, index)
+        path = self.out_dir / file_name(self.cfg.run, self._index_base + index)
         if index == 0 and self._first_path is not None:
             path = self._first_path
         if path.exists():
@@ -959,12 +1025,19 @@ class Recording(Closing):
         """Put what was written so far on disk (closes the open chunk): the drain barrier's last step."""
         self._close_chunk(time.monotonic())
 
+    @property
+    def unflushed(self) -> bool:
+        """Whether something written is not on disk yet (in the open chunk)."""
+        return self._unflushed
+
     def _close_chunk(self, now: float) -> None:
         self._writer.flush()
         self.view.latch_soon()
         self._chunk_start_bytes = self.view.bytes_written
         self._unflushed = False
         self._last_flush = now
+        if self.on_chunk_closed is not None:
+            self.on_chunk_closed()
 
     def _rotation_due(self) -> bool:
         cfg = self.cfg
@@ -981,7 +1054,7 @@ class Recording(Closing):
             "vlnav.recording",
             {
                 "run": self.cfg.run,
-                "file_index": str(len(self.files) - 1),
+                "file_index": str(self._index_base + len(self.files) - 1),
                 "counts_total": json.dumps(counts),
                 "config": json.dumps(asdict(self.cfg)),
             },

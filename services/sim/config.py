@@ -91,6 +91,16 @@ class SimConfig:
     episodes are on disk (the drain barrier, docs/protocol.md); 0 closes at once. Without it a worker that
     exits right after its last put can take samples still in its queues with it."""
 
+    record_check_s: float = 1.0
+    """While a recorder is in the run (and drain_s > 0), how often the worker asks the recorders which of
+    its batches and episode events are on disk. It keeps a copy of each until every live recorder has it,
+    and publishes again what a recorder that has caught up still lacks a second after it went out, so a
+    recorder killed and restarted with --resume loses nothing (docs/recording.md). 0 turns this off."""
+
+    retain_mb: float = 1024.0
+    """Most megabytes of such copies; beyond it the oldest go (counted as unretained): a recorder down for
+    longer than that many megabytes of this worker's batches takes is left without them."""
+
     def __post_init__(self) -> None:
         keys.chunk(self.run, "run")
         if self.worker_id:
@@ -129,8 +139,10 @@ class SimConfig:
             raise ValueError(
                 f"expert_mix mixes the expert into another driver's actions; the driver is {self.driver!r}"
             )
-        if not (isinstance(self.drain_s, (int, float)) and math.isfinite(self.drain_s) and self.drain_s >= 0):
-            raise ValueError(f"drain_s must be a number of seconds >= 0, got {self.drain_s!r}")
+        for name in ("drain_s", "record_check_s", "retain_mb"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
+                raise ValueError(f"{name} must be a number >= 0, got {value!r}")
         self.task()  # validates the overrides now, not at the first step
 
     @property

@@ -27,6 +27,7 @@ from common import bus, drain, keys
 from common.messages import ActBatch, EmbBatch, MessageError, decode
 from common.routing import EncoderHealth, pick_encoder
 from services.sim.config import MIX_ACTOR, SimConfig
+from services.sim.unrecorded import Unrecorded
 from services.sim.worker import Pending, Rejected, SimWorker
 
 logger = logging.getLogger(__name__)
@@ -36,6 +37,9 @@ POLL_WHILE_WAITING_S = 0.1
 
 REPROBE_S = 2.0
 """How often an encoder whose info query has not answered is asked again."""
+
+CHECK_TIMEOUT_S = 5.0
+"""A recorder answers a check at its next chunk close (at least every flush_interval_s, 2 s by default)."""
 
 
 def run(
@@ -57,6 +61,7 @@ def run(
             declared.enter_context(bus.Presence(session, cfg.run, "sim", cfg.ident, stats=stats))
             encoders = declared.enter_context(bus.LivenessWatch(session, cfg.run, "encoder"))
             drivers = declared.enter_context(bus.LivenessWatch(session, cfg.run, cfg.driver_kind))
+            recorders = declared.enter_context(bus.LivenessWatch(session, cfg.run, "recorder"))
             mail = declared.enter_context(
                 # Actions and embeddings in one queue, so one thread waits on both.
                 bus.Inbox(session, reply_keys(cfg))
@@ -74,9 +79,10 @@ def run(
                 cfg.splits,
             )
             if wait_for_services(session, cfg, stop):
-                loop = BatchLoop(cfg, worker, session, mail, encoders, drivers, events, stop, health)
+                loop = BatchLoop(cfg, worker, session, mail, encoders, drivers, events, stop, health, recorders)
                 loop.run()
                 if cfg.drain_s > 0 and loop.ended:
+                    loop.settle_recorded(time.monotonic() + cfg.drain_s)
                     confirm_recorded(session, cfg, loop.ended)
     finally:
         worker.close()
@@ -154,6 +160,7 @@ class BatchLoop:
         events: zenoh.Publisher,
         stop: threading.Event,
         health: EncoderHealth | None = None,
+        recorders: bus.LivenessWatch | None = None,
     ) -> None:
         self.cfg, self.worker, self.session, self.mail = cfg, worker, session, mail
         self.health = health if health is not None else EncoderHealth(retry_after_s=max(2 * cfg.resend_after_s, 10.0))
@@ -170,11 +177,21 @@ class BatchLoop:
         """Reply key -> what it carries: the driver's actions, embeddings, the expert's actions to mix in."""
         self.ended: list[tuple[str, int, int]] = []
         """(worker, episode, steps) of every episode this loop ended: what the drain barrier asks for."""
+        self.recorders = recorders
+        self.unrecorded = (
+            Unrecorded(cfg.ident, drain.streams_of(cfg.driver, cfg.waits_for_emb), int(cfg.retain_mb * 2**20))
+            if recorders is not None and cfg.drain_s > 0 and cfg.record_check_s > 0
+            else None
+        )
+        """Copies of what no recorder confirmed on disk yet; kept once a recorder has been seen in the run."""
+        self._keeping = False
+        self._next_check = 0.0
 
     # ------------------------------------------------------------------ main loop
     def run(self) -> None:
+        self._watch_recorders()
         for event in self.worker.start():
-            self.events.put(event.encode())
+            self._put_event(event)
         for group in range(len(self.worker.groups)):
             self._open(group)
         next_stats = time.monotonic() + self.cfg.stats_every_s
@@ -188,12 +205,17 @@ class BatchLoop:
                     # With several groups in flight replies never stop coming: look at stop in between.
                     item = None if self.stop.is_set() else self.mail.get_nowait()
                 self._resend_late()
+                self._check_recorded()
                 if time.monotonic() >= next_stats:
                     next_stats = time.monotonic() + self.cfg.stats_every_s
                     logger.info("sim worker %s: %s", self.cfg.ident, self.worker.stats())
         finally:
-            for pub in self.publishers.values():
-                pub.undeclare()
+            self._undeclare_publishers()
+
+    def _undeclare_publishers(self) -> None:
+        for pub in self.publishers.values():
+            pub.undeclare()
+        self.publishers.clear()
 
     def _open(self, group: int) -> None:
         """Publish the next batch of ``group``, unless the worker is done or at its batch limit."""
@@ -253,7 +275,7 @@ class BatchLoop:
         if pending.complete(self.cfg.waits_for_emb, self.cfg.mixes):
             del self.pending[pending.seq]
             for event in self.worker.apply(pending):
-                self.events.put(event.encode())
+                self._put_event(event)
                 if event.event == "end":
                     self.ended.append((event.worker, event.episode, event.steps))
             self._open(pending.group)
@@ -307,6 +329,9 @@ class BatchLoop:
         pub.put(pending.payload)
         pending.route, pending.sent_at = route, time.monotonic()
         pending.sends += 1
+        if pending.sends == 1 and self._keeping:
+            assert self.unrecorded is not None
+            self.unrecorded.add_batch(pending.seq, pending.payload)
         if route != keys.NO_ROUTE:
             pending.tried.append(route)
 
@@ -376,6 +401,73 @@ class BatchLoop:
     def _resend(self, pending: Pending, why: str) -> None:
         self._count("resends", "re-publishing seq %d (%s)", pending.seq, why)
         self._send(pending)
+
+    # ------------------------------------------------------------------ what the recorders have
+    def _put_event(self, event: Any) -> None:
+        payload = event.encode()
+        self.events.put(payload)
+        if self._keeping:
+            assert self.unrecorded is not None
+            self.unrecorded.add_event(event.episode, event.event, payload)
+
+    def _watch_recorders(self) -> None:
+        """Keep copies from the first time a recorder is live (a run without one keeps none)."""
+        if self.unrecorded is not None and not self._keeping and self.recorders is not None:
+            self._keeping = bool(self.recorders.ids())
+
+    def _check_recorded(self) -> None:
+        """Apply the recorders' latest answer and ask again every record_check_s (services/sim/unrecorded.py)."""
+        u = self.unrecorded
+        if u is None:
+            return
+        self._watch_recorders()
+        replayed = u.settle(self._republish, self._republish_event)
+        if replayed:
+            self.counters["replays"] += replayed
+            logger.info(
+                "sim worker %s: published %d batches/events again for a recorder that lacked them",
+                self.cfg.ident,
+                replayed,
+            )
+        self.counters["unretained"] = u.dropped
+        now = time.monotonic()
+        if self._keeping and now >= self._next_check:
+            self._next_check = now + self.cfg.record_check_s
+            u.ask(self.session, self.cfg.run, CHECK_TIMEOUT_S)
+
+    def _republish(self, seq: int, payload: bytes) -> None:
+        """A copy for the recorders goes the way of any batch: to a live encoder (which encodes it again;
+        the actors answer it again), or to nobody in state mode."""
+        route = keys.NO_ROUTE
+        if self.cfg.obs_mode != "state":
+            route = pick_encoder(self.cfg.worker_index, self.encoders.ids(), [], self.health) or keys.NO_ROUTE
+        pub = self.publishers.get(route)
+        if pub is None:
+            pub = self.publishers[route] = bus.declare_publisher(
+                self.session, keys.obs(self.cfg.run, self.cfg.ident, route)
+            )
+        pub.put(payload)
+
+    def _republish_event(self, _key: tuple[int, str], payload: bytes) -> None:
+        self.events.put(payload)
+
+    def settle_recorded(self, deadline: float) -> None:
+        """After the last batch: check and publish again until every copy is confirmed on disk or
+        ``deadline`` (the drain barrier that follows then says what is missing)."""
+        u = self.unrecorded
+        while u is not None and len(u) and time.monotonic() < deadline and not self.stop.is_set():
+            if self.recorders is not None and self.recorders.ids():
+                u.ask(self.session, self.cfg.run, CHECK_TIMEOUT_S)
+            u.wait(min(CHECK_TIMEOUT_S + drain.REPLY_SLACK_S, max(deadline - time.monotonic(), 0.0)))
+            replayed = u.settle(self._republish, self._republish_event)
+            self.counters["replays"] += replayed
+            if len(u) and not replayed:
+                self.stop.wait(min(self.cfg.record_check_s, 0.2))
+        self._undeclare_publishers()
+        if u is not None and len(u):
+            logger.warning(
+                "sim worker %s: %d batches/events still not confirmed on disk by every recorder", self.cfg.ident, len(u)
+            )
 
     def _wait_s(self) -> float:
         """How long the loop may sleep on the mailbox: until the earliest resend, bounded while waiting."""

@@ -38,9 +38,13 @@ COUNTERS = (
     "stale_act",
     "stale_emb",
     "expert_rows",
+    "replays",
+    "unretained",
 )
 """A sim worker's counters, present from the start (zeros included) in its info reply: published batches,
-env steps and ended episodes; re-published batches; encoders demoted for a missed deadline; replies refused
+env steps and ended episodes; re-published batches; batches and episode events published again for a
+recorder that lacked them, and copies dropped over ``retain_mb`` (services/sim/unrecorded.py); encoders
+demoted for a missed deadline; replies refused
 (``bad_*``: malformed, contradicting their key, for a seq never published, wrong rows or actor), replies
 that came again for a batch already answered (``stale_*``), and rows stepped with the expert's action
 instead of the driver's (``expert_mix``)."""

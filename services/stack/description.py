@@ -461,7 +461,8 @@ def cluster(s: ClusterSettings = ClusterSettings(), replica: int = 0, boot: str 
             "encoder",
         ),
         expert(s.run, s.expert_policy, name="expert", ident=f"expert{replica}"),
-        recorder(s.run, f"{runs}/demos", name="recorder"),
+        # restart: on-failure brings a crashed recorder back: --resume continues in its folder.
+        recorder(s.run, f"{runs}/demos", name="recorder", resume=True),
         Service("sim", stage_sim(f"sim{replica}-{boot}", "expert", s.train_episodes, s.train_seed, s.sims), "sim"),
         Service("collect", collector("expert", s.train_episodes, s.train_seed, "collect.json")),
         # The prompt style is the recording's (VLNAV_SIM_TASK may make it color-only): read from the data.

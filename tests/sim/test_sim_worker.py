@@ -95,7 +95,7 @@ def test_config_errors_quote_the_value():
         SimConfig(obs_mode="video")
     with pytest.raises(ValueError, match="unknown Task fields"):
         SimConfig(task_overrides=(("colour", 1),))
-    with pytest.raises(ValueError, match="drain_s must be a number of seconds >= 0, got -1"):
+    with pytest.raises(ValueError, match="drain_s must be a number >= 0, got -1"):
         SimConfig(drain_s=-1)
 
 
