@@ -7,10 +7,12 @@ the commands, which keeps `vlnav --help` and `vlnav status` fast.
 
 from __future__ import annotations
 
+import faulthandler
 import functools
 import importlib
 import logging
 import os
+import signal
 import sys
 from typing import Annotated, Any
 
@@ -133,4 +135,7 @@ def die_with_parent() -> None:
 
 def main() -> None:
     die_with_parent()
+    # A launcher that is about to SIGKILL a child that ignored SIGTERM sends SIGUSR1 first: every thread's
+    # Python stack goes to the child's log, which says what held it (services/stack/launcher.py).
+    faulthandler.register(signal.SIGUSR1, all_threads=True)
     app()

@@ -323,8 +323,18 @@ class Launcher:
             try:
                 codes[child.name] = child.proc.wait(timeout=max(0.0, deadline - time.monotonic()))
             except subprocess.TimeoutExpired:
-                log.warning("%s (pid %d) ignored SIGTERM for %.0f s: killing it", child.name, child.proc.pid, timeout)
+                log.warning(
+                    "%s (pid %d) ignored SIGTERM for %.0f s: killing it; its threads: %s (Python stacks in %s)",
+                    child.name,
+                    child.proc.pid,
+                    timeout,
+                    threads_of(child.proc.pid),
+                    child.log_path,
+                )
                 with contextlib.suppress(ProcessLookupError):
+                    if child.argv[1 : 1 + len(CLI_ENTRY)] == list(CLI_ENTRY):  # vlnav's faulthandler (services/cli.py)
+                        child.proc.send_signal(signal.SIGUSR1)  # dumps every thread's stack into its log
+                        time.sleep(0.3)
                     child.proc.kill()
                 codes[child.name] = child.proc.wait()
             self._reap(child)
@@ -359,3 +369,15 @@ def hub_session() -> Iterator[tuple[object, str]]:
     hub = bus.free_tcp_endpoint()
     with bus.open_session(bus.embedded_config(hub, listen_hub=True)) as session:
         yield session, hub
+
+
+def threads_of(pid: int) -> str:
+    """``name:state`` of each thread of a process, from /proc (what a hung child is still running)."""
+    out = []
+    with contextlib.suppress(OSError):
+        for tid in sorted(os.listdir(f"/proc/{pid}/task"), key=int):
+            with contextlib.suppress(OSError):
+                stat = open(f"/proc/{pid}/task/{tid}/stat").read()
+                name, state = stat[stat.index("(") + 1 : stat.rindex(")")], stat[stat.rindex(")") + 2]
+                out.append(f"{name}:{state}")
+    return ", ".join(out) or "unknown"

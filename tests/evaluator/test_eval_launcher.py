@@ -99,3 +99,25 @@ def test_children_end_when_their_launcher_is_killed(tmp_path):
             pytest.fail("the launcher's child outlived it (no PR_SET_PDEATHSIG?)")
     finally:
         parent.kill()
+
+
+def test_a_vlnav_child_dumps_its_stacks_on_sigusr1_and_keeps_running(tmp_path):
+    """What the launcher sends a vlnav child that ignored SIGTERM, just before SIGKILL: its log then says which
+    threads held it."""
+    import os
+    import signal
+
+    from services.stack.launcher import threads_of, vlnav_argv
+
+    with Launcher(tmp_path, None) as launcher:
+        child = launcher.start("router", vlnav_argv("router", "--listen", "tcp/127.0.0.1:0"), bus_args=False)
+        time.sleep(3)  # past its imports: the handler is registered in main()
+        threads = threads_of(child.proc.pid)
+        assert threads != "unknown" and all(":" in t for t in threads.split(", ")), threads
+        os.kill(child.proc.pid, signal.SIGUSR1)
+        time.sleep(1)
+        assert child.alive()
+        assert launcher.stop() == {"router": 0}
+    log = (tmp_path / "router.log").read_text()
+    assert "Current thread" in log or "Thread 0x" in log, log[-2000:]
+    assert 'File "' in log
