@@ -280,6 +280,37 @@ class PipelineBench(BenchOutput):
 
 
 @dataclass(frozen=True)
+class DaggerBench(BenchOutput):
+    """Env steps/s of a DAgger iteration's collection (the student driving, the expert labelling every batch and
+    mixed in at --beta, the recorder writing) against plain expert-driven collection, phases alternated."""
+
+    episodes: int = 8
+    """Episodes per phase (the same seeds in every phase)."""
+    num_workers: int = field(default=2, metadata=opt(aliases=("--workers",)))
+    """Sim workers per phase."""
+    model: str = "tiny-siglip"
+    """Encoder model (tiny-siglip offline)."""
+    profile: str = field(default="paper", metadata=opt(aliases=("--task-profile",), choices=tuple(sorted(PROFILES))))
+    """Task profile."""
+    expert_policy: str = field(default="pursuit", metadata=opt(choices=("ppo", "pursuit")))
+    """The expert that drives (expert phases) and labels (DAgger phases)."""
+    beta: float = 0.5
+    """Probability that a DAgger step applies the expert's action (the student's is a random-weight BC policy:
+    its cost does not depend on what it learned)."""
+    rounds: int = 2
+    """DAgger phases, each between two expert phases (its baseline is their mean)."""
+    log_dir: Path | None = None
+    """The stages' run directory (logs, configs, recordings; default: a temp dir)."""
+
+    def __post_init__(self) -> None:
+        _check(self, positive=("episodes", "num_workers", "rounds"))
+        if not 0.0 <= self.beta <= 1.0:
+            raise ValueError(f"beta must be in [0, 1], got {self.beta!r}")
+        if self.profile not in PROFILES:
+            raise ValueError(f"profile must be one of {sorted(PROFILES)}, got {self.profile!r}")
+
+
+@dataclass(frozen=True)
 class SuiteBench:
     """Run every benchmark with short settings; one JSON and one Markdown table."""
 

@@ -21,6 +21,7 @@ from typing import Any
 
 from common.machine import machine
 from services.bench.config import (
+    DaggerBench,
     EncoderBench,
     ExpertBench,
     LearnerBench,
@@ -40,6 +41,7 @@ MODULES: dict[type, str] = {
     TransportBench: "services.bench.transport",
     PipelineBench: "services.bench.pipeline",
     RoutingBench: "services.bench.routing",
+    DaggerBench: "services.bench.dagger",
 }
 """Config class -> the module that measures it."""
 
@@ -54,6 +56,7 @@ SUITE: dict[str, Any] = {
     "transport": TransportBench(n=200),
     "pipeline": PipelineBench(workers=(1, 2), num_envs=32, seconds=5.0, warmup_s=3.0),
     "routing": RoutingBench(num_envs=4, image_px=64, seconds=6.0, rounds=1),
+    "dagger": DaggerBench(episodes=4, rounds=1),
 }
 """`vlnav bench <name>` -> the short settings `vlnav bench` runs it with, in this order."""
 
