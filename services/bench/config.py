@@ -284,8 +284,9 @@ class DaggerBench(BenchOutput):
     """Env steps/s of a DAgger iteration's collection (the student driving, the expert labelling every batch and
     mixed in at --beta, the recorder writing) against plain expert-driven collection, phases alternated."""
 
-    episodes: int = 8
-    """Episodes per phase (the same seeds in every phase)."""
+    episodes: int = 16
+    """Episodes per phase (the same seeds in every phase; 8 made expert phases of about 5 s, too short to
+    time on a shared machine)."""
     num_workers: int = field(default=2, metadata=opt(aliases=("--workers",)))
     """Sim workers per phase."""
     model: str = "tiny-siglip"
@@ -297,7 +298,7 @@ class DaggerBench(BenchOutput):
     beta: float = 0.5
     """Probability that a DAgger step applies the expert's action (the student's is a random-weight BC policy:
     its cost does not depend on what it learned)."""
-    rounds: int = 2
+    rounds: int = 3
     """DAgger phases, each between two expert phases (its baseline is their mean)."""
     log_dir: Path | None = None
     """The stages' run directory (logs, configs, recordings; default: a temp dir)."""
