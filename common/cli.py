@@ -192,12 +192,17 @@ def paths_in(cfg: Any, inputs: str, missing: str) -> None:
         raise ValueError(missing)
 
 
+def config_json(cfg: Any) -> str:
+    """A resolved config as the JSON text ``save_config`` writes (its class beside its fields)."""
+    kind = f"{type(cfg).__module__}.{type(cfg).__qualname__}"
+    return json.dumps({"config": kind, "fields": to_dict(cfg)}, indent=2) + "\n"
+
+
 def save_config(cfg: Any, path: str | Path) -> Path:
     """Write a resolved config (with its class, so a reader knows what it is) as JSON."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    kind = f"{type(cfg).__module__}.{type(cfg).__qualname__}"
-    path.write_text(json.dumps({"config": kind, "fields": to_dict(cfg)}, indent=2) + "\n")
+    path.write_text(config_json(cfg))
     return path
 
 

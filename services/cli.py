@@ -78,6 +78,10 @@ GROUPS: dict[str, typer.Typer] = {
     "export": typer.Typer(
         help="Recordings as data sets other tools read (npz for learner train).", no_args_is_help=True
     ),
+    "k8s": typer.Typer(
+        help="The cluster on Kubernetes: manifests from the stack description (docs/deployment.md).",
+        no_args_is_help=True,
+    ),
     # `vlnav encoder` runs the service (the group's callback, with all its options); `vlnav encoder pretrain` is
     # a subcommand.
     "encoder": typer.Typer(),
