@@ -60,28 +60,19 @@ def _root(
     """vlnav: how far can frozen vision-language embeddings drive a robot?"""
 
 
+def _group(help_text: str) -> typer.Typer:
+    """A command group that shows its help when called alone."""
+    return typer.Typer(help=help_text, no_args_is_help=True)
+
+
 GROUPS: dict[str, typer.Typer] = {
     "bench": bench_app,
-    "expert": typer.Typer(
-        help="The privileged expert: PPO on state, an analytic pursuit expert, the expert actor.", no_args_is_help=True
-    ),
-    "learner": typer.Typer(
-        help="Behaviour cloning: offline from recordings (train) or online from the bus (serve).", no_args_is_help=True
-    ),
-    "tls": typer.Typer(
-        help="TLS and passwords for a cluster: a throw-away CA, zenoh configs, credentials (docs/deployment.md).",
-        no_args_is_help=True,
-    ),
-    "probe": typer.Typer(
-        help="Probes of what an encoder's embeddings hold (the paper's Table 1).", no_args_is_help=True
-    ),
-    "export": typer.Typer(
-        help="Recordings as data sets other tools read (npz for learner train).", no_args_is_help=True
-    ),
-    "k8s": typer.Typer(
-        help="The cluster on Kubernetes: manifests from the stack description (docs/deployment.md).",
-        no_args_is_help=True,
-    ),
+    "expert": _group("The privileged expert: PPO on state, an analytic pursuit expert, the expert actor."),
+    "learner": _group("Behaviour cloning: offline from recordings (train) or online from the bus (serve)."),
+    "tls": _group("TLS and passwords for a cluster: a throw-away CA, zenoh configs, credentials (docs/deployment.md)."),
+    "probe": _group("Probes of what an encoder's embeddings hold (the paper's Table 1)."),
+    "export": _group("Recordings as data sets other tools read (npz for learner train)."),
+    "k8s": _group("The cluster on Kubernetes: manifests from the stack description (docs/deployment.md)."),
     # `vlnav encoder` runs the service (the group's callback, with all its options); `vlnav encoder pretrain` is
     # a subcommand.
     "encoder": typer.Typer(),
