@@ -37,12 +37,17 @@ def _steady_rate(log_dir: Path, workers: list[Any]) -> float:
 
 
 def run(cfg: DaggerBench) -> dict[str, Any]:
+    if cfg.log_dir is not None:
+        return _measure(cfg, Path(cfg.log_dir))
+    with tempfile.TemporaryDirectory(prefix="vlnav-bench-dagger-") as scratch:  # recordings of every phase
+        return _measure(cfg, Path(scratch) / "run")
+
+
+def _measure(cfg: DaggerBench, out: Path) -> dict[str, Any]:
     from services.stack import description
     from services.stack.config import PipelineConfig
     from services.stack.pipeline import Pipeline
 
-    scratch = tempfile.TemporaryDirectory(prefix="vlnav-bench-dagger-") if cfg.log_dir is None else None
-    out = Path(cfg.log_dir) if cfg.log_dir is not None else Path(scratch.name) / "run"  # type: ignore[union-attr]
     pcfg = PipelineConfig(
         out=out,
         model=cfg.model,
@@ -96,8 +101,6 @@ def run(cfg: DaggerBench) -> dict[str, Any]:
                 }
             )
     ratios = [d / suite.around(expert_rates, i) for i, d in enumerate(dagger_rates)]
-    if scratch is not None:
-        scratch.cleanup()
     return {
         "name": "dagger",
         "model": cfg.model,

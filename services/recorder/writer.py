@@ -380,7 +380,9 @@ class View:
                 if track.image_size != size:
                     track.image_size = size
                     self._log_calibration(track, t)
-                if self.cfg.images == "raw":
+                if self._ctx is None:  # counting only (a resumed recording): no copy, no PNG to throw away
+                    pass
+                elif self.cfg.images == "raw":
                     msg = RawImage(
                         timestamp=ts,
                         frame_id=f"{name}/camera",

@@ -321,12 +321,7 @@ class BatchLoop:
         if "no_encoder" in self._said:
             self._said.discard("no_encoder")
             logger.info("encoder %s is alive: routing batches to it", route)
-        pub = self.publishers.get(route)
-        if pub is None:
-            pub = self.publishers[route] = bus.declare_publisher(
-                self.session, keys.obs(self.cfg.run, self.cfg.ident, route)
-            )
-        pub.put(pending.payload)
+        self._publisher(route).put(pending.payload)
         pending.route, pending.sent_at = route, time.monotonic()
         pending.sends += 1
         if pending.sends == 1 and self._keeping:
@@ -412,7 +407,8 @@ class BatchLoop:
 
     def _watch_recorders(self) -> None:
         """Keep copies from the first time a recorder is live (a run without one keeps none)."""
-        if self.unrecorded is not None and not self._keeping and self.recorders is not None:
+        if self.unrecorded is not None and not self._keeping:
+            assert self.recorders is not None  # an Unrecorded is only made with a recorder watch
             self._keeping = bool(self.recorders.ids())
 
     def _check_recorded(self) -> None:
@@ -441,12 +437,16 @@ class BatchLoop:
         route = keys.NO_ROUTE
         if self.cfg.obs_mode != "state":
             route = pick_encoder(self.cfg.worker_index, self.encoders.ids(), [], self.health) or keys.NO_ROUTE
+        self._publisher(route).put(payload)
+
+    def _publisher(self, route: str) -> zenoh.Publisher:
+        """The publisher of this worker's observation batches routed to ``route`` (declared once)."""
         pub = self.publishers.get(route)
         if pub is None:
             pub = self.publishers[route] = bus.declare_publisher(
                 self.session, keys.obs(self.cfg.run, self.cfg.ident, route)
             )
-        pub.put(payload)
+        return pub
 
     def _republish_event(self, _key: tuple[int, str], payload: bytes) -> None:
         self.events.put(payload)

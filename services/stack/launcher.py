@@ -377,7 +377,7 @@ def threads_of(pid: int) -> str:
     with contextlib.suppress(OSError):
         for tid in sorted(os.listdir(f"/proc/{pid}/task"), key=int):
             with contextlib.suppress(OSError):
-                stat = open(f"/proc/{pid}/task/{tid}/stat").read()
+                stat = Path(f"/proc/{pid}/task/{tid}/stat").read_text()
                 name, state = stat[stat.index("(") + 1 : stat.rindex(")")], stat[stat.rindex(")") + 2]
                 out.append(f"{name}:{state}")
     return ", ".join(out) or "unknown"
