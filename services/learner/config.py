@@ -245,6 +245,14 @@ class LearnerConfig(PolicyTraining):
     """Stop when no new sample has arrived for this long, counted from the first sample (0: never)."""
     out: Path | None = None
     """Also save the final policy as a checkpoint directory here."""
+    init_checkpoint: Path | None = None
+    """Start from this checkpoint's policy (weights, standardiser, architecture, encoder and task facts)
+    instead of random weights; the stream must fit it (online DAgger: the previous iteration's student)."""
+    prefill: tuple[Path, ...] = ()
+    """MCAP recordings or .npz files, or directories of them (repeatable), whose (embedding, expert action)
+    rows fill the buffer before the learner joins the bus (online DAgger: every label so far). Rows from
+    here count toward the training budget only without --init-checkpoint (a policy started from a checkpoint
+    has learnt them already)."""
     inbox_size: int = 1024
     """Bounded subscriber queues: a full queue slows the must-arrive publishers instead of losing data."""
     join: JoinConfig = field(default_factory=JoinConfig, metadata=opt(cli=False))
@@ -272,6 +280,9 @@ class LearnerConfig(PolicyTraining):
             raise ValueError(f"min_samples ({self.min_samples}) exceeds buffer_rows ({self.buffer_rows})")
         if self.out is not None:
             object.__setattr__(self, "out", Path(self.out))
+        if self.init_checkpoint is not None:
+            object.__setattr__(self, "init_checkpoint", Path(self.init_checkpoint))
+        object.__setattr__(self, "prefill", tuple(Path(p) for p in self.prefill))
 
 
 @dataclass(frozen=True)

@@ -103,6 +103,13 @@ class OnlineTrainer:
         self.last_val_loss: float | None = None
         self.rejected_rows = 0
         self.rows_received = 0
+        """Rows taken from the stream (the bus), not counting prefilled ones."""
+        self.prefilled_rows = 0
+        self.initialised_from: str | None = None
+        """The checkpoint the policy started from (``initialise``), None for random weights."""
+        self._init_meta: dict = {}
+        self._budget_rows = 0
+        """Training rows that give budget: streamed ones, and prefilled ones unless initialised."""
         self._device = torch.device(cfg.device)
         self._rng = np.random.default_rng(cfg.seed)
         self._optimizer: torch.optim.Optimizer | None = None
@@ -111,6 +118,43 @@ class OnlineTrainer:
         self._policy_lag_ms: list[float] = []
         self._step_time_s = 0.0
         self.t_last_sample = time.monotonic()
+
+    # --- start ------------------------------------------------------------------------------------
+
+    def initialise(self, model: BCPolicy, meta: dict, source: str) -> None:
+        """Start from a trained policy (a checkpoint's ``load_checkpoint``): its weights, standardiser and
+        architecture, and its encoder, kind and size, which every streamed batch must then match.
+
+        Raises:
+            ValueError: the policy has memory (context > 1; the online learner keeps one embedding per row).
+        """
+        if model.context != 1:
+            raise ValueError(f"{source}: a policy with context {model.context}; the online learner trains context 1")
+        if self.model is not None:
+            raise RuntimeError("initialise before any data")
+        self._start(meta["encoder_model_id"], meta["embedding_kind"], model.in_dim, model=model)
+        self.initialised_from = source
+        self._init_meta = {k: meta[k] for k in ("instruction_update",) if meta.get(k) is not None}
+
+    def prefill(self, x: np.ndarray, y: np.ndarray, episodes: np.ndarray, model_id: str, kind: str) -> int:
+        """Put recorded (embedding, expert action) rows into the buffers before the stream starts; they count
+        toward the training budget only when the policy was not initialised from a checkpoint. Returns rows.
+
+        Raises:
+            ValueError: the rows come from another encoder, kind or size than the policy's.
+        """
+        if self.model is None:
+            self._start(model_id, kind, x.shape[1])
+        if (model_id, kind, x.shape[1]) != (self.model_id, self.embedding_kind, self.dim):
+            raise ValueError(
+                f"prefill rows of {model_id}/{kind} dim {x.shape[1]}: this learner trains on "
+                f"{self.model_id}/{self.embedding_kind} dim {self.dim}"
+            )
+        train_rows = self._put(np.asarray(x, np.float32), np.asarray(y, np.float32), np.asarray(episodes, np.int64), 0)
+        self.prefilled_rows += len(x)
+        if self.initialised_from is None:
+            self._budget_rows += train_rows
+        return len(x)
 
     # --- data ------------------------------------------------------------------------------------
 
@@ -136,26 +180,34 @@ class OnlineTrainer:
                 )
             self.rejected_rows += n
             return 0
-        is_val = self._is_val(batch.episodes)
-        for buf, rows in ((self.train_buf, ~is_val), (self.val_buf, is_val)):
-            if rows.any():
-                buf.add(batch.emb[rows], batch.actions[rows], batch.episodes[rows], batch.t_ready_ns)
+        self._budget_rows += self._put(batch.emb, batch.actions, batch.episodes, batch.t_ready_ns)
         self.rows_received += n
         self.t_last_sample = time.monotonic()
         now_ns = time.time_ns() if t_now_ns is None else t_now_ns
         _keep(self._join_lag_ms, (now_ns - batch.t_ready_ns) / 1e6)
         return n
 
+    def _put(self, x: np.ndarray, y: np.ndarray, episodes: np.ndarray, t_ready_ns: int) -> int:
+        """Rows into the training and validation rings; returns the training rows."""
+        is_val = self._is_val(episodes)
+        for buf, rows in ((self.train_buf, ~is_val), (self.val_buf, is_val)):
+            if rows.any():
+                buf.add(x[rows], y[rows], episodes[rows], t_ready_ns)
+        return int(np.count_nonzero(~is_val))
+
     def _is_val(self, episodes: np.ndarray) -> np.ndarray:
         if self.cfg.val_every_n_episodes == 0:
             return np.zeros(len(episodes), bool)
         return episodes % self.cfg.val_every_n_episodes == 0
 
-    def _start(self, model_id: str, kind: str, dim: int) -> None:
+    def _start(self, model_id: str, kind: str, dim: int, model: BCPolicy | None = None) -> None:
         self.model_id, self.embedding_kind, self.dim = model_id, kind, dim
-        with torch.random.fork_rng(devices=[]):
-            torch.manual_seed(self.cfg.seed)
-            self.model = BCPolicy(dim, self.cfg.hidden_sizes, ACTION_DIM, standardize=self.cfg.standardize)
+        if model is not None:
+            self.model = model
+        else:
+            with torch.random.fork_rng(devices=[]):
+                torch.manual_seed(self.cfg.seed)
+                self.model = BCPolicy(dim, self.cfg.hidden_sizes, ACTION_DIM, standardize=self.cfg.standardize)
         self.model.to(self._device)
         self._optimizer = torch.optim.Adam(self.model.parameters(), lr=self.cfg.lr)
         self.train_buf = RingBuffer(self.cfg.buffer_rows, dim)
@@ -170,13 +222,18 @@ class OnlineTrainer:
             return False
         if self.cfg.max_steps and self.steps >= self.cfg.max_steps:
             return False
+        budget = self.steps_budget()
+        return budget is None or self.steps < budget
+
+    def steps_budget(self) -> int | None:
+        """Optimiser steps the rows so far allow (``steps_per_sample``); None: unlimited."""
         if self.cfg.steps_per_sample == 0:
-            return True
-        return self.steps < self.cfg.steps_per_sample * self.train_buf.added / self.cfg.batch_size
+            return None
+        return math.ceil(self.cfg.steps_per_sample * self._budget_rows / self.cfg.batch_size)
 
     def step(self) -> float:
         """One Adam step on a uniform minibatch of the training buffer; returns its loss."""
-        if self.steps == 0 and self.cfg.standardize:
+        if self.steps == 0 and self.cfg.standardize and self.initialised_from is None:
             self.model.fit_standardizer(self.train_buf.x[: self.train_buf.size])
         t0 = time.perf_counter()
         for group in self._optimizer.param_groups:
@@ -228,25 +285,28 @@ class OnlineTrainer:
         """
         if self.model is None:
             raise RuntimeError("no data yet: nothing to snapshot")
-        if self.cfg.standardize and self.train_buf.size:
+        if self.model.standardize and self.train_buf.size:
             self.model.refit_standardizer(self.train_buf.x[: self.train_buf.size])
         self.last_val_loss = self.val_loss()
         self.version += 1
-        policy = BCPolicy(self.dim, self.cfg.hidden_sizes, ACTION_DIM, standardize=self.cfg.standardize)
+        policy = BCPolicy(self.dim, self.model.hidden_sizes, ACTION_DIM, standardize=self.model.standardize)
         policy.load_state_dict({k: v.detach().to("cpu") for k, v in self.model.state_dict().items()})
         policy.eval()
-        if self.train_buf.size and not final:
+        if self.train_buf.newest_ready_ns() and not final:  # prefilled rows carry no ready time
             _keep(self._policy_lag_ms, (time.time_ns() - self.train_buf.newest_ready_ns()) / 1e6)
         meta = {
             "encoder_model_id": self.model_id,
             "embedding_kind": self.embedding_kind,
             "task_profile": self.cfg.profile,
             "prompt_style": self.cfg.prompt_style,
+            **self._init_meta,
             "vlnav_version": __version__,
             "policy_version": self.version,
             "training_data": {
                 "source": f"online:{self.cfg.run}",
                 "rows_received": self.rows_received,
+                "prefilled_rows": self.prefilled_rows,
+                "initialised_from": self.initialised_from,
                 "train_rows_in_buffer": self.train_buf.size,
                 "val_rows_in_buffer": self.val_buf.size,
                 "steps": self.steps,
@@ -265,6 +325,8 @@ class OnlineTrainer:
             "steps": self.steps,
             "policy_version": self.version,
             "rows_received": self.rows_received,
+            "prefilled_rows": self.prefilled_rows,
+            "steps_budget": self.steps_budget(),
             "rejected_rows": self.rejected_rows,
             "train_rows": 0 if self.train_buf is None else self.train_buf.size,
             "val_rows": 0 if self.val_buf is None else self.val_buf.size,

@@ -50,6 +50,7 @@ def run(cfg: LearnerConfig, bus_cfg: bus.BusConfig, stop: threading.Event) -> Le
     cfg.apply_threads()
     warm_up()  # before the token appears: a stop signal then never waits for torch's first-use imports
     trainer = OnlineTrainer(cfg)
+    seed_trainer(cfg, trainer)  # before the token too: whoever waits for the learner gets it seeded
     joiner = StreamJoiner(cfg.join)
     latest = _Latest()
     published: list[int] = []
@@ -86,7 +87,10 @@ def run(cfg: LearnerConfig, bus_cfg: bus.BusConfig, stop: threading.Event) -> Le
                 ):
                     logger.info("no new samples for %.1f s: stopping", cfg.idle_exit_s)
                     break
-            if not trainer.steps:
+            if not trainer.steps and trainer.initialised_from is not None and latest.policy is None:
+                # No new data trained on: the policy it started from is still its policy.
+                _publish(node, cfg, trainer, latest, published, final=True)
+            elif not trainer.steps:
                 logger.warning(
                     "stopping before any training step (%d samples, %d needed): nothing to publish",
                     trainer.rows_received,
@@ -104,6 +108,35 @@ def run(cfg: LearnerConfig, bus_cfg: bus.BusConfig, stop: threading.Event) -> Le
     logger.info("learner done: %s", {k: v for k, v in stats.items() if k != "join"})
     logger.info("join counters: %s", joiner.counters)
     return LearnerResult(stats=stats, join=dict(joiner.counters), published_versions=published)
+
+
+def seed_trainer(cfg: LearnerConfig, trainer: OnlineTrainer) -> None:
+    """Start from ``cfg.init_checkpoint`` and fill the buffer from ``cfg.prefill`` (the dataset reader of
+    `vlnav learner train`: every expert label of the recordings).
+
+    Raises:
+        CheckpointError: the checkpoint cannot be read, or its architecture is not the online learner's.
+        DataError: the prefill data cannot be read, or does not fit the checkpoint.
+    """
+    from services.learner import data as data_mod
+    from services.learner.checkpoint import CheckpointError, load_checkpoint
+
+    if cfg.init_checkpoint is not None:
+        model, meta = load_checkpoint(cfg.init_checkpoint)
+        try:
+            trainer.initialise(model, meta, str(cfg.init_checkpoint))
+        except ValueError as exc:
+            raise CheckpointError(str(exc)) from None
+        logger.info("starting from %s (policy v%d)", cfg.init_checkpoint, meta["policy_version"])
+    if cfg.prefill:
+        ds = data_mod.load(list(cfg.prefill), actor=cfg.expert_actor)
+        if not ds.model:
+            raise data_mod.DataError(f"the prefill data does not name its encoder: {ds.files}")
+        try:
+            n = trainer.prefill(ds.X, ds.Y, ds.episodes, ds.model, ds.embedding_kind or "joint")
+        except ValueError as exc:
+            raise data_mod.DataError(str(exc)) from None
+        logger.info("buffer prefilled with %d rows from %d files", n, len(ds.files))
 
 
 def exit_now() -> None:

@@ -280,6 +280,17 @@ class PipelineConfig:
     """p of DAgger's schedule beta_i = p ** i: the probability that a step of iteration i applies the expert's
     action instead of the student's."""
 
+    dagger_online: bool = field(default=False, metadata=opt(aliases=("--online",)))
+    """Online DAgger: during each iteration `vlnav learner serve` (started from the previous iteration's
+    student, its buffer filled with every label so far) learns from every (embedding, expert action) pair of
+    the iteration as it streams, the student driving hot-swaps its updates, and the learner's last policy is
+    the iteration's student. NOT bit-for-bit repeatable (swaps land at timing-dependent steps); default:
+    BC retrained offline after each iteration, which repeats."""
+
+    dagger_publish_every: int = 20
+    """Online DAgger: optimiser steps between two of the learner's policy updates (its training budget is
+    --epochs uses of each streamed sample)."""
+
     timeout_s: float = 1800.0
     """Per-stage limit for collecting or evaluating."""
 
@@ -321,7 +332,7 @@ class PipelineConfig:
             if not (demos.is_file() or (demos.is_dir() and any(demos.glob("*.mcap")))):
                 raise ValueError(f"demos must be an MCAP file or a folder of them, got {str(demos)!r}")
         check_ints(self, 0, "num_envs", "train_seed", "eval_seed", "videos", "dagger_iterations")
-        check_ints(self, 1, "dagger_episodes")
+        check_ints(self, 1, "dagger_episodes", "dagger_publish_every")
         if not 1 <= self.context <= 64:
             raise ValueError(f"context must be an int in [1, 64], got {self.context!r}")
         if not (isinstance(self.dagger_beta, (int, float)) and 0.0 <= self.dagger_beta <= 1.0):
@@ -408,6 +419,8 @@ class CompareConfig(PipelineConfig):
     dagger_iterations: int = field(default=0, metadata=opt(cli=False))
     dagger_episodes: int = field(default=20, metadata=opt(cli=False))
     dagger_beta: float = field(default=0.5, metadata=opt(cli=False))
+    dagger_online: bool = field(default=False, metadata=opt(cli=False))
+    dagger_publish_every: int = field(default=20, metadata=opt(cli=False))
     """A comparison of encoders is BC only."""
 
     models: tuple[str, ...] = field(

@@ -216,6 +216,13 @@ def student(run: str, checkpoint: str | Path, name: str | None = None, **setting
     return Service(name or f"{run}-student", StudentConfig(run=run, checkpoint=Path(checkpoint), **settings), "student")
 
 
+def learner(run: str, name: str | None = None, **settings: Any) -> Service:
+    """`vlnav learner serve`: the online learner of the run's (embedding, expert action) streams."""
+    from services.learner.config import LearnerConfig
+
+    return Service(name or f"{run}-learner", LearnerConfig(run=run, **settings), "learner")
+
+
 def recorder(run: str, out_dir: str | Path, name: str | None = None, **settings: Any) -> Service:
     """The recorder writes <out_dir>/<run>_NNN.mcap."""
     from services.recorder.config import RecorderConfig
@@ -324,15 +331,29 @@ def demonstrations(cfg: Any, run: str, prompt_style: str, mcap_dir: Path) -> tup
 
 
 def dagger_iteration(
-    cfg: Any, run: str, checkpoint: Path, mcap_dir: Path, beta: float, seed: int
+    cfg: Any,
+    run: str,
+    checkpoint: Path,
+    mcap_dir: Path,
+    beta: float,
+    seed: int,
+    online: dict[str, Any] | None = None,
 ) -> tuple[list[Service], list[Service]]:
     """One DAgger iteration of a pipeline: (encoder, expert labelling every batch, the student of the last
-    iteration, recorder; sim workers driven by the student with the expert mixed in at ``beta``)."""
+    iteration, recorder; sim workers driven by the student with the expert mixed in at ``beta``).
+
+    ``online`` (online DAgger): the settings of a `vlnav learner serve` started from ``checkpoint`` (its
+    buffer prefilled, its final policy saved: ``prefill``, ``out``, ...); the student follows it, and the sims
+    wait for it, so it sees every pair of the iteration."""
     sampled = {"sample": True, "sample_seed": seed} if cfg.expert_actions == "sampled" else {}
     services = [
         encoder(run, cfg.model, deterministic=cfg.deterministic),
         expert(run, cfg.expert_policy, cfg.expert_checkpoint, **sampled),
-        student(run, checkpoint),
+    ]
+    if online is not None:
+        services.append(learner(run, init_checkpoint=Path(checkpoint), profile=cfg.profile, **online))
+    services += [
+        student(run, checkpoint, **({"follow": run} if online is not None else {})),
         recorder(run, mcap_dir),
     ]
     workers = sims(
@@ -344,7 +365,7 @@ def dagger_iteration(
         num_workers=cfg.num_workers,
         num_envs=cfg.envs_for(cfg.dagger_episodes),
         evaluation=False,
-        wait_for=("recorder", "expert"),
+        wait_for=("recorder", "expert", *(("learner",) if online is not None else ())),
         expert_mix=beta,
     )
     return services, workers

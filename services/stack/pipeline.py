@@ -62,6 +62,11 @@ class Variant:
     """Embeddings per input row (a student with memory when > 1: services/learner/context.py)."""
 
 
+START_TIMEOUT_S = 900.0
+"""How long a stage waits for its services' liveliness tokens (a child that exits fails the wait at once): an
+So400M-size encoder on a shared 2-core CPU spends minutes building its 878 M weights and checking its
+deterministic calls before it joins the bus."""
+
 PAPER_VARIANT = Variant("student (joint, spatial prompt)", EmbeddingKind.JOINT, PromptStyle.SPATIAL, "joint")
 CONTROLS = (
     Variant("control (text-only embedding)", EmbeddingKind.TEXT, PromptStyle.SPATIAL, "text-only"),
@@ -202,7 +207,9 @@ class Pipeline:
 
     def dagger_variants(self) -> list[Variant]:
         """The students of DAgger iterations 1..N (the last one is the report's DAgger setting)."""
-        return [dagger.variant(PAPER_VARIANT, i) for i in range(1, self.cfg.dagger_iterations + 1)]
+        return [
+            dagger.variant(PAPER_VARIANT, i, self.cfg.dagger_online) for i in range(1, self.cfg.dagger_iterations + 1)
+        ]
 
     def bc_variants(self) -> list[Variant]:
         """The students BC trains on the demonstrations: the paper's setting, its controls, one with memory."""
@@ -281,20 +288,26 @@ class Pipeline:
         seed: int,
         episodes: int,
         mcap_dir: Path,
+        supervisor: dagger.OnlineLearner | None = None,
     ) -> list[dict[str, Any]]:
         """Start ``services``, then ``workers`` driven by ``driver``; collect their episodes; hold the stage
         until the recorder confirms every step on disk (obs, emb and the expert's actions: what BC learns
-        from); stop everything. Returns the episode records."""
+        from); stop everything. Returns the episode records.
+
+        ``supervisor`` (online DAgger) looks after the services it names instead of the stage's checks: its
+        ``tick`` runs at every turn of the loop, its ``finish`` once the episodes are in, before the recording
+        closes."""
         if mcap_dir.exists():
             # A rerun of the pipeline replaces its outputs (the recorder never overwrites a file).
             for old in mcap_dir.glob("*.mcap"):
                 old.unlink()
         names, sims = [svc.name for svc in services], [svc.name for svc in workers]
+        checked = [n for n in [*names, *sims] if supervisor is None or n not in supervisor.names]
         with self.ui.stage(f"{name}: start services"):
             for svc in services:
                 self.launcher.start_service(svc)
             for svc in services:
-                self.launcher.wait_alive(self.session, run, svc.kind, 1, 300, self.stop, names=names)
+                self.launcher.wait_alive(self.session, run, svc.kind, 1, START_TIMEOUT_S, self.stop, names=names)
         collector = EpisodeCollector(self.session, run, driver, seed, episodes)
         try:
             with self.ui.stage(f"{name}: {driver} episodes", episodes) as update:
@@ -311,10 +324,15 @@ class Pipeline:
                         )
                     if collector.drain(0.5):
                         update(len(collector.records), collector.successes)
-                    self.launcher.check([*names, *sims])
+                    self.launcher.check(checked)
+                    if supervisor is not None:
+                        supervisor.tick()
         finally:
             collector.close()
         records = collector.sorted_records()
+        if supervisor is not None:
+            with self.ui.stage(f"{name}: final policy"):
+                supervisor.finish(sum(int(r["steps"]) for r in records))
         with self.ui.stage(f"{name}: close recording"):
             # "The sims are done" is not "recorded": the drain barrier holds the stage until the recorder
             # confirms every step of every episode is on disk; then SIGTERM makes it close the MCAP file.
@@ -384,6 +402,14 @@ class Pipeline:
                     )
                 )
             self.ledger.record(stage, inputs, [ckpt_dir / "model.safetensors", ckpt_dir / "bc_loss.csv"])
+        return self.register_student(v, seed, ckpt_dir, data, model)
+
+    def register_student(
+        self, v: Variant, seed: int, ckpt_dir: Path, data: list[tuple[Path, str]], model: str | None = None
+    ) -> Path:
+        """Enter a trained student (its checkpoint ``ckpt_dir``, learnt from ``data``) for the evaluations and
+        the report; returns ``ckpt_dir``."""
+        model = model or v.model or self.cfg.model
         self.trained[student_label(v, seed)] = {
             "setting": v.label,
             "seed": seed,
@@ -408,6 +434,7 @@ class Pipeline:
             num_workers=cfg.num_workers,
             num_envs=cfg.envs_for(cfg.eval_episodes),
             timeout_s=cfg.timeout_s,
+            start_timeout_s=START_TIMEOUT_S,
             embedded="always",
             deterministic=cfg.deterministic,
             record=self.out / EVAL_RECORDINGS / f"eval-{name}" if self._records(name) else None,
@@ -486,6 +513,8 @@ class Pipeline:
         }
         if self.ledger.reused:
             extras["stages_reused"] = list(self.ledger.reused)
+        if cfg.dagger_iterations and cfg.dagger_online:
+            self.notes.insert(0, dagger.ONLINE_NOTE)
         if self.notes:
             extras["notes"] = list(self.notes)
         meta = pipeline_meta(cfg, demos, self.trained)
@@ -704,7 +733,9 @@ def pipeline_meta(
     trained = trained or {}
     first = next(iter(trained.values()), {})
     recipe = first.get("recipe", {})
-    call_rows = DETERMINISTIC_ROWS if cfg.deterministic else 0
+    from services.encoder.backends import deterministic_rows
+
+    call_rows = deterministic_rows(cfg.model, DETERMINISTIC_ROWS) if cfg.deterministic else 0
     return {
         "encoder_model": cfg.model,
         "is_tiny": cfg.model.startswith("tiny-"),
@@ -757,10 +788,18 @@ def _dagger_settings(
     used = f"{sum(labels) / len(labels):,.0f} expert labels per DAgger student (mean over seeds)" if labels else "?"
     budget = dagger.episode_budget(cfg)
     steps = demos.get(demos_key("spatial", budget), {}).get("steps_total", "?")
+    learnt = (
+        "online: `vlnav learner serve` started from the previous student, its buffer prefilled with every label "
+        f"so far, learnt from every streamed pair ({cfg.epochs} uses per sample, an update every "
+        f"{cfg.dagger_publish_every} steps) while the student swapped its updates in; NOT bit-for-bit repeatable "
+        "(swaps land at timing-dependent steps)"
+        if cfg.dagger_online
+        else "BC retrained on every label so far"
+    )
     return {
         "DAgger (ours)": (
             f"{cfg.dagger_iterations} iterations x {cfg.dagger_episodes} episodes (seed train seed + 100 i), "
-            f"beta_i = {cfg.dagger_beta:g}^i, BC retrained on every label so far; {used}"
+            f"beta_i = {cfg.dagger_beta:g}^i, {learnt}; {used}"
         ),
         "BC at DAgger's episodes (ours)": (
             f"{budget} expert demonstration episodes of seed {cfg.train_seed} (the first {cfg.train_episodes} are "
@@ -784,14 +823,17 @@ def _recipe_text(cfg: PipelineConfig, recipe: Mapping[str, Any]) -> str:
 def encoder_description(model: str) -> str:
     """What the encoder is, in the words a report uses: a stand-in is named as one."""
     from services.encoder import kept
+    from services.encoder.backends import SO400M_LAYERS, so400m_layers
     from services.encoder.tiny import is_tiny_name
 
     if model in kept.KEPT_NAMES:
         return f"{model}: {kept.label(model)}, not Google's SigLIP"
     if is_tiny_name(model):
         return f"{model}: a tiny model with seeded random weights built by vlnav (a stand-in that tests the system)"
-    if model == "so400m-random":
-        return f"{model}: the So400M architecture with random weights (for speed only)"
+    layers = so400m_layers(model)
+    if layers:
+        depth = "" if layers == SO400M_LAYERS else f", its first {layers} of {SO400M_LAYERS} layers"
+        return f"{model}: the So400M architecture with random weights{depth} (for speed only)"
     return model
 
 

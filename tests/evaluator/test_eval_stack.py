@@ -11,7 +11,7 @@ import pytest
 
 from common.cli import save_config
 from services.expert.config import ExpertEvalConfig
-from services.stack import description
+from services.stack import dagger, description
 from services.stack.config import CompareConfig, EvalConfig, PipelineConfig
 from services.stack.launcher import vlnav_argv
 
@@ -27,6 +27,8 @@ def stacks(tmp_path):
     yield from description.evaluation(EvalConfig(driver="expert", expert_policy="pursuit"))
     yield from description.demonstrations(pipe, "r-demos-color", "color-only", tmp_path / "demos")
     yield from description.dagger_iteration(pipe, "r-dagger1-s0", ckpt, tmp_path / "dagger", 0.5, 100)
+    online = dagger.online_learner_settings(pipe, 1, [tmp_path / "demos"], tmp_path / "online")
+    yield from description.dagger_iteration(pipe, "r-odagger1-s1", ckpt, tmp_path / "odagger", 0.5, 100, online=online)
     yield list(description.expert_check(ExpertEvalConfig(policy="pursuit", episodes=3, num_envs=8), "check"))
     yield [
         description.reencode("reencode", [str(tmp_path / "a.mcap")], tmp_path / "b.mcap", "tiny-clip", "image"),
@@ -116,6 +118,14 @@ def test_a_dagger_iteration_mixes_the_expert_into_the_students_drive_and_bad_val
     assert sorted(s.kind for s in services) == ["encoder", "expert", "recorder", "student"]
     assert {(s.config.driver, s.config.expert_mix, s.config.seed) for s in sims} == {("student", 0.25, 200)}
     assert "expert" in sims[0].config.wait_for and "recorder" in sims[0].config.wait_for
+    # Online DAgger: a learner started from the student's checkpoint, the student following it, sims waiting for it.
+    online = dagger.online_learner_settings(pipe, 0, [tmp_path / "demos"], tmp_path / "out")
+    services, sims = description.dagger_iteration(pipe, "r", tmp_path / "bc", tmp_path / "d", 0.25, 200, online=online)
+    by_kind = {s.kind: s.config for s in services}
+    assert sorted(by_kind) == ["encoder", "expert", "learner", "recorder", "student"]
+    assert by_kind["learner"].init_checkpoint == by_kind["student"].checkpoint == tmp_path / "bc"
+    assert by_kind["learner"].prefill == (tmp_path / "demos",) and by_kind["student"].follow == "r"
+    assert "learner" in sims[0].config.wait_for
     for args, needle in (
         (["--dagger-beta", "1.5"], "dagger_beta must be a probability in [0, 1], got 1.5"),
         (["--dagger-iterations", "-1"], "dagger_iterations"),
