@@ -73,6 +73,7 @@ GROUPS: dict[str, typer.Typer] = {
     "probe": _group("Probes of what an encoder's embeddings hold (the paper's Table 1)."),
     "export": _group("Recordings as data sets other tools read (npz for learner train)."),
     "k8s": _group("The cluster on Kubernetes: manifests from the stack description (docs/deployment.md)."),
+    "swarm": _group("The cluster on Docker Swarm: a stack file from the stack description (docs/deployment.md)."),
     # `vlnav encoder` runs the service (the group's callback, with all its options); `vlnav encoder pretrain` is
     # a subcommand.
     "encoder": typer.Typer(),
