@@ -15,6 +15,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+import re
 import threading
 import warnings
 from collections import OrderedDict
@@ -42,6 +43,14 @@ warnings.filterwarnings("ignore", message="The given NumPy array is not writable
 FAMILIES = ("siglip", "clip", "vilt")
 SO400M_RANDOM = "so400m-random"
 """Full-size SigLIP So400M/14-384 architecture with seeded random weights: the real speed, no download."""
+SO400M_LAYERS = 27
+"""Layers of each So400M tower; ``so400m-random-L<n>`` keeps the first n (real widths, input and 1152-dim
+embedding, n/27 of the compute and weights): the full-size path through the services at a speed a CPU test
+or a short pipeline can afford."""
+FULL_SIZE_CALL_ROWS = 1
+"""Rows of every model call of an So400M-size model in the deterministic mode (instead of --max-batch): on a
+CPU one image costs seconds there, and the live rows of a short run (1-2 envs per step) padded to 32 would
+cost 16-32x; calls of one row pad nothing and are as deterministic (docs/encoder.md, the full-size path)."""
 SO400M_HUB_ID = "google/siglip-so400m-patch14-384"
 ALLOW_DOWNLOAD_ENV = "VLNAV_ALLOW_DOWNLOAD"
 """Set to 1 to let a hub id that is not cached be downloaded (off by default: nothing waits on the network)."""
@@ -91,7 +100,7 @@ def resolve(model: str) -> ModelSource:
         except ValueError as exc:
             raise ModelUnavailableError(str(exc)) from None
         return ModelSource(model, str(path), kept.KEPT_MODELS[model].family, False, kept.label(model))
-    if model == SO400M_RANDOM:
+    if so400m_layers(model):
         return ModelSource(model, None, "siglip", False)
     local = Path(model).expanduser()
     if local.is_dir():
@@ -157,7 +166,35 @@ def _family_of(config_json: Path, model: str) -> str:
 # --- the full-size random SigLIP ---------------------------------------------------------------------------
 
 
-def so400m_config(num_layers: int = 27) -> Any:
+def so400m_layers(model: str) -> int:
+    """Layers per tower of a random So400M name: 27 for ``so400m-random``, n for ``so400m-random-L<n>`` (1 <= n
+    <= 27); 0 for any other name. A malformed ``so400m-random-...`` name is a ModelUnavailableError."""
+    if model == SO400M_RANDOM:
+        return SO400M_LAYERS
+    if not model.startswith(SO400M_RANDOM + "-"):
+        return 0
+    match = re.fullmatch(re.escape(SO400M_RANDOM) + r"-L([0-9]{1,2})", model)
+    if match is None or not 1 <= int(match.group(1)) <= SO400M_LAYERS:
+        raise ModelUnavailableError(
+            f"unknown model {model!r}: {SO400M_RANDOM} (27 layers) or {SO400M_RANDOM}-L<n> (its first n layers, "
+            f"1 <= n <= {SO400M_LAYERS})"
+        )
+    return int(match.group(1))
+
+
+def is_full_size(model: str) -> bool:
+    """An So400M-size model: a random So400M (any depth: its calls are as wide) or Google's checkpoint."""
+    return model == SO400M_HUB_ID or so400m_layers(model) > 0
+
+
+def deterministic_rows(model: str, max_batch: int) -> int:
+    """Rows of every model call of ``model`` in the deterministic mode: ``max_batch``, or
+    :data:`FULL_SIZE_CALL_ROWS` for an So400M-size model. Every caller that must give the live encoder's bits
+    (the service, `vlnav reencode`) takes its rows from here."""
+    return min(max_batch, FULL_SIZE_CALL_ROWS) if is_full_size(model) else max_batch
+
+
+def so400m_config(num_layers: int = SO400M_LAYERS) -> Any:
     """SiglipConfig of google/siglip-so400m-patch14-384 (``num_layers`` lower only for quick checks)."""
     from transformers import SiglipConfig
 
@@ -657,7 +694,7 @@ def load_encoder(
         deterministic_torch(device)
     torch_dtype = resolve_dtype(dtype, device)
     if source.path is None:
-        net, processor = build_random_siglip(so400m_config(), device, torch_dtype)
+        net, processor = build_random_siglip(so400m_config(so400m_layers(source.model_id)), device, torch_dtype)
     else:
         net, processor = _from_pretrained(source, device, torch_dtype)
     encoder = Encoder(source, net, processor, kind, device, torch_dtype, preprocess, graph, call_rows)

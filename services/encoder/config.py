@@ -52,7 +52,8 @@ class EncoderConfig:
     """Replica id on the bus (key chunk); sim workers route batches to it by this id. Empty: enc-<host>-<pid>."""
 
     model: str = "tiny-siglip"
-    """tiny-siglip | tiny-clip | tiny-vilt | so400m-random | a checkpoint directory | a cached hub id."""
+    """tiny-siglip | tiny-clip | tiny-vilt | sim-siglip | so400m-random (or so400m-random-L<n>: its first n
+    layers) | a checkpoint directory | a cached hub id."""
 
     embedding_kind: str = field(default="joint", metadata=opt(aliases=("--kind",), choices=EMBEDDING_KINDS))
     """What the embedding is made of: joint (image + text, the paper's), image or text alone."""
@@ -80,9 +81,10 @@ class EncoderConfig:
     """torch intra-op threads on CPU; 0 leaves torch's default (one per core)."""
 
     deterministic: bool = False
-    """Deterministic mode: every model call has exactly max_batch rows (padded), so a row's embedding does not
-    depend on which rows shared its call (checked at load). The default of `vlnav pipeline`, `evaluate`,
-    `compare` and `reencode`; off (dynamic batching, the throughput mode) for a cluster's replicas."""
+    """Deterministic mode: every model call has exactly max_batch rows (padded; one row for an So400M-size
+    model), so a row's embedding does not depend on which rows shared its call (checked at load). The default
+    of `vlnav pipeline`, `evaluate`, `compare` and `reencode`; off (dynamic batching, the throughput mode) for
+    a cluster's replicas."""
 
     inbox_batches: int = 64
     """Obs batches queued before zenoh delivery blocks (backpressure on the workers, nothing dropped)."""

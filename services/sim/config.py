@@ -74,7 +74,8 @@ class SimConfig:
     actions are being computed. Group g's k-th batch has seq k * splits + g."""
 
     resend_after_s: float = 5.0
-    """A batch whose action (or embedding) has not arrived after this long is published again (same seq)."""
+    """A batch whose action (or embedding) has not arrived after this long (or 3x the slowest of the last 16
+    replies, if longer: a full-size encoder on a CPU) is published again (same seq)."""
 
     max_steps: int = 0
     """Stop after this many batches (benchmarks); 0 means no limit."""

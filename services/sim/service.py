@@ -6,9 +6,9 @@ A batch (one seq) is complete when its action batch has arrived and, in pixels m
 embedding batch has been seen: that is the flow control that keeps a worker from outrunning its encoder.
 In pixels mode each batch is routed to one live encoder (sorted live ids, index worker_index % count, among
 the replicas that common/routing.py's EncoderHealth prefers); if that encoder disappears, or nothing answers
-within ``resend_after_s``, the same batch (same seq) goes out again, to the next live encoder, and an encoder
-that missed the deadline is demoted: batches go around it until it answers again (a trial batch now and
-then). A token whose info query never answers (a spoof, a hung process) gets no batch while another replica
+within ``resend_after_s`` (longer while replies are slow: DEADLINE_FACTOR), the same batch (same seq) goes
+out again, to the next live encoder, and an encoder that missed the deadline is demoted: batches go around it
+until it answers again (a trial batch now and then). A token whose info query never answers (a spoof, a hung process) gets no batch while another replica
 is healthy. Late, duplicate and malformed replies, and replies whose payload contradicts their key, are
 counted and never applied.
 """
@@ -19,6 +19,7 @@ import contextlib
 import logging
 import threading
 import time
+from collections import deque
 from typing import Any
 
 import zenoh
@@ -40,6 +41,14 @@ REPROBE_S = 2.0
 
 CHECK_TIMEOUT_S = 5.0
 """A recorder answers a check at its next chunk close (at least every flush_interval_s, 2 s by default)."""
+
+REPLY_WINDOW = 16
+"""Completed batches whose reply times the re-publish deadline follows."""
+
+DEADLINE_FACTOR = 3.0
+"""A batch is re-published after ``resend_after_s`` or this many times the slowest recent reply, whichever is
+longer: an So400M-size encoder on a CPU answers a batch in seconds per image, and re-publishing what it is
+still working on only lengthens its queue (each copy is encoded again), so every later batch is later still."""
 
 
 def run(
@@ -186,6 +195,12 @@ class BatchLoop:
         """Copies of what no recorder confirmed on disk yet; kept once a recorder has been seen in the run."""
         self._keeping = False
         self._next_check = 0.0
+        self.reply_s: deque[float] = deque(maxlen=REPLY_WINDOW)
+        """Seconds from the (last) publication of each recent complete batch to its last reply."""
+
+    def deadline_s(self) -> float:
+        """How long a batch may wait for its replies before it is published again (see DEADLINE_FACTOR)."""
+        return max(self.cfg.resend_after_s, DEADLINE_FACTOR * max(self.reply_s, default=0.0))
 
     # ------------------------------------------------------------------ main loop
     def run(self) -> None:
@@ -274,6 +289,13 @@ class BatchLoop:
             pending.emb_seen = True
         if pending.complete(self.cfg.waits_for_emb, self.cfg.mixes):
             del self.pending[pending.seq]
+            self.reply_s.append(time.monotonic() - pending.sent_at)
+            if self._keeping:
+                # Kept from now, not from its first publication: a batch still waiting on its embedding or
+                # action is in flight, not lost (a full-size encoder takes seconds), and the recorders'
+                # check would otherwise publish it again, to be encoded again; a lost one is the resend's.
+                assert self.unrecorded is not None
+                self.unrecorded.add_batch(pending.seq, pending.payload)
             for event in self.worker.apply(pending):
                 self._put_event(event)
                 if event.event == "end":
@@ -324,9 +346,6 @@ class BatchLoop:
         self._publisher(route).put(pending.payload)
         pending.route, pending.sent_at = route, time.monotonic()
         pending.sends += 1
-        if pending.sends == 1 and self._keeping:
-            assert self.unrecorded is not None
-            self.unrecorded.add_batch(pending.seq, pending.payload)
         if route != keys.NO_ROUTE:
             pending.tried.append(route)
 
@@ -378,7 +397,7 @@ class BatchLoop:
             )
             if lost:
                 self._resend(pending, f"encoder {pending.route} is gone")
-            elif now - pending.sent_at >= self.cfg.resend_after_s:
+            elif now - pending.sent_at >= (deadline := self.deadline_s()):
                 what = "action" if pending.actions is None else "embedding"
                 if pending.actions is not None and self.cfg.mixes and pending.expert_actions is None:
                     what = "expert action"
@@ -386,12 +405,12 @@ class BatchLoop:
                     self.health.missed(pending.route)
                     self.counters["encoder_demotions"] += 1
                     logger.warning(
-                        "encoder %s missed the %g s deadline of seq %d: demoted, routing around it",
+                        "encoder %s missed the %.3g s deadline of seq %d: demoted, routing around it",
                         pending.route,
-                        self.cfg.resend_after_s,
+                        deadline,
                         pending.seq,
                     )
-                self._resend(pending, f"no {what} after {self.cfg.resend_after_s:g} s")
+                self._resend(pending, f"no {what} after {deadline:.3g} s")
 
     def _resend(self, pending: Pending, why: str) -> None:
         self._count("resends", "re-publishing seq %d (%s)", pending.seq, why)
@@ -473,7 +492,7 @@ class BatchLoop:
         """How long the loop may sleep on the mailbox: until the earliest resend, bounded while waiting."""
         if any(p.route is None for p in self.pending.values()):
             return 0.02 if self.encoders.ids() else POLL_WHILE_WAITING_S  # 0.02: waiting on a confirmation
-        soonest = min(p.sent_at for p in self.pending.values()) + self.cfg.resend_after_s
+        soonest = min(p.sent_at for p in self.pending.values()) + self.deadline_s()
         bound = POLL_WHILE_WAITING_S if self.cfg.waits_for_emb or not self._driver_seen else 1.0
         return min(max(soonest - time.monotonic(), 0.0), bound)
 

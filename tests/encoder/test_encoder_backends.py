@@ -189,6 +189,33 @@ def test_random_siglip_builder_runs_a_shallow_so400m() -> None:
     assert processor.image_processor.size.height == 384
 
 
+def test_so400m_depth_variants_resolve_offline() -> None:
+    # so400m-random-L<n>: the So400M widths, input and embedding with its first n layers (tests, short runs).
+    assert backends.so400m_layers("so400m-random") == 27
+    assert backends.so400m_layers("so400m-random-L1") == 1
+    assert backends.so400m_layers("tiny-siglip") == 0
+    src = backends.resolve("so400m-random-L2")
+    assert (src.path, src.family, src.is_tiny) == (None, "siglip", False)
+    for bad in ("so400m-random-L0", "so400m-random-L28", "so400m-random-2", "so400m-random-Lx"):
+        with pytest.raises(ModelUnavailableError, match="so400m-random-L<n>"):
+            backends.resolve(bad)
+
+
+def test_deterministic_rows_are_one_for_so400m_size_models() -> None:
+    # Padding the 1-2 live rows of a short run to 32 would cost 16-32 full-size image calls per step on a CPU.
+    assert backends.deterministic_rows("tiny-siglip", 32) == 32
+    assert backends.deterministic_rows("sim-siglip", 32) == 32
+    for name in ("so400m-random", "so400m-random-L1", backends.SO400M_HUB_ID):
+        assert backends.deterministic_rows(name, 32) == backends.FULL_SIZE_CALL_ROWS == 1
+
+
+def test_shallow_so400m_loads_by_name_in_the_deterministic_mode() -> None:
+    enc = load_encoder("so400m-random-L1", call_rows=backends.deterministic_rows("so400m-random-L1", 32))
+    assert (enc.dim, enc.call_rows, enc.image_size_px) == (1152, 1, 384)
+    one = enc.encode(IMAGES[:1], TEXTS[:1])
+    np.testing.assert_array_equal(enc.encode(IMAGES[:3], TEXTS[:3])[:1], one)
+
+
 @pytest.mark.parametrize("name", ["tiny-siglip", "tiny-clip"])
 def test_prepared_images_encode_as_the_arrays_they_came_from(encoders: dict, frames: np.ndarray, name: str) -> None:
     # The service preprocesses on its decoder thread; what the model then gets must not change.

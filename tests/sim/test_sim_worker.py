@@ -6,6 +6,7 @@ from __future__ import annotations
 import multiprocessing as mp
 import threading
 import time
+import types
 
 import numpy as np
 import pytest
@@ -441,3 +442,18 @@ def test_a_driver_appearing_gets_the_batch_again_through_the_same_encoder() -> N
                 t.close()
             for inbox in inboxes.values():
                 inbox.close()
+
+
+def test_republish_deadline_follows_slow_replies():
+    # A full-size encoder on a CPU answers in seconds per image: a fixed 5 s deadline would re-publish every
+    # batch it is still encoding, and each copy would be encoded again.
+    cfg = SimConfig(run="slow", num_envs=1, resend_after_s=5.0)
+    mail = types.SimpleNamespace(keys=[])
+    loop = service.BatchLoop(cfg, types.SimpleNamespace(counters={}), None, mail, None, None, None, threading.Event())
+    assert loop.deadline_s() == 5.0
+    loop.reply_s.extend([0.01, 0.2])
+    assert loop.deadline_s() == 5.0
+    loop.reply_s.append(16.0)  # two So400M images of about 8 s
+    assert loop.deadline_s() == service.DEADLINE_FACTOR * 16.0
+    loop.reply_s.extend([0.1] * service.REPLY_WINDOW)  # fast again: the configured deadline is back
+    assert loop.deadline_s() == 5.0
