@@ -333,7 +333,7 @@ class _Stack:
                 f'its {shares} share(s) of the episodes (--sims): nothing to run"; exit 0; fi'
             )
         done = [self.marker(INIT)] if name != INIT else []
-        done += [self.marker(a.removeprefix("done:")) for a in after if a.startswith("done:")]
+        done += [self.marker(a.removeprefix("done:")) for a in _with_files_first(after) if a.startswith("done:")]
         if done:
             test = " && ".join(f"[ -e {shlex.quote(m)} ]" for m in done)
             lines.append(_until(test, f"swarm: {name} waits for {' '.join(done)}", 2))
@@ -344,7 +344,7 @@ class _Stack:
                 'import json, sys; live = {r.get("service") for r in json.load(sys.stdin)}; '
                 f"sys.exit(not {need} <= live)"
             )
-            test = f"vlnav status --json --timeout-s 2 2>/dev/null | python3 -c {shlex.quote(check)} 2>/dev/null"
+            test = f"VLNAV_CONNECT_TIMEOUT_S=5 vlnav status --json --timeout-s 2 2>/dev/null | python3 -c {shlex.quote(check)} 2>/dev/null"
             lines.append(_until(test, f"swarm: {name} waits for live {', '.join(live)} on the bus", 5))
         lines.append(f"rm -f {WAITING}")
         return "\n".join(lines)
@@ -395,6 +395,9 @@ class _Stack:
             [ROUTER, "--listen", f"{self.proto}/0.0.0.0:{PORT}", "--run", self.s.run],
         )
         self.healthcheck(svc)
+        # Clients dial the router's own address (DNS round robin over its one task), not a virtual IP: no
+        # IPVS load balancer between a client and its router (some kernels have none), and a host-mode port.
+        svc["deploy"]["endpoint_mode"] = "dnsrr"
         if self.cfg.router_port:
             svc["ports"] = [{"target": PORT, "published": self.cfg.router_port, "protocol": "tcp", "mode": "host"}]
         return svc
@@ -432,6 +435,21 @@ class _Stack:
         del svc["environment"]["VLNAV_STOP_FILE"]
         self.entry(svc, self.prelude(REPORT, WORKLOADS[REPORT].after, None), " ".join(REPORT_SCRIPT), [self.run_dir])
         return svc
+
+
+def _with_files_first(after: tuple[str, ...]) -> tuple[str, ...]:
+    """``after`` and, for each service it waits to see live, the stages that service itself waits for
+    (transitively): cheap file checks before the bus is polled (eval-sim waits for train's marker before it
+    asks every few seconds whether the student is live)."""
+    out, todo = list(after), list(after)
+    while todo:
+        how, other = todo.pop().split(":")
+        if how == "live" and other in WORKLOADS:
+            for dep in WORKLOADS[other].after:
+                if dep not in out:
+                    out.append(dep)
+                    todo.append(dep)
+    return tuple(out)
 
 
 def _until(test: str, message: str, every_s: int) -> str:

@@ -221,7 +221,7 @@ def test_replicas_placement_and_ports_follow_the_options(tmp_path: Path) -> None
     assert "placement" not in s["encoder"]["deploy"]  # the CPU encoder runs anywhere
     assert s["sim"]["deploy"]["placement"]["constraints"] == ["node.labels.vlnav.sim==true"]
     assert s["router"]["deploy"]["placement"]["constraints"] == ["node.role==manager"]
-    assert "ports" not in s["router"]
+    assert "ports" not in s["router"] and s["router"]["deploy"]["endpoint_mode"] == "dnsrr"  # no IPVS needed
     doc, _ = generate(tmp_path / "two.yml", "--gpu-label", "gpu.a100")
     assert doc["services"]["encoder-gpu"]["deploy"]["placement"]["constraints"] == ["node.labels.gpu.a100==true"]
     assert doc["services"]["router"]["ports"] == [
