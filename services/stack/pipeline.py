@@ -763,7 +763,9 @@ def pipeline_meta(
         "encoder": encoder_description(cfg.model),
         "encoder input": _encoder_input(cfg.model),
         "encoder batching": (
-            f"deterministic: every model call padded to {call_rows} rows" if call_rows else "dynamic (arrival order)"
+            f"deterministic: every model call of exactly {call_rows} row{'s' * (call_rows != 1)} (padded)"
+            if call_rows
+            else "dynamic (arrival order)"
         ),
         "sim workers x envs": f"{cfg.num_workers} x {cfg.num_envs or 'auto'}",
         **(_dagger_settings(cfg, trained, demos) if cfg.dagger_iterations else {}),
@@ -846,6 +848,8 @@ def _encoder_input(model: str) -> str:
     spec = TINY_SPECS.get(model)
     if spec is not None:
         return f"{spec.image_size_px} px ({camera})"
+    if backends.so400m_layers(model):
+        return f"{backends.so400m_config(1).vision_config.image_size} px ({camera})"
     try:
         path = backends.resolve(model).path
         size = json.loads((Path(path) / "preprocessor_config.json").read_text())["size"] if path else None

@@ -146,3 +146,15 @@ def test_comparison_and_probe(tmp_path):
     }
     p = report.write_spatial_probe(tmp_path, res)
     assert "50.0 %" in p["spatial_probe_md"].read_text() and "26.5 %" in p["spatial_probe_md"].read_text()
+
+
+def test_a_random_so400m_is_named_with_its_depth_input_and_one_row_calls() -> None:
+    from services.stack import pipeline
+    from services.stack.config import PipelineConfig
+
+    assert pipeline.encoder_description("so400m-random").endswith("random weights (for speed only)")
+    assert "its first 1 of 27 layers" in pipeline.encoder_description("so400m-random-L1")
+    assert pipeline._encoder_input("so400m-random-L1") == "384 px (resized from the 256 px camera)"
+    meta = pipeline.pipeline_meta(PipelineConfig(model="so400m-random"))
+    assert meta["encoder batching"] == "deterministic: every model call of exactly 1 row (padded)"
+    assert pipeline.pipeline_meta(PipelineConfig())["encoder batching"].endswith("of exactly 32 rows (padded)")
