@@ -186,7 +186,7 @@ def collect_online(
         supervisor=supervisor,
     )
     online = supervisor.summary(sum(int(r["steps"]) for r in records))
-    if online["restarts"]:
+    if online["restarts"] or online["rows_received"] != online["labelled_steps"]:
         pipe.notes.append(
             f"online DAgger seed {seed} iteration {iteration}: the learner was restarted {online['restarts']} time(s); "
             f"its final policy learnt from {online['rows_received']} of the iteration's {online['labelled_steps']} "
