@@ -14,7 +14,7 @@ import logging
 import time
 from collections import OrderedDict
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -26,30 +26,19 @@ logger = logging.getLogger(__name__)
 
 @dataclass(frozen=True)
 class JoinedBatch:
-    """Rows of one step that have both an embedding and an expert action, in the embedding batch's order."""
+    """The rows of one step's embedding batch that have an expert action, with those actions in the same order."""
 
-    worker: str
-    seq: int
-    model: str
-    """Encoder model id of the embedding batch."""
-    kind: str
-    """Embedding kind (joint | image | text)."""
-    env_ids: np.ndarray
-    episodes: np.ndarray
-    episode_steps: np.ndarray
-    emb: np.ndarray
-    """[n, D] embeddings."""
+    embedded: EmbBatch
+    """The embedding batch, cut to the joined rows (float32 embeddings)."""
     actions: np.ndarray
     """[n, 2] expert actions of the same env ids."""
-    t_emb_ns: int
-    """When the embedding batch was published (wall clock, ns)."""
     t_act_ns: int
     """When the action batch was published (wall clock, ns)."""
 
     @property
     def t_ready_ns(self) -> int:
         """When the sample could first have been joined: the later of the two publications."""
-        return max(self.t_emb_ns, self.t_act_ns)
+        return max(self.embedded.t_ns, self.t_act_ns)
 
 
 COUNTERS = (
@@ -173,19 +162,14 @@ class StreamJoiner:
             if len(common) == 0:
                 return None
         self.counters["joined_rows"] += len(rows_emb)
-        return JoinedBatch(
-            worker=emb.worker,
-            seq=emb.seq,
-            model=emb.model,
-            kind=emb.kind,
+        joined = replace(
+            emb,
             env_ids=np.asarray(emb.env_ids[rows_emb], dtype=np.int64),
             episodes=np.asarray(emb.episodes[rows_emb], dtype=np.int64),
             episode_steps=np.asarray(emb.episode_steps[rows_emb], dtype=np.int64),
             emb=np.asarray(emb.emb[rows_emb], dtype=np.float32),
-            actions=np.asarray(act.actions[rows_act], dtype=np.float32),
-            t_emb_ns=emb.t_ns,
-            t_act_ns=act.t_ns,
         )
+        return JoinedBatch(joined, np.asarray(act.actions[rows_act], dtype=np.float32), act.t_ns)
 
 
 def _nbytes(emb: EmbBatch | None, act: ActBatch | None) -> int:

@@ -164,23 +164,24 @@ class OnlineTrainer:
         The first batch fixes the encoder model id, kind and embedding size; batches of another encoder
         are refused (one policy cannot learn from two embedding spaces) and counted in ``rejected_rows``.
         """
-        n = len(batch.env_ids)
+        emb = batch.embedded
+        n = len(emb.env_ids)
         if self.model is None:
-            self._start(batch.model, batch.kind, batch.emb.shape[1])
-        if (batch.model, batch.kind, batch.emb.shape[1]) != (self.model_id, self.embedding_kind, self.dim):
+            self._start(emb.model, emb.kind, emb.emb.shape[1])
+        if (emb.model, emb.kind, emb.emb.shape[1]) != (self.model_id, self.embedding_kind, self.dim):
             if self.rejected_rows == 0:
                 logger.error(
                     "refusing embeddings of %s/%s dim %d: this learner trains on %s/%s dim %d",
-                    batch.model,
-                    batch.kind,
-                    batch.emb.shape[1],
+                    emb.model,
+                    emb.kind,
+                    emb.emb.shape[1],
                     self.model_id,
                     self.embedding_kind,
                     self.dim,
                 )
             self.rejected_rows += n
             return 0
-        self._budget_rows += self._put(batch.emb, batch.actions, batch.episodes, batch.t_ready_ns)
+        self._budget_rows += self._put(emb.emb, batch.actions, emb.episodes, batch.t_ready_ns)
         self.rows_received += n
         self.t_last_sample = time.monotonic()
         now_ns = time.time_ns() if t_now_ns is None else t_now_ns

@@ -28,11 +28,11 @@ def test_either_order_joins_row_by_row():
     j = StreamJoiner()
     assert j.add_emb(emb("w0", 1)) is None
     out = j.add_act(act("w0", 1))
-    assert out is not None and out.seq == 1 and out.worker == "w0"
+    assert out is not None and out.embedded.seq == 1 and out.embedded.worker == "w0"
     assert j.add_act(act("w1", 1)) is None  # same seq, another worker: a different step
     out2 = j.add_emb(emb("w1", 1))
-    assert out2.worker == "w1"
-    assert np.array_equal(out.emb[:, 0], [10, 11, 12]) and np.allclose(out.actions[:, 1], [0, 0.01, 0.02])
+    assert out2.embedded.worker == "w1"
+    assert np.array_equal(out.embedded.emb[:, 0], [10, 11, 12]) and np.allclose(out.actions[:, 1], [0, 0.01, 0.02])
     assert j.counters["joined_batches"] == 2 and j.pending() == 0
 
 
@@ -48,9 +48,10 @@ def test_shuffled_stream_with_duplicates_joins_each_step_once():
         out = j.add_emb(m) if isinstance(m, EmbBatch) else j.add_act(m)
         if out is not None:
             joined.append(out)
-    assert sorted(b.seq for b in joined) == list(range(50))
+    assert sorted(b.embedded.seq for b in joined) == list(range(50))
     for b in joined:  # every row's action belongs to its own embedding
-        assert np.allclose(b.actions[:, 0], b.seq / 100) and np.array_equal(b.emb[:, 0], b.seq * 10 + b.env_ids)
+        e = b.embedded
+        assert np.allclose(b.actions[:, 0], e.seq / 100) and np.array_equal(e.emb[:, 0], e.seq * 10 + e.env_ids)
     assert j.counters["duplicate_emb"] + j.counters["duplicate_act"] == len(range(0, 50, 7)) + len(range(0, 50, 5))
     assert j.pending() == 0
 
@@ -88,7 +89,7 @@ def test_rows_are_matched_by_env_id_not_position():
     j = StreamJoiner()
     j.add_emb(emb("w0", 3, env_ids=(4, 1, 7)))
     out = j.add_act(act("w0", 3, env_ids=(7, 4, 9)))
-    assert out.env_ids.tolist() == [4, 7]
+    assert out.embedded.env_ids.tolist() == [4, 7]
     assert np.allclose(out.actions[:, 1], [0.04, 0.07])
     assert j.counters["unmatched_rows"] == 2
 
@@ -107,7 +108,7 @@ def test_any_interleaving_joins_each_complete_step_exactly_once(data):
     for half, s in order:
         out = j.add_emb(emb("w0", s)) if half == "emb" else j.add_act(act("w0", s))
         if out is not None:
-            joined.append(out.seq)
+            joined.append(out.embedded.seq)
     complete = [s for s in range(steps) if has_emb[s] and has_act[s]]
     assert sorted(joined) == complete
     assert j.pending() == sum(has_emb[s] != has_act[s] for s in range(steps))

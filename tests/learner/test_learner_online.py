@@ -9,7 +9,7 @@ import time
 import numpy as np
 
 from common import bus, keys
-from common.messages import PolicyUpdate, decode
+from common.messages import EmbBatch, PolicyUpdate, decode
 from services.bench.learner import publish_stream, synthetic
 from services.learner import service
 from services.learner.checkpoint import from_policy_update, load_checkpoint
@@ -20,19 +20,20 @@ from services.learner.online import OnlineTrainer, RingBuffer
 
 def _batch(X, Y, episodes, rows, seq, model="m"):
     n = rows.stop - rows.start
-    return JoinedBatch(
+    emb = EmbBatch(
+        run="r",
         worker="w0",
         seq=seq,
+        encoder="enc0",
         model=model,
         kind="joint",
         env_ids=np.arange(n),
         episodes=episodes[rows],
         episode_steps=np.zeros(n, np.int64),
         emb=X[rows],
-        actions=Y[rows],
-        t_emb_ns=time.time_ns(),
-        t_act_ns=time.time_ns(),
+        t_obs_ns=time.time_ns(),
     )
+    return JoinedBatch(emb, Y[rows], t_act_ns=time.time_ns())
 
 
 def test_ring_buffer_keeps_the_newest_rows():
