@@ -48,8 +48,8 @@ SO400M_LAYERS = 27
 embedding, n/27 of the compute and weights): the full-size path through the services at a speed a CPU test
 or a short pipeline can afford."""
 FULL_SIZE_CALL_ROWS = 1
-"""Rows of every model call of an So400M-size model in the deterministic mode (instead of --max-batch): on a
-CPU one image costs seconds there, and the live rows of a short run (1-2 envs per step) padded to 32 would
+"""Rows of every model call of an So400M-size model on a CPU in the deterministic mode (instead of
+--max-batch): one image costs seconds there, and the live rows of a short run (1-2 envs per step) padded to 32 would
 cost 16-32x; calls of one row pad nothing and are as deterministic (docs/encoder.md, the full-size path)."""
 SO400M_HUB_ID = "google/siglip-so400m-patch14-384"
 ALLOW_DOWNLOAD_ENV = "VLNAV_ALLOW_DOWNLOAD"
@@ -187,11 +187,13 @@ def is_full_size(model: str) -> bool:
     return model == SO400M_HUB_ID or so400m_layers(model) > 0
 
 
-def deterministic_rows(model: str, max_batch: int) -> int:
-    """Rows of every model call of ``model`` in the deterministic mode: ``max_batch``, or
-    :data:`FULL_SIZE_CALL_ROWS` for an So400M-size model. Every caller that must give the live encoder's bits
-    (the service, `vlnav reencode`) takes its rows from here."""
-    return min(max_batch, FULL_SIZE_CALL_ROWS) if is_full_size(model) else max_batch
+def deterministic_rows(model: str, max_batch: int, device: str = "cpu") -> int:
+    """Rows of every model call of ``model`` on ``device`` (resolved: cpu, cuda, cuda:N) in the deterministic
+    mode: ``max_batch``, or :data:`FULL_SIZE_CALL_ROWS` for an So400M-size model on a CPU (on a GPU a padded
+    row costs little). Every caller that must give the live encoder's bits (the service, `vlnav reencode`)
+    takes its rows from here."""
+    on_cpu = not device.startswith("cuda")
+    return min(max_batch, FULL_SIZE_CALL_ROWS) if on_cpu and is_full_size(model) else max_batch
 
 
 def so400m_config(num_layers: int = SO400M_LAYERS) -> Any:

@@ -27,7 +27,7 @@ from common import bus, keys
 from common.errors import RuntimeFailure
 from common.messages import EmbBatch, MessageError, ObsBatch, decode
 from common.node import Node, RateLimitedLog, open_node
-from services.encoder.backends import Encoder, deterministic_rows, load_encoder
+from services.encoder.backends import Encoder, deterministic_rows, load_encoder, resolve_device
 from services.encoder.batcher import DynamicBatcher, Request
 from services.encoder.config import EncoderConfig
 from services.encoder.stats import EncoderStats
@@ -104,7 +104,7 @@ def open_encoder(cfg: EncoderConfig) -> Encoder:
         kind=cfg.embedding_kind,
         preprocess=cfg.preprocess,
         graph=cfg.graph,
-        call_rows=deterministic_rows(cfg.model, cfg.max_batch) if cfg.deterministic else 0,
+        call_rows=deterministic_rows(cfg.model, cfg.max_batch, resolve_device(cfg.device)) if cfg.deterministic else 0,
     )
 
 

@@ -733,9 +733,10 @@ def pipeline_meta(
     trained = trained or {}
     first = next(iter(trained.values()), {})
     recipe = first.get("recipe", {})
-    from services.encoder.backends import deterministic_rows
+    from services.encoder.backends import deterministic_rows, resolve_device
 
-    call_rows = deterministic_rows(cfg.model, DETERMINISTIC_ROWS) if cfg.deterministic else 0
+    # The pipeline's encoders run on device auto.
+    call_rows = deterministic_rows(cfg.model, DETERMINISTIC_ROWS, resolve_device("auto")) if cfg.deterministic else 0
     return {
         "encoder_model": cfg.model,
         "is_tiny": cfg.model.startswith("tiny-"),

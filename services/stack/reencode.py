@@ -31,14 +31,16 @@ def run(cfg: ReencodeConfig, encoder: Any = None) -> dict[str, Any]:
     """Write ``cfg.out``; returns counts. ``encoder`` (anything with ``encode(images, texts)``, ``model_id``,
     ``kind``) replaces loading ``cfg.model``."""
     if encoder is None:
-        from services.encoder.backends import deterministic_rows, load_encoder
+        from services.encoder.backends import deterministic_rows, load_encoder, resolve_device
 
         encoder = load_encoder(
             cfg.model,
             device=cfg.device,
             dtype=None if cfg.dtype == "auto" else cfg.dtype,
             kind=cfg.embedding_kind,
-            call_rows=deterministic_rows(cfg.model, DETERMINISTIC_ROWS) if cfg.deterministic else 0,
+            call_rows=deterministic_rows(cfg.model, DETERMINISTIC_ROWS, resolve_device(cfg.device))
+            if cfg.deterministic
+            else 0,
         )
     records = dataset.iter_bus(cfg.files)
     first = next(records, None)

@@ -207,6 +207,7 @@ def test_deterministic_rows_are_one_for_so400m_size_models() -> None:
     assert backends.deterministic_rows("sim-siglip", 32) == 32
     for name in ("so400m-random", "so400m-random-L1", backends.SO400M_HUB_ID):
         assert backends.deterministic_rows(name, 32) == backends.FULL_SIZE_CALL_ROWS == 1
+        assert backends.deterministic_rows(name, 32, "cuda:0") == 32  # a padded row costs little on a GPU
 
 
 def test_shallow_so400m_loads_by_name_in_the_deterministic_mode() -> None:
