@@ -35,6 +35,11 @@ def _non_negative_number(name: str, value: object) -> None:
         raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
 
 
+def _paths(text: str) -> tuple[Path, ...]:
+    """``"demos/,dagger/iter1/"`` -> (Path("demos"), Path("dagger/iter1"))."""
+    return tuple(Path(p.strip()) for p in text.split(",") if p.strip())
+
+
 def parse_hidden(text: str) -> tuple[int, ...]:
     """``"256,256"`` -> (256, 256); ``""`` -> () (a linear policy)."""
     try:
@@ -248,8 +253,8 @@ class LearnerConfig(PolicyTraining):
     init_checkpoint: Path | None = None
     """Start from this checkpoint's policy (weights, standardiser, architecture, encoder and task facts)
     instead of random weights; the stream must fit it (online DAgger: the previous iteration's student)."""
-    prefill: tuple[Path, ...] = ()
-    """MCAP recordings or .npz files, or directories of them (repeatable), whose (embedding, expert action)
+    prefill: tuple[Path, ...] = field(default=(), metadata=opt(parse=lambda text: _paths(text), cli_type=str))
+    """MCAP recordings or .npz files, or directories of them (comma separated), whose (embedding, expert action)
     rows fill the buffer before the learner joins the bus (online DAgger: every label so far). Rows from
     here count toward the training budget only without --init-checkpoint (a policy started from a checkpoint
     has learnt them already)."""

@@ -287,7 +287,7 @@ class PipelineConfig:
     the iteration's student. NOT bit-for-bit repeatable (swaps land at timing-dependent steps); default:
     BC retrained offline after each iteration, which repeats."""
 
-    dagger_publish_every: int = 20
+    dagger_publish_every: int = field(default=20, metadata=opt(flag="--publish-every"))
     """Online DAgger: optimiser steps between two of the learner's policy updates (its training budget is
     --epochs uses of each streamed sample)."""
 

@@ -200,7 +200,7 @@ def collect_online(
 def online_learner_settings(cfg: PipelineConfig, seed: int, prefill: list[Path], out: Path) -> dict[str, Any]:
     """`vlnav learner serve`'s settings in online DAgger (beside the run, profile and starting checkpoint):
     the BC seed, the aggregate so far as its prefill, --epochs uses of each streamed sample (offline BC's
-    epochs), an update every --dagger-publish-every steps, training from the first streamed sample (the
+    epochs), an update every --publish-every steps, training from the first streamed sample (the
     buffer holds the aggregate already), the final policy saved to ``out``."""
     return {
         "seed": seed,

@@ -95,7 +95,7 @@ def online_run(tmp_path_factory):
     )
     killer.start()
     args = ("--train-episodes", "3", "--eval-episodes", "2", "--epochs", "8", "--bc-seeds", "2")
-    args += ("--dagger-iterations", "1", "--dagger-episodes", str(EPISODES), "--dagger-publish-every", "2")
+    args += ("--dagger-iterations", "1", "--dagger-episodes", str(EPISODES), "--publish-every", "2")
     t0 = time.monotonic()
     try:
         proc = subprocess.run(
