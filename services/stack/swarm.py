@@ -340,11 +340,19 @@ class _Stack:
         live = sorted({self.kind_of(a.removeprefix("live:")) for a in after if a.startswith("live:")})
         if live:
             need = "{" + ", ".join(f'"{k}"' for k in live) + "}"
-            check = (
-                'import json, sys; live = {r.get("service") for r in json.load(sys.stdin)}; '
-                f"sys.exit(not {need} <= live)"
+            # `vlnav status`'s code in one light process (as docker/healthcheck.py): the CLI's imports cost a
+            # second of CPU per poll, paid by every waiting task every few seconds
+            check = "\n".join(
+                (
+                    "import sys",
+                    "from common import bus",
+                    "from services import status",
+                    "with bus.open_session(bus.BusConfig.from_env(connect_timeout_s=5.0)) as s:",
+                    f'    live = {{r.get("service") for r in status.collect(s, "{self.s.run}", timeout_s=2.0)}}',
+                    f"sys.exit(not {need} <= live)",
+                )
             )
-            test = f"VLNAV_CONNECT_TIMEOUT_S=5 vlnav status --json --timeout-s 2 2>/dev/null | python3 -c {shlex.quote(check)} 2>/dev/null"
+            test = f"python3 -c {shlex.quote(check)} 2>/dev/null"
             lines.append(_until(test, f"swarm: {name} waits for live {', '.join(live)} on the bus", 5))
         lines.append(f"rm -f {WAITING}")
         return "\n".join(lines)

@@ -8,10 +8,10 @@ one-line errors. tests/cluster/test_swarm.py deploys it on a real swarm."""
 from __future__ import annotations
 
 import dataclasses
-import json
 import os
 import shutil
 import subprocess
+import sys
 import threading
 import time
 from pathlib import Path
@@ -134,7 +134,7 @@ def test_stages_wait_for_what_compose_waits_for(tmp_path: Path) -> None:
                 assert f"[ -e {services[other]['environment']['VLNAV_DONE_FILE']} ]" in script, (name, dep)
             else:
                 kind = "router" if other == "router" else cluster[other].kind
-                assert f'"{kind}"' in script and "vlnav status --json" in script, (name, dep)
+                assert f'"{kind}"' in script and "status.collect(s, " in script, (name, dep)
     env = {name: svc["environment"] for name, svc in services.items()}
     assert env["recorder"]["VLNAV_STOP_FILE"] == env["collect"]["VLNAV_DONE_FILE"]
     for name in swarm.LONG_RUNNING:
@@ -148,14 +148,18 @@ def test_stages_wait_for_what_compose_waits_for(tmp_path: Path) -> None:
 
 def run_prelude(tmp_path: Path, svc: dict[str, Any], slot: int, live: list[str]) -> subprocess.Popen:
     """A task's entry point as swarm starts it in ``slot``, on this machine: /data/runs in tmp_path, the real
-    docker/entrypoint.sh, and a fake `vlnav` that lists ``live`` for `status` and writes its arguments."""
+    docker/entrypoint.sh, a fake `vlnav` that writes its arguments, and a `python3` whose bus check sees the
+    kinds ``live`` (it reads the kinds the prelude's check needs from the check's last line)."""
     bindir = tmp_path / "bin"
     bindir.mkdir(exist_ok=True)
-    rows = json.dumps([{"service": k} for k in live])
-    (bindir / "vlnav").write_text(
-        f'#!/bin/sh\nif [ "$1" = status ]; then echo \'{rows}\'; exit 0; fi\nprintf \'%s\\n\' "$@" > "$FAKE_ARGS"\n'
+    (bindir / "vlnav").write_text('#!/bin/sh\nprintf \'%s\\n\' "$@" > "$FAKE_ARGS"\n')
+    (bindir / "python3").write_text(
+        f"#!{sys.executable}\nimport re, sys\n"
+        "need = set(re.findall(r'\"([a-z-]+)\"', sys.argv[2].split('sys.exit')[-1]))\n"
+        f"sys.exit(not need <= {set(live)!r})\n"
     )
-    (bindir / "vlnav").chmod(0o755)
+    for exe in ("vlnav", "python3"):
+        (bindir / exe).chmod(0o755)
     script = (
         prelude(svc)
         .replace("/data/runs", str(tmp_path / "runs"))
