@@ -32,6 +32,11 @@ log = logging.getLogger(__name__)
 RAW_POOL_BYTES = 64 << 20
 """Distinct input images the raw loop cycles through (bigger than any CPU cache)."""
 
+REPLICA_START_S = 900.0
+"""How long the replicas may take to come up (a replica that exits fails the wait at once): the full-size
+so400m-random builds 878 M weights and traces and checks its tower first, which took more than 300 s on the
+2-core development VM at a load average of 18."""
+
 
 def run(p: EncoderBench) -> dict[str, Any]:
     import torch
@@ -193,8 +198,10 @@ class ServiceMesh:
         for proc in self.children:
             self._stack.callback(procs.stop_child, proc, 20)
         try:
-            if not procs.wait_alive(self.session, p.run, "encoder", 300, count=p.replicas):
-                raise RuntimeError("encoder replicas did not come up:\n" + _tails(self.children))
+            deadline = time.monotonic() + REPLICA_START_S
+            while not procs.wait_alive(self.session, p.run, "encoder", 2.0, count=p.replicas):
+                if time.monotonic() > deadline or any(c.poll() is not None for c in self.children):
+                    raise RuntimeError("encoder replicas did not come up:\n" + _tails(self.children))
         except BaseException:
             self._stack.close()
             raise
