@@ -223,9 +223,16 @@ TINY_SIGLIP_DIM = 64
 """Embedding size of tiny-siglip."""
 
 
-def tiny_checkpoint(path: Path, full_speed: bool = False) -> Path:
-    """A BC checkpoint for tiny-siglip joint embeddings with seeded random weights; ``full_speed``: both wheels
-    forward whatever it sees (short episodes: it leaves the arena)."""
+def tiny_checkpoint(
+    path: Path,
+    full_speed: bool = False,
+    *,
+    model: str = "tiny-siglip",
+    dim: int = TINY_SIGLIP_DIM,
+    hidden: tuple[int, ...] = (16, 16),
+) -> Path:
+    """A BC checkpoint for ``model``'s joint embeddings (tiny-siglip's by default) with seeded random weights;
+    ``full_speed``: both wheels forward whatever it sees (short episodes: it leaves the arena)."""
     import numpy as np
     import torch
 
@@ -233,15 +240,15 @@ def tiny_checkpoint(path: Path, full_speed: bool = False) -> Path:
     from services.learner.model import BCPolicy
 
     torch.manual_seed(0)
-    policy = BCPolicy(TINY_SIGLIP_DIM, (16, 16))
-    policy.fit_standardizer(np.random.default_rng(0).normal(size=(64, TINY_SIGLIP_DIM)).astype(np.float32))
+    policy = BCPolicy(dim, hidden)
+    policy.fit_standardizer(np.random.default_rng(0).normal(size=(64, dim)).astype(np.float32))
     if full_speed:
         with torch.no_grad():
             last = policy.net[-2]
             last.weight.zero_()
             last.bias.fill_(3.0)
     meta = {
-        "encoder_model_id": "tiny-siglip",
+        "encoder_model_id": model,
         "embedding_kind": "joint",
         "task_profile": "paper",
         "prompt_style": "spatial",

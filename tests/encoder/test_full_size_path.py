@@ -13,11 +13,11 @@ from __future__ import annotations
 
 import time
 from collections.abc import Iterator
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pytest
+from vlnav_testing import tiny_checkpoint
 
 from common import bus, keys
 from common.messages import ActBatch, EmbBatch, ObsBatch, decode
@@ -57,32 +57,10 @@ def _obs(run: str, worker: str, seq: int, frames: np.ndarray, instructions: list
     )
 
 
-def _student_checkpoint(path: Path) -> Path:
-    import torch
-
-    from services.learner.checkpoint import save_checkpoint
-    from services.learner.model import BCPolicy
-
-    torch.manual_seed(0)
-    policy = BCPolicy(DIM, (64, 64))
-    policy.fit_standardizer(np.random.default_rng(0).normal(size=(64, DIM)).astype(np.float32))
-    meta = {
-        "encoder_model_id": "so400m-random",
-        "embedding_kind": "joint",
-        "task_profile": "paper",
-        "prompt_style": "spatial",
-        "training_data": {},
-        "policy_version": 0,
-        "vlnav_version": "test",
-    }
-    save_checkpoint(path, policy, meta)
-    return path
-
-
 @pytest.fixture(scope="module")
 def mesh(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
     logs = tmp_path_factory.mktemp("full-size-logs")
-    ckpt = _student_checkpoint(logs / "student-ckpt")
+    ckpt = tiny_checkpoint(logs / "student-ckpt", model="so400m-random", dim=DIM, hidden=(64, 64))
     hub = bus.free_tcp_endpoint()
     common = {"device": "cpu", "threads": 1, "deterministic": True, "max_wait_ms": 5}
     with bus.open_session(bus.embedded_config(hub, listen_hub=True)) as session:
