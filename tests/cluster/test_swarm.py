@@ -6,7 +6,8 @@ sims start with 2 replicas and 1 encoder, are scaled to 3 sims and 2 encoders on
 task's container and one encoder task's container are killed (`docker kill`). Swarm starts both again in their
 slots (restart_policy on-failure), the experiment still ends by itself with its report, every demonstration
 episode is in collect.json and has its end event in the MCAP, and `docker stack rm` leaves nothing of the stack.
-The swarm is created by the test when the engine had none, and left (`docker swarm leave --force`) at the end.
+A second test deploys it with `--tls-secrets`: the services join over tls/ with the password, an outsider cannot.
+The swarm is created by the tests when the engine had none, and left (`docker swarm leave --force`) at the end.
 
 Needs root and a Docker engine it can start (docker/start-dockerd.sh); skips otherwise, like the compose tests.
 """
@@ -233,3 +234,52 @@ def test_swarm_stack_deploys_scales_survives_kills_and_ends_with_every_episode(s
         for volume in ("runs", "models"):
             sh("docker", "volume", "rm", f"{STACK}_{volume}", check=False, timeout=120)
     assert not any(leftovers().values()), leftovers()
+
+
+def test_swarm_stack_over_tls_with_secrets(swarm_image, swarm, tmp_path):
+    """docker/make-secrets.sh's files as swarm secrets (`--tls-secrets`): the router and the services reach
+    each other over tls/ with the password, every task reads its files at /run/vlnav; a container on the
+    overlay network without them cannot join. Only the start of the run is watched, then the stack removed."""
+    stack = f"{STACK}tls"
+    secrets = tmp_path / "secrets"
+    env = {"VLNAV_IMAGE": swarm_image, "VLNAV_SECRETS_DIR": str(secrets)}
+    sh("docker/make-secrets.sh", env=env, timeout=300)
+    stack_file = generate(
+        tmp_path / "stack.yml", "--image", swarm_image, "--router-port", "0", "--tls-secrets", str(secrets),
+        "--set", "run=tls",
+    )  # fmt: skip
+    text = stack_file.read_text()
+    assert "PRIVATE KEY" not in text and "BEGIN CERTIFICATE" not in text
+
+    def kinds() -> list[str]:
+        for c in sh(
+            "docker", "ps", "-q", "--filter", f"label=com.docker.swarm.service.name={stack}_router"
+        ).stdout.split():
+            done = sh("docker", "exec", c, "vlnav", "status", "--json", "--run", "tls", "--timeout-s", "2", check=False)
+            if done.returncode == 0 and done.stdout.strip().startswith("["):
+                return sorted(r["service"] for r in json.loads(done.stdout))
+        return []
+
+    try:
+        sh("docker", "stack", "deploy", "--resolve-image", "never", "-c", str(stack_file), stack, timeout=300)
+        deadline = time.monotonic() + 600
+        while not {"router", "encoder", "expert", "recorder"} <= set(kinds()):
+            assert time.monotonic() < deadline, kinds()
+            time.sleep(3)
+        outsider = sh(
+            "docker", "run", "--rm", "--network", f"{stack}_bus", "-e", "VLNAV_CONNECT_TIMEOUT_S=2", swarm_image,
+            "status", "--mode", "client", "--connect", "tls/router:7447", "--run", "tls",
+            check=False, timeout=120,
+        )  # fmt: skip
+        assert outsider.returncode != 0, outsider.stdout
+    finally:
+        sh("docker", "stack", "rm", stack, check=False, timeout=300)
+        deadline = time.monotonic() + 180
+        label = f"label=com.docker.stack.namespace={stack}"
+        while sh("docker", "ps", "-aq", "--filter", label, check=False).stdout.split() and time.monotonic() < deadline:
+            time.sleep(2)
+        for volume in ("runs", "models"):
+            sh("docker", "volume", "rm", f"{stack}_{volume}", check=False, timeout=120)
+    assert not sh(
+        "docker", "secret", "ls", "-q", "--filter", f"label=com.docker.stack.namespace={stack}"
+    ).stdout.split()
