@@ -54,6 +54,8 @@ def prelude(svc: dict[str, Any]) -> str:
 def test_docker_stack_config_accepts_the_file_and_reads_it_back(tmp_path: Path) -> None:
     if shutil.which("docker") is None:
         pytest.skip("no docker CLI (docker stack config loads a stack file offline)")
+    if subprocess.run(["docker", "stack", "config", "--help"], capture_output=True, timeout=60).returncode != 0:
+        pytest.skip("this docker CLI has no `docker stack config` (Docker 23 onwards)")
     doc, _ = generate(tmp_path / "stack.yml", "--tls-secrets", str(tmp_path), "--gpu-label", "gpu")
     done = subprocess.run(
         ["docker", "stack", "config", "-c", "stack.yml"],
