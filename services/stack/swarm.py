@@ -10,8 +10,9 @@ every service, as compose's replica number is.
 
 Swarm has no ``depends_on``: each task's entry point waits first, in a small shell prelude, for what it comes
 after, the same waits as the Kubernetes init containers (``services.stack.k8s.WORKLOADS``): services live on
-the bus (``vlnav status --json``) or marker files that an earlier stage leaves on the runs volume when it exits
-0 (VLNAV_DONE_FILE of docker/entrypoint.sh), then it starts docker/entrypoint.sh. An ``init`` task clears an
+the bus (`vlnav status`'s code, ``services.status.collect``, in one light process) or marker files that an
+earlier stage leaves on the runs volume when it exits 0 (VLNAV_DONE_FILE of docker/entrypoint.sh), then it
+starts docker/entrypoint.sh. An ``init`` task clears an
 earlier run's stage files (as compose's ``init``) and every other task waits for its marker. Markers carry the
 deploy id, new at every generation, so a stack file never mistakes another generation's markers for its own.
 The recorder stops on ``collect``'s marker; the report writes ``.done``, which stops every long-running service;
