@@ -106,6 +106,22 @@ def measure(image: str, sims: int, encoders: int, episodes: int, envs: int, task
         sh(*compose, "down", "-v", "-t", "10", env=env, check=False)
 
 
+def report(rows: list[dict], json_path: str) -> None:
+    """The rows as a Markdown table on stdout, and as JSON in ``json_path`` when one is given."""
+    print(
+        "| setting | episodes | env steps | wall s | env steps/s | ratio | obs batches | encoded once | twice+ "
+        "| never | per encoder |\n|---|---|---|---|---|---|---|---|---|---|---|"
+    )
+    for r in rows:
+        print(
+            f"| {r['setting']} | {r['episodes']} | {r['env_steps']} | {r['wall_s']} | {r['env_steps_per_s']} "
+            f"| {r['ratio']} | {r['obs_batches']} | {r['encoded_once']} | {r['encoded_twice_or_more']} "
+            f"| {r['never_encoded']} | {r['batches_per_encoder']} |"
+        )
+    if json_path:
+        Path(json_path).write_text(json.dumps({"rows": rows, "nproc": os.cpu_count()}, indent=2))
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--image", default="vlnav:latest")
@@ -121,18 +137,7 @@ def main() -> int:
         rows.append(measure(a.image, sims, encoders, a.episodes, a.envs, a.task))
         rows[-1]["ratio"] = round(rows[-1]["env_steps_per_s"] / rows[0]["env_steps_per_s"], 2)
         print(json.dumps(rows[-1]), flush=True)
-    print(
-        "| setting | episodes | env steps | wall s | env steps/s | ratio | obs batches | encoded once | twice+ "
-        "| never | per encoder |\n|---|---|---|---|---|---|---|---|---|---|---|"
-    )
-    for r in rows:
-        print(
-            f"| {r['setting']} | {r['episodes']} | {r['env_steps']} | {r['wall_s']} | {r['env_steps_per_s']} "
-            f"| {r['ratio']} | {r['obs_batches']} | {r['encoded_once']} | {r['encoded_twice_or_more']} "
-            f"| {r['never_encoded']} | {r['batches_per_encoder']} |"
-        )
-    if a.json:
-        Path(a.json).write_text(json.dumps({"rows": rows, "nproc": os.cpu_count()}, indent=2))
+    report(rows, a.json)
     return 0
 
 

@@ -25,7 +25,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "docker"))
-from bench_scaling import encode_accounting, measure  # noqa: E402
+from bench_scaling import encode_accounting, measure, report  # noqa: E402
 
 
 def sh(*args: str, timeout: float = 600, check: bool = True) -> str:
@@ -110,18 +110,7 @@ def main() -> int:
         row["ratio"] = round(row["env_steps_per_s"] / (rows[0] if rows else row)["env_steps_per_s"], 2)
         rows.append(row)
         print(json.dumps(row), flush=True)
-    print(
-        "| setting | episodes | env steps | wall s | env steps/s | ratio | obs batches | encoded once | twice+ "
-        "| never | per encoder |\n|---|---|---|---|---|---|---|---|---|---|---|"
-    )
-    for r in rows:
-        print(
-            f"| {r['setting']} | {r['episodes']} | {r['env_steps']} | {r['wall_s']} | {r['env_steps_per_s']} "
-            f"| {r['ratio']} | {r['obs_batches']} | {r['encoded_once']} | {r['encoded_twice_or_more']} "
-            f"| {r['never_encoded']} | {r['batches_per_encoder']} |"
-        )
-    if a.json:
-        Path(a.json).write_text(json.dumps({"rows": rows, "nproc": os.cpu_count()}, indent=2))
+    report(rows, a.json)
     return 0
 
 

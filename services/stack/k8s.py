@@ -116,18 +116,24 @@ class K8sConfig:
 
     def cluster_settings(self) -> ClusterSettings:
         """compose's settings: ``--set`` pairs over the defaults, and the sim counts of their options."""
-        known = {f.name for f in dataclasses.fields(ClusterSettings)}
-        for name, _ in self.settings:
-            if name in _SET_ONLY_BY_OPTION:
-                raise ValueError(f"--set {name}: give it as --{name.replace('_', '-')}")
-            if name not in known:
-                raise ValueError(f"--set {name}: unknown setting; known: {', '.join(sorted(known))}")
-        env = {f"VLNAV_{name.upper()}": value for name, value in self.settings}
-        env |= {"VLNAV_SIMS": str(self.sims), "VLNAV_EVAL_SIMS": str(self.eval_sims)}
-        try:
-            return ClusterSettings.from_env(env)
-        except ValueError as exc:
-            raise ValueError(f"--set: {exc}") from None
+        return settings_from_options(self.settings, self.sims, self.eval_sims)
+
+
+def settings_from_options(pairs: Any, sims: int, eval_sims: int) -> ClusterSettings:
+    """compose's settings from a generator's ``--set`` (name, value) pairs over the defaults and its sim counts
+    (set only by their own options); ValueError names a bad pair."""
+    known = {f.name for f in dataclasses.fields(ClusterSettings)}
+    for name, _ in pairs:
+        if name in _SET_ONLY_BY_OPTION:
+            raise ValueError(f"--set {name}: give it as --{name.replace('_', '-')}")
+        if name not in known:
+            raise ValueError(f"--set {name}: unknown setting; known: {', '.join(sorted(known))}")
+    env = {f"VLNAV_{name.upper()}": value for name, value in pairs}
+    env |= {"VLNAV_SIMS": str(sims), "VLNAV_EVAL_SIMS": str(eval_sims)}
+    try:
+        return ClusterSettings.from_env(env)
+    except ValueError as exc:
+        raise ValueError(f"--set: {exc}") from None
 
 
 # --- how each service runs --------------------------------------------------------------------------------

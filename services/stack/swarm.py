@@ -41,6 +41,7 @@ from services.stack.k8s import (
     WORKLOADS,
     parse_settings,
     per_replica_fields,
+    settings_from_options,
 )
 
 SCALABLE = ("encoder", "encoder-gpu", "sim", "eval-sim")
@@ -142,18 +143,7 @@ class SwarmConfig:
 
     def cluster_settings(self) -> ClusterSettings:
         """compose's settings: ``--set`` pairs over the defaults, and the sims' share counts of their options."""
-        known = {f.name for f in dataclasses.fields(ClusterSettings)}
-        for name, _ in self.settings:
-            if name in ("sims", "eval_sims"):
-                raise ValueError(f"--set {name}: give it as --{name.replace('_', '-')}")
-            if name not in known:
-                raise ValueError(f"--set {name}: unknown setting; known: {', '.join(sorted(known))}")
-        env = {f"VLNAV_{name.upper()}": value for name, value in self.settings}
-        env |= {"VLNAV_SIMS": str(self.sims), "VLNAV_EVAL_SIMS": str(self.eval_sims)}
-        try:
-            return ClusterSettings.from_env(env)
-        except ValueError as exc:
-            raise ValueError(f"--set: {exc}") from None
+        return settings_from_options(self.settings, self.sims, self.eval_sims)
 
     def replica_counts(self) -> dict[str, int]:
         """Replicas of every scalable service: the defaults, then ``--replicas``."""
