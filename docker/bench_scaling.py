@@ -87,23 +87,28 @@ def measure(image: str, sims: int, encoders: int, episodes: int, envs: int, task
         if code != "0":
             raise RuntimeError(f"collect exited {code}")
         summary = json.loads(sh("docker", "exec", router, "cat", "/data/runs/bench/collect.json", env=env))
-        steps = sum(r["steps"] for r in summary["records"])
         sh("docker", "wait", f"{project}_recorder_1", env=env)
         with tempfile.TemporaryDirectory() as tmp:
             sh("docker", "cp", f"{project}_recorder_1:/data/runs/bench/demos", tmp, env=env)
             accounting = encode_accounting(Path(tmp))
-        return {
-            "setting": f"{sims} sim x {encoders} encoder",
-            "sims": sims,
-            "encoders": encoders,
-            "episodes": len(summary["records"]),
-            "env_steps": steps,
-            "wall_s": round(wall, 1),
-            "env_steps_per_s": round(steps / wall, 2),
-            **accounting,
-        }
+        return result_row(f"{sims} sim x {encoders} encoder", sims, encoders, summary["records"], wall, accounting)
     finally:
         sh(*compose, "down", "-v", "-t", "10", env=env, check=False)
+
+
+def result_row(setting: str, sims: int, encoders: int, records: list[dict], wall: float, accounting: dict) -> dict:
+    """One setting's figures: episodes and env steps from collect.json's records, over the wall time."""
+    steps = sum(r["steps"] for r in records)
+    return {
+        "setting": setting,
+        "sims": sims,
+        "encoders": encoders,
+        "episodes": len(records),
+        "env_steps": steps,
+        "wall_s": round(wall, 1),
+        "env_steps_per_s": round(steps / wall, 2),
+        **accounting,
+    }
 
 
 def report(rows: list[dict], json_path: str) -> None:

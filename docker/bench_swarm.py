@@ -25,7 +25,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "docker"))
-from bench_scaling import encode_accounting, measure, report  # noqa: E402
+from bench_scaling import encode_accounting, measure, report, result_row  # noqa: E402
 
 
 def sh(*args: str, timeout: float = 600, check: bool = True) -> str:
@@ -66,7 +66,6 @@ def measure_swarm(image: str, sims: int, encoders: int, episodes: int, envs: int
             while not list(run_dir.glob(".swarm-*-done-recorder")):
                 time.sleep(0.5)
             summary = json.loads((run_dir / "collect.json").read_text())
-            steps = sum(r["steps"] for r in summary["records"])
             accounting = encode_accounting(run_dir / "demos")
         finally:
             sh("docker", "stack", "rm", stack, check=False)
@@ -76,16 +75,7 @@ def measure_swarm(image: str, sims: int, encoders: int, episodes: int, envs: int
                 time.sleep(2)
             for volume in ("runs", "models"):
                 sh("docker", "volume", "rm", f"{stack}_{volume}", check=False)
-    return {
-        "setting": f"swarm: {sims} sim x {encoders} encoder",
-        "sims": sims,
-        "encoders": encoders,
-        "episodes": len(summary["records"]),
-        "env_steps": steps,
-        "wall_s": round(wall, 1),
-        "env_steps_per_s": round(steps / wall, 2),
-        **accounting,
-    }
+    return result_row(f"swarm: {sims} sim x {encoders} encoder", sims, encoders, summary["records"], wall, accounting)
 
 
 def main() -> int:
