@@ -55,34 +55,53 @@ def parse_settings(items: list[str] | tuple[str, ...]) -> tuple[tuple[str, str],
 
 
 @dataclass(frozen=True)
-class K8sConfig:
-    """Write Kubernetes manifests of the cluster (the services compose.yaml runs, from the stack description)
-    into a folder, one object a file, for `kubectl apply -f OUT`."""
+class ClusterTarget:
+    """What the cluster generators (Kubernetes here, Docker Swarm in swarm.py) share: where to write, the sim
+    shares, the images and compose's settings."""
 
     out: Path
-    """Folder for the manifests (created; files an earlier run of this command wrote there are replaced)."""
-    namespace: str = "vlnav"
-    """Namespace of every object (the manifests create it)."""
+    """Where to write: for Kubernetes a folder of manifests (created; files an earlier run wrote there are
+    replaced), for swarm the stack file (its configs go to <out stem>-configs/ beside it; both replaced)."""
     sims: int = ClusterSettings.sims
-    """Sim workers of the demonstrations: the `sim` Job runs this many pods, worker i running episodes i, i+N, ..."""
+    """Sim workers of the demonstrations: the episodes are shared out in this many parts (worker i: i, i+N, ...),
+    one per pod of the `sim` Job on Kubernetes, one per task slot of the `sim` service on swarm."""
     eval_sims: int = ClusterSettings.eval_sims
-    """Sim workers of the student's evaluation (the `eval-sim` Job)."""
-    encoders: int = 1
-    """Replicas of the CPU encoder Deployment (later: kubectl scale deployment/encoder --replicas=N)."""
-    gpu_encoders: int = 0
-    """Replicas of the GPU encoder Deployment, each requesting one nvidia.com/gpu (runs --gpu-image)."""
+    """Sim workers of the student's evaluation (`eval-sim`)."""
     image: str = "vlnav:latest"
-    """Image of every pod (the Dockerfile's; docs/deployment.md)."""
+    """Image of every service (the Dockerfile's; docs/deployment.md), on every node or in a registry they reach."""
     gpu_image: str = "vlnav-gpu:latest"
     """Image of the GPU encoders (a CUDA torch)."""
-    pull_policy: str = field(default="IfNotPresent", metadata=opt(choices=PULL_POLICIES))
-    """imagePullPolicy of every container (IfNotPresent suits images loaded into the cluster's nodes)."""
     settings: tuple[tuple[str, str], ...] = field(
         default=(), metadata=opt(flag="--set", parse=parse_settings, cli_type=list[str])
     )
     """Another setting of the experiment as name=value (repeatable): a field of compose's settings, the
-    VLNAV_<NAME> variables (run, model, envs, train_episodes, eval_episodes, epochs, profile, ...), e.g.
-    --set model=tiny-clip."""
+    VLNAV_<NAME> variables (run, model, envs, train_episodes, eval_episodes, epochs, profile, sim_task, ...),
+    e.g. --set model=tiny-clip."""
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "out", Path(self.out))
+        for name in ("sims", "eval_sims"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)!r}")
+
+    def cluster_settings(self) -> ClusterSettings:
+        """compose's settings: ``--set`` pairs over the defaults, and the sim counts of their options."""
+        return settings_from_options(self.settings, self.sims, self.eval_sims)
+
+
+@dataclass(frozen=True)
+class K8sConfig(ClusterTarget):
+    """Write Kubernetes manifests of the cluster (the services compose.yaml runs, from the stack description)
+    into a folder, one object a file, for `kubectl apply -f OUT`."""
+
+    namespace: str = "vlnav"
+    """Namespace of every object (the manifests create it)."""
+    encoders: int = 1
+    """Replicas of the CPU encoder Deployment (later: kubectl scale deployment/encoder --replicas=N)."""
+    gpu_encoders: int = 0
+    """Replicas of the GPU encoder Deployment, each requesting one nvidia.com/gpu (runs --gpu-image)."""
+    pull_policy: str = field(default="IfNotPresent", metadata=opt(choices=PULL_POLICIES))
+    """imagePullPolicy of every container (IfNotPresent suits images loaded into the cluster's nodes)."""
     tls_secret: str = ""
     """Secret holding the zenoh TLS files and passwords (as docker/make-secrets.sh writes them), mounted at
     /run/vlnav in every pod; the bus then runs over tls/. Empty: plain TCP inside the cluster."""
@@ -99,10 +118,7 @@ class K8sConfig:
     """Size of the models volume (/data/models)."""
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "out", Path(self.out))
-        for name in ("sims", "eval_sims"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)!r}")
+        super().__post_init__()
         for name in ("encoders", "gpu_encoders"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)!r}")
@@ -113,10 +129,6 @@ class K8sConfig:
         if self.tls_secret and not _DNS_LABEL.match(self.tls_secret.replace(".", "-")):
             raise ValueError(f"tls_secret must be a Kubernetes object name, got {self.tls_secret!r}")
         self.cluster_settings()  # a bad --set fails here, before anything is written
-
-    def cluster_settings(self) -> ClusterSettings:
-        """compose's settings: ``--set`` pairs over the defaults, and the sim counts of their options."""
-        return settings_from_options(self.settings, self.sims, self.eval_sims)
 
 
 def settings_from_options(pairs: Any, sims: int, eval_sims: int) -> ClusterSettings:

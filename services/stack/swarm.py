@@ -39,9 +39,8 @@ from services.stack.k8s import (
     REPORT_SCRIPT,
     ROUTER,
     WORKLOADS,
-    parse_settings,
+    ClusterTarget,
     per_replica_fields,
-    settings_from_options,
 )
 
 SCALABLE = ("encoder", "encoder-gpu", "sim", "eval-sim")
@@ -77,17 +76,10 @@ def parse_pairs(items: list[str] | tuple[str, ...]) -> tuple[tuple[str, str], ..
 
 
 @dataclass(frozen=True)
-class SwarmConfig:
+class SwarmConfig(ClusterTarget):
     """Write a Docker Swarm stack file of the cluster (the services compose.yaml runs, from the stack
     description), for `docker stack deploy -c OUT vlnav`; the services' configs go beside it."""
 
-    out: Path
-    """The stack file to write (its configs go to <out stem>-configs/ beside it; both replaced if there)."""
-    sims: int = ClusterSettings.sims
-    """Sim workers of the demonstrations: the episodes are shared out in this many parts (worker i: i, i+N, ...),
-    one per task slot of the `sim` service."""
-    eval_sims: int = ClusterSettings.eval_sims
-    """Sim workers of the student's evaluation (the `eval-sim` service's slots)."""
     replicas: tuple[tuple[str, str], ...] = field(
         default=(), metadata=opt(flag="--replicas", parse=parse_pairs, cli_type=list[str])
     )
@@ -98,15 +90,6 @@ class SwarmConfig:
     encoder-gpu always runs on nodes labelled --gpu-label==true."""
     gpu_label: str = "vlnav.gpu"
     """Node label of the GPU hosts (docker node update --label-add vlnav.gpu=true NODE): encoder-gpu's placement."""
-    image: str = "vlnav:latest"
-    """Image of every service (the Dockerfile's; on every node, or in a registry they reach)."""
-    gpu_image: str = "vlnav-gpu:latest"
-    """Image of the GPU encoders (a CUDA torch)."""
-    settings: tuple[tuple[str, str], ...] = field(
-        default=(), metadata=opt(flag="--set", parse=parse_settings, cli_type=list[str])
-    )
-    """Another setting of the experiment as name=value (repeatable): compose's VLNAV_<NAME> settings (run,
-    model, envs, train_episodes, eval_episodes, epochs, profile, sim_task, ...), e.g. --set model=tiny-clip."""
     tls_secrets: str = ""
     """Folder of docker/make-secrets.sh's files: each becomes a swarm secret mounted at /run/vlnav, read by
     `docker stack deploy` (never written into the stack file); the bus then runs over tls/. Empty: plain TCP."""
@@ -121,10 +104,7 @@ class SwarmConfig:
     """Token in the stage markers' names (a-z, 0-9); empty: a new random one at every generation."""
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "out", Path(self.out))
-        for name in ("sims", "eval_sims"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)!r}")
+        super().__post_init__()
         if not 0 <= self.router_port <= 65535:
             raise ValueError(f"router_port must be 0..65535, got {self.router_port!r}")
         if self.deploy_id and not _DEPLOY_ID.match(self.deploy_id):
@@ -140,10 +120,6 @@ class SwarmConfig:
                 raise ValueError(f"--place {name}: a constraint looks like node.labels.NAME==VALUE, got {constraint!r}")
         self.replica_counts()
         self.cluster_settings()  # a bad --set fails here, before anything is written
-
-    def cluster_settings(self) -> ClusterSettings:
-        """compose's settings: ``--set`` pairs over the defaults, and the sims' share counts of their options."""
-        return settings_from_options(self.settings, self.sims, self.eval_sims)
 
     def replica_counts(self) -> dict[str, int]:
         """Replicas of every scalable service: the defaults, then ``--replicas``."""
