@@ -292,7 +292,7 @@ def write(cfg: K8sConfig) -> list[Path]:
     paths = []
     for name, obj in objects:
         path = cfg.out / name
-        path.write_text(HEADER + yaml.dump(obj, Dumper=_dumper(), sort_keys=False, width=4096))
+        path.write_text(HEADER + yaml.dump(obj, Dumper=yaml_dumper(), sort_keys=False, width=4096))
         paths.append(path)
     return paths
 
@@ -535,12 +535,12 @@ def _probes() -> dict[str, Any]:
     }
 
 
-def _dumper() -> type:
+def yaml_dumper() -> type:
     import yaml
 
     class Dumper(yaml.SafeDumper):  # type: ignore[misc]
-        """Multi-line text (the configs) as YAML blocks, so the files read like the JSON they hold; no
-        anchors for the objects that repeat (probes)."""
+        """Multi-line text (configs, swarm's preludes) as YAML blocks, so the files read like what they hold;
+        no anchors for the objects that repeat (probes)."""
 
         def ignore_aliases(self, data: Any) -> bool:
             return True

@@ -41,6 +41,7 @@ from services.stack.k8s import (
     WORKLOADS,
     ClusterTarget,
     per_replica_fields,
+    yaml_dumper,
 )
 
 SCALABLE = ("encoder", "encoder-gpu", "sim", "eval-sim")
@@ -175,7 +176,7 @@ def write(cfg: SwarmConfig) -> Path:
         old.unlink()
     for name, text in files.items():
         (folder / name).write_text(text)
-    text = yaml.dump(escape_dollars(doc), Dumper=_dumper(), sort_keys=False, width=4096)
+    text = yaml.dump(escape_dollars(doc), Dumper=yaml_dumper(), sort_keys=False, width=4096)
     cfg.out.write_text(HEADER + text)
     return cfg.out
 
@@ -445,19 +446,3 @@ def escape_dollars(doc: Any) -> Any:
     if isinstance(doc, dict):
         return {k: escape_dollars(v) for k, v in doc.items()}
     return doc
-
-
-def _dumper() -> type:
-    import yaml
-
-    class Dumper(yaml.SafeDumper):  # type: ignore[misc]
-        """Multi-line text (the preludes) as YAML blocks; no anchors for what repeats."""
-
-        def ignore_aliases(self, data: Any) -> bool:
-            return True
-
-    def text(dumper: yaml.SafeDumper, value: str) -> yaml.Node:
-        return dumper.represent_scalar("tag:yaml.org,2002:str", value, style="|" if "\n" in value else None)
-
-    Dumper.add_representer(str, text)
-    return Dumper
