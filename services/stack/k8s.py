@@ -131,6 +131,16 @@ class K8sConfig(ClusterTarget):
         self.cluster_settings()  # a bad --set fails here, before anything is written
 
 
+def liveliness_kind(services: dict[str, Service], service: str) -> str:
+    """The kind whose liveliness token says ``service`` is up (a wait on the bus); ValueError if it has none."""
+    if service == ROUTER:
+        return ROUTER
+    kind = services[service].kind
+    if kind is None:
+        raise ValueError(f"{service} declares no liveliness: wait for done:{service} instead")
+    return kind
+
+
 def settings_from_options(pairs: Any, sims: int, eval_sims: int) -> ClusterSettings:
     """compose's settings from a generator's ``--set`` (name, value) pairs over the defaults and its sim counts
     (set only by their own options); ValueError names a bad pair."""
@@ -323,12 +333,7 @@ class _Context:
         return f"{self.run_dir}/.k8s-done-{service}"
 
     def kind_of(self, service: str) -> str:
-        if service == ROUTER:
-            return ROUTER
-        kind = self.services[service].kind
-        if kind is None:
-            raise ValueError(f"{service} declares no liveliness: wait for done:{service} instead")
-        return kind
+        return liveliness_kind(self.services, service)
 
     # --- storage and configs
 

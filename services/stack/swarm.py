@@ -40,6 +40,7 @@ from services.stack.k8s import (
     ROUTER,
     WORKLOADS,
     ClusterTarget,
+    liveliness_kind,
     per_replica_fields,
     yaml_dumper,
 )
@@ -326,12 +327,7 @@ class _Stack:
         return "\n".join(lines)
 
     def kind_of(self, service: str) -> str:
-        if service == ROUTER:
-            return ROUTER
-        kind = self.services[service].kind
-        if kind is None:
-            raise ValueError(f"{service} declares no liveliness: wait for done:{service} instead")
-        return kind
+        return liveliness_kind(self.services, service)
 
     def entry(self, svc: dict[str, Any], prelude: str, then: str, args: list[str]) -> None:
         svc["entrypoint"] = ["sh", "-c", f'{prelude}\nexec {then} "$@"', "vlnav-swarm"]
