@@ -7,7 +7,7 @@ export MUJOCO_GL ?= egl
 setup:
 	./scripts/setup.sh
 
-pipeline: setup  ## the whole experiment on this machine (tiny encoder, no router), report in runs/pipeline
+pipeline: setup  ## the whole experiment on this machine (sim-siglip encoder, no router), report in runs/pipeline
 	$(VENV)/bin/vlnav pipeline $(ARGS)
 
 test: setup  ## every test, real processes and real zenoh

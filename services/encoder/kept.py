@@ -30,7 +30,7 @@ class KeptModel:
 SIM_SIGLIP = KeptModel(
     name="sim-siglip",
     family="siglip",
-    sha256="d897778743beea77b1d10b715486a83fd299995d32eace77bddbb7b47bd85922",
+    sha256="500d8e434adb9494d0b1ed5280375e7c10dc37373e61d5edd5a8f46d8b85e092",
     parameters=413250,
     description="the SigLIP architecture pretrained by vlnav on this arena",
 )

@@ -73,11 +73,11 @@ class PretrainConfig:
     """Layers of the image tower."""
     text_layers: int = 2
     """Layers of the text tower."""
-    frames: int = 8000
+    frames: int = 16000
     """Training frames rendered from the arena."""
     eval_frames: int = 1000
     """Held-out frames (another random stream), for the metrics."""
-    steps: int = 6000
+    steps: int = 24000
     """Optimiser steps."""
     batch: int = 16
     """Frames per step (each with one drawn caption)."""

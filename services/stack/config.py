@@ -211,8 +211,9 @@ class PipelineConfig:
     out: Path = Path("runs/pipeline")
     """Run directory: recordings, checkpoints, every service's config and log, the report."""
 
-    model: str = "tiny-siglip"
-    """Encoder: tiny-siglip (offline) or a hub id / local dir, e.g. google/siglip-so400m-patch14-384."""
+    model: str = "sim-siglip"
+    """Encoder: sim-siglip (the SigLIP architecture vlnav pretrained on this arena, kept in the repository),
+    tiny-siglip (random weights: fast tests), or a hub id / local dir, e.g. google/siglip-so400m-patch14-384."""
 
     profile: str = field(default="paper", metadata=opt(choices=PROFILE_NAMES, aliases=("--task-profile",)))
     """Task profile."""

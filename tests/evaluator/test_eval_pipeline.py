@@ -56,7 +56,8 @@ def test_pipeline_end_to_end(tmp_path):
     # Two BC seeds: two different students trained on one demonstration set.
     ckpts = doc["fingerprints"]["checkpoints"]
     assert len(set(ckpts.values())) == 2 and len(doc["fingerprints"]["demonstrations"]) == 1
-    assert doc["meta"]["is_tiny"] and doc["meta"]["encoder_model"] == "tiny-siglip"
+    # The offline default is the kept model vlnav pretrained, named for what it is.
+    assert not doc["meta"]["is_tiny"] and doc["meta"]["encoder_model"] == "sim-siglip"
     assert doc["extras"]["demonstrations"]["expert demonstrations (spatial)"]["episodes"] == 4
     for name in ("report.md", "success.png", "cumulative_reward.png", "steps_hist.png", "bc_loss.png"):
         assert (out / name).stat().st_size > 0
@@ -65,4 +66,5 @@ def test_pipeline_end_to_end(tmp_path):
     # Every service was stopped: its log ends with its own shutdown, not a kill.
     logs = sorted((out / "logs").glob("*.log"))
     assert len(logs) >= 9
-    assert "tiny RANDOM-WEIGHT" in (out / "report.md").read_text()
+    report = (out / "report.md").read_text()
+    assert "pretrained by vlnav on this arena (413,250 parameters)" in report and "RANDOM-WEIGHT" not in report
