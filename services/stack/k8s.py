@@ -131,6 +131,23 @@ class K8sConfig(ClusterTarget):
         self.cluster_settings()  # a bad --set fails here, before anything is written
 
 
+def bus_env(proto: str, run: str, zenoh_config: str, service_kind: str | None) -> dict[str, str]:
+    """compose's x-vlnav bus environment (client mode, the router by name), with the zenoh config file of the
+    mounted TLS material when ``zenoh_config`` names one, and the service kind when there is one."""
+    env = {
+        "VLNAV_MODE": "client",
+        "VLNAV_CONNECT": f"{proto}/{ROUTER}:{PORT}",
+        "VLNAV_RUN": run,
+        "VLNAV_LOG_LEVEL": "info",
+        "HF_HUB_OFFLINE": "0",
+    }
+    if zenoh_config:
+        env["VLNAV_ZENOH_CONFIG"] = f"{SECRETS_DIR}/{zenoh_config}"
+    if service_kind:
+        env["VLNAV_SERVICE"] = service_kind
+    return env
+
+
 def liveliness_kind(services: dict[str, Service], service: str) -> str:
     """The kind whose liveliness token says ``service`` is up (a wait on the bus); ValueError if it has none."""
     if service == ROUTER:
@@ -360,17 +377,7 @@ class _Context:
 
     def env(self, service_kind: str | None) -> list[dict[str, Any]]:
         """The bus environment of compose's x-vlnav (client mode, the router by name, no multicast)."""
-        env = {
-            "VLNAV_MODE": "client",
-            "VLNAV_CONNECT": f"{self.proto}/{ROUTER}:{PORT}",
-            "VLNAV_RUN": self.s.run,
-            "VLNAV_LOG_LEVEL": "info",
-            "HF_HUB_OFFLINE": "0",
-        }
-        if self.cfg.tls_secret:
-            env["VLNAV_ZENOH_CONFIG"] = f"{SECRETS_DIR}/{self.cfg.tls_zenoh_config}"
-        if service_kind:
-            env["VLNAV_SERVICE"] = service_kind
+        env = bus_env(self.proto, self.s.run, self.cfg.tls_zenoh_config if self.cfg.tls_secret else "", service_kind)
         return [{"name": k, "value": v} for k, v in env.items()]
 
     def mounts(self) -> list[dict[str, Any]]:

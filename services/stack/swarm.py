@@ -40,6 +40,7 @@ from services.stack.k8s import (
     ROUTER,
     WORKLOADS,
     ClusterTarget,
+    bus_env,
     liveliness_kind,
     per_replica_fields,
     yaml_dumper,
@@ -239,20 +240,11 @@ class _Stack:
 
     def env(self, service_kind: str | None) -> dict[str, str]:
         """compose's x-vlnav environment (client mode, the router by name), the replica's slot, the markers."""
-        env = {
-            "VLNAV_MODE": "client",
-            "VLNAV_CONNECT": f"{self.proto}/{ROUTER}:{PORT}",
-            "VLNAV_RUN": self.s.run,
-            "VLNAV_LOG_LEVEL": "info",
+        zenoh_config = self.cfg.tls_zenoh_config if self.cfg.tls_secrets else ""
+        return bus_env(self.proto, self.s.run, zenoh_config, service_kind) | {
             "VLNAV_STOP_FILE": f"{self.run_dir}/.done",
             "VLNAV_TASK_SLOT": "{{.Task.Slot}}",
-            "HF_HUB_OFFLINE": "0",
         }
-        if self.cfg.tls_secrets:
-            env["VLNAV_ZENOH_CONFIG"] = f"{SECRETS_DIR}/{self.cfg.tls_zenoh_config}"
-        if service_kind:
-            env["VLNAV_SERVICE"] = service_kind
-        return env
 
     def base(self, name: str, image: str, service_kind: str | None) -> dict[str, Any]:
         """What every task shares: image, init, the bus network, volumes, /dev/shm, secrets, restarts."""
