@@ -28,6 +28,11 @@ STACK = f"vlnavsw{os.getpid()}"
 RUN = "sw"
 EPISODES = 12
 SHARES = 3
+LONG_EPISODES = "success_radius_m=0.001"
+"""No expert gets within 1 mm of a sphere's centre, so every episode runs the profile's 1,000 steps: a share
+of 4 episodes on 2 envs lasts about a minute and the sims are still running when they are counted, scaled and
+killed. With 90-step episodes a share took 5 s, less than two `vlnav status` polls, and a CI run never saw
+2 sims live at once."""
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(1800)]
 
@@ -146,7 +151,8 @@ def test_swarm_stack_deploys_scales_survives_kills_and_ends_with_every_episode(s
         "--router-port",
         "0",
         *("--set", f"run={RUN}", "--set", f"train_episodes={EPISODES}", "--set", "eval_episodes=4"),
-        *("--set", "envs=2", "--set", "sim_task=max_steps=90", "--set", "epochs=5", "--set", "stage_timeout_s=1200"),
+        *("--set", "envs=2", "--set", f"sim_task={LONG_EPISODES}", "--set", "epochs=5"),
+        *("--set", "stage_timeout_s=1200"),
     )
     t0 = time.monotonic()
     removed = False
