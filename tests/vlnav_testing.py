@@ -2,8 +2,8 @@
 `vlnav` commands as real processes (``vlnav``, ``Service``), the fixtures ``endpoint`` (a free loopback
 endpoint) and ``start_service`` (a `vlnav` service stopped at teardown), a run of real sims and their scripted
 drivers (``scripted_actors``, ``run_sims``), command lines a command must refuse (``bad_options``,
-``user_error``), and the messages of stand-in peers (``emb_batch``, ``episode_event``: only what a test varies
-is named at the call).
+``user_error``), and the messages of stand-in peers (``obs_batch``, ``emb_batch``, ``episode_event``: only what
+a test varies is named at the call).
 
 A module of its own (not conftest.py) because several test folders have a conftest.py, and a spawned child
 importing "conftest" would find whichever comes first on its sys.path.
@@ -25,7 +25,7 @@ import pytest
 if TYPE_CHECKING:
     import numpy as np
 
-    from common.messages import EmbBatch, EpisodeEvent
+    from common.messages import EmbBatch, EpisodeEvent, ObsBatch
 
 VLNAV = [sys.executable, "-m", "services"]
 """The `vlnav` command, run by the interpreter running the tests."""
@@ -86,6 +86,43 @@ class Service:
     def log(self) -> str:
         self._log.flush()
         return self.log_path.read_text()
+
+
+def obs_batch(
+    worker: str,
+    seq: int,
+    ids: Any,
+    *,
+    images: np.ndarray | None = None,
+    instructions: Sequence[str] | None = None,
+    run: str = "r",
+    driver: str = "expert",
+    episodes: np.ndarray | None = None,
+    episode_steps: np.ndarray | None = None,
+    state: np.ndarray | None = None,
+) -> ObsBatch:
+    """A stand-in sim's batch of rows ``ids``: ``episodes`` default to the env ids, ``episode_steps`` to ``seq``,
+    targets to id mod 5, the state to zeros and every instruction to the red ball's."""
+    import numpy as np
+
+    from common.messages import ObsBatch
+
+    env_ids = np.asarray(ids, np.int64)
+    n = len(env_ids)
+    return ObsBatch(
+        run=run,
+        worker=worker,
+        seq=seq,
+        driver=driver,
+        profile="paper",
+        env_ids=env_ids,
+        episodes=env_ids if episodes is None else episodes,
+        episode_steps=np.full(n, seq, np.int64) if episode_steps is None else episode_steps,
+        targets=env_ids % 5,
+        state=np.zeros((n, 4), np.float32) if state is None else state,
+        instructions=list(instructions) if instructions is not None else ["go to the red ball"] * n,
+        images=images,
+    )
 
 
 def emb_batch(

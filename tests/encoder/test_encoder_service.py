@@ -12,6 +12,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+import vlnav_testing
 from vlnav_testing import vlnav
 
 from common import bus, keys
@@ -69,17 +70,13 @@ def replica_stats(session: Any, expect: tuple[str, ...] = ()) -> dict[str, dict[
 
 def obs_batch(worker: str, seq: int, n: int, rng: np.random.Generator, images: bool = True) -> ObsBatch:
     ids = np.arange(10, 10 + n, dtype=np.int64)
-    return ObsBatch(
+    return vlnav_testing.obs_batch(
+        worker,
+        seq,
+        ids,
         run=RUN,
-        worker=worker,
-        seq=seq,
-        driver="expert",
-        profile="paper",
-        env_ids=ids,
         episodes=ids * 7,
         episode_steps=ids + seq,
-        targets=ids % 5,
-        state=np.zeros((n, 4), np.float32),
         instructions=[loadgen.INSTRUCTIONS[(seq + i) % 5] for i in range(n)],
         images=rng.integers(0, 256, (n, 256, 256, 3), dtype=np.uint8) if images else None,
     )

@@ -6,6 +6,7 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
+from vlnav_testing import obs_batch
 
 from common.bus import Received
 from common.messages import MessageError, ObsBatch
@@ -18,18 +19,12 @@ from services.encoder.stats import EncoderStats
 def obs(seq: int, n: int, px: int, images: bool = True) -> ObsBatch:
     ids = np.arange(n, dtype=np.int64) + seq * 100
     rng = np.random.default_rng(seq)
-    return ObsBatch(
-        run="r",
-        worker=f"w{seq % 2}",
-        seq=seq,
-        driver="expert",
-        profile="paper",
-        env_ids=ids,
+    return obs_batch(
+        f"w{seq % 2}",
+        seq,
+        ids,
         episodes=ids,
         episode_steps=ids,
-        targets=ids % 5,
-        state=np.zeros((n, 4), np.float32),
-        instructions=[f"go to the {c} ball" for c in ("red", "blue", "green")[:1] * n],
         images=rng.integers(0, 256, (n, px, px, 3), dtype=np.uint8) if images else None,
     )
 

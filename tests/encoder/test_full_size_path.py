@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 import pytest
-from vlnav_testing import tiny_checkpoint
+from vlnav_testing import obs_batch, tiny_checkpoint
 
 from common import bus, keys
 from common.messages import ActBatch, EmbBatch, ObsBatch, decode
@@ -39,21 +39,9 @@ START_S = 900.0
 
 
 def _obs(run: str, worker: str, seq: int, frames: np.ndarray, instructions: list[str]) -> ObsBatch:
-    n = len(frames)
-    ids = np.arange(n, dtype=np.int64)
-    return ObsBatch(
-        run=run,
-        worker=worker,
-        seq=seq,
-        driver="student",
-        profile="paper",
-        env_ids=ids,
-        episodes=ids + 100,
-        episode_steps=np.full(n, seq, np.int64),
-        targets=ids % 5,
-        state=np.zeros((n, 4), np.float32),
-        instructions=instructions,
-        images=frames,
+    ids = np.arange(len(frames), dtype=np.int64)
+    return obs_batch(
+        worker, seq, ids, run=run, driver="student", episodes=ids + 100, instructions=instructions, images=frames
     )
 
 

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from vlnav_testing import obs_batch
 
 from common import messages
 from common.messages import MessageError, ObsBatch, decode
@@ -22,17 +23,11 @@ def _obs(
     seq: int = 3,
 ) -> ObsBatch:
     rng = np.random.default_rng(seq)
-    ids = np.arange(n, dtype=np.int64)
-    return ObsBatch(
-        run="r",
-        worker="w0",
-        seq=seq,
-        driver="expert",
-        profile="paper",
-        env_ids=ids,
-        episodes=ids,
-        episode_steps=ids.astype(np.int32),
-        targets=ids % 3,
+    return obs_batch(
+        "w0",
+        seq,
+        np.arange(n, dtype=np.int64),
+        episode_steps=np.arange(n, dtype=np.int32),
         state=state if state is not None else rng.standard_normal((n, 12)).astype(np.float32),
         instructions=instructions or [f"go to the ball {i}" for i in range(n)],
         images=images if images is not None else rng.integers(0, 256, (n, px, px, 3), np.uint8),
