@@ -127,14 +127,20 @@ def report(rows: list[dict], json_path: str) -> None:
         Path(json_path).write_text(json.dumps({"rows": rows, "nproc": os.cpu_count()}, indent=2))
 
 
-def main() -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+def run_options(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    """The options of one measured run (image, episodes, envs, the sims' task, where the JSON goes), shared
+    with docker/bench_swarm.py."""
     p.add_argument("--image", default="vlnav:latest")
-    p.add_argument("--settings", default="1x1,2x2", help="SIMSxENCODERS, comma separated; the first is the baseline")
     p.add_argument("--episodes", type=int, default=8)
     p.add_argument("--envs", type=int, default=2)
     p.add_argument("--task", default="max_steps=90", help="--task override of every sim")
     p.add_argument("--json", default="")
+    return p
+
+
+def main() -> int:
+    p = run_options(argparse.ArgumentParser(description=__doc__.split("\n\n")[0]))
+    p.add_argument("--settings", default="1x1,2x2", help="SIMSxENCODERS, comma separated; the first is the baseline")
     a = p.parse_args()
     rows = []
     for setting in a.settings.split(","):

@@ -25,7 +25,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "docker"))
-from bench_scaling import encode_accounting, measure, report, result_row  # noqa: E402
+from bench_scaling import encode_accounting, measure, report, result_row, run_options  # noqa: E402
 
 
 def sh(*args: str, timeout: float = 600, check: bool = True) -> str:
@@ -79,14 +79,9 @@ def measure_swarm(image: str, sims: int, encoders: int, episodes: int, envs: int
 
 
 def main() -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--image", default="vlnav:latest")
+    p = run_options(argparse.ArgumentParser(description=__doc__.split("\n\n")[0]))
     p.add_argument("--swarm", default="1x1,2x1,2x2", help="SIMSxENCODERS on swarm, comma separated")
     p.add_argument("--compose", default="1x1", help="SIMSxENCODERS on compose (one host), comma separated; '' none")
-    p.add_argument("--episodes", type=int, default=8)
-    p.add_argument("--envs", type=int, default=2)
-    p.add_argument("--task", default="max_steps=90", help="--task override of every sim")
-    p.add_argument("--json", default="")
     a = p.parse_args()
     plan = [("compose", s) for s in a.compose.split(",") if s] + [("swarm", s) for s in a.swarm.split(",") if s]
     rows = []

@@ -26,6 +26,7 @@ import hashlib
 import re
 import secrets
 import shlex
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -427,10 +428,15 @@ def _secret_key(file: str) -> str:
 
 def escape_dollars(doc: Any) -> Any:
     """Every ``$`` as ``$$``: `docker stack deploy` reads ``$NAME`` in the file as its own variables."""
+    return map_strings(doc, lambda text: text.replace("$", "$$"))
+
+
+def map_strings(doc: Any, change: Callable[[str], str]) -> Any:
+    """``doc`` (YAML's lists, mappings and scalars) with ``change`` applied to every string value."""
     if isinstance(doc, str):
-        return doc.replace("$", "$$")
+        return change(doc)
     if isinstance(doc, list):
-        return [escape_dollars(v) for v in doc]
+        return [map_strings(v, change) for v in doc]
     if isinstance(doc, dict):
-        return {k: escape_dollars(v) for k, v in doc.items()}
+        return {k: map_strings(v, change) for k, v in doc.items()}
     return doc

@@ -391,16 +391,22 @@ def test_a_second_run_replaces_its_own_files_only(tmp_path: Path) -> None:
     assert mine.exists() and not stale.exists() and "completions: 4" in (tmp_path / "50-sim.yaml").read_text()
 
 
-@bad_options(
+CLUSTER_TARGET_ERRORS = (
     (["--sims", "0"], "sims must be >= 1, got 0"),
-    (["--eval-sims", "0"], "eval_sims must be >= 1, got 0"),
-    (["--gpu-encoders", "-1"], "gpu_encoders must be >= 0, got -1"),
-    (["--encoders", "0"], "encoders + gpu_encoders must be >= 1"),
-    (["--namespace", "Bad_Name"], "namespace must be a DNS label"),
     (["--set", "bogus=1"], "--set bogus: unknown setting"),
     (["--set", "sims=3"], "--set sims: give it as --sims"),
     (["--set", "envs=four"], "--set"),
     (["--set", "model"], "name=value"),
+)
+"""What the k8s and swarm generators refuse alike: their shared options (k8s.ClusterTarget)."""
+
+
+@bad_options(
+    *CLUSTER_TARGET_ERRORS,
+    (["--eval-sims", "0"], "eval_sims must be >= 1, got 0"),
+    (["--gpu-encoders", "-1"], "gpu_encoders must be >= 0, got -1"),
+    (["--encoders", "0"], "encoders + gpu_encoders must be >= 1"),
+    (["--namespace", "Bad_Name"], "namespace must be a DNS label"),
     (["--pull-policy", "Sometimes"], "--pull-policy must be one of"),
 )
 def test_bad_options_are_one_line_and_exit_2(tmp_path: Path, args: list[str], message: str) -> None:

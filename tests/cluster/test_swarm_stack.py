@@ -19,6 +19,7 @@ from typing import Any
 
 import pytest
 import yaml
+from test_k8s_manifests import CLUSTER_TARGET_ERRORS
 from typer.testing import CliRunner
 from vlnav_testing import bad_options, user_error
 
@@ -37,13 +38,7 @@ def generate(out: Path, *args: str) -> tuple[dict[str, Any], Path]:
 
 
 def unescape(doc: Any) -> Any:
-    if isinstance(doc, str):
-        return doc.replace("$$", "$")
-    if isinstance(doc, list):
-        return [unescape(v) for v in doc]
-    if isinstance(doc, dict):
-        return {k: unescape(v) for k, v in doc.items()}
-    return doc
+    return swarm.map_strings(doc, lambda text: text.replace("$$", "$"))
 
 
 def prelude(svc: dict[str, Any]) -> str:
@@ -277,7 +272,7 @@ def test_a_second_run_replaces_its_own_files_only(tmp_path: Path) -> None:
 
 
 @bad_options(
-    (["--sims", "0"], "sims must be >= 1, got 0"),
+    *CLUSTER_TARGET_ERRORS,
     (["--replicas", "sim=3"], "--replicas sim=3: must be 1..2"),
     (["--replicas", "expert=2"], "--replicas expert: only encoder, encoder-gpu, sim, eval-sim scale"),
     (["--replicas", "encoder=two"], "not a whole number"),
@@ -289,9 +284,6 @@ def test_a_second_run_replaces_its_own_files_only(tmp_path: Path) -> None:
     (["--router-port", "70000"], "router_port must be 0..65535"),
     (["--deploy-id", "Bad_Id"], "deploy_id must be 1-16 of a-z, 0-9"),
     (["--nfs", "nas"], "nfs must look like SERVER:/EXPORT"),
-    (["--set", "bogus=1"], "--set bogus: unknown setting"),
-    (["--set", "sims=3"], "--set sims: give it as --sims"),
-    (["--set", "envs=four"], "--set"),
 )
 def test_bad_options_are_one_line_and_exit_2(tmp_path: Path, args: list[str], message: str) -> None:
     from services.cli import app
