@@ -347,34 +347,44 @@ def plot_spatial_probe(path: Path, rows: Sequence[Mapping[str, Any]], is_tiny: b
 
 
 def plot_dagger_curve(
-    path: Path, points: Sequence[Mapping[str, Any]], is_tiny: bool, bc: Mapping[str, Any] | None = None
+    path: Path,
+    chains: Sequence[tuple[str, Sequence[Mapping[str, Any]], Mapping[str, Any] | None]],
+    is_tiny: bool,
 ) -> Path:
-    """DAgger's learning curve: one point per iteration (``labels``: the expert labels learnt from;
-    ``success_rates``: one per BC seed), the seeds as dots and their mean as a line, each point named by its
-    iteration and beta (iteration 0 is BC on the demonstrations); ``bc``: BC on as many expert episodes, a
-    diamond."""
+    """DAgger's learning curves, one per chain (name, points, bc): one point per iteration (``labels``: the
+    expert labels learnt from; ``success_rates``: one per BC seed), the seeds as dots and their mean as a line,
+    each point named by its iteration and beta (iteration 0 is BC on the demonstrations); ``bc``: BC on as
+    many expert episodes, a diamond in the chain's colour."""
     fig = _figure(6.8, 4.4)
     ax = fig.subplots()
-    xs = [p["labels"] for p in points]
-    means = [100 * float(np.mean(p["success_rates"])) for p in points]
-    for p in points:
-        rates = [100 * r for r in p["success_rates"]]
-        ax.scatter([p["labels"]] * len(rates), rates, color="0.55", s=16, zorder=3)
-    ax.plot(xs, means, marker="o", color="tab:blue", label="DAgger, mean over BC seeds; dots: seeds", zorder=4)
-    if bc is not None:
-        rates = [100 * r for r in bc["success_rates"]]
-        ax.scatter([bc["labels"]] * len(rates), rates, color="tab:orange", alpha=0.5, s=16, zorder=3)
-        ax.scatter(
-            [bc["labels"]],
-            [float(np.mean(rates))],
-            marker="D",
-            s=60,
-            color="tab:orange",
-            zorder=5,
-            label="BC on as many expert episodes",
-        )
-    for p, x, y in zip(points, xs, means, strict=True):
-        ax.annotate(f"it {p['iteration']}, β={p['beta']:.2g}", (x, y), textcoords="offset points", xytext=(0, 8))
+    for (name, points, bc), colour in zip(chains, ("tab:blue", "tab:green", "tab:purple", "tab:red"), strict=False):
+        xs = [p["labels"] for p in points]
+        means = [100 * float(np.mean(p["success_rates"])) for p in points]
+        for p in points:
+            rates = [100 * r for r in p["success_rates"]]
+            ax.scatter([p["labels"]] * len(rates), rates, color=colour, alpha=0.35, s=16, zorder=3)
+        ax.plot(xs, means, marker="o", color=colour, label=f"{name}, mean over BC seeds; dots: seeds", zorder=4)
+        if bc is not None:
+            rates = [100 * r for r in bc["success_rates"]]
+            ax.scatter([bc["labels"]] * len(rates), rates, color=colour, alpha=0.35, s=16, zorder=3)
+            ax.scatter(
+                [bc["labels"]],
+                [float(np.mean(rates))],
+                marker="D",
+                s=60,
+                color=colour,
+                edgecolor="black",
+                zorder=5,
+                label=f"BC on as many expert episodes ({name})",
+            )
+        for p, x, y in zip(points, xs, means, strict=True):
+            ax.annotate(
+                f"it {p['iteration']}, β={p['beta']:.2g}",
+                (x, y),
+                textcoords="offset points",
+                xytext=(0, 8),
+                color=colour,
+            )
     ax.set_xlabel("expert labels learnt from (policy steps)")
     ax.set_ylabel("success (%)")
     ax.set_ylim(-4, 108)

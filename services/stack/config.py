@@ -266,7 +266,8 @@ class PipelineConfig:
 
     context: int = 1
     """K > 1 also trains and evaluates a student with memory: the paper's setting with the last K embeddings of
-    the episode side by side as its input (services/learner/context.py; ours, not the paper's); 1: none."""
+    the episode side by side as its input (services/learner/context.py; ours, not the paper's); 1: none. With
+    --dagger-iterations, a second DAgger chain starts from it (DAgger with memory, offline only)."""
 
     dagger_iterations: int = 0
     """DAgger iterations after BC for the paper's setting (Ross, Gordon and Bagnell 2011; ours, not the
@@ -342,6 +343,11 @@ class PipelineConfig:
             raise ValueError(
                 "dagger_iterations needs demonstrations collected by this run (it counts their labels and "
                 "collects BC at DAgger's episodes from the same seed): leave out demos"
+            )
+        if self.dagger_iterations and self.dagger_online and self.context > 1:
+            raise ValueError(
+                "dagger_online with context > 1: the online learner trains students without memory; DAgger with "
+                "memory (a chain from the student with memory) runs offline: leave out --dagger-online"
             )
         dagger_seeds = [self.train_seed + DAGGER_SEED_STEP * i for i in range(1, self.dagger_iterations + 1)]
         if self.eval_seed in dagger_seeds:

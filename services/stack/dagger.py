@@ -7,7 +7,8 @@ the expert's action instead of the student's with probability beta_i = p ** i (-
 seeded, services/sim/worker.py, so a run repeats). BC then retrains from scratch, with the same BC seed, on every
 expert label so far: the demonstrations and the recordings of iterations 1..i. Choices of ours, not the paper's
 (which has no DAgger): the schedule, retraining from scratch rather than fine-tuning, and the episodes per
-iteration. Each BC seed has its own chain.
+iteration. Each BC seed has its own chain. With --context K a second chain starts from the student with memory
+(``chain_tag`` keeps its folders, stages and bus runs apart); its students keep the memory.
 
 Online DAgger (``--dagger-online``, services.stack.dagger.OnlineLearner): the iteration also runs
 `vlnav learner serve`, started from the student of iteration i-1 with its buffer prefilled from every label so
@@ -57,15 +58,29 @@ def episode_seed(cfg: PipelineConfig, iteration: int) -> int:
 
 
 def variant(base: Variant, iteration: int, online: bool = False) -> Variant:
-    """The student of ``iteration`` as a setting of the report (the last one is "DAgger"; "DAgger online"
-    for the online mode, so that no table mistakes one for the other)."""
+    """The student of ``iteration`` of the chain that starts from ``base`` as a setting of the report (the last
+    one is "DAgger"; "DAgger online" for the online mode, "DAgger with memory" from the student with memory, so
+    that no table mistakes one for another). It keeps the base's input: a chain with memory stays one."""
     name, method = ("DAgger online", "dagger-online") if online else ("DAgger", "dagger")
+    if base.context > 1:
+        name += " with memory"
+    setting = base.label[base.label.index("(") :]  # "(joint, spatial prompt[, last K embeddings])"
     return dataclasses.replace(
         base,
-        label=f"{name}, iteration {iteration} (joint, spatial prompt)",
+        label=f"{name}, iteration {iteration} {setting}",
         short=f"{name} {iteration}",
         method=f"{method}{iteration}",
     )
+
+
+def chain_tag(base: Variant) -> str:
+    """What keeps a chain's folders, stages and bus runs apart from another's: "" for the paper's setting
+    (whose names predate memory), ``ctx<K>`` for the chain of the student with memory."""
+    return f"ctx{base.context}" if base.context > 1 else ""
+
+
+def _tagged(name: str, tag: str, sep: str = "-") -> str:
+    return f"{name}{sep}{tag}" if tag else name
 
 
 def run_chain(pipe: Pipeline, base: Variant, seed: int, demos: Path, demos_sha256: str) -> list[dict[str, Any]]:
@@ -74,13 +89,14 @@ def run_chain(pipe: Pipeline, base: Variant, seed: int, demos: Path, demos_sha25
     from services.stack.pipeline import student_label
 
     cfg = pipe.cfg
+    tag = chain_tag(base)
     checkpoint = Path(pipe.trained[student_label(base, seed)]["checkpoint"])
     demo_records = pipe.results["expert demonstrations (spatial)"]
     labels = sum(int(r["steps"]) for r in demo_records)
     data: list[tuple[Path, str]] = [(demos, demos_sha256)]
     chain = []
     for i in range(1, cfg.dagger_iterations + 1):
-        folder = pipe.out / "dagger" / f"seed{seed}" / f"iter{i}"
+        folder = pipe.out / _tagged("dagger", tag) / f"seed{seed}" / f"iter{i}"
         v = variant(base, i, cfg.dagger_online)
         if cfg.dagger_online:
             records, digest, checkpoint, online = collect_online(pipe, v, i, seed, checkpoint, data, folder)
@@ -88,24 +104,38 @@ def run_chain(pipe: Pipeline, base: Variant, seed: int, demos: Path, demos_sha25
             pipe.register_student(v, seed, checkpoint, data)
             pipe.trained[student_label(v, seed)]["online"] = online
         else:
-            records, digest = collect(pipe, i, seed, checkpoint, folder)
+            records, digest = collect(pipe, tag, i, seed, checkpoint, folder)
             data.append((folder, digest))
             checkpoint = pipe.train_student(v, seed, data)
         labels += sum(int(r["steps"]) for r in records)
         chain.append({"iteration": i, "beta": beta(cfg, i), "checkpoint": str(checkpoint), "labels": labels})
         pipe.trained[student_label(v, seed)].update(labels=labels, iterations=i, beta=beta(cfg, i))
-        pipe.results[f"DAgger episodes, iteration {i} · seed {seed}"] = records
+        pipe.results[f"{_tagged('DAgger episodes', tag, ' ')}, iteration {i} · seed {seed}"] = records
     return chain
 
 
-def collect(pipe: Pipeline, iteration: int, seed: int, checkpoint: Path, folder: Path) -> tuple[list[Any], str]:
-    """Record one iteration's episodes (reused by --resume when its inputs are unchanged); its records and
-    the fingerprint of its files."""
+def collect(
+    pipe: Pipeline, tag: str, iteration: int, seed: int, checkpoint: Path, folder: Path
+) -> tuple[list[Any], str]:
+    """Record one iteration's episodes of the chain ``tag`` (reused by --resume when its inputs are
+    unchanged); its records and the fingerprint of its files."""
+    stage = f"{_tagged('dagger', tag)}-seed{seed}-iter{iteration}"
+    inputs = iteration_inputs(pipe.cfg, stage, iteration, checkpoint)
+    entry = pipe.ledger.done(stage, inputs)
+    if entry is not None:
+        return entry["result"], entry["outputs_sha256"]
+    title = f"{_tagged('DAgger', tag, ' ')} seed {seed} iteration {iteration}"
+    records = record_iteration(pipe, title, _tagged(f"dagger{iteration}", tag), iteration, seed, checkpoint, folder)
+    digest = pipe.ledger.record(stage, inputs, sorted(folder.glob("*.mcap")), records)
+    return records, digest
+
+
+def iteration_inputs(cfg: PipelineConfig, stage: str, iteration: int, checkpoint: Path) -> dict[str, Any]:
+    """What an iteration's recording depends on (the ledger's key for --resume): the student it starts
+    from, beta, the episodes' seed and count, the encoder, the task and the expert."""
     from common import fingerprint
 
-    cfg = pipe.cfg
-    stage = f"dagger-seed{seed}-iter{iteration}"
-    inputs = {
+    return {
         "stage": stage,
         "student": fingerprint.of_file(checkpoint / "model.safetensors"),
         "beta": beta(cfg, iteration),
@@ -116,15 +146,31 @@ def collect(pipe: Pipeline, iteration: int, seed: int, checkpoint: Path, folder:
         },
         "expert_actions": cfg.expert_actions,
     }
-    entry = pipe.ledger.done(stage, inputs)
-    if entry is not None:
-        return entry["result"], entry["outputs_sha256"]
-    run = f"{pipe.run}-dagger{iteration}-s{seed}"
+
+
+def record_iteration(
+    pipe: Pipeline,
+    title: str,
+    name: str,
+    iteration: int,
+    seed: int,
+    checkpoint: Path,
+    folder: Path,
+    online: dict[str, Any] | None = None,
+    supervisor: OnlineLearner | None = None,
+) -> list[Any]:
+    """Run and record one iteration's episodes on bus run <pipeline run>-``name``-s<seed>: the student (from
+    ``checkpoint``, or the online learner's updates) drives with the expert mixed in at this iteration's beta;
+    its episodes' records."""
+    cfg = pipe.cfg
+    run = f"{pipe.run}-{name}-s{seed}"
     services, workers = description.dagger_iteration(
-        cfg, run, checkpoint, folder, beta(cfg, iteration), episode_seed(cfg, iteration)
+        cfg, run, checkpoint, folder, beta(cfg, iteration), episode_seed(cfg, iteration), online=online
     )
-    records = pipe.record_stage(
-        f"DAgger seed {seed} iteration {iteration}",
+    if supervisor is not None:
+        supervisor.bind(run, next(s for s in services if s.kind == "learner"))
+    return pipe.record_stage(
+        title,
         run,
         services,
         workers,
@@ -132,9 +178,8 @@ def collect(pipe: Pipeline, iteration: int, seed: int, checkpoint: Path, folder:
         episode_seed(cfg, iteration),
         cfg.dagger_episodes,
         folder,
+        supervisor=supervisor,
     )
-    digest = pipe.ledger.record(stage, inputs, sorted(folder.glob("*.mcap")), records)
-    return records, digest
 
 
 def collect_online(
@@ -144,45 +189,31 @@ def collect_online(
     ``data`` in its buffer, learns while the student follows it. Returns the episodes' records, the fingerprint
     of the recording and of the learner's final checkpoint, that checkpoint (the iteration's student), and what
     the learner did (rows joined, policy versions, restarts)."""
-    from common import fingerprint
     from services.stack.pipeline import _slug
 
     cfg = pipe.cfg
     stage = f"dagger-online-seed{seed}-iter{iteration}"
     out = pipe.out / f"bc-{_slug(v)}" / f"seed{seed}"
     inputs = {
-        "stage": stage,
-        "student": fingerprint.of_file(checkpoint / "model.safetensors"),
+        **iteration_inputs(cfg, stage, iteration, checkpoint),
         "prefill": [sha for _, sha in data],
-        "beta": beta(cfg, iteration),
-        "seed": episode_seed(cfg, iteration),
-        "episodes": cfg.dagger_episodes,
         "epochs": cfg.epochs,
         "publish_every": cfg.dagger_publish_every,
-        **{
-            k: str(getattr(cfg, k)) for k in ("model", "profile", "expert_policy", "expert_checkpoint", "deterministic")
-        },
-        "expert_actions": cfg.expert_actions,
     }
     entry = pipe.ledger.done(stage, inputs)
     if entry is not None:
         return entry["result"]["records"], entry["outputs_sha256"], out, entry["result"]["online"]
-    run = f"{pipe.run}-dagger{iteration}-s{seed}"
     settings = online_learner_settings(cfg, seed, [path for path, _ in data], out)
-    services, workers = description.dagger_iteration(
-        cfg, run, checkpoint, folder, beta(cfg, iteration), episode_seed(cfg, iteration), online=settings
-    )
-    learner = next(s for s in services if s.kind == "learner")
-    supervisor = OnlineLearner(pipe, run, learner)
-    records = pipe.record_stage(
+    supervisor = OnlineLearner(pipe)
+    records = record_iteration(
+        pipe,
         f"DAgger online seed {seed} iteration {iteration}",
-        run,
-        services,
-        workers,
-        "student",
-        episode_seed(cfg, iteration),
-        cfg.dagger_episodes,
+        f"dagger{iteration}",
+        iteration,
+        seed,
+        checkpoint,
         folder,
+        online=settings,
         supervisor=supervisor,
     )
     online = supervisor.summary(sum(int(r["steps"]) for r in records))
@@ -226,14 +257,18 @@ class OnlineLearner:
     SETTLE_S = 10.0
     """With fewer rows joined than labelled (a restarted learner): how long its count must stand still."""
 
-    def __init__(self, pipe: Pipeline, run: str, svc: description.Service, timeout_s: float = 300.0) -> None:
-        self.pipe, self.run, self.svc = pipe, run, svc
-        self.names = {svc.name}
+    def __init__(self, pipe: Pipeline, timeout_s: float = 300.0) -> None:
+        self.pipe = pipe
         self.timeout_s = timeout_s
         self.restarts = 0
         self.exit_codes: list[int] = []
         self.stopping = False
         self.last_stats: dict[str, Any] = {}
+
+    def bind(self, run: str, svc: description.Service) -> None:
+        """The iteration's run and learner service, once the stage is described (before it starts)."""
+        self.run, self.svc = run, svc
+        self.names = {svc.name}
 
     def tick(self) -> None:
         """Start the learner again if it died (it starts from the same checkpoint and prefill)."""

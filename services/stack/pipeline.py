@@ -97,6 +97,18 @@ BUDGET_VARIANT = Variant(
 first of them are the demonstrations' episodes): what DAgger's extra labels would give as plain demonstrations."""
 
 
+def memory_budget_variant(k: int) -> Variant:
+    """BUDGET_VARIANT for the student with memory: DAgger with memory's label budget as plain demonstrations."""
+    return Variant(
+        f"BC with memory at DAgger's episodes (joint, spatial prompt, last {k} embeddings)",
+        EmbeddingKind.JOINT,
+        PromptStyle.SPATIAL,
+        f"BC budget memory {k}",
+        method="budget",
+        context=k,
+    )
+
+
 class StageUI:
     """Progress of each stage (common.progress: a bar on a terminal, plain progress lines otherwise, so a
     redirected run shows where it is) and how long each took."""
@@ -191,11 +203,14 @@ class Pipeline:
             students = [(v, seed) for v in variants for seed in range(self.cfg.bc_seeds)]
             if self.cfg.dagger_iterations:
                 seeds = range(self.cfg.bc_seeds)
-                in_parallel(self, [(dagger.run_chain, (self, PAPER_VARIANT, k, *demos["spatial"])) for k in seeds])
-                students += [(v, k) for v in self.dagger_variants() for k in seeds]
+                chains = [(b, k) for b in self.dagger_bases() for k in seeds]
+                in_parallel(self, [(dagger.run_chain, (self, b, k, *demos["spatial"])) for b, k in chains])
+                students += [(v, k) for b, k in chains for v in self.dagger_variants(b)]
                 # BC given as many expert episodes as DAgger's demonstrations and iterations together.
-                self.train(BUDGET_VARIANT, *self.collect("spatial", dagger.episode_budget(self.cfg)))
-                students += [(BUDGET_VARIANT, k) for k in seeds]
+                budget = self.collect("spatial", dagger.episode_budget(self.cfg))
+                for v in self.budget_variants():
+                    self.train(v, *budget)
+                    students += [(v, k) for k in seeds]
             self.results[self.expert_label] = self.evaluate_expert()
             # Several student stacks at once: one stack's step waits on its round trip (sims, encoder,
             # student) most of the time, so another's fills the cores; records do not depend on it.
@@ -205,11 +220,22 @@ class Pipeline:
         wall = time.monotonic() - t0
         return self.report(wall)
 
-    def dagger_variants(self) -> list[Variant]:
-        """The students of DAgger iterations 1..N (the last one is the report's DAgger setting)."""
-        return [
-            dagger.variant(PAPER_VARIANT, i, self.cfg.dagger_online) for i in range(1, self.cfg.dagger_iterations + 1)
-        ]
+    def dagger_bases(self) -> list[Variant]:
+        """The BC students a DAgger chain starts from: the paper's setting, and with --context K the student
+        with memory (its chain's students keep the memory)."""
+        if not self.cfg.dagger_iterations:
+            return []
+        if self.cfg.context == 1:
+            return [PAPER_VARIANT]
+        return [PAPER_VARIANT, memory_variant(self.cfg.context)]
+
+    def dagger_variants(self, base: Variant = PAPER_VARIANT) -> list[Variant]:
+        """The students of DAgger iterations 1..N from ``base`` (the last one is the report's DAgger setting)."""
+        return [dagger.variant(base, i, self.cfg.dagger_online) for i in range(1, self.cfg.dagger_iterations + 1)]
+
+    def budget_variants(self) -> list[Variant]:
+        """BC at DAgger's label budget, one per chain: the paper's setting's, and the memory student's."""
+        return [BUDGET_VARIANT if b.context == 1 else memory_budget_variant(b.context) for b in self.dagger_bases()]
 
     def bc_variants(self) -> list[Variant]:
         """The students BC trains on the demonstrations: the paper's setting, its controls, one with memory."""
@@ -220,9 +246,8 @@ class Pipeline:
 
     def settings(self) -> list[Variant]:
         """The settings of the report's table: the BC students, DAgger's last iteration and BC at its budget."""
-        return (
-            self.bc_variants() + self.dagger_variants()[-1:] + ([BUDGET_VARIANT] if self.cfg.dagger_iterations else [])
-        )
+        lasts = [self.dagger_variants(b)[-1] for b in self.dagger_bases()]
+        return self.bc_variants() + lasts + self.budget_variants()
 
     @contextmanager
     def mesh(self) -> Iterator[None]:
@@ -473,7 +498,10 @@ class Pipeline:
 
         cfg = self.cfg
         variants = self.settings()
-        curve_only = {student_label(v, s) for v in self.dagger_variants()[:-1] for s in range(cfg.bc_seeds)}
+        bases = self.dagger_bases()
+        curve_only = {
+            student_label(v, s) for b in bases for v in self.dagger_variants(b)[:-1] for s in range(cfg.bc_seeds)
+        }
         results = {
             k: v
             for k, v in self.results.items()
@@ -486,8 +514,10 @@ class Pipeline:
         improved = [c for c in variants if c.method != "bc" or c.context > 1]
         comparisons = [(PAPER_VARIANT.label, c.label) for c in variants[1:] if c not in improved]
         comparisons += [(c.label, PAPER_VARIANT.label) for c in improved]
-        if cfg.dagger_iterations:  # DAgger against BC given as many expert episodes
-            comparisons.append((self.dagger_variants()[-1].label, BUDGET_VARIANT.label))
+        # DAgger against BC given as many expert episodes; with memory, also against DAgger without it.
+        lasts = [self.dagger_variants(b)[-1] for b in bases]
+        comparisons += [(d.label, b.label) for d, b in zip(lasts, self.budget_variants(), strict=True)]
+        comparisons += [(d.label, lasts[0].label) for d in lasts[1:]]
         comparisons += [(v.label, self.expert_label) for v in variants]
         histories = {
             lab: Path(t["checkpoint"]) / "bc_loss.csv"
@@ -520,16 +550,26 @@ class Pipeline:
         meta = pipeline_meta(cfg, demos, self.trained)
         figures = self.pictures(variants)
         if cfg.dagger_iterations:
-            extras["dagger"] = self.dagger_curve()
-            extras["bc_at_dagger_episodes"] = self.curve_point(BUDGET_VARIANT, dagger.episode_budget(cfg))
-            curve = plot_dagger_curve(
-                self.out / "dagger_curve.png", extras["dagger"], meta["is_tiny"], extras["bc_at_dagger_episodes"]
-            )
+            budget = dagger.episode_budget(cfg)
+            chains = []
+            for b, bc in zip(bases, self.budget_variants(), strict=True):
+                key = "dagger" if b.context == 1 else "dagger_memory"
+                extras[key] = self.dagger_curve(b)
+                extras[f"bc_at_{key}_episodes"] = self.curve_point(bc, budget)
+                chains.append(
+                    (self.dagger_variants(b)[-1].label.split(",")[0], extras[key], extras[f"bc_at_{key}_episodes"])
+                )
+            curve = plot_dagger_curve(self.out / "dagger_curve.png", chains, meta["is_tiny"])
             figures["dagger_curve_png"] = (
                 curve,
                 "DAgger's learning curve: success of each iteration's students (dots: BC seeds; line: their mean) "
                 "against the expert labels they learnt from; iteration 0 is BC on the demonstrations; the diamond is "
-                "BC on as many expert episodes as DAgger's.",
+                "BC on as many expert episodes as DAgger's"
+                + (
+                    "; with memory: the chain that starts from the student with memory, in its own colour."
+                    if len(chains) > 1
+                    else "."
+                ),
             )
         paths = report_mod.write_report(
             self.out,
@@ -548,10 +588,11 @@ class Pipeline:
         )
         return paths
 
-    def dagger_curve(self) -> list[dict[str, Any]]:
-        """Per iteration 0..N: the expert labels used (mean over BC seeds) and each seed's success rate."""
+    def dagger_curve(self, base: Variant = PAPER_VARIANT) -> list[dict[str, Any]]:
+        """Per iteration 0..N of the chain from ``base``: the expert labels used (mean over BC seeds) and each
+        seed's success rate."""
         points = []
-        for i, v in enumerate([PAPER_VARIANT, *self.dagger_variants()]):
+        for i, v in enumerate([base, *self.dagger_variants(base)]):
             beta = dagger.beta(self.cfg, i) if i else 1.0
             points.append({"iteration": i, "beta": beta, **self.curve_point(v)})
         return points

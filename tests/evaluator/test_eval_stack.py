@@ -108,6 +108,36 @@ def test_expert_actions_reach_the_demonstrations_expert_and_bad_values_are_named
         assert res.exit_code == 2 and needle in res.output and res.output.count("\n") == 1, res.output
 
 
+def test_dagger_with_memory_is_a_second_chain_with_names_of_its_own(tmp_path) -> None:
+    import threading
+
+    from services.stack.pipeline import Pipeline, _slug
+
+    plain = Pipeline(PipelineConfig(out=tmp_path / "a", dagger_iterations=2, controls=False), threading.Event())
+    assert [v.label for v in plain.settings()] == [
+        "student (joint, spatial prompt)",
+        "DAgger, iteration 2 (joint, spatial prompt)",
+        "BC at DAgger's episodes (joint, spatial prompt)",
+    ]
+    cfg = PipelineConfig(out=tmp_path / "b", dagger_iterations=2, context=3, controls=False)
+    pipe = Pipeline(cfg, threading.Event())
+    memory = "(joint, spatial prompt, last 3 embeddings)"
+    assert [v.label for v in pipe.settings()] == [
+        "student (joint, spatial prompt)",
+        f"student with memory {memory}",
+        "DAgger, iteration 2 (joint, spatial prompt)",
+        f"DAgger with memory, iteration 2 {memory}",
+        "BC at DAgger's episodes (joint, spatial prompt)",
+        f"BC with memory at DAgger's episodes {memory}",
+    ]
+    plain_chain, memory_chain = (pipe.dagger_variants(b) for b in pipe.dagger_bases())
+    assert [v.context for v in plain_chain] == [1, 1] and [v.context for v in memory_chain] == [3, 3]
+    # Checkpoint folders (and so ledger stages) of every student differ; the plain chain's names predate memory.
+    slugs = [_slug(v) for v in (*pipe.settings(), *plain_chain, *memory_chain)]
+    assert len(set(slugs)) == 8 and _slug(plain_chain[0]) == "dagger1-joint-spatial"
+    assert [dagger.chain_tag(b) for b in pipe.dagger_bases()] == ["", "ctx3"]
+
+
 def test_a_dagger_iteration_mixes_the_expert_into_the_students_drive_and_bad_values_are_named(tmp_path) -> None:
     from typer.testing import CliRunner
 
@@ -131,6 +161,7 @@ def test_a_dagger_iteration_mixes_the_expert_into_the_students_drive_and_bad_val
         (["--dagger-iterations", "-1"], "dagger_iterations"),
         (["--dagger-episodes", "0"], "dagger_episodes"),
         (["--dagger-iterations", "2", "--eval-seed", "200"], "eval_seed 200 is the seed of a DAgger iteration"),
+        (["--dagger-iterations", "1", "--online", "--context", "4"], "DAgger with memory (a chain from the student"),
     ):
         res = CliRunner().invoke(app, ["pipeline", *args, "--print-config"])
         assert res.exit_code == 2 and needle in res.output and res.output.count("\n") == 1, res.output
