@@ -300,6 +300,10 @@ class DaggerBench(BenchOutput):
     its cost does not depend on what it learned)."""
     rounds: int = 3
     """DAgger phases, each between two expert phases (its baseline is their mean)."""
+    online: bool = False
+    """Online DAgger's loop: the DAgger phases also run `vlnav learner serve` (started from the student, its
+    buffer prefilled with the first expert phase's recording, learning from every labelled step as it streams
+    at the pipeline's --epochs uses per sample) and the student follows its updates."""
     log_dir: Path | None = None
     """The stages' run directory (logs, configs, recordings; default: a temp dir)."""
 

@@ -71,11 +71,14 @@ def _measure(cfg: DaggerBench, out: Path) -> dict[str, Any]:
             folder = out / "recordings" / f"phase{phase}"
             if kind == "expert":
                 services, workers = description.demonstrations(pcfg, run_name, "spatial", folder)
-                driver = "expert"
+                driver, supervisor = "expert", None
             else:
+                online, supervisor = _online_learner(cfg, pipe, out, phase)
                 services, workers = description.dagger_iteration(
-                    pcfg, run_name, student, folder, cfg.beta, pcfg.train_seed
+                    pcfg, run_name, student, folder, cfg.beta, pcfg.train_seed, online=online
                 )
+                if supervisor is not None:
+                    supervisor.bind(run_name, next(s for s in services if s.kind == "learner"))
                 driver = "student"
             records = pipe.record_stage(
                 f"bench phase {phase} ({kind})",
@@ -86,15 +89,14 @@ def _measure(cfg: DaggerBench, out: Path) -> dict[str, Any]:
                 pcfg.train_seed,
                 cfg.episodes,
                 folder,
+                supervisor=supervisor,
             )
             rate = _steady_rate(out / "logs", workers)
             (expert_rates if kind == "expert" else dagger_rates).append(rate)
             rows.append(
                 {
                     "phase": phase,
-                    "collection": "expert drives"
-                    if kind == "expert"
-                    else f"DAgger (student drives, beta {cfg.beta:g})",
+                    "collection": "expert drives" if kind == "expert" else _dagger_phase(cfg),
                     "episodes": len(records),
                     "env steps": sum(int(r["steps"]) for r in records),
                     "env steps/s": rate,
@@ -108,8 +110,9 @@ def _measure(cfg: DaggerBench, out: Path) -> dict[str, Any]:
         "rows": rows,
         "ratio": {
             "value": statistics.median(ratios),
-            "of": f"env steps/s of DAgger collection ({cfg.num_workers} workers, beta {cfg.beta:g}, expert "
-            f"labelling every batch, recorder on)",
+            "of": f"env steps/s of {'online ' if cfg.online else ''}DAgger collection ({cfg.num_workers} workers, "
+            f"beta {cfg.beta:g}, expert labelling every batch, recorder on"
+            f"{', learner training and publishing' if cfg.online else ''})",
             "against": "expert-driven collection of the same episodes, phases alternated in the same run",
             "rounds": ratios,
         },
@@ -119,6 +122,25 @@ def _measure(cfg: DaggerBench, out: Path) -> dict[str, Any]:
             "each DAgger phase against the mean of the expert phases before and after it; median over phases",
         ],
     }
+
+
+def _dagger_phase(cfg: DaggerBench) -> str:
+    if cfg.online:
+        return f"online DAgger (student follows the learner, beta {cfg.beta:g})"
+    return f"DAgger (student drives, beta {cfg.beta:g})"
+
+
+def _online_learner(cfg: DaggerBench, pipe: Any, out: Path, phase: int) -> tuple[dict[str, Any] | None, Any]:
+    """With --online: the learner's settings for a DAgger phase (online DAgger's, prefilled from the first
+    expert phase's recording, its final policy saved under ``out``) and the stage's supervisor of it."""
+    if not cfg.online:
+        return None, None
+    from services.stack import dagger
+
+    settings = dagger.online_learner_settings(
+        pipe.cfg, 0, [out / "recordings" / "phase0"], out / "learner" / f"phase{phase}"
+    )
+    return settings, dagger.OnlineLearner(pipe)
 
 
 def render(result: dict[str, Any]) -> str:

@@ -828,8 +828,16 @@ def _dagger_settings(
     cfg: PipelineConfig, trained: Mapping[str, Mapping[str, Any]], demos: Mapping[str, Mapping[str, Any]]
 ) -> dict[str, str]:
     """DAgger's rows of the settings table (ours, not the paper's)."""
-    labels = [t["labels"] for t in trained.values() if t.get("iterations") == cfg.dagger_iterations]
-    used = f"{sum(labels) / len(labels):,.0f} expert labels per DAgger student (mean over seeds)" if labels else "?"
+
+    def used(memory: bool) -> str:
+        """Expert labels of the last iteration's students of one chain (the memory chain's or the other)."""
+        labels = [
+            t["labels"]
+            for t in trained.values()
+            if t.get("iterations") == cfg.dagger_iterations and ("with memory" in t["setting"]) == memory
+        ]
+        return f"{sum(labels) / len(labels):,.0f} expert labels per DAgger student (mean over seeds)" if labels else "?"
+
     budget = dagger.episode_budget(cfg)
     steps = demos.get(demos_key("spatial", budget), {}).get("steps_total", "?")
     learnt = (
@@ -840,16 +848,23 @@ def _dagger_settings(
         if cfg.dagger_online
         else "BC retrained on every label so far"
     )
-    return {
+    rows = {
         "DAgger (ours)": (
             f"{cfg.dagger_iterations} iterations x {cfg.dagger_episodes} episodes (seed train seed + 100 i), "
-            f"beta_i = {cfg.dagger_beta:g}^i, {learnt}; {used}"
+            f"beta_i = {cfg.dagger_beta:g}^i, {learnt}; {used(False)}"
         ),
         "BC at DAgger's episodes (ours)": (
             f"{budget} expert demonstration episodes of seed {cfg.train_seed} (the first {cfg.train_episodes} are "
             f"the demonstrations'), {steps} transitions"
         ),
     }
+    if cfg.context > 1:
+        rows["DAgger with memory (ours)"] = (
+            f"the same iterations and episodes from the student with memory, BC with the last {cfg.context} "
+            f"embeddings retrained on its own chain's labels; {used(True)}; BC with memory at DAgger's episodes "
+            "beside it"
+        )
+    return rows
 
 
 def _recipe_text(cfg: PipelineConfig, recipe: Mapping[str, Any]) -> str:

@@ -31,3 +31,18 @@ def test_bench_dagger_compares_each_dagger_phase_with_the_expert_phases_around_i
 def test_bench_dagger_refuses_a_beta_outside_0_1_before_running() -> None:
     result = vlnav("bench", "dagger", "--beta", "1.5", check=False, timeout=60)
     assert result.returncode == 2 and "beta must be in [0, 1], got 1.5" in result.stderr
+
+
+def test_bench_dagger_online_runs_the_learner_in_its_dagger_phases(tmp_path) -> None:
+    out = tmp_path / "dagger.json"
+    vlnav(
+        "bench", "dagger", "--online", "--episodes", "2", "--workers", "1", "--rounds", "1",
+        "--log-dir", str(tmp_path / "run"), "--json", str(out), timeout=900,
+    )  # fmt: skip
+    result = json.loads(out.read_text())
+    assert [p["collection"].split()[0] for p in result["rows"]] == ["expert", "online", "expert"]
+    assert "online DAgger" in result["ratio"]["of"] and result["ratio"]["value"] > 0
+    # The DAgger phase's learner joined the phase's labelled steps, published, and saved its final policy.
+    learner_logs = [p for p in (tmp_path / "run" / "logs").glob("*bench1*.log") if "learner" in p.name]
+    assert learner_logs and "published policy v" in learner_logs[0].read_text()
+    assert (tmp_path / "run" / "learner" / "phase1" / "model.safetensors").is_file()
