@@ -357,7 +357,8 @@ def plot_dagger_curve(
     many expert episodes, a diamond in the chain's colour."""
     fig = _figure(6.8, 4.4)
     ax = fig.subplots()
-    for (name, points, bc), colour in zip(chains, ("tab:blue", "tab:green", "tab:purple", "tab:red"), strict=False):
+    colours = ("tab:blue", "tab:green", "tab:purple", "tab:red")
+    for k, ((name, points, bc), colour) in enumerate(zip(chains, colours, strict=False)):
         xs = [p["labels"] for p in points]
         means = [100 * float(np.mean(p["success_rates"])) for p in points]
         for p in points:
@@ -382,7 +383,7 @@ def plot_dagger_curve(
                 f"it {p['iteration']}, β={p['beta']:.2g}",
                 (x, y),
                 textcoords="offset points",
-                xytext=(0, 8),
+                xytext=(0, 8 if k == 0 else -14 * k),  # the other chains' names below their points: no overlap
                 color=colour,
             )
     ax.set_xlabel("expert labels learnt from (policy steps)")
