@@ -75,15 +75,18 @@ CONTROLS = (
 )
 
 
-def memory_variant(k: int) -> Variant:
-    """The paper's setting with memory: the last ``k`` embeddings of the episode as its input."""
-    return Variant(
-        f"student with memory (joint, spatial prompt, last {k} embeddings)",
-        EmbeddingKind.JOINT,
-        PromptStyle.SPATIAL,
-        f"memory {k}",
-        context=k,
+def with_memory(v: Variant, k: int) -> Variant:
+    """Setting ``v`` with memory: the last ``k`` embeddings of the episode as its input ("student (joint, ...)"
+    becomes "student with memory (joint, ..., last k embeddings)")."""
+    first, rest = v.label.split(" ", 1)
+    return dataclasses.replace(
+        v, label=f"{first} with memory {rest[:-1]}, last {k} embeddings)", short=f"{v.short} memory {k}", context=k
     )
+
+
+def memory_variant(k: int) -> Variant:
+    """The paper's setting with memory."""
+    return dataclasses.replace(with_memory(PAPER_VARIANT, k), short=f"memory {k}")
 
 
 BUDGET_VARIANT = Variant(
@@ -95,18 +98,6 @@ BUDGET_VARIANT = Variant(
 )
 """BC on as many expert episodes as DAgger's demonstrations and iterations together (the same seed, so the
 first of them are the demonstrations' episodes): what DAgger's extra labels would give as plain demonstrations."""
-
-
-def memory_budget_variant(k: int) -> Variant:
-    """BUDGET_VARIANT for the student with memory: DAgger with memory's label budget as plain demonstrations."""
-    return Variant(
-        f"BC with memory at DAgger's episodes (joint, spatial prompt, last {k} embeddings)",
-        EmbeddingKind.JOINT,
-        PromptStyle.SPATIAL,
-        f"BC budget memory {k}",
-        method="budget",
-        context=k,
-    )
 
 
 class StageUI:
@@ -235,7 +226,9 @@ class Pipeline:
 
     def budget_variants(self) -> list[Variant]:
         """BC at DAgger's label budget, one per chain: the paper's setting's, and the memory student's."""
-        return [BUDGET_VARIANT if b.context == 1 else memory_budget_variant(b.context) for b in self.dagger_bases()]
+        return [
+            BUDGET_VARIANT if b.context == 1 else with_memory(BUDGET_VARIANT, b.context) for b in self.dagger_bases()
+        ]
 
     def bc_variants(self) -> list[Variant]:
         """The students BC trains on the demonstrations: the paper's setting, its controls, one with memory."""
@@ -829,13 +822,10 @@ def _dagger_settings(
 ) -> dict[str, str]:
     """DAgger's rows of the settings table (ours, not the paper's)."""
 
-    def used(memory: bool) -> str:
-        """Expert labels of the last iteration's students of one chain (the memory chain's or the other)."""
-        labels = [
-            t["labels"]
-            for t in trained.values()
-            if t.get("iterations") == cfg.dagger_iterations and ("with memory" in t["setting"]) == memory
-        ]
+    def used(base: Variant) -> str:
+        """Expert labels of the last iteration's students of the chain from ``base``."""
+        last = dagger.variant(base, cfg.dagger_iterations, cfg.dagger_online).label
+        labels = [t["labels"] for t in trained.values() if t["setting"] == last]
         return f"{sum(labels) / len(labels):,.0f} expert labels per DAgger student (mean over seeds)" if labels else "?"
 
     budget = dagger.episode_budget(cfg)
@@ -851,7 +841,7 @@ def _dagger_settings(
     rows = {
         "DAgger (ours)": (
             f"{cfg.dagger_iterations} iterations x {cfg.dagger_episodes} episodes (seed train seed + 100 i), "
-            f"beta_i = {cfg.dagger_beta:g}^i, {learnt}; {used(False)}"
+            f"beta_i = {cfg.dagger_beta:g}^i, {learnt}; {used(PAPER_VARIANT)}"
         ),
         "BC at DAgger's episodes (ours)": (
             f"{budget} expert demonstration episodes of seed {cfg.train_seed} (the first {cfg.train_episodes} are "
@@ -861,7 +851,7 @@ def _dagger_settings(
     if cfg.context > 1:
         rows["DAgger with memory (ours)"] = (
             f"the same iterations and episodes from the student with memory, BC with the last {cfg.context} "
-            f"embeddings retrained on its own chain's labels; {used(True)}; BC with memory at DAgger's episodes "
+            f"embeddings retrained on its own chain's labels; {used(memory_variant(cfg.context))}; BC with memory at DAgger's episodes "
             "beside it"
         )
     return rows
