@@ -43,7 +43,7 @@ def student(cfg: StudentConfig, inv: Invocation) -> None:
 
     assert inv.bus is not None
     stats = student_mod.run(cfg, inv.bus, inv.stop)
-    typer.echo(json.dumps(stats.__dict__, default=str))
+    typer.echo(json.dumps(stats, default=str))
 
 
 COMMANDS = (

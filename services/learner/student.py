@@ -13,6 +13,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from typing import Any
 from dataclasses import dataclass, field
 
 from common import bus, keys
@@ -56,25 +57,9 @@ class Acting:
         return self.meta["policy_version"]
 
 
-@dataclass
-class StudentStats:
-    """What one ``run`` did (the summary `vlnav student` prints)."""
-
-    received: int = 0
-    answered_batches: int = 0
-    answered_rows: int = 0
-    swaps: int = 0
-    refused_updates: int = 0
-    stale_updates: int = 0
-    decode_errors: int = 0
-    dropped_batches: int = 0
-    """Embedding batches dropped unanswered because the inbox was full (no policy yet, or too slow)."""
-    versions: dict = field(default_factory=dict)
-    """policy version -> batches answered with it."""
-
-
-def run(cfg: StudentConfig, bus_cfg: bus.BusConfig, stop: threading.Event) -> StudentStats:
-    """Answer embedding batches until ``stop`` is set.
+def run(cfg: StudentConfig, bus_cfg: bus.BusConfig, stop: threading.Event) -> dict[str, Any]:
+    """Answer embedding batches until ``stop`` is set; returns what `vlnav status` showed last (the node's
+    counters, ``dropped_batches``, ``versions``, ``policy_version``, ``actor``).
 
     Raises:
         CheckpointError: the checkpoint cannot be read.
@@ -96,12 +81,12 @@ def run(cfg: StudentConfig, bus_cfg: bus.BusConfig, stop: threading.Event) -> St
         # the learner it is waiting for (a student following a learner on an expert-driven run).
         student.emb_box = node_mod.actor_inbox(node, "emb", maxsize=cfg.inbox_size, overflow="drop_oldest")
         node_mod.run_actor(node, cfg.actor, "emb", student.answer, box=student.emb_box, idle=student.between_batches)
-        stats = student.summary()
+        stats = node.stats()
     logger.info(
         "student done: %d batches answered, %d dropped, versions %s",
-        stats.answered_batches,
-        stats.dropped_batches,
-        stats.versions,
+        stats["answered"],
+        stats["dropped_batches"],
+        stats["versions"],
     )
     return stats
 
@@ -212,20 +197,6 @@ class Student:
             "dropped_batches": self.dropped,
             "policy_version": None if self.acting is None else self.acting.version,
         }
-
-    def summary(self) -> StudentStats:
-        c = self.node.counters
-        return StudentStats(
-            received=c["received"],
-            answered_batches=c["answered"],
-            answered_rows=c["answered_rows"],
-            swaps=c["swaps"],
-            refused_updates=c["refused_updates"],
-            stale_updates=c["stale_updates"],
-            decode_errors=c["malformed"],
-            dropped_batches=self.dropped,
-            versions=dict(self.versions),
-        )
 
     # --- policies ---------------------------------------------------------------------------------------
 

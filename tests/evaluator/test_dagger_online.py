@@ -150,7 +150,7 @@ def test_policy_versions_rise_and_the_student_applies_them(online_run) -> None:
     assert len({v for seen in by_worker.values() for v in seen}) >= 2  # the student acted with the updates
     student_log = (out / "logs" / "run-dagger1-s0-student.log").read_text().splitlines()
     stats = json.loads(next(line for line in reversed(student_log) if line.startswith("{")))
-    assert stats["swaps"] >= 2 and stats["answered_batches"] == sum(stats["versions"].values())
+    assert stats["swaps"] >= 2 and stats["answered"] == sum(stats["versions"].values())
     assert "not bit-for-bit repeatable" in (out / "report.md").read_text()
     assert ONLINE in json.loads((out / "report.json").read_text())["settings"]
 

@@ -139,7 +139,7 @@ def test_hot_swap_changes_the_version_with_no_missed_step(tmp_path, endpoint, st
     assert stats == 0
     summary = json.loads(svc.log_path.read_text().strip().splitlines()[-1])
     assert summary["stale_updates"] >= 1 and summary["swaps"] == 1
-    assert summary["answered_batches"] == len(sent)
+    assert summary["answered"] == len(sent)
 
 
 def test_late_student_gets_the_latest_policy_by_query(endpoint, start_service):
@@ -228,4 +228,4 @@ def test_waiting_student_drops_old_batches_instead_of_stalling_the_stream(endpoi
             answers.close()
     stats = out["s"]
     assert 59 in seqs and len(seqs) <= 9  # the newest batches (inbox + the one in hand) were answered
-    assert stats.dropped_batches >= 60 - 9 and stats.answered_batches == len(seqs)
+    assert stats["dropped_batches"] >= 60 - 9 and stats["answered"] == len(seqs)
