@@ -13,8 +13,8 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from typing import Any
 from dataclasses import dataclass, field
+from typing import Any
 
 from common import bus, keys
 from common import node as node_mod
