@@ -26,6 +26,7 @@ import zenoh
 
 from common import bus, drain, keys
 from common.messages import ActBatch, EmbBatch, MessageError, decode
+from common.node import Node, open_node
 from common.routing import EncoderHealth, pick_encoder
 from services.sim.config import MIX_ACTOR, SimConfig
 from services.sim.unrecorded import Unrecorded
@@ -60,23 +61,21 @@ def run(
     only in the thread that created it)."""
     worker = worker or SimWorker(cfg)  # builds the MuJoCo model first: bad settings fail before the bus
     try:
-        # The ExitStack undeclares every callback before the session closes (else the interpreter hangs).
-        with bus.open_session(bus_cfg) as session, contextlib.ExitStack() as declared:
-            health = EncoderHealth(retry_after_s=max(2 * cfg.resend_after_s, 10.0))
+        health = EncoderHealth(retry_after_s=max(2 * cfg.resend_after_s, 10.0))
 
-            def stats() -> dict[str, Any]:
-                return {**worker.stats(), "encoders_not_healthy": health.report()}
+        def stats() -> dict[str, Any]:
+            return {**worker.stats(), "encoders_not_healthy": health.report()}
 
-            declared.enter_context(bus.Presence(session, cfg.run, "sim", cfg.ident, stats=stats))
-            encoders = declared.enter_context(bus.LivenessWatch(session, cfg.run, "encoder"))
-            drivers = declared.enter_context(bus.LivenessWatch(session, cfg.run, cfg.driver_kind))
-            recorders = declared.enter_context(bus.LivenessWatch(session, cfg.run, "recorder"))
-            mail = declared.enter_context(
-                # Actions and embeddings in one queue, so one thread waits on both.
-                bus.Inbox(session, reply_keys(cfg))
-            )
-            events = bus.declare_publisher(session, keys.episode(cfg.run, cfg.ident))
-            declared.callback(events.undeclare)
+        # The ExitStack undeclares every watch before the node and its session close (else the interpreter hangs).
+        with (
+            open_node(bus_cfg, cfg.run, "sim", cfg.ident, stop=stop, info=stats, logger=logger) as node,
+            contextlib.ExitStack() as declared,
+        ):
+            encoders = declared.enter_context(bus.LivenessWatch(node.session, cfg.run, "encoder"))
+            drivers = declared.enter_context(bus.LivenessWatch(node.session, cfg.run, cfg.driver_kind))
+            recorders = declared.enter_context(bus.LivenessWatch(node.session, cfg.run, "recorder"))
+            mail = node.inbox(reply_keys(cfg))  # actions and embeddings in one queue, so one thread waits on both
+            node.announce()
             logger.info(
                 "sim worker %s: %d envs, %s mode, driver %s, profile %s, episodes %s, splits %d",
                 cfg.ident,
@@ -87,12 +86,12 @@ def run(
                 _describe(cfg),
                 cfg.splits,
             )
-            if wait_for_services(session, cfg, stop):
-                loop = BatchLoop(cfg, worker, session, mail, encoders, drivers, events, stop, health, recorders)
+            if wait_for_services(node.session, cfg, stop):
+                loop = BatchLoop(cfg, worker, node, mail, encoders, drivers, health, recorders)
                 loop.run()
                 if cfg.drain_s > 0 and loop.ended:
                     loop.settle_recorded(time.monotonic() + cfg.drain_s)
-                    confirm_recorded(session, cfg, loop.ended)
+                    confirm_recorded(node.session, cfg, loop.ended)
     finally:
         worker.close()
     stats = worker.stats()
@@ -162,22 +161,21 @@ class BatchLoop:
         self,
         cfg: SimConfig,
         worker: SimWorker,
-        session: zenoh.Session,
+        node: Node,
         mail: bus.Inbox,
         encoders: bus.LivenessWatch,
         drivers: bus.LivenessWatch,
-        events: zenoh.Publisher,
-        stop: threading.Event,
         health: EncoderHealth | None = None,
         recorders: bus.LivenessWatch | None = None,
     ) -> None:
-        self.cfg, self.worker, self.session, self.mail = cfg, worker, session, mail
+        """``node`` publishes the batches and events (its publishers live as long as it does)."""
+        self.cfg, self.worker, self.node, self.mail = cfg, worker, node, mail
+        self.session, self.stop = node.session, node.stop
         self.health = health if health is not None else EncoderHealth(retry_after_s=max(2 * cfg.resend_after_s, 10.0))
         self._probed: dict[str, float] = {}
         """Encoder id -> when its info query was last asked (while it is unconfirmed)."""
-        self.encoders, self.drivers, self.events, self.stop = encoders, drivers, events, stop
+        self.encoders, self.drivers = encoders, drivers
         self.pending: dict[int, Pending] = {}
-        self.publishers: dict[str, zenoh.Publisher] = {}
         self.counters = worker.counters
         self._said: set[str] = set()
         self._driver_seen = False
@@ -210,27 +208,19 @@ class BatchLoop:
         for group in range(len(self.worker.groups)):
             self._open(group)
         next_stats = time.monotonic() + self.cfg.stats_every_s
-        try:
-            while self.pending and not self.stop.is_set():
-                self._probe_encoders()
-                self._send_unsent()
-                item = self.mail.get(max(self._wait_s(), 0.0))
-                while item is not None:
-                    self._handle(self._topics.get(item.key, "emb"), item.payload, item.key)
-                    # With several groups in flight replies never stop coming: look at stop in between.
-                    item = None if self.stop.is_set() else self.mail.get_nowait()
-                self._resend_late()
-                self._check_recorded()
-                if time.monotonic() >= next_stats:
-                    next_stats = time.monotonic() + self.cfg.stats_every_s
-                    logger.info("sim worker %s: %s", self.cfg.ident, self.worker.stats())
-        finally:
-            self._undeclare_publishers()
-
-    def _undeclare_publishers(self) -> None:
-        for pub in self.publishers.values():
-            pub.undeclare()
-        self.publishers.clear()
+        while self.pending and not self.stop.is_set():
+            self._probe_encoders()
+            self._send_unsent()
+            item = self.mail.get(max(self._wait_s(), 0.0))
+            while item is not None:
+                self._handle(self._topics.get(item.key, "emb"), item.payload, item.key)
+                # With several groups in flight replies never stop coming: look at stop in between.
+                item = None if self.stop.is_set() else self.mail.get_nowait()
+            self._resend_late()
+            self._check_recorded()
+            if time.monotonic() >= next_stats:
+                next_stats = time.monotonic() + self.cfg.stats_every_s
+                logger.info("sim worker %s: %s", self.cfg.ident, self.worker.stats())
 
     def _open(self, group: int) -> None:
         """Publish the next batch of ``group``, unless the worker is done or at its batch limit."""
@@ -419,7 +409,7 @@ class BatchLoop:
     # ------------------------------------------------------------------ what the recorders have
     def _put_event(self, event: Any) -> None:
         payload = event.encode()
-        self.events.put(payload)
+        self._publish_event(payload)
         if self._keeping:
             assert self.unrecorded is not None
             self.unrecorded.add_event(event.episode, event.event, payload)
@@ -459,16 +449,14 @@ class BatchLoop:
         self._publisher(route).put(payload)
 
     def _publisher(self, route: str) -> zenoh.Publisher:
-        """The publisher of this worker's observation batches routed to ``route`` (declared once)."""
-        pub = self.publishers.get(route)
-        if pub is None:
-            pub = self.publishers[route] = bus.declare_publisher(
-                self.session, keys.obs(self.cfg.run, self.cfg.ident, route)
-            )
-        return pub
+        """The publisher of this worker's observation batches routed to ``route``."""
+        return self.node.publisher(keys.obs(self.cfg.run, self.cfg.ident, route))
+
+    def _publish_event(self, payload: bytes) -> None:
+        self.node.put(keys.episode(self.cfg.run, self.cfg.ident), payload)
 
     def _republish_event(self, _key: tuple[int, str], payload: bytes) -> None:
-        self.events.put(payload)
+        self._publish_event(payload)
 
     def settle_recorded(self, deadline: float) -> None:
         """After the last batch: check and publish again until every copy is confirmed on disk or
@@ -482,7 +470,6 @@ class BatchLoop:
             self.counters["replays"] += replayed
             if len(u) and not replayed:
                 self.stop.wait(min(self.cfg.record_check_s, 0.2))
-        self._undeclare_publishers()
         if u is not None and len(u):
             logger.warning(
                 "sim worker %s: %d batches/events still not confirmed on disk by every recorder", self.cfg.ident, len(u)

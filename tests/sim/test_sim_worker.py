@@ -449,7 +449,8 @@ def test_republish_deadline_follows_slow_replies():
     # batch it is still encoding, and each copy would be encoded again.
     cfg = SimConfig(run="slow", num_envs=1, resend_after_s=5.0)
     mail = types.SimpleNamespace(keys=[])
-    loop = service.BatchLoop(cfg, types.SimpleNamespace(counters={}), None, mail, None, None, None, threading.Event())
+    node = types.SimpleNamespace(session=None, stop=threading.Event())
+    loop = service.BatchLoop(cfg, types.SimpleNamespace(counters={}), node, mail, None, None)
     assert loop.deadline_s() == 5.0
     loop.reply_s.extend([0.01, 0.2])
     assert loop.deadline_s() == 5.0
