@@ -525,50 +525,6 @@ def service_identity(service: str, ident: str, run: str) -> dict[str, Any]:
     }
 
 
-class Presence(Closing):
-    """A service's liveliness token plus a queryable that answers who it is and its live counters.
-
-    The token (``vlnav/<run>/alive/<service>/<id>``) disappears when the process dies, which is what
-    ``vlnav status`` and failover watch; the info queryable carries what a token cannot (kind, host, pid,
-    start time, version, stats).
-    """
-
-    def __init__(
-        self,
-        session: zenoh.Session,
-        run: str,
-        service: str,
-        ident: str,
-        stats: Callable[[], dict[str, Any]] | None = None,
-        unique: bool = True,
-    ) -> None:
-        """With ``unique`` (all but routers), refuse to announce while a live service of the same kind and id
-        is in the run (:func:`refuse_duplicate`)."""
-        from common import keys  # keys imports nothing heavy; kept local to avoid a cycle in docs tools
-
-        if unique:
-            refuse_duplicate(session, run, service, ident)
-        self.identity = service_identity(service, ident, run)
-        self._stats = stats
-        self._token = session.liveliness().declare_token(keys.alive(run, service, ident))
-        self._info_key = keys.info(run, service, ident)
-        self._queryable = session.declare_queryable(self._info_key, self._on_query)
-
-    def _on_query(self, query: zenoh.Query) -> None:
-        body = dict(self.identity)
-        if self._stats is not None:
-            body["stats"] = self._stats()
-        # Reply on this service's own key, not the query's (wildcard) key: get() consolidates replies per key,
-        # so replies of several services on one wildcard key would collapse into one.
-        query.reply(self._info_key, json.dumps(body, default=_json_default))
-
-    def close(self) -> None:
-        with contextlib.suppress(zenoh.ZError):
-            self._queryable.undeclare()
-        with contextlib.suppress(zenoh.ZError):
-            self._token.undeclare()
-
-
 class DuplicateService(UserError):
     """A live service of the same kind and id is already in the run."""
 
@@ -608,7 +564,8 @@ def refuse_duplicate(
     )
 
 
-def _json_default(o: Any) -> Any:
+def json_default(o: Any) -> Any:
+    """``json.dumps``' default for what info replies carry: arrays as lists, anything else as text."""
     if hasattr(o, "tolist"):
         return o.tolist()
     return str(o)

@@ -9,6 +9,7 @@ closes everything it declared, in reverse order.
 from __future__ import annotations
 
 import contextlib
+import json
 import logging
 import threading
 from collections import Counter
@@ -67,7 +68,10 @@ class Node(Closing):
         counters: Iterable[str] = (),
         info: Callable[[], dict[str, Any]] | None = None,
         logger: logging.Logger | None = None,
+        unique: bool = True,
     ) -> None:
+        """With ``unique`` (all but routers), announcing refuses while a live service of the same kind and id
+        is in the run (:func:`bus.refuse_duplicate`)."""
         self.session, self.run, self.service, self.ident = session, run, service, ident
         self.stop = stop if stop is not None else threading.Event()
         self.counters = Counters(counters)
@@ -76,7 +80,9 @@ class Node(Closing):
         self._info = info
         self._inboxes: list[bus.Inbox] = []
         self._publishers: dict[str, zenoh.Publisher] = {}
-        self._presence: bus.Presence | None = None
+        self.unique = unique
+        self._token: zenoh.LivelinessToken | None = None
+        self._queryable: zenoh.Queryable[None] | None = None
 
     # --- declarations -----------------------------------------------------------------------------------
 
@@ -100,17 +106,35 @@ class Node(Closing):
         """What ``vlnav status`` shows: the counters, then the service's own info."""
         return {**self.counters.snapshot(), **(self._info() if self._info else {})}
 
-    def announce(self) -> None:
-        """Declare the liveliness token and the info queryable: call once the inboxes are declared."""
-        if self._presence is None:
-            self._presence = bus.Presence(self.session, self.run, self.service, self.ident, stats=self.stats)
+    def announce(self) -> Node:
+        """Declare the liveliness token and the info queryable: call once the inboxes are declared.
+
+        The token (``vlnav/<run>/alive/<service>/<id>``) disappears when the process dies, which is what
+        ``vlnav status`` and failover watch; the info queryable carries what a token cannot (kind, host, pid,
+        start time, version, stats). Returns the node."""
+        if self._token is None:
+            if self.unique:
+                bus.refuse_duplicate(self.session, self.run, self.service, self.ident)
+            identity = bus.service_identity(self.service, self.ident, self.run)
+            info_key = keys.info(self.run, self.service, self.ident)
+
+            def on_query(query: zenoh.Query) -> None:
+                # Reply on this service's own key, not the query's (wildcard) key: get() consolidates replies
+                # per key, so replies of several services on one wildcard key would collapse into one.
+                query.reply(info_key, json.dumps({**identity, "stats": self.stats()}, default=bus.json_default))
+
+            self._token = self.session.liveliness().declare_token(keys.alive(self.run, self.service, self.ident))
+            self._queryable = self.session.declare_queryable(info_key, on_query)
+        return self
 
     # --- life cycle ---------------------------------------------------------------------------------------
 
     def close(self) -> None:
-        if self._presence is not None:
-            self._presence.close()
-            self._presence = None
+        for declared in (self._queryable, self._token):
+            if declared is not None:
+                with contextlib.suppress(zenoh.ZError):
+                    declared.undeclare()
+        self._queryable = self._token = None
         for box in reversed(self._inboxes):
             box.close()
         self._inboxes.clear()

@@ -5,7 +5,7 @@ the CLI as a second interpreter: health checks run in every container every few 
 cores the services need.
 
 Every vlnav service declares a liveliness token and answers an info query with its host name
-(common/bus.py Presence), so "a row whose host is this container's host name" means the process is up,
+(common/node.py Node.announce), so "a row whose host is this container's host name" means the process is up,
 reached the router and is visible to the rest of the cluster, which is what "healthy" should mean here.
 
     python3 healthcheck.py [SERVICE]     # SERVICE (or $VLNAV_SERVICE) narrows it to one service kind

@@ -19,6 +19,7 @@ from collections.abc import Iterator
 import zenoh
 
 from common import bus
+from common.node import open_node
 
 log = logging.getLogger(__name__)
 
@@ -122,17 +123,19 @@ def run(
 ) -> None:
     with (
         refusal_log(log_refusals) as refusals,
-        bus.open_session(cfg) as session,
         # Not unique: the routers of several hosts of one cluster may all announce themselves as router/0.
-        bus.Presence(
-            session,
+        open_node(
+            cfg,
             run_name,
             "router",
             ident,
-            stats=lambda: {"refused": refusals.refused if refusals else 0},
+            stop=stop,
+            logger=log,
+            info=lambda: {"refused": refusals.refused if refusals else 0},
             unique=False,
-        ),
+        ) as node,
     ):
+        node.announce()
         log.info("router up: listening on %s", ", ".join(cfg.listen_endpoints()) or "(nothing)")
         stop.wait()
         log.info("router stopping")

@@ -1,4 +1,4 @@
-"""Counters of one encoder replica, read by `vlnav status` through Presence(stats=...)."""
+"""Counters of one encoder replica, read by `vlnav status` through its node's info queryable (common/node.py)."""
 
 from __future__ import annotations
 

@@ -1,6 +1,6 @@
 """Expert actor service: subscribes keys.obs_all(run); answers every ObsBatch that carries privileged state
 with an ActBatch on keys.act(run, "expert", worker) (same worker, seq and env_ids); declares
-Presence(service="expert").
+its presence as service "expert" (common/node.py).
 
 It answers every batch, whoever drives the worker: the learner pairs expert actions with the student's
 embeddings for DAgger. Batches that lack the state fields, are empty or name a profile it has no expert for

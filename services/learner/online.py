@@ -321,7 +321,7 @@ class OnlineTrainer:
         return policy, meta
 
     def stats(self) -> dict:
-        """Counters and lag figures (ms percentiles) for the Presence queryable and the final summary."""
+        """Counters and lag figures (ms percentiles) for the info queryable and the final summary."""
         return {
             "steps": self.steps,
             "policy_version": self.version,

@@ -14,12 +14,13 @@ from services.stack.launcher import Launcher, LaunchError, hub_session
 CHILD = r"""
 import signal, sys, threading
 from common import bus
+from common.node import Node
 args = sys.argv[1:]
 ignore = args[0] == "ignore"
 hub = args[args.index("--connect") + 1]
 stop = threading.Event()
 signal.signal(signal.SIGTERM, (lambda *a: None) if ignore else (lambda *a: stop.set()))
-with bus.open_session(bus.embedded_config(hub)) as s, bus.Presence(s, "lt", "toy", args[1]):
+with bus.open_session(bus.embedded_config(hub)) as s, Node(s, "lt", "toy", args[1]).announce():
     print("toy up", flush=True)
     stop.wait(60)
 print("toy down", flush=True)

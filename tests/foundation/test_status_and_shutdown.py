@@ -12,6 +12,7 @@ import time
 from vlnav_testing import VLNAV, vlnav
 
 from common import bus
+from common.node import Node
 
 
 def _presence(connect: str, ident: str) -> None:
@@ -19,7 +20,7 @@ def _presence(connect: str, ident: str) -> None:
     stop = bus.install_signal_handlers()
     with (
         bus.open_session(bus.BusConfig(mode="client", connect=(connect,))) as session,
-        bus.Presence(session, "rs", "probe", ident, stats=lambda: {"beats": 1}),
+        Node(session, "rs", "probe", ident, info=lambda: {"beats": 1}).announce(),
     ):
         stop.wait()
 
@@ -120,7 +121,7 @@ def test_status_survives_every_odd_info_reply(endpoint: str, start_service) -> N
             declared.append(session.declare_queryable(key, lambda q, k=key, b=body: q.reply(k, b)))
             declared.append(session.liveliness().declare_token(f"vlnav/odd/alive/probe/{ident}"))
         big = {f"counter_{i}": i for i in range(40)} | {"zero": 0, "nested": {"a": [1, 2, 3]}}
-        real = bus.Presence(session, "odd", "probe", "p0", stats=lambda: big)
+        real = Node(session, "odd", "probe", "p0", info=lambda: big).announce()
         try:
             rows = {
                 r["id"]: r for r in json.loads(vlnav("status", "--run", "odd", "--json", "--connect", endpoint).stdout)

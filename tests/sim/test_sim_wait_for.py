@@ -6,6 +6,7 @@ import time
 
 from common import bus, keys
 from common.messages import EpisodeEvent, decode
+from common.node import Node
 from services.stack.launcher import peer_args
 
 
@@ -39,7 +40,7 @@ def test_worker_waits_for_the_evaluator_before_its_first_episode(endpoint: str, 
         assert events.get_nowait() is None, "an episode started before the evaluator was on the bus"
         assert "waiting for evaluator/expert" in sim.log()
 
-        with bus.Presence(session, run, "evaluator", "expert"):
+        with Node(session, run, "evaluator", "expert").announce():
             ended, deadline = set(), time.monotonic() + 60
             while len(ended) < 2 and time.monotonic() < deadline:
                 item = events.get(timeout=0.5)

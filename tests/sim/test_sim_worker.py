@@ -14,6 +14,7 @@ import pytest
 from common import bus, keys
 from common.env import VecEnv
 from common.messages import ActBatch, EpisodeEvent, ObsBatch, decode
+from common.node import Node
 from common.task import episode_spec
 from services.sim import scripted_actor, service
 from services.sim.config import SimConfig
@@ -177,7 +178,7 @@ def test_bad_action_messages_are_counted_never_applied():
     worker = SimWorker(cfg)
     with bus.open_session(bus.embedded_config(hub, listen_hub=True)) as session:
         obs_inbox = bus.Inbox(session, keys.obs_all(run))
-        presence = bus.Presence(session, run, "expert", "test")
+        presence = Node(session, run, "expert", "test").announce()
         pub = bus.declare_publisher(session, keys.act(run, "expert", "sim0"))
         bg = Background(lambda c, b, stop: service.run(c, b, stop, worker=worker), cfg, bus.embedded_config(hub))
         try:
@@ -234,7 +235,7 @@ def test_pixels_batch_goes_to_another_encoder_when_its_encoder_disappears():
     )
     with bus.open_session(bus.embedded_config(hub, listen_hub=True)) as session:
         mute_inbox = bus.Inbox(session, keys.obs_for_encoder(run, "mute"))
-        mute = bus.Presence(session, run, "encoder", "mute")
+        mute = Node(session, run, "encoder", "mute").announce()
         actor = Background(
             scripted_actor.run_actor, scripted_actor.ActorConfig(run=run, policy="constant"), bus.embedded_config(hub)
         )
@@ -413,7 +414,7 @@ def test_a_driver_appearing_gets_the_batch_again_through_the_same_encoder() -> N
     )
     with bus.open_session(bus.embedded_config(hub, listen_hub=True)) as session:
         inboxes = {e: bus.Inbox(session, keys.obs_for_encoder(run, e)) for e in ("a", "b")}
-        tokens = [bus.Presence(session, run, "encoder", e) for e in ("a", "b")]
+        tokens = [Node(session, run, "encoder", e).announce() for e in ("a", "b")]
         made: list[SimWorker] = []
 
         def run_sim(c, b, stop):
