@@ -200,7 +200,8 @@ class Demonstrations:
     runs: np.ndarray
     """str [M] run name."""
     model: str | None = None
-    kind: str | None = None
+    embedding_kind: str | None = None
+    """What the embeddings describe (joint, image or text): the wire field ``EmbBatch.kind``."""
     files: list[str] = field(default_factory=list)
     stats: dict[str, int] = field(default_factory=dict)
 
@@ -314,7 +315,7 @@ def _demos(
     else:
         arrays = {n: np.concatenate([b[n] for b in buf]) for n in ROW_FIELDS}
     arrays["episodes"] = arrays["episodes"].astype(np.int64)
-    return Demonstrations(**arrays, model=model, kind=kind, files=[str(f) for f in files], stats=dict(stats))
+    return Demonstrations(**arrays, model=model, embedding_kind=kind, files=[str(f) for f in files], stats=dict(stats))
 
 
 def load(
@@ -330,7 +331,9 @@ def load(
     arrays = {n: np.concatenate([getattr(b, n) for b in filled]) for n in ROW_FIELDS}
     order = canonical_order(arrays["runs"], arrays["episodes"], arrays["episode_steps"], arrays["env_ids"])
     arrays = {n: a[order] for n, a in arrays.items()}
-    return Demonstrations(**arrays, model=last.model, kind=last.kind, files=last.files, stats=last.stats)
+    return Demonstrations(
+        **arrays, model=last.model, embedding_kind=last.embedding_kind, files=last.files, stats=last.stats
+    )
 
 
 def canonical_order(runs: np.ndarray, episodes: np.ndarray, steps: np.ndarray, env_ids: np.ndarray) -> np.ndarray:

@@ -30,16 +30,19 @@ class DataError(UserError):
 class TrainingData:
     """Training arrays and what they were made with."""
 
-    X: np.ndarray
-    Y: np.ndarray
+    emb: np.ndarray
+    """float [M, D] joint (or image/text) embeddings."""
+    actions: np.ndarray
+    """float32 [M, 2] the actor's wheel commands."""
     episodes: np.ndarray
+    """int64 [M] episode ids, unique across runs (:func:`episode_ids`)."""
     model: str | None = None
     """Encoder model id, when the data says."""
     embedding_kind: str | None = None
     """Embedding kind, when the data says."""
     files: list[str] = field(default_factory=list)
-    extra: dict = field(default_factory=dict)
-    """Anything else the reader reported (outcomes, task profile, prompt style)."""
+    stats: dict = field(default_factory=dict)
+    """What the recordings' reader counted (``recording_stats``: joined, duplicate, unjoined batches)."""
 
 
 def expand(paths: list[Path]) -> list[Path]:
@@ -76,7 +79,7 @@ def load(paths: list[Path], actor: str = "expert", outcomes: list[str] | None = 
     if mcaps:
         parts.append(_load_mcap(mcaps, actor, outcomes))
     for p in parts:
-        if len(p.X) == 0:
+        if len(p.actions) == 0:
             raise DataError(f"no training samples in {p.files or [str(f) for f in files]}")
     models = {p.model for p in parts if p.model}
     if len(models) > 1:
@@ -84,20 +87,20 @@ def load(paths: list[Path], actor: str = "expert", outcomes: list[str] | None = 
     kinds = {p.embedding_kind for p in parts if p.embedding_kind}
     if len(kinds) > 1:
         raise DataError(f"the data files hold different embedding kinds: {sorted(kinds)}")
-    dims = {p.X.shape[1] for p in parts}
+    dims = {p.emb.shape[1] for p in parts}
     if len(dims) > 1:
         raise DataError(f"the data files have different embedding sizes: {sorted(dims)}")
-    extra: dict = {}
+    stats: dict = {}
     for p in parts:
-        extra.update(p.extra)
+        stats.update(p.stats)
     return TrainingData(
-        X=np.concatenate([p.X for p in parts]),
-        Y=np.concatenate([p.Y for p in parts]),
+        emb=np.concatenate([p.emb for p in parts]),
+        actions=np.concatenate([p.actions for p in parts]),
         episodes=np.concatenate([p.episodes for p in parts]),
         model=models.pop() if models else None,
         embedding_kind=kinds.pop() if kinds else None,
         files=[str(f) for f in files],
-        extra=extra,
+        stats=stats,
     )
 
 
@@ -124,7 +127,12 @@ def _load_npz(path: Path) -> TrainingData:
             model = str(z["model"]) if "model" in z.files else None
             kind = str(z["kind"]) if "kind" in z.files else None
             return TrainingData(
-                X=z["emb"], Y=z["actions"], episodes=z["episodes"], model=model, embedding_kind=kind, files=[str(path)]
+                emb=z["emb"],
+                actions=z["actions"],
+                episodes=z["episodes"],
+                model=model,
+                embedding_kind=kind,
+                files=[str(path)],
             )
     except (OSError, EOFError, zipfile.BadZipFile) as exc:
         raise DataError(f"{path}: not a readable .npz: {exc}") from None
@@ -139,11 +147,11 @@ def _load_mcap(paths: list[Path], actor: str, outcomes: list[str] | None) -> Tra
         raise DataError(str(exc)) from None
     logger.info("read %d joined rows from %d recordings: %s", len(demos), len(paths), demos.stats)
     return TrainingData(
-        X=demos.emb,
-        Y=demos.actions,
+        emb=demos.emb,
+        actions=demos.actions,
         episodes=episode_ids(demos.runs, demos.episodes),
         model=demos.model,
-        embedding_kind=demos.kind,
+        embedding_kind=demos.embedding_kind,
         files=[str(p) for p in paths],
-        extra={"recording_stats": demos.stats},
+        stats={"recording_stats": demos.stats},
     )

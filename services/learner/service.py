@@ -133,7 +133,7 @@ def seed_trainer(cfg: LearnerConfig, trainer: OnlineTrainer) -> None:
         if not ds.model:
             raise data_mod.DataError(f"the prefill data does not name its encoder: {ds.files}")
         try:
-            n = trainer.prefill(ds.X, ds.Y, ds.episodes, ds.model, ds.embedding_kind or "joint")
+            n = trainer.prefill(ds.emb, ds.actions, ds.episodes, ds.model, ds.embedding_kind or "joint")
         except ValueError as exc:
             raise data_mod.DataError(str(exc)) from None
         logger.info("buffer prefilled with %d rows from %d files", n, len(ds.files))

@@ -259,8 +259,8 @@ def run_offline(cfg: OfflineConfig) -> TrainResult:
 
     with tempfile.TemporaryDirectory() as curves:
         result = train_bc(
-            stack(ds.X, ds.episodes, cfg.context),
-            ds.Y,
+            stack(ds.emb, ds.episodes, cfg.context),
+            ds.actions,
             ds.episodes,
             cfg,
             out_dir=Path(curves),
@@ -269,7 +269,7 @@ def run_offline(cfg: OfflineConfig) -> TrainResult:
             context=cfg.context,
         )
         extra_files = {f.name: f.read_bytes() for f in Path(curves).iterdir()}
-    stats = {"recording_stats": ds.extra["recording_stats"]} if "recording_stats" in ds.extra else {}
+    stats = {"recording_stats": ds.stats["recording_stats"]} if "recording_stats" in ds.stats else {}
     meta = {
         "encoder_model_id": model_id,
         "embedding_kind": kind,

@@ -83,7 +83,7 @@ def export_npz(cfg: ExportNpzConfig) -> dict[str, Any]:
     }
     named = {
         "model": demos.model,
-        "kind": demos.kind,
+        "kind": demos.embedding_kind,
         "profile": task.profile,
         "prompt_style": task.prompt_style,
         "instruction_update": None if task.instruction_update is None else str(task.instruction_update),

@@ -179,7 +179,7 @@ def test_learner_reads_recordings_through_the_dataset_reader(recorded):
     from services.learner import data
 
     td = data.load(recorded.files)
-    assert td.X.shape == (STEPS * ENVS, 64) and td.Y.shape == (STEPS * ENVS, 2)
+    assert td.emb.shape == (STEPS * ENVS, 64) and td.actions.shape == (STEPS * ENVS, 2)
 
 
 def test_layout_panels_point_at_recorded_topics(recorded):
