@@ -229,10 +229,11 @@ def iter_demonstrations(
     buf: list[dict[str, np.ndarray]] = []
     rows = 0
     stats = {"emb_batches": 0, "act_batches": 0, "joined_batches": 0, "duplicates": 0, "rows_filtered": 0}
+    stream: tuple[str, str, int] | None = None
+    """(model, kind, size) of the first joined embedding batch: every joined row must share it."""
     model = kind = None
     for _rec, m in _decoded(iter_bus(files, ("emb", "act"))):
         if isinstance(m, EmbBatch):
-            model, kind = m.model, m.kind
             ident = _admit(embs, m, joined, stats, "emb_batches")
         elif isinstance(m, ActBatch) and m.actor == actor:
             ident = _admit(acts, m, joined, stats, "act_batches")
@@ -241,7 +242,10 @@ def iter_demonstrations(
         if ident is None:
             continue
         if ident in embs and ident in acts:
-            block = _join(embs.pop(ident), acts.pop(ident), keep, stats)
+            e = embs.pop(ident)
+            stream = _one_stream(stream, e, files)
+            model, kind = e.model, e.kind
+            block = _join(e, acts.pop(ident), keep, stats)
             joined.add(ident)
             stats["joined_batches"] += 1
             if block is not None:
@@ -253,6 +257,27 @@ def iter_demonstrations(
     stats["unjoined_emb_batches"], stats["unjoined_act_batches"] = len(embs), len(acts)
     if buf or stats["joined_batches"] == 0:
         yield _demos(buf, model, kind, files, stats)
+
+
+def _one_stream(first: tuple[str, str, int] | None, e: EmbBatch, files: list[Path]) -> tuple[str, str, int]:
+    """The stream every joined row shares, or RecordingError: rows of two encoders, kinds or sizes side by
+    side would train one policy on embeddings that mean different things (or not stack at all)."""
+    this = (e.model, e.kind, int(e.emb.shape[1]))
+    if first is not None and this != first:
+        raise RecordingError(
+            f"{_named(files)}: embeddings of two streams, {_stream(first)} and then "
+            f"{_stream(this)} ({e.run}/{e.worker} seq {e.seq}); read each stream's recordings apart, or re-encode "
+            "them into one (vlnav reencode)"
+        )
+    return this
+
+
+def _stream(s: tuple[str, str, int]) -> str:
+    return f"{s[0]}/{s[1]} size {s[2]}"
+
+
+def _named(files: list[Path]) -> str:
+    return str(files[0]) if len(files) == 1 else f"{files[0]} (and {len(files) - 1} more files)"
 
 
 _Batch = TypeVar("_Batch", EmbBatch, ActBatch)
