@@ -216,6 +216,7 @@ def write_report(
     bc_histories: Mapping[str, Path] | None = None,
     fingerprints: Mapping[str, Mapping[str, str]] | None = None,
     figures: Mapping[str, tuple[Path, str]] | None = None,
+    controls: bool = False,
 ) -> dict[str, Path]:
     """Write report.md, report.json and the plots for one evaluation run into out_dir.
 
@@ -229,6 +230,8 @@ def write_report(
     the expert is set against every seed); by default every setting is compared with the expert.
     bc_history_csv / bc_histories: BC loss CSVs (epoch, train_loss, val_loss, lr), one or one per label.
     figures: more pictures made elsewhere, {key: (path, caption)}, shown with the plots.
+    controls: whether the run evaluated the controls (text-only, image-only, colour-only): report.md then says
+    how to read them.
     fingerprints: {"demonstrations": {name: sha256}, "checkpoints": {label: sha256}}; the per-episode
     outcomes' fingerprints are computed here. paper_match overrides which paper row (a key of
     paper.POLICY_RESULTS, or None) a setting is set beside; the paper's numbers stand beside ours only when
@@ -317,7 +320,19 @@ def write_report(
     for key, (path, caption) in (figures or {}).items():
         paths[key], captions[key] = Path(path), caption
     md = _report_markdown(
-        meta, summaries, settings, seeds, matches, comparable, paired, histories, extras, paths, prints, captions
+        meta,
+        summaries,
+        settings,
+        seeds,
+        matches,
+        comparable,
+        paired,
+        histories,
+        extras,
+        paths,
+        prints,
+        captions,
+        controls,
     )
     paths["report_md"] = out_dir / "report.md"
     paths["report_md"].write_text(md)
@@ -422,6 +437,7 @@ def _report_markdown(
     paths: Mapping[str, Path],
     prints: Mapping[str, Mapping[str, str]],
     more_captions: Mapping[str, str] | None = None,
+    controls: bool = False,
 ) -> str:
     L: list[str] = ["# vlnav evaluation report", ""]
     if meta["is_tiny"]:
@@ -527,7 +543,8 @@ def _report_markdown(
             )
         L += errors + ([""] if errors else [])
 
-    L += ["## How to read the controls", "", controls_explained(meta), ""]
+    if controls:
+        L += ["## How to read the controls", "", controls_explained(meta), ""]
 
     L += ["### Each policy", ""]
     rows = []

@@ -575,6 +575,7 @@ class Pipeline:
             bc_histories=histories,
             fingerprints=prints,
             figures=figures,
+            controls=self.cfg.controls,
         )
         (self.out / "pipeline.json").write_text(
             json.dumps({"report": {k: str(p) for k, p in paths.items()}, **extras}, indent=2, default=str)

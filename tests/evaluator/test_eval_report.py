@@ -125,6 +125,16 @@ def test_controls_do_not_match_paper_rows(tmp_path):
     assert doc["settings"]["student (text-only)"]["paper_row"] is None
 
 
+def test_only_a_run_with_controls_says_how_to_read_them(tmp_path):
+    recs = [rec(i) for i in range(5)]
+    results = {"expert": recs, "student (joint)": recs}
+    plain = report.write_report(tmp_path / "a", results, meta(eval_episodes=5))["report_md"].read_text()
+    assert "How to read the controls" not in plain and "text-only" not in plain
+    results["control (text-only embedding)"] = recs
+    md = report.write_report(tmp_path / "b", results, meta(eval_episodes=5), controls=True)["report_md"].read_text()
+    assert "## How to read the controls" in md and "The **text-only** student" in md
+
+
 def test_bad_meta_rejected(tmp_path):
     with pytest.raises(report.ReportInputError, match="is_tiny"):
         report.write_report(tmp_path, {"expert": [rec(0)]}, meta(is_tiny="yes"))
