@@ -182,16 +182,33 @@ def _episode_filter(paths: list[Path], outcomes: Iterable[str] | None) -> Any:
 # --- demonstrations -------------------------------------------------------------------------------
 
 
-@dataclass
-class Demonstrations:
-    """Rows of (embedding, action) with their ids; what behaviour cloning trains on."""
+@dataclass(kw_only=True)
+class Rows:
+    """Rows of (embedding, action) by episode, and what made them: what behaviour cloning trains on (the
+    learner's reader, services/learner/data.py, returns these for ``.npz`` and MCAP data alike)."""
 
     emb: np.ndarray
     """float [M, D] joint (or image/text) embeddings."""
     actions: np.ndarray
     """float32 [M, 2] the actor's wheel commands for the same observation."""
     episodes: np.ndarray
-    """int64 [M] global episode index."""
+    """int64 [M] episode index: global per run in a recording, unique across runs in the learner's rows."""
+    model: str | None = None
+    """Encoder model id, when the data says."""
+    embedding_kind: str | None = None
+    """What the embeddings describe (joint, image or text): the wire field ``EmbBatch.kind``."""
+    files: list[str] = field(default_factory=list)
+    stats: dict[str, Any] = field(default_factory=dict)
+    """What the recordings' reader counted (joined, duplicate and unjoined batches)."""
+
+    def __len__(self) -> int:
+        return len(self.actions)
+
+
+@dataclass(kw_only=True)
+class Demonstrations(Rows):
+    """The rows of recordings with the ids they were recorded under."""
+
     episode_steps: np.ndarray
     env_ids: np.ndarray
     seqs: np.ndarray
@@ -199,14 +216,6 @@ class Demonstrations:
     """str [M] sim worker id."""
     runs: np.ndarray
     """str [M] run name."""
-    model: str | None = None
-    embedding_kind: str | None = None
-    """What the embeddings describe (joint, image or text): the wire field ``EmbBatch.kind``."""
-    files: list[str] = field(default_factory=list)
-    stats: dict[str, int] = field(default_factory=dict)
-
-    def __len__(self) -> int:
-        return len(self.actions)
 
 
 ROW_FIELDS = ("emb", "actions", "episodes", "episode_steps", "env_ids", "seqs", "workers", "runs")

@@ -10,11 +10,11 @@ from __future__ import annotations
 
 import logging
 import zipfile
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from common.dataset import Rows
 from common.errors import UserError
 
 logger = logging.getLogger(__name__)
@@ -24,25 +24,6 @@ SUFFIXES = (".npz", ".mcap")
 
 class DataError(UserError):
     """Training data that cannot be read or used: a missing or unreadable file, no samples, files that disagree."""
-
-
-@dataclass
-class TrainingData:
-    """Training arrays and what they were made with."""
-
-    emb: np.ndarray
-    """float [M, D] joint (or image/text) embeddings."""
-    actions: np.ndarray
-    """float32 [M, 2] the actor's wheel commands."""
-    episodes: np.ndarray
-    """int64 [M] episode ids, unique across runs (:func:`episode_ids`)."""
-    model: str | None = None
-    """Encoder model id, when the data says."""
-    embedding_kind: str | None = None
-    """Embedding kind, when the data says."""
-    files: list[str] = field(default_factory=list)
-    stats: dict = field(default_factory=dict)
-    """What the recordings' reader counted (``recording_stats``: joined, duplicate, unjoined batches)."""
 
 
 def expand(paths: list[Path]) -> list[Path]:
@@ -63,7 +44,7 @@ def expand(paths: list[Path]) -> list[Path]:
     return files
 
 
-def load(paths: list[Path], actor: str = "expert", outcomes: list[str] | None = None) -> TrainingData:
+def load(paths: list[Path], actor: str = "expert", outcomes: list[str] | None = None) -> Rows:
     """Read and concatenate every file; episode ids stay as recorded (global per run).
 
     All MCAP files are read together, so a run split over several files joins across them. ``actor``
@@ -93,7 +74,7 @@ def load(paths: list[Path], actor: str = "expert", outcomes: list[str] | None = 
     stats: dict = {}
     for p in parts:
         stats.update(p.stats)
-    return TrainingData(
+    return Rows(
         emb=np.concatenate([p.emb for p in parts]),
         actions=np.concatenate([p.actions for p in parts]),
         episodes=np.concatenate([p.episodes for p in parts]),
@@ -118,7 +99,7 @@ def episode_ids(runs: np.ndarray, episodes: np.ndarray) -> np.ndarray:
     return codes * EPISODES_PER_RUN + episodes.astype(np.int64)
 
 
-def _load_npz(path: Path) -> TrainingData:
+def _load_npz(path: Path) -> Rows:
     try:
         with np.load(path, allow_pickle=False) as z:
             missing = [k for k in ("emb", "actions", "episodes") if k not in z.files]
@@ -126,7 +107,7 @@ def _load_npz(path: Path) -> TrainingData:
                 raise DataError(f"{path}: missing arrays {missing} (has {z.files})")
             model = str(z["model"]) if "model" in z.files else None
             kind = str(z["kind"]) if "kind" in z.files else None
-            return TrainingData(
+            return Rows(
                 emb=z["emb"],
                 actions=z["actions"],
                 episodes=z["episodes"],
@@ -138,7 +119,7 @@ def _load_npz(path: Path) -> TrainingData:
         raise DataError(f"{path}: not a readable .npz: {exc}") from None
 
 
-def _load_mcap(paths: list[Path], actor: str, outcomes: list[str] | None) -> TrainingData:
+def _load_mcap(paths: list[Path], actor: str, outcomes: list[str] | None) -> Rows:
     from common import dataset
 
     try:
@@ -146,7 +127,7 @@ def _load_mcap(paths: list[Path], actor: str, outcomes: list[str] | None) -> Tra
     except dataset.RecordingError as exc:
         raise DataError(str(exc)) from None
     logger.info("read %d joined rows from %d recordings: %s", len(demos), len(paths), demos.stats)
-    return TrainingData(
+    return Rows(
         emb=demos.emb,
         actions=demos.actions,
         episodes=episode_ids(demos.runs, demos.episodes),
