@@ -7,9 +7,10 @@ import random
 import time
 
 import numpy as np
+from vlnav_testing import emb_batch
 
 from common import dataset, keys
-from common.messages import ActBatch, EmbBatch
+from common.messages import ActBatch
 from services.recorder.config import RecorderConfig
 from services.recorder.writer import Recording
 
@@ -23,19 +24,8 @@ def _batches(run: str) -> list[tuple[str, bytes]]:
             ids = np.array([1, 0])  # rows not in env order within a batch, either
             eps = np.array([w + 2, w])
             steps = np.full(2, seq, np.int64)
-            emb = EmbBatch(
-                run=run,
-                worker=worker,
-                seq=seq,
-                encoder="e0",
-                model="m",
-                kind="joint",
-                env_ids=ids,
-                episodes=eps,
-                episode_steps=steps,
-                emb=rng.standard_normal((2, 4)).astype(np.float32),
-                t_obs_ns=1,
-            )
+            vectors = rng.standard_normal((2, 4)).astype(np.float32)
+            emb = emb_batch(worker, seq, ids, vectors, run=run, episodes=eps, episode_steps=steps, t_obs_ns=1)
             act = ActBatch(
                 run=run,
                 worker=worker,
