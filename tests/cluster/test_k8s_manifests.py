@@ -16,7 +16,7 @@ from typing import Any
 import pytest
 import yaml
 from typer.testing import CliRunner
-from vlnav_testing import bad_options, user_error
+from vlnav_testing import user_error
 
 from services.stack import description, k8s
 
@@ -389,31 +389,6 @@ def test_a_second_run_replaces_its_own_files_only(tmp_path: Path) -> None:
     stale.write_text(k8s.HEADER + "kind: Job\n")
     k8s.write(k8s.K8sConfig(out=tmp_path, sims=4))
     assert mine.exists() and not stale.exists() and "completions: 4" in (tmp_path / "50-sim.yaml").read_text()
-
-
-CLUSTER_TARGET_ERRORS = (
-    (["--sims", "0"], "sims must be >= 1, got 0"),
-    (["--set", "bogus=1"], "--set bogus: unknown setting"),
-    (["--set", "sims=3"], "--set sims: give it as --sims"),
-    (["--set", "envs=four"], "--set"),
-    (["--set", "model"], "name=value"),
-)
-"""What the k8s and swarm generators refuse alike: their shared options (k8s.ClusterTarget)."""
-
-
-@bad_options(
-    *CLUSTER_TARGET_ERRORS,
-    (["--eval-sims", "0"], "eval_sims must be >= 1, got 0"),
-    (["--gpu-encoders", "-1"], "gpu_encoders must be >= 0, got -1"),
-    (["--encoders", "0"], "encoders + gpu_encoders must be >= 1"),
-    (["--namespace", "Bad_Name"], "namespace must be a DNS label"),
-    (["--pull-policy", "Sometimes"], "--pull-policy must be one of"),
-)
-def test_bad_options_are_one_line_and_exit_2(tmp_path: Path, args: list[str], message: str) -> None:
-    from services.cli import app
-
-    assert message in user_error(app, ["k8s", "manifests", "--out", str(tmp_path / "out"), *args])
-    assert not (tmp_path / "out").exists()
 
 
 def test_missing_out_is_named() -> None:

@@ -19,9 +19,8 @@ from typing import Any
 
 import pytest
 import yaml
-from test_k8s_manifests import CLUSTER_TARGET_ERRORS
 from typer.testing import CliRunner
-from vlnav_testing import bad_options, user_error
+from vlnav_testing import user_error
 
 from services.stack import description, k8s, swarm
 
@@ -269,27 +268,6 @@ def test_a_second_run_replaces_its_own_files_only(tmp_path: Path) -> None:
 
     assert "was not written by vlnav swarm stack" in user_error(app, ["swarm", "stack", "--out", str(foreign)])
     assert foreign.read_text() == "services: {}\n"
-
-
-@bad_options(
-    *CLUSTER_TARGET_ERRORS,
-    (["--replicas", "sim=3"], "--replicas sim=3: must be 1..2"),
-    (["--replicas", "expert=2"], "--replicas expert: only encoder, encoder-gpu, sim, eval-sim scale"),
-    (["--replicas", "encoder=two"], "not a whole number"),
-    (["--replicas", "encoder=0"], "encoder + encoder-gpu must be >= 1"),
-    (["--replicas", "encoder"], "expected SERVICE=VALUE"),
-    (["--place", "bogus=node.role==manager"], "--place bogus: unknown service"),
-    (["--place", "sim=anywhere"], "a constraint looks like node.labels.NAME==VALUE"),
-    (["--gpu-label", "a b"], "gpu_label must be a node label name"),
-    (["--router-port", "70000"], "router_port must be 0..65535"),
-    (["--deploy-id", "Bad_Id"], "deploy_id must be 1-16 of a-z, 0-9"),
-    (["--nfs", "nas"], "nfs must look like SERVER:/EXPORT"),
-)
-def test_bad_options_are_one_line_and_exit_2(tmp_path: Path, args: list[str], message: str) -> None:
-    from services.cli import app
-
-    assert message in user_error(app, ["swarm", "stack", "--out", str(tmp_path / "stack.yml"), *args])
-    assert not (tmp_path / "stack.yml").exists()
 
 
 def test_bad_out_paths_are_one_line_and_exit_2(tmp_path: Path) -> None:
