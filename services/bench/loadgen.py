@@ -19,6 +19,7 @@ import numpy as np
 
 from common import bus, keys
 from common.messages import EmbBatch, MessageError, ObsBatch, decode
+from common.node import open_node
 
 log = logging.getLogger(__name__)
 
@@ -111,56 +112,49 @@ def produce(spec: ProducerSpec, bus_cfg: bus.BusConfig, ready: Any = None, go: A
 
     report = ProducerReport(worker=spec.worker)
     images = random_images(IMAGE_SETS, spec.envs, spec.image_px, spec.seed)
-    with bus.open_session(bus_cfg) as session:
-        encoders = bus.LivenessWatch(session, spec.run, "encoder")
-        inbox = bus.Inbox(session, keys.emb(spec.run, spec.worker))
-        publishers: dict[str, Any] = {}
+    # A stand-in sim worker: a node for its inbox and publishers, never announced (no sim token to count).
+    with (
+        open_node(bus_cfg, spec.run, "loadgen", spec.worker) as node,
+        bus.LivenessWatch(node.session, spec.run, "encoder") as encoders,
+    ):
+        inbox = node.inbox(keys.emb(spec.run, spec.worker))
         pending: dict[int, tuple[str, float, list[str], bool]] = {}  # seq -> route, t_sent, tried, resent
         answered: set[int] = set()
-        try:
-            if not encoders.wait_for(lambda ids: len(ids) >= spec.encoders, spec.wait_encoder_s):
-                raise TimeoutError(
-                    f"{len(encoders.ids())} of {spec.encoders} live encoder(s) in run {spec.run!r} "
-                    f"after {spec.wait_encoder_s} s"
-                )
-            if ready is not None and go is not None:
-                ready.put(("ready", spec.worker))
-                if not go.wait(spec.timeout_s):
-                    raise TimeoutError(f"{spec.worker}: no go signal within {spec.timeout_s} s")
+        if not encoders.wait_for(lambda ids: len(ids) >= spec.encoders, spec.wait_encoder_s):
+            raise TimeoutError(
+                f"{len(encoders.ids())} of {spec.encoders} live encoder(s) in run {spec.run!r} "
+                f"after {spec.wait_encoder_s} s"
+            )
+        if ready is not None and go is not None:
+            ready.put(("ready", spec.worker))
+            if not go.wait(spec.timeout_s):
+                raise TimeoutError(f"{spec.worker}: no go signal within {spec.timeout_s} s")
 
-            def send(seq: int, tried: list[str], resent: bool) -> None:
-                route = pick_encoder(spec.index, encoders.ids(), tried)
-                if route is None:
-                    pending[seq] = ("", time.time(), tried, resent)  # no encoder now: retried below
-                    return
-                pub = publishers.get(route)
-                if pub is None:
-                    pub = publishers[route] = bus.declare_publisher(session, keys.obs(spec.run, spec.worker, route))
-                pub.put(synthetic_obs(spec, seq, images).encode())
-                pending[seq] = (route, time.time(), [*tried, route], resent)
+        def send(seq: int, tried: list[str], resent: bool) -> None:
+            route = pick_encoder(spec.index, encoders.ids(), tried)
+            if route is None:
+                pending[seq] = ("", time.time(), tried, resent)  # no encoder now: retried below
+                return
+            node.put(keys.obs(spec.run, spec.worker, route), synthetic_obs(spec, seq, images).encode())
+            pending[seq] = (route, time.time(), [*tried, route], resent)
 
-            next_seq, deadline = 0, time.monotonic() + spec.timeout_s
-            report.t_first_send, cpu0 = time.time(), time.process_time()
-            while (next_seq < spec.batches or pending) and time.monotonic() < deadline:
-                while len(pending) < spec.window and next_seq < spec.batches:
-                    send(next_seq, [], False)
-                    report.sent += 1
-                    next_seq += 1
-                received = inbox.get(timeout=0.02)
-                if received is not None:
-                    _take(received.payload, pending, answered, report, spec)
-                live = set(encoders.ids())
-                for seq, (route, _t, tried, _r) in list(pending.items()):
-                    if route not in live:  # its encoder is gone (or there was none): re-publish elsewhere
-                        send(seq, tried, bool(route) or _r)
-                        report.resent += bool(route)
-            report.lost = sorted(set(range(spec.batches)) - answered)
-            report.cpu_s = time.process_time() - cpu0
-        finally:
-            inbox.close()
-            encoders.close()
-            for pub in publishers.values():
-                pub.undeclare()
+        next_seq, deadline = 0, time.monotonic() + spec.timeout_s
+        report.t_first_send, cpu0 = time.time(), time.process_time()
+        while (next_seq < spec.batches or pending) and time.monotonic() < deadline:
+            while len(pending) < spec.window and next_seq < spec.batches:
+                send(next_seq, [], False)
+                report.sent += 1
+                next_seq += 1
+            received = inbox.get(timeout=0.02)
+            if received is not None:
+                _take(received.payload, pending, answered, report, spec)
+            live = set(encoders.ids())
+            for seq, (route, _t, tried, _r) in list(pending.items()):
+                if route not in live:  # its encoder is gone (or there was none): re-publish elsewhere
+                    send(seq, tried, bool(route) or _r)
+                    report.resent += bool(route)
+        report.lost = sorted(set(range(spec.batches)) - answered)
+        report.cpu_s = time.process_time() - cpu0
     return report
 
 
