@@ -26,13 +26,13 @@ IMAGE = "vlnav:swarmtest"
 """The test's own tag: a `vlnav:test` rebuilt by another test meanwhile must not change running tasks' image."""
 STACK = f"vlnavsw{os.getpid()}"
 RUN = "sw"
-EPISODES = 12
+EPISODES = 48
+"""16 episodes a share: the sims must still be running when they are counted, scaled and killed."""
 SHARES = 3
 LONG_EPISODES = "success_radius_m=0.001"
-"""No expert gets within 1 mm of a sphere's centre, so every episode runs the profile's 1,000 steps: a share
-of 4 episodes on 2 envs lasts about a minute and the sims are still running when they are counted, scaled and
-killed. With 90-step episodes a share took 5 s, less than two `vlnav status` polls, and a CI run never saw
-2 sims live at once."""
+"""No expert gets within 1 mm of a sphere's centre, so no episode ends early by success. Episodes still end
+out of bounds (about 100 steps: a share of 4 episodes on 2 envs once lasted 10 s, and a CI run never saw 2 sims
+live at once), hence the 16 episodes of a share (at least about 30 s)."""
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(1800)]
 
