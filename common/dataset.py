@@ -240,7 +240,6 @@ def iter_demonstrations(
     stats = {"emb_batches": 0, "act_batches": 0, "joined_batches": 0, "duplicates": 0, "rows_filtered": 0}
     stream: tuple[str, str, int] | None = None
     """(model, kind, size) of the first joined embedding batch: every joined row must share it."""
-    model = kind = None
     for _rec, m in _decoded(iter_bus(files, ("emb", "act"))):
         if isinstance(m, EmbBatch):
             ident = _admit(embs, m, joined, stats, "emb_batches")
@@ -253,7 +252,6 @@ def iter_demonstrations(
         if ident in embs and ident in acts:
             e = embs.pop(ident)
             stream = _one_stream(stream, e, files)
-            model, kind = e.model, e.kind
             block = _join(e, acts.pop(ident), keep, stats)
             joined.add(ident)
             stats["joined_batches"] += 1
@@ -261,11 +259,11 @@ def iter_demonstrations(
                 buf.append(block)
                 rows += len(block["actions"])
             if rows >= block_rows:
-                yield _demos(buf, model, kind, files, stats)
+                yield _demos(buf, stream, files, stats)
                 buf, rows = [], 0
     stats["unjoined_emb_batches"], stats["unjoined_act_batches"] = len(embs), len(acts)
     if buf or stats["joined_batches"] == 0:
-        yield _demos(buf, model, kind, files, stats)
+        yield _demos(buf, stream, files, stats)
 
 
 def _one_stream(first: tuple[str, str, int] | None, e: EmbBatch, files: list[Path]) -> tuple[str, str, int]:
@@ -336,7 +334,7 @@ def _join(
 
 
 def _demos(
-    buf: list[dict[str, np.ndarray]], model: str | None, kind: str | None, files: list[Path], stats: dict[str, int]
+    buf: list[dict[str, np.ndarray]], stream: tuple[str, str, int] | None, files: list[Path], stats: dict[str, int]
 ) -> Demonstrations:
     if not buf:
         empty = {
@@ -349,6 +347,7 @@ def _demos(
     else:
         arrays = {n: np.concatenate([b[n] for b in buf]) for n in ROW_FIELDS}
     arrays["episodes"] = arrays["episodes"].astype(np.int64)
+    model, kind = stream[:2] if stream is not None else (None, None)
     return Demonstrations(**arrays, model=model, embedding_kind=kind, files=[str(f) for f in files], stats=dict(stats))
 
 
