@@ -4,6 +4,11 @@ A matrix product's rounding on CPU (and GPU) depends on its shape: the same row 
 and in a call of 16 can differ in the last bit, and closed-loop driving amplifies that into another
 trajectory. Padding every call to a fixed row count removes the dependence; the deterministic modes of the
 encoder, the student and the expert use it.
+
+A fixed row count is not yet a fixed call: the memory layout of the input is part of what picks a kernel. A
+padded chunk built by ``torch.cat`` is contiguous NCHW while an unpadded slice of channels-last pixels is not,
+and on an AVX2 CPU the patch convolution rounds the two differently (shared/notes/determinism.md). So every
+call's input goes through :func:`call_input`, which gives one shape *and* one layout, padded or not.
 """
 
 from __future__ import annotations
@@ -15,16 +20,34 @@ if TYPE_CHECKING:  # torch is imported where it runs: importing this module stay
     import torch
 
 
+def call_input(x: torch.Tensor, rows: int) -> torch.Tensor:
+    """``x`` [1 <= n <= rows, ...] as the input of one fixed call: padded to exactly ``rows`` rows with copies
+    of its last row and contiguous in the default (row-major) layout, whatever layout ``x`` came in.
+
+    The pad's values do not change a real row's result (that is what a fixed call is for); copies of a real
+    row are valid input for every model (a zero ViLT pixel mask is not: it sizes the image to nothing). The
+    layout does change the result, so it is fixed here."""
+    import torch
+
+    if not 1 <= len(x) <= rows:
+        raise ValueError(f"a fixed call takes 1 to {rows} rows, got {len(x)}")
+    if len(x) < rows:
+        x = torch.cat([x, x[-1:].expand(rows - len(x), *x.shape[1:])])
+    return x.contiguous()
+
+
 def in_fixed_calls(x: torch.Tensor, call_rows: int, fn: Callable[[torch.Tensor], torch.Tensor]) -> torch.Tensor:
-    """``fn`` over ``x`` [N, ...] in calls of exactly ``call_rows`` rows (the last padded with zeros), the
-    results cut back to N rows; ``call_rows`` 0: one call of all N rows."""
+    """``fn`` over ``x`` [N, ...] in calls of exactly ``call_rows`` rows (the last one padded), each
+    through :func:`call_input`, the results cut back to N rows; ``call_rows`` 0: one call of all N rows."""
     import torch
 
     if not call_rows:
         return fn(x)
-    pad = (-len(x)) % call_rows
-    padded = torch.cat([x, x.new_zeros((pad, *x.shape[1:]))]) if pad else x
-    return torch.cat([fn(chunk) for chunk in padded.split(call_rows)])[: len(x)]
+    parts = []
+    for start in range(0, len(x), call_rows):
+        chunk = x[start : start + call_rows]
+        parts.append(fn(call_input(chunk, call_rows))[: len(chunk)])
+    return torch.cat(parts)
 
 
 CUBLAS_WORKSPACE = ":4096:8"

@@ -27,7 +27,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from common.errors import RuntimeFailure, UserError
-from common.fixed_calls import deterministic_torch
+from common.fixed_calls import call_input, deterministic_torch
 from common.vocab import EMBEDDING_KINDS
 from services.encoder import kept, tiny
 from services.encoder.config import GRAPHS, PREPROCESS, check_choice, check_device
@@ -51,6 +51,11 @@ FULL_SIZE_CALL_ROWS = 1
 """Rows of every model call of an So400M-size model on a CPU in the deterministic mode (instead of
 --max-batch): one image costs seconds there, and the live rows of a short run (1-2 envs per step) padded to 32 would
 cost 16-32x; calls of one row pad nothing and are as deterministic (docs/encoder.md, the full-size path)."""
+VILT_CALL_ROWS = 1
+"""Rows of every ViLT call in the deterministic mode: its patch order is drawn row after row from a seeded
+generator (Encoder._vilt), so a row's draw depends on its place in a call of several."""
+VILT_PATCH_SEED = 0
+"""Seed of ViLT's patch-order draws in every call."""
 SO400M_HUB_ID = "google/siglip-so400m-patch14-384"
 ALLOW_DOWNLOAD_ENV = "VLNAV_ALLOW_DOWNLOAD"
 """Set to 1 to let a hub id that is not cached be downloaded (off by default: nothing waits on the network)."""
@@ -189,11 +194,29 @@ def is_full_size(model: str) -> bool:
 
 def deterministic_rows(model: str, max_batch: int, device: str = "cpu") -> int:
     """Rows of every model call of ``model`` on ``device`` (resolved: cpu, cuda, cuda:N) in the deterministic
-    mode: ``max_batch``, or :data:`FULL_SIZE_CALL_ROWS` for an So400M-size model on a CPU (on a GPU a padded
-    row costs little). Every caller that must give the live encoder's bits (the service, `vlnav reencode`)
-    takes its rows from here."""
+    mode: ``max_batch``; :data:`FULL_SIZE_CALL_ROWS` for an So400M-size model on a CPU (on a GPU a padded
+    row costs little); :data:`VILT_CALL_ROWS` for ViLT. Every caller that must give the live encoder's bits
+    (the service, `vlnav reencode`) takes its rows from here; the encoder may still fall back to one row per
+    call where its load-time probe fails (Encoder.fallback)."""
     on_cpu = not device.startswith("cuda")
-    return min(max_batch, FULL_SIZE_CALL_ROWS) if on_cpu and is_full_size(model) else max_batch
+    if on_cpu and is_full_size(model):
+        return min(max_batch, FULL_SIZE_CALL_ROWS)
+    try:
+        family = resolve(model).family
+    except UserError:  # not available here: its load says why
+        family = None
+    return min(max_batch, VILT_CALL_ROWS) if family == "vilt" else max_batch
+
+
+def batching_text(call_rows: int, fallback: str | None = None) -> str:
+    """How an encoder with ``call_rows`` (0: dynamic) calls its model, as reports state it; ``fallback``: why
+    it runs one row per call instead of the rows asked for."""
+    if not call_rows:
+        return "dynamic (arrival order)"
+    rows = f"exactly {call_rows} row{'s' * (call_rows != 1)}"
+    if fallback:
+        return f"deterministic, fallback: every model call of {rows} ({fallback})"
+    return f"deterministic: every model call of {rows}{' (padded)' * (call_rows > 1)}"
 
 
 def so400m_config(num_layers: int = SO400M_LAYERS) -> Any:
@@ -266,13 +289,17 @@ class Encoder:
         graph: str = "auto",
         call_rows: int = 0,
     ) -> None:
-        """``call_rows`` > 0 is the deterministic mode: every model call has exactly that many rows (split, and
-        padded with blank rows), so a row's embedding does not depend on which rows came with it (on a CPU a
-        call of 1-5 rows rounds differently from a call of 6 or more); checked at load."""
+        """``call_rows`` > 0 is the deterministic mode: every model call has exactly that many rows, in one
+        memory layout (split, and padded: common.fixed_calls.call_input), so a row's embedding does not
+        depend on which rows came with it (on a CPU a call of 1-5 rows rounds differently from a call of 6 or
+        more). Checked at load; where the check fails the encoder falls back to one row per call (see
+        :attr:`fallback`) instead of refusing to start."""
         check_choice("preprocess", preprocess, PREPROCESS)
         if isinstance(call_rows, bool) or not isinstance(call_rows, int) or call_rows < 0:
             raise UserError(f"call_rows must be a non-negative int, got {call_rows!r}")
         self.call_rows = call_rows
+        self.fallback: str | None = None
+        """Why the deterministic mode runs one row per call instead of ``call_rows`` (None: it does not)."""
         check_choice("graph", graph, GRAPHS)
         if graph == "auto":
             graph = "trace" if source.family != "vilt" and device == "cpu" else "eager"
@@ -311,7 +338,7 @@ class Encoder:
         self.dim = int(probe.shape[1])
         self.clear_text_cache()
         if call_rows:
-            self._check_row_independence()
+            self._keep_row_independence()
 
     def __repr__(self) -> str:
         return (
@@ -370,9 +397,38 @@ class Encoder:
         assert result.shape[0] == n
         return result
 
-    def _check_row_independence(self) -> None:
-        """A probe row must give the same bits alone, in a call of 3 and in a full call, or the deterministic
-        mode promises what this model and device do not keep: refuse to start."""
+    @property
+    def batching(self) -> str:
+        """How rows reach the model, as a report states it."""
+        return batching_text(self.call_rows, self.fallback)
+
+    def _keep_row_independence(self) -> None:
+        """Probe that a row gives the same bits alone, in a call of 3 and in a full call. Where calls of
+        ``call_rows`` rows do not keep that on this device, fall back to one row per call, which does
+        whatever the hardware (each row is then a call of its own), and say so in one line."""
+        why = self._row_dependence()
+        if why is None:
+            return
+        if self.call_rows == 1:
+            raise RuntimeFailure(
+                f"{self.model_id}: {why}, even with one row per model call; not deterministic on {self.device}"
+            )
+        self.fallback = f"calls of {self.call_rows} rows were not row-independent on this {self.device}: {why}"
+        log.warning(
+            "%s: %s; falling back to one row per model call (deterministic on any CPU, slower)",
+            self.model_id,
+            self.fallback,
+        )
+        self.call_rows = 1
+        again = self._row_dependence()
+        if again is not None:
+            raise RuntimeFailure(
+                f"{self.model_id}: {again}, even with one row per model call; not deterministic on {self.device}"
+            )
+
+    def _row_dependence(self) -> str | None:
+        """None when a probe row's embedding is the same alone, in a call of 3 and in a call of more rows
+        than ``call_rows``; else what differed."""
         rng = np.random.default_rng(2)
         n = max(self.call_rows + 1, 3)
         images = rng.integers(0, 256, (n, 48, 48, 3), dtype=np.uint8)
@@ -383,10 +439,9 @@ class Encoder:
             part = self.encode(images[:rows], texts[:rows])
             self.clear_text_cache()
             if not np.array_equal(part, full[:rows]):
-                raise RuntimeFailure(
-                    f"{self.model_id}: a row's embedding differs between a call of {rows} and of {n} rows even "
-                    f"with every call padded to {self.call_rows}; the deterministic mode cannot hold on {self.device}"
-                )
+                diff = float(np.abs(part - full[:rows]).max())
+                return f"a row's {self.kind} embedding differs by up to {diff:.1e} between a call of {rows} and of {n} rows"
+        return None
 
     def _fixed_calls(self, n: int, fn: Any) -> torch.Tensor:
         """``fn(start, stop, pad)`` -> features of rows start..stop followed by ``pad`` blank rows: one call of
@@ -486,15 +541,13 @@ class Encoder:
         return {k: v.to(self.device) for k, v in batch.items()}
 
     def _image_features(self, images: list[np.ndarray]) -> torch.Tensor:
-        import torch
-
         pixels = self._pixels(images)
         values = pixels["pixel_values"]
 
         def call(start: int, stop: int, pad: int) -> torch.Tensor:
-            x = values[start:stop]
-            if pad:
-                x = torch.cat([x, torch.zeros((pad, *x.shape[1:]), dtype=x.dtype, device=x.device)])
+            # call_input in the deterministic mode: one layout for padded and full chunks alike (the
+            # preprocessed pixels are channels-last views; a padded chunk would be contiguous NCHW).
+            x = call_input(values[start:stop], stop - start + pad) if self.call_rows else values[start:stop]
             if self._traced is not None:
                 return self._traced(x)
             return _features(self._model.get_image_features(**{**pixels, "pixel_values": x}))
@@ -557,8 +610,24 @@ class Encoder:
         return torch.stack(rows)
 
     def _vilt(self, images: list[np.ndarray], texts: list[str]) -> torch.Tensor:
-        out = self._model(**self._tokens(texts), **self._pixels(images))
-        return _l2(out.pooler_output.float())
+        import torch
+
+        inputs = {**self._tokens(texts), **self._pixels(images)}
+
+        def call(start: int, stop: int, pad: int) -> torch.Tensor:
+            # Every input (tokens, masks, pixels) of one call in one shape and layout.
+            part = {
+                k: call_input(v[start:stop], stop - start + pad) if self.call_rows else v[start:stop]
+                for k, v in inputs.items()
+            }
+            # ViLT orders (and past max_image_length samples) its image patches with torch.multinomial, even
+            # in eval mode: a fixed seed per call makes a call's patch order the same every time; the draws
+            # still follow a row's place in the call, hence one row per call (VILT_CALL_ROWS).
+            with torch.random.fork_rng(devices=[]):
+                torch.manual_seed(VILT_PATCH_SEED)
+                return self._model(**part).pooler_output.float()
+
+        return _l2(self._fixed_calls(len(texts), call))
 
 
 def _image_tower(model: Any) -> torch.nn.Module:
@@ -713,7 +782,11 @@ def _from_pretrained(source: ModelSource, device: str, dtype: torch.dtype) -> tu
         net = model_class.from_pretrained(source.path, local_files_only=True, dtype=dtype)
         processor = AutoProcessor.from_pretrained(source.path, local_files_only=True)
     except OSError as exc:
-        raise ModelUnavailableError(
-            f"cannot load {source.model_id!r} from {source.path}: {exc}; {_how_to_provide(source.model_id)}"
-        ) from None
+        how = (
+            "a model directory must hold what save_pretrained writes for the model and its processor "
+            "(config.json, model.safetensors, the tokenizer and preprocessor files)"
+            if Path(str(source.path)).is_dir()
+            else _how_to_provide(source.model_id)
+        )
+        raise ModelUnavailableError(f"cannot load {source.model_id!r} from {source.path}: {exc}; {how}") from None
     return net.to(device).eval(), processor

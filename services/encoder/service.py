@@ -277,4 +277,5 @@ def _describe(cfg: EncoderConfig, encoder: Encoder) -> dict[str, Any]:
         "max_batch": cfg.max_batch,
         "max_wait_ms": cfg.max_wait_ms,
         "call_rows": encoder.call_rows,
+        "batching": encoder.batching,
     }

@@ -20,6 +20,7 @@ from typing import Any
 
 from common import fingerprint
 from common.errors import UserError
+from common.machine import COMPUTED_ON, describe_identity
 from services.evaluator import paper, plots
 from services.evaluator.metrics import (
     FAILURE_KINDS,
@@ -448,7 +449,11 @@ def _report_markdown(
 
     L += ["## Settings", "", "Every choice that decides the result (what the paper fixes, and what we chose).", ""]
     rows = [[desc, f"`{meta[k]}`" if k == "encoder_model" else meta[k]] for k, (_, desc) in META_FIELDS.items()]
-    rows += [[k, _fmt_any(meta[k])] for k in meta if k not in META_FIELDS]
+    rows += [
+        [k, describe_identity(meta[k]) if k == COMPUTED_ON and isinstance(meta[k], dict) else _fmt_any(meta[k])]
+        for k in meta
+        if k not in META_FIELDS
+    ]
     L += _table(["setting", "value"], rows)
     L += [
         f"The task as the paper's text defines it: {paper.TASK_PAPER_TEXT}. As the authors' code ran it: "
@@ -604,6 +609,13 @@ def _report_markdown(
     ]
     rows = [[what, name, fingerprint.short(h)] for what, table in prints.items() for name, h in table.items()]
     L += _table(["what", "of", "sha256"], rows)
+    if isinstance(meta.get(COMPUTED_ON), dict):
+        L += [
+            f"Computed on: {describe_identity(meta[COMPUTED_ON])}. The last bits of a CPU result follow the kernels "
+            "torch picks for the CPU capability, the torch build and the thread count: fingerprints are comparable "
+            "between runs where these match (`vlnav report` says when they do not).",
+            "",
+        ]
 
     L += ["## Plots", ""]
     captions = {

@@ -14,6 +14,7 @@ from __future__ import annotations
 import contextlib
 import logging
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -40,7 +41,12 @@ CHILD_PROGRESS_INTERVAL_S = 2.0
 
 
 class LaunchError(RuntimeFailure):
-    """A child service died or did not come up in time; the message names it and the tail of its log."""
+    """A child service died or did not come up in time; the message names it, the line of its log that says
+    why, and the log's path."""
+
+
+_EXCEPTION_LINE = re.compile(r"^[A-Za-z_][\w.]*(Error|Exception|Exit|Interrupt|Failure)\b.*")
+"""A traceback's last line (``ValueError: ...``, ``zenoh.ZError: ...``)."""
 
 
 @dataclass
@@ -77,6 +83,31 @@ class Child:
             return "\n".join(text[-lines:])
         return "(no log)"
 
+    def failure_line(self) -> str:
+        """The line of its log that says why it failed: its `error:` line (what vlnav prints), else a
+        traceback's last line, else its last ERROR log line, else its last line."""
+        try:
+            with open(self.log_path, "rb") as f:
+                f.seek(max(0, f.seek(0, os.SEEK_END) - 16384))
+                lines = [ln.strip() for ln in f.read().decode(errors="replace").splitlines() if ln.strip()]
+        except OSError:
+            return f"(no log at {self.log_path})"
+        for pick in (
+            lambda ln: ln.startswith("error:"),
+            lambda ln: _EXCEPTION_LINE.match(ln) is not None,
+            lambda ln: " ERROR " in ln or " CRITICAL " in ln,
+        ):
+            found = next((ln for ln in reversed(lines) if pick(ln)), None)
+            if found is not None:
+                return found
+        return lines[-1] if lines else "(its log is empty)"
+
+    def failed(self, what: str) -> LaunchError:
+        """A LaunchError for this child: ``what`` happened, with the line of its log that says why, in one
+        line (the CLI prints one); the log's last lines go to our log beside it."""
+        log.error("%s %s; last lines of %s:\n%s", self.name, what, self.log_path, self.log_tail())
+        return LaunchError(f"{self.name} {what}: {self.failure_line()} (log: {self.log_path})")
+
 
 class InThread:
     """What the launcher uses of a ``subprocess.Popen``, for a service running as a thread of this process
@@ -109,6 +140,12 @@ class InThread:
         if code is None:
             raise subprocess.TimeoutExpired(self.runner.name, timeout or 0.0)
         return code
+
+
+def child_threads() -> int:
+    """Torch threads of each child: 1, unless the user's OMP_NUM_THREADS says otherwise."""
+    value = os.environ.get("OMP_NUM_THREADS", "1")
+    return int(value) if value.isdigit() and int(value) > 0 else 1
 
 
 def vlnav_argv(*args: str) -> list[str]:
@@ -153,8 +190,8 @@ class Launcher:
         # Several torch processes share a few cores here: with torch's default (one thread per core) each one
         # spin-waits on the others; measured on 2 loaded cores, tiny-SigLIP encoding cost 20 ms CPU per image
         # with 2 threads and 1.4 ms with 1. Users can still set their own.
-        self.env.setdefault("OMP_NUM_THREADS", "1")
-        self.env.setdefault("MKL_NUM_THREADS", "1")
+        self.env.setdefault("OMP_NUM_THREADS", str(child_threads()))
+        self.env.setdefault("MKL_NUM_THREADS", str(child_threads()))
         # Children log plain progress lines (their output is a file); often enough for run_job to relay them.
         self.env.setdefault(progress.INTERVAL_ENV, str(CHILD_PROGRESS_INTERVAL_S))
         self.serial = serial
@@ -243,9 +280,7 @@ class Launcher:
         for child in self._select(names):
             rc = child.proc.poll()
             if rc is not None and rc != 0:
-                raise LaunchError(
-                    f"{child.name} exited with status {rc}; last lines of {child.log_path}:\n{child.log_tail()}"
-                )
+                raise child.failed(f"exited with status {rc}")
 
     def wait_alive(
         self,
@@ -271,17 +306,18 @@ class Launcher:
                 self.check(watched)
                 for child in self._select(watched):
                     if not child.alive():
-                        raise LaunchError(
-                            f"{child.name} exited (status {child.proc.returncode}) before its "
-                            f"{service} token appeared:\n{child.log_tail()}"
+                        raise child.failed(
+                            f"exited (status {child.proc.returncode}) before its {service} token appeared"
                         )
                 if stop is not None and stop.is_set():
                     raise LaunchError(f"stopped while waiting for {service}")
                 if time.monotonic() > deadline:
-                    tails = "\n".join(f"--- {c.name}:\n{c.log_tail(8)}" for c in self._select(watched))
+                    for c in self._select(watched):
+                        log.error("last lines of %s:\n%s", c.log_path, c.log_tail(8))
+                    lasts = "; ".join(f"{c.name}: {c.failure_line()}" for c in self._select(watched))
                     raise LaunchError(
                         f"only {len(ids)} of {count} {service} service(s) came up in run {run!r} "
-                        f"within {timeout_s:.0f} s\n{tails}"
+                        f"within {timeout_s:.0f} s; last log lines: {lasts or 'none'}"
                     )
                 watch.changed.wait(0.2)
                 watch.changed.clear()

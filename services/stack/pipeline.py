@@ -21,10 +21,10 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
-from common import dataset, fingerprint
+from common import bus, dataset, fingerprint
 from common.cli import save_config, to_dict
 from common.errors import RuntimeFailure, UserError
-from common.machine import describe
+from common.machine import COMPUTED_ON, compute_identity, describe
 from common.progress import ProgressBoard
 from common.task import get_profile
 from common.vocab import EmbeddingKind, PromptStyle
@@ -32,7 +32,7 @@ from services.evaluator.service import EpisodeCollector, EvaluationError
 from services.stack import dagger, description
 from services.stack.config import DETERMINISTIC_ROWS, EvalConfig, PipelineConfig
 from services.stack.evaluate import RecordingIncomplete, drain_recorders, evaluate
-from services.stack.launcher import Launcher, LaunchError, hub_session
+from services.stack.launcher import Launcher, LaunchError, child_threads, hub_session
 from services.stack.ledger import Ledger, prepare_run_dir
 
 log = logging.getLogger(__name__)
@@ -164,6 +164,8 @@ class Pipeline:
         self.results: dict[str, list[dict[str, Any]]] = {}
         self.trained: dict[str, dict[str, Any]] = {}
         self.notes: list[str] = []
+        self.batching: set[str] = set()
+        """How this run's encoders called their model, as each said on the bus (Encoder.batching)."""
 
     # --- the stages -------------------------------------------------------------------------------
 
@@ -326,6 +328,7 @@ class Pipeline:
                 self.launcher.start_service(svc)
             for svc in services:
                 self.launcher.wait_alive(self.session, run, svc.kind, 1, START_TIMEOUT_S, self.stop, names=names)
+            self.note_batching(run)
         collector = EpisodeCollector(self.session, run, driver, seed, episodes)
         try:
             with self.ui.stage(f"{name}: {driver} episodes", episodes) as update:
@@ -366,6 +369,18 @@ class Pipeline:
                 f"see {self.out / 'logs' / (services[-1].name + '.log')}"
             )
         return records
+
+    def note_batching(self, run: str) -> None:
+        """Keep how the encoders of ``run`` call their model (their info replies); an encoder that fell back
+        to one row per call is said on the terminal and in the report's notes."""
+        for info in bus.query_info(self.session, run):
+            stats = info.get("stats") if info.get("service") == "encoder" else None
+            batching = stats.get("batching") if isinstance(stats, dict) else None
+            if isinstance(batching, str) and batching not in self.batching:
+                self.batching.add(batching)
+                if "fallback" in batching:
+                    log.warning("encoder %s: %s", info.get("id"), batching)
+                    self.notes.append(f"encoder of {run}: {batching}")
 
     def train(self, v: Variant, demos: Path, demos_sha256: str) -> None:
         """BC from the recording (re-encoded first for image/text-only controls), once per BC seed."""
@@ -540,7 +555,7 @@ class Pipeline:
             self.notes.insert(0, dagger.ONLINE_NOTE)
         if self.notes:
             extras["notes"] = list(self.notes)
-        meta = pipeline_meta(cfg, demos, self.trained)
+        meta = pipeline_meta(cfg, demos, self.trained, self.batching)
         figures = self.pictures(variants)
         if cfg.dagger_iterations:
             budget = dagger.episode_budget(cfg)
@@ -757,8 +772,10 @@ def pipeline_meta(
     cfg: PipelineConfig,
     demos: Mapping[str, Mapping[str, Any]] | None = None,
     trained: Mapping[str, Mapping[str, Any]] | None = None,
+    batching: set[str] | None = None,
 ) -> dict[str, Any]:
-    """The report's settings: every choice that decides the result, stated as the run made it."""
+    """The report's settings: every choice that decides the result, stated as the run made it (``batching``:
+    how its encoders called their model, as they said on the bus)."""
     from common import __version__
 
     task = get_profile(cfg.profile)
@@ -768,10 +785,13 @@ def pipeline_meta(
     trained = trained or {}
     first = next(iter(trained.values()), {})
     recipe = first.get("recipe", {})
-    from services.encoder.backends import deterministic_rows, resolve_device
+    from services.encoder.backends import batching_text, deterministic_rows, resolve_device
 
-    # The pipeline's encoders run on device auto.
-    call_rows = deterministic_rows(cfg.model, DETERMINISTIC_ROWS, resolve_device("auto")) if cfg.deterministic else 0
+    if batching:
+        batching_stated = "; ".join(sorted(batching))
+    else:  # no encoder ran in this run (its stages reused): what the settings ask for (encoders on device auto)
+        rows = deterministic_rows(cfg.model, DETERMINISTIC_ROWS, resolve_device("auto")) if cfg.deterministic else 0
+        batching_stated = batching_text(rows)
     return {
         "encoder_model": cfg.model,
         "is_tiny": cfg.model.startswith("tiny-"),
@@ -798,11 +818,9 @@ def pipeline_meta(
         "BC seeds": f"{cfg.bc_seeds} (0..{cfg.bc_seeds - 1}) per setting",
         "encoder": encoder_description(cfg.model),
         "encoder input": _encoder_input(cfg.model),
-        "encoder batching": (
-            f"deterministic: every model call of exactly {call_rows} row{'s' * (call_rows != 1)} (padded)"
-            if call_rows
-            else "dynamic (arrival order)"
-        ),
+        "encoder batching": batching_stated,
+        # The services (children) compute every figure, with the launcher's thread count.
+        COMPUTED_ON: compute_identity(threads=child_threads()),
         "sim workers x envs": f"{cfg.num_workers} x {cfg.num_envs or 'auto'}",
         **(_dagger_settings(cfg, trained, demos) if cfg.dagger_iterations else {}),
         **(

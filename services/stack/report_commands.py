@@ -24,6 +24,7 @@ import typer
 from common import fingerprint
 from common.cli import Command, Invocation, opt, paths_in
 from common.errors import UserError
+from common.machine import COMPUTED_ON, describe_identity
 
 log = logging.getLogger(__name__)
 
@@ -93,6 +94,18 @@ class Run:
     def fingerprint(self) -> str | None:
         return (self.doc.get("fingerprints") or {}).get("run", {}).get("everything above")
 
+    @property
+    def computed_on(self) -> str:
+        """Where its fingerprints were made (CPU capability, torch, threads), or 'unknown' for a report
+        written before vlnav recorded it."""
+        ident = self.meta.get(COMPUTED_ON)
+        return describe_identity(ident) if isinstance(ident, dict) else "unknown (an older report)"
+
+
+def computed_on_differs(runs: Sequence[Run]) -> bool:
+    """Whether the runs' fingerprints were made under different CPU capabilities, torch builds or threads."""
+    return len({r.computed_on for r in runs}) > 1
+
 
 # --- reading -------------------------------------------------------------------------------------------
 
@@ -152,6 +165,8 @@ def _refuse_duplicates(runs: Sequence[Run]) -> None:
                 why = (
                     "named twice" if ident[0] == "path" else f"the same results (run fingerprint {r.fingerprint[:12]})"
                 )
+                if ident[0] == "fingerprint" and other.computed_on != r.computed_on:
+                    why += f", although computed on {other.computed_on} and on {r.computed_on}"
                 raise UserError(
                     f"{other.path.parent} and {r.path.parent} are {why}: combining them would count each episode twice"
                 )
@@ -212,9 +227,11 @@ def combine(runs: Sequence[Run], allow_mixed: bool = False) -> dict[str, Any]:
                 "bc_seeds": r.meta.get("BC seeds"),
                 "vlnav_version": r.meta.get("vlnav_version"),
                 "run_fingerprint": r.fingerprint,
+                "computed_on": r.computed_on,
             }
             for r in runs
         ],
+        "computed_on_differs": computed_on_differs(runs),
         "deciding_settings": meta,
         "mixed": [{"setting": k, "values": v} for k, v in diff],
         "is_tiny": any(bool(r.meta.get("is_tiny")) for r in runs),
@@ -254,10 +271,21 @@ def _markdown(doc: Mapping[str, Any], png: str) -> str:
             f"{_pct(s['pooled_rate'])} [{_pct(lo)}, {_pct(hi)}] | {s['successes']}/{s['n']} |"
         )
     L += ["", f"![success across runs]({png})", "", "## Runs", ""]
-    L += ["| run | date | demonstrations | BC seeds | run fingerprint |", "|---|---|---|---|---|"]
+    L += [
+        "| run | date | demonstrations | BC seeds | run fingerprint | computed on |",
+        "|---|---|---|---|---|---|",
+    ]
     for r in doc["runs"]:
         fp = (r["run_fingerprint"] or "–")[:12]
-        L.append(f"| {r['name']} | {r['date']} | {r['demonstrations']} | {r['bc_seeds']} | `{fp}` |")
+        on = r.get("computed_on", "unknown")
+        L.append(f"| {r['name']} | {r['date']} | {r['demonstrations']} | {r['bc_seeds']} | `{fp}` | {on} |")
+    if doc.get("computed_on_differs"):
+        L += [
+            "",
+            "**The runs were computed on different CPU capabilities, torch builds or thread counts:** their "
+            "fingerprints cannot be compared bit for bit (the same command gives other last bits there), so equal "
+            "settings with different fingerprints are expected between them, not a sign of a different run.",
+        ]
     L += ["", "## Per run", "", "| setting | run | seeds' rates (%) | successes |", "|---|---|---|---|"]
     for name, s in doc["settings"].items():
         for pr in s["per_run"]:
@@ -356,6 +384,13 @@ def report(cfg: ReportConfig, inv: Invocation) -> None:
         typer.echo(
             f"{name}: {s['runs']} runs, {s['seeds']} seeds, mean {_pct(s['mean'])} %, pooled {_pct(s['pooled_rate'])} % "
             f"[{_pct(lo)}, {_pct(hi)}] ({s['successes']}/{s['n']})"
+        )
+    if doc.get("computed_on_differs"):
+        typer.echo(
+            "note: the runs were computed on "
+            + "; ".join(sorted({r["computed_on"] for r in doc["runs"]}))
+            + ": their fingerprints are not comparable bit for bit",
+            err=True,
         )
     typer.echo(json.dumps({k: str(p) for k, p in paths.items()}))
 

@@ -166,5 +166,5 @@ def test_a_random_so400m_is_named_with_its_depth_input_and_one_row_calls() -> No
     assert "its first 1 of 27 layers" in pipeline.encoder_description("so400m-random-L1")
     assert pipeline._encoder_input("so400m-random-L1") == "384 px (resized from the 256 px camera)"
     meta = pipeline.pipeline_meta(PipelineConfig(model="so400m-random"))
-    assert meta["encoder batching"] == "deterministic: every model call of exactly 1 row (padded)"
+    assert meta["encoder batching"] == "deterministic: every model call of exactly 1 row"
     assert pipeline.pipeline_meta(PipelineConfig())["encoder batching"].endswith("of exactly 32 rows (padded)")
