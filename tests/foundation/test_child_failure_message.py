@@ -14,7 +14,6 @@ import sys
 from pathlib import Path
 
 import pytest
-
 from vlnav_testing import tiny_checkpoint
 
 INJECT = """
