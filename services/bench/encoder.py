@@ -122,28 +122,48 @@ def run(p: EncoderBench) -> dict[str, Any]:
 
 
 def _deterministic_ratio(p: EncoderBench, device: str, threads: int) -> dict[str, Any]:
-    """Service images/s in the deterministic mode against dynamic batching, in neighbouring rounds of one run
-    (one replica of each mode up at once; the one not measured idles)."""
+    """Service images/s in the deterministic mode, and in its fallback (one row per model call), against
+    dynamic batching, in neighbouring rounds of one run (one replica of each mode up at once; those not
+    measured idle)."""
     from dataclasses import replace
 
     pairs = []
     with (
         ServiceMesh(replace(p, replicas=1, run=f"{p.run}-dyn"), device, threads) as dyn,
         ServiceMesh(replace(p, replicas=1, run=f"{p.run}-det"), device, threads, deterministic=True) as det,
+        ServiceMesh(
+            replace(p, replicas=1, run=f"{p.run}-row"), device, threads, deterministic=True, one_row_calls=True
+        ) as row,
     ):
-        dyn.round("warm", 3)
-        det.round("warm", 3)
+        for mesh in (dyn, det, row):
+            mesh.round("warm", 3)
         for r in range(p.deterministic_rounds):
             d = dyn.round(f"m{r}dyn", p.batches)["images_per_s"]
             e = det.round(f"m{r}det", p.batches)["images_per_s"]
-            pairs.append({"dynamic_images_per_s": d, "deterministic_images_per_s": e, "ratio": e / d})
+            f = row.round(f"m{r}row", p.batches)["images_per_s"]
+            pairs.append(
+                {
+                    "dynamic_images_per_s": d,
+                    "deterministic_images_per_s": e,
+                    "fallback_images_per_s": f,
+                    "ratio": e / d,
+                    "fallback_ratio": f / d,
+                }
+            )
     ratios = [x["ratio"] for x in pairs]
+    fallback = [x["fallback_ratio"] for x in pairs]
     return {
         "value": float(np.median(ratios)),
         "rounds": ratios,
         "pairs": pairs,
         "of": "service images/s in the deterministic mode (every model call padded to max_batch)",
-        "against": f"service images/s with dynamic batching, the neighbouring round (median of {len(ratios)} pairs)",
+        "against": f"service images/s with dynamic batching, the neighbouring round (median of {len(ratios)} rounds)",
+        "fallback": {
+            "value": float(np.median(fallback)),
+            "rounds": fallback,
+            "of": "service images/s in the deterministic mode's fallback (one row per model call)",
+            "against": "the same dynamic-batching rounds",
+        },
     }
 
 
@@ -164,8 +184,11 @@ class ServiceMesh:
     """A loopback peer mesh with this process as hub, ``replicas`` real `vlnav encoder` processes, and rounds
     of K stand-in workers started together."""
 
-    def __init__(self, p: EncoderBench, device: str, threads: int, deterministic: bool = False) -> None:
+    def __init__(
+        self, p: EncoderBench, device: str, threads: int, deterministic: bool = False, one_row_calls: bool = False
+    ) -> None:
         self.p, self.device, self.threads, self.deterministic = p, device, threads, deterministic
+        self.one_row_calls = one_row_calls
 
     def __enter__(self) -> ServiceMesh:
         import contextlib
@@ -192,6 +215,7 @@ class ServiceMesh:
                 graph=p.graph,
                 threads=self.threads,
                 deterministic=self.deterministic,
+                one_row_calls=self.one_row_calls,
             )
             for r in range(p.replicas)
         ]
@@ -467,5 +491,8 @@ def render(result: dict[str, Any]) -> str:
         if ratio.get("cpu_ratio")
         else "",
         ("deterministic mode: " + suite.ratio_line(result["deterministic"])) if result.get("deterministic") else "",
+        ("its fallback: " + suite.ratio_line(result["deterministic"]["fallback"]))
+        if (result.get("deterministic") or {}).get("fallback")
+        else "",
     ]
     return "\n".join(lines)

@@ -81,10 +81,15 @@ class EncoderConfig:
     """torch intra-op threads on CPU; 0 leaves torch's default (one per core)."""
 
     deterministic: bool = False
-    """Deterministic mode: every model call has exactly max_batch rows (padded; one row for an So400M-size
-    model), so a row's embedding does not depend on which rows shared its call (checked at load). The default
-    of `vlnav pipeline`, `evaluate`, `compare` and `reencode`; off (dynamic batching, the throughput mode) for
-    a cluster's replicas."""
+    """Deterministic mode: every model call has exactly max_batch rows (padded, in one memory layout; one row
+    for an So400M-size model on a CPU and for ViLT), so a row's embedding does not depend on which rows shared
+    its call. Checked at load: where it does not hold, the replica falls back to one row per call and says so.
+    The default of `vlnav pipeline`, `evaluate`, `compare` and `reencode`; off (dynamic batching, the
+    throughput mode) for a cluster's replicas."""
+
+    one_row_calls: bool = False
+    """In the deterministic mode, one row per model call from the start: the fallback mode, which holds on any
+    CPU, chosen instead of waiting for the load-time check to pick it (slower: no batching)."""
 
     inbox_batches: int = 64
     """Obs batches queued before zenoh delivery blocks (backpressure on the workers, nothing dropped)."""

@@ -104,8 +104,15 @@ def open_encoder(cfg: EncoderConfig) -> Encoder:
         kind=cfg.embedding_kind,
         preprocess=cfg.preprocess,
         graph=cfg.graph,
-        call_rows=deterministic_rows(cfg.model, cfg.max_batch, resolve_device(cfg.device)) if cfg.deterministic else 0,
+        call_rows=call_rows_of(cfg),
     )
+
+
+def call_rows_of(cfg: EncoderConfig) -> int:
+    """Rows of every model call of this replica: 0 (dynamic batching) unless deterministic."""
+    if not cfg.deterministic:
+        return 0
+    return 1 if cfg.one_row_calls else deterministic_rows(cfg.model, cfg.max_batch, resolve_device(cfg.device))
 
 
 # --- the loop's steps --------------------------------------------------------------------------------------

@@ -50,3 +50,7 @@ def test_bench_encoder_ratio_and_where_the_cores_went(tmp_path) -> None:
     det = result["deterministic"]  # neighbouring rounds: deterministic mode against dynamic batching
     assert len(det["pairs"]) == 3 and all(p["deterministic_images_per_s"] > 0 for p in det["pairs"])
     assert det["value"] == pytest.approx(sorted(p["ratio"] for p in det["pairs"])[1])
+    # The fallback (one row per call) in the same rounds: slower than padded calls of 8, never faster.
+    fallback = det["fallback"]
+    assert all(p["fallback_images_per_s"] > 0 for p in det["pairs"])
+    assert fallback["value"] == pytest.approx(sorted(p["fallback_ratio"] for p in det["pairs"])[1])
