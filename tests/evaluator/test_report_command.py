@@ -143,3 +143,37 @@ def test_the_same_results_twice_are_refused(tmp_path: Path) -> None:
         assert proc.returncode == 2 and "count each episode twice" in proc.stderr, proc.stderr
     proc = vlnav("report", str(tmp_path / "nothing"), "--out", str(tmp_path / "c"), check=False)
     assert proc.returncode == 2 and "no report.json" in proc.stderr
+
+
+AVX2 = {
+    "cpu_capability": "AVX2",
+    "cpu_capability_env": None,
+    "onednn_max_cpu_isa": None,
+    "torch": "2.13.0+cpu",
+    "threads": 1,
+}
+BASELINE = {**AVX2, "cpu_capability": "DEFAULT", "cpu_capability_env": "default"}
+
+
+def test_runs_computed_on_other_cpus_say_so(tmp_path: Path) -> None:
+    a = write_run(tmp_path / "a", expert=10, student=[3, 5], **{"computed on": AVX2})
+    assert (
+        "Computed on: AVX2, oneDNN ISA unlimited, torch 2.13.0+cpu, 1 thread per process."
+        in (a / "report.md").read_text()
+    )
+    # The same results from another capability: still refused, and the refusal says where each was computed.
+    same = write_run(tmp_path / "same", expert=10, student=[3, 5], **{"computed on": BASELINE})
+    proc = vlnav("report", str(a), str(same), "--out", str(tmp_path / "c"), check=False)
+    assert proc.returncode == 2 and "although computed on AVX2" in proc.stderr and "DEFAULT (ATEN" in proc.stderr
+    # Other results from another capability combine, with the note in the table and on the terminal.
+    other = write_run(tmp_path / "other", expert=10, student=[4, 6], **{"computed on": BASELINE})
+    proc = vlnav("report", str(a), str(other), "--out", str(tmp_path / "c"))
+    assert "their fingerprints are not comparable bit for bit" in proc.stderr
+    doc = json.loads((tmp_path / "c" / "runs_report.json").read_text())
+    assert doc["computed_on_differs"] and doc["runs"][1]["computed_on"].startswith("DEFAULT")
+    assert "cannot be compared bit for bit" in (tmp_path / "c" / "runs_report.md").read_text()
+    # Runs computed alike carry no such note.
+    twin = write_run(tmp_path / "twin", expert=10, student=[4, 6], **{"computed on": AVX2})
+    proc = vlnav("report", str(a), str(twin), "--out", str(tmp_path / "d"))
+    assert "not comparable" not in proc.stderr
+    assert not json.loads((tmp_path / "d" / "runs_report.json").read_text())["computed_on_differs"]
