@@ -2,7 +2,8 @@
 
 * :func:`iter_bus`: every recorded bus sample (key, payload bytes, receive time), file after file, streamed.
 * :func:`iter_demonstrations` / :func:`load`: embeddings joined with an actor's actions by (run, worker, seq,
-  env_id), with ids, optionally only episodes with given outcomes; streamed in blocks of rows.
+  env_id), for the rows of a recorded observation batch only, with ids, optionally only episodes with given
+  outcomes; streamed in blocks of rows.
 * :func:`iter_observations`: observation batches (images, instructions, ids) for re-encoding.
 
 Files without a summary (a recorder killed with SIGKILL) are read linearly up to the last complete record.
@@ -227,21 +228,43 @@ def iter_demonstrations(
 ) -> Iterator[Demonstrations]:
     """Blocks of at most ``block_rows`` joined rows, streamed (memory holds the not yet joined batches only).
 
-    An embedding batch and an action batch join on (run, worker, seq); rows join on env_id. Batches published
-    twice (failover resends) join once. ``outcomes`` keeps only rows of episodes that ended that way.
+    An embedding batch and an action batch join on (run, worker, seq) once the observation batch of that
+    (run, worker, seq) is recorded too; rows join on env_id, and only rows of that observation batch (same
+    env id, episode and step) are kept: an emb and act pair that anyone on the bus can publish, for a seq or
+    rows the sim never published, is no demonstration. Batches published twice (failover resends) join once.
+    ``outcomes`` keeps only rows of episodes that ended that way.
     """
     files = expand(paths)
     keep = _episode_filter(files, outcomes)
+    published: dict[tuple[str, str, int], dict[int, tuple[int, int]]] = {}
+    """(run, worker, seq) of each recorded observation batch -> env id -> (episode, step) of its rows."""
     embs: dict[tuple[str, str, int], EmbBatch] = {}
     acts: dict[tuple[str, str, int], ActBatch] = {}
     joined: set[tuple[str, str, int]] = set()
     buf: list[dict[str, np.ndarray]] = []
     rows = 0
-    stats = {"emb_batches": 0, "act_batches": 0, "joined_batches": 0, "duplicates": 0, "rows_filtered": 0}
+    stats = {
+        "emb_batches": 0,
+        "act_batches": 0,
+        "joined_batches": 0,
+        "duplicates": 0,
+        "rows_filtered": 0,
+        "rows_unpublished": 0,
+    }
     stream: tuple[str, str, int] | None = None
     """(model, kind, size) of the first joined embedding batch: every joined row must share it."""
-    for _rec, m in _decoded(iter_bus(files, ("emb", "act"))):
-        if isinstance(m, EmbBatch):
+    for _rec, m in _decoded(iter_bus(files, ("obs", "emb", "act"))):
+        ident: tuple[str, str, int] | None
+        if isinstance(m, ObsBatch):
+            ident = (m.run, m.worker, m.seq)
+            if ident in published or ident in joined:
+                continue  # re-published (re-routed, replayed): the same rows
+            # Its answers may have been recorded first (another recorder's file): the join below looks.
+            published[ident] = {
+                int(env): (int(ep), int(step))
+                for env, ep, step in zip(m.env_ids, m.episodes, m.episode_steps, strict=True)
+            }
+        elif isinstance(m, EmbBatch):
             ident = _admit(embs, m, joined, stats, "emb_batches")
         elif isinstance(m, ActBatch) and m.actor == actor:
             ident = _admit(acts, m, joined, stats, "act_batches")
@@ -249,10 +272,10 @@ def iter_demonstrations(
             continue
         if ident is None:
             continue
-        if ident in embs and ident in acts:
+        if ident in embs and ident in acts and ident in published:
             e = embs.pop(ident)
             stream = _one_stream(stream, e, files)
-            block = _join(e, acts.pop(ident), keep, stats)
+            block = _join(e, acts.pop(ident), published.pop(ident), keep, stats)
             joined.add(ident)
             stats["joined_batches"] += 1
             if block is not None:
@@ -262,6 +285,13 @@ def iter_demonstrations(
                 yield _demos(buf, stream, files, stats)
                 buf, rows = [], 0
     stats["unjoined_emb_batches"], stats["unjoined_act_batches"] = len(embs), len(acts)
+    stats["unpublished_batches"] = sum(1 for ident in embs if ident in acts and ident not in published)
+    if stats["unpublished_batches"]:
+        log.warning(
+            "%s: %d embedding and action batch pairs answer no recorded observation batch (not joined)",
+            _named(files),
+            stats["unpublished_batches"],
+        )
     if buf or stats["joined_batches"] == 0:
         yield _demos(buf, stream, files, stats)
 
@@ -309,10 +339,17 @@ def _admit(
 
 
 def _join(
-    e: EmbBatch, a: ActBatch, keep: set[tuple[str, int]] | None, stats: dict[str, int]
+    e: EmbBatch,
+    a: ActBatch,
+    obs_rows: dict[int, tuple[int, int]],
+    keep: set[tuple[str, int]] | None,
+    stats: dict[str, int],
 ) -> dict[str, np.ndarray] | None:
     pos = {int(env): i for i, env in enumerate(a.env_ids)}
     erows = [i for i, env in enumerate(e.env_ids) if int(env) in pos]
+    published = [i for i in erows if obs_rows.get(int(e.env_ids[i])) == (int(e.episodes[i]), int(e.episode_steps[i]))]
+    stats["rows_unpublished"] += len(erows) - len(published)
+    erows = published
     if keep is not None:
         before = len(erows)
         erows = [i for i in erows if (e.run, int(e.episodes[i])) in keep]

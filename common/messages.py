@@ -31,6 +31,10 @@ SCHEMA_VERSION = 1
 MAX_ROWS = 4096
 """Most rows (envs) one batch may carry; bounds what a malformed header can make a decoder allocate."""
 
+MAX_SEQ = (1 << 63) - 1
+"""Largest batch ``seq``: what an int64 holds (readers keep seqs in int64 arrays; msgpack carries up to 2**64-1,
+and a larger seq would overflow them, so the decoder refuses it)."""
+
 MAX_DIM = 1 << 31
 """Largest size of one array dimension (zenoh's own default limit drops any message over 1 GiB)."""
 
@@ -190,8 +194,10 @@ class Message:
 
 def _check_rows(msg: ObsBatch | EmbBatch | ActBatch) -> None:
     """What every batch keeps (docs/protocol.md): 1..MAX_ROWS rows, one per env id, in each of its arrays and
-    lists (all of a batch's are per row), and distinct, non-negative env ids."""
+    lists (all of a batch's are per row), distinct, non-negative env ids and a seq an int64 holds."""
     kind, env_ids = msg.KIND, msg.env_ids
+    if not 0 <= msg.seq <= MAX_SEQ:
+        raise MessageError(f"{kind}.seq: must be in 0..{MAX_SEQ} (2**63-1), got {msg.seq}")
     n = len(env_ids)
     if not 0 < n <= MAX_ROWS:
         raise MessageError(f"{kind}: batch must have 1..{MAX_ROWS} rows, got {n}")
@@ -296,8 +302,6 @@ class ObsBatch(Message):
     def validate(self) -> None:
         _check_rows(self)
         _finite(self.KIND, "state", self.state)
-        if self.seq < 0:
-            raise MessageError(f"obs.seq: must be >= 0, got {self.seq}")
         if self.images is not None and self.images.shape[3] != 3:
             raise MessageError(f"obs.images: expected [N,H,W,3] RGB, got shape {list(self.images.shape)}")
         if self.images is not None and not (8 <= self.images.shape[1] <= 2048 and 8 <= self.images.shape[2] <= 2048):

@@ -8,7 +8,7 @@ import sys
 import time
 
 import numpy as np
-from vlnav_testing import emb_batch, episode_event
+from vlnav_testing import emb_batch, episode_event, obs_batch
 
 from common import keys
 from common.messages import ActBatch
@@ -82,6 +82,8 @@ def test_train_from_an_mcap_recording(tmp_path):
             a = ActBatch(
                 run=run, worker="w0", seq=seq, actor="expert", env_ids=ids[::-1].copy(), actions=Y[rows][::-1].copy()
             )  # rows in another order: joined by env id
+            o = obs_batch("w0", seq, ids, run=run, episodes=episodes, episode_steps=steps, state=np.zeros((envs, 17)))
+            rec.write(keys.obs(run, "w0", "e0"), o.encode(), time.time_ns())
             rec.write(keys.emb(run, "w0"), e.encode(), time.time_ns())
             rec.write(keys.act(run, "expert", "w0"), a.encode(), time.time_ns())
             if seq % 20 == 19:

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from vlnav_testing import emb_batch, vlnav
+from vlnav_testing import emb_batch, obs_batch, vlnav
 
 from common import dataset, keys
 from common.messages import ActBatch
@@ -19,13 +19,16 @@ RUN = "streams"
 
 
 def _record(out: Path, streams: list[tuple[str, str, str, int]]) -> list[Path]:
-    """One batch per (encoder id, model, kind, size), each answered by the expert, written in that order."""
+    """One batch per (encoder id, model, kind, size), each answered by the expert, written in that order after
+    the observation batch it encodes."""
     rng = np.random.default_rng(0)
     with Recording(RecorderConfig(run=RUN, out_dir=str(out), images="none")) as rec:
         for seq, (encoder, model, kind, size) in enumerate(streams):
             emb = emb_batch("w0", seq, [0, 1], rng.standard_normal((2, size)).astype(np.float32), run=RUN)
             emb.encoder, emb.model, emb.kind = encoder, model, kind
             act = ActBatch(run=RUN, worker="w0", seq=seq, actor="expert", env_ids=emb.env_ids, actions=np.zeros((2, 2)))
+            obs = obs_batch("w0", seq, [0, 1], run=RUN, state=np.zeros((2, 17), np.float32))
+            rec.write(keys.obs(RUN, "w0", encoder), obs.encode(), time.time_ns())
             rec.write(keys.emb(RUN, "w0"), emb.encode(), time.time_ns())
             rec.write(keys.act(RUN, "expert", "w0"), act.encode(), time.time_ns())
     return sorted(out.glob("*.mcap"))

@@ -7,7 +7,7 @@ import random
 import time
 
 import numpy as np
-from vlnav_testing import emb_batch
+from vlnav_testing import emb_batch, obs_batch
 
 from common import dataset, keys
 from common.messages import ActBatch
@@ -16,7 +16,8 @@ from services.recorder.writer import Recording
 
 
 def _batches(run: str) -> list[tuple[str, bytes]]:
-    """Two workers, three steps each, two envs a worker; episodes 0/2 on sim0 and 1/3 on sim1."""
+    """Two workers, three steps each, two envs a worker; episodes 0/2 on sim0 and 1/3 on sim1 (observation,
+    embedding and action batch of each)."""
     rng = np.random.default_rng(5)
     out = []
     for w, worker in enumerate(("sim0", "sim1")):
@@ -34,7 +35,13 @@ def _batches(run: str) -> list[tuple[str, bytes]]:
                 env_ids=ids,
                 actions=rng.uniform(-1, 1, (2, 2)).astype(np.float32),
             )
-            out += [(keys.emb(run, worker), emb.encode()), (keys.act(run, "expert", worker), act.encode())]
+            state = np.zeros((2, 17), np.float32)
+            obs = obs_batch(worker, seq, ids, run=run, episodes=eps, episode_steps=steps, state=state)
+            out += [
+                (keys.obs(run, worker, "e0"), obs.encode()),
+                (keys.emb(run, worker), emb.encode()),
+                (keys.act(run, "expert", worker), act.encode()),
+            ]
     return out
 
 
