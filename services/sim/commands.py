@@ -16,14 +16,15 @@ ShowProfile = Annotated[
 ]
 
 
-def sim(cfg: SimConfig, inv: Invocation) -> None:
+def sim(cfg: SimConfig, inv: Invocation) -> int:
     """Run a sim worker: step N envs, publish one observation batch per step, apply the driver's actions."""
     if inv.extra["show_profile"]:
         typer.echo(json.dumps(cfg.task().to_dict(), indent=2))
-        return
+        return 0
     from services.sim import service
 
-    service.run(cfg, inv.bus, inv.stop)
+    stats = service.run(cfg, inv.bus, inv.stop)
+    return service.STOPPED_EARLY_STATUS if stats["stopped_early"] else 0
 
 
 def scripted_actor(cfg: ActorConfig, inv: Invocation) -> Any:

@@ -52,6 +52,10 @@ longer: an So400M-size encoder on a CPU answers a batch in seconds per image, an
 still working on only lengthens its queue (each copy is encoded again), so every later batch is later still."""
 
 
+STOPPED_EARLY_STATUS = 3
+"""Exit status of `vlnav sim` stopped (SIGTERM, SIGINT) before the episodes of its budget ended."""
+
+
 def run(
     cfg: SimConfig, bus_cfg: bus.BusConfig, stop: threading.Event, worker: SimWorker | None = None
 ) -> dict[str, Any]:
@@ -86,6 +90,7 @@ def run(
                 _describe(cfg),
                 cfg.splits,
             )
+            loop = None
             if wait_for_services(node.session, cfg, stop):
                 loop = BatchLoop(cfg, worker, node, mail, encoders, drivers, health, recorders)
                 loop.run()
@@ -95,6 +100,16 @@ def run(
     finally:
         worker.close()
     stats = worker.stats()
+    # A worker with an episode budget that a signal stopped first has not done its work: whoever started it
+    # (a pipeline stage, an evaluation) must not read its clean exit as "all my episodes ended".
+    stats["stopped_early"] = bool(cfg.episodes) and stop.is_set() and (loop is None or bool(loop.pending))
+    if stats["stopped_early"]:
+        logger.error(
+            "sim worker %s: stopped before its episodes were done (%d ended); exiting with status %d",
+            cfg.ident,
+            sum(stats["outcomes"].values()),
+            STOPPED_EARLY_STATUS,
+        )
     logger.info("sim worker %s done: %s", cfg.ident, stats)
     return stats
 

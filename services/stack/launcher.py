@@ -49,6 +49,10 @@ _EXCEPTION_LINE = re.compile(r"^[A-Za-z_][\w.]*(Error|Exception|Exit|Interrupt|F
 """A traceback's last line (``ValueError: ...``, ``zenoh.ZError: ...``)."""
 
 
+EXIT_WHEN_DONE = frozenset({"sim"})
+"""Service kinds that exit by themselves, with status 0, once their work is done."""
+
+
 @dataclass
 class Child:
     """One started service process."""
@@ -62,6 +66,12 @@ class Child:
     service: str | None = None
     """Service kind whose liveliness token says it is up (sim, encoder, expert, ...), if it declares one."""
     started_s: float = field(default_factory=time.monotonic)
+
+    @property
+    def runs_until_stopped(self) -> bool:
+        """Whether only the launcher ends it: a service (encoder, recorder, actor, ...) rather than a job or
+        a sim worker, which exit by themselves when their work is done (a sim stopped first exits non-zero)."""
+        return self.service is not None and self.service not in EXIT_WHEN_DONE
 
     def alive(self) -> bool:
         return self.proc.poll() is None
@@ -96,6 +106,7 @@ class Child:
             lambda ln: ln.startswith("error:"),
             lambda ln: _EXCEPTION_LINE.match(ln) is not None,
             lambda ln: " ERROR " in ln or " CRITICAL " in ln,
+            lambda ln: "received: stopping" in ln,  # someone else's SIGTERM (common.bus)
         ):
             found = next((ln for ln in reversed(lines) if pick(ln)), None)
             if found is not None:
@@ -122,7 +133,9 @@ class InThread:
         if self.runner.alive():
             return None
         if self.returncode is None:
-            self.returncode = 0 if self.runner.error is None else 1
+            result = self.runner.result  # a command's int is its exit status (common.cli)
+            code = result if isinstance(result, int) and not isinstance(result, bool) else 0
+            self.returncode = code if self.runner.error is None else 1
             if self.runner.error is not None:
                 with open(self.log_path, "a") as f:
                     f.write(f"error: {self.runner.error}\n")
@@ -276,11 +289,14 @@ class Launcher:
     # --- waiting ------------------------------------------------------------------------------------
 
     def check(self, names: list[str] | None = None) -> None:
-        """Raise LaunchError if one of the named children (default: all) has exited with an error."""
+        """Raise LaunchError if one of the named children (default: all) has exited with an error, or, being
+        a service that runs until the launcher stops it, has exited at all (someone else's SIGTERM)."""
         for child in self._select(names):
             rc = child.proc.poll()
             if rc is not None and rc != 0:
                 raise child.failed(f"exited with status {rc}")
+            if rc is not None and child.runs_until_stopped:
+                raise child.failed("exited (status 0) before its work was done")
 
     def wait_alive(
         self,
