@@ -127,6 +127,7 @@ def evaluate(
     started: list[str] = []
     sims: list[str] = []
     recording: list[str] = []
+    expect: list[str] | None = None
     try:
         embedded = cfg.embedded == "always" or (
             cfg.embedded == "auto" and not bus.alive(session, cfg.run, "sim", timeout_s=1.0)
@@ -137,6 +138,8 @@ def evaluate(
             actors, workers = embedded_stack(cfg)
             started = [svc.name for svc in (*actors, *workers)]
             recording = [svc.name for svc in actors if svc.kind == "recorder"]
+            # Its own recorder must answer the barrier: one that died is a recording nobody confirmed.
+            expect = [svc.config.ident for svc in actors if svc.kind == "recorder"] or None
             start_actors(launcher, session, cfg, actors, stop)
             for svc in workers:
                 launcher.start_service(svc)
@@ -152,10 +155,10 @@ def evaluate(
             if launcher is not None:
                 launcher.stop([n for n in started if n not in recording])
             with contextlib.suppress(EvaluationError):
-                drain_recorders(session, cfg.run, collector.sorted_records(), streams_of(cfg), DRAIN_ON_STOP_S)
+                drain_recorders(session, cfg.run, collector.sorted_records(), streams_of(cfg), DRAIN_ON_STOP_S, expect)
             raise
         try:
-            drain_recorders(session, cfg.run, collector.sorted_records(), streams_of(cfg))
+            drain_recorders(session, cfg.run, collector.sorted_records(), streams_of(cfg), expect=expect)
         except RecordingIncomplete as exc:
             exc.records = collector.sorted_records()
             raise

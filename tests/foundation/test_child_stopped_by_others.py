@@ -2,10 +2,11 @@
 
 The signal is real: a ``sitecustomize`` module on PYTHONPATH, acting only in the launcher's children (they
 alone have VLNAV_PARENT_PID) and only in the named command, makes that child send SIGTERM to itself once it
-is at work (the sim after its 20th observation batch, the encoder after its 10th model call); its own
+is at work (the sim after its 20th observation batch, the encoder after its 10th model call, the recorder
+after its 50th record); its own
 handler (common.bus) then stops it the graceful way, as a `kill PID` or an orchestrator would. Before, the
 stage waited out its whole timeout (the demos stage 1800 s, an evaluation 900 s) for episodes that no one
-would run.
+would run, and an evaluation whose recorder was stopped passed with a quarter of its recording.
 """
 
 from __future__ import annotations
@@ -40,6 +41,10 @@ if os.environ.get("VLNAV_PARENT_PID") and sys.argv[1:2] == [target]:
         import services.sim.service as sim_service
 
         sim_service.BatchLoop._send = counted(sim_service.BatchLoop._send, 20)
+    elif target == "record":
+        import services.recorder.writer as writer
+
+        writer.Recording.write = counted(writer.Recording.write, 50)
     else:
         import services.encoder.backends as backends
 
@@ -49,6 +54,7 @@ if os.environ.get("VLNAV_PARENT_PID") and sys.argv[1:2] == [target]:
 EXPECTED = {
     "sim": "exited with status 3: ",  # services.sim.service.STOPPED_EARLY_STATUS
     "encoder": "exited (status 0) before its work was done: ",
+    "record": "exited (status 0) before its work was done: ",
 }
 
 
@@ -80,12 +86,22 @@ def _commands(tmp: Path) -> dict[str, list[str]]:
             "4",
             "--out",
             str(tmp / "evaluate"),
+            "--record",
+            str(tmp / "recording"),
         ],
     }
 
 
 @pytest.mark.parametrize(
-    ("command", "child"), [("pipeline", "sim"), ("pipeline", "encoder"), ("evaluate", "sim"), ("evaluate", "encoder")]
+    ("command", "child"),
+    [
+        ("pipeline", "sim"),
+        ("pipeline", "encoder"),
+        ("pipeline", "record"),
+        ("evaluate", "sim"),
+        ("evaluate", "encoder"),
+        ("evaluate", "record"),
+    ],
 )
 def test_a_child_stopped_by_someone_else_fails_the_stage_at_once(tmp_path: Path, command: str, child: str) -> None:
     inject = tmp_path / "inject"
@@ -107,3 +123,17 @@ def test_a_child_stopped_by_someone_else_fails_the_stage_at_once(tmp_path: Path,
     errors = [ln for ln in done.stderr.splitlines() if ln.startswith("error:")]
     assert errors and child in errors[-1] and EXPECTED[child] in errors[-1], done.stderr[-3000:]
     assert ended - float(stamp.read_text()) < 20.0, f"noticed {ended - float(stamp.read_text()):.0f} s after"
+
+
+def test_a_recorder_expected_to_answer_the_barrier_and_gone_fails_it() -> None:
+    """The window the launcher cannot watch: every episode ended, then the run's own recorder went away
+    before the barrier. Its missing answer is a recording nobody confirmed, not "no recorder, nothing to wait
+    for"."""
+    from services.stack.evaluate import RecordingIncomplete, drain_recorders
+    from services.stack.launcher import hub_session
+
+    records = [{"worker": "sim0", "episode": 0, "steps": 3}]
+    with hub_session() as (session, _hub):
+        assert not drain_recorders(session, "gone", records, ("obs",), timeout_s=1).replies  # none in the run
+        with pytest.raises(RecordingIncomplete, match="rec0: no answer to the flush request"):
+            drain_recorders(session, "gone", records, ("obs",), timeout_s=1, expect=["rec0"])
