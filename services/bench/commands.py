@@ -11,6 +11,7 @@ import typer
 
 from common.cli import Command, Invocation, build_command
 from common.errors import RuntimeFailure, VlnavError
+from common.outputs import output_file
 from services.bench import suite
 from services.bench.config import SuiteBench
 
@@ -26,6 +27,8 @@ def _measure(cfg: Any) -> dict[str, Any]:
 
 def bench(cfg: Any, inv: Invocation) -> None:
     """Measure one benchmark, print its table, ratio and notes, and write the JSON if asked."""
+    if cfg.json_out is not None:
+        output_file(cfg.json_out, "--json")  # before the minutes of measuring, not after
     result = _measure(cfg)
     typer.echo(suite.render_result(cfg, result))
     suite.write_json(result, cfg.json_out)
@@ -33,6 +36,8 @@ def bench(cfg: Any, inv: Invocation) -> None:
 
 def run_suite(cfg: SuiteBench, inv: Invocation) -> None:
     """Every benchmark of ``cfg.only`` (default all) with the suite's settings; one JSON, one Markdown."""
+    output_file(cfg.json_out, "--json")
+    output_file(cfg.markdown, "--markdown")
     results, sections = {}, [f"# vlnav bench\n\nMachine: `{json.dumps(suite.machine())}`\n"]
     for name in cfg.only or suite.SUITE:
         typer.echo(f"== bench {name}", err=True)

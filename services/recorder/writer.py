@@ -45,6 +45,7 @@ from common.closing import Closing
 from common.errors import UserError
 from common.messages import ActBatch, EmbBatch, EpisodeEvent, MessageError, ObsBatch, PolicyUpdate
 from common.node import RateLimitedLog
+from common.outputs import output_dir
 from services.recorder.config import RecorderConfig, ViewConfig
 
 log = logging.getLogger(__name__)
@@ -929,8 +930,7 @@ class Recording(Closing):
     def __init__(self, cfg: RecorderConfig, first_path: str | Path | None = None) -> None:
         self.cfg = cfg
         self._first_path = Path(first_path) if first_path is not None else None
-        self.out_dir = Path(cfg.out_dir)
-        self.out_dir.mkdir(parents=True, exist_ok=True)
+        self.out_dir = output_dir(cfg.out_dir)
         self.files: list[Path] = []
         self.bytes_in = 0
         self._writer: Any = None

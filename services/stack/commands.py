@@ -9,6 +9,7 @@ from typing import Any
 import typer
 
 from common.cli import Command, Invocation, to_dict
+from common.outputs import output_dir, output_file
 from common.progress import ProgressBoard
 from services.stack.config import (
     CompareConfig,
@@ -53,10 +54,14 @@ def evaluate(cfg: EvalConfig, inv: Invocation) -> None:
     from services.stack.evaluate import evaluate as run_evaluation
     from services.stack.launcher import Launcher, hub_session
 
+    if cfg.json_out is not None:
+        output_file(cfg.json_out, "--json")  # before the episodes, whose results it must keep
     need_embedded = cfg.embedded == "always"
     if cfg.embedded == "auto":
         with bus.open_session(inv.bus) as session:
             need_embedded = not bus.alive(session, cfg.run, "sim", timeout_s=1.0)
+    if need_embedded:
+        output_dir(cfg.out)  # its logs and configs
     with track(f"evaluate {cfg.driver}", total=cfg.episodes, unit="episodes") as stage:
         show = progress_of(stage)  # a bar on a terminal, plain progress lines in a log
         partial = ""

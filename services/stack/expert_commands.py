@@ -9,6 +9,7 @@ import typer
 
 from common.cli import Command, Invocation
 from common.errors import RuntimeFailure
+from common.outputs import output_file
 from services.expert.config import ExpertEvalConfig
 
 
@@ -16,6 +17,8 @@ def evaluate(cfg: ExpertEvalConfig, inv: Invocation) -> None:
     from services.stack import expert_eval
     from services.stack.launcher import LaunchError
 
+    if cfg.json_out is not None:
+        output_file(cfg.json_out, "--json")  # before the episodes, whose results it must keep
     try:
         if cfg.over_bus:
             results = expert_eval.run_over_bus(cfg, cfg.log_dir, stop=inv.stop)

@@ -19,6 +19,7 @@ from typing import Any
 
 from common import fingerprint
 from common.errors import UserError
+from common.outputs import output_dir
 
 log = logging.getLogger(__name__)
 
@@ -81,7 +82,7 @@ class Ledger:
 
 def prepare_run_dir(out: Path, overwrite: bool, resume: bool) -> None:
     """Refuse to write into a directory with results unless told how; --overwrite clears what a run wrote."""
-    out = Path(out)
+    out = output_dir(out)  # a file named --out is one line, not a traceback from the first write
     present = [n for n in RUN_OUTPUTS if (out / n).exists()]
     if not present or resume:
         return
