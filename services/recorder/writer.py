@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import collections
 import io
+import itertools
 import json
 import logging
 import math
@@ -59,7 +60,8 @@ LATCH_EVERY_NS = 1_000_000_000
 SEQS_KEPT = 4096
 """Observation batches remembered per worker to check the action batches that answer them."""
 HELD_ACTS = 256
-"""Action batches that arrived before their observation batch, held until it comes (then checked)."""
+"""Action and embedding batches that arrived before their observation batch, held until it comes (then
+checked)."""
 
 
 class RecordingExists(UserError, FileExistsError):
@@ -237,7 +239,12 @@ class View:
         self._batches: dict[str, collections.OrderedDict[int, _Batch]] = {}
         self._max_seq: dict[str, int] = {}
         self._acts_seen: collections.OrderedDict[tuple[str, str, int], None] = collections.OrderedDict()
-        self._held: collections.OrderedDict[tuple[str, str, int], tuple[str, ActBatch, int]] = collections.OrderedDict()
+        self._held: collections.OrderedDict[tuple[str, int, int], tuple[str, ActBatch | EmbBatch, int]] = (
+            collections.OrderedDict()
+        )
+        """(worker, seq, arrival number) -> (key, answer, receive time): each answer held, none in place of
+        another (a forged one must not displace the real one), checked in arrival order."""
+        self._arrivals = itertools.count()
         self._events_seen: set[tuple[str, int, int, str]] = set()
         self.rows: collections.Counter[tuple[str, str, int]] = collections.Counter()
         """(stream, worker, episode) -> rows written: ``obs``, ``emb`` and ``act/<actor>`` rows, each step of
@@ -287,7 +294,7 @@ class View:
         except ValueError:
             return
         if kind in ("emb", "policy"):
-            self._count_only(run, kind, rest, payload)
+            self._count_only(key, run, kind, rest, payload, recv_ns)
             return  # embeddings and policies have nothing to show beyond the raw channel
         if kind not in ("obs", "act", "episode"):
             return
@@ -344,9 +351,12 @@ class View:
         task = self._task(m.profile)
         if task is not None:
             self._show_obs(worker, m, task, t)
-        for held_key in [k for k in self._held if k[0] == worker and k[2] == m.seq]:
-            key2, act, t2 = self._held.pop(held_key)
-            self._act(key2, worker, act.actor, act, t2)
+        for held_key in [k for k in self._held if k[0] == worker and k[1] == m.seq]:
+            key2, answer, t2 = self._held.pop(held_key)
+            if isinstance(answer, EmbBatch):
+                self._emb(key2, worker, answer, t2)
+            else:
+                self._act(key2, worker, answer.actor, answer, t2)
 
     def _show_obs(self, worker: str, m: ObsBatch, task: Any, t: int) -> None:
         from foxglove.messages import CompressedImage, RawImage
@@ -416,24 +426,52 @@ class View:
                 )
                 self._log("/log", "log", _log_record(ts, name, text), t)
 
-    def _act(self, key: str, worker: str, actor: str, m: ActBatch, t: int) -> None:
+    def _answered(self, key: str, worker: str, m: ActBatch | EmbBatch, t: int) -> _Batch | None:
+        """The observation batch that ``m`` answers, if it answers it whole (every env id of it, no other; for
+        an embedding batch, each row's episode and step too); else None, with ``m`` held (its observation
+        batch may still be on its way) or rejected. A refused answer never counts in place of the real one."""
         batch = self._batches.get(worker, {}).get(m.seq)
         if batch is None:
             if m.seq > self._max_seq.get(worker, -1):
                 # Its observation batch may still be on its way (another route through the mesh): hold it.
-                self._held[(worker, actor, m.seq)] = (key, m, t)
+                self._held[(worker, m.seq, next(self._arrivals))] = (key, m, t)
                 while len(self._held) > HELD_ACTS:
                     _, (k, old, t_old) = self._held.popitem(last=False)
                     self._reject(k, "unknown_batch", f"seq {old.seq} was never observed", old.seq, t_old)
-                return
+                return None
             self._reject(key, "unknown_batch", f"seq {m.seq} of {worker} was never observed (or long ago)", m.seq, t)
-            return
+            return None
         ids = [int(e) for e in m.env_ids]
         if len(ids) != len(batch.rows) or set(ids) != set(batch.rows):
             self._reject(
                 key, "env_ids_mismatch", f"env_ids {ids[:16]} for batch rows {list(batch.rows)[:16]}", m.seq, t
             )
+            return None
+        if isinstance(m, EmbBatch):
+            rows = [(int(ep), int(st)) for ep, st in zip(m.episodes, m.episode_steps, strict=True)]
+            if rows != [batch.rows[e] for e in ids]:
+                self._reject(key, "rows_mismatch", f"episodes and steps {rows[:8]} are not batch {m.seq}'s", m.seq, t)
+                return None
+        return batch
+
+    def _emb(self, key: str, worker: str, m: EmbBatch, t: int) -> None:
+        """Count an embedding batch's rows for the drain barrier: nothing of it is shown beyond the raw channel."""
+        seen = (worker, m.seq)
+        if seen in self._embs_seen:  # a batch re-published to another replica is encoded twice
             return
+        if self._answered(key, worker, m, t) is None:
+            return
+        self._embs_seen[seen] = None
+        while len(self._embs_seen) > SEQS_KEPT * 4:
+            self._embs_seen.popitem(last=False)
+        for ep in m.episodes:
+            self.rows[("emb", worker, int(ep))] += 1
+
+    def _act(self, key: str, worker: str, actor: str, m: ActBatch, t: int) -> None:
+        batch = self._answered(key, worker, m, t)
+        if batch is None:
+            return
+        ids = [int(e) for e in m.env_ids]
         seen = (worker, actor, m.seq)
         if seen in self._acts_seen:
             self._reject(key, "duplicate", f"{actor} answered seq {m.seq} again", m.seq, t)
@@ -501,9 +539,10 @@ class View:
             self._log_tf(track, t)
         self._log_scene(track, t)
 
-    def _count_only(self, run: str, kind: str, rest: list[str], payload: bytes) -> None:
+    def _count_only(self, key: str, run: str, kind: str, rest: list[str], payload: bytes, t: int) -> None:
         """Embedding rows and policy versions, for the drain barrier only: nothing is shown of them, and one
-        that does not decode (or contradicts its key) is left uncounted, still recorded raw."""
+        that does not decode (or contradicts its key, or answers no observation batch whole) is left
+        uncounted, still recorded raw."""
         try:
             msg = messages.decode(payload, expect=EmbBatch if kind == "emb" else PolicyUpdate)
         except MessageError:
@@ -515,14 +554,7 @@ class View:
             return
         if not rest or msg.worker != rest[0]:
             return
-        seen = (rest[0], msg.seq)
-        if seen in self._embs_seen:  # a batch re-published to another replica is encoded twice
-            return
-        self._embs_seen[seen] = None
-        while len(self._embs_seen) > SEQS_KEPT * 4:
-            self._embs_seen.popitem(last=False)
-        for ep in msg.episodes:
-            self.rows[("emb", rest[0], int(ep))] += 1
+        self._emb(key, rest[0], msg, t)
 
     def missing(self, episodes: Any, streams: Any, policy_version: int | None) -> list[str]:
         """What of a flush request (common/drain.py: FlushRequest) is not written yet, one line each."""
