@@ -172,6 +172,13 @@ class BusConfig:
                 raise ValueError(f"endpoint must look like tcp/HOST:PORT or unixsock-stream//PATH, got {ep!r}")
         if self.mode == "client" and not self.connect_endpoints():
             raise ValueError("client mode needs at least one --connect endpoint (a router)")
+        secure = [ep for ep in (*self.connect, *self.listen) if endpoint_host(ep)[0] in _SECURE_PROTOCOLS]
+        if secure and not self.tls_configured:
+            # Zenoh would try the handshake without a CA and fail (or, as a peer, open and find nobody).
+            raise ValueError(
+                f"{secure[0]}: a TLS endpoint needs TLS settings (the CA that signed the router's certificate): "
+                "pass --zenoh-config FILE (or VLNAV_ZENOH_CONFIG) made by `vlnav tls config` (docs/deployment.md)"
+            )
 
     @property
     def file(self) -> FileSettings:
@@ -189,6 +196,11 @@ class BusConfig:
 
     def connect_endpoints(self) -> tuple[str, ...]:
         return self.connect or self.file.connect or ()
+
+    @property
+    def tls_configured(self) -> bool:
+        """TLS link settings are configured (file or extra insertions)."""
+        return self.file.tls or any(path.startswith("transport/link/tls") for path, _ in self.extra)
 
     @property
     def secured(self) -> bool:
@@ -255,6 +267,7 @@ def open_session(cfg: BusConfig) -> Iterator[zenoh.Session]:
     """
     deadline = time.monotonic() + (cfg.connect_timeout_s if cfg.mode == "client" else 0.0)
     said = False
+    pause = RETRY_FIRST_S
     while True:
         try:
             session = zenoh.open(cfg.to_zenoh())
@@ -267,7 +280,9 @@ def open_session(cfg: BusConfig) -> Iterator[zenoh.Session]:
                     "no router at %s yet; retrying for up to %.0f s", ", ".join(cfg.connect), cfg.connect_timeout_s
                 )
                 said = True
-            time.sleep(0.25)
+            # Backing off: a router that refuses this client (TLS, credentials) logs every try.
+            time.sleep(min(pause, max(0.0, deadline - time.monotonic())))
+            pause = min(2 * pause, RETRY_MAX_S)
     if cfg.mode == "peer" and cfg.connect_endpoints():
         _wait_connected(session, min(cfg.connect_timeout_s, PEER_CONNECT_WAIT_S))
     try:
@@ -275,6 +290,9 @@ def open_session(cfg: BusConfig) -> Iterator[zenoh.Session]:
     finally:
         session.close()
 
+
+RETRY_FIRST_S, RETRY_MAX_S = 0.25, 2.0
+"""A client's pause before its second try to open, doubled after each, up to the second figure."""
 
 PEER_CONNECT_WAIT_S = 5.0
 """How long a peer's open waits for its first link: zenoh returns a peer's session before it has connected."""
@@ -372,10 +390,21 @@ def probe_endpoint(endpoint: str, sec: FileSettings, timeout_s: float = 2.0) -> 
         except ssl.SSLError as e:
             if "CERTIFICATE_REQUIRED" in str(e).upper() or "certificate required" in str(e):
                 return f"{endpoint}: TLS refused: the router demands a client certificate (mutual TLS)"
+            if sec.cert and any(a in str(e).upper() for a in _CLIENT_CERT_ALERTS):
+                # The router sends this alert after checking the client's certificate, not its own.
+                return (
+                    f"{endpoint}: TLS refused: the router does not accept this client's certificate {sec.cert} "
+                    f"(mutual TLS; {e.reason or e}): it must be signed by the CA the router trusts"
+                )
             return f"{endpoint}: TLS refused: {e.reason or e}"
         except OSError as e:
             return f"{endpoint}: TLS handshake broke off: {e}"
         return f"{endpoint}: TLS is fine, but the session was refused: {auth_hint}"
+
+
+_CLIENT_CERT_ALERTS = ("DECRYPT_ERROR", "BAD_CERTIFICATE", "UNKNOWN_CA", "CERTIFICATE_UNKNOWN", "BAD_SIGNATURE")
+"""TLS alerts a router sends when the client's certificate does not verify (rustls: DecryptError for a
+certificate of another CA, seen with zenoh 1.10)."""
 
 
 def _speaks_tls(sock: socket.socket, host: str) -> bool:

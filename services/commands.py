@@ -48,6 +48,9 @@ class RouterConfig:
     insecure: bool = False
     """Allow a plain-TCP listener that other hosts can reach although TLS or passwords are configured
     (passwords and data would cross the network in the clear)."""
+    id: str = ""
+    """Id it announces (`vlnav status` lists it as router/<id>); default: this host's name and its first
+    listen port (e.g. hostA-7447), so the routers of a cluster, one per host, differ."""
 
 
 def router(cfg: RouterConfig, inv: Invocation) -> None:
@@ -66,7 +69,7 @@ def router(cfg: RouterConfig, inv: Invocation) -> None:
             f"refusing to listen on {', '.join(exposed)}: plain TCP that other hosts reach, while TLS or "
             "passwords are configured; listen on tls/HOST:PORT (or a loopback address), or pass --insecure"
         )
-    router_mod.run(bus_cfg, inv.stop, run_name=cfg.run)
+    router_mod.run(bus_cfg, inv.stop, run_name=cfg.run, ident=cfg.id or router_mod.default_id(bus_cfg))
 
 
 # --- vlnav tls ---------------------------------------------------------------------------------------------

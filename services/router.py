@@ -13,13 +13,14 @@ import contextlib
 import logging
 import os
 import re
+import socket
 import threading
 from collections.abc import Iterator
 
 import zenoh
 
 from common import bus
-from common.node import open_node
+from common.node import RateLimitedLog, open_node
 
 log = logging.getLogger(__name__)
 
@@ -43,6 +44,8 @@ REFUSALS = (
     ("no certificate", "TLS handshake failed: no client certificate (mutual TLS demands one)"),
     ("NoCertificatesPresented", "TLS handshake failed: no client certificate (mutual TLS demands one)"),
     ("CertificateRequired", "TLS handshake failed: no client certificate (mutual TLS demands one)"),
+    ("BadSignature", "TLS handshake failed: the client's certificate is not signed by this router's CA"),
+    ("UnknownIssuer", "TLS handshake failed: the client's certificate is not signed by this router's CA"),
 )
 """(what zenoh's log line holds, what the router logs): the refusals seen from zenoh 1.10."""
 
@@ -63,6 +66,9 @@ class RefusalLog:
 
     def __init__(self) -> None:
         self.refused = 0
+        # A refused client retries (common.bus backs off, others may not): each reason's first lines, then
+        # one in a hundred, with the count, as every service logs what a peer keeps sending.
+        self._limited = RateLimitedLog(log)
         self._last_peer: dict[str, str] = {}
         self._stdout = os.dup(1)
         read_fd, write_fd = os.pipe()
@@ -96,9 +102,9 @@ class RefusalLog:
             # handshake comes before any line with an address.
             peer = self._last_peer.pop(thread, None) if "TLS" not in reason else None
             who = f"from {peer}" if peer else "(zenoh names no address before TLS completes)"
-            log.warning("refused a connection %s: %s", who, reason)
+            self._limited(f"refused {reason}", logging.WARNING, "refused a connection %s: %s", who, reason)
         elif level in ("WARN", "ERROR"):
-            log.warning("zenoh: %s", msg)
+            self._limited(f"zenoh {msg[:60]}", logging.WARNING, "zenoh: %s", msg)
 
     def close(self) -> None:
         with contextlib.suppress(OSError):
@@ -118,12 +124,21 @@ def refusal_log(enabled: bool) -> Iterator[RefusalLog | None]:
         refusals.close()
 
 
+def default_id(cfg: bus.BusConfig) -> str:
+    """This host's name and the port of the router's first listen endpoint: routers of one cluster differ
+    (one per host; two on one host listen on two ports), and `vlnav status` lists each."""
+    host = re.sub(r"[^A-Za-z0-9._-]+", "-", socket.gethostname()) or "host"
+    endpoints = cfg.listen_endpoints()
+    port = bus.endpoint_host(endpoints[0])[2] if endpoints else ""
+    return f"{host}-{port}" if port.isdigit() else host
+
+
 def run(
     cfg: bus.BusConfig, stop: threading.Event, run_name: str = "cluster", ident: str = "0", log_refusals: bool = True
 ) -> None:
     with (
         refusal_log(log_refusals) as refusals,
-        # Not unique: the routers of several hosts of one cluster may all announce themselves as router/0.
+        # Not unique: a router restarted in place (its host's name and port) must not wait for its own old token.
         open_node(
             cfg,
             run_name,

@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import socket
 import subprocess
 import sys
 import time
@@ -139,7 +140,7 @@ def test_tls_with_password_between_real_processes(pki, tmp_path):
     router = Router(rconf, endpoint, "sec", tmp_path / "router.log")
     try:
         router.wait_up(tmp_path / "router.log")
-        assert services_seen(status(good, f"tls/localhost:{port}", "sec")) == ["router/0"]
+        assert services_seen(status(good, f"tls/localhost:{port}", "sec")) == [f"router/{socket.gethostname()}-{port}"]
         refused = {
             "wrong password": status(wrong_pw, f"tls/localhost:{port}", "sec"),
             "no credentials": status(no_pw, f"tls/localhost:{port}", "sec"),
@@ -168,13 +169,13 @@ def test_tls_with_password_between_real_processes(pki, tmp_path):
         ):
             assert line in log, (line, log)
         # The name check: the certificate covers localhost and 127.0.0.1, not other names of the host.
-        assert services_seen(status(good, f"tls/127.0.0.1:{port}", "sec")) == ["router/0"]
+        assert services_seen(status(good, f"tls/127.0.0.1:{port}", "sec")) == [f"router/{socket.gethostname()}-{port}"]
     finally:
         assert router.stop() == 0
 
 
 def test_mutual_tls_needs_a_client_certificate(pki, tmp_path):
-    d, server, client, _other, _creds = pki
+    d, server, client, other, _creds = pki
     endpoint = bus.free_tcp_endpoint().replace("tcp/", "tls/")
     port = endpoint.rsplit(":", 1)[1]
     rconf = security.write_config(
@@ -192,14 +193,32 @@ def test_mutual_tls_needs_a_client_certificate(pki, tmp_path):
         "client",
     )
     no_cert = security.write_config(tmp_path / "nocert.json5", security.Security(str(server.ca_certificate)), "client")
+    # A client certificate of another CA (the client trusts the router; the router does not trust it).
+    other_ca_cert = security.write_config(
+        tmp_path / "othercert.json5",
+        security.Security(str(server.ca_certificate), str(other.certificate), str(other.private_key), mutual_tls=True),
+        "client",
+    )
     router = Router(rconf, endpoint, "mtls", tmp_path / "router.log")
     try:
         router.wait_up(tmp_path / "router.log")
-        assert services_seen(status(with_cert, f"tls/localhost:{port}", "mtls")) == ["router/0"]
+        assert services_seen(status(with_cert, f"tls/localhost:{port}", "mtls")) == [
+            f"router/{socket.gethostname()}-{port}"
+        ]
         done = status(no_cert, f"tls/localhost:{port}", "mtls")
         assert done.returncode != 0 and "TLS refused" in done.stderr, done.stderr
+        done = status(other_ca_cert, f"tls/localhost:{port}", "mtls")
+        assert done.returncode != 0 and len(done.stderr.strip().splitlines()) == 1, done.stderr
+        assert "the router does not accept this client's certificate" in done.stderr, done.stderr
+        assert "signed by the CA the router trusts" in done.stderr, done.stderr
+        seen = status(with_cert, f"tls/localhost:{port}", "mtls")
+        (info,) = json.loads(seen.stdout)
+        assert info["stats"]["refused"] >= 2, info  # the certificate-less client and the other CA's, counted
     finally:
         assert router.stop() == 0
+    log = (tmp_path / "router.log").read_text()
+    assert "the client's certificate is not signed by this router's CA" in log, log
+    assert "zenoh: " not in log, log  # every refusal explained, none passed on as zenoh's own line
 
 
 def test_two_routers_joined_over_tls_carry_a_client_to_the_other_host(pki, tmp_path):
@@ -252,3 +271,49 @@ def test_two_routers_joined_over_tls_carry_a_client_to_the_other_host(pki, tmp_p
     finally:
         assert b.stop() == 0
         assert a.stop() == 0
+
+
+def test_refused_clients_back_off_and_the_router_log_stays_bounded(pki, tmp_path):
+    """Five refused client starts (wrong password), each retrying for 8 s: the client backs off (7 tries
+    each, where a fixed 0.25 s pause made 32) and the router logs each reason's first lines only."""
+    d, server, _client, _other, creds = pki
+    endpoint = bus.free_tcp_endpoint().replace("tcp/", "tls/")
+    port = endpoint.rsplit(":", 1)[1]
+    rsec = security.Security(
+        str(server.ca_certificate), str(server.certificate), str(server.private_key), credentials_file=str(creds)
+    )
+    rconf = security.write_config(tmp_path / "router.json5", rsec, "router")
+    good = security.write_config(
+        tmp_path / "good.json5", security.Security(str(server.ca_certificate), user="bob", password="battery"), "client"
+    )
+    wrong = security.write_config(
+        tmp_path / "wrong.json5", security.Security(str(server.ca_certificate), user="bob", password="x"), "client"
+    )
+    args = [*VLNAV, "status", "--mode", "client", "--connect", f"tls/localhost:{port}", "--zenoh-config", str(wrong)]
+    router = Router(rconf, endpoint, "flood", tmp_path / "router.log")
+    try:
+        router.wait_up(tmp_path / "router.log")
+        env = {**ENV, "VLNAV_CONNECT_TIMEOUT_S": "8"}
+        starts = [subprocess.Popen(args, env=env, cwd=ROOT, stderr=subprocess.PIPE, text=True) for _ in range(5)]
+        for proc in starts:
+            _out, err = proc.communicate(timeout=60)
+            assert proc.returncode != 0 and "does not accept user 'bob'" in err, err
+        (info,) = json.loads(status(good, f"tls/localhost:{port}", "flood").stdout)
+    finally:
+        assert router.stop() == 0
+    # 7 tries each (0, 0.25, 0.75, 1.75, 3.75, 5.75, 7.75 s) and the probe that explains the last one.
+    assert 5 <= info["stats"]["refused"] <= 5 * 8, info
+    lines = [ln for ln in (tmp_path / "router.log").read_text().splitlines() if "refused a connection" in ln]
+    assert 5 <= len(lines) <= 11, lines  # the first 10 of the reason, then one in a hundred
+
+
+def test_a_tls_endpoint_without_tls_settings_says_so():
+    endpoint = bus.free_tcp_endpoint().replace("tcp/", "tls/")
+    done = subprocess.run(
+        [*VLNAV, "status", "--connect", endpoint], capture_output=True, text=True, timeout=60, env=ENV, cwd=ROOT
+    )
+    assert done.returncode == 2, done.stderr
+    assert done.stderr.strip() == (
+        f"error: {endpoint}: a TLS endpoint needs TLS settings (the CA that signed the router's certificate): "
+        "pass --zenoh-config FILE (or VLNAV_ZENOH_CONFIG) made by `vlnav tls config` (docs/deployment.md)"
+    )

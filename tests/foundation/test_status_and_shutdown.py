@@ -6,6 +6,7 @@ import json
 import multiprocessing as mp
 import os
 import signal
+import socket
 import subprocess
 import time
 
@@ -49,7 +50,11 @@ def test_status_lists_live_services_and_drops_a_killed_one(endpoint: str, start_
         _wait_until(
             lambda: (
                 {(r["service"], r["id"]) for r in _status(endpoint)}
-                >= {("probe", "p0"), ("probe", "p1"), ("router", "0")}
+                >= {
+                    ("probe", "p0"),
+                    ("probe", "p1"),
+                    ("router", f"{socket.gethostname()}-{endpoint.rsplit(':', 1)[1]}"),
+                }
             ),
             30,
         )
@@ -137,3 +142,19 @@ def test_status_survives_every_odd_info_reply(endpoint: str, start_service) -> N
             real.close()
             for d in declared:
                 d.undeclare()
+
+
+def test_status_lists_every_router_of_a_run(tmp_path, start_service) -> None:
+    """docs/deployment.md's many routers on one run: router B dials router A; a client of B lists both, each
+    under its own id (host name and port by default), where both once announced router/0 and one hid the other."""
+    a, b = bus.free_tcp_endpoint(), bus.free_tcp_endpoint()
+    conf_b = tmp_path / "router-b.json5"
+    conf_b.write_text(json.dumps({"connect": {"endpoints": [a]}}))
+    start_service("router", "--listen", a, "--run", "cluster")
+    start_service("router", "--listen", b, "--zenoh-config", str(conf_b), "--run", "cluster")
+    host = socket.gethostname()
+    want = {f"{host}-{ep.rsplit(':', 1)[1]}" for ep in (a, b)}
+    _wait_until(lambda: {r["id"] for r in _status(b) if r["service"] == "router"} == want, 30)
+    rows = [r for r in _status(b) if r["service"] == "router"]
+    assert len(rows) == 2 and len({r["pid"] for r in rows}) == 2, rows
+    assert {r["id"] for r in _status(a) if r["service"] == "router"} == want  # from either side
