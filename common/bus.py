@@ -259,8 +259,11 @@ class BusConfig:
 
 
 @contextlib.contextmanager
-def open_session(cfg: BusConfig) -> Iterator[zenoh.Session]:
+def open_session(cfg: BusConfig, alone_ok: bool = False) -> Iterator[zenoh.Session]:
     """Open a zenoh session and always close it; errors at open name the endpoints tried.
+
+    ``alone_ok``: finding nobody at the endpoints is an answer, not a problem (a command asking whether
+    services run): a peer waits for a link up to ALONE_WAIT_S, without the warning.
 
     A client retries for ``cfg.connect_timeout_s`` (zenoh fails a client's open at once when no router answers,
     and in a cluster services may start before their router).
@@ -284,7 +287,8 @@ def open_session(cfg: BusConfig) -> Iterator[zenoh.Session]:
             time.sleep(min(pause, max(0.0, deadline - time.monotonic())))
             pause = min(2 * pause, RETRY_MAX_S)
     if cfg.mode == "peer" and cfg.connect_endpoints():
-        _wait_connected(session, min(cfg.connect_timeout_s, PEER_CONNECT_WAIT_S))
+        wait = ALONE_WAIT_S if alone_ok else PEER_CONNECT_WAIT_S
+        _wait_connected(session, min(cfg.connect_timeout_s, wait), warn=not alone_ok)
     try:
         yield session
     finally:
@@ -294,6 +298,9 @@ def open_session(cfg: BusConfig) -> Iterator[zenoh.Session]:
 RETRY_FIRST_S, RETRY_MAX_S = 0.25, 2.0
 """A client's pause before its second try to open, doubled after each, up to the second figure."""
 
+ALONE_WAIT_S = 1.0
+"""How long a peer that may well be alone (open_session's ``alone_ok``) waits for its first link."""
+
 PEER_CONNECT_WAIT_S = 5.0
 """How long a peer's open waits for its first link: zenoh returns a peer's session before it has connected."""
 
@@ -301,7 +308,7 @@ MESH_SETTLE_S = 0.3
 """A peer's links count as settled once none has been added for this long."""
 
 
-def _wait_connected(session: zenoh.Session, timeout_s: float) -> bool:
+def _wait_connected(session: zenoh.Session, timeout_s: float, warn: bool = True) -> bool:
     """Wait until the session has a link, then until the links gossip brings stop growing: what a service
     checks or declares right after open (a duplicate id, its token, a status query) must reach the others.
 
@@ -316,7 +323,8 @@ def _wait_connected(session: zenoh.Session, timeout_s: float) -> bool:
     seen = links()
     while not seen:
         if time.monotonic() >= deadline:
-            log.warning("no peer or router connected after %.0f s; carrying on", timeout_s)
+            if warn:
+                log.warning("no peer or router connected after %.0f s; carrying on", timeout_s)
             return False
         time.sleep(0.01)
         seen = links()

@@ -545,6 +545,20 @@ KINDS: dict[str, type[Message]] = {cls.KIND: cls for cls in (ObsBatch, EmbBatch,
 
 _UNPACK_ERRORS = (ValueError, TypeError, OverflowError, msgpack.exceptions.UnpackException)
 
+_SILENT_UNPACK_ERRORS = {
+    msgpack.exceptions.StackError: "nested deeper than msgpack's limit",
+    msgpack.exceptions.FormatError: "a byte that starts no msgpack value",
+}
+"""msgpack errors that carry no message of their own, and what they mean."""
+
+
+def _unpack_reason(exc: BaseException) -> str:
+    """Why a payload did not unpack, never empty (a log line must say something)."""
+    for kind, reason in _SILENT_UNPACK_ERRORS.items():
+        if isinstance(exc, kind):
+            return reason
+    return str(exc) or type(exc).__name__
+
 
 # --- big arrays without copies -------------------------------------------------------------------------
 #
@@ -680,7 +694,7 @@ def _decode(payload: bytes | bytearray | memoryview, expect: type[Message] | Non
     try:
         body = _unpack(bytes(payload))
     except _UNPACK_ERRORS as exc:
-        raise MessageError(f"not msgpack: {exc}") from None
+        raise MessageError(f"not msgpack: {_unpack_reason(exc)}") from None
     if not isinstance(body, dict):
         raise MessageError(f"top level must be a map, got {type(body).__name__}")
     version = body.get("v")

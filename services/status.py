@@ -34,9 +34,13 @@ def check_info(body: Any) -> str | None:
 
 
 def query_infos(session: zenoh.Session, run: str = "*", timeout_s: float = 1.0) -> dict[tuple[str, str, str], Any]:
-    """(run, service, id) of the key each reply came on -> the parsed info, or {"unreadable": why}."""
-    out: dict[tuple[str, str, str], Any] = {}
-    for reply in session.get(keys.info_all(run), timeout=timeout_s):
+    """(run, service, id) of the key each reply came on -> the parsed info, or {"unreadable": why}.
+
+    Every reply is asked for (no consolidation: zenoh's default keeps one reply per key, so of a service and
+    an impostor answering on its key whichever came last was shown); two processes answering on one key
+    make its entry a conflict that names both, the same in the table and in --json."""
+    answers: dict[tuple[str, str, str], list[Any]] = {}
+    for reply in session.get(keys.info_all(run), timeout=timeout_s, consolidation=zenoh.ConsolidationMode.NONE):
         if reply.ok is None:
             continue
         try:
@@ -49,13 +53,31 @@ def query_infos(session: zenoh.Session, run: str = "*", timeout_s: float = 1.0) 
         try:
             body = json.loads(reply.ok.payload.to_string())
         except (ValueError, UnicodeDecodeError) as exc:
-            out[ident] = {"unreadable": f"not JSON ({str(exc)[:60]})"}
+            answers.setdefault(ident, []).append({"unreadable": f"not JSON ({str(exc)[:60]})"})
             continue
         why = check_info(body)
         if why is None and (body["run"], body["service"], body["id"]) != ident:
             why = f"it names {body['run']}/{body['service']}/{body['id']}, its key says {'/'.join(ident)}"
-        out[ident] = {"unreadable": why} if why else body
-    return out
+        answers.setdefault(ident, []).append({"unreadable": why} if why else body)
+    return {ident: _one_answer(found) for ident, found in answers.items()}
+
+
+def _one_answer(found: list[Any]) -> Any:
+    """The info of one key from its replies: the one process's (a reply that came twice over two routes is
+    one), or an unreadable entry naming every process that answered when they differ."""
+    processes: dict[Any, Any] = {}
+    for body in found:
+        who = ("?", body["unreadable"]) if "unreadable" in body else (body["host"], body["pid"], body["started"])
+        processes.setdefault(who, body)
+    if len(processes) == 1:
+        return next(iter(processes.values()))
+    named = [
+        f"pid {b['pid']} on {b['host']}" if "pid" in b else f"one whose reply is {b['unreadable']}"
+        for b in processes.values()
+    ]
+    return {
+        "unreadable": f"{len(processes)} processes answer on its info key ({'; '.join(named)}): a duplicate or an impostor"
+    }
 
 
 def collect(session: zenoh.Session, run: str = "*", timeout_s: float = 1.0) -> list[dict[str, Any]]:

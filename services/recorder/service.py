@@ -36,11 +36,14 @@ def run(
 ) -> dict[str, Any]:
     """Record until ``stop`` is set; returns the final counts (received/written per topic, files)."""
     lower_priority(cfg.priority)
-    with Recording(cfg) as rec:
-        with node_mod.open_node(
-            bus_cfg, cfg.run, "recorder", cfg.ident, stop=stop, logger=log, info=lambda: _stats(rec, inbox)
-        ) as node:
-            inbox = node.inbox(keys.everything(cfg.run), maxsize=cfg.inbox_size, overflow="block")
+    # The duplicate check comes before the Recording, which opens its first file: a second recorder of this
+    # id is refused without leaving an empty <run>_000.mcap beside the first one's.
+    with node_mod.open_node(
+        bus_cfg, cfg.run, "recorder", cfg.ident, stop=stop, logger=log, info=lambda: _stats(rec, inbox), unique=False
+    ) as node:
+        bus.refuse_duplicate(node.session, cfg.run, "recorder", cfg.ident)
+        inbox = node.inbox(keys.everything(cfg.run), maxsize=cfg.inbox_size, overflow="block")
+        with Recording(cfg) as rec:
             flush_key = keys.recorder_flush(cfg.run, cfg.ident)
             flusher = Flusher(rec, inbox, lambda: _stats(rec, inbox), flush_key)
             rec.on_chunk_closed = flusher.on_chunk_closed

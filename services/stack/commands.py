@@ -58,7 +58,8 @@ def evaluate(cfg: EvalConfig, inv: Invocation) -> None:
         output_file(cfg.json_out, "--json")  # before the episodes, whose results it must keep
     need_embedded = cfg.embedded == "always"
     if cfg.embedded == "auto":
-        with bus.open_session(inv.bus) as session:
+        # Nobody at the endpoint is the usual answer here (it means: start the services embedded).
+        with bus.open_session(inv.bus, alone_ok=True) as session:
             need_embedded = not bus.alive(session, cfg.run, "sim", timeout_s=1.0)
     if need_embedded:
         output_dir(cfg.out)  # its logs and configs

@@ -174,6 +174,12 @@ class EvalConfig:
         check_ints(self, 0, "seed")
         if self.prompt_style is not None:
             _prompt_style(self)
+        if self.driver == "expert" and self.model is not None:
+            # Silently ignored, it would read as "the expert was evaluated with that encoder".
+            raise UserError(
+                f"--model {self.model}: the expert drives from the privileged state and uses no encoder; "
+                "--model names an embedded student's (use it with --driver student)"
+            )
         # What a student's checkpoint records fills the options left unset; one given must agree with it.
         from services.learner.facts import student_settings
 
@@ -187,6 +193,8 @@ class EvalConfig:
         given = {name: getattr(self, name) for name in unset}
         settled = student_settings(given, self.checkpoint if self.driver == "student" else None, flags)
         for name, default in unset.items():
+            if name == "model" and self.driver == "expert":
+                continue  # the expert has no encoder: its evaluation names none
             object.__setattr__(self, name, default if settled[name] is None else settled[name])
         check_choice("profile", self.profile, PROFILE_NAMES)
         _prompt_style(self)

@@ -71,6 +71,7 @@ def test_color_only_has_one_spelling(tmp_path):
         ["compare", "--models", "tiny-siglip,tiny-sigclip"],
         ["pipeline", "--model", "no-such-org/no-such-model", "--no-controls"],
         ["evaluate", "--driver", "pilot"],
+        ["evaluate", "--driver", "expert", "--model", "no-such-model"],  # once silently ignored, exit 0
     ],
 )
 def test_user_errors_are_one_line_exit_2(args, tmp_path):
@@ -175,3 +176,18 @@ def test_a_dagger_iteration_mixes_the_expert_into_the_students_drive_and_bad_val
     assert (shown["dagger_iterations"], shown["controls"], shown["out"]) == (2, False, "runs/dagger")
     res = CliRunner().invoke(app, ["dagger", "--dagger-iterations", "0", "--print-config"])
     assert res.exit_code == 2 and "must be >= 1 for vlnav dagger, got 0" in res.output
+
+
+def test_an_embedded_evaluation_does_not_warn_about_its_own_design(tmp_path) -> None:
+    """With nothing at the default endpoint, `vlnav evaluate` starts its services itself: that nobody answered
+    is its answer, not a warning (it said `no peer or router connected after 5 s` every time)."""
+    proc = subprocess.run(
+        vlnav_argv("evaluate", "--driver", "expert", "--expert-policy", "scripted", "--episodes", "1"),
+        capture_output=True,
+        text=True,
+        timeout=180,
+        cwd=tmp_path,
+        env={**os.environ, "MUJOCO_GL": "egl"},
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert "WARNING" not in proc.stderr and "no peer or router" not in proc.stderr, proc.stderr

@@ -67,3 +67,15 @@ def test_one_student_per_worker(endpoint: str, start_service) -> None:
     # A student of another actor name drives other workers: no clash.
     other = start_service(*args, "--id", "s3", "--actor", "student-b")
     _wait_alive(endpoint, "id3", "student", "s3", other)
+
+
+def test_a_refused_second_recorder_writes_nothing(endpoint: str, start_service, tmp_path) -> None:
+    start_service("router", "--listen", endpoint, "--run", "id4")
+    out = tmp_path / "rec"
+    first = start_service("record", "--run", "id4", "--id", "r0", "--out", str(out), "--connect", endpoint, *PEER)
+    _wait_alive(endpoint, "id4", "recorder", "r0", first)
+    before = sorted(p.name for p in out.iterdir())
+    line = _refused("record", "--run", "id4", "--id", "r0", "--out", str(out), "--connect", endpoint, *PEER)
+    assert "'r0' is already live in run 'id4'" in line, line
+    assert sorted(p.name for p in out.iterdir()) == before == ["id4_000.mcap"]  # no second, empty file
+    assert first.proc.poll() is None

@@ -138,6 +138,21 @@ def test_status_survives_every_odd_info_reply(endpoint: str, start_service) -> N
             table = vlnav("status", "--run", "odd", "--connect", endpoint).stdout
             assert "probe/p0: counter_0=0" in table and "zero=0" in table and "nested={a:[1,2,3]}" in table
             assert "probe/list: ! unreadable info reply: a JSON list" in table
+            # An impostor answering on the real service's own key, as the real one (another pid): both are
+            # named, the same in the table and in --json, whichever reply came last.
+            impostor = json.dumps({**json.loads(odd["liar"]), "pid": 424242}).encode()
+            key = "vlnav/odd/info/probe/p0"
+            declared.append(session.declare_queryable(key, lambda q: q.reply(key, impostor)))
+            for _ in range(3):
+                row = next(
+                    r
+                    for r in json.loads(vlnav("status", "--run", "odd", "--json", "--connect", endpoint).stdout)
+                    if r["id"] == "p0"
+                )
+                assert "pid" not in row and "2 processes answer on its info key" in row["health"], row
+                assert "pid 424242 on h" in row["health"] and f"pid {os.getpid()}" in row["health"], row
+                table = vlnav("status", "--run", "odd", "--connect", endpoint).stdout
+                assert "probe/p0: ! unreadable info reply: 2 processes answer on its info key" in table, table
         finally:
             real.close()
             for d in declared:

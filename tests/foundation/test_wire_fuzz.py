@@ -19,7 +19,7 @@ def _only_message_error(payload: bytes, expect=None) -> None:
     try:
         decode(payload, expect)
     except MessageError as exc:
-        assert str(exc)  # the message says what was wrong
+        assert str(exc).rsplit(": ", 1)[-1].strip(), str(exc)  # the message says what was wrong, after its colon
 
 
 @FUZZ
@@ -103,3 +103,14 @@ def test_zero_size_arrays_encode_and_an_empty_batch_is_refused_clearly() -> None
     act.env_ids, act.actions = np.zeros(0, np.int64), np.zeros((0, 2), np.float32)
     with pytest.raises(MessageError, match="1..4096 rows"):
         decode(act.encode())
+
+
+@pytest.mark.parametrize(
+    ("payload", "reason"),
+    [(b"\x91" * 200_000, "nested deeper than msgpack's limit"), (b"\xc1", "a byte that starts no msgpack value")],
+    ids=["200000 deep", "reserved byte"],
+)
+def test_errors_msgpack_gives_no_words_for_still_say_why(payload: bytes, reason: str) -> None:
+    with pytest.raises(MessageError) as caught:
+        decode(payload)
+    assert str(caught.value) == f"not msgpack: {reason}"
