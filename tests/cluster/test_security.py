@@ -44,6 +44,15 @@ def services_seen(done: subprocess.CompletedProcess) -> list[str]:
     return sorted(f"{r['service']}/{r['id']}" for r in json.loads(done.stdout))
 
 
+def _password_router(tmp_path: Path, server, creds: Path) -> tuple[str, str, Path]:
+    """A free tls/ endpoint, its port, and the config of a router listening there with ``creds``."""
+    endpoint = bus.free_tcp_endpoint().replace("tcp/", "tls/")
+    rsec = security.Security(
+        str(server.ca_certificate), str(server.certificate), str(server.private_key), credentials_file=str(creds)
+    )
+    return endpoint, endpoint.rsplit(":", 1)[1], security.write_config(tmp_path / "router.json5", rsec, "router")
+
+
 class Router:
     def __init__(self, config: Path, endpoint: str, run: str, log: Path) -> None:
         self.log = log.open("w")
@@ -114,12 +123,7 @@ def test_bad_settings_are_refused_with_the_value():
 
 def test_tls_with_password_between_real_processes(pki, tmp_path):
     d, server, _client, other, creds = pki
-    endpoint = bus.free_tcp_endpoint().replace("tcp/", "tls/")
-    port = endpoint.rsplit(":", 1)[1]
-    rsec = security.Security(
-        str(server.ca_certificate), str(server.certificate), str(server.private_key), credentials_file=str(creds)
-    )
-    rconf = security.write_config(tmp_path / "router.json5", rsec, "router")
+    endpoint, port, rconf = _password_router(tmp_path, server, creds)
     good = security.write_config(
         tmp_path / "good.json5",
         security.Security(str(server.ca_certificate), user="alice", password="correct horse"),
@@ -277,12 +281,7 @@ def test_refused_clients_back_off_and_the_router_log_stays_bounded(pki, tmp_path
     """Five refused client starts (wrong password), each retrying for 8 s: the client backs off (7 tries
     each, where a fixed 0.25 s pause made 32) and the router logs each reason's first lines only."""
     d, server, _client, _other, creds = pki
-    endpoint = bus.free_tcp_endpoint().replace("tcp/", "tls/")
-    port = endpoint.rsplit(":", 1)[1]
-    rsec = security.Security(
-        str(server.ca_certificate), str(server.certificate), str(server.private_key), credentials_file=str(creds)
-    )
-    rconf = security.write_config(tmp_path / "router.json5", rsec, "router")
+    endpoint, port, rconf = _password_router(tmp_path, server, creds)
     good = security.write_config(
         tmp_path / "good.json5", security.Security(str(server.ca_certificate), user="bob", password="battery"), "client"
     )

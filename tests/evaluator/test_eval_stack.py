@@ -8,6 +8,7 @@ import os
 import subprocess
 
 import pytest
+from vlnav_testing import vlnav
 
 from common.cli import save_config
 from services.expert.config import ExpertEvalConfig
@@ -181,13 +182,7 @@ def test_a_dagger_iteration_mixes_the_expert_into_the_students_drive_and_bad_val
 def test_an_embedded_evaluation_does_not_warn_about_its_own_design(tmp_path) -> None:
     """With nothing at the default endpoint, `vlnav evaluate` starts its services itself: that nobody answered
     is its answer, not a warning (it said `no peer or router connected after 5 s` every time)."""
-    proc = subprocess.run(
-        vlnav_argv("evaluate", "--driver", "expert", "--expert-policy", "scripted", "--episodes", "1"),
-        capture_output=True,
-        text=True,
-        timeout=180,
-        cwd=tmp_path,
-        env={**os.environ, "MUJOCO_GL": "egl"},
-    )
+    args = ("evaluate", "--driver", "expert", "--expert-policy", "scripted", "--episodes", "1")
+    proc = vlnav(*args, "--out", str(tmp_path / "ev"), check=False, timeout=180, env={"MUJOCO_GL": "egl"})
     assert proc.returncode == 0, proc.stderr
     assert "WARNING" not in proc.stderr and "no peer or router" not in proc.stderr, proc.stderr
