@@ -8,9 +8,9 @@ the same with 'no sphere' as an answer, and the nearest sphere's side.
 
 Beside them, the side metrics (``side_metrics``, docs/encoder.md "Side metrics"), which a model that loses
 the side cannot pass by averaging: the minimum text distance between instructions that differ only in the side
-word, the image embedding's mirror difference against its spread, a linear side probe per colour, and the
-spatial probe at the robot's camera height with its 95 % interval. ``side_metrics`` takes any ``ImageText``,
-so the pretraining command prints the same figures in a model card.
+word, the image embedding's mirror difference against its spread and a linear side probe per colour.
+``side_metrics`` takes any ``ImageText``. The spatial probe at the robot's camera height, with its 95 %
+interval, is `vlnav probe spatial`'s (services/stack/probe.py: it is an experiment on the joint embedding).
 """
 
 from __future__ import annotations
@@ -35,9 +35,6 @@ TEXT_PROFILES = ("paper", "reference")
 SIDE_PAIRS = (("left", "right"), ("left", "ahead"), ("right", "ahead"))
 ENV_FRAMES = 200
 """Frames of the task's own episodes (VecEnv) for the mirror difference on env frames."""
-SPATIAL_CONFIGS = 300
-"""Configurations of each spatial probe setting: at 300 the kept sim-siglip's 95 % intervals exclude 0 (at 45
-they spanned about +-30 points)."""
 PROBE_FOLDS = 5
 PROBE_L2 = 1e-2
 
@@ -112,14 +109,13 @@ def side_metrics(
     held: Corpus,
     seed: int,
     env_frames: int = ENV_FRAMES,
-    spatial_configs: int = SPATIAL_CONFIGS,
     resize_to: int | None = None,
 ) -> dict[str, Any]:
-    """Every side metric of docs/encoder.md "Side metrics" for one model's features, on held-out frames.
+    """The side metrics of docs/encoder.md "Side metrics" for one model's features, on held-out frames.
 
     ``features.image`` takes frames at the held-out frames' size; frames rendered at the task's size (env
-    frames, the spatial probe) are resized to ``resize_to`` first when it is given (the model's input, as the
-    encoder service resizes)."""
+    frames) are resized to ``resize_to`` first when it is given (the model's input, as the encoder service
+    resizes)."""
     from services.encoder.corpus import resize
 
     def image_any(frames: np.ndarray) -> np.ndarray:
@@ -133,8 +129,6 @@ def side_metrics(
     }
     if env_frames > 0:
         out["mirror_env"] = mirror_difference(image_any, env_images(env_frames, seed), seed)
-    if spatial_configs >= 2:
-        out["spatial_probe"] = spatial_probe(ImageText(image_any, features.text), spatial_configs, seed)
     return out
 
 
@@ -307,26 +301,6 @@ def env_images(n: int, seed: int) -> np.ndarray:
     return np.stack(out)
 
 
-def spatial_probe(features: ImageText, n_configs: int, seed: int) -> dict[str, Any]:
-    """The spatial probe (services/stack/probe.py) in both settings on the joint embedding L2(L2 v + L2 u)."""
-    from services.stack import probe
-
-    class Joint:
-        def encode(self, images: np.ndarray, texts: list[str]) -> np.ndarray:
-            v = features.image(images)
-            u = features.text(list(texts))
-            j = v / np.linalg.norm(v, axis=1, keepdims=True) + u / np.linalg.norm(u, axis=1, keepdims=True)
-            return j / np.linalg.norm(j, axis=1, keepdims=True)
-
-    task = get_profile("paper")
-    out = {}
-    for setting in probe.settings(task):
-        res = probe.measure(Joint(), task, n_configs, seed, setting)
-        res.pop("images")
-        out[setting.name] = res
-    return out
-
-
 def format_side_metrics(m: dict[str, Any]) -> str:
     """The side metrics as a markdown section (the retrieval command prints it; a model card holds it)."""
 
@@ -374,8 +348,4 @@ def format_side_metrics(m: dict[str, Any]) -> str:
     ]
     for colour, r in sp["per_colour"].items():
         lines.append(f"| {colour} | {pct(r['accuracy'])} | {pct(r['majority_baseline'])} | {r['frames']} |")
-    if "spatial_probe" in m:
-        from services.stack.probe import settings_markdown
-
-        lines += ["", "Spatial probe (joint embedding):", "", *settings_markdown(m["spatial_probe"]).splitlines()[2:]]
     return "\n".join(lines)

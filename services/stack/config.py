@@ -461,8 +461,9 @@ class ProbeConfig:
     model: str = "tiny-siglip"
     """Encoder (tiny-siglip, tiny-clip, tiny-vilt or a hub id)."""
 
-    configs: int = 45
-    """Reference images (each with a same- and a different-cell partner); at least 2."""
+    configs: int = 300
+    """Reference images (each with a same- and a different-cell partner); at least 2. At 300 the kept
+    sim-siglip's 95 % intervals exclude 0 in both settings; at the former 45 they spanned about +-30 points."""
 
     seed: int = 0
     """Seed of the sphere colours and placements."""
