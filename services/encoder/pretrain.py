@@ -39,6 +39,14 @@ from common.errors import RuntimeFailure, UserError
 from services.encoder import captions as cap
 from services.encoder import tiny
 from services.encoder.corpus import SIDES, Corpus, CorpusSpec, corpus_dir, describe, load_or_render
+from services.encoder.side_metrics import (
+    ENV_FRAMES,
+    check_gates,
+    format_gates,
+    format_side_metrics,
+    gates_line,
+    side_metrics,
+)
 
 log = logging.getLogger(__name__)
 
@@ -218,6 +226,8 @@ class Result:
     seconds: float
     metrics: dict[str, Any]
     sha256: str
+    gates: list[dict[str, Any]] = field(default_factory=list)
+    """services.encoder.side_metrics.check_gates: what it met of what a default model must meet."""
 
 
 def pretrain(
@@ -313,10 +323,14 @@ def pretrain(
             )
     t_fit = time.monotonic() - t_train
     model.eval()
-    metrics = evaluate(
-        ImageText.of_model(model, processor), held, cfg.captions, include_examples=False, images_are_model_size=True
-    )
+    features = ImageText.of_model(model, processor)
+    metrics = evaluate(features, held, cfg.captions, include_examples=False, images_are_model_size=True)
     progress(f"held-out: {format_metrics(metrics)}")
+    # The worst-case side figures and the gates (a few frames of the task's own episodes, at most as many as the
+    # held-out frames, for the mirror difference on what a policy sees).
+    side = side_metrics(features, held, cfg.seed, env_frames=min(ENV_FRAMES, len(held)), resize_to=cfg.image_size)
+    gates = check_gates(metrics, side)
+    progress(gates_line(gates))
     seconds = time.monotonic() - t_start
     load = os.getloadavg()[1] if hasattr(os, "getloadavg") else None
     info = {
@@ -339,10 +353,12 @@ def pretrain(
             "host_cpus": os.cpu_count(),
         },
         "metrics": metrics,
+        "side_metrics": side,
+        "gates": gates,
         "torch": torch.__version__,
     }
     sha = write_output(cfg, model, processor, info, curve)
-    return Result(cfg.out, params, seconds, metrics, sha)
+    return Result(cfg.out, params, seconds, metrics, sha, gates)
 
 
 def _jsonable(value: Any) -> Any:
@@ -515,6 +531,13 @@ def _plot(path: Path, curve: list[tuple[int, float, float, float]]) -> None:
     fig.savefig(path, dpi=90)
 
 
+def _side_sections(info: dict[str, Any]) -> str:
+    """The card's side metrics and gates (docs/encoder.md), where the run measured them."""
+    if "side_metrics" not in info:
+        return ""
+    return f"{format_side_metrics(info['side_metrics'])}\n\n{format_gates(info['gates'])}\n\n"
+
+
 def model_card(name: str, info: dict[str, Any]) -> str:
     c, m, corpus = info["config"], info["metrics"], info["corpus"]
 
@@ -561,7 +584,7 @@ is **not** Google's SigLIP: it was trained from random weights by `vlnav encoder
 Queries: {"; ".join(f"`{q}`" for q in m["queries"]["colour"])}; `{m["queries"]["none"]}`;
 {"; ".join(f"`{q}`" for q in m["queries"]["side"])} (with the nearest sphere's colour).
 
-## Reproduce
+{_side_sections(info)}## Reproduce
 
 ```
 vlnav encoder pretrain --out DIR --captions {c["captions"]} --image-size {c["image_size"]} --patch-size {c["patch_size"]} \\

@@ -18,12 +18,14 @@ def encoder_pretrain(cfg: PretrainConfig, inv: Invocation) -> None:
     """Pretrain a SigLIP on frames of the MuJoCo arena (CPU, seeded, deterministic) into a save_pretrained
     directory with a model card; use it as --model DIR."""
     from services.encoder.pretrain import format_metrics, pretrain
+    from services.encoder.side_metrics import gates_line
 
     result = pretrain(cfg, echo=lambda line: typer.echo(line, err=True), stop=inv.stop)
     typer.echo(
         f"wrote {result.out} ({result.params:,} parameters, {result.seconds / 60:.1f} min, model.safetensors sha256 "
         f"{result.sha256}); held-out: {format_metrics(result.metrics)}"
     )
+    typer.echo(gates_line(result.gates))
 
 
 @dataclass(frozen=True)

@@ -6,37 +6,25 @@ resize, its towers), so the figures are what the service's embeddings hold. The 
 pretrained model's card (services/encoder/pretrain.py ``evaluate``): the colour of the nearest sphere in view,
 the same with 'no sphere' as an answer, and the nearest sphere's side.
 
-Beside them, the side metrics (``side_metrics``, docs/encoder.md "Side metrics"), which a model that loses
-the side cannot pass by averaging: the minimum text distance between instructions that differ only in the side
-word, the image embedding's mirror difference against its spread and a linear side probe per colour.
-``side_metrics`` takes any ``ImageText``. The spatial probe at the robot's camera height, with its 95 %
-interval, is `vlnav probe spatial`'s (services/stack/probe.py: it is an experiment on the joint embedding).
+Beside them, the side metrics and the gates a model must pass before it is made the default
+(services/encoder/side_metrics.py, docs/encoder.md "Side metrics").
 """
 
 from __future__ import annotations
 
-import itertools
 import json
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from common.errors import UserError
-from common.task import DIRECTIONS, get_profile, instruction
+from common.task import get_profile
 from services.encoder.backends import ModelUnavailableError, load_encoder
-from services.encoder.captions import CAPTION_MODES, MIN_PIXELS, Caption
-from services.encoder.corpus import SIDES, Corpus, CorpusSpec, render
+from services.encoder.captions import CAPTION_MODES
+from services.encoder.corpus import CorpusSpec, render
 from services.encoder.pretrain import MARKER_FILE, ImageText, evaluate, format_metrics
-
-TEXT_PROFILES = ("paper", "reference")
-"""Task profiles whose instruction templates the text distance reads (their spatial prompt style)."""
-SIDE_PAIRS = (("left", "right"), ("left", "ahead"), ("right", "ahead"))
-ENV_FRAMES = 200
-"""Frames of the task's own episodes (VecEnv) for the mirror difference on env frames."""
-PROBE_FOLDS = 5
-PROBE_L2 = 1e-2
+from services.encoder.side_metrics import check_gates, format_gates, format_side_metrics, side_metrics
 
 
 def caption_mode(path: str | None) -> str:
@@ -73,6 +61,7 @@ def measure(model: str, frames: int, seed: int, captions: str = "auto") -> dict[
     )
     metrics = evaluate(features, held, mode)
     side = side_metrics(features, held, seed)
+    gates = check_gates(metrics, side)
     return {
         "model": model,
         "description": image_enc.description,
@@ -85,6 +74,7 @@ def measure(model: str, frames: int, seed: int, captions: str = "auto") -> dict[
         "profiles": list(corpus.profiles),
         **metrics,
         "side_metrics": side,
+        "gates": gates,
     }
 
 
@@ -97,255 +87,6 @@ def run(model: str, frames: int, seed: int, captions: str = "auto", out: Path | 
     tiny = " (TINY: random weights)" if result["is_tiny"] else ""
     return (
         f"{result['description']}{tiny}, {result['captions']} queries, {frames} frames (seed {seed}, profiles "
-        f"{', '.join(result['profiles'])}): {format_metrics(result)}\n\n{format_side_metrics(result['side_metrics'])}"
+        f"{', '.join(result['profiles'])}): {format_metrics(result)}\n\n{format_side_metrics(result['side_metrics'])}\n\n"
+        f"{format_gates(result['gates'])}"
     )
-
-
-# --- side metrics --------------------------------------------------------------------------------------------
-
-
-def side_metrics(
-    features: ImageText,
-    held: Corpus,
-    seed: int,
-    env_frames: int = ENV_FRAMES,
-    resize_to: int | None = None,
-) -> dict[str, Any]:
-    """The side metrics of docs/encoder.md "Side metrics" for one model's features, on held-out frames.
-
-    ``features.image`` takes frames at the held-out frames' size; frames rendered at the task's size (env
-    frames) are resized to ``resize_to`` first when it is given (the model's input, as the encoder service
-    resizes)."""
-    from services.encoder.corpus import resize
-
-    def image_any(frames: np.ndarray) -> np.ndarray:
-        return features.image(resize(frames, resize_to) if resize_to else frames)
-
-    img = features.image(held.images)
-    out: dict[str, Any] = {
-        "text_side_distance": text_side_distance(features.text),
-        "mirror": mirror_difference(features.image, held.images, seed),
-        "side_probe": side_probe(img, held, seed),
-    }
-    if env_frames > 0:
-        out["mirror_env"] = mirror_difference(image_any, env_images(env_frames, seed), seed)
-    return out
-
-
-def side_instructions() -> dict[str, Callable[[str, str], str]]:
-    """Each distinct instruction template of the task profiles (spatial prompt style), by the profiles that use
-    it, and the side captions the side retrieval asks with."""
-    by_text: dict[str, list[str]] = {}
-    for name in TEXT_PROFILES:
-        task = get_profile(name).with_overrides(prompt_style="spatial")
-        by_text.setdefault(instruction(task, task.sphere_names[0], "left"), []).append(name)
-    out: dict[str, Callable[[str, str], str]] = {}
-    for names in by_text.values():
-        task = get_profile(names[0]).with_overrides(prompt_style="spatial")
-        out[f"{'+'.join(names)} instruction"] = lambda c, d, t=task: instruction(t, c, d)
-    colours = get_profile("paper").sphere_names
-    out["side caption"] = lambda c, d: Caption("side", colours.index(c), SIDES.index(d)).text(colours)
-    return out
-
-
-def text_side_distance(text: Callable[[list[str]], np.ndarray]) -> dict[str, Any]:
-    """Minimum (and mean) cosine distance between texts that differ only in the side word, per pair kind, over
-    every colour and template; the worst case named. The colour pairs of one side beside it."""
-    colours = get_profile("paper").sphere_names
-    templates = side_instructions()
-    strings = {(t, c, d): f(c, d) for t, f in templates.items() for c in colours for d in DIRECTIONS}
-    keys = list(strings)
-    rows = text([strings[k] for k in keys])
-    rows = rows / np.linalg.norm(rows, axis=1, keepdims=True)
-    emb = dict(zip(keys, rows, strict=True))
-    pairs: dict[str, Any] = {}
-    for a, b in SIDE_PAIRS:
-        dist = {(t, c): 1.0 - float(emb[(t, c, a)] @ emb[(t, c, b)]) for t in templates for c in colours}
-        (wt, wc), worst = min(dist.items(), key=lambda kv: kv[1])
-        pairs[f"{a}-{b}"] = {
-            "min": worst,
-            "mean": float(np.mean(list(dist.values()))),
-            "worst": {"template": wt, "colour": wc, "texts": [strings[(wt, wc, a)], strings[(wt, wc, b)]]},
-            "by_template": {t: min(v for (tt, _), v in dist.items() if tt == t) for t in templates},
-        }
-    colour_d = {
-        (t, d, a, b): 1.0 - float(emb[(t, a, d)] @ emb[(t, b, d)])
-        for t in templates
-        for d in DIRECTIONS
-        for a, b in itertools.combinations(colours, 2)
-    }
-    worst_kind = min(pairs, key=lambda k: pairs[k]["min"])
-    return {
-        "pairs": pairs,
-        "min": pairs[worst_kind]["min"],
-        "worst_pair": worst_kind,
-        "colour_min": min(colour_d.values()),
-        "colour_mean": float(np.mean(list(colour_d.values()))),
-        "templates": list(templates),
-        "colours": list(colours),
-    }
-
-
-def mirror_difference(image: Callable[[np.ndarray], np.ndarray], frames: np.ndarray, seed: int) -> dict[str, Any]:
-    """|v(x) - v(flip x)| of the L2-normalised image embedding (mean, 95th percentile, worst), beside the spread
-    of the embedding (mean |v(x_i) - v(x_j)| over a fixed random pairing of distinct frames), so the figure reads
-    relative to how far apart frames are anyway."""
-    v = image(frames)
-    w = image(np.ascontiguousarray(frames[:, :, ::-1]))
-    d = np.linalg.norm(v - w, axis=1)
-    n = len(frames)
-    perm = np.random.default_rng([seed, 0x111]).permutation(n)
-    other = np.where(perm == np.arange(n), (perm + 1) % n, perm)
-    spread = float(np.linalg.norm(v - v[other], axis=1).mean()) if n > 1 else 0.0
-    return {
-        "mean": float(d.mean()),
-        "p95": float(np.percentile(d, 95)),
-        "worst": float(d.max()),
-        "worst_frame": int(d.argmax()),
-        "spread": spread,
-        "relative": float(d.mean() / spread) if spread > 0 else None,
-        "frames": n,
-    }
-
-
-def angle_sides(bearing_deg: np.ndarray, threshold_deg: float | None = None) -> np.ndarray:
-    """Side index (SIDES order) of each bearing by the angle the image shows (the paper's rule, +-15 deg)."""
-    t = get_profile("paper").direction_threshold if threshold_deg is None else threshold_deg
-    return np.where(bearing_deg > t, SIDES.index("left"), np.where(bearing_deg < -t, SIDES.index("right"), 1))
-
-
-def side_probe(emb: np.ndarray, held: Corpus, seed: int, labels: np.ndarray | None = None) -> dict[str, Any]:
-    """A linear (multinomial logistic) probe of each sphere's side on the image embedding, per colour.
-
-    Rows: the held-out frames where that sphere is in view (MIN_PIXELS); label: its side by the angle the image
-    shows (``angle_sides``), or ``labels`` [N, K] when given (tests: random labels). Accuracy is
-    PROBE_FOLDS-fold cross-validated with a fixed permutation of the seed; the baseline is the training folds'
-    most common side, scored the same way."""
-    sides = angle_sides(held.bearing_deg) if labels is None else labels
-    per: dict[str, Any] = {}
-    for k, colour in enumerate(held.colours):
-        rows = np.flatnonzero(held.pixels[:, k] >= MIN_PIXELS)
-        if len(rows) < 2 * PROBE_FOLDS:
-            per[colour] = {"accuracy": None, "majority_baseline": None, "frames": int(len(rows))}
-            continue
-        x, y = emb[rows].astype(np.float64), sides[rows, k].astype(np.int64)
-        folds = np.array_split(np.random.default_rng([seed, 0x9B0B, k]).permutation(len(rows)), PROBE_FOLDS)
-        ok = base = 0
-        for f in folds:
-            train = np.setdiff1d(np.arange(len(rows)), f)
-            pred = _logistic_fit_predict(x[train], y[train], x[f], len(SIDES))
-            ok += int((pred == y[f]).sum())
-            base += int((y[f] == np.bincount(y[train], minlength=len(SIDES)).argmax()).sum())
-        per[colour] = {
-            "accuracy": ok / len(rows),
-            "majority_baseline": base / len(rows),
-            "frames": int(len(rows)),
-            "side_counts": np.bincount(y, minlength=len(SIDES)).tolist(),
-        }
-    scored = {c: v for c, v in per.items() if v["accuracy"] is not None}
-    worst = min(scored, key=lambda c: scored[c]["accuracy"]) if scored else None
-    return {
-        "per_colour": per,
-        "min": scored[worst]["accuracy"] if worst else None,
-        "worst_colour": worst,
-        "mean": float(np.mean([v["accuracy"] for v in scored.values()])) if scored else None,
-        "majority_baseline_mean": float(np.mean([v["majority_baseline"] for v in scored.values()])) if scored else None,
-        "folds": PROBE_FOLDS,
-        "l2": PROBE_L2,
-        "labels": "angle" if labels is None else "given",
-    }
-
-
-def _logistic_fit_predict(x: np.ndarray, y: np.ndarray, x_test: np.ndarray, classes: int) -> np.ndarray:
-    """Multinomial logistic regression on standardised features (L2 PROBE_L2), full-batch L-BFGS in float64."""
-    import torch
-
-    mu, sd = x.mean(axis=0), x.std(axis=0) + 1e-8
-    xt = torch.from_numpy((x - mu) / sd)
-    yt = torch.from_numpy(y)
-    w = torch.zeros(x.shape[1], classes, dtype=torch.float64, requires_grad=True)
-    b = torch.zeros(classes, dtype=torch.float64, requires_grad=True)
-    opt = torch.optim.LBFGS([w, b], lr=1.0, max_iter=200, line_search_fn="strong_wolfe")
-
-    def closure() -> Any:
-        opt.zero_grad()
-        loss = torch.nn.functional.cross_entropy(xt @ w + b, yt) + PROBE_L2 * (w * w).sum()
-        loss.backward()
-        return loss
-
-    opt.step(closure)
-    with torch.no_grad():
-        return (torch.from_numpy((x_test - mu) / sd) @ w + b).argmax(dim=1).numpy()
-
-
-def env_images(n: int, seed: int) -> np.ndarray:
-    """n ego-camera frames of the task's own episodes (VecEnv of each profile in turn): an episode's start,
-    then a number of steps of one random wheel command, so the frames are what a policy sees."""
-    from common.env import VecEnv
-
-    rng = np.random.default_rng([seed, 0xE17])
-    out = []
-    envs = [VecEnv(get_profile(p), 1) for p in TEXT_PROFILES]
-    try:
-        for i in range(n):
-            env = envs[i % len(envs)]
-            env.reset(0, seed, i)
-            action = rng.uniform(-1.0, 1.0, size=(1, 2))
-            for _ in range(int(rng.integers(0, 40))):
-                if env.step(action).done[0]:
-                    break
-            out.append(env.render_ego(0).copy())
-    finally:
-        for env in envs:
-            env.close()
-    return np.stack(out)
-
-
-def format_side_metrics(m: dict[str, Any]) -> str:
-    """The side metrics as a markdown section (the retrieval command prints it; a model card holds it)."""
-
-    def pct(v: float | None) -> str:
-        return "n/a" if v is None else f"{100 * v:.1f} %"
-
-    t = m["text_side_distance"]
-    lines = [
-        "## Side metrics",
-        "",
-        "Text: cosine distance between instructions that differ only in the side word, the minimum over every "
-        f"colour and template ({', '.join(t['templates'])}).",
-        "",
-        "| pair | minimum | worst case | mean |",
-        "|---|---|---|---|",
-    ]
-    for kind, p in t["pairs"].items():
-        w = p["worst"]
-        lines.append(f"| {kind} | {p['min']:.6f} | {w['colour']}, {w['template']} | {p['mean']:.4f} |")
-    lines += [
-        "",
-        f"Smallest: {t['worst_pair']} {t['min']:.6f}; texts that differ only in the colour: minimum "
-        f"{t['colour_min']:.4f}, mean {t['colour_mean']:.4f}.",
-        "",
-        "| image mirror difference \\|v(x) - v(flip x)\\| | mean | 95th percentile | worst | spread | mean / spread | frames |",
-        "|---|---|---|---|---|---|---|",
-    ]
-    for name, key in (("held-out frames", "mirror"), ("env frames", "mirror_env")):
-        if key in m:
-            r = m[key]
-            rel = "n/a" if r["relative"] is None else f"{r['relative']:.3f}"
-            lines.append(
-                f"| {name} | {r['mean']:.4f} | {r['p95']:.4f} | {r['worst']:.4f} | {r['spread']:.4f} | {rel} | "
-                f"{r['frames']} |"
-            )
-    sp = m["side_probe"]
-    lines += [
-        "",
-        f"Linear side probe on the image embedding (side by the angle the image shows, +-15 deg; "
-        f"{sp['folds']}-fold cross-validated): minimum {pct(sp['min'])} ({sp['worst_colour']}), mean "
-        f"{pct(sp['mean'])}, always the training folds' most common side {pct(sp['majority_baseline_mean'])}.",
-        "",
-        "| colour | accuracy | most common side | frames |",
-        "|---|---|---|---|",
-    ]
-    for colour, r in sp["per_colour"].items():
-        lines.append(f"| {colour} | {pct(r['accuracy'])} | {pct(r['majority_baseline'])} | {r['frames']} |")
-    return "\n".join(lines)

@@ -48,6 +48,10 @@ def test_a_short_pretraining_writes_a_loadable_checkpoint_that_embeds_a_frame(tw
     card = (out / "README.md").read_text()
     assert "pretrained by vlnav" in card and f"{info['parameters']:,} parameters" in card
     assert "nearest sphere in view" in card
+    # Its side metrics and gates: a 3-step model meets none of the gates, and says so (it is saved all the same).
+    assert "## Side metrics" in card and "## Gates" in card and "not fit to be made the default" in card
+    assert len(info["gates"]) == 5 and not any(g["met"] for g in info["gates"])
+    assert info["side_metrics"]["text_side_distance"]["pairs"]["left-right"]["min"] >= 0
     enc = load_encoder(str(out), kind="joint")
     assert enc.family == "siglip" and not enc.is_tiny and enc.image_size_px == 64
     frame = EgoCamera(get_profile("paper")).render(-1.0, 0.0, 0.0)[0][None]

@@ -1,4 +1,4 @@
-"""The side metrics (services/encoder/retrieval.py, services/stack/probe.py) can fail: each is fed a stand-in
+"""The side metrics (services/encoder/side_metrics.py, services/stack/probe.py) can fail: each is fed a stand-in
 model that lacks the property it measures and one that has it, and must tell them apart. The stand-ins are
 plain functions of the input, so what each metric reads is visible in the test."""
 
@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from common.task import get_profile
-from services.encoder import retrieval
+from services.encoder import side_metrics
 from services.stack import probe
 
 
@@ -33,12 +33,12 @@ COLOURS = set(get_profile("paper").sphere_names)
 
 
 def test_the_text_distance_is_zero_where_the_tower_cannot_hear_the_side() -> None:
-    deaf = retrieval.text_side_distance(_text_vectors(COLOURS | {"ahead", "straight"}))
+    deaf = side_metrics.text_side_distance(_text_vectors(COLOURS | {"ahead", "straight"}))
     assert deaf["pairs"]["left-right"]["min"] == pytest.approx(0.0, abs=1e-6)
     assert deaf["worst_pair"] == "left-right" and deaf["min"] == pytest.approx(0.0, abs=1e-6)
     # The mean over the three pairs, the old figure, hides it: left-ahead and right-ahead stay apart.
     assert deaf["pairs"]["left-ahead"]["min"] > 0.1
-    hearing = retrieval.text_side_distance(_text_vectors(COLOURS | {"left", "right", "ahead", "straight"}))
+    hearing = side_metrics.text_side_distance(_text_vectors(COLOURS | {"left", "right", "ahead", "straight"}))
     assert hearing["min"] > 0.1, hearing["pairs"]
 
 
@@ -60,8 +60,8 @@ def test_the_mirror_difference_reads_zero_for_a_mirror_blind_embedding() -> None
     rng = np.random.default_rng(0)
     frames = rng.integers(0, 256, (24, 16, 16, 3), dtype=np.uint8)
     frames[:12, :, :8] = 255  # a bright left half on some frames
-    blind = retrieval.mirror_difference(_image_features(True), frames, seed=0)
-    seeing = retrieval.mirror_difference(_image_features(False), frames, seed=0)
+    blind = side_metrics.mirror_difference(_image_features(True), frames, seed=0)
+    seeing = side_metrics.mirror_difference(_image_features(False), frames, seed=0)
     assert blind["mean"] == pytest.approx(0.0, abs=1e-6) and blind["spread"] > 0
     assert seeing["mean"] > 0.05 and seeing["relative"] > 0.1, seeing
 
@@ -77,7 +77,7 @@ def test_the_side_probe_finds_a_side_that_is_there_and_not_one_that_is_not() -> 
     )
     noise = rng.standard_normal((n, 8))
     there = np.concatenate([np.eye(3)[sides[:, 0]] * 3.0, noise], axis=1)  # colour 0's side is in the embedding
-    found = retrieval.side_probe(there, held, seed=0, labels=sides)
+    found = side_metrics.side_probe(there, held, seed=0, labels=sides)
     assert found["per_colour"][held.colours[0]]["accuracy"] > 0.95
     # The others' sides are not in it: their probes stay near chance, and the minimum (not the mean) says so.
     assert found["min"] < 0.6 and found["worst_colour"] != held.colours[0]
@@ -102,3 +102,28 @@ def test_the_robot_setting_puts_the_camera_at_the_ego_height_and_the_sphere_in_i
     for cell in (probe.GRID, probe.GRID + 1, probe.GRID + 2):
         p = probe.place(task, cell, rng, robot)
         assert int(p.u_px // cell_px) == cell % probe.GRID and p.xyz_m[2] == pytest.approx(task.sphere_radius_m)
+
+
+def _figures(cos_lr: float, mirror: float, side: float, probe_min: float, colour: float):
+    metrics = {"side": side, "colour": colour}
+    sides = {
+        "text_side_distance": {"pairs": {"left-right": {"min": 1.0 - cos_lr}}},
+        "mirror": {"mean": mirror},
+        "side_probe": {"min": probe_min},
+    }
+    return metrics, sides
+
+
+def test_the_gates_pass_a_model_that_meets_each_and_name_what_another_misses() -> None:
+    good = side_metrics.check_gates(*_figures(0.5, 0.3, 0.92, 0.96, 0.93))
+    assert side_metrics.gates_met(good) and "all 5 met" in side_metrics.gates_line(good)
+    # The kept sim-siglip's figures (docs/encoder.md): it meets only the colour gate.
+    kept = side_metrics.check_gates(*_figures(0.999999, 0.040, 0.422, 0.783, 0.934))
+    assert [g["met"] for g in kept] == [False, False, False, False, True]
+    assert "1 of 5 met" in side_metrics.gates_line(
+        kept
+    ) and "not fit to be made the default" in side_metrics.gates_line(kept)
+    # A figure that could not be measured is not met.
+    unmeasured = side_metrics.check_gates(*_figures(0.5, 0.3, 0.92, None, 0.93))
+    assert not side_metrics.gates_met(unmeasured)
+    assert "| side probe, the smallest over colours | n/a | >= 0.95 | **no** |" in side_metrics.format_gates(unmeasured)
