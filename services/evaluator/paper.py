@@ -215,6 +215,25 @@ BC_RETURN_RANGE_PAPER = (-13.0, -8.0)
 TASK_PAPER_TEXT = "success within 0.1 m of the target, at most 1000 timesteps"
 TASK_CODE = "success within 0.3 m (3-D, root to sphere centre), 600 policy steps at 30 Hz (reference-code.md)"
 
+
+def anchor_note(profile: str) -> str:
+    """Which of our profiles the paper's student figures are an anchor for. The authors' code, which produced
+    them, recomputed the instruction every frame and counted success at 0.3 m (our `reference` profile); the
+    paper's text fixes the instruction per episode at 0.1 m (our `paper` profile), which the authors never ran."""
+    if profile == "reference":
+        return (
+            "The paper's student figures (BC on SigLIP 74.0 %) were measured as the authors' code ran: the "
+            "instruction recomputed every frame, success at 0.3 m. This run's `reference` profile is that task, "
+            "so they are its anchor."
+        )
+    return (
+        f"The paper's student figures (BC on SigLIP 74.0 %) were measured as the authors' code ran (the "
+        f"instruction recomputed every frame, success at 0.3 m: our `reference` profile), not on the task of the "
+        f"paper's text that profile `{profile}` runs: they are no anchor for this run's students; compare them "
+        "with a `--profile reference` run."
+    )
+
+
 #: Colour-only prompts: the paper gives no number, only "significantly lower performance"
 #: (Sec. Discussion, prompt design paragraph).
 COLOR_ONLY_PAPER = "no number printed: 'yielded significantly lower performance' (Sec. Discussion)"

@@ -352,6 +352,7 @@ def write_report(
         "expert_label": expert_label,
         "fingerprints": prints,
         "paper": paper.paper_figures(),
+        "paper_anchor": paper.anchor_note(str(meta["profile"])),
         "bc_histories": histories,
         "extras": dict(extras) if extras is not None else None,
         "records": {lab: [dict(r) for r in recs] for lab, recs in records.items()},
@@ -457,7 +458,8 @@ def _report_markdown(
     L += _table(["setting", "value"], rows)
     L += [
         f"The task as the paper's text defines it: {paper.TASK_PAPER_TEXT}. As the authors' code ran it: "
-        f"{paper.TASK_CODE}. Our profile `{meta['profile']}` decides which applies here.",
+        f"{paper.TASK_CODE}. Our profile `{meta['profile']}` decides which applies here. "
+        f"{paper.anchor_note(str(meta['profile']))}",
         "",
     ]
     for lab, s in summaries.items():

@@ -168,3 +168,14 @@ def test_a_random_so400m_is_named_with_its_depth_input_and_one_row_calls() -> No
     meta = pipeline.pipeline_meta(PipelineConfig(model="so400m-random"))
     assert meta["encoder batching"] == "deterministic: every model call of exactly 1 row"
     assert pipeline.pipeline_meta(PipelineConfig())["encoder batching"].endswith("of exactly 32 rows (padded)")
+
+
+@pytest.mark.parametrize(("profile", "says"), [("reference", "so they are its anchor"), ("paper", "no anchor")])
+def test_the_report_says_which_profile_the_papers_figures_anchor(tmp_path, profile: str, says: str) -> None:
+    """The paper's 74 % came from the authors' code (instruction recomputed every frame, 0.3 m): our
+    `reference` profile. A `paper` run is not set against it as if it were."""
+    recs = [rec(i) for i in range(5)]
+    m = meta(encoder_model="google/siglip-so400m-patch14-384", is_tiny=False, eval_episodes=5, profile=profile)
+    paths = report.write_report(tmp_path / profile, {"expert": recs, "student (joint)": recs}, m)
+    assert says in paths["report_md"].read_text()
+    assert says in json.loads(paths["report_json"].read_text())["paper_anchor"]
