@@ -93,6 +93,10 @@ class PretrainConfig:
     """Peak learning rate (AdamW; linear warm-up over 5 % of the steps, then cosine to zero)."""
     flip: bool = True
     """Mirror half of the frames left to right (their captions' sides swapped)."""
+    twins: bool = False
+    """Mirror twins in every batch: half the batch's frames, each beside its own left-right flip (each with a
+    caption of its own), so every side caption meets its frame's twin, where it is false, as a negative in the
+    same step (issue 30's lever; replaces --flip's random halves)."""
     seed: int = 0
     """Seed of the frames, the weights, the batches and the captions."""
     threads: int = 1
@@ -127,6 +131,8 @@ class PretrainConfig:
             raise UserError(f"--patch-size {self.patch_size} does not divide --image-size {self.image_size}")
         if self.batch > self.frames:
             raise UserError(f"--batch {self.batch} is more than --frames {self.frames}")
+        if self.twins and self.batch % 2:
+            raise UserError(f"--twins needs an even --batch (a frame and its flip), got {self.batch}")
         if not (isinstance(self.lr, (int, float)) and math.isfinite(self.lr) and self.lr > 0):
             raise UserError(f"--lr must be a positive number, got {self.lr!r}")
         if self.family not in PRETRAIN_FAMILIES:
@@ -289,8 +295,12 @@ def pretrain(
     for step in range(cfg.steps):
         if stop is not None and stop.is_set():
             raise RuntimeFailure(f"pretraining stopped at step {step} of {cfg.steps}; nothing written to {cfg.out}")
-        rows = np.sort(rng.choice(len(train), cfg.batch, replace=False))
-        flips = rng.random(cfg.batch) < 0.5 if cfg.flip else np.zeros(cfg.batch, bool)
+        if cfg.twins:
+            half = np.sort(rng.choice(len(train), cfg.batch // 2, replace=False))
+            rows, flips = np.concatenate([half, half]), np.repeat([False, True], cfg.batch // 2)
+        else:
+            rows = np.sort(rng.choice(len(train), cfg.batch, replace=False))
+            flips = rng.random(cfg.batch) < 0.5 if cfg.flip else np.zeros(cfg.batch, bool)
         pair = [views[int(f)][int(r)] for r, f in zip(rows, flips, strict=True)]
         drawn = [cap.draw(strict, cfg.captions, rng) for strict, _ in pair]
         unique = list(dict.fromkeys(drawn))
@@ -564,7 +574,7 @@ is **not** Google's SigLIP: it was trained from random weights by `vlnav encoder
   {cap.NEAR_M:g} m; every caption's truth is decided on every frame of a batch (equal and equivalent captions
   are positives), pairs that a faint sphere decides are left out.
 - Training: SigLIP's sigmoid loss, {c["steps"]} steps of batch {c["batch"]}, AdamW at peak lr {c["lr"]:g}
-  (warm-up, cosine), left-right flips {"on" if c["flip"] else "off"}, seed {c["seed"]}, {c["threads"]} torch
+  (warm-up, cosine), left-right flips {"as mirror twins in every batch" if c.get("twins") else "on" if c["flip"] else "off"}, seed {c["seed"]}, {c["threads"]} torch
   threads, deterministic algorithms (torch {info["torch"]}). Took {info["seconds"]["total"] / 60:.1f} min
   ({info["seconds"]["corpus"] / 60:.1f} min for the frames{frames_note}; {info["seconds"]["cpu"] / 60:.1f} CPU minutes) on
   the machine that trained it ({info["seconds"]["host_cpus"]} CPUs, 5-minute load average
@@ -590,7 +600,7 @@ Queries: {"; ".join(f"`{q}`" for q in m["queries"]["colour"])}; `{m["queries"]["
 vlnav encoder pretrain --out DIR --captions {c["captions"]} --image-size {c["image_size"]} --patch-size {c["patch_size"]} \\
   --width {c["width"]} --layers {c["layers"]} --text-layers {c["text_layers"]} --frames {c["frames"]} \\
   --eval-frames {c["eval_frames"]} --steps {c["steps"]} --batch {c["batch"]} --lr {c["lr"]:g} --seed {c["seed"]} \\
-  --threads {c["threads"]}{"" if c["flip"] else " --no-flip"}
+  --threads {c["threads"]}{"" if c["flip"] else " --no-flip"}{" --twins" if c.get("twins") else ""}
 ```
 
 The loss curve: `loss.csv`, `loss.png`. All settings and figures: `{MARKER_FILE}`.

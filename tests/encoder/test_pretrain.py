@@ -161,6 +161,7 @@ def test_a_changed_kept_model_is_refused(tmp_path: Path, monkeypatch: pytest.Mon
     (["--steps", "0"], "error: --steps must be an int >= 1, got 0"),
     (["--batch", "64", "--frames", "10"], "error: --batch 64 is more than --frames 10"),
     (["--lr", "-1"], "error: --lr must be a positive number, got -1.0"),
+    (["--twins", "--batch", "7"], "error: --twins needs an even --batch (a frame and its flip), got 7"),
 )
 def test_bad_options_are_one_line_and_exit_2(tmp_path: Path, args: list[str], message: str) -> None:
     assert message in user_error(app, ["encoder", "pretrain", "--out", str(tmp_path / "m"), *args])
@@ -204,3 +205,13 @@ def test_a_stop_request_ends_the_run_and_writes_nothing(two_runs: tuple[Path, Pa
     with pytest.raises(RuntimeFailure, match="stopped at step 0 of 3"):
         pretrain(cfg, echo=lambda line: None, stop=stop)
     assert not cfg.out.exists()
+
+
+def test_mirror_twins_put_each_frame_beside_its_flip(tmp_path: Path) -> None:
+    """--twins: a short run trains and says so in its card (the lever of issue 30; its effect is measured in
+    docs/encoder.md, not here)."""
+    cfg = PretrainConfig(out=tmp_path / "t", corpus=tmp_path / "c.npz", progress=False, twins=True, **TINY_RUN)
+    pretrain(cfg, echo=lambda line: None)
+    card = (tmp_path / "t" / "README.md").read_text()
+    assert "as mirror twins in every batch" in card and "--twins" in card
+    assert json.loads((tmp_path / "t" / MARKER_FILE).read_text())["config"]["twins"] is True
