@@ -97,6 +97,11 @@ class PretrainConfig:
     """Mirror twins in every batch: half the batch's frames, each beside its own left-right flip (each with a
     caption of its own), so every side caption meets its frame's twin, where it is false, as a negative in the
     same step (issue 30's lever; replaces --flip's random halves)."""
+    side_margin: float = 0.0
+    """Text side term (issue 30's lever; 0: off): each step, every drawn caption with a side word is encoded
+    beside its twin with left and right swapped, and cos(caption, twin) above this margin is added to the loss,
+    so the text tower tells the sides apart from the first step. A prior on the words only: no privileged
+    fact of the frame enters it."""
     seed: int = 0
     """Seed of the frames, the weights, the batches and the captions."""
     threads: int = 1
@@ -133,6 +138,8 @@ class PretrainConfig:
             raise UserError(f"--batch {self.batch} is more than --frames {self.frames}")
         if self.twins and self.batch % 2:
             raise UserError(f"--twins needs an even --batch (a frame and its flip), got {self.batch}")
+        if not (isinstance(self.side_margin, (int, float)) and -1.0 <= self.side_margin < 1.0):
+            raise UserError(f"--side-margin must be in [-1, 1) (0: off), got {self.side_margin!r}")
         if not (isinstance(self.lr, (int, float)) and math.isfinite(self.lr) and self.lr > 0):
             raise UserError(f"--lr must be a positive number, got {self.lr!r}")
         if self.family not in PRETRAIN_FAMILIES:
@@ -220,6 +227,31 @@ def sigmoid_loss(logits: Any, targets: Any) -> Any:
     import torch.nn.functional as F
 
     return -(F.logsigmoid(targets * logits) * (targets != 0)).sum() / logits.shape[0]
+
+
+_SWAP = {"left": "right", "right": "left"}
+
+
+def side_twin(text: str) -> str | None:
+    """``text`` with left and right swapped, None when it names neither."""
+    words = text.split(" ")
+    swapped = [_SWAP.get(w.rstrip(".,"), None) for w in words]
+    if not any(swapped):
+        return None
+    return " ".join(w.replace(w.rstrip(".,"), t) if t else w for w, t in zip(words, swapped, strict=True))
+
+
+def side_term(model: Any, texts: Texts, captions: list[str], margin: float) -> Any:
+    """Mean over the captions that name a side of relu(cos(caption, its left-right twin) - margin)."""
+    import torch
+
+    pairs = [(c, t) for c in captions if (t := side_twin(c)) is not None]
+    if not pairs:
+        return torch.zeros(())
+    ids = texts.ids([c for c, _ in pairs] + [t for _, t in pairs])
+    u = torch.nn.functional.normalize(model.text_model(input_ids=ids).pooler_output, dim=-1)
+    cos = (u[: len(pairs)] * u[len(pairs) :]).sum(dim=1)
+    return torch.relu(cos - margin).mean()
 
 
 # --- training ------------------------------------------------------------------------------------------------
@@ -315,6 +347,8 @@ def pretrain(
         txt = torch.nn.functional.normalize(model.text_model(input_ids=ids).pooler_output, dim=-1)
         logits = img @ txt.T * model.logit_scale.exp() + model.logit_bias
         loss = sigmoid_loss(logits, targets)
+        if cfg.side_margin:
+            loss = loss + side_term(model, texts, [c.text(train.colours) for c in unique], cfg.side_margin)
         optim.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
@@ -600,7 +634,7 @@ Queries: {"; ".join(f"`{q}`" for q in m["queries"]["colour"])}; `{m["queries"]["
 vlnav encoder pretrain --out DIR --captions {c["captions"]} --image-size {c["image_size"]} --patch-size {c["patch_size"]} \\
   --width {c["width"]} --layers {c["layers"]} --text-layers {c["text_layers"]} --frames {c["frames"]} \\
   --eval-frames {c["eval_frames"]} --steps {c["steps"]} --batch {c["batch"]} --lr {c["lr"]:g} --seed {c["seed"]} \\
-  --threads {c["threads"]}{"" if c["flip"] else " --no-flip"}{" --twins" if c.get("twins") else ""}
+  --threads {c["threads"]}{"" if c["flip"] else " --no-flip"}{" --twins" if c.get("twins") else ""}{f" --side-margin {c['side_margin']:g}" if c.get("side_margin") else ""}
 ```
 
 The loss curve: `loss.csv`, `loss.png`. All settings and figures: `{MARKER_FILE}`.

@@ -162,6 +162,7 @@ def test_a_changed_kept_model_is_refused(tmp_path: Path, monkeypatch: pytest.Mon
     (["--batch", "64", "--frames", "10"], "error: --batch 64 is more than --frames 10"),
     (["--lr", "-1"], "error: --lr must be a positive number, got -1.0"),
     (["--twins", "--batch", "7"], "error: --twins needs an even --batch (a frame and its flip), got 7"),
+    (["--side-margin", "1.5"], "error: --side-margin must be in [-1, 1) (0: off), got 1.5"),
 )
 def test_bad_options_are_one_line_and_exit_2(tmp_path: Path, args: list[str], message: str) -> None:
     assert message in user_error(app, ["encoder", "pretrain", "--out", str(tmp_path / "m"), *args])
@@ -207,11 +208,25 @@ def test_a_stop_request_ends_the_run_and_writes_nothing(two_runs: tuple[Path, Pa
     assert not cfg.out.exists()
 
 
-def test_mirror_twins_put_each_frame_beside_its_flip(tmp_path: Path) -> None:
-    """--twins: a short run trains and says so in its card (the lever of issue 30; its effect is measured in
-    docs/encoder.md, not here)."""
-    cfg = PretrainConfig(out=tmp_path / "t", corpus=tmp_path / "c.npz", progress=False, twins=True, **TINY_RUN)
+def test_mirror_twins_and_the_side_term_train_and_say_so(tmp_path: Path) -> None:
+    """--twins and --side-margin: a short run trains and says so in its card (the levers of issue 30; their
+    effect is measured in docs/encoder.md, not here)."""
+    cfg = PretrainConfig(
+        out=tmp_path / "t", corpus=tmp_path / "c.npz", progress=False, twins=True, side_margin=0.5, **TINY_RUN
+    )
     pretrain(cfg, echo=lambda line: None)
     card = (tmp_path / "t" / "README.md").read_text()
-    assert "as mirror twins in every batch" in card and "--twins" in card
+    assert "as mirror twins in every batch" in card and "--twins --side-margin 0.5" in card
     assert json.loads((tmp_path / "t" / MARKER_FILE).read_text())["config"]["twins"] is True
+
+
+def test_the_side_term_reads_each_caption_beside_its_left_right_twin() -> None:
+    from services.encoder.pretrain import side_twin
+
+    assert side_twin("the red ball is to your left and near, the blue ball is to your right and far.") == (
+        "the red ball is to your right and near, the blue ball is to your left and far."
+    )
+    assert side_twin("The target is the red ball which is to your left. Move toward the ball.").endswith(
+        "to your right. Move toward the ball."
+    )
+    assert side_twin("the red ball is straight ahead.") is None and side_twin("no ball in view.") is None
