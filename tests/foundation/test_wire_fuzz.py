@@ -19,7 +19,9 @@ def _only_message_error(payload: bytes, expect=None) -> None:
     try:
         decode(payload, expect)
     except MessageError as exc:
-        assert str(exc).rsplit(": ", 1)[-1].strip(), str(exc)  # the message says what was wrong, after its colon
+        assert str(exc).strip(), str(exc)  # the message says what was wrong
+        if str(exc).startswith("not msgpack:"):  # and msgpack's wordless errors get words of ours
+            assert str(exc).removeprefix("not msgpack:").strip(), str(exc)
 
 
 @FUZZ
