@@ -592,8 +592,7 @@ def refuse_duplicate(
     1 s once ran out before the answer came and a duplicate encoder started (CI, load ~2 per core)."""
     from common import keys
 
-    key = keys.alive(run, service, ident)
-    if not any(reply.ok is not None for reply in session.liveliness().get(key, timeout=timeout_s)):
+    if not live_keys(session, keys.alive(run, service, ident), timeout_s):
         return
     raise DuplicateService(
         f"a {service} with id {ident!r} is already live in run {run!r} "
@@ -615,12 +614,40 @@ def alive(
     from common import keys
 
     found = []
-    for reply in session.liveliness().get(keys.alive_all(run, service), timeout=timeout_s):
-        if reply.ok is not None:
-            r, _, rest = keys.parse(str(reply.ok.key_expr))
-            if len(rest) == 2:
-                found.append((r, rest[0], rest[1]))
+    for key in live_keys(session, keys.alive_all(run, service), timeout_s):
+        r, _, rest = keys.parse(key)
+        if len(rest) == 2:
+            found.append((r, rest[0], rest[1]))
     return sorted(set(found))
+
+
+def live_keys(session: zenoh.Session, key_expr: str, timeout_s: float = 1.0) -> set[str]:
+    """Keys of the live liveliness tokens matching ``key_expr``: a get, and beside it a subscriber with history.
+
+    Measured (zenoh 1.10.2, a 2-core AMD EPYC, tests/foundation/test_peer_mesh.py): right after a peer's open a
+    liveliness get came back empty at once for 5 of 10 fresh peers, although the session already held the
+    other peer's token: a history subscriber declared at the same moment had it within 0.3 ms, every time, and
+    a get made after that subscriber answered 15 of 15. So the subscriber goes first and both are counted."""
+    seen: set[str] = set()
+    lock = threading.Lock()
+
+    def on_sample(sample: zenoh.Sample) -> None:
+        with lock:
+            if sample.kind == zenoh.SampleKind.PUT:
+                seen.add(str(sample.key_expr))
+            else:
+                seen.discard(str(sample.key_expr))
+
+    subscriber = session.liveliness().declare_subscriber(key_expr, on_sample, history=True)
+    try:
+        for reply in session.liveliness().get(key_expr, timeout=timeout_s):
+            if reply.ok is not None:
+                with lock:
+                    seen.add(str(reply.ok.key_expr))
+    finally:
+        subscriber.undeclare()
+    with lock:
+        return set(seen)
 
 
 def query_info(session: zenoh.Session, run: str = "*", timeout_s: float = 1.0) -> list[dict[str, Any]]:

@@ -1,11 +1,14 @@
-"""A peer's first query after open reaches the other peers of its router, not only the router: a peer's
-liveliness get is answered by the peers it is linked to, so open_session waits for gossip's links to settle.
-The duplicate-id refusal (test_identity.py) rests on this."""
+"""A peer's first look at the liveliness set after open sees the other peers of its router, not only the
+router: what the duplicate-id refusal (test_identity.py), `vlnav status` and the evaluator's "is a cluster
+running?" rest on. open_session waits for gossip's links to settle, and bus.live_keys asks with a history
+subscriber beside the get (a bare get came back empty for 5 of 10 fresh peers on one machine)."""
 
 from __future__ import annotations
 
 import subprocess
 import sys
+
+import pytest
 
 from common import bus
 
@@ -14,7 +17,7 @@ import sys
 from common import bus
 cfg = bus.BusConfig(connect=(sys.argv[1],))
 with bus.open_session(cfg) as s:
-    token = s.liveliness().declare_token("vlnav/mesh/alive/holder")
+    token = s.liveliness().declare_token("vlnav/mesh/alive/probe/holder")
     print("ready", flush=True)
     sys.stdin.read()
 """
@@ -30,8 +33,9 @@ def test_a_fresh_peer_sees_another_peers_token_at_once(endpoint: str) -> None:
             misses = 0
             for _ in range(10):
                 with bus.open_session(bus.BusConfig(connect=(endpoint,))) as s:
-                    replies = [r for r in s.liveliness().get("vlnav/mesh/alive/*", timeout=2.0) if r.ok is not None]
-                    misses += not replies
+                    misses += bus.alive(s, "mesh", timeout_s=2.0) != [("mesh", "probe", "holder")]
+                    with pytest.raises(bus.DuplicateService):
+                        bus.refuse_duplicate(s, "mesh", "probe", "holder", timeout_s=2.0)
             assert misses == 0, f"{misses} of 10 fresh peers saw no token of the other peer"
         finally:
             holder.communicate("", timeout=30)
