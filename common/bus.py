@@ -622,32 +622,36 @@ def alive(
 
 
 def live_keys(session: zenoh.Session, key_expr: str, timeout_s: float = 1.0) -> set[str]:
-    """Keys of the live liveliness tokens matching ``key_expr``: a get, and beside it a subscriber with history.
+    """Keys of the live liveliness tokens matching ``key_expr``: a liveliness get, and where it finds none, a
+    subscriber with history and a second get beside it.
 
     Measured (zenoh 1.10.2, a 2-core AMD EPYC, tests/foundation/test_peer_mesh.py): right after a peer's open a
     liveliness get came back empty at once for 5 of 10 fresh peers, although the session already held the
     other peer's token: a history subscriber declared at the same moment had it within 0.3 ms, every time, and
-    a get made after that subscriber answered 15 of 15. So the subscriber goes first and both are counted."""
-    seen: set[str] = set()
+    a get made after that subscriber answered 15 of 15. The subscriber only comes second: declared before every
+    get, it made `vlnav status` miss rows of a router's clients (tests/sim/test_routing_health.py, 3 of 4)."""
+    found = {str(r.ok.key_expr) for r in session.liveliness().get(key_expr, timeout=timeout_s) if r.ok is not None}
+    if found:
+        return found
     lock = threading.Lock()
 
     def on_sample(sample: zenoh.Sample) -> None:
         with lock:
             if sample.kind == zenoh.SampleKind.PUT:
-                seen.add(str(sample.key_expr))
+                found.add(str(sample.key_expr))
             else:
-                seen.discard(str(sample.key_expr))
+                found.discard(str(sample.key_expr))
 
     subscriber = session.liveliness().declare_subscriber(key_expr, on_sample, history=True)
     try:
         for reply in session.liveliness().get(key_expr, timeout=timeout_s):
             if reply.ok is not None:
                 with lock:
-                    seen.add(str(reply.ok.key_expr))
+                    found.add(str(reply.ok.key_expr))
     finally:
         subscriber.undeclare()
     with lock:
-        return set(seen)
+        return set(found)
 
 
 def query_info(session: zenoh.Session, run: str = "*", timeout_s: float = 1.0) -> list[dict[str, Any]]:
