@@ -322,9 +322,9 @@ def gates_met(gates: list[dict[str, Any]]) -> bool:
 
 def gates_line(gates: list[dict[str, Any]]) -> str:
     """One line: how many gates are met and which are not."""
-    missed = [g["gate"] for g in gates if not g["met"]]
-    if not missed:
+    if gates_met(gates):
         return f"gates: all {len(gates)} met: fit to be made the default"
+    missed = [g["gate"] for g in gates if not g["met"]]
     return f"gates: {len(gates) - len(missed)} of {len(gates)} met; missed: {'; '.join(missed)}: not fit to be made the default"
 
 

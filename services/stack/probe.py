@@ -353,19 +353,6 @@ def run_probe(model: str, n_configs: int, seed: int, out: Path, profile: str = "
     return paths
 
 
-def summary(res: dict[str, Any]) -> str:
-    """One setting's relative difference with its interval, in words."""
-    ci = res.get("relative_difference_ci95")
-    rel = res.get("relative_difference")
-    if rel is None or ci is None:
-        return "relative difference n/a"
-    verdict = "the interval excludes 0" if res["resolved"] else "inside its noise: the interval includes 0"
-    return (
-        f"relative difference {100 * rel:+.1f} % (95 % interval [{100 * ci[0]:+.1f}, {100 * ci[1]:+.1f}] %, "
-        f"{res['n_configs']} configurations; {verdict})"
-    )
-
-
 def settings_markdown(by_setting: dict[str, dict[str, Any]]) -> str:
     """The settings' table: same and different cell, relative difference and its 95 % bootstrap interval."""
     lines = [
