@@ -10,11 +10,17 @@ setup:
 pipeline: setup  ## the whole experiment on this machine (sim-siglip encoder, no router), report in runs/pipeline
 	$(VENV)/bin/vlnav pipeline $(ARGS)
 
+# One pytest worker per core, four at most (pytest-xdist): most tests wait on processes and the bus, so two
+# workers on 2 cores took the suite from 32 to 22 minutes. A module (or the tests of one shared fixture) stays on
+# one worker: tests/vlnav_testing.py. TEST_WORKERS=0 runs it in this process, one test at a time.
+TEST_WORKERS ?= auto
+PYTEST = $(VENV)/bin/python -m pytest -q -n $(TEST_WORKERS) --maxprocesses 4 --dist loadgroup
+
 test: setup  ## every test, real processes and real zenoh
-	$(VENV)/bin/python -m pytest -q $(ARGS)
+	$(PYTEST) $(ARGS)
 
 test-fast: setup  ## the edit loop: every test but those marked slow (the long end-to-end runs)
-	$(VENV)/bin/python -m pytest -q -m "not slow" $(ARGS)
+	$(PYTEST) -m "not slow" $(ARGS)
 
 check: setup  ## lint, format and type checks (ruff, mypy strict on vlnav/common), as CI runs them
 	$(VENV)/bin/ruff check .

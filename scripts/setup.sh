@@ -22,7 +22,7 @@ if [ ! -x "$VENV/bin/python" ]; then
     echo "setup: creating $VENV" >&2
     "$PYTHON" -m venv "$VENV"
 fi
-if ! "$VENV/bin/python" -c "import vlnav.common, vlnav.services, torch, zenoh, mujoco, transformers, pytest, mypy, tensorboard, av, pyarrow, kubernetes_validate" 2>/dev/null \
+if ! "$VENV/bin/python" -c "import vlnav.common, vlnav.services, torch, zenoh, mujoco, transformers, pytest, xdist, mypy, tensorboard, av, pyarrow, kubernetes_validate" 2>/dev/null \
         || [ ! -x "$VENV/bin/ruff" ]; then
     echo "setup: installing dependencies (about a minute)" >&2
     "$VENV/bin/pip" install -q --upgrade pip

@@ -444,3 +444,31 @@ def resumed_run(tmp_path_factory: pytest.TempPathFactory) -> ResumedRun:
     run_pipeline(*small_pipeline(epochs=3), *DAGGER_MEMORY, "--out", str(out), "--resume")
     dagger = json.loads((out / "pipeline.json").read_text())
     return ResumedRun(out, first, saved, refused, again, again_report, changed, dagger)
+
+
+IN_TREE_BUILDS = "in-tree builds"
+"""The xdist group of the tests that build in the checkout itself (a wheel, the Docker images: pip's in-tree
+build directory, docker/wheels/) or drive the one Docker engine: two at once would share those."""
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """Units of work for ``pytest -n`` (``--dist loadgroup``, as ``make test`` runs it): a module stays on one
+    worker, so its module fixtures are built once, and the tests of the shared ``resumed_run`` form one unit
+    whatever module they sit in. The units go out longest first, judged by the largest timeout a test in them
+    declares, so the long runs start while the quick tests fill the other worker instead of one running alone at
+    the end (at 22 minutes for the suite here, a long unit started last would add minutes)."""
+    for item in items:
+        if item.get_closest_marker("xdist_group") is None:
+            name = "resumed_run" if "resumed_run" in getattr(item, "fixturenames", ()) else item.module.__name__
+            item.add_marker(pytest.mark.xdist_group(name))
+
+    def group(item: pytest.Item) -> str:
+        return str(item.get_closest_marker("xdist_group").args[0])  # type: ignore[union-attr]
+
+    default = float(config.getini("timeout") or 0)
+    weight: dict[str, float] = {}
+    for item in items:
+        mark = item.get_closest_marker("timeout")
+        allowed = float(mark.args[0]) if mark is not None and mark.args else default
+        weight[group(item)] = max(weight.get(group(item), 0.0), allowed)
+    items.sort(key=lambda item: -weight[group(item)])

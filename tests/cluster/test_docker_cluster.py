@@ -22,6 +22,7 @@ import time
 from pathlib import Path
 
 import pytest
+from vlnav_testing import IN_TREE_BUILDS
 
 ROOT = Path(__file__).resolve().parents[2]
 ENGINE_ROOT = os.environ.get("VLNAV_DOCKER_ROOT", "/var/lib/vlnav-docker")
@@ -32,7 +33,7 @@ KILL_AFTER = 2  # recorded episode ends before the faults (early: each sim still
 SHORT = {"envs": 2, "sim_task": "max_steps=90"}
 """compose.yaml settings of a short collection: two envs per sim, episodes of at most 90 steps."""
 
-pytestmark = [pytest.mark.slow, pytest.mark.timeout(2400)]
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(2400), pytest.mark.xdist_group(IN_TREE_BUILDS)]
 
 
 def compose_env(image: str, run: str, **settings: object) -> dict[str, str]:

@@ -17,8 +17,9 @@ import time
 import pytest
 from test_docker_cluster import engine, sh  # noqa: F401  (engine: the fixture)
 from test_swarm import swarm_image  # noqa: F401  (the test's own image tag)
+from vlnav_testing import IN_TREE_BUILDS
 
-pytestmark = [pytest.mark.slow, pytest.mark.timeout(900)]
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(900), pytest.mark.xdist_group(IN_TREE_BUILDS)]
 
 COUNT = 2000
 KEY = "vlnav/routers/seq"

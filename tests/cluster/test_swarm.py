@@ -21,6 +21,7 @@ from pathlib import Path
 
 import pytest
 from test_docker_cluster import ROOT, engine, sh  # noqa: F401  (engine: the fixture)
+from vlnav_testing import IN_TREE_BUILDS
 
 IMAGE = "vlnav:swarmtest"
 """The test's own tag: a `vlnav:test` rebuilt by another test meanwhile must not change running tasks' image."""
@@ -34,7 +35,7 @@ LONG_EPISODES = "success_radius_m=0.001"
 out of bounds (about 100 steps: a share of 4 episodes on 2 envs once lasted 10 s, and a CI run never saw 2 sims
 live at once), hence the 16 episodes of a share (at least about 30 s)."""
 
-pytestmark = [pytest.mark.slow, pytest.mark.timeout(1800)]
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(1800), pytest.mark.xdist_group(IN_TREE_BUILDS)]
 
 
 @pytest.fixture(scope="module")

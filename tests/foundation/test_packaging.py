@@ -12,8 +12,10 @@ import zipfile
 from pathlib import Path
 
 import pytest
+from vlnav_testing import IN_TREE_BUILDS
 
 ROOT = Path(__file__).resolve().parents[2]
+pytestmark = pytest.mark.xdist_group(IN_TREE_BUILDS)
 
 
 @pytest.fixture(scope="module")

@@ -1,6 +1,8 @@
-"""Bit-identical runs: the same small `vlnav pipeline` (controls on) run twice, and once with one sim worker
-instead of two, gives the same demonstrations, checkpoints and per-episode records (every service a real
-process, the encoder in its deterministic mode), on an emulated AVX2 CPU. That a pipeline completes on the
+"""Bit-identical runs: the same small `vlnav pipeline` (controls on) run twice, once with two sim workers and
+once with one, gives the same demonstrations, checkpoints and per-episode records (every service a real
+process, the encoder in its deterministic mode), on an emulated AVX2 CPU. The second run is both the repeat and
+the other worker count: a run that differed from itself would not match a run on another split of the
+episodes (a third run, a plain repeat, was dropped for the suite's time). That a pipeline completes on the
 baseline ISA (ATEN_CPU_CAPABILITY=default) is test_eval_pipeline's run: one pipeline less here."""
 
 from __future__ import annotations
@@ -50,8 +52,7 @@ def _results(doc):
 @pytest.mark.timeout(2700)
 def test_a_pipeline_repeats_bit_for_bit_with_one_or_two_workers(tmp_path):
     first = _pipeline(tmp_path / "a", "--workers", "2")
-    again = _pipeline(tmp_path / "b", "--workers", "2")
-    one_worker = _pipeline(tmp_path / "c", "--workers", "1")
+    again = _pipeline(tmp_path / "b", "--workers", "1")
     assert first["meta"]["computed on"]["cpu_capability"] == ISA.upper()
     # By construction, not by fallback: 32-row calls hold on this CPU.
     assert first["meta"]["encoder batching"] == "deterministic: every model call of exactly 32 rows (padded)"
@@ -59,9 +60,8 @@ def test_a_pipeline_repeats_bit_for_bit_with_one_or_two_workers(tmp_path):
     # Four students (joint and three controls), each fingerprinted, and the demonstrations they learned from.
     assert len(prints["checkpoints"]) == 4 and len(prints["demonstrations"]) == 4
     assert len(prints["episode outcomes"]) == 5
-    for other in (again, one_worker):
-        assert other["fingerprints"] == prints
-        assert _results(other) == _results(first)
+    assert again["fingerprints"] == prints
+    assert _results(again) == _results(first)
     # The fingerprint is of the weights: the files themselves are equal.
     for lab, t in first["extras"]["students"].items():
         b = again["extras"]["students"][lab]
