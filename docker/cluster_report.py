@@ -4,7 +4,7 @@
 
 Reads RUN_DIR/collect.json (expert demonstrations), eval_student.json and eval_expert.json (written by
 `vlnav evaluate --json`) and RUN_DIR/bc/bc_loss.csv, and writes RUN_DIR/report/ with the evaluator's report
-writer (services/evaluator/report.py), the same one `vlnav pipeline` uses. Touching RUN_DIR/.done then stops
+writer (services/evaluator/report/, write_report), the same one `vlnav pipeline` uses. Touching RUN_DIR/.done then stops
 every long-running service of the run (docker/entrypoint.sh VLNAV_STOP_FILE), so `docker compose up` exits.
 The marker is written even when the report fails, so a broken stage never leaves the cluster hanging; the
 exit status says whether the report was written.

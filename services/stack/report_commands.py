@@ -1,6 +1,6 @@
 """`vlnav report RUN_DIR...`: several pipeline runs combined into one table and one plot.
 
-Each run directory holds the pipeline's report.json (services/evaluator/report.py). Per setting (expert,
+Each run directory holds the pipeline's report.json (services/evaluator/report/write.py). Per setting (expert,
 joint student, each control) the runs' BC seeds are put together: every seed's success rate, their mean and
 sample std across all seeds of all runs, and the pooled rate with a Wilson interval over every episode. Runs
 are combined only when the settings that decide the result agree (:data:`DECIDING`); ``--allow-mixed``
