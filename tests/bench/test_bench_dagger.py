@@ -9,6 +9,7 @@ import pytest
 from vlnav_testing import vlnav
 
 
+@pytest.mark.slow
 def test_bench_dagger_compares_each_dagger_phase_with_the_expert_phases_around_it(tmp_path) -> None:
     out = tmp_path / "dagger.json"
     vlnav(
@@ -33,6 +34,7 @@ def test_bench_dagger_refuses_a_beta_outside_0_1_before_running() -> None:
     assert result.returncode == 2 and "beta must be in [0, 1], got 1.5" in result.stderr
 
 
+@pytest.mark.slow
 def test_bench_dagger_online_runs_the_learner_in_its_dagger_phases(tmp_path) -> None:
     out = tmp_path / "dagger.json"
     vlnav(

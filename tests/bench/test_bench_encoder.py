@@ -9,6 +9,7 @@ import pytest
 from vlnav_testing import vlnav
 
 
+@pytest.mark.slow
 def test_bench_encoder_ratio_and_where_the_cores_went(tmp_path) -> None:
     out = tmp_path / "encoder.json"
     vlnav(

@@ -4,9 +4,11 @@ from __future__ import annotations
 
 import json
 
+import pytest
 from vlnav_testing import vlnav
 
 
+@pytest.mark.slow
 def test_bench_pipeline_smoke(tmp_path) -> None:
     out = tmp_path / "pipeline.json"
     vlnav(

@@ -8,6 +8,7 @@ import pytest
 from vlnav_testing import vlnav
 
 
+@pytest.mark.slow
 def test_bench_record_pairs_each_recording_phase_with_its_neighbours(tmp_path) -> None:
     out = tmp_path / "record.json"
     vlnav("bench", "record", "--envs", "2", "--steps", "20", "--rounds", "2", "--json", str(out), timeout=600)

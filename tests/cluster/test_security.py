@@ -121,6 +121,7 @@ def test_bad_settings_are_refused_with_the_value():
         security.write_credentials("/tmp/never-written", {"a:b": "x"})
 
 
+@pytest.mark.slow
 def test_tls_with_password_between_real_processes(pki, tmp_path):
     d, server, _client, other, creds = pki
     endpoint, port, rconf = _password_router(tmp_path, server, creds)
@@ -277,6 +278,7 @@ def test_two_routers_joined_over_tls_carry_a_client_to_the_other_host(pki, tmp_p
         assert a.stop() == 0
 
 
+@pytest.mark.slow
 def test_refused_clients_back_off_and_the_router_log_stays_bounded(pki, tmp_path):
     """Five refused client starts (wrong password), each retrying for 8 s: the client backs off (7 tries
     each, where a fixed 0.25 s pause made 32) and the router logs each reason's first lines only."""

@@ -42,6 +42,7 @@ ISAS = [
 ]
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(900)  # about 2 min alone; up to 9 min beside a pipeline on 2 cores
 @pytest.mark.parametrize(("capability", "onednn"), ISAS)
 def test_every_model_path_keeps_a_rows_bits_under_each_isa(capability: str, onednn: str) -> None:

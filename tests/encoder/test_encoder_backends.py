@@ -210,6 +210,7 @@ def test_deterministic_rows_are_one_for_so400m_size_models() -> None:
         assert backends.deterministic_rows(name, 32, "cuda:0") == 32  # a padded row costs little on a GPU
 
 
+@pytest.mark.slow
 def test_shallow_so400m_loads_by_name_in_the_deterministic_mode() -> None:
     enc = load_encoder("so400m-random-L1", call_rows=backends.deterministic_rows("so400m-random-L1", 32))
     assert (enc.dim, enc.call_rows, enc.image_size_px) == (1152, 1, 384)

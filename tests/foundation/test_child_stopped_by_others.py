@@ -103,6 +103,7 @@ def _commands(tmp: Path) -> dict[str, list[str]]:
         ("evaluate", "record"),
     ],
 )
+@pytest.mark.slow
 def test_a_child_stopped_by_someone_else_fails_the_stage_at_once(tmp_path: Path, command: str, child: str) -> None:
     inject = tmp_path / "inject"
     inject.mkdir()

@@ -14,6 +14,7 @@ import time
 from datetime import datetime
 from pathlib import Path
 
+import pytest
 from vlnav_testing import tiny_checkpoint
 
 from vlnav.common import bus
@@ -60,6 +61,7 @@ def _router_alive(endpoint: str, timeout_s: float = 120.0) -> None:
             assert time.monotonic() < deadline, "the router's token never came"
 
 
+@pytest.mark.slow
 def test_every_service_kind_exits_0_soon_after_sigterm_and_within_1_s_of_its_session_closing(tmp_path: Path) -> None:
     ckpt = tiny_checkpoint(tmp_path / "ckpt", full_speed=False)
     common = dict(profile="paper", num_workers=1, num_envs=2, evaluation=True)

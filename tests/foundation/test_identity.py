@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import time
 
+import pytest
 from vlnav_testing import vlnav
 
 PEER = ("--mode", "peer")
@@ -31,6 +32,7 @@ def _refused(*args: str) -> str:
     return lines[0]
 
 
+@pytest.mark.slow
 def test_a_second_encoder_with_the_same_id_is_refused(endpoint: str, start_service) -> None:
     start_service("router", "--listen", endpoint, "--run", "id1")
     first = start_service("encoder", "--run", "id1", "--id", "enc0", "--model", "tiny-siglip", "--connect", endpoint)

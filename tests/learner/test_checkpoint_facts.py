@@ -154,6 +154,7 @@ def test_the_instruction_rule_is_read_from_the_data(tmp_path):
         facts.task_facts([per_step, per_episode])
 
 
+@pytest.mark.slow
 def test_evaluate_takes_the_text_kind_from_the_checkpoint(text_demos, tmp_path):
     ck = tmp_path / "bc-text"
     _train(text_demos, ck)

@@ -117,6 +117,7 @@ def read_back(
     return z, facts, keys, errors
 
 
+@pytest.mark.slow
 def test_lerobot_reads_back_what_vlnav_recorded(tmp_path):
     lerobot_python()  # skip (or fail) before recording anything
     rec = record_demos(tmp_path / "rec", run="lr", episodes=3, max_steps=120, image_px=64)

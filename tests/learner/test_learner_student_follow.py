@@ -6,6 +6,8 @@ import json
 import multiprocessing as mp
 import time
 
+import pytest
+
 from vlnav.common import bus, keys
 from vlnav.common.messages import ActBatch, decode
 from vlnav.services.bench.learner import publish_stream
@@ -16,6 +18,7 @@ def _peer(hub: str) -> list[str]:
     return [*peer_args(hub), "--log-level", "info"]
 
 
+@pytest.mark.slow
 def test_student_follows_the_online_learner(tmp_path, endpoint, start_service):
     run, dim, workers, envs, rate_hz, seconds = "follow-e2e", 8, 2, 4, 20.0, 5.0
     with bus.open_session(bus.embedded_config(endpoint, listen_hub=True)) as session:

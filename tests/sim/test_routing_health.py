@@ -9,6 +9,7 @@ import threading
 import time
 
 import numpy as np
+import pytest
 from vlnav_testing import vlnav
 
 from vlnav.common import bus, keys
@@ -76,6 +77,7 @@ class FakeEncoder(threading.Thread):
             self.node.counters["encoded"] += 1
 
 
+@pytest.mark.slow
 def test_a_silent_token_and_a_hung_replica_are_routed_around(endpoint: str, start_service) -> None:
     run = "rh"
     with bus.open_session(bus.BusConfig(mode="router", listen=(endpoint,))) as session:

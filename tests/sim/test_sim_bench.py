@@ -2,10 +2,13 @@
 
 import math
 
+import pytest
+
 from vlnav.services.bench import sim as bench
 from vlnav.services.bench.config import SimBench
 
 
+@pytest.mark.slow
 def test_bench_sim_measures_every_row():
     result = bench.run(SimBench(num_envs=2, seconds=0.3, image_px=32, rounds=1, latency_ms=20.0, state_envs=4))
     rows = result["rows"]

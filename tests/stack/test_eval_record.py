@@ -8,6 +8,7 @@ import collections
 import json
 from pathlib import Path
 
+import pytest
 from mcap.reader import make_reader
 from vlnav_testing import tiny_checkpoint, vlnav
 
@@ -21,6 +22,7 @@ def _checkpoint(path: Path) -> Path:
     return tiny_checkpoint(path, full_speed=True)
 
 
+@pytest.mark.slow
 def test_a_recorded_student_evaluation_holds_every_step_of_every_episode(tmp_path: Path) -> None:
     ckpt = _checkpoint(tmp_path / "ckpt")
     rec = tmp_path / "rec"

@@ -214,6 +214,7 @@ def _unchanged_and_whole(faulty: Outcome, undisturbed: Outcome) -> tuple[collect
     return per_topic, seqs
 
 
+@pytest.mark.slow
 def test_encoder_and_expert_killed_and_restarted_lose_nothing(undisturbed: Outcome, tmp_path: Path) -> None:
     # The expert first: while it restarts no batch is answered, so the sims wait and the encoder's later moment
     # still comes; an encoder restart (torch, the model, its probe) can outlast a loaded machine's whole run.
@@ -234,6 +235,7 @@ def test_encoder_and_expert_killed_and_restarted_lose_nothing(undisturbed: Outco
     )
 
 
+@pytest.mark.slow
 def test_a_recorder_killed_and_restarted_with_resume_leaves_the_recording_whole(
     undisturbed: Outcome, tmp_path: Path
 ) -> None:
@@ -256,6 +258,7 @@ def test_a_recorder_killed_and_restarted_with_resume_leaves_the_recording_whole(
     )
 
 
+@pytest.mark.slow
 def test_a_recorder_restarted_without_resume_is_named_by_the_barrier_and_the_run_is_unchanged(
     undisturbed: Outcome, tmp_path: Path
 ) -> None:
