@@ -2,7 +2,8 @@
 `vlnav` commands as real processes (``vlnav``, ``Service``), the fixtures ``endpoint`` (a free loopback
 endpoint) and ``start_service`` (a `vlnav` service stopped at teardown), a run of real sims and their scripted
 drivers (``scripted_actors``, ``run_sims``), command lines a command must refuse (``bad_options``,
-``user_error``), and the messages of stand-in peers (``obs_batch``, ``emb_batch``, ``episode_event``: only what
+``user_error``), and the messages of stand-in peers (``obs_batch``, ``emb_batch``, ``episode_event``; ``episode_record``
+and ``episode_stream``: the evaluator's records of such episodes, ``report_meta``: a report's run facts; only what
 a test varies is named at the call), the conditions a test waits on instead of a fixed sleep (``wait_for_text``
 in a log, ``reached``: a subscription matched, ``received``: a count of messages in), and one small
 `vlnav pipeline` run directory taken through --resume (``resumed_run``, shared by the resume and DAgger tests).
@@ -230,6 +231,63 @@ def episode_event(
         outcome=outcome if event == "end" else None,
         **values,
     )
+
+
+def episode_record(
+    episode: int,
+    outcome: str = "success",
+    steps: int = 100,
+    ret: float = -5.0,
+    seed: int = 7,
+    target: int = 0,
+    path: float = 2.0,
+    straight: float = 1.0,
+    worker: str = "w0",
+) -> dict[str, Any]:
+    """One episode's record as the evaluator keeps it (an end event of run "r"): the metrics' and reports' input."""
+    return episode_event(
+        "r",
+        worker,
+        episode,
+        outcome=outcome,
+        target=target,
+        seed=seed,
+        env_id=episode % 3,
+        start_pose=[0.1, 0.2, 0.3],
+        steps=steps,
+        ret=ret,
+        path_length=path,
+        straight_line=straight,
+        final_distance=0.0 if outcome == "success" else 1.5,
+    ).to_record()
+
+
+def episode_stream() -> list[dict[str, Any]]:
+    """20 episodes: 15 successes with steps 100..114, then 3 timeouts, 1 out of bounds, 1 wrong sphere."""
+    recs = [episode_record(i, steps=100 + i, ret=float(i), target=i % 3) for i in range(15)]
+    recs += [episode_record(15 + i, "timeout", steps=1000, ret=-50.0) for i in range(3)]
+    recs += [
+        episode_record(18, "out_of_bounds", steps=40, ret=-20.0),
+        episode_record(19, "wrong_sphere", steps=60, ret=-30.0),
+    ]
+    return recs
+
+
+def report_meta(**kw: Any) -> dict[str, Any]:
+    """The run facts a report is written with (a tiny-encoder run of the paper profile); ``kw`` replaces any."""
+    base = dict(
+        encoder_model="tiny-siglip",
+        is_tiny=True,
+        profile="paper",
+        prompt_style="spatial",
+        seed=3,
+        train_episodes=10,
+        eval_episodes=20,
+        vlnav_version="0.1.0",
+        date="2025-01-01",
+        machine="test",
+    )
+    return {**base, **kw}
 
 
 @contextlib.contextmanager

@@ -6,7 +6,7 @@ import math
 import random
 
 import pytest
-from vlnav_testing import episode_event
+from vlnav_testing import episode_record, episode_stream
 
 from vlnav.services.evaluator.metrics import (
     EpisodeRecordError,
@@ -18,34 +18,8 @@ from vlnav.services.evaluator.metrics import (
 )
 
 
-def rec(episode, outcome="success", steps=100, ret=-5.0, seed=7, target=0, path=2.0, straight=1.0, worker="w0"):
-    return episode_event(
-        "r",
-        worker,
-        episode,
-        outcome=outcome,
-        target=target,
-        seed=seed,
-        env_id=episode % 3,
-        start_pose=[0.1, 0.2, 0.3],
-        steps=steps,
-        ret=ret,
-        path_length=path,
-        straight_line=straight,
-        final_distance=0.0 if outcome == "success" else 1.5,
-    ).to_record()
-
-
-def stream():
-    """20 episodes: 15 successes with steps 100..114, then 3 timeouts, 1 out of bounds, 1 wrong sphere."""
-    recs = [rec(i, steps=100 + i, ret=float(i), target=i % 3) for i in range(15)]
-    recs += [rec(15 + i, "timeout", steps=1000, ret=-50.0) for i in range(3)]
-    recs += [rec(18, "out_of_bounds", steps=40, ret=-20.0), rec(19, "wrong_sphere", steps=60, ret=-30.0)]
-    return recs
-
-
 def test_known_stream_summary():
-    s = summarize(stream())
+    s = summarize(episode_stream())
     assert s["n"] == 20 and s["successes"] == 15 and s["success_rate"] == 0.75
     lo, hi = s["success_ci95"]
     assert lo == pytest.approx(0.5313, abs=1e-3) and hi == pytest.approx(0.8881, abs=1e-3)
@@ -58,7 +32,7 @@ def test_known_stream_summary():
 
 
 def test_order_and_worker_split_do_not_matter():
-    recs = stream()
+    recs = episode_stream()
     shuffled = recs[:]
     random.Random(1).shuffle(shuffled)
     for i, r in enumerate(shuffled):
@@ -81,8 +55,8 @@ def test_wilson_edges():
 
 def test_duplicates_and_bad_records_rejected():
     with pytest.raises(EpisodeRecordError, match="duplicate"):
-        summarize([rec(0), rec(0)])
-    bad = rec(1)
+        summarize([episode_record(0), episode_record(0)])
+    bad = episode_record(1)
     bad["outcome"] = "crashed"
     with pytest.raises(EpisodeRecordError, match="crashed"):
         summarize([bad])
@@ -91,8 +65,8 @@ def test_duplicates_and_bad_records_rejected():
 
 
 def test_paired_comparison_counts_and_mcnemar():
-    a = [rec(i, "success" if i < 8 else "timeout", steps=200) for i in range(10)]
-    b = [rec(i, "success" if i >= 2 else "timeout", steps=100) for i in range(10)]
+    a = [episode_record(i, "success" if i < 8 else "timeout", steps=200) for i in range(10)]
+    b = [episode_record(i, "success" if i >= 2 else "timeout", steps=100) for i in range(10)]
     p = paired_comparison(a, b)
     assert (p["both"], p["only_a"], p["only_b"], p["neither"]) == (6, 2, 2, 0)
     assert p["mcnemar_p"] == 1.0
@@ -106,6 +80,6 @@ def test_paired_comparison_counts_and_mcnemar():
 
 
 def test_no_success_has_no_step_stats():
-    s = summarize([rec(i, "timeout") for i in range(4)])
+    s = summarize([episode_record(i, "timeout") for i in range(4)])
     assert s["success_rate"] == 0.0 and s["steps_success"]["mean"] is None
     assert math.isclose(s["success_ci95"][1], wilson_interval(0, 4)[1])

@@ -5,37 +5,21 @@ from __future__ import annotations
 import json
 
 import pytest
-from test_eval_metrics import rec, stream  # same folder (pytest puts it on sys.path)
+from vlnav_testing import episode_record, episode_stream, report_meta
 
 from vlnav.services.evaluator import report
 from vlnav.services.evaluator.metrics import summarize
 
 
-def meta(**kw):
-    base = dict(
-        encoder_model="tiny-siglip",
-        is_tiny=True,
-        profile="paper",
-        prompt_style="spatial",
-        seed=3,
-        train_episodes=10,
-        eval_episodes=20,
-        vlnav_version="0.1.0",
-        date="2025-01-01",
-        machine="test",
-    )
-    return {**base, **kw}
-
-
 def test_evaluation_report(tmp_path):
-    student = stream()
-    expert = [rec(r["episode"], steps=90, target=r["target"]) for r in student]
+    student = episode_stream()
+    expert = [episode_record(r["episode"], steps=90, target=r["target"]) for r in student]
     csv = tmp_path / "hist.csv"
     csv.write_text("epoch,train_loss,val_loss,lr\n1,0.5,0.6,0.001\n2,0.2,,0.0009\n")
     paths = report.write_report(
         tmp_path / "rep",
         {"expert (pursuit)": expert, "student (joint, spatial)": student},
-        meta(),
+        report_meta(),
         bc_history_csv=csv,
         extras={"wall_s": 12.5, "stage_times_s": {"train": 3.0}},
     )
@@ -55,28 +39,28 @@ def test_evaluation_report(tmp_path):
 
 
 def test_paper_numbers_stand_beside_ours_only_for_the_papers_model(tmp_path):
-    recs = [rec(i) for i in range(5)]
+    recs = [episode_record(i) for i in range(5)]
     results = {"expert": recs, "student (joint)": recs}
-    m = meta(encoder_model="google/siglip-so400m-patch14-384", is_tiny=False, eval_episodes=5)
+    m = report_meta(encoder_model="google/siglip-so400m-patch14-384", is_tiny=False, eval_episodes=5)
     md = report.write_report(tmp_path / "a", results, m)["report_md"].read_text()
     assert "Ours beside the paper" in md and "74.0" in md
-    m = meta(encoder_model="sim-siglip", is_tiny=False, eval_episodes=5)
+    m = report_meta(encoder_model="sim-siglip", is_tiny=False, eval_episodes=5)
     md = report.write_report(tmp_path / "b", results, m)["report_md"].read_text()
     assert "Ours beside the paper" not in md and "is not one of the paper's models" in md
 
 
 def test_seeds_are_grouped_and_compared_pooled(tmp_path):
-    expert = [rec(i) for i in range(10)]
+    expert = [episode_record(i) for i in range(10)]
     # Two seeds of a student (6/10 and 8/10) and of a control (2/10 and 3/10), on the same episodes.
-    student = [[rec(i, "success" if i < k else "timeout") for i in range(10)] for k in (6, 8)]
-    control = [[rec(i, "success" if i < k else "timeout") for i in range(10)] for k in (2, 3)]
+    student = [[episode_record(i, "success" if i < k else "timeout") for i in range(10)] for k in (6, 8)]
+    control = [[episode_record(i, "success" if i < k else "timeout") for i in range(10)] for k in (2, 3)]
     results = {"expert": expert}
     results |= {f"student · seed {j}": r for j, r in enumerate(student)}
     results |= {f"control · seed {j}": r for j, r in enumerate(control)}
     paths = report.write_report(
         tmp_path,
         results,
-        meta(eval_episodes=10),
+        report_meta(eval_episodes=10),
         groups={
             "student": ["student · seed 0", "student · seed 1"],
             "control": ["control · seed 0", "control · seed 1"],
@@ -98,20 +82,20 @@ def test_seeds_are_grouped_and_compared_pooled(tmp_path):
 
 
 def test_bad_groups_and_comparisons_rejected(tmp_path):
-    recs = [rec(i) for i in range(3)]
+    recs = [episode_record(i) for i in range(3)]
     with pytest.raises(report.ReportInputError, match="no results"):
-        report.write_report(tmp_path, {"a": recs}, meta(eval_episodes=3), groups={"g": ["a", "b"]})
+        report.write_report(tmp_path, {"a": recs}, report_meta(eval_episodes=3), groups={"g": ["a", "b"]})
     with pytest.raises(report.ReportInputError, match="not a setting"):
-        report.write_report(tmp_path, {"a": recs}, meta(eval_episodes=3), comparisons=[("a", "zz")])
+        report.write_report(tmp_path, {"a": recs}, report_meta(eval_episodes=3), comparisons=[("a", "zz")])
 
 
 def test_pictures_made_elsewhere_are_shown_with_the_plots(tmp_path):
-    recs = [rec(i) for i in range(3)]
+    recs = [episode_record(i) for i in range(3)]
     (tmp_path / "videos").mkdir()
     png, mp4 = tmp_path / "trajectories.png", tmp_path / "videos" / "expert-episode0.mp4"
     png.write_bytes(b"png"), mp4.write_bytes(b"mp4")
     figures = {"trajectories_png": (png, "Where each policy went"), "video": (mp4, "Episode video")}
-    md = report.write_report(tmp_path, {"expert": recs}, meta(eval_episodes=3), figures=figures)["report_md"]
+    md = report.write_report(tmp_path, {"expert": recs}, report_meta(eval_episodes=3), figures=figures)["report_md"]
     text = md.read_text()
     assert (
         "![Where each policy went](trajectories.png)" in text and "[Episode video](videos/expert-episode0.mp4)" in text
@@ -119,29 +103,31 @@ def test_pictures_made_elsewhere_are_shown_with_the_plots(tmp_path):
 
 
 def test_controls_do_not_match_paper_rows(tmp_path):
-    recs = [rec(i) for i in range(5)]
-    paths = report.write_report(tmp_path, {"expert": recs, "student (text-only)": recs}, meta(eval_episodes=5))
+    recs = [episode_record(i) for i in range(5)]
+    paths = report.write_report(tmp_path, {"expert": recs, "student (text-only)": recs}, report_meta(eval_episodes=5))
     doc = json.loads(paths["report_json"].read_text())
     assert doc["settings"]["student (text-only)"]["paper_row"] is None
 
 
 def test_only_a_run_with_controls_says_how_to_read_them(tmp_path):
-    recs = [rec(i) for i in range(5)]
+    recs = [episode_record(i) for i in range(5)]
     results = {"expert": recs, "student (joint)": recs}
-    plain = report.write_report(tmp_path / "a", results, meta(eval_episodes=5))["report_md"].read_text()
+    plain = report.write_report(tmp_path / "a", results, report_meta(eval_episodes=5))["report_md"].read_text()
     assert "How to read the controls" not in plain and "text-only" not in plain
     results["control (text-only embedding)"] = recs
-    md = report.write_report(tmp_path / "b", results, meta(eval_episodes=5), controls=True)["report_md"].read_text()
+    md = report.write_report(tmp_path / "b", results, report_meta(eval_episodes=5), controls=True)[
+        "report_md"
+    ].read_text()
     assert "## How to read the controls" in md and "The **text-only** student" in md
 
 
 def test_bad_meta_rejected(tmp_path):
     with pytest.raises(report.ReportInputError, match="is_tiny"):
-        report.write_report(tmp_path, {"expert": [rec(0)]}, meta(is_tiny="yes"))
+        report.write_report(tmp_path, {"expert": [episode_record(0)]}, report_meta(is_tiny="yes"))
 
 
 def test_comparison_and_probe(tmp_path):
-    rows = [{"model": m, "is_tiny": True, "summary": summarize(stream())} for m in ("tiny-siglip", "tiny-clip")]
+    rows = [{"model": m, "is_tiny": True, "summary": summarize(episode_stream())} for m in ("tiny-siglip", "tiny-clip")]
     paths = report.write_comparison(tmp_path, rows)
     assert paths["model_comparison_png"].is_file()
     assert "62.0" in paths["comparison_md"].read_text()  # the paper's CLIP row
@@ -174,8 +160,8 @@ def test_a_random_so400m_is_named_with_its_depth_input_and_one_row_calls() -> No
 def test_the_report_says_which_profile_the_papers_figures_anchor(tmp_path, profile: str, says: str) -> None:
     """The paper's 74 % came from the authors' code (instruction recomputed every frame, 0.3 m): our
     `reference` profile. A `paper` run is not set against it as if it were."""
-    recs = [rec(i) for i in range(5)]
-    m = meta(encoder_model="google/siglip-so400m-patch14-384", is_tiny=False, eval_episodes=5, profile=profile)
+    recs = [episode_record(i) for i in range(5)]
+    m = report_meta(encoder_model="google/siglip-so400m-patch14-384", is_tiny=False, eval_episodes=5, profile=profile)
     paths = report.write_report(tmp_path / profile, {"expert": recs, "student (joint)": recs}, m)
     assert says in paths["report_md"].read_text()
     assert says in json.loads(paths["report_json"].read_text())["paper_anchor"]

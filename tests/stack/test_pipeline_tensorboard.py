@@ -7,9 +7,7 @@ from __future__ import annotations
 import json
 
 import pytest
-from test_eval_metrics import rec  # same folder (pytest puts it on sys.path)
-from test_eval_report import meta
-from vlnav_testing import DAGGER_MEMORY, run_pipeline, small_pipeline
+from vlnav_testing import DAGGER_MEMORY, episode_record, report_meta, run_pipeline, small_pipeline
 
 from vlnav.services.evaluator import report
 from vlnav.services.stack import tracking
@@ -36,14 +34,14 @@ def scalar(acc, tag):
 def synthetic_run(tmp_path):
     """A report as the pipeline writes it: the expert, two BC seeds of the student and of a control, their
     checkpoints' loss curves and the run's settings."""
-    expert = [rec(i) for i in range(10)]
+    expert = [episode_record(i) for i in range(10)]
     outcome = {0: "success", 1: "out_of_bounds", 2: "timeout", 3: "wrong_sphere"}
     results = {EXPERT: expert}
     students = {}
     for setting, successes in ((STUDENT, (6, 8)), (CONTROL, (2, 3))):
         for k, n in enumerate(successes):
             label = f"{setting} · seed {k}"
-            results[label] = [rec(i, "success" if i < n else outcome[1 + i % 3]) for i in range(10)]
+            results[label] = [episode_record(i, "success" if i < n else outcome[1 + i % 3]) for i in range(10)]
             ckpt = tmp_path / "ckpt" / f"{len(students)}"
             ckpt.mkdir(parents=True)
             (ckpt / "bc_loss.csv").write_text(
@@ -62,7 +60,7 @@ def synthetic_run(tmp_path):
     report.write_report(
         tmp_path / "run",
         results,
-        meta(eval_episodes=10),
+        report_meta(eval_episodes=10),
         extras=extras,
         groups=groups,
         comparisons=[(STUDENT, CONTROL), (STUDENT, EXPERT)],
