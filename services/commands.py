@@ -9,7 +9,8 @@ from dataclasses import dataclass, field
 import typer
 
 from vlnav.common import bus, security
-from vlnav.common.cli import Command, Invocation, opt
+from vlnav.common.cli import Command, Invocation
+from vlnav.common.config import opt
 from vlnav.common.errors import UserError
 
 

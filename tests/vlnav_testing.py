@@ -427,7 +427,7 @@ def resumed_run(tmp_path_factory: pytest.TempPathFactory) -> ResumedRun:
     epoch count, then with DAgger and memory added. A fresh run is about a minute here, most of it the
     demonstration and evaluation stages; test_pipeline_resume and test_dagger_pipeline each paid for their
     own. The DAgger step runs every DAgger stage for real and reuses the BC stages the steps before finished."""
-    from vlnav.common.cli import load_config
+    from vlnav.common.config import load_config
     from vlnav.services.stack.config import PipelineConfig
 
     # Named "run": the run name (every child's key prefix and log name) comes from the folder's name.

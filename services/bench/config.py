@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from vlnav.common.cli import opt
+from vlnav.common.config import opt
 from vlnav.common.task import PROFILES
 from vlnav.services.encoder.config import GRAPHS, PREPROCESS
 from vlnav.services.recorder.config import IMAGE_MODES, PRIORITIES

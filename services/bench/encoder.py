@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 
 from vlnav.common import bus
-from vlnav.common.cli import to_dict
+from vlnav.common.config import to_dict
 from vlnav.services.bench import loadgen, procs, suite
 from vlnav.services.bench.config import EncoderBench
 

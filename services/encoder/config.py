@@ -9,7 +9,7 @@ import socket
 from dataclasses import dataclass, field
 
 from vlnav.common import keys
-from vlnav.common.cli import opt
+from vlnav.common.config import opt
 from vlnav.common.errors import UserError
 from vlnav.common.vocab import EMBEDDING_KINDS
 

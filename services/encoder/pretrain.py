@@ -34,7 +34,7 @@ from typing import Any
 import numpy as np
 
 from vlnav.common import fingerprint
-from vlnav.common.cli import opt
+from vlnav.common.config import opt
 from vlnav.common.errors import RuntimeFailure, UserError
 from vlnav.services.encoder import captions as cap
 from vlnav.services.encoder import tiny

@@ -8,7 +8,8 @@ from pathlib import Path
 
 import typer
 
-from vlnav.common.cli import Command, Invocation, opt
+from vlnav.common.cli import Command, Invocation
+from vlnav.common.config import opt
 from vlnav.common.errors import UserError
 from vlnav.services.encoder.captions import CAPTION_MODES
 from vlnav.services.encoder.pretrain import PretrainConfig

@@ -9,7 +9,7 @@ from pathlib import Path
 
 from vlnav.common import keys
 from vlnav.common import task as task_mod
-from vlnav.common.cli import opt
+from vlnav.common.config import opt
 
 POLICIES = ("ppo", "pursuit")
 SPAWNS = ("eval", "train")

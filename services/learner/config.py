@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from vlnav.common import keys
-from vlnav.common.cli import opt, paths_in
+from vlnav.common.config import opt, paths_in
 from vlnav.common.task import PROFILES
 from vlnav.common.vocab import EMBEDDING_KINDS, OUTCOMES, PROMPT_STYLES, normalize
 

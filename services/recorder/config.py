@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from vlnav.common import keys
-from vlnav.common.cli import opt
+from vlnav.common.config import opt
 
 IMAGE_MODES = ("raw", "png", "none")
 COMPRESSIONS = ("zstd", "lz4", "none")

@@ -8,7 +8,7 @@ from pathlib import Path
 from typing import Any
 
 from vlnav.common import keys
-from vlnav.common.cli import opt
+from vlnav.common.config import opt
 from vlnav.common.task import PROFILES
 from vlnav.common.vocab import OBS_MODES
 

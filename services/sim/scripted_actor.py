@@ -24,7 +24,7 @@ import numpy as np
 from vlnav.common import bus, keys
 from vlnav.common import node as node_mod
 from vlnav.common import task as task_mod
-from vlnav.common.cli import opt
+from vlnav.common.config import opt
 from vlnav.common.messages import ActBatch, EmbBatch, ObsBatch
 from vlnav.common.pursuit import PursuitExpert
 

@@ -8,7 +8,8 @@ from typing import Any
 
 import typer
 
-from vlnav.common.cli import Command, Invocation, to_dict
+from vlnav.common.cli import Command, Invocation
+from vlnav.common.config import to_dict
 from vlnav.common.outputs import output_dir, output_file
 from vlnav.common.progress import ProgressBoard
 from vlnav.services.stack.config import (

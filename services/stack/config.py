@@ -9,7 +9,7 @@ from pathlib import Path
 from typing import Any, ClassVar
 
 from vlnav.common import keys
-from vlnav.common.cli import opt
+from vlnav.common.config import opt
 from vlnav.common.errors import UserError
 from vlnav.common.task import PROFILES
 from vlnav.common.vocab import EMBEDDING_KINDS, PROMPT_STYLES, normalize

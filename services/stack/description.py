@@ -2,7 +2,7 @@
 runs it (the config classes each service package defines: SimConfig, EncoderConfig, ServeConfig, ...).
 
 A :class:`Service` pairs a name with such a config; the launcher writes the config to
-``<run dir>/configs/<name>.json`` (``common.cli.save_config``) and starts ``vlnav <command> --config <file>``
+``<run dir>/configs/<name>.json`` (``common.config.save_config``) and starts ``vlnav <command> --config <file>``
 plus the bus options, so no command line is written by hand anywhere. Which command takes a config class is
 read from the ``COMMANDS`` tuples the CLI registers (``command_of``).
 
@@ -115,7 +115,8 @@ def config_of_argv(
     import typer
     from typer.testing import CliRunner
 
-    from vlnav.common.cli import build, register
+    from vlnav.common.cli import register
+    from vlnav.common.config import build
 
     if command is None:
         for n in (2, 1):
@@ -418,7 +419,7 @@ class ClusterSettings:
 
     @classmethod
     def from_env(cls, env: dict[str, str]) -> ClusterSettings:
-        from vlnav.common.cli import build
+        from vlnav.common.config import build
 
         return build(
             cls,

@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from vlnav.common.cli import opt, paths_in
+from vlnav.common.config import opt, paths_in
 from vlnav.common.errors import UserError
 from vlnav.common.vocab import OUTCOMES
 

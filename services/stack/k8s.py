@@ -1,7 +1,7 @@
 """`vlnav k8s manifests`: the cluster on Kubernetes, generated from the stack description.
 
 Every `vlnav` workload is a service of ``description.cluster()`` (what compose.yaml runs): its config, as
-``common.cli.save_config`` writes it, goes into one ConfigMap, and its container runs
+``common.config.save_config`` writes it, goes into one ConfigMap, and its container runs
 ``vlnav <command> --config /etc/vlnav/<name>.json`` through the image's entry point (docker/entrypoint.sh).
 Only the fields that differ between replicas (a sim's ``--worker-index`` and ``--id``, an encoder's ``--id``)
 are given on the command line, as placeholders the entry point fills in: ``{replica}`` (the Job's completion
@@ -34,7 +34,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from vlnav.common.cli import config_json, flag_of, opt
+from vlnav.common.config import config_json, flag_of, opt
 from vlnav.services.stack.description import NOT_DESCRIBED, ClusterSettings, Service, cluster
 
 PULL_POLICIES = ("IfNotPresent", "Always", "Never")

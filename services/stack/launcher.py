@@ -26,7 +26,8 @@ from pathlib import Path
 from typing import IO, TYPE_CHECKING
 
 from vlnav.common import bus, progress
-from vlnav.common.cli import InProcess, save_config
+from vlnav.common.cli import InProcess
+from vlnav.common.config import save_config
 from vlnav.common.errors import RuntimeFailure
 
 if TYPE_CHECKING:

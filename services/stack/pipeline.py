@@ -22,7 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from vlnav.common import bus, dataset, fingerprint
-from vlnav.common.cli import save_config, to_dict
+from vlnav.common.config import save_config, to_dict
 from vlnav.common.errors import UserError
 from vlnav.common.machine import COMPUTED_ON, compute_identity, describe
 from vlnav.common.progress import ProgressBoard

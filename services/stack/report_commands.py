@@ -22,7 +22,8 @@ from typing import Any
 import typer
 
 from vlnav.common import fingerprint
-from vlnav.common.cli import Command, Invocation, opt, paths_in
+from vlnav.common.cli import Command, Invocation
+from vlnav.common.config import opt, paths_in
 from vlnav.common.errors import UserError
 from vlnav.common.machine import COMPUTED_ON, describe_identity
 

@@ -1,7 +1,7 @@
 """`vlnav swarm stack`: the cluster on Docker Swarm (`docker stack deploy`), generated from the stack description.
 
 The services are ``description.cluster()``'s (what compose.yaml and `vlnav k8s manifests` run). Each one's
-config, as ``common.cli.save_config`` writes it, becomes a swarm config (``<out stem>-configs/<name>.json``
+config, as ``common.config.save_config`` writes it, becomes a swarm config (``<out stem>-configs/<name>.json``
 beside the stack file, mounted at /etc/vlnav/<name>.json), and its container runs
 ``vlnav <command> --config /etc/vlnav/<name>.json`` plus the fields that differ between replicas, read from the
 description by comparing two replicas (``services.stack.k8s.per_replica_fields``). Every replicated swarm task
@@ -31,7 +31,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from vlnav.common.cli import config_json, flag_of, opt
+from vlnav.common.config import config_json, flag_of, opt
 from vlnav.services.stack.description import ClusterSettings, Service, cluster
 from vlnav.services.stack.k8s import (
     HEALTHCHECK,

@@ -9,7 +9,8 @@ from pathlib import Path
 
 import typer
 
-from vlnav.common.cli import Command, Invocation, opt, paths_in
+from vlnav.common.cli import Command, Invocation
+from vlnav.common.config import opt, paths_in
 
 
 @dataclass(frozen=True, kw_only=True)

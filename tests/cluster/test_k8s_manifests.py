@@ -149,7 +149,7 @@ def test_names_refer_to_what_exists(tmp_path: Path) -> None:
 
 def _settings_of(args: tuple[str, ...]) -> description.ClusterSettings:
     """The ClusterSettings the options name, read from the command line the way the command reads it."""
-    from vlnav.common.cli import build
+    from vlnav.common.config import build
     from vlnav.services.cli import app
 
     done = CliRunner().invoke(app, ["k8s", "manifests", "--out", "unused", *args, "--print-config"])

@@ -10,7 +10,7 @@ import subprocess
 import pytest
 from vlnav_testing import vlnav
 
-from vlnav.common.cli import save_config
+from vlnav.common.config import save_config
 from vlnav.services.expert.config import ExpertEvalConfig
 from vlnav.services.stack import dagger, description
 from vlnav.services.stack.config import CompareConfig, EvalConfig, PipelineConfig

@@ -1,4 +1,4 @@
-"""The config is the CLI (common/cli.py): options derive from config fields, every command documents every
+"""The config is the CLI (common/cli.py, reading the fields with common/config.py): options derive from config fields, every command documents every
 field, files and options combine, and every user error is one line with exit 2."""
 
 from __future__ import annotations
@@ -12,7 +12,7 @@ import typer
 from typer.testing import CliRunner
 from vlnav_testing import bad_options, user_error, vlnav
 
-from vlnav.common import cli
+from vlnav.common import cli, config
 from vlnav.common.errors import RuntimeFailure, UserError
 
 
@@ -20,20 +20,20 @@ from vlnav.common.errors import RuntimeFailure, UserError
 class Demo:
     """A demo command."""
 
-    files: tuple[str, ...] = dataclasses.field(default=(), metadata=cli.opt(positional=True))
+    files: tuple[str, ...] = dataclasses.field(default=(), metadata=config.opt(positional=True))
     """Inputs."""
-    num_envs: int = dataclasses.field(default=8, metadata=cli.opt(aliases=("--envs",)))
+    num_envs: int = dataclasses.field(default=8, metadata=config.opt(aliases=("--envs",)))
     """Envs stepped together."""
     rate_hz: float = 30.0
     """Control rate."""
-    mode: str = dataclasses.field(default="fast", metadata=cli.opt(choices=("fast", "slow")))
+    mode: str = dataclasses.field(default="fast", metadata=config.opt(choices=("fast", "slow")))
     """How to run."""
     verbose: bool = False
     """Say more."""
     tags: tuple[str, ...] = ()
     """A tag (repeatable)."""
     pair: tuple[float, float] = dataclasses.field(
-        default=(1.0, 1.0), metadata=cli.opt(parse=lambda s: tuple(float(v) for v in s.split(",")), cli_type=str)
+        default=(1.0, 1.0), metadata=config.opt(parse=lambda s: tuple(float(v) for v in s.split(",")), cli_type=str)
     )
     """Two numbers as a,b."""
 
@@ -84,14 +84,14 @@ def test_options_come_from_fields_and_help_documents_each(tmp_path: Path) -> Non
 def test_a_file_gives_values_and_options_override_it(tmp_path: Path) -> None:
     seen = []
     app = _app(lambda cfg, inv: seen.append(cfg))
-    saved = cli.save_config(Demo(num_envs=5, rate_hz=10.0, tags=("t",)), tmp_path / "demo.json")
+    saved = config.save_config(Demo(num_envs=5, rate_hz=10.0, tags=("t",)), tmp_path / "demo.json")
     assert CliRunner().invoke(app, ["demo", "--config", str(saved), "--rate-hz", "20"]).exit_code == 0
     assert seen[-1] == Demo(num_envs=5, rate_hz=20.0, tags=("t",))
     toml = tmp_path / "demo.toml"
     toml.write_text('num_envs = 2\nmode = "slow"\n')
     assert CliRunner().invoke(app, ["demo", "--config", str(toml)]).exit_code == 0
     assert seen[-1] == Demo(num_envs=2, mode="slow")
-    assert cli.load_config(Demo, saved) == Demo(num_envs=5, rate_hz=10.0, tags=("t",))
+    assert config.load_config(Demo, saved) == Demo(num_envs=5, rate_hz=10.0, tags=("t",))
     res = CliRunner().invoke(app, ["demo", "--envs", "4", "--print-config"])
     assert json.loads(res.output)["num_envs"] == 4
 
@@ -125,7 +125,7 @@ def test_to_argv_round_trips_through_the_options() -> None:
     seen = []
     app = _app(lambda cfg, inv: seen.append(cfg))
     cfg = Demo(files=("f",), num_envs=2, mode="slow", verbose=True, tags=("a", "b"))
-    assert CliRunner().invoke(app, ["demo", *cli.to_argv(cfg)]).exit_code == 0
+    assert CliRunner().invoke(app, ["demo", *config.to_argv(cfg)]).exit_code == 0
     assert seen[-1] == cfg
 
 
@@ -151,10 +151,10 @@ def test_every_command_documents_every_field(path: str, cmd: cli.Command) -> Non
     from vlnav.services.cli import app
 
     flat = _flat(CliRunner().invoke(app, [*path.split(), "--help"]).output)
-    for f in cli.cli_fields(cmd.config):
-        meta = cli.field_opt(f)
-        assert (f.name.upper() if meta.positional else cli.flag_of(f)) in flat, f"{path}: {f.name}"
-        doc = (meta.help or cli.field_docs(cmd.config).get(f.name, "")).replace("``", "")
+    for f in config.cli_fields(cmd.config):
+        meta = config.field_opt(f)
+        assert (f.name.upper() if meta.positional else config.flag_of(f)) in flat, f"{path}: {f.name}"
+        doc = (meta.help or config.field_docs(cmd.config).get(f.name, "")).replace("``", "")
         assert doc, f"{path}: field {f.name} has no help"
         assert " ".join(doc.split())[:30] in flat, f"{path}: help of {f.name}"
 
@@ -183,7 +183,7 @@ def test_a_required_field_may_come_from_the_file_and_is_named_when_missing(tmp_p
     app.command("other")(lambda: None)
     res = CliRunner().invoke(app, ["needs"])
     assert res.exit_code == 2 and "missing --out" in res.output
-    saved = cli.save_config(Needs(out="x", n=3), tmp_path / "needs.json")
+    saved = config.save_config(Needs(out="x", n=3), tmp_path / "needs.json")
     assert CliRunner().invoke(app, ["needs", "--config", str(saved)]).exit_code == 0
     assert seen[-1] == Needs(out="x", n=3)
     assert "(required)" in _flat(CliRunner().invoke(app, ["needs", "--help"]).output)

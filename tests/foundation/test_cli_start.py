@@ -123,12 +123,12 @@ def test_the_index_is_built_once_and_again_when_the_sources_change(tmp_path: Pat
 
 
 def test_field_docs_reads_each_module_once() -> None:
-    from vlnav.common import cli as ccli
+    from vlnav.common import config
     from vlnav.services.sim.config import SimConfig
 
-    ccli._module_docs.cache_clear()
-    docs = ccli.field_docs(SimConfig)
-    assert docs["num_envs"] and ccli._module_docs.cache_info().misses >= 1
-    misses = ccli._module_docs.cache_info().misses
-    ccli.field_docs(SimConfig)
-    assert ccli._module_docs.cache_info().misses == misses
+    config._module_docs.cache_clear()
+    docs = config.field_docs(SimConfig)
+    assert docs["num_envs"] and config._module_docs.cache_info().misses >= 1
+    misses = config._module_docs.cache_info().misses
+    config.field_docs(SimConfig)
+    assert config._module_docs.cache_info().misses == misses

@@ -195,7 +195,7 @@ def test_record_options_match_config_fields():
 def test_each_command_reads_its_settings_from_its_config(tmp_path):
     import json
 
-    from vlnav.common import cli
+    from vlnav.common import config
     from vlnav.services.recorder.config import RecorderConfig, ReplayConfig
 
     # The view fields are options of `record` itself.
@@ -206,11 +206,11 @@ def test_each_command_reads_its_settings_from_its_config(tmp_path):
         timeout=60,
     )
     assert proc.returncode == 0, proc.stderr
-    assert cli.build(RecorderConfig, json.loads(proc.stdout)) == RecorderConfig(
+    assert config.build(RecorderConfig, json.loads(proc.stdout)) == RecorderConfig(
         out_dir=str(tmp_path / "o"), images="png", ident="r2"
     )
     # A config file may spell the replay rate as the command line does.
     (tmp_path / "replay.toml").write_text('files = ["a.mcap"]\nrate = "max"\n')
-    assert cli.load_config(ReplayConfig, tmp_path / "replay.toml").rate is None
+    assert config.load_config(ReplayConfig, tmp_path / "replay.toml").rate is None
     proc = subprocess.run([*VLNAV, "replay", "a.mcap", "--rate", "0"], capture_output=True, text=True, timeout=60)
     assert proc.returncode == 2 and "'0'" in proc.stderr and "Traceback" not in proc.stderr
