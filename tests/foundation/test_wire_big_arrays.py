@@ -10,7 +10,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from vlnav_testing import obs_batch
 
-from vlnav.common import messages
+from vlnav.common import messages, messages_codec
 from vlnav.common.messages import MessageError, ObsBatch, decode
 
 
@@ -39,7 +39,9 @@ def _plain_msgpack(msg: messages.Message) -> bytes:
     body = {"v": messages.SCHEMA_VERSION, "msg": msg.KIND}
     for name, spec in msg.SPEC.items():
         value = getattr(msg, name)
-        body[name] = messages.pack_array(value) if isinstance(spec, messages._Arr) and value is not None else value
+        body[name] = (
+            messages.pack_array(value) if isinstance(spec, messages_codec._Arr) and value is not None else value
+        )
     return msgpack.packb(body, use_bin_type=True)
 
 
@@ -89,7 +91,9 @@ def test_a_lookalike_inside_a_small_array_falls_back_to_the_plain_decode():
     assert fake in raw
     msg = _obs(4, 256, state=state)
     payload = msg.encode()
-    assert messages._big_bins(payload)[0][1] - messages._big_bins(payload)[0][0] == 70_005  # the fake is found
+    assert (
+        messages_codec._big_bins(payload)[0][1] - messages_codec._big_bins(payload)[0][0] == 70_005
+    )  # the fake is found
     assert decode(payload) == msg
 
 
@@ -107,7 +111,7 @@ def test_a_stand_in_after_the_real_frames_is_refused_too():
     body = msgpack.unpackb(_obs(2, 256).encode(), raw=False)
     body["zz_extra"] = {"dtype": "uint8", "shape": [4], "data": msgpack.ExtType(127, (1).to_bytes(4, "big"))}
     payload = msgpack.packb(body, use_bin_type=True)
-    assert len(messages._big_bins(payload)) == 1
+    assert len(messages_codec._big_bins(payload)) == 1
     assert decode(payload) == decode(_plain_payload_of(body))  # the extra field is ignored, as unknown fields are
 
 
@@ -133,14 +137,14 @@ def test_a_wrong_length_in_the_frames_header_is_a_message_error():
 
 def _plain_decode(payload: bytes) -> ObsBatch | None:
     """decode() with the in-place path switched off: msgpack.unpackb of the whole payload."""
-    saved = messages._big_bins
-    messages._big_bins = lambda payload: []
+    saved = messages_codec._big_bins
+    messages_codec._big_bins = lambda payload: []
     try:
         return decode(payload, ObsBatch)
     except MessageError:
         return None
     finally:
-        messages._big_bins = saved
+        messages_codec._big_bins = saved
 
 
 @settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
