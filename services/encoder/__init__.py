@@ -5,6 +5,7 @@ In-process API: ``load_encoder(model, device="cpu", dtype=None, kind="joint") ->
 ``ModelUnavailableError`` when weights are not available locally. Importing this package loads no torch.
 """
 
-from vlnav.services.encoder.backends import Encoder, ModelUnavailableError, load_encoder
+from vlnav.services.encoder.backends import Encoder, load_encoder
+from vlnav.services.encoder.sources import ModelUnavailableError
 
 __all__ = ["Encoder", "ModelUnavailableError", "load_encoder"]

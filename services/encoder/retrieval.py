@@ -20,11 +20,12 @@ import numpy as np
 
 from vlnav.common.errors import UserError
 from vlnav.common.task import get_profile
-from vlnav.services.encoder.backends import ModelUnavailableError, load_encoder
+from vlnav.services.encoder.backends import load_encoder
 from vlnav.services.encoder.captions import CAPTION_MODES
 from vlnav.services.encoder.corpus import CorpusSpec, render
 from vlnav.services.encoder.pretrain import MARKER_FILE, ImageText, evaluate, format_metrics
 from vlnav.services.encoder.side_metrics import check_gates, format_gates, format_side_metrics, side_metrics
+from vlnav.services.encoder.sources import ModelUnavailableError
 
 
 def caption_mode(path: str | None) -> str:
@@ -39,7 +40,7 @@ def caption_mode(path: str | None) -> str:
 
 
 def measure(model: str, frames: int, seed: int, captions: str = "auto") -> dict[str, Any]:
-    from vlnav.services.encoder.backends import resolve
+    from vlnav.services.encoder.sources import resolve
 
     try:
         source = resolve(model)

@@ -27,9 +27,10 @@ from vlnav.common import bus, keys
 from vlnav.common.errors import RuntimeFailure
 from vlnav.common.messages import EmbBatch, MessageError, ObsBatch, decode
 from vlnav.common.node import Node, RateLimitedLog, open_node
-from vlnav.services.encoder.backends import Encoder, deterministic_rows, load_encoder, resolve_device
+from vlnav.services.encoder.backends import Encoder, load_encoder
 from vlnav.services.encoder.batcher import DynamicBatcher, Request
 from vlnav.services.encoder.config import EncoderConfig
+from vlnav.services.encoder.sources import deterministic_rows, resolve_device
 from vlnav.services.encoder.stats import EncoderStats
 
 log = logging.getLogger(__name__)

@@ -82,10 +82,10 @@ def check_model_name(model: str) -> None:
 
 def resolve_model(model: str) -> None:
     """Make sure ``model`` loads before any process is started for it (a UserError says how to provide it)."""
-    from vlnav.services.encoder import backends
+    from vlnav.services.encoder import sources
 
     try:
-        backends.resolve(model)
+        sources.resolve(model)
     except (ValueError, OSError) as exc:
         raise UserError(str(exc).splitlines()[0]) from None
 

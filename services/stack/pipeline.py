@@ -755,7 +755,7 @@ def pipeline_meta(
     trained = trained or {}
     first = next(iter(trained.values()), {})
     recipe = first.get("recipe", {})
-    from vlnav.services.encoder.backends import batching_text, deterministic_rows, resolve_device
+    from vlnav.services.encoder.sources import batching_text, deterministic_rows, resolve_device
 
     if batching:
         batching_stated = "; ".join(sorted(batching))
@@ -861,7 +861,7 @@ def _recipe_text(cfg: PipelineConfig, recipe: Mapping[str, Any]) -> str:
 def encoder_description(model: str) -> str:
     """What the encoder is, in the words a report uses: a stand-in is named as one."""
     from vlnav.services.encoder import kept
-    from vlnav.services.encoder.backends import SO400M_LAYERS, so400m_layers
+    from vlnav.services.encoder.sources import SO400M_LAYERS, so400m_layers
     from vlnav.services.encoder.tiny import is_tiny_name
 
     if model in kept.KEPT_NAMES:
@@ -877,17 +877,17 @@ def encoder_description(model: str) -> str:
 
 def _encoder_input(model: str) -> str:
     """The encoder's input size: a tiny model's spec, else the processor config of its directory."""
-    from vlnav.services.encoder import backends
+    from vlnav.services.encoder import sources
     from vlnav.services.encoder.tiny import TINY_SPECS
 
     camera = "resized from the 256 px camera"
     spec = TINY_SPECS.get(model)
     if spec is not None:
         return f"{spec.image_size_px} px ({camera})"
-    if backends.so400m_layers(model):
-        return f"{backends.so400m_config(1).vision_config.image_size} px ({camera})"
+    if sources.so400m_layers(model):
+        return f"{sources.so400m_config(1).vision_config.image_size} px ({camera})"
     try:
-        path = backends.resolve(model).path
+        path = sources.resolve(model).path
         size = json.loads((Path(path) / "preprocessor_config.json").read_text())["size"] if path else None
     except (ValueError, OSError, KeyError, TypeError):
         size = None

@@ -320,7 +320,8 @@ def run_probe(model: str, n_configs: int, seed: int, out: Path, profile: str = "
     The Table 1 figures of the report (report.write_spatial_probe) are the paper's setting, the one the paper's
     rows are comparable with; the md and JSON add both settings with their 95 % intervals (``settings``), the
     robot's camera height first."""
-    from vlnav.services.encoder.backends import ModelUnavailableError, load_encoder
+    from vlnav.services.encoder.backends import load_encoder
+    from vlnav.services.encoder.sources import ModelUnavailableError
     from vlnav.services.evaluator import report
 
     if n_configs < 2:

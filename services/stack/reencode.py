@@ -31,7 +31,8 @@ def run(cfg: ReencodeConfig, encoder: Any = None) -> dict[str, Any]:
     """Write ``cfg.out``; returns counts. ``encoder`` (anything with ``encode(images, texts)``, ``model_id``,
     ``kind``) replaces loading ``cfg.model``."""
     if encoder is None:
-        from vlnav.services.encoder.backends import deterministic_rows, load_encoder, resolve_device
+        from vlnav.services.encoder.backends import load_encoder
+        from vlnav.services.encoder.sources import deterministic_rows, resolve_device
 
         encoder = load_encoder(
             cfg.model,

@@ -40,7 +40,8 @@ def same_alone_in_three_and_full(fn: Callable[[slice], np.ndarray], n: int = N) 
 
 
 def encoders() -> dict[str, str]:
-    from vlnav.services.encoder.backends import deterministic_rows, load_encoder
+    from vlnav.services.encoder.backends import load_encoder
+    from vlnav.services.encoder.sources import deterministic_rows
 
     rng = np.random.default_rng(0)
     images = rng.integers(0, 256, (N, 96, 96, 3), dtype=np.uint8)

@@ -11,8 +11,9 @@ import pytest
 import torch
 
 from vlnav.services.bench.pipeline import sample_frames
-from vlnav.services.encoder import backends, tiny
-from vlnav.services.encoder.backends import ModelUnavailableError, load_encoder
+from vlnav.services.encoder import backends, sources, tiny
+from vlnav.services.encoder.backends import load_encoder
+from vlnav.services.encoder.sources import ModelUnavailableError
 
 RNG = np.random.default_rng(1)
 IMAGES = RNG.integers(0, 256, (4, 96, 96, 3), dtype=np.uint8)
@@ -135,7 +136,7 @@ def test_bad_inputs_are_rejected(encoders: dict) -> None:
 def test_unavailable_models_fail_fast_with_instructions(
     model: str, match: str, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    monkeypatch.delenv(backends.ALLOW_DOWNLOAD_ENV, raising=False)
+    monkeypatch.delenv(sources.ALLOW_DOWNLOAD_ENV, raising=False)
     t0 = time.monotonic()
     with pytest.raises(ModelUnavailableError, match=match):
         load_encoder(model)
@@ -170,7 +171,7 @@ def test_torch_preprocessing_matches_processor(encoders: dict, frames: np.ndarra
 
 
 def test_so400m_architecture_config() -> None:
-    cfg = backends.so400m_config()
+    cfg = sources.so400m_config()
     v, t = cfg.vision_config, cfg.text_config
     assert (v.hidden_size, v.num_hidden_layers, v.num_attention_heads, v.intermediate_size) == (1152, 27, 16, 4304)
     assert (v.patch_size, v.image_size) == (14, 384)
@@ -181,8 +182,8 @@ def test_so400m_architecture_config() -> None:
 def test_random_siglip_builder_runs_a_shallow_so400m() -> None:
     # One layer per tower keeps this quick on a CPU; the full 27 layers run in `vlnav bench encoder
     # --model so400m-random --device cuda`.
-    model, processor = backends.build_random_siglip(backends.so400m_config(num_layers=1), "cpu", torch.float32)
-    source = backends.ModelSource(backends.SO400M_RANDOM, None, "siglip", False)
+    model, processor = sources.build_random_siglip(sources.so400m_config(num_layers=1), "cpu", torch.float32)
+    source = sources.ModelSource(sources.SO400M_RANDOM, None, "siglip", False)
     enc = backends.Encoder(source, model, processor, "joint", "cpu", torch.float32)
     out = enc.encode(IMAGES[:2], TEXTS[:2])
     assert enc.dim == 1152 and out.shape == (2, 1152)
@@ -191,28 +192,28 @@ def test_random_siglip_builder_runs_a_shallow_so400m() -> None:
 
 def test_so400m_depth_variants_resolve_offline() -> None:
     # so400m-random-L<n>: the So400M widths, input and embedding with its first n layers (tests, short runs).
-    assert backends.so400m_layers("so400m-random") == 27
-    assert backends.so400m_layers("so400m-random-L1") == 1
-    assert backends.so400m_layers("tiny-siglip") == 0
-    src = backends.resolve("so400m-random-L2")
+    assert sources.so400m_layers("so400m-random") == 27
+    assert sources.so400m_layers("so400m-random-L1") == 1
+    assert sources.so400m_layers("tiny-siglip") == 0
+    src = sources.resolve("so400m-random-L2")
     assert (src.path, src.family, src.is_tiny) == (None, "siglip", False)
     for bad in ("so400m-random-L0", "so400m-random-L28", "so400m-random-2", "so400m-random-Lx"):
         with pytest.raises(ModelUnavailableError, match="so400m-random-L<n>"):
-            backends.resolve(bad)
+            sources.resolve(bad)
 
 
 def test_deterministic_rows_are_one_for_so400m_size_models() -> None:
     # Padding the 1-2 live rows of a short run to 32 would cost 16-32 full-size image calls per step on a CPU.
-    assert backends.deterministic_rows("tiny-siglip", 32) == 32
-    assert backends.deterministic_rows("sim-siglip", 32) == 32
-    for name in ("so400m-random", "so400m-random-L1", backends.SO400M_HUB_ID):
-        assert backends.deterministic_rows(name, 32) == backends.FULL_SIZE_CALL_ROWS == 1
-        assert backends.deterministic_rows(name, 32, "cuda:0") == 32  # a padded row costs little on a GPU
+    assert sources.deterministic_rows("tiny-siglip", 32) == 32
+    assert sources.deterministic_rows("sim-siglip", 32) == 32
+    for name in ("so400m-random", "so400m-random-L1", sources.SO400M_HUB_ID):
+        assert sources.deterministic_rows(name, 32) == sources.FULL_SIZE_CALL_ROWS == 1
+        assert sources.deterministic_rows(name, 32, "cuda:0") == 32  # a padded row costs little on a GPU
 
 
 @pytest.mark.slow
 def test_shallow_so400m_loads_by_name_in_the_deterministic_mode() -> None:
-    enc = load_encoder("so400m-random-L1", call_rows=backends.deterministic_rows("so400m-random-L1", 32))
+    enc = load_encoder("so400m-random-L1", call_rows=sources.deterministic_rows("so400m-random-L1", 32))
     assert (enc.dim, enc.call_rows, enc.image_size_px) == (1152, 1, 384)
     one = enc.encode(IMAGES[:1], TEXTS[:1])
     np.testing.assert_array_equal(enc.encode(IMAGES[:3], TEXTS[:3])[:1], one)

@@ -26,7 +26,7 @@ from vlnav.services.bench.encoder import spawn_encoder
 from vlnav.services.bench.pipeline import sample_frames
 from vlnav.services.bench.procs import spawn_vlnav
 from vlnav.services.bench.procs import stop_child as stop_process
-from vlnav.services.encoder.backends import FULL_SIZE_CALL_ROWS
+from vlnav.services.encoder.sources import FULL_SIZE_CALL_ROWS
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(1200)]
 

@@ -17,9 +17,10 @@ from vlnav.common.task import get_profile
 from vlnav.services.cli import app
 from vlnav.services.encoder import captions as cap
 from vlnav.services.encoder import kept
-from vlnav.services.encoder.backends import ModelUnavailableError, load_encoder, resolve
+from vlnav.services.encoder.backends import load_encoder
 from vlnav.services.encoder.corpus import SIDES, EgoCamera, facts
 from vlnav.services.encoder.pretrain import MARKER_FILE, PretrainConfig, pretrain
+from vlnav.services.encoder.sources import ModelUnavailableError, resolve
 
 TINY_RUN = dict(
     frames=48, eval_frames=24, steps=3, batch=8, width=32, layers=1, text_layers=1, image_size=64, threads=1
