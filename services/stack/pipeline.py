@@ -3,8 +3,8 @@
 Stages: start encoder + expert + recorder; sim workers driven by the expert record demonstrations to MCAP;
 BC trains offline from the recording; student and expert are evaluated on the same (unseen) seeds; the
 controls (text-only and image-only embeddings re-encoded from the same demonstrations, colour-only prompts
-from their own demonstrations) are trained and evaluated the same way; the report is written; everything
-stops. The orchestrator's session is the mesh's hub (no router).
+from their own demonstrations) are trained and evaluated the same way; the report is written
+(services/stack/pipeline_report.py); everything stops. The orchestrator's session is the mesh's hub (no router).
 """
 
 from __future__ import annotations
@@ -24,16 +24,15 @@ from typing import Any
 from vlnav.common import bus, dataset, fingerprint
 from vlnav.common.config import save_config, to_dict
 from vlnav.common.errors import UserError
-from vlnav.common.machine import COMPUTED_ON, compute_identity, describe
 from vlnav.common.progress import ProgressBoard
-from vlnav.common.task import get_profile
 from vlnav.services.evaluator.service import EpisodeCollector, EvaluationError
 from vlnav.services.stack import dagger, description
-from vlnav.services.stack.config import DETERMINISTIC_ROWS, EvalConfig, PipelineConfig
+from vlnav.services.stack.config import EvalConfig, PipelineConfig
 from vlnav.services.stack.errors import PipelineError
 from vlnav.services.stack.evaluate import RecordingIncomplete, drain_recorders, evaluate
-from vlnav.services.stack.launcher import Launcher, LaunchError, child_threads, hub_session
+from vlnav.services.stack.launcher import Launcher, LaunchError, hub_session
 from vlnav.services.stack.ledger import Ledger, prepare_run_dir
+from vlnav.services.stack.pipeline_report import EVAL_RECORDINGS, demos_key, write_report
 from vlnav.services.stack.variants import (
     BUDGET_VARIANT,
     CONTROLS,
@@ -86,9 +85,6 @@ class StageUI:
         self.board.reused(name, entry.get("times_s") or {}, entry.get("finished"), total or 0, total, unit, note)
 
 
-EVAL_RECORDINGS = "eval-recordings"
-"""<out>/eval-recordings/<stage>/: the recordings of the evaluations (one folder per evaluation stage)."""
-
 CONFIG_FILE = "pipeline-config.json"
 """The resolved config of a run, in its directory: `vlnav pipeline --config <out>/pipeline-config.json`."""
 
@@ -103,11 +99,6 @@ DEMO_INPUTS = (
     "deterministic",
 )
 """The settings a demonstration recording depends on (sim workers and envs do not change it: tested)."""
-
-
-def demos_key(prompt_style: str, episodes: int | None = None) -> str:
-    """The results' key of a demonstration set (``episodes``: one other than --train-episodes)."""
-    return f"expert demonstrations ({prompt_style}" + (f", {episodes} episodes)" if episodes else ")")
 
 
 def run_name(out: Path) -> str:
@@ -174,7 +165,7 @@ class Pipeline:
             for (v, seed), recs in zip(students, records, strict=True):
                 self.results[student_label(v, seed)] = recs
         wall = time.monotonic() - t0
-        return self.report(wall)
+        return write_report(self, wall)
 
     def dagger_bases(self) -> list[Variant]:
         """The BC students a DAgger chain starts from: the paper's setting, and with --context K the student
@@ -469,160 +460,6 @@ class Pipeline:
         )
         return self._evaluate(ecfg, f"evaluate student {v.short} seed {seed}")
 
-    def report(self, wall_s: float) -> dict[str, Path]:
-        from vlnav.services.evaluator import report as report_mod
-        from vlnav.services.evaluator.plots import plot_dagger_curve
-
-        cfg = self.cfg
-        variants = self.settings()
-        bases = self.dagger_bases()
-        curve_only = {
-            student_label(v, s) for b in bases for v in self.dagger_variants(b)[:-1] for s in range(cfg.bc_seeds)
-        }
-        results = {
-            k: v
-            for k, v in self.results.items()
-            if not k.startswith(("expert demonstrations", "DAgger episodes")) and k not in curve_only
-        }
-        groups = {v.label: [student_label(v, s) for s in range(cfg.bc_seeds)] for v in variants}
-        # The claims rest on the student against each control (and DAgger against BC), and on each setting
-        # against the expert.
-        # A control tests the paper's student; a student with memory or DAgger is tested against it.
-        improved = [c for c in variants if c.method != "bc" or c.context > 1]
-        comparisons = [(PAPER_VARIANT.label, c.label) for c in variants[1:] if c not in improved]
-        comparisons += [(c.label, PAPER_VARIANT.label) for c in improved]
-        # DAgger against BC given as many expert episodes; with memory, also against DAgger without it.
-        lasts = [self.dagger_variants(b)[-1] for b in bases]
-        comparisons += [(d.label, b.label) for d, b in zip(lasts, self.budget_variants(), strict=True)]
-        comparisons += [(d.label, lasts[0].label) for d in lasts[1:]]
-        comparisons += [(v.label, self.expert_label) for v in variants]
-        histories = {
-            lab: Path(t["checkpoint"]) / "bc_loss.csv"
-            for lab, t in self.trained.items()
-            if t["setting"] == PAPER_VARIANT.label and (Path(t["checkpoint"]) / "bc_loss.csv").is_file()
-        }
-        demos = {k: _demo_summary(v) for k, v in self.results.items() if k.startswith("expert demonstrations")}
-        prints = {
-            "demonstrations": {
-                f"{t['setting']} ({Path(t['data']).name})": t["data_sha256"]
-                for t in self.trained.values()
-                if t["seed"] == 0 and t.get("data_sha256")
-            },
-            "checkpoints": {lab: t["weights_sha256"] for lab, t in self.trained.items()},
-        }
-        extras = {
-            "wall_time_s": round(wall_s, 1),
-            "bus_run": self.run,
-            "stage_times_s": dict(self.ui.times),
-            "demonstrations": demos,
-            "students": self.trained,
-            "pipeline_config": to_dict(cfg),
-        }
-        if self.ledger.reused:
-            extras["stages_reused"] = list(self.ledger.reused)
-        if cfg.dagger_iterations and cfg.dagger_online:
-            self.notes.insert(0, dagger.ONLINE_NOTE)
-        if self.notes:
-            extras["notes"] = list(self.notes)
-        meta = pipeline_meta(cfg, demos, self.trained, self.batching)
-        first = self.ledger.report
-        if self.ledger.reused and not self.ledger.recorded and first.get("date"):
-            # Every stage reused: these are the results of the run that computed them, so its date and wall
-            # time stand (the stage times are its too); this command's own are kept beside them.
-            extras["resumed"] = {"date": meta["date"], "wall_time_s": extras["wall_time_s"]}
-            meta["date"], extras["wall_time_s"] = first["date"], first["wall_time_s"]
-        else:
-            self.ledger.record_report(meta["date"], extras["wall_time_s"])
-        figures = self.pictures(variants)
-        if cfg.dagger_iterations:
-            budget = dagger.episode_budget(cfg)
-            chains = []
-            for b, bc in zip(bases, self.budget_variants(), strict=True):
-                key = "dagger" if b.context == 1 else "dagger_memory"
-                extras[key] = self.dagger_curve(b)
-                extras[f"bc_at_{key}_episodes"] = self.curve_point(bc, budget)
-                chains.append(
-                    (self.dagger_variants(b)[-1].label.split(",")[0], extras[key], extras[f"bc_at_{key}_episodes"])
-                )
-            curve = plot_dagger_curve(self.out / "dagger_curve.png", chains, meta["is_tiny"])
-            figures["dagger_curve_png"] = (
-                curve,
-                "DAgger's learning curve: success of each iteration's students (dots: BC seeds; line: their mean) "
-                "against the expert labels they learnt from; iteration 0 is BC on the demonstrations; the diamond is "
-                "BC on as many expert episodes as DAgger's"
-                + (
-                    "; with memory: the chain that starts from the student with memory, in its own colour."
-                    if len(chains) > 1
-                    else "."
-                ),
-            )
-        paths = report_mod.write_report(
-            self.out,
-            results,
-            meta,
-            extras=extras,
-            expert_label=self.expert_label,
-            groups=groups,
-            comparisons=comparisons,
-            bc_histories=histories,
-            fingerprints=prints,
-            figures=figures,
-            controls=self.cfg.controls,
-        )
-        (self.out / "pipeline.json").write_text(
-            json.dumps({"report": {k: str(p) for k, p in paths.items()}, **extras}, indent=2, default=str)
-        )
-        return paths
-
-    def dagger_curve(self, base: Variant = PAPER_VARIANT) -> list[dict[str, Any]]:
-        """Per iteration 0..N of the chain from ``base``: the expert labels used (mean over BC seeds) and each
-        seed's success rate."""
-        points = []
-        for i, v in enumerate([base, *self.dagger_variants(base)]):
-            beta = dagger.beta(self.cfg, i) if i else 1.0
-            points.append({"iteration": i, "beta": beta, **self.curve_point(v)})
-        return points
-
-    def curve_point(self, v: Variant, episodes: int | None = None) -> dict[str, Any]:
-        """A setting's expert labels (mean over BC seeds; BC's: its demonstrations' transitions) and each BC
-        seed's success rate."""
-        labs = [student_label(v, k) for k in range(self.cfg.bc_seeds)]
-        demo_labels = sum(int(r["steps"]) for r in self.results[demos_key("spatial", episodes)])
-        used = [self.trained[lab].get("labels", demo_labels) for lab in labs]
-        rates = [sum(r["outcome"] == "success" for r in self.results[lab]) / len(self.results[lab]) for lab in labs]
-        return {"labels": sum(used) / len(used), "success_rates": rates}
-
-    def pictures(self, variants: list[Variant]) -> dict[str, tuple[Path, str]]:
-        """Where each policy went (from the evaluations' recordings, seed 0 of each setting) and, with
-        --videos K, K episode videos per setting; nothing when the evaluations were not recorded."""
-        from vlnav.services.evaluator.trajectories import trajectory_grid
-
-        stages = {self.expert_label: "eval-expert"}
-        stages |= {v.label: f"eval-{v.slug}-seed0" for v in variants}
-        recordings = {
-            label: [folder]
-            for label, stage in stages.items()
-            if (folder := self.out / EVAL_RECORDINGS / stage).is_dir() and any(folder.glob("*.mcap"))
-        }
-        if not recordings:
-            return {}
-        task = get_profile(self.cfg.profile)
-        figures = {
-            "trajectories_png": (
-                trajectory_grid(recordings, self.out / "trajectories.png", task),
-                "Where each policy went (top view; BC seed 0 of each setting): paths coloured by how the episode "
-                "ended, start poses as arrows, the spheres with their success radius.",
-            )
-        }
-        if self.cfg.videos:
-            from vlnav.services.evaluator.video import episode_videos
-
-            videos = episode_videos(recordings, self.out / "videos", self.cfg.videos, task=task, overwrite=True)
-            for label, files in videos.items():
-                for i, f in enumerate(files):
-                    figures[f"video {label} {i}"] = (f, f"Episode video: {label} ({f.name})")
-        return figures
-
     # --- helpers ----------------------------------------------------------------------------------
 
     def _evaluate(self, ecfg: EvalConfig, title: str) -> list[dict[str, Any]]:
@@ -719,177 +556,3 @@ def _checkpoint_facts(ckpt_dir: Path) -> dict[str, Any]:
 
 def _succeeded(records: list[dict[str, Any]]) -> str:
     return f"{sum(r['outcome'] == 'success' for r in records)}/{len(records)} succeeded"
-
-
-def _demo_summary(records: list[dict[str, Any]]) -> dict[str, Any]:
-    from vlnav.services.evaluator.metrics import summarize
-
-    s = summarize(records)
-    return {
-        "episodes": s["n"],
-        "successes": s["successes"],
-        "success_rate": s["success_rate"],
-        "steps_mean": s["steps_success"]["mean"],
-        "steps_total": int(sum(r["steps"] for r in records)),
-    }
-
-
-AUTHORS_TRANSITIONS = 156_672
-"""Transitions the authors recorded for BC (reference-code.md): sampled PPO actions over about 1,400 episodes."""
-
-
-def pipeline_meta(
-    cfg: PipelineConfig,
-    demos: Mapping[str, Mapping[str, Any]] | None = None,
-    trained: Mapping[str, Mapping[str, Any]] | None = None,
-    batching: set[str] | None = None,
-) -> dict[str, Any]:
-    """The report's settings: every choice that decides the result, stated as the run made it (``batching``:
-    how its encoders called their model, as they said on the bus)."""
-    from vlnav.common import __version__
-
-    task = get_profile(cfg.profile)
-    unit = "deg of bearing" if task.direction_rule == "angle" else "m of sideways offset"
-    demos = demos or {}
-    spatial = demos.get("expert demonstrations (spatial)", {})
-    trained = trained or {}
-    first = next(iter(trained.values()), {})
-    recipe = first.get("recipe", {})
-    from vlnav.services.encoder.sources import batching_text, deterministic_rows, resolve_device
-
-    if batching:
-        batching_stated = "; ".join(sorted(batching))
-    else:  # no encoder ran in this run (its stages reused): what the settings ask for (encoders on device auto)
-        rows = deterministic_rows(cfg.model, DETERMINISTIC_ROWS, resolve_device("auto")) if cfg.deterministic else 0
-        batching_stated = batching_text(rows)
-    return {
-        "encoder_model": cfg.model,
-        "is_tiny": cfg.model.startswith("tiny-"),
-        "profile": cfg.profile,
-        "prompt_style": "spatial (paper); controls: color-only, text-only, image-only" if cfg.controls else "spatial",
-        "seed": cfg.eval_seed,
-        "train_episodes": cfg.train_episodes,
-        "eval_episodes": cfg.eval_episodes,
-        "vlnav_version": __version__,
-        "date": time.strftime("%Y-%m-%d %H:%M:%S"),
-        "machine": describe(),
-        "instruction update": str(task.instruction_update),
-        "direction rule": f"{task.direction_rule}: 'ahead' within ±{task.direction_threshold:g} {unit}",
-        "success": f"robot centre within {task.success_radius_m:g} m of the target's centre (planar)",
-        "step limit": f"{task.max_steps} policy steps at {task.policy_rate_hz:g} Hz",
-        "wrong sphere ends the episode": task.wrong_sphere_ends,
-        "expert": cfg.expert_policy,
-        "expert actions": cfg.expert_actions if cfg.expert_policy == "ppo" else "deterministic",
-        "demonstrations": (
-            f"{cfg.train_episodes} episodes, {spatial.get('steps_total', '?')} transitions (seed {cfg.train_seed}); "
-            f"the authors: {AUTHORS_TRANSITIONS:,} sampled transitions, about 1,400 episodes"
-        ),
-        "BC recipe": _recipe_text(cfg, recipe),
-        "BC seeds": f"{cfg.bc_seeds} (0..{cfg.bc_seeds - 1}) per setting",
-        "encoder": encoder_description(cfg.model),
-        "encoder input": _encoder_input(cfg.model),
-        "encoder batching": batching_stated,
-        # The services (children) compute every figure, with the launcher's thread count.
-        COMPUTED_ON: compute_identity(threads=child_threads()),
-        "sim workers x envs": f"{cfg.num_workers} x {cfg.num_envs or 'auto'}",
-        **(_dagger_settings(cfg, trained, demos) if cfg.dagger_iterations else {}),
-        **(
-            {
-                "student with memory (ours)": (
-                    f"input: the last {cfg.context} joint embeddings of the episode side by side, newest first "
-                    "(the first one repeated before the episode's first step); the same BC recipe and demonstrations"
-                )
-            }
-            if cfg.context > 1
-            else {}
-        ),
-    }
-
-
-def _dagger_settings(
-    cfg: PipelineConfig, trained: Mapping[str, Mapping[str, Any]], demos: Mapping[str, Mapping[str, Any]]
-) -> dict[str, str]:
-    """DAgger's rows of the settings table (ours, not the paper's)."""
-
-    def used(base: Variant) -> str:
-        """Expert labels of the last iteration's students of the chain from ``base``."""
-        last = dagger.variant(base, cfg.dagger_iterations, cfg.dagger_online).label
-        labels = [t["labels"] for t in trained.values() if t["setting"] == last]
-        return f"{sum(labels) / len(labels):,.0f} expert labels per DAgger student (mean over seeds)" if labels else "?"
-
-    budget = dagger.episode_budget(cfg)
-    steps = demos.get(demos_key("spatial", budget), {}).get("steps_total", "?")
-    learnt = (
-        "online: `vlnav learner serve` started from the previous student, its buffer prefilled with every label "
-        f"so far, learnt from every streamed pair ({cfg.epochs} uses per sample, an update every "
-        f"{cfg.dagger_publish_every} steps) while the student swapped its updates in; NOT bit-for-bit repeatable "
-        "(swaps land at timing-dependent steps)"
-        if cfg.dagger_online
-        else "BC retrained on every label so far"
-    )
-    rows = {
-        "DAgger (ours)": (
-            f"{cfg.dagger_iterations} iterations x {cfg.dagger_episodes} episodes (seed train seed + 100 i), "
-            f"beta_i = {cfg.dagger_beta:g}^i, {learnt}; {used(PAPER_VARIANT)}"
-        ),
-        "BC at DAgger's episodes (ours)": (
-            f"{budget} expert demonstration episodes of seed {cfg.train_seed} (the first {cfg.train_episodes} are "
-            f"the demonstrations'), {steps} transitions"
-        ),
-    }
-    if cfg.context > 1:
-        rows["DAgger with memory (ours)"] = (
-            f"the same iterations and episodes from the student with memory, BC with the last {cfg.context} "
-            f"embeddings retrained on its own chain's labels; {used(memory_variant(cfg.context))}; BC with memory at DAgger's episodes "
-            "beside it"
-        )
-    return rows
-
-
-def _recipe_text(cfg: PipelineConfig, recipe: Mapping[str, Any]) -> str:
-    if not recipe:
-        return f"{cfg.epochs} epochs"
-    hidden = ",".join(str(h) for h in recipe.get("hidden_sizes", [])) or "linear"
-    return (
-        f"MLP {hidden}, Adam lr {recipe.get('lr')} ({recipe.get('lr_schedule')}), batch {recipe.get('batch_size')}, "
-        f"{cfg.epochs} epochs = {recipe.get('gradient_steps', '?')} gradient steps, standardised inputs: "
-        f"{recipe.get('standardize')}, {100 * float(recipe.get('val_fraction', 0)):.0f} % of episodes held out "
-        "(the epoch of lowest validation loss kept)"
-    )
-
-
-def encoder_description(model: str) -> str:
-    """What the encoder is, in the words a report uses: a stand-in is named as one."""
-    from vlnav.services.encoder import kept
-    from vlnav.services.encoder.sources import SO400M_LAYERS, so400m_layers
-    from vlnav.services.encoder.tiny import is_tiny_name
-
-    if model in kept.KEPT_NAMES:
-        return f"{model}: {kept.label(model)}, not Google's SigLIP"
-    if is_tiny_name(model):
-        return f"{model}: a tiny model with seeded random weights built by vlnav (a stand-in that tests the system)"
-    layers = so400m_layers(model)
-    if layers:
-        depth = "" if layers == SO400M_LAYERS else f", its first {layers} of {SO400M_LAYERS} layers"
-        return f"{model}: the So400M architecture with random weights{depth} (for speed only)"
-    return model
-
-
-def _encoder_input(model: str) -> str:
-    """The encoder's input size: a tiny model's spec, else the processor config of its directory."""
-    from vlnav.services.encoder import sources
-    from vlnav.services.encoder.tiny import TINY_SPECS
-
-    camera = "resized from the 256 px camera"
-    spec = TINY_SPECS.get(model)
-    if spec is not None:
-        return f"{spec.image_size_px} px ({camera})"
-    if sources.so400m_layers(model):
-        return f"{sources.so400m_config(1).vision_config.image_size} px ({camera})"
-    try:
-        path = sources.resolve(model).path
-        size = json.loads((Path(path) / "preprocessor_config.json").read_text())["size"] if path else None
-    except (ValueError, OSError, KeyError, TypeError):
-        size = None
-    side = size.get("height", size.get("shortest_edge")) if isinstance(size, dict) else size
-    return f"{side} px ({camera})" if side else f"the model processor's size ({camera})"

@@ -159,15 +159,15 @@ def test_comparison_and_probe(tmp_path):
 
 
 def test_a_random_so400m_is_named_with_its_depth_input_and_one_row_calls() -> None:
-    from vlnav.services.stack import pipeline
+    from vlnav.services.stack import pipeline_report
     from vlnav.services.stack.config import PipelineConfig
 
-    assert pipeline.encoder_description("so400m-random").endswith("random weights (for speed only)")
-    assert "its first 1 of 27 layers" in pipeline.encoder_description("so400m-random-L1")
-    assert pipeline._encoder_input("so400m-random-L1") == "384 px (resized from the 256 px camera)"
-    meta = pipeline.pipeline_meta(PipelineConfig(model="so400m-random"))
+    assert pipeline_report.encoder_description("so400m-random").endswith("random weights (for speed only)")
+    assert "its first 1 of 27 layers" in pipeline_report.encoder_description("so400m-random-L1")
+    assert pipeline_report._encoder_input("so400m-random-L1") == "384 px (resized from the 256 px camera)"
+    meta = pipeline_report.pipeline_meta(PipelineConfig(model="so400m-random"))
     assert meta["encoder batching"] == "deterministic: every model call of exactly 1 row"
-    assert pipeline.pipeline_meta(PipelineConfig())["encoder batching"].endswith("of exactly 32 rows (padded)")
+    assert pipeline_report.pipeline_meta(PipelineConfig())["encoder batching"].endswith("of exactly 32 rows (padded)")
 
 
 @pytest.mark.parametrize(("profile", "says"), [("reference", "so they are its anchor"), ("paper", "no anchor")])
