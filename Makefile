@@ -12,15 +12,20 @@ pipeline: setup  ## the whole experiment on this machine (sim-siglip encoder, no
 
 # One pytest worker per core, four at most (pytest-xdist): most tests wait on processes and the bus, so two
 # workers on 2 cores took the suite from 32 to 22 minutes. A module (or the tests of one shared fixture) stays on
-# one worker: tests/vlnav_testing.py. TEST_WORKERS=0 runs it in this process, one test at a time.
+# one worker: tests/vlnav_testing.py. TEST_WORKERS=0 runs it in this process, one test at a time. The tests
+# marked `alone` hold wall-clock bounds that a busy neighbour would break: they run afterwards, one at a time
+# (exit status 5 is pytest's "no test selected").
 TEST_WORKERS ?= auto
-PYTEST = $(VENV)/bin/python -m pytest -q -n $(TEST_WORKERS) --maxprocesses 4 --dist loadgroup
+PYTEST = $(VENV)/bin/python -m pytest -q
+PARALLEL = -n $(TEST_WORKERS) --maxprocesses 4 --dist loadgroup
 
 test: setup  ## every test, real processes and real zenoh
-	$(PYTEST) $(ARGS)
+	$(PYTEST) $(PARALLEL) -m "not alone" $(ARGS)
+	$(PYTEST) -m alone $(ARGS) || [ $$? = 5 ]
 
 test-fast: setup  ## the edit loop: every test but those marked slow (the long end-to-end runs)
-	$(PYTEST) -m "not slow" $(ARGS)
+	$(PYTEST) $(PARALLEL) -m "not slow and not alone" $(ARGS)
+	$(PYTEST) -m "alone and not slow" $(ARGS) || [ $$? = 5 ]
 
 check: setup  ## lint, format and type checks (ruff, mypy strict on vlnav/common), as CI runs them
 	$(VENV)/bin/ruff check .

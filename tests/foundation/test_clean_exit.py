@@ -62,6 +62,8 @@ def _router_alive(endpoint: str, timeout_s: float = 120.0) -> None:
 
 
 @pytest.mark.slow
+# The 1 s bound is wall-clock time: beside another test's pipeline on 2 cores a torch process's exit took 1.15 s.
+@pytest.mark.alone
 def test_every_service_kind_exits_0_soon_after_sigterm_and_within_1_s_of_its_session_closing(tmp_path: Path) -> None:
     ckpt = tiny_checkpoint(tmp_path / "ckpt", full_speed=False)
     common = dict(profile="paper", num_workers=1, num_envs=2, evaluation=True)
