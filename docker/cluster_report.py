@@ -58,7 +58,7 @@ def main(argv: list[str]) -> int:
         return 2
     run_dir = Path(argv[0])
     try:
-        from vlnav.services.evaluator import report as report_mod
+        from vlnav.services.evaluator import write_report
 
         collect = load(run_dir / "collect.json")
         student = load(run_dir / "eval_student.json")
@@ -67,7 +67,7 @@ def main(argv: list[str]) -> int:
         results = {expert_label: expert["records"], "student (joint, spatial prompt)": student["records"]}
         history = run_dir / "bc" / "bc_loss.csv"
         extras = {"demonstrations": collect["summary"], "cluster": "docker compose (compose.yaml)"}
-        paths = report_mod.write_report(
+        paths = write_report(
             run_dir / "report",
             results,
             meta(run_dir, collect, student),

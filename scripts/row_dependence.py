@@ -28,7 +28,7 @@ def measure(models: list[str]) -> dict:
     import numpy as np
     import torch
 
-    from vlnav.services.encoder.backends import load_encoder
+    from vlnav.services.encoder import load_encoder
 
     rng = np.random.default_rng(0)
     images = rng.integers(0, 256, (FULL, 256, 256, 3), dtype=np.uint8)  # the camera's size

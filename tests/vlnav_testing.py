@@ -372,8 +372,7 @@ def tiny_checkpoint(
     import numpy as np
     import torch
 
-    from vlnav.services.learner.checkpoint import save_checkpoint
-    from vlnav.services.learner.model import BCPolicy
+    from vlnav.services.learner import BCPolicy, save_checkpoint
 
     torch.manual_seed(0)
     policy = BCPolicy(dim, hidden)

@@ -47,8 +47,7 @@ def load_encoder(
     instructions)`` takes uint8 images [N, H, W, 3] and N strings and returns [N, dim] float32.
     ``deterministic``: every model call of one shape (the service's default), so a row's embedding does not
     depend on the rows beside it."""
-    from vlnav.services.encoder.config import EncoderConfig
-    from vlnav.services.encoder.service import open_encoder
+    from vlnav.services.encoder import EncoderConfig, open_encoder
 
     return open_encoder(EncoderConfig(model=model, embedding_kind=kind, device=device, deterministic=deterministic))
 
@@ -59,7 +58,7 @@ class Policy:
     config (encoder model, embedding kind, profile, prompt style, training data, ...)."""
 
     model: Any
-    """The vlnav.services.learner.model.BCPolicy (a torch module)."""
+    """The vlnav.services.learner.BCPolicy (a torch module)."""
     meta: dict[str, Any]
     path: Path
 
@@ -70,7 +69,7 @@ class Policy:
 
     def act(self, embeddings: Any) -> Any:
         """[N, 2] float actions of N input rows, in the student service's fixed-shape calls."""
-        from vlnav.services.learner.student import POLICY_CALL_ROWS
+        from vlnav.services.learner import POLICY_CALL_ROWS
 
         return self.model.act(embeddings, call_rows=POLICY_CALL_ROWS)
 
@@ -79,9 +78,9 @@ def load_policy(path: str | Path) -> Policy:
     """The BC checkpoint directory ``path`` (model.safetensors + config.json), checked as the student checks it.
 
     Raises:
-        vlnav.services.learner.checkpoint.CheckpointError: ``path`` is not a readable checkpoint.
+        vlnav.services.learner.CheckpointError: ``path`` is not a readable checkpoint.
     """
-    from vlnav.services.learner.checkpoint import load_checkpoint
+    from vlnav.services.learner import load_checkpoint
 
     model, meta = load_checkpoint(Path(path))
     return Policy(model, meta, Path(path))
@@ -131,9 +130,9 @@ def evaluate(
     from dataclasses import replace
 
     from vlnav.common.errors import UserError
-    from vlnav.services.encoder.service import open_encoder
-    from vlnav.services.learner.context import Memory
-    from vlnav.services.sim.worker import SimWorker
+    from vlnav.services.encoder import open_encoder
+    from vlnav.services.learner import Memory
+    from vlnav.services.sim import SimWorker
     from vlnav.services.stack import description
     from vlnav.services.stack.config import EvalConfig
 

@@ -14,8 +14,8 @@ from typing import Any
 
 from vlnav.common.config import opt
 from vlnav.common.task import PROFILES
-from vlnav.services.encoder.config import GRAPHS, PREPROCESS
-from vlnav.services.recorder.config import IMAGE_MODES, PRIORITIES
+from vlnav.services.encoder import GRAPHS, PREPROCESS
+from vlnav.services.recorder import IMAGE_MODES, PRIORITIES
 
 
 def _counts(text: str) -> tuple[int, ...]:

@@ -41,8 +41,7 @@ so400m-random builds 878 M weights and traces and checks its tower first, which 
 def run(p: EncoderBench) -> dict[str, Any]:
     import torch
 
-    from vlnav.services.encoder.backends import load_encoder
-    from vlnav.services.encoder.sources import resolve_device
+    from vlnav.services.encoder import load_encoder, resolve_device
 
     device = resolve_device(p.device)
     threads = p.threads if p.threads >= 0 else (1 if device == "cpu" else 0)

@@ -14,12 +14,12 @@ PROFILE = "paper"
 
 
 def run(cfg: ExpertBench) -> dict[str, Any]:
-    from vlnav.services.expert.policies import make
+    from vlnav.services.expert import make_expert
 
     states = suite.observe(task_mod.get_profile(PROFILE), cfg.rows, "state", each=lambda _k, o: o.state.copy())[0]
     rows, times = [], {}
     for name in ("pursuit", "ppo"):
-        expert = make(name, PROFILE)
+        expert = make_expert(name, PROFILE)
         # The untimed first call takes torch's allocations.
         samples = suite.durations(lambda expert=expert: expert.act(states), cfg.batches)
         stats = suite.percentiles(samples)

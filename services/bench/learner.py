@@ -66,8 +66,7 @@ def render(result: dict) -> str:
 def _offline(samples: int, dim: int, epochs: int, threads: int) -> dict:
     import torch
 
-    from vlnav.services.learner.config import BCTrainConfig
-    from vlnav.services.learner.train import train_bc
+    from vlnav.services.learner import BCTrainConfig, train_bc
 
     X, Y, episodes = synthetic(samples, dim, seed=0)
     before = torch.get_num_threads()
@@ -86,13 +85,12 @@ def _offline(samples: int, dim: int, epochs: int, threads: int) -> dict:
 
 def _online(dim: int, online_s: float, workers: int, envs: int, rate_hz: float) -> dict:
     from vlnav.common import bus
-    from vlnav.services.learner import service
-    from vlnav.services.learner.config import LearnerConfig
+    from vlnav.services.learner import LearnerConfig, run_learner
 
     hub = bus.free_tcp_endpoint()
     cfg = LearnerConfig(run=RUN, publish_every_steps=10, idle_exit_s=1.5, min_samples=64, steps_per_sample=4.0)
     with procs.spawned(publish_stream, hub, RUN, dim, workers, envs, rate_hz, online_s, join_s=30, terminate=False):
-        result = service.run(cfg, bus.embedded_config(hub, listen_hub=True), threading.Event())
+        result = run_learner(cfg, bus.embedded_config(hub, listen_hub=True), threading.Event())
     s = result.stats
     join, policy = s["join_lag_ms"] or {}, s["policy_lag_ms"] or {}
     return {
@@ -120,8 +118,7 @@ def _student(dim: int, envs: int, steps: int) -> dict:
 
     from vlnav.common import bus, keys
     from vlnav.common.messages import ActBatch, decode
-    from vlnav.services.learner.checkpoint import save_checkpoint
-    from vlnav.services.learner.model import BCPolicy
+    from vlnav.services.learner import BCPolicy, save_checkpoint
 
     run = "bench-student"
     policy = BCPolicy(dim)
@@ -186,12 +183,11 @@ def _student_process(hub: str, run: str, checkpoint: str) -> None:
     import threading
 
     from vlnav.common import bus
-    from vlnav.services.learner import student
-    from vlnav.services.learner.config import StudentConfig
+    from vlnav.services.learner import StudentConfig, run_student
 
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    student.run(StudentConfig(run=run, checkpoint=checkpoint), bus.embedded_config(hub), stop)
+    run_student(StudentConfig(run=run, checkpoint=checkpoint), bus.embedded_config(hub), stop)
 
 
 def _emb_batch(run: str, worker: str, seq: int, x: np.ndarray, episodes: np.ndarray, episode_steps: np.ndarray) -> Any:

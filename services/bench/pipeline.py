@@ -74,7 +74,7 @@ def encoder_alone(model: str, batch: int, seconds: float, profile: str, threads:
     import torch
 
     from vlnav.services.bench.encoder import time_raw
-    from vlnav.services.encoder.backends import load_encoder
+    from vlnav.services.encoder import load_encoder
 
     torch.set_num_threads(threads)
     images, texts = sample_frames(profile, batch)
@@ -90,9 +90,8 @@ def make_student_checkpoint(model: str, out_dir: Path, profile: str) -> Path:
     import torch
 
     from vlnav.common import __version__
-    from vlnav.services.encoder.backends import load_encoder
-    from vlnav.services.learner.checkpoint import save_checkpoint
-    from vlnav.services.learner.model import BCPolicy
+    from vlnav.services.encoder import load_encoder
+    from vlnav.services.learner import BCPolicy, save_checkpoint
 
     torch.manual_seed(0)
     dim = load_encoder(model, device="cpu").dim
@@ -164,7 +163,7 @@ def pipeline_rate(
     """Steps/s of the whole loop with W sim workers, one encoder and one student, each its own process."""
     from dataclasses import replace
 
-    from vlnav.services.sim.config import SimConfig
+    from vlnav.services.sim import SimConfig
     from vlnav.services.stack import description
     from vlnav.services.stack.launcher import Launcher, hub_session
 

@@ -162,8 +162,7 @@ def start_recorder(hub: str, run: str, out_dir: str | Path, *extra: str, log_fil
 def writer_throughput(envs: int = 8, batches: int = 60, images: str = "raw") -> dict[str, Any]:
     """Payloads of real rendered batches pushed through a Recording, against only decoding them."""
     from vlnav.common import messages
-    from vlnav.services.recorder.config import RecorderConfig
-    from vlnav.services.recorder.writer import Recording
+    from vlnav.services.recorder import RecorderConfig, Recording
 
     payloads = _rendered_payloads(envs, min(batches, 20))
     payloads = (payloads * (batches // len(payloads) + 1))[:batches]

@@ -5,7 +5,7 @@ The silent replica is what the issue found slowing workers 90 times: a livelines
 with nothing behind it (no subscriber, no info queryable), which sorts first and so is every worker-0's stable
 choice. The healthy replica is the scripted echo encoder (services/sim/scripted_actor.py), so that routing,
 not the model, is what is timed; the driver is the scripted constant actor. Each round runs a real
-`services.sim.service.run` worker in pixels mode (waiting for its embeddings) for a fixed wall time from the
+`run_sim` worker in pixels mode (waiting for its embeddings) for a fixed wall time from the
 moment it is started, so whatever the worker waits at the start (a confirmation, a missed deadline) counts.
 """
 
@@ -24,14 +24,14 @@ SILENT, HEALTHY = "enc0", "enc1"
 
 
 def _echo(hub: str, run: str) -> None:
-    from vlnav.services.sim.scripted_actor import run_echo_encoder
+    from vlnav.services.sim import run_echo_encoder
 
     stop = bus.install_signal_handlers()
     run_echo_encoder(run, HEALTHY, bus.embedded_config(hub), stop)
 
 
 def _actor(hub: str, run: str) -> None:
-    from vlnav.services.sim.scripted_actor import ActorConfig, run_actor
+    from vlnav.services.sim import ActorConfig, run_actor
 
     stop = bus.install_signal_handlers()
     run_actor(
@@ -42,9 +42,7 @@ def _actor(hub: str, run: str) -> None:
 
 
 def _worker_round(cfg: RoutingBench, hub: str, run: str, ident: str) -> dict[str, Any]:
-    from vlnav.services.sim import service
-    from vlnav.services.sim.config import SimConfig
-    from vlnav.services.sim.worker import SimWorker
+    from vlnav.services.sim import SimConfig, SimWorker, run_sim
 
     sim_cfg = SimConfig(
         run=run,
@@ -61,7 +59,7 @@ def _worker_round(cfg: RoutingBench, hub: str, run: str, ident: str) -> dict[str
     t0 = time.monotonic()
     timer.start()
     try:
-        stats = service.run(sim_cfg, bus.embedded_config(hub), stop, worker=worker)
+        stats = run_sim(sim_cfg, bus.embedded_config(hub), stop, worker=worker)
     finally:
         timer.cancel()
         stop.set()

@@ -6,7 +6,7 @@ stepping loop in one process, in the same run.
   whose time counts too).
 * worker rows: ``SimWorker`` (the code the service runs: observe, build and encode the ObsBatch, apply
   actions, episode events) with the scripted constant actor called in-process, against the same worker
-  run by ``service.run`` over a real zenoh session with the scripted actor in another process; with
+  run by ``run_sim`` over a real zenoh session with the scripted actor in another process; with
   ``splits`` 1 and 2 (double buffering).
 """
 
@@ -176,7 +176,7 @@ def env_loop(task: Any, envs: int, mode: str, seconds: float) -> dict[str, Any]:
 
 # ---------------------------------------------------------------------- worker in one process
 def _cfg(envs: int, mode: str, image_px: int, splits: int = 1, run: str = "bench", worker_id: str = ""):
-    from vlnav.services.sim.config import SimConfig
+    from vlnav.services.sim import SimConfig
 
     return SimConfig(
         run=run,
@@ -192,8 +192,7 @@ def _cfg(envs: int, mode: str, image_px: int, splits: int = 1, run: str = "bench
 
 
 def worker_in_process(envs: int, mode: str, image_px: int, seconds: float) -> dict[str, Any]:
-    from vlnav.services.sim.scripted_actor import ActorConfig, act_for
-    from vlnav.services.sim.worker import SimWorker
+    from vlnav.services.sim import ActorConfig, SimWorker, act_for
 
     actor = ActorConfig(run="bench", policy="constant", constant_action=(0.8, 1.0))
     worker = SimWorker(_cfg(envs, mode, image_px))
@@ -223,7 +222,7 @@ def worker_in_process(envs: int, mode: str, image_px: int, seconds: float) -> di
 # ---------------------------------------------------------------------- worker over zenoh
 def _actor_process(hub: str, run: str, latency_ms: float) -> None:
     from vlnav.common import bus
-    from vlnav.services.sim.scripted_actor import ActorConfig, run_actor
+    from vlnav.services.sim import ActorConfig, run_actor
 
     stop = bus.install_signal_handlers()  # as `vlnav scripted-actor` does (also the GIL switch interval)
     run_actor(
@@ -253,10 +252,9 @@ class ActorProcess(Closing):
 def worker_over_zenoh(
     envs: int, mode: str, image_px: int, seconds: float, splits: int, actor: ActorProcess
 ) -> dict[str, Any]:
-    """``service.run`` driven by ``actor`` in another process; steady-state env steps/s and CPU per step."""
+    """``run_sim`` driven by ``actor`` in another process; steady-state env steps/s and CPU per step."""
     from vlnav.common import bus
-    from vlnav.services.sim import service
-    from vlnav.services.sim.worker import SimWorker
+    from vlnav.services.sim import SimWorker, run_sim
 
     actor.rounds += 1
     cfg = _cfg(envs, mode, image_px, splits, run=actor.run, worker_id=f"w{actor.rounds}")
@@ -280,7 +278,7 @@ def worker_over_zenoh(
     switch = sys.getswitchinterval()
     sys.setswitchinterval(0.0005)
     try:
-        stats = service.run(cfg, bus.embedded_config(actor.hub), stop, worker=worker)
+        stats = run_sim(cfg, bus.embedded_config(actor.hub), stop, worker=worker)
     finally:
         sys.setswitchinterval(switch)
         stop.set()

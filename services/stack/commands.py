@@ -49,8 +49,7 @@ def evaluate(cfg: EvalConfig, inv: Invocation) -> None:
     from vlnav.common import bus
     from vlnav.common.errors import RuntimeFailure
     from vlnav.common.progress import track
-    from vlnav.services.evaluator.metrics import summarize
-    from vlnav.services.evaluator.service import progress_of
+    from vlnav.services.evaluator import progress_of, summarize
     from vlnav.services.stack.evaluate import EvaluationStopped, check_embedded
     from vlnav.services.stack.evaluate import evaluate as run_evaluation
     from vlnav.services.stack.launcher import Launcher, hub_session

@@ -21,9 +21,8 @@ log = logging.getLogger(__name__)
 def compare(cfg: CompareConfig, stop: threading.Event, ui: StageUI | None = None) -> dict[str, Path]:
     """Collect (or reuse) demonstrations encoded with the first model, re-encode them for the others, train and
     evaluate one student per model, write comparison.{md,json} and model_comparison.png under cfg.out."""
-    from vlnav.services.encoder.tiny import is_tiny_name
-    from vlnav.services.evaluator import report
-    from vlnav.services.evaluator.metrics import summarize
+    from vlnav.services.encoder import is_tiny_name
+    from vlnav.services.evaluator import summarize, write_comparison
 
     models, demos = list(cfg.models), cfg.demos
     t0 = time.monotonic()
@@ -50,7 +49,7 @@ def compare(cfg: CompareConfig, stop: threading.Event, ui: StageUI | None = None
                 pipe.results[student_label(v, seed)] = pipe.evaluate_student(v, seed)
                 records += pipe.results[student_label(v, seed)]
             rows.append({"model": m, "is_tiny": is_tiny_name(m), "summary": summarize(records)})
-    paths = report.write_comparison(pipe.out, rows)
+    paths = write_comparison(pipe.out, rows)
     extras = {
         "wall_time_s": round(time.monotonic() - t0, 1),
         "stage_times_s": dict(pipe.ui.times),

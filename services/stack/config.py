@@ -13,7 +13,7 @@ from vlnav.common.config import opt
 from vlnav.common.errors import UserError
 from vlnav.common.task import PROFILES
 from vlnav.common.vocab import EMBEDDING_KINDS, PROMPT_STYLES, normalize
-from vlnav.services.encoder.config import EncoderConfig
+from vlnav.services.encoder import EncoderConfig
 
 DRIVERS = ("student", "expert")
 EXPERT_POLICIES = ("pursuit", "ppo", "scripted")
@@ -72,7 +72,7 @@ def check_choice(name: str, value: Any, choices: tuple[str, ...]) -> None:
 def check_model_name(model: str) -> None:
     """A UserError for a model name that can never load (an unknown tiny name, nothing at all); whether a hub
     id or directory is there is known only when it is resolved (``resolve_model``)."""
-    from vlnav.services.encoder.tiny import TINY_NAMES, TINY_SPECS, is_tiny_name
+    from vlnav.services.encoder import TINY_NAMES, TINY_SPECS, is_tiny_name
 
     if not model:
         raise UserError("model must be named, got ''")
@@ -82,10 +82,10 @@ def check_model_name(model: str) -> None:
 
 def resolve_model(model: str) -> None:
     """Make sure ``model`` loads before any process is started for it (a UserError says how to provide it)."""
-    from vlnav.services.encoder import sources
+    from vlnav.services.encoder import model_source
 
     try:
-        sources.resolve(model)
+        model_source(model)
     except (ValueError, OSError) as exc:
         raise UserError(str(exc).splitlines()[0]) from None
 
@@ -181,7 +181,7 @@ class EvalConfig:
                 "--model names an embedded student's (use it with --driver student)"
             )
         # What a student's checkpoint records fills the options left unset; one given must agree with it.
-        from vlnav.services.learner.facts import student_settings
+        from vlnav.services.learner import student_settings
 
         unset = {"model": "tiny-siglip", "embedding_kind": "joint", "profile": "paper", "prompt_style": "spatial"}
         flags = {
@@ -518,7 +518,7 @@ class ReencodeConfig:
     live encoder; --no-deterministic encodes each observation batch as one call."""
 
     def __post_init__(self) -> None:
-        from vlnav.services.recorder.config import IMAGE_MODES
+        from vlnav.services.recorder import IMAGE_MODES
 
         if not self.files:
             raise UserError("reencode needs at least one input file")

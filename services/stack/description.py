@@ -166,7 +166,7 @@ def sims(
 ) -> list[Service]:
     """Sim workers of a stage: seeded episodes 0..episodes-1 driven by ``driver``; ``wait_for``: services
     (kind or kind/id) that must be live before the first episode starts; ``expert_mix``: DAgger's beta."""
-    from vlnav.services.sim.config import SimConfig
+    from vlnav.services.sim import SimConfig
 
     overrides = () if prompt_style == "spatial" else (("prompt_style", prompt_style),)
     base = SimConfig(
@@ -189,7 +189,7 @@ def sims(
 def encoder(
     run: str, model: str, embedding_kind: str = "joint", ident: str = "enc0", name: str | None = None, **settings: Any
 ) -> Service:
-    from vlnav.services.encoder.config import EncoderConfig
+    from vlnav.services.encoder import EncoderConfig
 
     cfg = EncoderConfig(run=run, model=model, ident=ident, embedding_kind=embedding_kind, **settings)
     return Service(name or f"{run}-encoder", cfg, "encoder")
@@ -201,10 +201,10 @@ def expert(
     """The expert actor; ``scripted`` is the sim's scripted pursuit actor (no torch: starts in a second)."""
     name = name or f"{run}-expert"
     if policy == "scripted":
-        from vlnav.services.sim.scripted_actor import ActorConfig
+        from vlnav.services.sim import ActorConfig
 
         return Service(name, ActorConfig(run=run, actor="expert", policy="pursuit", ident=SCRIPTED_EXPERT_ID), "expert")
-    from vlnav.services.expert.config import ServeConfig
+    from vlnav.services.expert import ServeConfig
 
     # `expert serve` has no profile: a PPO checkpoint records the profile it was trained on.
     cfg = ServeConfig(run=run, policy=policy, checkpoint=Path(checkpoint) if checkpoint else None, **settings)
@@ -212,21 +212,21 @@ def expert(
 
 
 def student(run: str, checkpoint: str | Path, name: str | None = None, **settings: Any) -> Service:
-    from vlnav.services.learner.config import StudentConfig
+    from vlnav.services.learner import StudentConfig
 
     return Service(name or f"{run}-student", StudentConfig(run=run, checkpoint=Path(checkpoint), **settings), "student")
 
 
 def learner(run: str, name: str | None = None, **settings: Any) -> Service:
     """`vlnav learner serve`: the online learner of the run's (embedding, expert action) streams."""
-    from vlnav.services.learner.config import LearnerConfig
+    from vlnav.services.learner import LearnerConfig
 
     return Service(name or f"{run}-learner", LearnerConfig(run=run, **settings), "learner")
 
 
 def recorder(run: str, out_dir: str | Path, name: str | None = None, **settings: Any) -> Service:
     """The recorder writes <out_dir>/<run>_NNN.mcap."""
-    from vlnav.services.recorder.config import RecorderConfig
+    from vlnav.services.recorder import RecorderConfig
 
     return Service(name or f"{run}-recorder", RecorderConfig(run=run, out_dir=str(out_dir), **settings), "recorder")
 
@@ -255,7 +255,7 @@ def train(
 ) -> Service:
     """`vlnav learner train`: BC from recordings to a checkpoint directory (``seed``: the BC seed; ``context``:
     embeddings per input row)."""
-    from vlnav.services.learner.config import OfflineConfig
+    from vlnav.services.learner import OfflineConfig
 
     return Service(
         name,
@@ -375,7 +375,7 @@ def dagger_iteration(
 def expert_check(cfg: Any, run: str) -> tuple[Service, Service]:
     """The expert's bus check (services.expert.config.EvalConfig): `vlnav expert serve` driving one
     state-mode sim worker on the same episodes the in-process check runs."""
-    from vlnav.services.sim.config import SimConfig
+    from vlnav.services.sim import SimConfig
 
     settings = {"sample": True, "sample_seed": cfg.seed} if cfg.sample else {}
     actor = expert(run, cfg.policy, cfg.checkpoint, name="expert", ident="eval", **settings)
@@ -440,8 +440,8 @@ stack may not import: tests/foundation/test_boundaries.py); tests/cluster/test_c
 
 def cluster(s: ClusterSettings = ClusterSettings(), replica: int = 0, boot: str = "0") -> dict[str, Service]:
     """compose.yaml's `vlnav` services, one replica's view ({replica} and {boot} as the entry point fills them)."""
-    from vlnav.services.encoder.config import EncoderConfig
-    from vlnav.services.sim.config import SimConfig, parse_overrides
+    from vlnav.services.encoder import EncoderConfig
+    from vlnav.services.sim import SimConfig, parse_overrides
     from vlnav.services.stack.config import EvalConfig
 
     runs = f"/data/runs/{s.run}"

@@ -16,7 +16,7 @@ from typing import Any
 
 from vlnav.common import bus, drain
 from vlnav.common.errors import UserError
-from vlnav.services.evaluator.service import EpisodeCollector, EvaluationError, Progress
+from vlnav.services.evaluator import EpisodeCollector, EvaluationError, Progress
 from vlnav.services.stack import description
 from vlnav.services.stack.config import EvalConfig, resolve_model
 from vlnav.services.stack.launcher import Launcher, LaunchError
@@ -101,7 +101,7 @@ def check_embedded(cfg: EvalConfig) -> None:
             raise UserError("an embedded student evaluation needs --checkpoint (a BC checkpoint)")
         if not Path(cfg.checkpoint).exists():
             raise UserError(f"student checkpoint not found: {str(cfg.checkpoint)!r}")
-        from vlnav.services.learner.checkpoint import load_checkpoint
+        from vlnav.services.learner import load_checkpoint
 
         load_checkpoint(cfg.checkpoint)  # a broken checkpoint is named now, not by the student 20 s later
         assert cfg.model is not None  # settled by EvalConfig

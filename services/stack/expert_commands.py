@@ -10,7 +10,7 @@ import typer
 from vlnav.common.cli import Command, Invocation
 from vlnav.common.errors import RuntimeFailure
 from vlnav.common.outputs import output_file
-from vlnav.services.expert.config import ExpertEvalConfig
+from vlnav.services.expert import ExpertEvalConfig
 
 
 def evaluate(cfg: ExpertEvalConfig, inv: Invocation) -> None:

@@ -14,8 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from vlnav.services.expert.config import ExpertEvalConfig
-from vlnav.services.expert.policies import Expert, make
+from vlnav.services.expert import Expert, ExpertEvalConfig, make_expert
 
 log = logging.getLogger(__name__)
 
@@ -24,7 +23,7 @@ def run_in_process(cfg: ExpertEvalConfig, expert: Expert | None = None) -> list[
     """Episode summaries (``VecEnv.episode_summary``) of ``cfg.episodes`` episodes, in episode order."""
     from vlnav.common.env import VecEnv
 
-    expert = expert or make(cfg.policy, cfg.profile, cfg.checkpoint, cfg.sample, sample_seed=cfg.seed)
+    expert = expert or make_expert(cfg.policy, cfg.profile, cfg.checkpoint, cfg.sample, sample_seed=cfg.seed)
     n = min(cfg.num_envs, cfg.episodes)
     results: list[dict[str, Any]] = []
     with VecEnv(cfg.task(), n, obs_mode="state") as env:

@@ -101,7 +101,7 @@ def export_npz(cfg: ExportNpzConfig) -> dict[str, Any]:
     import numpy as np
 
     from vlnav.common import dataset
-    from vlnav.services.learner import facts as facts_mod
+    from vlnav.services.learner import task_facts
     from vlnav.services.stack import episode_table
 
     refuse_existing(cfg.out, cfg.overwrite)
@@ -112,7 +112,7 @@ def export_npz(cfg: ExportNpzConfig) -> dict[str, Any]:
             f"no (embedding, {cfg.actor} action) rows in {[str(f) for f in files]}"
             + (f" of episodes ending {list(cfg.outcomes)}" if cfg.outcomes else "")
         )
-    task = facts_mod.task_facts(files)
+    task = task_facts(files)
     arrays: dict[str, Any] = {
         "emb": np.ascontiguousarray(demos.emb, dtype=np.float32),
         "actions": np.ascontiguousarray(demos.actions, dtype=np.float32),

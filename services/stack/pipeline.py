@@ -25,7 +25,7 @@ from vlnav.common import bus, dataset, fingerprint
 from vlnav.common.config import save_config, to_dict
 from vlnav.common.errors import UserError
 from vlnav.common.progress import ProgressBoard
-from vlnav.services.evaluator.service import EpisodeCollector, EvaluationError
+from vlnav.services.evaluator import EpisodeCollector, EvaluationError
 from vlnav.services.stack import dagger, description
 from vlnav.services.stack.config import EvalConfig, PipelineConfig
 from vlnav.services.stack.errors import PipelineError
@@ -521,7 +521,7 @@ def check_expert_seed(cfg: PipelineConfig) -> None:
     the evaluation episodes (the sidecar JSON of the checkpoint records the seed)."""
     if cfg.expert_policy != "ppo":
         return
-    from vlnav.services.expert.config import default_checkpoint
+    from vlnav.services.expert import default_checkpoint
 
     sidecar = Path(cfg.expert_checkpoint or default_checkpoint(cfg.profile)).with_suffix(".json")
     try:

@@ -34,8 +34,8 @@ def demos_key(prompt_style: str, episodes: int | None = None) -> str:
 
 def write_report(pipe: Pipeline, wall_s: float) -> dict[str, Path]:
     """The report of ``pipe``'s run (report.md, report.json, figures) and its pipeline.json; the report's paths."""
-    from vlnav.services.evaluator import report as report_mod
-    from vlnav.services.evaluator.plots import plot_dagger_curve
+    from vlnav.services import evaluator  # its write_report, beside this module's own
+    from vlnav.services.evaluator import plot_dagger_curve
 
     cfg = pipe.cfg
     variants = pipe.settings()
@@ -118,7 +118,7 @@ def write_report(pipe: Pipeline, wall_s: float) -> dict[str, Path]:
                 else "."
             ),
         )
-    paths = report_mod.write_report(
+    paths = evaluator.write_report(
         pipe.out,
         results,
         meta,
@@ -160,7 +160,7 @@ def curve_point(pipe: Pipeline, v: Variant, episodes: int | None = None) -> dict
 def pictures(pipe: Pipeline, variants: list[Variant]) -> dict[str, tuple[Path, str]]:
     """Where each policy went (from the evaluations' recordings, seed 0 of each setting) and, with
     --videos K, K episode videos per setting; nothing when the evaluations were not recorded."""
-    from vlnav.services.evaluator.trajectories import trajectory_grid
+    from vlnav.services.evaluator import trajectory_grid
 
     stages = {pipe.expert_label: "eval-expert"}
     stages |= {v.label: f"eval-{v.slug}-seed0" for v in variants}
@@ -180,7 +180,7 @@ def pictures(pipe: Pipeline, variants: list[Variant]) -> dict[str, tuple[Path, s
         )
     }
     if pipe.cfg.videos:
-        from vlnav.services.evaluator.video import episode_videos
+        from vlnav.services.evaluator import episode_videos
 
         videos = episode_videos(recordings, pipe.out / "videos", pipe.cfg.videos, task=task, overwrite=True)
         for label, files in videos.items():
@@ -190,7 +190,7 @@ def pictures(pipe: Pipeline, variants: list[Variant]) -> dict[str, tuple[Path, s
 
 
 def _demo_summary(records: list[dict[str, Any]]) -> dict[str, Any]:
-    from vlnav.services.evaluator.metrics import summarize
+    from vlnav.services.evaluator import summarize
 
     s = summarize(records)
     return {
@@ -223,7 +223,7 @@ def pipeline_meta(
     trained = trained or {}
     first = next(iter(trained.values()), {})
     recipe = first.get("recipe", {})
-    from vlnav.services.encoder.sources import batching_text, deterministic_rows, resolve_device
+    from vlnav.services.encoder import batching_text, deterministic_rows, resolve_device
 
     if batching:
         batching_stated = "; ".join(sorted(batching))
@@ -328,12 +328,10 @@ def _recipe_text(cfg: PipelineConfig, recipe: Mapping[str, Any]) -> str:
 
 def encoder_description(model: str) -> str:
     """What the encoder is, in the words a report uses: a stand-in is named as one."""
-    from vlnav.services.encoder import kept
-    from vlnav.services.encoder.sources import SO400M_LAYERS, so400m_layers
-    from vlnav.services.encoder.tiny import is_tiny_name
+    from vlnav.services.encoder import KEPT_NAMES, SO400M_LAYERS, is_tiny_name, kept_label, so400m_layers
 
-    if model in kept.KEPT_NAMES:
-        return f"{model}: {kept.label(model)}, not Google's SigLIP"
+    if model in KEPT_NAMES:
+        return f"{model}: {kept_label(model)}, not Google's SigLIP"
     if is_tiny_name(model):
         return f"{model}: a tiny model with seeded random weights built by vlnav (a stand-in that tests the system)"
     layers = so400m_layers(model)
@@ -345,17 +343,16 @@ def encoder_description(model: str) -> str:
 
 def _encoder_input(model: str) -> str:
     """The encoder's input size: a tiny model's spec, else the processor config of its directory."""
-    from vlnav.services.encoder import sources
-    from vlnav.services.encoder.tiny import TINY_SPECS
+    from vlnav.services.encoder import TINY_SPECS, model_source, so400m_config, so400m_layers
 
     camera = "resized from the 256 px camera"
     spec = TINY_SPECS.get(model)
     if spec is not None:
         return f"{spec.image_size_px} px ({camera})"
-    if sources.so400m_layers(model):
-        return f"{sources.so400m_config(1).vision_config.image_size} px ({camera})"
+    if so400m_layers(model):
+        return f"{so400m_config(1).vision_config.image_size} px ({camera})"
     try:
-        path = sources.resolve(model).path
+        path = model_source(model).path
         size = json.loads((Path(path) / "preprocessor_config.json").read_text())["size"] if path else None
     except (ValueError, OSError, KeyError, TypeError):
         size = None

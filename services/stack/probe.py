@@ -317,12 +317,11 @@ def measure(encoder, task: Task, n_configs: int, seed: int, setting: Setting = P
 def run_probe(model: str, n_configs: int, seed: int, out: Path, profile: str = "paper") -> dict[str, Path]:
     """Load ``model``, measure both settings, write spatial_probe.{md,json,png} and contact sheets of examples.
 
-    The Table 1 figures of the report (report.write_spatial_probe) are the paper's setting, the one the paper's
+    The Table 1 figures of the report (the evaluator's write_spatial_probe) are the paper's setting, the one the paper's
     rows are comparable with; the md and JSON add both settings with their 95 % intervals (``settings``), the
     robot's camera height first."""
-    from vlnav.services.encoder.backends import load_encoder
-    from vlnav.services.encoder.sources import ModelUnavailableError
-    from vlnav.services.evaluator import report
+    from vlnav.services.encoder import ModelUnavailableError, load_encoder
+    from vlnav.services.evaluator import write_spatial_probe
 
     if n_configs < 2:
         raise UserError(f"--configs must be at least 2 (a std needs two), got {n_configs}")
@@ -346,7 +345,7 @@ def run_probe(model: str, n_configs: int, seed: int, out: Path, profile: str = "
         **by_setting["paper"],
         "settings": by_setting,
     }
-    paths = report.write_spatial_probe(out, result)
+    paths = write_spatial_probe(out, result)
     md = paths["spatial_probe_md"]
     md.write_text(md.read_text().rstrip("\n") + "\n\n" + settings_markdown(by_setting) + "\n")
     paths["examples_png"] = _contact_sheet(Path(out) / "spatial_probe_examples.png", images["paper"])

@@ -17,8 +17,7 @@ from typing import Any
 from vlnav.common import dataset, keys, messages
 from vlnav.common.messages import EmbBatch, MessageError, ObsBatch
 from vlnav.common.progress import track
-from vlnav.services.recorder.config import RecorderConfig
-from vlnav.services.recorder.writer import Recording
+from vlnav.services.recorder import RecorderConfig, Recording
 from vlnav.services.stack.config import DETERMINISTIC_ROWS, ReencodeConfig
 
 log = logging.getLogger(__name__)
@@ -31,8 +30,7 @@ def run(cfg: ReencodeConfig, encoder: Any = None) -> dict[str, Any]:
     """Write ``cfg.out``; returns counts. ``encoder`` (anything with ``encode(images, texts)``, ``model_id``,
     ``kind``) replaces loading ``cfg.model``."""
     if encoder is None:
-        from vlnav.services.encoder.backends import load_encoder
-        from vlnav.services.encoder.sources import deterministic_rows, resolve_device
+        from vlnav.services.encoder import deterministic_rows, load_encoder, resolve_device
 
         encoder = load_encoder(
             cfg.model,

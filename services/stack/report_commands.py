@@ -180,7 +180,7 @@ def _refuse_duplicates(runs: Sequence[Run]) -> None:
 def combine(runs: Sequence[Run], allow_mixed: bool = False) -> dict[str, Any]:
     """The combined table: per setting (in the order the runs name them), the runs that have it, every seed's
     rate, mean and spread across all of them, the pooled rate and its Wilson interval."""
-    from vlnav.services.evaluator.metrics import across_seeds
+    from vlnav.services.evaluator import across_seeds
 
     if not runs:
         raise UserError("no run to combine")

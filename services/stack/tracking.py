@@ -37,7 +37,7 @@ their results may."""
 
 def require() -> None:
     """A UserError, before anything runs, when the `tensorboard` package (an optional extra) is missing."""
-    from vlnav.services.learner.train import require_tensorboard
+    from vlnav.services.learner import require_tensorboard
 
     require_tensorboard()
 
@@ -48,7 +48,7 @@ def log_dir(run_dir: Path) -> Path:
 
 def write_run(run_dir: Path) -> Path:
     """Write ``<run_dir>/tensorboard/`` from the run's report (see the module docstring); returns it."""
-    from vlnav.services.learner.train import open_tensorboard
+    from vlnav.services.learner import open_tensorboard
 
     run_dir = Path(run_dir)
     doc = json.loads((run_dir / "report.json").read_text())
@@ -165,8 +165,8 @@ def run_name(label: str) -> str:
 
 
 def _bc_curves(root: Path, students: Mapping[str, Mapping[str, Any]], histories: Mapping[str, Any]) -> None:
-    from vlnav.services.evaluator.report import ReportInputError, read_bc_history
-    from vlnav.services.learner.train import LOSS_CSV, open_tensorboard
+    from vlnav.services.evaluator import ReportInputError, read_bc_history
+    from vlnav.services.learner import LOSS_CSV, open_tensorboard
 
     for label, student in students.items():
         try:

@@ -49,7 +49,7 @@ class VideoConfig:
 
 def video(cfg: VideoConfig, inv: Invocation) -> None:
     """Write one recorded episode as an MP4: the ego camera beside a top-down view with the path so far."""
-    from vlnav.services.evaluator.video import write_episode_video
+    from vlnav.services.evaluator import write_episode_video
 
     result = write_episode_video(
         cfg.recordings,

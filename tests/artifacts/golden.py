@@ -32,8 +32,8 @@ def policy_inputs() -> np.ndarray:
 def compute() -> dict[str, np.ndarray]:
     import torch
 
-    from vlnav.services.encoder.backends import load_encoder
-    from vlnav.services.learner.model import BCPolicy
+    from vlnav.services.encoder import load_encoder
+    from vlnav.services.learner import BCPolicy
 
     emb = {
         kind: load_encoder("tiny-siglip", device="cpu", kind=kind).encode(frame()[None], [INSTRUCTION])

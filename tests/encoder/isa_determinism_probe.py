@@ -69,10 +69,8 @@ def policies() -> dict[str, str]:
 
     from vlnav.common import task as task_mod
     from vlnav.common.env import VecEnv
-    from vlnav.services.expert.config import default_checkpoint
-    from vlnav.services.expert.ppo import PPOExpert
-    from vlnav.services.learner.model import BCPolicy
-    from vlnav.services.learner.student import POLICY_CALL_ROWS
+    from vlnav.services.expert import PPOExpert, default_checkpoint
+    from vlnav.services.learner import POLICY_CALL_ROWS, BCPolicy
 
     torch.manual_seed(0)
     student = BCPolicy(1152)
@@ -95,7 +93,7 @@ def training() -> dict[str, str]:
     import hashlib
 
     from vlnav.services.bench.learner import synthetic
-    from vlnav.services.learner.train import BCTrainConfig, train_bc
+    from vlnav.services.learner import BCTrainConfig, train_bc
 
     X, Y, episodes = synthetic(1200, 64, seed=3, steps_per_episode=40)
 

@@ -48,8 +48,7 @@ def _record(out: Path, emb: np.ndarray) -> Path:
 
     from vlnav.common import keys
     from vlnav.common.messages import ActBatch
-    from vlnav.services.recorder.config import RecorderConfig
-    from vlnav.services.recorder.writer import Recording
+    from vlnav.services.recorder import RecorderConfig, Recording
 
     run = "api"
     with Recording(RecorderConfig(run=run, out_dir=str(out), images="none")) as rec:
@@ -86,7 +85,7 @@ def test_bad_input_is_one_clear_error(tmp_path: Path) -> None:
         api.evaluate(tmp_path / "missing")
     with pytest.raises(UserError, match="no-such-model"):
         api.load_encoder("no-such-model")
-    from vlnav.services.learner.checkpoint import CheckpointError
+    from vlnav.services.learner import CheckpointError
 
     with pytest.raises(CheckpointError):
         api.load_policy(tmp_path)

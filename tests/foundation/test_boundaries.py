@@ -3,12 +3,25 @@ code is imported under the `vlnav` name only (the wheel installs nothing else); 
 
 Only the orchestration code (`services/stack/`, `services/bench/`, the top-level `services/*.py` modules:
 the CLI, status, router) may import services, and `common/` imports no service at all.
+
+Each service has a public face, `services/<svc>/__init__.py`: its `__all__` names what the service offers,
+imported lazily (PEP 562) so that importing the face loads nothing heavy. Outside the service only the face
+is imported (`from vlnav.services.encoder import load_encoder`, `from vlnav.services import encoder`), never a
+submodule (`vlnav.services.encoder.backends`) nor a name the face does not export. Where "outside" ends: the
+service's own folder, and its own unit tests, `tests/<svc>/` for `services/<svc>/` (they test the internals,
+and some monkeypatch a submodule's attributes), may reach its submodules; every other test (those of other
+services included), the orchestrators (`services/stack/`, `services/bench/`, `services/*.py`), `vlnav/*.py`,
+`docker/*.py` and `scripts/*.py` use the face only. The CLI finds each package's `commands`/`*_commands`
+modules by name (services/stack/description.py), which is registration, not an import this rule covers.
 """
 
 from __future__ import annotations
 
 import ast
+import importlib
 import re
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -204,3 +217,94 @@ def test_the_circle_check_sees_a_loop_inside_a_function(tmp_path: Path) -> None:
     assert circles(import_graph(tmp_path)) == [
         ["vlnav.services.demo.a", "vlnav.services.demo.b", "vlnav.services.demo.c"]
     ]
+
+
+def face_exports(root: Path, service: str) -> set[str]:
+    """The names ``services/<service>/__init__.py`` lists in its ``__all__`` (read, not imported)."""
+    tree = ast.parse((root / "services" / service / "__init__.py").read_text())
+    for node in tree.body:
+        if isinstance(node, ast.Assign) and any(isinstance(t, ast.Name) and t.id == "__all__" for t in node.targets):
+            return set(ast.literal_eval(node.value))
+    return set()
+
+
+def _outside_code(root: Path) -> list[Path]:
+    """Every file the face rule looks at: services/ and tests/ (each file's own service left to it), vlnav/*.py,
+    docker/*.py, scripts/*.py."""
+    paths = [p for d in ("services", "tests") for p in sorted((root / d).rglob("*.py"))]
+    paths += [p for d in ("vlnav", "docker", "scripts") for p in sorted((root / d).glob("*.py"))]
+    return paths
+
+
+def past_a_face(root: Path) -> list[str]:
+    """file:line of every import of a service's submodule, or of a name its face does not export, from outside
+    the service (its own folder and its own tests folder, tests/<svc>/)."""
+    exports = {s: face_exports(root, s) for s in SERVICES if (root / "services" / s / "__init__.py").exists()}
+    bad = []
+    for path in _outside_code(root):
+        rel = path.relative_to(root)
+        home = rel.parts[1] if len(rel.parts) > 2 and rel.parts[0] in ("services", "tests") else None
+        for node in ast.walk(ast.parse(path.read_text(), filename=str(path))):
+            found: list[str] = []
+            if isinstance(node, ast.Import):
+                found = [a.name for a in node.names]
+            elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+                parts = node.module.split(".")
+                if len(parts) == 3 and parts[:2] == ["vlnav", "services"] and parts[2] in exports:
+                    found = [f"{node.module}.{a.name}" for a in node.names if a.name not in exports[parts[2]]]
+                else:
+                    found = [node.module]
+            for module in found:
+                parts = module.split(".")
+                if parts[:2] == ["vlnav", "services"] and len(parts) > 3 and parts[2] in exports and parts[2] != home:
+                    bad.append(f"{rel}:{node.lineno} imports {module} past the face of {parts[2]}")
+    return sorted(set(bad))
+
+
+def test_outside_a_service_only_its_face_is_imported() -> None:
+    assert past_a_face(ROOT) == []
+
+
+def test_the_face_check_sees_an_import_past_a_face(tmp_path: Path) -> None:
+    for folder in ("services/sim", "services/stack", "tests/sim", "tests/stack", "scripts"):
+        (tmp_path / folder).mkdir(parents=True)
+    (tmp_path / "services/sim/__init__.py").write_text('__all__ = ["SimWorker"]\n')
+    (tmp_path / "services/sim/worker.py").write_text("from vlnav.services.sim.config import SimConfig\n")
+    (tmp_path / "services/stack/m.py").write_text(
+        "from vlnav.services.sim import SimWorker\n"  # the face: fine
+        "from vlnav.services import sim\n"  # the face as a module: fine
+        "from vlnav.services.sim.worker import SimWorker\n"
+        "def f():\n    import vlnav.services.sim.config\n"
+        "from vlnav.services.sim import service\n"  # a submodule, not an export
+    )
+    (tmp_path / "tests/sim/test_own.py").write_text("from vlnav.services.sim.worker import SimWorker\n")
+    (tmp_path / "tests/stack/test_other.py").write_text("from vlnav.services.sim.worker import SimWorker\n")
+    (tmp_path / "scripts/s.py").write_text("from vlnav.services.sim import _private\n")
+    assert past_a_face(tmp_path) == [
+        "scripts/s.py:1 imports vlnav.services.sim._private past the face of sim",
+        "services/stack/m.py:3 imports vlnav.services.sim.worker past the face of sim",
+        "services/stack/m.py:5 imports vlnav.services.sim.config past the face of sim",
+        "services/stack/m.py:6 imports vlnav.services.sim.service past the face of sim",
+        "tests/stack/test_other.py:1 imports vlnav.services.sim.worker past the face of sim",
+    ]
+
+
+@pytest.mark.parametrize("service", SERVICES)
+def test_every_name_a_face_exports_resolves(service: str) -> None:
+    face = importlib.import_module(f"vlnav.services.{service}")
+    assert set(face.__all__) == face_exports(ROOT, service) and set(face.__all__) == set(face._WHERE)
+    # A name equal to a submodule's would be replaced by the submodule once that is imported.
+    submodules = {p.stem if p.is_file() else p.name for p in (ROOT / "services" / service).iterdir()}
+    assert set(face.__all__) & submodules == set()
+    assert [name for name in face.__all__ if getattr(face, name, None) is None] == []
+
+
+def test_importing_the_faces_loads_nothing_heavy() -> None:
+    heavy = ("torch", "numpy", "mujoco", "transformers", "zenoh", "matplotlib", "gymnasium")
+    code = (
+        "import sys\n"
+        + "".join(f"import vlnav.services.{s}\n" for s in SERVICES)
+        + f"print(sorted(m for m in {heavy!r} if m in sys.modules))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True)
+    assert out.stdout.strip() == "[]"

@@ -18,7 +18,7 @@ import pytest
 from vlnav_testing import tiny_checkpoint
 
 from vlnav.common import bus
-from vlnav.services.learner.config import LearnerConfig
+from vlnav.services.learner import LearnerConfig
 from vlnav.services.stack import description
 from vlnav.services.stack.launcher import Launcher, hub_session, vlnav_argv
 

@@ -124,7 +124,7 @@ def test_the_index_is_built_once_and_again_when_the_sources_change(tmp_path: Pat
 
 def test_field_docs_reads_each_module_once() -> None:
     from vlnav.common import config
-    from vlnav.services.sim.config import SimConfig
+    from vlnav.services.sim import SimConfig
 
     config._module_docs.cache_clear()
     docs = config.field_docs(SimConfig)

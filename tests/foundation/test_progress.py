@@ -177,7 +177,7 @@ def test_library_warnings_are_quiet_unless_verbose():
 
 def test_the_launcher_relays_a_jobs_progress_lines(tmp_path):
     from vlnav.services.bench.learner import synthetic
-    from vlnav.services.learner.config import OfflineConfig
+    from vlnav.services.learner import OfflineConfig
     from vlnav.services.stack.description import Service
     from vlnav.services.stack.launcher import Launcher
 

@@ -7,14 +7,13 @@ import threading
 
 from vlnav.common import bus
 from vlnav.common.cli import InProcess
-from vlnav.services.evaluator.service import EpisodeCollector
-from vlnav.services.sim import commands as sim_commands
-from vlnav.services.sim.config import SimConfig
-from vlnav.services.sim.scripted_actor import ActorConfig
+from vlnav.services.evaluator import EpisodeCollector
+from vlnav.services.sim import ActorConfig, SimConfig
+from vlnav.services.stack.description import command_of
 
 
-def _command(name: str):
-    return next(c for c in sim_commands.COMMANDS if c.name == name)
+def _command(config: type):
+    return command_of(config)[1]
 
 
 def test_a_sim_worker_and_an_actor_run_as_threads_and_finish_their_episodes(endpoint: str) -> None:
@@ -22,10 +21,10 @@ def test_a_sim_worker_and_an_actor_run_as_threads_and_finish_their_episodes(endp
     peer = bus.embedded_config(endpoint)
     with bus.open_session(hub) as session:
         collector = EpisodeCollector(session, "serial", "expert", seed=3, episodes=6)
-        actor = InProcess(_command("scripted-actor"), ActorConfig(run="serial", ident="pursuit"), peer)
+        actor = InProcess(_command(ActorConfig), ActorConfig(run="serial", ident="pursuit"), peer)
         sims = [
             InProcess(
-                _command("sim"),
+                _command(SimConfig),
                 SimConfig(
                     run="serial",
                     obs_mode="state",

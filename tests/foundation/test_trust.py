@@ -106,7 +106,7 @@ def test_a_real_worker_refuses_an_action_batch_whose_actor_lies(endpoint: str, t
 
 def test_duplicate_episode_ends_are_counted_once(endpoint: str) -> None:
     """The evaluator (the counter of episodes outside the recorder) keeps the first end of an episode."""
-    from vlnav.services.evaluator.service import EpisodeCollector
+    from vlnav.services.evaluator import EpisodeCollector
 
     def end(outcome: str) -> bytes:
         return episode_event("d", "sim0", 0, outcome=outcome, seed=1, steps=5).encode()

@@ -43,9 +43,8 @@ def record_demos(
     """A recording of ``episodes`` pursuit-expert episodes, as the recorder writes one: obs (with images), emb,
     act and episode events of one sim worker; returns its path. ``state_rule``: the episode events state the
     instruction rule, as the sim worker's do (off: as in recordings made before they did)."""
-    from vlnav.services.encoder.backends import load_encoder
-    from vlnav.services.recorder.config import RecorderConfig
-    from vlnav.services.recorder.writer import Recording
+    from vlnav.services.encoder import load_encoder
+    from vlnav.services.recorder import RecorderConfig, Recording
 
     task = task_mod.get_profile(profile, image_size_px=image_px, max_steps=max_steps, **task_overrides)
     rule = task.instruction_update if state_rule else None

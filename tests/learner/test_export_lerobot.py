@@ -136,8 +136,7 @@ def _error(proc) -> str:
 def _state_mode_recording(out_dir: Path) -> Path:
     """A recording of one short state-mode episode (no images, no embeddings): what `vlnav expert evaluate`
     records."""
-    from vlnav.services.recorder.config import RecorderConfig
-    from vlnav.services.recorder.writer import Recording
+    from vlnav.services.recorder import RecorderConfig, Recording
 
     run, worker = "state", "sim0"
     task = task_mod.get_profile("paper", max_steps=5)

@@ -67,8 +67,7 @@ def test_train_refuses_data_without_an_encoder_name(tmp_path):
 
 
 def test_train_from_an_mcap_recording(tmp_path):
-    from vlnav.services.recorder.config import RecorderConfig
-    from vlnav.services.recorder.writer import Recording
+    from vlnav.services.recorder import RecorderConfig, Recording
 
     run, envs, dim = "bc-rec", 4, 8
     X, Y, _ = synthetic(60 * envs, dim, seed=4)

@@ -22,7 +22,7 @@ from mcap.stream_reader import StreamReader
 
 from vlnav.common import drain, messages
 from vlnav.common import recording_schema as schema
-from vlnav.services.evaluator.service import EpisodeCollector
+from vlnav.services.evaluator import EpisodeCollector
 from vlnav.services.stack import description
 from vlnav.services.stack.description import Service
 from vlnav.services.stack.evaluate import drain_recorders
@@ -257,7 +257,7 @@ def test_a_stopped_learner_publishes_its_final_policy_and_the_recording_holds_it
     import multiprocessing as mp
 
     from vlnav.services.bench.learner import publish_stream
-    from vlnav.services.learner.config import LearnerConfig
+    from vlnav.services.learner import LearnerConfig
 
     run = "drain-learner"
     rec_dir = tmp_path / "rec"

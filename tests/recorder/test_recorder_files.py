@@ -219,9 +219,9 @@ def test_recorded_payloads_are_the_published_bytes(recorded):
 
 
 def test_learner_reads_recordings_through_the_dataset_reader(recorded):
-    from vlnav.services.learner import data
+    from vlnav.services.learner import load_training_data
 
-    td = data.load(recorded.files)
+    td = load_training_data(recorded.files)
     assert td.emb.shape == (STEPS * ENVS, 64) and td.actions.shape == (STEPS * ENVS, 2)
 
 

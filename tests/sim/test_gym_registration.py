@@ -84,14 +84,13 @@ def test_vector_env_from_gymnasium_runs_the_same_episodes():
 
 def test_the_sb3_vec_env_is_a_view_of_the_gymnasium_vector_env():
     from vlnav.common.gym_env import NavVectorEnv
-    from vlnav.services.expert import features as feat
-    from vlnav.services.expert.sb3_env import StateVecEnv
+    from vlnav.services.expert import StateVecEnv, state_features
 
     task = get_profile("paper", max_steps=5)
     sb3 = StateVecEnv(task, 3, seed=2)
     nav = NavVectorEnv(task, 3, seed=2)
     assert isinstance(sb3.nav, NavVectorEnv)
-    np.testing.assert_array_equal(sb3.reset(), feat.features(nav.reset()[0], task))
+    np.testing.assert_array_equal(sb3.reset(), state_features(nav.reset()[0], task))
     rng = np.random.default_rng(0)
     ended = 0
     for _ in range(12):
@@ -99,7 +98,7 @@ def test_the_sb3_vec_env_is_a_view_of_the_gymnasium_vector_env():
         sb3.step_async(a)
         obs, reward, dones, infos = sb3.step_wait()
         state, r2, term, trunc, nav_infos = nav.step(a)
-        np.testing.assert_array_equal(obs, feat.features(state, task))
+        np.testing.assert_array_equal(obs, state_features(state, task))
         np.testing.assert_array_equal(reward, r2)
         np.testing.assert_array_equal(dones, term | trunc)
         for i in np.flatnonzero(dones):

@@ -22,7 +22,7 @@ from vlnav_testing import LAYOUT, layout_topics
 
 from vlnav.common import messages
 from vlnav.common import recording_schema as schema
-from vlnav.services.learner.checkpoint import policy_from_bytes
+from vlnav.services.learner import policy_from_bytes
 from vlnav.services.stack.launcher import vlnav_argv
 
 ONLINE = "DAgger online, iteration 1 (joint, spatial prompt)"

@@ -11,7 +11,7 @@ import pytest
 from vlnav_testing import vlnav
 
 from vlnav.common.config import save_config
-from vlnav.services.expert.config import ExpertEvalConfig
+from vlnav.services.expert import ExpertEvalConfig
 from vlnav.services.stack import dagger, description
 from vlnav.services.stack.config import CompareConfig, EvalConfig, PipelineConfig
 from vlnav.services.stack.launcher import vlnav_argv

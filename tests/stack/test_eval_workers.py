@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 import threading
 
-from vlnav.services.evaluator.metrics import summarize
+from vlnav.services.evaluator import summarize
 from vlnav.services.stack import description
 from vlnav.services.stack.config import EvalConfig
 from vlnav.services.stack.evaluate import evaluate

@@ -31,7 +31,7 @@ from mcap.stream_reader import StreamReader
 
 from vlnav.common import bus, messages
 from vlnav.common import recording_schema as schema
-from vlnav.services.evaluator.service import EpisodeCollector
+from vlnav.services.evaluator import EpisodeCollector
 from vlnav.services.stack import description
 from vlnav.services.stack.evaluate import RecordingIncomplete, drain_recorders
 from vlnav.services.stack.launcher import Launcher, hub_session

@@ -9,7 +9,7 @@ import json
 import pytest
 from vlnav_testing import DAGGER_MEMORY, episode_record, report_meta, run_pipeline, small_pipeline
 
-from vlnav.services.evaluator import report
+from vlnav.services.evaluator import write_report
 from vlnav.services.stack import tracking
 
 pytest.importorskip("tensorboard", reason="the optional extra `tensorboard` is not installed")
@@ -57,7 +57,7 @@ def synthetic_run(tmp_path):
         "pipeline_config": {**config, "out": str(tmp_path), "resume": True},
         "demonstrations": {"expert demonstrations (spatial)": {"episodes": 3, "success_rate": 1.0}},
     }
-    report.write_report(
+    write_report(
         tmp_path / "run",
         results,
         report_meta(eval_episodes=10),

@@ -12,7 +12,7 @@ import pytest
 from vlnav_testing import vlnav
 
 from vlnav.common.messages import EpisodeEvent
-from vlnav.services.evaluator import report
+from vlnav.services.evaluator import write_report
 
 EPISODES = 10
 
@@ -68,7 +68,7 @@ def write_run(out: Path, expert: int, student: list[int], **meta_kw) -> Path:
     """A pipeline-like run directory: the expert and a two-seed joint student, through the real writer."""
     labels = [f"student (joint, spatial prompt) · seed {k}" for k in range(len(student))]
     results = {"expert (ppo)": records(expert), **{lab: records(k) for lab, k in zip(labels, student, strict=True)}}
-    report.write_report(
+    write_report(
         out, results, meta(**meta_kw), expert_label="expert (ppo)", groups={"student (joint, spatial prompt)": labels}
     )
     return out
