@@ -85,9 +85,32 @@ def image(engine):
     t0 = time.monotonic()
     sh("docker/build-base-image.sh", "vlnav-base:bookworm", timeout=900)
     sh("docker/fetch-wheels.sh", env={"PYTHON": sys.executable}, timeout=900)
-    sh("docker", "build", "-q", "--build-arg", "BASE_IMAGE=vlnav-base:bookworm", "-t", IMAGE, ".", timeout=1500)
+    build_project_image(IMAGE)
     print(f"image built in {time.monotonic() - t0:.0f} s")
     return IMAGE
+
+
+BUILD_LABEL = "org.vlnav.test-build=1"
+
+
+def build_project_image(tag: str) -> None:
+    """The project image from the checkout, tagged ``tag``, on the base image built above."""
+    sh(
+        "docker",
+        "build",
+        "-q",
+        "--label",
+        BUILD_LABEL,
+        "--build-arg",
+        "BASE_IMAGE=vlnav-base:bookworm",
+        "-t",
+        tag,
+        ".",
+        timeout=1500,
+    )
+    # The image the tag named before is left dangling: 2 GB a build, 25 GB on this engine after a day of runs,
+    # until the disk filled and a run failed. Only this suite's own builds carry the label.
+    sh("docker", "image", "prune", "-f", "--filter", f"label={BUILD_LABEL}", check=False)
 
 
 class Cluster:

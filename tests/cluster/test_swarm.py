@@ -20,7 +20,7 @@ import time
 from pathlib import Path
 
 import pytest
-from test_docker_cluster import ROOT, engine, sh  # noqa: F401  (engine: the fixture)
+from test_docker_cluster import ROOT, build_project_image, engine, sh  # noqa: F401  (engine: the fixture)
 from vlnav_testing import IN_TREE_BUILDS
 
 IMAGE = "vlnav:swarmtest"
@@ -44,7 +44,7 @@ def swarm_image(engine):  # noqa: F811
     sh("docker/build-base-image.sh", "vlnav-base:bookworm", timeout=900)
     if not list((ROOT / "docker" / "wheels").glob("torch-*.whl")):
         sh("docker/fetch-wheels.sh", timeout=900)
-    sh("docker", "build", "-q", "--build-arg", "BASE_IMAGE=vlnav-base:bookworm", "-t", IMAGE, ".", timeout=1500)
+    build_project_image(IMAGE)
     print(f"image built in {time.monotonic() - t0:.0f} s")
     return IMAGE
 
