@@ -14,10 +14,12 @@ pipeline: setup  ## the whole experiment on this machine (sim-siglip encoder, no
 # workers on 2 cores took the suite from 32 to 22 minutes. A module (or the tests of one shared fixture) stays on
 # one worker: tests/vlnav_testing.py. TEST_WORKERS=0 runs it in this process, one test at a time. The tests
 # marked `alone` hold wall-clock bounds that a busy neighbour would break: they run afterwards, one at a time
-# (exit status 5 is pytest's "no test selected").
+# (exit status 5 is pytest's "no test selected"). --no-loadscope-reorder keeps the order tests/vlnav_testing.py
+# gives (longest first): xdist's own puts the units with the most tests first, which started the long pipelines
+# last and made a run 30 minutes.
 TEST_WORKERS ?= auto
 PYTEST = $(VENV)/bin/python -m pytest -q
-PARALLEL = -n $(TEST_WORKERS) --maxprocesses 4 --dist loadgroup
+PARALLEL = -n $(TEST_WORKERS) --maxprocesses 4 --dist loadgroup --no-loadscope-reorder
 
 test: setup  ## every test, real processes and real zenoh
 	$(PYTEST) $(PARALLEL) -m "not alone" $(ARGS)
