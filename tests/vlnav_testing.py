@@ -512,8 +512,9 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
     """Units of work for ``pytest -n`` (``--dist loadgroup``, as ``make test`` runs it): a module stays on one
     worker, so its module fixtures are built once, and the tests of the shared ``resumed_run`` form one unit
     whatever module they sit in. The units go out longest first, judged by the largest timeout a test in them
-    declares, so the long runs start while the quick tests fill the other worker instead of one running alone at
-    the end (at 22 minutes for the suite here, a long unit started last would add minutes)."""
+    declares, so that no long run is left to run alone at the end. Measured against it (issue 32): on 2 cores
+    this puts the CPU-heavy units on both workers at once, and a fresh-clone run took 32 minutes, where an order
+    with heavy units beside light ones took 22: the order is the next thing to change."""
     for item in items:
         if item.get_closest_marker("xdist_group") is None:
             name = "resumed_run" if "resumed_run" in getattr(item, "fixturenames", ()) else item.module.__name__
