@@ -233,6 +233,19 @@ QUIET_LOGGERS = ("zenoh", "foxglove", "transformers", "urllib3", "matplotlib", "
 LOG_LEVELS = ("debug", "info", "warning", "error")
 
 
+class CurrentStderr(logging.StreamHandler):  # type: ignore[type-arg]
+    """A handler that writes to sys.stderr as it is at each record, not as it was at set-up: a command run
+    in-process (CliRunner, an API call) swaps sys.stderr for a buffer it closes afterwards, and a handler bound
+    to that buffer turned every later record of the process into a "Logging error" trace."""
+
+    def __init__(self) -> None:
+        logging.Handler.__init__(self)
+
+    @property
+    def stream(self) -> Any:
+        return sys.stderr
+
+
 def setup_logging(service: str, level: str = "info") -> None:
     """One format for every process: time, service, pid, level, logger. Quiet noisy libraries by name."""
     numeric = getattr(logging, level.upper(), None)
@@ -240,7 +253,7 @@ def setup_logging(service: str, level: str = "info") -> None:
         raise UserError(f"--log-level must be one of {'|'.join(LOG_LEVELS)}, got {level!r}")
     logging.basicConfig(
         level=numeric,
-        stream=sys.stderr,
+        handlers=[CurrentStderr()],
         force=True,
         format=f"%(asctime)s {service}[{os.getpid()}] %(levelname)s %(name)s: %(message)s",
     )

@@ -219,5 +219,6 @@ def run_actor(
 
 def send(node: Node, actor: str, reply: ActBatch) -> None:
     """Publish one action batch to its worker and count it."""
-    node.put(keys.act(node.run, actor, reply.worker), reply.encode())
+    # Counted first: a peer that holds the answer and then asks `vlnav status` must find it counted.
     node.counters["answered"] += 1
+    node.put(keys.act(node.run, actor, reply.worker), reply.encode())

@@ -132,3 +132,38 @@ def test_field_docs_reads_each_module_once() -> None:
     misses = config._module_docs.cache_info().misses
     config.field_docs(SimConfig)
     assert config._module_docs.cache_info().misses == misses
+
+
+def test_logging_set_up_by_an_in_process_command_outlives_its_closed_stderr(capfd) -> None:
+    """CliRunner swaps sys.stderr for a buffer and closes it after the command: the records that follow must
+    reach the stderr of the moment, not raise "I/O operation on closed file" (seen in CI beside xdist)."""
+    import logging
+
+    from vlnav.common.cli import setup_logging
+
+    root = logging.getLogger()
+    handlers, level = root.handlers[:], root.level
+    try:
+        done = CliRunner().invoke(_logging_app(setup_logging), [])
+        assert done.exit_code == 0 and "inside the command" in done.output
+        logging.getLogger("vlnav.test").warning("after the command")
+    finally:
+        root.handlers[:] = handlers
+        root.setLevel(level)
+    err = capfd.readouterr().err
+    assert "after the command" in err and "Logging error" not in err
+
+
+def _logging_app(setup_logging):
+    import logging
+
+    import typer
+
+    app = typer.Typer()
+
+    @app.command()
+    def go() -> None:
+        setup_logging("test")
+        logging.getLogger("vlnav.test").warning("inside the command")
+
+    return app
