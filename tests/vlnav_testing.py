@@ -419,10 +419,16 @@ def layout_topics(worker: str = "sim0") -> set[str]:
     return named
 
 
+STEP_LIMIT = ("--max-episode-steps", "250")
+"""The suite's episode step limit: the expert's episodes take 107-144 steps, a failing student's ran to the
+paper profile's 1,000, and those evaluations were two thirds of a small pipeline's time."""
+
+
 def small_pipeline(epochs: int = 2) -> tuple[str, ...]:
     """The options of the smallest `vlnav pipeline` with every stage: 3 demonstrations, 2 evaluation episodes,
-    one BC seed, no controls."""
+    one BC seed, no controls, episodes of at most 250 steps."""
     return (
+        *STEP_LIMIT,
         "--train-episodes",
         "3",
         "--eval-episodes",
@@ -508,16 +514,35 @@ IN_TREE_BUILDS = "in-tree builds"
 build directory, docker/wheels/) or drive the one Docker engine: two at once would share those."""
 
 
+SLOW_LANE = "slow lane"
+"""The xdist group of every module holding a `slow` test: the pipelines, fault runs, benches and ISA runs, one
+after another on one worker while the other runs the Docker group and the quick tests beside them."""
+
+SHARED_RECORDINGS = ("recorded", "sim_recorded")
+"""Session fixtures (tests/recorder/conftest.py) that a worker builds once for all the tests it runs."""
+
+
+@pytest.hookimpl(trylast=True)  # after -m and -k have deselected: `make test-fast` has no slow lane
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
-    """Units of work for ``pytest -n`` (``--dist loadgroup``, as ``make test`` runs it): a module stays on one
-    worker, so its module fixtures are built once, and the tests of the shared ``resumed_run`` form one unit
-    whatever module they sit in. The units go out longest first, judged by the largest timeout a test in them
-    declares, so that no long run is left to run alone at the end. Measured against it (issue 32): on 2 cores
-    this puts the CPU-heavy units on both workers at once, and a fresh-clone run took 32 minutes, where an order
-    with heavy units beside light ones took 22: the order is the next thing to change."""
+    """Units of work for ``pytest -n`` (``--dist loadgroup``, as ``make test`` runs it), sent out longest first
+    (by the largest timeout a test in them declares).
+
+    On 2 cores most of the suite's CPU is in about 25 tests that run whole stacks (pipelines, Docker, benches).
+    Two of them at once each took 2.5-5x their time alone, and a fresh-clone run whose units went out longest
+    first, so with heavy units on both workers, took 32 minutes: no faster than one worker (issue 32). So the
+    modules with a `slow` test form one unit, the slow lane, which one worker runs in turn; the other worker
+    takes the Docker group (``IN_TREE_BUILDS``), whose engine runs beside the lane, then the quick tests, which
+    mostly wait on processes and the bus. A module stays on one worker (its module fixtures are built once);
+    so do the users of the shared recordings of tests/recorder/conftest.py."""
+    slow_modules = {item.module.__name__ for item in items if item.get_closest_marker("slow")}
     for item in items:
         if item.get_closest_marker("xdist_group") is None:
-            name = "resumed_run" if "resumed_run" in getattr(item, "fixturenames", ()) else item.module.__name__
+            uses = getattr(item, "fixturenames", ())
+            shared = [name for name in SHARED_RECORDINGS if name in uses]
+            if item.module.__name__ in slow_modules or "resumed_run" in uses:
+                name = SLOW_LANE
+            else:
+                name = shared[0] if shared else item.module.__name__
             item.add_marker(pytest.mark.xdist_group(name))
 
     def group(item: pytest.Item) -> str:
@@ -528,5 +553,8 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
     for item in items:
         mark = item.get_closest_marker("timeout")
         allowed = float(mark.args[0]) if mark is not None and mark.args else default
-        weight[group(item)] = max(weight.get(group(item), 0.0), allowed)
-    items.sort(key=lambda item: -weight[group(item)])
+        for key in (group(item), item.module.__name__):
+            weight[key] = max(weight.get(key, 0.0), allowed)
+    weight[SLOW_LANE] = float("inf")  # first: the longest unit by far
+    # Within a unit, its modules longest first, each module's tests together and in their own order.
+    items.sort(key=lambda item: (-weight[group(item)], -weight[item.module.__name__], item.module.__name__))

@@ -144,6 +144,11 @@ class EvalConfig:
     num_envs: int = field(default=4, metadata=opt(aliases=("--envs",)))
     """Envs per embedded sim worker."""
 
+    max_episode_steps: int = 0
+    """Step limit of an episode, replacing the profile's (paper 1000, reference 600); 0: the profile's. Ours,
+    for quick runs: a shorter limit ends failing episodes as timeouts sooner, so the success rates it gives are
+    not those of the profile."""
+
     timeout_s: float = 900.0
     """Give up when the episodes have not all ended after this long."""
 
@@ -171,7 +176,7 @@ class EvalConfig:
         keys.chunk(self.run, "run")
         check_choice("driver", self.driver, DRIVERS)
         check_ints(self, 1, "episodes", "num_workers", "num_envs")
-        check_ints(self, 0, "seed")
+        check_ints(self, 0, "seed", "max_episode_steps")
         if self.prompt_style is not None:
             _prompt_style(self)
         if self.driver == "expert" and self.model is not None:
@@ -202,6 +207,12 @@ class EvalConfig:
         check_choice("expert_policy", self.expert_policy, EXPERT_POLICIES)
         check_choice("embedded", self.embedded, EMBEDDED)
         check_seconds(self, "timeout_s", "start_timeout_s")
+
+
+def step_limit(cfg: EvalConfig | PipelineConfig) -> dict[str, str]:
+    """The ledger's input for --max-episode-steps: none at 0, so the stages of runs made before the option
+    existed stay reusable."""
+    return {"max_episode_steps": str(cfg.max_episode_steps)} if cfg.max_episode_steps else {}
 
 
 DAGGER_SEED_STEP = 100
@@ -265,6 +276,12 @@ class PipelineConfig:
     num_envs: int = field(default=0, metadata=opt(aliases=("--envs",)))
     """Envs per sim worker; 0: enough for every episode of a stage to run at once (at most 16), which keeps
     batches full: a step's cost is mostly latency when few envs are active."""
+
+    max_episode_steps: int = 0
+    """Step limit of every episode of the run (demonstrations, DAgger, evaluations), replacing the profile's
+    (paper 1000, reference 600); 0: the profile's. Ours, for quick runs (the test suite's pipelines use 250):
+    a shorter limit ends failing episodes as timeouts sooner, so its success rates are not the profile's; the
+    report's settings state the limit used."""
 
     epochs: int = 30
     """BC training epochs."""
@@ -346,7 +363,7 @@ class PipelineConfig:
             demos = Path(self.demos)
             if not (demos.is_file() or (demos.is_dir() and any(demos.glob("*.mcap")))):
                 raise ValueError(f"demos must be an MCAP file or a folder of them, got {str(demos)!r}")
-        check_ints(self, 0, "num_envs", "train_seed", "eval_seed", "videos", "dagger_iterations")
+        check_ints(self, 0, "num_envs", "train_seed", "eval_seed", "videos", "dagger_iterations", "max_episode_steps")
         check_ints(self, 1, "dagger_episodes", "dagger_publish_every")
         if not 1 <= self.context <= 64:
             raise ValueError(f"context must be an int in [1, 64], got {self.context!r}")

@@ -32,7 +32,7 @@ from typing import TYPE_CHECKING, Any
 
 from vlnav.common import bus
 from vlnav.services.stack import description
-from vlnav.services.stack.config import DAGGER_SEED_STEP, PipelineConfig
+from vlnav.services.stack.config import DAGGER_SEED_STEP, PipelineConfig, step_limit
 from vlnav.services.stack.errors import PipelineError
 from vlnav.services.stack.variants import Variant, student_label
 
@@ -146,6 +146,7 @@ def iteration_inputs(cfg: PipelineConfig, stage: str, iteration: int, checkpoint
             k: str(getattr(cfg, k)) for k in ("model", "profile", "expert_policy", "expert_checkpoint", "deterministic")
         },
         "expert_actions": cfg.expert_actions,
+        **step_limit(cfg),
     }
 
 

@@ -163,12 +163,16 @@ def sims(
     prefix: str | None = None,
     wait_for: tuple[str, ...] = (),
     expert_mix: float = 0.0,
+    max_episode_steps: int = 0,
 ) -> list[Service]:
     """Sim workers of a stage: seeded episodes 0..episodes-1 driven by ``driver``; ``wait_for``: services
-    (kind or kind/id) that must be live before the first episode starts; ``expert_mix``: DAgger's beta."""
+    (kind or kind/id) that must be live before the first episode starts; ``expert_mix``: DAgger's beta;
+    ``max_episode_steps``: the episodes' step limit (0: the profile's)."""
     from vlnav.services.sim import SimConfig
 
-    overrides = () if prompt_style == "spatial" else (("prompt_style", prompt_style),)
+    overrides: tuple[tuple[str, Any], ...] = () if prompt_style == "spatial" else (("prompt_style", prompt_style),)
+    if max_episode_steps:
+        overrides += (("max_steps", max_episode_steps),)
     base = SimConfig(
         run=run,
         driver=driver,
@@ -303,6 +307,7 @@ def evaluation(cfg: Any) -> tuple[list[Service], list[Service]]:
         prompt_style=cfg.prompt_style,
         obs_mode="state" if cfg.driver == "expert" else "pixels",
         wait_for=("recorder",) if record is not None else (),
+        max_episode_steps=cfg.max_episode_steps,
     )
     return actors, workers
 
@@ -327,6 +332,7 @@ def demonstrations(cfg: Any, run: str, prompt_style: str, mcap_dir: Path) -> tup
         evaluation=False,
         prompt_style=prompt_style,
         wait_for=("recorder",),
+        max_episode_steps=cfg.max_episode_steps,
     )
     return services, workers
 
@@ -368,6 +374,7 @@ def dagger_iteration(
         evaluation=False,
         wait_for=("recorder", "expert", *(("learner",) if online is not None else ())),
         expert_mix=beta,
+        max_episode_steps=cfg.max_episode_steps,
     )
     return services, workers
 

@@ -27,7 +27,7 @@ from vlnav.common.errors import UserError
 from vlnav.common.progress import ProgressBoard
 from vlnav.services.evaluator import EpisodeCollector, EvaluationError
 from vlnav.services.stack import dagger, description
-from vlnav.services.stack.config import EvalConfig, PipelineConfig
+from vlnav.services.stack.config import EvalConfig, PipelineConfig, step_limit
 from vlnav.services.stack.errors import PipelineError
 from vlnav.services.stack.evaluate import RecordingIncomplete, drain_recorders, evaluate
 from vlnav.services.stack.launcher import Launcher, LaunchError, hub_session
@@ -231,7 +231,7 @@ class Pipeline:
         mcap_dir = self.out / (("demos" if prompt_style == "spatial" else "demos-color-only") + suffix)
         stage = f"demos-{prompt_style}{suffix}"
         key = demos_key(prompt_style, episodes)
-        inputs = {"stage": stage, **{k: str(getattr(cfg, k)) for k in DEMO_INPUTS}}
+        inputs = {"stage": stage, **{k: str(getattr(cfg, k)) for k in DEMO_INPUTS}, **step_limit(cfg)}
         entry = self.ledger.done(stage, inputs)
         title = f"demos {prompt_style}{suffix}"
         if entry is not None:
@@ -432,6 +432,7 @@ class Pipeline:
             start_timeout_s=START_TIMEOUT_S,
             embedded="always",
             deterministic=cfg.deterministic,
+            max_episode_steps=cfg.max_episode_steps,
             record=self.out / EVAL_RECORDINGS / f"eval-{name}" if self._records(name) else None,
             **settings,
         )
@@ -466,8 +467,8 @@ class Pipeline:
         """The records of the evaluation ``ecfg`` (the progress stage ``title``), or an earlier run's."""
         stage = ecfg.run.removeprefix(self.run + "-")
         # Recording a run changes none of its results.
-        ignored = ("timeout_s", "start_timeout_s", "run", "record")
-        inputs = {k: str(v) for k, v in to_dict(ecfg).items() if k not in ignored}
+        ignored = ("timeout_s", "start_timeout_s", "run", "record", "max_episode_steps")
+        inputs = {k: str(v) for k, v in to_dict(ecfg).items() if k not in ignored} | step_limit(ecfg)
         if ecfg.checkpoint is not None:
             inputs["weights"] = fingerprint.of_file(Path(ecfg.checkpoint) / "model.safetensors")
         entry = self.ledger.done(stage, inputs)

@@ -202,6 +202,13 @@ def _demo_summary(records: list[dict[str, Any]]) -> dict[str, Any]:
     }
 
 
+def _step_limit_text(cfg: PipelineConfig, task: Any) -> str:
+    limit = f"{cfg.max_episode_steps or task.max_steps} policy steps at {task.policy_rate_hz:g} Hz"
+    if cfg.max_episode_steps and cfg.max_episode_steps != task.max_steps:
+        return f"{limit} (--max-episode-steps, ours; the profile's: {task.max_steps})"
+    return limit
+
+
 AUTHORS_TRANSITIONS = 156_672
 """Transitions the authors recorded for BC (reference-code.md): sampled PPO actions over about 1,400 episodes."""
 
@@ -244,7 +251,7 @@ def pipeline_meta(
         "instruction update": str(task.instruction_update),
         "direction rule": f"{task.direction_rule}: 'ahead' within ±{task.direction_threshold:g} {unit}",
         "success": f"robot centre within {task.success_radius_m:g} m of the target's centre (planar)",
-        "step limit": f"{task.max_steps} policy steps at {task.policy_rate_hz:g} Hz",
+        "step limit": _step_limit_text(cfg, task),
         "wrong sphere ends the episode": task.wrong_sphere_ends,
         "expert": cfg.expert_policy,
         "expert actions": cfg.expert_actions if cfg.expert_policy == "ppo" else "deterministic",

@@ -8,6 +8,7 @@ import os
 import subprocess
 
 import pytest
+from vlnav_testing import STEP_LIMIT
 
 from vlnav.services.stack.launcher import vlnav_argv
 
@@ -29,6 +30,7 @@ def test_pipeline_end_to_end(tmp_path):
             "--bc-seeds",
             "2",
             "--no-controls",
+            *STEP_LIMIT,
             "--out",
             str(out),
         ),
@@ -57,6 +59,11 @@ def test_pipeline_end_to_end(tmp_path):
             (r["episode"], r["target"], r["start_pose"]) for r in doc["records"]["expert (ppo)"]
         ]
     assert doc["comparisons"]["student (joint, spatial prompt) vs expert (ppo)"]["n"] == 4
+    # --max-episode-steps reached every stage's sims, and the report says the limit is not the profile's.
+    steps = [r["steps"] for recs in doc["records"].values() for r in recs]
+    assert max(steps) <= 250 and doc["meta"]["step limit"] == (
+        "250 policy steps at 30 Hz (--max-episode-steps, ours; the profile's: 1000)"
+    )
     # Two BC seeds: two different students trained on one demonstration set.
     ckpts = doc["fingerprints"]["checkpoints"]
     assert len(set(ckpts.values())) == 2 and len(doc["fingerprints"]["demonstrations"]) == 1

@@ -188,3 +188,36 @@ def test_an_embedded_evaluation_does_not_warn_about_its_own_design(tmp_path) -> 
     proc = vlnav(*args, "--out", str(tmp_path / "ev"), check=False, timeout=180, env={"MUJOCO_GL": "egl"})
     assert proc.returncode == 0, proc.stderr
     assert "WARNING" not in proc.stderr and "no peer or router" not in proc.stderr, proc.stderr
+
+
+def test_a_step_limit_reaches_the_sims_of_every_stage_and_the_ledger_only_when_set(tmp_path) -> None:
+    """--max-episode-steps: the demonstrations', DAgger's and the evaluations' sims get it as the task's
+    max_steps; at 0 no stage's inputs name it (runs made before the option stay reusable); below 0: one line."""
+    from typer.testing import CliRunner
+
+    from vlnav.services.cli import app
+    from vlnav.services.stack.config import step_limit
+
+    def limits(workers) -> set:
+        return {dict(w.config.task_overrides).get("max_steps") for w in workers}
+
+    short = PipelineConfig(out=tmp_path / "run", max_episode_steps=40)
+    assert limits(description.demonstrations(short, "r", "spatial", tmp_path / "d")[1]) == {40}
+    assert limits(description.dagger_iteration(short, "r", tmp_path / "ck", tmp_path / "m", 0.5, 100)[1]) == {40}
+    evaluation = EvalConfig(driver="expert", expert_policy="scripted", max_episode_steps=40)
+    assert limits(description.evaluation(evaluation)[1]) == {40}
+    assert dagger.iteration_inputs(short, "s", 1, _saved_student(tmp_path))["max_episode_steps"] == "40"
+    plain = PipelineConfig(out=tmp_path / "run")
+    assert limits(description.demonstrations(plain, "r", "spatial", tmp_path / "d")[1]) == {None}
+    assert step_limit(plain) == {} and "max_episode_steps" not in dagger.iteration_inputs(
+        plain, "s", 1, _saved_student(tmp_path)
+    )
+    res = CliRunner().invoke(app, ["pipeline", "--max-episode-steps", "-1", "--print-config"])
+    assert res.exit_code == 2 and "max_episode_steps" in res.output and res.output.count("\n") == 1, res.output
+
+
+def _saved_student(tmp_path):
+    ckpt = tmp_path / "student"
+    ckpt.mkdir(exist_ok=True)
+    (ckpt / "model.safetensors").write_bytes(b"weights")
+    return ckpt

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import threading
 
@@ -71,3 +72,13 @@ def test_auto_uses_running_services(tmp_path):
         assert not t.is_alive()
         assert set(cluster.children) == {"sim0", "expert"}  # nothing else was started
     assert [r["episode"] for r in result["r"]] == [0, 1, 2, 3]
+
+
+def test_a_step_limit_ends_every_episode_at_it(tmp_path):
+    """`max_episode_steps` replaces the profile's 1,000: the scripted expert, which needs 100 steps or more
+    here, times out at the limit in every episode (the stack in this process: a test of the setting's path)."""
+    cfg = _scripted(run="short", episodes=3, seed=11, num_workers=1, num_envs=3, embedded="always")
+    cfg = dataclasses.replace(cfg, max_episode_steps=6)
+    with hub_session() as (session, hub), Launcher(tmp_path / "short", hub, serial=True) as launcher:
+        records = evaluate(session, cfg, threading.Event(), launcher, lambda d, n, ok: None)
+    assert [(r["steps"], r["outcome"]) for r in records] == [(6, "timeout")] * 3

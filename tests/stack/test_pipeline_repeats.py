@@ -12,10 +12,11 @@ import os
 import subprocess
 
 import pytest
+from vlnav_testing import STEP_LIMIT
 
 from vlnav.services.stack.launcher import vlnav_argv
 
-SMALL = ("--train-episodes", "4", "--eval-episodes", "3", "--epochs", "2", "--bc-seeds", "1")
+SMALL = ("--train-episodes", "4", "--eval-episodes", "3", "--epochs", "2", "--bc-seeds", "1", *STEP_LIMIT)
 
 
 def _has_avx2() -> bool:
