@@ -25,6 +25,7 @@ import typer
 from vlnav.common import __version__
 from vlnav.common.cli import Command, HelpGroup, build_command, register
 from vlnav.services import cli_index
+from vlnav.services.registry import BENCH_MODULE, COMMAND_MODULES
 
 log = logging.getLogger(__name__)
 
@@ -48,24 +49,6 @@ GROUP_HELP: dict[str, str | None] = {
 }
 """The command groups and their help; `bench` and `encoder` run something when called alone (their callbacks),
 the others show their help."""
-
-BENCH_MODULE = "vlnav.services.bench.commands"
-
-
-def command_modules() -> tuple[str, ...]:
-    """Every module with a COMMANDS tuple: the top-level tools, each package's ``commands``/``*_commands``
-    (found the same way the stack description finds them), the benchmarks."""
-    from vlnav.services.stack.description import command_modules as service_modules
-
-    return ("vlnav.services.commands", *service_modules(), BENCH_MODULE)
-
-
-def __getattr__(name: str) -> Any:
-    # COMMAND_MODULES is read by tests and tools, never by a start: found on use (the stack description's
-    # discovery imports common.cli and reads folders).
-    if name == "COMMAND_MODULES":
-        return command_modules()
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 def _version(value: bool) -> None:
@@ -140,7 +123,7 @@ def full_app() -> tuple[typer.Typer, dict[tuple[str, ...], str]]:
     groups = {name: _group_app(name, HelpGroup) for name in GROUP_HELP}
     root.add_typer(groups["bench"], name="bench")  # first of the groups, as it always was
     modules: dict[tuple[str, ...], str] = {("bench",): BENCH_MODULE}
-    for module_name in command_modules():
+    for module_name in COMMAND_MODULES:
         for cmd in importlib.import_module(module_name).COMMANDS:
             _install(root, groups, cmd)
             modules[(cmd.group, cmd.name) if cmd.group else (cmd.name,)] = module_name

@@ -419,6 +419,84 @@ def layout_topics(worker: str = "sim0") -> set[str]:
     return named
 
 
+def record_demos(
+    out_dir: Path,
+    *,
+    run: str = "demo",
+    profile: str = "paper",
+    episodes: int = 4,
+    envs: int = 2,
+    max_steps: int = 40,
+    image_px: int = 32,
+    kind: str = "joint",
+    model: str = "tiny-siglip",
+    seed: int = 0,
+    state_rule: bool = True,
+    **task_overrides,
+) -> Path:
+    """A recording of ``episodes`` pursuit-expert episodes (MuJoCo pixels, tiny-siglip embeddings by default),
+    of the kind the pipeline's demonstrations are, as the recorder writes one: obs (with images), emb,
+    act and episode events of one sim worker; returns its path. ``state_rule``: the episode events state the
+    instruction rule, as the sim worker's do (off: as in recordings made before they did)."""
+    import numpy as np
+
+    from vlnav.common import keys
+    from vlnav.common import task as task_mod
+    from vlnav.common.env import VecEnv
+    from vlnav.common.messages import ActBatch, EmbBatch, EpisodeEvent, ObsBatch
+    from vlnav.common.pursuit import PursuitExpert
+    from vlnav.services.encoder import load_encoder
+    from vlnav.services.recorder import RecorderConfig, Recording
+
+    task = task_mod.get_profile(profile, image_size_px=image_px, max_steps=max_steps, **task_overrides)
+    rule = task.instruction_update if state_rule else None
+    encoder = load_encoder(model, kind=kind)
+    expert = PursuitExpert(task)
+    worker = "sim0"
+    episode_of = np.full(envs, -1, dtype=np.int64)
+    next_episode = 0
+    with VecEnv(task, envs, "pixels") as env, Recording(RecorderConfig(run=run, out_dir=str(out_dir))) as rec:
+
+        def put(key: str, msg) -> None:
+            rec.write(key, msg.encode(), time.time_ns())
+
+        def start(i: int) -> None:
+            nonlocal next_episode
+            env.reset(i, seed, next_episode)
+            episode_of[i] = next_episode
+            next_episode += 1
+            put(
+                keys.episode(run, worker),
+                EpisodeEvent.from_summary(run, worker, "start", env.episode_summary(i), "expert", profile, rule),
+            )
+
+        for i in range(min(envs, episodes)):
+            start(i)
+        seq = 0
+        while (live := np.flatnonzero(episode_of >= 0)).size:
+            o = env.observe(live)
+            obs = ObsBatch.from_observation(o, run, worker, seq, "expert", profile, episode_of[live].copy())
+            put(keys.obs(run, worker, "enc0"), obs)
+            emb = encoder.encode(o.images, o.instructions)
+            put(keys.emb(run, worker), EmbBatch.answering(obs, emb, encoder="enc0", model=model, kind=kind))
+            actions = expert.act(o.state)
+            put(keys.act(run, "expert", worker), ActBatch.answering(obs, "expert", actions))
+            result = env.step(actions, live)
+            for row, i in enumerate(live):
+                if result.done[row]:
+                    put(
+                        keys.episode(run, worker),
+                        EpisodeEvent.from_summary(
+                            run, worker, "end", env.episode_summary(int(i)), "expert", profile, rule
+                        ),
+                    )
+                    episode_of[i] = -1
+                    if next_episode < episodes:
+                        start(int(i))
+            seq += 1
+    return Path(rec.files[0])
+
+
 STEP_LIMIT = ("--max-episode-steps", "250")
 """The suite's episode step limit: the expert's episodes take 107-144 steps, a failing student's ran to the
 paper profile's 1,000, and those evaluations were two thirds of a small pipeline's time."""
@@ -491,7 +569,7 @@ def resumed_run(tmp_path_factory: pytest.TempPathFactory) -> ResumedRun:
     demonstration and evaluation stages; test_pipeline_resume and test_dagger_pipeline each paid for their
     own. The DAgger step runs every DAgger stage for real and reuses the BC stages the steps before finished."""
     from vlnav.common.config import load_config
-    from vlnav.services.stack.config import PipelineConfig
+    from vlnav.services.experiments.config import PipelineConfig
 
     # Named "run": the run name (every child's key prefix and log name) comes from the folder's name.
     out = tmp_path_factory.mktemp("resumed") / "run"

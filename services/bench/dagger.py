@@ -1,6 +1,6 @@
 """`vlnav bench dagger`: does the DAgger loop keep the speed of plain collection?
 
-A DAgger iteration (services/stack/dagger.py) records episodes in which the student drives, the expert actor
+A DAgger iteration (services/experiments/dagger.py) records episodes in which the student drives, the expert actor
 labels every observation batch and each step applies the expert's action with probability beta: per step one
 more actor answers and the worker waits for both. This measures the env steps/s of that collection against
 expert-driven collection of the same episodes, with the pipeline's own stages (Pipeline.record_stage: encoder,
@@ -44,9 +44,9 @@ def run(cfg: DaggerBench) -> dict[str, Any]:
 
 
 def _measure(cfg: DaggerBench, out: Path) -> dict[str, Any]:
+    from vlnav.services.experiments.config import PipelineConfig
+    from vlnav.services.experiments.pipeline import Pipeline
     from vlnav.services.stack import description
-    from vlnav.services.stack.config import PipelineConfig
-    from vlnav.services.stack.pipeline import Pipeline
 
     pcfg = PipelineConfig(
         out=out,
@@ -135,7 +135,7 @@ def _online_learner(cfg: DaggerBench, pipe: Any, out: Path, phase: int) -> tuple
     expert phase's recording, its final policy saved under ``out``) and the stage's supervisor of it."""
     if not cfg.online:
         return None, None
-    from vlnav.services.stack import dagger
+    from vlnav.services.experiments import dagger
 
     settings = dagger.online_learner_settings(
         pipe.cfg, 0, [out / "recordings" / "phase0"], out / "learner" / f"phase{phase}"

@@ -9,7 +9,7 @@ the side of a sphere cannot pass them on an average (docs/encoder.md, "Side metr
 ``side_metrics`` takes any model's features (``ImageText``: `vlnav probe retrieval` and the pretraining
 command's model card alike); ``check_gates`` sets them and the retrieval figures against the gates a model must
 pass before it is made the default. The spatial probe at the robot's camera height is `vlnav probe spatial`'s
-(services/stack/probe.py: an experiment on the joint embedding).
+(services/experiments/probe.py: an experiment on the joint embedding).
 """
 
 from __future__ import annotations

@@ -1,7 +1,7 @@
 """`vlnav expert train` and `vlnav expert serve`: options from their configs (services/expert/config.py).
 
 `vlnav expert evaluate` starts other services' processes, so it lives with the orchestration
-(services/stack/expert_commands.py).
+(services/experiments/expert_commands.py).
 """
 
 from __future__ import annotations

@@ -16,12 +16,12 @@ import contextlib
 import dataclasses
 import functools
 import importlib
-import pkgutil
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
 from vlnav.common.cli import Command
+from vlnav.services.registry import SERVICE_COMMAND_MODULES
 
 SCRIPTED_EXPERT_ID = "scripted-expert"
 
@@ -55,28 +55,10 @@ class Service:
         return self.command[1].bus
 
 
-def command_modules() -> list[str]:
-    """The modules that declare the services' commands: ``commands`` and ``*_commands`` of every package of
-    ``services`` but the benchmarks (the CLI registers the same modules)."""
-    from vlnav import services
-
-    names = []
-    for pkg in pkgutil.iter_modules(services.__path__):
-        if not pkg.ispkg or pkg.name == "bench":
-            continue
-        folder = Path(services.__path__[0]) / pkg.name
-        names += [
-            f"vlnav.services.{pkg.name}.{m.name}"
-            for m in pkgutil.iter_modules([str(folder)])
-            if m.name == "commands" or m.name.endswith("_commands")
-        ]
-    return sorted(names)
-
-
 @functools.cache
 def _commands() -> dict[type, list[tuple[tuple[str, ...], Command]]]:
     table: dict[type, list[tuple[tuple[str, ...], Command]]] = {}
-    for module_name in command_modules():
+    for module_name in SERVICE_COMMAND_MODULES:
         for cmd in getattr(importlib.import_module(module_name), "COMMANDS", ()):
             path = (cmd.group, cmd.name) if cmd.group else (cmd.name,)
             table.setdefault(cmd.config, []).append((path, cmd))
@@ -233,17 +215,6 @@ def recorder(run: str, out_dir: str | Path, name: str | None = None, **settings:
     from vlnav.services.recorder import RecorderConfig
 
     return Service(name or f"{run}-recorder", RecorderConfig(run=run, out_dir=str(out_dir), **settings), "recorder")
-
-
-def reencode(
-    name: str, files: list[str], out: str | Path, model: str, embedding_kind: str, deterministic: bool = True
-) -> Service:
-    from vlnav.services.stack.config import ReencodeConfig
-
-    cfg = ReencodeConfig(
-        files=tuple(files), model=model, out=str(out), embedding_kind=embedding_kind, deterministic=deterministic
-    )
-    return Service(name, cfg)
 
 
 def train(

@@ -1,4 +1,4 @@
-"""`vlnav k8s manifests` (services/stack/k8s.py), checked offline: every object against the Kubernetes schemas
+"""`vlnav k8s manifests` (services/deploy/k8s.py), checked offline: every object against the Kubernetes schemas
 (kubernetes-validate's bundled JSON schemas, strict), every `vlnav` container against the stack description
 (its command line, with the ConfigMap's file, parses to the very config ``cluster()`` builds), the stage order
 against compose.yaml's depends_on, and the options (replicas, GPU, TLS secret, probes). No cluster is
@@ -18,7 +18,8 @@ import yaml
 from typer.testing import CliRunner
 from vlnav_testing import user_error
 
-from vlnav.services.stack import description, k8s
+from vlnav.services.deploy import k8s
+from vlnav.services.stack import description
 
 ROOT = Path(__file__).resolve().parents[2]
 K8S_VERSION = "1.33"

@@ -1,4 +1,4 @@
-"""`vlnav swarm stack` (services/stack/swarm.py), checked without an engine: the file is what `docker stack
+"""`vlnav swarm stack` (services/deploy/swarm.py), checked without an engine: the file is what `docker stack
 config` (the CLI's own loader, offline) accepts and reads back, every `vlnav` task runs the config that
 ``cluster()`` builds, the stages wait for what compose.yaml waits for (through k8s.WORKLOADS, which
 test_k8s_manifests.py checks against compose.yaml), the preludes really wait and give each slot its share
@@ -22,7 +22,8 @@ import yaml
 from typer.testing import CliRunner
 from vlnav_testing import user_error
 
-from vlnav.services.stack import description, k8s, swarm
+from vlnav.services.deploy import k8s, swarm
+from vlnav.services.stack import description
 
 ROOT = Path(__file__).resolve().parents[2]
 

@@ -1,4 +1,4 @@
-"""The side metrics (services/encoder/side_metrics.py, services/stack/probe.py) can fail: each is fed a stand-in
+"""The side metrics (services/encoder/side_metrics.py, services/experiments/probe.py) can fail: each is fed a stand-in
 model that lacks the property it measures and one that has it, and must tell them apart. The stand-ins are
 plain functions of the input, so what each metric reads is visible in the test."""
 
@@ -12,7 +12,7 @@ import pytest
 
 from vlnav.common.task import get_profile
 from vlnav.services.encoder import side_metrics
-from vlnav.services.stack import probe
+from vlnav.services.experiments import probe
 
 
 def _text_vectors(words_seen: set[str]):

@@ -9,7 +9,8 @@ from vlnav_testing import episode_event, reached
 
 from vlnav.common import bus, keys
 from vlnav.services.evaluator.service import EpisodeCollector
-from vlnav.services.stack.config import EvalConfig, PipelineConfig
+from vlnav.services.experiments.config import PipelineConfig
+from vlnav.services.stack.config import EvalConfig
 
 
 def ev(episode, driver="student", seed=3, event="end", outcome="success", worker="sim0"):

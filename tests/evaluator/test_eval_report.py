@@ -145,8 +145,8 @@ def test_comparison_and_probe(tmp_path):
 
 
 def test_a_random_so400m_is_named_with_its_depth_input_and_one_row_calls() -> None:
-    from vlnav.services.stack import pipeline_report
-    from vlnav.services.stack.config import PipelineConfig
+    from vlnav.services.experiments import pipeline_report
+    from vlnav.services.experiments.config import PipelineConfig
 
     assert pipeline_report.encoder_description("so400m-random").endswith("random weights (for speed only)")
     assert "its first 1 of 27 layers" in pipeline_report.encoder_description("so400m-random-L1")

@@ -113,8 +113,8 @@ def test_serve_refuses_missing_checkpoint(tmp_path) -> None:
 def test_evaluation_over_bus_matches_in_process(tmp_path) -> None:
     """A real `vlnav sim` worker driven by a real `vlnav expert serve` runs the same episodes as the
     in-process evaluation (episodes are fixed by seed and index; pursuit is deterministic)."""
+    from vlnav.services.experiments import expert_eval as evaluate
     from vlnav.services.expert.config import ExpertEvalConfig
-    from vlnav.services.stack import expert_eval as evaluate
 
     cfg = ExpertEvalConfig(profile="reference", policy="pursuit", episodes=6, num_envs=3, seed=11)
     over_bus = evaluate.run_over_bus(cfg, tmp_path / "logs", run="expbus", timeout_s=120)

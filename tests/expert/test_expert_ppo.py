@@ -13,10 +13,10 @@ from typer.testing import CliRunner
 from vlnav.common import task as task_mod
 from vlnav.common.env import VecEnv
 from vlnav.services.cli import app
+from vlnav.services.experiments import expert_eval as evaluate
 from vlnav.services.expert import features
 from vlnav.services.expert.config import ExpertEvalConfig, default_checkpoint
 from vlnav.services.expert.ppo import PPOExpert, load_sidecar
-from vlnav.services.stack import expert_eval as evaluate
 
 
 def _states(profile: str, n: int = 16) -> np.ndarray:

@@ -9,9 +9,9 @@ import pytest
 
 from vlnav.common import task as task_mod
 from vlnav.common.pursuit import PursuitExpert, PursuitGains, _clips_other
+from vlnav.services.experiments import expert_eval as evaluate
 from vlnav.services.expert import features
 from vlnav.services.expert.config import ExpertEvalConfig
-from vlnav.services.stack import expert_eval as evaluate
 
 
 def _state(robot_xy: tuple[float, float], yaw: float, goal_xy: tuple[float, float]) -> np.ndarray:

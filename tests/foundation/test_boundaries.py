@@ -1,8 +1,10 @@
 """Package boundaries: a service imports only `vlnav.common`, itself and third-party libraries; the project's
 code is imported under the `vlnav` name only (the wheel installs nothing else); no two modules import each other.
 
-Only the orchestration code (`services/stack/`, `services/bench/`, the top-level `services/*.py` modules:
-the CLI, status, router) may import services, and `common/` imports no service at all.
+Only the orchestration code (`services/stack/`, `services/experiments/`, `services/datasets/`,
+`services/deploy/`, `services/bench/`, the top-level `services/*.py` modules: the CLI, status, router, the
+command registry) may import services, each layer only those under it (LAYERS), and `common/` imports no
+service at all.
 
 Each service has a public face, `services/<svc>/__init__.py`: its `__all__` names what the service offers,
 imported lazily (PEP 562) so that importing the face loads nothing heavy. Outside the service only the face
@@ -10,9 +12,9 @@ is imported (`from vlnav.services.encoder import load_encoder`, `from vlnav.serv
 submodule (`vlnav.services.encoder.backends`) nor a name the face does not export. Where "outside" ends: the
 service's own folder, and its own unit tests, `tests/<svc>/` for `services/<svc>/` (they test the internals,
 and some monkeypatch a submodule's attributes), may reach its submodules; every other test (those of other
-services included), the orchestrators (`services/stack/`, `services/bench/`, `services/*.py`), `vlnav/*.py`,
-`docker/*.py` and `scripts/*.py` use the face only. The CLI finds each package's `commands`/`*_commands`
-modules by name (services/stack/description.py), which is registration, not an import this rule covers.
+services included), the orchestrators (`services/stack/`, `experiments/`, `datasets/`, `deploy/`, `bench/`,
+`services/*.py`), `vlnav/*.py`, `docker/*.py` and `scripts/*.py` use the face only. The CLI imports the
+modules named in services/registry.py by name, which is registration, not an import this rule covers.
 """
 
 from __future__ import annotations
@@ -28,7 +30,6 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[2]
 SERVICES = ("sim", "expert", "encoder", "learner", "evaluator", "recorder")
-ORCHESTRATION = ("stack", "bench")
 
 
 def imported_modules(path: Path) -> list[tuple[int, str]]:
@@ -65,8 +66,21 @@ def test_common_imports_no_service() -> None:
     assert violations(ROOT / "common", set()) == []
 
 
-def test_benchmarks_are_not_imported_by_services_or_the_stack() -> None:
-    assert violations(ROOT / "services" / "stack", {"stack", *SERVICES}) == []
+LAYERS = {
+    "stack": {"stack"},
+    "experiments": {"stack", "experiments"},
+    "datasets": {"stack", "datasets"},
+    "deploy": {"stack", "deploy"},
+    "bench": {"stack", "experiments", "bench"},
+}
+"""What each orchestration package may import beside the services and the command registry: the stack
+(describing, launching and tracking services) sits under the experiments, the datasets and the deployments,
+which import none of each other; the benchmarks time the stack and the experiments."""
+
+
+@pytest.mark.parametrize("package", sorted(LAYERS))
+def test_the_orchestration_layers_import_only_downwards(package: str) -> None:
+    assert violations(ROOT / "services" / package, {*LAYERS[package], *SERVICES, "registry"}) == []
 
 
 def test_the_checker_sees_a_cross_import(tmp_path: Path) -> None:

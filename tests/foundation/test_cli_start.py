@@ -167,3 +167,23 @@ def _logging_app(setup_logging):
         logging.getLogger("vlnav.test").warning("inside the command")
 
     return app
+
+
+def test_every_module_that_declares_commands_is_in_the_registry() -> None:
+    """A `COMMANDS = (...)` anywhere under services/ that services/registry.py does not name would be a command
+    no `vlnav` start can find."""
+    import ast
+
+    from vlnav.services import registry
+
+    root = Path(__file__).resolve().parents[2]
+    declaring = set()
+    for path in sorted((root / "services").rglob("*.py")):
+        tree = ast.parse(path.read_text())
+        if any(
+            isinstance(node, ast.Assign) and any(isinstance(t, ast.Name) and t.id == "COMMANDS" for t in node.targets)
+            for node in tree.body
+        ):
+            declaring.add("vlnav." + ".".join(path.relative_to(root).with_suffix("").parts))
+    assert declaring == set(registry.COMMAND_MODULES)
+    assert len(registry.COMMAND_MODULES) == len(set(registry.COMMAND_MODULES))

@@ -2,8 +2,7 @@
 takes a student's encoder, kind, profile and prompt style from its checkpoint, and an option that disagrees is
 one line naming both values, before any service starts.
 
-``record_demos`` writes a real recording (MuJoCo pixels, the pursuit expert, tiny-siglip embeddings) of the
-kind the pipeline's demonstrations are; the export tests use it too.
+``record_demos`` (tests/vlnav_testing.py) writes the real recordings they train on.
 """
 
 from __future__ import annotations
@@ -12,87 +11,11 @@ import json
 import time
 from pathlib import Path
 
-import numpy as np
 import pytest
-from vlnav_testing import vlnav
+from vlnav_testing import record_demos, vlnav
 
-from vlnav.common import keys
-from vlnav.common import task as task_mod
-from vlnav.common.env import VecEnv
-from vlnav.common.messages import ActBatch, EmbBatch, EpisodeEvent, ObsBatch
-from vlnav.common.pursuit import PursuitExpert
 from vlnav.services.learner import facts
 from vlnav.services.learner.checkpoint import load_checkpoint
-
-
-def record_demos(
-    out_dir: Path,
-    *,
-    run: str = "demo",
-    profile: str = "paper",
-    episodes: int = 4,
-    envs: int = 2,
-    max_steps: int = 40,
-    image_px: int = 32,
-    kind: str = "joint",
-    model: str = "tiny-siglip",
-    seed: int = 0,
-    state_rule: bool = True,
-    **task_overrides,
-) -> Path:
-    """A recording of ``episodes`` pursuit-expert episodes, as the recorder writes one: obs (with images), emb,
-    act and episode events of one sim worker; returns its path. ``state_rule``: the episode events state the
-    instruction rule, as the sim worker's do (off: as in recordings made before they did)."""
-    from vlnav.services.encoder import load_encoder
-    from vlnav.services.recorder import RecorderConfig, Recording
-
-    task = task_mod.get_profile(profile, image_size_px=image_px, max_steps=max_steps, **task_overrides)
-    rule = task.instruction_update if state_rule else None
-    encoder = load_encoder(model, kind=kind)
-    expert = PursuitExpert(task)
-    worker = "sim0"
-    episode_of = np.full(envs, -1, dtype=np.int64)
-    next_episode = 0
-    with VecEnv(task, envs, "pixels") as env, Recording(RecorderConfig(run=run, out_dir=str(out_dir))) as rec:
-
-        def put(key: str, msg) -> None:
-            rec.write(key, msg.encode(), time.time_ns())
-
-        def start(i: int) -> None:
-            nonlocal next_episode
-            env.reset(i, seed, next_episode)
-            episode_of[i] = next_episode
-            next_episode += 1
-            put(
-                keys.episode(run, worker),
-                EpisodeEvent.from_summary(run, worker, "start", env.episode_summary(i), "expert", profile, rule),
-            )
-
-        for i in range(min(envs, episodes)):
-            start(i)
-        seq = 0
-        while (live := np.flatnonzero(episode_of >= 0)).size:
-            o = env.observe(live)
-            obs = ObsBatch.from_observation(o, run, worker, seq, "expert", profile, episode_of[live].copy())
-            put(keys.obs(run, worker, "enc0"), obs)
-            emb = encoder.encode(o.images, o.instructions)
-            put(keys.emb(run, worker), EmbBatch.answering(obs, emb, encoder="enc0", model=model, kind=kind))
-            actions = expert.act(o.state)
-            put(keys.act(run, "expert", worker), ActBatch.answering(obs, "expert", actions))
-            result = env.step(actions, live)
-            for row, i in enumerate(live):
-                if result.done[row]:
-                    put(
-                        keys.episode(run, worker),
-                        EpisodeEvent.from_summary(
-                            run, worker, "end", env.episode_summary(int(i)), "expert", profile, rule
-                        ),
-                    )
-                    episode_of[i] = -1
-                    if next_episode < episodes:
-                        start(int(i))
-            seq += 1
-    return Path(rec.files[0])
 
 
 def _errors(proc) -> list[str]:

@@ -1,4 +1,4 @@
-"""The online learner seeded from what DAgger has so far (online DAgger, services/stack/dagger.py): started from
+"""The online learner seeded from what DAgger has so far (online DAgger, services/experiments/dagger.py): started from
 a checkpoint it acts as that checkpoint until it trains, keeps its architecture, encoder and task facts, and
 refuses another stream; prefilled rows fill the buffer but give training budget only to a learner that starts
 from random weights; `seed_trainer` reads both from a LearnerConfig."""

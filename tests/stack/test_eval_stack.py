@@ -11,9 +11,11 @@ import pytest
 from vlnav_testing import vlnav
 
 from vlnav.common.config import save_config
+from vlnav.services.experiments import dagger, reencode
+from vlnav.services.experiments.config import CompareConfig, PipelineConfig
 from vlnav.services.expert import ExpertEvalConfig
-from vlnav.services.stack import dagger, description
-from vlnav.services.stack.config import CompareConfig, EvalConfig, PipelineConfig
+from vlnav.services.stack import description
+from vlnav.services.stack.config import EvalConfig
 from vlnav.services.stack.launcher import vlnav_argv
 
 
@@ -32,7 +34,7 @@ def stacks(tmp_path):
     yield from description.dagger_iteration(pipe, "r-odagger1-s1", ckpt, tmp_path / "odagger", 0.5, 100, online=online)
     yield list(description.expert_check(ExpertEvalConfig(policy="pursuit", episodes=3, num_envs=8), "check"))
     yield [
-        description.reencode("reencode", [str(tmp_path / "a.mcap")], tmp_path / "b.mcap", "tiny-clip", "image"),
+        reencode.service("reencode", [str(tmp_path / "a.mcap")], tmp_path / "b.mcap", "tiny-clip", "image"),
         description.train(
             "train", [str(tmp_path / "demos")], tmp_path / "bc2", 3, "tiny-siglip", "paper", "color-only"
         ),
@@ -115,7 +117,7 @@ def test_expert_actions_reach_the_demonstrations_expert_and_bad_values_are_named
 def test_dagger_with_memory_is_a_second_chain_with_names_of_its_own(tmp_path) -> None:
     import threading
 
-    from vlnav.services.stack.pipeline import Pipeline
+    from vlnav.services.experiments.pipeline import Pipeline
 
     plain = Pipeline(PipelineConfig(out=tmp_path / "a", dagger_iterations=2, controls=False), threading.Event())
     assert [v.label for v in plain.settings()] == [
@@ -196,7 +198,7 @@ def test_a_step_limit_reaches_the_sims_of_every_stage_and_the_ledger_only_when_s
     from typer.testing import CliRunner
 
     from vlnav.services.cli import app
-    from vlnav.services.stack.config import step_limit
+    from vlnav.services.experiments.config import step_limit
 
     def limits(workers) -> set:
         return {dict(w.config.task_overrides).get("max_steps") for w in workers}

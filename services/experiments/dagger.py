@@ -31,10 +31,10 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from vlnav.common import bus
+from vlnav.services.experiments.config import DAGGER_SEED_STEP, PipelineConfig, step_limit
+from vlnav.services.experiments.errors import PipelineError
+from vlnav.services.experiments.variants import Variant, student_label
 from vlnav.services.stack import description
-from vlnav.services.stack.config import DAGGER_SEED_STEP, PipelineConfig, step_limit
-from vlnav.services.stack.errors import PipelineError
-from vlnav.services.stack.variants import Variant, student_label
 
 log = logging.getLogger(__name__)
 
@@ -42,7 +42,7 @@ ONLINE_NOTE = "online DAgger: not bit-for-bit repeatable (policy swaps land at t
 """How the report labels an online run."""
 
 if TYPE_CHECKING:
-    from vlnav.services.stack.pipeline import Pipeline
+    from vlnav.services.experiments.pipeline import Pipeline
 
 
 def beta(cfg: PipelineConfig, iteration: int) -> float:

@@ -1,4 +1,4 @@
-"""`vlnav pipeline --tensorboard` (services/stack/tracking.py): the run read back with TensorBoard's own reader,
+"""`vlnav pipeline --tensorboard` (services/experiments/tracking.py): the run read back with TensorBoard's own reader,
 EventAccumulator: evaluation success and outcome counts per policy, BC curves per student, the settings as
 hparams with the headline metrics, the report's figures."""
 
@@ -10,7 +10,7 @@ import pytest
 from vlnav_testing import DAGGER_MEMORY, episode_record, report_meta, run_pipeline, small_pipeline
 
 from vlnav.services.evaluator import write_report
-from vlnav.services.stack import tracking
+from vlnav.services.experiments import tracking
 
 pytest.importorskip("tensorboard", reason="the optional extra `tensorboard` is not installed")
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator  # noqa: E402

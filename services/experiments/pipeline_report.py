@@ -1,5 +1,5 @@
 """The report of a `vlnav pipeline` run: its results, the comparisons its claims rest on, its figures, and the
-settings it ran with (:func:`pipeline_meta`), written once the stages of services/stack/pipeline.py are done.
+settings it ran with (:func:`pipeline_meta`), written once the stages of services/experiments/pipeline.py are done.
 The names of what the stages leave for it (the demonstrations' results key, the evaluations' recordings) are
 here too.
 """
@@ -15,13 +15,14 @@ from typing import TYPE_CHECKING, Any
 from vlnav.common.config import to_dict
 from vlnav.common.machine import COMPUTED_ON, compute_identity, describe
 from vlnav.common.task import get_profile
-from vlnav.services.stack import dagger
-from vlnav.services.stack.config import DETERMINISTIC_ROWS, PipelineConfig
+from vlnav.services.experiments import dagger
+from vlnav.services.experiments.config import PipelineConfig
+from vlnav.services.experiments.variants import PAPER_VARIANT, Variant, memory_variant, student_label
+from vlnav.services.stack.config import DETERMINISTIC_ROWS
 from vlnav.services.stack.launcher import child_threads
-from vlnav.services.stack.variants import PAPER_VARIANT, Variant, memory_variant, student_label
 
 if TYPE_CHECKING:
-    from vlnav.services.stack.pipeline import Pipeline
+    from vlnav.services.experiments.pipeline import Pipeline
 
 EVAL_RECORDINGS = "eval-recordings"
 """<out>/eval-recordings/<stage>/: the recordings of the evaluations (one folder per evaluation stage)."""

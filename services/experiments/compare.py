@@ -11,9 +11,9 @@ import time
 from pathlib import Path
 
 from vlnav.common import dataset, fingerprint
-from vlnav.services.stack.config import CompareConfig
-from vlnav.services.stack.pipeline import Pipeline, StageUI
-from vlnav.services.stack.variants import Variant, student_label
+from vlnav.services.experiments.config import CompareConfig
+from vlnav.services.experiments.pipeline import Pipeline, StageUI
+from vlnav.services.experiments.variants import Variant, student_label
 
 log = logging.getLogger(__name__)
 

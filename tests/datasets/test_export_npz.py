@@ -6,11 +6,10 @@ from __future__ import annotations
 import json
 
 import numpy as np
-from test_checkpoint_facts import record_demos
-from vlnav_testing import vlnav
+from vlnav_testing import record_demos, vlnav
 
 from vlnav.common import dataset
-from vlnav.services.learner.checkpoint import load_checkpoint
+from vlnav.services.learner import load_checkpoint
 
 
 def test_export_npz_is_what_learner_train_reads(tmp_path):

@@ -1,4 +1,4 @@
-"""Run by tests/learner/test_export_lerobot_readback.py in the Python 3.12 environment that
+"""Run by tests/datasets/test_export_lerobot_readback.py in the Python 3.12 environment that
 scripts/lerobot_env.sh makes (lerobot[dataset]==0.7.1): load a `vlnav export lerobot` directory with lerobot's
 own LeRobotDataset and save what it returns as an .npz, for the test (in vlnav's environment) to compare with
 the recording. No vlnav import here: this interpreter has lerobot, not vlnav.

@@ -27,17 +27,17 @@ from vlnav.common import dataset
 from vlnav.common import task as task_mod
 from vlnav.common.errors import UserError
 from vlnav.common.outputs import output_dir
-from vlnav.services.stack import episode_table
-from vlnav.services.stack import lerobot_format as fmt
-from vlnav.services.stack.episode_table import Episode, EpisodeKey
-from vlnav.services.stack.export import ExportLerobotConfig, refuse_existing
+from vlnav.services.datasets import episode_table
+from vlnav.services.datasets import lerobot_format as fmt
+from vlnav.services.datasets.episode_table import Episode, EpisodeKey
+from vlnav.services.datasets.export import ExportLerobotConfig, refuse_existing
 
 log = logging.getLogger(__name__)
 
 CAMERA_KEY = "observation.images.ego"
 ACTION_NAMES = ["left_wheel", "right_wheel"]
 PIPELINE_DEMOS = "demos"
-"""The folder of a pipeline run directory that holds its demonstration recordings (services/stack/pipeline.py)."""
+"""The folder of a pipeline run directory that holds its demonstration recordings (services/experiments/pipeline.py)."""
 
 
 def recordings_of(paths: tuple[Path, ...]) -> list[Path]:

@@ -24,7 +24,7 @@ class Variant:
     model: str = ""
     """Encoder model of this student; empty: the pipeline's model."""
     method: str = "bc"
-    """bc, or dagger<i>: the student of DAgger iteration i (services/stack/dagger.py)."""
+    """bc, or dagger<i>: the student of DAgger iteration i (services/experiments/dagger.py)."""
     context: int = 1
     """Embeddings per input row (a student with memory when > 1: services/learner/context.py)."""
 

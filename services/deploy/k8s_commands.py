@@ -1,16 +1,16 @@
-"""`vlnav k8s manifests`: Kubernetes manifests of the cluster, from the stack description (services/stack/k8s.py)."""
+"""`vlnav k8s manifests`: Kubernetes manifests of the cluster, from the stack description (services/deploy/k8s.py)."""
 
 from __future__ import annotations
 
 import typer
 
 from vlnav.common.cli import Command, Invocation
-from vlnav.services.stack.k8s import K8sConfig
+from vlnav.services.deploy.k8s import K8sConfig
 
 
 def manifests(cfg: K8sConfig, inv: Invocation) -> None:
     """Write one YAML file per object into --out, then say how to apply them."""
-    from vlnav.services.stack.k8s import write
+    from vlnav.services.deploy.k8s import write
 
     paths = write(cfg)
     typer.echo(f"wrote {len(paths)} manifests to {cfg.out}: kubectl apply -f {cfg.out}")

@@ -7,7 +7,7 @@ import json
 import numpy as np
 
 from vlnav.common.task import get_profile
-from vlnav.services.stack import probe
+from vlnav.services.experiments import probe
 
 
 def test_sphere_centre_lands_in_its_cell():

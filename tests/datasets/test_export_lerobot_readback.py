@@ -18,11 +18,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from test_checkpoint_facts import record_demos
-from vlnav_testing import vlnav
+from vlnav_testing import record_demos, vlnav
 
 from vlnav.common import dataset
-from vlnav.services.stack.lerobot_export import recordings_of
+from vlnav.services.datasets.lerobot_export import recordings_of
 
 ROOT = Path(__file__).resolve().parents[2]
 ENV = Path(os.environ.get("VLNAV_LEROBOT_ENV", ROOT / ".venv-lerobot"))

@@ -7,9 +7,9 @@
   recording's joined (embedding, action) pairs in canonical order (common.dataset), the same rows `learner
   train` takes from the recording itself, so both train the same policy. Beside them, per row, ``state``
   [M, 17] (the privileged state the sim observed, fields in ``common.task.STATE_FIELDS`` order), ``reward``
-  [M] and ``done`` [M] (services/stack/episode_table.py: the reward recomputed from the next step's state,
+  [M] and ``done`` [M] (services/datasets/episode_table.py: the reward recomputed from the next step's state,
   the last step's from the episode's return; NaN where the recording cannot tell).
-* ``lerobot``: a LeRobotDataset v3.0 directory (services/stack/lerobot_export.py, docs/datasets.md).
+* ``lerobot``: a LeRobotDataset v3.0 directory (services/datasets/lerobot_export.py, docs/datasets.md).
 
 An existing output is never replaced without ``--overwrite``; the file is written under a temporary name and
 renamed into place, so a reader never sees half a file.
@@ -101,8 +101,8 @@ def export_npz(cfg: ExportNpzConfig) -> dict[str, Any]:
     import numpy as np
 
     from vlnav.common import dataset
+    from vlnav.services.datasets import episode_table
     from vlnav.services.learner import task_facts
-    from vlnav.services.stack import episode_table
 
     refuse_existing(cfg.out, cfg.overwrite)
     files = dataset.expand(cfg.recordings)

@@ -4,7 +4,7 @@ Stages: start encoder + expert + recorder; sim workers driven by the expert reco
 BC trains offline from the recording; student and expert are evaluated on the same (unseen) seeds; the
 controls (text-only and image-only embeddings re-encoded from the same demonstrations, colour-only prompts
 from their own demonstrations) are trained and evaluated the same way; the report is written
-(services/stack/pipeline_report.py); everything stops. The orchestrator's session is the mesh's hub (no router).
+(services/experiments/pipeline_report.py); everything stops. The orchestrator's session is the mesh's hub (no router).
 """
 
 from __future__ import annotations
@@ -26,14 +26,11 @@ from vlnav.common.config import save_config, to_dict
 from vlnav.common.errors import UserError
 from vlnav.common.progress import ProgressBoard
 from vlnav.services.evaluator import EpisodeCollector, EvaluationError
-from vlnav.services.stack import dagger, description
-from vlnav.services.stack.config import EvalConfig, PipelineConfig, step_limit
-from vlnav.services.stack.errors import PipelineError
-from vlnav.services.stack.evaluate import RecordingIncomplete, drain_recorders, evaluate
-from vlnav.services.stack.launcher import Launcher, LaunchError, hub_session
-from vlnav.services.stack.ledger import Ledger, prepare_run_dir
-from vlnav.services.stack.pipeline_report import EVAL_RECORDINGS, demos_key, write_report
-from vlnav.services.stack.variants import (
+from vlnav.services.experiments import dagger, reencode
+from vlnav.services.experiments.config import PipelineConfig, step_limit
+from vlnav.services.experiments.errors import PipelineError
+from vlnav.services.experiments.pipeline_report import EVAL_RECORDINGS, demos_key, write_report
+from vlnav.services.experiments.variants import (
     BUDGET_VARIANT,
     CONTROLS,
     PAPER_VARIANT,
@@ -42,6 +39,11 @@ from vlnav.services.stack.variants import (
     student_label,
     with_memory,
 )
+from vlnav.services.stack import description
+from vlnav.services.stack.config import EvalConfig
+from vlnav.services.stack.evaluate import RecordingIncomplete, drain_recorders, evaluate
+from vlnav.services.stack.launcher import Launcher, LaunchError, hub_session
+from vlnav.services.stack.ledger import Ledger, prepare_run_dir
 
 log = logging.getLogger(__name__)
 
@@ -352,9 +354,7 @@ class Pipeline:
                     data.unlink()
                 with self.ui.stage(title):
                     files = [str(p) for p in dataset.expand([demos])]
-                    self._job(
-                        description.reencode(f"reencode-{slug}", files, data, model, v.kind, self.cfg.deterministic)
-                    )
+                    self._job(reencode.service(f"reencode-{slug}", files, data, model, v.kind, self.cfg.deterministic))
                 data_sha256 = self.ledger.record(f"reencode-{slug}", inputs, [data], times=self.ui.times_of(title))
             else:
                 self.ui.reused(title, entry)

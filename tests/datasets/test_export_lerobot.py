@@ -11,8 +11,7 @@ from pathlib import Path
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
-from test_checkpoint_facts import record_demos
-from vlnav_testing import vlnav
+from vlnav_testing import record_demos, vlnav
 
 from vlnav.common import dataset, keys
 from vlnav.common import task as task_mod

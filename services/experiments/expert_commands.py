@@ -14,7 +14,7 @@ from vlnav.services.expert import ExpertEvalConfig
 
 
 def evaluate(cfg: ExpertEvalConfig, inv: Invocation) -> None:
-    from vlnav.services.stack import expert_eval
+    from vlnav.services.experiments import expert_eval
     from vlnav.services.stack.launcher import LaunchError
 
     if cfg.json_out is not None:

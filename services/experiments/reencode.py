@@ -17,8 +17,10 @@ from typing import Any
 from vlnav.common import dataset, keys, messages
 from vlnav.common.messages import EmbBatch, MessageError, ObsBatch
 from vlnav.common.progress import track
+from vlnav.services.experiments.config import ReencodeConfig
 from vlnav.services.recorder import RecorderConfig, Recording
-from vlnav.services.stack.config import DETERMINISTIC_ROWS, ReencodeConfig
+from vlnav.services.stack.config import DETERMINISTIC_ROWS
+from vlnav.services.stack.description import Service
 
 log = logging.getLogger(__name__)
 
@@ -127,6 +129,16 @@ def _flush(pending: list[tuple[Any, ObsBatch | None]], encoder: Any, rec: Record
         stats["emb_written"] += 1
         stats["obs_batches"] += 1
         stats["rows"] += n
+
+
+def service(
+    name: str, files: list[str], out: str | Path, model: str, embedding_kind: str, deterministic: bool = True
+) -> Service:
+    """The re-encoding of ``files`` into ``out`` as a child of the stack (`vlnav reencode`)."""
+    cfg = ReencodeConfig(
+        files=tuple(files), model=model, out=str(out), embedding_kind=embedding_kind, deterministic=deterministic
+    )
+    return Service(name, cfg)
 
 
 def recorded_count(files: Any, kind: str) -> int | None:

@@ -1,0 +1,1 @@
+"""Deployment descriptions of the stack: Kubernetes manifests and Docker Swarm stacks."""
