@@ -10,8 +10,8 @@ counted is every further statement, in four categories:
   imported from typer) or argparse's `add_argument(...)`, with a literal flag or help text. A call built from
   variables (common/cli.py deriving the options from the fields) writes no parameter by hand.
 - copy: a keyword copy of a parameter in the command, CLI, stack and launcher modules (`commands.py`,
-  `*_commands.py`, `cli.py`, `services/stack/`, and the paths those stack modules had before commit 26020d1
-  moved them): the value is a name or attribute chain ending in the keyword itself (`name=name`,
+  `*_commands.py`, `cli.py`, `services/stack/` and the experiments, datasets and deploy packages split out
+  of it, and the paths those stack modules had before commit 26020d1 moved them): the value is a name or attribute chain ending in the keyword itself (`name=name`,
   `name=args.name`, `name=self.cfg.name`), or a parameter of the enclosing function or an attribute chain on
   one (`num_envs=envs`, `num_envs=settings.envs`). Calls of the option machinery (typer, `opt`, `field`,
   `Command`) are not copies.
@@ -56,6 +56,8 @@ OLD_STACK_PATHS = {
     "services/expert/evaluate.py",
     "services/recorder/reencode.py",
 }
+ORCHESTRATION_DIRS = ("services/stack/", "services/experiments/", "services/datasets/", "services/deploy/")
+"""services/stack/ and the packages commit d8de655 (structure step 2) split out of it: counted as before."""
 CATEGORIES = ("option", "copy", "flag", "compose")
 SELF = "scripts/count_restated.py"
 """This counter: its own options and git flags would count from the revision that adds it."""
@@ -75,7 +77,7 @@ def is_command_module(path: str) -> bool:
     return (
         name in ("commands.py", "cli.py")
         or name.endswith("_commands.py")
-        or path.startswith("services/stack/")
+        or path.startswith(ORCHESTRATION_DIRS)
         or path in OLD_STACK_PATHS
     )
 
