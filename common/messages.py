@@ -21,7 +21,7 @@ import dataclasses
 import math
 import time
 from dataclasses import dataclass, field
-from typing import Any, ClassVar
+from typing import Any, ClassVar, TypeVar, overload
 
 import numpy as np
 
@@ -474,6 +474,15 @@ class PolicyUpdate(Message):
 KINDS: dict[str, type[Message]] = {cls.KIND: cls for cls in (ObsBatch, EmbBatch, ActBatch, EpisodeEvent, PolicyUpdate)}
 
 
+_M = TypeVar("_M", bound=Message)
+
+
+# The overloads let a caller that names the kind it expects use the fields of that kind: decode(p, expect=ObsBatch)
+# is an ObsBatch (_decode refuses any other kind), not a bare Message.
+@overload
+def decode(payload: bytes | bytearray | memoryview, expect: type[_M], key: str | None = None) -> _M: ...
+@overload
+def decode(payload: bytes | bytearray | memoryview, expect: None = None, key: str | None = None) -> Message: ...
 def decode(
     payload: bytes | bytearray | memoryview, expect: type[Message] | None = None, key: str | None = None
 ) -> Message:

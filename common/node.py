@@ -14,16 +14,18 @@ import logging
 import threading
 from collections import Counter
 from collections.abc import Callable, Iterable, Iterator
-from typing import Any
+from typing import Any, TypeVar
 
 import zenoh
 
 from vlnav.common import bus, keys
 from vlnav.common.closing import Closing
-from vlnav.common.messages import ActBatch, EmbBatch, MessageError, ObsBatch, decode
+from vlnav.common.messages import ActBatch, EmbBatch, Message, MessageError, ObsBatch, decode
 
 POLL_S = 0.2
 """How often a loop with nothing to do looks at the stop event."""
+
+_M = TypeVar("_M", bound=Message)
 
 
 class Counters(Counter[str]):
@@ -144,8 +146,8 @@ class Node(Closing):
         self._publishers.clear()
 
     def receive(
-        self, box: bus.Inbox, expect: type, timeout_s: float | Callable[[], float] = POLL_S
-    ) -> Iterator[tuple[str, Any]]:
+        self, box: bus.Inbox, expect: type[_M], timeout_s: float | Callable[[], float] = POLL_S
+    ) -> Iterator[tuple[str, _M | None]]:
         """(key, message) of each well-formed message on ``box`` until stopped; malformed ones, and ones whose
         payload contradicts their key (run, worker, actor), are counted under ``malformed`` and logged
         (rate-limited), never returned. Yields (``""``, None) when idle.
@@ -163,7 +165,7 @@ class Node(Closing):
                 continue
             yield item.key, msg
 
-    def take(self, box: bus.Inbox, expect: type, timeout_s: float = POLL_S) -> Any:
+    def take(self, box: bus.Inbox, expect: type[_M], timeout_s: float = POLL_S) -> _M | None:
         """The next well-formed message on ``box`` within about ``timeout_s``, or None (stopped or idle)."""
         return next(self.receive(box, expect, timeout_s=timeout_s), ("", None))[1]
 
