@@ -37,8 +37,10 @@ import shutil
 import struct
 import sys
 import uuid
+from collections.abc import Callable
 from datetime import UTC, datetime
 from pathlib import Path
+from typing import TYPE_CHECKING, Any, Literal, TypeGuard
 
 import torch
 from safetensors import SafetensorError
@@ -49,6 +51,9 @@ from vlnav.common.errors import UserError
 from vlnav.common.vocab import EMBEDDING_KINDS
 from vlnav.services.learner.facts import check_instruction_update
 from vlnav.services.learner.model import MAX_CONTEXT, BCPolicy
+
+if TYPE_CHECKING:
+    from vlnav.common.messages import PolicyUpdate
 
 logger = logging.getLogger(__name__)
 
@@ -87,7 +92,9 @@ class CheckpointMismatchError(CheckpointError):
 # --- public API ----------------------------------------------------------------------------------
 
 
-def save_checkpoint(path: Path, model: BCPolicy, meta: dict, extra_files: dict[str, bytes] | None = None) -> Path:
+def save_checkpoint(
+    path: Path, model: BCPolicy, meta: dict[str, Any], extra_files: dict[str, bytes] | None = None
+) -> Path:
     """Write ``model`` and ``meta`` as a checkpoint directory at ``path``, atomically; returns ``path``.
 
     ``meta`` must hold the fields of ``META_FIELDS`` (and may hold those of ``OPTIONAL_META_FIELDS``,
@@ -135,7 +142,7 @@ def check_destination(path: Path) -> None:
     _refuse_non_checkpoint(Path(path))
 
 
-def load_checkpoint(path: Path) -> tuple[BCPolicy, dict]:
+def load_checkpoint(path: Path) -> tuple[BCPolicy, dict[str, Any]]:
     """Load a checkpoint directory: the policy (CPU, eval mode) and its full config dict.
 
     Raises:
@@ -161,7 +168,7 @@ def load_checkpoint(path: Path) -> tuple[BCPolicy, dict]:
     return model, config
 
 
-def check_compatible(meta: dict, model_id: str, dim: int, kind: str | None = None) -> None:
+def check_compatible(meta: dict[str, Any], model_id: str, dim: int, kind: str | None = None) -> None:
     """Refuse a checkpoint whose encoder, embedding size (or kind, when given) differ from the stream's.
 
     Raises:
@@ -178,13 +185,13 @@ def check_compatible(meta: dict, model_id: str, dim: int, kind: str | None = Non
         raise CheckpointMismatchError("policy does not fit the embedding stream: " + "; ".join(problems))
 
 
-def policy_to_bytes(model: BCPolicy, meta: dict) -> bytes:
+def policy_to_bytes(model: BCPolicy, meta: dict[str, Any]) -> bytes:
     """One safetensors blob with the weights and the config JSON in its header metadata."""
     config = _build_config(model, meta)
     return _encode_weights(model, metadata={BYTES_METADATA_KEY: _dump_json(config)})
 
 
-def policy_from_bytes(data: bytes) -> tuple[BCPolicy, dict]:
+def policy_from_bytes(data: bytes) -> tuple[BCPolicy, dict[str, Any]]:
     """Inverse of ``policy_to_bytes``: the policy (CPU, eval mode) and its config dict.
 
     Raises:
@@ -208,7 +215,7 @@ def policy_from_bytes(data: bytes) -> tuple[BCPolicy, dict]:
 # --- config ----------------------------------------------------------------------------------------
 
 
-def _build_config(model: BCPolicy, meta: dict) -> dict:
+def _build_config(model: BCPolicy, meta: dict[str, Any]) -> dict[str, Any]:
     if not isinstance(model, BCPolicy):
         raise CheckpointError(f"model must be a BCPolicy, got {type(model).__name__}")
     if not isinstance(meta, dict):
@@ -234,7 +241,7 @@ def _build_config(model: BCPolicy, meta: dict) -> dict:
     return _validate_config(config, source="meta")
 
 
-def _validate_config(config: object, source: str) -> dict:
+def _validate_config(config: object, source: str) -> dict[str, Any]:
     if not isinstance(config, dict):
         raise CheckpointError(f"{source}: config must be a JSON object, got {type(config).__name__}")
     if config.get("format") != FORMAT_NAME:
@@ -279,14 +286,14 @@ def _validate_config(config: object, source: str) -> dict:
     return config
 
 
-def _dump_json(obj: dict, indent: int | None = None) -> str:
+def _dump_json(obj: dict[str, Any], indent: int | None = None) -> str:
     try:
         return json.dumps(obj, indent=indent, allow_nan=False, sort_keys=True)
     except (TypeError, ValueError) as exc:
         raise CheckpointError(f"checkpoint config is not strict JSON: {exc}") from None
 
 
-def _is_int(value: object) -> bool:
+def _is_int(value: object) -> TypeGuard[int]:
     return isinstance(value, int) and not isinstance(value, bool)
 
 
@@ -298,7 +305,7 @@ def _encode_weights(model: BCPolicy, metadata: dict[str, str] | None = None) -> 
     return st_save(tensors, metadata=metadata)
 
 
-def _build_model(config: dict, weights: bytes, source: str) -> BCPolicy:
+def _build_model(config: dict[str, Any], weights: bytes, source: str) -> BCPolicy:
     try:
         tensors = st_load(weights)
     except (SafetensorError, ValueError, RuntimeError) as exc:
@@ -329,7 +336,7 @@ def _build_model(config: dict, weights: bytes, source: str) -> BCPolicy:
     return model
 
 
-def _safetensors_header(data: bytes) -> dict:
+def _safetensors_header(data: bytes) -> dict[str, Any]:
     # safetensors layout: u64 little-endian header length, then that many bytes of JSON.
     if len(data) < 8:
         raise CheckpointError(f"policy bytes: {len(data)} bytes is too short for a safetensors blob")
@@ -394,7 +401,8 @@ def _move_into_place(tmp: Path, path: Path) -> None:
 
 _AT_FDCWD = -100
 _RENAME_EXCHANGE = 2
-_renameat2 = None
+_renameat2: Callable[..., int] | Literal[False] | None = None
+"""renameat2 from libc, looked up at first use; False where libc has none."""
 
 
 def _rename_exchange(a: Path, b: Path) -> bool:
@@ -432,7 +440,7 @@ def _interrupted_save_hint(path: Path) -> str:
 # --- policy updates on the bus ---------------------------------------------------------------------
 
 
-def to_policy_update(run: str, model: BCPolicy, meta: dict):
+def to_policy_update(run: str, model: BCPolicy, meta: dict[str, Any]) -> PolicyUpdate:
     """A ``PolicyUpdate`` message carrying ``model`` (one safetensors blob) and its full config as ``meta``."""
     from vlnav.common.messages import PolicyUpdate
 
@@ -441,7 +449,7 @@ def to_policy_update(run: str, model: BCPolicy, meta: dict):
     return PolicyUpdate(run=run, version=config["policy_version"], meta=config, weights=weights)
 
 
-def from_policy_update(msg) -> tuple[BCPolicy, dict]:
+def from_policy_update(msg: PolicyUpdate) -> tuple[BCPolicy, dict[str, Any]]:
     """The policy and config of a ``PolicyUpdate``; the blob's own config is authoritative.
 
     Raises:

@@ -11,6 +11,7 @@ from __future__ import annotations
 import logging
 import zipfile
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -71,7 +72,7 @@ def load(paths: list[Path], actor: str = "expert", outcomes: list[str] | None = 
     dims = {p.emb.shape[1] for p in parts}
     if len(dims) > 1:
         raise DataError(f"the data files have different embedding sizes: {sorted(dims)}")
-    stats: dict = {}
+    stats: dict[str, Any] = {}
     for p in parts:
         stats.update(p.stats)
     return Rows(

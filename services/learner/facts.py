@@ -58,7 +58,7 @@ class TaskFacts:
 def check_instruction_update(value: object, source: str) -> str | int:
     """``value`` if it is a valid instruction rule ('episode', 'step' or an int K >= 1), else a UserError."""
     if value in INSTRUCTION_UPDATE_WORDS or (isinstance(value, int) and not isinstance(value, bool) and value >= 1):
-        return value  # type: ignore[return-value]
+        return value
     raise UserError(f"{source}: instruction_update must be 'episode', 'step' or an int >= 1, got {value!r}")
 
 
@@ -90,9 +90,8 @@ def _npz_facts(path: Path) -> TaskFacts:
             got = {k: str(z[k]) for k in ("profile", "prompt_style", "instruction_update") if k in z.files}
     except (OSError, ValueError, EOFError) as exc:
         raise UserError(f"{path}: not a readable .npz: {exc}") from None
-    update: str | int | None = got.get("instruction_update")
-    if update is not None and update.isdigit():
-        update = int(update)
+    stored = got.get("instruction_update")
+    update: str | int | None = int(stored) if stored is not None and stored.isdigit() else stored
     if update is not None:
         update = check_instruction_update(update, str(path))
     return TaskFacts(got.get("profile"), got.get("prompt_style"), update, f"{path.name}: stored facts" if got else "")

@@ -132,7 +132,9 @@ class StreamJoiner:
         del self._pending[key]
         self.pending_bytes -= _nbytes(have_emb, have_act)
         self._remember(key, True)
-        return self._join(emb or have_emb, act or have_act)
+        emb, act = emb or have_emb, act or have_act
+        assert emb is not None and act is not None  # one half came now, the other was pending
+        return self._join(emb, act)
 
     def _give_up(self, key: tuple[str, int]) -> None:
         _, emb, act = self._pending.pop(key)
@@ -173,4 +175,7 @@ class StreamJoiner:
 
 
 def _nbytes(emb: EmbBatch | None, act: ActBatch | None) -> int:
-    return emb.emb.nbytes if emb is not None else act.actions.nbytes
+    if emb is not None:
+        return emb.emb.nbytes
+    assert act is not None  # a pending entry holds one half or the other
+    return act.actions.nbytes

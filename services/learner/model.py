@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Sequence
+from typing import Any, cast
 
 import numpy as np
 import torch
@@ -48,6 +49,11 @@ class BCPolicy(nn.Module):
         standardize: subtract ``input_mean`` and divide by ``input_std`` before the first layer.
             The buffers exist either way, so the checkpoint format does not depend on this flag.
     """
+
+    # Registered buffers (register_buffer below), declared for the type checker: nn.Module's __getattr__
+    # would make them Tensor | Module.
+    input_mean: torch.Tensor
+    input_std: torch.Tensor
 
     def __init__(
         self,
@@ -127,7 +133,7 @@ class BCPolicy(nn.Module):
         with z = (x - m) / s, W z + b equals W' z' + b' for W' = W * s'/s (per column) and
         b' = b + W ((m' - m) / s). Only the optimiser's moment estimates see a change of basis.
         """
-        first = self.net[0]
+        first = cast(nn.Linear, self.net[0])  # __init__ puts a Linear first; Sequential types its items Module
         old_mean = self.input_mean.detach().clone().double()
         old_std = self.input_std.detach().clone().double()
         self.fit_standardizer(x, rows)
@@ -166,17 +172,17 @@ class BCPolicy(nn.Module):
         x = np.ascontiguousarray(emb, dtype=np.float32)
         if not x.flags.writeable:  # decoded messages are read-only views; torch wants to own writable memory
             x = x.copy()
-        x = torch.from_numpy(x).to(self.device)
+        xt = torch.from_numpy(x).to(self.device)
         was_training = self.training
         self.eval()
         try:
             with torch.inference_mode():
-                out = in_fixed_calls(x, call_rows, self)
+                out = in_fixed_calls(xt, call_rows, self)
         finally:
             self.train(was_training)
         return out.to("cpu").numpy().astype(np.float32, copy=False)
 
-    def architecture(self) -> dict:
+    def architecture(self) -> dict[str, Any]:
         """The constructor arguments, JSON-ready (what a checkpoint's config records)."""
         return {
             "embedding_dim": self.in_dim,

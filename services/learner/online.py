@@ -12,6 +12,7 @@ import logging
 import math
 import time
 import uuid
+from typing import Any
 
 import numpy as np
 import torch
@@ -107,7 +108,7 @@ class OnlineTrainer:
         self.prefilled_rows = 0
         self.initialised_from: str | None = None
         """The checkpoint the policy started from (``initialise``), None for random weights."""
-        self._init_meta: dict = {}
+        self._init_meta: dict[str, Any] = {}
         self._budget_rows = 0
         """Training rows that give budget: streamed ones, and prefilled ones unless initialised."""
         self._device = torch.device(cfg.device)
@@ -121,7 +122,7 @@ class OnlineTrainer:
 
     # --- start ------------------------------------------------------------------------------------
 
-    def initialise(self, model: BCPolicy, meta: dict, source: str) -> None:
+    def initialise(self, model: BCPolicy, meta: dict[str, Any], source: str) -> None:
         """Start from a trained policy (a checkpoint's ``load_checkpoint``): its weights, standardiser and
         architecture, and its encoder, kind and size, which every streamed batch must then match.
 
@@ -192,6 +193,7 @@ class OnlineTrainer:
         """Rows into the training and validation rings; returns the training rows."""
         is_val = self._is_val(episodes)
         for buf, rows in ((self.train_buf, ~is_val), (self.val_buf, is_val)):
+            assert buf is not None  # _start made both rings before any rows come
             if rows.any():
                 buf.add(x[rows], y[rows], episodes[rows], t_ready_ns)
         return int(np.count_nonzero(~is_val))
@@ -219,6 +221,7 @@ class OnlineTrainer:
 
     def can_step(self) -> bool:
         """Enough data, and the training budget (``steps_per_sample``) not used up."""
+        assert self.cfg.min_samples is not None  # LearnerConfig.__post_init__ fills it
         if self.train_buf is None or self.train_buf.size < self.cfg.min_samples:
             return False
         if self.cfg.max_steps and self.steps >= self.cfg.max_steps:
@@ -234,6 +237,8 @@ class OnlineTrainer:
 
     def step(self) -> float:
         """One Adam step on a uniform minibatch of the training buffer; returns its loss."""
+        # can_step said yes, so the first rows have started the model, its optimiser and the rings.
+        assert self.model is not None and self._optimizer is not None and self.train_buf is not None
         if self.steps == 0 and self.cfg.standardize and self.initialised_from is None:
             self.model.fit_standardizer(self.train_buf.x[: self.train_buf.size])
         t0 = time.perf_counter()
@@ -262,6 +267,7 @@ class OnlineTrainer:
     def val_loss(self) -> float | None:
         if self.val_buf is None or self.val_buf.size == 0:
             return None
+        assert self.model is not None  # started with the rings
         self.model.eval()
         total = 0.0
         with torch.inference_mode():
@@ -275,7 +281,7 @@ class OnlineTrainer:
 
     # --- snapshots -------------------------------------------------------------------------------
 
-    def snapshot(self, final: bool = False) -> tuple[BCPolicy, dict]:
+    def snapshot(self, final: bool = False) -> tuple[BCPolicy, dict[str, Any]]:
         """The next policy version: a CPU copy of the model and its checkpoint meta.
 
         ``final`` leaves it out of the policy-lag figures: the last update comes after the stream went
@@ -286,6 +292,8 @@ class OnlineTrainer:
         """
         if self.model is None:
             raise RuntimeError("no data yet: nothing to snapshot")
+        # _start set them with the model.
+        assert self.dim is not None and self.train_buf is not None and self.val_buf is not None
         if self.model.standardize and self.train_buf.size:
             self.model.refit_standardizer(self.train_buf.x[: self.train_buf.size])
         self.last_val_loss = self.val_loss()
@@ -320,7 +328,7 @@ class OnlineTrainer:
         }
         return policy, meta
 
-    def stats(self) -> dict:
+    def stats(self) -> dict[str, Any]:
         """Counters and lag figures (ms percentiles) for the info queryable and the final summary."""
         return {
             "steps": self.steps,
@@ -348,7 +356,7 @@ def _keep(samples: list[float], value: float) -> None:
         del samples[: len(samples) - _LAG_SAMPLES]
 
 
-def _pct(samples: list[float]) -> dict | None:
+def _pct(samples: list[float]) -> dict[str, float | int] | None:
     if not samples:
         return None
     a = np.asarray(samples)

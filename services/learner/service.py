@@ -11,6 +11,7 @@ import logging
 import threading
 import time
 from dataclasses import dataclass
+from typing import Any
 
 import zenoh
 
@@ -20,6 +21,7 @@ from vlnav.common.node import Node, open_node
 from vlnav.services.learner.checkpoint import check_destination, save_checkpoint, to_policy_update
 from vlnav.services.learner.config import LearnerConfig
 from vlnav.services.learner.joiner import StreamJoiner
+from vlnav.services.learner.model import BCPolicy
 from vlnav.services.learner.online import OnlineTrainer, warm_up
 
 logger = logging.getLogger(__name__)
@@ -34,8 +36,8 @@ FINAL_RECORDED_S = 2.0
 class LearnerResult:
     """What one ``run`` did."""
 
-    stats: dict
-    join: dict
+    stats: dict[str, Any]
+    join: dict[str, Any]
     published_versions: list[int]
 
 
@@ -55,7 +57,7 @@ def run(cfg: LearnerConfig, bus_cfg: bus.BusConfig, stop: threading.Event) -> Le
     latest = _Latest()
     published: list[int] = []
 
-    def info() -> dict:
+    def info() -> dict[str, Any]:
         return {**trainer.stats(), "join": dict(joiner.counters), "pending": joiner.pending()}
 
     with open_node(
@@ -154,10 +156,10 @@ class _Latest:
         """Optimiser step of the newest publication."""
         self.rows = -1
         """Streamed rows the newest publication's metadata counts."""
-        self.policy: tuple | None = None
+        self.policy: tuple[BCPolicy, dict[str, Any]] | None = None
         """(BCPolicy, meta) of the newest publication."""
 
-    def set(self, payload: bytes, step: int, rows: int, policy: tuple) -> None:
+    def set(self, payload: bytes, step: int, rows: int, policy: tuple[BCPolicy, dict[str, Any]]) -> None:
         with self._lock:
             self._payload = payload
         self.step, self.rows = step, rows
@@ -177,7 +179,7 @@ def _drain(
     be waited for ``wait_s``. Returns how many well-formed messages were taken."""
     got = 0
     first = node.take(emb_in, EmbBatch, wait_s)
-    pending = [first] if first is not None else []
+    pending: list[EmbBatch | ActBatch] = [first] if first is not None else []
     while got < _DRAIN_MAX:
         if not pending:
             pending = [m for m in (node.take(act_in, ActBatch, 0.0), node.take(emb_in, EmbBatch, 0.0)) if m is not None]

@@ -47,9 +47,9 @@ class Acting:
     """The policy in use and what it was checked against."""
 
     model: BCPolicy
-    meta: dict
+    meta: dict[str, Any]
     source: str
-    checked: set = field(default_factory=set)
+    checked: set[tuple[str, int, str]] = field(default_factory=set)
     """(model id, dim, kind) of the streams this policy was found compatible with."""
 
     @property
@@ -189,7 +189,7 @@ class Student:
     def dropped(self) -> int:
         return self.emb_box.dropped if self.emb_box is not None else 0
 
-    def info(self) -> dict:
+    def info(self) -> dict[str, Any]:
         """Beside the counters in `vlnav status` (runs on a zenoh thread: copies, no live dicts)."""
         return {
             "actor": self.cfg.actor,
@@ -212,7 +212,7 @@ class Student:
             if reply.ok is None:
                 continue
             try:
-                msg: PolicyUpdate = decode(reply.ok.payload.to_bytes(), expect=PolicyUpdate)  # type: ignore[assignment]
+                msg: PolicyUpdate = decode(reply.ok.payload.to_bytes(), expect=PolicyUpdate)
             except MessageError as exc:
                 self.node.limited(
                     "reply", logging.WARNING, "unreadable policy reply from %s: %s", reply.ok.key_expr, exc
@@ -248,7 +248,7 @@ class Student:
         self.acting.checked = set(self.seen_stream)
 
 
-def _acting(model: BCPolicy, meta: dict, source: str, device: str) -> Acting:
+def _acting(model: BCPolicy, meta: dict[str, Any], source: str, device: str) -> Acting:
     model.to(device)
     logger.info(
         "acting with policy v%d from %s (encoder %s, dim %d, kind %s; trained on profile %s, prompt style %s, "

@@ -12,7 +12,7 @@ import csv
 import logging
 import math
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -48,7 +48,7 @@ class TrainResult:
 
     model: BCPolicy
     """The policy with the weights of ``best_epoch``, in eval mode."""
-    history: list[dict]
+    history: list[dict[str, Any]]
     """One dict per epoch: epoch (1-based), train_loss, val_loss (None without validation), lr (at epoch start)."""
     best_epoch: int
     """Epoch whose weights were kept (lowest val_loss; the last epoch without validation)."""
@@ -74,7 +74,7 @@ class TrainResult:
     def best_val_loss(self) -> float | None:
         return self.history[self.best_epoch - 1]["val_loss"]
 
-    def data_summary(self) -> dict:
+    def data_summary(self) -> dict[str, Any]:
         """JSON-ready summary of data and outcome, meant for a checkpoint's ``training_data``."""
         best = self.history[self.best_epoch - 1]
         return {
@@ -158,7 +158,7 @@ def train_bc(
     batch_gen = torch.Generator().manual_seed(cfg.seed)
     train_idx = torch.from_numpy(train_rows)
 
-    history: list[dict] = []
+    history: list[dict[str, Any]] = []
     best_state: dict[str, torch.Tensor] | None = None
     best_val = math.inf
     best_epoch = cfg.epochs
@@ -291,7 +291,7 @@ def run_offline(cfg: OfflineConfig) -> TrainResult:
     return result
 
 
-def data_task(cfg: OfflineConfig) -> dict:
+def data_task(cfg: OfflineConfig) -> dict[str, Any]:
     """Task profile, prompt style and instruction rule for the checkpoint: what the data shows, which an option
     given must match (a UserError naming both); where the data shows nothing, the option, else the default.
     ``sources`` says which of the three each came from."""
@@ -300,7 +300,7 @@ def data_task(cfg: OfflineConfig) -> dict:
     from vlnav.services.learner import facts as facts_mod
 
     shown = facts_mod.task_facts(data_mod.expand(list(cfg.data)))
-    out: dict = {"sources": {"evidence": shown.evidence or None}}
+    out: dict[str, Any] = {"sources": {"evidence": shown.evidence or None}}
     for name, flag, given, default in (
         ("profile", "--profile", cfg.profile, "paper"),
         ("prompt_style", "--prompt-style", cfg.prompt_style, "spatial"),
@@ -353,7 +353,7 @@ def split_by_episode(
     return train_rows, val_rows, tuple(int(e) for e in train_eps), tuple(int(e) for e in val_eps)
 
 
-def write_loss_curves(history: list[dict], out_dir: Path) -> tuple[Path, Path]:
+def write_loss_curves(history: list[dict[str, Any]], out_dir: Path) -> tuple[Path, Path]:
     """Write ``bc_loss.csv`` and ``bc_loss.png`` (train and validation MSE per epoch, log y)."""
     out_dir.mkdir(parents=True, exist_ok=True)
     csv_path = out_dir / LOSS_CSV
@@ -391,7 +391,9 @@ def write_loss_curves(history: list[dict], out_dir: Path) -> tuple[Path, Path]:
 # --- helpers -------------------------------------------------------------------------------------
 
 
-def _validate_inputs(X, Y, episode_ids) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _validate_inputs(
+    X: np.ndarray, Y: np.ndarray, episode_ids: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     for name, arr in (("X", X), ("Y", Y), ("episode_ids", episode_ids)):
         if not isinstance(arr, np.ndarray):
             raise TrainInputError(f"{name} must be a numpy array, got {type(arr).__name__}")
@@ -438,7 +440,7 @@ def _first_non_finite_row(arr: np.ndarray) -> int | None:
     return None
 
 
-def _lr_factor(cfg: BCTrainConfig, total_steps: int):
+def _lr_factor(cfg: BCTrainConfig, total_steps: int) -> Callable[[int], float]:
     final = cfg.lr_final_fraction
     span = max(total_steps - 1, 1)
 
@@ -454,7 +456,7 @@ def _lr_factor(cfg: BCTrainConfig, total_steps: int):
     return factor
 
 
-def _mean_loss(model: BCPolicy, X_t, Y_t, rows: np.ndarray, device) -> float:
+def _mean_loss(model: BCPolicy, X_t: torch.Tensor, Y_t: torch.Tensor, rows: np.ndarray, device: torch.device) -> float:
     model.eval()
     total = 0.0
     with torch.inference_mode():
