@@ -88,8 +88,8 @@ class Node(Closing):
 
     # --- declarations -----------------------------------------------------------------------------------
 
-    def inbox(self, key: str, maxsize: int = 0, overflow: str = "block") -> bus.Inbox:
-        """A queue of the samples on ``key``; closed with the node."""
+    def inbox(self, key: str | tuple[str, ...], maxsize: int = 0, overflow: str = "block") -> bus.Inbox:
+        """A queue of the samples on ``key`` (one key expression or several: bus.Inbox); closed with the node."""
         box = bus.Inbox(self.session, key, maxsize=maxsize, overflow=overflow)
         self._inboxes.append(box)
         return box

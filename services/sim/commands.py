@@ -23,6 +23,7 @@ def sim(cfg: SimConfig, inv: Invocation) -> int:
         return 0
     from vlnav.services.sim import service
 
+    assert inv.bus is not None
     stats = service.run(cfg, inv.bus, inv.stop)
     return service.STOPPED_EARLY_STATUS if stats["stopped_early"] else 0
 
@@ -30,6 +31,7 @@ def sim(cfg: SimConfig, inv: Invocation) -> int:
 def scripted_actor(cfg: ActorConfig, inv: Invocation) -> Any:
     from vlnav.services.sim.scripted_actor import run_actor
 
+    assert inv.bus is not None
     return run_actor(cfg, inv.bus, inv.stop)
 
 

@@ -9,7 +9,7 @@ from typing import Any
 
 from vlnav.common import keys
 from vlnav.common.config import opt
-from vlnav.common.task import PROFILES
+from vlnav.common.task import PROFILES, Task
 from vlnav.common.vocab import OBS_MODES
 
 MIX_ACTOR = "expert"
@@ -166,7 +166,7 @@ class SimConfig:
         """Whether a step is complete only once its embeddings were seen."""
         return self.obs_mode == "pixels" and self.wait_emb
 
-    def task(self):
+    def task(self) -> Task:
         """The common.task.Task this worker simulates (profile + overrides, evaluation spawn if asked)."""
         from vlnav.common.task import get_profile
 

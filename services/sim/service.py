@@ -20,6 +20,7 @@ import logging
 import threading
 import time
 from collections import deque
+from functools import partial
 from typing import Any
 
 import zenoh
@@ -71,12 +72,12 @@ def run(
     try:
         health = EncoderHealth(retry_after_s=max(2 * cfg.resend_after_s, 10.0))
 
-        def stats() -> dict[str, Any]:
+        def info() -> dict[str, Any]:
             return {**worker.stats(), "encoders_not_healthy": health.report()}
 
         # The ExitStack undeclares every watch before the node and its session close (else the interpreter hangs).
         with (
-            open_node(bus_cfg, cfg.run, "sim", cfg.ident, stop=stop, info=stats, logger=logger) as node,
+            open_node(bus_cfg, cfg.run, "sim", cfg.ident, stop=stop, info=info, logger=logger) as node,
             contextlib.ExitStack() as declared,
         ):
             encoders = declared.enter_context(bus.LivenessWatch(node.session, cfg.run, "encoder"))
@@ -252,13 +253,18 @@ class BatchLoop:
 
     # ------------------------------------------------------------------ replies
     def _handle(self, topic: str, payload: bytes, key: str | None = None) -> None:
-        expect = EmbBatch if topic == "emb" else ActBatch
+        msg: EmbBatch | ActBatch
         try:
-            msg = decode(payload, expect=expect, key=key)
+            if topic == "emb":
+                msg = decode(payload, expect=EmbBatch, key=key)
+            else:
+                msg = decode(payload, expect=ActBatch, key=key)
         except MessageError as exc:
             self._count(f"bad_{_counted(topic)}", "malformed %s batch ignored: %s", topic, exc)
             return
-        if topic == "emb" and msg.encoder in self.encoders.ids() and self.health.answered(msg.encoder):
+        # isinstance(msg, EmbBatch) below holds exactly when topic is "emb" (decode refuses any other kind); it
+        # tells the type checker which fields msg has.
+        if isinstance(msg, EmbBatch) and msg.encoder in self.encoders.ids() and self.health.answered(msg.encoder):
             # Late answers count too: a replica that was slow, not dead, is back.
             logger.info("encoder %s answers again: routing to it again", msg.encoder)
         pending = self.pending.get(msg.seq)
@@ -273,7 +279,7 @@ class BatchLoop:
             )
             return
         try:
-            if topic == "emb":
+            if isinstance(msg, EmbBatch):
                 self.worker.check_emb(pending, msg)
             else:
                 actions = self.worker.check_actions(pending, msg, MIX_ACTOR if topic == "mix" else None)
@@ -327,7 +333,7 @@ class BatchLoop:
             if ident in self._probed and (ident not in unconfirmed or now - self._probed[ident] < REPROBE_S):
                 continue
             self._probed[ident] = now
-            bus.ask_info_async(self.session, self.cfg.run, "encoder", ident, lambda i=ident: self.health.confirmed(i))
+            bus.ask_info_async(self.session, self.cfg.run, "encoder", ident, partial(self.health.confirmed, ident))
 
     def _route(self, pending: Pending) -> str | None:
         if self.cfg.obs_mode == "state":

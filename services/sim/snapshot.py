@@ -28,6 +28,7 @@ def write(out: Path, profile: str, seed: int, episode: int, steps: int, top_px: 
                 break
             env.step(expert.act(env.observe().state.astype(np.float64)))
         obs = env.observe()
+        assert obs.images is not None  # a pixels-mode env
         ego, top = obs.images[0], env.render_top(0, size=top_px)
     paths = [out / "ego.png", out / "top.png"]
     Image.fromarray(ego).save(paths[0])
