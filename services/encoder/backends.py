@@ -123,7 +123,7 @@ class Encoder:
         self._model = model
         self._processor = processor
         self._max_tokens = int(processor.tokenizer.model_max_length)
-        self._text_cache: OrderedDict[str, Any] = OrderedDict()
+        self._text_cache: OrderedDict[str, torch.Tensor] = OrderedDict()
         self._lock = threading.Lock()
         self.text_cache_hits = 0
         self.text_cache_misses = 0
@@ -158,6 +158,7 @@ class Encoder:
         side = getattr(size, "height", None) or getattr(size, "shortest_edge", None)
         if side is None and isinstance(size, dict):
             side = size.get("height") or size.get("shortest_edge")
+        assert side is not None  # every image processor of the three families has one of them
         return int(side)
 
     @property
@@ -186,15 +187,17 @@ class Encoder:
         if isinstance(images, np.ndarray):
             images = [images]
         n = self._check_inputs(images, texts)
+        # _check_inputs refused a missing half that the family and kind need, so the empty defaults are unused.
+        chunks, words = images or [], list(texts or [])
         with torch.inference_mode():
             if self.family == "vilt":
-                out = self._vilt(images, list(texts))
+                out = self._vilt(chunks, words)
             elif self.kind == "image":
-                out = _l2(self._image_features(images))
+                out = _l2(self._image_features(chunks))
             elif self.kind == "text":
-                out = self._text_features(list(texts))
+                out = self._text_features(words)
             else:
-                out = _l2(_l2(self._image_features(images)) + self._text_features(list(texts)))
+                out = _l2(_l2(self._image_features(chunks)) + self._text_features(words))
             result = out.float().cpu().numpy()
         assert result.shape[0] == n
         return result
@@ -279,7 +282,7 @@ class Encoder:
 
     # helpers ------------------------------------------------------------------------------------------
 
-    def _check_inputs(self, images: list[np.ndarray] | None, texts: Sequence[str] | None) -> int:
+    def _check_inputs(self, images: Sequence[np.ndarray | PreparedImages] | None, texts: Sequence[str] | None) -> int:
         needs_images = self.kind != "text" or self.family == "vilt"
         needs_texts = self.kind != "image" or self.family == "vilt"
         n = None
@@ -316,7 +319,7 @@ class Encoder:
             got = (chunk.dtype, chunk.shape) if isinstance(chunk, np.ndarray) else type(chunk).__name__
             raise ValueError(f"images must be non-empty uint8 arrays [N, H, W, 3] of one size, got {got}")
 
-    def _pixels(self, images: list[np.ndarray | PreparedImages]) -> dict[str, Any]:
+    def _pixels(self, images: Sequence[np.ndarray | PreparedImages]) -> dict[str, Any]:
         if self.preprocess == "torch":
             import torch
 
@@ -327,9 +330,10 @@ class Encoder:
                 for c in images
             ]
             return {"pixel_values": parts[0] if len(parts) == 1 else torch.cat(parts)}
-        if any(isinstance(c, PreparedImages) for c in images):
+        arrays = [c for c in images if not isinstance(c, PreparedImages)]
+        if len(arrays) < len(images):
             raise ValueError("prepared images need preprocess='torch'")
-        batch = self._processor.image_processor(images=[img for chunk in images for img in chunk], return_tensors="pt")
+        batch = self._processor.image_processor(images=[img for chunk in arrays for img in chunk], return_tensors="pt")
         return {
             k: v.to(self.device, dtype=self.dtype if v.is_floating_point() else v.dtype, non_blocking=True)
             for k, v in batch.items()
@@ -342,7 +346,7 @@ class Encoder:
         )
         return {k: v.to(self.device) for k, v in batch.items()}
 
-    def _image_features(self, images: list[np.ndarray]) -> torch.Tensor:
+    def _image_features(self, images: Sequence[np.ndarray | PreparedImages]) -> torch.Tensor:
         pixels = self._pixels(images)
         values = pixels["pixel_values"]
 
@@ -407,11 +411,12 @@ class Encoder:
                     self._text_cache.popitem(last=False)
         with self._lock:
             rows = [self._text_cache.get(t) for t in texts]
-        if any(r is None for r in rows):  # evicted between the two steps by a huge batch: compute directly
+        cached = [r for r in rows if r is not None]
+        if len(cached) < len(rows):  # evicted between the two steps by a huge batch: compute directly
             return _l2(_features(self._model.get_text_features(**self._tokens(texts))).float())
-        return torch.stack(rows)
+        return torch.stack(cached)
 
-    def _vilt(self, images: list[np.ndarray], texts: list[str]) -> torch.Tensor:
+    def _vilt(self, images: Sequence[np.ndarray | PreparedImages], texts: list[str]) -> torch.Tensor:
         import torch
 
         inputs = {**self._tokens(texts), **self._pixels(images)}

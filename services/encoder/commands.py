@@ -12,6 +12,7 @@ def encoder(cfg: EncoderConfig, inv: Invocation) -> None:
 
     cfg = cfg.resolved()
     model = service.open_encoder(cfg)  # before the bus: a missing model fails at once (exit 2, one line)
+    assert inv.bus is not None
     service.run(cfg, inv.bus, inv.stop, encoder=model)
 
 

@@ -258,7 +258,7 @@ def render(spec: CorpusSpec, progress: Callable[[str], None] | None = None) -> C
                 rows = np.flatnonzero(profile == p)
                 poses[rows] = sample_poses(task, len(rows), rng)
             k = len(colours)
-            out = {
+            out: dict[str, np.ndarray] = {
                 "images": np.empty((n, spec.image_size_px, spec.image_size_px, 3), np.uint8),
                 "pixels": np.empty((n, k), np.float32),
                 "distance_m": np.empty((n, k), np.float32),

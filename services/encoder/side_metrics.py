@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import itertools
 from collections.abc import Callable
+from functools import partial
 from typing import Any, Protocol
 
 import numpy as np
@@ -89,7 +90,7 @@ def side_instructions() -> dict[str, Callable[[str, str], str]]:
     out: dict[str, Callable[[str, str], str]] = {}
     for names in by_text.values():
         task = get_profile(names[0]).with_overrides(prompt_style="spatial")
-        out[f"{'+'.join(names)} instruction"] = lambda c, d, t=task: instruction(t, c, d)
+        out[f"{'+'.join(names)} instruction"] = partial(instruction, task)
     colours = get_profile("paper").sphere_names
     out["side caption"] = lambda c, d: Caption("side", colours.index(c), SIDES.index(d)).text(colours)
     return out

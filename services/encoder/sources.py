@@ -22,6 +22,7 @@ from vlnav.services.encoder.config import check_device
 
 if TYPE_CHECKING:
     import torch
+    from transformers import PreTrainedModel
 
 log = logging.getLogger(__name__)
 
@@ -278,7 +279,7 @@ def _from_pretrained(source: ModelSource, device: str, dtype: torch.dtype) -> tu
     # Explicit imports: a star import from transformers would shadow names of this module.
     from transformers import AutoProcessor, CLIPModel, SiglipModel, ViltModel
 
-    model_class = {"siglip": SiglipModel, "clip": CLIPModel, "vilt": ViltModel}[source.family]
+    model_class: type[PreTrainedModel] = {"siglip": SiglipModel, "clip": CLIPModel, "vilt": ViltModel}[source.family]
     try:
         net = model_class.from_pretrained(source.path, local_files_only=True, dtype=dtype)
         processor = AutoProcessor.from_pretrained(source.path, local_files_only=True)

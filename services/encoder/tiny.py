@@ -210,7 +210,7 @@ def build_config(spec: TinySpec) -> PretrainedConfig:
         "num_attention_heads": spec.num_heads,
     }
     vision = {**tower, "image_size": spec.image_size_px, "patch_size": spec.patch_size_px}
-    text = {**tower, "vocab_size": vocab_size, "max_position_embeddings": spec.text_max_tokens}
+    text: dict[str, int | None] = {**tower, "vocab_size": vocab_size, "max_position_embeddings": spec.text_max_tokens}
     if spec.family == "siglip":
         text.update(pad_token_id=ids["pad"], eos_token_id=ids["eos"], bos_token_id=None)
         return SiglipConfig(text_config=text, vision_config=vision)
@@ -290,7 +290,9 @@ def build_image_processor(family: str, image_size_px: int) -> Any:
             size={"shortest_edge": image_size_px},
             crop_size={"height": image_size_px, "width": image_size_px},
         )
-    return ViltImageProcessor(size={"shortest_edge": image_size_px}, size_divisor=32)
+    # transformers types __init__ with the base ImagesKwargs; size_divisor is in ViltImageProcessorKwargs, the
+    # kwargs this class accepts (its valid_kwargs).
+    return ViltImageProcessor(size={"shortest_edge": image_size_px}, size_divisor=32)  # type: ignore[call-arg]
 
 
 def build_processor(
