@@ -54,7 +54,7 @@ def run(p: EncoderBench) -> dict[str, Any]:
     images = loadgen.random_images(pool, p.max_batch, p.image_px)
     texts = [loadgen.INSTRUCTIONS[i % len(loadgen.INSTRUCTIONS)] for i in range(p.max_batch)]
     sizes = sorted({*(1 << k for k in range(p.max_batch.bit_length()) if 1 << k <= p.max_batch), p.max_batch})
-    rows = [
+    rows: list[dict[str, Any]] = [
         {"what": "raw in-process", "batch": bs, **time_raw(encoder, images[:, :bs], texts[:bs], p.raw_s)}
         for bs in sizes
     ]
@@ -331,7 +331,7 @@ def _merge_rounds(rounds: list[dict[str, Any]]) -> dict[str, Any]:
     }
 
 
-def spawn_encoder(run: str, ident: str, hub: str, log_path: Path, **options: Any) -> subprocess.Popen:
+def spawn_encoder(run: str, ident: str, hub: str, log_path: Path, **options: Any) -> subprocess.Popen[bytes]:
     """Start a real `vlnav encoder` process joining the peer mesh at ``hub``; its output goes to ``log_path``
     (closed by ``procs.stop_child``)."""
     args = ["encoder", "--run", run, "--id", ident, "--log-level", "info"]
@@ -382,7 +382,7 @@ def _thread_cpu_s(pid: int) -> dict[str, tuple[str, float]]:
     """CPU seconds per thread of a process, by thread id: (OS thread name, seconds); empty off Linux."""
     import os
 
-    out = {}
+    out: dict[str, tuple[str, float]] = {}
     try:
         tids = os.listdir(f"/proc/{pid}/task")
     except OSError:
@@ -396,7 +396,9 @@ def _thread_cpu_s(pid: int) -> dict[str, tuple[str, float]]:
     return out
 
 
-def _threads_busy(after: list[dict], before: list[dict], span_s: float, top: int = 6) -> dict[str, float]:
+def _threads_busy(
+    after: list[dict[str, tuple[str, float]]], before: list[dict[str, tuple[str, float]]], span_s: float, top: int = 6
+) -> dict[str, float]:
     """Cores each thread of the replicas kept busy over a round, busiest first (the main thread runs the
     model; torch's and zenoh's threads carry their OS names; the decoder thread shows as "python")."""
     busy: dict[str, float] = {}
@@ -408,7 +410,7 @@ def _threads_busy(after: list[dict], before: list[dict], span_s: float, top: int
     return dict(sorted(busy.items(), key=lambda kv: -kv[1])[:top])
 
 
-def _tails(procs: list[subprocess.Popen]) -> str:
+def _tails(procs: list[subprocess.Popen[bytes]]) -> str:
     out = []
     for proc in procs:
         path = getattr(proc, "log_path", None)
@@ -431,7 +433,7 @@ def _stats(session: Any, run: str, replicas: int) -> dict[str, dict[str, Any]]:
     return found
 
 
-def _hist_diff(before: dict, after: dict, key: str) -> dict[str, int]:
+def _hist_diff(before: dict[str, dict[str, Any]], after: dict[str, dict[str, Any]], key: str) -> dict[str, int]:
     total: dict[str, int] = {}
     for ident, s in after.items():
         old = before.get(ident, {}).get(key, {})

@@ -3,6 +3,7 @@ the analytic pursuit expert as the baseline, on the same real states."""
 
 from __future__ import annotations
 
+from functools import partial
 from typing import Any
 
 from vlnav.common import task as task_mod
@@ -21,7 +22,7 @@ def run(cfg: ExpertBench) -> dict[str, Any]:
     for name in ("pursuit", "ppo"):
         expert = make_expert(name, PROFILE)
         # The untimed first call takes torch's allocations.
-        samples = suite.durations(lambda expert=expert: expert.act(states), cfg.batches)
+        samples = suite.durations(partial(expert.act, states), cfg.batches)
         stats = suite.percentiles(samples)
         times[name] = stats["p50_us"]
         rows.append(

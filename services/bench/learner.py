@@ -30,7 +30,7 @@ RUN = "bench-learner"
 MODEL_ID = "bench-encoder"
 
 
-def run(cfg: LearnerBench) -> dict:
+def run(cfg: LearnerBench) -> dict[str, Any]:
     import torch
 
     thread_counts = sorted({1, torch.get_num_threads()})
@@ -56,14 +56,14 @@ def run(cfg: LearnerBench) -> dict:
     }
 
 
-def render(result: dict) -> str:
+def render(result: dict[str, Any]) -> str:
     """One table per row: the cases' columns differ."""
     return "\n".join(
         [*(suite.table([row]) for row in result["rows"]), suite.ratio_line(result["ratio"]), *result["notes"]]
     )
 
 
-def _offline(samples: int, dim: int, epochs: int, threads: int) -> dict:
+def _offline(samples: int, dim: int, epochs: int, threads: int) -> dict[str, Any]:
     import torch
 
     from vlnav.services.learner import BCTrainConfig, train_bc
@@ -83,7 +83,7 @@ def _offline(samples: int, dim: int, epochs: int, threads: int) -> dict:
     }
 
 
-def _online(dim: int, online_s: float, workers: int, envs: int, rate_hz: float) -> dict:
+def _online(dim: int, online_s: float, workers: int, envs: int, rate_hz: float) -> dict[str, Any]:
     from vlnav.common import bus
     from vlnav.services.learner import LearnerConfig, run_learner
 
@@ -111,7 +111,7 @@ def _online(dim: int, online_s: float, workers: int, envs: int, rate_hz: float) 
     }
 
 
-def _student(dim: int, envs: int, steps: int) -> dict:
+def _student(dim: int, envs: int, steps: int) -> dict[str, Any]:
     """Lock-step round trips EmbBatch -> `student` process -> ActBatch, against policy.act in-process."""
     import tempfile
     from pathlib import Path
@@ -181,13 +181,14 @@ def _student(dim: int, envs: int, steps: int) -> dict:
 def _student_process(hub: str, run: str, checkpoint: str) -> None:
     import signal
     import threading
+    from pathlib import Path
 
     from vlnav.common import bus
     from vlnav.services.learner import StudentConfig, run_student
 
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    run_student(StudentConfig(run=run, checkpoint=checkpoint), bus.embedded_config(hub), stop)
+    run_student(StudentConfig(run=run, checkpoint=Path(checkpoint)), bus.embedded_config(hub), stop)
 
 
 def _emb_batch(run: str, worker: str, seq: int, x: np.ndarray, episodes: np.ndarray, episode_steps: np.ndarray) -> Any:

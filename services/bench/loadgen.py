@@ -13,6 +13,7 @@ import logging
 import multiprocessing
 import time
 from dataclasses import asdict, dataclass, field
+from multiprocessing.process import BaseProcess
 from typing import Any
 
 import numpy as np
@@ -158,7 +159,13 @@ def produce(spec: ProducerSpec, bus_cfg: bus.BusConfig, ready: Any = None, go: A
     return report
 
 
-def _take(payload: bytes, pending: dict, answered: set[int], report: ProducerReport, spec: ProducerSpec) -> None:
+def _take(
+    payload: bytes,
+    pending: dict[int, tuple[str, float, list[str], bool]],
+    answered: set[int],
+    report: ProducerReport,
+    spec: ProducerSpec,
+) -> None:
     try:
         msg = decode(payload, expect=EmbBatch)
     except MessageError as exc:
@@ -188,7 +195,7 @@ def _entry(spec: ProducerSpec, bus_cfg: bus.BusConfig, out: Any, go: Any) -> Non
         out.put(("error", f"{spec.worker}: {exc}"))
 
 
-def produce_process(spec: ProducerSpec, bus_cfg: bus.BusConfig, go: Any = None) -> tuple[multiprocessing.Process, Any]:
+def produce_process(spec: ProducerSpec, bus_cfg: bus.BusConfig, go: Any = None) -> tuple[BaseProcess, Any]:
     """Start a producer in a spawned process (zenoh does not survive fork); returns (process, result queue).
 
     With ``go`` (an Event of the spawn context) the producer first puts ("ready", worker) on the queue and
@@ -200,7 +207,7 @@ def produce_process(spec: ProducerSpec, bus_cfg: bus.BusConfig, go: Any = None) 
     return proc, out
 
 
-def wait_ready(procs: list[tuple[multiprocessing.Process, Any]], timeout_s: float) -> None:
+def wait_ready(procs: list[tuple[BaseProcess, Any]], timeout_s: float) -> None:
     """Block until every producer started with ``go`` has announced that it is ready (fails at once if one
     died)."""
     import queue as queue_mod
@@ -220,7 +227,7 @@ def wait_ready(procs: list[tuple[multiprocessing.Process, Any]], timeout_s: floa
             raise RuntimeError(f"producer {proc.name} failed before starting: {body}")
 
 
-def collect(procs: list[tuple[multiprocessing.Process, Any]], timeout_s: float) -> list[dict[str, Any]]:
+def collect(procs: list[tuple[BaseProcess, Any]], timeout_s: float) -> list[dict[str, Any]]:
     """Reports of started producers (raises RuntimeError with the reason if one failed or timed out)."""
     import queue as queue_mod
 

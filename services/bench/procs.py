@@ -11,6 +11,7 @@ import signal
 import subprocess
 import time
 from collections.abc import Callable, Iterator
+from multiprocessing.process import BaseProcess
 from typing import IO, Any
 
 from vlnav.common import bus
@@ -23,12 +24,12 @@ def spawn_vlnav(
     stdout: int | IO[bytes] | None = None,
     stderr: int | IO[bytes] | None = None,
     env: dict[str, str] | None = None,
-) -> subprocess.Popen:
+) -> subprocess.Popen[bytes]:
     """`vlnav <args>` as a child on the peer mesh of ``hub`` (this interpreter, so the venv matches)."""
     return subprocess.Popen([*vlnav_argv(*args), *peer_args(hub)], stdout=stdout, stderr=stderr, env=env)
 
 
-def stop_child(proc: subprocess.Popen, timeout_s: float = 30.0) -> str:
+def stop_child(proc: subprocess.Popen[bytes], timeout_s: float = 30.0) -> str:
     """SIGTERM, wait; SIGKILL if it hangs. Returns its stdout (empty unless piped) and closes the log file a
     spawner attached as ``proc.log_file``."""
     if proc.poll() is None:
@@ -60,14 +61,14 @@ def wait_matched(publishers: Any, timeout_s: float) -> bool:
     return True
 
 
-def start(target: Callable[..., Any], *args: Any, name: str | None = None) -> mp.Process:
+def start(target: Callable[..., Any], *args: Any, name: str | None = None) -> BaseProcess:
     """``target(*args)`` in a spawned daemon process."""
     proc = mp.get_context("spawn").Process(target=target, args=args, name=name, daemon=True)
     proc.start()
     return proc
 
 
-def end(proc: mp.Process, join_s: float = 10.0, terminate: bool = True) -> None:
+def end(proc: BaseProcess, join_s: float = 10.0, terminate: bool = True) -> None:
     """Stop a spawned process: SIGTERM first (or let it finish, ``terminate=False``), SIGKILL after ``join_s``."""
     if terminate and proc.is_alive():
         proc.terminate()
@@ -80,7 +81,7 @@ def end(proc: mp.Process, join_s: float = 10.0, terminate: bool = True) -> None:
 @contextlib.contextmanager
 def spawned(
     target: Callable[..., Any], *args: Any, join_s: float = 10.0, terminate: bool = True
-) -> Iterator[mp.Process]:
+) -> Iterator[BaseProcess]:
     """:func:`start` for the length of a ``with`` block; :func:`end` after it."""
     proc = start(target, *args)
     try:

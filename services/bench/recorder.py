@@ -137,7 +137,9 @@ def obs_batch(o: Any, run: str, worker: str, seq: int, episodes: np.ndarray, pro
     return ObsBatch.from_observation(o, run, worker, seq, "expert", profile, episodes)
 
 
-def start_recorder(hub: str, run: str, out_dir: str | Path, *extra: str, log_file: Any = None) -> subprocess.Popen:
+def start_recorder(
+    hub: str, run: str, out_dir: str | Path, *extra: str, log_file: Any = None
+) -> subprocess.Popen[bytes]:
     """A `vlnav record` child process on the embedded peer mesh of ``hub``; its stdout (the summary) is piped
     back (:func:`procs.stop_child` returns it)."""
     return procs.spawn_vlnav(

@@ -77,7 +77,8 @@ def run(cfg: RoutingBench) -> dict[str, Any]:
     hub = bus.free_tcp_endpoint()
     run_name = f"benchroute{int(time.time())}"
     rows: list[dict[str, Any]] = []
-    alone, beside = [], []
+    alone: list[float] = []
+    beside: list[float] = []
     with procs.spawned(_actor, hub, run_name), procs.spawned(_echo, hub, run_name):
         with bus.open_session(bus.embedded_config(hub)) as session:
             if not procs.wait_alive(session, run_name, "encoder", 60.0) or not procs.wait_alive(

@@ -19,13 +19,16 @@ import threading
 import time
 from collections.abc import Callable
 from functools import partial
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from vlnav.common.closing import Closing
 from vlnav.services.bench import procs, suite
 from vlnav.services.bench.config import SimBench
+
+if TYPE_CHECKING:
+    from vlnav.services.sim import SimConfig
 
 logger = logging.getLogger(__name__)
 
@@ -45,7 +48,9 @@ def run(cfg: SimBench) -> dict[str, Any]:
     task = get_profile("paper", image_size_px=image_px)
     rows: list[dict[str, Any]] = [env_loop(task, envs, mode, seconds) for mode in ("state", "pixels")]
 
-    def over_zenoh(actor: ActorProcess, mode: str, n: int = envs, splits: tuple[int, ...] = (1, 2)) -> dict:
+    def over_zenoh(
+        actor: ActorProcess, mode: str, n: int = envs, splits: tuple[int, ...] = (1, 2)
+    ) -> dict[str, Callable[[], dict[str, Any]]]:
         return {f"s{sp}": partial(worker_over_zenoh, n, mode, image_px, seconds, sp, actor) for sp in splits}
 
     with ActorProcess() as actor:
@@ -175,7 +180,7 @@ def env_loop(task: Any, envs: int, mode: str, seconds: float) -> dict[str, Any]:
 
 
 # ---------------------------------------------------------------------- worker in one process
-def _cfg(envs: int, mode: str, image_px: int, splits: int = 1, run: str = "bench", worker_id: str = ""):
+def _cfg(envs: int, mode: str, image_px: int, splits: int = 1, run: str = "bench", worker_id: str = "") -> SimConfig:
     from vlnav.services.sim import SimConfig
 
     return SimConfig(
@@ -199,6 +204,7 @@ def worker_in_process(envs: int, mode: str, image_px: int, seconds: float) -> di
 
     def step() -> int:
         pending = worker.next_batch(0)
+        assert pending is not None  # episodes=0: every env stays active
         pending.actions = worker.check_actions(pending, act_for(actor, pending.batch))
         worker.apply(pending)
         return len(pending.batch.env_ids)

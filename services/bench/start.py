@@ -59,7 +59,7 @@ def summarize(samples: dict[str, list[float]], goal: float) -> dict[str, Any]:
     with their ratios to the baseline's, and the ratio of `vlnav --help` checked against ``goal``."""
     base = samples[BASELINE]
     base_median, base_min = statistics.median(base), min(base)
-    rows = []
+    rows: list[dict[str, Any]] = []
     for label, times in samples.items():
         median = statistics.median(times)
         rows.append(

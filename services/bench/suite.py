@@ -19,7 +19,7 @@ from pathlib import Path
 from types import ModuleType
 from typing import Any
 
-from vlnav.common.machine import machine
+from vlnav.common.machine import machine as machine  # re-exported: the benchmarks write it as suite.machine()
 from vlnav.services.bench.config import (
     DaggerBench,
     EncoderBench,

@@ -61,7 +61,7 @@ def _round_trips(trip: Callable[[], float], n: int, warmup: int) -> list[float]:
 def _time_zenoh(session: Any, payload: bytes, n: int, warmup: int) -> list[float]:
     import queue
 
-    replies: queue.SimpleQueue = queue.SimpleQueue()
+    replies: queue.SimpleQueue[float] = queue.SimpleQueue()
     sub = session.declare_subscriber(PONG, lambda sample: replies.put(time.perf_counter()))
     pub = bus.declare_publisher(session, PING)
 

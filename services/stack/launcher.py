@@ -31,6 +31,8 @@ from vlnav.common.config import save_config
 from vlnav.common.errors import RuntimeFailure
 
 if TYPE_CHECKING:
+    import zenoh
+
     from vlnav.services.stack.description import Service
 
 log = logging.getLogger(__name__)
@@ -417,7 +419,7 @@ class Launcher:
 
 
 @contextlib.contextmanager
-def hub_session() -> Iterator[tuple[object, str]]:
+def hub_session() -> Iterator[tuple[zenoh.Session, str]]:
     """Open the orchestrator's hub session on a free loopback endpoint; yields (session, hub endpoint)."""
     hub = bus.free_tcp_endpoint()
     with bus.open_session(bus.embedded_config(hub, listen_hub=True)) as session:
