@@ -14,6 +14,7 @@ def record(cfg: RecorderConfig, inv: Invocation) -> None:
     """Record every topic of a run into MCAP files that Foxglove opens and the dataset reader trains from."""
     from vlnav.services.recorder import service
 
+    assert inv.bus is not None
     result = service.run(cfg, inv.bus, inv.stop)
     typer.echo(json.dumps({"files": result["files"], "received": result["received"]}, indent=1))
 
@@ -22,6 +23,7 @@ def replay(cfg: ReplayConfig, inv: Invocation) -> None:
     """Publish recorded observation batches back onto the bus, byte for byte."""
     from vlnav.services.recorder import replay as replay_mod
 
+    assert inv.bus is not None
     typer.echo(json.dumps(replay_mod.run(cfg, inv.bus, inv.stop), indent=1))
 
 
@@ -29,6 +31,7 @@ def foxglove(cfg: LiveConfig, inv: Invocation) -> None:
     """Serve a live run to the Foxglove app (Open connection -> Foxglove WebSocket -> ws://HOST:PORT)."""
     from vlnav.services.recorder import foxglove_live
 
+    assert inv.bus is not None
     foxglove_live.run(cfg, inv.bus, inv.stop)
 
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import logging
 import threading
+from typing import Any
 
 from vlnav.common import bus, keys
 from vlnav.common import node as node_mod
@@ -20,7 +21,9 @@ from vlnav.services.recorder.view import View
 log = logging.getLogger(__name__)
 
 
-def run(cfg: LiveConfig, bus_cfg: bus.BusConfig, stop: threading.Event, ready: threading.Event | None = None) -> dict:
+def run(
+    cfg: LiveConfig, bus_cfg: bus.BusConfig, stop: threading.Event, ready: threading.Event | None = None
+) -> dict[str, Any]:
     """Serve until ``stop``; returns the view's counts and the inbox's drops."""
     import foxglove
 
@@ -31,6 +34,7 @@ def run(cfg: LiveConfig, bus_cfg: bus.BusConfig, stop: threading.Event, ready: t
         raise UserError(f"cannot serve Foxglove WebSocket on {cfg.host}:{cfg.port}: {exc}") from None
     log.info("Foxglove WebSocket server for run %s on ws://%s:%d", cfg.run, cfg.host, server.port)
     view = View(ctx, cfg.run, cfg)
+    inbox: bus.Inbox  # bound in the block below, before the node is announced (the info callback reads it)
     try:
         with node_mod.open_node(
             bus_cfg,

@@ -36,6 +36,9 @@ def run(
 ) -> dict[str, Any]:
     """Record until ``stop`` is set; returns the final counts (received/written per topic, files)."""
     lower_priority(cfg.priority)
+    # Bound in the block below, before the node is announced: nothing asks the info callback earlier.
+    rec: Recording
+    inbox: bus.Inbox
     # The duplicate check comes before the Recording, which opens its first file: a second recorder of this
     # id is refused without leaving an empty <run>_000.mcap beside the first one's.
     with node_mod.open_node(

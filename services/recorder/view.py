@@ -31,6 +31,7 @@ import io
 import itertools
 import logging
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -281,8 +282,8 @@ class View:
                     )
                     self._log(f"/env/{name}/camera", "raw_image", msg, t)
                 else:
-                    msg = CompressedImage(timestamp=ts, frame_id=f"{name}/camera", data=_png(img), format="png")
-                    self._log(f"/env/{name}/camera", "png_image", msg, t)
+                    png = CompressedImage(timestamp=ts, frame_id=f"{name}/camera", data=_png(img), format="png")
+                    self._log(f"/env/{name}/camera", "png_image", png, t)
                 self.bytes_written += img.nbytes
             text = m.instructions[row]
             if text != track.instruction:
@@ -306,7 +307,8 @@ class View:
         """The observation batch that ``m`` answers, if it answers it whole (every env id of it, no other; for
         an embedding batch, each row's episode and step too); else None, with ``m`` held (its observation
         batch may still be on its way) or rejected. A refused answer never counts in place of the real one."""
-        batch = self._batches.get(worker, {}).get(m.seq)
+        batches: Mapping[int, _Batch] = self._batches.get(worker, {})
+        batch = batches.get(m.seq)
         if batch is None:
             if m.seq > self._max_seq.get(worker, -1):
                 # Its observation batch may still be on its way (another route through the mesh): hold it.
@@ -420,8 +422,12 @@ class View:
         """Embedding rows and policy versions, for the drain barrier only: nothing is shown of them, and one
         that does not decode (or contradicts its key, or answers no observation batch whole) is left
         uncounted, still recorded raw."""
+        msg: EmbBatch | PolicyUpdate
         try:
-            msg = messages.decode(payload, expect=EmbBatch if kind == "emb" else PolicyUpdate)
+            if kind == "emb":
+                msg = messages.decode(payload, expect=EmbBatch)
+            else:
+                msg = messages.decode(payload, expect=PolicyUpdate)
         except MessageError:
             return
         if msg.run != run:
@@ -452,7 +458,7 @@ class View:
         """What of a worker's check (common/drain.py: Check) is not written: observation batches lacking
         themselves or any stream's answer (``seqs``), and episode events (``events``)."""
         w = check.worker
-        batches = self._batches.get(w, {})
+        batches: Mapping[int, _Batch] = self._batches.get(w, {})
         acts = [s.split("/", 1)[1] for s in streams if s.startswith("act/")]
 
         def whole(seq: int) -> bool:
