@@ -6,6 +6,8 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import typer
 
 from vlnav.common.cli import Command, Invocation
@@ -19,7 +21,7 @@ def train(cfg: TrainConfig, inv: Invocation) -> None:
 
     with track(f"PPO {cfg.profile}", total=cfg.timesteps, unit="steps") as stage:
 
-        def progress(done: int, total: int, row: dict) -> None:
+        def progress(done: int, total: int, row: dict[str, Any]) -> None:
             stage.update(min(done, total), note=f"success {row['success_rate']:.0%}, return {row['mean_return']:.1f}")
 
         meta = ppo.train(cfg, progress)
@@ -34,6 +36,7 @@ def train(cfg: TrainConfig, inv: Invocation) -> None:
 def serve(cfg: ServeConfig, inv: Invocation) -> None:
     from vlnav.services.expert import service
 
+    assert inv.bus is not None
     service.run(cfg, inv.bus, inv.stop)
 
 

@@ -119,6 +119,7 @@ class TrainConfig:
             raise ValueError(f"ent_coef must be >= 0, got {self.ent_coef!r}")
         if not self.hidden_units or not all(isinstance(u, int) and u > 0 for u in self.hidden_units):
             raise ValueError(f"hidden_units must be positive ints, got {self.hidden_units!r}")
+        assert self.out is not None  # set above when not given
         if Path(self.out).suffix != ".zip":
             raise ValueError(f"out must be a .zip file (stable-baselines3 format), got {str(self.out)!r}")
 

@@ -15,7 +15,7 @@ import time
 from collections import deque
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any, cast
 
 import numpy as np
 
@@ -25,6 +25,9 @@ from vlnav.common.task import Task
 from vlnav.common.vocab import Outcome
 from vlnav.services.expert import features as feat
 from vlnav.services.expert.config import TrainConfig
+
+if TYPE_CHECKING:
+    import torch
 
 log = logging.getLogger(__name__)
 
@@ -125,6 +128,7 @@ def train(cfg: TrainConfig, progress: ProgressFn | None = None) -> dict[str, Any
         model.learn(total_timesteps=cfg.timesteps, callback=_Curve(), tb_log_name=f"ppo_{cfg.profile}")
     finally:
         venv.close()
+    assert cfg.out is not None  # TrainConfig.__post_init__ fills the profile's default
     out = Path(cfg.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     model.save(out)
@@ -217,7 +221,9 @@ class PPOExpert:
 
     def _moments(self, x: Any) -> Any:
         """[n, 4]: the policy Gaussian's mean and std of each wheel."""
-        d = self.model.policy.get_distribution(x).distribution
+        # SB3 types .distribution for every action space (a list for MultiCategorical); the wheels' Box space
+        # gives a DiagGaussianDistribution, whose distribution is a Normal.
+        d = cast("torch.distributions.Normal", self.model.policy.get_distribution(x).distribution)
         return self._torch.cat([d.mean, d.stddev], dim=1)
 
     def act(self, state: np.ndarray, rows: np.ndarray | None = None) -> np.ndarray:

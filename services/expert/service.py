@@ -98,25 +98,29 @@ class Actor:
         try:
             obs = decode(payload, expect=ObsBatch, key=key)
         except MessageError as exc:
-            return self._reject(key, f"undecodable observation batch: {exc}")
+            self._reject(key, f"undecodable observation batch: {exc}")
+            return None
         return self.answer_batch(key, obs)
 
     def answer_batch(self, key: str, obs: ObsBatch) -> ActBatch | None:
         """The answer to one decoded batch, or None (rejected: counted and logged)."""
         if obs.state.shape[1] != task_mod.state_dim:
-            return self._reject(
+            self._reject(
                 key,
                 f"state has {obs.state.shape[1]} fields, the expert needs "
                 f"{task_mod.state_dim} (common.task.STATE_FIELDS); was the worker "
                 f"started without privileged state?",
             )
+            return None
         if len(obs.env_ids) == 0:
             # An empty ActBatch cannot travel (zero-size arrays do not pack), and there is nothing to answer.
-            return self._reject(key, "empty observation batch (no env rows)")
+            self._reject(key, "empty observation batch (no env rows)")
+            return None
         try:
             expert = self.expert_for(obs.profile)
         except ValueError as exc:  # unknown profile, or a checkpoint that does not load (CheckpointError)
-            return self._reject(key, f"no {self.cfg.policy} expert for profile {obs.profile!r}: {exc}")
+            self._reject(key, f"no {self.cfg.policy} expert for profile {obs.profile!r}: {exc}")
+            return None
         actions = expert.act(obs.state, np.stack([obs.episodes, obs.episode_steps], axis=1))
         self.counters["rows"] += len(obs.env_ids)
         return ActBatch.answering(obs, ACTOR, np.asarray(actions, dtype=np.float32))
