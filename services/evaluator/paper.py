@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, overload
 
 #: The authors' BC evaluation loop incremented its step counter three times per policy step
 #: (reference-code.md, "Results and the step-count artifact"); expert counts were not affected.
@@ -53,6 +53,11 @@ class PaperPolicyResult:
         """Successful episodes implied by success_pct and n_episodes."""
         return round(self.success_pct * self.n_episodes / 100.0)
 
+    # A count in is a count out, so a caller that checked for None keeps a float.
+    @overload
+    def real_steps(self, value: float) -> float: ...
+    @overload
+    def real_steps(self, value: float | None) -> float | None: ...
     def real_steps(self, value: float | None) -> float | None:
         """A printed step count converted to real policy steps (divided by 3 where triple-counted)."""
         if value is None:

@@ -10,9 +10,13 @@ from __future__ import annotations
 import logging
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from matplotlib.axes import Axes
+    from matplotlib.figure import Figure
 
 log = logging.getLogger(__name__)
 
@@ -20,7 +24,7 @@ _DPI = 120
 _PAPER_COLOR = "black"
 
 
-def _figure(width_in: float, height_in: float):
+def _figure(width_in: float, height_in: float) -> Figure:
     from matplotlib.figure import Figure  # lazy: keep module import cheap
 
     return Figure(figsize=(width_in, height_in), layout="constrained")
@@ -34,7 +38,7 @@ def policy_colors(labels: Sequence[str]) -> dict[str, Any]:
     return {label: cmap(i % 10) for i, label in enumerate(labels)}
 
 
-def _save(fig, path: Path, title: str, is_tiny: bool, ax=None) -> Path:
+def _save(fig: Figure, path: Path, title: str, is_tiny: bool, ax: Axes | None = None) -> Path:
     """Titles the figure (or its one axes ``ax``) and writes it; a tiny encoder's plot says it is a system test."""
     title += "\n(tiny random-weight encoder: a system test, not a model result)" if is_tiny else ""
     if ax is None:
@@ -111,7 +115,7 @@ def plot_success(
     )
     ax.errorbar(x, rates, yerr=[rates - lo, hi - rates], fmt="none", ecolor="0.2", capsize=5, lw=1.3)
     shown_seed = False
-    for xi, lab in zip(x, labels, strict=True):
+    for xi, lab in enumerate(labels):  # xi == x[xi]: an int, which Axes.text is typed to take
         per = [100 * r for r in seeds[lab]["rates"]]
         if len(per) > 1:
             offsets = np.linspace(-0.18, 0.18, len(per))
@@ -122,7 +126,7 @@ def plot_success(
         top = max(hi[xi], max(per, default=0.0))
         ax.text(xi, min(top + 2.0, 101.0), f"{rates[xi]:.0f} %\n{k}/{n}", ha="center", va="bottom", fontsize=8)
     shown_paper = False
-    for xi, lab in zip(x, labels, strict=True):
+    for xi, lab in enumerate(labels):
         if lab not in paper_points:
             continue
         pct, ci, _name = paper_points[lab]
@@ -331,11 +335,11 @@ def plot_spatial_probe(path: Path, rows: Sequence[Mapping[str, Any]], is_tiny: b
     x = np.arange(len(rows))
     colors = ["tab:blue" if r["ours"] else "0.6" for r in rows]
     ax_rel.bar(x, np.nan_to_num(rel), 0.6, color=colors, edgecolor="0.2", hatch=None)
-    for xi, (r, v) in enumerate(zip(rows, rel, strict=True)):
+    for i, (r, v) in enumerate(zip(rows, rel, strict=True)):
         text = "n/a" if not np.isfinite(v) else f"{v:+.1f} %"
-        ax_rel.text(xi, max(0.0, v if np.isfinite(v) else 0.0), text, ha="center", va="bottom", fontsize=8)
+        ax_rel.text(i, max(0.0, v if np.isfinite(v) else 0.0), text, ha="center", va="bottom", fontsize=8)
         if not r["ours"]:
-            ax_rel.patches[xi].set_hatch("//")
+            ax_rel.patches[i].set_hatch("//")
     ax_rel.axhline(0, color="0.2", lw=0.8)
     ax_rel.set_xticks(x, [_wrap(r["name"]) for r in rows], fontsize=7)
     ax_rel.set_ylabel("(different - same) / same (%)")

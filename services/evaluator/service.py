@@ -8,13 +8,16 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Callable
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from vlnav.common import keys
 from vlnav.common.errors import RuntimeFailure
 from vlnav.common.messages import EpisodeEvent
 from vlnav.common.node import Counters, Node
 from vlnav.common.vocab import Outcome
+
+if TYPE_CHECKING:
+    import zenoh
 
 log = logging.getLogger(__name__)
 
@@ -42,7 +45,7 @@ class EpisodeCollector:
     liveliness token, which sim workers started with ``--wait-for evaluator/<driver>`` wait for.
     """
 
-    def __init__(self, session, run: str, driver: str, seed: int, episodes: int) -> None:
+    def __init__(self, session: zenoh.Session, run: str, driver: str, seed: int, episodes: int) -> None:
         self.run, self.driver, self.seed, self.episodes = run, driver, seed, episodes
         self.records: dict[int, dict[str, Any]] = {}
         self.node = Node(

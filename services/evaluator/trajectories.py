@@ -43,7 +43,7 @@ OUTCOME_STYLE: dict[str | None, dict[str, Any]] = {
     "timeout": {"color": "#7f8c8d", "ls": ":", "end": "s"},
     None: {"color": "#a0522d", "ls": (0, (1, 3)), "end": "."},
 }
-OUTCOME_NAMES = {None: "no end recorded", **{o: o.replace("_", " ") for o in OUTCOMES}}
+OUTCOME_NAMES: dict[str | None, str] = {None: "no end recorded", **{o: o.replace("_", " ") for o in OUTCOMES}}
 
 
 @dataclass
@@ -269,10 +269,11 @@ def _draw_episodes(ax: Any, episodes: Sequence[Episode]) -> dict[str | None, int
 
 
 def _legend(ax: Any, counts: Mapping[str | None, int], task: Task, fontsize: float = 8) -> None:
+    from matplotlib.artist import Artist
     from matplotlib.lines import Line2D
     from matplotlib.patches import Patch
 
-    handles = []
+    handles: list[Artist] = []
     for outcome in (*OUTCOMES, None):
         if outcome not in counts and outcome is not None:
             counts = {**counts, outcome: 0}

@@ -440,8 +440,8 @@ def write_episode_video(
         where = f" of worker {worker}" if worker else ""
         raise UserError(f"no episode {episode}{where} in {files[0]}{' ...' if len(files) > 1 else ''}: {_ranges(have)}")
     if len(found) > 1:
-        runs = ", ".join(k[0] for k in found)
-        raise UserError(f"episode {episode} is in several runs ({runs}): name one with --run")
+        names = ", ".join(k[0] for k in found)
+        raise UserError(f"episode {episode} is in several runs ({names}): name one with --run")
     key = found[0]
     start, end = starts.get(key), ends.get(key)
     head = start or end

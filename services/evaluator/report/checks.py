@@ -12,7 +12,7 @@ from typing import Any
 from vlnav.common.errors import UserError
 
 #: meta keys write_report requires, with the type each must have and how the settings table names it.
-META_FIELDS: dict[str, tuple[type | tuple[type, ...], str]] = {
+META_FIELDS: dict[str, tuple[type, str]] = {
     "encoder_model": (str, "encoder model id"),
     "is_tiny": (bool, "tiny random-weight encoder"),
     "profile": (str, "task profile"),

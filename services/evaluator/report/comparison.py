@@ -41,10 +41,11 @@ def write_comparison(
             raise ReportInputError(f"comparison row #{i} ({r['model']}): summary is not a metrics.summarize() result")
     if paper_rows is None:
         paper_rows = [paper.POLICY_RESULTS[k] for k in ("bc_siglip", "bc_clip", "bc_vilt")]
+    pr: paper.PaperPolicyResult | None  # a paper row, or None where none matches ours
     for pr in paper_rows:
         if not isinstance(pr, paper.PaperPolicyResult):
             raise ReportInputError(f"paper_rows must be paper.PaperPolicyResult, got {type(pr).__name__}")
-    by_family = {pr.family: pr for pr in paper_rows if pr.family}
+    by_family: dict[str | None, paper.PaperPolicyResult] = {pr.family: pr for pr in paper_rows if pr.family}
     any_tiny = any(r["is_tiny"] for r in rows)
 
     groups, used, json_rows = [], set(), []
