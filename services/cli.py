@@ -146,7 +146,7 @@ def index() -> cli_index.Index:
 def _find(module_name: str, group: str | None, name: str) -> Command:
     for cmd in importlib.import_module(module_name).COMMANDS:
         if cmd.group == group and cmd.name == name:
-            return cmd  # type: ignore[no-any-return]
+            return cmd
     raise LookupError(f"{module_name} declares no command {' '.join(filter(None, (group, name)))}")
 
 

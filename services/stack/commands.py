@@ -44,6 +44,7 @@ def evaluate(cfg: EvalConfig, inv: Invocation) -> None:
     from vlnav.services.stack.evaluate import evaluate as run_evaluation
     from vlnav.services.stack.launcher import Launcher, hub_session
 
+    assert inv.bus is not None
     if cfg.json_out is not None:
         output_file(cfg.json_out, "--json")  # before the episodes, whose results it must keep
     need_embedded = cfg.embedded == "always"

@@ -323,7 +323,7 @@ def dagger_iteration(
     ``online`` (online DAgger): the settings of a `vlnav learner serve` started from ``checkpoint`` (its
     buffer prefilled, its final policy saved: ``prefill``, ``out``, ...); the student follows it, and the sims
     wait for it, so it sees every pair of the iteration."""
-    sampled = {"sample": True, "sample_seed": seed} if cfg.expert_actions == "sampled" else {}
+    sampled: dict[str, Any] = {"sample": True, "sample_seed": seed} if cfg.expert_actions == "sampled" else {}
     services = [
         encoder(run, cfg.model, deterministic=cfg.deterministic),
         expert(run, cfg.expert_policy, cfg.expert_checkpoint, **sampled),
@@ -402,7 +402,8 @@ class ClusterSettings:
         return build(
             cls,
             {
-                f.name: type(f.default)(env[f"VLNAV_{f.name.upper()}"])
+                # Every field has a str, int or float default (never MISSING), whose type parses its variable.
+                f.name: type(f.default)(env[f"VLNAV_{f.name.upper()}"])  # type: ignore[misc]
                 for f in dataclasses.fields(cls)
                 if f"VLNAV_{f.name.upper()}" in env
             },

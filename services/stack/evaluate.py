@@ -12,7 +12,7 @@ import logging
 import threading
 import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from vlnav.common import bus, drain
 from vlnav.common.errors import UserError
@@ -20,6 +20,9 @@ from vlnav.services.evaluator import EpisodeCollector, EvaluationError, Progress
 from vlnav.services.stack import description
 from vlnav.services.stack.config import EvalConfig, resolve_model
 from vlnav.services.stack.launcher import Launcher, LaunchError
+
+if TYPE_CHECKING:
+    import zenoh
 
 log = logging.getLogger(__name__)
 
@@ -46,7 +49,7 @@ class RecordingIncomplete(EvaluationError):
 
 
 def drain_recorders(
-    session,
+    session: zenoh.Session,
     run: str,
     records: list[dict[str, Any]],
     streams: tuple[str, ...],
@@ -109,18 +112,27 @@ def check_embedded(cfg: EvalConfig) -> None:
 
 
 def start_actors(
-    launcher: Launcher, session, cfg: EvalConfig, actors: list[description.Service], stop: threading.Event | None = None
+    launcher: Launcher,
+    session: zenoh.Session,
+    cfg: EvalConfig,
+    actors: list[description.Service],
+    stop: threading.Event | None = None,
 ) -> None:
     """Start (and wait for) the driving actor of ``cfg`` and, for a student, its encoder."""
     for svc in actors:
         launcher.start_service(svc)
     for svc in actors:
         # Watch this stack's own child: other evaluations may share the launcher, and theirs end as they finish.
+        assert svc.kind is not None  # an actor declares a token
         launcher.wait_alive(session, cfg.run, svc.kind, 1, cfg.start_timeout_s, stop, names=[svc.name])
 
 
 def evaluate(
-    session, cfg: EvalConfig, stop: threading.Event, launcher: Launcher | None = None, progress: Progress | None = None
+    session: zenoh.Session,
+    cfg: EvalConfig,
+    stop: threading.Event,
+    launcher: Launcher | None = None,
+    progress: Progress | None = None,
 ) -> list[dict[str, Any]]:
     """Episode records of episodes 0..cfg.episodes-1 (sorted by episode), starting services if needed.
 

@@ -303,7 +303,7 @@ class Launcher:
 
     def wait_alive(
         self,
-        session,
+        session: zenoh.Session,
         run: str,
         service: str,
         count: int,
