@@ -284,6 +284,7 @@ class Pipeline:
             for svc in services:
                 self.launcher.start_service(svc)
             for svc in services:
+                assert svc.kind is not None  # the stage's services run until stopped, each declaring a token
                 self.launcher.wait_alive(self.session, run, svc.kind, 1, START_TIMEOUT_S, self.stop, names=names)
             self.note_batching(run)
         collector = EpisodeCollector(self.session, run, driver, seed, episodes)

@@ -73,7 +73,7 @@ def write_report(pipe: Pipeline, wall_s: float) -> dict[str, Path]:
         },
         "checkpoints": {lab: t["weights_sha256"] for lab, t in pipe.trained.items()},
     }
-    extras = {
+    extras: dict[str, Any] = {
         "wall_time_s": round(wall_s, 1),
         "bus_run": pipe.run,
         "stage_times_s": dict(pipe.ui.times),

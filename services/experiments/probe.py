@@ -23,13 +23,16 @@ import math
 import os
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from vlnav.common import arena
 from vlnav.common.errors import RuntimeFailure, UserError
 from vlnav.common.task import Task, get_profile, instruction
+
+if TYPE_CHECKING:
+    from vlnav.services.encoder import Encoder
 
 log = logging.getLogger(__name__)
 
@@ -263,7 +266,9 @@ def cosine_distance(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return 1.0 - np.sum(a * b, axis=1)
 
 
-def measure(encoder, task: Task, n_configs: int, seed: int, setting: Setting = PAPER_SETTING) -> dict[str, Any]:
+def measure(
+    encoder: Encoder, task: Task, n_configs: int, seed: int, setting: Setting = PAPER_SETTING
+) -> dict[str, Any]:
     """Run the probe with an encoder that has ``encode(images, texts)`` (joint kind)."""
     configs = make_configs(task, n_configs, seed, setting)
     scene = Scene(task, setting)
@@ -294,13 +299,13 @@ def measure(encoder, task: Task, n_configs: int, seed: int, setting: Setting = P
             }
     same_mean, diff_mean = float(same.mean()), float(diff.mean())
     rel = (diff_mean - same_mean) / same_mean if same_mean > 0 else None
-    lo, hi = interval(same, diff, seed) if n_configs > 1 and same_mean > 0 else (None, None)
+    ci = interval(same, diff, seed) if n_configs > 1 and same_mean > 0 else None
     return {
         "setting": setting.name,
         "setting_label": setting.label,
         "camera_height_m": setting.camera_height_m,
-        "relative_difference_ci95": None if lo is None else [lo, hi],
-        "resolved": lo is not None and (lo > 0 or hi < 0),
+        "relative_difference_ci95": None if ci is None else list(ci),
+        "resolved": ci is not None and (ci[0] > 0 or ci[1] < 0),
         "same_mean": same_mean,
         "same_std": float(same.std(ddof=1)) if n_configs > 1 else 0.0,
         "diff_mean": diff_mean,

@@ -121,6 +121,7 @@ def _flush(pending: list[tuple[Any, ObsBatch | None]], encoder: Any, rec: Record
         if obs is None:
             continue
         n = len(obs.env_ids)
+        assert emb_rows is not None  # obs is one of the batches encoded above
         emb = np.ascontiguousarray(emb_rows[row : row + n])
         msg = EmbBatch.answering(obs, emb, encoder=ENCODER_ID, model=encoder.model_id, kind=encoder.kind)
         row += n

@@ -163,9 +163,11 @@ def _refuse_duplicates(runs: Sequence[Run]) -> None:
                 continue
             if ident in seen:
                 other = seen[ident]
-                why = (
-                    "named twice" if ident[0] == "path" else f"the same results (run fingerprint {r.fingerprint[:12]})"
-                )
+                if ident[0] == "path":
+                    why = "named twice"
+                else:
+                    assert r.fingerprint is not None  # ident[1], not None (skipped above)
+                    why = f"the same results (run fingerprint {r.fingerprint[:12]})"
                 if ident[0] == "fingerprint" and other.computed_on != r.computed_on:
                     why += f", although computed on {other.computed_on} and on {r.computed_on}"
                 raise UserError(

@@ -23,7 +23,7 @@ import re
 import shutil
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeGuard
 
 TENSORBOARD_DIR = "tensorboard"
 """Where a run's event files go, inside its run directory."""
@@ -80,7 +80,7 @@ def write_run(run_dir: Path) -> Path:
     return root
 
 
-def _finite(v: Any) -> bool:
+def _finite(v: Any) -> TypeGuard[float]:
     return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
 
 
@@ -169,6 +169,7 @@ def _bc_curves(root: Path, students: Mapping[str, Mapping[str, Any]], histories:
     from vlnav.services.learner import LOSS_CSV, open_tensorboard
 
     for label, student in students.items():
+        history: Mapping[str, list[float | None]] | None
         try:
             history = read_bc_history(Path(student["checkpoint"]) / LOSS_CSV)
         except (ReportInputError, KeyError, TypeError):
