@@ -29,10 +29,10 @@ test-fast: setup  ## the edit loop: every test but those marked slow (the long e
 	$(PYTEST) $(PARALLEL) -m "not slow and not alone" $(ARGS)
 	$(PYTEST) -m "alone and not slow" $(ARGS) || [ $$? = 5 ]
 
-check: setup  ## lint, format and type checks (ruff, mypy strict on vlnav/common), as CI runs them
+check: setup  ## lint, format and type checks (ruff, mypy strict on vlnav/common and vlnav/services), as CI runs them
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/ruff format --check .
-	$(VENV)/bin/mypy vlnav/common
+	$(VENV)/bin/mypy vlnav/common vlnav/services
 
 bench: setup  ## every benchmark; JSON and Markdown in runs/bench
 	$(VENV)/bin/vlnav bench $(ARGS)
