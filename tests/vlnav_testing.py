@@ -383,9 +383,9 @@ def tiny_checkpoint(
             last.weight.zero_()
             last.bias.fill_(3.0)
     meta = {
-        "encoder_model_id": model,
+        "model": model,
         "embedding_kind": "joint",
-        "task_profile": "paper",
+        "profile": "paper",
         "prompt_style": "spatial",
         "training_data": {},
         "policy_version": 0,

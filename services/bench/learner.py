@@ -27,7 +27,7 @@ from vlnav.services.bench.config import LearnerBench
 logger = logging.getLogger(__name__)
 
 RUN = "bench-learner"
-MODEL_ID = "bench-encoder"
+MODEL = "bench-encoder"
 
 
 def run(cfg: LearnerBench) -> dict[str, Any]:
@@ -123,9 +123,9 @@ def _student(dim: int, envs: int, steps: int) -> dict[str, Any]:
     run = "bench-student"
     policy = BCPolicy(dim)
     meta = {
-        "encoder_model_id": MODEL_ID,
+        "model": MODEL,
         "embedding_kind": "joint",
-        "task_profile": "paper",
+        "profile": "paper",
         "prompt_style": "spatial",
         "vlnav_version": "bench",
         "training_data": {},
@@ -200,7 +200,7 @@ def _emb_batch(run: str, worker: str, seq: int, x: np.ndarray, episodes: np.ndar
         worker=worker,
         seq=seq,
         encoder="enc-0",
-        model=MODEL_ID,
+        model=MODEL,
         kind="joint",
         env_ids=np.arange(len(x)),
         episodes=episodes,

@@ -96,9 +96,9 @@ def make_student_checkpoint(model: str, out_dir: Path, profile: str) -> Path:
     torch.manual_seed(0)
     dim = load_encoder(model, device="cpu").dim
     meta = {
-        "encoder_model_id": model,
+        "model": model,
         "embedding_kind": "joint",
-        "task_profile": profile,
+        "profile": profile,
         "prompt_style": "spatial",
         "vlnav_version": __version__,
         "training_data": {"what": "none: random weights for benchmarking"},

@@ -49,7 +49,7 @@ from safetensors.torch import save as st_save
 
 from vlnav.common.errors import UserError
 from vlnav.common.vocab import EMBEDDING_KINDS
-from vlnav.services.learner.facts import check_instruction_update
+from vlnav.services.learner.facts import check_instruction_update, upgrade_checkpoint_config
 from vlnav.services.learner.model import MAX_CONTEXT, BCPolicy
 
 if TYPE_CHECKING:
@@ -65,9 +65,9 @@ BYTES_METADATA_KEY = "vlnav_config"
 
 # Fields the caller supplies in ``meta`` (name -> type); the architecture fields come from the model.
 META_FIELDS: dict[str, type] = {
-    "encoder_model_id": str,
+    "model": str,
     "embedding_kind": str,
-    "task_profile": str,
+    "profile": str,
     "prompt_style": str,
     "vlnav_version": str,
     "training_data": dict,
@@ -163,24 +163,24 @@ def load_checkpoint(path: Path) -> tuple[BCPolicy, dict[str, Any]]:
         config = json.loads(config_path.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise CheckpointError(f"{config_path} is not valid JSON: {exc}") from None
-    config = _validate_config(config, source=str(config_path))
+    config = _validate_config(_upgraded(config), source=str(config_path))
     model = _build_model(config, weights_path.read_bytes(), source=str(weights_path))
     return model, config
 
 
-def check_compatible(meta: dict[str, Any], model_id: str, dim: int, kind: str | None = None) -> None:
+def check_compatible(meta: dict[str, Any], model: str, dim: int, embedding_kind: str | None = None) -> None:
     """Refuse a checkpoint whose encoder, embedding size (or kind, when given) differ from the stream's.
 
     Raises:
         CheckpointMismatchError: naming the checkpoint's and the stream's values.
     """
     problems = []
-    if meta.get("encoder_model_id") != model_id:
-        problems.append(f"encoder model: checkpoint {meta.get('encoder_model_id')!r}, stream {model_id!r}")
+    if meta.get("model") != model:
+        problems.append(f"encoder model: checkpoint {meta.get('model')!r}, stream {model!r}")
     if meta.get("embedding_dim") != dim:
         problems.append(f"embedding size: checkpoint {meta.get('embedding_dim')!r}, stream {dim!r}")
-    if kind is not None and meta.get("embedding_kind") != kind:
-        problems.append(f"embedding kind: checkpoint {meta.get('embedding_kind')!r}, stream {kind!r}")
+    if embedding_kind is not None and meta.get("embedding_kind") != embedding_kind:
+        problems.append(f"embedding kind: checkpoint {meta.get('embedding_kind')!r}, stream {embedding_kind!r}")
     if problems:
         raise CheckpointMismatchError("policy does not fit the embedding stream: " + "; ".join(problems))
 
@@ -208,7 +208,7 @@ def policy_from_bytes(data: bytes) -> tuple[BCPolicy, dict[str, Any]]:
         config = json.loads(raw)
     except json.JSONDecodeError as exc:
         raise CheckpointError(f"policy bytes: config metadata is not valid JSON: {exc}") from None
-    config = _validate_config(config, source="policy bytes")
+    config = _validate_config(_upgraded(config), source="policy bytes")
     return _build_model(config, data, source="policy bytes"), config
 
 
@@ -241,6 +241,11 @@ def _build_config(model: BCPolicy, meta: dict[str, Any]) -> dict[str, Any]:
     return _validate_config(config, source="meta")
 
 
+def _upgraded(config: object) -> object:
+    """A config read back (a file, or policy bytes recorded on disk), its old keys renamed (facts.py)."""
+    return upgrade_checkpoint_config(config) if isinstance(config, dict) else config
+
+
 def _validate_config(config: object, source: str) -> dict[str, Any]:
     if not isinstance(config, dict):
         raise CheckpointError(f"{source}: config must be a JSON object, got {type(config).__name__}")
@@ -258,8 +263,8 @@ def _validate_config(config: object, source: str) -> dict[str, Any]:
         ok = _is_int(value) if typ is int else isinstance(value, typ)
         if not ok:
             raise CheckpointError(f"{source}: {name} must be {typ.__name__}, got {value!r}")
-    if not config["encoder_model_id"]:
-        raise CheckpointError(f"{source}: encoder_model_id is empty")
+    if not config["model"]:
+        raise CheckpointError(f"{source}: model (the encoder) is empty")
     if config["embedding_kind"] not in EMBEDDING_KINDS:
         raise CheckpointError(
             f"{source}: embedding_kind must be one of {EMBEDDING_KINDS}, got {config['embedding_kind']!r}"

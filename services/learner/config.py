@@ -157,7 +157,7 @@ class OfflineConfig(BCTrainConfig):
     """Actor whose recorded actions are the targets (MCAP)."""
     outcomes: tuple[str, ...] = field(default=(), metadata=opt(flag="--outcome"))
     """Keep only episodes that ended so (repeatable, MCAP), e.g. success."""
-    encoder_model: str | None = None
+    model: str | None = field(default=None, metadata=opt(aliases=("--encoder-model",)))
     """Encoder model id, when the data does not name it."""
     embedding_kind: str | None = field(default=None, metadata=opt(aliases=("--kind",), choices=EMBEDDING_KINDS))
     """Embedding kind, when the data does not name it (then joint)."""

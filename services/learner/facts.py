@@ -27,13 +27,11 @@ log = logging.getLogger(__name__)
 
 INSTRUCTION_UPDATE_WORDS = ("episode", "step")
 
-CHECKPOINT_FACTS = {
-    "model": "encoder_model_id",
-    "embedding_kind": "embedding_kind",
-    "profile": "task_profile",
-    "prompt_style": "prompt_style",
-}
-"""Option name -> checkpoint config field, for the facts an evaluation of a student takes from its checkpoint."""
+CHECKPOINT_FACTS = ("model", "embedding_kind", "profile", "prompt_style")
+"""The checkpoint config fields (spelled as the options) an evaluation of a student takes from its checkpoint."""
+
+OLD_CHECKPOINT_KEYS = {"encoder_model_id": "model", "task_profile": "profile"}
+"""Old checkpoint config key -> the one written now (common/vocab.py: one spelling per concept)."""
 
 FACT_LABELS = {
     "model": "encoder",
@@ -53,6 +51,17 @@ class TaskFacts:
     instruction_update: str | int | None = None
     evidence: str = ""
     """What the facts were read from (e.g. '431 observation batches')."""
+
+
+def upgrade_checkpoint_config(config: dict[str, Any]) -> dict[str, Any]:
+    """``config`` (a checkpoint's config.json) with its old keys (``OLD_CHECKPOINT_KEYS``: written before
+    vlnav spelt each concept once) renamed to the ones written now; the one place that reads them."""
+    out = dict(config)
+    for old, new in OLD_CHECKPOINT_KEYS.items():
+        if old in out:
+            value = out.pop(old)
+            out.setdefault(new, value)
+    return out
 
 
 def check_instruction_update(value: object, source: str) -> str | int:
@@ -221,7 +230,8 @@ def checkpoint_facts(path: Path) -> dict[str, Any] | None:
         raise UserError(f"{config_path} is not valid JSON: {exc}") from None
     if not isinstance(config, dict):
         raise UserError(f"{config_path}: not a checkpoint config (a JSON object)")
-    facts = {option: config.get(field) for option, field in CHECKPOINT_FACTS.items()}
+    config = upgrade_checkpoint_config(config)
+    facts = {name: config.get(name) for name in CHECKPOINT_FACTS}
     facts["instruction_update"] = config.get("instruction_update")
     return facts
 

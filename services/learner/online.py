@@ -12,7 +12,7 @@ import logging
 import math
 import time
 import uuid
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch
@@ -28,6 +28,17 @@ logger = logging.getLogger(__name__)
 _INITIAL_ROWS = 4096
 _VAL_CHUNK_ROWS = 8192
 _LAG_SAMPLES = 4096
+
+
+class Stream(NamedTuple):
+    """What a policy learns from: the encoder model, the embedding kind and the embedding size."""
+
+    model: str
+    embedding_kind: str
+    dim: int
+
+    def __str__(self) -> str:
+        return f"{self.model}/{self.embedding_kind} dim {self.dim}"
 
 
 class RingBuffer:
@@ -92,9 +103,8 @@ class OnlineTrainer:
         self.cfg = cfg
         self.instance = uuid.uuid4().hex[:12]
         """Tells this learner's versions apart from a restarted learner's (students accept either)."""
-        self.model_id: str | None = None
-        self.embedding_kind: str | None = None
-        self.dim: int | None = None
+        self.stream: Stream | None = None
+        """What the policy learns from, fixed by the first rows (or the initial checkpoint)."""
         self.model: BCPolicy | None = None
         self.train_buf: RingBuffer | None = None
         self.val_buf: RingBuffer | None = None
@@ -133,24 +143,22 @@ class OnlineTrainer:
             raise ValueError(f"{source}: a policy with context {model.context}; the online learner trains context 1")
         if self.model is not None:
             raise RuntimeError("initialise before any data")
-        self._start(meta["encoder_model_id"], meta["embedding_kind"], model.in_dim, model=model)
+        self._start(Stream(meta["model"], meta["embedding_kind"], model.in_dim), model=model)
         self.initialised_from = source
         self._init_meta = {k: meta[k] for k in ("instruction_update",) if meta.get(k) is not None}
 
-    def prefill(self, x: np.ndarray, y: np.ndarray, episodes: np.ndarray, model_id: str, kind: str) -> int:
+    def prefill(self, x: np.ndarray, y: np.ndarray, episodes: np.ndarray, model: str, embedding_kind: str) -> int:
         """Put recorded (embedding, expert action) rows into the buffers before the stream starts; they count
         toward the training budget only when the policy was not initialised from a checkpoint. Returns rows.
 
         Raises:
             ValueError: the rows come from another encoder, kind or size than the policy's.
         """
-        if self.model is None:
-            self._start(model_id, kind, x.shape[1])
-        if (model_id, kind, x.shape[1]) != (self.model_id, self.embedding_kind, self.dim):
-            raise ValueError(
-                f"prefill rows of {model_id}/{kind} dim {x.shape[1]}: this learner trains on "
-                f"{self.model_id}/{self.embedding_kind} dim {self.dim}"
-            )
+        rows = Stream(model, embedding_kind, x.shape[1])
+        if self.stream is None:
+            self._start(rows)
+        if rows != self.stream:
+            raise ValueError(f"prefill rows of {rows}: this learner trains on {self.stream}")
         train_rows = self._put(np.asarray(x, np.float32), np.asarray(y, np.float32), np.asarray(episodes, np.int64), 0)
         self.prefilled_rows += len(x)
         if self.initialised_from is None:
@@ -167,19 +175,12 @@ class OnlineTrainer:
         """
         emb = batch.embedded
         n = len(emb.env_ids)
-        if self.model is None:
-            self._start(emb.model, emb.kind, emb.emb.shape[1])
-        if (emb.model, emb.kind, emb.emb.shape[1]) != (self.model_id, self.embedding_kind, self.dim):
+        rows = Stream(emb.model, emb.kind, emb.emb.shape[1])
+        if self.stream is None:
+            self._start(rows)
+        if rows != self.stream:
             if self.rejected_rows == 0:
-                logger.error(
-                    "refusing embeddings of %s/%s dim %d: this learner trains on %s/%s dim %d",
-                    emb.model,
-                    emb.kind,
-                    emb.emb.shape[1],
-                    self.model_id,
-                    self.embedding_kind,
-                    self.dim,
-                )
+                logger.error("refusing embeddings of %s: this learner trains on %s", rows, self.stream)
             self.rejected_rows += n
             return 0
         self._budget_rows += self._put(emb.emb, batch.actions, emb.episodes, batch.t_ready_ns)
@@ -203,8 +204,8 @@ class OnlineTrainer:
             return np.zeros(len(episodes), bool)
         return episodes % self.cfg.val_every_n_episodes == 0
 
-    def _start(self, model_id: str, kind: str, dim: int, model: BCPolicy | None = None) -> None:
-        self.model_id, self.embedding_kind, self.dim = model_id, kind, dim
+    def _start(self, stream: Stream, model: BCPolicy | None = None) -> None:
+        self.stream, dim = stream, stream.dim
         if model is not None:
             self.model = model
         else:
@@ -215,7 +216,7 @@ class OnlineTrainer:
         self._optimizer = torch.optim.Adam(self.model.parameters(), lr=self.cfg.lr)
         self.train_buf = RingBuffer(self.cfg.buffer_rows, dim)
         self.val_buf = RingBuffer(self.cfg.val_rows, dim)
-        logger.info("learning from %s (%s, dim %d)", model_id, kind, dim)
+        logger.info("learning from %s", stream)
 
     # --- training --------------------------------------------------------------------------------
 
@@ -293,20 +294,20 @@ class OnlineTrainer:
         if self.model is None:
             raise RuntimeError("no data yet: nothing to snapshot")
         # _start set them with the model.
-        assert self.dim is not None and self.train_buf is not None and self.val_buf is not None
+        assert self.stream is not None and self.train_buf is not None and self.val_buf is not None
         if self.model.standardize and self.train_buf.size:
             self.model.refit_standardizer(self.train_buf.x[: self.train_buf.size])
         self.last_val_loss = self.val_loss()
         self.version += 1
-        policy = BCPolicy(self.dim, self.model.hidden_sizes, ACTION_DIM, standardize=self.model.standardize)
+        policy = BCPolicy(self.stream.dim, self.model.hidden_sizes, ACTION_DIM, standardize=self.model.standardize)
         policy.load_state_dict({k: v.detach().to("cpu") for k, v in self.model.state_dict().items()})
         policy.eval()
         if self.train_buf.newest_ready_ns() and not final:  # prefilled rows carry no ready time
             _keep(self._policy_lag_ms, (time.time_ns() - self.train_buf.newest_ready_ns()) / 1e6)
         meta = {
-            "encoder_model_id": self.model_id,
-            "embedding_kind": self.embedding_kind,
-            "task_profile": self.cfg.profile,
+            "model": self.stream.model,
+            "embedding_kind": self.stream.embedding_kind,
+            "profile": self.cfg.profile,
             "prompt_style": self.cfg.prompt_style,
             **self._init_meta,
             "vlnav_version": __version__,

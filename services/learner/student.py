@@ -50,7 +50,7 @@ class Acting:
     meta: dict[str, Any]
     source: str
     checked: set[tuple[str, int, str]] = field(default_factory=set)
-    """(model id, dim, kind) of the streams this policy was found compatible with."""
+    """(model, dim, embedding kind) of the streams this policy was found compatible with."""
 
     @property
     def version(self) -> int:
@@ -120,7 +120,7 @@ class Student:
         self.emb_box: bus.Inbox | None = None
         """The embedding inbox (drop-oldest), declared by run(); its drops are counted there."""
         self.seen_stream: set[tuple[str, int, str]] = set()
-        """(model id, dim, kind) of every embedding stream answered so far: an update must fit all of them."""
+        """(model, dim, embedding kind) of every embedding stream answered so far: an update must fit all of them."""
         self.versions: dict[int, int] = {}
         self.workers: set[str] = set()
         """Worker ids already known to make valid action keys."""
@@ -255,10 +255,10 @@ def _acting(model: BCPolicy, meta: dict[str, Any], source: str, device: str) -> 
         "instruction update %s)",
         meta["policy_version"],
         source,
-        meta["encoder_model_id"],
+        meta["model"],
         meta["embedding_dim"],
         meta["embedding_kind"],
-        meta["task_profile"],
+        meta["profile"],
         meta["prompt_style"],
         meta.get("instruction_update", "unrecorded"),
     )

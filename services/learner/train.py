@@ -237,7 +237,7 @@ def run_offline(cfg: OfflineConfig) -> TrainResult:
 
     Raises:
         UserError: the destination cannot be replaced (checked before training), the data cannot be read or
-            does not name its encoder, or it contradicts ``encoder_model`` / ``embedding_kind``.
+            does not name its encoder, or it contradicts ``model`` / ``embedding_kind``.
     """
     import tempfile
 
@@ -251,10 +251,10 @@ def run_offline(cfg: OfflineConfig) -> TrainResult:
         require_tensorboard()
     task = data_task(cfg)  # before the (slower) join: an option that contradicts the data fails at once
     ds = data_mod.load(list(cfg.data), actor=cfg.actor, outcomes=list(cfg.outcomes) or None)
-    model_id = _named_once("--encoder-model", "encoded by", cfg.encoder_model, ds.model)
-    if not model_id:
-        raise UserError("the data does not name its encoder: pass --encoder-model")
-    kind = _named_once("--embedding-kind", "of kind", cfg.embedding_kind, ds.embedding_kind) or "joint"
+    model = _named_once("--model", "encoded by", cfg.model, ds.model)
+    if not model:
+        raise UserError("the data does not name its encoder: pass --model")
+    embedding_kind = _named_once("--embedding-kind", "of kind", cfg.embedding_kind, ds.embedding_kind) or "joint"
     from vlnav.services.learner.context import stack
 
     with tempfile.TemporaryDirectory() as curves:
@@ -271,9 +271,9 @@ def run_offline(cfg: OfflineConfig) -> TrainResult:
         extra_files = {f.name: f.read_bytes() for f in Path(curves).iterdir()}
     stats = {"recording_stats": ds.stats["recording_stats"]} if "recording_stats" in ds.stats else {}
     meta = {
-        "encoder_model_id": model_id,
-        "embedding_kind": kind,
-        "task_profile": task["profile"],
+        "model": model,
+        "embedding_kind": embedding_kind,
+        "profile": task["profile"],
         "prompt_style": task["prompt_style"],
         "instruction_update": task["instruction_update"],
         "vlnav_version": __version__,

@@ -238,7 +238,7 @@ def train(
             data=tuple(Path(d) for d in data),
             out=Path(out),
             epochs=epochs,
-            encoder_model=model,
+            model=model,
             profile=profile,
             prompt_style=prompt_style,
             seed=seed,

@@ -34,7 +34,7 @@ def test_export_npz_is_what_learner_train_reads(tmp_path):
         vlnav("learner", "train", "--data", str(data), "--out", str(tmp_path / name), "--epochs", "2", "--no-progress")
         configs[name] = load_checkpoint(tmp_path / name)[1]
     a, b = configs["from-npz"], configs["from-mcap"]
-    for key in ("encoder_model_id", "embedding_kind", "task_profile", "prompt_style", "instruction_update"):
+    for key in ("model", "embedding_kind", "profile", "prompt_style", "instruction_update"):
         assert a[key] == b[key], key
     assert a["prompt_style"] == "color-only"
     assert a["training_data"]["n_train"] == b["training_data"]["n_train"]

@@ -41,7 +41,7 @@ def text_demos(tmp_path_factory) -> Path:
 def test_colour_only_demonstrations_give_a_colour_only_checkpoint(color_demos, tmp_path):
     _train(color_demos, tmp_path / "ck")
     _, config = load_checkpoint(tmp_path / "ck")
-    assert (config["prompt_style"], config["task_profile"], config["instruction_update"]) == (
+    assert (config["prompt_style"], config["profile"], config["instruction_update"]) == (
         "color-only",
         "paper",
         "episode",
@@ -128,7 +128,7 @@ def test_a_checkpoint_whose_encoder_cannot_load_is_refused_before_any_service(te
     ck = tmp_path / "bc"
     _train(text_demos, ck)
     config = json.loads((ck / "config.json").read_text())
-    config["encoder_model_id"] = "tiny-sigclip"
+    config["model"] = "tiny-sigclip"
     (ck / "config.json").write_text(json.dumps(config))
     out = tmp_path / "eval"
     proc = vlnav(
@@ -145,7 +145,7 @@ def test_every_fact_of_the_checkpoint_settles_the_evaluation(text_demos, tmp_pat
     ck = tmp_path / "bc"
     _train(text_demos, ck)
     config = json.loads((ck / "config.json").read_text())
-    config.update(encoder_model_id="tiny-clip", task_profile="reference", prompt_style="color-only")
+    config.update(model="tiny-clip", profile="reference", prompt_style="color-only")
     config["instruction_update"] = "step"  # the reference profile's rule
     (ck / "config.json").write_text(json.dumps(config))
     cfg = EvalConfig(checkpoint=ck)
@@ -161,7 +161,7 @@ def test_every_fact_of_the_checkpoint_settles_the_evaluation(text_demos, tmp_pat
     with pytest.raises(UserError, match="--profile paper disagrees .* task profile 'reference'"):
         EvalConfig(checkpoint=ck, profile="paper")
     assert EvalConfig(driver="expert", checkpoint=ck).profile == "paper"  # an expert has no checkpoint facts
-    config["task_profile"] = "paper"  # paper decides the words per episode, the checkpoint learnt per step
+    config["profile"] = "paper"  # paper decides the words per episode, the checkpoint learnt per step
     (ck / "config.json").write_text(json.dumps(config))
     with pytest.raises(UserError, match="instruction_update 'step'"):
         EvalConfig(checkpoint=ck)

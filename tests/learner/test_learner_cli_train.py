@@ -44,7 +44,7 @@ def test_train_from_npz_writes_a_checkpoint_with_curves(tmp_path):
     )
     assert proc.returncode == 0, proc.stderr
     model, config = load_checkpoint(tmp_path / "ckpt")
-    assert config["encoder_model_id"] == "tiny-clip" and config["embedding_dim"] == 8
+    assert config["model"] == "tiny-clip" and config["embedding_dim"] == 8
     assert config["hidden_sizes"] == [64, 64] and config["standardize"] is True
     summary = config["training_data"]
     assert summary["n_train"] + summary["n_val"] == 1500 and summary["n_val_episodes"] == 5
@@ -95,7 +95,7 @@ def test_train_from_an_mcap_recording(tmp_path):
     )
     assert proc.returncode == 0, proc.stderr
     _, config = load_checkpoint(tmp_path / "ckpt")
-    assert config["encoder_model_id"] == "tiny-siglip" and config["embedding_dim"] == dim
+    assert config["model"] == "tiny-siglip" and config["embedding_dim"] == dim
     summary = config["training_data"]
     assert summary["n_train"] + summary["n_val"] == 60 * envs // 2  # only the successful half of the episodes
     assert summary["outcomes"] == ["success"]

@@ -58,9 +58,9 @@ def test_the_students_memory_builds_the_training_rows_from_the_stream() -> None:
 def test_a_checkpoint_keeps_its_context_and_old_ones_read_as_one(tmp_path) -> None:
     model = BCPolicy(4, (8,), context=3)
     meta = {
-        "encoder_model_id": "tiny-siglip",
+        "model": "tiny-siglip",
         "embedding_kind": "joint",
-        "task_profile": "paper",
+        "profile": "paper",
         "prompt_style": "spatial",
         "policy_version": 0,
         "vlnav_version": "test",

@@ -57,7 +57,7 @@ def test_trainer_learns_holds_out_episodes_and_refuses_another_encoder():
     assert trainer.val_buf.size == 300 and np.all(trainer.val_buf.episodes[:300] % 10 == 0)
     assert not np.any(trainer.train_buf.episodes[: trainer.train_buf.size] % 10 == 0)
     policy, meta = trainer.snapshot()
-    assert meta["policy_version"] == 1 and meta["encoder_model_id"] == "m"
+    assert meta["policy_version"] == 1 and meta["model"] == "m"
     assert meta["training_data"]["val_loss"] < 0.3 * float(np.var(Y))
     assert trainer.add(_batch(X, Y, episodes, slice(0, 30), 999, model="other")) == 0
     assert trainer.rejected_rows == 30

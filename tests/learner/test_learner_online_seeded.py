@@ -18,9 +18,9 @@ from vlnav.services.learner.model import BCPolicy
 from vlnav.services.learner.online import OnlineTrainer
 
 META = {
-    "encoder_model_id": "m",
+    "model": "m",
     "embedding_kind": "joint",
-    "task_profile": "paper",
+    "profile": "paper",
     "prompt_style": "spatial",
     "instruction_update": "episode",
     "policy_version": 0,
@@ -72,7 +72,7 @@ def test_seed_trainer_reads_the_checkpoint_and_the_recordings_named(tmp_path) ->
     np.savez(tmp_path / "rows.npz", emb=X, actions=Y, episodes=episodes, model="m", kind="joint")
     trainer = OnlineTrainer(cfg := LearnerConfig(run="r", init_checkpoint=path, prefill=(tmp_path / "rows.npz",)))
     service.seed_trainer(cfg, trainer)
-    assert (trainer.initialised_from, trainer.prefilled_rows, trainer.model_id) == (str(path), 300, "m")
+    assert (trainer.initialised_from, trainer.prefilled_rows, trainer.stream.model) == (str(path), 300, "m")
     other = save_checkpoint(tmp_path / "ck-other", BCPolicy(4, (16,)), META)
     with pytest.raises(DataError, match="dim 8"):
         bad = LearnerConfig(run="r", init_checkpoint=other, prefill=(tmp_path / "rows.npz",))

@@ -30,9 +30,9 @@ def _policy(seed: int) -> BCPolicy:
 
 def _meta(version: int, model_id: str = MODEL_ID, instance: str = "L1") -> dict:
     return {
-        "encoder_model_id": model_id,
+        "model": model_id,
         "embedding_kind": "joint",
-        "task_profile": "paper",
+        "profile": "paper",
         "prompt_style": "spatial",
         "vlnav_version": "0.1.0",
         "training_data": {},
