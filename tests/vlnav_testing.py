@@ -276,7 +276,7 @@ def episode_stream() -> list[dict[str, Any]]:
 def report_meta(**kw: Any) -> dict[str, Any]:
     """The run facts a report is written with (a tiny-encoder run of the paper profile); ``kw`` replaces any."""
     base = dict(
-        encoder_model="tiny-siglip",
+        model="tiny-siglip",
         is_tiny=True,
         profile="paper",
         prompt_style="spatial",

@@ -244,11 +244,11 @@ def anchor_note(profile: str) -> str:
 COLOR_ONLY_PAPER = "no number printed: 'yielded significantly lower performance' (Sec. Discussion)"
 
 
-def encoder_family(model_id: str | None) -> str | None:
+def encoder_family(model: str | None) -> str | None:
     """Encoder family named by a model id or label ("siglip", "clip", "vilt"), or None if none is named."""
-    if not model_id:
+    if not model:
         return None
-    s = model_id.lower()
+    s = model.lower()
     for fam in ("siglip", "vilt", "clip"):
         if fam in s:
             return fam
@@ -267,11 +267,11 @@ _CONTROL_MARKERS = (
 )
 
 
-def match_policy(label: str, encoder_model: str | None = None) -> str | None:
+def match_policy(label: str, model: str | None = None) -> str | None:
     """Key of the paper's row that corresponds to one of our policy labels, or None.
 
     "expert..." matches the expert. A student/BC label matches the BC row of its encoder family (named in
-    the label, else taken from encoder_model), unless it is a control (text-only, image-only,
+    the label, else taken from model), unless it is a control (text-only, image-only,
     colour-only): the paper printed no number for those.
     """
     s = label.lower().strip()
@@ -280,7 +280,7 @@ def match_policy(label: str, encoder_model: str | None = None) -> str | None:
     if any(m in s for m in _CONTROL_MARKERS):
         return None
     if "student" in s or "bc" in s.split() or s.startswith("bc"):
-        fam = encoder_family(label) or encoder_family(encoder_model)
+        fam = encoder_family(label) or encoder_family(model)
         if fam is not None:
             return f"bc_{fam}"
     return None
@@ -314,18 +314,18 @@ PAPER_MODELS = {
 }
 
 
-def is_paper_model(model_id: str | None) -> bool:
-    """Whether ``model_id`` is one of the paper's models (a hub id, or a local copy whose directory has the
+def is_paper_model(model: str | None) -> bool:
+    """Whether ``model`` is one of the paper's models (a hub id, or a local copy whose directory has the
     hub id's name): only then do the paper's numbers stand beside ours."""
-    if not model_id:
+    if not model:
         return False
-    name = model_id.rstrip("/")
+    name = model.rstrip("/")
     return any(name == hub or name.endswith("/" + hub.split("/")[1]) for hub in PAPER_MODELS.values())
 
 
-def not_paper_model_note(model_id: str) -> str:
+def not_paper_model_note(model: str) -> str:
     """The banner of a report whose encoder is not the paper's."""
     return (
-        f"Encoder `{model_id}` is not one of the paper's models ({', '.join(PAPER_MODELS.values())}): the "
+        f"Encoder `{model}` is not one of the paper's models ({', '.join(PAPER_MODELS.values())}): the "
         "results are about this encoder, and the paper's figures are shown apart, not beside ours."
     )

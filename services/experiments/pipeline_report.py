@@ -239,7 +239,7 @@ def pipeline_meta(
         rows = deterministic_rows(cfg.model, DETERMINISTIC_ROWS, resolve_device("auto")) if cfg.deterministic else 0
         batching_stated = batching_text(rows)
     return {
-        "encoder_model": cfg.model,
+        "model": cfg.model,
         "is_tiny": cfg.model.startswith("tiny-"),
         "profile": cfg.profile,
         "prompt_style": "spatial (paper); controls: color-only, text-only, image-only" if cfg.controls else "spatial",

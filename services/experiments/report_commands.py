@@ -26,13 +26,14 @@ from vlnav.common.cli import Command, Invocation
 from vlnav.common.config import opt, paths_in
 from vlnav.common.errors import UserError
 from vlnav.common.machine import COMPUTED_ON, describe_identity
+from vlnav.services.evaluator.report.checks import upgrade_meta
 
 log = logging.getLogger(__name__)
 
 SCHEMA = "vlnav.runs_report/1"
 
 DECIDING: tuple[str, ...] = (
-    "encoder_model",
+    "model",
     "profile",
     "instruction update",
     "direction rule",
@@ -136,6 +137,7 @@ def read_run(path: Path) -> Run:
             summary = doc["policies"].get(label, {}).get("summary")
             if not isinstance(summary, dict) or not {"successes", "n", "success_rate"} <= set(summary):
                 raise UserError(f"{file}: policy {label!r} of setting {name!r} has no summary")
+    doc["meta"] = upgrade_meta(doc["meta"])  # a report written before vlnav spelt each concept once
     return Run(file, doc)
 
 

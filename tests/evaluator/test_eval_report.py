@@ -41,10 +41,10 @@ def test_evaluation_report(tmp_path):
 def test_paper_numbers_stand_beside_ours_only_for_the_papers_model(tmp_path):
     recs = [episode_record(i) for i in range(5)]
     results = {"expert": recs, "student (joint)": recs}
-    m = report_meta(encoder_model="google/siglip-so400m-patch14-384", is_tiny=False, eval_episodes=5)
+    m = report_meta(model="google/siglip-so400m-patch14-384", is_tiny=False, eval_episodes=5)
     md = report.write_report(tmp_path / "a", results, m)["report_md"].read_text()
     assert "Ours beside the paper" in md and "74.0" in md
-    m = report_meta(encoder_model="sim-siglip", is_tiny=False, eval_episodes=5)
+    m = report_meta(model="sim-siglip", is_tiny=False, eval_episodes=5)
     md = report.write_report(tmp_path / "b", results, m)["report_md"].read_text()
     assert "Ours beside the paper" not in md and "is not one of the paper's models" in md
 
@@ -161,7 +161,7 @@ def test_the_report_says_which_profile_the_papers_figures_anchor(tmp_path, profi
     """The paper's 74 % came from the authors' code (instruction recomputed every frame, 0.3 m): our
     `reference` profile. A `paper` run is not set against it as if it were."""
     recs = [episode_record(i) for i in range(5)]
-    m = report_meta(encoder_model="google/siglip-so400m-patch14-384", is_tiny=False, eval_episodes=5, profile=profile)
+    m = report_meta(model="google/siglip-so400m-patch14-384", is_tiny=False, eval_episodes=5, profile=profile)
     paths = report.write_report(tmp_path / profile, {"expert": recs, "student (joint)": recs}, m)
     assert says in paths["report_md"].read_text()
     assert says in json.loads(paths["report_json"].read_text())["paper_anchor"]

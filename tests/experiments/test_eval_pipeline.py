@@ -68,7 +68,7 @@ def test_pipeline_end_to_end(tmp_path):
     ckpts = doc["fingerprints"]["checkpoints"]
     assert len(set(ckpts.values())) == 2 and len(doc["fingerprints"]["demonstrations"]) == 1
     # The offline default is the kept model vlnav pretrained, named for what it is.
-    assert not doc["meta"]["is_tiny"] and doc["meta"]["encoder_model"] == "sim-siglip"
+    assert not doc["meta"]["is_tiny"] and doc["meta"]["model"] == "sim-siglip"
     assert doc["extras"]["demonstrations"]["expert demonstrations (spatial)"]["episodes"] == 3
     for name in ("report.md", "success.png", "cumulative_reward.png", "steps_hist.png", "bc_loss.png"):
         assert (out / name).stat().st_size > 0

@@ -46,7 +46,7 @@ def records(successes: int) -> list[dict]:
 
 def meta(**kw) -> dict:
     base = {
-        "encoder_model": "tiny-siglip",
+        "model": "tiny-siglip",
         "is_tiny": True,
         "profile": "paper",
         "prompt_style": "spatial",
@@ -119,19 +119,42 @@ def test_two_runs_combine_into_one_table_and_plot(tmp_path: Path) -> None:
     vlnav("report", str(a), str(b), "--out", str(out), "--overwrite")
 
 
+def _as_old_report(run: Path) -> None:
+    """Rewrite ``run``'s report.json as vlnav wrote it before it spelt each concept once (meta.encoder_model)."""
+    path = run / "report.json"
+    doc = json.loads(path.read_text())
+    doc["meta"]["encoder_model"] = doc["meta"].pop("model")
+    path.write_text(json.dumps(doc))
+
+
+def test_an_old_report_with_meta_encoder_model_still_aggregates(tmp_path: Path) -> None:
+    a = write_run(tmp_path / "a", expert=10, student=[3, 5])
+    b = write_run(tmp_path / "b", expert=9, student=[6], **{"BC seeds": "1 (0..0) per setting"})
+    _as_old_report(b)
+    out = tmp_path / "combined"
+    vlnav("report", str(a), str(b), "--out", str(out))
+    doc = json.loads((out / "runs_report.json").read_text())
+    assert doc["mixed"] == [] and doc["deciding_settings"]["model"] == "tiny-siglip"
+    assert "encoder_model" not in doc["deciding_settings"]
+    assert doc["settings"]["student (joint, spatial prompt)"]["seeds"] == 3
+    # Old and new spelling of another encoder: still told apart, under the one spelling.
+    c = write_run(tmp_path / "c", expert=10, student=[4, 4], model="tiny-clip")
+    _as_old_report(c)
+    proc = vlnav("report", str(a), str(c), "--out", str(tmp_path / "d"), check=False)
+    assert proc.returncode == 2 and "'model'" in proc.stderr and "'tiny-clip'" in proc.stderr, proc.stderr
+
+
 def test_runs_that_measure_different_things_are_refused(tmp_path: Path) -> None:
     a = write_run(tmp_path / "a", expert=10, student=[3, 5])
-    b = write_run(tmp_path / "b", expert=10, student=[4, 4], encoder_model="tiny-clip")
+    b = write_run(tmp_path / "b", expert=10, student=[4, 4], model="tiny-clip")
     proc = vlnav("report", str(a), str(b), "--out", str(tmp_path / "c"), check=False)
     assert proc.returncode == 2
     lines = proc.stderr.strip().splitlines()
-    assert (
-        len(lines) == 1 and "'encoder_model'" in lines[0] and "'tiny-clip'" in lines[0] and "--allow-mixed" in lines[0]
-    )
+    assert len(lines) == 1 and "'model'" in lines[0] and "'tiny-clip'" in lines[0] and "--allow-mixed" in lines[0]
     assert not (tmp_path / "c").exists()
     vlnav("report", str(a), str(b), "--out", str(tmp_path / "c"), "--allow-mixed")
     doc = json.loads((tmp_path / "c" / "runs_report.json").read_text())
-    assert doc["mixed"] == [{"setting": "encoder_model", "values": ["tiny-siglip", "tiny-clip"]}]
+    assert doc["mixed"] == [{"setting": "model", "values": ["tiny-siglip", "tiny-clip"]}]
     assert "**Mixed (combined with --allow-mixed)" in (tmp_path / "c" / "runs_report.md").read_text()
 
 

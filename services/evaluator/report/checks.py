@@ -13,7 +13,7 @@ from vlnav.common.errors import UserError
 
 #: meta keys write_report requires, with the type each must have and how the settings table names it.
 META_FIELDS: dict[str, tuple[type, str]] = {
-    "encoder_model": (str, "encoder model id"),
+    "model": (str, "encoder model id"),
     "is_tiny": (bool, "tiny random-weight encoder"),
     "profile": (str, "task profile"),
     "prompt_style": (str, "prompt style"),
@@ -24,6 +24,21 @@ META_FIELDS: dict[str, tuple[type, str]] = {
     "date": (str, "date"),
     "machine": (str, "machine"),
 }
+
+
+OLD_META_KEYS = {"encoder_model": "model"}
+"""Old report.json meta key -> the one written now (common/vocab.py: one spelling per concept)."""
+
+
+def upgrade_meta(meta: Mapping[str, Any]) -> dict[str, Any]:
+    """A report.json ``meta`` read back, its old keys (``OLD_META_KEYS``: written before vlnav spelt each
+    concept once) renamed to the ones written now; the one place that reads them."""
+    out = dict(meta)
+    for old, new in OLD_META_KEYS.items():
+        if old in out:
+            value = out.pop(old)
+            out.setdefault(new, value)
+    return out
 
 
 class ReportInputError(UserError):

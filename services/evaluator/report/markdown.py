@@ -10,9 +10,9 @@ from vlnav.services.evaluator import paper
 from vlnav.services.evaluator.report.checks import finite
 
 
-def tiny_banner(encoder_model: str) -> str:
+def tiny_banner(model: str) -> str:
     """The warning printed at the top of every report made with a tiny random-weight encoder."""
-    real = {"siglip": "SigLIP", "clip": "CLIP", "vilt": "ViLT"}.get(paper.encoder_family(encoder_model) or "", "SigLIP")
+    real = {"siglip": "SigLIP", "clip": "CLIP", "vilt": "ViLT"}.get(paper.encoder_family(model) or "", "SigLIP")
     return f"results obtained with a tiny RANDOM-WEIGHT encoder: they say nothing about {real}; they test the system"
 
 

@@ -81,7 +81,7 @@ def paper_section(data: ReportData) -> list[str]:
     L = ["## The paper's figures" + ("" if comparable else " (not comparable with ours)"), ""]
     if not comparable:
         L += [
-            f"Our encoder `{data.meta['encoder_model']}` is not the paper's model, so the paper's numbers stand here "
+            f"Our encoder `{data.meta['model']}` is not the paper's model, so the paper's numbers stand here "
             "on their own, for reference, not beside ours.",
             "",
         ]

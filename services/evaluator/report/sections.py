@@ -22,10 +22,10 @@ def title_section(data: ReportData) -> list[str]:
     meta = data.meta
     L = ["# vlnav evaluation report", ""]
     if meta["is_tiny"]:
-        L += [f"> **WARNING: {tiny_banner(meta['encoder_model'])}.**", ""]
+        L += [f"> **WARNING: {tiny_banner(meta['model'])}.**", ""]
     elif not data.comparable:
-        what = meta.get("encoder", meta["encoder_model"])
-        L += [f"> **{paper.not_paper_model_note(meta['encoder_model'])}** Encoder: {what}.", ""]
+        what = meta.get("encoder", meta["model"])
+        L += [f"> **{paper.not_paper_model_note(meta['model'])}** Encoder: {what}.", ""]
     return L
 
 
@@ -33,7 +33,7 @@ def settings_section(data: ReportData) -> list[str]:
     """Every setting of the run, the task definition that applies, and any policy short of its episodes."""
     meta = data.meta
     L = ["## Settings", "", "Every choice that decides the result (what the paper fixes, and what we chose).", ""]
-    rows = [[desc, f"`{meta[k]}`" if k == "encoder_model" else meta[k]] for k, (_, desc) in META_FIELDS.items()]
+    rows = [[desc, f"`{meta[k]}`" if k == "model" else meta[k]] for k, (_, desc) in META_FIELDS.items()]
     rows += [
         [k, describe_identity(meta[k]) if k == COMPUTED_ON and isinstance(meta[k], dict) else fmt_any(meta[k])]
         for k in meta

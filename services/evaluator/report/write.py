@@ -84,7 +84,7 @@ def write_report(
         except EpisodeRecordError as e:
             raise EpisodeRecordError(f"policy {label!r}: {e}") from e
     settings = group_settings(records, groups)
-    matches = _paper_matches(settings, meta["encoder_model"], paper_match)
+    matches = _paper_matches(settings, meta["model"], paper_match)
 
     if expert_label is None:
         expert_label = next((lab for lab in settings if lab.lower().startswith("expert")), None)
@@ -113,7 +113,7 @@ def write_report(
         settings=settings,
         seeds=seeds,
         paper_match=matches,
-        comparable=paper.is_paper_model(meta["encoder_model"]),
+        comparable=paper.is_paper_model(meta["model"]),
         expert_label=expert_label,
         comparisons=paired,
         histories=histories,
@@ -169,12 +169,12 @@ def group_settings(
 
 
 def _paper_matches(
-    settings: Mapping[str, Sequence[str]], encoder_model: str, paper_match: Mapping[str, str | None] | None
+    settings: Mapping[str, Sequence[str]], model: str, paper_match: Mapping[str, str | None] | None
 ) -> dict[str, str | None]:
     """The paper row each setting is set beside: paper_match's choice, else paper.match_policy's."""
     matches: dict[str, str | None] = {}
     for name in settings:
-        key = (paper_match or {}).get(name, paper.match_policy(name, encoder_model))
+        key = (paper_match or {}).get(name, paper.match_policy(name, model))
         if key is not None and key not in paper.POLICY_RESULTS:
             raise ReportInputError(
                 f"paper_match[{name!r}] = {key!r} is not a paper row; choose from {list(paper.POLICY_RESULTS)}"
@@ -237,7 +237,7 @@ def _report_document(data: ReportData) -> dict[str, Any]:
     return {
         "schema": REPORT_SCHEMA,
         "meta": meta,
-        "tiny_banner": tiny_banner(meta["encoder_model"]) if meta["is_tiny"] else None,
+        "tiny_banner": tiny_banner(meta["model"]) if meta["is_tiny"] else None,
         "paper_model": data.comparable,
         "settings": {
             name: {"policies": list(labs), "seeds": data.seeds[name], "paper_row": data.paper_match[name]}
