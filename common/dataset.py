@@ -61,7 +61,7 @@ def expand(paths: Iterable[str | Path]) -> list[Path]:
     return files
 
 
-def encoder_model(paths: Iterable[str | Path]) -> str | None:
+def recorded_model(paths: Iterable[str | Path]) -> str | None:
     """The encoder model named by a recording's first embedding batch; None without embeddings."""
     for _rec, m in _decoded(iter_bus(paths, ("emb",))):
         if isinstance(m, EmbBatch):

@@ -36,14 +36,14 @@ def measure(models: list[str]) -> dict:
     for model in models:
         row: dict = {}
         for mode, call_rows in (("dynamic", 0), ("deterministic", 32)):
-            enc = load_encoder(model, kind="image", call_rows=call_rows)
+            enc = load_encoder(model, embedding_kind="image", call_rows=call_rows)
             full = enc.encode(images, None)
             row[mode] = {n: float(np.abs(enc.encode(images[:n], None) - full[:n]).max()) for n in ROWS}
             row[f"{mode} fallback"] = enc.fallback
-        enc = load_encoder(model, kind="image", graph="eager")
+        enc = load_encoder(model, embedding_kind="image", graph="eager")
         pixels = enc.prepare_images(images[:32]).pixels
         with torch.inference_mode():
-            tower = enc._model.get_image_features
+            tower = enc._net.get_image_features
             # L2-normalised, as an image embedding is (Encoder.encode).
             a = torch.nn.functional.normalize(tower(pixel_values=pixels).pooler_output, dim=-1)
             b = torch.nn.functional.normalize(tower(pixel_values=pixels.contiguous()).pooler_output, dim=-1)

@@ -428,7 +428,7 @@ def record_demos(
     envs: int = 2,
     max_steps: int = 40,
     image_px: int = 32,
-    kind: str = "joint",
+    embedding_kind: str = "joint",
     model: str = "tiny-siglip",
     seed: int = 0,
     state_rule: bool = True,
@@ -450,7 +450,7 @@ def record_demos(
 
     task = task_mod.get_profile(profile, image_size_px=image_px, max_steps=max_steps, **task_overrides)
     rule = task.instruction_update if state_rule else None
-    encoder = load_encoder(model, kind=kind)
+    encoder = load_encoder(model, embedding_kind=embedding_kind)
     expert = PursuitExpert(task)
     worker = "sim0"
     episode_of = np.full(envs, -1, dtype=np.int64)
@@ -478,7 +478,7 @@ def record_demos(
             obs = ObsBatch.from_observation(o, run, worker, seq, "expert", profile, episode_of[live].copy())
             put(keys.obs(run, worker, "enc0"), obs)
             emb = encoder.encode(o.images, o.instructions)
-            put(keys.emb(run, worker), EmbBatch.answering(obs, emb, encoder="enc0", model=model, kind=kind))
+            put(keys.emb(run, worker), EmbBatch.answering(obs, emb, encoder="enc0", model=model, kind=embedding_kind))
             actions = expert.act(o.state)
             put(keys.act(run, "expert", worker), ActBatch.answering(obs, "expert", actions))
             result = env.step(actions, live)

@@ -3,7 +3,7 @@
     import vlnav
 
     env = vlnav.make_env(profile="paper", obs_mode="pixels")          # gymnasium env (vlnav/Nav-v0)
-    encoder = vlnav.load_encoder("sim-siglip", kind="joint")          # a frozen VLM, as the encoder service runs it
+    encoder = vlnav.load_encoder("sim-siglip", embedding_kind="joint")          # a frozen VLM, as the encoder service runs it
     emb = encoder.encode(images, instructions)                        # [N, dim] float32
     policy = vlnav.load_policy("runs/pipeline/bc-joint-spatial/seed0")
     actions = policy.act(emb)                                         # [N, 2] wheel commands in [-1, 1]
@@ -40,16 +40,18 @@ def make_env(profile: str = "paper", obs_mode: str = "pixels", **kwargs: Any) ->
 
 
 def load_encoder(
-    model: str = "sim-siglip", kind: str = "joint", *, device: str = "cpu", deterministic: bool = True
+    model: str = "sim-siglip", embedding_kind: str = "joint", *, device: str = "cpu", deterministic: bool = True
 ) -> Any:
     """The frozen encoder the encoder service would run: ``model`` a built-in name (sim-siglip, tiny-siglip,
-    so400m-random-L1, ...), a hub id or a local directory; ``kind`` joint, image or text. Its ``encode(images,
+    so400m-random-L1, ...), a hub id or a local directory; ``embedding_kind`` joint, image or text. Its ``encode(images,
     instructions)`` takes uint8 images [N, H, W, 3] and N strings and returns [N, dim] float32.
     ``deterministic``: every model call of one shape (the service's default), so a row's embedding does not
     depend on the rows beside it."""
     from vlnav.services.encoder import EncoderConfig, open_encoder
 
-    return open_encoder(EncoderConfig(model=model, embedding_kind=kind, device=device, deterministic=deterministic))
+    return open_encoder(
+        EncoderConfig(model=model, embedding_kind=embedding_kind, device=device, deterministic=deterministic)
+    )
 
 
 @dataclass
@@ -115,11 +117,11 @@ def evaluate(
     profile: str | None = None,
     prompt_style: str | None = None,
     model: str | None = None,
-    kind: str | None = None,
+    embedding_kind: str | None = None,
     progress: Callable[[int, int], None] | None = None,
 ) -> Evaluation:
     """Evaluate the student of ``checkpoint`` on episodes 0..episodes-1 of ``seed`` in this process: the same
-    settings as `vlnav evaluate --driver student --checkpoint ...` (encoder, kind, profile and prompt style
+    settings as `vlnav evaluate --driver student --checkpoint ...` (model, embedding kind, profile and prompt style
     from the checkpoint unless given, and then they must agree; the evaluation seed by default), the same
     episodes and the same records. ``progress(done, total)`` is called after each episode ends.
 
@@ -138,7 +140,13 @@ def evaluate(
 
     if not Path(checkpoint).exists():
         raise UserError(f"student checkpoint not found: {str(checkpoint)!r}")
-    given = {"seed": seed, "profile": profile, "prompt_style": prompt_style, "model": model, "embedding_kind": kind}
+    given = {
+        "seed": seed,
+        "profile": profile,
+        "prompt_style": prompt_style,
+        "model": model,
+        "embedding_kind": embedding_kind,
+    }
     settled = {name: value for name, value in given.items() if value is not None}
     cfg = EvalConfig(checkpoint=Path(checkpoint), episodes=episodes, num_workers=1, num_envs=num_envs, **settled)
     actors, workers = description.evaluation(cfg)

@@ -47,7 +47,9 @@ def run(p: EncoderBench) -> dict[str, Any]:
     threads = p.threads if p.threads >= 0 else (1 if device == "cpu" else 0)
     if threads:
         torch.set_num_threads(threads)
-    encoder = load_encoder(p.model, device=device, dtype=p.dtype, kind="joint", preprocess=p.preprocess, graph=p.graph)
+    encoder = load_encoder(
+        p.model, device=device, dtype=p.dtype, embedding_kind="joint", preprocess=p.preprocess, graph=p.graph
+    )
     # A pool of distinct images larger than a CPU cache, cycled through: the service sees fresh images every
     # batch, and the raw loop must not get the advantage of cache-hot inputs.
     pool = max(2, -(-RAW_POOL_BYTES // (p.max_batch * p.image_px * p.image_px * 3)))
@@ -95,7 +97,7 @@ def run(p: EncoderBench) -> dict[str, Any]:
     cpu_ratios = [s["cpu_ratio"] for s in rounds if "cpu_ratio" in s]
     return {
         "name": "encoder",
-        "model": encoder.model_id,
+        "model": encoder.model,
         "tiny": encoder.is_tiny,
         "family": encoder.family,
         "dim": encoder.dim,

@@ -1,7 +1,7 @@
 """`vlnav export`: recordings as data sets other tools read.
 
 * ``npz``: what `vlnav learner train` reads (services/learner/data.py): ``emb`` [M, D], ``actions`` [M, 2],
-  ``episodes`` [M], the 0-d strings ``model`` and ``kind``, and the task facts the recording shows
+  ``episodes`` [M], the 0-d strings ``model`` and ``embedding_kind``, and the task facts the recording shows
   (``profile``, ``prompt_style``, ``instruction_update``, services/learner/facts.py) so a checkpoint trained on
   the file still knows them; beside them ``episode_steps``, ``env_ids`` and ``runs`` per row. Rows are the
   recording's joined (embedding, action) pairs in canonical order (common.dataset), the same rows `learner
@@ -125,7 +125,7 @@ def export_npz(cfg: ExportNpzConfig) -> dict[str, Any]:
     arrays.update(episode_table.row_columns(episodes, arrays["runs"], arrays["episodes"], arrays["episode_steps"]))
     named = {
         "model": demos.model,
-        "kind": demos.embedding_kind,
+        "embedding_kind": demos.embedding_kind,
         "profile": task.profile,
         "prompt_style": task.prompt_style,
         "instruction_update": None if task.instruction_update is None else str(task.instruction_update),

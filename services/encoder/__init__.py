@@ -1,7 +1,7 @@
 """vlnav encoder: VLM backends (SigLIP, CLIP, ViLT), dynamic batching, the encoder service.
 
-In-process API: ``load_encoder(model, device="cpu", dtype=None, kind="joint") -> Encoder`` with
-``.encode(images, texts) -> np.float32 [N, dim]``, ``.dim``, ``.model_id``, ``.is_tiny``, ``.family``; and
+In-process API: ``load_encoder(model, device="cpu", dtype=None, embedding_kind="joint") -> Encoder`` with
+``.encode(images, texts) -> np.float32 [N, dim]``, ``.dim``, ``.model``, ``.embedding_kind``, ``.is_tiny``, ``.family``; and
 ``ModelUnavailableError`` when weights are not available locally.
 
 The rest of the face (what the rest of vlnav imports, as ``from vlnav.services.encoder import load_encoder``):

@@ -82,9 +82,9 @@ class Encoder:
     def __init__(
         self,
         source: ModelSource,
-        model: Any,
+        net: Any,
         processor: Any,
-        kind: str,
+        embedding_kind: str,
         device: str,
         dtype: torch.dtype,
         preprocess: str = "auto",
@@ -112,22 +112,22 @@ class Encoder:
         if preprocess == "torch" and source.family == "vilt":
             raise UserError("preprocess='torch' is not implemented for ViLT; use processor")
         self.preprocess = preprocess
-        self.model_id = source.model_id
+        self.model = source.model
         self.family = source.family
         self.is_tiny = source.is_tiny
-        self.description = source.description or source.model_id
+        self.description = source.description or source.model
         """How a report names the model (a kept model's label, else its id)."""
-        self.kind = kind
+        self.embedding_kind = embedding_kind
         self.device = device
         self.dtype = dtype
-        self._model = model
+        self._net = net
         self._processor = processor
         self._max_tokens = int(processor.tokenizer.model_max_length)
         self._text_cache: OrderedDict[str, torch.Tensor] = OrderedDict()
         self._lock = threading.Lock()
         self.text_cache_hits = 0
         self.text_cache_misses = 0
-        self._traced: Any = self._trace_image_tower() if graph == "trace" and kind != "text" else None
+        self._traced: Any = self._trace_image_tower() if graph == "trace" and embedding_kind != "text" else None
         probe = self.encode(
             np.random.default_rng(0).integers(0, 256, (2, 32, 32, 3), dtype=np.uint8),
             ["", "the target is the red ball which is to your left."],
@@ -135,7 +135,7 @@ class Encoder:
         if not np.isfinite(probe).all():
             # fp16 can overflow in deep towers; every consumer rejects non-finite embeddings, so fail here.
             raise UserError(
-                f"{source.model_id} gives non-finite embeddings in {dtype} on {device}; try --dtype bfloat16 or float32"
+                f"{source.model} gives non-finite embeddings in {dtype} on {device}; try --dtype bfloat16 or float32"
             )
         self.dim = int(probe.shape[1])
         self.clear_text_cache()
@@ -144,7 +144,7 @@ class Encoder:
 
     def __repr__(self) -> str:
         return (
-            f"Encoder(model_id={self.model_id!r}, family={self.family}, kind={self.kind}, dim={self.dim}, "
+            f"Encoder(model={self.model!r}, family={self.family}, embedding_kind={self.embedding_kind}, dim={self.dim}, "
             f"device={self.device}, dtype={str(self.dtype).removeprefix('torch.')}, preprocess={self.preprocess}, "
             f"graph={self.graph}, tiny={self.is_tiny})"
         )
@@ -180,7 +180,7 @@ class Encoder:
 
         ``images`` may also be a list of such arrays of one image size (the rows of several obs batches, taken
         as they are: no copy to put them together), each possibly already through :meth:`prepare_images`.
-        ``kind="image"`` needs only images, ``kind="text"`` only texts; joint needs both, one text per image.
+        ``embedding_kind="image"`` needs only images, ``embedding_kind="text"`` only texts; joint needs both, one text per image.
         """
         import torch
 
@@ -192,9 +192,9 @@ class Encoder:
         with torch.inference_mode():
             if self.family == "vilt":
                 out = self._vilt(chunks, words)
-            elif self.kind == "image":
+            elif self.embedding_kind == "image":
                 out = _l2(self._image_features(chunks))
-            elif self.kind == "text":
+            elif self.embedding_kind == "text":
                 out = self._text_features(words)
             else:
                 out = _l2(_l2(self._image_features(chunks)) + self._text_features(words))
@@ -216,19 +216,19 @@ class Encoder:
             return
         if self.call_rows == 1:
             raise RuntimeFailure(
-                f"{self.model_id}: {why}, even with one row per model call; not deterministic on {self.device}"
+                f"{self.model}: {why}, even with one row per model call; not deterministic on {self.device}"
             )
         self.fallback = f"calls of {self.call_rows} rows were not row-independent on this {self.device}: {why}"
         log.warning(
             "%s: %s; falling back to one row per model call (deterministic on any CPU, slower)",
-            self.model_id,
+            self.model,
             self.fallback,
         )
         self.call_rows = 1
         again = self._row_dependence()
         if again is not None:
             raise RuntimeFailure(
-                f"{self.model_id}: {again}, even with one row per model call; not deterministic on {self.device}"
+                f"{self.model}: {again}, even with one row per model call; not deterministic on {self.device}"
             )
 
     def _row_dependence(self) -> str | None:
@@ -245,7 +245,7 @@ class Encoder:
             self.clear_text_cache()
             if not np.array_equal(part, full[:rows]):
                 diff = float(np.abs(part - full[:rows]).max())
-                return f"a row's {self.kind} embedding differs by up to {diff:.1e} between a call of {rows} and of {n} rows"
+                return f"a row's {self.embedding_kind} embedding differs by up to {diff:.1e} between a call of {rows} and of {n} rows"
         return None
 
     def _fixed_calls(self, n: int, fn: Any) -> torch.Tensor:
@@ -283,8 +283,8 @@ class Encoder:
     # helpers ------------------------------------------------------------------------------------------
 
     def _check_inputs(self, images: Sequence[np.ndarray | PreparedImages] | None, texts: Sequence[str] | None) -> int:
-        needs_images = self.kind != "text" or self.family == "vilt"
-        needs_texts = self.kind != "image" or self.family == "vilt"
+        needs_images = self.embedding_kind != "text" or self.family == "vilt"
+        needs_texts = self.embedding_kind != "image" or self.family == "vilt"
         n = None
         if needs_images:
             if not images:
@@ -356,7 +356,7 @@ class Encoder:
             x = call_input(values[start:stop], stop - start + pad) if self.call_rows else values[start:stop]
             if self._traced is not None:
                 return self._traced(x)
-            return _features(self._model.get_image_features(**{**pixels, "pixel_values": x}))
+            return _features(self._net.get_image_features(**{**pixels, "pixel_values": x}))
 
         return self._fixed_calls(len(values), call)
 
@@ -366,7 +366,7 @@ class Encoder:
         import torch
 
         rng = np.random.default_rng(1)
-        tower = _image_tower(self._model).eval()
+        tower = _image_tower(self._net).eval()
 
         def pixels(n: int) -> torch.Tensor:
             return self._pixels([rng.integers(0, 256, (n, 48, 64, 3), dtype=np.uint8)])["pixel_values"]
@@ -382,7 +382,7 @@ class Encoder:
                     if got.shape != want.shape or not torch.allclose(got, want, atol=tol, rtol=tol):
                         raise ValueError(f"traced features differ from eager at batch {n}")
         except (RuntimeError, ValueError) as exc:
-            log.warning("%s: tracing the image tower failed (%s); running it eagerly", self.model_id, exc)
+            log.warning("%s: tracing the image tower failed (%s); running it eagerly", self.model, exc)
             return None
         return traced
 
@@ -401,7 +401,7 @@ class Encoder:
                 if self.family == "siglip":
                     # SigLIP's text tower was trained without an attention mask (pad tokens attended).
                     tokens.pop("attention_mask", None)
-                return _features(self._model.get_text_features(**tokens))
+                return _features(self._net.get_text_features(**tokens))
 
             fresh = _l2(self._fixed_calls(len(missing), call).float())
             with self._lock:
@@ -413,7 +413,7 @@ class Encoder:
             rows = [self._text_cache.get(t) for t in texts]
         cached = [r for r in rows if r is not None]
         if len(cached) < len(rows):  # evicted between the two steps by a huge batch: compute directly
-            return _l2(_features(self._model.get_text_features(**self._tokens(texts))).float())
+            return _l2(_features(self._net.get_text_features(**self._tokens(texts))).float())
         return torch.stack(cached)
 
     def _vilt(self, images: Sequence[np.ndarray | PreparedImages], texts: list[str]) -> torch.Tensor:
@@ -432,7 +432,7 @@ class Encoder:
             # still follow a row's place in the call, hence one row per call (VILT_CALL_ROWS).
             with torch.random.fork_rng(devices=[]):
                 torch.manual_seed(VILT_PATCH_SEED)
-                return self._model(**part).pooler_output.float()
+                return self._net(**part).pooler_output.float()
 
         return _l2(self._fixed_calls(len(texts), call))
 
@@ -515,29 +515,31 @@ def load_encoder(
     model: str,
     device: str = "cpu",
     dtype: str | None = None,
-    kind: str = "joint",
+    embedding_kind: str = "joint",
     preprocess: str = "auto",
     graph: str = "auto",
     call_rows: int = 0,
 ) -> Encoder:
     """Load ``model`` (tiny name, so400m-random, directory or cached hub id) as an :class:`Encoder`.
 
-    ``kind`` is the embedding kind (common.vocab.EMBEDDING_KINDS). Raises ModelUnavailableError when the
+    ``embedding_kind`` is one of common.vocab.EMBEDDING_KINDS. Raises ModelUnavailableError when the
     weights are not available locally (fast, no network) and UserError for a bad kind, device or dtype. ViLT
     only has a joint embedding.
     """
-    check_choice("kind", kind, EMBEDDING_KINDS)
+    check_choice("embedding_kind", embedding_kind, EMBEDDING_KINDS)
     source = resolve(model)
-    if source.family == "vilt" and kind != "joint":
-        raise UserError(f"ViLT fuses image and text in one stream: only kind='joint' exists, got {kind!r}")
+    if source.family == "vilt" and embedding_kind != "joint":
+        raise UserError(
+            f"ViLT fuses image and text in one stream: only embedding_kind='joint' exists, got {embedding_kind!r}"
+        )
     device = resolve_device(device)
     if call_rows:
         deterministic_torch(device)
     torch_dtype = resolve_dtype(dtype, device)
     if source.path is None:
-        net, processor = build_random_siglip(so400m_config(so400m_layers(source.model_id)), device, torch_dtype)
+        net, processor = build_random_siglip(so400m_config(so400m_layers(source.model)), device, torch_dtype)
     else:
         net, processor = _from_pretrained(source, device, torch_dtype)
-    encoder = Encoder(source, net, processor, kind, device, torch_dtype, preprocess, graph, call_rows)
+    encoder = Encoder(source, net, processor, embedding_kind, device, torch_dtype, preprocess, graph, call_rows)
     log.info("loaded %r", encoder)
     return encoder

@@ -49,8 +49,8 @@ def measure(model: str, frames: int, seed: int, captions: str = "auto") -> dict[
     if source.family == "vilt":
         raise UserError(f"{model!r} is a ViLT model: it has no separate image and text embeddings to retrieve with")
     mode = caption_mode(source.path) if captions == "auto" else captions
-    image_enc = load_encoder(model, device="cpu", kind="image")
-    text_enc = load_encoder(model, device="cpu", kind="text")
+    image_enc = load_encoder(model, device="cpu", embedding_kind="image")
+    text_enc = load_encoder(model, device="cpu", embedding_kind="text")
     task_px = get_profile("paper").image_size_px
     corpus = render(CorpusSpec(frames=0, eval_frames=frames, image_size_px=task_px, seed=seed))
     held = corpus.part(True)

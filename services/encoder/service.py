@@ -65,7 +65,7 @@ def run(
         log.info(
             "encoder %s serving %s on %s (max batch %d, max wait %.1f ms)",
             cfg.ident,
-            encoder.model_id,
+            encoder.model,
             key,
             cfg.max_batch,
             cfg.max_wait_ms,
@@ -102,7 +102,7 @@ def open_encoder(cfg: EncoderConfig) -> Encoder:
         cfg.model,
         device=cfg.device,
         dtype=cfg.dtype,
-        kind=cfg.embedding_kind,
+        embedding_kind=cfg.embedding_kind,
         preprocess=cfg.preprocess,
         graph=cfg.graph,
         call_rows=call_rows_of(cfg),
@@ -145,9 +145,9 @@ def pull(
 
 def check_encodable(obs: ObsBatch, encoder: Encoder) -> None:
     """What a well-formed ObsBatch must still carry for this encoder (images unless kind=text)."""
-    needs_images = encoder.kind != "text" or encoder.family == "vilt"
+    needs_images = encoder.embedding_kind != "text" or encoder.family == "vilt"
     if needs_images and obs.images is None:
-        raise MessageError(f"obs.images: missing, and encoder kind {encoder.kind!r} needs images")
+        raise MessageError(f"obs.images: missing, and encoder kind {encoder.embedding_kind!r} needs images")
 
 
 @dataclass
@@ -260,8 +260,8 @@ class Answers:
             worker=obs.worker,
             seq=obs.seq,
             encoder=self._cfg.ident,
-            model=self._encoder.model_id,
-            kind=self._encoder.kind,
+            model=self._encoder.model,
+            kind=self._encoder.embedding_kind,
             env_ids=obs.env_ids,
             episodes=obs.episodes,
             episode_steps=obs.episode_steps,
@@ -274,9 +274,9 @@ class Answers:
 
 def _describe(cfg: EncoderConfig, encoder: Encoder) -> dict[str, Any]:
     return {
-        "model": encoder.model_id,
+        "model": encoder.model,
         "family": encoder.family,
-        "kind": encoder.kind,
+        "embedding_kind": encoder.embedding_kind,
         "dim": encoder.dim,
         "tiny": encoder.is_tiny,
         "device": encoder.device,

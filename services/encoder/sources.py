@@ -54,7 +54,7 @@ class ModelUnavailableError(UserError):
 class ModelSource:
     """Where a model's weights come from, decided before anything is loaded."""
 
-    model_id: str
+    model: str
     """What the user asked for (tiny name, so400m-random, directory or hub id)."""
     path: str | None
     """Local directory or cached hub id handed to from_pretrained; None for so400m-random."""
@@ -288,7 +288,7 @@ def _from_pretrained(source: ModelSource, device: str, dtype: torch.dtype) -> tu
             "a model directory must hold what save_pretrained writes for the model and its processor "
             "(config.json, model.safetensors, the tokenizer and preprocessor files)"
             if Path(str(source.path)).is_dir()
-            else _how_to_provide(source.model_id)
+            else _how_to_provide(source.model)
         )
-        raise ModelUnavailableError(f"cannot load {source.model_id!r} from {source.path}: {exc}; {how}") from None
+        raise ModelUnavailableError(f"cannot load {source.model!r} from {source.path}: {exc}; {how}") from None
     return net.to(device).eval(), processor

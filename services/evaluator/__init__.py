@@ -3,7 +3,8 @@
 The face (what the rest of vlnav imports, as ``from vlnav.services.evaluator import summarize``):
 ``EpisodeCollector``, ``EvaluationError``, ``Progress`` and ``progress_of`` (collecting a run's episodes off
 the bus), ``summarize`` and ``across_seeds`` (metrics), the report writers ``write_report``,
-``write_comparison``, ``write_spatial_probe`` with ``ReportInputError`` and ``read_bc_history``, and the
+``write_comparison``, ``write_spatial_probe`` with ``ReportInputError``, ``read_bc_history`` and
+``upgrade_meta`` (a report.json's meta read back, its old keys renamed), and the
 pictures: ``plot_dagger_curve``, ``trajectory_grid``, ``episode_videos``, ``write_episode_video``. Names are
 imported when first used, so importing this package loads no numpy, matplotlib or zenoh.
 """
@@ -20,6 +21,7 @@ if TYPE_CHECKING:
     from vlnav.services.evaluator.report import (
         ReportInputError,
         read_bc_history,
+        upgrade_meta,
         write_comparison,
         write_report,
         write_spatial_probe,
@@ -40,6 +42,7 @@ __all__ = [
     "read_bc_history",
     "summarize",
     "trajectory_grid",
+    "upgrade_meta",
     "write_comparison",
     "write_episode_video",
     "write_report",
@@ -52,6 +55,7 @@ _WHERE = {
     "plot_dagger_curve": "plots",
     "ReportInputError": "report",
     "read_bc_history": "report",
+    "upgrade_meta": "report",
     "write_comparison": "report",
     "write_report": "report",
     "write_spatial_probe": "report",

@@ -215,7 +215,7 @@ class Pipeline:
         if self.cfg.demos is None:
             return None
         files = dataset.expand([self.cfg.demos])
-        encoded_by = dataset.encoder_model(files)
+        encoded_by = dataset.recorded_model(files)
         if encoded_by not in (None, self.cfg.model):
             raise UserError(
                 f"--demos {self.cfg.demos} was encoded with {encoded_by!r}, not --model {self.cfg.model!r}: "
@@ -345,9 +345,12 @@ class Pipeline:
         slug = v.slug
         model = v.model or self.cfg.model
         data, data_sha256 = demos, demos_sha256
-        if v.kind != "joint" or model != self.cfg.model:
+        if v.embedding_kind != "joint" or model != self.cfg.model:
             data = self.out / f"demos-{slug}.mcap"
-            inputs = {"demos": demos_sha256, "model": model, "kind": v.kind, "deterministic": self.cfg.deterministic}
+            # Only the hash of these inputs is kept (the ledger); "kind" stays as it was so that resuming a run
+            # made before vlnav spelt it embedding_kind reuses its re-encoded demonstrations.
+            embedding_kind, deterministic = v.embedding_kind, self.cfg.deterministic
+            inputs = {"demos": demos_sha256, "model": model, "kind": embedding_kind, "deterministic": deterministic}
             entry = self.ledger.done(f"reencode-{slug}", inputs)
             title = f"re-encode demos: {v.short}"
             if entry is None:
@@ -355,7 +358,11 @@ class Pipeline:
                     data.unlink()
                 with self.ui.stage(title):
                     files = [str(p) for p in dataset.expand([demos])]
-                    self._job(reencode.service(f"reencode-{slug}", files, data, model, v.kind, self.cfg.deterministic))
+                    self._job(
+                        reencode.service(
+                            f"reencode-{slug}", files, data, model, v.embedding_kind, self.cfg.deterministic
+                        )
+                    )
                 data_sha256 = self.ledger.record(f"reencode-{slug}", inputs, [data], times=self.ui.times_of(title))
             else:
                 self.ui.reused(title, entry)
@@ -411,7 +418,7 @@ class Pipeline:
             "seed": seed,
             "checkpoint": str(ckpt_dir),
             "data": ", ".join(str(path) for path, _ in data),
-            "kind": v.kind,
+            "embedding_kind": v.embedding_kind,
             "prompt_style": v.prompt_style,
             "model": model,
             **_checkpoint_facts(ckpt_dir),
@@ -458,7 +465,7 @@ class Pipeline:
             prompt_style=v.prompt_style,
             checkpoint=Path(self.trained[student_label(v, seed)]["checkpoint"]),
             model=v.model or cfg.model,
-            embedding_kind=v.kind,
+            embedding_kind=v.embedding_kind,
         )
         return self._evaluate(ecfg, f"evaluate student {v.short} seed {seed}")
 

@@ -332,7 +332,7 @@ def run_probe(model: str, n_configs: int, seed: int, out: Path, profile: str = "
         raise UserError(f"--configs must be at least 2 (a std needs two), got {n_configs}")
     task = get_profile(profile)
     try:
-        encoder = load_encoder(model, kind="joint")
+        encoder = load_encoder(model, embedding_kind="joint")
     except (ModelUnavailableError, ValueError, OSError) as exc:
         raise UserError(f"cannot load encoder {model!r}: {exc}") from None
     by_setting, images = {}, {}
@@ -341,7 +341,7 @@ def run_probe(model: str, n_configs: int, seed: int, out: Path, profile: str = "
         images[setting.name] = res.pop("images")
         by_setting[setting.name] = res
     result = {
-        "model": encoder.model_id,
+        "model": encoder.model,
         "is_tiny": bool(encoder.is_tiny),
         "family": encoder.family,
         "profile": profile,

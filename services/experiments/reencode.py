@@ -29,8 +29,8 @@ ENCODER_ID = "reencode"
 
 
 def run(cfg: ReencodeConfig, encoder: Any = None) -> dict[str, Any]:
-    """Write ``cfg.out``; returns counts. ``encoder`` (anything with ``encode(images, texts)``, ``model_id``,
-    ``kind``) replaces loading ``cfg.model``."""
+    """Write ``cfg.out``; returns counts. ``encoder`` (anything with ``encode(images, texts)``, ``model``,
+    ``embedding_kind``) replaces loading ``cfg.model``."""
     if encoder is None:
         from vlnav.services.encoder import deterministic_rows, load_encoder, resolve_device
 
@@ -38,7 +38,7 @@ def run(cfg: ReencodeConfig, encoder: Any = None) -> dict[str, Any]:
             cfg.model,
             device=cfg.device,
             dtype=None if cfg.dtype == "auto" else cfg.dtype,
-            kind=cfg.embedding_kind,
+            embedding_kind=cfg.embedding_kind,
             call_rows=deterministic_rows(cfg.model, DETERMINISTIC_ROWS, resolve_device(cfg.device))
             if cfg.deterministic
             else 0,
@@ -61,7 +61,7 @@ def run(cfg: ReencodeConfig, encoder: Any = None) -> dict[str, Any]:
         # Without camera channels here, the file names where they are: opened together with its sources, a
         # viewer shows the images beside the new embeddings.
         rec.extra_metadata["vlnav.reencode"] = {
-            "model": str(getattr(encoder, "model_id", cfg.model)),
+            "model": str(getattr(encoder, "model", cfg.model)),
             "sources": json.dumps([str(f) for f in dataset.expand(cfg.files)]),
             "camera_channels": "in this file" if cfg.images != "none" else "in the sources (open them with this file)",
         }
@@ -93,8 +93,8 @@ def run(cfg: ReencodeConfig, encoder: Any = None) -> dict[str, Any]:
     elapsed = time.perf_counter() - t0
     result = {
         "out": str(out),
-        "model": getattr(encoder, "model_id", cfg.model),
-        "kind": encoder.kind,
+        "model": getattr(encoder, "model", cfg.model),
+        "embedding_kind": encoder.embedding_kind,
         **stats,
         "elapsed_s": round(elapsed, 2),
         "rows_per_s": round(stats["rows"] / elapsed, 1) if elapsed else None,
@@ -123,7 +123,7 @@ def _flush(pending: list[tuple[Any, ObsBatch | None]], encoder: Any, rec: Record
         n = len(obs.env_ids)
         assert emb_rows is not None  # obs is one of the batches encoded above
         emb = np.ascontiguousarray(emb_rows[row : row + n])
-        msg = EmbBatch.answering(obs, emb, encoder=ENCODER_ID, model=encoder.model_id, kind=encoder.kind)
+        msg = EmbBatch.answering(obs, emb, encoder=ENCODER_ID, model=encoder.model, kind=encoder.embedding_kind)
         row += n
         # One nanosecond after its observation batch, so time-ordered readers see it right after.
         rec.write(keys.emb(obs.run, obs.worker), msg.encode(), r.recv_ns + 1)

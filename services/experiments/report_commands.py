@@ -26,7 +26,6 @@ from vlnav.common.cli import Command, Invocation
 from vlnav.common.config import opt, paths_in
 from vlnav.common.errors import UserError
 from vlnav.common.machine import COMPUTED_ON, describe_identity
-from vlnav.services.evaluator.report.checks import upgrade_meta
 
 log = logging.getLogger(__name__)
 
@@ -137,6 +136,8 @@ def read_run(path: Path) -> Run:
             summary = doc["policies"].get(label, {}).get("summary")
             if not isinstance(summary, dict) or not {"successes", "n", "success_rate"} <= set(summary):
                 raise UserError(f"{file}: policy {label!r} of setting {name!r} has no summary")
+    from vlnav.services.evaluator import upgrade_meta
+
     doc["meta"] = upgrade_meta(doc["meta"])  # a report written before vlnav spelt each concept once
     return Run(file, doc)
 

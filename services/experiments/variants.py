@@ -15,7 +15,7 @@ class Variant:
 
     label: str
     """Policy label in the report."""
-    kind: str
+    embedding_kind: str
     """Embedding kind (common.vocab.EMBEDDING_KINDS)."""
     prompt_style: str
     """Instruction style of its demonstrations and of its evaluation."""
@@ -34,7 +34,7 @@ class Variant:
         model = re.sub(r"[^A-Za-z0-9_.\-]", "_", self.model) + "-" if self.model else ""
         method = "" if self.method == "bc" else f"{self.method}-"
         memory = f"ctx{self.context}-" if self.context > 1 else ""
-        return f"{method}{memory}{model}{self.kind}-{self.prompt_style}"
+        return f"{method}{memory}{model}{self.embedding_kind}-{self.prompt_style}"
 
 
 PAPER_VARIANT = Variant("student (joint, spatial prompt)", EmbeddingKind.JOINT, PromptStyle.SPATIAL, "joint")

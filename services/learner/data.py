@@ -1,7 +1,8 @@
 """Offline training data for `vlnav learner train`: arrays from ``.npz`` files or MCAP recordings.
 
 An ``.npz`` holds ``emb`` [M, D] float, ``actions`` [M, 2] float and ``episodes`` [M] int, and may hold
-``model`` and ``kind`` (0-d strings) naming the encoder and the embedding kind. MCAP recordings are read with
+``model`` and ``embedding_kind`` (0-d strings) naming the encoder and the embedding kind (``kind`` in files
+exported before vlnav spelt it so: still read). MCAP recordings are read with
 the recorder's dataset reader (common/dataset.py), which joins embeddings with an actor's actions by ids.
 A directory stands for every ``*.npz`` and ``*.mcap`` file in it.
 """
@@ -107,13 +108,15 @@ def _load_npz(path: Path) -> Rows:
             if missing:
                 raise DataError(f"{path}: missing arrays {missing} (has {z.files})")
             model = str(z["model"]) if "model" in z.files else None
-            kind = str(z["kind"]) if "kind" in z.files else None
+            # "kind": the name before vlnav spelt each concept once (common/vocab.py); old exports still read.
+            kind_key = next((k for k in ("embedding_kind", "kind") if k in z.files), None)
+            embedding_kind = str(z[kind_key]) if kind_key is not None else None
             return Rows(
                 emb=z["emb"],
                 actions=z["actions"],
                 episodes=z["episodes"],
                 model=model,
-                embedding_kind=kind,
+                embedding_kind=embedding_kind,
                 files=[str(path)],
             )
     except (OSError, EOFError, zipfile.BadZipFile) as exc:

@@ -36,7 +36,7 @@ def compute() -> dict[str, np.ndarray]:
     from vlnav.services.learner import BCPolicy
 
     emb = {
-        kind: load_encoder("tiny-siglip", device="cpu", kind=kind).encode(frame()[None], [INSTRUCTION])
+        kind: load_encoder("tiny-siglip", device="cpu", embedding_kind=kind).encode(frame()[None], [INSTRUCTION])
         for kind in ("joint", "image", "text")
     }
     torch.manual_seed(0)

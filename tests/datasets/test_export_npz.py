@@ -21,7 +21,7 @@ def test_export_npz_is_what_learner_train_reads(tmp_path):
         np.testing.assert_array_equal(z["emb"], demos.emb)
         np.testing.assert_array_equal(z["actions"], demos.actions)
         np.testing.assert_array_equal(z["episodes"], demos.episodes)
-        assert (str(z["model"]), str(z["kind"])) == ("tiny-siglip", "joint")
+        assert (str(z["model"]), str(z["embedding_kind"])) == ("tiny-siglip", "joint")
         assert (str(z["profile"]), str(z["prompt_style"]), str(z["instruction_update"])) == (
             "paper",
             "color-only",

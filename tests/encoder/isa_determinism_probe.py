@@ -50,7 +50,7 @@ def encoders() -> dict[str, str]:
     out = {}
     for model, kinds in ENCODERS:
         for kind in kinds:
-            enc = load_encoder(model, kind=kind, call_rows=deterministic_rows(model, ROWS))
+            enc = load_encoder(model, embedding_kind=kind, call_rows=deterministic_rows(model, ROWS))
             if enc.fallback:  # by construction the fixed calls hold: a fallback is a failure here
                 out[f"{model}/{kind}"] = f"fell back: {enc.fallback}"
                 continue

@@ -58,9 +58,9 @@ def test_every_model_path_keeps_a_rows_bits_under_each_isa(capability: str, oned
 
 
 def test_padded_and_full_calls_reach_the_model_in_one_layout() -> None:
-    enc = load_encoder("tiny-siglip", kind="image", graph="eager", call_rows=8)
+    enc = load_encoder("tiny-siglip", embedding_kind="image", graph="eager", call_rows=8)
     seen: list[tuple[tuple[int, ...], tuple[int, ...]]] = []
-    tower = enc._model.vision_model
+    tower = enc._net.vision_model
     hook = tower.embeddings.patch_embedding.register_forward_pre_hook(
         lambda _m, args: seen.append((tuple(args[0].shape), tuple(args[0].stride())))
     )
@@ -86,7 +86,7 @@ def test_a_failed_probe_falls_back_to_one_row_per_call_in_one_line(monkeypatch, 
 
     monkeypatch.setattr(backends.Encoder, "_row_dependence", calls_of_eight_disagree)
     with caplog.at_level("WARNING", logger="vlnav.services.encoder.backends"):
-        enc = load_encoder("tiny-siglip", kind="image", call_rows=8)
+        enc = load_encoder("tiny-siglip", embedding_kind="image", call_rows=8)
     assert verdicts == [8, 1] and enc.call_rows == 1
     assert enc.batching.startswith("deterministic, fallback: every model call of exactly 1 row (calls of 8 rows")
     lines = [r.getMessage() for r in caplog.records if "falling back" in r.getMessage()]

@@ -48,7 +48,7 @@ def test_tiny_models_load_through_from_pretrained(encoders: dict) -> None:
     dims = {name: enc.dim for name, enc in encoders.items()}
     assert dims == {"tiny-siglip": 64, "tiny-clip": 32, "tiny-vilt": 48}
     for name, enc in encoders.items():
-        assert enc.is_tiny and enc.model_id == name and enc.family == tiny.TINY_SPECS[name].family
+        assert enc.is_tiny and enc.model == name and enc.family == tiny.TINY_SPECS[name].family
         out = enc.encode(IMAGES, TEXTS)
         assert out.shape == (4, enc.dim) and out.dtype == np.float32
         np.testing.assert_allclose(np.linalg.norm(out, axis=1), 1.0, atol=1e-5)
@@ -60,7 +60,7 @@ def test_joint_is_l2_of_sum_of_l2_image_and_text(encoders: dict, frames: np.ndar
     # The reference preprocesses with the checkpoint's own processor; the encoder with its default (torch,
     # which gives the same pixels on rendered frames).
     enc = encoders[name]
-    model, proc = enc._model, enc._processor
+    model, proc = enc._net, enc._processor
     pixels = proc.image_processor(images=list(frames), return_tensors="pt")
     tokens = proc.tokenizer(TEXTS, padding="max_length", truncation=True, return_tensors="pt")
     if name == "tiny-siglip":
@@ -72,21 +72,23 @@ def test_joint_is_l2_of_sum_of_l2_image_and_text(encoders: dict, frames: np.ndar
     expected = l2(l2(img, dim=-1) + l2(txt, dim=-1), dim=-1).numpy()
     np.testing.assert_allclose(enc.encode(frames, TEXTS), expected, atol=1e-5)
     np.testing.assert_allclose(
-        load_encoder(name, kind="image").encode(frames, None), l2(img, dim=-1).numpy(), atol=1e-5
+        load_encoder(name, embedding_kind="image").encode(frames, None), l2(img, dim=-1).numpy(), atol=1e-5
     )
-    np.testing.assert_allclose(load_encoder(name, kind="text").encode(None, TEXTS), l2(txt, dim=-1).numpy(), atol=1e-5)
+    np.testing.assert_allclose(
+        load_encoder(name, embedding_kind="text").encode(None, TEXTS), l2(txt, dim=-1).numpy(), atol=1e-5
+    )
 
 
 def test_vilt_is_normalised_pooled_output(encoders: dict) -> None:
     enc = encoders["tiny-vilt"]
     inputs = enc._processor(images=list(IMAGES), text=TEXTS, padding="max_length", truncation=True, return_tensors="pt")
     with torch.inference_mode():
-        pooled = enc._model(**inputs).pooler_output
+        pooled = enc._net(**inputs).pooler_output
     np.testing.assert_allclose(
         enc.encode(IMAGES, TEXTS), torch.nn.functional.normalize(pooled, dim=-1).numpy(), atol=1e-5
     )
-    with pytest.raises(ValueError, match="only kind='joint'"):
-        load_encoder("tiny-vilt", kind="image")
+    with pytest.raises(ValueError, match="only embedding_kind='joint'"):
+        load_encoder("tiny-vilt", embedding_kind="image")
 
 
 @pytest.mark.parametrize("name", tiny.TINY_NAMES)
@@ -248,7 +250,7 @@ def test_deterministic_mode_gives_a_row_the_same_bits_alone_in_three_and_in_a_fu
     images = rng.integers(0, 256, (40, 64, 64, 3), dtype=np.uint8)
     texts = [f"The target is the {c} ball which is to your left. Move toward the ball." for c in "abcd"] * 10
     for kind in ("joint", "image", "text"):
-        enc = load_encoder("tiny-siglip", kind=kind, call_rows=32)
+        enc = load_encoder("tiny-siglip", embedding_kind=kind, call_rows=32)
         full = enc.encode(images, texts)
         enc.clear_text_cache()
         alone = np.concatenate([enc.encode(images[i : i + 1], texts[i : i + 1]) for i in range(4)])
@@ -256,5 +258,5 @@ def test_deterministic_mode_gives_a_row_the_same_bits_alone_in_three_and_in_a_fu
         three = enc.encode(images[:3], texts[:3])
         assert np.array_equal(alone, full[:4]) and np.array_equal(three, full[:3]), kind
     # Without it, calls of other shapes round differently on this CPU (why the mode exists).
-    dyn = load_encoder("tiny-siglip", kind="image")
+    dyn = load_encoder("tiny-siglip", embedding_kind="image")
     assert not np.array_equal(dyn.encode(images[:1], None), dyn.encode(images, None)[:1])

@@ -18,7 +18,10 @@ TEXTS = ["the target is the red ball which is to your left.", "go to the blue ba
 @pytest.mark.parametrize("model", ["tiny-siglip", "tiny-clip"])
 @pytest.mark.parametrize("kind", ["joint", "image"])
 def test_traced_tower_gives_eagers_embeddings(model, kind):
-    traced, eager = load_encoder(model, kind=kind, graph="trace"), load_encoder(model, kind=kind, graph="eager")
+    traced, eager = (
+        load_encoder(model, embedding_kind=kind, graph="trace"),
+        load_encoder(model, embedding_kind=kind, graph="eager"),
+    )
     assert (traced.graph, eager.graph) == ("trace", "eager")
     for n in (1, 5, 32):  # the trace was recorded at 2
         images = RNG.integers(0, 256, (n, 256, 256, 3), dtype=np.uint8)
@@ -31,7 +34,7 @@ def test_traced_tower_gives_eagers_embeddings(model, kind):
 def test_auto_traces_siglip_and_clip_on_a_cpu_and_never_vilt():
     assert load_encoder("tiny-siglip").graph == "trace"
     assert load_encoder("tiny-vilt").graph == "eager"
-    assert load_encoder("tiny-siglip", kind="text").graph == "eager"  # no image tower to run
+    assert load_encoder("tiny-siglip", embedding_kind="text").graph == "eager"  # no image tower to run
     with pytest.raises(ValueError, match="not implemented for ViLT"):
         load_encoder("tiny-vilt", graph="trace")
     with pytest.raises(ValueError, match="'jit'"):

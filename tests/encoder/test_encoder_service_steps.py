@@ -63,7 +63,7 @@ def test_mixed_image_sizes_become_separate_model_calls_and_rows_go_back_to_their
     [("joint", "siglip", False), ("image", "clip", False), ("text", "siglip", True), ("text", "vilt", False)],
 )
 def test_obs_without_images_is_malformed_unless_text_only(kind: str, family: str, ok: bool) -> None:
-    encoder = SimpleNamespace(kind=kind, family=family)
+    encoder = SimpleNamespace(embedding_kind=kind, family=family)
     o = obs(0, 2, 64, images=False)
     if ok:
         check_encodable(o, encoder)  # type: ignore[arg-type]
@@ -109,7 +109,7 @@ def test_pull_skips_batches_whose_images_the_model_cannot_take_and_returns_the_n
     real = load_encoder("tiny-siglip")
 
     class PickyAbout64:
-        kind, family = real.kind, real.family
+        embedding_kind, family = real.embedding_kind, real.family
 
         def prepare_images(self, images):  # noqa: ANN001, ANN201 - a stand-in for Encoder
             if images.shape[1] == 64:

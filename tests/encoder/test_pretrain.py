@@ -53,7 +53,7 @@ def test_a_short_pretraining_writes_a_loadable_checkpoint_that_embeds_a_frame(tw
     assert "## Side metrics" in card and "## Gates" in card and "not fit to be made the default" in card
     assert len(info["gates"]) == 5 and not any(g["met"] for g in info["gates"])
     assert info["side_metrics"]["text_side_distance"]["pairs"]["left-right"]["min"] >= 0
-    enc = load_encoder(str(out), kind="joint")
+    enc = load_encoder(str(out), embedding_kind="joint")
     assert enc.family == "siglip" and not enc.is_tiny and enc.image_size_px == 64
     frame = EgoCamera(get_profile("paper")).render(-1.0, 0.0, 0.0)[0][None]
     text = "The target is the red ball which is to your left. Move toward the ball."
@@ -135,9 +135,9 @@ def test_the_kept_model_matches_its_fingerprint_and_embeds() -> None:
     assert info["model_safetensors_sha256"] == model.sha256 and info["parameters"] == model.parameters
     assert info["config"]["image_size"] >= 128
     assert resolve("sim-siglip").description == kept.label("sim-siglip")
-    enc = load_encoder("sim-siglip", kind="joint")
+    enc = load_encoder("sim-siglip", embedding_kind="joint")
     assert "pretrained by vlnav on this arena" in enc.description and f"{model.parameters:,}" in enc.description
-    assert sum(p.numel() for p in enc._model.parameters()) == model.parameters
+    assert sum(p.numel() for p in enc._net.parameters()) == model.parameters
     frame = EgoCamera(get_profile("paper")).render(-1.0, 0.0, 0.0)[0][None]
     assert np.isfinite(enc.encode(frame, ["Go to the red ball."])).all()
 
@@ -155,7 +155,9 @@ def test_the_default_kept_model_met_every_gate_and_the_first_stays_loadable() ->
 
     paper = get_profile("paper")
     for name, low, high in (("sim-siglip-1", 0.999, 1.0001), ("sim-siglip", -1.0, 0.8)):
-        u = load_encoder(name, kind="text").encode(None, [instruction(paper, "red", d) for d in ("left", "right")])
+        u = load_encoder(name, embedding_kind="text").encode(
+            None, [instruction(paper, "red", d) for d in ("left", "right")]
+        )
         u = u / np.linalg.norm(u, axis=1, keepdims=True)
         # The first recipe's collapse, kept as it was; the default's gate (cos(left, right) < 0.8).
         assert low < float(u[0] @ u[1]) < high, name

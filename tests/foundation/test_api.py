@@ -68,7 +68,7 @@ def test_make_env_embed_act_and_read_back(tmp_path: Path) -> None:
     obs, _ = env.reset(seed=3)
     env.close()
     assert obs["image"].shape == (256, 256, 3) and obs["image"].dtype == np.uint8
-    encoder = api.load_encoder("tiny-siglip", kind="joint")
+    encoder = api.load_encoder("tiny-siglip", embedding_kind="joint")
     emb = encoder.encode(obs["image"][None], [obs["instruction"]])
     assert emb.shape == (1, encoder.dim) and np.isclose(np.linalg.norm(emb), 1.0, atol=1e-5)
     policy = api.load_policy(tiny_checkpoint(tmp_path / "ckpt"))

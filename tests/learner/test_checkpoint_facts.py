@@ -35,7 +35,7 @@ def color_demos(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="module")
 def text_demos(tmp_path_factory) -> Path:
-    return record_demos(tmp_path_factory.mktemp("text"), run="text", kind="text", episodes=4, max_steps=60)
+    return record_demos(tmp_path_factory.mktemp("text"), run="text", embedding_kind="text", episodes=4, max_steps=60)
 
 
 def test_colour_only_demonstrations_give_a_colour_only_checkpoint(color_demos, tmp_path):

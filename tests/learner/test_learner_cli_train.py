@@ -58,12 +58,22 @@ def test_train_refuses_data_without_an_encoder_name(tmp_path):
     X, Y, episodes = synthetic(100, 4)
     np.savez(tmp_path / "d.npz", emb=X, actions=Y, episodes=episodes)
     proc = _train("--data", str(tmp_path / "d.npz"), "--out", str(tmp_path / "ckpt"), "--epochs", "1")
-    assert proc.returncode == 2 and "--encoder-model" in proc.stderr
+    assert proc.returncode == 2 and "pass --model" in proc.stderr
     proc = _train("--data", str(tmp_path / "missing.npz"), "--out", str(tmp_path / "ckpt"))
     assert proc.returncode == 2 and "does not exist" in proc.stderr
     # a destination that could not be replaced is refused before training, not after
     proc = _train("--data", str(tmp_path / "d.npz"), "--out", str(tmp_path), "--encoder-model", "m")
     assert proc.returncode == 2 and "refusing to replace" in proc.stderr
+
+
+def test_an_npz_names_its_embedding_kind_and_an_old_export_with_kind_still_reads(tmp_path):
+    from vlnav.services.learner import data as data_mod
+
+    X, Y, episodes = synthetic(60, 4)
+    np.savez(tmp_path / "new.npz", emb=X, actions=Y, episodes=episodes, model="m", embedding_kind="text")
+    np.savez(tmp_path / "old.npz", emb=X, actions=Y, episodes=episodes, model="m", kind="image")  # before one spelling
+    assert data_mod.load([tmp_path / "new.npz"]).embedding_kind == "text"
+    assert data_mod.load([tmp_path / "old.npz"]).embedding_kind == "image"
 
 
 def test_train_from_an_mcap_recording(tmp_path):

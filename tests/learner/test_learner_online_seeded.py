@@ -69,7 +69,7 @@ def test_prefilled_rows_give_budget_only_from_random_weights() -> None:
 def test_seed_trainer_reads_the_checkpoint_and_the_recordings_named(tmp_path) -> None:
     path = _checkpoint(tmp_path)
     X, Y, episodes = synthetic(300, 8, seed=4, steps_per_episode=30)
-    np.savez(tmp_path / "rows.npz", emb=X, actions=Y, episodes=episodes, model="m", kind="joint")
+    np.savez(tmp_path / "rows.npz", emb=X, actions=Y, episodes=episodes, model="m", embedding_kind="joint")
     trainer = OnlineTrainer(cfg := LearnerConfig(run="r", init_checkpoint=path, prefill=(tmp_path / "rows.npz",)))
     service.seed_trainer(cfg, trainer)
     assert (trainer.initialised_from, trainer.prefilled_rows, trainer.stream.model) == (str(path), 300, "m")

@@ -12,7 +12,7 @@ checks.py, history.py and markdown.py hold what they share.
 
 from __future__ import annotations
 
-from vlnav.services.evaluator.report.checks import META_FIELDS, ReportInputError
+from vlnav.services.evaluator.report.checks import META_FIELDS, ReportInputError, upgrade_meta
 from vlnav.services.evaluator.report.comparison import COMPARISON_SCHEMA, write_comparison
 from vlnav.services.evaluator.report.data import ReportData
 from vlnav.services.evaluator.report.history import best_epoch, read_bc_history
@@ -34,6 +34,7 @@ __all__ = [
     "read_bc_history",
     "report_markdown",
     "tiny_banner",
+    "upgrade_meta",
     "write_comparison",
     "write_report",
     "write_spatial_probe",
