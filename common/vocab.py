@@ -3,6 +3,21 @@
 The enums are ``StrEnum``s, so a member equals its text (``EmbeddingKind.JOINT == "joint"``) and a value read
 from the wire or a file compares as is. ``normalize`` maps the other spellings users type (``colour-only``)
 onto the one the project writes.
+
+Names, spelt one way in options, config fields, JSON keys (checkpoint config.json, report.json meta,
+pipeline.json, bench JSON) and public parameters:
+
+* ``model``: the encoder model id (a tiny name, so400m-random-L<n>, a hub id or a directory). Where a torch
+  module is in the same scope, the module takes another name (``net``, ``policy``), not the id.
+* ``profile``: the task profile (common/task.py).
+* ``embedding_kind``: what an embedding describes (:class:`EmbeddingKind`). ``kind`` alone is a message's
+  (or a bus key's, or a service's) kind, with one exception kept for the peers on the bus: the wire field
+  ``EmbBatch.kind`` (common/messages.py, docs/protocol.md) is the embedding kind.
+
+Older spellings (``encoder_model_id``, ``task_profile``, ``encoder_model``; ``--encoder-model``,
+``--task-profile``, ``--kind``) are read where files written before still are: the option aliases at the CLI,
+and one mapping per file kind (services/learner/facts.py ``OLD_CHECKPOINT_KEYS``,
+services/evaluator/report/checks.py ``OLD_META_KEYS``).
 """
 
 from __future__ import annotations
