@@ -32,7 +32,7 @@ log = logging.getLogger(__name__)
 SCHEMA = "vlnav.runs_report/1"
 
 DECIDING: tuple[str, ...] = (
-    "encoder_model",
+    "model",
     "profile",
     "instruction update",
     "direction rule",
@@ -136,6 +136,9 @@ def read_run(path: Path) -> Run:
             summary = doc["policies"].get(label, {}).get("summary")
             if not isinstance(summary, dict) or not {"successes", "n", "success_rate"} <= set(summary):
                 raise UserError(f"{file}: policy {label!r} of setting {name!r} has no summary")
+    from vlnav.services.evaluator import upgrade_meta
+
+    doc["meta"] = upgrade_meta(doc["meta"])  # a report written before vlnav spelt each concept once
     return Run(file, doc)
 
 

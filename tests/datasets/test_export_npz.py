@@ -21,7 +21,7 @@ def test_export_npz_is_what_learner_train_reads(tmp_path):
         np.testing.assert_array_equal(z["emb"], demos.emb)
         np.testing.assert_array_equal(z["actions"], demos.actions)
         np.testing.assert_array_equal(z["episodes"], demos.episodes)
-        assert (str(z["model"]), str(z["kind"])) == ("tiny-siglip", "joint")
+        assert (str(z["model"]), str(z["embedding_kind"])) == ("tiny-siglip", "joint")
         assert (str(z["profile"]), str(z["prompt_style"]), str(z["instruction_update"])) == (
             "paper",
             "color-only",
@@ -34,7 +34,7 @@ def test_export_npz_is_what_learner_train_reads(tmp_path):
         vlnav("learner", "train", "--data", str(data), "--out", str(tmp_path / name), "--epochs", "2", "--no-progress")
         configs[name] = load_checkpoint(tmp_path / name)[1]
     a, b = configs["from-npz"], configs["from-mcap"]
-    for key in ("encoder_model_id", "embedding_kind", "task_profile", "prompt_style", "instruction_update"):
+    for key in ("model", "embedding_kind", "profile", "prompt_style", "instruction_update"):
         assert a[key] == b[key], key
     assert a["prompt_style"] == "color-only"
     assert a["training_data"]["n_train"] == b["training_data"]["n_train"]
