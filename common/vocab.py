@@ -23,6 +23,8 @@ services/evaluator/report/checks.py ``OLD_META_KEYS``).
 from __future__ import annotations
 
 import enum
+from collections.abc import Mapping
+from typing import Any
 
 
 class Outcome(enum.StrEnum):
@@ -68,3 +70,14 @@ ALIASES = {"colour-only": "color-only", "colour_only": "color-only", "color_only
 def normalize(value: str) -> str:
     """The project's spelling of a value a user typed."""
     return ALIASES.get(value, value)
+
+
+def respelled(doc: Mapping[str, Any], old_keys: Mapping[str, str]) -> dict[str, Any]:
+    """``doc`` (a JSON object read back) with each old key of ``old_keys`` renamed to the one written now; a
+    document holding both keeps the new one's value."""
+    out = dict(doc)
+    for old, new in old_keys.items():
+        if old in out:
+            value = out.pop(old)
+            out.setdefault(new, value)
+    return out

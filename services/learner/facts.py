@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from vlnav.common.errors import UserError
+from vlnav.common.vocab import respelled
 
 log = logging.getLogger(__name__)
 
@@ -56,12 +57,7 @@ class TaskFacts:
 def upgrade_checkpoint_config(config: dict[str, Any]) -> dict[str, Any]:
     """``config`` (a checkpoint's config.json) with its old keys (``OLD_CHECKPOINT_KEYS``: written before
     vlnav spelt each concept once) renamed to the ones written now; the one place that reads them."""
-    out = dict(config)
-    for old, new in OLD_CHECKPOINT_KEYS.items():
-        if old in out:
-            value = out.pop(old)
-            out.setdefault(new, value)
-    return out
+    return respelled(config, OLD_CHECKPOINT_KEYS)
 
 
 def check_instruction_update(value: object, source: str) -> str | int:

@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import Any
 
 from vlnav.common.errors import UserError
+from vlnav.common.vocab import respelled
 
 #: meta keys write_report requires, with the type each must have and how the settings table names it.
 META_FIELDS: dict[str, tuple[type, str]] = {
@@ -33,12 +34,7 @@ OLD_META_KEYS = {"encoder_model": "model"}
 def upgrade_meta(meta: Mapping[str, Any]) -> dict[str, Any]:
     """A report.json ``meta`` read back, its old keys (``OLD_META_KEYS``: written before vlnav spelt each
     concept once) renamed to the ones written now; the one place that reads them."""
-    out = dict(meta)
-    for old, new in OLD_META_KEYS.items():
-        if old in out:
-            value = out.pop(old)
-            out.setdefault(new, value)
-    return out
+    return respelled(meta, OLD_META_KEYS)
 
 
 class ReportInputError(UserError):
