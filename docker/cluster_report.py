@@ -35,7 +35,7 @@ def meta(run_dir: Path, collect: dict, student: dict) -> dict:
 
     model = os.environ.get("VLNAV_MODEL", "tiny-siglip")
     return {
-        "encoder_model": model,
+        "model": model,
         "is_tiny": model.startswith("tiny-"),
         "profile": student["config"].get("profile", os.environ.get("VLNAV_PROFILE", "paper")),
         "prompt_style": student["config"].get("prompt_style", "spatial"),

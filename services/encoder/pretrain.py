@@ -517,13 +517,9 @@ def evaluate(
     none = cap.Caption("none", flag=mode == "spatial")
     cq_emb = features.text([c.text(colours) for c in cq + [none]])
     sims = img @ cq_emb.T
-    colour_rows: list[int] = []
-    none_rows: list[int] = []
-    colour_ok: list[bool] = []
-    near_ok: list[bool] = []
+    colour_rows, none_rows, colour_ok, none_ok, side_ok = [], [], [], [], []  # typed by their appends below
+    near_ok: list[bool] = []  # appended through a conditional, which mypy does not follow
     far_ok: list[bool] = []
-    none_ok: list[bool] = []
-    side_ok: list[bool] = []
     side_emb = {k: features.text([c.text(colours) for c in cap.side_queries(k)]) for k in range(len(colours))}
     for i, (strict, loose) in enumerate(strict_loose):
         if strict.nearest == loose.nearest:

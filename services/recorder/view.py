@@ -422,12 +422,9 @@ class View:
         """Embedding rows and policy versions, for the drain barrier only: nothing is shown of them, and one
         that does not decode (or contradicts its key, or answers no observation batch whole) is left
         uncounted, still recorded raw."""
-        msg: EmbBatch | PolicyUpdate
+        expect: type[EmbBatch] | type[PolicyUpdate] = EmbBatch if kind == "emb" else PolicyUpdate
         try:
-            if kind == "emb":
-                msg = messages.decode(payload, expect=EmbBatch)
-            else:
-                msg = messages.decode(payload, expect=PolicyUpdate)
+            msg = messages.decode(payload, expect=expect)
         except MessageError:
             return
         if msg.run != run:
