@@ -20,6 +20,10 @@ RUN = "resume"
 STEPS = 12
 ENVS = 2
 STREAMS = ("obs", "emb", "act/expert")
+# At its default SCHED_IDLE a recorder gets next to no CPU while the suite's other tests fill both cores, and
+# these flush requests wait 5 s: the test is about what the files hold, not about the priority
+# (test_recorder_priority is).
+NORMAL = ("--priority", "normal")
 
 
 def _check(session, first: int, last: int, events=()) -> dict:
@@ -33,7 +37,7 @@ def test_a_killed_recorder_restarted_with_resume_counts_what_its_files_hold(tmp_
     hub = bus.free_tcp_endpoint()
     out = tmp_path / "out"
     with bus.open_session(bus.embedded_config(hub, listen_hub=True)) as session:
-        first = bench.start_recorder(hub, RUN, out, log_file=open(tmp_path / "first.log", "wb"))
+        first = bench.start_recorder(hub, RUN, out, *NORMAL, log_file=open(tmp_path / "first.log", "wb"))
         try:
             assert bench.wait_alive(session, RUN, "recorder", timeout_s=60), (tmp_path / "first.log").read_text()
             bench.drive(session, RUN, envs=ENVS, steps=STEPS, image_px=32, episode_len=5, wait_matching_s=20)
@@ -47,7 +51,7 @@ def test_a_killed_recorder_restarted_with_resume_counts_what_its_files_hold(tmp_
         with bus.LivenessWatch(session, RUN, "recorder") as watch:  # its token goes with its session
             assert watch.wait_for(lambda ids: not ids, 30)
 
-        second = bench.start_recorder(hub, RUN, out, "--resume", log_file=open(tmp_path / "second.log", "wb"))
+        second = bench.start_recorder(hub, RUN, out, "--resume", *NORMAL, log_file=open(tmp_path / "second.log", "wb"))
         try:
             assert bench.wait_alive(session, RUN, "recorder", timeout_s=60), (tmp_path / "second.log").read_text()
             again = _check(session, 0, STEPS - 1, [(0, "start"), (0, "end")])
@@ -68,7 +72,7 @@ def test_a_killed_recorder_restarted_with_resume_counts_what_its_files_hold(tmp_
 def test_a_malformed_check_is_answered_with_one_line_and_the_recorder_keeps_going(tmp_path: Path) -> None:
     hub = bus.free_tcp_endpoint()
     with bus.open_session(bus.embedded_config(hub, listen_hub=True)) as session:
-        proc = bench.start_recorder(hub, RUN, tmp_path / "out", log_file=open(tmp_path / "rec.log", "wb"))
+        proc = bench.start_recorder(hub, RUN, tmp_path / "out", *NORMAL, log_file=open(tmp_path / "rec.log", "wb"))
         try:
             assert bench.wait_alive(session, RUN, "recorder", timeout_s=60)
             for bad, why in (
