@@ -26,11 +26,16 @@ STREAMS = ("obs", "emb", "act/expert")
 NORMAL = ("--priority", "normal")
 
 
-def _check(session, first: int, last: int, events=()) -> dict:
+def _check(session, first: int, last: int, events=(), tries: int = 4) -> dict:
+    """The recorder's answer to a sim worker's check; asked again when none came, as a worker does (it treats
+    no answer as nothing confirmed and asks at its next record_check_s: services/sim/unrecorded.py)."""
     check = drain.Check("w0", first, last, tuple(events))
-    result = drain.request_flush(session, RUN, drain.FlushRequest(streams=STREAMS, timeout_s=5, check=check))
-    assert list(result.replies) == ["recorder"], result.replies
-    return result.replies["recorder"]
+    for _ in range(tries):
+        result = drain.request_flush(session, RUN, drain.FlushRequest(streams=STREAMS, timeout_s=5, check=check))
+        assert list(result.replies) == ["recorder"], result.replies
+        if "unwritten" in result.replies["recorder"]:  # an answer, not request_flush's "no answer" entry
+            return result.replies["recorder"]
+    raise AssertionError(f"no answer to {tries} checks: {result.replies}")
 
 
 def test_a_killed_recorder_restarted_with_resume_counts_what_its_files_hold(tmp_path: Path) -> None:
