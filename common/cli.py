@@ -27,13 +27,13 @@ import typer
 from typer.core import TyperCommand, TyperGroup
 
 from vlnav.common.config import (
-    _hints,
+    CliOption,
+    _moved_into_sections,
     _strip_optional,
     build,
-    cli_fields,
+    cli_options,
     field_docs,
     field_opt,
-    flag_of,
     read_values,
     to_dict,
 )
@@ -64,18 +64,15 @@ def _cli_type(f: dataclasses.Field[Any], tp: Any) -> tuple[Any, bool]:
     return tp, False
 
 
-def _cli_default(f: dataclasses.Field[Any], hint: Any) -> Any:
-    """The field's default as typer shows and parses it (MISSING for a required field)."""
-    if f.default is not dataclasses.MISSING:
-        default = f.default
-    elif f.default_factory is not dataclasses.MISSING:
-        default = f.default_factory()
-    else:
+def _cli_default(o: CliOption) -> Any:
+    """The option's default as typer shows and parses it (MISSING for a required field)."""
+    default = o.default
+    if default is dataclasses.MISSING:
         return dataclasses.MISSING
-    if field_opt(f).parse is not None or default is None:
+    if o.meta.parse is not None or default is None:
         return None
     if isinstance(default, tuple):
-        args = typing.get_args(_strip_optional(hint)[0])
+        args = typing.get_args(_strip_optional(o.hint)[0])
         if len(args) == 2 and args[1] is Ellipsis:
             return list(default) or None
         return default
@@ -84,61 +81,71 @@ def _cli_default(f: dataclasses.Field[Any], hint: Any) -> Any:
     return default
 
 
-def _parameter(cls: type, f: dataclasses.Field[Any], hint: Any, panel: str | None) -> inspect.Parameter:
-    meta = field_opt(f)
-    help_text = (meta.help or field_docs(cls).get(f.name, "")).replace("``", "")
+def _parameter(o: CliOption, panel: str | None) -> inspect.Parameter:
+    meta, hint = o.meta, o.hint
+    help_text = (meta.help or field_docs(o.owner).get(o.field.name, "")).replace("``", "")
     if meta.choices:  # checked in config_from_options: this typer has no choice type for plain text
         help_text = f"{help_text} One of: {' | '.join(meta.choices)}."
-    default = _cli_default(f, hint)
+    default = _cli_default(o)
     # A field without a default is required by the config, not by typer: a --config file may give it, and
     # config_from_options names what is still missing.
     required = default is dataclasses.MISSING
     if required:
         help_text, default = f"{help_text} (required)", None
-    cli_tp, _ = _cli_type(f, hint)
+    cli_tp, _ = _cli_type(o.field, hint)
     if meta.positional:
-        info: Any = typer.Argument(help=help_text, metavar=f.name.upper(), show_default=False)
+        info: Any = typer.Argument(help=help_text, metavar=o.field.name.upper(), show_default=False)
     else:
         base, _ = _strip_optional(hint)
-        names = [flag_of(f), *meta.aliases]
+        names = [o.flag, *o.aliases]
         if base is bool and meta.parse is None:
-            names = [f"{flag_of(f)}/--no-{flag_of(f)[2:]}", *meta.aliases]
-        envvar = meta.envvar or ("VLNAV_RUN" if f.name == "run" else None)
+            # A section's old spellings keep their --no- form; a plain field's aliases are as declared.
+            old = [f"{a}/--no-{a[2:]}" for a in o.aliases] if o.section else list(o.aliases)
+            names = [f"{o.flag}/--no-{o.flag[2:]}", *old]
+        envvar = meta.envvar or ("VLNAV_RUN" if o.name == "run" else None)
+        section_panel = f"{o.section.capitalize()} (--{o.section}.*)" if o.section else None
         info = typer.Option(
-            *names, envvar=envvar, rich_help_panel=panel, help=help_text, show_default=default not in (None, "", [], ())
+            *names,
+            envvar=envvar,
+            rich_help_panel=panel or section_panel,
+            help=help_text,
+            show_default=default not in (None, "", [], ()),
         )
     annotation = Annotated[cli_tp if default is not None else cli_tp | None, info]  # type: ignore[valid-type]
-    return inspect.Parameter(f.name, inspect.Parameter.KEYWORD_ONLY, annotation=annotation, default=default)
+    return inspect.Parameter(o.name, inspect.Parameter.KEYWORD_ONLY, annotation=annotation, default=default)
 
 
 def config_parameters(cls: type, panel: str | None = None) -> list[inspect.Parameter]:
-    hints = _hints(cls)
-    return [_parameter(cls, f, hints[f.name], panel) for f in cli_fields(cls)]
+    return [_parameter(o, panel) for o in cli_options(cls)]
 
 
 def config_from_options(cls: type, options: dict[str, Any], config_file: str | None = None) -> Any:
-    """The config from a file's values, then the options the user gave (absent or None = not given)."""
-    values = read_values(config_file) if config_file else {}
-    fields = {f.name: f for f in dataclasses.fields(cls)}
+    """The config from a file's values, then the options the user gave (absent or None = not given); a
+    section's options go over the file's values of that section, field by field."""
+    values = _moved_into_sections(cls, read_values(config_file) if config_file else {})
+    known = {o.name: o for o in cli_options(cls)}
     for name, value in options.items():
-        if value is None or name not in fields:
+        o = known.get(name)
+        if value is None or o is None:
             continue
-        meta = field_opt(fields[name])
+        meta = o.meta
         if meta.choices and value not in meta.choices:
-            raise UserError(f"{flag_of(fields[name])} must be one of {' | '.join(meta.choices)}, got {value!r}")
+            raise UserError(f"{o.flag} must be one of {' | '.join(meta.choices)}, got {value!r}")
         if meta.parse is not None:
             try:
                 value = meta.parse(value)
             except ValueError as exc:
-                raise UserError(f"{flag_of(fields[name])}: {exc}") from None
-        values[name] = value
+                raise UserError(f"{o.flag}: {exc}") from None
+        if o.section is None:
+            values[name] = value
+        else:
+            part = values.get(o.section)
+            values[o.section] = {**(part if isinstance(part, dict) else {}), o.field.name: value}
     missing = [
-        f
-        for f in cli_fields(cls)
-        if f.name not in values and f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING
+        o for o in known.values() if o.section is None and o.name not in values and o.default is dataclasses.MISSING
     ]
     if missing:
-        names = ", ".join(f.name.upper() if field_opt(f).positional else flag_of(f) for f in missing)
+        names = ", ".join(o.name.upper() if o.meta.positional else o.flag for o in missing)
         raise UserError(f"missing {names} (give it on the command line or in --config)")
     return build(cls, values)
 
@@ -442,7 +449,7 @@ def build_command(app: typer.Typer, cmd: Command) -> Callable[..., None]:
         try:
             verbose = not own_verbose and kwargs["verbose"]
             setup_logging(cmd.service or cmd.name, "debug" if verbose else kwargs["log_level"])
-            given = {f.name: kwargs.get(f.name) for f in cli_fields(cls) if _given(ctx, f.name)}
+            given = {o.name: kwargs.get(o.name) for o in cli_options(cls) if _given(ctx, o.name)}
             cfg = config_from_options(cls, given, kwargs["config"])
             if kwargs["print_config"]:
                 typer.echo(json.dumps(to_dict(cfg), indent=2))

@@ -48,10 +48,19 @@ class Opt:
     """Help text; default the field's docstring."""
     cli: bool = True
     """False keeps the field off the command line (set by code or by --config only)."""
+    fields: tuple[str, ...] | None = None
+    """A section (a field whose type is another command's config, e.g. ``PipelineConfig.encoder:
+    EncoderConfig``): which of its fields are options, each as ``--<section>.<flag>``; None: all of them."""
+    old_flags: tuple[tuple[str, tuple[str, ...]], ...] = ()
+    """A section: (its field, the spellings that field had before it moved into the section), accepted on the
+    command line only; a config file names the section's field."""
 
 
 def opt(**kwargs: Any) -> dict[str, Opt]:
-    """Field metadata: ``field(default=8, metadata=opt(flag="--envs"))``."""
+    """Field metadata: ``field(default=8, metadata=opt(flag="--envs"))``; a section's ``old_flags`` may be
+    given as a dict."""
+    if isinstance(kwargs.get("old_flags"), dict):
+        kwargs["old_flags"] = tuple(kwargs["old_flags"].items())
     return {"cli": Opt(**kwargs)}
 
 
@@ -120,6 +129,69 @@ def cli_fields(cls: type) -> list[dataclasses.Field[Any]]:
     return [f for f in dataclasses.fields(cls) if f.init and field_opt(f).cli]
 
 
+def default_of(f: dataclasses.Field[Any]) -> Any:
+    """A field's default value (a fresh one from its factory); MISSING for a required field."""
+    if f.default is not dataclasses.MISSING:
+        return f.default
+    if f.default_factory is not dataclasses.MISSING:
+        return f.default_factory()
+    return dataclasses.MISSING
+
+
+def section_class(cls: type, f: dataclasses.Field[Any]) -> type | None:
+    """The config class of a section field (its type is a dataclass), else None."""
+    tp, _ = _strip_optional(_hints(cls)[f.name])
+    return tp if isinstance(tp, type) and dataclasses.is_dataclass(tp) else None
+
+
+SECTION_SEP = "__"
+"""Between a section and its field in a parameter's name (``encoder__model`` is ``--encoder.model``)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class CliOption:
+    """One option of a command: a field of its config, or a field of one of the config's sections."""
+
+    name: str
+    """The parameter's name: the field's, or ``<section>__<field>``."""
+    field: dataclasses.Field[Any]
+    owner: type
+    """The class that declares ``field`` (the section's class for a section's field)."""
+    flag: str
+    aliases: tuple[str, ...]
+    default: Any
+    """What the option is when not given: the field's default, or the section default's value of it."""
+    section: str | None = None
+
+    @property
+    def meta(self) -> Opt:
+        return field_opt(self.field)
+
+    @property
+    def hint(self) -> Any:
+        return _hints(self.owner)[self.field.name]
+
+
+def cli_options(cls: type) -> list[CliOption]:
+    """Every option of ``cls``'s command, a section's fields in the place of the section."""
+    found: list[CliOption] = []
+    for f in cli_fields(cls):
+        sub = section_class(cls, f)
+        if sub is None:
+            found.append(CliOption(f.name, f, cls, flag_of(f), field_opt(f).aliases, default_of(f)))
+            continue
+        meta, base = field_opt(f), default_of(f)
+        old = dict(meta.old_flags)
+        for g in cli_fields(sub):
+            if meta.fields is None or g.name in meta.fields:
+                flag = f"{flag_of(f)}.{flag_of(g)[2:]}"
+                default = getattr(base, g.name) if base is not dataclasses.MISSING else default_of(g)
+                found.append(
+                    CliOption(f"{f.name}{SECTION_SEP}{g.name}", g, sub, flag, old.get(g.name, ()), default, f.name)
+                )
+    return found
+
+
 # --- values: JSON-able dicts <-> configs ------------------------------------------------------------------
 
 
@@ -180,6 +252,7 @@ def build(cls: type, values: dict[str, Any]) -> Any:
     """``cls(**values)`` with values coerced to the field types; any problem is a one-line UserError."""
     hints = _hints(cls)
     known = {f.name for f in dataclasses.fields(cls) if f.init}
+    values = _moved_into_sections(cls, values)
     unknown = sorted(set(values) - known)
     if unknown:
         raise UserError(f"unknown {cls.__name__} field(s) {', '.join(unknown)}; known: {', '.join(sorted(known))}")
@@ -188,12 +261,32 @@ def build(cls: type, values: dict[str, Any]) -> Any:
         # A preset is a layer of defaults: below a config file's values and the options given.
         name = values.get("preset", next(f.default for f in dataclasses.fields(cls) if f.name == "preset"))
         values = {**presets.get(name, {}), **values}
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    for name, value in list(values.items()):
+        sub = section_class(cls, fields[name])
+        if sub is not None and isinstance(value, dict):
+            # A section's values go over its default, field by field (a file may name a few of them).
+            base = default_of(fields[name])
+            values[name] = build(sub, {**(to_dict(base) if base is not dataclasses.MISSING else {}), **value})
     try:
         return cls(**{k: coerce(hints[k], v) for k, v in values.items()})
     except VlnavError:
         raise
     except (TypeError, ValueError) as exc:
         raise UserError(str(exc)) from None
+
+
+def _moved_into_sections(cls: type, values: dict[str, Any]) -> dict[str, Any]:
+    """``values`` with the keys a config had before its fields moved into sections (``cls.MOVED``, e.g.
+    ``{"model": "encoder.model"}``) put where they are now: files written before the move still load."""
+    moved: dict[str, str] = getattr(cls, "MOVED", {})
+    values = dict(values)
+    for old, new in moved.items():
+        if old in values:
+            section, name = new.split(".", 1)
+            part = values.get(section)
+            values[section] = {**(part if isinstance(part, dict) else {}), name: values.pop(old)}
+    return values
 
 
 def paths_in(cfg: Any, inputs: str, missing: str) -> None:
@@ -250,31 +343,25 @@ def to_argv(cfg: Any) -> list[str]:
     """Options that rebuild ``cfg`` from the command line (only fields that differ from their default)."""
     argv: list[str] = []
     positional: list[str] = []
-    for f in cli_fields(type(cfg)):
-        meta, value = field_opt(f), getattr(cfg, f.name)
-        default = (
-            f.default
-            if f.default is not dataclasses.MISSING
-            else (f.default_factory() if f.default_factory is not dataclasses.MISSING else dataclasses.MISSING)
-        )
-        if value == default and not meta.positional:
+    for o in cli_options(type(cfg)):
+        meta = o.meta
+        holder = getattr(cfg, o.section) if o.section else cfg
+        value = getattr(holder, o.field.name)
+        if value == o.default and not meta.positional:
             continue
         if meta.parse is not None:
-            raise ValueError(f"{f.name}: a parsed field has no argv form; start the child with --config")
-        plain = to_dict(cfg)[f.name]
+            raise ValueError(f"{o.name}: a parsed field has no argv form; start the child with --config")
+        plain = to_dict(holder)[o.field.name]
+        tp = _strip_optional(o.hint)[0]
         if meta.positional:
             positional += [str(v) for v in plain] if isinstance(plain, list) else [str(plain)]
         elif isinstance(value, bool):
-            argv.append(flag_of(f) if value else "--no-" + flag_of(f)[2:])
-        elif (
-            isinstance(plain, list)
-            and typing.get_origin(_strip_optional(_hints(type(cfg))[f.name])[0]) is tuple
-            and typing.get_args(_strip_optional(_hints(type(cfg))[f.name])[0])[-1] is Ellipsis
-        ):
+            argv.append(o.flag if value else "--no-" + o.flag[2:])
+        elif isinstance(plain, list) and typing.get_origin(tp) is tuple and typing.get_args(tp)[-1] is Ellipsis:
             for v in plain:
-                argv += [flag_of(f), str(v)]
+                argv += [o.flag, str(v)]
         elif isinstance(plain, list):
-            argv += [flag_of(f), *map(str, plain)]
+            argv += [o.flag, *map(str, plain)]
         elif value is not None:
-            argv += [flag_of(f), str(plain)]
+            argv += [o.flag, str(plain)]
     return positional + argv

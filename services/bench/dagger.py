@@ -13,6 +13,7 @@ process start-ups are left out).
 from __future__ import annotations
 
 import ast
+import dataclasses
 import re
 import statistics
 import tempfile
@@ -50,7 +51,7 @@ def _measure(cfg: DaggerBench, out: Path) -> dict[str, Any]:
 
     pcfg = PipelineConfig(
         out=out,
-        model=cfg.model,
+        encoder=dataclasses.replace(PipelineConfig.ENCODER, model=cfg.model),
         profile=cfg.profile,
         expert_policy=cfg.expert_policy,
         train_episodes=cfg.episodes,

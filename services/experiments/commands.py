@@ -18,7 +18,7 @@ def pipeline(cfg: PipelineConfig, inv: Invocation) -> None:
     from vlnav.services.experiments import tracking
     from vlnav.services.experiments.pipeline import Pipeline, StageUI
 
-    resolve_model(cfg.model)
+    resolve_model(cfg.encoder.model)
     if cfg.tensorboard:
         tracking.require()  # a missing package is one line now, not after an hour of stages
     with ProgressBoard() as board:

@@ -3,13 +3,14 @@ and `vlnav reencode`. Each class is one command's options (common/cli.py)."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any, ClassVar
 
 from vlnav.common.config import opt
 from vlnav.common.errors import UserError
 from vlnav.common.vocab import EMBEDDING_KINDS
+from vlnav.services.encoder import EncoderConfig
 from vlnav.services.stack.config import (
     EXPERT_ACTIONS,
     EXPERT_POLICIES,
@@ -37,6 +38,11 @@ PIPELINE_PRESETS: dict[str, dict[str, Any]] = {
 }
 """`vlnav pipeline --preset`: field values applied below --config and the options given."""
 
+ENCODER_OPTIONS = ("model", "deterministic")
+"""The encoder section's fields that `vlnav pipeline` takes as options (--encoder.model, --encoder.deterministic;
+their old spellings --model and --deterministic too): the rest is the service's (batching, device) or set per
+stage (run, id, embedding kind)."""
+
 MAX_AUTO_ENVS = 16
 """Most envs per worker chosen automatically (one batch of 16 256x256 images is 3 MB)."""
 
@@ -45,6 +51,20 @@ def step_limit(cfg: EvalConfig | PipelineConfig) -> dict[str, str]:
     """The ledger's input for --max-episode-steps: none at 0, so the stages of runs made before the option
     existed stay reusable."""
     return {"max_episode_steps": str(cfg.max_episode_steps)} if cfg.max_episode_steps else {}
+
+
+def ledger_settings(cfg: PipelineConfig, *names: str) -> dict[str, str]:
+    """The settings ``names`` of a run as text, for the ledger's inputs, under the names they had before the
+    encoder section (``model``, ``deterministic``: ``PipelineConfig.MOVED``), so the stages of runs made
+    earlier stay reusable."""
+    out = {}
+    for name in names:
+        holder, field_name = cfg, name
+        if name in cfg.MOVED:
+            section, field_name = cfg.MOVED[name].split(".", 1)
+            holder = getattr(cfg, section)
+        out[name] = str(getattr(holder, field_name))
+    return out
 
 
 DAGGER_SEED_STEP = 100
@@ -62,9 +82,21 @@ class PipelineConfig:
     out: Path = Path("runs/pipeline")
     """Run directory: recordings, checkpoints, every service's config and log, the report."""
 
-    model: str = "sim-siglip"
-    """Encoder: sim-siglip (the SigLIP architecture vlnav pretrained on this arena, kept in the repository;
-    sim-siglip-1 is its first recipe), tiny-siglip (random weights: fast tests), or a hub id / local dir, e.g. google/siglip-so400m-patch14-384."""
+    ENCODER: ClassVar[EncoderConfig] = EncoderConfig(model="sim-siglip", deterministic=True)
+    """The encoder section's default: `sim-siglip` (the SigLIP architecture vlnav pretrained on this arena, kept
+    in the repository; sim-siglip-1 is its first recipe), deterministic. Code changes it with
+    ``dataclasses.replace(PipelineConfig.ENCODER, model=...)``."""
+
+    MOVED: ClassVar[dict[str, str]] = {"model": "encoder.model", "deterministic": "encoder.deterministic"}
+    """Fields of runs made before the encoder section (their pipeline-config.json still loads)."""
+
+    encoder: EncoderConfig = field(
+        default_factory=lambda: PipelineConfig.ENCODER,
+        metadata=opt(fields=ENCODER_OPTIONS, old_flags={"model": ("--model",), "deterministic": ("--deterministic",)}),
+    )
+    """The encoder of every stage (each its own process under the stage's run; the embedded evaluations' too):
+    --encoder.model (--model) is sim-siglip by default, tiny-siglip (random weights: fast tests), or a hub id /
+    local dir, e.g. google/siglip-so400m-patch14-384."""
 
     profile: str = field(default="paper", metadata=opt(choices=PROFILE_NAMES, aliases=("--task-profile",)))
     """Task profile."""
@@ -153,10 +185,6 @@ class PipelineConfig:
     timeout_s: float = 1800.0
     """Per-stage limit for collecting or evaluating."""
 
-    deterministic: bool = True
-    """Deterministic encoding (the encoder's --deterministic): every model call of one shape, so a run's
-    embeddings, and so its students, repeat bit for bit; --no-deterministic: dynamic batching (throughput)."""
-
     record_evaluations: str = field(default="first-seed", metadata=opt(choices=RECORD_EVALUATIONS))
     """Record evaluation runs into <out>/eval-recordings/<stage>/ (MCAP: the student's actions, paths and
     images for Foxglove, the report's trajectory figure): first-seed (the expert and BC seed 0 of each setting),
@@ -235,7 +263,16 @@ class PipelineConfig:
             )
         if not str(self.out):
             raise ValueError("out must name a run directory, got ''")
-        check_model_name(self.model)
+        check_model_name(self.encoder.model)
+        fixed = replace(self.encoder, **{name: getattr(self.ENCODER, name) for name in ENCODER_OPTIONS})
+        if fixed != self.ENCODER:
+            # The evaluations' encoders and the re-encoded controls use the service's defaults for these: a
+            # changed max_batch, say, would give the live and the re-encoded rows different bits.
+            changed = [f.name for f in fields(EncoderConfig) if getattr(fixed, f.name) != getattr(self.ENCODER, f.name)]
+            raise UserError(
+                f"encoder.{', encoder.'.join(changed)}: a pipeline sets only encoder.model and "
+                "encoder.deterministic (every stage's encoder keeps the rest at the service's defaults)"
+            )
         check_seconds(self, "timeout_s")
 
     def envs_for(self, episodes: int) -> int:
@@ -278,8 +315,12 @@ class CompareConfig(PipelineConfig):
     out: Path = Path("runs/compare")
     """Run directory."""
 
-    model: str = field(default="", metadata=opt(cli=False))
-    """The first of ``models`` (it encodes the demonstrations collected here)."""
+    encoder: EncoderConfig = field(
+        default_factory=lambda: PipelineConfig.ENCODER,
+        metadata=opt(fields=("deterministic",), old_flags={"deterministic": ("--deterministic",)}),
+    )
+    """Each model's encoder; its model is the first of ``models`` (it encodes the demonstrations collected
+    here)."""
 
     controls: bool = field(default=False, metadata=opt(cli=False))
     """No controls in a comparison."""
@@ -304,7 +345,7 @@ class CompareConfig(PipelineConfig):
             raise UserError(f"--models lists a model twice: {', '.join(self.models)}")
         for m in self.models:
             check_model_name(m)
-        object.__setattr__(self, "model", self.models[0])
+        object.__setattr__(self, "encoder", replace(self.encoder, model=self.models[0]))
         super().__post_init__()
 
 

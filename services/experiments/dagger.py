@@ -31,7 +31,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from vlnav.common import bus
-from vlnav.services.experiments.config import DAGGER_SEED_STEP, PipelineConfig, step_limit
+from vlnav.services.experiments.config import DAGGER_SEED_STEP, PipelineConfig, ledger_settings, step_limit
 from vlnav.services.experiments.errors import PipelineError
 from vlnav.services.experiments.variants import Variant, student_label
 from vlnav.services.stack import description
@@ -142,9 +142,7 @@ def iteration_inputs(cfg: PipelineConfig, stage: str, iteration: int, checkpoint
         "beta": beta(cfg, iteration),
         "seed": episode_seed(cfg, iteration),
         "episodes": cfg.dagger_episodes,
-        **{
-            k: str(getattr(cfg, k)) for k in ("model", "profile", "expert_policy", "expert_checkpoint", "deterministic")
-        },
+        **ledger_settings(cfg, "model", "profile", "expert_policy", "expert_checkpoint", "deterministic"),
         "expert_actions": cfg.expert_actions,
         **step_limit(cfg),
     }

@@ -27,7 +27,7 @@ from vlnav.common.errors import UserError
 from vlnav.common.progress import ProgressBoard
 from vlnav.services.evaluator import EpisodeCollector, EvaluationError
 from vlnav.services.experiments import dagger, reencode
-from vlnav.services.experiments.config import PipelineConfig, step_limit
+from vlnav.services.experiments.config import PipelineConfig, ledger_settings, step_limit
 from vlnav.services.experiments.errors import PipelineError
 from vlnav.services.experiments.pipeline_report import EVAL_RECORDINGS, demos_key, write_report
 from vlnav.services.experiments.variants import (
@@ -216,9 +216,9 @@ class Pipeline:
             return None
         files = dataset.expand([self.cfg.demos])
         encoded_by = dataset.recorded_model(files)
-        if encoded_by not in (None, self.cfg.model):
+        if encoded_by not in (None, self.cfg.encoder.model):
             raise UserError(
-                f"--demos {self.cfg.demos} was encoded with {encoded_by!r}, not --model {self.cfg.model!r}: "
+                f"--demos {self.cfg.demos} was encoded with {encoded_by!r}, not --encoder.model {self.cfg.encoder.model!r}: "
                 f"give --model {encoded_by} (or re-encode it with vlnav reencode)"
             )
         self.notes.append(f"demonstrations reused from {self.cfg.demos}")
@@ -233,7 +233,7 @@ class Pipeline:
         mcap_dir = self.out / (("demos" if prompt_style == "spatial" else "demos-color-only") + suffix)
         stage = f"demos-{prompt_style}{suffix}"
         key = demos_key(prompt_style, episodes)
-        inputs = {"stage": stage, **{k: str(getattr(cfg, k)) for k in DEMO_INPUTS}, **step_limit(cfg)}
+        inputs = {"stage": stage, **ledger_settings(cfg, *DEMO_INPUTS), **step_limit(cfg)}
         entry = self.ledger.done(stage, inputs)
         title = f"demos {prompt_style}{suffix}"
         if entry is not None:
@@ -343,13 +343,13 @@ class Pipeline:
     def train(self, v: Variant, demos: Path, demos_sha256: str) -> None:
         """BC from the recording (re-encoded first for image/text-only controls), once per BC seed."""
         slug = v.slug
-        model = v.model or self.cfg.model
+        model = v.model or self.cfg.encoder.model
         data, data_sha256 = demos, demos_sha256
-        if v.embedding_kind != "joint" or model != self.cfg.model:
+        if v.embedding_kind != "joint" or model != self.cfg.encoder.model:
             data = self.out / f"demos-{slug}.mcap"
             # Only the hash of these inputs is kept (the ledger); "kind" stays as it was so that resuming a run
             # made before vlnav spelt it embedding_kind reuses its re-encoded demonstrations.
-            embedding_kind, deterministic = v.embedding_kind, self.cfg.deterministic
+            embedding_kind, deterministic = v.embedding_kind, self.cfg.encoder.deterministic
             inputs = {"demos": demos_sha256, "model": model, "kind": embedding_kind, "deterministic": deterministic}
             entry = self.ledger.done(f"reencode-{slug}", inputs)
             title = f"re-encode demos: {v.short}"
@@ -360,7 +360,7 @@ class Pipeline:
                     files = [str(p) for p in dataset.expand([demos])]
                     self._job(
                         reencode.service(
-                            f"reencode-{slug}", files, data, model, v.embedding_kind, self.cfg.deterministic
+                            f"reencode-{slug}", files, data, model, v.embedding_kind, self.cfg.encoder.deterministic
                         )
                     )
                 data_sha256 = self.ledger.record(f"reencode-{slug}", inputs, [data], times=self.ui.times_of(title))
@@ -376,7 +376,7 @@ class Pipeline:
         """BC with seed ``seed`` on the recordings ``data`` ((path, fingerprint) each), unless an earlier run's
         stage with the same inputs is reused; the student is registered for the report. Its checkpoint dir."""
         slug = v.slug
-        model = model or v.model or self.cfg.model
+        model = model or v.model or self.cfg.encoder.model
         ckpt_dir = self.out / f"bc-{slug}" / f"seed{seed}"
         stage = f"train-{slug}-seed{seed}"
         digests = [sha for _, sha in data]
@@ -412,7 +412,7 @@ class Pipeline:
     ) -> Path:
         """Enter a trained student (its checkpoint ``ckpt_dir``, learnt from ``data``) for the evaluations and
         the report; returns ``ckpt_dir``."""
-        model = model or v.model or self.cfg.model
+        model = model or v.model or self.cfg.encoder.model
         self.trained[student_label(v, seed)] = {
             "setting": v.label,
             "seed": seed,
@@ -439,7 +439,7 @@ class Pipeline:
             timeout_s=cfg.timeout_s,
             start_timeout_s=START_TIMEOUT_S,
             embedded="always",
-            deterministic=cfg.deterministic,
+            deterministic=cfg.encoder.deterministic,
             max_episode_steps=cfg.max_episode_steps,
             record=self.out / EVAL_RECORDINGS / f"eval-{name}" if self._records(name) else None,
             **settings,
@@ -464,7 +464,7 @@ class Pipeline:
             "student",
             prompt_style=v.prompt_style,
             checkpoint=Path(self.trained[student_label(v, seed)]["checkpoint"]),
-            model=v.model or cfg.model,
+            model=v.model or cfg.encoder.model,
             embedding_kind=v.embedding_kind,
         )
         return self._evaluate(ecfg, f"evaluate student {v.short} seed {seed}")

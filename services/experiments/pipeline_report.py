@@ -236,11 +236,15 @@ def pipeline_meta(
     if batching:
         batching_stated = "; ".join(sorted(batching))
     else:  # no encoder ran in this run (its stages reused): what the settings ask for (encoders on device auto)
-        rows = deterministic_rows(cfg.model, DETERMINISTIC_ROWS, resolve_device("auto")) if cfg.deterministic else 0
+        rows = (
+            deterministic_rows(cfg.encoder.model, DETERMINISTIC_ROWS, resolve_device("auto"))
+            if cfg.encoder.deterministic
+            else 0
+        )
         batching_stated = batching_text(rows)
     return {
-        "model": cfg.model,
-        "is_tiny": cfg.model.startswith("tiny-"),
+        "model": cfg.encoder.model,
+        "is_tiny": cfg.encoder.model.startswith("tiny-"),
         "profile": cfg.profile,
         "prompt_style": "spatial (paper); controls: color-only, text-only, image-only" if cfg.controls else "spatial",
         "seed": cfg.eval_seed,
@@ -262,8 +266,8 @@ def pipeline_meta(
         ),
         "BC recipe": _recipe_text(cfg, recipe),
         "BC seeds": f"{cfg.bc_seeds} (0..{cfg.bc_seeds - 1}) per setting",
-        "encoder": encoder_description(cfg.model),
-        "encoder input": _encoder_input(cfg.model),
+        "encoder": encoder_description(cfg.encoder.model),
+        "encoder input": _encoder_input(cfg.encoder.model),
         "encoder batching": batching_stated,
         # The services (children) compute every figure, with the launcher's thread count.
         COMPUTED_ON: compute_identity(threads=child_threads()),

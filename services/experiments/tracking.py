@@ -25,6 +25,8 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any, TypeGuard
 
+from vlnav.services.experiments.config import ENCODER_OPTIONS
+
 TENSORBOARD_DIR = "tensorboard"
 """Where a run's event files go, inside its run directory."""
 
@@ -140,6 +142,9 @@ def _hparams(config: Mapping[str, Any], meta: Mapping[str, Any]) -> dict[str, An
     out: dict[str, Any] = {}
     for k, v in config.items():
         if k in NOT_HPARAMS:
+            continue
+        if isinstance(v, Mapping):  # the encoder section: the fields the pipeline takes, as on its command line
+            out.update({f"{k}.{name}": value for name, value in _hparams(v, {}).items() if name in ENCODER_OPTIONS})
             continue
         out[k] = v if isinstance(v, (bool, int, float, str)) else ("none" if v is None else str(v))
     for k in ("computed on", "encoder batching"):

@@ -181,6 +181,11 @@ def encoder(
     return Service(name or f"{run}-encoder", cfg, "encoder")
 
 
+def stage_encoder(run: str, base: Any) -> Service:
+    """A stage's encoder: an orchestrator's encoder section (an EncoderConfig) under the stage's run."""
+    return Service(f"{run}-encoder", replace(base, run=run, ident=base.ident or "enc0"), "encoder")
+
+
 def expert(
     run: str, policy: str = "pursuit", checkpoint: Path | None = None, name: str | None = None, **settings: Any
 ) -> Service:
@@ -288,7 +293,7 @@ def demonstrations(cfg: Any, run: str, prompt_style: str, mcap_dir: Path) -> tup
     sim workers in pixels mode, so the recording holds images and embeddings)."""
     sampled = {"sample": True, "sample_seed": cfg.train_seed} if cfg.expert_actions == "sampled" else {}
     services = [
-        encoder(run, cfg.model, deterministic=cfg.deterministic),
+        stage_encoder(run, cfg.encoder),
         expert(run, cfg.expert_policy, cfg.expert_checkpoint, **sampled),
         recorder(run, mcap_dir),
     ]
@@ -325,7 +330,7 @@ def dagger_iteration(
     wait for it, so it sees every pair of the iteration."""
     sampled: dict[str, Any] = {"sample": True, "sample_seed": seed} if cfg.expert_actions == "sampled" else {}
     services = [
-        encoder(run, cfg.model, deterministic=cfg.deterministic),
+        stage_encoder(run, cfg.encoder),
         expert(run, cfg.expert_policy, cfg.expert_checkpoint, **sampled),
     ]
     if online is not None:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 
 import pytest
 from vlnav_testing import episode_record, episode_stream, report_meta
@@ -151,7 +152,7 @@ def test_a_random_so400m_is_named_with_its_depth_input_and_one_row_calls() -> No
     assert pipeline_report.encoder_description("so400m-random").endswith("random weights (for speed only)")
     assert "its first 1 of 27 layers" in pipeline_report.encoder_description("so400m-random-L1")
     assert pipeline_report._encoder_input("so400m-random-L1") == "384 px (resized from the 256 px camera)"
-    meta = pipeline_report.pipeline_meta(PipelineConfig(model="so400m-random"))
+    meta = pipeline_report.pipeline_meta(PipelineConfig(encoder=replace(PipelineConfig.ENCODER, model="so400m-random")))
     assert meta["encoder batching"] == "deterministic: every model call of exactly 1 row"
     assert pipeline_report.pipeline_meta(PipelineConfig())["encoder batching"].endswith("of exactly 32 rows (padded)")
 

@@ -49,7 +49,8 @@ def synthetic_run(tmp_path):
             )
             students[label] = {"setting": setting, "seed": k, "checkpoint": str(ckpt)}
     groups = {s: [f"{s} · seed {k}" for k in (0, 1)] for s in (STUDENT, CONTROL)}
-    config = {"model": "tiny-siglip", "epochs": 2, "bc_seeds": 2, "controls": True, "expert_checkpoint": None}
+    encoder = {"model": "tiny-siglip", "deterministic": True, "max_batch": 32}  # the encoder section, in part
+    config = {"encoder": encoder, "epochs": 2, "bc_seeds": 2, "controls": True, "expert_checkpoint": None}
     extras = {
         "wall_time_s": 75.8,
         "stage_times_s": {"train BC joint seed 0": 5.1, "evaluate expert": 7.1},
@@ -101,9 +102,10 @@ def test_a_run_reads_back_from_tensorboard(tmp_path):
     hp = read(root / "hparams")
     content = hp.PluginTagToContent("hparams")["_hparams_/session_start_info"]
     start = plugin_data_pb2.HParamsPluginData.FromString(content).session_start_info
-    assert start.hparams["model"].string_value == "tiny-siglip" and start.hparams["epochs"].number_value == 2
+    assert start.hparams["encoder.model"].string_value == "tiny-siglip" and start.hparams["epochs"].number_value == 2
     assert start.hparams["expert_checkpoint"].string_value == "none"
     assert "out" not in start.hparams and "resume" not in start.hparams
+    assert "encoder.deterministic" in start.hparams and "encoder.max_batch" not in start.hparams
     assert scalar(hp, f"headline/{STUDENT}/mean") == pytest.approx(0.7)
     # Written again (a resumed run): the directory is the report's, not two runs' points.
     tracking.write_run(run)

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import typing
 from pathlib import Path
 
 import pytest
@@ -151,12 +152,11 @@ def test_every_command_documents_every_field(path: str, cmd: cli.Command) -> Non
     from vlnav.services.cli import app
 
     flat = _flat(CliRunner().invoke(app, [*path.split(), "--help"]).output)
-    for f in config.cli_fields(cmd.config):
-        meta = config.field_opt(f)
-        assert (f.name.upper() if meta.positional else config.flag_of(f)) in flat, f"{path}: {f.name}"
-        doc = (meta.help or config.field_docs(cmd.config).get(f.name, "")).replace("``", "")
-        assert doc, f"{path}: field {f.name} has no help"
-        assert " ".join(doc.split())[:30] in flat, f"{path}: help of {f.name}"
+    for o in config.cli_options(cmd.config):  # a section's fields stand for the section
+        assert (o.field.name.upper() if o.meta.positional else o.flag) in flat, f"{path}: {o.name}"
+        doc = (o.meta.help or config.field_docs(o.owner).get(o.field.name, "")).replace("``", "")
+        assert doc, f"{path}: field {o.name} has no help"
+        assert " ".join(doc.split())[:30] in flat, f"{path}: help of {o.name}"
 
 
 def test_tls_tooling_is_a_vlnav_command(tmp_path: Path) -> None:
@@ -187,3 +187,71 @@ def test_a_required_field_may_come_from_the_file_and_is_named_when_missing(tmp_p
     assert CliRunner().invoke(app, ["needs", "--config", str(saved)]).exit_code == 0
     assert seen[-1] == Needs(out="x", n=3)
     assert "(required)" in _flat(CliRunner().invoke(app, ["needs", "--help"]).output)
+
+
+@dataclasses.dataclass(frozen=True)
+class Inner:
+    """A service's config."""
+
+    model: str = "small"
+    """Which model."""
+    batch: int = 4
+    """Rows per call."""
+    fast: bool = False
+    """Go fast."""
+    run: str = "default"
+    """Set by the orchestrator."""
+
+    def __post_init__(self) -> None:
+        if self.batch < 1:
+            raise ValueError(f"batch must be >= 1, got {self.batch!r}")
+
+
+@dataclasses.dataclass(frozen=True)
+class Outer:
+    """An orchestrator holding the service's config as a section."""
+
+    MOVED: typing.ClassVar[dict[str, str]] = {"model": "inner.model"}
+    inner: Inner = dataclasses.field(
+        default_factory=lambda: Inner(model="big", fast=True),
+        metadata=config.opt(fields=("model", "batch", "fast"), old_flags={"model": ("--model",), "fast": ("--fast",)}),
+    )
+    """The service's settings."""
+    epochs: int = 3
+    """Epochs."""
+
+
+def test_a_section_is_options_of_its_fields_over_the_orchestrators_default(tmp_path: Path) -> None:
+    seen = []
+    app = typer.Typer()
+    cli.register(app, cli.Command("outer", Outer, lambda cfg, inv: seen.append(cfg), bus=False))
+    app.command("other")(lambda: None)
+    run = CliRunner()
+    out = _flat(run.invoke(app, ["outer", "--help"]).output)
+    for text in ("--inner.model", "--model", "--inner.batch", "--inner.fast", "--no-inner.fast", "Which model", "big"):
+        assert text in out, text
+    assert "--inner.run" not in out  # not among the section's options
+    assert run.invoke(app, ["outer"]).exit_code == 0 and seen[-1] == Outer()
+    assert seen[-1].inner == Inner(model="big", fast=True)  # the orchestrator's default, not the service's
+    assert run.invoke(app, ["outer", "--inner.batch", "8", "--model", "m", "--no-fast"]).exit_code == 0
+    assert seen[-1].inner == Inner(model="m", batch=8, fast=False)
+    # A file names the section as an object; what it gives goes over the default field by field, options over it.
+    saved = tmp_path / "outer.json"
+    saved.write_text(json.dumps({"inner": {"batch": 2}, "epochs": 5}))
+    assert run.invoke(app, ["outer", "--config", str(saved), "--inner.model", "x"]).exit_code == 0
+    assert seen[-1] == Outer(inner=Inner(model="x", batch=2, fast=True), epochs=5)
+    printed = json.loads(run.invoke(app, ["outer", "--inner.batch", "6", "--print-config"]).output)
+    assert printed["inner"] == {"model": "big", "batch": 6, "fast": True, "run": "default"}
+    assert config.load_config(Outer, config.save_config(seen[-1], tmp_path / "back.json")) == seen[-1]
+    # A file written before the field moved into the section still loads; to_argv gives the section's options.
+    old = tmp_path / "old.json"
+    old.write_text(json.dumps({"model": "legacy", "epochs": 1}))
+    assert config.load_config(Outer, old) == Outer(inner=Inner(model="legacy", fast=True), epochs=1)
+    cfg = Outer(inner=Inner(model="y", batch=9, fast=True))
+    assert config.to_argv(cfg) == ["--inner.model", "y", "--inner.batch", "9"]
+    assert run.invoke(app, ["outer", *config.to_argv(cfg)]).exit_code == 0 and seen[-1] == cfg
+    # A section's checks are the service's, as one line.
+    assert "batch must be >= 1, got 0" in user_error(app, ["outer", "--inner.batch", "0"])
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps({"inner": {"bogus": 1}}))
+    assert "unknown Inner field(s) bogus" in user_error(app, ["outer", "--config", str(bad)])

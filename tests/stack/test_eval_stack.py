@@ -6,13 +6,15 @@ from __future__ import annotations
 import json
 import os
 import subprocess
+from dataclasses import replace
 
 import pytest
 from vlnav_testing import vlnav
 
-from vlnav.common.config import save_config
+from vlnav.common.config import config_json, load_config, save_config
+from vlnav.common.errors import UserError
 from vlnav.services.experiments import dagger, reencode
-from vlnav.services.experiments.config import CompareConfig, PipelineConfig
+from vlnav.services.experiments.config import CompareConfig, PipelineConfig, ledger_settings
 from vlnav.services.expert import ExpertEvalConfig
 from vlnav.services.stack import description
 from vlnav.services.stack.config import EvalConfig
@@ -63,7 +65,39 @@ def test_color_only_has_one_spelling(tmp_path):
     assert dict(sims[0].config.task_overrides) == {"prompt_style": "color-only"}
     with pytest.raises(ValueError, match="twice"):
         CompareConfig(models=("tiny-clip", "tiny-clip"))
-    assert CompareConfig(models=("tiny-clip", "tiny-vilt")).model == "tiny-clip"
+    assert CompareConfig(models=("tiny-clip", "tiny-vilt")).encoder.model == "tiny-clip"
+
+
+def test_the_pipeline_holds_the_encoders_config_and_still_reads_its_old_keys(tmp_path):
+    # Every stage's encoder is the pipeline's encoder section under the stage's run.
+    pipe = PipelineConfig(out=tmp_path / "run", encoder=replace(PipelineConfig.ENCODER, model="tiny-clip"))
+    (enc, *_), _sims = description.demonstrations(pipe, "r-demos", "spatial", tmp_path / "demos")
+    assert enc.name == "r-demos-encoder" and enc.config == replace(pipe.encoder, run="r-demos", ident="enc0")
+    (enc, *_), _sims = description.dagger_iteration(pipe, "r-dagger1-s0", tmp_path, tmp_path / "d", 0.5, 100)
+    assert enc.config == replace(pipe.encoder, run="r-dagger1-s0", ident="enc0")
+    assert PipelineConfig().encoder.model == "sim-siglip" and PipelineConfig().encoder.deterministic is True
+    # The section's options and the old spellings on the command line.
+    section = description.config_of_argv(["pipeline", "--encoder.model", "tiny-clip", "--no-encoder.deterministic"])
+    old = description.config_of_argv(["pipeline", "--model", "tiny-clip", "--no-deterministic"])
+    assert section.encoder == old.encoder == replace(PipelineConfig.ENCODER, model="tiny-clip", deterministic=False)
+    # A pipeline-config.json written before the section still loads, and the ledger keeps the old names.
+    before = tmp_path / "pipeline-config.json"
+    fields = {"model": "tiny-vilt", "deterministic": False, "epochs": 2}
+    before.write_text(json.dumps({"config": "vlnav.services.experiments.config.PipelineConfig", "fields": fields}))
+    loaded = load_config(PipelineConfig, before)
+    assert loaded.encoder == replace(PipelineConfig.ENCODER, model="tiny-vilt", deterministic=False)
+    assert loaded.epochs == 2
+    assert ledger_settings(loaded, "model", "deterministic", "epochs") == {
+        "model": "tiny-vilt",
+        "deterministic": "False",
+        "epochs": "2",
+    }
+    assert config_json(loaded) == config_json(load_config(PipelineConfig, save_config(loaded, tmp_path / "again.json")))
+    # The rest of the section stays the service's: the evaluations and the re-encoded controls use those defaults.
+    odd = tmp_path / "odd.json"
+    odd.write_text(json.dumps({"encoder": {"max_batch": 16, "device": "cpu"}}))
+    with pytest.raises(UserError, match=r"encoder.device, encoder.max_batch: a pipeline sets only encoder.model"):
+        load_config(PipelineConfig, odd)
 
 
 @pytest.mark.parametrize(
