@@ -94,9 +94,10 @@ class PipelineConfig:
         default_factory=lambda: PipelineConfig.ENCODER,
         metadata=opt(fields=ENCODER_OPTIONS, old_flags={"model": ("--model",), "deterministic": ("--deterministic",)}),
     )
-    """The encoder of every stage (each its own process under the stage's run; the embedded evaluations' too):
-    --encoder.model (--model) is sim-siglip by default, tiny-siglip (random weights: fast tests), or a hub id /
-    local dir, e.g. google/siglip-so400m-patch14-384."""
+    """The encoder of every stage that collects (each its own process under the stage's run; the embedded
+    evaluations' encoders and the re-encoded controls get its model and determinism): --encoder.model (--model)
+    is sim-siglip by default, tiny-siglip (random weights: fast tests), or a hub id / local dir, e.g.
+    google/siglip-so400m-patch14-384."""
 
     profile: str = field(default="paper", metadata=opt(choices=PROFILE_NAMES, aliases=("--task-profile",)))
     """Task profile."""
