@@ -138,9 +138,9 @@ def default_of(f: dataclasses.Field[Any]) -> Any:
     return dataclasses.MISSING
 
 
-def section_class(cls: type, f: dataclasses.Field[Any]) -> type | None:
-    """The config class of a section field (its type is a dataclass), else None."""
-    tp, _ = _strip_optional(_hints(cls)[f.name])
+def section_class(hint: Any) -> type | None:
+    """The config class of a section field, from its type hint (a dataclass), else None."""
+    tp, _ = _strip_optional(hint)
     return tp if isinstance(tp, type) and dataclasses.is_dataclass(tp) else None
 
 
@@ -161,34 +161,32 @@ class CliOption:
     aliases: tuple[str, ...]
     default: Any
     """What the option is when not given: the field's default, or the section default's value of it."""
+    hint: Any
+    """The field's resolved type (resolved once per class: get_type_hints parses every annotation of it)."""
     section: str | None = None
 
     @property
     def meta(self) -> Opt:
         return field_opt(self.field)
 
-    @property
-    def hint(self) -> Any:
-        return _hints(self.owner)[self.field.name]
-
 
 def cli_options(cls: type) -> list[CliOption]:
     """Every option of ``cls``'s command, a section's fields in the place of the section."""
     found: list[CliOption] = []
+    hints = _hints(cls)
     for f in cli_fields(cls):
-        sub = section_class(cls, f)
+        sub = section_class(hints[f.name])
         if sub is None:
-            found.append(CliOption(f.name, f, cls, flag_of(f), field_opt(f).aliases, default_of(f)))
+            found.append(CliOption(f.name, f, cls, flag_of(f), field_opt(f).aliases, default_of(f), hints[f.name]))
             continue
-        meta, base = field_opt(f), default_of(f)
+        meta, base, sub_hints = field_opt(f), default_of(f), _hints(sub)
         old = dict(meta.old_flags)
         for g in cli_fields(sub):
             if meta.fields is None or g.name in meta.fields:
                 flag = f"{flag_of(f)}.{flag_of(g)[2:]}"
                 default = getattr(base, g.name) if base is not dataclasses.MISSING else default_of(g)
-                found.append(
-                    CliOption(f"{f.name}{SECTION_SEP}{g.name}", g, sub, flag, old.get(g.name, ()), default, f.name)
-                )
+                name = f"{f.name}{SECTION_SEP}{g.name}"
+                found.append(CliOption(name, g, sub, flag, old.get(g.name, ()), default, sub_hints[g.name], f.name))
     return found
 
 
@@ -263,7 +261,7 @@ def build(cls: type, values: dict[str, Any]) -> Any:
         values = {**presets.get(name, {}), **values}
     fields = {f.name: f for f in dataclasses.fields(cls)}
     for name, value in list(values.items()):
-        sub = section_class(cls, fields[name])
+        sub = section_class(hints[name])
         if sub is not None and isinstance(value, dict):
             # A section's values go over its default, field by field (a file may name a few of them).
             base = default_of(fields[name])

@@ -48,9 +48,9 @@ def _flat(help_text: str) -> str:
     return " ".join(help_text.replace("│", " ").split())
 
 
-def _app(body) -> typer.Typer:
+def _app(body, config_class: type = Demo, name: str = "demo") -> typer.Typer:
     app = typer.Typer()
-    cli.register(app, cli.Command("demo", Demo, body, bus=False))
+    cli.register(app, cli.Command(name, config_class, body, bus=False))
     app.command("other")(lambda: None)  # a second command keeps typer's subcommand form
     return app
 
@@ -178,9 +178,7 @@ class Needs:
 
 def test_a_required_field_may_come_from_the_file_and_is_named_when_missing(tmp_path: Path) -> None:
     seen = []
-    app = typer.Typer()
-    cli.register(app, cli.Command("needs", Needs, lambda cfg, inv: seen.append(cfg), bus=False))
-    app.command("other")(lambda: None)
+    app = _app(lambda cfg, inv: seen.append(cfg), Needs, "needs")
     res = CliRunner().invoke(app, ["needs"])
     assert res.exit_code == 2 and "missing --out" in res.output
     saved = config.save_config(Needs(out="x", n=3), tmp_path / "needs.json")
@@ -223,9 +221,7 @@ class Outer:
 
 def test_a_section_is_options_of_its_fields_over_the_orchestrators_default(tmp_path: Path) -> None:
     seen = []
-    app = typer.Typer()
-    cli.register(app, cli.Command("outer", Outer, lambda cfg, inv: seen.append(cfg), bus=False))
-    app.command("other")(lambda: None)
+    app = _app(lambda cfg, inv: seen.append(cfg), Outer, "outer")
     run = CliRunner()
     out = _flat(run.invoke(app, ["outer", "--help"]).output)
     for text in ("--inner.model", "--model", "--inner.batch", "--inner.fast", "--no-inner.fast", "Which model", "big"):
